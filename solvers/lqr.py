@@ -1,0 +1,92 @@
+r"""LQR baseline on the linearised error dynamics (scipy).
+
+``mode="local"`` (default, any team size): each robot uses its own block of the
+linearisation, :math:`\dot x_i \approx A_{ii} x_i + B_i u_i` with :math:`A_{ii}` the first four
+columns of :math:`A_{N_i}`, treating its neighbours' terms as disturbances, and applies
+:math:`u_i = -K_i x_i` with :math:`K_i = R_s^{-1} B_i^\top P_i` from the continuous algebraic
+Riccati equation :math:`A_{ii}^\top P_i + P_i A_{ii} + Q - P_i B_i R_s^{-1} B_i^\top P_i = 0`.
+Robots with equal model parameters share one solve, so set-up costs one CARE per distinct
+role, not per robot.
+
+``mode="central"``: one CARE for the stacked linearisation of the whole team (A is 4M x 4M;
+for small teams and as a reference).
+
+Gains are recomputed when the reference's speed or yaw rate, or the task phase, changes.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.linalg import solve_continuous_are
+
+from workbench.controller import Controller, Observation
+from workbench.errors import ConfigError
+
+
+def stacked_linearisation(A_n: np.ndarray, B: np.ndarray, coupling) -> tuple[np.ndarray, np.ndarray]:
+    """Global A [4M, 4M] and B [4M, 2M] from the local A_{N_i} [M, 4, n], B_i [M, 4, 2]."""
+    m, _, n = A_n.shape
+    k = coupling.slots
+    A = np.zeros((m, 4, m, 4))
+    rows = np.arange(m)
+    A[rows, :, rows, :] += A_n[:, :, :4]
+    for s in range(k):  # loop over neighbour slots, not robots
+        cols = coupling.neighbours[:, s]
+        blk = A_n[:, :, 4 * (s + 1):4 * (s + 2)] * coupling.mask[:, s, None, None]
+        np.add.at(A, (rows, slice(None), cols, slice(None)), blk)
+    Bg = np.zeros((m, 4, m, 2))
+    Bg[rows, :, rows, :] = B
+    return A.reshape(4 * m, 4 * m), Bg.reshape(4 * m, 2 * m)
+
+
+class LQRController(Controller):
+    """Linear-quadratic regulator on the linearisation (see the module docstring).
+
+    Parameters
+    ----------
+    mode : {"local", "central"}
+    """
+
+    name = "lqr"
+
+    def __init__(self, *, mode: str = "local"):
+        super().__init__()
+        if mode not in ("local", "central"):
+            raise ConfigError("controller.lqr.mode", f"must be one of local, central; got {mode!r}")
+        self.mode = mode
+        self._key = None
+        self._gain = None
+
+    def reset(self, problem, rng):
+        self.problem = problem
+        self._key = None
+
+    def _gains(self, obs: Observation):
+        key = obs.params.tobytes()
+        if key == self._key:
+            return self._gain
+        p = self.problem
+        R = p.costs.R_s
+        if self.mode == "central":
+            A_n, B = p.model.linearise(obs.params)
+            A, Bg = stacked_linearisation(A_n, B, obs.coupling)
+            m = p.robots
+            P = solve_continuous_are(A, Bg, np.kron(np.eye(m), p.costs.Q_block), np.kron(np.eye(m), R))
+            self._gain = np.linalg.solve(np.kron(np.eye(m), R), Bg.T @ P)                 # [2M, 4M]
+        else:
+            unique, inverse = np.unique(obs.params, axis=0, return_inverse=True)
+            A_n, B = p.model.linearise(unique)
+            gains = np.array([np.linalg.solve(R, b.T @ solve_continuous_are(a[:, :4], b, p.costs.Q_block, R))
+                              for a, b in zip(A_n, B)])                                 # [U, 2, 4]
+            self._gain = gains[inverse.ravel()]                                          # [M, 2, 4]
+        self._key = key
+        return self._gain
+
+    def act(self, obs: Observation) -> np.ndarray:
+        K = self._gains(obs)
+        if self.mode == "central":
+            return -(K @ obs.x.ravel()).reshape(-1, 2)
+        return -np.einsum("mij,mj->mi", K, obs.x)
+
+    def manifest(self):
+        return {"mode": self.mode}

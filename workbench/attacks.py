@@ -1,0 +1,162 @@
+"""Stealthy actuator attacks: the Bernoulli activation and the attack policies.
+
+The applied input of robot i is ``u_i = u_s,i + beta_t,i u_a,i`` (model.md), where
+``beta_t,i ~ Bernoulli(beta_i)`` is drawn afresh each control step.  The whole activation
+sequence of a run is drawn up front from the cell's seeded generator (:func:`draw_activation`),
+so every controller in one study cell sees the same sequence: common random numbers.
+
+Attack policies are small classes built from :class:`AttackSpec`; the simulator clips their
+output to the attack box ``limits.attack_bound``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import features
+from . import validation as V
+from .errors import ConfigError
+
+MODELS = ("none", "signal", "linear", "learned")
+#: The paper's destabilising linear attacker (Appendix, "other destabilizing attack policies").
+PAPER_ATTACK_GAIN = ((0.5, 1.0, 0.1, 0.5), (0.2, 0.7, 0.3, 1.0))
+
+
+@dataclass(frozen=True)
+class AttackSpec:
+    """Attack settings.
+
+    Parameters
+    ----------
+    model : {"none", "signal", "linear", "learned"}
+        ``signal``: bounded smooth u_a = amplitude sin(2 pi frequency t + phase_i), phases drawn
+        per robot.  ``linear``: u_a = K x_i.  ``learned``: a saved DSLC attacker (``policy``).
+    probability : float or sequence of M floats
+        beta_i in [0, 1]: a scalar for all robots or one per robot.
+    gain : 2 x 4
+        K of the linear attacker (default: the paper's).
+    amplitude : (float, float)
+        Signal amplitudes [rad/s, m/s^2].
+    frequency : float
+        Signal frequency [Hz].
+    policy : str, optional
+        Path of a policy ``.npz`` whose attacker is replayed (``learned``).
+    """
+
+    model: str = "none"
+    probability: object = 0.0
+    gain: tuple = PAPER_ATTACK_GAIN
+    amplitude: tuple[float, float] = (1.0, 1.0)
+    frequency: float = 0.2
+    policy: str | None = None
+
+    def __post_init__(self):
+        V.choice("attack.model", self.model, MODELS)
+        if np.ndim(self.probability) == 0:
+            V.real("attack.probability", self.probability, low=0.0, high=1.0)
+            object.__setattr__(self, "probability", float(self.probability))
+        else:
+            beta = V.matrix("attack.probability", self.probability, (None,))
+            if np.any((beta < 0) | (beta > 1)):
+                raise ConfigError("attack.probability", f"every beta_i must be in [0, 1], got {beta.tolist()}")
+            object.__setattr__(self, "probability", V.freeze(beta))
+        object.__setattr__(self, "gain", V.freeze(V.matrix("attack.gain", self.gain, (2, 4))))
+        object.__setattr__(self, "amplitude", V.freeze(V.matrix("attack.amplitude", self.amplitude, (2,))))
+        V.real("attack.frequency", self.frequency, low=0.0)
+        if self.model == "learned" and self.policy is None:
+            raise ConfigError("attack.policy", "model 'learned' needs a policy file (attack.policy or --attack-policy)")
+
+    def probabilities(self, robots: int) -> np.ndarray:
+        """beta_i for a team of ``robots`` [M]."""
+        if isinstance(self.probability, float):
+            return np.full(robots, self.probability)
+        beta = np.array(self.probability)
+        if beta.shape != (robots,):
+            raise ConfigError("attack.probability", f"a beta vector needs one entry per robot ({robots}), got {beta.size}")
+        return beta
+
+
+def draw_activation(rng: np.random.Generator, beta: np.ndarray, steps: int) -> np.ndarray:
+    """Bernoulli activations beta_t [steps, M] (bool) for a whole run, from ``rng``."""
+    return rng.random((steps, len(beta))) < np.asarray(beta)[None, :]
+
+
+class AttackPolicy:
+    """Base class: ``reset`` once per run, then ``__call__`` every control step."""
+
+    name = "attack"
+
+    def reset(self, problem, rng: np.random.Generator) -> None:
+        """Prepare for a run of ``problem``; draw any random parameters from ``rng``."""
+
+    def __call__(self, t: float, x: np.ndarray, x_n: np.ndarray) -> np.ndarray:
+        """Unclipped attack input u_a [M, 2] from time t, x [M, 4], x_N [M, n]."""
+        raise NotImplementedError
+
+
+class NoAttack(AttackPolicy):
+    name = "none"
+
+    def __call__(self, t, x, x_n):
+        return np.zeros((x.shape[0], 2))
+
+
+class SignalAttack(AttackPolicy):
+    """Bounded smooth signal with a random phase per robot and channel."""
+
+    name = "signal"
+
+    def __init__(self, amplitude, frequency):
+        self.amplitude = np.asarray(amplitude, float)
+        self.frequency = float(frequency)
+        self.phase = None
+
+    def reset(self, problem, rng):
+        self.phase = rng.uniform(0.0, 2 * np.pi, size=(problem.robots, 2))
+
+    def __call__(self, t, x, x_n):
+        return self.amplitude * np.sin(2 * np.pi * self.frequency * t + self.phase)
+
+
+class LinearAttack(AttackPolicy):
+    """u_a,i = K x_i (the paper's destabilising attacker)."""
+
+    name = "linear"
+
+    def __init__(self, gain):
+        self.gain = np.asarray(gain, float)
+
+    def __call__(self, t, x, x_n):
+        return x @ self.gain.T
+
+
+class LearnedAttack(AttackPolicy):
+    """Replays a frozen DSLC attacker u_a,i = W_a,i' phi_a(x_{N_i})."""
+
+    name = "learned"
+
+    def __init__(self, policy):
+        self.policy = policy
+        self.weights = None
+
+    def reset(self, problem, rng):
+        self.policy.check_compatible(problem.neighbourhood_dim, "attack.policy")
+        self.weights = self.policy.attacker[self.policy.robot_map(problem.robots)]     # [M, F, 2]
+
+    def __call__(self, t, x, x_n):
+        phi = features.evaluate(self.policy.attacker_features, x_n)                    # [M, F]
+        return np.einsum("mf,mfk->mk", phi, self.weights)
+
+
+def make_attack(spec: AttackSpec, policy=None) -> AttackPolicy:
+    """The attack policy of ``spec``; ``policy`` (a PolicyData) overrides ``spec.policy``."""
+    if spec.model == "none":
+        return NoAttack()
+    if spec.model == "signal":
+        return SignalAttack(spec.amplitude, spec.frequency)
+    if spec.model == "linear":
+        return LinearAttack(spec.gain)
+    from .policy import load_policy
+    return LearnedAttack(policy if policy is not None else load_policy(spec.policy, "attack.policy"))

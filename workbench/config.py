@@ -1,0 +1,136 @@
+"""Configuration as data: TOML files (parsed with :mod:`tomllib`, never executed) and plain
+dictionaries, turned into the frozen settings dataclasses.
+
+A file mirrors :class:`~workbench.problem.Problem`::
+
+    robots = 4
+    convention = "broadcast"
+    seed = 1
+    [task]        kind = "formation"
+    [graph]       preset = "paper"
+    [reference]   kind = "circle"   radius = 2.0
+    [timing]      step = 0.05       horizon = 1.0
+    [costs]       preset = "consistent"
+    [limits]      attack_bound = [1.0, 1.0]
+    [attack]      model = "linear"  probability = 0.5
+    [initial]     spread = [0.5, 0.5, 0.5, 0.5]
+    [metrics]     iae_start = 1.0
+    [controller.dslc]   iterations = 1      # options of one back-end
+
+Unknown keys anywhere are errors that name the key and list the allowed ones.  Defaults live
+in the dataclasses only; a file or a command-line flag overrides them.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+from . import validation as V
+from .attacks import AttackSpec
+from .errors import ConfigError, ConfigTypeError
+from .metrics import MetricSettings
+from .problem import Costs, InitialCondition, Limits, Problem, Timing
+from .graph import Graph
+from .reference import Reference
+from .tasks import Task
+
+SECTIONS = {"task": Task, "graph": Graph, "reference": Reference, "timing": Timing, "costs": Costs,
+            "limits": Limits, "attack": AttackSpec, "initial": InitialCondition}
+TOP_LEVEL = ("robots", "convention", "seed", "metrics", "controller", *SECTIONS)
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """A resolved configuration: the problem plus what is not part of it."""
+
+    problem: Problem
+    metrics: MetricSettings = field(default_factory=MetricSettings)
+    controller_options: dict = field(default_factory=dict)
+    seed: int = 0
+
+
+def _tuples(value: Any) -> Any:
+    """TOML arrays -> tuples (hashable, frozen-dataclass friendly)."""
+    if isinstance(value, list):
+        return tuple(_tuples(v) for v in value)
+    return value
+
+
+def _section(cls, data: Any, name: str):
+    if not isinstance(data, dict):
+        raise ConfigTypeError(name, f"must be a table of settings, got {type(data).__name__}")
+    V.reject_unknown(cls, data, f"{name}.")
+    try:
+        return cls(**{k: _tuples(v) for k, v in data.items()})
+    except ConfigError:
+        raise
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(name, str(exc)) from None
+
+
+def read_toml(path) -> dict:
+    """Parse a TOML file; missing, unreadable or malformed files raise :class:`ConfigError`."""
+    p = Path(path)
+    try:
+        text = p.read_bytes()
+    except FileNotFoundError:
+        raise ConfigError("config", f"file not found: {p}") from None
+    except OSError as exc:
+        raise ConfigError("config", f"cannot read {p}: {exc.strerror}") from None
+    try:
+        return tomllib.loads(text.decode("utf-8"))
+    except UnicodeDecodeError:
+        raise ConfigError("config", f"{p} is not UTF-8 text") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError("config", f"{p} is not valid TOML ({exc})") from None
+
+
+def merge(base: dict, override: dict) -> dict:
+    """Recursive dictionary merge: ``override`` wins, tables merge key by key."""
+    out = dict(base)
+    for k, v in override.items():
+        out[k] = merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def from_dict(data: dict) -> RunConfig:
+    """Build a :class:`RunConfig` from a configuration dictionary (as parsed from TOML)."""
+    if not isinstance(data, dict):
+        raise ConfigTypeError("config", "must be a table")
+    for key in data:
+        if key not in TOP_LEVEL:
+            raise ConfigError(key, f"unknown key; allowed keys: {', '.join(TOP_LEVEL)}")
+    sections = {name: _section(cls, data.get(name, {}), name) for name, cls in SECTIONS.items()}
+    robots = data.get("robots")
+    if robots is not None:
+        robots = V.integer("robots", robots, low=1, high=1_000_000)
+    convention = data.get("convention", "broadcast")
+    problem = Problem(robots=robots, convention=convention, **sections)
+    metrics = _section(MetricSettings, data.get("metrics", {}), "metrics")
+    options = data.get("controller", {})
+    if not isinstance(options, dict) or not all(isinstance(v, dict) for v in options.values()):
+        raise ConfigTypeError("controller", "must hold one table of options per back-end, e.g. [controller.dslc]")
+    seed = V.integer("seed", data.get("seed", 0), low=0, high=2**63 - 1)
+    return RunConfig(problem, metrics, {k: {kk: _tuples(vv) for kk, vv in v.items()} for k, v in options.items()}, seed)
+
+
+def load(path=None, overrides: dict | None = None) -> RunConfig:
+    """Read ``path`` (optional), apply ``overrides`` (a dictionary in the file's layout), build."""
+    data = read_toml(path) if path is not None else {}
+    return from_dict(merge(data, overrides or {}))
+
+
+def to_dict(cfg: RunConfig) -> dict:
+    """The fully resolved configuration, every default filled in (for manifests)."""
+    from dataclasses import asdict
+
+    p = cfg.problem
+    out = {"robots": p.robots, "convention": p.convention, "seed": cfg.seed,
+           "metrics": asdict(cfg.metrics), "controller": cfg.controller_options}
+    for name in SECTIONS:
+        sec = getattr(p, name)
+        out[name] = {f.name: getattr(sec, f.name) for f in fields(sec) if f.init}
+    return out

@@ -1,0 +1,94 @@
+"""The one controller interface every back-end implements.
+
+In the manner of safe-control-gym: model-based and learning controllers share ``reset``,
+``act`` (``select_action``), ``learn``, ``save`` and ``load``.  The simulator times every
+``act`` call itself, so compute-time statistics are measured the same way for every back-end.
+
+Life cycle::
+
+    controller = make_controller("lqr", problem)   # configure (studies/solvers registry)
+    controller.reset(problem, rng)                  # once per run: build, allocate, draw
+    u_s = controller.act(observation)               # every control step
+    controller.summary()                            # per-run statistics for the metrics row
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .graph import Coupling
+
+
+@dataclass(frozen=True, eq=False)
+class Observation:
+    """What a controller sees at a control time.
+
+    Attributes
+    ----------
+    t : float
+        Control time t_0 [s].
+    step : int
+        Index of the control call (0, 1, ...).
+    x : array [M, 4]
+        Error states (measured from the poses).
+    x_n : array [M, n]
+        Padded neighbourhood states x_{N_i}, own state first.
+    params : array [M, 2K + 3]
+        Error-model parameters at t (weights, reference speed and yaw rate).
+    coupling : Coupling
+        The task phase in force.
+    beta : array [M]
+        Attack probabilities (known to the defender, as in the paper).
+    """
+
+    t: float
+    step: int
+    x: np.ndarray
+    x_n: np.ndarray
+    params: np.ndarray
+    coupling: Coupling
+    beta: np.ndarray
+
+
+class Controller:
+    """Base class of all back-ends.
+
+    Subclasses set ``name`` and implement :meth:`reset` and :meth:`act`; learners also
+    :meth:`learn`, :meth:`save` and :meth:`load`.  Constructors take keyword options only and
+    reject unknown ones (``TypeError``), like python-control.
+    """
+
+    name = "controller"
+    #: Whether the controller improves itself online when ``learning`` is on.
+    learns = False
+
+    def __init__(self):
+        self.learning = self.learns
+
+    def reset(self, problem, rng: np.random.Generator) -> None:
+        """Prepare a run of ``problem``; random draws come from ``rng`` only."""
+        raise NotImplementedError
+
+    def act(self, obs: Observation) -> np.ndarray:
+        """Defence input u_s [M, 2] for the observation (the simulator clips it to its box)."""
+        raise NotImplementedError
+
+    def learn(self, enabled: bool = True) -> None:
+        """Switch online learning on or off (no-op for controllers that do not learn)."""
+        self.learning = bool(enabled) and self.learns
+
+    def save(self, path) -> None:
+        raise NotImplementedError(f"controller {self.name!r} has nothing to save")
+
+    def load(self, path) -> None:
+        raise NotImplementedError(f"controller {self.name!r} has nothing to load")
+
+    def summary(self) -> dict[str, float]:
+        """Per-run statistics merged into the metrics row (counts, residuals, gaps)."""
+        return {}
+
+    def manifest(self) -> dict:
+        """Settings and decisions worth recording in a run's manifest."""
+        return {}

@@ -1,0 +1,148 @@
+r"""Performance metrics of a run (the paper's eq. assess_control_performance).
+
+With the stacked error x = col(x_i) in R^{4M}, the applied input u = u_s + beta_t u_a in
+R^{2M}, Q = I_{4M} and R = 0.5 I_{2M}:
+
+.. math::
+
+    \mathrm{IAE} = \int_{t_0}^{t_{sim}} \|x\| d\tau,\quad
+    \mathrm{ITAE} = \int_0^{t_{sim}} \tau \|x\| d\tau,\quad
+    J_c = \int_0^{t_{sim}} \|x\|_Q^2 + \|u\|_R^2 d\tau,
+
+with t_0 = ``iae_start`` (1 s: the paper's experiments start the IAE at 1 s to discount the
+random initial condition).  State terms use the trapezoidal rule over the samples; input terms
+the left rectangle rule, because inputs are held over each control interval.  A diverged run
+has IAE = ITAE = J_c = inf: a truncated integral would flatter it.
+
+Also: the cost-to-go J_p(t) = \int_0^t r(\tau) d\tau with r = sum_i r_i; the per-robot
+rbar_i(t) = |x_{N_i}|^2_{Q_i} + |u_s,i|^2_{R_s}; the completion time, the first sample time
+after which max_i |x_i[0:2]| stays below ``completion_tolerance``; and the median and 90th
+percentile of the controller's compute time per call.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from . import validation as V
+from .trajectory import Trajectory
+
+
+@dataclass(frozen=True)
+class MetricSettings:
+    """Settings of :func:`evaluate`.
+
+    Parameters
+    ----------
+    iae_start : float
+        Lower limit of the IAE integral [s].
+    state_weight : float
+        Q = state_weight I_{4M} in J_c.
+    input_weight : float
+        R = input_weight I_{2M} in J_c.
+    completion_tolerance : float
+        Position-error threshold of the completion time [m].
+    """
+
+    iae_start: float = 1.0
+    state_weight: float = 1.0
+    input_weight: float = 0.5
+    completion_tolerance: float = 0.05
+
+    def __post_init__(self):
+        V.real("metrics.iae_start", self.iae_start, low=0.0)
+        V.real("metrics.state_weight", self.state_weight, low=0.0)
+        V.real("metrics.input_weight", self.input_weight, low=0.0)
+        V.real("metrics.completion_tolerance", self.completion_tolerance, low=0.0, low_open=True)
+
+
+@dataclass(frozen=True)
+class Metrics:
+    """Scalar metrics of one run; ``extra`` holds the controller's own counters."""
+
+    iae: float
+    itae: float
+    jc: float
+    completion_time: float
+    compute_ms_median: float
+    compute_ms_p90: float
+    status: str
+    diverged_at: float
+    extra: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        extra = d.pop("extra")
+        d.update({k: v for k, v in extra.items() if k not in d})
+        return d
+
+    def to_pandas(self):
+        import pandas as pd
+
+        return pd.DataFrame([self.to_dict()])
+
+
+def _trapezoid(values: np.ndarray, t: np.ndarray) -> float:
+    if len(t) < 2:
+        return 0.0
+    return float(np.sum(0.5 * (values[1:] + values[:-1]) * np.diff(t)))
+
+
+def _held(values: np.ndarray, t: np.ndarray) -> float:
+    n = len(values)
+    return float(np.sum(values * np.diff(t)[:n])) if n else 0.0
+
+
+def error_norm(traj: Trajectory) -> np.ndarray:
+    """|x(t)| of the stacked error [n + 1]."""
+    return np.sqrt(np.sum(traj.x**2, axis=(1, 2)))
+
+
+def cost_to_go(traj: Trajectory) -> np.ndarray:
+    """J_p(t_k) = int_0^{t_k} r dtau at every sample [n + 1] (starts at 0)."""
+    r = traj.r.sum(axis=1)
+    dt = np.diff(traj.t)[: len(r)]
+    return np.concatenate([[0.0], np.cumsum(r * dt)])
+
+
+def running_cost(traj: Trajectory, problem) -> np.ndarray:
+    """rbar_i(t_k) = |x_{N_i}|^2_{Q_i} + |u_s,i|^2_{R_s} [n, M]."""
+    n = traj.u_s.shape[0]
+    xn = traj.x_n[:n]
+    return (np.einsum("kma,ab,kmb->km", xn, problem.Q, xn)
+            + np.einsum("kma,ab,kmb->km", traj.u_s, problem.costs.R_s, traj.u_s))
+
+
+def completion_time(traj: Trajectory, tolerance: float) -> float:
+    """First sample time after which the largest position error stays below ``tolerance``."""
+    if traj.status != "ok":
+        return math.nan
+    err = np.sqrt((traj.x[:, :, :2] ** 2).sum(axis=2)).max(axis=1)
+    above = np.flatnonzero(err >= tolerance)
+    if len(above) == 0:
+        return float(traj.t[0])
+    k = above[-1] + 1
+    return float(traj.t[k]) if k < len(traj.t) else math.nan
+
+
+def evaluate(traj: Trajectory, settings: MetricSettings | None = None) -> Metrics:
+    """All scalar metrics of ``traj``."""
+    s = settings or MetricSettings()
+    t = traj.t
+    norm = error_norm(traj)
+    if traj.status == "ok":
+        mask = t >= s.iae_start - 1e-12
+        iae = _trapezoid(norm[mask], t[mask])
+        itae = _trapezoid(t * norm, t)
+        u = traj.applied_input
+        jc = s.state_weight * _trapezoid(norm**2, t) + s.input_weight * _held(np.sum(u**2, axis=(1, 2)), t)
+    else:
+        iae = itae = jc = math.inf
+    ms = traj.compute_s * 1e3
+    med = float(np.median(ms)) if len(ms) else math.nan
+    p90 = float(np.percentile(ms, 90)) if len(ms) else math.nan
+    return Metrics(iae, itae, jc, completion_time(traj, s.completion_tolerance), med, p90,
+                   traj.status, traj.diverged_at, dict(traj.controller))

@@ -1,0 +1,108 @@
+"""Saved policies: one ``.npz`` format, written atomically and read without pickle.
+
+Keys (all plain arrays or strings, loadable with ``allow_pickle=False``):
+
+==================  ======================================================================
+``format``          ``"dslc-policy/1"``
+``controller``      back-end that trained it (``dslc`` or ``drhrl``)
+``task``            task kind it was trained on
+``beta``            training attack probabilities [M_train]
+``neighbourhood``   n, the dimension of x_{N_i} the weights expect
+``critic_features``, ``actor_features``, ``attacker_features``: feature kinds
+``critic``          W_c [M_train, F_c]
+``actor``           W_s [M_train, F_s, 2]
+``attacker``        W_a [M_train, F_a, 2] (zeros for DRHRL)
+``meta``            JSON text: seed, team size, versions, problem summary
+==================  ======================================================================
+
+Deployment to another team size maps robot i to training robot ``min(i, M_train - 1)``: in
+the paper's graphs robots 0 and 1 hear the reference and each other, every later robot hears
+one predecessor, so the last trained robot is the one whose role the extra robots share.
+"""
+
+from __future__ import annotations
+
+import json
+import zipfile
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import features
+from .errors import ConfigError
+from .io import atomic_savez
+
+FORMAT = "dslc-policy/1"
+
+
+@dataclass(frozen=True, eq=False)
+class PolicyData:
+    """Weights and metadata of a saved policy (see the module docstring for the fields)."""
+
+    controller: str
+    task: str
+    beta: np.ndarray
+    neighbourhood: int
+    critic_features: str
+    actor_features: str
+    attacker_features: str
+    critic: np.ndarray
+    actor: np.ndarray
+    attacker: np.ndarray
+    meta: dict = field(default_factory=dict)
+
+    @property
+    def trained_robots(self) -> int:
+        return self.actor.shape[0]
+
+    def robot_map(self, robots: int) -> np.ndarray:
+        """Training robot used by each of ``robots`` deployed robots [M]."""
+        return np.minimum(np.arange(robots), self.trained_robots - 1)
+
+    def check_compatible(self, neighbourhood: int, what: str = "policy") -> None:
+        if neighbourhood != self.neighbourhood:
+            raise ConfigError(what, f"was trained for x_N of dimension {self.neighbourhood}, this team has {neighbourhood}")
+
+    def save(self, path) -> None:
+        atomic_savez(path, format=np.array(FORMAT), controller=np.array(self.controller), task=np.array(self.task),
+                     beta=np.asarray(self.beta, float), neighbourhood=np.array(self.neighbourhood),
+                     critic_features=np.array(self.critic_features), actor_features=np.array(self.actor_features),
+                     attacker_features=np.array(self.attacker_features), critic=self.critic, actor=self.actor,
+                     attacker=self.attacker, meta=np.array(json.dumps(self.meta, sort_keys=True)))
+
+
+def load_policy(path, what: str = "policy") -> PolicyData:
+    """Read a policy file; a missing, unreadable or malformed file raises :class:`ConfigError`."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            data = {k: z[k] for k in z.files}
+    except FileNotFoundError:
+        raise ConfigError(what, f"file not found: {path}") from None
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
+        raise ConfigError(what, f"cannot read {path} as a policy file ({type(exc).__name__})") from None
+    required = ("format", "controller", "task", "beta", "neighbourhood", "critic_features", "actor_features",
+                "attacker_features", "critic", "actor", "attacker", "meta")
+    missing = [k for k in required if k not in data]
+    if missing:
+        raise ConfigError(what, f"{path} is not a policy file (missing {', '.join(missing)})")
+    if str(data["format"]) != FORMAT:
+        raise ConfigError(what, f"{path} has format {str(data['format'])!r}, expected {FORMAT!r}")
+    n = int(data["neighbourhood"])
+    kinds = {k: str(data[k]) for k in ("critic_features", "actor_features", "attacker_features")}
+    try:
+        f_c, f_s, f_a = (features.count(kinds[k], n) for k in ("critic_features", "actor_features", "attacker_features"))
+    except ValueError as exc:
+        raise ConfigError(what, f"{path}: {exc}") from None
+    actor, attacker, critic = (np.asarray(data[k], float) for k in ("actor", "attacker", "critic"))
+    m = actor.shape[0] if actor.ndim == 3 else -1
+    if actor.shape != (m, f_s, 2) or attacker.shape != (m, f_a, 2) or critic.shape != (m, f_c) or m < 1:
+        raise ConfigError(what, f"{path}: weight shapes {actor.shape}, {attacker.shape}, {critic.shape} do not match its features")
+    if not all(np.isfinite(w).all() for w in (actor, attacker, critic)):
+        raise ConfigError(what, f"{path}: weights contain non-finite numbers")
+    try:
+        meta = json.loads(str(data["meta"]))
+    except json.JSONDecodeError:
+        raise ConfigError(what, f"{path}: meta is not valid JSON") from None
+    return PolicyData(str(data["controller"]), str(data["task"]), np.asarray(data["beta"], float), n,
+                      kinds["critic_features"], kinds["actor_features"], kinds["attacker_features"],
+                      critic, actor, attacker, meta)

@@ -1,0 +1,305 @@
+"""The common problem definition shared by every back-end and every study.
+
+A :class:`Problem` is a frozen composition of settings dataclasses, each validated at
+construction and each owning its defaults:
+
+============  =================================================================
+``task``      :class:`~workbench.tasks.Task`: formation, affine, containment
+``graph``     :class:`~workbench.graph.Graph`: neighbour sets and leader access
+``reference`` :class:`~workbench.reference.Reference`: the virtual leader
+``timing``    :class:`Timing`: T, t_p, t_c, t_sim
+``costs``     :class:`Costs`: Q_i, R_s, R_a (``paper`` or ``consistent`` preset)
+``limits``    :class:`Limits`: boxes of the defence and attack inputs
+``attack``    :class:`~workbench.attacks.AttackSpec`: beta and the attack policy
+``initial``   :class:`InitialCondition`: spread of the random initial offsets
+============  =================================================================
+
+Derived quantities (the coupling phases, the error model, the linearisation) are computed
+once and cached on the instance.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields, replace
+from functools import cached_property
+
+import numpy as np
+
+from . import validation as V
+from .attacks import AttackSpec
+from .errors import ConfigError
+from .graph import Coupling, Graph
+from .model import CONVENTIONS, ErrorModel, desired_poses
+from .reference import Reference
+from .tasks import Task
+
+
+@dataclass(frozen=True)
+class Timing:
+    """Time grid.
+
+    Parameters
+    ----------
+    step : float
+        T [s]: the learning interval of the integral-RL update and the plant's RK4 step.
+    horizon : float
+        t_p [s]: the prediction horizon, a whole multiple of ``step`` (paper: 20 T).
+    control_interval : float
+        t_c [s]: how long each control action is held, a whole multiple of ``step``.
+    duration : float
+        t_sim [s]: simulated time.
+    substeps : int
+        RK4 sub-steps of the plant per ``step`` (1 = one RK4 step per T).
+    """
+
+    step: float = 0.05
+    horizon: float = 1.0
+    control_interval: float = 0.05
+    duration: float = 20.0
+    substeps: int = 1
+
+    def __post_init__(self):
+        V.real("timing.step", self.step, low=0.0, low_open=True)
+        V.real("timing.horizon", self.horizon, low=0.0, low_open=True)
+        V.real("timing.control_interval", self.control_interval, low=0.0, low_open=True)
+        V.real("timing.duration", self.duration, low=0.0, low_open=True)
+        V.integer("timing.substeps", self.substeps, low=1, high=1000)
+        for name in ("horizon", "control_interval"):
+            ratio = getattr(self, name) / self.step
+            if abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio) or round(ratio) < 1:
+                raise ConfigError(f"timing.{name}", f"must be a whole multiple (>= 1) of timing.step = {self.step}, got {getattr(self, name)}")
+
+    @property
+    def horizon_steps(self) -> int:
+        """N = t_p / T."""
+        return int(round(self.horizon / self.step))
+
+    @property
+    def control_steps(self) -> int:
+        """Z = t_c / T."""
+        return int(round(self.control_interval / self.step))
+
+    @property
+    def n_control(self) -> int:
+        """Number of control calls in a run."""
+        return int(math.floor(self.duration / self.control_interval + 1e-9))
+
+
+COST_PRESETS = {
+    # The paper's eq. (control_parameter_1).  With these the game is ill-posed for beta >= 0.2
+    # (model.md): R_s^-1 - beta R_a^-1 = (2 - 10 beta) I.
+    "paper": {"state_weight": 1.0, "defence_weight": 0.5, "attack_weight": 0.1},
+    # R_s smaller than R_a, as the paper's own Remark asks: certificates exist for all beta.
+    "consistent": {"state_weight": 1.0, "defence_weight": 0.1, "attack_weight": 0.5},
+}
+
+
+@dataclass(frozen=True)
+class Costs:
+    """Weights of the stage cost r_i = |x_{N_i}|^2_{Q_i} + |u_s,i|^2_{R_s} - beta_t |u_a,i|^2_{R_a}.
+
+    Parameters
+    ----------
+    preset : {"paper", "consistent"}
+        Fills the weights not given explicitly.
+    state_weight : 4 x 4 or scalar, optional
+        Per-robot block of Q_i; Q_i = blockdiag(state_weight, ..., state_weight) over N_i
+        (paper: Q_i = I_8 with one neighbour).
+    defence_weight : 2 x 2 or scalar, optional
+        R_s.
+    attack_weight : 2 x 2 or scalar, optional
+        R_a.
+    """
+
+    preset: str = "paper"
+    state_weight: object = None
+    defence_weight: object = None
+    attack_weight: object = None
+
+    def __post_init__(self):
+        V.choice("costs.preset", self.preset, tuple(COST_PRESETS))
+        base = COST_PRESETS[self.preset]
+        for name, n in (("state_weight", 4), ("defence_weight", 2), ("attack_weight", 2)):
+            value = getattr(self, name)
+            value = base[name] if value is None else value
+            object.__setattr__(self, name, V.freeze(V.spd(f"costs.{name}", value, n)))
+
+    @property
+    def Q_block(self) -> np.ndarray:
+        return np.array(self.state_weight)
+
+    @property
+    def R_s(self) -> np.ndarray:
+        return np.array(self.defence_weight)
+
+    @property
+    def R_a(self) -> np.ndarray:
+        return np.array(self.attack_weight)
+
+    def Q(self, slots: int) -> np.ndarray:
+        """Q_i for a neighbourhood of ``slots`` neighbours: [4 (K+1), 4 (K+1)]."""
+        return np.kron(np.eye(slots + 1), self.Q_block)
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Input boxes and the divergence bound.
+
+    Bounded inputs are the actuator limits the paper's convergence proof assumes
+    (|u| <= rho); they also make the min-max game well-posed (model.md).
+
+    Parameters
+    ----------
+    defence_bound : (float, float)
+        |u_s,1| <= [rad/s], |u_s,2| <= [m/s^2].
+    attack_bound : (float, float)
+        |u_a,1| <= [rad/s], |u_a,2| <= [m/s^2].
+    divergence_bound : float
+        A run stops as ``diverged`` when any |x_i| entry exceeds this.
+    """
+
+    defence_bound: tuple[float, float] = (2.0, 2.0)
+    attack_bound: tuple[float, float] = (1.0, 1.0)
+    divergence_bound: float = 100.0
+
+    def __post_init__(self):
+        for name in ("defence_bound", "attack_bound"):
+            arr = V.matrix(f"limits.{name}", getattr(self, name), (2,))
+            if np.any(arr < 0):
+                raise ConfigError(f"limits.{name}", f"must be >= 0, got {arr.tolist()}")
+            object.__setattr__(self, name, V.freeze(arr))
+        V.real("limits.divergence_bound", self.divergence_bound, low=0.0, low_open=True)
+
+    @property
+    def defence_box(self) -> np.ndarray:
+        return np.array(self.defence_bound)
+
+    @property
+    def attack_box(self) -> np.ndarray:
+        return np.array(self.attack_bound)
+
+
+@dataclass(frozen=True)
+class InitialCondition:
+    """Random initial offsets from the desired formation.
+
+    Parameters
+    ----------
+    spread : (float, float, float, float)
+        Half-widths of the uniform offsets of (p_x [m], p_y [m], theta [rad], v [m/s]) from the
+        desired pose at t = 0 (paper: 0.5 each).
+    """
+
+    spread: tuple[float, float, float, float] = (0.5, 0.5, 0.5, 0.5)
+
+    def __post_init__(self):
+        arr = V.matrix("initial.spread", self.spread, (4,))
+        if np.any(arr < 0):
+            raise ConfigError("initial.spread", f"must be >= 0, got {arr.tolist()}")
+        object.__setattr__(self, "spread", V.freeze(arr))
+
+
+@dataclass(frozen=True)
+class Problem:
+    """A multi-robot secure-control problem: everything a back-end or the simulator needs.
+
+    Parameters
+    ----------
+    robots : int, optional
+        M.  Fixed by the task for affine and containment (and by explicit offsets).
+    convention : {"broadcast", "literal"}
+        Error-state convention (model.md).  ``broadcast``: x_i3, x_i4 relative to the
+        reference for every robot (closes the dynamics in x_{N_i}).
+    task, graph, reference, timing, costs, limits, attack, initial
+        The settings dataclasses (see the module docstring).
+
+    Examples
+    --------
+    >>> from workbench import Problem, AttackSpec
+    >>> problem = Problem(robots=4, attack=AttackSpec(model="linear", probability=0.5))
+    >>> problem.robots, problem.neighbourhood_dim
+    (4, 8)
+    """
+
+    robots: int | None = None
+    convention: str = "broadcast"
+    task: Task = field(default_factory=Task)
+    graph: Graph = field(default_factory=Graph)
+    reference: Reference = field(default_factory=Reference)
+    timing: Timing = field(default_factory=Timing)
+    costs: Costs = field(default_factory=Costs)
+    limits: Limits = field(default_factory=Limits)
+    attack: AttackSpec = field(default_factory=AttackSpec)
+    initial: InitialCondition = field(default_factory=InitialCondition)
+
+    def __post_init__(self):
+        for f, cls in (("task", Task), ("graph", Graph), ("reference", Reference), ("timing", Timing),
+                       ("costs", Costs), ("limits", Limits), ("attack", AttackSpec), ("initial", InitialCondition)):
+            if not isinstance(getattr(self, f), cls):
+                raise ConfigError(f, f"must be a {cls.__name__}, got {type(getattr(self, f)).__name__}")
+        V.choice("convention", self.convention, CONVENTIONS)
+        object.__setattr__(self, "robots", self.task.team_size(self.robots))
+        self.attack.probabilities(self.robots)  # validates the length of a beta vector
+        _ = self.phases  # validates graph and task geometry now, not at first use
+
+    # ------------------------------------------------------------------ derived
+    @cached_property
+    def phases(self) -> tuple[tuple[float, Coupling], ...]:
+        """``((start_time, Coupling), ...)``: the task's piecewise-constant coupling."""
+        return self.task.phases(self.graph, self.robots)
+
+    def coupling(self, t: float) -> Coupling:
+        """The coupling in force at time ``t`` [s]."""
+        current = self.phases[0][1]
+        for start, c in self.phases:
+            if t + 1e-12 >= start:
+                current = c
+        return current
+
+    @property
+    def slots(self) -> int:
+        """K: neighbour slots per robot (fixed for the whole run)."""
+        return self.phases[0][1].slots
+
+    @property
+    def neighbourhood_dim(self) -> int:
+        """n = 4 (K + 1), the dimension of x_{N_i}."""
+        return 4 * (self.slots + 1)
+
+    @cached_property
+    def model(self) -> ErrorModel:
+        """The controller-side error model (CasADi, derived by AD)."""
+        return ErrorModel.build(self.slots, self.convention)
+
+    @property
+    def beta(self) -> np.ndarray:
+        """Attack probabilities beta_i [M]."""
+        return self.attack.probabilities(self.robots)
+
+    @property
+    def Q(self) -> np.ndarray:
+        """Q_i [n, n] (the same for every robot: padding slots carry zero states)."""
+        return self.costs.Q(self.slots)
+
+    def model_parameters(self, t: float) -> np.ndarray:
+        """Error-model parameters of every robot at time ``t``: [M, 2K + 3]."""
+        ref = self.reference.sample(t)
+        return ErrorModel.parameters(self.coupling(t), float(ref.q[3]), float(ref.yaw_rate))
+
+    def linearise(self, t: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """A_{N_i} [M, 4, n] and B_i [M, 4, 2] at the origin, at the reference of time ``t``."""
+        return self.model.linearise(self.model_parameters(t))
+
+    def initial_state(self, rng: np.random.Generator) -> np.ndarray:
+        """Initial poses [M, 4]: desired poses at t = 0 plus uniform offsets in [-spread, spread]."""
+        q0 = desired_poses(self.reference.sample(0.0).q, self.coupling(0.0))
+        spread = np.array(self.initial.spread)
+        return q0 + rng.uniform(-1.0, 1.0, size=q0.shape) * spread
+
+    def replace(self, **changes) -> "Problem":
+        """A copy with some top-level fields replaced (validated again)."""
+        unknown = set(changes) - {f.name for f in fields(self)}
+        if unknown:
+            raise TypeError(f"Problem.replace() got unknown fields: {sorted(unknown)}")
+        return replace(self, **changes)

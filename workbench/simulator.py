@@ -1,0 +1,136 @@
+"""Closed-loop simulation on the true unicycle plant, batched over robots.
+
+Per control step t_k = k t_c (do-mpc style: configure, then ``run``):
+
+1. measure x = h(q, q_r) and gather x_{N_i} (one fancy-indexing op for the whole team);
+2. ``u_s = clip(controller.act(obs), defence box)``, timed;
+3. ``u_a = clip(attack(t, x, x_N), attack box)``; ``beta_t`` from the pre-drawn activations;
+4. apply ``u = u_s + beta_t u_a`` as ``omega_i = omega_r - u_1``, ``a_i = a_r - u_2``, held over
+   t_c, and integrate the plant with RK4 (Z x substeps steps; the reference's yaw rate and
+   acceleration are evaluated at every RK stage, so a reference segment switch inside a step
+   is honoured).
+
+The error ODE is never integrated as the plant (model.md).  A run whose state becomes
+non-finite or leaves ``limits.divergence_bound`` stops and is marked ``diverged``.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from .attacks import AttackPolicy, NoAttack, draw_activation, make_attack
+from .controller import Controller, Observation
+from .model import error_state, plant_rhs
+from .trajectory import Trajectory
+
+
+def rk4_step(q: np.ndarray, u: np.ndarray, t: float, dt: float, reference) -> np.ndarray:
+    """One RK4 step of the plant for all robots: q [M, 4], u [M, 2] (held), reference at t."""
+
+    def rhs(tau, state):
+        ref = reference.sample(tau)
+        return plant_rhs(state, ref.yaw_rate - u[:, 0], ref.acceleration - u[:, 1])
+
+    k1 = rhs(t, q)
+    k2 = rhs(t + dt / 2, q + dt / 2 * k1)
+    k3 = rhs(t + dt / 2, q + dt / 2 * k2)
+    k4 = rhs(t + dt, q + dt * k3)
+    return q + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+
+class Simulator:
+    """Closed loop of one problem, one controller and one attack.
+
+    Parameters
+    ----------
+    problem : Problem
+    controller : Controller
+    attack : AttackPolicy, optional
+        Default: built from ``problem.attack``.
+    """
+
+    def __init__(self, problem, controller: Controller, attack: AttackPolicy | None = None):
+        self.problem = problem
+        self.controller = controller
+        self.attack = attack if attack is not None else make_attack(problem.attack)
+
+    def run(self, rng: np.random.Generator, *, initial_state: np.ndarray | None = None,
+            activation: np.ndarray | None = None) -> Trajectory:
+        """Simulate one run.
+
+        Random numbers are drawn from ``rng`` in a fixed order: initial state, activation
+        sequence, attack parameters, then controller.  Passing ``initial_state`` and
+        ``activation`` explicitly (as a study cell does, to give every controller the same
+        ones) skips their draws.
+        """
+        p = self.problem
+        timing = p.timing
+        n = timing.n_control
+        m = p.robots
+        q = p.initial_state(rng) if initial_state is None else np.array(initial_state, float)
+        beta = p.beta
+        act = draw_activation(rng, beta, n) if activation is None else np.asarray(activation, bool)
+        if act.shape != (n, m):
+            raise ValueError(f"activation: expected shape ({n}, {m}), got {act.shape}")
+        self.attack.reset(p, np.random.default_rng(rng.integers(2**63)))
+        self.controller.reset(p, np.random.default_rng(rng.integers(2**63)))
+
+        dim = p.neighbourhood_dim
+        t_grid = np.arange(n + 1) * timing.control_interval
+        qs, xs, xns = np.zeros((n + 1, m, 4)), np.zeros((n + 1, m, 4)), np.zeros((n + 1, m, dim))
+        q_ref = np.zeros((n + 1, 4))
+        u_s, u_a, r = np.zeros((n, m, 2)), np.zeros((n, m, 2)), np.zeros((n, m))
+        compute = np.zeros(n)
+        box_s, box_a = p.limits.defence_box, p.limits.attack_box
+        Q, R_s, R_a = p.Q, p.costs.R_s, p.costs.R_a
+        h = timing.step / timing.substeps
+        n_sub = timing.control_steps * timing.substeps
+        status, diverged_at, reason = "ok", float("nan"), ""
+        last = n
+        for k in range(n + 1):
+            t = t_grid[k]
+            coupling = p.coupling(t)
+            ref = p.reference.sample(t)
+            x = error_state(q, ref.q, coupling, p.convention)                   # [M, 4]
+            x_n = coupling.gather(x)                                             # [M, n]
+            qs[k], xs[k], xns[k], q_ref[k] = q, x, x_n, ref.q
+            if not (np.isfinite(q).all() and np.isfinite(x).all()):
+                status, diverged_at, reason, last = "diverged", t, "state not finite", k
+                break
+            if np.abs(x).max() > p.limits.divergence_bound:
+                status, diverged_at, reason, last = "diverged", t, f"|x| > {p.limits.divergence_bound}", k
+                break
+            if k == n:
+                break
+            obs = Observation(t, k, x, x_n, p.model_parameters(t), coupling, beta)
+            start = time.perf_counter()
+            us = self.controller.act(obs)
+            compute[k] = time.perf_counter() - start
+            if not np.isfinite(us).all():
+                status, diverged_at, reason, last = "diverged", t, "controller output not finite", k
+                break
+            us = np.clip(us, -box_s, box_s)                                      # [M, 2]
+            ua = np.clip(self.attack(t, x, x_n), -box_a, box_a)                  # [M, 2]
+            bt = act[k]
+            u_s[k], u_a[k] = us, ua
+            r[k] = (np.einsum("ma,ab,mb->m", x_n, Q, x_n) + np.einsum("ma,ab,mb->m", us, R_s, us)
+                    - bt * np.einsum("ma,ab,mb->m", ua, R_a, ua))
+            u = us + bt[:, None] * ua
+            tau = t
+            for _ in range(n_sub):
+                q = rk4_step(q, u, tau, h, p.reference)
+                tau += h
+        # States for samples 0 .. last (the diverging one included), inputs for 0 .. last - 1.
+        k = last
+        traj = Trajectory(t_grid[:k + 1], qs[:k + 1], xs[:k + 1], xns[:k + 1], q_ref[:k + 1],
+                          u_s[:k], u_a[:k], act[:k].astype(float), r[:k], compute[:k],
+                          status, diverged_at, reason, self.controller.summary())
+        return traj
+
+
+def simulate(problem, controller: Controller, rng: np.random.Generator, attack: AttackPolicy | None = None,
+             **kwargs) -> Trajectory:
+    """Shorthand for ``Simulator(problem, controller, attack).run(rng, **kwargs)``."""
+    return Simulator(problem, controller, attack).run(rng, **kwargs)

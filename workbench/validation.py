@@ -1,0 +1,99 @@
+"""Small validators shared by the settings dataclasses.
+
+Each returns the normalised value or raises :class:`~workbench.errors.ConfigError` naming the
+field.  Dataclasses call them from ``__post_init__`` so that an invalid object never exists.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import fields
+from typing import Any
+
+import numpy as np
+
+from .errors import ConfigError, ConfigTypeError
+
+
+def real(field: str, value: Any, *, low: float | None = None, high: float | None = None,
+         low_open: bool = False, high_open: bool = False) -> float:
+    """A finite real number inside the given interval."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise ConfigTypeError(field, f"must be a number, got {type(value).__name__} {value!r}")
+    v = float(value)
+    if not math.isfinite(v):
+        raise ConfigError(field, f"must be finite, got {v}")
+    lo = "(" if low_open else "["
+    hi = ")" if high_open else "]"
+    rng = f"{lo}{'-inf' if low is None else low}, {'inf' if high is None else high}{hi}"
+    if low is not None and (v < low or (low_open and v == low)):
+        raise ConfigError(field, f"must be in {rng}, got {v}")
+    if high is not None and (v > high or (high_open and v == high)):
+        raise ConfigError(field, f"must be in {rng}, got {v}")
+    return v
+
+
+def integer(field: str, value: Any, *, low: int | None = None, high: int | None = None) -> int:
+    """An integer inside [low, high]."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        if isinstance(value, float) and value.is_integer():
+            value = int(value)
+        else:
+            raise ConfigTypeError(field, f"must be an integer, got {value!r}")
+    v = int(value)
+    if (low is not None and v < low) or (high is not None and v > high):
+        raise ConfigError(field, f"must be an integer in [{low}, {high if high is not None else 'inf'}], got {v}")
+    return v
+
+
+def choice(field: str, value: Any, allowed: Sequence[str]) -> str:
+    """One of a fixed set of names."""
+    if not isinstance(value, str) or value not in allowed:
+        raise ConfigError(field, f"must be one of {', '.join(allowed)}; got {value!r}")
+    return value
+
+
+def matrix(field: str, value: Any, shape: tuple[int | None, ...] | None = None) -> np.ndarray:
+    """A finite float array of the given shape (``None`` entries are free)."""
+    try:
+        arr = np.array(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ConfigTypeError(field, f"must be a numeric array, got {value!r}") from None
+    if shape is not None:
+        ok = arr.ndim == len(shape) and all(s is None or s == a for s, a in zip(shape, arr.shape))
+        if not ok:
+            want = "x".join("n" if s is None else str(s) for s in shape)
+            raise ConfigError(field, f"must have shape {want}, got shape {'x'.join(map(str, arr.shape)) or 'scalar'}")
+    if not np.all(np.isfinite(arr)):
+        raise ConfigError(field, "must contain only finite numbers")
+    return arr
+
+
+def spd(field: str, value: Any, n: int) -> np.ndarray:
+    """A symmetric positive-definite n x n matrix; a scalar s means s * I."""
+    arr = np.array(value, dtype=float) if not np.isscalar(value) else None
+    if arr is None:
+        arr = real(field, value, low=0.0, low_open=True) * np.eye(n)
+    arr = matrix(field, arr, (n, n))
+    if not np.allclose(arr, arr.T, atol=1e-12, rtol=0):
+        raise ConfigError(field, "must be symmetric")
+    if np.linalg.eigvalsh(arr).min() <= 0:
+        raise ConfigError(field, f"must be positive definite (smallest eigenvalue {np.linalg.eigvalsh(arr).min():.3g})")
+    return arr
+
+
+def freeze(arr: np.ndarray) -> tuple:
+    """Nested tuples of floats: hashable and TOML/JSON friendly, for frozen dataclass fields."""
+    a = np.asarray(arr, dtype=float)
+    if a.ndim == 0:
+        return float(a)
+    return tuple(freeze(row) if a.ndim > 1 else float(row) for row in a)
+
+
+def reject_unknown(cls: type, data: dict, prefix: str) -> None:
+    """Raise for keys of ``data`` that are not fields of dataclass ``cls``."""
+    known = [f.name for f in fields(cls) if f.init]
+    for key in data:
+        if key not in known:
+            raise ConfigError(f"{prefix}{key}", f"unknown key; allowed keys: {', '.join(known)}")
