@@ -12,6 +12,9 @@ from workbench.errors import ConfigError
 
 _REGISTRY: dict[str, tuple[str, str, dict]] = {
     "lqr": ("solvers.lqr", "LQRController", {}),
+    "dslc": ("solvers.dslc", "DSLCController", {}),
+    "drhrl": ("solvers.dslc", "DSLCController", {"attacker": False}),
+    "drmpc": ("solvers.drmpc", "DRMPCController", {}),
 }
 
 

@@ -15,7 +15,37 @@ from workbench.errors import ConfigError
 from . import options as O
 
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
+#: Subcommands defined in their own modules, imported only when used.
+LAZY_COMMANDS = {
+    "lmi": "studies.lmi_command:lmi",
+    "train": "studies.train_command:train",
+    "sweep": "studies.sweep:sweep",
+    "study": "studies.named:study",
+    "bench": "studies.bench:bench",
+}
+
+
+class LazyGroup(click.Group):
+    """A click group whose heavier subcommands are imported on first use."""
+
+    def list_commands(self, ctx):
+        return sorted(set(super().list_commands(ctx)) | set(LAZY_COMMANDS))
+
+    def get_command(self, ctx, name):
+        if name in LAZY_COMMANDS:
+            import importlib
+
+            module, attr = LAZY_COMMANDS[name].split(":")
+            try:
+                return getattr(importlib.import_module(module), attr)
+            except ModuleNotFoundError as exc:
+                if exc.name != module:
+                    raise
+                return None
+        return super().get_command(ctx, name)
+
+
+@click.group(cls=LazyGroup, context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
 @click.version_option(package_name="dslc-workbench")
 def cli():
     """Comparison workbench for distributed secure control of multi-robot teams under
