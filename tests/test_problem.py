@@ -1,0 +1,90 @@
+"""Problem definition: presets, derived structure, and bad input through the API."""
+
+import math
+
+import numpy as np
+import pytest
+
+from workbench import AttackSpec, ConfigError, Costs, Graph, Limits, Problem, Reference, Task, Timing
+from workbench import config
+
+
+def test_paper_graphs_have_one_neighbour_each():
+    for m in (2, 4, 6, 100):
+        p = Problem(robots=m)
+        c = p.coupling(0.0)
+        assert c.slots == 1 and c.mask.all() and p.neighbourhood_dim == 8
+        assert np.count_nonzero(c.leader_weight) == 2
+
+
+def test_containment_keeps_slot_layout_when_the_leader_joins():
+    p = Problem(task=Task(kind="containment"))
+    (t0, before), (t1, after) = p.phases
+    assert t1 == 10.0 and np.array_equal(before.neighbours, after.neighbours)
+    assert before.weights[-1].tolist() == [1, 1, 1, 0] and after.weights[-1].tolist() == [1, 1, 1, 1]
+    # The follower's target is the centroid of the active leaders.
+    assert np.allclose(after.offsets[-1], after.offsets[:4].mean(axis=0))
+
+
+def test_costs_presets_and_model_md_game_condition():
+    paper, consistent = Costs(), Costs(preset="consistent")
+    for beta, ok in ((0.1, True), (0.2, False), (0.5, False)):
+        S = np.linalg.inv(paper.R_s) - beta * np.linalg.inv(paper.R_a)
+        assert (np.linalg.eigvalsh(S).min() > 1e-12) == ok
+    S = np.linalg.inv(consistent.R_s) - 1.0 * np.linalg.inv(consistent.R_a)
+    assert np.linalg.eigvalsh(S).min() > 0
+
+
+def test_initial_state_is_seeded_and_within_spread():
+    p = Problem(robots=5)
+    a, b = p.initial_state(np.random.default_rng(3)), p.initial_state(np.random.default_rng(3))
+    assert np.array_equal(a, b)
+    from workbench.model import desired_poses
+    assert np.abs(a - desired_poses(p.reference.sample(0).q, p.coupling(0))).max() <= 0.5
+
+
+BAD = [
+    (dict(attack=dict(probability=1.5)), "attack.probability"),
+    (dict(attack=dict(probability=-0.1)), "attack.probability"),
+    (dict(robots=3, attack=dict(probability=[0.1, 0.2])), "attack.probability"),
+    (dict(timing=dict(step=0.0)), "timing.step"),
+    (dict(timing=dict(step=-1.0)), "timing.step"),
+    (dict(timing=dict(horizon=0.07)), "timing.horizon"),
+    (dict(timing=dict(control_interval=0.12)), "timing.control_interval"),
+    (dict(graph=dict(preset="custom", adjacency=[[0, 0], [0, 0]], leader_access=[1, 0])), "graph"),
+    (dict(task=dict(offsets=[[0, 0, 0], [1, 1, 1]])), "task.offsets"),
+    (dict(costs=dict(defence_weight=[[1, 2], [0, 1]])), "costs.defence_weight"),
+    (dict(costs=dict(attack_weight=[[1, 0], [0, -1]])), "costs.attack_weight"),
+    (dict(costs=dict(state_weight=float("nan"))), "costs.state_weight"),
+    (dict(timing=dict(duration=float("inf"))), "timing.duration"),
+    (dict(task=dict(kind="swarm")), "task.kind"),
+    (dict(attack=dict(model="jamming")), "attack.model"),
+    (dict(reference=dict(kind="spiral")), "reference.kind"),
+    (dict(colour="red"), "colour"),
+    (dict(timing=dict(stepsize=0.1)), "timing.stepsize"),
+    (dict(robots=0), "robots"),
+    (dict(robots=2.5), "robots"),
+    (dict(task=dict(kind="affine"), robots=3), "robots"),
+    (dict(limits=dict(attack_bound=[1.0, -1.0])), "limits.attack_bound"),
+    (dict(attack=dict(model="learned")), "attack.policy"),
+    (dict(timing="fast"), "timing"),
+    (dict(convention="implicit"), "convention"),
+]
+
+
+@pytest.mark.parametrize("data,field", BAD, ids=[f for _, f in BAD])
+def test_bad_config_names_the_field(data, field):
+    with pytest.raises(ConfigError) as info:
+        config.from_dict(data)
+    assert info.value.field == field
+    assert "\n" not in str(info.value)
+
+
+def test_api_rejects_unknown_keyword_arguments():
+    with pytest.raises(TypeError):
+        Problem(robot=2)
+    with pytest.raises(TypeError):
+        Timing(steps=3)
+    with pytest.raises(ConfigError):
+        from solvers import make_controller
+        make_controller("lqr", gain=3)
