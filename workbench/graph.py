@@ -57,44 +57,68 @@ class Graph:
         elif self.adjacency is not None or self.leader_access is not None:
             raise ConfigError("graph.adjacency", f"is only used with preset 'custom', not {self.preset!r}")
 
-    def matrices(self, robots: int) -> tuple[np.ndarray, np.ndarray]:
-        """Adjacency weights [M, M] and leader access [M] for a team of ``robots``."""
+    def edges(self, robots: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Edge lists for a team of ``robots``: (i [E], j [E], w_ij [E], leader access c [M]).
+
+        Edge (i, j) means j is in N_i.  Presets are built as edge lists, so teams of 10^4 robots
+        never allocate an M x M matrix.
+        """
         m = robots
-        adj = np.zeros((m, m))
         lead = np.zeros(m)
         if self.preset == "custom":
             adj = np.array(self.adjacency, dtype=float)
-            lead = np.array(self.leader_access, dtype=float)
             if adj.shape[0] != m:
                 raise ConfigError("graph.adjacency", f"has {adj.shape[0]} rows but the team has {m} robots")
+            i, j = np.nonzero(adj)
+            w = adj[i, j]
+            lead = np.array(self.leader_access, dtype=float)
         elif self.preset == "paper":
             lead[: min(2, m)] = 1.0
-            if m >= 2:
-                adj[0, 1] = 1.0
-                adj[np.arange(1, m), np.arange(0, m - 1)] = 1.0
+            i = np.r_[[0] if m >= 2 else [], np.arange(1, m)].astype(int)
+            j = np.r_[[1] if m >= 2 else [], np.arange(0, m - 1)].astype(int)
+            w = np.ones(len(i))
         elif self.preset == "chain":
             lead[0] = 1.0
-            adj[np.arange(1, m), np.arange(0, m - 1)] = 1.0
-        elif self.preset == "ring":
+            i, j = np.arange(1, m), np.arange(0, m - 1)
+            w = np.ones(len(i))
+        else:  # ring
             lead[0] = 1.0
-            if m >= 2:
-                adj[np.arange(m), (np.arange(m) - 1) % m] = 1.0
-        check_reachable(adj, lead)
+            i = np.arange(m) if m >= 2 else np.zeros(0, int)
+            j = (i - 1) % m
+            w = np.ones(len(i))
+        check_reachable(i, j, w, lead)
+        return i, j, w, lead
+
+    def matrices(self, robots: int) -> tuple[np.ndarray, np.ndarray]:
+        """Dense adjacency [M, M] and leader access [M] (small teams, e.g. the LMI)."""
+        i, j, w, lead = self.edges(robots)
+        adj = np.zeros((robots, robots))
+        adj[i, j] = w
         return adj, lead
 
 
-def check_reachable(adjacency: np.ndarray, leader_access: np.ndarray) -> None:
-    """Raise unless every robot receives the reference's information through some path."""
+def check_reachable(i, j, w, leader_access) -> None:
+    """Raise unless every robot receives the reference's information through some path.
+
+    ``(i, j, w)`` are edges j -> i (robot i hears robot j); node M stands for the reference.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import breadth_first_order
+
     m = len(leader_access)
-    reached = leader_access != 0
-    for _ in range(m):
-        new = reached | ((adjacency != 0) & reached[None, :]).any(axis=1)
-        if (new == reached).all():
-            break
-        reached = new
-    if not reached.all():
-        lost = np.flatnonzero(~reached).tolist()
-        raise ConfigError("graph", f"robots {lost} cannot be reached from the leader; every robot needs a path from the reference")
+    lead = np.flatnonzero(np.asarray(leader_access) != 0)
+    live = np.asarray(w) != 0
+    src = np.r_[np.asarray(j)[live], np.full(len(lead), m)]
+    dst = np.r_[np.asarray(i)[live], lead]
+    graph = coo_matrix((np.ones(len(src)), (src, dst)), shape=(m + 1, m + 1)).tocsr()
+    order = breadth_first_order(graph, m, directed=True, return_predecessors=False)
+    reached = np.zeros(m + 1, bool)
+    reached[order] = True
+    if not reached[:m].all():
+        lost = np.flatnonzero(~reached[:m])
+        shown = lost[:10].tolist()
+        more = f" and {len(lost) - 10} more" if len(lost) > 10 else ""
+        raise ConfigError("graph", f"robots {shown}{more} cannot be reached from the leader; every robot needs a path from the reference")
 
 
 @dataclass(frozen=True, eq=False)
@@ -142,22 +166,31 @@ class Coupling:
     @classmethod
     def build(cls, adjacency: np.ndarray, leader_access: np.ndarray, offsets: np.ndarray,
               slots_from: np.ndarray | None = None) -> "Coupling":
-        """Padded arrays from dense weights.
+        """Padded arrays from dense weights (small teams: affine, containment, custom).
 
         ``slots_from`` (a boolean M x M pattern, default ``adjacency != 0``) fixes which
         robots occupy slots, so that several phases of one task share one slot layout.
         """
         adjacency = np.asarray(adjacency, float)
         pattern = adjacency != 0 if slots_from is None else np.asarray(slots_from, bool)
-        m = adjacency.shape[0]
-        k = int(pattern.sum(axis=1).max()) if m else 0
+        i, j = np.nonzero(pattern)
+        return cls.from_edges(i, j, adjacency[i, j], leader_access, offsets, adjacency.shape[0])
+
+    @classmethod
+    def from_edges(cls, i, j, w, leader_access, offsets, robots: int) -> "Coupling":
+        """Padded arrays from edge lists (edge (i, j): j in N_i with weight w), vectorised."""
+        m = robots
+        i, j, w = np.asarray(i, int), np.asarray(j, int), np.asarray(w, float)
+        order = np.lexsort((j, i))
+        i, j, w = i[order], j[order], w[order]
+        counts = np.bincount(i, minlength=m)
+        k = int(counts.max()) if m and len(i) else 0
+        first = np.r_[0, np.cumsum(counts)[:-1]]
+        slot = np.arange(len(i)) - first[i]
         neighbours = np.tile(np.arange(m)[:, None], (1, k))
         mask = np.zeros((m, k), bool)
-        for i in range(m):  # setup only, once per task phase
-            js = np.flatnonzero(pattern[i])
-            neighbours[i, : len(js)] = js
-            mask[i, : len(js)] = True
-        weights = np.where(mask, adjacency[np.arange(m)[:, None], neighbours], 0.0)
+        weights = np.zeros((m, k))
+        neighbours[i, slot], mask[i, slot], weights[i, slot] = j, True, w
         offsets = np.asarray(offsets, float)
         lead = np.asarray(leader_access, float)
         bias = lead[:, None] * offsets + (weights[..., None] * (offsets[:, None, :] - offsets[neighbours])).sum(axis=1)

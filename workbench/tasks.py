@@ -131,9 +131,9 @@ class Task:
         """Piecewise-constant coupling: ``((start_time, Coupling), ...)`` sorted by time."""
         m = robots
         if self.kind == "formation":
-            adj, lead = graph.matrices(m)
+            i, j, w, lead = graph.edges(m)
             offsets = np.array(self.offsets) if self.offsets is not None else grid_offsets(m, self.spacing)
-            return ((0.0, Coupling.build(adj, lead, offsets)),)
+            return ((0.0, Coupling.from_edges(i, j, w, lead, offsets, m)),)
         if self.kind == "affine":
             stress = np.array(self.stress or PAPER_AFFINE_STRESS)
             shape = np.array(self.shape or PAPER_AFFINE_SHAPE)
@@ -141,7 +141,7 @@ class Task:
             adj = -stress[1:, 1:].copy()
             np.fill_diagonal(adj, 0.0)
             from .graph import check_reachable
-            check_reachable(adj, lead)
+            check_reachable(*np.nonzero(adj), adj[np.nonzero(adj)], lead)
             return ((0.0, Coupling.build(adj, lead, shape[1:] - shape[0])),)
         # containment
         before = np.array(self.leader_offsets or PAPER_CONTAINMENT_BEFORE)
