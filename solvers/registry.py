@@ -23,6 +23,13 @@ def register(name: str, module: str, cls: str, **defaults) -> None:
     _REGISTRY[name] = (module, cls, defaults)
 
 
+def entry(name: str) -> tuple[str, str, dict]:
+    """``(module, class name, default options)`` registered under ``name`` (to ship to workers)."""
+    controller_class(name)  # validates the name
+    module, cls, defaults = _REGISTRY[name]
+    return module, cls, dict(defaults)
+
+
 def available() -> tuple[str, ...]:
     """Registered names, in registration order."""
     return tuple(_REGISTRY)

@@ -1,0 +1,918 @@
+r"""Attack sweeps: every controller on a grid of team sizes, attack probabilities, seeds and
+attack models, with common random numbers, durable cells and a local or Dask executor.
+
+Cells and common random numbers
+-------------------------------
+A *cell* is (controller, M, beta, seed, attack).  The cells that differ only in the controller
+form a *group*; every controller of a group gets
+
+* the same initial poses ``problem.initial_state(rng)``,
+* the same Bernoulli activation sequence ``draw_activation(rng, beta, n)`` [n, M],
+* the same attack policy, and the same child seeds for the attack's and the controller's own
+  random draws,
+
+because the group's generator is ``default_rng(SeedSequence(base_seed, spawn_key=h))`` with
+``h`` the first 128 bits of ``sha256("attack|M|beta|seed")``: derived from the cell's values,
+never from its position in the grid or from which worker runs it.  Adding a beta value to a
+sweep therefore leaves the other cells' numbers unchanged.
+
+The learned attack
+------------------
+``attack = "learned"`` replays the attacker network of a DSLC training run (the ``trainer``
+back-end, default ``dslc``, through the registry and its ``policy_data()``).  One training
+run is made per (training team size, training beta) -- by default the cell's own M and beta --
+with a generator derived from the base seed alone (not from the cell's seed), so all seeds and
+all controllers of that (M, beta) face the same frozen attacker.  The plant is not attacked
+during training (``train_attack = "none"``): the attacker is the learner's own maximising
+player.  Policies are saved to ``OUT/policies/<key>.npz`` and reused on ``--resume``.  A
+controller option whose value is the string ``"@trained"`` is replaced by that policy's path
+(deploying a trained defence, e.g. ``{"policy": "@trained", "learn": False}``).  With
+``attack_policy`` set, that file is the attacker of every cell and nothing is trained.
+
+Execution
+---------
+``workers = 1`` runs the cells in this process.  ``workers > 1`` uses a
+``concurrent.futures.ProcessPoolExecutor`` with the ``spawn`` start method; BLAS and OpenMP are
+limited to one thread per worker by setting ``OMP_NUM_THREADS`` and friends in the environment
+the workers are started with (they must be set before numpy loads its BLAS, which a worker's
+initializer would be too late for).  ``scheduler = "tcp://HOST:PORT"`` submits the same cells
+to a ``dask.distributed`` cluster (the ``cluster`` extra); thread limits there are the
+cluster's business.  The executor only changes which process computes a cell, never its
+numbers: runs.csv is identical with 1 worker, N workers and Dask, except for the two
+compute-time columns (:data:`TIMING_COLUMNS`), which are measured wall time.
+
+Durability
+----------
+The parent process writes every finished cell atomically to ``OUT/cells/<key>.json`` as soon
+as it arrives; ``runs.csv`` and the tables are rebuilt from the cell files at the end.
+``resume=True`` runs only the cells without a file, so an interrupted sweep (Ctrl-C, kill)
+rerun with ``--resume`` ends with the same runs.csv as an uninterrupted one.  A cell that raises
+is recorded with ``status = "error"`` and the exception in ``message``, and the sweep goes on.
+``OUT/sweep.json`` fingerprints the sweep's settings: without ``--resume`` an ``OUT`` that
+already holds cells is an error, and ``--resume`` into an ``OUT`` of a different sweep is an
+error too (both name ``--out``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import re
+import time
+import traceback
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import click
+import numpy as np
+
+from workbench.errors import ConfigError
+
+#: Columns of runs.csv, in order.
+RUN_COLUMNS = ("controller", "robots", "beta", "seed", "attack", "task", "IAE", "ITAE", "Jc", "completion_time",
+               "compute_ms_median", "compute_ms_p90", "status", "diverged_at", "message")
+#: Measured wall-time columns: the only ones of runs.csv that differ between repeated sweeps.
+TIMING_COLUMNS = ("compute_ms_median", "compute_ms_p90")
+#: Environment given to pool workers so that BLAS/OpenMP use one thread each.
+WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
+              "VECLIB_MAXIMUM_THREADS": "1", "NUMEXPR_NUM_THREADS": "1"}
+ATTACKS = ("none", "signal", "linear", "learned")
+TRAINED = "@trained"
+#: Trajectory positions are kept in the curve files only up to this team size.
+CURVE_MAX_POSES = 20
+#: At most this many per-robot rbar_i curves are kept (evenly spaced robots).
+CURVE_MAX_ROBOTS = 100
+
+
+# ---------------------------------------------------------------------------- value parsing
+def parse_values(text, field: str, *, integer: bool = False) -> tuple:
+    """Parse ``start:stop:step`` (stop included) or a comma list into a tuple of numbers.
+
+    The range is computed as ``start + k step`` for ``k = 0 .. floor((stop - start)/step + 1e-9)``
+    and rounded to 12 significant digits, so ``0:1:0.1`` gives exactly the eleven values
+    0, 0.1, ..., 1 despite binary rounding.  A zero or negative step, a stop below the start and
+    malformed numbers raise :class:`ConfigError` naming ``field``.
+
+    Examples
+    --------
+    >>> parse_values("0:1:0.25", "--beta")
+    (0.0, 0.25, 0.5, 0.75, 1.0)
+    >>> parse_values("2,4,6", "--robots", integer=True)
+    (2, 4, 6)
+    """
+    conv = int if integer else float
+    kind = "integers" if integer else "numbers"
+    s = str(text).strip()
+    if not s:
+        raise ConfigError(field, f"empty; give a comma list of {kind} or start:stop:step")
+    try:
+        if ":" in s:
+            parts = s.split(":")
+            if len(parts) != 3:
+                raise ConfigError(field, f"a range is start:stop:step, got {s!r}")
+            start, stop, step = (conv(p) for p in parts)
+            if not step > 0:
+                raise ConfigError(field, f"step must be > 0 in {s!r}")
+            if stop < start:
+                raise ConfigError(field, f"stop must be >= start in {s!r}")
+            count = int(math.floor((stop - start) / step + 1e-9)) + 1
+            values = [start + k * step for k in range(count)]
+            if not integer:
+                values = [float(f"{v:.12g}") + 0.0 for v in values]
+        else:
+            values = [conv(p) for p in s.split(",")]
+    except ValueError as exc:
+        if isinstance(exc, ConfigError):
+            raise
+        raise ConfigError(field, f"cannot read {s!r}; give a comma list of {kind} or start:stop:step") from None
+    if not all(math.isfinite(v) for v in values):
+        raise ConfigError(field, f"values must be finite, got {s!r}")
+    return tuple(values)
+
+
+def beta_label(beta) -> str:
+    """Canonical text of a beta (``%.9g``) or of a per-robot beta vector (joined by ``;``)."""
+    if np.ndim(beta) == 0:
+        return f"{float(beta):.9g}"
+    return ";".join(f"{float(b):.9g}" for b in beta)
+
+
+def _safe(text: str) -> str:
+    return re.sub(r"[^A-Za-z0-9._-]", "_", text)
+
+
+# ---------------------------------------------------------------------------- the sweep spec
+@dataclass(frozen=True)
+class SweepSpec:
+    """Everything that defines a sweep (its fingerprint); defaults are the ``sweep`` command's.
+
+    Parameters
+    ----------
+    controllers : tuple of str
+        Column labels of the controllers.  A label is a registry name unless ``backends`` maps
+        it to one (so one back-end can appear twice with different options).
+    robots : tuple of int
+        Team sizes M.
+    betas : tuple
+        Attack probabilities: floats, or per-robot vectors (tuples of M floats).
+    seeds : int
+        Seeds 0 .. seeds - 1 per (M, beta).
+    attacks : tuple of str
+        Attack models (``none``, ``signal``, ``linear``, ``learned``).
+    config : dict
+        Base configuration in the TOML file's layout (task, reference, timing, costs, ...);
+        each cell overrides ``robots`` and ``attack``.
+    base_seed : int
+        Entropy of every cell's SeedSequence.
+    groups : tuple of (M, beta), optional
+        Explicit (M, beta) pairs instead of the product ``robots x betas``.
+    backends : dict
+        label -> registry name.
+    options : dict
+        label -> keyword options of that controller (``"@trained"`` -> trained policy path).
+    max_robots : dict
+        label -> the largest M that controller is run at (larger cells are not run).
+    trainer : str
+        Registry name of the learner whose ``policy_data()`` gives the learned attacker.
+    train_options : dict
+        Options of the trainer (merged over ``config["controller"][trainer]``).
+    train_robots : int, optional
+        Team size of the training run (default: the cell's M).
+    train_beta : float or tuple, optional
+        beta of the training run (default: the cell's beta).
+    train_attack : str
+        Attack applied to the plant while training (``none``, ``signal``, ``linear``).
+    train_overrides : dict
+        Configuration overrides of the training run (for example a longer timing.duration).
+    attack_policy : str, optional
+        Policy file replayed as the learned attacker of every cell (no training).
+    trajectories : bool
+        Write ``OUT/trajectories/<key>.csv`` for every cell.
+    curves : bool
+        Write ``OUT/curves/<key>.npz`` (J_p, rbar_i, and poses for teams up to 20 robots),
+        used by the named studies' figures.
+    """
+
+    controllers: tuple = ("lqr",)
+    robots: tuple = (2,)
+    betas: tuple = (0.0,)
+    seeds: int = 1
+    attacks: tuple = ("none",)
+    config: dict = field(default_factory=dict)
+    base_seed: int = 0
+    groups: tuple | None = None
+    backends: dict = field(default_factory=dict)
+    options: dict = field(default_factory=dict)
+    max_robots: dict = field(default_factory=dict)
+    trainer: str = "dslc"
+    train_options: dict = field(default_factory=dict)
+    train_robots: int | None = None
+    train_beta: object = None
+    train_attack: str = "none"
+    train_overrides: dict = field(default_factory=dict)
+    attack_policy: str | None = None
+    trajectories: bool = False
+    curves: bool = False
+
+    def __post_init__(self):
+        if not self.controllers:
+            raise ConfigError("--controllers", "give at least one controller")
+        if len(set(self.controllers)) != len(self.controllers):
+            raise ConfigError("--controllers", f"labels must be unique, got {list(self.controllers)}")
+        for a in self.attacks:
+            if a not in ATTACKS:
+                raise ConfigError("--attack", f"must be one of {', '.join(ATTACKS)}; got {a!r}")
+        if not self.attacks:
+            raise ConfigError("--attack", "give at least one attack model")
+        if self.train_attack not in ATTACKS[:3]:
+            raise ConfigError("train_attack", f"must be one of {', '.join(ATTACKS[:3])}; got {self.train_attack!r}")
+        if not isinstance(self.seeds, int) or self.seeds < 1:
+            raise ConfigError("--seeds", f"must be an integer >= 1, got {self.seeds!r}")
+        if not isinstance(self.base_seed, int) or self.base_seed < 0:
+            raise ConfigError("--seed", f"must be an integer >= 0, got {self.base_seed!r}")
+        for m in self.robots:
+            if m is not None and (not isinstance(m, int) or m < 1):
+                raise ConfigError("--robots", f"team sizes must be integers >= 1, got {m!r}")
+        for b in self.betas:
+            arr = np.atleast_1d(np.asarray(b, float))
+            if arr.size == 0 or not np.all((arr >= 0) & (arr <= 1)):
+                raise ConfigError("--beta", f"every beta must be in [0, 1], got {b!r}")
+
+    # ----------------------------------------------------------------- grid
+    def group_list(self) -> list[tuple]:
+        """(M, beta) pairs in canonical order."""
+        if self.groups is not None:
+            return [tuple(g) for g in self.groups]
+        return [(m, b) for m in self.robots for b in self.betas]
+
+    def backend(self, label: str) -> str:
+        return self.backends.get(label, label)
+
+    def to_dict(self) -> dict:
+        return json.loads(json.dumps(asdict(self), default=_jsonable, sort_keys=True))
+
+    def fingerprint(self) -> str:
+        """sha256 of the settings that determine the cells' numbers (not the output flags)."""
+        d = self.to_dict()
+        d.pop("trajectories")
+        d.pop("curves")
+        return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
+
+
+def _jsonable(obj):
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, (np.floating, np.integer)):
+        return obj.item()
+    if isinstance(obj, Path):
+        return str(obj)
+    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
+
+
+def _merge(base: dict, over: dict) -> dict:
+    from workbench.config import merge
+
+    return merge(base, over)
+
+
+def group_seed(base_seed: int, attack: str, robots, beta, seed: int) -> np.random.SeedSequence:
+    """SeedSequence of a group: entropy ``base_seed``, spawn key from sha256 of its values."""
+    key = f"{attack}|{robots}|{beta_label(beta)}|{seed}"
+    return _keyed(base_seed, key)
+
+
+def _keyed(base_seed: int, key: str) -> np.random.SeedSequence:
+    words = np.frombuffer(hashlib.sha256(key.encode()).digest()[:16], dtype="<u4")
+    return np.random.SeedSequence(int(base_seed), spawn_key=tuple(int(w) for w in words))
+
+
+def group_draws(problem, seq: np.random.SeedSequence):
+    """The group's common random numbers: initial poses [M, 4], activation [n, M], and the
+    generator positioned after them (the source of the attack's and controller's child seeds)."""
+    from workbench.attacks import draw_activation
+
+    rng = np.random.default_rng(seq)
+    q0 = problem.initial_state(rng)
+    act = draw_activation(rng, problem.beta, problem.timing.n_control)
+    return q0, act, rng
+
+
+# ---------------------------------------------------------------------------- planning
+@dataclass(frozen=True)
+class Cell:
+    index: int
+    label: str
+    backend: str
+    robots: object
+    beta: object
+    seed: int
+    attack: str
+    train_key: str | None
+
+    @property
+    def key(self) -> str:
+        m = "task" if self.robots is None else self.robots
+        return _safe(f"{self.attack}_M{m}_b{beta_label(self.beta).replace(';', '-')}_s{self.seed}_{self.label}")
+
+
+def _train_key(spec: SweepSpec, robots, beta) -> str:
+    m = spec.train_robots if spec.train_robots is not None else robots
+    b = spec.train_beta if spec.train_beta is not None else beta
+    return _safe(f"{spec.trainer}_M{m}_b{beta_label(b).replace(';', '-')}_{spec.train_attack}")
+
+
+def _needs_training(spec: SweepSpec, attack: str) -> bool:
+    trained_opts = any(v == TRAINED for opts in spec.options.values() for v in opts.values())
+    return trained_opts or (attack == "learned" and spec.attack_policy is None)
+
+
+def plan(spec: SweepSpec) -> list[Cell]:
+    """All cells in canonical order: attack, then (M, beta) group, then seed, then controller."""
+    cells = []
+    for attack in spec.attacks:
+        train = _needs_training(spec, attack)
+        for m, beta in spec.group_list():
+            for seed in range(spec.seeds):
+                for label in spec.controllers:
+                    limit = spec.max_robots.get(label)
+                    if limit is not None and m is not None and m > limit:
+                        continue
+                    cells.append(Cell(len(cells), label, spec.backend(label), m, beta, seed, attack,
+                                      _train_key(spec, m, beta) if train else None))
+    return cells
+
+
+def cell_config(spec: SweepSpec, cell: Cell, policy_path: str | None) -> dict:
+    """Configuration dictionary (file layout) of a cell."""
+    attack = {"model": cell.attack, "probability": _beta_value(cell.beta)}
+    if cell.attack == "learned":
+        attack["policy"] = policy_path or "(not trained yet)"
+    over = {"attack": attack}
+    if cell.robots is not None:
+        over["robots"] = cell.robots
+    return _merge(spec.config, over)
+
+
+def _beta_value(beta):
+    return float(beta) if np.ndim(beta) == 0 else tuple(float(b) for b in beta)
+
+
+def train_config(spec: SweepSpec, robots, beta) -> dict:
+    m = spec.train_robots if spec.train_robots is not None else robots
+    b = spec.train_beta if spec.train_beta is not None else beta
+    over = {"attack": {"model": spec.train_attack, "probability": _beta_value(b)}}
+    if m is not None:
+        over["robots"] = m
+    return _merge(_merge(spec.config, over), spec.train_overrides)
+
+
+def _check_keys(backend: str, options: dict, field: str) -> None:
+    import inspect
+
+    from solvers.registry import controller_class
+
+    try:
+        cls = controller_class(backend)
+    except ModuleNotFoundError as exc:
+        raise ConfigError(field, f"back-end {backend!r} is not available ({exc.name} is not installed yet)") from None
+    allowed = [p.name for p in inspect.signature(cls.__init__).parameters.values() if p.kind is p.KEYWORD_ONLY]
+    for key in options:
+        if key not in allowed:
+            raise ConfigError(f"controller.{backend}.{key}", f"unknown option; allowed: {', '.join(allowed) or 'none'}")
+    return cls
+
+
+def validate(spec: SweepSpec, cells: list[Cell]) -> None:
+    """Build every cell's configuration and check every controller's options, before any
+    output is written (raises ConfigError)."""
+    from workbench import config as wb_config
+
+    base_opts = spec.config.get("controller", {})
+    for label in spec.controllers:
+        backend = spec.backend(label)
+        opts = {**base_opts.get(backend, {}), **spec.options.get(label, {})}
+        _check_keys(backend, opts, "--controllers")
+        if not any(v == TRAINED for v in opts.values()):
+            from solvers.registry import make_controller
+
+            make_controller(backend, **opts)  # option values are checked by the constructor
+    if any(c.train_key for c in cells):
+        cls = _check_keys(spec.trainer, {**base_opts.get(spec.trainer, {}), **spec.train_options}, "--attack")
+        if not hasattr(cls, "policy_data"):
+            raise ConfigError("--attack", f"trainer {spec.trainer!r} has no policy_data(); it cannot provide a learned attacker")
+    seen = set()
+    for c in cells:
+        if (c.attack, c.robots, beta_label(c.beta)) in seen:
+            continue
+        seen.add((c.attack, c.robots, beta_label(c.beta)))
+        wb_config.from_dict(cell_config(spec, c, spec.attack_policy))
+        if c.train_key:
+            wb_config.from_dict(train_config(spec, c.robots, c.beta))
+    if spec.attack_policy is not None:
+        from workbench.policy import load_policy
+
+        load_policy(spec.attack_policy, "--attack-policy")
+
+
+# ---------------------------------------------------------------------------- work units
+def _init_worker() -> None:
+    """Pool initializer: one BLAS thread (threadpoolctl if present; the env is already set)."""
+    os.environ.update(WORKER_ENV)
+    _watch_parent()
+    try:  # optional: limits a BLAS that was loaded despite the environment
+        from threadpoolctl import threadpool_limits
+
+        threadpool_limits(1)
+    except ImportError:
+        pass
+
+
+def _watch_parent() -> None:
+    """Exit when the sweep process dies (a SIGKILL'd parent would otherwise leave idle
+    pool workers behind, blocked on their call queue)."""
+    import threading
+
+    parent = os.getppid()
+
+    def watch():
+        while True:
+            time.sleep(1.0)
+            if os.getppid() != parent:
+                os._exit(1)
+
+    threading.Thread(target=watch, name="watch-parent", daemon=True).start()
+
+
+def execute(job: dict) -> dict:
+    """Run one job (a cell or a training run) from plain data; never raises."""
+    started = time.perf_counter()
+    try:
+        out = _run_train(job) if job["kind"] == "train" else _run_cell(job)
+        out.setdefault("status", "ok")
+    except Exception as exc:  # a failing cell is recorded, the sweep goes on
+        out = {"status": "error", "message": f"{type(exc).__name__}: {exc}".replace("\n", " "),
+               "traceback": traceback.format_exc()}
+    out["key"] = job["key"]
+    out["kind"] = job["kind"]
+    out["wall_s"] = time.perf_counter() - started
+    return out
+
+
+def _resolve(opts: dict, policy_path: str | None) -> dict:
+    if any(v == TRAINED for v in opts.values()) and policy_path is None:
+        raise RuntimeError("option '@trained' used but no trained policy is available")
+    return {k: (policy_path if v == TRAINED else v) for k, v in opts.items()}
+
+
+def _registry_entry(name: str) -> list:
+    """(module, class, defaults) of a registry name, shipped with each job so that back-ends
+    registered at run time (``registry.register``) exist in spawned and Dask workers too."""
+    from solvers import registry
+
+    module, cls, defaults = registry.entry(name)
+    return [module, cls, defaults]
+
+
+def _make(job: dict):
+    from solvers import registry
+
+    entry = job.get("registry")
+    known = job["backend"] in registry.available()
+    if entry is not None and (not known or list(registry.entry(job["backend"])[0:2]) != entry[0:2]):
+        registry.register(job["backend"], entry[0], entry[1], **entry[2])
+    return registry.make_controller
+
+
+def _run_cell(job: dict) -> dict:
+    from workbench import config as wb_config
+    from workbench.attacks import make_attack
+    from workbench.metrics import evaluate
+    from workbench.simulator import Simulator
+
+    if job.get("train_error"):
+        raise RuntimeError(f"training of the learned attacker failed: {job['train_error']}")
+    make_controller = _make(job)
+    cfg = wb_config.from_dict(job["config"])
+    problem = cfg.problem
+    opts = _resolve({**cfg.controller_options.get(job["backend"], {}), **job["options"]}, job.get("policy"))
+    ctrl = make_controller(job["backend"], **opts)
+    attack = make_attack(problem.attack)
+    seq = np.random.SeedSequence(job["entropy"], spawn_key=tuple(job["spawn_key"]))
+    q0, act, rng = group_draws(problem, seq)
+    traj = Simulator(problem, ctrl, attack).run(rng, initial_state=q0, activation=act)
+    m = evaluate(traj, cfg.metrics)
+    out = {"robots": problem.robots, "task": problem.task.kind, "IAE": m.iae, "ITAE": m.itae, "Jc": m.jc,
+           "completion_time": m.completion_time, "compute_ms_median": m.compute_ms_median,
+           "compute_ms_p90": m.compute_ms_p90, "status": m.status, "diverged_at": m.diverged_at,
+           "message": traj.reason, "extra": {k: v for k, v in m.extra.items()}}
+    if job.get("trajectories"):
+        out["trajectory_csv"] = traj.to_pandas().to_csv(index=False, float_format="%.9g")
+    if job.get("curves"):
+        out["curves"] = _curves(traj, problem)
+    return out
+
+
+def _curves(traj, problem) -> dict:
+    """J_p(t), rbar_i(t) (a subset of robots plus mean and max over all) and, for small teams,
+    the poses: what the figures need, without the full trajectory."""
+    from workbench.metrics import cost_to_go, running_cost
+
+    rbar = running_cost(traj, problem)                                              # [n, M]
+    m = traj.robots
+    sel = np.unique(np.linspace(0, m - 1, min(m, CURVE_MAX_ROBOTS)).astype(int))
+    out = {"t": traj.t, "Jp": cost_to_go(traj), "rbar": rbar[:, sel].astype(np.float32), "rbar_robots": sel,
+           "rbar_mean": rbar.mean(axis=1) if m else rbar[:, :0], "rbar_max": rbar.max(axis=1) if rbar.size else rbar[:, 0],
+           "q_ref": traj.q_ref, "status": np.array(traj.status)}
+    if m <= CURVE_MAX_POSES:
+        out["q"] = traj.q
+    return out
+
+
+def _run_train(job: dict) -> dict:
+    from workbench import config as wb_config
+    from workbench.metrics import evaluate
+    from workbench.simulator import Simulator
+
+    make_controller = _make(job)
+    cfg = wb_config.from_dict(job["config"])
+    opts = {**cfg.controller_options.get(job["backend"], {}), **job["options"]}
+    ctrl = make_controller(job["backend"], **opts)
+    seq = np.random.SeedSequence(job["entropy"], spawn_key=tuple(job["spawn_key"]))
+    traj = Simulator(cfg.problem, ctrl).run(np.random.default_rng(seq))
+    m = evaluate(traj, cfg.metrics)
+    policy = ctrl.policy_data()
+    return {"policy": policy, "metrics": {k: v for k, v in m.to_dict().items() if not isinstance(v, dict)}}
+
+
+# ---------------------------------------------------------------------------- executors
+class _EnvPatch:
+    """Temporarily set environment variables (restored on exit)."""
+
+    def __init__(self, env: dict):
+        self.env, self.saved = env, {}
+
+    def __enter__(self):
+        self.saved = {k: os.environ.get(k) for k in self.env}
+        os.environ.update(self.env)
+
+    def __exit__(self, *exc):
+        for k, v in self.saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def _results(jobs: list[dict], workers: int, scheduler: str | None):
+    """Yield ``execute(job)`` for every job, in completion order."""
+    if not jobs:
+        return
+    if scheduler is not None:
+        try:
+            from dask.distributed import Client, as_completed
+        except ImportError:
+            raise ConfigError("--scheduler", "needs dask.distributed (pip install 'dslc-workbench[cluster]')") from None
+        try:
+            client = Client(scheduler, timeout="20s")
+        except (OSError, TimeoutError, ValueError) as exc:
+            raise ConfigError("--scheduler", f"cannot connect to {scheduler}: {exc}") from None
+        try:
+            futures = client.map(execute, jobs, key=[f"{j['kind']}-{j['key']}" for j in jobs], pure=False)
+            for fut in as_completed(futures):
+                yield fut.result()
+        finally:
+            client.close()
+        return
+    if workers <= 1:
+        for job in jobs:
+            yield execute(job)
+        return
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed as cf_completed
+
+    with _EnvPatch(WORKER_ENV):
+        pool = ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=multiprocessing.get_context("spawn"),
+                                   initializer=_init_worker)
+        try:
+            futures = [pool.submit(execute, job) for job in jobs]
+            for fut in cf_completed(futures):
+                yield fut.result()
+        except BaseException:
+            pool.shutdown(wait=False, cancel_futures=True)
+            raise
+        pool.shutdown(wait=True)
+
+
+# ---------------------------------------------------------------------------- the sweep
+@dataclass
+class SweepResult:
+    """What :func:`run_sweep` returns: the output folder, the rows of runs.csv (canonical
+    order) and how many cells ran in this invocation."""
+
+    out: Path
+    rows: list
+    ran: int
+    counts: dict
+
+
+def _prepare(spec: SweepSpec, out: Path, resume: bool) -> None:
+    meta = out / "sweep.json"
+    cells_dir = out / "cells"
+    has_cells = cells_dir.is_dir() and any(cells_dir.glob("*.json"))
+    if meta.exists():
+        try:
+            old = json.loads(meta.read_text())["fingerprint"]
+        except (OSError, ValueError, KeyError):
+            raise ConfigError("--out", f"{meta} is unreadable; choose another folder") from None
+        if old != spec.fingerprint():
+            raise ConfigError("--out", f"{out} holds a different sweep (other settings); choose another folder")
+        if has_cells and not resume:
+            raise ConfigError("--out", f"{out} already holds cells of this sweep; pass --resume to finish it or choose another folder")
+    elif has_cells:
+        raise ConfigError("--out", f"{out} holds cells but no sweep.json; choose another folder")
+    elif out.exists() and any(out.iterdir()) and not resume:
+        raise ConfigError("--out", f"{out} is not empty; choose a new or empty folder")
+
+
+def _load_cell(path: Path) -> dict | None:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None  # torn or foreign file: the cell is run again
+
+
+def run_sweep(spec: SweepSpec, out, *, workers: int | None = None, scheduler: str | None = None,
+              resume: bool = False, quiet: bool = False, progress: bool = True, command: str = "sweep",
+              _interrupt_after: int | None = None) -> SweepResult:
+    """Run (or finish, with ``resume``) the sweep ``spec`` into the folder ``out``.
+
+    Parameters
+    ----------
+    spec : SweepSpec
+    out : path
+        Output folder (created).  See the module docstring for what it holds.
+    workers : int, optional
+        Local worker processes (default ``os.cpu_count()``; 1 = in this process).
+    scheduler : str, optional
+        ``tcp://HOST:PORT`` of a Dask scheduler; overrides ``workers``.
+    resume : bool
+        Run only the cells without a cell file.
+    quiet : bool
+        Plain log lines instead of a progress bar; ``progress=False`` silences both.
+    _interrupt_after : int, optional
+        Test hook: raise KeyboardInterrupt after that many cells were persisted (a simulated
+        Ctrl-C or kill).
+
+    Returns
+    -------
+    SweepResult
+    """
+    from workbench.io import atomic_write_json, atomic_write_text
+
+    from . import options as O
+    from . import provenance
+
+    workers = (os.cpu_count() or 1) if workers is None else int(workers)
+    if workers < 1:
+        raise ConfigError("--workers", f"must be >= 1, got {workers}")
+    cells = plan(spec)
+    validate(spec, cells)
+    out = Path(out)
+    O.check_out_writable(out)
+    _prepare(spec, out, resume)
+    started = provenance.now()
+    out = O.prepare_out_dir(out)
+    cells_dir = out / "cells"
+    cells_dir.mkdir(exist_ok=True)
+    atomic_write_json(out / "sweep.json", {"fingerprint": spec.fingerprint(), "spec": spec.to_dict()})
+    log = _Reporter(len(cells), quiet, progress)
+
+    # 1. learned attackers / trained policies (once per training key, reused on resume)
+    policies: dict[str, str] = {}
+    train_errors: dict[str, str] = {}
+    if spec.attack_policy is not None:
+        policy_for = {c.key: str(Path(spec.attack_policy).resolve()) for c in cells if c.attack == "learned"}
+    else:
+        policy_for = {}
+    train_jobs = []
+    pol_dir = out / "policies"
+    for c in cells:
+        if c.train_key and c.train_key not in policies:
+            path = (pol_dir / f"{c.train_key}.npz").resolve()
+            policies[c.train_key] = str(path)
+            if not path.exists():
+                seq = _keyed(spec.base_seed, f"train|{c.train_key}")
+                train_jobs.append({"kind": "train", "key": c.train_key, "backend": spec.trainer,
+                                   "registry": _registry_entry(spec.trainer),
+                                   "options": spec.train_options, "config": train_config(spec, c.robots, c.beta),
+                                   "entropy": seq.entropy, "spawn_key": list(seq.spawn_key)})
+    if train_jobs:
+        pol_dir.mkdir(exist_ok=True)
+        log.line(f"training {len(train_jobs)} policies with {spec.trainer} (learned attacker)")
+        for res in _results(train_jobs, workers, scheduler):
+            if res["status"] == "error":
+                train_errors[res["key"]] = res["message"]
+                log.line(f"training {res['key']} failed: {res['message']}")
+                continue
+            res["policy"].save(pol_dir / f"{res['key']}.npz")
+            atomic_write_json(pol_dir / f"{res['key']}.json", {"metrics": res["metrics"], "wall_s": res["wall_s"]})
+            log.line(f"trained {res['key']} in {res['wall_s']:.1f} s")
+
+    # 2. cells
+    done = {}
+    for c in cells:
+        path = cells_dir / f"{c.key}.json"
+        rec = _load_cell(path) if path.exists() else None
+        if rec is not None and resume:
+            done[c.key] = rec
+    jobs = []
+    by_key = {c.key: c for c in cells}
+    for c in cells:
+        if c.key in done:
+            continue
+        policy = policy_for.get(c.key) or (policies.get(c.train_key) if c.train_key else None)
+        seq = group_seed(spec.base_seed, c.attack, c.robots, c.beta, c.seed)
+        jobs.append({"kind": "cell", "key": c.key, "backend": c.backend, "registry": _registry_entry(c.backend),
+                     "options": spec.options.get(c.label, {}),
+                     "config": cell_config(spec, c, policy), "policy": policy,
+                     "train_error": train_errors.get(c.train_key) if c.train_key else None,
+                     "entropy": seq.entropy, "spawn_key": list(seq.spawn_key),
+                     "trajectories": spec.trajectories, "curves": spec.curves})
+    log.start(len(done))
+    ran = 0
+    try:
+        for res in _results(jobs, workers, scheduler):
+            c = by_key[res["key"]]
+            rec = _record(c, res, spec)
+            if "trajectory_csv" in res:
+                (out / "trajectories").mkdir(exist_ok=True)
+                atomic_write_text(out / "trajectories" / f"{c.key}.csv", res["trajectory_csv"])
+            if "curves" in res:
+                from workbench.io import atomic_savez
+
+                (out / "curves").mkdir(exist_ok=True)
+                atomic_savez(out / "curves" / f"{c.key}.npz", **res["curves"])
+            # The cell file is written last: its presence means the cell and its extras are done.
+            atomic_write_json(cells_dir / f"{c.key}.json", rec)
+            done[c.key] = rec
+            ran += 1
+            log.step(c, rec)
+            if _interrupt_after is not None and ran >= _interrupt_after:
+                raise KeyboardInterrupt
+    finally:
+        log.close()
+
+    # 3. runs.csv, tables, manifest
+    rows = [_row(done[c.key]) for c in cells]
+    write_outputs(rows, out)
+    counts = {s: sum(r["status"] == s for r in rows) for s in ("ok", "diverged", "error")}
+    manifest = {"command": command, "spec": spec.to_dict(), "fingerprint": spec.fingerprint(), "cells": len(cells),
+                "ran_this_invocation": ran, "resumed": bool(resume), "counts": counts,
+                "seeds": {"base_seed": spec.base_seed, "seeds": list(range(spec.seeds)),
+                          "derivation": "SeedSequence(base_seed, spawn_key=sha256('attack|M|beta|seed')[:16 bytes] as 4 uint32)"},
+                "policies": {k: str(Path(v).relative_to(out.resolve())) if Path(v).is_relative_to(out.resolve()) else v
+                             for k, v in policies.items()},
+                "executor": {"workers": workers, "scheduler": scheduler, "worker_env": WORKER_ENV},
+                "non_deterministic_columns": list(TIMING_COLUMNS),
+                "started": started, "finished": provenance.now(), **provenance.provenance()}
+    atomic_write_json(out / "manifest.json", manifest)
+    return SweepResult(out, rows, ran, counts)
+
+
+def _record(c: Cell, res: dict, spec: SweepSpec) -> dict:
+    rec = {"index": c.index, "key": c.key, "controller": c.label, "backend": c.backend, "robots": c.robots,
+           "beta": beta_label(c.beta), "seed": c.seed, "attack": c.attack,
+           "task": spec.config.get("task", {}).get("kind", "formation")}
+    nan = math.nan
+    base = {"IAE": nan, "ITAE": nan, "Jc": nan, "completion_time": nan, "compute_ms_median": nan,
+            "compute_ms_p90": nan, "diverged_at": nan, "message": ""}
+    rec.update(base)
+    rec.update({k: v for k, v in res.items() if k not in ("trajectory_csv", "curves", "kind", "key")})
+    return rec
+
+
+def _row(rec: dict) -> dict:
+    return {k: rec.get(k) for k in RUN_COLUMNS}
+
+
+def write_outputs(rows: list[dict], out: Path) -> None:
+    """runs.csv, table_performance.csv and compute_time.csv from the rows (canonical order)."""
+    import pandas as pd
+
+    from workbench.io import atomic_write_text
+
+    from . import tables
+
+    frame = pd.DataFrame(rows, columns=list(RUN_COLUMNS))
+    atomic_write_text(out / "runs.csv", tables.to_csv_text(frame))
+    atomic_write_text(out / "table_performance.csv", tables.to_csv_text(tables.performance_table(rows)))
+    atomic_write_text(out / "compute_time.csv", tables.to_csv_text(tables.compute_time_table(rows)))
+
+
+class _Reporter:
+    """tqdm bar (cells done / total, ETA) or plain log lines (``quiet``)."""
+
+    def __init__(self, total: int, quiet: bool, enabled: bool):
+        self.total, self.quiet, self.enabled = total, quiet, enabled
+        self.bar, self.count = None, 0
+
+    def line(self, text: str) -> None:
+        if self.enabled:
+            if self.bar is not None:
+                self.bar.write(text)
+            else:
+                click.echo(text, err=True)
+
+    def start(self, already: int) -> None:
+        self.count = already
+        if not self.enabled:
+            return
+        if self.quiet:
+            click.echo(f"{already}/{self.total} cells already done", err=True)
+        else:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=self.total, initial=already, unit="cell", desc="sweep", dynamic_ncols=True)
+
+    def step(self, cell: Cell, rec: dict) -> None:
+        self.count += 1
+        if not self.enabled:
+            return
+        if self.bar is not None:
+            self.bar.update(1)
+            if rec["status"] == "error":
+                self.bar.write(f"cell {cell.key}: error: {rec['message']}")
+        else:
+            click.echo(f"[{self.count}/{self.total}] {cell.key}: {rec['status']}"
+                       + (f" ({rec['message']})" if rec["status"] == "error" else ""), err=True)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None
+
+
+# ---------------------------------------------------------------------------- CLI
+def spec_from_flags(*, controllers: str, robots: str, beta: str, seeds: int, attack: str, config_path=None,
+                    task=None, preset=None, reference=None, duration=None, seed=None, attack_policy=None,
+                    trajectories: bool = False, train_duration=None) -> SweepSpec:
+    """The sweep of the ``sweep`` command's flags (validated)."""
+    from workbench import config as wb_config
+
+    from . import options as O
+
+    base = wb_config.read_toml(config_path) if config_path is not None else {}
+    base = _merge(base, O.overrides(task=task, preset=preset, reference=reference, duration=duration))
+    base.pop("robots", None)  # the sweep sets robots and the attack per cell
+    if "attack" in base:
+        base["attack"] = {k: v for k, v in base["attack"].items() if k not in ("model", "probability", "policy")}
+        if not base["attack"]:
+            base.pop("attack")
+    base_seed = int(base.pop("seed", 0)) if seed is None else int(seed)
+    labels = tuple(s.strip() for s in controllers.split(",") if s.strip())
+    fixed = base.get("task", {}).get("kind") in ("affine", "containment")
+    team = (None,) if fixed and robots is None else parse_values(robots or "2", "--robots", integer=True)
+    betas = parse_values(beta, "--beta")
+    attacks = tuple(s.strip() for s in attack.split(",") if s.strip())
+    train = {"timing": {"duration": train_duration}} if train_duration is not None else {}
+    return SweepSpec(controllers=labels, robots=team, betas=betas, seeds=seeds, attacks=attacks, config=base,
+                     base_seed=base_seed, attack_policy=attack_policy, trajectories=trajectories,
+                     train_overrides=train)
+
+
+@click.command("sweep")
+@click.option("--controllers", default="lqr", show_default=True, help="Comma list of back-ends (registry names).")
+@click.option("--robots", default=None, help="Team sizes: comma list or start:stop:step (default 2; fixed by affine/containment).")
+@click.option("--beta", default="0", show_default=True, help="Attack probabilities: comma list or start:stop:step (stop included).")
+@click.option("--seeds", type=int, default=1, show_default=True, help="Seeds 0..N-1 per (robots, beta).")
+@click.option("--attack", default="none", show_default=True, help="Attack model(s): none, signal, linear, learned (comma list).")
+@click.option("--attack-policy", type=click.Path(dir_okay=False), default=None,
+              help="Policy .npz replayed as the learned attacker (instead of training one per robots x beta).")
+@click.option("--train-duration", type=float, default=None, help="Simulated time of each training run [s] (learned attack).")
+@click.option("--config", "config_path", type=click.Path(dir_okay=False), default=None,
+              help="TOML configuration file (robots and attack are set per cell).")
+@click.option("--task", type=click.Choice(["formation", "affine", "containment"]), default=None, help="Cooperative task.")
+@click.option("--preset", type=click.Choice(["paper", "consistent"]), default=None, help="Cost weights.")
+@click.option("--reference", default=None, help="Reference trajectory kind.")
+@click.option("--duration", type=float, default=None, help="Simulated time t_sim [s].")
+@click.option("--seed", type=int, default=None, help="Base seed of every cell's SeedSequence (default: the config's, 0).")
+@click.option("--out", required=True, type=click.Path(file_okay=False), help="Output folder, e.g. results/NAME.")
+@click.option("--workers", type=int, default=None, help="Local worker processes (default: number of cores; 1 = in-process).")
+@click.option("--scheduler", default=None, help="Dask scheduler address tcp://HOST:PORT (instead of local workers).")
+@click.option("--resume", is_flag=True, help="Run only the cells missing from --out.")
+@click.option("--trajectories", is_flag=True, help="Also write trajectories/<cell>.csv.")
+@click.option("--quiet", is_flag=True, help="Plain log lines instead of a progress bar.")
+def sweep(controllers, robots, beta, seeds, attack, attack_policy, train_duration, config_path, task, preset, reference,
+          duration, seed, out, workers, scheduler, resume, trajectories, quiet):
+    """Run every controller on every (robots, beta, seed, attack) cell with common random numbers
+    and write runs.csv, table_performance.csv, compute_time.csv and manifest.json to OUT."""
+    spec = spec_from_flags(controllers=controllers, robots=robots, beta=beta, seeds=seeds, attack=attack,
+                           config_path=config_path, task=task, preset=preset, reference=reference, duration=duration,
+                           seed=seed, attack_policy=attack_policy, trajectories=trajectories,
+                           train_duration=train_duration)
+    result = run_sweep(spec, out, workers=workers, scheduler=scheduler, resume=resume, quiet=quiet)
+    c = result.counts
+    click.echo(f"{len(result.rows)} runs ({c['ok']} ok, {c['diverged']} diverged, {c['error']} error; "
+               f"{result.ran} run now) -> {result.out}")

@@ -1,0 +1,306 @@
+"""Sweep engine: ranges, common random numbers, durability, executors, failing cells, tables."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from solvers import registry
+from studies import sweep as S
+from studies import tables
+from workbench import config as wb_config
+from workbench.controller import Controller
+from workbench.errors import ConfigError
+from workbench.policy import PolicyData
+
+SHORT = {"timing": {"duration": 1.5}}
+
+
+# ---------------------------------------------------------------------------- helpers
+class FailingController(Controller):
+    """Raises at its third control call (a deliberately failing back-end)."""
+
+    name = "failing"
+
+    def __init__(self):
+        super().__init__()
+
+    def reset(self, problem, rng):
+        self.calls = 0
+
+    def act(self, obs):
+        self.calls += 1
+        if self.calls == 3:
+            raise RuntimeError("deliberate failure")
+        return np.zeros((obs.x.shape[0], 2))
+
+
+def handmade_policy(robots: int = 2, n: int = 8, seed: int = 3, controller: str = "dslc") -> PolicyData:
+    """A tiny PolicyData with linear attacker features u_a = W_a' x_N (no training)."""
+    rng = np.random.default_rng(seed)
+    fc = n * (n + 1) // 2
+    return PolicyData(controller, "formation", np.full(robots, 0.5), n, "quadratic", "tanh", "linear",
+                      np.zeros((robots, fc)), np.zeros((robots, n, 2)), rng.normal(0, 0.5, (robots, n, 2)), {})
+
+
+class FakeTrainer(Controller):
+    """Stands in for DSLC as a trainer: zero defence, policy_data() from a handmade policy."""
+
+    name = "fake-trainer"
+
+    def __init__(self):
+        super().__init__()
+
+    def reset(self, problem, rng):
+        self.problem = problem
+
+    def act(self, obs):
+        return np.zeros((obs.x.shape[0], 2))
+
+    def policy_data(self):
+        return handmade_policy(self.problem.robots, self.problem.neighbourhood_dim, seed=11, controller="dslc")
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _register():
+    registry.register("failing", __name__, "FailingController")
+    registry.register("fake-trainer", __name__, "FakeTrainer")
+    registry.register("lqr-central", "solvers.lqr", "LQRController", mode="central")
+    yield
+
+
+def deterministic_runs(folder) -> pd.DataFrame:
+    """runs.csv without the measured compute-time columns."""
+    return pd.read_csv(folder / "runs.csv", keep_default_na=False).drop(columns=list(S.TIMING_COLUMNS))
+
+
+def spec(**kw) -> S.SweepSpec:
+    base = dict(controllers=("lqr", "lqr-central"), robots=(2, 3), betas=(0.3, 0.8), seeds=2, attacks=("linear",),
+                config=SHORT)
+    base.update(kw)
+    return S.SweepSpec(**base)
+
+
+def trajectory(folder, cell_key):
+    return pd.read_csv(folder / "trajectories" / f"{cell_key}.csv")
+
+
+# ---------------------------------------------------------------------------- ranges
+def test_parse_values_ranges_and_lists():
+    values = S.parse_values("0:1:0.1", "--beta")
+    assert values == tuple(k / 10 for k in range(11))
+    assert S.parse_values("0.2,0.5", "--beta") == (0.2, 0.5)
+    assert S.parse_values("2:6:2", "--robots", integer=True) == (2, 4, 6)
+    assert S.parse_values("0.5:0.5:0.1", "--beta") == (0.5,)
+    for bad in ("0:1:0", "1:0:0.1", "0:1:-0.1", "a,b", "0:1", "", "nan"):
+        with pytest.raises(ConfigError, match="--beta"):
+            S.parse_values(bad, "--beta")
+
+
+def test_cli_bad_range_exits_2(tmp_path, capsys):
+    from studies.cli import main
+
+    assert main(["sweep", "--beta", "0:1:0", "--out", str(tmp_path / "x")]) == 2
+    assert "--beta" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
+
+
+# ---------------------------------------------------------------------------- common random numbers
+def test_seeds_depend_on_cell_values_not_grid_position(tmp_path):
+    a = S.run_sweep(spec(betas=(0.8,), robots=(3,), seeds=1), tmp_path / "a", workers=1, progress=False)
+    b = S.run_sweep(spec(betas=(0.3, 0.8), robots=(3,), seeds=1), tmp_path / "b", workers=1, progress=False)
+    ra = deterministic_runs(a.out)
+    rb = deterministic_runs(b.out)
+    rb = rb[(rb.robots == 3) & (rb.beta == 0.8)].reset_index(drop=True)
+    pd.testing.assert_frame_equal(ra, rb)
+    s1 = S.group_seed(0, "linear", 3, 0.8, 0)
+    assert s1.spawn_key == S.group_seed(0, "linear", 3, 0.8, 0).spawn_key
+    assert s1.spawn_key != S.group_seed(0, "linear", 3, 0.8, 1).spawn_key
+
+
+def test_same_initial_state_activation_and_attack_across_controllers(tmp_path):
+    res = S.run_sweep(spec(attacks=("signal",), robots=(3,), betas=(0.5,), seeds=2, trajectories=True),
+                      tmp_path / "s", workers=1, progress=False)
+    cells = S.plan(res_spec := spec(attacks=("signal",), robots=(3,), betas=(0.5,), seeds=2))
+    by_seed = {}
+    for c in cells:
+        by_seed.setdefault(c.seed, []).append(trajectory(res.out, c.key))
+    for seed, (a, b) in by_seed.items():
+        first_a, first_b = a[a.t == 0], b[b.t == 0]
+        np.testing.assert_array_equal(first_a[["px", "py", "theta", "v"]].values, first_b[["px", "py", "theta", "v"]].values)
+        np.testing.assert_array_equal(a["beta_t"].values, b["beta_t"].values)
+        # the signal attack does not depend on the state: the sequences must be equal
+        np.testing.assert_array_equal(a[["ua1", "ua2"]].values, b[["ua1", "ua2"]].values)
+        assert 0 < np.nanmean(a["beta_t"]) < 1
+    # different seeds draw different activations
+    assert not np.array_equal(by_seed[0][0]["beta_t"].values, by_seed[1][0]["beta_t"].values)
+    assert res_spec.seeds == 2
+
+
+def test_learned_attack_replays_one_frozen_policy_for_every_controller(tmp_path):
+    """A handmade PolicyData stands in for a DSLC training run."""
+    from workbench.attacks import LearnedAttack
+
+    policy = handmade_policy()
+    path = tmp_path / "attacker.npz"
+    policy.save(path)
+    sp = spec(attacks=("learned",), robots=(2,), betas=(1.0,), seeds=1, attack_policy=str(path), trajectories=True)
+    res = S.run_sweep(sp, tmp_path / "l", workers=1, progress=False)
+    assert set(r["status"] for r in res.rows) == {"ok"}
+    cfg = wb_config.from_dict(S.cell_config(sp, S.plan(sp)[0], str(path)))
+    problem = cfg.problem
+    box = problem.limits.attack_box
+    recorded = []
+    for c in S.plan(sp):
+        traj = trajectory(res.out, c.key)
+        traj = traj[traj.t < traj.t.max()]                    # the last sample has no input
+        x = traj[["x1", "x2", "x3", "x4"]].values.reshape(-1, 2, 4)
+        att = LearnedAttack(policy)
+        att.reset(problem, np.random.default_rng(0))
+        replay = np.array([np.clip(att(0.0, xk, problem.coupling(0.0).gather(xk)), -box, box) for xk in x])
+        ua = traj[["ua1", "ua2"]].values.reshape(-1, 2, 2)
+        np.testing.assert_allclose(ua, replay, rtol=1e-7, atol=1e-9)
+        recorded.append(ua)
+    assert np.abs(recorded[0]).max() > 0
+
+
+def test_trainer_is_run_once_per_robots_and_beta(tmp_path):
+    sp = spec(attacks=("learned",), robots=(2,), betas=(0.4, 0.9), seeds=2, trainer="fake-trainer")
+    res = S.run_sweep(sp, tmp_path / "t", workers=1, progress=False)
+    assert set(r["status"] for r in res.rows) == {"ok"}
+    pols = sorted(p.name for p in (res.out / "policies").glob("*.npz"))
+    assert pols == ["fake-trainer_M2_b0.4_none.npz", "fake-trainer_M2_b0.9_none.npz"]
+    manifest = json.loads((res.out / "manifest.json").read_text())
+    assert set(manifest["policies"]) == {"fake-trainer_M2_b0.4_none", "fake-trainer_M2_b0.9_none"}
+
+
+def test_trained_option_and_training_knobs_are_resolved(tmp_path):
+    sp = spec(attacks=("learned",), robots=(3,), betas=(0.6,), seeds=1, trainer="fake-trainer", train_robots=2,
+              train_beta=0.4)
+    cells = S.plan(sp)
+    assert {c.train_key for c in cells} == {"fake-trainer_M2_b0.4_none"}
+    cfg = wb_config.from_dict(S.train_config(sp, 3, 0.6))
+    assert cfg.problem.robots == 2 and cfg.problem.attack.probability == 0.4 and cfg.problem.attack.model == "none"
+    assert S._resolve({"policy": S.TRAINED, "learn": False}, "/p.npz") == {"policy": "/p.npz", "learn": False}
+
+
+# ---------------------------------------------------------------------------- durability
+def test_resume_after_interruption_gives_the_same_csv(tmp_path):
+    sp = spec()
+    full = S.run_sweep(sp, tmp_path / "full", workers=1, progress=False)
+    with pytest.raises(KeyboardInterrupt):
+        S.run_sweep(sp, tmp_path / "cut", workers=1, progress=False, _interrupt_after=5)
+    assert len(list((tmp_path / "cut" / "cells").glob("*.json"))) == 5
+    assert not (tmp_path / "cut" / "runs.csv").exists()
+    with pytest.raises(ConfigError, match="--out"):
+        S.run_sweep(sp, tmp_path / "cut", workers=1, progress=False)       # needs --resume
+    resumed = S.run_sweep(sp, tmp_path / "cut", workers=1, progress=False, resume=True)
+    assert resumed.ran == len(S.plan(sp)) - 5
+    pd.testing.assert_frame_equal(deterministic_runs(full.out), deterministic_runs(resumed.out))
+    # a torn cell file and a deleted one are both rerun; nothing lost, nothing duplicated
+    cells = sorted((tmp_path / "cut" / "cells").glob("*.json"))
+    cells[0].write_text('{"index": 0, "contr')
+    cells[1].unlink()
+    again = S.run_sweep(sp, tmp_path / "cut", workers=1, progress=False, resume=True)
+    assert again.ran == 2
+    frame = deterministic_runs(again.out)
+    pd.testing.assert_frame_equal(deterministic_runs(full.out), frame)
+    assert not frame.duplicated(["controller", "robots", "beta", "seed", "attack"]).any()
+
+
+def test_resume_into_a_different_sweep_is_refused(tmp_path):
+    S.run_sweep(spec(seeds=1), tmp_path / "o", workers=1, progress=False)
+    with pytest.raises(ConfigError, match="--out.*different sweep"):
+        S.run_sweep(spec(seeds=2), tmp_path / "o", workers=1, progress=False, resume=True)
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "notes.txt").write_text("x")
+    with pytest.raises(ConfigError, match="--out.*not empty"):
+        S.run_sweep(spec(seeds=1), tmp_path / "other", workers=1, progress=False)
+
+
+def test_failing_cell_is_recorded_and_the_sweep_goes_on(tmp_path):
+    sp = spec(controllers=("lqr", "failing"), robots=(2,), betas=(0.5,), seeds=2)
+    res = S.run_sweep(sp, tmp_path / "f", workers=1, progress=False)
+    frame = pd.read_csv(res.out / "runs.csv", keep_default_na=False)
+    assert list(frame.controller) == ["lqr", "failing", "lqr", "failing"]
+    assert list(frame.status) == ["ok", "error", "ok", "error"]
+    assert all("deliberate failure" in m for m in frame.message[frame.status == "error"])
+    rec = json.loads(next((res.out / "cells").glob("*failing.json")).read_text())
+    assert "RuntimeError" in rec["traceback"]
+    perf = pd.read_csv(res.out / "table_performance.csv")
+    assert perf.set_index("controller").loc["failing", "n_M2"] == 0
+    assert res.counts == {"ok": 2, "diverged": 0, "error": 2}
+
+
+# ---------------------------------------------------------------------------- executors
+def test_one_worker_two_workers_and_dask_give_identical_csv(tmp_path):
+    distributed = pytest.importorskip("dask.distributed")
+    sp = spec(robots=(2,), seeds=2)
+    one = S.run_sweep(sp, tmp_path / "w1", workers=1, progress=False)
+    two = S.run_sweep(sp, tmp_path / "w2", workers=2, progress=False)
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+        dask = S.run_sweep(sp, tmp_path / "dask", scheduler=cluster.scheduler_address, progress=False)
+    ref = deterministic_runs(one.out)
+    pd.testing.assert_frame_equal(ref, deterministic_runs(two.out))
+    pd.testing.assert_frame_equal(ref, deterministic_runs(dask.out))
+    strip = lambda p: "\n".join(",".join(line.split(",")[:10] + line.split(",")[12:]) for line in p.read_text().splitlines())
+    assert strip(one.out / "runs.csv") == strip(two.out / "runs.csv") == strip(dask.out / "runs.csv")
+    manifest = json.loads((two.out / "manifest.json").read_text())
+    assert manifest["executor"]["worker_env"]["OMP_NUM_THREADS"] == "1"
+    assert manifest["non_deterministic_columns"] == list(S.TIMING_COLUMNS)
+
+
+# ---------------------------------------------------------------------------- outputs and tables
+def test_outputs_and_table_layouts(tmp_path):
+    sp = spec(controllers=("lqr", "lqr-central"), robots=(2, 3), betas=(0.3, 0.8), seeds=2, max_robots={"lqr-central": 2})
+    res = S.run_sweep(sp, tmp_path / "o", workers=1, progress=False)
+    runs = pd.read_csv(res.out / "runs.csv")
+    assert tuple(runs.columns) == S.RUN_COLUMNS
+    assert len(runs) == 2 * 2 * 2 + 1 * 2 * 2        # lqr-central skipped at M = 3
+    perf = pd.read_csv(res.out / "table_performance.csv")
+    assert list(perf[["beta", "controller"]].itertuples(index=False, name=None)) == [
+        (0.3, "lqr"), (0.3, "lqr-central"), (0.8, "lqr"), (0.8, "lqr-central")]
+    for m in (2, 3):
+        for metric in ("IAE", "ITAE", "Jc"):
+            assert f"{metric}_mean_M{m}" in perf and f"{metric}_ci95_M{m}" in perf
+    sel = runs[(runs.controller == "lqr") & (runs.robots == 2) & (runs.beta == 0.3)]
+    mean, half, n = tables.mean_ci(sel.IAE)
+    row = perf[(perf.controller == "lqr") & (perf.beta == 0.3)].iloc[0]
+    assert row["IAE_mean_M2"] == pytest.approx(mean, rel=1e-7) and row["IAE_ci95_M2"] == pytest.approx(half, rel=1e-6)
+    assert math.isnan(perf[perf.controller == "lqr-central"].iloc[0]["IAE_mean_M3"])
+    ct = pd.read_csv(res.out / "compute_time.csv")
+    assert list(ct.columns) == ["attack", "robots", "beta", "lqr", "lqr-central"]
+    assert list(ct[["robots", "beta"]].itertuples(index=False, name=None)) == [(2, 0.3), (2, 0.8), (3, 0.3), (3, 0.8)]
+    assert ct["lqr-central"].isna().tolist() == [False, False, True, True]
+    manifest = json.loads((res.out / "manifest.json").read_text())
+    for key in ("spec", "seeds", "versions", "git_commit", "started", "finished"):
+        assert key in manifest
+
+
+def test_mean_ci_known_values():
+    mean, half, n = tables.mean_ci([1.0, 2.0, 3.0])
+    # Student t with 2 degrees of freedom has the closed-form quantile
+    # t_p = (2p - 1) sqrt(2 / (4 p (1 - p))); here p = 0.975 and s = 1.
+    p = 0.975
+    t = (2 * p - 1) * math.sqrt(2 / (4 * p * (1 - p)))
+    assert (mean, n) == (2.0, 3) and half == pytest.approx(t / math.sqrt(3), rel=1e-10)
+    assert tables.mean_ci([1.0, math.inf])[0] == math.inf
+    assert math.isnan(tables.mean_ci([1.0])[1])
+
+
+def test_sweep_command_end_to_end(tmp_path):
+    from studies.cli import main
+
+    out = tmp_path / "cli"
+    argv = ["sweep", "--controllers", "lqr", "--robots", "2", "--beta", "0:1:0.5", "--seeds", "1", "--attack", "linear",
+            "--duration", "1.5", "--out", str(out), "--workers", "1", "--quiet", "--trajectories"]
+    assert main(argv) == 0
+    runs = pd.read_csv(out / "runs.csv")
+    assert list(runs.beta) == [0.0, 0.5, 1.0] and set(runs.status) == {"ok"}
+    assert len(list((out / "trajectories").glob("*.csv"))) == 3
+    assert main(argv) == 2                                  # existing cells, no --resume
+    assert main(argv + ["--resume"]) == 0
