@@ -1,0 +1,647 @@
+r"""DSLC (distributed secure learning control, attacker-actor-critic) and DRHRL back-ends.
+
+One learner, two names: ``dslc`` is the paper's Algorithm 1; ``drhrl`` (Zhang et al., 2025,
+the paper's learning baseline) is the same class with ``attacker=False``: no attack term in
+the prediction and no :math:`R_a` term in the learning cost.
+
+Approximators (per robot i, every robot's weights stacked on a leading robot axis)
+--------------------------------------------------------------------------------------
+.. math::
+
+    \hat J_i = W_{c,i}^\top \varphi_c(x_{N_i}),\qquad
+    u_{s,i} = \mathrm{clip}_{U_s}(W_{s,i}^\top \varphi_s(x_{N_i})),\qquad
+    u_{a,i} = \mathrm{clip}_{U_a}(W_{a,i}^\top \varphi_a(x_{N_i})),
+
+with ``W_c [M, F_c]``, ``W_s [M, F_s, 2]``, ``W_a [M, F_a, 2]``.  Features
+(:mod:`workbench.features`): quadratic monomials of :math:`x_{N_i}` for the critic (they
+represent the LQR / game value :math:`x^\top P x` of the linearised problem exactly, so a
+Riccati solution is a known answer); ``tanh`` (bounded) features for actor and attacker,
+and a saturated output (clip to the input boxes): the convergence proof assumes bounded
+policies, and with the paper's weights the game is unbounded without input bounds
+(model.md).  ``linear`` features are available too (the exact policy class of the
+linearised problem).
+
+Forward-in-time learning (Algorithm 1)
+--------------------------------------
+At every control time :math:`t_0` with measured team state x, ``iterations`` (:math:`h_m`)
+passes over the prediction window :math:`[t_0, t_0 + t_p]`, :math:`N = t_p / T` steps of
+length T, on the controller-side model.  The whole team is predicted together (this is the
+batched equivalent of every robot exchanging its predicted state with its neighbours at each
+step).  The activation :math:`\beta_{t,i}` is Bernoulli, so the learner uses the *expected*
+dynamics and cost:
+
+.. math::
+
+    \dot x_i = f_i(x_{N_i}) + g_i(x_i)(u_{s,i} + \beta_i u_{a,i}),\qquad
+    \hat r_i = \|x_{N_i}\|^2_{Q_i} + \|u_{s,i}\|^2_{R_s} - \beta_i\|u_{a,i}\|^2_{R_a},
+
+(:math:`\beta_i u_{a,i}` and :math:`\beta_i` are the expectations of the Bernoulli terms), with
+the model parameters (reference speed and yaw rate, task phase) of the reference's future,
+``problem.model_parameters(t0 + k T)``, held over each step.  Inputs are held over each step
+(zero-order hold, like the plant).  ``prediction="model"`` uses the CasADi error model
+(``integrator="euler"``, default: one forward-Euler step per T, as the authors' public code
+discretises its model; ``"rk4"``: one RK4 step per T, 2.5 times the model evaluations);
+``prediction="linear"`` uses its linearisation :math:`A_{N_i} x_{N_i} + B_i u_i` (used by the Riccati known-answer test).
+
+Per step k, with :math:`x_{N,k}` the neighbourhood states and :math:`x_{N,k+1}` the predicted
+ones one step later:
+
+1. *Integral reward* (trapezoid for the state term, exact for the held inputs)
+   :math:`\rho_i = \tfrac T2(\|x_{N,k}\|^2_Q + \|x_{N,k+1}\|^2_Q) + T(\|u_s\|^2_{R_s} - \beta_i\|u_a\|^2_{R_a})`.
+2. *Critic* (eq. update-law-critic): TD error
+   :math:`\zeta_i = \rho_i + W_c^\top\varphi_c(x_{N,k+1}) - W_c^\top\varphi_c(x_{N,k}) = \rho_i + \sigma_i^\top W_c`,
+   :math:`\sigma_i = \Delta\varphi_c`, and the normalised gradient step
+   :math:`W_c \leftarrow W_c - \eta_c\,\sigma_i\zeta_i / (1 + \sigma_i^\top\sigma_i)^2`.
+   At the last step of the window (``terminal="penalty"``, default) the value at
+   :math:`t_0 + t_p` is the terminal penalty :math:`x_i^\top P_i x_i` of
+   :func:`workbench.terminal_penalty.terminal_penalty`, which does not depend on
+   :math:`W_c`, so there :math:`\zeta_i = \rho_i + x_i^\top P_i x_i - W_c^\top\varphi_c(x_{N,k})`
+   and :math:`\sigma_i = -\varphi_c(x_{N,k})`.  ``terminal="critic"`` bootstraps the last
+   step with the critic itself (pure infinite-horizon integral RL, whose fixed point on the
+   linearised problem is the Riccati value: the known-answer test uses it).
+3. *Targets* from the updated critics of every robot j whose value depends on :math:`x_i`
+   (the set :math:`\bar N_i` of robots having i as a neighbour, i itself included):
+   :math:`G_i = \sum_{j \in \bar N_i} \partial \hat J_j / \partial x_i`, computed batched as
+   :math:`\nabla_{x_{N_j}}\hat J_j` [M, n] and scattered back to the robots occupying each
+   slot with an unbuffered scatter-add (``np.bincount``, the sum ``np.add.at`` computes; own slot
+   included).  Then
+   :math:`\rho^d_{s,i} = \mathrm{clip}_{U_s}(-\tfrac12 R_s^{-1} g_i^\top G_i)`,
+   :math:`\rho^d_{a,i} = \mathrm{clip}_{U_a}(\tfrac12 R_a^{-1} g_i^\top G_i)`.  For diagonal R
+   the Hamiltonian is separable in the input channels, so the clipped stationary point is the
+   exact box-constrained minimiser (maximiser); clipping the target also keeps the
+   regression, hence the weights, bounded.
+4. *Actor, attacker* (eq. update-law-actor):
+   :math:`W_s \leftarrow W_s + \eta_s \varphi_s (\rho^d_s - W_s^\top\varphi_s)^\top`, and the same
+   for :math:`W_a` with :math:`\eta_a` (DSLC only).
+
+The update laws are written in continuous time (:math:`\dot W`); they are applied once per
+interval T with the learning rate as the gain of one update, as the authors' public code
+does (``W = W - LR * dW`` per step); a forward-Euler factor T would make the paper's rates
+twenty times slower.
+
+The applied input is the actor at the measured state, :math:`u_{s,i} = \mathrm{clip}(W_s^\top
+\varphi_s(x_{N_i}(t_0)))`, held over :math:`t_c` by the simulator.  Weights carry over from one
+control time to the next (and are re-initialised at every :meth:`reset`).
+
+Initial weights (``init``)
+--------------------------
+``"lqr"`` (default; Algorithm 1 starts from an *admissible* policy): the critic is
+:math:`x_i^\top P_i x_i` with the terminal-penalty :math:`P_i` (a local Riccati solution), the
+actor :math:`-R_s^{-1}B_i^\top P_i x_i` and the attacker :math:`R_a^{-1}B_i^\top P_i x_i` placed on
+the own-state rows (for tanh features this is the gain near the origin).  ``"zeros"``: all
+zero.  ``"random"``: uniform in [-0.5, 0.5] (the authors' code), drawn from the run's rng.
+``policy=path`` starts from saved weights instead (robot i uses training robot
+``PolicyData.robot_map``, so a 2-robot policy deploys on any team with the same n).
+
+Practical stability check (the paper's Appendix, :math:`J(t) \le J^b(t)`)
+-------------------------------------------------------------------------
+:math:`J(t) = \sum_i \hat J_i(x_{N_i}(t))` at the measured state after learning, against the
+decreasing bound :math:`J^b(t) = \kappa\,\max(J(t_s), 0)\,e^{-\lambda (t - t_s)} + \epsilon M`
+(:math:`t_s` the first control time; ``stability_margin`` :math:`\kappa` = 2,
+``stability_rate`` :math:`\lambda` = 0.1 1/s, ``stability_floor`` :math:`\epsilon` = 0.01 per
+robot).  Violations are counted in ``summary()["stability_violations"]``.
+
+Non-finite weights
+------------------
+If an update makes a robot's weights non-finite, the run does not crash: learning stops
+for the rest of the run, ``summary()["learner_nonfinite"]`` counts the event, and ``act``
+returns NaN for that robot's input, so the simulator marks the run ``diverged`` ("controller
+output not finite").
+
+Known limits (measured, not tuned away)
+---------------------------------------
+* From ``init="zeros"`` (not admissible: the open loop has integrators) the learner does not
+  recover within 20 s on the 2-robot formation against the linear attacker (the TD error
+  grows, DRHRL diverges at 12 s); start from ``lqr`` or a trained policy.
+* Compute: about 2.6 ms of numpy work per horizon step at M = 1000 (a pass of N = 20 steps is
+  ~50 ms CPU), linear in M; the fixed per-step overhead (~0.3 ms of Python) dominates at
+  small M.  The error model is replayed instruction by instruction on [M] columns
+  (:class:`BatchProgram`), ~0.45 ms per evaluation at M = 1000, against ~1 ms for
+  ``Function.map``.
+"""
+
+from __future__ import annotations
+
+import math
+from importlib import metadata
+
+import numpy as np
+
+from workbench import features
+from workbench.controller import Controller, Observation
+from workbench.errors import ConfigError
+from workbench.policy import PolicyData, load_policy
+
+INITS = ("lqr", "zeros", "random")
+TERMINALS = ("penalty", "critic")
+PREDICTIONS = ("model", "linear")
+INTEGRATORS = ("euler", "rk4")
+
+
+def _check_real(field, value, low=0.0, strict=True):
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ConfigError(field, f"must be a real number, got {value!r}") from None
+    if isinstance(value, bool) or not math.isfinite(v) or (v <= low if strict else v < low):
+        raise ConfigError(field, f"must be a finite number {'>' if strict else '>='} {low}, got {value!r}")
+    return v
+
+
+def _check_choice(field, value, allowed):
+    if value not in allowed:
+        raise ConfigError(field, f"must be one of {', '.join(allowed)}; got {value!r}")
+    return value
+
+
+def quadratic_weights(S: np.ndarray) -> np.ndarray:
+    """Quadratic-feature weights W [M, F] with W' phi(x) = x' S x, S [M, n, n] symmetric."""
+    n = S.shape[-1]
+    a, b = np.triu_indices(n)
+    return np.where(a == b, 1.0, 2.0) * S[..., a, b]
+
+
+def neighbour_sum(grad: np.ndarray, coupling) -> np.ndarray:
+    r"""G_i = sum over robots j whose x_{N_j} contains x_i of the x_i-block of grad_j.
+
+    ``grad`` [M, n] holds :math:`\nabla_{x_{N_j}} \hat J_j` row by row; slot 0 is robot j
+    itself, slot s its neighbour ``coupling.neighbours[j, s-1]`` (masked padding adds zero).
+    Returns [M, 4].
+    """
+    m, k = coupling.neighbours.shape
+    blocks = grad.reshape(m, k + 1, 4)                                       # [M, K+1, 4]
+    out = blocks[:, 0, :].copy()                                             # own slot
+    for s in range(k):  # loop over neighbour slots, not robots
+        contrib = blocks[:, s + 1, :] * coupling.mask[:, s, None]            # [M, 4]
+        # Unbuffered scatter-add (np.add.at semantics: repeated targets accumulate); bincount
+        # is the same sum, an order of magnitude faster than np.add.at for large M.
+        for c in range(4):
+            out[:, c] += np.bincount(coupling.neighbours[:, s], weights=contrib[:, c], minlength=m)
+    return out
+
+
+class BatchProgram:
+    """A CasADi SX Function evaluated over a batch of robots with numpy, one vectorised numpy
+    operation per SX instruction.
+
+    CasADi's ``Function.map`` interprets the instruction list once per robot (about 1 us per
+    robot for the error model); replaying the same instruction list on [M] columns costs a
+    fixed ~80 numpy operations whatever M is.  The expression is the AD-derived model itself
+    (no hand-written dynamics); an operation this replayer does not know raises
+    ``NotImplementedError`` and the caller falls back to ``Function.map``.
+    """
+
+    _UNARY = {"OP_NEG": np.negative, "OP_SIN": np.sin, "OP_COS": np.cos, "OP_TAN": np.tan, "OP_SQRT": np.sqrt,
+              "OP_SQ": np.square, "OP_FABS": np.abs, "OP_EXP": np.exp, "OP_LOG": np.log, "OP_TANH": np.tanh,
+              "OP_TWICE": lambda a: 2.0 * a, "OP_ASSIGN": lambda a: a, "OP_NOT": lambda a: (a == 0).astype(float),
+              "OP_ATAN": np.arctan, "OP_SIGN": np.sign, "OP_FLOOR": np.floor, "OP_CEIL": np.ceil}
+    _BINARY = {"OP_ADD": np.add, "OP_SUB": np.subtract, "OP_MUL": np.multiply, "OP_DIV": np.divide,
+               "OP_ATAN2": np.arctan2, "OP_POW": np.power, "OP_CONSTPOW": np.power, "OP_FMIN": np.minimum,
+               "OP_FMAX": np.maximum, "OP_LT": lambda a, b: (a < b).astype(float),
+               "OP_LE": lambda a, b: (a <= b).astype(float), "OP_EQ": lambda a, b: (a == b).astype(float),
+               "OP_NE": lambda a, b: (a != b).astype(float),
+               "OP_AND": lambda a, b: ((a != 0) & (b != 0)).astype(float),
+               "OP_OR": lambda a, b: ((a != 0) | (b != 0)).astype(float),
+               "OP_IF_ELSE_ZERO": lambda c, a: np.where(c != 0, a, 0.0)}
+
+    def __init__(self, function):
+        import casadi as ca
+
+        names = {getattr(ca, k): k for k in dir(ca) if k.startswith("OP_")}
+        self.n_work = function.sz_w()
+        self.out_sizes = [function.nnz_out(i) for i in range(function.n_out())]
+        if any(function.nnz_out(i) != function.numel_out(i) for i in range(function.n_out())):
+            raise NotImplementedError("sparse outputs")
+        prog = []
+        for k in range(function.n_instructions()):
+            op = names.get(function.instruction_id(k), "?")
+            i, o = function.instruction_input(k), function.instruction_output(k)
+            if op == "OP_CONST":
+                prog.append(("const", o[0], float(function.instruction_constant(k))))
+            elif op == "OP_INPUT":
+                prog.append(("input", o[0], (i[0], i[1])))
+            elif op == "OP_OUTPUT":
+                prog.append(("output", (o[0], o[1]), i[0]))
+            elif op in self._UNARY:
+                prog.append(("unary", o[0], (self._UNARY[op], i[0])))
+            elif op in self._BINARY:
+                prog.append(("binary", o[0], (self._BINARY[op], i[0], i[1])))
+            else:
+                raise NotImplementedError(op)
+        self.program = prog
+
+    def __call__(self, *args: np.ndarray) -> list[np.ndarray]:
+        """args: [M, size_in] arrays -> outputs [M, size_out] (column-major entries)."""
+        m = args[0].shape[0]
+        cols = [np.ascontiguousarray(a.T) for a in args]                         # [size_in, M]
+        w = [None] * self.n_work
+        outs = [np.zeros((m, s)) for s in self.out_sizes]
+        for kind, dst, arg in self.program:
+            if kind == "binary":
+                w[dst] = arg[0](w[arg[1]], w[arg[2]])
+            elif kind == "unary":
+                w[dst] = arg[0](w[arg[1]])
+            elif kind == "input":
+                w[dst] = cols[arg[0]][arg[1]]
+            elif kind == "const":
+                w[dst] = np.full(m, arg)
+            else:
+                outs[dst[0]][:, dst[1]] = w[arg]
+        return outs
+
+
+def _programs(model):
+    """(xdot program, xdot-and-g program) of the error model, or None if not replayable."""
+    import casadi as ca
+
+    n, k = model.state_dim, model.slots
+    xn, u, p = ca.SX.sym("x_N", n), ca.SX.sym("u", 2), ca.SX.sym("p", 2 * k + 3)
+    xdot = model.dynamics(xn, u, p)
+    g = ca.reshape(model.input_matrix(xn, p), 8, 1)
+    try:
+        return (BatchProgram(ca.Function("xdot", [xn, u, p], [xdot])),
+                BatchProgram(ca.Function("xdot_g", [xn, u, p], [xdot, g])))
+    except NotImplementedError:
+        return None
+
+
+class DSLCController(Controller):
+    """Attacker-actor-critic learner (DSLC) or actor-critic learner (DRHRL, ``attacker=False``).
+
+    See the module docstring for the mathematics.
+
+    Parameters
+    ----------
+    attacker : bool
+        True: DSLC (learns a worst-case attacker).  False: DRHRL (no attack in learning).
+    iterations : int
+        h_m, learning passes over the prediction window per control time (paper: 1 is enough
+        because weights carry over between windows; default 1).
+    eta_c, eta_s, eta_a : float
+        Learning rates of critic, actor, attacker (paper: 0.02, 0.01, 0.01), per update.
+    critic_features, actor_features, attacker_features : {"quadratic", "tanh", "linear"}
+    policy : str, optional
+        Saved policy (.npz) to start from; its feature kinds must match.
+    learn : bool
+        Online learning on (True) or a frozen policy (False).
+    init : {"lqr", "zeros", "random"}
+        Initial weights when no policy is given.
+    terminal : {"penalty", "critic"}
+        Value at t0 + t_p: the terminal penalty x_i' P_i x_i or the critic (bootstrapped).
+    prediction : {"model", "linear"}
+        Prediction model: the CasADi error model or its linearisation.
+    integrator : {"euler", "rk4"}
+        Integration of the nonlinear prediction model over each T (default euler).
+    stability_margin, stability_rate, stability_floor : float
+        kappa, lambda [1/s] and epsilon of the practical stability bound J^b(t).
+    """
+
+    name = "dslc"
+    learns = True
+
+    def __init__(self, *, attacker: bool = True, iterations: int = 1, eta_c: float = 0.02, eta_s: float = 0.01,
+                 eta_a: float = 0.01, critic_features: str = "quadratic", actor_features: str = "tanh",
+                 attacker_features: str = "tanh", policy: str | None = None, learn: bool = True, init: str = "lqr",
+                 terminal: str = "penalty", prediction: str = "model", integrator: str = "euler",
+                 stability_margin: float = 2.0, stability_rate: float = 0.1, stability_floor: float = 0.01):
+        super().__init__()
+        if not isinstance(attacker, bool):
+            raise ConfigError("controller.dslc.attacker", f"must be true or false, got {attacker!r}")
+        self.attacker = attacker
+        self.name = "dslc" if attacker else "drhrl"
+        f = f"controller.{self.name}."
+        if isinstance(iterations, bool) or not isinstance(iterations, (int, np.integer)) or not 1 <= iterations <= 1000:
+            raise ConfigError(f + "iterations", f"must be an integer in [1, 1000], got {iterations!r}")
+        self.iterations = int(iterations)
+        self.eta_c = _check_real(f + "eta_c", eta_c)
+        self.eta_s = _check_real(f + "eta_s", eta_s)
+        self.eta_a = _check_real(f + "eta_a", eta_a)
+        self.critic_features = _check_choice(f + "critic_features", critic_features, features.KINDS)
+        self.actor_features = _check_choice(f + "actor_features", actor_features, features.KINDS)
+        self.attacker_features = _check_choice(f + "attacker_features", attacker_features, features.KINDS)
+        if not isinstance(learn, bool):
+            raise ConfigError(f + "learn", f"must be true or false, got {learn!r}")
+        self.learning = learn
+        self.init = _check_choice(f + "init", init, INITS)
+        self.terminal = _check_choice(f + "terminal", terminal, TERMINALS)
+        self.prediction = _check_choice(f + "prediction", prediction, PREDICTIONS)
+        self.integrator = _check_choice(f + "integrator", integrator, INTEGRATORS)
+        self.stability_margin = _check_real(f + "stability_margin", stability_margin)
+        self.stability_rate = _check_real(f + "stability_rate", stability_rate, strict=False)
+        self.stability_floor = _check_real(f + "stability_floor", stability_floor, strict=False)
+        self.policy_path = None if policy is None else str(policy)
+        self._policy = None
+        if policy is not None:
+            self._set_policy(load_policy(policy, f + "policy"), f + "policy")
+        self.problem = None
+
+    # ------------------------------------------------------------------ policies
+    def _set_policy(self, data: PolicyData, what: str = "policy") -> None:
+        for kind in ("critic_features", "actor_features", "attacker_features"):
+            if getattr(data, kind) != getattr(self, kind):
+                raise ConfigError(what, f"was saved with {kind} = {getattr(data, kind)!r}, the controller uses "
+                                        f"{getattr(self, kind)!r}; set the option to match")
+        self._policy = data
+
+    def policy_data(self, **meta) -> PolicyData:
+        """The current weights as a :class:`~workbench.policy.PolicyData` (``meta`` is merged in)."""
+        if self.problem is None:
+            raise RuntimeError("policy_data() needs a reset() problem")
+        p = self.problem
+        versions = {}
+        for pkg in ("dslc-workbench", "numpy", "casadi"):
+            try:
+                versions[pkg] = metadata.version(pkg)
+            except metadata.PackageNotFoundError:
+                versions[pkg] = "not installed"
+        info = {"robots": p.robots, "slots": p.slots, "convention": p.convention, "preset": p.costs.preset,
+                "reference": p.reference.kind, "step": p.timing.step, "horizon": p.timing.horizon,
+                "iterations": self.iterations, "eta": [self.eta_c, self.eta_s, self.eta_a], "init": self.init,
+                "terminal": self.terminal, "prediction": self.prediction, "versions": versions}
+        info.update(meta)
+        return PolicyData(self.name, p.task.kind, np.array(p.beta, float), p.neighbourhood_dim, self.critic_features,
+                          self.actor_features, self.attacker_features, self.Wc.copy(), self.Ws.copy(),
+                          self.Wa.copy(), info)
+
+    def save(self, path) -> None:
+        """Write the current weights to ``path`` (.npz, atomic, no pickle)."""
+        self.policy_data().save(path)
+
+    def load(self, path) -> None:
+        """Use the weights saved at ``path`` (now if a problem is set, else at the next reset)."""
+        self._set_policy(load_policy(path))
+        self.policy_path = str(path)
+        if self.problem is not None:
+            self._weights_from_policy(self.problem.robots)
+
+    def _weights_from_policy(self, m: int) -> None:
+        data = self._policy
+        data.check_compatible(self.problem.neighbourhood_dim, f"controller.{self.name}.policy")
+        idx = data.robot_map(m)
+        self.Wc, self.Ws, self.Wa = data.critic[idx].copy(), data.actor[idx].copy(), data.attacker[idx].copy()
+        if not self.attacker:
+            self.Wa[:] = 0.0
+
+    # ------------------------------------------------------------------ set-up
+    def reset(self, problem, rng: np.random.Generator) -> None:
+        from workbench.terminal_penalty import terminal_penalty
+
+        self.problem = p = problem
+        m, n = p.robots, p.neighbourhood_dim
+        self.n = n
+        self.T, self.N = p.timing.step, p.timing.horizon_steps
+        self.beta = np.asarray(p.beta, float)                                    # [M]
+        self.box_s, self.box_a = p.limits.defence_box, p.limits.attack_box
+        self.Q, self.R_s, self.R_a = p.Q, p.costs.R_s, p.costs.R_a
+        self.R_s_inv, self.R_a_inv = np.linalg.inv(self.R_s), np.linalg.inv(self.R_a)
+        self.penalty = terminal_penalty(p)
+        self.P = self.penalty.P                                                  # [M, 4, 4]
+        fc, fs, fa = (features.count(k, n) for k in (self.critic_features, self.actor_features, self.attacker_features))
+        if self._policy is not None:
+            self._weights_from_policy(m)
+        elif self.init == "zeros":
+            self.Wc, self.Ws, self.Wa = np.zeros((m, fc)), np.zeros((m, fs, 2)), np.zeros((m, fa, 2))
+        elif self.init == "random":
+            self.Wc = rng.uniform(-0.5, 0.5, (m, fc))
+            self.Ws = rng.uniform(-0.5, 0.5, (m, fs, 2))
+            self.Wa = rng.uniform(-0.5, 0.5, (m, fa, 2)) if self.attacker else np.zeros((m, fa, 2))
+        else:
+            self._init_lqr(m, n, fc, fs, fa)
+        self._param_cache: dict = {}
+        self._lin_cache: dict = {}
+        self._index_model()
+        a, b = np.triu_indices(n)
+        self._triu = (a, b, np.eye(n)[a], np.eye(n)[b])
+        self._programs = _programs(p.model) if self.prediction == "model" else None
+        self.stability_checks = 0
+        self.stability_violations = 0
+        self.learner_nonfinite = 0
+        self.updates = 0
+        self._j_start = None
+        self._t_start = None
+        self._frozen = np.zeros(m, bool)                                         # robots with non-finite weights
+        self.last_td_rms = math.nan
+        self.J_history: list[tuple[float, float, float]] = []
+
+    def _init_lqr(self, m, n, fc, fs, fa):
+        _, B = self.problem.linearise(0.0)                                        # [M, 4, 2]
+        BtP = np.einsum("mab,mac->mbc", B, self.P)                                # [M, 2, 4]
+        S = np.zeros((m, n, n))
+        S[:, :4, :4] = self.P
+        self.Wc = self._critic_weights_from_matrix(S, fc)
+        self.Ws = self._policy_weights_from_gain(-np.einsum("ab,mbc->mac", self.R_s_inv, BtP), self.actor_features, fs)
+        self.Wa = (self._policy_weights_from_gain(np.einsum("ab,mbc->mac", self.R_a_inv, BtP), self.attacker_features, fa)
+                   if self.attacker else np.zeros((m, fa, 2)))
+
+    def _critic_weights_from_matrix(self, S, fc):
+        if self.critic_features == "quadratic":
+            return quadratic_weights(S)
+        return np.zeros((S.shape[0], fc))  # no exact representation: start from zero
+
+    def _policy_weights_from_gain(self, K, kind, count):
+        """Weights [M, F, 2] with W' phi(x_N) ~ K x_i near the origin (K [M, 2, 4])."""
+        W = np.zeros((K.shape[0], count, 2))
+        if kind in ("tanh", "linear"):
+            W[:, :4, :] = np.swapaxes(K, 1, 2)
+        return W
+
+    # ------------------------------------------------------------------ model over the window
+    def _index_model(self) -> None:
+        """Keys (phase, v_r, omega_r) of every step of the run's time grid, sampled once."""
+        p = self.problem
+        steps = p.timing.n_control * p.timing.control_steps + self.N + 1
+        times = np.arange(steps + 1) * self.T
+        ref = p.reference.sample(times)
+        phases = [c for _, c in p.phases]
+        self._grid_keys = [(id(p.coupling(t)), float(v), float(w))
+                           for t, v, w in zip(times, ref.q[:, 3], ref.yaw_rate)]
+        self._phase_by_id = {id(c): c for c in phases}
+
+    def _at(self, t: float):
+        """(coupling, params [M, 2K+3]) at time t; one params array per distinct key."""
+        idx = int(round(t / self.T))
+        if abs(idx * self.T - t) < 1e-9 and 0 <= idx < len(self._grid_keys):
+            key = self._grid_keys[idx]
+        else:
+            ref = self.problem.reference.sample(t)
+            key = (id(self.problem.coupling(t)), float(ref.q[3]), float(ref.yaw_rate))
+        hit = self._param_cache.get(key)
+        if hit is None:
+            if len(self._param_cache) > 64:
+                self._param_cache.clear()
+            hit = (self.problem.coupling(t), self.problem.model_parameters(t))
+            self._param_cache[key] = hit
+        return hit
+
+    def _linear(self, params):
+        key = params.tobytes()
+        hit = self._lin_cache.get(key)
+        if hit is None:
+            unique, inverse = np.unique(params, axis=0, return_inverse=True)
+            A, B = self.problem.model.linearise(unique)
+            inverse = inverse.ravel()
+            if len(self._lin_cache) > 16:
+                self._lin_cache.clear()
+            hit = (A[inverse], B[inverse])
+            self._lin_cache[key] = hit
+        return hit
+
+    def _xdot_g(self, x_n, u, params, need_g):
+        """dx/dt [M, 4] (and g [M, 4, 2] if ``need_g``) under the prediction model."""
+        if self.prediction == "linear":
+            A, B = self._linear(params)
+            return np.einsum("man,mn->ma", A, x_n) + np.einsum("mab,mb->ma", B, u), B
+        if self._programs is None:
+            model = self.problem.model
+            return model.xdot(x_n, u, params), (model.g(x_n, params) if need_g else None)
+        if need_g:
+            xdot, g = self._programs[1](x_n, u, params)
+            return xdot, g.reshape(-1, 2, 4).transpose(0, 2, 1)
+        return self._programs[0](x_n, u, params)[0], None
+
+    def _step(self, x, x_n, u, coupling, params):
+        """x(t + T) [M, 4] from x(t) with u held, and g(x_N(t)) [M, 4, 2]."""
+        T = self.T
+        k1, g = self._xdot_g(x_n, u, params, True)
+        if self.integrator == "euler":
+            return x + T * k1, g
+        k2 = self._xdot_g(coupling.gather(x + 0.5 * T * k1), u, params, False)[0]
+        k3 = self._xdot_g(coupling.gather(x + 0.5 * T * k2), u, params, False)[0]
+        k4 = self._xdot_g(coupling.gather(x + T * k3), u, params, False)[0]
+        return x + (T / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4), g
+
+    # ------------------------------------------------------------------ policies (batched)
+    @staticmethod
+    def _outputs(kind, W, x_n):
+        phi = features.evaluate(kind, x_n)                                        # [M, F]
+        return phi, np.matmul(phi[:, None, :], W)[:, 0, :]                        # [M, 2]
+
+    @staticmethod
+    def _quad(x, S):
+        """x' S x for every row: x [M, a], S [a, a] -> [M]."""
+        return np.sum((x @ S) * x, axis=1)
+
+    def _critic_gradient(self, x_n):
+        """grad of W_c' phi_c(x_N) wrt x_N [M, n] (quadratic: two one-hot products, no [M, n, n])."""
+        if self.critic_features != "quadratic":
+            return features.value_gradient(self.critic_features, self.Wc, x_n)
+        a, b, Ea, Eb = self._triu
+        return (self.Wc * x_n[:, b]) @ Ea + (self.Wc * x_n[:, a]) @ Eb
+
+    # ------------------------------------------------------------------ learning
+    def learning_pass(self, t0: float, x0: np.ndarray) -> None:
+        """One forward-in-time pass over [t0, t0 + t_p] from the team state x0 [M, 4]."""
+        T, N, beta = self.T, self.N, self.beta
+        x = np.array(x0, float)
+        coupling, params = self._at(t0)
+        x_n = coupling.gather(x)                                                  # [M, n]
+        td_sq = 0.0
+        phi_c = None
+        for k in range(N):  # horizon steps
+            t = t0 + k * T
+            phi_s, us_raw = self._outputs(self.actor_features, self.Ws, x_n)
+            us = np.clip(us_raw, -self.box_s, self.box_s)                          # [M, 2]
+            if self.attacker:
+                phi_a, ua_raw = self._outputs(self.attacker_features, self.Wa, x_n)
+                ua = np.clip(ua_raw, -self.box_a, self.box_a)                      # [M, 2]
+                u = us + beta[:, None] * ua                                        # expected input
+            else:
+                u = us
+            x_next, g = self._step(x, x_n, u, coupling, params)                    # [M, 4], [M, 4, 2]
+            coupling_next, params_next = self._at(t + T)
+            x_n_next = coupling_next.gather(x_next)                                # [M, n]
+            # 1. integral reward over [t, t + T]
+            rho = 0.5 * T * (self._quad(x_n, self.Q) + self._quad(x_n_next, self.Q)) + T * self._quad(us, self.R_s)
+            if self.attacker:
+                rho -= T * beta * self._quad(ua, self.R_a)
+            # 2. critic
+            if phi_c is None:
+                phi_c = features.evaluate(self.critic_features, x_n)               # [M, F_c]
+            if k == N - 1 and self.terminal == "penalty":
+                sigma, phi_c_next = -phi_c, None
+                rho = rho + np.sum(np.matmul(self.P, x_next[:, :, None])[:, :, 0] * x_next, axis=1)
+            else:
+                phi_c_next = features.evaluate(self.critic_features, x_n_next)     # reused at step k + 1
+                sigma = phi_c_next - phi_c
+            zeta = rho + np.sum(sigma * self.Wc, axis=1)                            # [M]
+            norm = (1.0 + np.sum(sigma * sigma, axis=1)) ** 2
+            self.Wc = self.Wc - self.eta_c * sigma * (zeta / norm)[:, None]
+            td_sq += float(np.mean(zeta**2))
+            # 3. targets from the critics of every robot that has i in its neighbourhood
+            grad = self._critic_gradient(x_n)                                      # [M, n]
+            G = neighbour_sum(grad, coupling)                                      # [M, 4]
+            gG = np.matmul(G[:, None, :], g)[:, 0, :]                              # [M, 2] = g_i' G_i
+            target_s = np.clip(-0.5 * gG @ self.R_s_inv.T, -self.box_s, self.box_s)
+            # 4. actor and attacker
+            self.Ws = self.Ws + self.eta_s * phi_s[:, :, None] * (target_s - us_raw)[:, None, :]
+            if self.attacker:
+                target_a = np.clip(0.5 * gG @ self.R_a_inv.T, -self.box_a, self.box_a)
+                self.Wa = self.Wa + self.eta_a * phi_a[:, :, None] * (target_a - ua_raw)[:, None, :]
+            x, x_n, coupling, params, phi_c = x_next, x_n_next, coupling_next, params_next, phi_c_next
+        self.updates += N
+        self.last_td_rms = math.sqrt(td_sq / N)
+
+    def _check_finite(self) -> None:
+        ok = (np.isfinite(self.Wc).all(axis=1) & np.isfinite(self.Ws).all(axis=(1, 2))
+              & np.isfinite(self.Wa).all(axis=(1, 2)))                              # [M]
+        bad = ~ok & ~self._frozen
+        if bad.any():
+            self.learner_nonfinite += int(bad.sum())
+            self._frozen |= bad
+
+    # ------------------------------------------------------------------ control
+    def act(self, obs: Observation) -> np.ndarray:
+        if self.learning and not self._frozen.any():
+            for _ in range(self.iterations):
+                self.learning_pass(obs.t, obs.x)
+            self._check_finite()
+        _, us = self._outputs(self.actor_features, self.Ws, obs.x_n)
+        us = np.clip(us, -self.box_s, self.box_s)                                  # [M, 2]
+        if self._frozen.any():
+            us[self._frozen] = np.nan  # the simulator marks the run diverged
+        self._stability(obs)
+        return us
+
+    def _stability(self, obs: Observation) -> None:
+        J = float(np.sum(np.einsum("mf,mf->m", features.evaluate(self.critic_features, obs.x_n), self.Wc)))
+        if self._j_start is None:
+            self._j_start, self._t_start = J, obs.t
+        bound = (self.stability_margin * max(self._j_start, 0.0) * math.exp(-self.stability_rate * (obs.t - self._t_start))
+                 + self.stability_floor * self.problem.robots)
+        self.stability_checks += 1
+        if not J <= bound:  # NaN counts as a violation
+            self.stability_violations += 1
+        self.J_history.append((obs.t, J, bound))
+
+    def attack_action(self, x_n: np.ndarray) -> np.ndarray:
+        """The learned attacker's input clip(W_a' phi_a(x_N)) [M, 2] (zeros for DRHRL)."""
+        _, ua = self._outputs(self.attacker_features, self.Wa, x_n)
+        return np.clip(ua, -self.box_a, self.box_a)
+
+    def critic_value(self, x_n: np.ndarray) -> np.ndarray:
+        """J_i(x_{N_i}) for every robot [M]."""
+        return np.einsum("mf,mf->m", features.evaluate(self.critic_features, x_n), self.Wc)
+
+    # ------------------------------------------------------------------ records
+    def summary(self) -> dict[str, float]:
+        return {"stability_violations": self.stability_violations, "stability_checks": self.stability_checks,
+                "learner_nonfinite": self.learner_nonfinite, "learning_updates": self.updates,
+                "critic_td_rms": self.last_td_rms}
+
+    def manifest(self) -> dict:
+        out = {"variant": self.name, "attacker": self.attacker, "iterations": self.iterations,
+               "eta_c": self.eta_c, "eta_s": self.eta_s, "eta_a": self.eta_a,
+               "features": {"critic": self.critic_features, "actor": self.actor_features,
+                            "attacker": self.attacker_features},
+               "learn": self.learning, "init": self.init if self._policy is None else "policy",
+               "policy": self.policy_path, "terminal": self.terminal, "prediction": self.prediction,
+               "integrator": self.integrator, "update_discretisation": "one update per T, gain = learning rate",
+               "expected_dynamics": "f + g (u_s + beta u_a), cost - beta |u_a|^2_Ra",
+               "stability_bound": {"kappa": self.stability_margin, "lambda": self.stability_rate,
+                                   "floor_per_robot": self.stability_floor}}
+        if self.problem is not None:
+            pen = self.penalty
+            out["terminal_penalty"] = {"source": "workbench.terminal_penalty.terminal_penalty",
+                                       "used": self.terminal == "penalty", "feasible": bool(pen.feasible),
+                                       "reason": pen.reason, "note": pen.note}
+        return out

@@ -1,0 +1,312 @@
+"""DSLC / DRHRL learner (solvers/dslc.py): known answers and stated properties."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.linalg import solve_continuous_are
+
+from solvers.dslc import BatchProgram, _programs, neighbour_sum
+from solvers.lqr import stacked_linearisation
+from solvers.registry import make_controller
+from workbench import AttackSpec, Problem, Reference, features
+from workbench.attacks import LearnedAttack, draw_activation
+from workbench.controller import Observation
+from workbench.errors import ConfigError
+from workbench.metrics import evaluate
+from workbench.policy import load_policy
+from workbench.problem import Costs, Limits, Timing
+from workbench.simulator import simulate
+
+
+def _obs(problem, x, t=0.0, step=0):
+    c = problem.coupling(t)
+    return Observation(t, step, x, c.gather(x), problem.model_parameters(t), c, problem.beta)
+
+
+def _second_half_jc(traj, problem):
+    """J_c = int |x|^2 + 0.5 |u|^2 over the second half of the run (left rectangle rule)."""
+    k0 = len(traj.u_s) // 2
+    dt = np.diff(traj.t)[k0:]
+    u = traj.applied_input[k0:]
+    return float(np.sum((np.sum(traj.x[k0:-1] ** 2, axis=(1, 2)) + 0.5 * np.sum(u**2, axis=(1, 2))) * dt))
+
+
+# ----------------------------------------------------------------------------- options
+def test_options_validated_and_registry_variants():
+    assert make_controller("drhrl").attacker is False and make_controller("drhrl").name == "drhrl"
+    assert make_controller("dslc").attacker is True
+    with pytest.raises(ConfigError, match="eta_c"):
+        make_controller("dslc", eta_c=-1.0)
+    with pytest.raises(ConfigError, match="iterations"):
+        make_controller("dslc", iterations=0)
+    with pytest.raises(ConfigError, match="unknown option"):
+        make_controller("dslc", learning_rate=0.1)
+    with pytest.raises(ConfigError, match="policy"):
+        make_controller("dslc", policy="/nonexistent/policy.npz")
+
+
+def test_batch_program_replays_casadi_model_exactly(rng):
+    p = Problem(robots=5, reference=Reference(kind="circle"))
+    xdot_prog, both = _programs(p.model)
+    x_n = rng.normal(size=(5, p.neighbourhood_dim))
+    u = rng.normal(size=(5, 2))
+    params = p.model_parameters(0.0)
+    np.testing.assert_array_equal(xdot_prog(x_n, u, params)[0], p.model.xdot(x_n, u, params))
+    xd, g = both(x_n, u, params)
+    np.testing.assert_array_equal(g.reshape(5, 2, 4).transpose(0, 2, 1), p.model.g(x_n, params))
+    assert isinstance(xdot_prog, BatchProgram)
+
+
+def test_critic_gradient_matches_features_module(rng):
+    p = Problem(robots=4)
+    c = make_controller("dslc", init="random")
+    c.reset(p, rng)
+    x_n = rng.normal(size=(4, p.neighbourhood_dim))
+    np.testing.assert_allclose(c._critic_gradient(x_n), features.value_gradient("quadratic", c.Wc, x_n), atol=1e-13)
+
+
+# ----------------------------------------------------------------------------- batched == per robot
+def _reference_pass(ctrl, problem, x0, t0):
+    """One learning pass written robot by robot (loops everywhere), Euler prediction, penalty terminal."""
+    m, n, T, N = problem.robots, problem.neighbourhood_dim, ctrl.T, ctrl.N
+    model = problem.model
+    Wc, Ws, Wa = ctrl.Wc.copy(), ctrl.Ws.copy(), ctrl.Wa.copy()
+    Q, Rs, Ra, P, beta = problem.Q, problem.costs.R_s, problem.costs.R_a, ctrl.P, problem.beta
+    bs, ba = problem.limits.defence_box, problem.limits.attack_box
+    x = np.array(x0, float)
+
+    def neighbourhood(x, cp, i):
+        parts = [x[i]]
+        for s in range(cp.slots):
+            parts.append(x[cp.neighbours[i, s]] if cp.mask[i, s] else np.zeros(4))
+        return np.concatenate(parts)
+
+    for k in range(N):
+        t = t0 + k * T
+        cp, params = problem.coupling(t), problem.model_parameters(t)
+        xn = [neighbourhood(x, cp, i) for i in range(m)]
+        x_next, store = np.zeros_like(x), []
+        for i in range(m):
+            ps = features.evaluate(ctrl.actor_features, xn[i][None])[0]
+            pa = features.evaluate(ctrl.attacker_features, xn[i][None])[0]
+            us_raw, ua_raw = ps @ Ws[i], pa @ Wa[i]
+            us, ua = np.clip(us_raw, -bs, bs), np.clip(ua_raw, -ba, ba)
+            u = us + beta[i] * ua
+            x_next[i] = x[i] + T * np.asarray(model.dynamics(xn[i], u, params[i])).ravel()
+            g = np.asarray(model.input_matrix(xn[i], params[i]))
+            store.append((ps, pa, us_raw, ua_raw, us, ua, g))
+        cpn = problem.coupling(t + T)
+        xn_next = [neighbourhood(x_next, cpn, i) for i in range(m)]
+        for i in range(m):
+            ps, pa, us_raw, ua_raw, us, ua, g = store[i]
+            rho = 0.5 * T * (xn[i] @ Q @ xn[i] + xn_next[i] @ Q @ xn_next[i]) + T * (us @ Rs @ us - beta[i] * ua @ Ra @ ua)
+            phi = features.evaluate("quadratic", xn[i][None])[0]
+            if k == N - 1:
+                sigma, rho = -phi, rho + x_next[i] @ P[i] @ x_next[i]
+            else:
+                sigma = features.evaluate("quadratic", xn_next[i][None])[0] - phi
+            zeta = rho + sigma @ Wc[i]
+            Wc[i] = Wc[i] - ctrl.eta_c * sigma * zeta / (1 + sigma @ sigma) ** 2
+        grads = [2 * features.quadratic_matrix(Wc[j][None], n)[0] @ xn[j] for j in range(m)]
+        for i in range(m):
+            ps, pa, us_raw, ua_raw, us, ua, g = store[i]
+            G = np.zeros(4)
+            for j in range(m):  # every robot j whose x_{N_j} holds x_i (j = i: own slot)
+                if j == i:
+                    G += grads[j][:4]
+                for s in range(cp.slots):
+                    if cp.mask[j, s] and cp.neighbours[j, s] == i:
+                        G += grads[j][4 * (s + 1):4 * (s + 2)]
+            ts = np.clip(-0.5 * np.linalg.solve(Rs, g.T @ G), -bs, bs)
+            ta = np.clip(0.5 * np.linalg.solve(Ra, g.T @ G), -ba, ba)
+            Ws[i] = Ws[i] + ctrl.eta_s * np.outer(ps, ts - us_raw)
+            Wa[i] = Wa[i] + ctrl.eta_a * np.outer(pa, ta - ua_raw)
+        x = x_next
+    return Wc, Ws, Wa
+
+
+def test_batched_learning_equals_per_robot_reference(rng):
+    # Paper graph with 4 robots: robot 1 is in N_0 and N_2, so the scatter has two entries.
+    p = Problem(robots=4, attack=AttackSpec(probability=(0.1, 0.5, 0.9, 0.3)), reference=Reference(kind="circle"))
+    ctrl = make_controller("dslc", init="random", eta_c=0.3, eta_s=0.2, eta_a=0.2)
+    ctrl.reset(p, rng)
+    x0 = rng.uniform(-0.6, 0.6, (4, 4))
+    expected = _reference_pass(ctrl, p, x0, 0.0)
+    ctrl.learning_pass(0.0, x0)
+    for got, want in zip((ctrl.Wc, ctrl.Ws, ctrl.Wa), expected):
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+
+
+def test_neighbour_sum_counts_every_robot_that_hears_i():
+    p = Problem(robots=4)  # N_0 = {1}, N_1 = {0}, N_2 = {1}, N_3 = {2}
+    c = p.coupling(0.0)
+    grad = np.arange(4 * 8, dtype=float).reshape(4, 8)
+    G = neighbour_sum(grad, c)
+    np.testing.assert_array_equal(G[1], grad[1, :4] + grad[0, 4:] + grad[2, 4:])
+    np.testing.assert_array_equal(G[3], grad[3, :4])
+
+
+# ----------------------------------------------------------------------------- known answer
+@pytest.mark.parametrize("variant", ["drhrl", "dslc"])
+def test_critic_converges_near_riccati_value(variant):
+    """Linearised 2-robot line problem, large boxes (clipping inactive), linear policies,
+    bootstrapped terminal (infinite-horizon integral RL).  Compared quantity: the team value
+    J_1 + J_2 as a quadratic form x' S x in x = [x_1, x_2]; the known answer is the central
+    Riccati P of A'P + PA + sum_i Q_i - P B (R_s^-1 - beta R_a^-1) B' P = 0 (DSLC, the game with
+    the expected attack) or with beta = 0 (DRHRL, LQR), sum_i Q_i = 2 I_8.  Tolerance: relative
+    Frobenius error below 20 % after 900 passes from random states (the lqr initial guess starts
+    ~ 160 % off; 1500 passes reach ~ 9 %)."""
+    beta = 0.5
+    attacker = variant == "dslc"
+    p = Problem(robots=2, costs=Costs(preset="consistent"), limits=Limits(defence_bound=(100, 100), attack_bound=(100, 100)),
+                attack=AttackSpec(probability=beta))
+    c = make_controller(variant, eta_c=10.0, eta_s=0.05, eta_a=0.05, actor_features="linear", attacker_features="linear",
+                        prediction="linear", terminal="critic", init="lqr")
+    rng = np.random.default_rng(0)
+    c.reset(p, rng)
+    A_n, B = p.linearise(0.0)
+    A, Bg = stacked_linearisation(A_n, B, p.coupling(0.0))
+    S_inv = np.linalg.inv(p.costs.R_s) - (beta * np.linalg.inv(p.costs.R_a) if attacker else 0.0)
+    P_star = solve_continuous_are(A, Bg, 2 * np.eye(8), np.kron(np.eye(2), np.linalg.inv(S_inv)))
+    back = np.r_[4:8, 0:4]  # x_N of robot 1 is [x_2, x_1]
+
+    def team_value():
+        S = features.quadratic_matrix(c.Wc, 8)
+        return S[0] + S[1][np.ix_(back, back)]
+
+    start = np.linalg.norm(team_value() - P_star) / np.linalg.norm(P_star)
+    for _ in range(900):
+        c.learning_pass(0.0, rng.uniform(-0.5, 0.5, (2, 4)))
+    err = np.linalg.norm(team_value() - P_star) / np.linalg.norm(P_star)
+    assert err < 0.2 and err < start, (start, err)
+
+
+# ----------------------------------------------------------------------------- closed loop
+def _problem(m=2, beta=0.5, duration=20.0, attack="linear", **kw):
+    return Problem(robots=m, attack=AttackSpec(model=attack, probability=beta), timing=Timing(duration=duration), **kw)
+
+
+def test_learning_lowers_running_cost_second_half():
+    """beta = 0.5 against the paper's linear attacker: J_c over t in [10, 20] s with learning
+    is below that of the frozen initial (lqr) weights, same initial state and activations.
+    (Measured: 6.5e-8 vs 1.25e-7; the state-proportional attack has died out by then, so both
+    are small.  Against the bounded signal attack learning does not lower it: 3.3670 vs 3.3661.)"""
+    p = _problem()
+    rng = np.random.default_rng(3)
+    q0 = p.initial_state(rng)
+    act = draw_activation(rng, p.beta, p.timing.n_control)
+    jc = {}
+    for learn in (True, False):
+        c = make_controller("dslc", learn=learn)
+        traj = simulate(p, c, np.random.default_rng(4), initial_state=q0, activation=act)
+        assert traj.status == "ok"
+        jc[learn] = _second_half_jc(traj, p)
+    assert jc[True] < jc[False], jc
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """A DSLC policy trained on the 2-robot formation at beta = 0.5 (5 s of online learning)."""
+    p = _problem(duration=5.0)
+    c = make_controller("dslc")
+    traj = simulate(p, c, np.random.default_rng(1))
+    assert traj.status == "ok"
+    path = tmp_path_factory.mktemp("policy") / "policy.npz"
+    c.save(path)
+    return c, p, path
+
+
+def test_save_then_load_gives_identical_actions(trained, rng):
+    c, p, path = trained
+    x = rng.uniform(-0.5, 0.5, (2, 4))
+    c.learn(False)
+    u_trained = c.act(_obs(p, x))
+    d = make_controller("dslc", policy=str(path), learn=False)
+    d.reset(p, np.random.default_rng(0))
+    np.testing.assert_array_equal(d.act(_obs(p, x)), u_trained)
+    e = make_controller("dslc", learn=False)
+    e.reset(p, np.random.default_rng(0))
+    e.load(path)
+    np.testing.assert_array_equal(e.act(_obs(p, x)), u_trained)
+    data = load_policy(path)
+    assert data.controller == "dslc" and data.task == "formation" and data.neighbourhood == 8
+    np.testing.assert_array_equal(data.beta, [0.5, 0.5])
+    # The exported attacker, replayed by the attack model, equals the controller's attacker.
+    att = LearnedAttack(data)
+    att.reset(p, np.random.default_rng(0))
+    x_n = p.coupling(0.0).gather(x)
+    np.testing.assert_array_equal(np.clip(att(0.0, x, x_n), -p.limits.attack_box, p.limits.attack_box), c.attack_action(x_n))
+
+
+def test_feature_mismatch_is_a_config_error(trained):
+    _, _, path = trained
+    with pytest.raises(ConfigError, match="actor_features"):
+        make_controller("dslc", policy=str(path), actor_features="linear")
+
+
+@pytest.mark.parametrize("beta", [0.1, 0.5, 1.0])
+def test_two_robot_policy_runs_on_100_robots(trained, beta):
+    """Deploy without retraining on 100 robots against the policy's own learned attacker:
+    the run completes and the error stays bounded (|x| < 10, divergence bound 100)."""
+    _, _, path = trained
+    p = Problem(robots=100, attack=AttackSpec(model="learned", probability=beta, policy=str(path)), timing=Timing(duration=10.0))
+    c = make_controller("dslc", policy=str(path), learn=False)
+    traj = simulate(p, c, np.random.default_rng(2))
+    assert traj.status == "ok"
+    assert np.abs(traj.x).max() < 10.0
+
+
+def test_nonfinite_weights_mark_run_diverged():
+    p = _problem(duration=2.0)
+    c = make_controller("dslc", eta_c=1e200, eta_s=1e200, eta_a=1e200)
+    with np.errstate(all="ignore"):
+        traj = simulate(p, c, np.random.default_rng(0))
+    assert traj.status == "diverged"
+    assert c.summary()["learner_nonfinite"] >= 1
+
+
+def test_stability_check_counts_violations():
+    p = _problem(duration=2.0, attack="none")
+    c = make_controller("drhrl", stability_margin=1e-9, stability_floor=0.0, stability_rate=100.0)
+    traj = simulate(p, c, np.random.default_rng(0))
+    s = c.summary()
+    assert s["stability_checks"] == p.timing.n_control
+    # J^b(t) = ~0 after the first step: every later check with J > 0 is a violation.
+    assert s["stability_violations"] >= p.timing.n_control - 1
+    assert traj.controller["stability_violations"] == s["stability_violations"]
+
+
+def test_manifest_records_terminal_penalty():
+    p = _problem(beta=0.5)
+    c = make_controller("dslc")
+    c.reset(p, np.random.default_rng(0))
+    tp = c.manifest()["terminal_penalty"]
+    assert tp["used"] is True and isinstance(tp["feasible"], bool)
+    if not tp["feasible"]:
+        assert tp["reason"] or tp["note"]
+
+
+# ----------------------------------------------------------------------------- the paper's claim
+@pytest.mark.slow
+@pytest.mark.xfail(strict=False, reason="claim not reproduced here: mean IAE over seeds 0-4 was DSLC 3.99 vs "
+                   "DRHRL 3.95 (DSLC lower on 1 of 5 seeds); reported, not tuned")
+def test_dslc_vs_drhrl_iae_under_learned_attack(trained, capsys):
+    """Paper claim: under the learned worst-case attack at beta = 0.5, DSLC's IAE on the
+    2-robot formation is below DRHRL's.  Both learn online from the same initial weights,
+    same initial states and activations per seed; the attack replays the trained attacker.
+    Reported honestly: the test asserts the claim on the mean over 5 seeds and prints all."""
+    _, _, path = trained
+    p = Problem(robots=2, attack=AttackSpec(model="learned", probability=0.5, policy=str(path)))
+    iae = {"dslc": [], "drhrl": []}
+    for seed in range(5):
+        rng = np.random.default_rng(100 + seed)
+        q0 = p.initial_state(rng)
+        act = draw_activation(rng, p.beta, p.timing.n_control)
+        for name in iae:
+            traj = simulate(p, make_controller(name), np.random.default_rng(seed), initial_state=q0, activation=act)
+            iae[name].append(evaluate(traj).iae)
+    with capsys.disabled():
+        print("\nIAE dslc ", np.round(iae["dslc"], 4), "mean", np.mean(iae["dslc"]))
+        print("IAE drhrl", np.round(iae["drhrl"], 4), "mean", np.mean(iae["drhrl"]))
+    assert np.mean(iae["dslc"]) < np.mean(iae["drhrl"])
