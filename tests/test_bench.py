@@ -1,0 +1,84 @@
+"""`workbench bench` at tiny sizes: the CSV and its columns, skipped rows, bad input (no timing
+assertions)."""
+
+import csv
+import math
+
+import numpy as np
+import pytest
+
+from studies import bench as B
+from studies.cli import main
+
+
+def _read(path):
+    with open(path, newline="") as fh:
+        reader = csv.DictReader(fh)
+        return reader.fieldnames, list(reader)
+
+
+def test_bench_tiny_writes_documented_csv(tmp_path):
+    out = tmp_path / "b"
+    # DRMPC is asked for but excluded by --drmpc-max 0 (an IPOPT step costs ~1 s here): it must
+    # appear as a skipped row with its reason, not vanish.
+    code = main(["bench", "--robots", "2,3", "--repeats", "2", "--warmup", "1", "--drmpc-max", "0",
+                 "--out", str(out), "--quiet"])
+    assert code == 0
+    cols, rows = _read(out / "bench.csv")
+    assert tuple(cols) == B.COLUMNS
+    assert (out / "bench.png").stat().st_size > 0
+    assert (out / "bench.json").exists()
+    assert {(r["backend"], int(r["robots"])) for r in rows} == {(b, m) for b in B.BACKENDS for m in (2, 3)}
+    for r in rows:
+        if r["backend"] == "drmpc":
+            assert r["status"] == "skipped" and "--drmpc-max" in r["note"] and r["median_ms"] == ""
+        else:
+            assert r["status"] == "ok", r
+            assert int(r["repeats"]) == 2
+            p10, med, p90 = float(r["p10_ms"]), float(r["median_ms"]), float(r["p90_ms"])
+            assert 0 < p10 <= med <= p90
+            # per robot = per step / M, in microseconds
+            assert float(r["median_us_per_robot"]) == pytest.approx(1e3 * med / int(r["robots"]), rel=1e-4)
+            assert float(r["maxrss_mib"]) > 0
+            if r["backend"] != "simulator":
+                assert float(r["peak_mib"]) > 0
+
+
+def test_run_bench_missing_backend_is_a_recorded_skip(monkeypatch):
+    def missing(name, **opts):
+        raise ImportError(f"No module named 'solvers.{name}'")
+
+    monkeypatch.setattr("solvers.registry.make_controller", missing)
+    rows = B.run_bench([2], repeats=1, warmup=0, backends=["drmpc"])
+    assert len(rows) == 1 and rows[0]["status"] == "skipped" and "unavailable" in rows[0]["note"]
+
+
+@pytest.mark.parametrize("args, field", [
+    (["--robots", "2,x"], "--robots"),
+    (["--robots", "0"], "--robots"),
+    (["--repeats", "0"], "--repeats"),
+    (["--backends", "dslc,nope"], "--backends"),
+    (["--beta", "1.5"], "--beta"),
+])
+def test_bad_input_exits_2_and_writes_nothing(tmp_path, capsys, args, field):
+    out = tmp_path / "never"
+    assert main(["bench", *args, "--out", str(out), "--quiet"]) == 2
+    assert field in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_loglog_exponent_known_answer():
+    m = np.array([2, 100, 1000, 10000])
+    t = 3.0 * m ** 1.5
+    t[0] = 1e6  # below M = 100: ignored
+    assert B.loglog_exponent(m, t) == pytest.approx(1.5)
+    assert math.isnan(B.loglog_exponent([2, 100], [1.0, 2.0]))
+
+
+def test_ratio_and_exponent_annotation():
+    rows = [B._row("dslc", 100, [0.001] * 3), B._row("dslc", 1000, [0.01] * 3),
+            B._row("drmpc", 100, [0.05] * 3), B._row("drmpc", 1000, status="skipped")]
+    B._annotate(rows)
+    assert rows[0]["exponent_m100"] == pytest.approx(1.0)
+    assert rows[2]["ratio_drmpc_dslc"] == pytest.approx(50.0)
+    assert math.isnan(rows[3]["ratio_drmpc_dslc"])
