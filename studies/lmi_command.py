@@ -23,36 +23,9 @@ from . import options as O
 
 
 def parse_range(text: str, field: str) -> list[float]:
-    """A float ``"0.1"`` or an inclusive range ``"start:stop:step"`` -> the list of values.
-
-    The stop is included when it lies on the grid within rounding (1e-9 of a step); values are
-    rounded to 12 digits so that 0:1:0.1 gives 0.3, not 0.30000000000000004.
-
-    Raises
-    ------
-    ConfigError
-        Malformed text, a step <= 0, stop < start, or a non-finite number.
-    """
-    text = str(text).strip()
-    parts = text.split(":")
-    try:
-        nums = [float(p) for p in parts]
-    except ValueError:
-        raise ConfigError(field, f"must be a number or start:stop:step, got {text!r}") from None
-    if not all(math.isfinite(v) for v in nums):
-        raise ConfigError(field, f"must be finite, got {text!r}")
-    if len(nums) == 1:
-        return nums
-    if len(nums) != 3:
-        raise ConfigError(field, f"a range is start:stop:step (three numbers), got {text!r}")
-    start, stop, step = nums
-    if step <= 0:
-        raise ConfigError(field, f"step must be > 0 in start:stop:step, got {text!r}")
-    if stop < start:
-        raise ConfigError(field, f"stop must be >= start in start:stop:step, got {text!r}")
-    count = int(math.floor((stop - start) / step + 1e-9)) + 1
-    return [round(start + k * step, 12) for k in range(count)]
-
+    """A float ``"0.1"`` or an inclusive range ``"start:stop:step"`` -> the list of values
+    (see :func:`studies.options.parse_values`; a comma list is accepted too)."""
+    return list(O.parse_values(text, field))
 
 def _lmi_options(func):
     """The shared problem options, with --beta taking a float or a range."""

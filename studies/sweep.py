@@ -69,6 +69,7 @@ import click
 import numpy as np
 
 from workbench.errors import ConfigError
+from workbench.io import json_default as _jsonable
 
 #: Columns of runs.csv, in order.
 RUN_COLUMNS = ("controller", "robots", "beta", "seed", "attack", "task", "IAE", "ITAE", "Jc", "completion_time",
@@ -87,50 +88,7 @@ CURVE_MAX_ROBOTS = 100
 
 
 # ---------------------------------------------------------------------------- value parsing
-def parse_values(text, field: str, *, integer: bool = False) -> tuple:
-    """Parse ``start:stop:step`` (stop included) or a comma list into a tuple of numbers.
-
-    The range is computed as ``start + k step`` for ``k = 0 .. floor((stop - start)/step + 1e-9)``
-    and rounded to 12 significant digits, so ``0:1:0.1`` gives exactly the eleven values
-    0, 0.1, ..., 1 despite binary rounding.  A zero or negative step, a stop below the start and
-    malformed numbers raise :class:`ConfigError` naming ``field``.
-
-    Examples
-    --------
-    >>> parse_values("0:1:0.25", "--beta")
-    (0.0, 0.25, 0.5, 0.75, 1.0)
-    >>> parse_values("2,4,6", "--robots", integer=True)
-    (2, 4, 6)
-    """
-    conv = int if integer else float
-    kind = "integers" if integer else "numbers"
-    s = str(text).strip()
-    if not s:
-        raise ConfigError(field, f"empty; give a comma list of {kind} or start:stop:step")
-    try:
-        if ":" in s:
-            parts = s.split(":")
-            if len(parts) != 3:
-                raise ConfigError(field, f"a range is start:stop:step, got {s!r}")
-            start, stop, step = (conv(p) for p in parts)
-            if not step > 0:
-                raise ConfigError(field, f"step must be > 0 in {s!r}")
-            if stop < start:
-                raise ConfigError(field, f"stop must be >= start in {s!r}")
-            count = int(math.floor((stop - start) / step + 1e-9)) + 1
-            values = [start + k * step for k in range(count)]
-            if not integer:
-                values = [float(f"{v:.12g}") + 0.0 for v in values]
-        else:
-            values = [conv(p) for p in s.split(",")]
-    except ValueError as exc:
-        if isinstance(exc, ConfigError):
-            raise
-        raise ConfigError(field, f"cannot read {s!r}; give a comma list of {kind} or start:stop:step") from None
-    if not all(math.isfinite(v) for v in values):
-        raise ConfigError(field, f"values must be finite, got {s!r}")
-    return tuple(values)
-
+from .options import parse_values  # noqa: E402,F401  (re-exported: part of the sweep API)
 
 def beta_label(beta) -> str:
     """Canonical text of a beta (``%.9g``) or of a per-robot beta vector (joined by ``;``)."""
@@ -260,15 +218,6 @@ class SweepSpec:
         d.pop("curves")
         return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
 
-
-def _jsonable(obj):
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, (np.floating, np.integer)):
-        return obj.item()
-    if isinstance(obj, Path):
-        return str(obj)
-    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
 
 
 def _merge(base: dict, over: dict) -> dict:

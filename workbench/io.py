@@ -32,7 +32,7 @@ def atomic_write_text(path, text: str) -> None:
 
 
 def atomic_write_json(path, obj) -> None:
-    atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True, default=_json_default) + "\n")
+    atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True, default=json_default) + "\n")
 
 
 def atomic_savez(path, **arrays) -> None:
@@ -44,7 +44,8 @@ def atomic_savefig(path, fig) -> None:
     _atomic(path, lambda fh: fig.savefig(fh, format=fmt, dpi=110, bbox_inches="tight"))
 
 
-def _json_default(obj):
+def json_default(obj):
+    """``json.dumps`` fallback for numpy arrays and scalars and paths."""
     if isinstance(obj, np.ndarray):
         return obj.tolist()
     if isinstance(obj, (np.floating, np.integer)):
