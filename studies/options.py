@@ -72,7 +72,7 @@ def load_config(config_path=None, **flags) -> wb_config.RunConfig:
     return wb_config.load(config_path, overrides(**flags))
 
 
-def prepare_out_dir(out, *, must_be_new: bool = False) -> Path:
+def prepare_out_dir(out) -> Path:
     """Create ``--out`` (after all validation), or raise a ConfigError naming it."""
     path = Path(out)
     if path.exists() and not path.is_dir():
@@ -101,15 +101,6 @@ def check_out_writable(out) -> None:
 
     if not os.access(parent, os.W_OK | os.X_OK):
         raise ConfigError("--out", f"cannot write to {parent}")
-
-
-def output_options(func):
-    @click.option("--quiet", is_flag=True, help="No summary on stdout.")
-    @functools.wraps(func)
-    def wrapper(*args, **kwargs):
-        return func(*args, **kwargs)
-
-    return wrapper
 
 
 def parse_values(text, field: str, *, integer: bool = False) -> tuple:
