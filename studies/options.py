@@ -4,7 +4,6 @@ the dataclass defaults)."""
 
 from __future__ import annotations
 
-import functools
 import math
 from pathlib import Path
 
