@@ -10,6 +10,7 @@ references of Section VI.
 
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import dataclass, field
 from typing import NamedTuple
@@ -101,6 +102,12 @@ class Reference:
             states.append(_advance(states[-1], d, w, a))
             starts.append(starts[-1] + d)
         object.__setattr__(self, "_plan", (np.array(starts), np.array(states), np.array([s[1:] for s in segs], dtype=float)))
+
+    def rates(self, t: float) -> tuple[float, float]:
+        """Yaw rate and acceleration at a scalar time ``t`` (the plant's RK stages need only these)."""
+        starts, _, rates = self._plan
+        k = max(bisect.bisect_right(starts, t) - 1, 0)
+        return rates[k, 0], rates[k, 1]
 
     def sample(self, t) -> ReferenceSample:
         """Reference state, yaw rate and acceleration at time(s) ``t`` [s] (scalar or array)."""

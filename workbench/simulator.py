@@ -30,8 +30,8 @@ def rk4_step(q: np.ndarray, u: np.ndarray, t: float, dt: float, reference) -> np
     """One RK4 step of the plant for all robots: q [M, 4], u [M, 2] (held), reference at t."""
 
     def rhs(tau, state):
-        ref = reference.sample(tau)
-        return plant_rhs(state, ref.yaw_rate - u[:, 0], ref.acceleration - u[:, 1])
+        yaw_rate, acceleration = reference.rates(tau)
+        return plant_rhs(state, yaw_rate - u[:, 0], acceleration - u[:, 1])
 
     k1 = rhs(t, q)
     k2 = rhs(t + dt / 2, q + dt / 2 * k1)
