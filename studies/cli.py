@@ -117,6 +117,10 @@ def main(argv=None) -> int:
     except click.exceptions.Abort:
         click.echo("aborted", err=True)
         return 130
+    except click.UsageError as exc:
+        # One line, like every other bad input (click would print a usage header too).
+        click.echo(f"error: {exc.format_message()}", err=True)
+        return 2
     except click.ClickException as exc:
         exc.show()
         return 2

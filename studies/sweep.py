@@ -514,25 +514,43 @@ class _EnvPatch:
                 os.environ[k] = v
 
 
-def _results(jobs: list[dict], workers: int, scheduler: str | None):
-    """Yield ``execute(job)`` for every job, in completion order."""
+#: Default time [s] allowed for connecting to a Dask scheduler before ``--scheduler`` is an error.
+SCHEDULER_TIMEOUT = 5.0
+
+
+def connect(scheduler: str, timeout: float = SCHEDULER_TIMEOUT):
+    """A ``dask.distributed.Client`` of ``scheduler``, or a ConfigError naming ``--scheduler``
+    (missing dask, malformed address, or no answer within ``timeout`` seconds)."""
+    if isinstance(timeout, bool) or not isinstance(timeout, (int, float)) or not (0 < timeout < math.inf):
+        raise ConfigError("--scheduler-timeout", f"must be a finite number of seconds > 0, got {timeout!r}")
+    try:
+        from dask.distributed import Client
+    except ImportError:
+        raise ConfigError("--scheduler", "needs dask.distributed (pip install 'dslc-workbench[cluster]')") from None
+    try:
+        return Client(scheduler, timeout=f"{float(timeout)}s")
+    except (OSError, TimeoutError, ValueError, TypeError) as exc:
+        reason = str(exc).replace("\n", " ") or type(exc).__name__
+        raise ConfigError("--scheduler", f"cannot connect to {scheduler} within {timeout:g} s: {reason}") from None
+
+
+def _results(jobs: list[dict], workers: int, scheduler: str | None, client=None):
+    """Yield ``execute(job)`` for every job, in completion order (on ``client`` if given)."""
     if not jobs:
         return
-    if scheduler is not None:
-        try:
-            from dask.distributed import Client, as_completed
-        except ImportError:
-            raise ConfigError("--scheduler", "needs dask.distributed (pip install 'dslc-workbench[cluster]')") from None
-        try:
-            client = Client(scheduler, timeout="20s")
-        except (OSError, TimeoutError, ValueError) as exc:
-            raise ConfigError("--scheduler", f"cannot connect to {scheduler}: {exc}") from None
+    if scheduler is not None or client is not None:
+        from dask.distributed import as_completed
+
+        own = client is None
+        if own:
+            client = connect(scheduler)
         try:
             futures = client.map(execute, jobs, key=[f"{j['kind']}-{j['key']}" for j in jobs], pure=False)
             for fut in as_completed(futures):
                 yield fut.result()
         finally:
-            client.close()
+            if own:
+                client.close()
         return
     if workers <= 1:
         for job in jobs:
@@ -594,7 +612,7 @@ def _load_cell(path: Path) -> dict | None:
 
 def run_sweep(spec: SweepSpec, out, *, workers: int | None = None, scheduler: str | None = None,
               resume: bool = False, quiet: bool = False, progress: bool = True, command: str = "sweep",
-              _interrupt_after: int | None = None) -> SweepResult:
+              scheduler_timeout: float = SCHEDULER_TIMEOUT, _interrupt_after: int | None = None) -> SweepResult:
     """Run (or finish, with ``resume``) the sweep ``spec`` into the folder ``out``.
 
     Parameters
@@ -606,6 +624,9 @@ def run_sweep(spec: SweepSpec, out, *, workers: int | None = None, scheduler: st
         Local worker processes (default ``os.cpu_count()``; 1 = in this process).
     scheduler : str, optional
         ``tcp://HOST:PORT`` of a Dask scheduler; overrides ``workers``.
+    scheduler_timeout : float
+        Seconds allowed for connecting to ``scheduler`` (default :data:`SCHEDULER_TIMEOUT`);
+        the connection is made before anything is written to ``out``.
     resume : bool
         Run only the cells without a cell file.
     quiet : bool
@@ -618,10 +639,7 @@ def run_sweep(spec: SweepSpec, out, *, workers: int | None = None, scheduler: st
     -------
     SweepResult
     """
-    from workbench.io import atomic_write_json, atomic_write_text
-
     from . import options as O
-    from . import provenance
 
     workers = (os.cpu_count() or 1) if workers is None else int(workers)
     if workers < 1:
@@ -631,6 +649,23 @@ def run_sweep(spec: SweepSpec, out, *, workers: int | None = None, scheduler: st
     out = Path(out)
     O.check_out_writable(out)
     _prepare(spec, out, resume)
+    # Connect before anything is created under out: an unreachable scheduler leaves no trace.
+    client = connect(scheduler, scheduler_timeout) if scheduler is not None else None
+    try:
+        return _run_sweep(spec, out, cells, workers, scheduler, client, resume, quiet, progress, command,
+                          _interrupt_after)
+    finally:
+        if client is not None:
+            client.close()
+
+
+def _run_sweep(spec, out, cells, workers, scheduler, client, resume, quiet, progress, command, _interrupt_after):
+    """The body of :func:`run_sweep` once everything is validated (and the client connected)."""
+    from workbench.io import atomic_write_json, atomic_write_text
+
+    from . import options as O
+    from . import provenance
+
     started = provenance.now()
     out = O.prepare_out_dir(out)
     cells_dir = out / "cells"
@@ -660,7 +695,7 @@ def run_sweep(spec: SweepSpec, out, *, workers: int | None = None, scheduler: st
     if train_jobs:
         pol_dir.mkdir(exist_ok=True)
         log.line(f"training {len(train_jobs)} policies with {spec.trainer} (learned attacker)")
-        for res in _results(train_jobs, workers, scheduler):
+        for res in _results(train_jobs, workers, scheduler, client):
             if res["status"] == "error":
                 train_errors[res["key"]] = res["message"]
                 log.line(f"training {res['key']} failed: {res['message']}")
@@ -692,7 +727,7 @@ def run_sweep(spec: SweepSpec, out, *, workers: int | None = None, scheduler: st
     log.start(len(done))
     ran = 0
     try:
-        for res in _results(jobs, workers, scheduler):
+        for res in _results(jobs, workers, scheduler, client):
             c = by_key[res["key"]]
             rec = _record(c, res, spec)
             if "trajectory_csv" in res:
@@ -850,18 +885,21 @@ def spec_from_flags(*, controllers: str, robots: str, beta: str, seeds: int, att
 @click.option("--out", required=True, type=click.Path(file_okay=False), help="Output folder, e.g. results/NAME.")
 @click.option("--workers", type=int, default=None, help="Local worker processes (default: number of cores; 1 = in-process).")
 @click.option("--scheduler", default=None, help="Dask scheduler address tcp://HOST:PORT (instead of local workers).")
+@click.option("--scheduler-timeout", type=float, default=SCHEDULER_TIMEOUT, show_default=True,
+              help="Seconds allowed for connecting to --scheduler (checked before anything is written).")
 @click.option("--resume", is_flag=True, help="Run only the cells missing from --out.")
 @click.option("--trajectories", is_flag=True, help="Also write trajectories/<cell>.csv.")
 @click.option("--quiet", is_flag=True, help="Plain log lines instead of a progress bar.")
 def sweep(controllers, robots, beta, seeds, attack, attack_policy, train_duration, config_path, task, preset, reference,
-          duration, seed, out, workers, scheduler, resume, trajectories, quiet):
+          duration, seed, out, workers, scheduler, scheduler_timeout, resume, trajectories, quiet):
     """Run every controller on every (robots, beta, seed, attack) cell with common random numbers
     and write runs.csv, table_performance.csv, compute_time.csv and manifest.json to OUT."""
     spec = spec_from_flags(controllers=controllers, robots=robots, beta=beta, seeds=seeds, attack=attack,
                            config_path=config_path, task=task, preset=preset, reference=reference, duration=duration,
                            seed=seed, attack_policy=attack_policy, trajectories=trajectories,
                            train_duration=train_duration)
-    result = run_sweep(spec, out, workers=workers, scheduler=scheduler, resume=resume, quiet=quiet)
+    result = run_sweep(spec, out, workers=workers, scheduler=scheduler, resume=resume, quiet=quiet,
+                       scheduler_timeout=scheduler_timeout)
     c = result.counts
     click.echo(f"{len(result.rows)} runs ({c['ok']} ok, {c['diverged']} diverged, {c['error']} error; "
                f"{result.ran} run now) -> {result.out}")

@@ -23,13 +23,14 @@ one predecessor, so the last trained robot is the one whose role the extra robot
 from __future__ import annotations
 
 import json
+import os
 import zipfile
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from . import features
-from .errors import ConfigError
+from .errors import ConfigError, ConfigTypeError
 from .io import atomic_savez
 
 FORMAT = "dslc-policy/1"
@@ -73,9 +74,16 @@ class PolicyData:
 
 def load_policy(path, what: str = "policy") -> PolicyData:
     """Read a policy file; a missing, unreadable or malformed file raises :class:`ConfigError`."""
+    if not isinstance(path, (str, os.PathLike)):
+        raise ConfigTypeError(what, f"must be the path of a policy .npz file, got {type(path).__name__} {path!r}")
     try:
-        with np.load(path, allow_pickle=False) as z:
+        z = np.load(path, allow_pickle=False)
+        if not isinstance(z, np.lib.npyio.NpzFile):  # a bare .npy array is not a policy
+            raise ConfigError(what, f"{path} is not a policy file (a single array, not an .npz archive)")
+        with z:
             data = {k: z[k] for k in z.files}
+    except ConfigError:
+        raise
     except FileNotFoundError:
         raise ConfigError(what, f"file not found: {path}") from None
     except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
@@ -87,6 +95,15 @@ def load_policy(path, what: str = "policy") -> PolicyData:
         raise ConfigError(what, f"{path} is not a policy file (missing {', '.join(missing)})")
     if str(data["format"]) != FORMAT:
         raise ConfigError(what, f"{path} has format {str(data['format'])!r}, expected {FORMAT!r}")
+    try:
+        return _parse(data, path, what)
+    except ConfigError:
+        raise
+    except (TypeError, ValueError) as exc:  # wrong dtypes or shapes of a field: malformed file
+        raise ConfigError(what, f"{path} is not a valid policy file ({type(exc).__name__}: {exc})".replace("\n", " ")) from None
+
+
+def _parse(data: dict, path, what: str) -> PolicyData:
     n = int(data["neighbourhood"])
     kinds = {k: str(data[k]) for k in ("critic_features", "actor_features", "attacker_features")}
     try:

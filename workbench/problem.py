@@ -35,6 +35,13 @@ from .reference import Reference
 from .tasks import Task
 
 
+#: Largest simulated grid: plant steps t_sim / T per run and prediction steps N = t_p / T.
+#: Beyond these a run cannot allocate its arrays; failing at construction with the field's
+#: name beats a MemoryError deep inside the simulator.
+MAX_STEPS = 10_000_000
+MAX_HORIZON_STEPS = 100_000
+
+
 @dataclass(frozen=True)
 class Timing:
     """Time grid.
@@ -65,6 +72,12 @@ class Timing:
         V.real("timing.control_interval", self.control_interval, low=0.0, low_open=True)
         V.real("timing.duration", self.duration, low=0.0, low_open=True)
         V.integer("timing.substeps", self.substeps, low=1, high=1000)
+        if self.duration / self.step > MAX_STEPS:
+            raise ConfigError("timing.duration", f"gives {self.duration / self.step:.3g} steps of timing.step = "
+                              f"{self.step:g} s; at most {MAX_STEPS} are allowed")
+        if self.horizon / self.step > MAX_HORIZON_STEPS:
+            raise ConfigError("timing.step", f"timing.horizon / timing.step = {self.horizon / self.step:.3g}; "
+                              f"at most {MAX_HORIZON_STEPS} prediction steps are allowed")
         for name in ("horizon", "control_interval"):
             ratio = getattr(self, name) / self.step
             if abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio) or round(ratio) < 1:

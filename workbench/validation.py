@@ -72,10 +72,9 @@ def matrix(field: str, value: Any, shape: tuple[int | None, ...] | None = None) 
 
 def spd(field: str, value: Any, n: int) -> np.ndarray:
     """A symmetric positive-definite n x n matrix; a scalar s means s * I."""
-    arr = np.array(value, dtype=float) if not np.isscalar(value) else None
-    if arr is None:
-        arr = real(field, value, low=0.0, low_open=True) * np.eye(n)
-    arr = matrix(field, arr, (n, n))
+    if np.isscalar(value):
+        value = real(field, value, low=0.0, low_open=True) * np.eye(n)
+    arr = matrix(field, value, (n, n))
     if not np.allclose(arr, arr.T, atol=1e-12, rtol=0):
         raise ConfigError(field, "must be symmetric")
     if np.linalg.eigvalsh(arr).min() <= 0:
