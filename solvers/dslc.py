@@ -113,11 +113,12 @@ Known limits (measured, not tuned away)
 * From ``init="zeros"`` (not admissible: the open loop has integrators) the learner does not
   recover within 20 s on the 2-robot formation against the linear attacker (the TD error
   grows, DRHRL diverges at 12 s); start from ``lqr`` or a trained policy.
-* Compute: about 2.6 ms of numpy work per horizon step at M = 1000 (a pass of N = 20 steps is
-  ~50 ms CPU), linear in M; the fixed per-step overhead (~0.3 ms of Python) dominates at
-  small M.  The error model is replayed instruction by instruction on [M] columns
-  (:class:`BatchProgram`), ~0.45 ms per evaluation at M = 1000, against ~1 ms for
-  ``Function.map``.
+* Compute (numpy reference path): about 2.3 us per robot per horizon step at M = 1000 (a pass
+  of N = 20 steps is ~47 ms), bound by per-call overhead of ~50 small numpy operations per
+  step; the error model is replayed instruction by instruction on [M] columns
+  (:class:`BatchProgram`).  The compiled kernel (``kernel="auto"``, :mod:`solvers.dslc_kernel`)
+  does the same pass in one C call per horizon step, ~0.5 us per robot per step (~10-12 ms
+  per pass at M = 1000 on this 2-core machine), and the deployment act in ~0.1-0.16 ms.
 """
 
 from __future__ import annotations
@@ -136,6 +137,7 @@ INITS = ("lqr", "zeros", "random")
 TERMINALS = ("penalty", "critic")
 PREDICTIONS = ("model", "linear")
 INTEGRATORS = ("euler", "rk4")
+KERNELS = ("auto", "c", "numpy")
 
 
 def _check_real(field, value, low=0.0, strict=True):
@@ -294,6 +296,14 @@ class DSLCController(Controller):
         Integration of the nonlinear prediction model over each T (default euler).
     stability_margin, stability_rate, stability_floor : float
         kappa, lambda [1/s] and epsilon of the practical stability bound J^b(t).
+    kernel : {"auto", "c", "numpy"}
+        Implementation of the learning pass and of the act.  ``"numpy"``: the batched numpy
+        reference.  ``"c"``: the compiled kernel of :mod:`solvers.dslc_kernel` (the same
+        arithmetic up to floating-point reassociation, ~1e-15 relative; CasADi-generated C
+        of the same error model); if it cannot be used (no C compiler, or a configuration it
+        does not cover) a ``RuntimeWarning`` says why and numpy is used.  ``"auto"``
+        (default): the kernel when available, silently numpy otherwise.  The manifest records
+        what was used and why.
     """
 
     name = "dslc"
@@ -303,7 +313,8 @@ class DSLCController(Controller):
                  eta_a: float = 0.01, critic_features: str = "quadratic", actor_features: str = "tanh",
                  attacker_features: str = "tanh", policy: str | None = None, learn: bool = True, init: str = "lqr",
                  terminal: str = "penalty", prediction: str = "model", integrator: str = "euler",
-                 stability_margin: float = 2.0, stability_rate: float = 0.1, stability_floor: float = 0.01):
+                 stability_margin: float = 2.0, stability_rate: float = 0.1, stability_floor: float = 0.01,
+                 kernel: str = "auto"):
         super().__init__()
         if not isinstance(attacker, bool):
             raise ConfigError("controller.dslc.attacker", f"must be true or false, got {attacker!r}")
@@ -329,6 +340,9 @@ class DSLCController(Controller):
         self.stability_margin = _check_real(f + "stability_margin", stability_margin)
         self.stability_rate = _check_real(f + "stability_rate", stability_rate, strict=False)
         self.stability_floor = _check_real(f + "stability_floor", stability_floor, strict=False)
+        self.kernel = _check_choice(f + "kernel", kernel, KERNELS)
+        self.kernel_used, self.kernel_note = "numpy", ""
+        self._kernel = None
         self.policy_path = None if policy is None else str(policy)
         self._policy = None
         if policy is not None:
@@ -420,8 +434,52 @@ class DSLCController(Controller):
         self._j_start = None
         self._t_start = None
         self._frozen = np.zeros(m, bool)                                         # robots with non-finite weights
+        self._select_kernel()
         self.last_td_rms = math.nan
         self.J_history: list[tuple[float, float, float]] = []
+
+    def _select_kernel(self) -> None:
+        """Use the compiled kernel if asked for and possible (see the ``kernel`` option)."""
+        self._kernel, self.kernel_used, self.kernel_note = None, "numpy", ""
+        if self.kernel == "numpy":
+            return
+        from solvers import dslc_kernel
+
+        why = []
+        if self.critic_features != "quadratic":
+            why.append(f"critic_features={self.critic_features!r} (kernel: quadratic)")
+        for kind in ("actor_features", "attacker_features"):
+            if getattr(self, kind) not in dslc_kernel.FEATURE_CODES:
+                why.append(f"{kind}={getattr(self, kind)!r} (kernel: tanh, linear)")
+        if self.prediction != "model" or self.integrator != "euler":
+            why.append(f"prediction={self.prediction!r}, integrator={self.integrator!r} (kernel: model, euler)")
+        if not why:
+            try:
+                self._kernel = dslc_kernel.kernel_for(self.problem.model)
+            except dslc_kernel.KernelUnavailable as exc:
+                why.append(str(exc))
+        if self._kernel is not None:
+            self.kernel_used = "c"
+            self.kernel_note = self._kernel.path
+            m = self.problem.robots
+            box_s, box_a = np.broadcast_to(self.box_s, 2), np.broadcast_to(self.box_a, 2)
+            consts = (np.ascontiguousarray(self.P, float), np.ascontiguousarray(self.Q, float),
+                      np.ascontiguousarray(np.concatenate([np.ravel(a) for a in (self.R_s, self.R_a, self.R_s_inv,
+                                                                                 self.R_a_inv)]), float),
+                      np.ascontiguousarray(np.broadcast_to(self.beta, m), float),
+                      np.array([self.T, self.eta_c, self.eta_s, self.eta_a, *box_s, *box_a], float),
+                      self.attacker)
+            self._kws = dslc_kernel.Workspace(m, self.problem.slots, consts)
+            self._kbox_s = np.array(box_s, float)
+            self._kphi = np.zeros((m, self.n))
+            self._kcoupling: dict = {}
+            return
+        self.kernel_note = "numpy fallback: " + "; ".join(why)
+        if self.kernel == "c":
+            import warnings
+
+            warnings.warn(f"controller.{self.name}.kernel = 'c' unavailable, using numpy: {'; '.join(why)}",
+                          RuntimeWarning, stacklevel=3)
 
     def _init_lqr(self, m, n, fc, fs, fa):
         _, B = self.problem.linearise(0.0)                                        # [M, 4, 2]
@@ -529,8 +587,34 @@ class DSLCController(Controller):
         return (self.Wc * x_n[:, b]) @ Ea + (self.Wc * x_n[:, a]) @ Eb
 
     # ------------------------------------------------------------------ learning
+    def _kernel_step(self, t: float):
+        """(neighbours int64, mask float, params float), C-contiguous, at time t (cached per coupling)."""
+        coupling, params = self._at(t)
+        hit = self._kcoupling.get(id(coupling))
+        if hit is None:
+            hit = (coupling, np.ascontiguousarray(coupling.neighbours, np.int64),
+                   np.ascontiguousarray(coupling.mask, float))
+            self._kcoupling[id(coupling)] = hit
+        if not (params.flags.c_contiguous and params.dtype == np.float64):
+            params = np.ascontiguousarray(params, float)
+        return hit[1], hit[2], params
+
+    def _learning_pass_kernel(self, t0: float, x0: np.ndarray) -> None:
+        steps = [self._kernel_step(t0 + k * self.T) for k in range(self.N + 1)]
+        # Updated in place when already C-contiguous float64 (no copy; the numpy path rebinds).
+        Wc, Ws, Wa = (np.ascontiguousarray(w, float) for w in (self.Wc, self.Ws, self.Wa))
+        from solvers.dslc_kernel import learning_pass
+
+        td_sq = learning_pass(self._kernel, self._kws, np.asarray(x0, float), steps, Wc, Ws, Wa, self.actor_features,
+                              self.attacker_features, self.terminal == "penalty")
+        self.Wc, self.Ws, self.Wa = Wc, Ws, Wa
+        self.updates += self.N
+        self.last_td_rms = math.sqrt(td_sq / self.N)
+
     def learning_pass(self, t0: float, x0: np.ndarray) -> None:
         """One forward-in-time pass over [t0, t0 + t_p] from the team state x0 [M, 4]."""
+        if self._kernel is not None:
+            return self._learning_pass_kernel(t0, x0)
         T, N, beta = self.T, self.N, self.beta
         x = np.array(x0, float)
         coupling, params = self._at(t0)
@@ -595,15 +679,29 @@ class DSLCController(Controller):
             for _ in range(self.iterations):
                 self.learning_pass(obs.t, obs.x)
             self._check_finite()
-        _, us = self._outputs(self.actor_features, self.Ws, obs.x_n)
-        us = np.clip(us, -self.box_s, self.box_s)                                  # [M, 2]
+        J = None
+        if self._kernel is not None:
+            x_n = obs.x_n if obs.x_n.flags.c_contiguous and obs.x_n.dtype == np.float64 else np.ascontiguousarray(obs.x_n, float)
+            if x_n.shape == self._kphi.shape:
+                us = np.empty((x_n.shape[0], 2))
+                phi = np.tanh(x_n, out=self._kphi) if self.actor_features == "tanh" else x_n
+                self.Ws, self.Wc = np.ascontiguousarray(self.Ws, float), np.ascontiguousarray(self.Wc, float)
+                J = self._kernel.act(x_n.shape[0], x_n.shape[1], x_n.ctypes.data, phi.ctypes.data, self.Ws.ctypes.data,
+                                     self._kbox_s.ctypes.data, self.Wc.ctypes.data, us.ctypes.data)
+            else:  # an observation of another shape: the reference path raises the usual error
+                _, us = self._outputs(self.actor_features, self.Ws, obs.x_n)
+                us = np.clip(us, -self.box_s, self.box_s)
+        else:
+            _, us = self._outputs(self.actor_features, self.Ws, obs.x_n)
+            us = np.clip(us, -self.box_s, self.box_s)                              # [M, 2]
         if self._frozen.any():
             us[self._frozen] = np.nan  # the simulator marks the run diverged
-        self._stability(obs)
+        self._stability(obs, J)
         return us
 
-    def _stability(self, obs: Observation) -> None:
-        J = float(np.sum(np.einsum("mf,mf->m", features.evaluate(self.critic_features, obs.x_n), self.Wc)))
+    def _stability(self, obs: Observation, J: float | None = None) -> None:
+        if J is None:
+            J = float(np.sum(np.einsum("mf,mf->m", features.evaluate(self.critic_features, obs.x_n), self.Wc)))
         if self._j_start is None:
             self._j_start, self._t_start = J, obs.t
         bound = (self.stability_margin * max(self._j_start, 0.0) * math.exp(-self.stability_rate * (obs.t - self._t_start))
@@ -635,7 +733,9 @@ class DSLCController(Controller):
                             "attacker": self.attacker_features},
                "learn": self.learning, "init": self.init if self._policy is None else "policy",
                "policy": self.policy_path, "terminal": self.terminal, "prediction": self.prediction,
-               "integrator": self.integrator, "update_discretisation": "one update per T, gain = learning rate",
+               "integrator": self.integrator, "kernel": {"option": self.kernel, "used": self.kernel_used,
+                                                           "note": self.kernel_note},
+               "update_discretisation": "one update per T, gain = learning rate",
                "expected_dynamics": "f + g (u_s + beta u_a), cost - beta |u_a|^2_Ra",
                "stability_bound": {"kappa": self.stability_margin, "lambda": self.stability_rate,
                                    "floor_per_robot": self.stability_floor}}

@@ -126,10 +126,11 @@ def _reference_pass(ctrl, problem, x0, t0):
     return Wc, Ws, Wa
 
 
-def test_batched_learning_equals_per_robot_reference(rng):
+@pytest.mark.parametrize("kernel", ["numpy", "auto"])
+def test_batched_learning_equals_per_robot_reference(rng, kernel):
     # Paper graph with 4 robots: robot 1 is in N_0 and N_2, so the scatter has two entries.
     p = Problem(robots=4, attack=AttackSpec(probability=(0.1, 0.5, 0.9, 0.3)), reference=Reference(kind="circle"))
-    ctrl = make_controller("dslc", init="random", eta_c=0.3, eta_s=0.2, eta_a=0.2)
+    ctrl = make_controller("dslc", init="random", eta_c=0.3, eta_s=0.2, eta_a=0.2, kernel=kernel)
     ctrl.reset(p, rng)
     x0 = rng.uniform(-0.6, 0.6, (4, 4))
     expected = _reference_pass(ctrl, p, x0, 0.0)
@@ -310,3 +311,64 @@ def test_dslc_vs_drhrl_iae_under_learned_attack(trained, capsys):
         print("\nIAE dslc ", np.round(iae["dslc"], 4), "mean", np.mean(iae["dslc"]))
         print("IAE drhrl", np.round(iae["drhrl"], 4), "mean", np.mean(iae["drhrl"]))
     assert np.mean(iae["dslc"]) < np.mean(iae["drhrl"])
+
+
+# ----------------------------------------------------------------------------- compiled kernel
+def _kernel_or_skip(p):
+    from solvers import dslc_kernel
+
+    try:
+        dslc_kernel.kernel_for(p.model)
+    except dslc_kernel.KernelUnavailable as exc:
+        pytest.skip(f"C kernel unavailable here: {exc}")
+
+
+@pytest.mark.parametrize("variant, terminal, attacker_features", [("dslc", "penalty", "tanh"), ("drhrl", "penalty", "tanh"),
+                                                                   ("dslc", "critic", "linear")])
+def test_c_kernel_equals_numpy_path(variant, terminal, attacker_features):
+    """The compiled kernel computes the numpy reference's pass up to floating-point
+    reassociation: weights, TD error and actions agree to 1e-12 after three passes on a
+    6-robot team with phases of a circle reference and per-robot beta."""
+    p = Problem(robots=6, attack=AttackSpec(probability=(0.1, 0.5, 0.9, 0.3, 1.0, 0.0)), reference=Reference(kind="circle"))
+    _kernel_or_skip(p)
+    x0 = np.random.default_rng(5).uniform(-0.6, 0.6, (6, 4))
+    got = {}
+    for kernel in ("numpy", "c"):
+        c = make_controller(variant, init="random", terminal=terminal, attacker_features=attacker_features, kernel=kernel)
+        c.reset(p, np.random.default_rng(1))
+        assert c.kernel_used == kernel and c.manifest()["kernel"]["used"] == kernel
+        for t0 in (0.0, 0.05, 0.1):
+            c.learning_pass(t0, x0)
+        u = c.act(_obs(p, x0, 0.15, 3))
+        got[kernel] = (c.Wc, c.Ws, c.Wa, c.last_td_rms, u, c.J_history[-1][1])
+    for a, b in zip(got["numpy"], got["c"]):
+        np.testing.assert_allclose(b, a, rtol=1e-12, atol=1e-12)
+
+
+def test_c_kernel_falls_back_with_a_clear_message(monkeypatch):
+    from solvers import dslc_kernel
+
+    with pytest.raises(dslc_kernel.KernelUnavailable, match="not found"):
+        dslc_kernel.compile_library("int f(void) { return 0; }", cc="/nonexistent/cc")
+
+    def unavailable(model):
+        raise dslc_kernel.KernelUnavailable("C compiler 'cc' not found (set $CC or install gcc)")
+
+    monkeypatch.setattr(dslc_kernel, "kernel_for", unavailable)
+    p = Problem(robots=2)
+    c = make_controller("dslc", kernel="c")
+    with pytest.warns(RuntimeWarning, match="kernel = 'c' unavailable, using numpy: C compiler"):
+        c.reset(p, np.random.default_rng(0))
+    assert c.kernel_used == "numpy" and "not found" in c.manifest()["kernel"]["note"]
+    auto = make_controller("dslc")  # default "auto": silent fallback, recorded
+    auto.reset(p, np.random.default_rng(0))
+    assert auto.kernel_used == "numpy" and auto.kernel_note.startswith("numpy fallback")
+    with pytest.raises(ConfigError, match="kernel"):
+        make_controller("dslc", kernel="numba")
+
+
+def test_c_kernel_unsupported_configuration_uses_numpy():
+    c = make_controller("dslc", integrator="rk4", kernel="c")
+    with pytest.warns(RuntimeWarning, match="integrator='rk4'"):
+        c.reset(Problem(robots=2), np.random.default_rng(0))
+    assert c.kernel_used == "numpy"
