@@ -45,37 +45,81 @@ terms in :math:`\|x_{N_i}\|^2_{Q_i}` are constants of robot i's problem but are 
 linearly between grid points (:math:`\hat x_{j,k}` at the first stage, the mean at the middle
 stages, :math:`\hat x_{j,k+1}` at the last).
 
-Min-max formulation: best responses, then an epigraph exchange
---------------------------------------------------------------
+Min-max formulation
+-------------------
 Three kinds of box-constrained NLP per shape share the cost expression (multiple shooting,
-SX with ``expand``, exact Hessian, IPOPT): the attacker's best response
+SX with ``expand``, exact Hessian): the attacker's best response
 :math:`\mathrm{BR}_a(u_s) = \arg\max_{u_a \in \mathcal U_a} J_i(u_s, u_a)`, the defender's
 :math:`\mathrm{BR}_s(u_a) = \arg\min_{u_s \in \mathcal U_s} J_i(u_s, u_a)`, and the defender's
-epigraph problem over S attack scenarios
-:math:`\min_{u_s \in \mathcal U_s, \gamma} \gamma` s.t. :math:`J_i(u_s, a_j) \le \gamma`,
-:math:`j = 1..S` (S <= ``scenarios``).  Each control step, warm-started from the shifted
-previous solution :math:`(s, a)`:
+epigraph problem over S attack scenarios :math:`a_1..a_S`
+
+.. math::
+
+    \gamma^\star = \min_{u_s \in \mathcal U_s,\, \gamma} \gamma
+    \quad\text{s.t.}\quad J_i(u_s, a_j) \le \gamma, \ j = 1..S .
+
+For every finite scenario set :math:`\gamma^\star \le \min_{u_s}\max_{u_a} J_i` (a
+relaxation), while :math:`V(s) = \max_{u_a \in \mathcal U_a} J_i(s, u_a)` is the cost a defence
+s actually guarantees.  The *gap* :math:`V(s) - \gamma^\star \ge 0` therefore bounds the
+suboptimality of s as a min-max defence; it is recorded for every solve.
+
+**Default, ``method="scenario"``: one epigraph NLP per robot per step.**  At the paper's
+weights (:math:`\beta R_a` small against the state cost) :math:`J_i` is convex in
+:math:`u_a`, the inner maximiser sits on box corners and jumps between them, the local game
+has no saddle point and best responses cycle; an exchange method then needs tens of NLPs per
+step (``method="exchange"``, below).  Instead each robot carries a small scenario set
+(``scenarios`` = S, default 2) from step to step, shifted by Z, and per control step
+
+1. solves the epigraph NLP over the carried set (S = 1: the defender's best response to it),
+   giving s and :math:`\gamma = \max_j J_i(s, a_j)`;
+2. re-maximises :math:`J_i(s, \cdot)` cheaply from every scenario by projected gradient ascent
+   on the attack box (:meth:`DRMPCController._ascent`, at most ``ascent_steps`` batched
+   evaluations of :math:`J_i` and :math:`\nabla_{u_a} J_i`): the first trial is the box corner
+   :math:`\bar u_a \operatorname{sign}(\nabla_{u_a} J_i)`, the maximiser of the linearisation,
+   which raises J whenever J is convex in :math:`u_a`; rejected trials shrink the step (concave
+   directions).  The best point :math:`a^\star` gives :math:`V = J_i(s, a^\star)` and the gap
+   :math:`V - \gamma \ge 0` (the ascent never lowers J);
+3. adds :math:`a^\star` to the set (replacing the scenario with the lowest cost when full), so
+   that the next step hedges against it.  With ``refinements`` = r > 0, steps 1-3 repeat up to
+   r more times within the step until the gap is below ``gap_tol`` (an exchange method); the
+   first step of a run (empty set, seeded with the linearised maximiser at the warm start) uses
+   up to ``game_iterations`` rounds.
+
+So a step costs one NLP and a few function evaluations, the returned attack is the best the
+ascent found against the returned defence, and the recorded gap says how much that attack
+gains over the scenarios the defence hedged: a small gap certifies the defence to within it
+(relative to the local maximiser), a large gap says the scenario set missed an attack.  Stated
+property (tested): for any fixed attack :math:`a_f` and the best response
+:math:`s_f = \mathrm{BR}_s(a_f)`, :math:`V(s) \le \max_{a \in \{a_f, a_1..a_S\}} J_i(s_f, a) +
+\text{gap}` because :math:`\gamma` minimises the scenario maximum.  The maximisation is local
+(the global one over a box of a convex function is combinatorial, :math:`2^{2N}` corners), so
+V is a lower estimate of the true worst case.
+
+**``method="exchange"`` (accuracy studies).**  Warm-started from the shifted previous solution
+:math:`(s, a)`:
 
 1. *Gauss-Seidel best responses* (at most ``best_responses`` rounds): :math:`a = \mathrm{BR}_a(s)`,
    :math:`s^+ = \mathrm{BR}_s(a)`, :math:`\gamma = J_i(s, a) - J_i(s^+, a)`; stop with
    :math:`(s, a)` if :math:`\gamma \le` ``gap_tol``, else :math:`s \leftarrow s^+`.  Where the
-   local game has a saddle point this finds it, and :math:`\gamma` is its measured gap:
-   re-maximising over :math:`u_a` given s gains nothing (a is the maximiser, to IPOPT's
-   tolerance) and re-minimising over :math:`u_s` given a gains exactly :math:`\gamma`.
-2. Otherwise (no saddle point, e.g. a non-concave inner problem whose maximiser jumps between
-   box corners, so best responses cycle) the *true min-max* by an exchange method: solve the
-   epigraph problem over the scenarios collected so far (:math:`s, \gamma`), re-maximise
-   :math:`a = \mathrm{BR}_a(s)` from the worst scenario, and stop if the min-max gap
-   :math:`\max_{u_a} J_i(s, u_a) - \gamma \le` ``gap_tol``; else add a (replacing the least
-   active scenario when S = ``scenarios``), at most ``game_iterations`` times.  Here
-   :math:`\gamma \le \min_{u_s}\max_{u_a} J_i` (a relaxation over finitely many attacks)
-   and :math:`\max_{u_a} J_i(s, u_a)` is the cost the returned defence actually guarantees,
-   so the recorded gap bounds its suboptimality.
+   local game has a saddle point this finds it, and :math:`\gamma` is its measured gap.
+2. Otherwise the min-max by the exchange method: solve the epigraph problem over the scenarios
+   collected so far, re-maximise :math:`a = \mathrm{BR}_a(s)` (IPOPT) from the worst scenario,
+   stop if the gap is below ``gap_tol``; else add a, at most ``game_iterations`` times.
 
-All extrema are local (warm-started IPOPT).  The gap of every solve is recorded
-(``saddle_gap_max``, ``saddle_gap_median``); a solve that ends above ``gap_tol`` is counted
-in ``saddle_unconverged`` and its last iterate is used.  Scenarios (and the epigraph's duals)
-are carried over to the next step, shifted.
+The gap of every solve is recorded (``saddle_gap_max``, ``saddle_gap_median``); a solve that
+ends above ``gap_tol`` is counted in ``saddle_unconverged`` (for the scenario method without
+refinements that is most attacked steps: the gap is an a-posteriori certificate there, not a
+stopping test) and its last iterate is used.
+
+Solvers
+-------
+``solver="auto"`` (default): the defender's best response (the whole problem at
+:math:`\beta = 0`) with CasADi ``sqpmethod`` + ``qrqp`` (exact Hessian; ~2 iterations warm,
+about half IPOPT's time), the epigraph and the attacker's problem with IPOPT (their exact
+Hessians are indefinite; IPOPT's inertia correction handles that, sqpmethod with qrqp/OSQP
+failed or stalled on them, also with ``convexify_strategy``, and a Gauss-Newton Hessian needed
+3x the iterations).  ``"sqp"`` / ``"ipopt"`` use one plugin for all.  Options:
+``ipopt_options``, ``sqp_options``, ``max_iter``, ``tol``.
 
 Distributed scheme
 ------------------
@@ -113,6 +157,13 @@ from workbench.terminal_penalty import terminal_penalty
 SUCCESS = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 
 MODELS = ("nonlinear", "linear")
+METHODS = ("scenario", "exchange")
+SOLVERS = ("auto", "sqp", "ipopt")
+
+
+def _succeeded(stats: dict) -> bool:
+    """Converged by the solver's own test (IPOPT and sqpmethod both report ``success``)."""
+    return bool(stats.get("success", stats.get("return_status") in SUCCESS))
 
 
 def rk4(dyn, x_i, u, nb0, nb1, p, dt):
@@ -177,13 +228,14 @@ class LocalProblem:
 
     Decision vectors are the input sequences flattened row-major, ``u[2k:2k+2]`` = input of
     step k.  Attributes ``cost(u_s, u_a, theta) -> J`` and ``rollout(u_s, u_a, theta) ->
-    X [4, N+1]`` (the expected-input prediction) are CasADi Functions; ``defence`` and
-    ``attack`` are the IPOPT best-response solvers (``p = [theta, other player's inputs]``;
-    the attack solver minimises :math:`-J`).
+    X [4, N+1]`` (the expected-input prediction) and ``value_grad(u_s, u_a, theta) -> (J,
+    dJ/du_a)`` are CasADi Functions; ``defence`` and ``attack`` are the best-response solvers
+    (``p = [theta, other player's inputs]``; the attack solver minimises :math:`-J`), with the
+    plugins of ``solver`` (module docstring, "Solvers").
     """
 
     def __init__(self, model, steps: int, dt: float, Q: np.ndarray, R_s: np.ndarray, R_a: np.ndarray,
-                 *, linear: bool = False, ipopt: dict | None = None):
+                 *, linear: bool = False, ipopt: dict | None = None, solver: str = "sqp", sqp: dict | None = None):
         k, n = model.slots, model.state_dim
         self.layout = lay = Layout(k, steps)
         self.steps = steps
@@ -238,16 +290,49 @@ class LocalProblem:
         self.cost = ca.Function("cost", [us, ua, theta], [J_ss], ["u_s", "u_a", "theta"], ["J"])
         self.rollout = ca.Function("rollout", [us, ua, theta], [ca.horzcat(*states)], ["u_s", "u_a", "theta"], ["X"])
 
-        self._opts = {"expand": True, "print_time": False, "error_on_fail": False,
-                      "ipopt": {"print_level": 0, "sb": "yes", **(ipopt or {})}}
+        self._ipopt_opts = {"expand": True, "print_time": False, "error_on_fail": False,
+                            "ipopt": {"print_level": 0, "sb": "yes", **(ipopt or {})}}
+        if solver == "ipopt":
+            self._plugin, self._opts = "ipopt", self._ipopt_opts
+        else:
+            # SQP (exact Hessian) with CasADi's active-set QP solver: at the 2-3 iterations a
+            # warm-started defence solve needs, IPOPT's per-call overhead dominates (module
+            # docstring, "Solvers").
+            self._plugin = "sqpmethod"
+            self._opts = {"expand": True, "print_time": False, "error_on_fail": False, "qpsol": "qrqp",
+                          "qpsol_options": {"print_iter": False, "print_header": False, "print_info": False,
+                                            "error_on_fail": False},
+                          "print_header": False, "print_iteration": False, "print_status": False,
+                          **(sqp or {})}
+        self._solver = solver
         X = ca.SX.sym("X", 4 * steps)
         J, g = shooting(us, ua, X)
-        self.defence = ca.nlpsol("drmpc_defence", "ipopt",
+        self.defence = ca.nlpsol("drmpc_defence", self._plugin,
                                  {"x": ca.vertcat(us, X), "p": ca.vertcat(theta, ua), "f": J, "g": g}, self._opts)
-        self.attack = ca.nlpsol("drmpc_attack", "ipopt",
-                                {"x": ca.vertcat(ua, X), "p": ca.vertcat(theta, us), "f": -J, "g": g}, self._opts)
+        # "auto": a defence solve that sqpmethod does not converge (rare: ~1 in 500 at beta = 0,
+        # an indefinite QP far from the solution) is retried once with IPOPT.
+        self.defence_retry = (ca.nlpsol("drmpc_defence_ipopt", "ipopt",
+                                        {"x": ca.vertcat(us, X), "p": ca.vertcat(theta, ua), "f": J, "g": g},
+                                        self._ipopt_opts) if solver == "auto" else None)
+        # "auto": the attacker's problem (a maximisation: indefinite Hessian) and the epigraph
+        # go to IPOPT, whose inertia correction handles non-convexity; sqpmethod with qrqp and
+        # the exact Hessian failed or stalled on them (module docstring, "Solvers").
+        self._robust = ("ipopt", self._ipopt_opts) if solver == "auto" else (self._plugin, self._opts)
+        self.attack = ca.nlpsol("drmpc_attack", self._robust[0],
+                                {"x": ca.vertcat(ua, X), "p": ca.vertcat(theta, us), "f": -J, "g": g}, self._robust[1])
         self._shooting, self._theta, self._us = shooting, theta, us
         self._epigraph = {}
+        # Value and attack gradient of J (single shooting) for the cheap re-maximisation,
+        # mapped over scenario columns so that one call serves all scenarios of a robot.
+        self.value_grad = ca.Function("value_grad", [us, ua, theta], [J_ss, ca.gradient(J_ss, ua)],
+                                      ["u_s", "u_a", "theta"], ["J", "dJ_da"]).expand()
+        self._mapped = {}
+
+    def value_grad_map(self, scenarios: int) -> ca.Function:
+        """``value_grad`` over ``scenarios`` attack columns: (u_s [2N], U_a [2N, S], theta) -> (J [1, S], dJ/da [2N, S])."""
+        if scenarios not in self._mapped:
+            self._mapped[scenarios] = self.value_grad.map(scenarios, [True, False, True], [False, False])
+        return self._mapped[scenarios]
 
     def epigraph(self, scenarios: int):
         r"""Defender's epigraph NLP over ``scenarios`` = S attack sequences (built on first use).
@@ -268,7 +353,8 @@ class LocalProblem:
                 res.append(g)
             nlp = {"x": ca.vertcat(self._us, Xs, gamma), "p": ca.vertcat(self._theta, a), "f": gamma,
                    "g": ca.vertcat(*res, *costs)}
-            self._epigraph[scenarios] = ca.nlpsol(f"drmpc_epigraph_{scenarios}", "ipopt", nlp, self._opts)
+            plugin, opts = self._robust
+            self._epigraph[scenarios] = ca.nlpsol(f"drmpc_epigraph_{scenarios}", plugin, nlp, opts)
         return self._epigraph[scenarios]
 
 
@@ -286,22 +372,37 @@ class DRMPCController(Controller):
 
     Parameters
     ----------
+    method : {"scenario", "exchange"}
+        Local min-max: one epigraph NLP over the carried scenario set plus a cheap
+        re-maximisation (default, fast), or best responses then an epigraph exchange until the
+        gap closes (accurate, ~40x slower at the paper's weights).  Module docstring.
+    solver : {"auto", "sqp", "ipopt"}
+        NLP plugins (module docstring, "Solvers").
     rounds : int
         Synchronous Jacobi rounds of neighbour exchange per control step (default 1).
     game_iterations : int
-        Maximum epigraph-exchange rounds of the local min-max per solve (phase 2).
+        Exchange method: maximum epigraph-exchange rounds per solve (phase 2).  Scenario
+        method: maximum rounds at the first step of a run (empty scenario set).
     best_responses : int
-        Maximum Gauss-Seidel best-response rounds before the exchange method (phase 1).
-    scenarios : int
-        Maximum number S of attack scenarios in the epigraph problem.
+        Exchange method: maximum Gauss-Seidel best-response rounds before phase 2.
+    scenarios : int, optional
+        Maximum number S of attack scenarios in the epigraph problem (default 2 for
+        ``"scenario"``, 4 for ``"exchange"``).
+    refinements : int
+        Scenario method: extra exchange rounds per step while the gap exceeds ``gap_tol``
+        (default 0: one NLP per step).
+    ascent_steps : int
+        Scenario method: evaluations of the projected-gradient re-maximisation per solve.
     gap_tol : float
         Saddle-point / min-max gap (cost units) at which a local solve stops.
     max_iter : int
-        IPOPT iteration limit per NLP solve.
+        Iteration limit per NLP solve (IPOPT and sqpmethod).
     tol : float
-        IPOPT ``tol``.
+        IPOPT ``tol``; sqpmethod ``tol_pr`` and ``tol_du``.
     ipopt_options : dict, optional
         Further IPOPT options (override the defaults, including warm-start settings).
+    sqp_options : dict, optional
+        Further sqpmethod options (e.g. ``qpsol``, ``qpsol_options``).
     model : {"nonlinear", "linear"}
         Prediction model: the CasADi error model, or its linearisation at the origin
         (``A_{N_i}(p_k) x_{N_i} + B_i u``; for tests against LQR).
@@ -311,13 +412,20 @@ class DRMPCController(Controller):
 
     name = "drmpc"
 
-    def __init__(self, *, rounds: int = 1, game_iterations: int = 20, gap_tol: float = 1e-6,
-                 max_iter: int = 100, tol: float = 1e-8, ipopt_options: dict | None = None,
-                 model: str = "nonlinear", warm_start: bool = True, scenarios: int = 4,
-                 best_responses: int = 3):
+    def __init__(self, *, method: str = "scenario", solver: str = "auto", rounds: int = 1, game_iterations: int = 20,
+                 gap_tol: float = 1e-6, max_iter: int = 100, tol: float = 1e-8, ipopt_options: dict | None = None,
+                 sqp_options: dict | None = None, model: str = "nonlinear", warm_start: bool = True,
+                 scenarios: int | None = None, best_responses: int = 3, refinements: int = 0, ascent_steps: int = 6):
         super().__init__()
+        if method not in METHODS:
+            raise ConfigError("controller.drmpc.method", f"must be one of {', '.join(METHODS)}; got {method!r}")
+        if solver not in SOLVERS:
+            raise ConfigError("controller.drmpc.solver", f"must be one of {', '.join(SOLVERS)}; got {solver!r}")
+        if scenarios is None:
+            scenarios = 2 if method == "scenario" else 4
         for key, value, low in (("rounds", rounds, 1), ("game_iterations", game_iterations, 1), ("max_iter", max_iter, 1),
-                                ("scenarios", scenarios, 1), ("best_responses", best_responses, 0)):
+                                ("scenarios", scenarios, 1), ("best_responses", best_responses, 0),
+                                ("refinements", refinements, 0), ("ascent_steps", ascent_steps, 0)):
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
                 raise ConfigError(f"controller.drmpc.{key}", f"must be an integer >= {low}; got {value!r}")
         for key, value in (("gap_tol", gap_tol), ("tol", tol)):
@@ -327,11 +435,16 @@ class DRMPCController(Controller):
             raise ConfigError("controller.drmpc.model", f"must be one of {', '.join(MODELS)}; got {model!r}")
         if ipopt_options is not None and not isinstance(ipopt_options, dict):
             raise ConfigError("controller.drmpc.ipopt_options", f"must be a table of IPOPT options; got {type(ipopt_options).__name__}")
+        if sqp_options is not None and not isinstance(sqp_options, dict):
+            raise ConfigError("controller.drmpc.sqp_options", f"must be a table of sqpmethod options; got {type(sqp_options).__name__}")
         if not isinstance(warm_start, bool):
             raise ConfigError("controller.drmpc.warm_start", f"must be true or false; got {warm_start!r}")
         self.rounds, self.game_iterations, self.gap_tol = int(rounds), int(game_iterations), float(gap_tol)
         self.model_kind, self.warm_start, self.scenarios = model, warm_start, int(scenarios)
         self.best_responses = int(best_responses)
+        self.method, self.solver = method, solver
+        self.refinements, self.ascent_steps = int(refinements), int(ascent_steps)
+        self.sqp = {"max_iter": int(max_iter), "tol_pr": float(tol), "tol_du": float(tol), **(sqp_options or {})}
         ipopt = {"max_iter": int(max_iter), "tol": float(tol)}
         if warm_start:
             ipopt.update({"warm_start_init_point": "yes", "warm_start_bound_push": 1e-9,
@@ -347,9 +460,10 @@ class DRMPCController(Controller):
         t = p.timing
         self.N, self.T, self.Z = t.horizon_steps, t.step, t.control_steps
         key = (p.slots, p.convention, self.N, self.T, self.model_kind, p.costs.Q_block.tobytes(),
-               p.costs.R_s.tobytes(), p.costs.R_a.tobytes(), tuple(sorted((k, repr(v)) for k, v in self.ipopt.items())))
+               p.costs.R_s.tobytes(), p.costs.R_a.tobytes(), self.solver,
+               repr(sorted((k, repr(v)) for k, v in self.ipopt.items())), repr(sorted((k, repr(v)) for k, v in self.sqp.items())))
         self.local = _local_problem(key, p.model, self.N, self.T, p.Q, p.costs.R_s, p.costs.R_a,
-                                    self.model_kind == "linear", self.ipopt)
+                                    self.model_kind == "linear", self.ipopt, self.solver, self.sqp)
         m, N = p.robots, self.N
         tp = terminal_penalty(p)
         self.terminal = tp
@@ -359,6 +473,7 @@ class DRMPCController(Controller):
         self.bounds_s = (np.r_[-np.tile(box_s, N), -free], np.r_[np.tile(box_s, N), free])
         self.bounds_a = (np.r_[-np.tile(box_a, N), -free], np.r_[np.tile(box_a, N), free])
         self.attack_box_zero = not np.any(box_a > 0)
+        self.box_a = np.tile(box_a, N)
         self.us = np.zeros((m, N, 2))
         self.ua = np.zeros((m, N, 2))
         # Dual warm start: bound multipliers of the inputs [M, N, 2] and multipliers of the
@@ -371,11 +486,15 @@ class DRMPCController(Controller):
         self.scen = [([], [], None) for _ in range(m)]
         self._epi_box = {}
         if np.any(p.beta > 0) and not self.attack_box_zero:
-            for S in range(1, self.scenarios + 1):  # build now, so that solve times exclude set-up
+            # Build now, so that solve times exclude set-up (the scenario method solves S = 1 as
+            # the defence best response).
+            for S in range(1 if self.method == "exchange" else 2, self.scenarios + 1):
                 self.local.epigraph(S)
         self.records = []                                                 # per step: dicts of [M] arrays
         self.failures = []
         self.last_theta = None
+        # Per robot, the last scenario-method game: scenarios used, gamma, value, worst attack.
+        self.last_games = [None] * m
 
     # ------------------------------------------------------------------ helpers
     def _horizon_parameters(self, t0: float) -> np.ndarray:
@@ -410,14 +529,22 @@ class DRMPCController(Controller):
                 kw["lam_g0"] = lam_g
             sol = solver(**kw)
             st = solver.stats()
-            iters += int(st.get("iter_count", 0))
-            if st["return_status"] not in SUCCESS:
+            iters += max(int(st.get("iter_count", 0)), 0)
+            if not _succeeded(st) and solver is loc.defence and loc.defence_retry is not None:
+                sol = loc.defence_retry(**kw)
+                st = loc.defence_retry.stats()
+                iters += max(int(st.get("iter_count", 0)), 0)
+            if not _succeeded(st):
                 ok, status = False, st["return_status"]
             z = np.asarray(sol["x"]).ravel()
             return (z[:2 * N], z[2 * N:], np.asarray(sol["lam_x"]).ravel()[:2 * N], np.asarray(sol["lam_g"]).ravel(),
                     float(sol["f"]))
 
         gap, rounds, S = 0.0, 0, 0
+        if attack_on and self.method == "scenario":
+            s, a, X, d, scenarios, info = self._solve_scenario(theta, s, a, X, d, scenarios, run, lambda: (ok, status))
+            info["iterations"] += iters   # those of the defence solves made through run()
+            return s, a, X, d, scenarios, info
         if not attack_on:
             a = np.zeros(2 * N)
             s, X, d["ls"], d["gs"], _ = run(loc.defence, s, X, np.r_[theta, a], self.bounds_s, d["ls"], d["gs"])
@@ -449,8 +576,8 @@ class DRMPCController(Controller):
                     kw["lam_x0"], kw["lam_g0"] = epi[1], epi[2]
                 sol = solver(**kw)
                 st = solver.stats()
-                iters += int(st.get("iter_count", 0))
-                if st["return_status"] not in SUCCESS:
+                iters += max(int(st.get("iter_count", 0)), 0)
+                if not _succeeded(st):
                     ok, status = False, st["return_status"]
                     break
                 z = np.asarray(sol["x"]).ravel()
@@ -480,6 +607,109 @@ class DRMPCController(Controller):
         info = {"iterations": iters, "status": status, "ok": ok, "gap": gap, "game_rounds": rounds,
                 "converged": (not attack_on) or (ok and gap <= self.gap_tol), "scenarios": S}
         return s, a, X, d, scenarios, info
+
+    def _ascent(self, theta: np.ndarray, s: np.ndarray, U: np.ndarray):
+        r"""Cheap local re-maximisation of :math:`J_i(s, \cdot)` from every scenario column.
+
+        Projected gradient ascent on the attack box, batched over the S columns of U [2N, S]
+        (one mapped CasADi call per iteration): the first trial step is long enough to reach
+        the box corner :math:`\bar u_a \operatorname{sign}(\nabla_a J)`, the linearised
+        maximiser (exactly the maximiser of the linearisation, and an ascent step whenever J is
+        convex in :math:`u_a`, as at the paper's weights); a trial that does not raise J is
+        rejected and that column's step shrunk tenfold (concave directions).  J never
+        decreases, so the result is >= the starting values.
+
+        Returns
+        -------
+        U [2N, S], J [S] (after), J0 [S] (before).
+        """
+        S = U.shape[1]
+        f = self.local.value_grad_map(S)
+        J, G = f(s, U, theta)
+        J, G = np.asarray(J).ravel(), np.asarray(G)
+        J0, U = J.copy(), U.copy()
+        box = self.box_a[:, None]
+        step = np.full(S, 1e3)
+        for _ in range(self.ascent_steps):  # iterations of the ascent (vectorised over scenarios)
+            trial = np.clip(U + step * G, -box, box)
+            moved = np.any(trial != U, axis=0)
+            if not moved.any():
+                break  # a KKT point of the box-constrained maximisation in every column
+            Jt, Gt = f(s, trial, theta)
+            Jt, Gt = np.asarray(Jt).ravel(), np.asarray(Gt)
+            better = moved & (Jt > J)
+            U[:, better], J[better], G[:, better] = trial[:, better], Jt[better], Gt[:, better]
+            step = np.where(better | ~moved, step, 0.1 * step)
+        return U, J, J0
+
+    def _solve_scenario(self, theta, s, a, X, d, scenarios, run, run_state):
+        """The default min-max: one epigraph NLP over the carried scenario set, then the cheap
+        re-maximisation that measures the gap (module docstring, "Default formulation")."""
+        loc, N = self.local, self.N
+        A, XA, epi = [v.copy() for v in scenarios[0]], [v.copy() for v in scenarios[1]], scenarios[2]
+        iters, status, ok = 0, "Solve_Succeeded", True
+        refinements = self.refinements
+        if not A:
+            # Cold start: the linearised maximiser at the warm-start point (a box corner), then
+            # exchange rounds until the gap closes (once per run: later steps carry the set).
+            g = np.asarray(loc.value_grad(s, a, theta)[1]).ravel()
+            A, XA, epi = [np.where(g >= 0, 1.0, -1.0) * self.box_a], [X.copy()], None
+            refinements = max(refinements, self.game_iterations)
+        gap, rounds, S, game = 0.0, 0, len(A), None
+        a_best, X_best = a, X
+        for rounds in range(1, refinements + 2):
+            S = len(A)
+            if S == 1:
+                # One scenario: the epigraph problem is the defender's best response to it.
+                s, X1, d["ls"], d["gs"], _ = run(loc.defence, s, XA[0], np.r_[theta, A[0]], self.bounds_s,
+                                                 d["ls"], d["gs"])
+                ok, status = run_state()
+                if not ok:
+                    break
+                XA = [X1]
+                U, Jv, J0 = self._ascent(theta, s, A[0][:, None])
+            else:
+                U = None
+            solver = loc.epigraph(S) if S > 1 else None
+            kw = {} if S == 1 else {"x0": np.r_[s, np.concatenate(XA), 0.0], "p": np.r_[theta, np.concatenate(A)],
+                  "lbx": self._epi_bounds(S)[0], "ubx": self._epi_bounds(S)[1],
+                  "lbg": np.r_[np.zeros(4 * N * S), np.full(S, -np.inf)], "ubg": 0.0}
+            if S > 1:
+                kw["x0"][-1] = max(float(loc.cost(s, A[0], theta)), 0.0)
+                if self.warm_start and epi is not None and epi[0] == S:
+                    kw["lam_x0"], kw["lam_g0"] = epi[1], epi[2]
+                sol = solver(**kw)
+                st = solver.stats()
+                iters += max(int(st.get("iter_count", 0)), 0)
+                if not _succeeded(st):
+                    ok, status = False, st["return_status"]
+                    break
+                z = np.asarray(sol["x"]).ravel()
+                s = z[:2 * N]
+                XA = list(z[2 * N:-1].reshape(S, 4 * N))
+                epi = (S, np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_g"]).ravel())
+                U, Jv, J0 = self._ascent(theta, s, np.stack(A, axis=1))
+            gamma, w = float(J0.max()), int(np.argmax(Jv))
+            gap = float(Jv[w]) - gamma      # >= 0: the ascent never lowers J
+            game = {"scenarios": [v.copy() for v in A], "gamma": gamma, "value": float(Jv[w]), "attack": U[:, w].copy()}
+            a_best = U[:, w].copy()
+            improved = not np.array_equal(a_best, A[w]) or Jv[w] > J0[w]
+            X_best = XA[w]
+            if improved:
+                X_best = np.asarray(loc.rollout(s, a_best, theta))[:, 1:].T.ravel()
+                # Exchange step (used now if refining, else carried to the next control step):
+                # add the new worst attack, replacing the least active scenario when full.
+                if S < self.scenarios:
+                    A.append(a_best)
+                    XA.append(X_best)
+                else:
+                    drop = int(np.argmin(J0))
+                    A[drop], XA[drop] = a_best, X_best
+            if gap <= self.gap_tol:
+                break
+        info = {"iterations": iters, "status": status, "ok": ok, "gap": gap, "game_rounds": rounds,
+                "converged": ok and gap <= self.gap_tol, "scenarios": S, "game": game if ok else None}
+        return s, a_best, X_best, d, (A, XA, epi), info
 
     def _shift_scenarios(self, sc, z: int):
         """Shift one robot's attack scenarios (and epigraph duals) by z steps."""
@@ -565,6 +795,7 @@ class DRMPCController(Controller):
                     new_pred[i, 1:] = X.reshape(N, 4)
             pred = new_pred  # synchronous (Jacobi) update of the exchanged predictions
             self.last_theta = theta
+            self.last_games = [r[5].get("game") for r in results]
         self.us, self.ua = us.reshape(m, N, 2), ua.reshape(m, N, 2)
         self.duals = {k: v.reshape(self.duals[k].shape) for k, v in duals.items()}
         self.plan_x = pred
@@ -605,7 +836,12 @@ class DRMPCController(Controller):
         return {"rounds": self.rounds, "game_iterations": self.game_iterations, "gap_tol": self.gap_tol,
                 "model": self.model_kind, "warm_start": self.warm_start,
                 "ipopt": {k: v for k, v in self.ipopt.items()},
-                "formulation": "Gauss-Seidel best responses (IPOPT), expected dynamics u_s + beta u_a, RK4 single shooting",
+                "method": self.method, "solver": self.solver, "scenarios": self.scenarios,
+                "refinements": self.refinements, "ascent_steps": self.ascent_steps,
+                "sqp": {k: v for k, v in self.sqp.items()},
+                "formulation": ("scenario epigraph (one NLP per step) + projected-gradient re-maximisation"
+                                if self.method == "scenario" else "best responses, then epigraph exchange (IPOPT)")
+                               + "; expected dynamics u_s + beta u_a, RK4 multiple shooting",
                 "terminal_penalty_feasible": None if tp is None else bool(tp.feasible),
                 "terminal_penalty_note": None if tp is None else tp.note}
 
@@ -613,10 +849,10 @@ class DRMPCController(Controller):
 _CACHE: dict = {}
 
 
-def _local_problem(key, model, steps, dt, Q, R_s, R_a, linear, ipopt) -> LocalProblem:
+def _local_problem(key, model, steps, dt, Q, R_s, R_a, linear, ipopt, solver="sqp", sqp=None) -> LocalProblem:
     """Build (or reuse) the local problem of one neighbourhood shape."""
     if key not in _CACHE:
         if len(_CACHE) > 16:
             _CACHE.pop(next(iter(_CACHE)))
-        _CACHE[key] = LocalProblem(model, steps, dt, Q, R_s, R_a, linear=linear, ipopt=ipopt)
+        _CACHE[key] = LocalProblem(model, steps, dt, Q, R_s, R_a, linear=linear, ipopt=ipopt, solver=solver, sqp=sqp)
     return _CACHE[key]

@@ -80,7 +80,7 @@ def test_saddle_point_gap_on_two_robots():
     0.2: the inner maximisation is concave); best responses from a cold start reach it."""
     p = Problem(robots=2, costs=Costs(preset="consistent", attack_weight=5.0),
                 attack=AttackSpec(model="linear", probability=0.2), timing=Timing(duration=1.0))
-    c = DRMPCController(gap_tol=1e-8, best_responses=60)
+    c = DRMPCController(method="exchange", gap_tol=1e-8, best_responses=60)
     c.reset(p, np.random.default_rng(0))
     x = np.array([[0.2, -0.1, 0.1, 0.1], [-0.1, 0.2, -0.1, 0.05]])
     c.act(_observation(p, x))
@@ -112,10 +112,11 @@ def test_formation_reaches_reference_without_attack(robots):
     assert s["solver_failures"] == 0 and s["saddle_gap_max"] == 0.0
 
 
-def test_attacked_cell_runs():
+@pytest.mark.parametrize("options", [{}, {"method": "exchange", "scenarios": 2, "game_iterations": 4}])
+def test_attacked_cell_runs(options):
     """beta = 0.5, the paper's linear attack: the run completes and every solve is recorded."""
     p = Problem(robots=2, timing=Timing(duration=0.25), attack=AttackSpec(model="linear", probability=0.5))
-    c = make_controller("drmpc", scenarios=2, game_iterations=4)
+    c = make_controller("drmpc", **options)
     traj = simulate(p, c, np.random.default_rng(4))
     assert traj.status == "ok"
     h = c.history()
@@ -125,18 +126,20 @@ def test_attacked_cell_runs():
     assert s["solve_ms_median"] > 0 and s["ipopt_iter_median"] >= 1
 
 
-def test_forced_solver_failure_is_recorded_and_handled():
+@pytest.mark.parametrize("solver, iterations", [("auto", 2), ("sqp", 1), ("ipopt", 1)])
+def test_forced_solver_failure_is_recorded_and_handled(solver, iterations):
     """max_iter = 1: every solve fails; each is recorded, the shifted previous plan (zeros at
-    the start) is applied, and the run continues."""
+    the start) is applied, and the run continues.  "auto" retries a failed sqpmethod defence
+    solve once with IPOPT (1 + 1 iterations)."""
     p = Problem(robots=2, timing=Timing(duration=0.25))
-    c = make_controller("drmpc", max_iter=1)
+    c = make_controller("drmpc", max_iter=1, solver=solver)
     traj = simulate(p, c, np.random.default_rng(5))
     n = p.timing.n_control
     assert traj.status == "ok" and traj.u_s.shape == (n, 2, 2)
     assert c.summary()["solver_failures"] == n * 2
     assert len(c.failures) == n * 2
     f = c.failures[0]
-    assert f["status"] == "Maximum_Iterations_Exceeded" and f["iterations"] == 1 and f["time_ms"] > 0
+    assert f["status"] == "Maximum_Iterations_Exceeded" and f["iterations"] == iterations and f["time_ms"] > 0
     np.testing.assert_array_equal(traj.u_s, 0.0)
 
 
@@ -147,3 +150,41 @@ def test_options_validated():
         make_controller("drmpc", rounds=0)
     with pytest.raises(ConfigError, match="controller.drmpc.model"):
         make_controller("drmpc", model="quadratic")
+    with pytest.raises(ConfigError, match="controller.drmpc.method"):
+        make_controller("drmpc", method="kkt")
+    with pytest.raises(ConfigError, match="controller.drmpc.solver"):
+        make_controller("drmpc", solver="fmincon")
+
+
+def test_scenario_method_gap_bounds_suboptimality_at_paper_weights():
+    """Default method (one epigraph NLP over the carried scenarios + re-maximisation), paper
+    weights, beta = 0.5, linear attack (no saddle point).  Recorded gap = value - gamma >= 0,
+    with value = J(s, a*) attained by the returned worst attack and gamma = max_j J(s, a_j)
+    over the scenarios the epigraph used.  Stated property: for any fixed attack a_f and the
+    defender's best response s_f to it, value <= max_{a in {a_f, a_1..a_S}} J(s_f, a) + gap
+    (gamma minimises the scenario maximum over u_s, so gamma <= that maximum at s_f): the
+    min-max defence is never worse than a best response to a fixed attack by more than the
+    recorded gap."""
+    p = Problem(robots=2, timing=Timing(duration=0.25), attack=AttackSpec(model="linear", probability=0.5))
+    c = make_controller("drmpc")
+    traj = simulate(p, c, np.random.default_rng(6))
+    assert traj.status == "ok"
+    s = c.summary()
+    assert s["solver_failures"] == 0
+    assert np.isfinite(s["saddle_gap_max"]) and np.all(c.history()["gap"] >= 0)
+    loc, N = c.local, p.timing.horizon_steps
+    box_s, box_a = np.tile(p.limits.defence_box, N), np.tile(p.limits.attack_box, N)
+    rng = np.random.default_rng(2)
+    for i in range(2):
+        game, theta, u_s = c.last_games[i], c.last_theta[i], c.us[i].ravel()
+        gap = float(c.history()["gap"][-1, i])
+        value = float(loc.cost(u_s, game["attack"], theta))
+        gamma = max(float(loc.cost(u_s, a, theta)) for a in game["scenarios"])
+        assert value == pytest.approx(game["value"], abs=1e-9) and value - gamma == pytest.approx(gap, abs=1e-9)
+        fixed = [c.ua[i].ravel(), -c.ua[i].ravel(), np.zeros(2 * N)] + [box_a * rng.choice([-1.0, 1.0], 2 * N) for _ in range(3)]
+        for a_f in fixed:
+            sol = loc.defence(x0=np.zeros(6 * N), p=np.r_[theta, a_f], lbx=np.r_[-box_s, np.full(4 * N, -np.inf)],
+                              ubx=np.r_[box_s, np.full(4 * N, np.inf)], lbg=0.0, ubg=0.0)
+            s_f = np.asarray(sol["x"]).ravel()[:2 * N]
+            worst_f = max(float(loc.cost(s_f, a, theta)) for a in [a_f, *game["scenarios"]])
+            assert value <= worst_f + gap + 1e-6
