@@ -63,14 +63,15 @@ relaxation), while :math:`V(s) = \max_{u_a \in \mathcal U_a} J_i(s, u_a)` is the
 s actually guarantees.  The *gap* :math:`V(s) - \gamma^\star \ge 0` therefore bounds the
 suboptimality of s as a min-max defence; it is recorded for every solve.
 
-**Default, ``method="scenario"``: one epigraph NLP per robot per step.**  At the paper's
+**Default, ``method="scenario"``: one epigraph solve per robot per step.**  At the paper's
 weights (:math:`\beta R_a` small against the state cost) :math:`J_i` is convex in
 :math:`u_a`, the inner maximiser sits on box corners and jumps between them, the local game
 has no saddle point and best responses cycle; an exchange method then needs tens of NLPs per
 step (``method="exchange"``, below).  Instead each robot carries a small scenario set
 (``scenarios`` = S, default 2) from step to step, shifted by Z, and per control step
 
-1. solves the epigraph NLP over the carried set (S = 1: the defender's best response to it),
+1. solves the epigraph problem over the carried set (S = 1: the defender's best response to
+   it; by the SQP of :mod:`solvers.drmpc_sqp` with ``solver="auto"``, else as an NLP),
    giving s and :math:`\gamma = \max_j J_i(s, a_j)`;
 2. re-maximises :math:`J_i(s, \cdot)` cheaply from every scenario by projected gradient ascent
    on the attack box (:meth:`DRMPCController._ascent`, at most ``ascent_steps`` batched
@@ -85,8 +86,8 @@ step (``method="exchange"``, below).  Instead each robot carries a small scenari
    first step of a run (empty set, seeded with the linearised maximiser at the warm start) uses
    up to ``game_iterations`` rounds.
 
-So a step costs one NLP and a few function evaluations, the returned attack is the best the
-ascent found against the returned defence, and the recorded gap says how much that attack
+So a step costs one epigraph solve and a few function evaluations, the returned attack is the
+best the ascent found against the returned defence, and the recorded gap says how much that attack
 gains over the scenarios the defence hedged: a small gap certifies the defence to within it
 (relative to the local maximiser), a large gap says the scenario set missed an attack.  Stated
 property (tested): for any fixed attack :math:`a_f` and the best response
@@ -113,13 +114,25 @@ stopping test) and its last iterate is used.
 
 Solvers
 -------
-``solver="auto"`` (default): the defender's best response (the whole problem at
-:math:`\beta = 0`) with CasADi ``sqpmethod`` + ``qrqp`` (exact Hessian; ~2 iterations warm,
-about half IPOPT's time), the epigraph and the attacker's problem with IPOPT (their exact
-Hessians are indefinite; IPOPT's inertia correction handles that, sqpmethod with qrqp/OSQP
-failed or stalled on them, also with ``convexify_strategy``, and a Gauss-Newton Hessian needed
-3x the iterations).  ``"sqp"`` / ``"ipopt"`` use one plugin for all.  Options:
-``ipopt_options``, ``sqp_options``, ``max_iter``, ``tol``.
+``solver="auto"`` (default) with the scenario method: the epigraph (and, without attack, the
+defence) by an SQP on the condensed problem with exact Hessians, :mod:`solvers.drmpc_sqp`
+(math there): per iteration one evaluation of every scenario's cost, gradients and exact
+Hessian in :math:`u_s` (CasADi AD of one RK4 step, compiled to C with the recursions over the
+horizon when a C compiler works, ``kernel``), the Lagrangian-weighted Hessian, and a dense
+41-variable QP solved by DAQP (CasADi ``conic``); backtracking on the scenario maximum;
+stopping when the QP predicts a decrease below ``tol`` times the cost scale (recorded per
+solve as ``epigraph_residual``).  A solve it does not finish (iteration limit, line search)
+is retried with IPOPT on the multiple-shooting NLP.  Measured on this project's 2-core machine
+(``tests``-size runs, beta 0.5, linear attack): 3.3-4.5 ms median per robot per step for 2-6
+robots against 14-20 ms for ``"nlp"``; without attack 0.9 ms against 2.2 ms.
+
+``solver="nlp"`` (the previous default): the defender's best response with CasADi
+``sqpmethod`` + ``qrqp`` (exact Hessian; ~2 iterations warm), the epigraph and the attacker's
+problem with IPOPT on the multiple-shooting NLPs (their exact Hessians are indefinite; IPOPT's
+inertia correction handles that, sqpmethod with qrqp/OSQP failed or stalled on them, also with
+``convexify_strategy``, and a Gauss-Newton Hessian needed 3x the iterations).  ``"sqp"`` /
+``"ipopt"`` use one plugin for all NLPs.  The exchange method always uses the NLPs (``"auto"``
+= ``"nlp"`` there).  Options: ``ipopt_options``, ``sqp_options``, ``max_iter``, ``tol``.
 
 Distributed scheme
 ------------------
@@ -149,6 +162,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
+from solvers.drmpc_sqp import EpigraphSQP, ScenarioModel
 from workbench.controller import Controller, Observation
 from workbench.errors import ConfigError
 from workbench.terminal_penalty import terminal_penalty
@@ -158,7 +172,8 @@ SUCCESS = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 
 MODELS = ("nonlinear", "linear")
 METHODS = ("scenario", "exchange")
-SOLVERS = ("auto", "sqp", "ipopt")
+SOLVERS = ("auto", "nlp", "sqp", "ipopt")
+KERNELS = ("auto", "c", "casadi")
 
 
 def _succeeded(stats: dict) -> bool:
@@ -235,7 +250,8 @@ class LocalProblem:
     """
 
     def __init__(self, model, steps: int, dt: float, Q: np.ndarray, R_s: np.ndarray, R_a: np.ndarray,
-                 *, linear: bool = False, ipopt: dict | None = None, solver: str = "sqp", sqp: dict | None = None):
+                 *, linear: bool = False, ipopt: dict | None = None, solver: str = "sqp", sqp: dict | None = None,
+                 kernel: str = "auto"):
         k, n = model.slots, model.state_dim
         self.layout = lay = Layout(k, steps)
         self.steps = steps
@@ -327,6 +343,27 @@ class LocalProblem:
         self.value_grad = ca.Function("value_grad", [us, ua, theta], [J_ss, ca.gradient(J_ss, ua)],
                                       ["u_s", "u_a", "theta"], ["J", "dJ_da"]).expand()
         self._mapped = {}
+        # One RK4 step and its first and second derivatives for the epigraph SQP
+        # (solvers/drmpc_sqp.py, which compiles them to C when it can).
+        xs, v1 = ca.SX.sym("x", 4), ca.SX.sym("v", 2)
+        nb0s, nb1s, ps = ca.SX.sym("nb0", 4 * k), ca.SX.sym("nb1", 4 * k), ca.SX.sym("p", pw)
+        x_next = rk4(dyn, xs, v1, nb0s, nb1s, ps, dt)
+        zv = ca.vertcat(xs, v1)
+        jac = [ca.densify(ca.jacobian(x_next, xs)), ca.densify(ca.jacobian(x_next, v1))]
+        hess = ca.horzcat(*[ca.vec(ca.densify(ca.hessian(x_next[c], zv)[0])) for c in range(4)])  # [36, 4]
+        step_in = [xs, v1, nb0s, nb1s, ps]
+        step_functions = (ca.Function("drmpc_step0", step_in, [x_next]),
+                          ca.Function("drmpc_step1", step_in, [x_next, *jac]),
+                          ca.Function("drmpc_step2", step_in, [x_next, *jac, hess]))
+        self.scenario_model = ScenarioModel(self.rollout, step_functions, lay, dt, Q, R_s, R_a,
+                                            kernel="numpy" if kernel == "casadi" else "auto")
+        if kernel == "c" and self.scenario_model.kernel != "c":
+            import warnings
+
+            warnings.warn(f"DRMPC kernel = 'c' unavailable: {self.scenario_model.kernel_note}", RuntimeWarning,
+                          stacklevel=3)
+        self.kernel_used, self.kernel_note = self.scenario_model.kernel, self.scenario_model.kernel_note
+        self.sqp = EpigraphSQP(self.scenario_model)
 
     def value_grad_map(self, scenarios: int) -> ca.Function:
         """``value_grad`` over ``scenarios`` attack columns: (u_s [2N], U_a [2N, S], theta) -> (J [1, S], dJ/da [2N, S])."""
@@ -373,11 +410,18 @@ class DRMPCController(Controller):
     Parameters
     ----------
     method : {"scenario", "exchange"}
-        Local min-max: one epigraph NLP over the carried scenario set plus a cheap
+        Local min-max: one epigraph solve over the carried scenario set plus a cheap
         re-maximisation (default, fast), or best responses then an epigraph exchange until the
         gap closes (accurate, ~40x slower at the paper's weights).  Module docstring.
-    solver : {"auto", "sqp", "ipopt"}
-        NLP plugins (module docstring, "Solvers").
+    solver : {"auto", "nlp", "sqp", "ipopt"}
+        "auto": the condensed exact-Hessian SQP for the scenario method (IPOPT as its
+        fallback); "nlp": IPOPT epigraph and sqpmethod defence; "sqp" / "ipopt": one NLP
+        plugin for all (module docstring, "Solvers").
+    kernel : {"auto", "c", "casadi"}
+        Evaluation of the SQP's scenario derivatives: compiled C (CasADi-generated step
+        derivatives and the horizon recursions, built once per neighbourhood shape and cached
+        on disk, :mod:`workbench.native`) when a C compiler works ("auto"; "c" warns if it
+        does not), or CasADi's virtual machine with numpy recursions ("casadi", ~10x slower).
     rounds : int
         Synchronous Jacobi rounds of neighbour exchange per control step (default 1).
     game_iterations : int
@@ -415,7 +459,8 @@ class DRMPCController(Controller):
     def __init__(self, *, method: str = "scenario", solver: str = "auto", rounds: int = 1, game_iterations: int = 20,
                  gap_tol: float = 1e-6, max_iter: int = 100, tol: float = 1e-8, ipopt_options: dict | None = None,
                  sqp_options: dict | None = None, model: str = "nonlinear", warm_start: bool = True,
-                 scenarios: int | None = None, best_responses: int = 3, refinements: int = 0, ascent_steps: int = 6):
+                 scenarios: int | None = None, best_responses: int = 3, refinements: int = 0, ascent_steps: int = 6,
+                 kernel: str = "auto"):
         super().__init__()
         if method not in METHODS:
             raise ConfigError("controller.drmpc.method", f"must be one of {', '.join(METHODS)}; got {method!r}")
@@ -431,6 +476,9 @@ class DRMPCController(Controller):
         for key, value in (("gap_tol", gap_tol), ("tol", tol)):
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not (value > 0 and math.isfinite(value)):
                 raise ConfigError(f"controller.drmpc.{key}", f"must be a finite number > 0; got {value!r}")
+        if kernel not in KERNELS:
+            raise ConfigError("controller.drmpc.kernel", f"must be one of {', '.join(KERNELS)}; got {kernel!r}")
+        self.kernel = kernel
         if model not in MODELS:
             raise ConfigError("controller.drmpc.model", f"must be one of {', '.join(MODELS)}; got {model!r}")
         if ipopt_options is not None and not isinstance(ipopt_options, dict):
@@ -460,10 +508,12 @@ class DRMPCController(Controller):
         t = p.timing
         self.N, self.T, self.Z = t.horizon_steps, t.step, t.control_steps
         key = (p.slots, p.convention, self.N, self.T, self.model_kind, p.costs.Q_block.tobytes(),
-               p.costs.R_s.tobytes(), p.costs.R_a.tobytes(), self.solver,
+               p.costs.R_s.tobytes(), p.costs.R_a.tobytes(), self.solver, self.kernel,
                repr(sorted((k, repr(v)) for k, v in self.ipopt.items())), repr(sorted((k, repr(v)) for k, v in self.sqp.items())))
+        # "auto" and "nlp" build the same NLPs ("auto" solves the scenario epigraph by the SQP).
+        nlp_solver = "auto" if self.solver == "nlp" else self.solver
         self.local = _local_problem(key, p.model, self.N, self.T, p.Q, p.costs.R_s, p.costs.R_a,
-                                    self.model_kind == "linear", self.ipopt, self.solver, self.sqp)
+                                    self.model_kind == "linear", self.ipopt, nlp_solver, self.sqp, self.kernel)
         m, N = p.robots, self.N
         tp = terminal_penalty(p)
         self.terminal = tp
@@ -490,6 +540,7 @@ class DRMPCController(Controller):
             # the defence best response).
             for S in range(1 if self.method == "exchange" else 2, self.scenarios + 1):
                 self.local.epigraph(S)
+        self._param_cache: dict = {}
         self.records = []                                                 # per step: dicts of [M] arrays
         self.failures = []
         self.last_theta = None
@@ -499,7 +550,19 @@ class DRMPCController(Controller):
     # ------------------------------------------------------------------ helpers
     def _horizon_parameters(self, t0: float) -> np.ndarray:
         """Model parameters along the horizon [M, N, 2K+3]."""
-        rows = [self.problem.model_parameters(t0 + j * self.T) for j in range(self.N)]  # loop over horizon steps
+        # Consecutive control steps share N - Z of their grid times: cache by grid index.
+        base = int(round(t0 / self.T))
+        if abs(t0 - base * self.T) > 1e-9 * self.T:
+            return np.stack([self.problem.model_parameters(t0 + j * self.T) for j in range(self.N)], axis=1)
+        cache = self._param_cache
+        rows = []
+        for j in range(self.N):  # loop over horizon steps
+            hit = cache.get(base + j)
+            if hit is None:
+                hit = cache[base + j] = self.problem.model_parameters((base + j) * self.T)
+            rows.append(hit)
+        for key in [k for k in cache if k < base]:
+            del cache[key]
         return np.stack(rows, axis=1)
 
     def _neighbour_predictions(self, coupling, plans: np.ndarray) -> np.ndarray:
@@ -541,6 +604,8 @@ class DRMPCController(Controller):
                     float(sol["f"]))
 
         gap, rounds, S = 0.0, 0, 0
+        if self.method == "scenario" and self.solver == "auto":
+            return self._solve_gauss_newton(theta, attack_on, s, a, X, d, scenarios, run)
         if attack_on and self.method == "scenario":
             s, a, X, d, scenarios, info = self._solve_scenario(theta, s, a, X, d, scenarios, run, lambda: (ok, status))
             info["iterations"] += iters   # those of the defence solves made through run()
@@ -608,7 +673,100 @@ class DRMPCController(Controller):
                 "converged": (not attack_on) or (ok and gap <= self.gap_tol), "scenarios": S}
         return s, a, X, d, scenarios, info
 
-    def _ascent(self, theta: np.ndarray, s: np.ndarray, U: np.ndarray):
+    def _solve_gauss_newton(self, theta, attack_on, s, a, X, d, scenarios, run):
+        """Scenario method with the Gauss-Newton SQP (``solver="auto"``; solvers/drmpc_sqp.py).
+
+        Same game as :meth:`_solve_scenario` (carried scenarios, epigraph, re-maximisation,
+        exchange), with the epigraph (and, without attack, the defence) solved by the dense
+        SQP.  A solve the SQP does not finish is retried with IPOPT on the multiple-shooting
+        NLP (the defence, or the epigraph over the same scenarios)."""
+        loc, N = self.local, self.N
+        lb, ub = self.bounds_s[0][:2 * N], self.bounds_s[1][:2 * N]
+        budget = int(self.sqp["max_iter"])
+        tol = float(self.sqp["tol_pr"])
+        iters, ok, status = 0, True, "Solve_Succeeded"
+        residual = [0.0]      # largest SQP stationarity certificate of this solve
+
+        contexts = {}
+
+        def first_order(s, U, theta):
+            S = U.shape[1]
+            if S not in contexts:
+                contexts[S] = loc.scenario_model.context(theta, S)
+            d1 = loc.scenario_model.derivatives(s, np.ascontiguousarray(U.T), contexts[S], second=False)
+            return d1["J"], d1["dJ_da"].T
+
+        def epigraph(s, A):
+            nonlocal iters, ok, status
+            r = loc.sqp.solve(s, np.stack(A), theta, lb, ub, max_iter=budget, tol=tol)
+            iters += r["iterations"]
+            residual[0] = max(residual[0], r["decrease"] if r["ok"] else 0.0)
+            if r["ok"]:
+                return r["s"], r["J"], r["dJ_da"]
+            # Retry with IPOPT (multiple shooting, states warm-started from the rollouts).
+            S = len(A)
+            XA = [np.asarray(loc.rollout(s, v, theta))[:, 1:].T.ravel() for v in A]
+            if S == 1:
+                solver = loc.defence_retry
+                kw = {"x0": np.r_[s, XA[0]], "p": np.r_[theta, A[0]], "lbx": self.bounds_s[0],
+                      "ubx": self.bounds_s[1], "lbg": 0.0, "ubg": 0.0}
+            else:
+                solver = loc.epigraph(S)
+                kw = {"x0": np.r_[s, np.concatenate(XA), float(r["J"].max())], "p": np.r_[theta, np.concatenate(A)],
+                      "lbx": self._epi_bounds(S)[0], "ubx": self._epi_bounds(S)[1],
+                      "lbg": np.r_[np.zeros(4 * N * S), np.full(S, -np.inf)], "ubg": 0.0}
+            sol = solver(**kw)
+            st = solver.stats()
+            iters += max(int(st.get("iter_count", 0)), 0)
+            if not _succeeded(st):
+                ok, status = False, st["return_status"]
+                return s, None, None
+            s1 = np.asarray(sol["x"]).ravel()[:2 * N]
+            d1 = loc.scenario_model.derivatives(s1, np.stack(A), theta, second=False)
+            return s1, d1["J"], d1["dJ_da"]
+
+        if not attack_on:
+            zero = np.zeros(2 * N)
+            s, _, _ = epigraph(s, [zero])
+            X = loc.scenario_model.costs(s, zero[None, :], theta)[1][0, 1:].ravel()
+            info = {"iterations": iters, "status": status, "ok": ok, "gap": 0.0, "game_rounds": 0,
+                    "converged": ok, "scenarios": 0, "residual": residual[0]}
+            return s, zero, X, d, scenarios, info
+
+        A = [v.copy() for v in scenarios[0]]
+        refinements = self.refinements
+        if not A:
+            # Cold start: the linearised maximiser at the warm start (a box corner), then
+            # exchange rounds until the gap closes (once per run: later steps carry the set).
+            ga = loc.scenario_model.derivatives(s, a[None, :], theta, second=False)["dJ_da"]
+            A = [np.where(ga[0] >= 0, 1.0, -1.0) * self.box_a]
+            refinements = max(refinements, self.game_iterations)
+        gap, rounds, S, game, a_best = 0.0, 0, len(A), None, a
+        for rounds in range(1, refinements + 2):
+            S = len(A)
+            s, J, Ga = epigraph(s, A)
+            if not ok:
+                break
+            U, Jv, J0 = self._ascent(theta, s, np.stack(A, axis=1), start=(J, Ga.T), evaluate=first_order)
+            gamma, w = float(J0.max()), int(np.argmax(Jv))
+            gap = float(Jv[w]) - gamma      # >= 0: the ascent never lowers J
+            game = {"scenarios": [v.copy() for v in A], "gamma": gamma, "value": float(Jv[w]), "attack": U[:, w].copy()}
+            a_best = U[:, w].copy()
+            if not np.array_equal(a_best, A[w]) or Jv[w] > J0[w]:
+                # Exchange step (used now if refining, else carried to the next control step).
+                if S < self.scenarios:
+                    A.append(a_best)
+                else:
+                    A[int(np.argmin(J0))] = a_best
+            if gap <= self.gap_tol:
+                break
+        X = loc.scenario_model.costs(s, a_best[None, :], theta)[1][0, 1:].ravel()
+        info = {"iterations": iters, "status": status, "ok": ok, "gap": gap, "game_rounds": rounds,
+                "converged": ok and gap <= self.gap_tol, "scenarios": S, "game": game if ok else None,
+                "residual": residual[0]}
+        return s, a_best, X, d, (A, [], None), info
+
+    def _ascent(self, theta: np.ndarray, s: np.ndarray, U: np.ndarray, start=None, evaluate=None):
         r"""Cheap local re-maximisation of :math:`J_i(s, \cdot)` from every scenario column.
 
         Projected gradient ascent on the attack box, batched over the S columns of U [2N, S]
@@ -624,9 +782,12 @@ class DRMPCController(Controller):
         U [2N, S], J [S] (after), J0 [S] (before).
         """
         S = U.shape[1]
-        f = self.local.value_grad_map(S)
-        J, G = f(s, U, theta)
-        J, G = np.asarray(J).ravel(), np.asarray(G)
+        f = evaluate or self.local.value_grad_map(S)
+        if start is None:
+            J, G = f(s, U, theta)
+            J, G = np.asarray(J).ravel(), np.asarray(G)
+        else:  # J [S] and dJ/da [2N, S] at (s, U), already known
+            J, G = np.array(start[0], float), np.array(start[1], float)
         J0, U = J.copy(), U.copy()
         box = self.box_a[:, None]
         step = np.full(S, 1e3)
@@ -643,7 +804,8 @@ class DRMPCController(Controller):
         return U, J, J0
 
     def _solve_scenario(self, theta, s, a, X, d, scenarios, run, run_state):
-        """The default min-max: one epigraph NLP over the carried scenario set, then the cheap
+        """The scenario min-max with the NLPs (``solver`` "nlp", "sqp", "ipopt"): one epigraph
+        NLP over the carried scenario set, then the cheap
         re-maximisation that measures the gap (module docstring, "Default formulation")."""
         loc, N = self.local, self.N
         A, XA, epi = [v.copy() for v in scenarios[0]], [v.copy() for v in scenarios[1]], scenarios[2]
@@ -761,6 +923,7 @@ class DRMPCController(Controller):
         duals = {k: v.reshape(m, -1).copy() for k, v in duals_prev.items()}
         scen = list(scen_prev)
         n_scen = np.zeros(m, int)
+        residual = np.zeros(m)
         for _ in range(self.rounds):
             x_nb = self._neighbour_predictions(obs.coupling, pred)
             theta = self.local.layout.pack(obs.x, x_nb, params, beta, self.P)  # [M, size]
@@ -777,6 +940,7 @@ class DRMPCController(Controller):
                 gaps[i] = info["gap"]
                 unconverged[i] = not info["converged"]
                 n_scen[i] = info["scenarios"]
+                residual[i] = info.get("residual", 0.0)
                 if not info["ok"]:
                     # Keep the shifted previous plan (inputs, duals and prediction).
                     failed[i] = True
@@ -801,13 +965,15 @@ class DRMPCController(Controller):
         self.plan_x = pred
         self.scen = scen
         self.records.append({"time": times, "iterations": iters, "gap": gaps, "game_rounds": game,
-                             "failed": failed, "unconverged": unconverged, "scenarios": n_scen})
+                             "failed": failed, "unconverged": unconverged, "scenarios": n_scen,
+                             "epigraph_residual": residual})
         return self.us[:, 0, :].copy()
 
     # ------------------------------------------------------------------ reporting
     def history(self) -> dict[str, np.ndarray]:
-        """Per-step, per-robot records [steps, M]: solve time [s], IPOPT iterations, saddle gap,
-        best-response rounds, failed, unconverged."""
+        """Per-step, per-robot records [steps, M]: solve time [s], solver iterations (QPs of the
+        SQP plus any NLP iterations), saddle gap, game rounds, failed, unconverged, scenarios
+        used, epigraph residual (the SQP's predicted decrease at exit, 0 for NLP solves)."""
         if not self.records:
             return {}
         return {k: np.stack([r[k] for r in self.records]) for k in self.records[0]}
@@ -829,6 +995,7 @@ class DRMPCController(Controller):
             "ipopt_iter_median": float(np.median(it)),
             "ipopt_iter_p90": float(np.percentile(it, 90)),
             "game_rounds_median": float(np.median(h["game_rounds"])),
+            "epigraph_residual_max": float(h["epigraph_residual"].max()),
         }
 
     def manifest(self) -> dict:
@@ -839,9 +1006,13 @@ class DRMPCController(Controller):
                 "method": self.method, "solver": self.solver, "scenarios": self.scenarios,
                 "refinements": self.refinements, "ascent_steps": self.ascent_steps,
                 "sqp": {k: v for k, v in self.sqp.items()},
-                "formulation": ("scenario epigraph (one NLP per step) + projected-gradient re-maximisation"
+                "formulation": (("scenario epigraph by condensed exact-Hessian SQP (DAQP), IPOPT fallback"
+                                 if self.solver == "auto" else "scenario epigraph (one NLP per step)")
+                                + " + projected-gradient re-maximisation"
                                 if self.method == "scenario" else "best responses, then epigraph exchange (IPOPT)")
-                               + "; expected dynamics u_s + beta u_a, RK4 multiple shooting",
+                               + "; expected dynamics u_s + beta u_a, RK4",
+                "kernel": {"requested": self.kernel, "used": getattr(self.local, "kernel_used", None),
+                           "note": getattr(self.local, "kernel_note", None)},
                 "terminal_penalty_feasible": None if tp is None else bool(tp.feasible),
                 "terminal_penalty_note": None if tp is None else tp.note}
 
@@ -849,10 +1020,12 @@ class DRMPCController(Controller):
 _CACHE: dict = {}
 
 
-def _local_problem(key, model, steps, dt, Q, R_s, R_a, linear, ipopt, solver="sqp", sqp=None) -> LocalProblem:
+def _local_problem(key, model, steps, dt, Q, R_s, R_a, linear, ipopt, solver="sqp", sqp=None,
+                   kernel="auto") -> LocalProblem:
     """Build (or reuse) the local problem of one neighbourhood shape."""
     if key not in _CACHE:
         if len(_CACHE) > 16:
             _CACHE.pop(next(iter(_CACHE)))
-        _CACHE[key] = LocalProblem(model, steps, dt, Q, R_s, R_a, linear=linear, ipopt=ipopt, solver=solver, sqp=sqp)
+        _CACHE[key] = LocalProblem(model, steps, dt, Q, R_s, R_a, linear=linear, ipopt=ipopt, solver=solver, sqp=sqp,
+                                   kernel=kernel)
     return _CACHE[key]

@@ -117,8 +117,9 @@ Known limits (measured, not tuned away)
   of N = 20 steps is ~47 ms), bound by per-call overhead of ~50 small numpy operations per
   step; the error model is replayed instruction by instruction on [M] columns
   (:class:`BatchProgram`).  The compiled kernel (``kernel="auto"``, :mod:`solvers.dslc_kernel`)
-  does the same pass in one C call per horizon step, ~0.5 us per robot per step (~10-12 ms
-  per pass at M = 1000 on this 2-core machine), and the deployment act in ~0.1-0.16 ms.
+  does the same pass in one C call per pass, robots in SIMD blocks of 8, ~0.12 us per robot
+  per horizon step (~2.3-2.7 ms per pass at M = 1000 on this 2-core machine, against 8.8 ms
+  for the previous one-robot-at-a-time kernel), and the deployment act in ~0.06-0.1 ms.
 """
 
 from __future__ import annotations
@@ -299,7 +300,8 @@ class DSLCController(Controller):
     kernel : {"auto", "c", "numpy"}
         Implementation of the learning pass and of the act.  ``"numpy"``: the batched numpy
         reference.  ``"c"``: the compiled kernel of :mod:`solvers.dslc_kernel` (the same
-        arithmetic up to floating-point reassociation, ~1e-15 relative; CasADi-generated C
+        arithmetic; agreement to ~1e-13 relative on the test teams, the last bits of
+        sin/cos/tanh differing where glibc's vector maths library is used; CasADi-generated C
         of the same error model); if it cannot be used (no C compiler, or a configuration it
         does not cover) a ``RuntimeWarning`` says why and numpy is used.  ``"auto"``
         (default): the kernel when available, silently numpy otherwise.  The manifest records
@@ -460,7 +462,7 @@ class DSLCController(Controller):
                 why.append(str(exc))
         if self._kernel is not None:
             self.kernel_used = "c"
-            self.kernel_note = self._kernel.path
+            self.kernel_note = f"{self._kernel.variant}: {self._kernel.path}"
             m = self.problem.robots
             box_s, box_a = np.broadcast_to(self.box_s, 2), np.broadcast_to(self.box_a, 2)
             consts = (np.ascontiguousarray(self.P, float), np.ascontiguousarray(self.Q, float),
@@ -469,10 +471,15 @@ class DSLCController(Controller):
                       np.ascontiguousarray(np.broadcast_to(self.beta, m), float),
                       np.array([self.T, self.eta_c, self.eta_s, self.eta_a, *box_s, *box_a], float),
                       self.attacker)
-            self._kws = dslc_kernel.Workspace(m, self.problem.slots, consts)
+            self._kws = dslc_kernel.Workspace(m, self.problem.slots, self.N, consts, self.actor_features,
+                                              self.attacker_features, self.terminal == "penalty")
             self._kbox_s = np.array(box_s, float)
             self._kphi = np.zeros((m, self.n))
+            self._kbox_addr, self._kphi_addr = self._kbox_s.ctypes.data, self._kphi.ctypes.data
+            self._kact = (None, None, 0, 0)                    # (Ws, Wc, their addresses)
+            self._kaddress = dslc_kernel.address
             self._kcoupling: dict = {}
+            self._kparams: dict = {}
             return
         self.kernel_note = "numpy fallback: " + "; ".join(why)
         if self.kernel == "c":
@@ -588,16 +595,26 @@ class DSLCController(Controller):
 
     # ------------------------------------------------------------------ learning
     def _kernel_step(self, t: float):
-        """(neighbours int64, mask float, params float), C-contiguous, at time t (cached per coupling)."""
+        """Addresses (neighbours int64, mask float, params float), C-contiguous, at time t.
+
+        Cached by array identity (the arrays are kept alive with their address): ``ndarray.ctypes``
+        costs ~1-2 us, three per step.
+        """
         coupling, params = self._at(t)
         hit = self._kcoupling.get(id(coupling))
         if hit is None:
-            hit = (coupling, np.ascontiguousarray(coupling.neighbours, np.int64),
-                   np.ascontiguousarray(coupling.mask, float))
+            nb, mask = np.ascontiguousarray(coupling.neighbours, np.int64), np.ascontiguousarray(coupling.mask, float)
+            hit = (coupling, nb, mask, nb.ctypes.data, mask.ctypes.data)
             self._kcoupling[id(coupling)] = hit
-        if not (params.flags.c_contiguous and params.dtype == np.float64):
-            params = np.ascontiguousarray(params, float)
-        return hit[1], hit[2], params
+        par = self._kparams.get(id(params))
+        if par is None:
+            held = np.ascontiguousarray(params, float)   # params itself when already so
+            if held.shape != (self.problem.robots, 2 * self.problem.slots + 3):
+                raise ValueError(f"model parameters of shape {held.shape}, the kernel reads [M, 2K + 3]")
+            if len(self._kparams) > 64:
+                self._kparams.clear()
+            par = self._kparams[id(params)] = (params, held, held.ctypes.data)
+        return hit[3], hit[4], par[2]
 
     def _learning_pass_kernel(self, t0: float, x0: np.ndarray) -> None:
         steps = [self._kernel_step(t0 + k * self.T) for k in range(self.N + 1)]
@@ -605,8 +622,7 @@ class DSLCController(Controller):
         Wc, Ws, Wa = (np.ascontiguousarray(w, float) for w in (self.Wc, self.Ws, self.Wa))
         from solvers.dslc_kernel import learning_pass
 
-        td_sq = learning_pass(self._kernel, self._kws, np.asarray(x0, float), steps, Wc, Ws, Wa, self.actor_features,
-                              self.attacker_features, self.terminal == "penalty")
+        td_sq = learning_pass(self._kernel, self._kws, np.ascontiguousarray(x0, float), steps, Wc, Ws, Wa)
         self.Wc, self.Ws, self.Wa = Wc, Ws, Wa
         self.updates += self.N
         self.last_td_rms = math.sqrt(td_sq / self.N)
@@ -666,6 +682,11 @@ class DSLCController(Controller):
         self.last_td_rms = math.sqrt(td_sq / N)
 
     def _check_finite(self) -> None:
+        # Fast path: one sum per array (NaN and inf propagate); the per-robot test below costs
+        # ~0.2 ms at M = 1000 and runs only if a sum is not finite (a NaN or inf, or overflow).
+        if math.isfinite(float(self.Wc.sum())) and math.isfinite(float(self.Ws.sum())) \
+                and math.isfinite(float(self.Wa.sum())):
+            return
         ok = (np.isfinite(self.Wc).all(axis=1) & np.isfinite(self.Ws).all(axis=(1, 2))
               & np.isfinite(self.Wa).all(axis=(1, 2)))                              # [M]
         bad = ~ok & ~self._frozen
@@ -683,11 +704,7 @@ class DSLCController(Controller):
         if self._kernel is not None:
             x_n = obs.x_n if obs.x_n.flags.c_contiguous and obs.x_n.dtype == np.float64 else np.ascontiguousarray(obs.x_n, float)
             if x_n.shape == self._kphi.shape:
-                us = np.empty((x_n.shape[0], 2))
-                phi = np.tanh(x_n, out=self._kphi) if self.actor_features == "tanh" else x_n
-                self.Ws, self.Wc = np.ascontiguousarray(self.Ws, float), np.ascontiguousarray(self.Wc, float)
-                J = self._kernel.act(x_n.shape[0], x_n.shape[1], x_n.ctypes.data, phi.ctypes.data, self.Ws.ctypes.data,
-                                     self._kbox_s.ctypes.data, self.Wc.ctypes.data, us.ctypes.data)
+                us, J = self._act_kernel(x_n)
             else:  # an observation of another shape: the reference path raises the usual error
                 _, us = self._outputs(self.actor_features, self.Ws, obs.x_n)
                 us = np.clip(us, -self.box_s, self.box_s)
@@ -698,6 +715,26 @@ class DSLCController(Controller):
             us[self._frozen] = np.nan  # the simulator marks the run diverged
         self._stability(obs, J)
         return us
+
+    def _act_kernel(self, x_n: np.ndarray) -> tuple[np.ndarray, float]:
+        """(u_s [M, 2], J) of the compiled kernel at x_n (C-contiguous float64 [M, n]).
+
+        Addresses of the persistent arrays are cached, ``ndarray.ctypes.data`` costs ~2 us each
+        (~20% of the call at M = 1000): the weights' until they are rebound (reset, load).
+        """
+        kernel, address = self._kernel, self._kaddress
+        if self.Ws is not self._kact[0] or self.Wc is not self._kact[1]:
+            self.Ws, self.Wc = np.ascontiguousarray(self.Ws, float), np.ascontiguousarray(self.Wc, float)
+            self._kact = (self.Ws, self.Wc, self.Ws.ctypes.data, self.Wc.ctypes.data)
+        m, n = x_n.shape
+        us = np.empty((m, 2))
+        x_addr = phi_addr = address(x_n)
+        tanh = self.actor_features == "tanh"
+        if tanh and not kernel.tanh_in_c:  # else the kernel computes the features itself
+            phi_addr = self._kphi_addr
+            np.tanh(x_n, out=self._kphi)
+        J = kernel.act(m, n, x_addr, phi_addr, self._kact[2], self._kbox_addr, self._kact[3], address(us), int(tanh))
+        return us, J
 
     def _stability(self, obs: Observation, J: float | None = None) -> None:
         if J is None:

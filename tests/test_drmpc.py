@@ -188,3 +188,131 @@ def test_scenario_method_gap_bounds_suboptimality_at_paper_weights():
             s_f = np.asarray(sol["x"]).ravel()[:2 * N]
             worst_f = max(float(loc.cost(s_f, a, theta)) for a in [a_f, *game["scenarios"]])
             assert value <= worst_f + gap + 1e-6
+
+
+# ----------------------------------------------------------------------------- epigraph SQP
+def _attacked_instance(robots, kernel="auto"):
+    """A DRMPC controller after one attacked step, its local problem and robot 0's theta."""
+    p = Problem(robots=robots, attack=AttackSpec(model="linear", probability=0.5), timing=Timing(duration=1.0))
+    c = DRMPCController(kernel=kernel)
+    c.reset(p, np.random.default_rng(0))
+    x = np.random.default_rng(robots).uniform(-0.4, 0.4, size=(robots, 4))
+    c.act(_observation(p, x))
+    return p, c, c.local, c.last_theta[robots - 1]
+
+
+@pytest.mark.parametrize("robots", [1, 2, 6])
+@pytest.mark.parametrize("kernel", ["auto", "casadi"])
+def test_scenario_derivatives_match_casadi_ad(robots, kernel):
+    """Costs, both gradients and the exact Hessian in u_s of the SQP's scenario model equal
+    CasADi's AD of the single-shooting cost J(u_s, u_a, theta) (the NLPs' own expression),
+    for 0, 1 and 2 neighbour slots, compiled kernel and numpy reference alike."""
+    import casadi as ca
+
+    p, c, loc, theta = _attacked_instance(robots, kernel)
+    N = c.N
+    us, ua, th = ca.SX.sym("us", 2 * N), ca.SX.sym("ua", 2 * N), ca.SX.sym("th", loc.layout.size)
+    J = loc.cost(us, ua, th)
+    ref = ca.Function("ref", [us, ua, th], [J, ca.gradient(J, us), ca.gradient(J, ua), ca.hessian(J, us)[0]]).expand()
+    rng = np.random.default_rng(5)
+    s = 0.5 * rng.standard_normal(2 * N)
+    A = rng.uniform(-1.0, 1.0, size=(3, 2 * N))
+    d = loc.scenario_model.derivatives(s, A, theta)
+    for j in range(3):
+        J_ref, gs, ga, H = (np.asarray(v) for v in ref(s, A[j], theta))
+        assert d["J"][j] == pytest.approx(J_ref.item(), rel=1e-12)
+        np.testing.assert_allclose(d["dJ_ds"][j], gs.ravel(), rtol=0, atol=1e-12 * max(1.0, np.abs(gs).max()))
+        np.testing.assert_allclose(d["dJ_da"][j], ga.ravel(), rtol=0, atol=1e-12 * max(1.0, np.abs(ga).max()))
+        np.testing.assert_allclose(d["H"][j], H, rtol=0, atol=1e-11 * np.abs(H).max())
+    J_only, X = loc.scenario_model.costs(s, A, theta)
+    np.testing.assert_array_equal(J_only, d["J"])
+    np.testing.assert_allclose(X[0].T, np.asarray(loc.rollout(s, A[0], theta)), atol=1e-13)
+
+
+def test_compiled_kernel_equals_reference_path():
+    p, c, loc, theta = _attacked_instance(2)
+    model = loc.scenario_model
+    if model.kernel != "c":
+        pytest.skip(f"compiled kernel unavailable here: {model.kernel_note}")
+    rng = np.random.default_rng(6)
+    s, A = 0.5 * rng.standard_normal(2 * c.N), rng.uniform(-1, 1, size=(2, 2 * c.N))
+    fast = model.derivatives(s, A, theta)
+    model.kernel = "numpy"
+    try:
+        slow = model.derivatives(s, A, theta)
+    finally:
+        model.kernel = "c"
+    for key in ("J", "dJ_ds", "dJ_da", "H", "X"):
+        np.testing.assert_allclose(fast[key], slow[key], rtol=1e-12, atol=1e-13)
+
+
+def test_epigraph_sqp_matches_ipopt_epigraph():
+    """The SQP's defence minimises the scenario maximum: its value equals IPOPT's solution of
+    the multiple-shooting epigraph NLP (same scenarios, tol 1e-10), and the returned
+    certificate (predicted decrease) is below the tolerance it was given."""
+    p, c, loc, theta = _attacked_instance(2)
+    N = c.N
+    rng = np.random.default_rng(7)
+    A = np.stack([c.box_a * rng.choice([-1.0, 1.0], 2 * N) for _ in range(2)])
+    lb, ub = c.bounds_s[0][:2 * N], c.bounds_s[1][:2 * N]
+    r = loc.sqp.solve(np.zeros(2 * N), A, theta, lb, ub, max_iter=50, tol=1e-12)
+    assert r["ok"] and r["decrease"] <= 1e-12 * max(1.0, r["J"].max())
+    S = 2
+    nlp = loc.epigraph(S)
+    sol = nlp(x0=np.zeros(2 * N + 4 * N * S + 1), p=np.r_[theta, A.ravel()], lbx=c._epi_bounds(S)[0],
+              ubx=c._epi_bounds(S)[1], lbg=np.r_[np.zeros(4 * N * S), np.full(S, -np.inf)], ubg=0.0)
+    gamma_ipopt = float(np.asarray(sol["x"]).ravel()[-1])
+    gamma_sqp = max(float(loc.cost(r["s"], a, theta)) for a in A)
+    assert gamma_sqp == pytest.approx(gamma_ipopt, rel=1e-7)
+    assert np.all(r["s"] >= lb) and np.all(r["s"] <= ub)
+    # no defence in the box does better against both scenarios: random feasible perturbations
+    for _ in range(50):
+        trial = np.clip(r["s"] + 0.05 * rng.standard_normal(2 * N), lb, ub)
+        assert max(float(loc.cost(trial, a, theta)) for a in A) >= gamma_sqp - 1e-9
+
+
+def test_nlp_solver_keeps_the_ipopt_epigraph():
+    """solver="nlp" is the previous default (IPOPT epigraph, sqpmethod defence): same game,
+    same recorded fields."""
+    p = Problem(robots=2, timing=Timing(duration=0.25), attack=AttackSpec(model="linear", probability=0.5))
+    c = make_controller("drmpc", solver="nlp")
+    traj = simulate(p, c, np.random.default_rng(4))
+    assert traj.status == "ok" and c.summary()["solver_failures"] == 0
+    assert c.local.kernel_used in ("c", "numpy")
+    with pytest.raises(ConfigError, match="controller.drmpc.kernel"):
+        make_controller("drmpc", kernel="fortran")
+
+
+def test_unfinished_sqp_is_retried_with_ipopt(monkeypatch):
+    """An SQP solve that stops unconverged (here: forced) is redone by IPOPT on the
+    multiple-shooting epigraph NLP over the same scenarios; the step then counts as solved,
+    with IPOPT's iterations added, and the min-max bookkeeping (gap >= 0) is unchanged."""
+    from solvers import drmpc_sqp
+
+    real = drmpc_sqp.EpigraphSQP.solve
+    calls = {"n": 0}
+
+    def unfinished(self, *args, **kwargs):
+        calls["n"] += 1
+        out = real(self, *args, **{**kwargs, "max_iter": 1})
+        return {**out, "ok": False, "status": "Maximum_Iterations_Exceeded"}
+
+    monkeypatch.setattr(drmpc_sqp.EpigraphSQP, "solve", unfinished)
+    p = Problem(robots=2, timing=Timing(duration=0.15), attack=AttackSpec(model="linear", probability=0.5))
+    c = make_controller("drmpc")
+    traj = simulate(p, c, np.random.default_rng(4))
+    assert calls["n"] > 0 and traj.status == "ok"
+    s = c.summary()
+    assert s["solver_failures"] == 0 and np.all(c.history()["gap"] >= 0)
+    assert s["ipopt_iter_median"] > 1     # one SQP iteration + IPOPT's own
+
+
+def test_attacked_forced_failure_is_recorded():
+    """max_iter = 1 under attack: the SQP and its IPOPT retry both stop at the limit; every
+    (robot, step) is a recorded failure and the shifted previous plan (zeros) is applied."""
+    p = Problem(robots=2, timing=Timing(duration=0.15), attack=AttackSpec(model="linear", probability=0.5))
+    c = make_controller("drmpc", max_iter=1)
+    traj = simulate(p, c, np.random.default_rng(5))
+    n = p.timing.n_control
+    assert traj.status == "ok" and c.summary()["solver_failures"] == n * 2
+    np.testing.assert_array_equal(traj.u_s, 0.0)

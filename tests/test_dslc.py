@@ -323,26 +323,121 @@ def _kernel_or_skip(p):
         pytest.skip(f"C kernel unavailable here: {exc}")
 
 
-@pytest.mark.parametrize("variant, terminal, attacker_features", [("dslc", "penalty", "tanh"), ("drhrl", "penalty", "tanh"),
-                                                                   ("dslc", "critic", "linear")])
-def test_c_kernel_equals_numpy_path(variant, terminal, attacker_features):
+def _team(m=6):
+    beta = (0.1, 0.5, 0.9, 0.3, 1.0, 0.0) * (m // 6 + 1)
+    return Problem(robots=m, attack=AttackSpec(probability=beta[:m]), reference=Reference(kind="circle"))
+
+
+def _three_passes(variant, terminal, attacker_features, p, kernel="c", build=None):
+    """(Wc, Ws, Wa, TD rms, u, J) after three passes and an act; ``build`` = a (name, source, libs) of
+    :func:`solvers.dslc_kernel._variants` to use instead of the default build."""
+    from solvers import dslc_kernel
+
+    x0 = np.random.default_rng(5).uniform(-0.6, 0.6, (p.robots, 4))
+    c = make_controller(variant, init="random", terminal=terminal, attacker_features=attacker_features, kernel=kernel)
+    c.reset(p, np.random.default_rng(1))
+    assert c.kernel_used == kernel and c.manifest()["kernel"]["used"] == kernel
+    if build is not None:
+        name, source, libs = build
+        c._kernel = dslc_kernel.Kernel(dslc_kernel.compile_library(source, libs=libs), name)
+    for t0 in (0.0, 0.05, 0.1):
+        c.learning_pass(t0, x0)
+    u = c.act(_obs(p, x0, 0.15, 3))
+    return c.Wc, c.Ws, c.Wa, c.last_td_rms, u, c.J_history[-1][1]
+
+
+CONFIGS = [("dslc", "penalty", "tanh"), ("drhrl", "penalty", "tanh"), ("dslc", "critic", "linear")]
+
+
+@pytest.mark.parametrize("robots", [6, 13])
+@pytest.mark.parametrize("variant, terminal, attacker_features", CONFIGS)
+def test_c_kernel_equals_numpy_path(variant, terminal, attacker_features, robots):
     """The compiled kernel computes the numpy reference's pass up to floating-point
-    reassociation: weights, TD error and actions agree to 1e-12 after three passes on a
-    6-robot team with phases of a circle reference and per-robot beta."""
-    p = Problem(robots=6, attack=AttackSpec(probability=(0.1, 0.5, 0.9, 0.3, 1.0, 0.0)), reference=Reference(kind="circle"))
+    reassociation (the neighbour scatter-add, the critic value J) and the last bits of sin, cos
+    and tanh (libm or libmvec against numpy's own SIMD functions): weights, TD error and
+    actions agree to 1e-12 after three passes (measured: <= 1e-13 relative) on teams with phases
+    of a circle reference and per-robot beta; 6 robots fill part of one block of 8, 13 a
+    block and part of a second."""
+    p = _team(robots)
     _kernel_or_skip(p)
-    x0 = np.random.default_rng(5).uniform(-0.6, 0.6, (6, 4))
-    got = {}
-    for kernel in ("numpy", "c"):
-        c = make_controller(variant, init="random", terminal=terminal, attacker_features=attacker_features, kernel=kernel)
-        c.reset(p, np.random.default_rng(1))
-        assert c.kernel_used == kernel and c.manifest()["kernel"]["used"] == kernel
-        for t0 in (0.0, 0.05, 0.1):
-            c.learning_pass(t0, x0)
-        u = c.act(_obs(p, x0, 0.15, 3))
-        got[kernel] = (c.Wc, c.Ws, c.Wa, c.last_td_rms, u, c.J_history[-1][1])
-    for a, b in zip(got["numpy"], got["c"]):
+    want = _three_passes(variant, terminal, attacker_features, p, kernel="numpy")
+    got = _three_passes(variant, terminal, attacker_features, p)
+    for a, b in zip(want, got):
         np.testing.assert_allclose(b, a, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("variant, terminal, attacker_features", CONFIGS)
+def test_c_kernel_builds_agree(variant, terminal, attacker_features):
+    """Every build of the fallback ladder agrees with numpy to 1e-12, and the builds without
+    libmvec are bit-identical to each other: the block model emitted from the SX instruction
+    list against CasADi's code robot by robot, and the SIMD clones against the baseline ISA
+    (one vector lane computes one robot's scalar operations in the same order)."""
+    from solvers import dslc_kernel
+
+    p = _team(13)
+    _kernel_or_skip(p)
+    want = _three_passes(variant, terminal, attacker_features, p, kernel="numpy")
+    exact = {}
+    for build in dslc_kernel._variants(p.model):
+        try:
+            got = _three_passes(variant, terminal, attacker_features, p, build=build)
+        except (dslc_kernel.KernelUnavailable, OSError) as exc:  # e.g. no libmvec on this system
+            assert "libmvec" in build[0], exc
+            continue
+        for a, b in zip(want, got):
+            np.testing.assert_allclose(b, a, rtol=1e-12, atol=1e-12, err_msg=build[0])
+        if "libmvec" not in build[0]:
+            exact[build[0]] = got
+    assert len(exact) == 3
+    first, *others = exact.values()
+    for got in others:
+        for a, b in zip(first, got):
+            np.testing.assert_array_equal(b, a)
+
+
+def test_c_kernel_propagates_nan_like_numpy():
+    """A NaN weight spreads through the coupling exactly as in the numpy path (the set of
+    non-finite weights after a pass is the same), and act returns NaN for the frozen robots."""
+    p = _team(13)
+    _kernel_or_skip(p)
+    x0 = np.random.default_rng(5).uniform(-0.6, 0.6, (p.robots, 4))
+    finite = {}
+    for kernel in ("numpy", "c"):
+        c = make_controller("dslc", init="random", kernel=kernel)
+        c.reset(p, np.random.default_rng(1))
+        c.Wc[9, 3] = np.nan
+        with np.errstate(invalid="ignore"):
+            u = c.act(_obs(p, x0))
+        finite[kernel] = [np.isfinite(w) for w in (c.Wc, c.Ws, c.Wa)]
+        assert np.isnan(u[9]).all() and c.summary()["learner_nonfinite"] >= 1
+        assert np.isnan(u).any(axis=1).sum() == c.summary()["learner_nonfinite"]
+    for a, b in zip(finite["numpy"], finite["c"]):
+        np.testing.assert_array_equal(b, a)
+
+
+def test_c_kernel_ladder_moves_on(monkeypatch):
+    """A build that fails (here: as if there were no libmvec) is recorded once per process and the
+    next build of the ladder is used; the controller's note names the build used."""
+    from solvers import dslc_kernel
+
+    p = _team()
+    _kernel_or_skip(p)
+    real, tried = dslc_kernel.compile_library, []
+
+    def no_mvec(source, cc=None, libs=("-lm",)):
+        tried.append(libs)
+        if "-lmvec" in libs:
+            raise dslc_kernel.KernelUnavailable("C compiler 'gcc' failed: cannot find -lmvec")
+        return real(source, cc, libs)
+
+    monkeypatch.setattr(dslc_kernel, "compile_library", no_mvec)
+    monkeypatch.setattr(dslc_kernel, "_MEMO", {})
+    for _ in range(2):
+        c = make_controller("dslc", kernel="c")
+        c.reset(p, np.random.default_rng(0))
+        assert c.kernel_used == "c" and c._kernel.variant == "block model"
+        assert c.manifest()["kernel"]["note"].startswith("block model")
+    assert sum("-lmvec" in libs for libs in tried) == 2   # two libmvec builds, failed once each
 
 
 def test_c_kernel_falls_back_with_a_clear_message(monkeypatch):

@@ -1,0 +1,671 @@
+r"""SQP with exact condensed Hessians for DRMPC's scenario epigraph (private to :mod:`solvers.drmpc`).
+
+Robot i's defence against S attack scenarios :math:`a_1..a_S` is
+
+.. math::
+
+    \min_{s \in \mathcal U_s} \varphi(s), \qquad \varphi(s) = \max_{j} J_i(s, a_j),
+
+the epigraph problem of :mod:`solvers.drmpc` with the states eliminated (single shooting).
+
+Derivatives (:class:`ScenarioModel`)
+------------------------------------
+Along scenario j the prediction is :math:`x_{k+1} = F_k(x_k, v_k)` (one RK4 step, neighbours'
+predictions and reference as parameters) with :math:`v_k = s_k + \beta a_{j,k}`, and
+:math:`J = \sum_k \ell_k + x_N^\top P x_N`,
+:math:`\ell_k = T(x_{N_i,k}^\top Q x_{N_i,k} + s_k^\top R_s s_k - \beta a_k^\top R_a a_k)`.
+With :math:`A_k, B_k` the step's Jacobians and the costates
+
+.. math::
+
+    \lambda_N = 2 P x_N, \qquad \lambda_k = 2T\, Q_{i\cdot}\, x_{N_i,k} + A_k^\top \lambda_{k+1},
+
+the gradients are :math:`\partial J / \partial s_k = 2T R_s s_k + B_k^\top \lambda_{k+1}` and
+:math:`\partial J / \partial a_k = \beta B_k^\top \lambda_{k+1} - 2T\beta R_a a_k`, and the exact
+Hessian in s is the condensed sum
+
+.. math::
+
+    H = \sum_{k=0}^{N-1} Z_k^\top L_k Z_k + 2 S_N^\top P S_N, \quad
+    Z_k = \begin{bmatrix} S_k \\ E_k \end{bmatrix}, \quad
+    L_k = \begin{bmatrix} 2T Q_{ii} & 0 \\ 0 & 2T R_s \end{bmatrix}
+          + \sum_{c=1}^{4} \lambda_{k+1,c} \nabla^2_{(x, v)} F_{k,c},
+
+:math:`S_k = \partial x_k / \partial s` (:math:`S_{k+1} = A_k S_k + B_k E_k`), :math:`E_k`
+the selector of :math:`s_k`.  CasADi supplies only the per-step quantities (:math:`F_k`,
+:math:`A_k, B_k` and the four 6 x 6 Hessians of :math:`F_k`, by AD); the recursions are numpy,
+batched over scenarios.  The per-step functions are compiled to C when a compiler is available
+(:mod:`workbench.native`; ~20x faster than CasADi's virtual machine for the second derivatives).
+
+Iteration (:class:`EpigraphSQP`)
+--------------------------------
+At the current s, with multipliers :math:`\mu` of the previous QP (first iteration: the worst
+scenario), solve the dense QP in :math:`z = (\delta, \tau)`
+
+.. math::
+
+    \min_{\delta, \tau}\ \tfrac12 \delta^\top H_\mu \delta + \tau
+    \quad\text{s.t.}\quad J_j + \nabla_s J_j^\top \delta - \varphi \le \tau\ (j = 1..S),
+    \qquad \underline u_s \le s + \delta \le \bar u_s,
+
+:math:`H_\mu = \sum_j \mu_j H_j`, the Hessian of the epigraph's Lagrangian (so the iteration
+converges quadratically near a solution: the Gauss-Newton metric, which ignores the dynamics'
+curvature, converged only linearly, 10-40 iterations, because the scenarios' Hessians differ
+by ~25 % at the paper's attack box).  :math:`H_\mu` is made positive definite if
+needed (eigenvalues replaced by their absolute values, floored at ``MIN_CURVATURE`` times the
+largest: about a quarter of the iterations at the paper's weights, mostly the first of a
+solve).  DAQP (dual active set, CasADi ``conic``) solves the QP; :math:`\tau` gets the negligible weight
+``TAU_WEIGHT`` (DAQP needs a positive definite Hessian).  Backtracking on :math:`\varphi`
+(Armijo with the model's first-order change).  Stop when the model predicts a decrease
+:math:`\le` ``tol`` :math:`\cdot \max(1, |\varphi|)`: a certificate that s is stationary for
+the scenario problem to that accuracy.
+
+Why not the NLP solvers: IPOPT on the multiple-shooting epigraph needs ~6 iterations of ~2 ms;
+here an iteration is one compiled second-order sweep, a few numpy recursions and a 41-variable
+QP.  Every CasADi call goes through :meth:`casadi.Function.buffer` (in place on numpy arrays):
+the ordinary call's numpy -> DM conversion costs ~10x DAQP's solve at this size.
+"""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+from scipy.linalg import lapack
+
+#: Weight of tau^2 / 2 in the QP (DAQP needs H > 0; tau is O(the decrease), so negligible).
+TAU_WEIGHT = 1e-9
+#: Armijo fraction and smallest step of the backtracking line search.
+ARMIJO, MIN_STEP = 1e-4, 1e-6
+#: Smallest eigenvalue of the convexified QP Hessian relative to its largest.
+MIN_CURVATURE = 1e-8
+
+
+class Buffered:
+    """A CasADi Function evaluated in place on flat numpy buffers (column-major, dense)."""
+
+    def __init__(self, function: ca.Function):
+        self.function = function
+        self.inputs = [np.zeros(function.nnz_in(i)) for i in range(function.n_in())]
+        self.outputs = [np.zeros(function.nnz_out(i)) for i in range(function.n_out())]
+        self._buffer, self._eval = function.buffer()
+        for i, arr in enumerate(self.inputs):
+            self._buffer.set_arg(i, memoryview(arr))
+        for i, arr in enumerate(self.outputs):
+            self._buffer.set_res(i, memoryview(arr))
+
+    def __call__(self, *args) -> list[np.ndarray]:
+        for dst, src in zip(self.inputs, args):
+            dst[...] = np.ravel(src)
+        self._eval()
+        return self.outputs
+
+
+class DenseQP:
+    r"""Dense QP :math:`\min \tfrac12 z^\top H z + g^\top z` s.t. ``lba <= A z <= uba``,
+    ``lbx <= z <= ubx`` with DAQP (CasADi ``conic``), QRQP if DAQP returns no finite point
+    within the bounds."""
+
+    def __init__(self, n: int, m: int):
+        sp = {"h": ca.Sparsity.dense(n, n), "a": ca.Sparsity.dense(m, n)}
+        # primal_tol: DAQP's default 1e-6 would leave tau 1e-6 off its constraint; the model
+        # change is recomputed from delta anyway (EpigraphSQP.solve).
+        self._daqp = Buffered(ca.conic("drmpc_qp_daqp", "daqp", sp,
+                                       {"error_on_fail": False, "daqp": {"primal_tol": 1e-10}}))
+        self._qrqp = ca.conic("drmpc_qp_qrqp", "qrqp", sp, {"error_on_fail": False, "print_iter": False,
+                                                              "print_header": False, "print_info": False})
+        names = self._daqp.function.name_in()
+        self._slot = {k: names.index(k) for k in ("h", "g", "a", "lba", "uba", "lbx", "ubx")}
+        self._lam_a = self._daqp.function.name_out().index("lam_a")
+        self.fallbacks = 0
+
+    def solve(self, H, g, A, lba, uba, lbx, ubx):
+        """(z [n], multipliers of the rows of A [m]), or None if no feasible point is returned."""
+        ins, slot = self._daqp.inputs, self._slot
+        # Column-major buffers: H is symmetric (its row-major ravel is its column-major one), A is not.
+        ins[slot["h"]][...] = H.ravel()
+        ins[slot["a"]][...] = A.T.ravel()
+        for key, val in (("g", g), ("lba", lba), ("uba", uba), ("lbx", lbx), ("ubx", ubx)):
+            ins[slot[key]][...] = val
+        self._daqp._eval()
+        z = self._daqp.outputs[0].copy()
+        if self._feasible(z, A, lba, uba, lbx, ubx):
+            return z, self._daqp.outputs[self._lam_a].copy()
+        # Checked by the constraints rather than stats() (which costs more than the solve).
+        self.fallbacks += 1
+        sol = self._qrqp(h=H, g=g, a=A, lba=lba, uba=uba, lbx=lbx, ubx=ubx)
+        z = np.asarray(sol["x"]).ravel()
+        return (z, np.asarray(sol["lam_a"]).ravel()) if self._feasible(z, A, lba, uba, lbx, ubx) else None
+
+    @staticmethod
+    def _feasible(z, A, lba, uba, lbx, ubx, tol: float = 1e-6) -> bool:
+        # Only finiteness and the bounds: the SQP recomputes the model change from delta, so a
+        # row of A off by DAQP's tolerance (seen: 1.6e-7) is harmless, and retrying it cost 1 ms.
+        return bool(np.isfinite(z).all() and (z - lbx).min() >= -tol and (ubx - z).min() >= -tol)
+
+
+_EVAL_C = r"""
+/* J, predictions, gradients and exact condensed Hessians of S attack scenarios in one call
+   (solvers/drmpc_sqp.py, ScenarioModel; its numpy/CasADi path is the reference).  The RK4 step
+   and its derivatives are the CasADi-generated drmpc_step0/1/2 above (same SX expressions as
+   the reference); only the recursions are written here.
+   Layouts (C order): s [2N]; A [S, 2N]; x0 [4]; nb [N+1, K4]; par [N, NP]; P, P2 = P + P^T [4, 4];
+   Q [n, n]; Rs, Ra [2, 2]; L0 [6, 6].  Outputs: J [S]; X [S, N+1, 4]; (order >= 1) dJds, dJda
+   [S, 2N]; (order 2) H [S, 2N, 2N].  Generated blocks are column-major: A_k [4, 4], B_k [4, 2],
+   D_k [36, 4] (column c = vec of Hess F_c). */
+#define DRMPC_MAXM 128
+
+/* O3 for this function only: its row updates vectorise (with alias checks) at -O3, not at the
+   -O2 that keeps the generated code's compile time short. */
+__attribute__((optimize("O3")))
+static void drmpc_condense(long long N, long long K4, const double* X, const double* nb, const double* Ab,
+                           const double* Bb, const double* D, const double* Q, const double* P2,
+                           const double* L0, double T, double* lam, double* BtL, double* restrict Hs,
+                           double* restrict work, long long second) {
+    long long k, a, b, c, i, j, v, w;
+    const long long n = 4 + K4, m = 2 * N;
+    /* lambda_N = (P + P^T) x_N; lambda_k = 2T Q_{i.} x_{N_i,k} + A_k^T lambda_{k+1} (lam[k-1] = lambda_k) */
+    for (a = 0; a < 4; a++) {
+        double acc = 0.0;
+        for (b = 0; b < 4; b++) acc += P2[a * 4 + b] * X[N * 4 + b];
+        lam[(N - 1) * 4 + a] = acc;
+    }
+    for (k = N - 1; k >= 1; k--) {
+        const double* xk = X + k * 4;
+        const double* nk = nb + k * K4;
+        const double* l1 = lam + k * 4;
+        for (a = 0; a < 4; a++) {
+            double acc = 0.0;
+            for (b = 0; b < 4; b++) acc += Q[a * n + b] * xk[b];
+            for (b = 0; b < K4; b++) acc += Q[a * n + 4 + b] * nk[b];
+            acc *= 2.0 * T;
+            for (c = 0; c < 4; c++) acc += Ab[k * 16 + a * 4 + c] * l1[c];
+            lam[(k - 1) * 4 + a] = acc;
+        }
+    }
+    for (k = 0; k < N; k++)
+        for (v = 0; v < 2; v++) {
+            double acc = 0.0;
+            for (c = 0; c < 4; c++) acc += Bb[k * 8 + v * 4 + c] * lam[k * 4 + c];
+            BtL[k * 2 + v] = acc;
+        }
+    if (!second) return;
+    {
+        double* Sk = work;             /* [4, m] sensitivity of x_k */
+        double* Sn = work + 4 * m;     /* [4, m] of x_{k+1} */
+        double* LS = work + 8 * m;     /* [4, m] */
+        double L[36];
+        for (i = 0; i < m * m; i++) Hs[i] = 0.0;
+        for (i = 0; i < 4 * m; i++) Sk[i] = 0.0;
+        for (k = 0; k < N; k++) {
+            const double* Dk = D + k * 144;
+            const double* l1 = lam + k * 4;
+            const long long q = 2 * k;    /* S_k has nonzero columns 0..q-1 only */
+            for (i = 0; i < 36; i++) {
+                double acc = L0[i];
+                for (c = 0; c < 4; c++) acc += l1[c] * Dk[c * 36 + (i % 6) * 6 + i / 6];
+                L[i] = acc;
+            }
+            /* H += S_k^T Lxx S_k + cross terms + Lvv, as row updates (axpy over j, no
+               reductions) so that the compiler vectorises them without reassociation. */
+            for (a = 0; a < 4; a++) {
+                double* la = LS + a * m;
+                for (j = 0; j < q; j++) la[j] = 0.0;
+                for (b = 0; b < 4; b++) {
+                    const double coef = L[a * 6 + b];
+                    const double* sb = Sk + b * m;
+                    for (j = 0; j < q; j++) la[j] += coef * sb[j];
+                }
+                la[q] = L[a * 6 + 4];
+                la[q + 1] = L[a * 6 + 5];
+            }
+            for (a = 0; a < 4; a++) {
+                const double* sa = Sk + a * m;
+                const double* la = LS + a * m;
+                for (i = 0; i < q; i++) {   /* upper triangle only; mirrored at the end */
+                    const double coef = sa[i];
+                    double* hi = Hs + i * m;
+                    for (j = i; j < q + 2; j++) hi[j] += coef * la[j];
+                }
+            }
+            for (v = 0; v < 2; v++)
+                for (w = v; w < 2; w++) Hs[(q + v) * m + q + w] += L[(4 + v) * 6 + 4 + w];
+            /* S_{k+1} = A_k S_k + B_k E_k */
+            for (a = 0; a < 4; a++) {
+                double* na = Sn + a * m;
+                for (j = 0; j < m; j++) na[j] = 0.0;
+                for (c = 0; c < 4; c++) {
+                    const double coef = Ab[k * 16 + c * 4 + a];
+                    const double* sc = Sk + c * m;
+                    for (j = 0; j < q; j++) na[j] += coef * sc[j];
+                }
+                for (v = 0; v < 2; v++) na[q + v] = Bb[k * 8 + v * 4 + a];
+            }
+            { double* t = Sk; Sk = Sn; Sn = t; }
+        }
+        /* terminal: S_N^T (P + P^T) S_N */
+        for (a = 0; a < 4; a++) {
+            double* la = LS + a * m;
+            for (j = 0; j < m; j++) la[j] = 0.0;
+            for (b = 0; b < 4; b++) {
+                const double coef = P2[a * 4 + b];
+                const double* sb = Sk + b * m;
+                for (j = 0; j < m; j++) la[j] += coef * sb[j];
+            }
+        }
+        for (a = 0; a < 4; a++) {
+            const double* sa = Sk + a * m;
+            const double* la = LS + a * m;
+            for (i = 0; i < m; i++) {
+                const double coef = sa[i];
+                double* hi = Hs + i * m;
+                for (j = i; j < m; j++) hi[j] += coef * la[j];
+            }
+        }
+        for (i = 0; i < m; i++)
+            for (j = 0; j < i; j++) Hs[i * m + j] = Hs[j * m + i];
+    }
+}
+
+static double quad(const double* x, const double* M, long long n) {
+    long long a, b;
+    double acc = 0.0;
+    for (a = 0; a < n; a++) {
+        double r = 0.0;
+        for (b = 0; b < n; b++) r += M[a * n + b] * x[b];
+        acc += x[a] * r;
+    }
+    return acc;
+}
+
+/* Returns 0, or 1 if a generated function failed. */
+int drmpc_eval(long long S, long long N, long long K4, long long NP, long long order, const double* s,
+               const double* A, const double* x0, const double* nb, const double* par, double beta,
+               const double* P, const double* P2, const double* Q, const double* Rs, const double* Ra,
+               const double* L0, double T, double* J, double* X, double* dJds, double* dJda, double* H,
+               double* work, long long* iwork) {
+    const long long n = 4 + K4, m = 2 * N;
+    double* gw = work;                               /* generated functions' work vector */
+    double* Ab = gw + DRMPC_NW;                      /* [N, 16] */
+    double* Bb = Ab + N * 16;                        /* [N, 8] */
+    double* Db = Bb + N * 8;                         /* [N, 144] */
+    double* lam = Db + N * 144;                      /* [N, 4] */
+    double* BtL = lam + N * 4;                       /* [N, 2] */
+    double* cw = BtL + N * 2;                        /* condensing: 12 m */
+    double xn[64], v[2];
+    const double* arg[DRMPC_NARG];
+    double* res[DRMPC_NRES];
+    long long j, k, c;
+    if (m > DRMPC_MAXM || n > 64) return 1;
+    for (j = 0; j < S; j++) {
+        const double* a = A + j * m;
+        double* x = X + j * (N + 1) * 4;
+        double Jj = 0.0;
+        for (c = 0; c < 4; c++) x[c] = x0[c];
+        for (k = 0; k < N; k++) {
+            const double* xk = x + k * 4;
+            int rc;
+            for (c = 0; c < 2; c++) v[c] = s[2 * k + c] + beta * a[2 * k + c];
+            arg[0] = xk; arg[1] = v; arg[2] = nb + k * K4; arg[3] = nb + (k + 1) * K4; arg[4] = par + k * NP;
+            res[0] = x + (k + 1) * 4;
+            if (order == 0) {
+                rc = drmpc_step0(arg, res, iwork, gw, 0);
+            } else {
+                res[1] = Ab + k * 16; res[2] = Bb + k * 8;
+                if (order == 1) rc = drmpc_step1(arg, res, iwork, gw, 0);
+                else { res[3] = Db + k * 144; rc = drmpc_step2(arg, res, iwork, gw, 0); }
+            }
+            if (rc) return 1;
+            for (c = 0; c < 4; c++) xn[c] = xk[c];
+            for (c = 0; c < K4; c++) xn[4 + c] = nb[k * K4 + c];
+            Jj += T * (quad(xn, Q, n) + quad(s + 2 * k, Rs, 2) - beta * quad(a + 2 * k, Ra, 2));
+        }
+        J[j] = Jj + quad(x + N * 4, P, 4);
+        if (order == 0) continue;
+        drmpc_condense(N, K4, x, nb, Ab, Bb, Db, Q, P2, L0, T, lam, BtL, H + j * m * m, cw, order == 2);
+        for (k = 0; k < N; k++)
+            for (c = 0; c < 2; c++) {
+                double rs = Rs[c * 2] * s[2 * k] + Rs[c * 2 + 1] * s[2 * k + 1];
+                double ra = Ra[c * 2] * a[2 * k] + Ra[c * 2 + 1] * a[2 * k + 1];
+                dJds[j * m + 2 * k + c] = BtL[2 * k + c] + 2.0 * T * rs;
+                dJda[j * m + 2 * k + c] = beta * BtL[2 * k + c] - 2.0 * T * beta * ra;
+            }
+    }
+    return 0;
+}
+"""
+
+
+def _eval_source(step0, step1, step2) -> tuple[str, int]:
+    """C source of the evaluation kernel for one shape, and the lengths of its work vectors."""
+    fns = (step0, step1, step2)
+    cg = ca.CodeGenerator("drmpc_eval_gen", {"with_header": False, "casadi_real": "double",
+                                             "casadi_int": "long long int"})
+    for f in fns:
+        cg.add(f)
+    nw = max(int(f.sz_w()) for f in fns)
+    defs = (f"#define DRMPC_NW {max(nw, 1)}\n#define DRMPC_NARG {max(int(f.sz_arg()) for f in fns)}\n"
+            f"#define DRMPC_NRES {max(int(f.sz_res()) for f in fns)}\n")
+    return cg.dump() + "\n" + defs + _EVAL_C, max(nw, 1), max(max(int(f.sz_iw()) for f in fns), 1)
+
+
+#: Compiler flags of the evaluation kernel (-O2: the generated derivatives are straight-line
+#: code; the recursions vectorise as written; no fast-math).
+EVAL_FLAGS = ("-O2", "-fPIC", "-shared", "-ffp-contract=off", "-fno-math-errno")
+
+
+def _eval_kernel(step0, step1, step2):
+    """(ctypes function, work length, iwork length, note) or (None, 0, 0, reason)."""
+    import ctypes
+
+    from workbench.native import CompilerUnavailable, compile_library
+
+    try:
+        source, nw, niw = _eval_source(step0, step1, step2)
+        lib = ctypes.CDLL(str(compile_library(source, flags=EVAL_FLAGS, prefix="drmpc_eval")))
+    except (CompilerUnavailable, OSError) as exc:
+        return None, 0, 0, str(exc)
+    fn = lib.drmpc_eval
+    ll, d, vp = ctypes.c_longlong, ctypes.c_double, ctypes.c_void_p
+    fn.restype = ctypes.c_int
+    fn.argtypes = [ll, ll, ll, ll, ll, vp, vp, vp, vp, vp, d, vp, vp, vp, vp, vp, vp, d, vp, vp, vp, vp, vp, vp, vp]
+    return fn, nw, niw, "compiled C (CasADi-generated step derivatives + recursions)"
+
+
+class Context:
+    """Per-solve constants of one theta and scenario count (see :meth:`ScenarioModel.context`)."""
+
+    __slots__ = ("theta", "S", "x0", "nb", "par", "beta", "P", "P2", "nb0", "nb1", "par_tiled", "nb_pad", "ptr")
+
+    def __init__(self, theta, S, x0, nb, par, beta, P, P2, nb0, nb1, par_tiled, nb_pad):
+        self.theta, self.S, self.x0, self.nb, self.par, self.beta = theta, S, x0, nb, par, beta
+        self.P, self.P2, self.nb0, self.nb1, self.par_tiled, self.nb_pad = P, P2, nb0, nb1, par_tiled, nb_pad
+        # Addresses looked up once: ndarray.ctypes costs ~1 us per access.
+        self.ptr = tuple(a.ctypes.data for a in (x0, nb, par)) + (beta,) + tuple(a.ctypes.data for a in (P, P2))
+
+
+class ScenarioModel:
+    r"""Costs, gradients and exact Hessians of :math:`J_i(s, a_j)` for S scenarios (module docstring).
+
+    Two implementations with the same results: the compiled kernel (``_EVAL_C`` with the
+    CasADi-generated step functions; default when a C compiler works) and the reference
+    (CasADi functions evaluated by CasADi, recursions in numpy as a lifted LU).
+
+    Parameters
+    ----------
+    rollout : casadi.Function
+        ``(u_s [2N], u_a [2N], theta) -> X [4, N+1]`` (expected-input prediction).
+    steps : tuple of casadi.Function
+        One RK4 step ``(x [4], v [2], nb0 [4K], nb1 [4K], p [2K+3])`` -> ``x_next``; ->
+        ``(x_next, A [4, 4], B [4, 2])``; -> ``(x_next, A, B, D [36, 4])`` with column c of D
+        the column-major vec of the 6 x 6 Hessian :math:`\nabla^2_{(x, v)} F_c`.
+    layout : solvers.drmpc.Layout
+    T : float
+    Q : ndarray [n, n]
+        State weight over :math:`x_{N_i}`.
+    R_s, R_a : ndarray [2, 2]
+    kernel : {"auto", "numpy"}
+        "auto": the compiled kernel if it builds, else the reference.
+    """
+
+    def __init__(self, rollout, steps, layout, T: float, Q, R_s, R_a, *, kernel: str = "auto"):
+        self.N, self.K, self.layout, self.T = layout.steps, layout.slots, layout, float(T)
+        self._fn = {"rollout": rollout, "first": steps[1], "second": steps[2]}
+        self._mapped: dict = {}
+        self.Q = np.ascontiguousarray(Q, float)
+        self.R_s, self.R_a = np.ascontiguousarray(R_s, float), np.ascontiguousarray(R_a, float)
+        self._L0 = np.zeros((6, 6))
+        self._L0[:4, :4] = 2 * self.T * self.Q[:4, :4]
+        self._L0[4:, 4:] = 2 * self.T * self.R_s
+        N = self.N
+        self.kernel, self.kernel_note = "numpy", "reference: CasADi functions, numpy recursions"
+        if kernel != "numpy":
+            fn, nw, niw, note = _eval_kernel(*steps)
+            if fn is not None:
+                self._kernel, self.kernel, self.kernel_note = fn, "c", note
+                self._work = np.zeros(nw + N * (16 + 8 + 144 + 4 + 2) + 12 * 2 * N)
+                self._iwork = np.zeros(niw, np.int64)
+                self._none = np.zeros(1)
+                self._bufs: dict = {}
+                self._ptr_const = tuple(a.ctypes.data for a in (self.Q, self.R_s, self.R_a, self._L0)) + (self.T,)
+                self._ptr_work = (self._work.ctypes.data, self._iwork.ctypes.data)
+            else:
+                self.kernel_note += f" ({note})"
+        # Index sets of the lifted block matrices of the reference path (block sub-diagonal
+        # 4x4, block diagonals 4x4 / 4x2 / 2x2), row-major within each block, blocks in step order.
+        blk = np.arange(N)
+
+        def blocks(rows, cols, r, c, shift=0):
+            i = (r * (blk[shift:] - shift)[:, None, None] + np.arange(rows)[None, :, None] + 0 * np.arange(cols)[None, None, :])
+            j = (c * (blk[shift:] - shift)[:, None, None] + 0 * np.arange(rows)[None, :, None] + np.arange(cols)[None, None, :])
+            return i.ravel(), j.ravel()
+
+        self._sub_rows, self._sub_cols = blocks(4, 4, 4, 4, shift=1)
+        self._sub_rows = self._sub_rows + 4
+        self._bd4_rows, self._bd4_cols = blocks(4, 4, 4, 4)
+        self._diag_rows, self._diag_cols = blocks(4, 2, 4, 2)
+        self._bd2_rows, self._bd2_cols = blocks(2, 2, 2, 2)
+
+    def _call(self, kind: str, count: int, *args):
+        key = (kind, count)
+        f = self._mapped.get(key)
+        if f is None:
+            base = self._fn[kind]
+            mapped = base.map(count, [True, False, True], [False]) if kind == "rollout" else base.map(count)
+            f = self._mapped[key] = Buffered(mapped)
+        return f(*args)
+
+    def unpack(self, theta):
+        """x0 [4], neighbour predictions [N+1, 4K], parameters [N, 2K+3], beta, P [4, 4] from theta."""
+        lay, N, K = self.layout, self.N, self.K
+        theta = np.asarray(theta, float)
+        off = 4 + lay.n_nb
+        nb = theta[4:off].reshape(N + 1, 4 * K)
+        par = theta[off:off + lay.n_p].reshape(N, 2 * K + 3)
+        off += lay.n_p
+        P = theta[off + 1:off + 17].reshape(4, 4).T   # column-major in theta
+        return theta[:4], nb, par, float(theta[off]), P
+
+    def context(self, theta, S: int) -> Context:
+        """Everything about theta that the evaluations of S scenarios reuse (built once per solve)."""
+        x0, nb, par, beta, P = self.unpack(theta)
+        N = self.N
+        return Context(np.ascontiguousarray(theta, float), S, np.ascontiguousarray(x0), np.ascontiguousarray(nb),
+                       np.ascontiguousarray(par), beta, np.ascontiguousarray(P), np.ascontiguousarray(P + P.T),
+                       np.tile(nb[:N], (S, 1)), np.tile(nb[1:], (S, 1)), np.tile(par, (S, 1)),
+                       np.broadcast_to(nb[None, :N], (S, N, 4 * self.K)))
+
+    def _buffers(self, S: int, order: int):
+        """Preallocated inputs and outputs of the kernel for (S, order) and their addresses."""
+        key = (S, order)
+        hit = self._bufs.get(key)
+        if hit is None:
+            N, m = self.N, 2 * self.N
+            arrays = [np.zeros(m), np.zeros((S, m)), np.zeros(S), np.zeros((S, N + 1, 4))]
+            arrays += [np.zeros((S, m)), np.zeros((S, m))] if order else [self._none, self._none]
+            arrays += [np.zeros((S, m, m))] if order == 2 else [self._none]
+            hit = self._bufs[key] = (arrays, tuple(a.ctypes.data for a in arrays))
+        return hit
+
+    def _eval(self, s, A, ctx, order: int) -> dict:
+        """The compiled kernel: order 0 (J, X), 1 (+ gradients), 2 (+ Hessians); fresh arrays."""
+        S = A.shape[0]
+        (s_in, a_in, J, X, gs, ga, H), ptr = self._buffers(S, order)
+        s_in[...] = s
+        a_in[...] = A
+        # Addresses cached per buffer: ndarray.ctypes costs ~2 us per access on these machines.
+        rc = self._kernel(S, self.N, 4 * self.K, 2 * self.K + 3, order, ptr[0], ptr[1], *ctx.ptr, *self._ptr_const,
+                          *ptr[2:], *self._ptr_work)
+        if rc:
+            raise RuntimeError("the compiled DRMPC evaluation kernel failed")
+        out = {"J": J.copy(), "X": X.copy()}
+        if order:
+            out["dJ_ds"], out["dJ_da"] = gs.copy(), ga.copy()
+        if order == 2:
+            out["H"] = H.copy()          # symmetric by construction (upper triangle mirrored)
+        return out
+
+    def costs(self, s, A, theta) -> tuple[np.ndarray, np.ndarray]:
+        """J [S] and the predicted states X [S, N+1, 4] of the scenarios A [S, 2N] at defence s.
+
+        ``theta`` may be a :class:`Context` of it (faster when evaluating repeatedly)."""
+        S, N = A.shape[0], self.N
+        ctx = theta if isinstance(theta, Context) else self.context(theta, S)
+        if self.kernel == "c":
+            out = self._eval(s, A, ctx, 0)
+            return out["J"], out["X"]
+        X = self._call("rollout", S, s, A, ctx.theta)[0].reshape(S, N + 1, 4)
+        xn = np.concatenate([X[:, :N], ctx.nb_pad], axis=2)                         # [S, N, n]
+        sk, ak = np.asarray(s, float).reshape(N, 2), A.reshape(S, N, 2)
+        xq = (xn @ self.Q * xn).sum(axis=(1, 2))
+        aq = (ak @ self.R_a * ak).sum(axis=(1, 2))
+        J = self.T * (xq + float((sk @ self.R_s * sk).sum()) - ctx.beta * aq) + ((X[:, N] @ ctx.P) * X[:, N]).sum(axis=1)
+        return J, X
+
+    def derivatives(self, s, A, theta, *, second: bool = True, known=None) -> dict:
+        """J [S], X [S, N+1, 4], dJ/ds and dJ/da [S, 2N], (``second``) exact Hessians d2J/ds2 [S, 2N, 2N].
+
+        ``theta`` may be a :class:`Context`; ``known`` = ``costs(s, A, theta)`` if already
+        computed (used by the reference path only: the kernel recomputes the rollout anyway)."""
+        S, N, K = A.shape[0], self.N, self.K
+        ctx = theta if isinstance(theta, Context) else self.context(theta, S)
+        if self.kernel == "c":
+            return self._eval(s, A, ctx, 2 if second else 1)
+        nb, beta, P = ctx.nb, ctx.beta, ctx.P
+        J, X = known if known is not None else self.costs(s, A, ctx)
+        sk, ak = np.asarray(s, float).reshape(N, 2), A.reshape(S, N, 2)
+        v = sk[None] + beta * ak                                                    # [S, N, 2]
+        out = self._call("second" if second else "first", S * N, X[:, :N], v, ctx.nb0, ctx.nb1, ctx.par_tiled)
+        # Mapped outputs: horizontally concatenated column-major blocks, one per (scenario, step),
+        # so a C-order reshape gives each block transposed.
+        At = out[1].reshape(S, N, 4, 4)                                              # [S, N, 4, 4] = A_k^T
+        Bt = out[2].reshape(S, N, 2, 4)                                              # [S, N, 2, 4] = B_k^T
+        # Lifted linearisation over the stacked states x_1..x_N: (I - Alift) dX = Blift ds, with
+        # A_k on the block sub-diagonal and B_k on the block diagonal; one LU replaces the
+        # step-by-step recursions (sensitivities S_k and costates lambda_k alike).
+        n4 = 4 * N
+        I_A = np.broadcast_to(np.eye(n4), (S, n4, n4)).copy()
+        r, c = self._sub_rows, self._sub_cols
+        I_A[:, r, c] = -At[:, 1:].transpose(0, 1, 3, 2).reshape(S, -1)
+        Blift = np.zeros((S, n4, 2 * N))
+        Blift[:, self._diag_rows, self._diag_cols] = Bt.transpose(0, 1, 3, 2).reshape(S, -1)
+        xn = np.concatenate([X[:, :N], np.broadcast_to(nb[None, :N], (S, N, 4 * K))], axis=2)
+        g = np.empty((S, N, 4))                                                      # dJ/dx_1..x_N (explicit)
+        g[:, :N - 1] = (2 * self.T) * (xn[:, 1:] @ self.Q[:, :4])
+        g[:, N - 1] = X[:, N] @ (P + P.T)
+        lam = np.linalg.solve(I_A.transpose(0, 2, 1), g.reshape(S, n4, 1))[..., 0].reshape(S, N, 4)  # lambda_1..N
+        BtL = (Bt @ lam[..., None])[..., 0]                                          # [S, N, 2]
+        res = {"J": J, "X": X,
+               "dJ_ds": (BtL + (2 * self.T) * (sk @ self.R_s)[None]).reshape(S, 2 * N),
+               "dJ_da": (beta * BtL - (2 * self.T * beta) * (ak @ self.R_a)).reshape(S, 2 * N)}
+        if not second:
+            return res
+        Sx = np.linalg.solve(I_A, Blift)                                             # [S, 4N, 2N]: S_1..S_N
+        D = out[3].reshape(S, N, 4, 36)                                              # column c = vec(Hess F_c)
+        L = self._L0 + (lam[:, :, None, :] @ D).reshape(S, N, 6, 6)                  # [S, N, 6, 6] (symmetric)
+        Lxx = np.zeros((S, n4, n4))
+        Lxx[:, self._bd4_rows, self._bd4_cols] = L[:, :, :4, :4].reshape(S, -1)
+        Lxv = np.zeros((S, n4, 2 * N))
+        Lxv[:, self._diag_rows, self._diag_cols] = L[:, :, :4, 4:].reshape(S, -1)
+        Sp = np.zeros((S, n4, 2 * N))                                               # S_0..S_{N-1}
+        Sp[:, 4:] = Sx[:, :-4]
+        SpT = Sp.transpose(0, 2, 1)
+        cross = SpT @ Lxv
+        H = SpT @ Lxx @ Sp + cross + cross.transpose(0, 2, 1)
+        H[:, self._bd2_rows, self._bd2_cols] += L[:, :, 4:, 4:].reshape(S, -1)
+        SN = Sx[:, -4:]
+        H += SN.transpose(0, 2, 1) @ (P + P.T) @ SN
+        res["H"] = 0.5 * (H + H.transpose(0, 2, 1))
+        return res
+
+
+class EpigraphSQP:
+    """SQP of :math:`\\min_s \\max_j J_i(s, a_j)` over the defence box (module docstring)."""
+
+    def __init__(self, model: ScenarioModel):
+        self.model = model
+        self._qp: dict = {}
+
+    def qp(self, S: int) -> DenseQP:
+        if S not in self._qp:
+            self._qp[S] = DenseQP(2 * self.model.N + 1, S)
+        return self._qp[S]
+
+    def solve(self, s0, A, theta, lb, ub, *, max_iter: int, tol: float) -> dict:
+        r"""Minimise :math:`\max_j J_i(s, a_j)` over the box [lb, ub] from s0.
+
+        Returns a dict: ``s`` [2N], ``J`` [S] and ``dJ_da`` [S, 2N] at s, ``X`` [S, N+1, 4]
+        (the scenarios' predictions), ``iterations`` (QPs solved), ``decrease`` (the last
+        model decrease :math:`\ge 0`: the stationarity certificate), ``ok``, ``status``.
+        """
+        model = self.model
+        n = 2 * model.N
+        A = np.atleast_2d(np.asarray(A, float))
+        S = A.shape[0]
+        s = np.clip(np.asarray(s0, float), lb, ub)
+        ctx = model.context(theta, S)
+        d = model.derivatives(s, A, ctx)
+        mu = np.zeros(S)
+        mu[int(np.argmax(d["J"]))] = 1.0
+        Hq = np.zeros((n + 1, n + 1))
+        Hq[n, n] = TAU_WEIGHT
+        g = np.zeros(n + 1)
+        g[n] = 1.0
+        Aq = np.empty((S, n + 1))
+        Aq[:, n] = -1.0
+        lba = np.full(S, -np.inf)
+        lbx, ubx = np.empty(n + 1), np.empty(n + 1)
+        qp = self.qp(S)
+        decrease, status, ok, it = np.inf, "Maximum_Iterations_Exceeded", False, 0
+        for it in range(1, max_iter + 1):  # SQP iterations
+            J, Gs = d["J"], d["dJ_ds"]
+            phi = float(J.max())
+            H = _convexify(d["H"][0] if S == 1 else (mu @ d["H"].reshape(S, -1)).reshape(n, n))
+            Hq[:n, :n] = H
+            Aq[:, :n] = Gs
+            big = 1e3 * (1.0 + abs(phi))   # tau is bounded only to keep the QP's box finite
+            np.subtract(lb, s, out=lbx[:n])
+            np.subtract(ub, s, out=ubx[:n])
+            lbx[n], ubx[n] = -big, big
+            sol = qp.solve(Hq, g, Aq, lba, phi - J, lbx, ubx)
+            if sol is None:
+                status = "QP_Failed"
+                break
+            delta, lam = sol[0][:n], np.abs(sol[1])
+            # The model's change, from delta (tau itself is only as exact as the QP tolerance).
+            tau = float(np.max(J - phi + Gs @ delta))
+            decrease = max(-(tau + 0.5 * float(delta @ H @ delta)), 0.0)
+            if decrease <= tol * max(1.0, abs(phi)):
+                ok, status = True, "Solve_Succeeded"
+                break
+            if lam.sum() > 0:
+                mu = lam / lam.sum()
+            alpha = 1.0
+            while True:  # backtracking on phi (Armijo with the model's first-order change tau)
+                trial = np.clip(s + alpha * delta, lb, ub)
+                Jt, Xt = model.costs(trial, A, ctx)
+                if float(Jt.max()) <= phi + ARMIJO * alpha * min(tau, 0.0) or alpha < MIN_STEP:
+                    break
+                alpha *= 0.5
+            if alpha < MIN_STEP:
+                ok = decrease <= 1e-6 * max(1.0, abs(phi))   # stalled at rounding level: acceptable
+                status = "Solved_To_Acceptable_Level" if ok else "Line_Search_Failed"
+                break
+            s = trial
+            d = model.derivatives(s, A, ctx, known=(Jt, Xt))
+        return {"s": s, "J": d["J"], "dJ_da": d["dJ_da"], "X": d["X"], "iterations": it, "decrease": decrease,
+                "ok": ok, "status": status}
+
+
+def _convexify(H: np.ndarray) -> np.ndarray:
+    """H itself if positive definite, else H with its eigenvalues replaced by their absolute
+    values, floored at ``MIN_CURVATURE`` times the largest (module docstring)."""
+    # LAPACK directly: numpy.linalg's wrappers cost ~2x the 41 x 41 factorisation here.  Tried:
+    # a shift ladder H + sigma I (cheaper per call) needed 1.5x the SQP iterations.
+    _, info = lapack.dpotrf(H, lower=1, clean=0, overwrite_a=0)
+    if info == 0:
+        return H
+    w, V, info = lapack.dsyevd(H, compute_v=1, lower=1)
+    if info != 0:
+        w, V = np.linalg.eigh(H)
+    floor = MIN_CURVATURE * max(float(np.abs(w).max()), 1.0)
+    return (V * np.maximum(np.abs(w), floor)) @ V.T
