@@ -156,6 +156,7 @@ counts such (robot, step) pairs.
 from __future__ import annotations
 
 import math
+import threading
 import time
 from dataclasses import dataclass
 
@@ -343,27 +344,42 @@ class LocalProblem:
         self.value_grad = ca.Function("value_grad", [us, ua, theta], [J_ss, ca.gradient(J_ss, ua)],
                                       ["u_s", "u_a", "theta"], ["J", "dJ_da"]).expand()
         self._mapped = {}
-        # One RK4 step and its first and second derivatives for the epigraph SQP
-        # (solvers/drmpc_sqp.py, which compiles them to C when it can).
-        xs, v1 = ca.SX.sym("x", 4), ca.SX.sym("v", 2)
-        nb0s, nb1s, ps = ca.SX.sym("nb0", 4 * k), ca.SX.sym("nb1", 4 * k), ca.SX.sym("p", pw)
-        x_next = rk4(dyn, xs, v1, nb0s, nb1s, ps, dt)
-        zv = ca.vertcat(xs, v1)
-        jac = [ca.densify(ca.jacobian(x_next, xs)), ca.densify(ca.jacobian(x_next, v1))]
-        hess = ca.horzcat(*[ca.vec(ca.densify(ca.hessian(x_next[c], zv)[0])) for c in range(4)])  # [36, 4]
-        step_in = [xs, v1, nb0s, nb1s, ps]
-        step_functions = (ca.Function("drmpc_step0", step_in, [x_next]),
-                          ca.Function("drmpc_step1", step_in, [x_next, *jac]),
-                          ca.Function("drmpc_step2", step_in, [x_next, *jac, hess]))
-        self.scenario_model = ScenarioModel(self.rollout, step_functions, lay, dt, Q, R_s, R_a,
-                                            kernel="numpy" if kernel == "casadi" else "auto")
-        if kernel == "c" and self.scenario_model.kernel != "c":
-            import warnings
+        self._sqp_parts = (dyn, k, pw, lay, dt, Q, R_s, R_a, kernel)
+        self._sqp = None
+        self.kernel_used, self.kernel_note = None, "not built (the SQP is used by solver='auto', method='scenario')"
 
-            warnings.warn(f"DRMPC kernel = 'c' unavailable: {self.scenario_model.kernel_note}", RuntimeWarning,
-                          stacklevel=3)
-        self.kernel_used, self.kernel_note = self.scenario_model.kernel, self.scenario_model.kernel_note
-        self.sqp = EpigraphSQP(self.scenario_model)
+    @property
+    def has_sqp(self) -> bool:
+        return self._sqp is not None
+
+    @property
+    def sqp(self) -> EpigraphSQP:
+        """The epigraph SQP (built on first use: only ``solver="auto"`` with the scenario method
+        needs it, and its kernel costs a compile the first time on a machine)."""
+        if self._sqp is None:
+            dyn, k, pw, lay, dt, Q, R_s, R_a, kernel = self._sqp_parts
+            # One RK4 step and its first and second derivatives (solvers/drmpc_sqp.py compiles
+            # them to C with its recursions when it can).
+            xs, v1 = ca.SX.sym("x", 4), ca.SX.sym("v", 2)
+            nb0s, nb1s, ps = ca.SX.sym("nb0", 4 * k), ca.SX.sym("nb1", 4 * k), ca.SX.sym("p", pw)
+            x_next = rk4(dyn, xs, v1, nb0s, nb1s, ps, dt)
+            zv = ca.vertcat(xs, v1)
+            jac = [ca.densify(ca.jacobian(x_next, xs)), ca.densify(ca.jacobian(x_next, v1))]
+            hess = ca.horzcat(*[ca.vec(ca.densify(ca.hessian(x_next[c], zv)[0])) for c in range(4)])  # [36, 4]
+            step_in = [xs, v1, nb0s, nb1s, ps]
+            step_functions = (ca.Function("drmpc_step0", step_in, [x_next]),
+                              ca.Function("drmpc_step1", step_in, [x_next, *jac]),
+                              ca.Function("drmpc_step2", step_in, [x_next, *jac, hess]))
+            model = ScenarioModel(self.rollout, step_functions, lay, dt, Q, R_s, R_a,
+                                  kernel="numpy" if kernel == "casadi" else "auto")
+            if kernel == "c" and model.kernel != "c":
+                import warnings
+
+                warnings.warn(f"DRMPC kernel = 'c' unavailable: {model.kernel_note}", RuntimeWarning, stacklevel=3)
+            self.kernel_used, self.kernel_note = model.kernel, model.kernel_note
+            self.scenario_model = model
+            self._sqp = EpigraphSQP(model)
+        return self._sqp
 
     def value_grad_map(self, scenarios: int) -> ca.Function:
         """``value_grad`` over ``scenarios`` attack columns: (u_s [2N], U_a [2N, S], theta) -> (J [1, S], dJ/da [2N, S])."""
@@ -440,8 +456,10 @@ class DRMPCController(Controller):
     gap_tol : float
         Saddle-point / min-max gap (cost units) at which a local solve stops.
     max_iter : int
-        Iteration limit per NLP solve (IPOPT and sqpmethod).
+        Iteration limit per solve: QPs of the epigraph SQP (``solver="auto"``), iterations of
+        IPOPT and sqpmethod.
     tol : float
+        Epigraph SQP: stop when the QP predicts a decrease below ``tol`` times max(1, |cost|);
         IPOPT ``tol``; sqpmethod ``tol_pr`` and ``tol_du``.
     ipopt_options : dict, optional
         Further IPOPT options (override the defaults, including warm-start settings).
@@ -507,7 +525,8 @@ class DRMPCController(Controller):
         p = self.problem = problem
         t = p.timing
         self.N, self.T, self.Z = t.horizon_steps, t.step, t.control_steps
-        key = (p.slots, p.convention, self.N, self.T, self.model_kind, p.costs.Q_block.tobytes(),
+        # Per thread: the local problem's evaluation buffers are reused by every solve.
+        key = (threading.get_ident(), p.slots, p.convention, self.N, self.T, self.model_kind, p.costs.Q_block.tobytes(),
                p.costs.R_s.tobytes(), p.costs.R_a.tobytes(), self.solver, self.kernel,
                repr(sorted((k, repr(v)) for k, v in self.ipopt.items())), repr(sorted((k, repr(v)) for k, v in self.sqp.items())))
         # "auto" and "nlp" build the same NLPs ("auto" solves the scenario epigraph by the SQP).
@@ -535,6 +554,10 @@ class DRMPCController(Controller):
         # epigraph duals (S, lam_x, lam_g) or None).
         self.scen = [([], [], None) for _ in range(m)]
         self._epi_box = {}
+        if self.method == "scenario" and self.solver == "auto":
+            # Build now, so that solve times exclude set-up (kernel compile, DAQP instances).
+            for S in range(1, self.scenarios + 1):
+                self.local.sqp.qp(S)
         if np.any(p.beta > 0) and not self.attack_box_zero:
             # Build now, so that solve times exclude set-up (the scenario method solves S = 1 as
             # the defence best response).
@@ -605,7 +628,7 @@ class DRMPCController(Controller):
 
         gap, rounds, S = 0.0, 0, 0
         if self.method == "scenario" and self.solver == "auto":
-            return self._solve_gauss_newton(theta, attack_on, s, a, X, d, scenarios, run)
+            return self._solve_sqp(theta, attack_on, s, a, X, d, scenarios, run)
         if attack_on and self.method == "scenario":
             s, a, X, d, scenarios, info = self._solve_scenario(theta, s, a, X, d, scenarios, run, lambda: (ok, status))
             info["iterations"] += iters   # those of the defence solves made through run()
@@ -673,8 +696,8 @@ class DRMPCController(Controller):
                 "converged": (not attack_on) or (ok and gap <= self.gap_tol), "scenarios": S}
         return s, a, X, d, scenarios, info
 
-    def _solve_gauss_newton(self, theta, attack_on, s, a, X, d, scenarios, run):
-        """Scenario method with the Gauss-Newton SQP (``solver="auto"``; solvers/drmpc_sqp.py).
+    def _solve_sqp(self, theta, attack_on, s, a, X, d, scenarios, run):
+        """Scenario method with the exact-Hessian SQP (``solver="auto"``; solvers/drmpc_sqp.py).
 
         Same game as :meth:`_solve_scenario` (carried scenarios, epigraph, re-maximisation,
         exchange), with the epigraph (and, without attack, the defence) solved by the dense
@@ -703,8 +726,10 @@ class DRMPCController(Controller):
             residual[0] = max(residual[0], r["decrease"] if r["ok"] else 0.0)
             if r["ok"]:
                 return r["s"], r["J"], r["dJ_da"]
-            # Retry with IPOPT (multiple shooting, states warm-started from the rollouts).
+            # Retry with IPOPT (multiple shooting) from the SQP's last iterate, states warm-started
+            # from its rollouts.
             S = len(A)
+            s = r["s"]
             XA = [np.asarray(loc.rollout(s, v, theta))[:, 1:].T.ravel() for v in A]
             if S == 1:
                 solver = loc.defence_retry
@@ -996,6 +1021,8 @@ class DRMPCController(Controller):
             "ipopt_iter_p90": float(np.percentile(it, 90)),
             "game_rounds_median": float(np.median(h["game_rounds"])),
             "epigraph_residual_max": float(h["epigraph_residual"].max()),
+            "qp_fallbacks": float(sum(q.fallbacks for q in self.local.sqp._qp.values()))
+            if self.local is not None and self.local.has_sqp else 0.0,
         }
 
     def manifest(self) -> dict:

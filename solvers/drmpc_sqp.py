@@ -33,9 +33,12 @@ Hessian in s is the condensed sum
 
 :math:`S_k = \partial x_k / \partial s` (:math:`S_{k+1} = A_k S_k + B_k E_k`), :math:`E_k`
 the selector of :math:`s_k`.  CasADi supplies only the per-step quantities (:math:`F_k`,
-:math:`A_k, B_k` and the four 6 x 6 Hessians of :math:`F_k`, by AD); the recursions are numpy,
-batched over scenarios.  The per-step functions are compiled to C when a compiler is available
-(:mod:`workbench.native`; ~20x faster than CasADi's virtual machine for the second derivatives).
+:math:`A_k, B_k` and the four 6 x 6 Hessians of :math:`F_k`, by AD).  Default path: one C
+call per evaluation, the CasADi-generated step functions plus the recursions written in C
+(``_EVAL_C``, compiled once per neighbourhood shape through :mod:`workbench.native`; ~10x the
+speed of the reference).  Reference path (no compiler, or ``kernel="casadi"``): CasADi's
+virtual machine for the step functions, the recursions as two solves with the lifted
+block-bidiagonal matrix in numpy.
 
 Iteration (:class:`EpigraphSQP`)
 --------------------------------
@@ -116,21 +119,51 @@ class DenseQP:
         names = self._daqp.function.name_in()
         self._slot = {k: names.index(k) for k in ("h", "g", "a", "lba", "uba", "lbx", "ubx")}
         self._lam_a = self._daqp.function.name_out().index("lam_a")
+        self._lam_x = self._daqp.function.name_out().index("lam_x")
         self.fallbacks = 0
 
-    def solve(self, H, g, A, lba, uba, lbx, ubx):
-        """(z [n], multipliers of the rows of A [m]), or None if no feasible point is returned."""
+    def solve(self, H, g, A, lba, uba, lbx, ubx, *, solver: str = "daqp"):
+        """(z [n], multipliers of the rows of A [m]), or None if no feasible point is returned.
+
+        ``solver="qrqp"`` skips DAQP (used when DAQP's answer is doubted, see
+        :meth:`daqp_succeeded`)."""
+        if solver == "qrqp":
+            return self._solve_qrqp(H, g, A, lba, uba, lbx, ubx)
         ins, slot = self._daqp.inputs, self._slot
         # Column-major buffers: H is symmetric (its row-major ravel is its column-major one), A is not.
         ins[slot["h"]][...] = H.ravel()
         ins[slot["a"]][...] = A.T.ravel()
         for key, val in (("g", g), ("lba", lba), ("uba", uba), ("lbx", lbx), ("ubx", ubx)):
             ins[slot[key]][...] = val
+        # NaN first: CasADi's DAQP interface can return without writing x (failed set-up), and
+        # the persistent buffer would then hand back the previous QP's solution.
+        self._daqp.outputs[0].fill(np.nan)
+        self._daqp.outputs[self._lam_x].fill(0.0)
         self._daqp._eval()
         z = self._daqp.outputs[0].copy()
         if self._feasible(z, A, lba, uba, lbx, ubx):
             return z, self._daqp.outputs[self._lam_a].copy()
-        # Checked by the constraints rather than stats() (which costs more than the solve).
+        # Checked by the bounds rather than stats() (which costs more than the solve).
+        return self._solve_qrqp(H, g, A, lba, uba, lbx, ubx)
+
+    def kkt_residual(self, H, g, A, z, lam_a, lba, uba, lbx, ubx) -> float:
+        r"""Largest violation of the QP's optimality conditions at (z, lam_a) and the last lam_x.
+
+        Used instead of DAQP's status, which buffered evaluation does not record: stationarity
+        :math:`Hz + g + A^\top\lambda_a + \lambda_x = 0` and complementarity with CasADi's
+        signs (positive multipliers at upper bounds, negative at lower ones)."""
+        lam_x = self._daqp.outputs[self._lam_x]
+        stat = float(np.abs(H @ z + g + A.T @ lam_a + lam_x).max())
+        Az = A @ z
+        comp = 0.0
+        for lam, val, lo, hi in ((lam_x, z, lbx, ubx), (lam_a, Az, lba, uba)):
+            up, down = np.maximum(lam, 0.0), np.maximum(-lam, 0.0)
+            gap_up = np.where(np.isfinite(hi), hi - val, np.where(up > 0, np.inf, 0.0))
+            gap_down = np.where(np.isfinite(lo), val - lo, np.where(down > 0, np.inf, 0.0))
+            comp = max(comp, float(np.max(up * np.abs(gap_up))), float(np.max(down * np.abs(gap_down))))
+        return max(stat, comp)
+
+    def _solve_qrqp(self, H, g, A, lba, uba, lbx, ubx):
         self.fallbacks += 1
         sol = self._qrqp(h=H, g=g, a=A, lba=lba, uba=uba, lbx=lbx, ubx=ubx)
         z = np.asarray(sol["x"]).ravel()
@@ -152,8 +185,6 @@ _EVAL_C = r"""
    Q [n, n]; Rs, Ra [2, 2]; L0 [6, 6].  Outputs: J [S]; X [S, N+1, 4]; (order >= 1) dJds, dJda
    [S, 2N]; (order 2) H [S, 2N, 2N].  Generated blocks are column-major: A_k [4, 4], B_k [4, 2],
    D_k [36, 4] (column c = vec of Hess F_c). */
-#define DRMPC_MAXM 128
-
 /* O3 for this function only: its row updates vectorise (with alias checks) at -O3, not at the
    -O2 that keeps the generated code's compile time short. */
 __attribute__((optimize("O3")))
@@ -295,7 +326,7 @@ int drmpc_eval(long long S, long long N, long long K4, long long NP, long long o
     const double* arg[DRMPC_NARG];
     double* res[DRMPC_NRES];
     long long j, k, c;
-    if (m > DRMPC_MAXM || n > 64) return 1;
+    if (n > 64) return 1;   /* ScenarioModel falls back before this can happen */
     for (j = 0; j < S; j++) {
         const double* a = A + j * m;
         double* x = X + j * (N + 1) * 4;
@@ -321,7 +352,8 @@ int drmpc_eval(long long S, long long N, long long K4, long long NP, long long o
         }
         J[j] = Jj + quad(x + N * 4, P, 4);
         if (order == 0) continue;
-        drmpc_condense(N, K4, x, nb, Ab, Bb, Db, Q, P2, L0, T, lam, BtL, H + j * m * m, cw, order == 2);
+        drmpc_condense(N, K4, x, nb, Ab, Bb, Db, Q, P2, L0, T, lam, BtL, order == 2 ? H + j * m * m : H, cw,
+                       order == 2);
         for (k = 0; k < N; k++)
             for (c = 0; c < 2; c++) {
                 double rs = Rs[c * 2] * s[2 * k] + Rs[c * 2 + 1] * s[2 * k + 1];
@@ -418,7 +450,9 @@ class ScenarioModel:
         self._L0[4:, 4:] = 2 * self.T * self.R_s
         N = self.N
         self.kernel, self.kernel_note = "numpy", "reference: CasADi functions, numpy recursions"
-        if kernel != "numpy":
+        if kernel != "numpy" and 4 * (self.K + 1) > 64:
+            self.kernel_note += f" (neighbourhood dimension {4 * (self.K + 1)} > 64, the compiled kernel's limit)"
+        elif kernel != "numpy":
             fn, nw, niw, note = _eval_kernel(*steps)
             if fn is not None:
                 self._kernel, self.kernel, self.kernel_note = fn, "c", note
@@ -513,7 +547,8 @@ class ScenarioModel:
         if self.kernel == "c":
             out = self._eval(s, A, ctx, 0)
             return out["J"], out["X"]
-        X = self._call("rollout", S, s, A, ctx.theta)[0].reshape(S, N + 1, 4)
+        # A copy: Buffered outputs are overwritten by the next call (and a caller keeps X).
+        X = self._call("rollout", S, s, A, ctx.theta)[0].reshape(S, N + 1, 4).copy()
         xn = np.concatenate([X[:, :N], ctx.nb_pad], axis=2)                         # [S, N, n]
         sk, ak = np.asarray(s, float).reshape(N, 2), A.reshape(S, N, 2)
         xq = (xn @ self.Q * xn).sum(axis=(1, 2))
@@ -540,8 +575,8 @@ class ScenarioModel:
         At = out[1].reshape(S, N, 4, 4)                                              # [S, N, 4, 4] = A_k^T
         Bt = out[2].reshape(S, N, 2, 4)                                              # [S, N, 2, 4] = B_k^T
         # Lifted linearisation over the stacked states x_1..x_N: (I - Alift) dX = Blift ds, with
-        # A_k on the block sub-diagonal and B_k on the block diagonal; one LU replaces the
-        # step-by-step recursions (sensitivities S_k and costates lambda_k alike).
+        # A_k on the block sub-diagonal and B_k on the block diagonal; two solves with it replace
+        # the step-by-step recursions (costates lambda_k, then sensitivities S_k).
         n4 = 4 * N
         I_A = np.broadcast_to(np.eye(n4), (S, n4, n4)).copy()
         r, c = self._sub_rows, self._sub_cols
@@ -618,36 +653,55 @@ class EpigraphSQP:
         decrease, status, ok, it = np.inf, "Maximum_Iterations_Exceeded", False, 0
         for it in range(1, max_iter + 1):  # SQP iterations
             J, Gs = d["J"], d["dJ_ds"]
+            if not (np.isfinite(J).all() and np.isfinite(Gs).all() and np.isfinite(d["H"]).all()):
+                status = "Invalid_Number_Detected"
+                break
             phi = float(J.max())
+            scale = max(1.0, abs(phi))
             H = _convexify(d["H"][0] if S == 1 else (mu @ d["H"].reshape(S, -1)).reshape(n, n))
             Hq[:n, :n] = H
             Aq[:, :n] = Gs
-            big = 1e3 * (1.0 + abs(phi))   # tau is bounded only to keep the QP's box finite
+            big = 1e3 * scale   # tau is bounded only to keep the QP's box finite
             np.subtract(lb, s, out=lbx[:n])
             np.subtract(ub, s, out=ubx[:n])
             lbx[n], ubx[n] = -big, big
-            sol = qp.solve(Hq, g, Aq, lba, phi - J, lbx, ubx)
+            qp_args = (Hq, g, Aq, lba, phi - J, lbx, ubx)
+            sol = qp.solve(*qp_args)
+            delta = decrease = None
+            for attempt in ("daqp", "qrqp"):
+                if sol is None:
+                    break
+                delta, lam = sol[0][:n], np.abs(sol[1])
+                # The model's change, from delta (tau itself is only as exact as the QP tolerance).
+                tau = float(np.max(J - phi + Gs @ delta))
+                model_change = tau + 0.5 * float(delta @ H @ delta)
+                decrease = max(-model_change, 0.0)
+                # A QP answer that predicts an increase (delta = 0 predicts none), or one about
+                # to certify convergence, is checked against the QP's optimality conditions and
+                # redone by QRQP if they fail.
+                doubtful = model_change > 1e-9 * scale or decrease <= tol * scale
+                if attempt == "qrqp" or not doubtful or \
+                        qp.kkt_residual(Hq, g, Aq, sol[0], sol[1], lba, phi - J, lbx, ubx) <= 1e-7 * scale:
+                    break
+                sol = qp.solve(*qp_args, solver="qrqp")
             if sol is None:
                 status = "QP_Failed"
                 break
-            delta, lam = sol[0][:n], np.abs(sol[1])
-            # The model's change, from delta (tau itself is only as exact as the QP tolerance).
-            tau = float(np.max(J - phi + Gs @ delta))
-            decrease = max(-(tau + 0.5 * float(delta @ H @ delta)), 0.0)
-            if decrease <= tol * max(1.0, abs(phi)):
+            if decrease <= tol * scale:
                 ok, status = True, "Solve_Succeeded"
                 break
             if lam.sum() > 0:
                 mu = lam / lam.sum()
-            alpha = 1.0
-            while True:  # backtracking on phi (Armijo with the model's first-order change tau)
+            alpha, accepted = 1.0, False
+            while alpha >= MIN_STEP:  # backtracking on phi (Armijo with the model's first-order change tau)
                 trial = np.clip(s + alpha * delta, lb, ub)
                 Jt, Xt = model.costs(trial, A, ctx)
-                if float(Jt.max()) <= phi + ARMIJO * alpha * min(tau, 0.0) or alpha < MIN_STEP:
+                if float(Jt.max()) <= phi + ARMIJO * alpha * min(tau, 0.0):
+                    accepted = True
                     break
                 alpha *= 0.5
-            if alpha < MIN_STEP:
-                ok = decrease <= 1e-6 * max(1.0, abs(phi))   # stalled at rounding level: acceptable
+            if not accepted:
+                ok = decrease <= 1e-6 * scale   # stalled at rounding level: acceptable
                 status = "Solved_To_Acceptable_Level" if ok else "Line_Search_Failed"
                 break
             s = trial

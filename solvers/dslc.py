@@ -595,7 +595,8 @@ class DSLCController(Controller):
 
     # ------------------------------------------------------------------ learning
     def _kernel_step(self, t: float):
-        """Addresses (neighbours int64, mask float, params float), C-contiguous, at time t.
+        """((neighbours int64, mask float, params float) addresses, C-contiguous, at time t;
+        the objects that own them, to be held while the addresses are used).
 
         Cached by array identity (the arrays are kept alive with their address): ``ndarray.ctypes``
         costs ~1-2 us, three per step.
@@ -614,10 +615,13 @@ class DSLCController(Controller):
             if len(self._kparams) > 64:
                 self._kparams.clear()
             par = self._kparams[id(params)] = (params, held, held.ctypes.data)
-        return hit[3], hit[4], par[2]
+        return (hit[3], hit[4], par[2]), (hit, par)
 
     def _learning_pass_kernel(self, t0: float, x0: np.ndarray) -> None:
-        steps = [self._kernel_step(t0 + k * self.T) for k in range(self.N + 1)]
+        # The arrays behind the addresses are held for the whole pass: the caches may be
+        # cleared (more than 64 keys) while the steps are being collected.
+        held = [self._kernel_step(t0 + k * self.T) for k in range(self.N + 1)]
+        steps = [h[0] for h in held]
         # Updated in place when already C-contiguous float64 (no copy; the numpy path rebinds).
         Wc, Ws, Wa = (np.ascontiguousarray(w, float) for w in (self.Wc, self.Ws, self.Wa))
         from solvers.dslc_kernel import learning_pass

@@ -248,8 +248,9 @@ def test_compiled_kernel_equals_reference_path():
 
 def test_epigraph_sqp_matches_ipopt_epigraph():
     """The SQP's defence minimises the scenario maximum: its value equals IPOPT's solution of
-    the multiple-shooting epigraph NLP (same scenarios, tol 1e-10), and the returned
-    certificate (predicted decrease) is below the tolerance it was given."""
+    the multiple-shooting epigraph NLP (same scenarios; IPOPT at the controller's tol 1e-8,
+    status checked) to 1e-7 relative, the returned certificate (predicted decrease) is below
+    the tolerance it was given, and no random feasible perturbation does better."""
     p, c, loc, theta = _attacked_instance(2)
     N = c.N
     rng = np.random.default_rng(7)
@@ -261,6 +262,7 @@ def test_epigraph_sqp_matches_ipopt_epigraph():
     nlp = loc.epigraph(S)
     sol = nlp(x0=np.zeros(2 * N + 4 * N * S + 1), p=np.r_[theta, A.ravel()], lbx=c._epi_bounds(S)[0],
               ubx=c._epi_bounds(S)[1], lbg=np.r_[np.zeros(4 * N * S), np.full(S, -np.inf)], ubg=0.0)
+    assert nlp.stats()["success"]
     gamma_ipopt = float(np.asarray(sol["x"]).ravel()[-1])
     gamma_sqp = max(float(loc.cost(r["s"], a, theta)) for a in A)
     assert gamma_sqp == pytest.approx(gamma_ipopt, rel=1e-7)
@@ -277,8 +279,15 @@ def test_nlp_solver_keeps_the_ipopt_epigraph():
     p = Problem(robots=2, timing=Timing(duration=0.25), attack=AttackSpec(model="linear", probability=0.5))
     c = make_controller("drmpc", solver="nlp")
     traj = simulate(p, c, np.random.default_rng(4))
-    assert traj.status == "ok" and c.summary()["solver_failures"] == 0
-    assert c.local.kernel_used in ("c", "numpy")
+    s = c.summary()
+    assert traj.status == "ok" and s["solver_failures"] == 0
+    # the NLP path: no SQP certificate recorded, no SQP built, the manifest says which formulation
+    assert s["epigraph_residual_max"] == 0.0 and not c.local.has_sqp
+    assert c.manifest()["formulation"].startswith("scenario epigraph (one NLP per step)")
+    auto = make_controller("drmpc")
+    simulate(p, auto, np.random.default_rng(4))
+    assert auto.local.has_sqp and auto.manifest()["formulation"].startswith("scenario epigraph by condensed")
+    assert auto.summary()["epigraph_residual_max"] > 0.0
     with pytest.raises(ConfigError, match="controller.drmpc.kernel"):
         make_controller("drmpc", kernel="fortran")
 
@@ -316,3 +325,22 @@ def test_attacked_forced_failure_is_recorded():
     n = p.timing.n_control
     assert traj.status == "ok" and c.summary()["solver_failures"] == n * 2
     np.testing.assert_array_equal(traj.u_s, 0.0)
+
+
+def test_compiled_and_reference_kernels_give_the_same_closed_loop():
+    """Three robots (predictions exchanged), attacked: the compiled kernel and the reference
+    evaluation (CasADi + numpy) give the same inputs and the same exchanged predictions for
+    every robot (each robot's own, not one robot's copied to all)."""
+    p = Problem(robots=3, timing=Timing(duration=0.2), attack=AttackSpec(model="linear", probability=0.5))
+    runs = {}
+    for kernel in ("auto", "casadi"):
+        c = make_controller("drmpc", kernel=kernel)
+        traj = simulate(p, c, np.random.default_rng(9))
+        runs[kernel] = (traj.u_s, c.plan_x.copy(), c.local.kernel_used)
+    if runs["auto"][2] != "c":
+        pytest.skip("compiled kernel unavailable here")
+    assert runs["casadi"][2] == "numpy"
+    np.testing.assert_allclose(runs["auto"][0], runs["casadi"][0], rtol=1e-7, atol=1e-9)
+    np.testing.assert_allclose(runs["auto"][1], runs["casadi"][1], rtol=1e-7, atol=1e-9)
+    plans = runs["casadi"][1]
+    assert not np.allclose(plans[0], plans[1])   # distinct robots, distinct predictions

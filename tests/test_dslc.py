@@ -467,3 +467,30 @@ def test_c_kernel_unsupported_configuration_uses_numpy():
     with pytest.warns(RuntimeWarning, match="integrator='rk4'"):
         c.reset(Problem(robots=2), np.random.default_rng(0))
     assert c.kernel_used == "numpy"
+
+
+def test_c_kernel_survives_parameter_cache_eviction():
+    """A reference whose speed changes at every grid time gives more than 64 distinct model
+    parameters within a few passes, so the parameter caches are cleared while a pass collects
+    its steps; the kernel must still read the right arrays (it holds them for the pass):
+    the weights after 60 control steps (81 grid times) equal the numpy path's."""
+    from workbench.model import error_state
+
+    ref = Reference(kind="segments", speed=1.0, segments=((100.0, 0.0, 0.3),))
+    p = Problem(robots=3, reference=ref, timing=Timing(duration=3.0),
+                attack=AttackSpec(model="linear", probability=0.5))
+    _kernel_or_skip(p)
+    out = {}
+    for kernel in ("numpy", "c"):
+        c = make_controller("dslc", kernel=kernel, init="random")
+        c.reset(p, np.random.default_rng(0))
+        q = p.initial_state(np.random.default_rng(1))
+        for step in range(60):
+            t = step * p.timing.control_interval
+            coupling = p.coupling(t)
+            x = error_state(q, p.reference.sample(t).q, coupling, p.convention)
+            c.act(Observation(t, step, x, coupling.gather(x), p.model_parameters(t), coupling, p.beta))
+        assert c._param_cache and len(c._param_cache) <= 65
+        out[kernel] = (c.Wc.copy(), c.Ws.copy(), c.Wa.copy())
+    for a, b in zip(out["numpy"], out["c"]):
+        np.testing.assert_allclose(b, a, rtol=1e-10, atol=1e-12)

@@ -65,3 +65,23 @@ def test_drmpc_falls_back_to_casadi_without_a_compiler(tmp_path, monkeypatch):
         assert traj.status == "ok" and c.summary()["solver_failures"] == 0
     finally:
         drmpc._CACHE.clear()
+
+
+def test_fallback_directory_trusted_only_if_private(tmp_path):
+    """The fallback cache lives in the world-writable temporary directory: a library there is
+    loaded only if the directory is this user's and nobody else can write to it."""
+    from workbench.native import _private
+
+    d = tmp_path / "cache"
+    d.mkdir()
+    d.chmod(0o700)
+    assert _private(d)
+    d.chmod(0o777)
+    assert not _private(d)          # anyone could have planted a library
+    d.chmod(0o720)
+    assert not _private(d)          # group-writable
+    (tmp_path / "file").write_text("")
+    assert not _private(tmp_path / "file") and not _private(tmp_path / "missing")
+    link = tmp_path / "link"
+    link.symlink_to(d)
+    assert not _private(link)       # lstat: a symlink is not the directory

@@ -27,6 +27,7 @@ speed (it is partially observed).
 from __future__ import annotations
 
 from dataclasses import dataclass
+import threading
 from functools import lru_cache
 
 import casadi as ca
@@ -207,15 +208,15 @@ class ErrorModel:
 
     def f(self, x_n: np.ndarray, params: np.ndarray) -> np.ndarray:
         """Drift of every robot: x_N [M, n], params [M, 2K + 3] -> f [M, 4]."""
-        return _evaluator(self, "drift", x_n.shape[0])(x_n, params)
+        return _evaluator(self, "drift", x_n.shape[0], threading.get_ident())(x_n, params)
 
     def g(self, x_n: np.ndarray, params: np.ndarray) -> np.ndarray:
         """Input matrices of every robot: -> g [M, 4, 2]."""
-        return _evaluator(self, "input_matrix", x_n.shape[0])(x_n, params).transpose(0, 2, 1)
+        return _evaluator(self, "input_matrix", x_n.shape[0], threading.get_ident())(x_n, params).transpose(0, 2, 1)
 
     def xdot(self, x_n: np.ndarray, u: np.ndarray, params: np.ndarray) -> np.ndarray:
         """dx_i/dt of every robot: x_N [M, n], u [M, 2], params -> [M, 4]."""
-        return _evaluator(self, "dynamics", x_n.shape[0])(x_n, u, params)
+        return _evaluator(self, "dynamics", x_n.shape[0], threading.get_ident())(x_n, u, params)
 
     def linearise(self, params: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """A_{N_i} [M, 4, n] and B_i [M, 4, 2] of every robot at the origin."""
@@ -250,5 +251,7 @@ class _BatchEvaluator:
 
 
 @lru_cache(maxsize=64)
-def _evaluator(model: ErrorModel, name: str, m: int) -> _BatchEvaluator:
+def _evaluator(model: ErrorModel, name: str, m: int, thread: int) -> _BatchEvaluator:
+    # One per thread: the evaluator's buffers are reused by every call (threads of one Dask
+    # worker would otherwise overwrite each other's inputs).
     return _BatchEvaluator(getattr(model, name), m)

@@ -18,9 +18,12 @@ from __future__ import annotations
 
 import hashlib
 import os
+import platform
 import shutil
+import stat
 import subprocess
 import tempfile
+from functools import lru_cache
 from pathlib import Path
 
 #: Default flags: no fast-math and no FMA contraction, so every sum keeps its written order.
@@ -40,11 +43,38 @@ def cache_dir() -> Path:
     return Path(xdg) / "dslc-workbench" / "kernels"
 
 
+def _private(folder: Path) -> bool:
+    """Whether ``folder`` is a directory owned by this user and writable by nobody else.
+
+    The fallback directory lives in the world-writable temporary directory, whose names anyone
+    can take: a library found there is loaded only if nobody else could have put it there."""
+    try:
+        st = folder.lstat()
+    except OSError:
+        return False
+    return stat.S_ISDIR(st.st_mode) and st.st_uid == os.getuid() and not st.st_mode & 0o022
+
+
+@lru_cache(maxsize=8)
+def _compiler_identity(exe: str) -> str:
+    """Target triple and version of the compiler (enter the cache key: a home directory shared by
+    hosts of different architectures or compilers must not hand one host's library to another)."""
+    parts = [platform.machine()]
+    for flag in ("-dumpmachine", "-dumpfullversion"):
+        try:
+            done = subprocess.run([exe, flag], capture_output=True, text=True, timeout=30)
+            parts.append(done.stdout.strip())
+        except (OSError, subprocess.SubprocessError):
+            parts.append("?")
+    return " ".join(parts)
+
+
 def compile_library(source: str, *, flags=DEFAULT_FLAGS, cc: str | None = None, prefix: str = "lib",
                     libs: tuple[str, ...] = ("-lm",)) -> Path:
     """Compile C ``source`` into a shared library (cached by sha256); return its path.
 
-    ``flags`` go before the source, ``libs`` (link libraries) after it; both enter the cache key.
+    ``flags`` go before the source, ``libs`` (link libraries) after it; both enter the cache
+    key, with the compiler's path, target and version and the machine architecture.
 
     Raises
     ------
@@ -52,9 +82,21 @@ def compile_library(source: str, *, flags=DEFAULT_FLAGS, cc: str | None = None, 
         No compiler (``$CC`` or ``gcc`` not found), no writable cache, or the build failed.
     """
     cc = cc or os.environ.get("CC") or "gcc"
-    digest = hashlib.sha256("\0".join((cc, " ".join(flags), " ".join(libs), source)).encode()).hexdigest()[:24]
-    for folder in (cache_dir(), Path(tempfile.gettempdir()) / f"dslc-kernels-{os.getuid()}"):
+    exe = shutil.which(cc)
+    if exe is None:
+        raise CompilerUnavailable(f"C compiler {cc!r} not found (set $CC or install gcc)")
+    key = "\0".join((exe, _compiler_identity(exe), " ".join(flags), " ".join(libs), source))
+    digest = hashlib.sha256(key.encode()).hexdigest()[:24]
+    fallback = Path(tempfile.gettempdir()) / f"dslc-kernels-{os.getuid()}"
+    for folder in (cache_dir(), fallback):
         lib = folder / f"{prefix}_{digest}.so"
+        if folder == fallback:
+            try:
+                folder.mkdir(mode=0o700, exist_ok=True)
+            except OSError:
+                continue
+            if not _private(folder):
+                continue
         if lib.exists():
             return lib
         try:
@@ -66,9 +108,6 @@ def compile_library(source: str, *, flags=DEFAULT_FLAGS, cc: str | None = None, 
             continue
     else:
         raise CompilerUnavailable("no writable cache directory for compiled code")
-    exe = shutil.which(cc)
-    if exe is None:
-        raise CompilerUnavailable(f"C compiler {cc!r} not found (set $CC or install gcc)")
     with tempfile.TemporaryDirectory(dir=folder) as tmp:
         src, out = Path(tmp) / "code.c", Path(tmp) / "code.so"
         src.write_text(source)
@@ -78,7 +117,8 @@ def compile_library(source: str, *, flags=DEFAULT_FLAGS, cc: str | None = None, 
         except (OSError, subprocess.SubprocessError) as exc:
             raise CompilerUnavailable(f"C compiler {cc!r} failed to run: {exc}") from None
         if done.returncode != 0 or not out.exists():
-            msg = (done.stderr or done.stdout).strip().splitlines()
-            raise CompilerUnavailable(f"C compiler {cc!r} failed: {msg[0] if msg else 'no output'}")
+            lines = (done.stderr or done.stdout).strip().splitlines()
+            first = next((ln for ln in lines if "error" in ln.lower()), lines[0] if lines else "no output")
+            raise CompilerUnavailable(f"C compiler {cc!r} failed: {first.strip()}")
         os.replace(out, lib)  # atomic: concurrent builders write the same bytes
     return lib
