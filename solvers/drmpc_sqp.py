@@ -185,6 +185,40 @@ _EVAL_C = r"""
    Q [n, n]; Rs, Ra [2, 2]; L0 [6, 6].  Outputs: J [S]; X [S, N+1, 4]; (order >= 1) dJds, dJda
    [S, 2N]; (order 2) H [S, 2N, 2N].  Generated blocks are column-major: A_k [4, 4], B_k [4, 2],
    D_k [36, 4] (column c = vec of Hess F_c). */
+/* out[a][j] = sum_b M[a rs + b cs] S[b][j], a, b < 4, j < cols (rows of length m).  Written
+   as axpy row updates (no reductions) so that the compiler vectorises them without
+   reassociation. */
+__attribute__((optimize("O3")))
+static void left4(double* restrict out, const double* M, long long rs, long long cs, const double* restrict S,
+                  long long m, long long cols) {
+    long long a, b, j;
+    for (a = 0; a < 4; a++) {
+        double* oa = out + a * m;
+        for (j = 0; j < cols; j++) oa[j] = 0.0;
+        for (b = 0; b < 4; b++) {
+            const double coef = M[a * rs + b * cs];
+            const double* sb = S + b * m;
+            for (j = 0; j < cols; j++) oa[j] += coef * sb[j];
+        }
+    }
+}
+
+/* H[i][j] += sum_a S[a][i] LS[a][j] for i < rows, i <= j < cols: the upper triangle only. */
+__attribute__((optimize("O3")))
+static void upper_add(double* restrict H, const double* restrict S, const double* restrict LS, long long m,
+                      long long rows, long long cols) {
+    long long a, i, j;
+    for (a = 0; a < 4; a++) {
+        const double* sa = S + a * m;
+        const double* la = LS + a * m;
+        for (i = 0; i < rows; i++) {
+            const double coef = sa[i];
+            double* hi = H + i * m;
+            for (j = i; j < cols; j++) hi[j] += coef * la[j];
+        }
+    }
+}
+
 /* O3 for this function only: its row updates vectorise (with alias checks) at -O3, not at the
    -O2 that keeps the generated code's compile time short. */
 __attribute__((optimize("O3")))
@@ -236,62 +270,26 @@ static void drmpc_condense(long long N, long long K4, const double* X, const dou
                 for (c = 0; c < 4; c++) acc += l1[c] * Dk[c * 36 + (i % 6) * 6 + i / 6];
                 L[i] = acc;
             }
-            /* H += S_k^T Lxx S_k + cross terms + Lvv, as row updates (axpy over j, no
-               reductions) so that the compiler vectorises them without reassociation. */
+            /* H += S_k^T Lxx S_k + S_k^T Lxv E_k (+ transpose, by the mirroring) + Lvv */
+            left4(LS, L, 6, 1, Sk, m, q);
             for (a = 0; a < 4; a++) {
-                double* la = LS + a * m;
-                for (j = 0; j < q; j++) la[j] = 0.0;
-                for (b = 0; b < 4; b++) {
-                    const double coef = L[a * 6 + b];
-                    const double* sb = Sk + b * m;
-                    for (j = 0; j < q; j++) la[j] += coef * sb[j];
-                }
-                la[q] = L[a * 6 + 4];
-                la[q + 1] = L[a * 6 + 5];
+                LS[a * m + q] = L[a * 6 + 4];
+                LS[a * m + q + 1] = L[a * 6 + 5];
             }
-            for (a = 0; a < 4; a++) {
-                const double* sa = Sk + a * m;
-                const double* la = LS + a * m;
-                for (i = 0; i < q; i++) {   /* upper triangle only; mirrored at the end */
-                    const double coef = sa[i];
-                    double* hi = Hs + i * m;
-                    for (j = i; j < q + 2; j++) hi[j] += coef * la[j];
-                }
-            }
+            upper_add(Hs, Sk, LS, m, q, q + 2);
             for (v = 0; v < 2; v++)
                 for (w = v; w < 2; w++) Hs[(q + v) * m + q + w] += L[(4 + v) * 6 + 4 + w];
-            /* S_{k+1} = A_k S_k + B_k E_k */
+            /* S_{k+1} = A_k S_k + B_k E_k (A_k column-major) */
+            left4(Sn, Ab + k * 16, 1, 4, Sk, m, q);
             for (a = 0; a < 4; a++) {
-                double* na = Sn + a * m;
-                for (j = 0; j < m; j++) na[j] = 0.0;
-                for (c = 0; c < 4; c++) {
-                    const double coef = Ab[k * 16 + c * 4 + a];
-                    const double* sc = Sk + c * m;
-                    for (j = 0; j < q; j++) na[j] += coef * sc[j];
-                }
-                for (v = 0; v < 2; v++) na[q + v] = Bb[k * 8 + v * 4 + a];
+                for (j = q + 2; j < m; j++) Sn[a * m + j] = 0.0;
+                for (v = 0; v < 2; v++) Sn[a * m + q + v] = Bb[k * 8 + v * 4 + a];
             }
             { double* t = Sk; Sk = Sn; Sn = t; }
         }
         /* terminal: S_N^T (P + P^T) S_N */
-        for (a = 0; a < 4; a++) {
-            double* la = LS + a * m;
-            for (j = 0; j < m; j++) la[j] = 0.0;
-            for (b = 0; b < 4; b++) {
-                const double coef = P2[a * 4 + b];
-                const double* sb = Sk + b * m;
-                for (j = 0; j < m; j++) la[j] += coef * sb[j];
-            }
-        }
-        for (a = 0; a < 4; a++) {
-            const double* sa = Sk + a * m;
-            const double* la = LS + a * m;
-            for (i = 0; i < m; i++) {
-                const double coef = sa[i];
-                double* hi = Hs + i * m;
-                for (j = i; j < m; j++) hi[j] += coef * la[j];
-            }
-        }
+        left4(LS, P2, 4, 1, Sk, m, m);
+        upper_add(Hs, Sk, LS, m, m, m);
         for (i = 0; i < m; i++)
             for (j = 0; j < i; j++) Hs[i * m + j] = Hs[j * m + i];
     }

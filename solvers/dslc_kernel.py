@@ -176,6 +176,25 @@ static inline __attribute__((always_inline)) vd vquad(const vd* x, const double*
 }
 
 /* x_N of the B robots of block bk from the blocked states x [nblk][4][B] -> o [n][B]. */
+/* One policy's two outputs for a block: raw W' phi and clipped to the box, stored at raw and
+   clipped (rows of B lanes) and returned clipped.  Shared by the actor and the attacker. */
+static inline __attribute__((always_inline)) void policy_block(const double* w, const double* ph, const double* box,
+                                                               double* raw, double* clipped, vd* c0, vd* c1) {
+    long long f;
+    vd v0 = bc(0.0), v1 = bc(0.0);
+    for (f = 0; f < NN; f++) {
+        vd p = LD(ph + f * B);
+        v0 += p * LD(w + (f * 2) * B);
+        v1 += p * LD(w + (f * 2 + 1) * B);
+    }
+    ST(raw, v0);
+    ST(raw + B, v1);
+    *c0 = VCLIP(v0, box[0]);
+    *c1 = VCLIP(v1, box[1]);
+    ST(clipped, *c0);
+    ST(clipped + B, *c1);
+}
+
 static inline void gather_block(long long M, long long bk, const double* x, const long long* nb, const double* mask,
                                 double* o) {
     long long r, s, c;
@@ -275,35 +294,10 @@ double dslc_step(long long M, long long k, void** ptr) {
             }
         }
         vd u0, u1;
-        {
-            const double* w = Ws + bk * NN * 2 * B;
-            vd v0 = bc(0.0), v1 = bc(0.0);
-            for (f = 0; f < NN; f++) {
-                vd p = LD(ps + f * B);
-                v0 += p * LD(w + (f * 2) * B);
-                v1 += p * LD(w + (f * 2 + 1) * B);
-            }
-            ST(sc + S_USR * B, v0);
-            ST(sc + (S_USR + 1) * B, v1);
-            u0 = VCLIP(v0, bs[0]);
-            u1 = VCLIP(v1, bs[1]);
-            ST(sc + S_USC * B, u0);
-            ST(sc + (S_USC + 1) * B, u1);
-        }
+        policy_block(Ws + bk * NN * 2 * B, ps, bs, sc + S_USR * B, sc + S_USC * B, &u0, &u1);
         if (att) {
-            const double* w = Wa + bk * NN * 2 * B;
-            vd v0 = bc(0.0), v1 = bc(0.0), be = LD(beta + bk * B);
-            for (f = 0; f < NN; f++) {
-                vd p = LD(pa + f * B);
-                v0 += p * LD(w + (f * 2) * B);
-                v1 += p * LD(w + (f * 2 + 1) * B);
-            }
-            ST(sc + S_UAR * B, v0);
-            ST(sc + (S_UAR + 1) * B, v1);
-            v0 = VCLIP(v0, ba[0]);
-            v1 = VCLIP(v1, ba[1]);
-            ST(sc + S_UAC * B, v0);
-            ST(sc + (S_UAC + 1) * B, v1);
+            vd v0, v1, be = LD(beta + bk * B);
+            policy_block(Wa + bk * NN * 2 * B, pa, ba, sc + S_UAR * B, sc + S_UAC * B, &v0, &v1);
             u0 = u0 + be * v0;
             u1 = u1 + be * v1;
         }
