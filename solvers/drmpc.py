@@ -123,8 +123,9 @@ horizon when a C compiler works, ``kernel``), the Lagrangian-weighted Hessian, a
 stopping when the QP predicts a decrease below ``tol`` times the cost scale (recorded per
 solve as ``epigraph_residual``).  A solve it does not finish (iteration limit, line search)
 is retried with IPOPT on the multiple-shooting NLP.  Measured on this project's 2-core machine
-(``tests``-size runs, beta 0.5, linear attack): 3.3-4.5 ms median per robot per step for 2-6
-robots against 14-20 ms for ``"nlp"``; without attack 0.9 ms against 2.2 ms.
+(``workbench run --controller drmpc --robots M --beta 0.5 --attack linear --duration 10``,
+M = 2, 4, 6): 2.7-3.5 ms median per robot per step (about 6 QPs) against 13-17 ms for
+``"nlp"``; without attack 0.7-0.8 ms against 1.6 ms.
 
 ``solver="nlp"`` (the previous default): the defender's best response with CasADi
 ``sqpmethod`` + ``qrqp`` (exact Hessian; ~2 iterations warm), the epigraph and the attacker's
