@@ -603,10 +603,12 @@ class DRMPCController(Controller):
         dict (IPOPT iterations, status, saddle gap, best-response rounds, converged).
         """
         loc, N = self.local, self.N
-        zeros_x = np.zeros(4 * N)
-        iters, status, ok = 0, "Solve_Succeeded", True
         attack_on = beta_i > 0 and not self.attack_box_zero
         d = dict(duals)
+        if self.method == "scenario" and self.solver == "auto":
+            return self._solve_sqp(theta, attack_on, s, a, d, scenarios)
+        zeros_x = np.zeros(4 * N)
+        iters, status, ok = 0, "Solve_Succeeded", True
 
         def run(solver, u0, X0, p, bounds, lam_u, lam_g):
             nonlocal iters, status, ok
@@ -628,8 +630,6 @@ class DRMPCController(Controller):
                     float(sol["f"]))
 
         gap, rounds, S = 0.0, 0, 0
-        if self.method == "scenario" and self.solver == "auto":
-            return self._solve_sqp(theta, attack_on, s, a, X, d, scenarios, run)
         if attack_on and self.method == "scenario":
             s, a, X, d, scenarios, info = self._solve_scenario(theta, s, a, X, d, scenarios, run, lambda: (ok, status))
             info["iterations"] += iters   # those of the defence solves made through run()
@@ -657,23 +657,12 @@ class DRMPCController(Controller):
             # Phase 2: epigraph exchange over attack scenarios (no saddle point: true min-max).
             for rounds in range(rounds + 1, rounds + 1 + (0 if done or not ok else self.game_iterations)):
                 S = len(A)
-                solver = loc.epigraph(S)
-                kw = {"x0": np.r_[s, np.concatenate(XA), max(float(loc.cost(s, A[0], theta)), 0.0)],
-                      "p": np.r_[theta, np.concatenate(A)], "lbx": self._epi_bounds(S)[0], "ubx": self._epi_bounds(S)[1],
-                      "lbg": np.r_[np.zeros(4 * N * S), np.full(S, -np.inf)], "ubg": 0.0}
-                if self.warm_start and epi is not None and epi[0] == S:
-                    kw["lam_x0"], kw["lam_g0"] = epi[1], epi[2]
-                sol = solver(**kw)
-                st = solver.stats()
-                iters += max(int(st.get("iter_count", 0)), 0)
-                if not _succeeded(st):
-                    ok, status = False, st["return_status"]
+                e = self._epigraph_nlp(theta, s, A, XA, epi)
+                iters += e["iterations"]
+                if e["status"] is not None:
+                    ok, status = False, e["status"]
                     break
-                z = np.asarray(sol["x"]).ravel()
-                s, gamma = z[:2 * N], z[-1]
-                XA = list(z[2 * N:-1].reshape(S, 4 * N))
-                Js = np.asarray(sol["g"]).ravel()[4 * N * S:] + gamma                     # J(s, a_j)
-                epi = (S, np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_g"]).ravel())
+                s, gamma, XA, Js, epi = e["s"], e["gamma"], e["XA"], e["J"], e["duals"]
                 # Re-maximise over the attack given s, from the worst scenario.
                 w = int(np.argmax(Js))
                 a, X, d["la"], d["ga"], f_a = run(loc.attack, A[w], XA[w], np.r_[theta, s], self.bounds_a, d["la"], d["ga"])
@@ -697,7 +686,7 @@ class DRMPCController(Controller):
                 "converged": (not attack_on) or (ok and gap <= self.gap_tol), "scenarios": S}
         return s, a, X, d, scenarios, info
 
-    def _solve_sqp(self, theta, attack_on, s, a, X, d, scenarios, run):
+    def _solve_sqp(self, theta, attack_on, s, a, d, scenarios):
         """Scenario method with the exact-Hessian SQP (``solver="auto"``; solvers/drmpc_sqp.py).
 
         Same game as :meth:`_solve_scenario` (carried scenarios, epigraph, re-maximisation,
@@ -738,9 +727,7 @@ class DRMPCController(Controller):
                       "ubx": self.bounds_s[1], "lbg": 0.0, "ubg": 0.0}
             else:
                 solver = loc.epigraph(S)
-                kw = {"x0": np.r_[s, np.concatenate(XA), float(r["J"].max())], "p": np.r_[theta, np.concatenate(A)],
-                      "lbx": self._epi_bounds(S)[0], "ubx": self._epi_bounds(S)[1],
-                      "lbg": np.r_[np.zeros(4 * N * S), np.full(S, -np.inf)], "ubg": 0.0}
+                kw = self._epigraph_args(theta, s, A, XA, float(r["J"].max()))
             sol = solver(**kw)
             st = solver.stats()
             iters += max(int(st.get("iter_count", 0)), 0)
@@ -857,25 +844,12 @@ class DRMPCController(Controller):
                 XA = [X1]
                 U, Jv, J0 = self._ascent(theta, s, A[0][:, None])
             else:
-                U = None
-            solver = loc.epigraph(S) if S > 1 else None
-            kw = {} if S == 1 else {"x0": np.r_[s, np.concatenate(XA), 0.0], "p": np.r_[theta, np.concatenate(A)],
-                  "lbx": self._epi_bounds(S)[0], "ubx": self._epi_bounds(S)[1],
-                  "lbg": np.r_[np.zeros(4 * N * S), np.full(S, -np.inf)], "ubg": 0.0}
-            if S > 1:
-                kw["x0"][-1] = max(float(loc.cost(s, A[0], theta)), 0.0)
-                if self.warm_start and epi is not None and epi[0] == S:
-                    kw["lam_x0"], kw["lam_g0"] = epi[1], epi[2]
-                sol = solver(**kw)
-                st = solver.stats()
-                iters += max(int(st.get("iter_count", 0)), 0)
-                if not _succeeded(st):
-                    ok, status = False, st["return_status"]
+                e = self._epigraph_nlp(theta, s, A, XA, epi)
+                iters += e["iterations"]
+                if e["status"] is not None:
+                    ok, status = False, e["status"]
                     break
-                z = np.asarray(sol["x"]).ravel()
-                s = z[:2 * N]
-                XA = list(z[2 * N:-1].reshape(S, 4 * N))
-                epi = (S, np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_g"]).ravel())
+                s, XA, epi = e["s"], e["XA"], e["duals"]
                 U, Jv, J0 = self._ascent(theta, s, np.stack(A, axis=1))
             gamma, w = float(J0.max()), int(np.argmax(Jv))
             gap = float(Jv[w]) - gamma      # >= 0: the ascent never lowers J
@@ -912,6 +886,38 @@ class DRMPCController(Controller):
             lg = np.r_[_shift(lg[:4 * N * S].reshape(S, N, 4), z).ravel(), lg[4 * N * S:]]
             epi = (S, lx, lg)
         return A, XA, epi
+
+    def _epigraph_nlp(self, theta, s, A, XA, epi) -> dict:
+        """Solve the multiple-shooting epigraph NLP over the scenarios A (states XA) from s.
+
+        Returns ``iterations`` and ``status`` (None if it succeeded, else the solver's), and on
+        success ``s``, ``gamma``, ``XA``, ``J`` (= J(s, a_j)) and ``duals`` (S, lam_x, lam_g)."""
+        N, S = self.N, len(A)
+        solver = self.local.epigraph(S)
+        sol = solver(**self._epigraph_args(theta, s, A, XA, max(float(self.local.cost(s, A[0], theta)), 0.0), epi))
+        st = solver.stats()
+        out = {"iterations": max(int(st.get("iter_count", 0)), 0), "status": None}
+        if not _succeeded(st):
+            out["status"] = st["return_status"]
+            return out
+        z = np.asarray(sol["x"]).ravel()
+        gamma = z[-1]
+        out.update(s=z[:2 * N], gamma=gamma, XA=list(z[2 * N:-1].reshape(S, 4 * N)),
+                   J=np.asarray(sol["g"]).ravel()[4 * N * S:] + gamma,
+                   duals=(S, np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_g"]).ravel()))
+        return out
+
+    def _epigraph_args(self, theta, s, A, XA, gamma0: float, epi=None) -> dict:
+        """Call arguments of the S-scenario epigraph NLP from defence s, scenario attacks A and
+        their states XA, epigraph variable gamma0; its duals ``epi`` = (S, lam_x, lam_g) if
+        warm-starting them."""
+        N, S = self.N, len(A)
+        kw = {"x0": np.r_[s, np.concatenate(XA), gamma0], "p": np.r_[theta, np.concatenate(A)],
+              "lbx": self._epi_bounds(S)[0], "ubx": self._epi_bounds(S)[1],
+              "lbg": np.r_[np.zeros(4 * N * S), np.full(S, -np.inf)], "ubg": 0.0}
+        if self.warm_start and epi is not None and epi[0] == S:
+            kw["lam_x0"], kw["lam_g0"] = epi[1], epi[2]
+        return kw
 
     def _epi_bounds(self, S: int):
         if S not in self._epi_box:

@@ -75,32 +75,14 @@ import casadi as ca
 import numpy as np
 from scipy.linalg import lapack
 
+from workbench.model import BufferedFunction
+
 #: Weight of tau^2 / 2 in the QP (DAQP needs H > 0; tau is O(the decrease), so negligible).
 TAU_WEIGHT = 1e-9
 #: Armijo fraction and smallest step of the backtracking line search.
 ARMIJO, MIN_STEP = 1e-4, 1e-6
 #: Smallest eigenvalue of the convexified QP Hessian relative to its largest.
 MIN_CURVATURE = 1e-8
-
-
-class Buffered:
-    """A CasADi Function evaluated in place on flat numpy buffers (column-major, dense)."""
-
-    def __init__(self, function: ca.Function):
-        self.function = function
-        self.inputs = [np.zeros(function.nnz_in(i)) for i in range(function.n_in())]
-        self.outputs = [np.zeros(function.nnz_out(i)) for i in range(function.n_out())]
-        self._buffer, self._eval = function.buffer()
-        for i, arr in enumerate(self.inputs):
-            self._buffer.set_arg(i, memoryview(arr))
-        for i, arr in enumerate(self.outputs):
-            self._buffer.set_res(i, memoryview(arr))
-
-    def __call__(self, *args) -> list[np.ndarray]:
-        for dst, src in zip(self.inputs, args):
-            dst[...] = np.ravel(src)
-        self._eval()
-        return self.outputs
 
 
 class DenseQP:
@@ -112,7 +94,7 @@ class DenseQP:
         sp = {"h": ca.Sparsity.dense(n, n), "a": ca.Sparsity.dense(m, n)}
         # primal_tol: DAQP's default 1e-6 would leave tau 1e-6 off its constraint; the model
         # change is recomputed from delta anyway (EpigraphSQP.solve).
-        self._daqp = Buffered(ca.conic("drmpc_qp_daqp", "daqp", sp,
+        self._daqp = BufferedFunction(ca.conic("drmpc_qp_daqp", "daqp", sp,
                                        {"error_on_fail": False, "daqp": {"primal_tol": 1e-10}}))
         self._qrqp = ca.conic("drmpc_qp_qrqp", "qrqp", sp, {"error_on_fail": False, "print_iter": False,
                                                               "print_header": False, "print_info": False})
@@ -483,7 +465,7 @@ class ScenarioModel:
         if f is None:
             base = self._fn[kind]
             mapped = base.map(count, [True, False, True], [False]) if kind == "rollout" else base.map(count)
-            f = self._mapped[key] = Buffered(mapped)
+            f = self._mapped[key] = BufferedFunction(mapped)
         return f(*args)
 
     def unpack(self, theta):
@@ -545,7 +527,7 @@ class ScenarioModel:
         if self.kernel == "c":
             out = self._eval(s, A, ctx, 0)
             return out["J"], out["X"]
-        # A copy: Buffered outputs are overwritten by the next call (and a caller keeps X).
+        # A copy: BufferedFunction outputs are overwritten by the next call (and a caller keeps X).
         X = self._call("rollout", S, s, A, ctx.theta)[0].reshape(S, N + 1, 4).copy()
         xn = np.concatenate([X[:, :N], ctx.nb_pad], axis=2)                         # [S, N, n]
         sk, ak = np.asarray(s, float).reshape(N, 2), A.reshape(S, N, 2)

@@ -143,17 +143,11 @@ def test_forced_solver_failure_is_recorded_and_handled(solver, iterations):
     np.testing.assert_array_equal(traj.u_s, 0.0)
 
 
-def test_options_validated():
-    with pytest.raises(ConfigError, match="controller.drmpc.bogus"):
-        make_controller("drmpc", bogus=1)
-    with pytest.raises(ConfigError, match="controller.drmpc.rounds"):
-        make_controller("drmpc", rounds=0)
-    with pytest.raises(ConfigError, match="controller.drmpc.model"):
-        make_controller("drmpc", model="quadratic")
-    with pytest.raises(ConfigError, match="controller.drmpc.method"):
-        make_controller("drmpc", method="kkt")
-    with pytest.raises(ConfigError, match="controller.drmpc.solver"):
-        make_controller("drmpc", solver="fmincon")
+@pytest.mark.parametrize("option, value", [("bogus", 1), ("rounds", 0), ("model", "quadratic"), ("method", "kkt"),
+                                           ("solver", "fmincon"), ("kernel", "fortran")])
+def test_options_validated(option, value):
+    with pytest.raises(ConfigError, match=f"controller.drmpc.{option}"):
+        make_controller("drmpc", **{option: value})
 
 
 def test_scenario_method_gap_bounds_suboptimality_at_paper_weights():
@@ -288,8 +282,6 @@ def test_nlp_solver_keeps_the_ipopt_epigraph():
     simulate(p, auto, np.random.default_rng(4))
     assert auto.local.has_sqp and auto.manifest()["formulation"].startswith("scenario epigraph by condensed")
     assert auto.summary()["epigraph_residual_max"] > 0.0
-    with pytest.raises(ConfigError, match="controller.drmpc.kernel"):
-        make_controller("drmpc", kernel="fortran")
 
 
 def test_unfinished_sqp_is_retried_with_ipopt(monkeypatch):

@@ -224,29 +224,45 @@ class ErrorModel:
         return np.array([np.asarray(a) for a, _ in out]), np.array([np.asarray(b) for _, b in out])
 
 
+class BufferedFunction:
+    """A CasADi Function evaluated in place on flat numpy buffers (column-major, nonzeros).
+
+    ``Function.buffer()`` evaluates without the per-call numpy -> DM conversion (which costs
+    several times a small evaluation).  The outputs are the same arrays at every call: copy
+    what must outlive the next one.  One instance belongs to one thread.
+    """
+
+    def __init__(self, function: ca.Function):
+        self.function = function
+        self.inputs = [np.zeros(function.nnz_in(i)) for i in range(function.n_in())]
+        self.outputs = [np.zeros(function.nnz_out(i)) for i in range(function.n_out())]
+        self._buffer, self._eval = function.buffer()
+        for i, arr in enumerate(self.inputs):
+            self._buffer.set_arg(i, memoryview(arr))
+        for i, arr in enumerate(self.outputs):
+            self._buffer.set_res(i, memoryview(arr))
+
+    def __call__(self, *args) -> list[np.ndarray]:
+        for dst, src in zip(self.inputs, args):
+            dst[...] = np.ravel(src)
+        self._eval()
+        return self.outputs
+
+
 class _BatchEvaluator:
-    """A CasADi Function mapped over M robots and evaluated in place on numpy buffers.
+    """A CasADi Function mapped over M robots, evaluated on numpy buffers.
 
     A C-contiguous [M, n] array has the memory of a column-major n x M matrix, which is what
-    ``Function.map(M)`` takes, so ``Function.buffer()`` evaluates it without the per-call
-    numpy -> DM conversion (which costs three times the evaluation itself).
+    ``Function.map(M)`` takes, so inputs are copied flat and outputs read back as [M, cols, rows].
     """
 
     def __init__(self, function: ca.Function, m: int):
-        mapped = function.map(m)
-        self._inputs = [np.zeros((m, function.size1_in(i) * function.size2_in(i))) for i in range(function.n_in())]
+        self._function = BufferedFunction(function.map(m))
         size = function.size_out(0)
-        self._output = np.zeros((m, size[1], size[0]))  # column-major blocks: [M, cols, rows]
-        self._buffer, self._eval = mapped.buffer()
-        for i, arr in enumerate(self._inputs):
-            self._buffer.set_arg(i, memoryview(arr))
-        self._buffer.set_res(0, memoryview(self._output))
+        self._shape = (m, size[1], size[0])  # column-major blocks: [M, cols, rows]
 
     def __call__(self, *args: np.ndarray) -> np.ndarray:
-        for dst, src in zip(self._inputs, args):
-            np.copyto(dst, src.reshape(dst.shape))
-        self._eval()
-        out = self._output.copy()
+        out = self._function(*args)[0].reshape(self._shape).copy()
         return out[:, 0, :] if out.shape[1] == 1 else out
 
 
