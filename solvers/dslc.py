@@ -752,6 +752,14 @@ class DSLCController(Controller):
             self.stability_violations += 1
         self.J_history.append((obs.t, J, bound))
 
+    def feedback(self, obs: Observation) -> np.ndarray | None:
+        """clip(W_s' phi_s(x_N)) at ``obs`` with the current weights (no learning, no counters);
+        ``None`` while the controller learns online (its policy then depends on its history)."""
+        if self.learning:
+            return None
+        _, us = self._outputs(self.actor_features, self.Ws, obs.x_n)
+        return np.clip(us, -self.box_s, self.box_s)
+
     def attack_action(self, x_n: np.ndarray) -> np.ndarray:
         """The learned attacker's input clip(W_a' phi_a(x_N)) [M, 2] (zeros for DRHRL)."""
         _, ua = self._outputs(self.attacker_features, self.Wa, x_n)

@@ -88,5 +88,9 @@ class LQRController(Controller):
             return -(K @ obs.x.ravel()).reshape(-1, 2)
         return -np.einsum("mij,mj->mi", K, obs.x)
 
+    def feedback(self, obs: Observation) -> np.ndarray:
+        """u_s = -K x (a state-feedback law: the same as :meth:`act`)."""
+        return self.act(obs)
+
     def manifest(self):
         return {"mode": self.mode}

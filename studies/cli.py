@@ -19,6 +19,7 @@ from . import options as O
 LAZY_COMMANDS = {
     "lmi": "studies.lmi_command:lmi",
     "train": "studies.train_command:train",
+    "train-attacker": "studies.attacker_command:train_attacker",
     "sweep": "studies.sweep:sweep",
     "study": "studies.named:study",
     "bench": "studies.bench:bench",

@@ -74,6 +74,11 @@ from workbench.io import json_default as _jsonable
 #: Columns of runs.csv, in order.
 RUN_COLUMNS = ("controller", "robots", "beta", "seed", "attack", "task", "IAE", "ITAE", "Jc", "completion_time",
                "compute_ms_median", "compute_ms_p90", "status", "diverged_at", "message")
+#: Columns of runs.csv taken from the controller's per-run ``summary()`` when it reports them
+#: (empty otherwise): the learners' initialisation and weight drift, DRMPC's solve quality.
+SUMMARY_COLUMNS = ("init", "drift_actor", "drift_critic", "drift_attacker", "unconverged_fraction",
+                   "ascent_gap_median", "ascent_gap_max")
+RUN_COLUMNS = RUN_COLUMNS + SUMMARY_COLUMNS
 #: Measured wall-time columns: the only ones of runs.csv that differ between repeated sweeps.
 TIMING_COLUMNS = ("compute_ms_median", "compute_ms_p90")
 #: Environment given to pool workers so that BLAS/OpenMP use one thread each.
@@ -778,7 +783,8 @@ def _record(c: Cell, res: dict, spec: SweepSpec) -> dict:
 
 
 def _row(rec: dict) -> dict:
-    return {k: rec.get(k) for k in RUN_COLUMNS}
+    extra = rec.get("extra") or {}
+    return {k: rec.get(k, extra.get(k, "" if k in SUMMARY_COLUMNS else None)) for k in RUN_COLUMNS}
 
 
 def write_outputs(rows: list[dict], out: Path) -> None:

@@ -75,6 +75,18 @@ class Controller:
         """Defence input u_s [M, 2] for the observation (the simulator clips it to its box)."""
         raise NotImplementedError
 
+    def feedback(self, obs: Observation) -> np.ndarray | None:
+        """The defence u_s [M, 2] the current policy gives at ``obs``, without side effects.
+
+        A state-feedback controller (a policy u_s = pi(x_{N_i}, params) that does not depend on
+        the controller's history) returns what :meth:`act` would return with learning off,
+        without learning, counting or warm-starting anything, so that an adversary can predict
+        it at predicted states.  Controllers whose input is not such a law (MPC with warm
+        starts, online learners while learning) return ``None``; an adversary then has to
+        predict the defence some other way (for example by holding the last applied input).
+        """
+        return None
+
     def learn(self, enabled: bool = True) -> None:
         """Switch online learning on or off (no-op for controllers that do not learn)."""
         self.learning = bool(enabled) and self.learns
