@@ -86,6 +86,8 @@ def read_toml(path) -> dict:
         raise ConfigError("config", f"{p} is not UTF-8 text") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError("config", f"{p} is not valid TOML ({exc})") from None
+    except RecursionError:  # tomllib recurses once per nesting level of arrays and inline tables
+        raise ConfigError("config", f"{p} nests arrays or tables too deeply to be a configuration") from None
 
 
 def merge(base: dict, override: dict) -> dict:

@@ -52,6 +52,15 @@ class Graph:
             lead = V.matrix("graph.leader_access", self.leader_access, (adj.shape[0],))
             if np.any(np.diag(adj) != 0):
                 raise ConfigError("graph.adjacency", "diagonal must be zero (a robot is not its own neighbour)")
+            # Negative weights would make the error a repulsion from a neighbour: the coupled
+            # linearisation is then not stabilisable by the local designs (LQR, the LMI) and they
+            # failed deep inside scipy.  Signed weights belong to the affine task, not the graph.
+            if np.any(adj < 0):
+                r, c = np.argwhere(adj < 0)[0]
+                raise ConfigError("graph.adjacency", f"weights must be >= 0, got {adj[r, c]:g} at [{r}][{c}]")
+            if np.any(lead < 0):
+                raise ConfigError("graph.leader_access", f"weights must be >= 0, got {float(lead[np.argmax(lead < 0)]):g} "
+                                  f"at robot {int(np.argmax(lead < 0))}")
             object.__setattr__(self, "adjacency", V.freeze(adj))
             object.__setattr__(self, "leader_access", V.freeze(lead))
         elif self.adjacency is not None or self.leader_access is not None:
