@@ -8,7 +8,7 @@ All evaluations are batched: ``x_n`` is [M, n], one padded neighbourhood state p
   so a Riccati solution is a known answer for the learned critic.
 * ``tanh`` (actor, attacker): tanh(x_{N_i}), n features.  Bounded features keep
   W' phi bounded for bounded weights; the policy output is then clipped to its input box,
-  as the paper's convergence proof assumes bounded policies (model.md).
+  as the paper's convergence proof assumes bounded policies (docs/model.md).
 * ``linear``: x_{N_i} itself (the paper's printed weights are 8 x 2 for 8-dimensional x_{N_i}).
 """
 

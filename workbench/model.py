@@ -5,12 +5,12 @@ Conventions (CONTRIBUTING.md): poses ``q`` are ``[p_x, p_y, theta, v]`` per robo
 relative to the reference, so that ``omega_i = omega_r - u_1`` and ``a_i = a_r - u_2``.
 
 The plant (ground truth) is simulated in poses; the error state is a measurement of the poses
-(model.md).  The controller-side model
+(docs/model.md).  The controller-side model
 
     dx_i/dt = f_i(x_{N_i}) + g_i(x_i) u_i
 
 is *derived* here by CasADi automatic differentiation of the error map along the plant, never
-copied from the paper (whose Appendix A is wrong, model.md).  The derivation works in a
+copied from the paper (whose Appendix A is wrong, docs/model.md).  The derivation works in a
 canonical configuration: x is invariant under a common rigid motion of the reference and the
 team, so the reference is placed at the origin with heading 0, every position at the origin,
 and the constant formation bias b_i is chosen so that the error map returns the given x_i.

@@ -101,7 +101,7 @@ class Timing:
 
 COST_PRESETS = {
     # The paper's eq. (control_parameter_1).  With these the game is ill-posed for beta >= 0.2
-    # (model.md): R_s^-1 - beta R_a^-1 = (2 - 10 beta) I.
+    # (docs/model.md): R_s^-1 - beta R_a^-1 = (2 - 10 beta) I.
     "paper": {"state_weight": 1.0, "defence_weight": 0.5, "attack_weight": 0.1},
     # R_s smaller than R_a, as the paper's own Remark asks: certificates exist for all beta.
     "consistent": {"state_weight": 1.0, "defence_weight": 0.1, "attack_weight": 0.5},
@@ -160,7 +160,7 @@ class Limits:
     """Input boxes and the divergence bound.
 
     Bounded inputs are the actuator limits the paper's convergence proof assumes
-    (|u| <= rho); they also make the min-max game well-posed (model.md).
+    (|u| <= rho); they also make the min-max game well-posed (docs/model.md).
 
     Parameters
     ----------
@@ -222,7 +222,7 @@ class Problem:
     robots : int, optional
         M.  Fixed by the task for affine and containment (and by explicit offsets).
     convention : {"broadcast", "literal"}
-        Error-state convention (model.md).  ``broadcast``: x_i3, x_i4 relative to the
+        Error-state convention (docs/model.md).  ``broadcast``: x_i3, x_i4 relative to the
         reference for every robot (closes the dynamics in x_{N_i}).
     task, graph, reference, timing, costs, limits, attack, initial
         The settings dataclasses (see the module docstring).

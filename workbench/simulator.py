@@ -10,7 +10,7 @@ Per control step t_k = k t_c (do-mpc style: configure, then ``run``):
    acceleration are evaluated at every RK stage, so a reference segment switch inside a step
    is honoured).
 
-The error ODE is never integrated as the plant (model.md).  A run whose state becomes
+The error ODE is never integrated as the plant (docs/model.md).  A run whose state becomes
 non-finite or leaves ``limits.divergence_bound`` stops and is marked ``diverged``.
 """
 

@@ -1,6 +1,6 @@
 """Cooperative tasks: general formation, affine formation and containment.
 
-Each task reduces to one weighted error of the form (model.md, "general weighted form")
+Each task reduces to one weighted error of the form (docs/model.md, "general weighted form")
 
     x_i[0:2] = R(theta_i) ( c_i (p_r - p_i) + sum_j w_ij (p_j - p_i) + b_i ),
 
@@ -10,7 +10,7 @@ with constant bias b_i = c_i d_i + sum_j w_ij (d_i - d_j) built from desired off
 * affine: zeta_ri = -L*_{i0} and zeta_ji = -L*_{ij} (the negative of the stress/Laplacian
   entries: reading L* directly flips the sign).  With d_i = F_i - F_0 from the nominal
   shape F, b_i vanishes on the follower rows because L* annihilates F there; the leader rows
-  keep their explicit targets, which the paper's eq. (error-AF) omits (model.md);
+  keep their explicit targets, which the paper's eq. (error-AF) omits (docs/model.md);
 * containment: leader robots track offsets from the reference (c = 1); each follower sums
   p_l - p_i over the leader robots (w = 1), so it is driven to their centroid, inside their
   convex hull.  A leader joining at ``join_time`` occupies its follower slot from the start
