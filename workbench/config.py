@@ -1,22 +1,47 @@
 """Configuration as data: TOML files (parsed with :mod:`tomllib`, never executed) and plain
 dictionaries, turned into the frozen settings dataclasses.
 
-A file mirrors :class:`~workbench.problem.Problem`::
+A file mirrors :class:`~workbench.problem.Problem` (this block is valid TOML; the test suite
+parses it and builds it)::
 
     robots = 4
     convention = "broadcast"
     seed = 1
-    [task]        kind = "formation"
-    [graph]       preset = "paper"
-    [reference]   kind = "circle"   radius = 2.0
-    [timing]      step = 0.05       horizon = 1.0
-    [costs]       preset = "consistent"
-    [limits]      attack_bound = [1.0, 1.0]
-    [attack]      model = "linear"  probability = 0.5
-    [initial]     spread = [0.5, 0.5, 0.5, 0.5]
-    [metrics]     iae_start = 1.0
-    [controller.dslc]   iterations = 1      # options of one back-end
 
+    [task]
+    kind = "formation"
+
+    [graph]
+    preset = "paper"
+
+    [reference]
+    kind = "circle"
+    radius = 2.0
+
+    [timing]
+    step = 0.05
+    horizon = 1.0
+
+    [costs]
+    preset = "consistent"
+
+    [limits]
+    attack_bound = [1.0, 1.0]
+
+    [attack]
+    model = "linear"
+    probability = 0.5
+
+    [initial]
+    spread = [0.5, 0.5, 0.5, 0.5]
+
+    [metrics]
+    iae_start = 1.0
+
+    [controller.dslc]          # options of one back-end
+    iterations = 1
+
+Every section and key is optional; ``examples/`` holds complete files for common studies.
 Unknown keys anywhere are errors that name the key and list the allowed ones.  Defaults live
 in the dataclasses only; a file or a command-line flag overrides them.
 """
