@@ -91,6 +91,10 @@ class AttackPolicy:
     def reset(self, problem, rng: np.random.Generator) -> None:
         """Prepare for a run of ``problem``; draw any random parameters from ``rng``."""
 
+    def observe(self, obs, u_s: np.ndarray) -> None:
+        """See the observation and the defence u_s [M, 2] (clipped) just applied, before
+        ``__call__`` at the same step (a learning attacker learns here; default: nothing)."""
+
     def __call__(self, t: float, x: np.ndarray, x_n: np.ndarray) -> np.ndarray:
         """Unclipped attack input u_a [M, 2] from time t, x [M, 4], x_N [M, n]."""
         raise NotImplementedError

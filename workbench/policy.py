@@ -13,7 +13,14 @@ Keys (all plain arrays or strings, loadable with ``allow_pickle=False``):
 ``actor``           W_s [M_train, F_s, 2]
 ``attacker``        W_a [M_train, F_a, 2] (zeros for DRHRL)
 ``meta``            JSON text: seed, team size, versions, problem summary
+``role``            optional: ``"learner"`` (default when absent: defence and attack of one
+                    learner) or ``"attacker"`` (an attack policy alone, e.g. a best response
+                    from ``workbench train-attacker``: ``critic`` is the attacker's own critic,
+                    ``actor`` is all zero and is not a defence)
 ==================  ======================================================================
+
+Files are byte-reproducible: the zip entries carry a fixed timestamp (``np.savez`` stamps the
+current time), so the same weights and metadata give the same bytes.
 
 Deployment to another team size maps robot i to training robot ``min(i, M_train - 1)``: in
 the paper's graphs robots 0 and 1 hear the reference and each other, every later robot hears
@@ -22,6 +29,7 @@ one predecessor, so the last trained robot is the one whose role the extra robot
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import zipfile
@@ -31,9 +39,22 @@ import numpy as np
 
 from . import features
 from .errors import ConfigError, ConfigTypeError
-from .io import atomic_savez
+from .io import _atomic
 
 FORMAT = "dslc-policy/1"
+ROLES = ("learner", "attacker")
+#: Timestamp of every zip entry (the zip epoch), so that equal contents give equal bytes.
+_ZIP_TIME = (1980, 1, 1, 0, 0, 0)
+
+
+def _npz_bytes(arrays: dict) -> bytes:
+    """The ``np.savez`` archive of ``arrays`` with every entry's timestamp set to the zip epoch."""
+    raw, out = io.BytesIO(), io.BytesIO()
+    np.savez(raw, **arrays)
+    with zipfile.ZipFile(raw) as src, zipfile.ZipFile(out, "w", compression=zipfile.ZIP_STORED) as dst:
+        for info in src.infolist():
+            dst.writestr(zipfile.ZipInfo(info.filename, date_time=_ZIP_TIME), src.read(info))
+    return out.getvalue()
 
 
 @dataclass(frozen=True, eq=False)
@@ -51,6 +72,11 @@ class PolicyData:
     actor: np.ndarray
     attacker: np.ndarray
     meta: dict = field(default_factory=dict)
+    role: str = "learner"
+
+    def __post_init__(self):
+        if self.role not in ROLES:
+            raise ConfigError("policy.role", f"must be one of {', '.join(ROLES)}; got {self.role!r}")
 
     @property
     def trained_robots(self) -> int:
@@ -65,11 +91,37 @@ class PolicyData:
             raise ConfigError(what, f"was trained for x_N of dimension {self.neighbourhood}, this team has {neighbourhood}")
 
     def save(self, path) -> None:
-        atomic_savez(path, format=np.array(FORMAT), controller=np.array(self.controller), task=np.array(self.task),
-                     beta=np.asarray(self.beta, float), neighbourhood=np.array(self.neighbourhood),
-                     critic_features=np.array(self.critic_features), actor_features=np.array(self.actor_features),
-                     attacker_features=np.array(self.attacker_features), critic=self.critic, actor=self.actor,
-                     attacker=self.attacker, meta=np.array(json.dumps(self.meta, sort_keys=True)))
+        """Write the policy to ``path`` (atomic, no pickle, byte-reproducible).
+
+        ``meta`` is written as strict JSON: non-finite floats (a diverged run's IAE) become null.
+        """
+        arrays = dict(format=np.array(FORMAT), controller=np.array(self.controller), task=np.array(self.task),
+                      beta=np.asarray(self.beta, float), neighbourhood=np.array(self.neighbourhood),
+                      critic_features=np.array(self.critic_features), actor_features=np.array(self.actor_features),
+                      attacker_features=np.array(self.attacker_features), critic=np.asarray(self.critic, float),
+                      actor=np.asarray(self.actor, float), attacker=np.asarray(self.attacker, float),
+                      meta=np.array(json.dumps(_strict(self.meta), sort_keys=True, allow_nan=False)))
+        if self.role != "learner":  # absent means learner: files of older writers stay valid
+            arrays["role"] = np.array(self.role)
+        data = _npz_bytes(arrays)
+        _atomic(path, lambda fh: fh.write(data))
+
+
+def _strict(value):
+    """``value`` with every non-finite float replaced by None (strict JSON has no NaN or inf)."""
+    if isinstance(value, dict):
+        return {k: _strict(v) for k, v in value.items()}
+    if isinstance(value, np.ndarray):
+        return _strict(value.tolist())
+    if isinstance(value, (list, tuple)):
+        return [_strict(v) for v in value]
+    if isinstance(value, (float, np.floating)):
+        return float(value) if np.isfinite(value) else None
+    if isinstance(value, np.integer):
+        return int(value)
+    if isinstance(value, os.PathLike):
+        return os.fspath(value)
+    return value
 
 
 def load_policy(path, what: str = "policy") -> PolicyData:
@@ -120,6 +172,9 @@ def _parse(data: dict, path, what: str) -> PolicyData:
         meta = json.loads(str(data["meta"]))
     except json.JSONDecodeError:
         raise ConfigError(what, f"{path}: meta is not valid JSON") from None
+    role = str(data["role"]) if "role" in data else "learner"
+    if role not in ROLES:
+        raise ConfigError(what, f"{path}: role must be one of {', '.join(ROLES)}; got {role!r}")
     return PolicyData(str(data["controller"]), str(data["task"]), np.asarray(data["beta"], float), n,
                       kinds["critic_features"], kinds["actor_features"], kinds["attacker_features"],
-                      critic, actor, attacker, meta)
+                      critic, actor, attacker, meta, role)

@@ -4,7 +4,8 @@ Per control step t_k = k t_c (do-mpc style: configure, then ``run``):
 
 1. measure x = h(q, q_r) and gather x_{N_i} (one fancy-indexing op for the whole team);
 2. ``u_s = clip(controller.act(obs), defence box)``, timed;
-3. ``u_a = clip(attack(t, x, x_N), attack box)``; ``beta_t`` from the pre-drawn activations;
+3. ``attack.observe(obs, u_s)`` (a learning attacker learns against the defence just applied),
+   then ``u_a = clip(attack(t, x, x_N), attack box)``; ``beta_t`` from the pre-drawn activations;
 4. apply ``u = u_s + beta_t u_a`` as ``omega_i = omega_r - u_1``, ``a_i = a_r - u_2``, held over
    t_c, and integrate the plant with RK4 (Z x substeps steps; the reference's yaw rate and
    acceleration are evaluated at every RK stage, so a reference segment switch inside a step
@@ -112,6 +113,7 @@ class Simulator:
                 status, diverged_at, reason, last = "diverged", t, "controller output not finite", k
                 break
             us = np.clip(us, -box_s, box_s)                                      # [M, 2]
+            self.attack.observe(obs, us)
             ua = np.clip(self.attack(t, x, x_n), -box_a, box_a)                  # [M, 2]
             bt = act[k]
             u_s[k], u_a[k] = us, ua

@@ -1,0 +1,138 @@
+"""``workbench train-attacker``: learn the best-response attacker against a fixed defender.
+
+The defender can be any registered back-end (``workbench controllers``), configured as in
+``workbench run``: ``--policy`` and ``--no-learn`` and the ``[controller.NAME]`` table of
+``--config``. The attacker is the paper's attacker network with its own critic. Over
+``--episodes`` closed-loop runs it learns to maximise the defender's expected cost; the
+mathematics is in :mod:`workbench.adversary`. Against a state-feedback defender the learner
+predicts the defence with the defender's own law. Against any other defender it holds the
+defender's last applied input over the window, or, with ``--prediction fitted``, uses a linear
+model fitted to what it observes. The file's meta records which prediction was used.
+
+``--validation V`` (default 2) replays each candidate frozen on V validation episodes and keeps
+the one doing the most damage. The candidates are the initial weights and the weights after
+each episode.
+
+Writes ``OUT`` (a policy file with ``role = "attacker"``) and ``OUT`` with the suffix
+``.curve.csv`` (columns ``episode, IAE, Jc, status``). Replay the attacker with
+``workbench run --attack learned --attack-policy OUT`` or ``workbench sweep --attack learned
+--attack-policy OUT``. Every input is validated before the first episode. Bad input prints one
+line naming the field, exits with code 2 and writes nothing.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+import click
+
+from workbench.adversary import INITS, PREDICTIONS
+from workbench.errors import ConfigError
+
+from . import options as O
+from .train_command import _check_out_file
+
+
+def curve_path(out) -> Path:
+    """``A.npz`` -> ``A.curve.csv``."""
+    return Path(out).with_suffix(".curve.csv")
+
+
+def _sha256(path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+@click.command("train-attacker")
+@O.problem_options
+@click.option("--against", required=True, help="Defender to attack: a registry name (see `workbench controllers`).")
+@click.option("--policy", type=click.Path(dir_okay=False), default=None,
+              help="Saved policy .npz the defender deploys (learners).")
+@click.option("--no-learn", is_flag=True, help="The defender does not learn online (learners: a frozen policy).")
+@click.option("--episodes", type=int, default=10, show_default=True, help="Training episodes K (closed-loop runs).")
+@click.option("--init", type=click.Choice(INITS), default=None, help="Initial attacker weights (default greedy).")
+@click.option("--prediction", type=click.Choice(PREDICTIONS), default=None,
+              help="Defence prediction over the window (default auto: the feedback law if any, else hold).")
+@click.option("--eta-c", type=float, default=None, help="Critic learning rate (default 0.4).")
+@click.option("--eta-a", type=float, default=None, help="Attacker learning rate (default 0.2).")
+@click.option("--iterations", type=int, default=None, help="Learning passes per control time (default 1).")
+@click.option("--validation", type=int, default=None,
+              help="Validation episodes per candidate; the candidate doing most damage is kept (default 2; 0: final).")
+@click.option("--out", required=True, type=click.Path(dir_okay=False), help="Attack policy file to write (.npz).")
+@click.option("--quiet", is_flag=True, help="No progress bar and no summary.")
+def train_attacker(against, policy, no_learn, episodes, init, prediction, eta_c, eta_a, iterations, validation, out, quiet,
+                   config_path, **flags):
+    """Learn the best-response attacker against the defender AGAINST and save it to OUT."""
+    import numpy as np
+
+    from solvers.registry import available
+    from workbench.adversary import BestResponseSettings, attacker_policy, train_best_response
+    from workbench.policy import load_policy
+
+    from . import provenance, runner
+
+    # ---- validation: everything before the first episode
+    for flag, name in (("attack", "--attack"), ("attack_policy", "--attack-policy")):
+        if flags.get(flag) is not None:
+            raise ConfigError(name, "train-attacker learns its own attack; leave it out (replay the result with "
+                                    "--attack learned --attack-policy OUT)")
+    cfg = O.load_config(config_path, **flags)
+    problem = cfg.problem
+    if problem.attack.model != "none":
+        raise ConfigError("attack.model", f"train-attacker learns its own attack; the configuration asks for "
+                                          f"{problem.attack.model!r} (leave attack.model at 'none')")
+    if not np.any(problem.beta > 0):
+        raise ConfigError("--beta", "must be > 0 (for at least one robot): an attack that is never active learns nothing")
+    if against not in available():
+        raise ConfigError("--against", f"must be one of {', '.join(available())}; got {against!r}")
+    if episodes < 1:
+        raise ConfigError("--episodes", f"must be an integer >= 1, got {episodes}")
+    if validation is not None and validation < 0:
+        raise ConfigError("--validation", f"must be an integer >= 0, got {validation}")
+    given = {"init": init, "prediction": prediction, "eta_c": eta_c, "eta_a": eta_a, "iterations": iterations}
+    settings = BestResponseSettings(**{k: v for k, v in given.items() if v is not None})
+    path = _check_out_file(out)
+    curve = curve_path(path)
+    if curve.is_dir():
+        raise ConfigError("--out", f"{curve} (the training curve) is a directory")
+    opts = {}
+    if policy is not None:
+        load_policy(policy, "--policy").check_compatible(problem.neighbourhood_dim, "--policy")
+        opts["policy"] = str(Path(policy).resolve())
+    if no_learn:
+        opts["learn"] = False
+    defender, _ = runner.build(cfg, against, opts)
+    options = {**cfg.controller_options.get(against, {}), **opts}
+
+    # ---- training
+    from tqdm import tqdm
+
+    bar = tqdm(total=episodes, unit="episode", desc=f"best response to {against}", disable=quiet, dynamic_ncols=True)
+
+    def progress(record):
+        bar.set_postfix(IAE=f"{record.IAE:.4g}", status=record.status, refresh=False)
+        bar.update(1)
+
+    try:
+        extra = {} if validation is None else {"validation": validation}
+        result = train_best_response(problem, defender, episodes=episodes, seed=cfg.seed, settings=settings,
+                                     metrics=cfg.metrics, callback=progress, **extra)
+    finally:
+        bar.close()
+
+    # ---- output
+    defender_record = {"name": against, "options": options, "manifest": defender.manifest(),
+                       "policy_sha256": _sha256(policy) if policy is not None else None}
+    data = attacker_policy(result, defender=defender_record, seed=cfg.seed, git_commit=provenance.git_commit(),
+                           command="train-attacker")
+    data.save(path)
+    from workbench.io import atomic_write_text
+
+    atomic_write_text(curve, result.to_pandas().to_csv(index=False, float_format="%.9g"))
+    if not quiet:
+        last = result.curve[-1]
+        diverged = sum(r.status != "ok" for r in result.curve)
+        chosen = result.selection["chosen"]
+        kept = "final weights" if chosen == "final" else f"kept {chosen if chosen == 'initial' else f'episode {chosen}'}"
+        click.echo(f"best response to {against}: {episodes} episodes ({diverged} diverged), last IAE {last.IAE:.4g}, "
+                   f"prediction {result.prediction['used']}, {kept} -> {path}")

@@ -1,0 +1,678 @@
+r"""Best-response attacker: the paper's attacker network trained against a fixed defender.
+
+A robust controller is judged by the worst attack it concedes (``design/evaluation.md``).  This
+module learns that attack for any defender, in the paper's parametrisation.  Only the attacker
+and its own critic learn. The defender is whatever the caller hands in, and nothing here
+changes it.
+
+Parametrisation (per robot i, all robots stacked on a leading axis)
+-------------------------------------------------------------------
+.. math::
+
+    u_{a,i} = \mathrm{clip}_{U_a}(W_{a,i}^\top \varphi_a(x_{N_i})),\qquad
+    \hat V_i = W_{c,i}^\top \varphi_c(x_{N_i}),
+
+with ``W_a [M, F_a, 2]`` and ``W_c [M, F_c]``. The attacker uses ``tanh`` features by default;
+they are bounded, as the paper's convergence proof assumes bounded policies. The critic uses
+quadratic monomials: the value of the linearised problem is a quadratic form, so this critic can
+represent it exactly. A saved attacker replays through
+:class:`workbench.attacks.LearnedAttack`, which computes the same ``W_a' phi_a(x_N)``; the
+simulator applies the same clip.
+
+The attacker's problem
+----------------------
+The defender is fixed, so the attacker faces a single-player optimal-control problem. It
+maximises the defender's expected cost under the Bernoulli activation:
+
+.. math::
+
+    \max_{u_a}\; \int \|x_{N_i}\|_{Q_i}^2 + \|u_{s,i}\|_{R_s}^2 - \beta_i \|u_{a,i}\|_{R_a}^2\,d\tau,
+    \qquad \dot x_i = f_i(x_{N_i}) + g_i(x_i)\,(u_{s,i} + \beta_i u_{a,i}).
+
+Here :math:`u_{s,i}` is the defender's input, predicted as described below, and
+:math:`\beta_i u_{a,i}` and :math:`\beta_i` are the expectations of the Bernoulli terms. The
+Hamiltonian is concave in :math:`u_{a,i}`. Its maximiser is
+:math:`\tfrac12 R_a^{-1} g_i^\top G_i` for any :math:`\beta_i > 0`, because beta multiplies
+both the gain and the penalty. For diagonal :math:`R_a` the Hamiltonian is separable in the
+channels, so the clipped stationary point is the exact box-constrained maximiser.
+
+Learning: forward in time over the prediction window, like the paper's Algorithm 1
+----------------------------------------------------------------------------------
+At every control time :math:`t_0`, once the defender has acted, the learner makes
+``iterations`` passes over :math:`[t_0, t_0 + t_p]`, which is :math:`N = t_p / T` steps. Each
+pass runs on the controller-side error model ``problem.model``, with one forward-Euler step per
+T as in ``solvers/dslc.py``. The whole team is predicted together, with the model parameters of
+the reference's future. ``model = "linear"`` uses the linearisation instead; the known-answer
+test needs it. Per step k:
+
+1. The defender prediction :math:`u_{s,k}` (described below) is clipped to the defence box.
+   The attack is :math:`u_{a,k} = \mathrm{clip}(W_a^\top\varphi_a(x_{N,k}))`. The expected
+   input is :math:`u_{s,k} + \beta u_{a,k}`, and it gives the predicted :math:`x_{k+1}`.
+2. Integral reward:
+   :math:`\rho = \tfrac T2(\|x_{N,k}\|_Q^2 + \|x_{N,k+1}\|_Q^2) + T(\|u_s\|_{R_s}^2 - \beta\|u_a\|_{R_a}^2)`.
+3. Critic. The TD error is
+   :math:`\zeta = \rho + W_c^\top(\varphi_c(x_{N,k+1}) - \varphi_c(x_{N,k}))`, and the
+   normalised step is :math:`W_c \leftarrow W_c - \eta_c\sigma\zeta/(1 + \sigma^\top\sigma)^2`
+   with :math:`\sigma = \Delta\varphi_c`. The last step of the window bootstraps with the
+   critic, as in infinite-horizon integral RL. There is no terminal penalty: the game's LMI
+   penalty belongs to the min-max, not to the problem against a fixed defender. With the
+   bootstrap, the critic's fixed point on the linearised problem is a Riccati solution (the
+   known answer of the tests).
+4. Targets come from the updated critics of every robot whose value depends on :math:`x_i`:
+   :math:`G_i = \sum_{j\in\bar N_i} \partial\hat V_j/\partial x_i` (:func:`neighbour_sum`), and
+   :math:`\rho^d_{a,i} = \mathrm{clip}_{U_a}(\tfrac12 R_a^{-1} g_i^\top G_i)`.
+5. Attacker. The regression works on the clipped output, which is the input the attacker
+   actually applies:
+   :math:`W_a \leftarrow W_a + \eta_a\varphi_a(\rho^d_a - \mathrm{clip}(W_a^\top\varphi_a))^\top`.
+   An output saturated on the side its target asks for is then left alone. ``solvers/dslc.py``
+   instead regresses the unclipped output onto the clipped target. That pulls a saturated
+   attacker back to the edge of the box, so it weakens wherever the state is smaller than
+   where it learned. Measured against lqr (2 robots, beta 1, greedy init, 10 episodes of 5 s,
+   final weights, 5 evaluation seeds of 20 s): IAE 25.7 with the clipped output, 18.6 with
+   the unclipped one.
+
+Each update is applied once per T, with the learning rate as the gain of one update, as in
+``solvers/dslc.py``. The attack applied to the plant at :math:`t_0` is the updated attacker at
+the measured state; the simulator holds it over :math:`t_c`.
+
+Predicting the defender over the window (``prediction``)
+---------------------------------------------------------
+* ``feedback`` evaluates the defender's state-feedback law, :meth:`Controller.feedback`, at the
+  predicted states. A best response may know the policy it attacks.
+* ``hold`` holds the defender's input just applied at :math:`t_0` over the window.
+* ``fitted`` holds the input just applied and adds a linear response to the predicted deviation:
+  :math:`u_s(x_N) = u_s(t_0) + (x_N - x_N(t_0))^\top K_i`. :math:`K_i` comes from the defender's
+  observed behaviour. It is a recursive least-squares fit of :math:`u_{s,i} \approx [x_{N_i}, 1]\Theta_i`
+  over the measured states and the applied inputs, per robot, with forgetting factor
+  ``forgetting`` per control step. The fit starts from a ridge prior :math:`\Theta = 0`,
+  :math:`P = 100 I`. It carries over between episodes: the defender is the same one. The first
+  window is therefore ``hold``. The fit needs no policy, only what the attacker observes.
+* ``auto`` (the default) uses ``feedback`` at every window where ``feedback(obs)`` at the
+  measured state is not ``None``, and ``hold`` otherwise.
+
+Measured with 2 robots at beta 1, greedy init, episodes of 5 s, 20 s evaluations:
+
+* Against lqr (10 episodes, 5 evaluation seeds) the trained attacker reaches IAE 25.7 with
+  ``feedback``, 24.1 with ``fitted`` and 21.9 with ``hold``.
+* Against drmpc (10 episodes, 2 evaluation seeds) the final weights reach 9.9 with ``hold`` and
+  7.5 with ``fitted``. That is below drmpc's 13.4 with no attack, and far below the 34.5 of the
+  greedy start. Neither prediction is good: the one-step rms error is about 1.4 per channel
+  against a defence box of 2, because drmpc's input is not a smooth function of the state.
+  This is why :func:`train_best_response` keeps the candidate that does the most damage on
+  validation episodes, not simply the final weights.
+
+:class:`DefencePredictor` records how often each prediction was used, and the rms error of its
+one-step predictions. For that error, the previous window's prediction law is evaluated at the
+next measured state and compared with the defence actually applied there.
+
+Initial weights (``init``)
+--------------------------
+* ``greedy`` (the default). The critic is :math:`x_i^\top P_i x_i`, where :math:`P_i` is the
+  LQR value of robot i's own linearised block: a CARE with :math:`Q_{block}` and :math:`R_s`,
+  i.e. the cost-to-go a good defender concedes without attack. The attacker is that value's
+  greedy ascent :math:`R_a^{-1} B_i^\top P_i x_i`, placed on the own-state rows (near the
+  origin tanh is the identity). This start is a strong attack before any learning. Against
+  lqr at beta 1 (2 robots, 20 s) it gives IAE 26.8 over 5 seeds. The paper's linear attack
+  gives 8.1 there, and the best constant corner of the attack box gives 27.0 over 3 seeds. A best response is a lower bound on the damage a defender concedes,
+  so a strong start makes the bound tighter.
+* ``linear`` uses the same critic and the paper's linear attacker :math:`K x_i`
+  (``problem.attack.gain``).
+* ``zeros`` sets all weights to zero. It needs more episodes: after 10 episodes of 5 s against
+  lqr at beta 1 it reaches 23.3.
+
+Non-finite updates
+------------------
+A pass whose updates are not finite (for example a predicted state that overflowed) is
+discarded. The weights from before the pass are kept, and
+:attr:`BestResponseLearner.nonfinite_passes` counts the event.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from . import features
+from . import validation as V
+from .attacks import AttackPolicy
+from .controller import Controller, Observation
+from .errors import ConfigError
+
+PREDICTIONS = ("auto", "feedback", "hold", "fitted")
+INITS = ("greedy", "linear", "zeros")
+MODELS = ("nonlinear", "linear")
+#: Ridge prior of the fitted defender model: P_0 = FIT_PRIOR I (weight 1 / FIT_PRIOR on Theta = 0).
+FIT_PRIOR = 100.0
+
+
+@dataclass(frozen=True)
+class BestResponseSettings:
+    """Settings of the best-response learner. The module docstring gives the mathematics.
+
+    Parameters
+    ----------
+    eta_c : float
+        Critic learning rate per update (> 0). The default is the authors' public code's.
+    eta_a : float
+        Attacker learning rate per update (> 0). The default is the authors' public code's.
+    iterations : int
+        Learning passes over the prediction window per control time (h_m).
+    critic_features : {"quadratic", "tanh", "linear"}
+    attacker_features : {"tanh", "linear"}
+    init : {"greedy", "linear", "zeros"}
+        Initial weights (see the module docstring).
+    prediction : {"auto", "feedback", "hold", "fitted"}
+        How the defender is predicted over the window (see the module docstring).
+    forgetting : float
+        Forgetting factor in (0, 1] per control step of the ``fitted`` defender model. The
+        default 0.98 gives a memory of about 50 steps.
+    model : {"nonlinear", "linear"}
+        Prediction model: the CasADi error model, or its linearisation at the origin.
+    """
+
+    eta_c: float = 0.4
+    eta_a: float = 0.2
+    iterations: int = 1
+    critic_features: str = "quadratic"
+    attacker_features: str = "tanh"
+    init: str = "greedy"
+    prediction: str = "auto"
+    forgetting: float = 0.98
+    model: str = "nonlinear"
+
+    def __post_init__(self):
+        V.real("attacker.eta_c", self.eta_c, low=0.0, low_open=True)
+        V.real("attacker.eta_a", self.eta_a, low=0.0, low_open=True)
+        V.integer("attacker.iterations", self.iterations, low=1, high=1000)
+        V.choice("attacker.critic_features", self.critic_features, features.KINDS)
+        V.choice("attacker.attacker_features", self.attacker_features, ("tanh", "linear"))
+        V.choice("attacker.init", self.init, INITS)
+        V.choice("attacker.prediction", self.prediction, PREDICTIONS)
+        V.real("attacker.forgetting", self.forgetting, low=0.0, high=1.0, low_open=True)
+        V.choice("attacker.model", self.model, MODELS)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def neighbour_sum(grad: np.ndarray, coupling) -> np.ndarray:
+    r"""Sum, over the robots j whose x_{N_j} contains x_i, of the x_i block of grad_j.
+
+    The result is :math:`G_i`. ``grad`` [M, n] holds :math:`\nabla_{x_{N_j}}\hat V_j` row by
+    row: slot 0 is robot j itself, and slot s is its neighbour ``coupling.neighbours[j, s-1]``
+    (masked padding adds zero). The scatter-add is unbuffered (``np.bincount``), so repeated
+    targets accumulate. Returns [M, 4].
+    """
+    m, k = coupling.neighbours.shape
+    blocks = grad.reshape(m, k + 1, 4)                                       # [M, K+1, 4]
+    out = blocks[:, 0, :].copy()                                             # own slot
+    for s in range(k):  # loop over neighbour slots, not robots
+        contrib = blocks[:, s + 1, :] * coupling.mask[:, s, None]            # [M, 4]
+        for c in range(4):
+            out[:, c] += np.bincount(coupling.neighbours[:, s], weights=contrib[:, c], minlength=m)
+    return out
+
+
+def own_block_values(problem) -> tuple[np.ndarray, np.ndarray]:
+    """LQR value and input matrix of each robot's own linearised block.
+
+    Returns (P_i [M, 4, 4], B_i [M, 4, 2]). P_i solves the CARE of A_ii, B_i, Q_block and R_s
+    at t = 0. Robots with the same role share one solve.
+    """
+    from scipy.linalg import solve_continuous_are
+
+    params = problem.model_parameters(0.0)
+    unique, inverse = np.unique(params, axis=0, return_inverse=True)
+    A_n, B = problem.model.linearise(unique)
+    P = np.array([solve_continuous_are(a[:, :4], b, problem.costs.Q_block, problem.costs.R_s) for a, b in zip(A_n, B)])
+    inverse = inverse.ravel()
+    return P[inverse], B[inverse]
+
+
+class DefencePredictor:
+    """The defence input the attacker expects over a prediction window.
+
+    Parameters
+    ----------
+    defender : Controller
+        The fixed defender. Only its side-effect-free :meth:`Controller.feedback` is called.
+    mode : {"auto", "feedback", "hold", "fitted"}
+    box : array [2]
+        Defence box. Predictions are clipped to it, as the simulator clips the applied input.
+    forgetting : float
+        Forgetting factor of the ``fitted`` model.
+
+    Attributes
+    ----------
+    counts : dict
+        Windows predicted by each method.
+    """
+
+    def __init__(self, defender: Controller, mode: str = "auto", box=(np.inf, np.inf), forgetting: float = 0.98):
+        self.defender = defender
+        self.mode = V.choice("attacker.prediction", mode, PREDICTIONS)
+        self.box = np.asarray(box, float)
+        self.forgetting = V.real("attacker.forgetting", forgetting, low=0.0, high=1.0, low_open=True)
+        self.counts = {"feedback": 0, "hold": 0, "fitted": 0}
+        self._theta = self._P = None          # fitted model [M, n+1, 2], [M, n+1, n+1]
+        self._sq_error, self._errors = 0.0, 0
+        self.new_episode()
+
+    def new_episode(self) -> None:
+        """Forget the previous window, which belongs to another episode. The fit is kept."""
+        self.window, self._obs, self._held, self._x0, self._gain = None, None, None, None, None
+
+    # ------------------------------------------------------------------ windows
+    def begin(self, obs: Observation, applied: np.ndarray) -> str:
+        """Start a window at the measured ``obs``, where the defender applied ``applied`` [M, 2]
+        (already clipped). Returns the prediction used for this window."""
+        applied = np.array(applied, float)
+        feedback = self.defender.feedback(obs) if self.mode in ("auto", "feedback") else None
+        if feedback is None and self.mode == "feedback":
+            raise ConfigError("attacker.prediction", f"'feedback' needs a state-feedback defender; {self.defender.name!r} "
+                              "returns no feedback law (choose auto, hold or fitted)")
+        if self.window is not None:  # the previous window's law at this measured state
+            previous = (self._law(obs.x_n) if self.window != "feedback"
+                        else None if feedback is None else np.clip(feedback, -self.box, self.box))
+            if previous is not None:
+                self._sq_error += float(np.mean((previous - applied) ** 2))
+                self._errors += 1
+        if feedback is not None:
+            window = "feedback"
+        elif self.mode == "fitted":
+            window = "fitted"
+            self._fit(obs.x_n, applied)
+        else:
+            window = "hold"
+        self.window, self._obs, self._held, self._x0 = window, obs, applied, obs.x_n
+        self._gain = self._theta[:, :-1, :] if window == "fitted" else None
+        self.counts[window] += 1
+        return window
+
+    def _law(self, x_n: np.ndarray) -> np.ndarray:
+        """The hold or fitted prediction [M, 2] at x_N [M, n]."""
+        if self.window == "hold":
+            return self._held
+        du = np.einsum("ma,mak->mk", x_n - self._x0, self._gain)                  # [M, 2]
+        return np.clip(self._held + du, -self.box, self.box)
+
+    def __call__(self, t: float, x: np.ndarray, x_n: np.ndarray, params: np.ndarray, coupling) -> np.ndarray:
+        """u_s [M, 2] predicted at time t and predicted state x [M, 4], x_N [M, n]."""
+        if self.window == "feedback":
+            obs = Observation(t, self._obs.step, x, x_n, params, coupling, self._obs.beta)
+            return np.clip(self.defender.feedback(obs), -self.box, self.box)
+        return self._law(x_n)
+
+    def _fit(self, x_n: np.ndarray, u: np.ndarray) -> None:
+        """One recursive least-squares step of u ~ [x_N, 1] Theta per robot, with forgetting."""
+        m, n = x_n.shape
+        if self._theta is None:
+            self._theta = np.zeros((m, n + 1, 2))
+            self._P = np.broadcast_to(FIT_PRIOR * np.eye(n + 1), (m, n + 1, n + 1)).copy()
+        lam = self.forgetting
+        z = np.concatenate([x_n, np.ones((m, 1))], axis=1)                       # [M, n+1]
+        Pz = np.einsum("mab,mb->ma", self._P, z)                                 # [M, n+1]
+        k = Pz / (lam + np.sum(z * Pz, axis=1))[:, None]                         # [M, n+1]
+        err = u - np.einsum("ma,mak->mk", z, self._theta)                        # [M, 2]
+        self._theta = self._theta + k[:, :, None] * err[:, None, :]
+        self._P = (self._P - k[:, :, None] * Pz[:, None, :]) / lam
+
+    # ------------------------------------------------------------------ records
+    @property
+    def used(self) -> str:
+        """The prediction used: one method's name, ``mixed`` (several), or ``none`` (no window yet)."""
+        used = [k for k, v in self.counts.items() if v]
+        return used[0] if len(used) == 1 else "mixed" if used else "none"
+
+    @property
+    def one_step_rms(self) -> float:
+        """RMS error [per input channel] of the previous window's law at the next measured state."""
+        return math.sqrt(self._sq_error / self._errors) if self._errors else math.nan
+
+    def to_dict(self) -> dict:
+        return {"option": self.mode, "used": self.used, "windows": dict(self.counts),
+                "one_step_rms": self.one_step_rms, "forgetting": self.forgetting}
+
+
+class BestResponseLearner:
+    """The attacker network and its critic, learning against a fixed defender.
+
+    The weights are created for ``problem`` (its team size and neighbourhood) at construction.
+    They carry over from one run of the problem to the next.
+
+    Parameters
+    ----------
+    problem : Problem
+    settings : BestResponseSettings, optional
+    """
+
+    def __init__(self, problem, settings: BestResponseSettings | None = None):
+        self.settings = s = settings if settings is not None else BestResponseSettings()
+        self.problem = problem
+        m, n = problem.robots, problem.neighbourhood_dim
+        self.n = n
+        self.Wc = np.zeros((m, features.count(s.critic_features, n)))
+        self.Wa = np.zeros((m, features.count(s.attacker_features, n), 2))
+        if s.init != "zeros":
+            P, B = own_block_values(problem)                                     # [M, 4, 4], [M, 4, 2]
+            if s.critic_features == "quadratic":
+                S = np.zeros((m, n, n))
+                S[:, :4, :4] = P
+                a, b = np.triu_indices(n)
+                self.Wc = np.where(a == b, 1.0, 2.0) * S[..., a, b]
+            if s.init == "greedy":
+                gain = np.einsum("ab,mcb,mcd->mad", np.linalg.inv(problem.costs.R_a), B, P)   # [M, 2, 4]
+            else:
+                gain = np.broadcast_to(np.array(problem.attack.gain, float), (m, 2, 4))
+            self.Wa[:, :4, :] = np.swapaxes(gain, 1, 2)
+        self.T, self.N = problem.timing.step, problem.timing.horizon_steps
+        self.beta = np.asarray(problem.beta, float)                              # [M]
+        self.box_a = problem.limits.attack_box
+        self.Q, self.R_s, self.R_a = problem.Q, problem.costs.R_s, problem.costs.R_a
+        self.R_a_inv = np.linalg.inv(self.R_a)
+        self._grid: dict[int, tuple] = {}
+        self.passes = 0
+        self.nonfinite_passes = 0
+        self.last_td_rms = math.nan
+
+    # ------------------------------------------------------------------ model over the window
+    def _at(self, j: int) -> tuple:
+        """(coupling, params [M, 2K+3], linearisation or None) at grid time j T.
+
+        Cached, because consecutive windows overlap in all but one step.
+        """
+        hit = self._grid.get(j)
+        if hit is None:
+            t = j * self.T
+            params = self.problem.model_parameters(t)
+            lin = self._linearise(params) if self.settings.model == "linear" else None
+            hit = self._grid[j] = (self.problem.coupling(t), params, lin)
+        return hit
+
+    def _linearise(self, params):
+        unique, inverse = np.unique(params, axis=0, return_inverse=True)
+        A, B = self.problem.model.linearise(unique)
+        inverse = inverse.ravel()
+        return A[inverse], B[inverse]
+
+    def _drift_and_input(self, x_n, params, lin):
+        """f [M, 4] and g [M, 4, 2] of the prediction model at x_N [M, n]."""
+        if lin is not None:
+            A, B = lin
+            return np.einsum("man,mn->ma", A, x_n), B
+        model = self.problem.model
+        return model.f(x_n, params), model.g(x_n, params)
+
+    # ------------------------------------------------------------------ learning
+    def learning_pass(self, t0: float, x0: np.ndarray, predict) -> None:
+        """One forward-in-time pass over [t0, t0 + t_p] from the team state x0 [M, 4].
+
+        ``predict(t, x, x_n, params, coupling)`` gives the defence u_s [M, 2] at a predicted
+        state, for example a :class:`DefencePredictor` after ``begin``.
+        """
+        s = self.settings
+        T, beta = self.T, self.beta
+        j0 = int(round(t0 / T))
+        Wc, Wa = self.Wc, self.Wa
+        x = np.array(x0, float)
+        coupling, params, lin = self._at(j0)
+        x_n = coupling.gather(x)                                                  # [M, n]
+        phi_c = features.evaluate(s.critic_features, x_n)                         # [M, F_c]
+        td_sq = 0.0
+        for k in range(self.N):  # horizon steps
+            us = predict(t0 + k * T, x, x_n, params, coupling)                    # [M, 2]
+            phi_a = features.evaluate(s.attacker_features, x_n)                   # [M, F_a]
+            ua = np.clip(np.matmul(phi_a[:, None, :], Wa)[:, 0, :], -self.box_a, self.box_a)   # [M, 2]
+            f, g = self._drift_and_input(x_n, params, lin)                        # [M, 4], [M, 4, 2]
+            u = us + beta[:, None] * ua                                           # expected input
+            x_next = x + T * (f + np.matmul(g, u[:, :, None])[:, :, 0])           # [M, 4]
+            coupling_next, params_next, lin_next = self._at(j0 + k + 1)
+            x_n_next = coupling_next.gather(x_next)                               # [M, n]
+            rho = (0.5 * T * (_quad(x_n, self.Q) + _quad(x_n_next, self.Q))
+                   + T * (_quad(us, self.R_s) - beta * _quad(ua, self.R_a)))      # [M]
+            phi_c_next = features.evaluate(s.critic_features, x_n_next)           # [M, F_c]
+            sigma = phi_c_next - phi_c
+            zeta = rho + np.sum(sigma * Wc, axis=1)                               # [M]
+            Wc = Wc - s.eta_c * sigma * (zeta / (1.0 + np.sum(sigma * sigma, axis=1)) ** 2)[:, None]
+            td_sq += float(np.mean(zeta**2))
+            G = neighbour_sum(features.value_gradient(s.critic_features, Wc, x_n), coupling)   # [M, 4]
+            gG = np.matmul(G[:, None, :], g)[:, 0, :]                             # [M, 2] = g_i' G_i
+            target = np.clip(0.5 * gG @ self.R_a_inv.T, -self.box_a, self.box_a)
+            Wa = Wa + s.eta_a * phi_a[:, :, None] * (target - ua)[:, None, :]
+            x, x_n, coupling, params, lin, phi_c = x_next, x_n_next, coupling_next, params_next, lin_next, phi_c_next
+        self.passes += 1
+        if math.isfinite(float(Wc.sum())) and math.isfinite(float(Wa.sum())):
+            self.Wc, self.Wa = Wc, Wa
+            self.last_td_rms = math.sqrt(td_sq / self.N)
+        else:
+            self.nonfinite_passes += 1
+
+    def action(self, x_n: np.ndarray) -> np.ndarray:
+        """The attacker's input clip(W_a' phi_a(x_N)) [M, 2]."""
+        phi = features.evaluate(self.settings.attacker_features, x_n)
+        return np.clip(np.matmul(phi[:, None, :], self.Wa)[:, 0, :], -self.box_a, self.box_a)
+
+    def critic_value(self, x_n: np.ndarray) -> np.ndarray:
+        """V_i(x_{N_i}) for every robot [M]."""
+        return np.einsum("mf,mf->m", features.evaluate(self.settings.critic_features, x_n), self.Wc)
+
+
+def _quad(x, S):
+    """x' S x for every row: x [M, a], S [a, a] -> [M]."""
+    return np.sum((x @ S) * x, axis=1)
+
+
+class LearningAttack(AttackPolicy):
+    """An attack that learns its best response while it attacks.
+
+    At every control step the simulator shows it the observation and the defence just applied
+    (:meth:`observe`). The attack runs its learning passes against the predicted defender, then
+    attacks with the updated weights (:meth:`__call__`).
+
+    Parameters
+    ----------
+    learner : BestResponseLearner
+    defender : Controller
+        The defender of the runs, used for prediction only.
+    """
+
+    name = "best-response"
+
+    def __init__(self, learner: BestResponseLearner, defender: Controller):
+        s = learner.settings
+        self.learner = learner
+        self.predictor = DefencePredictor(defender, s.prediction, learner.problem.limits.defence_box, s.forgetting)
+
+    def reset(self, problem, rng):
+        if problem.robots != self.learner.problem.robots or problem.neighbourhood_dim != self.learner.n:
+            raise ConfigError("attack", f"the learning attacker was built for {self.learner.problem.robots} robots with "
+                              f"x_N of dimension {self.learner.n}, this run has {problem.robots} and {problem.neighbourhood_dim}")
+        self.predictor.new_episode()
+
+    def observe(self, obs: Observation, u_s: np.ndarray) -> None:
+        self.predictor.begin(obs, u_s)
+        for _ in range(self.learner.settings.iterations):
+            self.learner.learning_pass(obs.t, obs.x, self.predictor)
+
+    def __call__(self, t, x, x_n):
+        return self.learner.action(x_n)
+
+
+# ---------------------------------------------------------------------------- training
+@dataclass(frozen=True)
+class EpisodeRecord:
+    """One training episode: its IAE and J_c under the learning attacker, and its status."""
+
+    episode: int
+    IAE: float
+    Jc: float
+    status: str
+
+
+@dataclass
+class BestResponse:
+    """What :func:`train_best_response` returns.
+
+    Attributes
+    ----------
+    learner : BestResponseLearner
+        The chosen weights (``learner.Wa``, ``learner.Wc``).
+    curve : list of EpisodeRecord
+        The training episodes.
+    prediction : dict
+        :meth:`DefencePredictor.to_dict`: which prediction was used, and how well it predicted.
+    selection : dict
+        ``validation_episodes``; for every candidate (``"initial"`` and the weights after each
+        episode) its mean validation IAE, number of diverged runs and their mean divergence time;
+        and the ``chosen`` candidate.
+    """
+
+    learner: BestResponseLearner
+    curve: list
+    prediction: dict
+    selection: dict
+
+    def to_pandas(self):
+        """The training curve, one row per episode: episode, IAE, Jc, status."""
+        import pandas as pd
+
+        return pd.DataFrame([asdict(r) for r in self.curve], columns=["episode", "IAE", "Jc", "status"])
+
+
+def episode_rng(seed: int, episode: int, validation: bool = False) -> np.random.Generator:
+    """Generator of a training episode, or of a validation episode.
+
+    It is ``SeedSequence(seed, spawn_key=(0, k))`` for training and ``(1, k)`` for validation. A
+    sweep cell's keyed SeedSequence has a four-word spawn key, so neither ever reuses an
+    evaluation cell's initial poses or activations.
+    """
+    return np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(int(validation), int(episode))))
+
+
+def _policy_data(learner: BestResponseLearner, meta: dict | None = None):
+    from .policy import PolicyData
+
+    p, s = learner.problem, learner.settings
+    return PolicyData("best-response", p.task.kind, np.asarray(p.beta, float), p.neighbourhood_dim, s.critic_features,
+                      s.attacker_features, s.attacker_features, learner.Wc.copy(), np.zeros_like(learner.Wa),
+                      learner.Wa.copy(), meta or {}, role="attacker")
+
+
+def train_best_response(problem, defender: Controller, *, episodes: int, seed: int,
+                        settings: BestResponseSettings | None = None, validation: int = 2, metrics=None,
+                        callback=None) -> BestResponse:
+    """Learn the best-response attacker against ``defender`` over ``episodes`` closed-loop runs.
+
+    Episode k simulates ``problem`` with ``defender`` and with a :class:`LearningAttack`. The
+    simulator resets the defender, so it starts afresh in every episode. The attack acts on the
+    plant through the usual Bernoulli activation and attack box, and the episode draws from
+    :func:`episode_rng` ``(seed, k)``. The attacker's weights carry over from one episode to
+    the next.
+
+    A diverged episode is a success for the attacker. It is recorded (IAE = J_c = inf) and
+    training goes on. Every episode starts from a fresh initial condition, and the weights stay
+    finite, because non-finite passes are discarded. Stopping instead would make ``episodes``
+    mean different things for different defenders.
+
+    Selection. With ``validation = V > 0``, every candidate is replayed frozen, through
+    :class:`~workbench.attacks.LearnedAttack` as a saved attacker would be, on V validation
+    episodes of the same problem (``episode_rng(seed, v, validation=True)``). The candidates are
+    the initial weights and the weights after each episode. The candidate with the largest mean
+    validation IAE is kept. A diverged validation run counts as inf; among candidates that
+    diverge, more diverged runs and then an earlier mean divergence time win, and remaining ties
+    go to the earlier candidate. A best response is a lower bound on the damage the defender concedes, so keeping
+    the strongest attack found is sound. Learning is not monotone in the damage: against drmpc
+    it ends below the initial attack (see the module docstring). ``V = 0`` keeps the final
+    weights.
+
+    Parameters
+    ----------
+    problem : Problem
+    defender : Controller
+    episodes : int
+        K >= 1.
+    seed : int
+    settings : BestResponseSettings, optional
+    validation : int
+        V >= 0 validation episodes per candidate.
+    metrics : MetricSettings, optional
+        Settings of the IAE and J_c.
+    callback : callable, optional
+        Called with each :class:`EpisodeRecord` as its episode ends (progress bars).
+    """
+    from .attacks import LearnedAttack
+    from .metrics import evaluate
+    from .simulator import Simulator
+
+    V.integer("episodes", episodes, low=1)
+    V.integer("validation", validation, low=0)
+    learner = BestResponseLearner(problem, settings)
+    attack = LearningAttack(learner, defender)
+    candidates = []
+
+    def consider(label):
+        if not validation:
+            return
+        frozen = LearnedAttack(_policy_data(learner))
+        runs = [evaluate(Simulator(problem, defender, frozen).run(episode_rng(seed, v, validation=True)), metrics)
+                for v in range(validation)]
+        diverged_at = [r.diverged_at for r in runs if r.status != "ok"]
+        score = {"candidate": label, "IAE": float(np.mean([r.iae for r in runs])), "diverged": len(diverged_at),
+                 "mean_diverged_at": float(np.mean(diverged_at)) if diverged_at else math.nan}
+        candidates.append((score, learner.Wc.copy(), learner.Wa.copy()))
+
+    consider("initial")
+    curve = []
+    for k in range(episodes):
+        traj = Simulator(problem, defender, attack).run(episode_rng(seed, k))
+        m = evaluate(traj, metrics)
+        curve.append(EpisodeRecord(k, m.iae, m.jc, m.status))
+        consider(k)
+        if callback is not None:
+            callback(curve[-1])
+    chosen = "final"
+    if candidates:
+        def strength(i):  # more damage; among diverging ones, more and earlier divergences
+            c = candidates[i][0]
+            return (c["IAE"], c["diverged"], -c["mean_diverged_at"] if c["diverged"] else 0.0, -i)
+
+        score, learner.Wc, learner.Wa = candidates[max(range(len(candidates)), key=strength)]
+        chosen = score["candidate"]
+    selection = {"validation_episodes": validation, "chosen": chosen, "validation_IAE": [c[0] for c in candidates]}
+    return BestResponse(learner, curve, attack.predictor.to_dict(), selection)
+
+
+def attacker_policy(result: BestResponse, **meta):
+    """The trained attacker as a policy file's contents (``role = "attacker"``).
+
+    The file replays with ``AttackSpec(model="learned", policy=path)``. ``critic`` holds the
+    attacker's own critic. ``actor`` is all zero: the file has no defence in it. ``meta`` is
+    merged over the learner's settings, the prediction and selection records and a summary of
+    the training curve.
+    """
+    from importlib import metadata
+
+    learner = result.learner
+    p, s = learner.problem, learner.settings
+    versions = {}
+    for pkg in ("dslc-workbench", "numpy", "scipy", "casadi"):
+        try:
+            versions[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            versions[pkg] = "not installed"
+    curve = result.curve
+    info = {"settings": s.to_dict(), "prediction": result.prediction, "selection": result.selection,
+            "episodes": len(curve), "diverged_episodes": sum(r.status != "ok" for r in curve),
+            "final_episode": asdict(curve[-1]) if curve else None,
+            "learning": {"passes": learner.passes, "nonfinite_passes": learner.nonfinite_passes,
+                         "last_td_rms": learner.last_td_rms},
+            "problem": {"robots": p.robots, "slots": p.slots, "task": p.task.kind, "reference": p.reference.kind,
+                        "convention": p.convention, "preset": p.costs.preset, "beta": np.asarray(p.beta).tolist(),
+                        "attack_bound": list(p.limits.attack_bound), "defence_bound": list(p.limits.defence_bound),
+                        "step": p.timing.step, "horizon": p.timing.horizon,
+                        "control_interval": p.timing.control_interval, "duration": p.timing.duration},
+            "versions": versions}
+    info.update(meta)
+    return _policy_data(learner, info)
