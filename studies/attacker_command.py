@@ -27,7 +27,7 @@ from pathlib import Path
 
 import click
 
-from workbench.adversary import INITS, PREDICTIONS
+from workbench.adversary import INITS, PREDICTIONS, VALIDATION_EPISODES, BestResponseSettings
 from workbench.errors import ConfigError
 
 from . import options as O
@@ -43,6 +43,9 @@ def _sha256(path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
+_DEFAULTS = BestResponseSettings()
+
+
 @click.command("train-attacker")
 @O.problem_options
 @click.option("--against", required=True, help="Defender to attack: a registry name (see `workbench controllers`).")
@@ -50,14 +53,15 @@ def _sha256(path) -> str:
               help="Saved policy .npz the defender deploys (learners).")
 @click.option("--no-learn", is_flag=True, help="The defender does not learn online (learners: a frozen policy).")
 @click.option("--episodes", type=int, default=10, show_default=True, help="Training episodes K (closed-loop runs).")
-@click.option("--init", type=click.Choice(INITS), default=None, help="Initial attacker weights (default greedy).")
+@click.option("--init", type=click.Choice(INITS), default=None, help=f"Initial attacker weights (default {_DEFAULTS.init}).")
 @click.option("--prediction", type=click.Choice(PREDICTIONS), default=None,
-              help="Defence prediction over the window (default auto: the feedback law if any, else hold).")
-@click.option("--eta-c", type=float, default=None, help="Critic learning rate (default 0.4).")
-@click.option("--eta-a", type=float, default=None, help="Attacker learning rate (default 0.2).")
-@click.option("--iterations", type=int, default=None, help="Learning passes per control time (default 1).")
+              help=f"Defence prediction over the window (default {_DEFAULTS.prediction}: the feedback law if any, else hold).")
+@click.option("--eta-c", type=float, default=None, help=f"Critic learning rate (default {_DEFAULTS.eta_c:g}).")
+@click.option("--eta-a", type=float, default=None, help=f"Attacker learning rate (default {_DEFAULTS.eta_a:g}).")
+@click.option("--iterations", type=int, default=None, help=f"Learning passes per control time (default {_DEFAULTS.iterations}).")
 @click.option("--validation", type=int, default=None,
-              help="Validation episodes per candidate; the candidate doing most damage is kept (default 2; 0: final).")
+              help=f"Validation episodes per candidate; the candidate doing most damage is kept "
+                   f"(default {VALIDATION_EPISODES}; 0: keep the final weights).")
 @click.option("--out", required=True, type=click.Path(dir_okay=False), help="Attack policy file to write (.npz).")
 @click.option("--quiet", is_flag=True, help="No progress bar and no summary.")
 def train_attacker(against, policy, no_learn, episodes, init, prediction, eta_c, eta_a, iterations, validation, out, quiet,
@@ -66,7 +70,7 @@ def train_attacker(against, policy, no_learn, episodes, init, prediction, eta_c,
     import numpy as np
 
     from solvers.registry import available
-    from workbench.adversary import BestResponseSettings, attacker_policy, train_best_response
+    from workbench.adversary import attacker_policy, train_best_response
     from workbench.policy import load_policy
 
     from . import provenance, runner
@@ -97,7 +101,10 @@ def train_attacker(against, policy, no_learn, episodes, init, prediction, eta_c,
         raise ConfigError("--out", f"{curve} (the training curve) is a directory")
     opts = {}
     if policy is not None:
-        load_policy(policy, "--policy").check_compatible(problem.neighbourhood_dim, "--policy")
+        data = load_policy(policy, "--policy")
+        data.check_compatible(problem.neighbourhood_dim, "--policy")
+        if data.role == "attacker":
+            raise ConfigError("--policy", f"{policy} holds an attacker only (role 'attacker'), not a defence to deploy")
         opts["policy"] = str(Path(policy).resolve())
     if no_learn:
         opts["learn"] = False
@@ -136,3 +143,10 @@ def train_attacker(against, policy, no_learn, episodes, init, prediction, eta_c,
         kept = "final weights" if chosen == "final" else f"kept {chosen if chosen == 'initial' else f'episode {chosen}'}"
         click.echo(f"best response to {against}: {episodes} episodes ({diverged} diverged), last IAE {last.IAE:.4g}, "
                    f"prediction {result.prediction['used']}, {kept} -> {path}")
+
+
+# The problem flags are shared with `run`; these two make no sense here (the attack is what is
+# learned), so they are hidden from --help and rejected with a clear message if given.
+for _param in train_attacker.params:
+    if _param.name in ("attack", "attack_policy"):
+        _param.hidden = True

@@ -301,6 +301,7 @@ def _policy(path, n):
     ("--against pid", "--against"),
     ("--against dslc --policy {shape}", "--policy"),
     ("--against lqr --policy {fits}", "controller.lqr.policy"),
+    ("--against dslc --policy {attacker}", "--policy"),
     ("--against lqr --out-name A.csv", "--out"),
     ("--against lqr --out-name sub", "--out"),
     ("--against lqr --attack linear", "--attack"),
@@ -316,12 +317,15 @@ def test_bad_input_is_one_line_exit_2_and_writes_nothing(tmp_path, capsys, case,
     inputs.mkdir()
     shape = _policy(inputs / "shape.npz", 12)  # two neighbour slots; the default team has one (n = 8)
     fits = _policy(inputs / "fits.npz", 8)
+    attacker = inputs / "attacker.npz"
+    attacker_policy(train_best_response(Problem(robots=2, attack=AttackSpec(probability=1.0), timing=Timing(duration=0.1)),
+                                        make_controller("lqr"), episodes=1, seed=0, validation=0)).save(attacker)
     linear = inputs / "linear.toml"
     linear.write_text('[attack]\nmodel = "linear"\nprobability = 0.5\n')
     work = tmp_path / "work"
     work.mkdir()
     (work / "sub").mkdir()
-    args = case.format(shape=shape, fits=fits, linear=linear).split()
+    args = case.format(shape=shape, fits=fits, attacker=attacker, linear=linear).split()
     name = "A.npz"
     if "--out-name" in args:
         i = args.index("--out-name")

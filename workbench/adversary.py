@@ -92,8 +92,8 @@ Predicting the defender over the window (``prediction``)
 
 Measured with 2 robots at beta 1, greedy init, episodes of 5 s, 20 s evaluations:
 
-* Against lqr (10 episodes, 5 evaluation seeds) the trained attacker reaches IAE 25.7 with
-  ``feedback``, 24.1 with ``fitted`` and 21.9 with ``hold``.
+* Against lqr (10 episodes, final weights, 5 evaluation seeds) the trained attacker reaches
+  IAE 25.7 with ``feedback``, 24.1 with ``fitted`` and 21.9 with ``hold``.
 * Against drmpc (10 episodes, 2 evaluation seeds) the final weights reach 9.9 with ``hold`` and
   7.5 with ``fitted``. That is below drmpc's 13.4 with no attack, and far below the 34.5 of the
   greedy start. Neither prediction is good: the one-step rms error is about 1.4 per channel
@@ -113,8 +113,9 @@ Initial weights (``init``)
   greedy ascent :math:`R_a^{-1} B_i^\top P_i x_i`, placed on the own-state rows (near the
   origin tanh is the identity). This start is a strong attack before any learning. Against
   lqr at beta 1 (2 robots, 20 s) it gives IAE 26.8 over 5 seeds. The paper's linear attack
-  gives 8.1 there, and the best constant corner of the attack box gives 27.0 over 3 seeds. A best response is a lower bound on the damage a defender concedes,
-  so a strong start makes the bound tighter.
+  gives 8.1 there, and the best constant corner of the attack box gives 27.0 over 3 seeds. A
+  best response is a lower bound on the damage a defender concedes, so a strong start makes
+  the bound tighter.
 * ``linear`` uses the same critic and the paper's linear attacker :math:`K x_i`
   (``problem.attack.gain``).
 * ``zeros`` sets all weights to zero. It needs more episodes: after 10 episodes of 5 s against
@@ -143,6 +144,8 @@ from .errors import ConfigError
 PREDICTIONS = ("auto", "feedback", "hold", "fitted")
 INITS = ("greedy", "linear", "zeros")
 MODELS = ("nonlinear", "linear")
+#: Validation episodes per candidate of :func:`train_best_response` (0: keep the final weights).
+VALIDATION_EPISODES = 2
 #: Ridge prior of the fitted defender model: P_0 = FIT_PRIOR I (weight 1 / FIT_PRIOR on Theta = 0).
 FIT_PRIOR = 100.0
 
@@ -561,7 +564,7 @@ def _policy_data(learner: BestResponseLearner, meta: dict | None = None):
 
 
 def train_best_response(problem, defender: Controller, *, episodes: int, seed: int,
-                        settings: BestResponseSettings | None = None, validation: int = 2, metrics=None,
+                        settings: BestResponseSettings | None = None, validation: int = VALIDATION_EPISODES, metrics=None,
                         callback=None) -> BestResponse:
     """Learn the best-response attacker against ``defender`` over ``episodes`` closed-loop runs.
 
