@@ -1,9 +1,9 @@
 r"""Best-response attacker: the paper's attacker network trained against a fixed defender.
 
-A robust controller is judged by the worst attack it concedes (``design/evaluation.md``).  This
-module learns that attack for any defender, in the paper's parametrisation.  Only the attacker
-and its own critic learn. The defender is whatever the caller hands in, and nothing here
-changes it.
+A robust controller is judged by the worst attack it concedes, so each defender should meet an
+attacker trained against it, not only the attackers transferred from elsewhere. This module
+learns that attack for any defender, in the paper's parametrisation. Only the attacker and its
+own critic learn. The defender is whatever the caller hands in, and nothing here changes it.
 
 Parametrisation (per robot i, all robots stacked on a leading axis)
 -------------------------------------------------------------------
