@@ -85,13 +85,55 @@ control time to the next (and are re-initialised at every :meth:`reset`).
 
 Initial weights (``init``)
 --------------------------
-``"lqr"`` (default; Algorithm 1 starts from an *admissible* policy): the critic is
-:math:`x_i^\top P_i x_i` with the terminal-penalty :math:`P_i` (a local Riccati solution), the
-actor :math:`-R_s^{-1}B_i^\top P_i x_i` and the attacker :math:`R_a^{-1}B_i^\top P_i x_i` placed on
-the own-state rows (for tanh features this is the gain near the origin).  ``"zeros"``: all
-zero.  ``"random"``: uniform in [-0.5, 0.5] (the authors' code), drawn from the run's rng.
-``policy=path`` starts from saved weights instead (robot i uses training robot
-``PolicyData.robot_map``, so a 2-robot policy deploys on any team with the same n).
+Algorithm 1 leaves the initialisation open; which one is used decides much of the result, so
+it is named, recorded (manifest, ``summary()["init"]``) and compared by the
+``learning-ablation`` study.
+
+``"certificate"`` (default; an *admissible* start): weights from the terminal penalty of
+:func:`workbench.terminal_penalty.terminal_penalty`.  Critic :math:`x_i^\top P_i x_i`; actor
+and attacker from the certificate's own gains on :math:`x_{N_i}` (``penalty.K_s``,
+``penalty.K_a`` [M, 2, n]), placed on the linear / tanh features of :math:`x_{N_i}` (for tanh
+this is the gain near the origin), so the start follows whatever the certificate certifies.
+When the penalty is not a certificate (``feasible`` False: its P is a fallback and its gains do
+not belong to that P) the gains are the best responses to the P returned,
+:math:`-R_s^{-1}B_i^\top P_i` and :math:`R_a^{-1}B_i^\top P_i`.
+``"nominal"``: the :math:`\beta = 0` LQR of the linearisation with :math:`R_s`
+(:func:`workbench.riccati.local_lqr`, one CARE per robot role on the own block), no attack
+knowledge: critic :math:`x_i^\top P^0_i x_i`, actor :math:`-K^0_i x_i`, attacker the best
+response :math:`R_a^{-1}B_i^\top P^0_i x_i` to that critic (what the attacker's update law
+targets at the first step; it does not use :math:`\beta`).
+``"random"``: every weight uniform in [-0.05, 0.05] (the scale of the authors' public
+actor-critic code for their sibling method), drawn from the run's rng (critic, actor, then
+attacker), so DSLC, DRHRL and ``frozen`` of one study cell start from the same critic and actor.
+``"zeros"``: all zero.  ``policy=path`` starts from saved weights instead (robot i uses
+training robot ``PolicyData.robot_map``, so a 2-robot policy deploys on any team with the same
+n); ``init`` is then recorded as ``"policy"``.
+
+DRHRL knows nothing about the attack: its terminal penalty, and so its ``certificate`` start,
+come from the :math:`\beta = 0` problem (``problem`` with ``attack.probability = 0``); its
+attacker weights are zero.
+
+Weight drift
+------------
+``summary()`` reports, over the whole team, :math:`\|W_{end} - W_0\|_F / \max(\|W_0\|_F,
+\|W_{end}\|_F)` (0 when both are zero) for the critic, the actor and (DSLC only) the attacker,
+between :meth:`reset` and the end of the run: ``drift_critic``, ``drift_actor``,
+``drift_attacker``.  Exactly 0 without learning (``learn=False``, the ``frozen`` back-end) and
+with zero learning rates.
+
+Re-learned windows (``retries``)
+--------------------------------
+The authors' public code for their sibling method re-learns the prediction window, up to 30
+trials, while the predicted state leaves a bound.  With ``retries = r > 0`` a pass whose
+predicted state leaves :math:`|x_{i,c}| \le` ``retry_bound`` (any robot, any component, NaN
+included) is repeated, up to r more times per pass; ``summary()["learning_retries"]`` counts the
+repeats and ``["retries_exhausted"]`` the passes still outside the bound after r repeats.
+
+The ``frozen`` back-end
+-----------------------
+:class:`FrozenController`: the learner's initial policy (the same ``init``, ``policy`` and
+features), never updated: bit-identical to ``dslc`` with ``learn=False``.  Listed next to
+``dslc`` and ``drhrl`` it shows what learning adds.
 
 Practical stability check (the paper's Appendix, :math:`J(t) \le J^b(t)`)
 -------------------------------------------------------------------------
@@ -112,7 +154,7 @@ Known limits (measured, not tuned away)
 ---------------------------------------
 * From ``init="zeros"`` (not admissible: the open loop has integrators) the learner does not
   recover within 20 s on the 2-robot formation against the linear attacker (the TD error
-  grows, DRHRL diverges at 12 s); start from ``lqr`` or a trained policy.
+  grows, DRHRL diverges at 12 s); start from ``certificate`` or a trained policy.
 * Compute (numpy reference path): about 2.3 us per robot per horizon step at M = 1000 (a pass
   of N = 20 steps is ~47 ms), bound by per-call overhead of ~50 small numpy operations per
   step; the error model is replayed instruction by instruction on [M] columns
@@ -134,7 +176,9 @@ from workbench.controller import Controller, Observation
 from workbench.errors import ConfigError
 from workbench.policy import PolicyData, load_policy
 
-INITS = ("lqr", "zeros", "random")
+INITS = ("certificate", "nominal", "random", "zeros")
+#: Half-width of the uniform ``random`` initial weights (the authors' public code).
+RANDOM_SCALE = 0.05
 TERMINALS = ("penalty", "critic")
 PREDICTIONS = ("model", "linear")
 INTEGRATORS = ("euler", "rk4")
@@ -155,6 +199,24 @@ def _check_choice(field, value, allowed):
     if value not in allowed:
         raise ConfigError(field, f"must be one of {', '.join(allowed)}; got {value!r}")
     return value
+
+
+def nominal_problem(problem):
+    """``problem`` without the attack (beta = 0): what DRHRL, which knows nothing about the
+    attack, computes its terminal penalty from."""
+    import dataclasses
+
+    if not np.any(problem.beta):
+        return problem
+    return problem.replace(attack=dataclasses.replace(problem.attack, probability=0.0))
+
+
+def relative_drift(w0: np.ndarray, w1: np.ndarray) -> float:
+    """||w1 - w0||_F / max(||w0||_F, ||w1||_F), 0 when both are zero (NaN if either is not finite)."""
+    scale = max(float(np.linalg.norm(w0)), float(np.linalg.norm(w1)))
+    if scale == 0.0:
+        return 0.0
+    return float(np.linalg.norm(np.asarray(w1) - np.asarray(w0))) / scale
 
 
 def quadratic_weights(S: np.ndarray) -> np.ndarray:
@@ -287,14 +349,20 @@ class DSLCController(Controller):
         Saved policy (.npz) to start from; its feature kinds must match.
     learn : bool
         Online learning on (True) or a frozen policy (False).
-    init : {"lqr", "zeros", "random"}
-        Initial weights when no policy is given.
+    init : {"certificate", "nominal", "random", "zeros"}
+        Initial weights when no policy is given (module docstring).
     terminal : {"penalty", "critic"}
         Value at t0 + t_p: the terminal penalty x_i' P_i x_i or the critic (bootstrapped).
     prediction : {"model", "linear"}
         Prediction model: the CasADi error model or its linearisation.
     integrator : {"euler", "rk4"}
         Integration of the nonlinear prediction model over each T (default euler).
+    retries : int
+        Re-learned windows per pass while the predicted state leaves ``retry_bound`` (0: off;
+        the authors' code: up to 30).
+    retry_bound : float
+        Bound on every component of the predicted error state |x_i,c| of the retry rule
+        (the authors' code: 5).
     stability_margin, stability_rate, stability_floor : float
         kappa, lambda [1/s] and epsilon of the practical stability bound J^b(t).
     kernel : {"auto", "c", "numpy"}
@@ -313,22 +381,28 @@ class DSLCController(Controller):
 
     def __init__(self, *, attacker: bool = True, iterations: int = 1, eta_c: float = 0.02, eta_s: float = 0.01,
                  eta_a: float = 0.01, critic_features: str = "quadratic", actor_features: str = "tanh",
-                 attacker_features: str = "tanh", policy: str | None = None, learn: bool = True, init: str = "lqr",
-                 terminal: str = "penalty", prediction: str = "model", integrator: str = "euler",
+                 attacker_features: str = "tanh", policy: str | None = None, learn: bool = True,
+                 init: str = "certificate", terminal: str = "penalty", prediction: str = "model",
+                 integrator: str = "euler", retries: int = 0, retry_bound: float = 5.0,
                  stability_margin: float = 2.0, stability_rate: float = 0.1, stability_floor: float = 0.01,
                  kernel: str = "auto"):
         super().__init__()
         if not isinstance(attacker, bool):
-            raise ConfigError("controller.dslc.attacker", f"must be true or false, got {attacker!r}")
+            raise ConfigError(f"controller.{self._variant(True)}.attacker", f"must be true or false, got {attacker!r}")
         self.attacker = attacker
-        self.name = "dslc" if attacker else "drhrl"
+        self.name = self._variant(attacker)
         f = f"controller.{self.name}."
         if isinstance(iterations, bool) or not isinstance(iterations, (int, np.integer)) or not 1 <= iterations <= 1000:
             raise ConfigError(f + "iterations", f"must be an integer in [1, 1000], got {iterations!r}")
         self.iterations = int(iterations)
-        self.eta_c = _check_real(f + "eta_c", eta_c)
-        self.eta_s = _check_real(f + "eta_s", eta_s)
-        self.eta_a = _check_real(f + "eta_a", eta_a)
+        # Zero rates are allowed: a learner that never moves (drift exactly 0) is a useful control.
+        self.eta_c = _check_real(f + "eta_c", eta_c, strict=False)
+        self.eta_s = _check_real(f + "eta_s", eta_s, strict=False)
+        self.eta_a = _check_real(f + "eta_a", eta_a, strict=False)
+        if isinstance(retries, bool) or not isinstance(retries, (int, np.integer)) or not 0 <= retries <= 1000:
+            raise ConfigError(f + "retries", f"must be an integer in [0, 1000], got {retries!r}")
+        self.retries = int(retries)
+        self.retry_bound = _check_real(f + "retry_bound", retry_bound)
         self.critic_features = _check_choice(f + "critic_features", critic_features, features.KINDS)
         self.actor_features = _check_choice(f + "actor_features", actor_features, features.KINDS)
         self.attacker_features = _check_choice(f + "attacker_features", attacker_features, features.KINDS)
@@ -351,6 +425,10 @@ class DSLCController(Controller):
             self._set_policy(load_policy(policy, f + "policy"), f + "policy")
         self.problem = None
 
+    @staticmethod
+    def _variant(attacker: bool) -> str:
+        return "dslc" if attacker else "drhrl"
+
     # ------------------------------------------------------------------ policies
     def _set_policy(self, data: PolicyData, what: str = "policy") -> None:
         for kind in ("critic_features", "actor_features", "attacker_features"):
@@ -359,8 +437,23 @@ class DSLCController(Controller):
                                         f"{getattr(self, kind)!r}; set the option to match")
         self._policy = data
 
+    def set_policy(self, data: PolicyData) -> None:
+        """Start every later :meth:`reset` from the weights of ``data`` (a warm start: training
+        over episodes carries the weights over this way)."""
+        self._set_policy(data)
+        self.policy_path = None
+
     def policy_data(self, **meta) -> PolicyData:
         """The current weights as a :class:`~workbench.policy.PolicyData` (``meta`` is merged in)."""
+        return self._policy_data(self.Wc, self.Ws, self.Wa, meta)
+
+    def initial_policy_data(self, **meta) -> PolicyData:
+        """The weights the last :meth:`reset` started from (the ``frozen`` policy of this run)."""
+        if self.problem is None:
+            raise RuntimeError("initial_policy_data() needs a reset() problem")
+        return self._policy_data(*self._W0, {"initial": True, **meta})
+
+    def _policy_data(self, Wc, Ws, Wa, meta) -> PolicyData:
         if self.problem is None:
             raise RuntimeError("policy_data() needs a reset() problem")
         p = self.problem
@@ -372,12 +465,17 @@ class DSLCController(Controller):
                 versions[pkg] = "not installed"
         info = {"robots": p.robots, "slots": p.slots, "convention": p.convention, "preset": p.costs.preset,
                 "reference": p.reference.kind, "step": p.timing.step, "horizon": p.timing.horizon,
-                "iterations": self.iterations, "eta": [self.eta_c, self.eta_s, self.eta_a], "init": self.init,
+                "iterations": self.iterations, "eta": [self.eta_c, self.eta_s, self.eta_a], "init": self.init_label,
                 "terminal": self.terminal, "prediction": self.prediction, "versions": versions}
         info.update(meta)
         return PolicyData(self.name, p.task.kind, np.array(p.beta, float), p.neighbourhood_dim, self.critic_features,
-                          self.actor_features, self.attacker_features, self.Wc.copy(), self.Ws.copy(),
-                          self.Wa.copy(), info)
+                          self.actor_features, self.attacker_features, np.array(Wc, float), np.array(Ws, float),
+                          np.array(Wa, float), info)
+
+    @property
+    def init_label(self) -> str:
+        """The initialisation of the weights: the ``init`` name, or ``"policy"``."""
+        return self.init if self._policy is None else "policy"
 
     def save(self, path) -> None:
         """Write the current weights to ``path`` (.npz, atomic, no pickle)."""
@@ -410,7 +508,8 @@ class DSLCController(Controller):
         self.box_s, self.box_a = p.limits.defence_box, p.limits.attack_box
         self.Q, self.R_s, self.R_a = p.Q, p.costs.R_s, p.costs.R_a
         self.R_s_inv, self.R_a_inv = np.linalg.inv(self.R_s), np.linalg.inv(self.R_a)
-        self.penalty = terminal_penalty(p)
+        # DRHRL knows nothing about the attack: its penalty (and certificate start) is beta = 0's.
+        self.penalty = terminal_penalty(p if self.attacker else nominal_problem(p))
         self.P = self.penalty.P                                                  # [M, 4, 4]
         fc, fs, fa = (features.count(k, n) for k in (self.critic_features, self.actor_features, self.attacker_features))
         if self._policy is not None:
@@ -418,11 +517,15 @@ class DSLCController(Controller):
         elif self.init == "zeros":
             self.Wc, self.Ws, self.Wa = np.zeros((m, fc)), np.zeros((m, fs, 2)), np.zeros((m, fa, 2))
         elif self.init == "random":
-            self.Wc = rng.uniform(-0.5, 0.5, (m, fc))
-            self.Ws = rng.uniform(-0.5, 0.5, (m, fs, 2))
-            self.Wa = rng.uniform(-0.5, 0.5, (m, fa, 2)) if self.attacker else np.zeros((m, fa, 2))
+            h = RANDOM_SCALE
+            self.Wc = rng.uniform(-h, h, (m, fc))
+            self.Ws = rng.uniform(-h, h, (m, fs, 2))
+            self.Wa = rng.uniform(-h, h, (m, fa, 2)) if self.attacker else np.zeros((m, fa, 2))
+        elif self.init == "nominal":
+            self._init_nominal(m, n, fc, fs, fa)
         else:
-            self._init_lqr(m, n, fc, fs, fa)
+            self._init_certificate(m, n, fc, fs, fa)
+        self._W0 = (self.Wc.copy(), self.Ws.copy(), self.Wa.copy())
         self._param_cache: dict = {}
         self._lin_cache: dict = {}
         self._index_model()
@@ -433,6 +536,9 @@ class DSLCController(Controller):
         self.stability_violations = 0
         self.learner_nonfinite = 0
         self.updates = 0
+        self.retried = 0
+        self.retries_exhausted = 0
+        self.last_pass_xmax = math.nan
         self._j_start = None
         self._t_start = None
         self._frozen = np.zeros(m, bool)                                         # robots with non-finite weights
@@ -472,7 +578,8 @@ class DSLCController(Controller):
                       np.array([self.T, self.eta_c, self.eta_s, self.eta_a, *box_s, *box_a], float),
                       self.attacker)
             self._kws = dslc_kernel.Workspace(m, self.problem.slots, self.N, consts, self.actor_features,
-                                              self.attacker_features, self.terminal == "penalty")
+                                              self.attacker_features, self.terminal == "penalty",
+                                              track_bound=self.retries > 0)
             self._kbox_s = np.array(box_s, float)
             self._kphi = np.zeros((m, self.n))
             self._kbox_addr, self._kphi_addr = self._kbox_s.ctypes.data, self._kphi.ctypes.data
@@ -488,14 +595,37 @@ class DSLCController(Controller):
             warnings.warn(f"controller.{self.name}.kernel = 'c' unavailable, using numpy: {'; '.join(why)}",
                           RuntimeWarning, stacklevel=3)
 
-    def _init_lqr(self, m, n, fc, fs, fa):
-        _, B = self.problem.linearise(0.0)                                        # [M, 4, 2]
-        BtP = np.einsum("mab,mac->mbc", B, self.P)                                # [M, 2, 4]
+    def _init_certificate(self, m, n, fc, fs, fa):
+        pen = self.penalty
         S = np.zeros((m, n, n))
         S[:, :4, :4] = self.P
         self.Wc = self._critic_weights_from_matrix(S, fc)
-        self.Ws = self._policy_weights_from_gain(-np.einsum("ab,mbc->mac", self.R_s_inv, BtP), self.actor_features, fs)
-        self.Wa = (self._policy_weights_from_gain(np.einsum("ab,mbc->mac", self.R_a_inv, BtP), self.attacker_features, fa)
+        K_s, K_a = pen.K_s, pen.K_a
+        usable = (pen.feasible and K_s is not None and K_a is not None and K_s.shape == (m, 2, n)
+                  and np.isfinite(K_s).all() and np.isfinite(K_a).all())
+        if not usable:  # not a certificate: the best responses to the P that is returned
+            _, B = self.problem.linearise(0.0)                                    # [M, 4, 2]
+            BtP = np.einsum("mab,mac->mbc", B, self.P)                            # [M, 2, 4]
+            K_s, K_a = np.zeros((m, 2, n)), np.zeros((m, 2, n))
+            K_s[:, :, :4] = -np.einsum("ab,mbc->mac", self.R_s_inv, BtP)
+            K_a[:, :, :4] = np.einsum("ab,mbc->mac", self.R_a_inv, BtP)
+        self.Ws = self._policy_weights_from_gain(K_s, self.actor_features, fs)
+        self.Wa = (self._policy_weights_from_gain(K_a, self.attacker_features, fa)
+                   if self.attacker else np.zeros((m, fa, 2)))
+
+    def _init_nominal(self, m, n, fc, fs, fa):
+        from workbench.riccati import local_lqr
+
+        A_n, B = self.problem.linearise(0.0)                                      # [M, 4, n], [M, 4, 2]
+        P0, K0 = local_lqr(A_n, B, self.problem.costs.Q_block, self.R_s)          # [M, 4, 4], [M, 2, 4]
+        S = np.zeros((m, n, n))
+        S[:, :4, :4] = P0
+        self.Wc = self._critic_weights_from_matrix(S, fc)
+        K_s, K_a = np.zeros((m, 2, n)), np.zeros((m, 2, n))
+        K_s[:, :, :4] = -K0
+        K_a[:, :, :4] = np.einsum("ab,mcb,mcd->mad", self.R_a_inv, B, P0)         # R_a^-1 B' P0
+        self.Ws = self._policy_weights_from_gain(K_s, self.actor_features, fs)
+        self.Wa = (self._policy_weights_from_gain(K_a, self.attacker_features, fa)
                    if self.attacker else np.zeros((m, fa, 2)))
 
     def _critic_weights_from_matrix(self, S, fc):
@@ -504,10 +634,11 @@ class DSLCController(Controller):
         return np.zeros((S.shape[0], fc))  # no exact representation: start from zero
 
     def _policy_weights_from_gain(self, K, kind, count):
-        """Weights [M, F, 2] with W' phi(x_N) ~ K x_i near the origin (K [M, 2, 4])."""
+        """Weights [M, F, 2] with W' phi(x_N) ~ K x_N near the origin (K [M, 2, n]; quadratic
+        features cannot represent a linear law: zeros)."""
         W = np.zeros((K.shape[0], count, 2))
         if kind in ("tanh", "linear"):
-            W[:, :4, :] = np.swapaxes(K, 1, 2)
+            W[:, :K.shape[2], :] = np.swapaxes(K, 1, 2)
         return W
 
     # ------------------------------------------------------------------ model over the window
@@ -630,6 +761,7 @@ class DSLCController(Controller):
         self.Wc, self.Ws, self.Wa = Wc, Ws, Wa
         self.updates += self.N
         self.last_td_rms = math.sqrt(td_sq / self.N)
+        self.last_pass_xmax = float(self._kws.xmax[0]) if self.retries > 0 else math.nan
 
     def learning_pass(self, t0: float, x0: np.ndarray) -> None:
         """One forward-in-time pass over [t0, t0 + t_p] from the team state x0 [M, 4]."""
@@ -641,6 +773,8 @@ class DSLCController(Controller):
         x_n = coupling.gather(x)                                                  # [M, n]
         td_sq = 0.0
         phi_c = None
+        track = self.retries > 0
+        xmax = 0.0
         for k in range(N):  # horizon steps
             t = t0 + k * T
             phi_s, us_raw = self._outputs(self.actor_features, self.Ws, x_n)
@@ -652,6 +786,10 @@ class DSLCController(Controller):
             else:
                 u = us
             x_next, g = self._step(x, x_n, u, coupling, params)                    # [M, 4], [M, 4, 2]
+            if track:
+                v = float(np.abs(x_next).max())
+                if not v <= xmax:
+                    xmax = v if v == v else math.inf  # NaN leaves every bound
             coupling_next, params_next = self._at(t + T)
             x_n_next = coupling_next.gather(x_next)                                # [M, n]
             # 1. integral reward over [t, t + T]
@@ -684,6 +822,7 @@ class DSLCController(Controller):
             x, x_n, coupling, params, phi_c = x_next, x_n_next, coupling_next, params_next, phi_c_next
         self.updates += N
         self.last_td_rms = math.sqrt(td_sq / N)
+        self.last_pass_xmax = xmax if track else math.nan
 
     def _check_finite(self) -> None:
         # Fast path: one sum per array (NaN and inf propagate); the per-robot test below costs
@@ -703,6 +842,14 @@ class DSLCController(Controller):
         if self.learning and not self._frozen.any():
             for _ in range(self.iterations):
                 self.learning_pass(obs.t, obs.x)
+                for _ in range(self.retries):  # the authors' retry rule (0 by default: no check)
+                    if self.last_pass_xmax <= self.retry_bound:
+                        break
+                    self.retried += 1
+                    self.learning_pass(obs.t, obs.x)
+                else:
+                    if self.retries and not self.last_pass_xmax <= self.retry_bound:
+                        self.retries_exhausted += 1
             self._check_finite()
         J = None
         if self._kernel is not None:
@@ -770,19 +917,34 @@ class DSLCController(Controller):
         return np.einsum("mf,mf->m", features.evaluate(self.critic_features, x_n), self.Wc)
 
     # ------------------------------------------------------------------ records
+    def drift(self) -> dict[str, float]:
+        """Relative weight drift since :meth:`reset` (module docstring): critic, actor and, for
+        DSLC, attacker."""
+        W0c, W0s, W0a = self._W0
+        out = {"drift_actor": relative_drift(W0s, self.Ws), "drift_critic": relative_drift(W0c, self.Wc)}
+        if self.attacker:
+            out["drift_attacker"] = relative_drift(W0a, self.Wa)
+        return out
+
     def summary(self) -> dict[str, float]:
-        return {"stability_violations": self.stability_violations, "stability_checks": self.stability_checks,
-                "learner_nonfinite": self.learner_nonfinite, "learning_updates": self.updates,
-                "critic_td_rms": self.last_td_rms}
+        out = {"init": self.init_label, "stability_violations": self.stability_violations,
+               "stability_checks": self.stability_checks, "learner_nonfinite": self.learner_nonfinite,
+               "learning_updates": self.updates, "critic_td_rms": self.last_td_rms}
+        if self.problem is not None:
+            out.update(self.drift())
+        if self.retries:
+            out.update(learning_retries=self.retried, retries_exhausted=self.retries_exhausted)
+        return out
 
     def manifest(self) -> dict:
         out = {"variant": self.name, "attacker": self.attacker, "iterations": self.iterations,
                "eta_c": self.eta_c, "eta_s": self.eta_s, "eta_a": self.eta_a,
                "features": {"critic": self.critic_features, "actor": self.actor_features,
                             "attacker": self.attacker_features},
-               "learn": self.learning, "init": self.init if self._policy is None else "policy",
+               "learn": self.learning, "init": self.init_label,
                "policy": self.policy_path, "terminal": self.terminal, "prediction": self.prediction,
-               "integrator": self.integrator, "kernel": {"option": self.kernel, "used": self.kernel_used,
+               "integrator": self.integrator, "retries": self.retries, "retry_bound": self.retry_bound,
+               "kernel": {"option": self.kernel, "used": self.kernel_used,
                                                            "note": self.kernel_note},
                "update_discretisation": "one update per T, gain = learning rate",
                "expected_dynamics": "f + g (u_s + beta u_a), cost - beta |u_a|^2_Ra",
@@ -791,6 +953,33 @@ class DSLCController(Controller):
         if self.problem is not None:
             pen = self.penalty
             out["terminal_penalty"] = {"source": "workbench.terminal_penalty.terminal_penalty",
+                                       "problem": "the run's" if self.attacker else "beta = 0 (DRHRL knows no attack)",
                                        "used": self.terminal == "penalty", "feasible": bool(pen.feasible),
                                        "reason": pen.reason, "note": pen.note}
         return out
+
+
+class FrozenController(DSLCController):
+    """The learner's initial policy, never updated (registry name ``frozen``).
+
+    The same initialisations (``init``, ``policy``) and features as :class:`DSLCController`;
+    ``attacker`` chooses whose initial policy: DSLC's (True, default, so that ``frozen`` is
+    bit-identical to ``dslc`` with ``learn=False``) or DRHRL's (False: the beta = 0 certificate).
+    Learning options do not exist here; :meth:`learn` cannot switch learning on.
+    """
+
+    name = "frozen"
+    learns = False
+
+    def __init__(self, *, attacker: bool = True, init: str = "certificate", policy: str | None = None,
+                 critic_features: str = "quadratic", actor_features: str = "tanh", attacker_features: str = "tanh",
+                 stability_margin: float = 2.0, stability_rate: float = 0.1, stability_floor: float = 0.01,
+                 kernel: str = "auto"):
+        super().__init__(attacker=attacker, init=init, policy=policy, critic_features=critic_features,
+                         actor_features=actor_features, attacker_features=attacker_features, learn=False,
+                         stability_margin=stability_margin, stability_rate=stability_rate,
+                         stability_floor=stability_floor, kernel=kernel)
+
+    @staticmethod
+    def _variant(attacker: bool) -> str:
+        return "frozen"

@@ -221,7 +221,9 @@ static inline void gather_block(long long M, long long bk, const double* x, cons
    tables of the neighbours [M, K] int64, mask [M, K] and params [M, 2K + 3] addresses,
    9 W_c [F], 10 W_s [n][2], 11 W_a [n][2], 12 P [16], 13 Q [n, n], 14 [R_s, R_a, R_s^-1, R_a^-1]
    (2x2 row-major each), 15 beta [1], 16 [T, eta_c, eta_s, eta_a, box_s (2), box_a (2)],
-   17 flags [attacker, terminal penalty, N, actor linear, attacker linear], 18 scratch [S_ROWS].
+   17 flags [attacker, terminal penalty, N, actor linear, attacker linear, track bound], 18 scratch
+   [S_ROWS], 19 xmax [1]: with the track-bound flag, max over the predicted states x(t + T) of the
+   window so far of |x_i,c| (INFINITY once a NaN was predicted; the retry rule of solvers/dslc.py).
    Returns sum_i zeta_i^2 (robots in order). */
 DSLC_CLONES
 double dslc_step(long long M, long long k, void** ptr) {
@@ -242,6 +244,8 @@ double dslc_step(long long M, long long k, void** ptr) {
     const double *beta = (const double*)ptr[15], *scal = (const double*)ptr[16];
     const long long* flags = (const long long*)ptr[17];
     double* scr = (double*)ptr[18];
+    double* xmaxp = (double*)ptr[19];
+    const long long track = flags[5];
     const double T = scal[0], eta_c = scal[1], eta_s = scal[2], eta_a = scal[3];
     const double bs[2] = {scal[4], scal[5]}, ba[2] = {scal[6], scal[7]};
     const long long att = flags[0], last_pen = flags[1] && k == flags[2] - 1, first = k == 0;
@@ -250,6 +254,7 @@ double dslc_step(long long M, long long k, void** ptr) {
     long long bk, r, i, s;
     int a, b, c, f;
     double td = 0.0;
+    double xm = track ? (first ? 0.0 : *xmaxp) : 0.0;
 
     if (first)
         for (bk = 0; bk < nblk; bk++) {
@@ -335,7 +340,14 @@ double dslc_step(long long M, long long k, void** ptr) {
             for (c = 0; c < 8; c++) sc[(S_GM + c) * B + r] = g[c];
         }
 #endif
+        if (track)
+            for (r = 0; r < B && bk * B + r < M; r++)
+                for (c = 0; c < 4; c++) {
+                    double v = fabs(xo[c * B + r]);
+                    if (!(v <= xm)) xm = v == v ? v : INFINITY;
+                }
     }
+    if (track) *xmaxp = xm;
 
     /* B. integral reward, critic, critic gradient at x_N(t) with the updated weights */
     for (bk = 0; bk < nblk; bk++) {
@@ -685,7 +697,8 @@ class Workspace:
     row-major each), beta [M], [T, eta_c, eta_s, eta_a, box_s (2), box_a (2)], attacker).
     """
 
-    def __init__(self, m: int, k: int, n_steps: int, consts, actor: str, attacker_kind: str, terminal_penalty: bool):
+    def __init__(self, m: int, k: int, n_steps: int, consts, actor: str, attacker_kind: str, terminal_penalty: bool,
+                 track_bound: bool = False):
         n = 4 * (k + 1)
         f = n * (n + 1) // 2
         nblk = -(-m // BLOCK)
@@ -699,12 +712,15 @@ class Workspace:
         self.beta = _blocked(beta.reshape(m, 1), nblk)
         lin_s, lin_a = actor == "linear", attacker_kind == "linear"
         self.tanh = not lin_s or (self.attacker and not lin_a)
-        self.flags = np.array([int(self.attacker), int(terminal_penalty), n_steps, int(lin_s), int(lin_a)], np.int64)
+        self.flags = np.array([int(self.attacker), int(terminal_penalty), n_steps, int(lin_s), int(lin_a),
+                               int(track_bound)], np.int64)
         self.scratch = z(21 + 2 * n)
+        #: max |x_i,c| over the predicted states of the last pass (with ``track_bound``).
+        self.xmax = np.zeros(1)
         self.tables = np.zeros((3, n_steps + 1), np.uint64)   # per step: neighbours, mask, params addresses
         # The pointer table of dslc_step (its order; see the C source).
         arrays = (*self.x, *self.xn, self.phic, self.th, *self.tables, *self.W, self.P, self.Q, self.mats, self.beta,
-                  self.scal, self.flags, self.scratch)
+                  self.scal, self.flags, self.scratch, self.xmax)
         self.ptr = np.array([a.ctypes.data for a in arrays], np.uint64)
         self.ptr_addr = self.ptr.ctypes.data
 

@@ -1,7 +1,7 @@
 r"""LQR baseline on the linearised error dynamics (scipy).
 
-``mode="local"`` (default, any team size): each robot uses its own block of the
-linearisation, :math:`\dot x_i \approx A_{ii} x_i + B_i u_i` with :math:`A_{ii}` the first four
+``mode="local"`` (default, any team size; :func:`workbench.riccati.local_lqr`, shared with the
+learners' ``nominal`` initialisation): each robot uses its own block of the linearisation, :math:`\dot x_i \approx A_{ii} x_i + B_i u_i` with :math:`A_{ii}` the first four
 columns of :math:`A_{N_i}`, treating its neighbours' terms as disturbances, and applies
 :math:`u_i = -K_i x_i` with :math:`K_i = R_s^{-1} B_i^\top P_i` from the continuous algebraic
 Riccati equation :math:`A_{ii}^\top P_i + P_i A_{ii} + Q - P_i B_i R_s^{-1} B_i^\top P_i = 0`.
@@ -21,6 +21,7 @@ from scipy.linalg import solve_continuous_are
 
 from workbench.controller import Controller, Observation
 from workbench.errors import ConfigError
+from workbench.riccati import local_lqr
 
 
 def stacked_linearisation(A_n: np.ndarray, B: np.ndarray, coupling) -> tuple[np.ndarray, np.ndarray]:
@@ -76,8 +77,7 @@ class LQRController(Controller):
         else:
             unique, inverse = np.unique(obs.params, axis=0, return_inverse=True)
             A_n, B = p.model.linearise(unique)
-            gains = np.array([np.linalg.solve(R, b.T @ solve_continuous_are(a[:, :4], b, p.costs.Q_block, R))
-                              for a, b in zip(A_n, B)])                                 # [U, 2, 4]
+            _, gains = local_lqr(A_n, B, p.costs.Q_block, R)                             # [U, 2, 4]
             self._gain = gains[inverse.ravel()]                                          # [M, 2, 4]
         self._key = key
         return self._gain

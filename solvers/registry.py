@@ -14,6 +14,8 @@ _REGISTRY: dict[str, tuple[str, str, dict]] = {
     "lqr": ("solvers.lqr", "LQRController", {}),
     "dslc": ("solvers.dslc", "DSLCController", {}),
     "drhrl": ("solvers.dslc", "DSLCController", {"attacker": False}),
+    # the learner's initial policy, never updated (what learning adds is dslc/drhrl - frozen)
+    "frozen": ("solvers.dslc", "FrozenController", {}),
     "drmpc": ("solvers.drmpc", "DRMPCController", {}),
 }
 

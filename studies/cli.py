@@ -59,10 +59,12 @@ def cli():
 @click.option("--controller", default="lqr", show_default=True, help="Back-end name (see `workbench controllers`).")
 @click.option("--policy", type=click.Path(dir_okay=False), default=None, help="Saved policy .npz to deploy (learners).")
 @click.option("--no-learn", is_flag=True, help="Deploy the policy without online learning (learners).")
+@click.option("--init", "init", default=None,
+              help="Initial weights of a learner (dslc, drhrl, frozen): certificate (default), nominal, random, zeros.")
 @click.option("--out", required=True, type=click.Path(file_okay=False), help="Output folder.")
 @click.option("--no-plot", is_flag=True, help="Skip trajectory.png.")
 @click.option("--quiet", is_flag=True, help="No summary on stdout.")
-def run(controller, policy, no_learn, out, no_plot, quiet, config_path, **flags):
+def run(controller, policy, no_learn, init, out, no_plot, quiet, config_path, **flags):
     """Simulate one closed-loop run and write trajectory.csv, metrics.csv, manifest.json and
     trajectory.png to OUT."""
     from workbench import config as wb_config
@@ -76,6 +78,8 @@ def run(controller, policy, no_learn, out, no_plot, quiet, config_path, **flags)
         opts["policy"] = policy
     if no_learn:
         opts["learn"] = False
+    if init is not None:
+        opts["init"] = init
     O.check_out_writable(out)
     built = runner.build(cfg, controller, opts)
     started = provenance.now()

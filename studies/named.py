@@ -1,33 +1,45 @@
 """Named studies: the paper's tables and figures as sweeps (``workbench study NAME``).
 
 Each study is defined once, in :data:`STUDIES`, as one or more :class:`~studies.sweep.SweepSpec`
-plus the figures drawn from the cells' curve files.  ``--quick`` shrinks a study (one seed,
-t_sim = 2 s, the first and last beta, 100 and 1000 robots cut to 8 and 12) so that it runs in
-seconds; it keeps the study's controllers and attack unless ``--controllers`` / ``--attack``
+plus the figures drawn from the cells' curve files; adding a study is adding one entry.
+``--quick`` shrinks a study (one seed, t_sim = 10 s, the first and last beta, 100 and 1000
+robots cut to 8 and 12, then the study's own ``quick`` fields) so that it runs in about a
+minute; it keeps the study's controllers and attack unless ``--controllers`` / ``--attack``
 override them (the tests use ``--controllers lqr --attack linear``, which needs no learner).
 
+Measurement window: the paper's studies integrate the IAE from t = 0, as the paper's
+eq. assess_control_performance does (``metrics.iae_start = 0``; ``--iae-start`` changes it,
+and every sweep manifest and ``study.json`` record it).  Every table lists the ``frozen``
+row where a learner is compared (its initial policy, never updated), so a reader can see
+what learning adds.
+
 ==================== =====================================================================
-table-performance    IAE / ITAE / J_c of dslc, drhrl, drmpc; M = 2, 4, 6; beta = 0.1 .. 1;
-                     learned attack; J_p curves and trajectories
+table-performance    IAE / ITAE / J_c of dslc, drhrl, frozen, drmpc; M = 2, 4, 6;
+                     beta = 0, 0.1, .., 1; learned attack; J_p curves and trajectories
 compute-time         per-call compute time of dslc and drmpc at the paper's (M, beta) pairs,
                      M = 2, 4, 6, 100 (drmpc up to 6 robots, as in the paper); linear attack
 scalability          dslc policy trained on 2 robots (one per beta), deployed frozen on 100 and
-                     1000 robots; beta = 0.1 .. 1; rbar_i curves
+                     1000 robots, next to the weights that training started from (frozen);
+                     beta = 0.1 .. 1; rbar_i curves
 mismatched-beta      6 robots; policies trained at beta = 0.4 (deployed at 0.1, 0.2, 0.3, 0.5)
-                     and 0.7 (deployed at 0.6, 0.8, 0.9, 1), frozen
+                     and 0.7 (deployed at 0.6, 0.8, 0.9, 1), frozen, next to their starts
 attacker-linear      6 robots, u_a = K x attacker (the paper's K), beta = 0.5, 1
 heterogeneous-beta   6 robots, dslc, the paper's four per-robot beta vectors
 affine               Section VI affine formation (4 robots, arc-line reference), dslc vs drhrl,
                      beta = 0.5, 1
 containment          Section VI containment (4 leaders, one joining at t = 10 s, 1 follower,
                      line-arc-line reference), dslc vs drhrl, beta = 0.5, 1
+learning-ablation    what learning adds: dslc, drhrl and frozen from the certificate, nominal
+                     and random inits; beta = 0, 0.5, 1; M = 2, 4, 8, 12; linear and learned
+                     attacks; 5 seeds; ``table_learning_ablation.csv`` and IAE-against-beta
+                     figure (``--quick``: M = 2, 4, three seeds)
 ==================== =====================================================================
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -39,13 +51,42 @@ from workbench.errors import ConfigError
 from .sweep import SweepSpec, beta_label, parse_values, plan, run_sweep
 
 BETAS = parse_values("0.1:1:0.1", "beta")
+#: table-performance covers beta = 0, 0.1, ..., 1, as the paper's table does.
+TABLE_BETAS = parse_values("0:1:0.1", "beta")
+#: The paper's eq. assess_control_performance integrates the IAE from t = 0.
+PAPER_METRICS = {"metrics": {"iae_start": 0.0}}
 DEPLOYED = {"backends": {"dslc-deployed": "dslc"}, "options": {"dslc-deployed": {"policy": "@trained", "learn": False}}}
+#: A deployment study's frozen row: the weights the deployed policy's training started from,
+#: deployed the same way, so the table shows what the training added.
+DEPLOYED_AND_FROZEN = {"backends": {"dslc-deployed": "dslc", "frozen": "frozen"},
+                       "options": {"dslc-deployed": {"policy": "@trained", "learn": False},
+                                   "frozen": {"policy": "@initial"}}}
 #: The paper's per-robot attack probabilities (Fig. six-robots-different).
 HETEROGENEOUS = ((0.4, 0.8, 0.6, 0.6, 0.4, 0.4), (0.3, 0.2, 0.3, 0.5, 0.2, 0.6),
                  (0.3, 0.5, 0.4, 1.0, 0.9, 0.3), (0.9, 0.3, 0.5, 0.1, 0.1, 0.9))
 #: The paper's computation-time table: (robots, beta) pairs.
 COMPUTE_PAIRS = ((2, 0.1), (2, 0.4), (2, 0.7), (4, 0.2), (4, 0.5), (4, 0.8), (6, 0.3), (6, 0.6), (6, 0.9),
                  (100, 0.1), (100, 0.4), (100, 0.7))
+
+
+def ablation_labels(inits=("certificate", "nominal", "random")) -> dict:
+    """label -> (back-end, options, (controller, init)) of the learning-ablation grid.
+
+    dslc, drhrl and frozen for every init; ``frozen`` is DSLC's initial policy.  DRHRL's
+    certificate start differs from DSLC's (the beta = 0 certificate), so its own frozen start is
+    the extra row ``frozen-drhrl`` / certificate (for nominal and random the two starts are the
+    same policy: the same LQR, the same draws).
+    """
+    out = {}
+    for init in inits:
+        for ctrl in ("dslc", "drhrl", "frozen"):
+            out[f"{ctrl}-{init}"] = (ctrl, {"init": init}, (ctrl, init))
+        if init == "certificate":
+            out["frozen-drhrl-certificate"] = ("frozen", {"init": init, "attacker": False}, ("frozen-drhrl", init))
+    return out
+
+
+ABLATION = ablation_labels()
 
 
 @dataclass(frozen=True)
@@ -56,41 +97,54 @@ class Study:
     summary: str
     sweeps: dict
     figures: tuple = ("jp", "trajectories")
-    #: Metric columns printed in the closing summary.
+    #: Metric columns printed in the closing summary (``ablation`` also writes that table).
     table: str = "performance"
+    #: SweepSpec fields that ``--quick`` sets after the generic shrinking (:func:`_quick`).
+    quick: dict = field(default_factory=dict)
 
 
 STUDIES: dict[str, Study] = {s.name: s for s in (
-    Study("table-performance", "IAE/ITAE/J_c for 2, 4, 6 robots, beta = 0.1 .. 1",
-          {"": SweepSpec(controllers=("dslc", "drhrl", "drmpc"), robots=(2, 4, 6), betas=BETAS, seeds=5,
-                         attacks=("learned",), curves=True)}),
+    Study("table-performance", "IAE/ITAE/J_c for 2, 4, 6 robots, beta = 0, 0.1, .., 1 (IAE from t = 0)",
+          {"": SweepSpec(controllers=("dslc", "drhrl", "frozen", "drmpc"), robots=(2, 4, 6), betas=TABLE_BETAS,
+                         seeds=5, attacks=("learned",), config=PAPER_METRICS, curves=True)}),
     Study("compute-time", "compute time per call at 2, 4, 6 and 100 robots",
           {"": SweepSpec(controllers=("dslc", "drmpc"), groups=COMPUTE_PAIRS, seeds=1, attacks=("linear",),
-                         max_robots={"drmpc": 6})}, figures=("compute",), table="compute"),
-    Study("scalability", "policy trained on 2 robots deployed on 100 and 1000",
-          {"": SweepSpec(controllers=("dslc-deployed",), robots=(100, 1000), betas=BETAS, seeds=1, attacks=("learned",),
-                         train_robots=2, curves=True, **DEPLOYED)}, figures=("rbar", "jp")),
-    Study("mismatched-beta", "policies trained at beta = 0.4 and 0.7 deployed at other beta",
-          {"trained-0.4": SweepSpec(controllers=("dslc-deployed",), robots=(6,), betas=(0.1, 0.2, 0.3, 0.5), seeds=1,
-                                    attacks=("learned",), train_beta=0.4, curves=True, **DEPLOYED),
-           "trained-0.7": SweepSpec(controllers=("dslc-deployed",), robots=(6,), betas=(0.6, 0.8, 0.9, 1.0), seeds=1,
-                                    attacks=("learned",), train_beta=0.7, curves=True, **DEPLOYED)}),
+                         config=PAPER_METRICS, max_robots={"drmpc": 6})}, figures=("compute",), table="compute"),
+    Study("scalability", "policy trained on 2 robots deployed on 100 and 1000, next to its untrained start",
+          {"": SweepSpec(controllers=("dslc-deployed", "frozen"), robots=(100, 1000), betas=BETAS, seeds=1,
+                         attacks=("learned",), train_robots=2, config=PAPER_METRICS, curves=True,
+                         **DEPLOYED_AND_FROZEN)}, figures=("rbar", "jp")),
+    Study("mismatched-beta", "policies trained at beta = 0.4 and 0.7 deployed at other beta, next to their starts",
+          {"trained-0.4": SweepSpec(controllers=("dslc-deployed", "frozen"), robots=(6,), betas=(0.1, 0.2, 0.3, 0.5),
+                                    seeds=1, attacks=("learned",), train_beta=0.4, config=PAPER_METRICS, curves=True,
+                                    **DEPLOYED_AND_FROZEN),
+           "trained-0.7": SweepSpec(controllers=("dslc-deployed", "frozen"), robots=(6,), betas=(0.6, 0.8, 0.9, 1.0),
+                                    seeds=1, attacks=("learned",), train_beta=0.7, config=PAPER_METRICS, curves=True,
+                                    **DEPLOYED_AND_FROZEN)}),
     Study("attacker-linear", "the u_a = K x attacker",
           {"": SweepSpec(controllers=("dslc", "drhrl", "drmpc"), robots=(6,), betas=(0.5, 1.0), seeds=1,
-                         attacks=("linear",), curves=True)}),
+                         attacks=("linear",), config=PAPER_METRICS, curves=True)}),
     Study("heterogeneous-beta", "per-robot beta vectors",
           {"": SweepSpec(controllers=("dslc",), robots=(6,), betas=HETEROGENEOUS, seeds=1, attacks=("learned",),
-                         curves=True)}),
+                         config=PAPER_METRICS, curves=True)}),
     Study("affine", "Section VI affine formation",
           {"": SweepSpec(controllers=("dslc", "drhrl"), robots=(4,), betas=(0.5, 1.0), seeds=1, attacks=("learned",),
-                         config={"task": {"kind": "affine"}, "reference": {"kind": "arc-line"}}, curves=True)}),
+                         config={"task": {"kind": "affine"}, "reference": {"kind": "arc-line"}, **PAPER_METRICS},
+                         curves=True)}),
     Study("containment", "Section VI containment, a leader joining at t = 10 s",
           {"": SweepSpec(controllers=("dslc", "drhrl"), robots=(5,), betas=(0.5, 1.0), seeds=1, attacks=("learned",),
                          config={"task": {"kind": "containment", "join_time": 10.0},
-                                 "reference": {"kind": "line-arc-line"}}, curves=True)}),
+                                 "reference": {"kind": "line-arc-line"}, **PAPER_METRICS}, curves=True)}),
+    Study("learning-ablation", "what learning adds: dslc, drhrl and frozen from each init, 2-12 robots",
+          {"": SweepSpec(controllers=tuple(ABLATION), robots=(2, 4, 8, 12), betas=(0.0, 0.5, 1.0), seeds=5,
+                         attacks=("linear", "learned"), config=PAPER_METRICS,
+                         backends={k: v[0] for k, v in ABLATION.items()},
+                         options={k: v[1] for k, v in ABLATION.items()})},
+          figures=("ablation",), table="ablation", quick={"robots": (2, 4), "betas": (0.0, 0.5, 1.0), "seeds": 3}),
 )}
 
-QUICK_DURATION = 2.0
+#: Simulated time of a ``--quick`` run (and of its training runs) [s].
+QUICK_DURATION = 10.0
 
 
 def _quick(spec: SweepSpec) -> SweepSpec:
@@ -111,24 +165,32 @@ def _quick(spec: SweepSpec) -> SweepSpec:
                    max_robots=max_robots)
 
 
+def _options_for(spec: SweepSpec, labels: tuple) -> SweepSpec:
+    return replace(spec, controllers=labels, backends={k: v for k, v in spec.backends.items() if k in labels},
+                   options={k: v for k, v in spec.options.items() if k in labels},
+                   max_robots={k: v for k, v in spec.max_robots.items() if k in labels})
+
+
 def resolve(name: str, *, seeds: int | None = None, quick: bool = False, controllers: str | None = None,
-            attack: str | None = None) -> dict[str, SweepSpec]:
+            attack: str | None = None, iae_start: float | None = None) -> dict[str, SweepSpec]:
     """The sweeps of study ``name`` with the command's adjustments applied."""
+    from .sweep import _merge
+
     if name not in STUDIES:
         raise ConfigError("study", f"must be one of {', '.join(STUDIES)}; got {name!r}")
+    study = STUDIES[name]
     out = {}
-    for sub, spec in STUDIES[name].sweeps.items():
+    for sub, spec in study.sweeps.items():
         if quick:
-            spec = _quick(spec)
+            spec = replace(_quick(spec), **study.quick)
         if seeds is not None:
             spec = replace(spec, seeds=seeds)
         if controllers is not None:
-            labels = tuple(s.strip() for s in controllers.split(",") if s.strip())
-            spec = replace(spec, controllers=labels, backends={k: v for k, v in spec.backends.items() if k in labels},
-                           options={k: v for k, v in spec.options.items() if k in labels},
-                           max_robots={k: v for k, v in spec.max_robots.items() if k in labels})
+            spec = _options_for(spec, tuple(s.strip() for s in controllers.split(",") if s.strip()))
         if attack is not None:
             spec = replace(spec, attacks=tuple(s.strip() for s in attack.split(",") if s.strip()))
+        if iae_start is not None:
+            spec = replace(spec, config=_merge(spec.config, {"metrics": {"iae_start": iae_start}}))
         out[sub] = spec
     return out
 
@@ -156,6 +218,10 @@ def figures(study: Study, folder: Path, spec: SweepSpec) -> list[Path]:
     fig_dir = folder / "figures"
     fig_dir.mkdir(exist_ok=True)
     cells = [c for c in plan(spec) if c.seed == 0]
+    if "ablation" in study.figures and (folder / ABLATION_TABLE).exists():
+        path = fig_dir / "learning_ablation_iae.png"
+        ablation_figure(folder / ABLATION_TABLE, path)
+        written.append(path)
     if "compute" in study.figures:
         path = fig_dir / "compute_time.png"
         compute_figure(folder / "runs.csv", path)
@@ -218,6 +284,105 @@ def rbar_figure(panels: list, path, title: str = "") -> None:
     plt.close(fig)
 
 
+ABLATION_TABLE = "table_learning_ablation.csv"
+#: Line colour per init and line style per controller of the ablation figure.
+_INIT_COLOURS = {"certificate": "tab:blue", "nominal": "tab:orange", "random": "tab:green", "zeros": "tab:red"}
+_CTRL_STYLES = {"dslc": ("-", "o"), "drhrl": ("--", "s"), "frozen": (":", "^"), "frozen-drhrl": ((0, (1, 3)), "v")}
+
+
+def write_ablation_table(folder: Path, spec: SweepSpec) -> Path:
+    """``table_learning_ablation.csv`` from the folder's runs.csv (labels resolved through the
+    study's back-ends and options)."""
+    import pandas as pd
+
+    from workbench.io import atomic_write_text
+
+    from . import tables
+
+    runs = pd.read_csv(folder / "runs.csv", keep_default_na=False, na_values=[""])
+    rows = runs.to_dict("records")
+    labels = {}
+    for label in spec.controllers:
+        known = ABLATION.get(label)
+        if known is not None and spec.backend(label) == known[0]:
+            labels[label] = known[2]
+        elif "init" in spec.options.get(label, {}):
+            labels[label] = (spec.backend(label), spec.options[label]["init"])
+    for r in rows:
+        r["init"] = "" if not isinstance(r.get("init"), str) else r["init"]
+    frame = tables.ablation_table(rows, labels)
+    path = folder / ABLATION_TABLE
+    atomic_write_text(path, tables.to_csv_text(frame))
+    return path
+
+
+def ablation_figure(table_csv, path) -> None:
+    """IAE (mean and 95 % CI band) against beta, one line per (controller, init), one panel per
+    (attack, robots).  Where a seed diverged the mean is inf: the median is drawn instead as an
+    open marker, with the diverged count."""
+    import matplotlib.pyplot as plt
+    import pandas as pd
+
+    from workbench.io import atomic_savefig
+
+    tab = pd.read_csv(table_csv)
+    init = tab["init"].astype(object)
+    tab["init"] = init.where(init.notna(), "")     # controllers without an init (lqr, drmpc)
+    panels = list(dict.fromkeys(zip(tab.attack, tab.robots)))
+    cols = min(4, len(panels))
+    rows = math.ceil(len(panels) / cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.4 * cols, 2.9 * rows), squeeze=False, sharex=True)
+    for ax, (attack, m) in zip(axes.ravel(), panels):
+        sel = tab[(tab.attack == attack) & (tab.robots == m)]
+        seen = np.concatenate([sel.IAE_mean.to_numpy(float), sel.IAE_median.to_numpy(float)])
+        seen = seen[np.isfinite(seen) & (seen > 0)]
+        for (ctrl, init), line in sel.groupby(["controller", "init"], sort=False):
+            line = line.sort_values("beta")
+            ls, mk = _CTRL_STYLES.get(ctrl, ("-.", "d"))
+            colour = _INIT_COLOURS.get(init, "k")
+            b, mean, ci = line.beta.to_numpy(), line.IAE_mean.to_numpy(float), line.IAE_ci95.to_numpy(float)
+            finite = np.isfinite(mean)
+            ax.plot(b[finite], mean[finite], ls=ls, marker=mk, ms=3, color=colour, lw=1.1,
+                    label=f"{ctrl}, {init}" if init else ctrl)
+            band = finite & np.isfinite(ci)
+            if band.any():
+                ax.fill_between(b[band], np.maximum(mean[band] - ci[band], 1e-9), mean[band] + ci[band],
+                                color=colour, alpha=0.12, lw=0)
+            bad = ~finite
+            if bad.any():
+                med = line.IAE_median.to_numpy(float)[bad]
+                shown = np.isfinite(med)
+                ax.plot(b[bad][shown], med[shown], ls="none", marker=mk, ms=6, mfc="none", color=colour)
+                for bi, mi, d in zip(b[bad], med, line.diverged.to_numpy()[bad]):
+                    # a median that is inf (most seeds diverged) is marked at the top of the panel
+                    at, coords = ((bi, mi), "data") if np.isfinite(mi) else ((bi, 0.96), ax.get_xaxis_transform())
+                    if not np.isfinite(mi):
+                        ax.plot(*at, marker="x", ms=6, color=colour, transform=coords, clip_on=False)
+                    ax.annotate(f"{d}d", at, xycoords=coords, fontsize=6, color=colour, xytext=(2, 2),
+                                textcoords="offset points")
+        ax.set_yscale("log")
+        if seen.size:  # the means decide the scale; a wide band (few seeds) is cut by the panel
+            ax.set_ylim(seen.min() / 3, seen.max() * 3)
+        ax.set_title(f"{attack} attack, M={m}", fontsize=9)
+        ax.grid(alpha=0.3)
+    for ax in axes.ravel()[len(panels):]:
+        ax.axis("off")
+    for ax in axes[-1]:
+        ax.set_xlabel("beta")
+    for ax in axes[:, 0]:
+        ax.set_ylabel("IAE")
+    handles, labels = axes.ravel()[0].get_legend_handles_labels()
+    if labels:
+        fig.legend(handles, labels, loc="lower center", ncol=min(5, len(labels)), fontsize=7,
+                   bbox_to_anchor=(0.5, -0.02 - 0.03 * math.ceil(len(labels) / 5)))
+    fig.suptitle("learning ablation: IAE (mean, 95 % CI band; where seeds diverged: open marker = median, "
+                 "x at the top = median inf; nd = n seeds diverged)",
+                 fontsize=9, y=1.0)
+    fig.tight_layout()
+    atomic_savefig(path, fig)
+    plt.close(fig)
+
+
 def compute_figure(runs_csv, path) -> None:
     """Median compute time per call [ms] against team size, one line per controller."""
     import matplotlib.pyplot as plt
@@ -247,6 +412,10 @@ def summary_text(study: Study, folder: Path) -> str:
 
     if study.table == "compute":
         frame = pd.read_csv(folder / "compute_time.csv")
+    elif study.table == "ablation":
+        frame = pd.read_csv(folder / ABLATION_TABLE)
+        frame = frame[["controller", "init", "attack", "beta", "robots", "IAE_mean", "IAE_ci95", "IAE_median",
+                       "drift_actor_mean", "n", "diverged"]]
     else:
         frame = pd.read_csv(folder / "table_performance.csv")
         keep = ["attack", "beta", "controller"] + [c for c in frame.columns if "_mean_" in c]
@@ -256,14 +425,16 @@ def summary_text(study: Study, folder: Path) -> str:
 
 def run_study(name: str, out=None, *, seeds: int | None = None, quick: bool = False, workers: int | None = None,
               scheduler: str | None = None, resume: bool = False, quiet: bool = False, progress: bool = True,
-              controllers: str | None = None, attack: str | None = None, draw: bool = True) -> dict:
+              controllers: str | None = None, attack: str | None = None, iae_start: float | None = None,
+              draw: bool = True) -> dict:
     """Run study ``name`` into ``out`` (default ``results/NAME``); returns {sub-folder: SweepResult}.
     ``draw=False`` skips the figures."""
     from workbench.io import atomic_write_json
 
+    from .sweep import iae_start as sweep_iae_start
     from .sweep import validate
 
-    specs = resolve(name, seeds=seeds, quick=quick, controllers=controllers, attack=attack)
+    specs = resolve(name, seeds=seeds, quick=quick, controllers=controllers, attack=attack, iae_start=iae_start)
     for spec in specs.values():  # every sweep is checked before any of them writes
         validate(spec, plan(spec))
     study = STUDIES[name]
@@ -273,9 +444,12 @@ def run_study(name: str, out=None, *, seeds: int | None = None, quick: bool = Fa
         folder = root / sub if sub else root
         results[sub] = run_sweep(spec, folder, workers=workers, scheduler=scheduler, resume=resume, quiet=quiet,
                                  progress=progress, command=f"study {name}")
+        if study.table == "ablation":
+            write_ablation_table(results[sub].out, spec)
         if draw:
             figures(study, results[sub].out, spec)
     atomic_write_json(root / "study.json", {"study": name, "summary": study.summary, "quick": quick,
+                                            "iae_start": {sub or ".": sweep_iae_start(spec) for sub, spec in specs.items()},
                                             "sweeps": {sub or ".": spec.to_dict() for sub, spec in specs.items()}})
     return results
 
@@ -286,19 +460,21 @@ def run_study(name: str, out=None, *, seeds: int | None = None, quick: bool = Fa
 @click.option("--seeds", type=int, default=None, help="Seeds per cell (default: the study's).")
 @click.option("--workers", type=int, default=None, help="Local worker processes (default: number of cores).")
 @click.option("--scheduler", default=None, help="Dask scheduler address tcp://HOST:PORT.")
-@click.option("--quick", is_flag=True, help="Seconds-long version: 1 seed, t_sim = 2 s, fewer beta, smaller teams.")
+@click.option("--quick", is_flag=True, help="Short version: 1 seed, t_sim = 10 s, fewer beta, smaller teams.")
 @click.option("--controllers", default=None, help="Replace the study's controllers (comma list).")
 @click.option("--attack", default=None, help="Replace the study's attack model.")
+@click.option("--iae-start", type=float, default=None,
+              help="Lower limit of the IAE integral [s] (default: the study's, 0 as in the paper).")
 @click.option("--resume", is_flag=True, help="Run only missing cells.")
 @click.option("--quiet", is_flag=True, help="Plain log lines instead of a progress bar.")
-def study(name, out, seeds, workers, scheduler, quick, controllers, attack, resume, quiet):
-    """Run one of the paper's studies and write its CSV tables and PNG figures:
+def study(name, out, seeds, workers, scheduler, quick, controllers, attack, iae_start, resume, quiet):
+    """Run one of the named studies and write its CSV tables and PNG figures:
     table-performance, compute-time, scalability, mismatched-beta, attacker-linear,
-    heterogeneous-beta, affine, containment."""
+    heterogeneous-beta, affine, containment (the paper's), learning-ablation."""
     if seeds is not None and seeds < 1:
         raise ConfigError("--seeds", f"must be >= 1, got {seeds}")
     results = run_study(name, out, seeds=seeds, quick=quick, workers=workers, scheduler=scheduler, resume=resume,
-                        quiet=quiet, controllers=controllers, attack=attack)
+                        quiet=quiet, controllers=controllers, attack=attack, iae_start=iae_start)
     for sub, res in results.items():
         click.echo(f"\n{name}{' / ' + sub if sub else ''}: {len(res.rows)} runs "
                    f"({res.counts['ok']} ok, {res.counts['diverged']} diverged, {res.counts['error']} error) -> {res.out}")

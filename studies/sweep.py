@@ -26,8 +26,11 @@ all controllers of that (M, beta) face the same frozen attacker.  The plant is n
 during training (``train_attack = "none"``): the attacker is the learner's own maximising
 player.  Policies are saved to ``OUT/policies/<key>.npz`` and reused on ``--resume``.  A
 controller option whose value is the string ``"@trained"`` is replaced by that policy's path
-(deploying a trained defence, e.g. ``{"policy": "@trained", "learn": False}``).  With
-``attack_policy`` set, that file is the attacker of every cell and nothing is trained.
+(deploying a trained defence, e.g. ``{"policy": "@trained", "learn": False}``), and
+``"@initial"`` by the path of the weights that training run started from
+(``OUT/policies/<key>.initial.npz``: the ``frozen`` row of a deployment study, so that the
+table shows what the training added).  With ``attack_policy`` set, that file is the attacker
+of every cell and nothing is trained.
 
 Execution
 ---------
@@ -86,6 +89,10 @@ WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THRE
               "VECLIB_MAXIMUM_THREADS": "1", "NUMEXPR_NUM_THREADS": "1"}
 ATTACKS = ("none", "signal", "linear", "learned")
 TRAINED = "@trained"
+#: Option value replaced by the path of the trained policy's *initial* weights (what the training
+#: run started from): the ``frozen`` row of a deployment study.
+INITIAL = "@initial"
+PLACEHOLDERS = (TRAINED, INITIAL)
 #: Trajectory positions are kept in the curve files only up to this team size.
 CURVE_MAX_POSES = 20
 #: At most this many per-robot rbar_i curves are kept (evenly spaced robots).
@@ -278,7 +285,7 @@ def _train_key(spec: SweepSpec, robots, beta) -> str:
 
 
 def _needs_training(spec: SweepSpec, attack: str) -> bool:
-    trained_opts = any(v == TRAINED for opts in spec.options.values() for v in opts.values())
+    trained_opts = any(v in PLACEHOLDERS for opts in spec.options.values() for v in opts.values())
     return trained_opts or (attack == "learned" and spec.attack_policy is None)
 
 
@@ -348,7 +355,7 @@ def validate(spec: SweepSpec, cells: list[Cell]) -> None:
         backend = spec.backend(label)
         opts = {**base_opts.get(backend, {}), **spec.options.get(label, {})}
         _check_keys(backend, opts, "--controllers")
-        if not any(v == TRAINED for v in opts.values()):
+        if not any(v in PLACEHOLDERS for v in opts.values()):
             from solvers.registry import make_controller
 
             make_controller(backend, **opts)  # option values are checked by the constructor
@@ -356,6 +363,9 @@ def validate(spec: SweepSpec, cells: list[Cell]) -> None:
         cls = _check_keys(spec.trainer, {**base_opts.get(spec.trainer, {}), **spec.train_options}, "--attack")
         if not hasattr(cls, "policy_data"):
             raise ConfigError("--attack", f"trainer {spec.trainer!r} has no policy_data(); it cannot provide a learned attacker")
+        if any(v == INITIAL for o in spec.options.values() for v in o.values()) and not hasattr(cls, "initial_policy_data"):
+            raise ConfigError("--controllers", f"'{INITIAL}' needs a trainer with initial_policy_data(); "
+                                               f"{spec.trainer!r} has none")
     seen = set()
     for c in cells:
         if (c.attack, c.robots, beta_label(c.beta)) in seen:
@@ -414,10 +424,16 @@ def execute(job: dict) -> dict:
     return out
 
 
+def initial_path(policy_path: str) -> str:
+    """Where the initial weights of the trained policy ``policy_path`` are saved."""
+    return str(Path(policy_path).with_suffix("")) + ".initial.npz"
+
+
 def _resolve(opts: dict, policy_path: str | None) -> dict:
-    if any(v == TRAINED for v in opts.values()) and policy_path is None:
-        raise RuntimeError("option '@trained' used but no trained policy is available")
-    return {k: (policy_path if v == TRAINED else v) for k, v in opts.items()}
+    if any(v in PLACEHOLDERS for v in opts.values()) and policy_path is None:
+        raise RuntimeError("option '@trained' or '@initial' used but no trained policy is available")
+    paths = {TRAINED: policy_path, INITIAL: initial_path(policy_path) if policy_path else None}
+    return {k: (paths[v] if isinstance(v, str) and v in paths else v) for k, v in opts.items()}
 
 
 def _registry_entry(name: str) -> list:
@@ -496,8 +512,10 @@ def _run_train(job: dict) -> dict:
     seq = np.random.SeedSequence(job["entropy"], spawn_key=tuple(job["spawn_key"]))
     traj = Simulator(cfg.problem, ctrl).run(np.random.default_rng(seq))
     m = evaluate(traj, cfg.metrics)
-    policy = ctrl.policy_data()
-    return {"policy": policy, "metrics": {k: v for k, v in m.to_dict().items() if not isinstance(v, dict)}}
+    out = {"policy": ctrl.policy_data(), "metrics": {k: v for k, v in m.to_dict().items() if not isinstance(v, dict)}}
+    if hasattr(ctrl, "initial_policy_data"):
+        out["initial_policy"] = ctrl.initial_policy_data()
+    return out
 
 
 # ---------------------------------------------------------------------------- executors
@@ -687,11 +705,12 @@ def _run_sweep(spec, out, cells, workers, scheduler, client, resume, quiet, prog
         policy_for = {}
     train_jobs = []
     pol_dir = out / "policies"
+    need_initial = any(v == INITIAL for opts in spec.options.values() for v in opts.values())
     for c in cells:
         if c.train_key and c.train_key not in policies:
             path = (pol_dir / f"{c.train_key}.npz").resolve()
             policies[c.train_key] = str(path)
-            if not path.exists():
+            if not path.exists() or (need_initial and not Path(initial_path(str(path))).exists()):
                 seq = _keyed(spec.base_seed, f"train|{c.train_key}")
                 train_jobs.append({"kind": "train", "key": c.train_key, "backend": spec.trainer,
                                    "registry": _registry_entry(spec.trainer),
@@ -705,6 +724,8 @@ def _run_sweep(spec, out, cells, workers, scheduler, client, resume, quiet, prog
                 train_errors[res["key"]] = res["message"]
                 log.line(f"training {res['key']} failed: {res['message']}")
                 continue
+            if "initial_policy" in res:  # first: the trained file's presence means both are done
+                res["initial_policy"].save(initial_path(str(pol_dir / f"{res['key']}.npz")))
             res["policy"].save(pol_dir / f"{res['key']}.npz")
             atomic_write_json(pol_dir / f"{res['key']}.json", {"metrics": res["metrics"], "wall_s": res["wall_s"]})
             log.line(f"trained {res['key']} in {res['wall_s']:.1f} s")
@@ -758,6 +779,7 @@ def _run_sweep(spec, out, cells, workers, scheduler, client, resume, quiet, prog
     write_outputs(rows, out)
     counts = {s: sum(r["status"] == s for r in rows) for s in ("ok", "diverged", "error")}
     manifest = {"command": command, "spec": spec.to_dict(), "fingerprint": spec.fingerprint(), "cells": len(cells),
+                "iae_start": iae_start(spec),
                 "ran_this_invocation": ran, "resumed": bool(resume), "counts": counts,
                 "seeds": {"base_seed": spec.base_seed, "seeds": list(range(spec.seeds)),
                           "derivation": "SeedSequence(base_seed, spawn_key=sha256('attack|M|beta|seed')[:16 bytes] as 4 uint32)"},
@@ -768,6 +790,13 @@ def _run_sweep(spec, out, cells, workers, scheduler, client, resume, quiet, prog
                 "started": started, "finished": provenance.now(), **provenance.provenance()}
     atomic_write_json(out / "manifest.json", manifest)
     return SweepResult(out, rows, ran, counts)
+
+
+def iae_start(spec: SweepSpec) -> float:
+    """The lower limit of the IAE integral [s] the sweep's cells use (config or default)."""
+    from workbench.metrics import MetricSettings
+
+    return float(spec.config.get("metrics", {}).get("iae_start", MetricSettings().iae_start))
 
 
 def _record(c: Cell, res: dict, spec: SweepSpec) -> dict:
@@ -784,7 +813,10 @@ def _record(c: Cell, res: dict, spec: SweepSpec) -> dict:
 
 def _row(rec: dict) -> dict:
     extra = rec.get("extra") or {}
-    return {k: rec.get(k, extra.get(k, "" if k in SUMMARY_COLUMNS else None)) for k in RUN_COLUMNS}
+    # summary columns a controller does not report are empty: "" (text) or NaN (numbers, so
+    # that the column stays numeric and is written %.9g like the others)
+    missing = {k: ("" if k == "init" else math.nan) for k in SUMMARY_COLUMNS}
+    return {k: rec.get(k, extra.get(k, missing.get(k))) for k in RUN_COLUMNS}
 
 
 def write_outputs(rows: list[dict], out: Path) -> None:
@@ -845,9 +877,33 @@ class _Reporter:
 
 
 # ---------------------------------------------------------------------------- CLI
+def learner_options(labels, backends: dict, init: str | None) -> dict:
+    """``{label: {"init": init}}`` for every label whose back-end takes an ``init`` option
+    (the learners and ``frozen``); a ConfigError naming ``--init`` if none does."""
+    if init is None:
+        return {}
+    import inspect
+
+    from solvers.registry import controller_class
+
+    out = {}
+    for label in labels:
+        try:
+            cls = controller_class(backends.get(label, label))
+        except ConfigError:
+            continue  # an unknown name is reported by validate(), naming --controllers
+        if "init" in inspect.signature(cls.__init__).parameters:
+            out[label] = {"init": init}
+    if not out:
+        raise ConfigError("--init", f"none of the controllers {', '.join(labels)} takes an initialisation "
+                                    f"(dslc, drhrl and frozen do)")
+    return out
+
+
 def spec_from_flags(*, controllers: str, robots: str, beta: str, seeds: int, attack: str, config_path=None,
                     task=None, preset=None, reference=None, duration=None, seed=None, attack_policy=None,
-                    trajectories: bool = False, train_duration=None) -> SweepSpec:
+                    trajectories: bool = False, train_duration=None, init: str | None = None,
+                    iae_start: float | None = None) -> SweepSpec:
     """The sweep of the ``sweep`` command's flags (validated)."""
     from workbench import config as wb_config
 
@@ -855,6 +911,8 @@ def spec_from_flags(*, controllers: str, robots: str, beta: str, seeds: int, att
 
     base = wb_config.read_toml(config_path) if config_path is not None else {}
     base = _merge(base, O.overrides(task=task, preset=preset, reference=reference, duration=duration))
+    if iae_start is not None:
+        base = _merge(base, {"metrics": {"iae_start": iae_start}})
     base.pop("robots", None)  # the sweep sets robots and the attack per cell
     if "attack" in base:
         base["attack"] = {k: v for k, v in base["attack"].items() if k not in ("model", "probability", "policy")}
@@ -869,7 +927,7 @@ def spec_from_flags(*, controllers: str, robots: str, beta: str, seeds: int, att
     train = {"timing": {"duration": train_duration}} if train_duration is not None else {}
     return SweepSpec(controllers=labels, robots=team, betas=betas, seeds=seeds, attacks=attacks, config=base,
                      base_seed=base_seed, attack_policy=attack_policy, trajectories=trajectories,
-                     train_overrides=train)
+                     train_overrides=train, options=learner_options(labels, {}, init))
 
 
 @click.command("sweep")
@@ -887,6 +945,10 @@ def spec_from_flags(*, controllers: str, robots: str, beta: str, seeds: int, att
 @click.option("--preset", type=click.Choice(["paper", "consistent"]), default=None, help="Cost weights.")
 @click.option("--reference", default=None, help="Reference trajectory kind.")
 @click.option("--duration", type=float, default=None, help="Simulated time t_sim [s].")
+@click.option("--init", "init", default=None,
+              help="Initial weights of the learners and frozen: certificate (default), nominal, random, zeros.")
+@click.option("--iae-start", type=float, default=None,
+              help="Lower limit of the IAE integral [s] (default: the config's metrics.iae_start, 1 s).")
 @click.option("--seed", type=int, default=None, help="Base seed of every cell's SeedSequence (default: the config's, 0).")
 @click.option("--out", required=True, type=click.Path(file_okay=False), help="Output folder, e.g. results/NAME.")
 @click.option("--workers", type=int, default=None, help="Local worker processes (default: number of cores; 1 = in-process).")
@@ -897,13 +959,13 @@ def spec_from_flags(*, controllers: str, robots: str, beta: str, seeds: int, att
 @click.option("--trajectories", is_flag=True, help="Also write trajectories/<cell>.csv.")
 @click.option("--quiet", is_flag=True, help="Plain log lines instead of a progress bar.")
 def sweep(controllers, robots, beta, seeds, attack, attack_policy, train_duration, config_path, task, preset, reference,
-          duration, seed, out, workers, scheduler, scheduler_timeout, resume, trajectories, quiet):
+          duration, init, iae_start, seed, out, workers, scheduler, scheduler_timeout, resume, trajectories, quiet):
     """Run every controller on every (robots, beta, seed, attack) cell with common random numbers
     and write runs.csv, table_performance.csv, compute_time.csv and manifest.json to OUT."""
     spec = spec_from_flags(controllers=controllers, robots=robots, beta=beta, seeds=seeds, attack=attack,
                            config_path=config_path, task=task, preset=preset, reference=reference, duration=duration,
                            seed=seed, attack_policy=attack_policy, trajectories=trajectories,
-                           train_duration=train_duration)
+                           train_duration=train_duration, init=init, iae_start=iae_start)
     result = run_sweep(spec, out, workers=workers, scheduler=scheduler, resume=resume, quiet=quiet,
                        scheduler_timeout=scheduler_timeout)
     c = result.counts

@@ -156,14 +156,14 @@ def test_critic_converges_near_riccati_value(variant):
     J_1 + J_2 as a quadratic form x' S x in x = [x_1, x_2]; the known answer is the central
     Riccati P of A'P + PA + sum_i Q_i - P B (R_s^-1 - beta R_a^-1) B' P = 0 (DSLC, the game with
     the expected attack) or with beta = 0 (DRHRL, LQR), sum_i Q_i = 2 I_8.  Tolerance: relative
-    Frobenius error below 20 % after 900 passes from random states (the lqr initial guess starts
+    Frobenius error below 20 % after 900 passes from random states (the certificate start is
     ~ 160 % off; 1500 passes reach ~ 9 %)."""
     beta = 0.5
     attacker = variant == "dslc"
     p = Problem(robots=2, costs=Costs(preset="consistent"), limits=Limits(defence_bound=(100, 100), attack_bound=(100, 100)),
                 attack=AttackSpec(probability=beta))
     c = make_controller(variant, eta_c=10.0, eta_s=0.05, eta_a=0.05, actor_features="linear", attacker_features="linear",
-                        prediction="linear", terminal="critic", init="lqr")
+                        prediction="linear", terminal="critic", init="certificate")
     rng = np.random.default_rng(0)
     c.reset(p, rng)
     A_n, B = p.linearise(0.0)

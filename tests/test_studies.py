@@ -3,6 +3,9 @@ non-empty PNG figures (run quick, with the LQR baseline and the linear attacker)
 
 from __future__ import annotations
 
+import json
+
+import numpy as np
 import pandas as pd
 import pytest
 
@@ -14,8 +17,8 @@ PNG = b"\x89PNG\r\n\x1a\n"
 
 def test_real_studies_use_the_papers_settings():
     tp = named.STUDIES["table-performance"].sweeps[""]
-    assert tp.controllers == ("dslc", "drhrl", "drmpc") and tp.robots == (2, 4, 6)
-    assert tp.betas == tuple(k / 10 for k in range(1, 11)) and tp.seeds == 5 and tp.attacks == ("learned",)
+    assert tp.controllers == ("dslc", "drhrl", "frozen", "drmpc") and tp.robots == (2, 4, 6)
+    assert tp.betas == tuple(k / 10 for k in range(0, 11)) and tp.seeds == 5 and tp.attacks == ("learned",)
     ct = named.STUDIES["compute-time"].sweeps[""]
     assert {m for m, _ in ct.groups} == {2, 4, 6, 100}
     assert not any(c.label == "drmpc" and c.robots == 100 for c in plan(ct))     # "--" in the paper
@@ -23,17 +26,42 @@ def test_real_studies_use_the_papers_settings():
     assert sc.robots == (100, 1000) and sc.train_robots == 2 and sc.options["dslc-deployed"] == {"policy": "@trained", "learn": False}
     mb = named.STUDIES["mismatched-beta"].sweeps
     assert mb["trained-0.4"].train_beta == 0.4 and mb["trained-0.7"].train_beta == 0.7
+    # the frozen row: the deployed policy's untrained start, deployed the same way
+    for spec in (sc, mb["trained-0.4"], mb["trained-0.7"]):
+        assert "frozen" in spec.controllers and spec.backend("frozen") == "frozen"
+        assert spec.options["frozen"] == {"policy": "@initial"}
+    # the paper's IAE is integrated from t = 0, in every study
+    for study in named.STUDIES.values():
+        for spec in study.sweeps.values():
+            assert spec.config["metrics"]["iae_start"] == 0.0, study.name
     assert named.STUDIES["attacker-linear"].sweeps[""].attacks == ("linear",)
     assert all(len(b) == 6 for b in named.STUDIES["heterogeneous-beta"].sweeps[""].betas)
     assert named.STUDIES["containment"].sweeps[""].config["task"]["join_time"] == 10.0
 
 
+def test_learning_ablation_grid_is_the_issues():
+    ab = named.STUDIES["learning-ablation"].sweeps[""]
+    assert ab.robots == (2, 4, 8, 12) and ab.betas == (0.0, 0.5, 1.0) and ab.seeds == 5
+    assert ab.attacks == ("linear", "learned")
+    pairs = {named.ABLATION[label][2] for label in ab.controllers}
+    assert {(c, i) for c in ("dslc", "drhrl", "frozen") for i in ("certificate", "nominal", "random")} <= pairs
+    assert pairs - {(c, i) for c in ("dslc", "drhrl", "frozen") for i in ("certificate", "nominal", "random")} == {
+        ("frozen-drhrl", "certificate")}
+    for label in ab.controllers:
+        backend, opts, (_, init) = named.ABLATION[label]
+        assert ab.backend(label) == backend and ab.options[label]["init"] == init
+    quick = named.resolve("learning-ablation", quick=True)[""]
+    assert quick.robots == (2, 4) and quick.betas == (0.0, 0.5, 1.0) and quick.controllers == ab.controllers
+
+
 def test_quick_shrinks_and_overrides():
-    specs = named.resolve("scalability", quick=True, controllers="lqr", attack="linear")
+    specs = named.resolve("scalability", quick=True, controllers="lqr", attack="linear", iae_start=1.0)
     spec = specs[""]
     assert spec.controllers == ("lqr",) and spec.options == {} and spec.attacks == ("linear",)
     assert spec.robots == (8, 12) and spec.seeds == 1 and len(spec.betas) == 2
-    assert spec.config["timing"]["duration"] == named.QUICK_DURATION
+    assert spec.config["timing"]["duration"] == named.QUICK_DURATION >= 10.0
+    assert spec.train_overrides["timing"]["duration"] >= 10.0
+    assert spec.config["metrics"]["iae_start"] == 1.0
 
 
 @pytest.mark.parametrize("name", list(named.STUDIES))
@@ -56,7 +84,10 @@ def test_named_study_writes_tables_and_figures(name, tmp_path, capsys):
         for png in pngs:
             data = png.read_bytes()
             assert data[:8] == PNG and len(data) > 2000
-    assert (out / "study.json").exists()
+    assert json.loads((out / "study.json").read_text())["iae_start"] == {
+        (sub or "."): 0.0 for sub in named.STUDIES[name].sweeps}
+    for folder in folders:
+        assert json.loads((folder / "manifest.json").read_text())["iae_start"] == 0.0
 
 
 def test_table_performance_layout_has_the_papers_rows_and_columns(tmp_path):
@@ -65,13 +96,17 @@ def test_table_performance_layout_has_the_papers_rows_and_columns(tmp_path):
     perf = pd.read_csv(res[""].out / "table_performance.csv")
     # rows: beta x controller (beta outer), columns: IAE, ITAE, J_c per team size
     assert list(perf[["beta", "controller"]].itertuples(index=False, name=None)) == [
-        (0.1, "lqr"), (0.1, "lqr-central"), (1.0, "lqr"), (1.0, "lqr-central")]
+        (0.0, "lqr"), (0.0, "lqr-central"), (1.0, "lqr"), (1.0, "lqr-central")]
     expected = ["attack", "beta", "controller"]
     for m in (2, 4, 6):
-        expected += [f"{k}_{s}_M{m}" for k in ("IAE", "ITAE", "Jc") for s in ("mean", "ci95")] + [f"n_M{m}", f"diverged_M{m}"]
+        expected += [f"{k}_{s}_M{m}" for k in ("IAE", "ITAE", "Jc") for s in ("mean", "ci95", "median")]
+        expected += [f"n_M{m}", f"diverged_M{m}"]
     assert list(perf.columns) == expected
     assert (perf["n_M2"] == 2).all()
     assert perf["IAE_ci95_M2"].notna().all()
+    runs = pd.read_csv(res[""].out / "runs.csv")
+    sel = runs[(runs.controller == "lqr") & (runs.robots == 2) & (runs.beta == 1.0)]
+    assert perf.loc[2, "IAE_median_M2"] == pytest.approx(np.median(sel.IAE), rel=1e-8)
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -97,4 +132,29 @@ def test_quick_table_performance_with_the_real_controllers(tmp_path):
     runs = pd.read_csv(res[""].out / "runs.csv")
     assert set(runs.controller) == {"dslc", "drhrl", "drmpc"}
     assert (runs.status != "error").all()
-    assert len(list((res[""].out / "policies").glob("*.npz"))) == 6
+    assert len([p for p in (res[""].out / "policies").glob("*.npz") if not p.name.endswith(".initial.npz")]) == 6
+
+
+def test_learning_ablation_table_and_what_it_measures(tmp_path):
+    """A slice of the quick ablation (2 and 4 robots, three beta, the linear attack, 2 seeds, dslc
+    and frozen from the certificate): the table has the issue's columns, one row per (controller,
+    init, attack, beta, robots); frozen has drift 0 and dslc > 0; the figure is drawn."""
+    res = named.run_study("learning-ablation", tmp_path / "ab", quick=True, seeds=2, attack="linear", workers=1,
+                          progress=False, controllers="dslc-certificate,frozen-certificate")
+    folder = res[""].out
+    tab = pd.read_csv(folder / named.ABLATION_TABLE)
+    expected = ["controller", "init", "attack", "beta", "robots"]
+    for metric in ("IAE", "ITAE", "Jc", "drift_actor", "drift_critic", "drift_attacker"):
+        expected += [f"{metric}_{s}" for s in ("mean", "ci95", "median")]
+    assert list(tab.columns) == expected + ["n", "diverged"]
+    assert len(tab) == 2 * 3 * 2 and set(tab.init) == {"certificate"} and (tab.n == 2).all()
+    assert list(tab.controller.unique()) == ["dslc", "frozen"]
+    frozen, dslc = tab[tab.controller == "frozen"], tab[tab.controller == "dslc"]
+    assert (frozen.drift_actor_mean == 0).all() and (frozen.drift_attacker_median == 0).all()
+    assert (dslc.drift_actor_mean > 0).all() and (dslc.drift_critic_mean > 0).all()
+    runs = pd.read_csv(folder / "runs.csv")
+    one = runs[(runs.controller == "dslc-certificate") & (runs.robots == 4) & (runs.beta == 0.5)]
+    row = dslc[(dslc.robots == 4) & (dslc.beta == 0.5)].iloc[0]
+    assert row.IAE_mean == pytest.approx(one.IAE.mean(), rel=1e-8) and row.n == len(one) == 2
+    png = folder / "figures" / "learning_ablation_iae.png"
+    assert png.read_bytes()[:8] == PNG and png.stat().st_size > 10000

@@ -292,6 +292,41 @@ def test_mean_ci_known_values():
     assert math.isnan(tables.mean_ci([1.0])[1])
 
 
+def _rows(controller, values, status=None, **extra):
+    status = status or ["ok"] * len(values)
+    return [{"controller": controller, "robots": 2, "beta": "0.5", "seed": s, "attack": "linear", "IAE": v,
+             "ITAE": v, "Jc": v, "status": st, "compute_ms_median": 1.0, **extra} for s, (v, st) in enumerate(zip(values, status))]
+
+
+def test_tables_carry_median_diverged_and_drmpc_convergence():
+    """One diverged seed makes the mean inf; the median and the diverged count stay readable; a table
+    with DRMPC shows its unconverged fraction (mean over seeds), one without does not."""
+    rows = _rows("dslc", [1.0, 3.0, math.inf], ["ok", "ok", "diverged"]) + \
+        _rows("drmpc", [2.0, 4.0, 6.0], unconverged_fraction=0.25)
+    rows[-1]["unconverged_fraction"] = 0.5
+    perf = tables.performance_table(rows)
+    d, m = perf.iloc[0], perf.iloc[1]
+    assert d.IAE_mean_M2 == math.inf and d.IAE_median_M2 == 3.0 and d.diverged_M2 == 1 and d.n_M2 == 3
+    assert m.IAE_median_M2 == 4.0 and m.unconverged_fraction_mean_M2 == pytest.approx(1 / 3)
+    assert math.isnan(d.unconverged_fraction_mean_M2)
+    assert "unconverged_fraction_mean_M2" not in tables.performance_table(rows[:3]).columns
+    ct = tables.compute_time_table(rows)
+    assert list(ct.columns) == ["attack", "robots", "beta", "dslc", "drmpc", "drmpc_unconverged_fraction"]
+    assert ct.drmpc_unconverged_fraction[0] == pytest.approx(1 / 3)
+
+
+def test_ablation_table_groups_by_controller_and_init():
+    rows = (_rows("dslc-nominal", [1.0, 2.0], init="nominal", drift_actor=0.1, drift_critic=0.2, drift_attacker=0.3)
+            + _rows("frozen-drhrl-certificate", [5.0, 7.0], init="certificate", drift_actor=0.0, drift_critic=0.0,
+                    drift_attacker=""))
+    rows[1]["drift_actor"] = math.nan   # a run whose weights became NaN has no drift
+    tab = tables.ablation_table(rows)
+    assert list(tab.controller) == ["dslc", "frozen-drhrl"] and list(tab.init) == ["nominal", "certificate"]
+    assert tab.IAE_mean[0] == 1.5 and tab.IAE_median[1] == 6.0 and list(tab.n) == [2, 2]
+    assert tab.drift_actor_mean[0] == 0.1 and math.isnan(tab.drift_actor_ci95[0])   # one finite drift
+    assert math.isnan(tab.drift_attacker_mean[1]) and tab.drift_attacker_mean[0] == pytest.approx(0.3)
+
+
 def test_sweep_command_end_to_end(tmp_path):
     from studies.cli import main
 
