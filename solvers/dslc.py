@@ -150,6 +150,61 @@ for the rest of the run, ``summary()["learner_nonfinite"]`` counts the event, an
 returns NaN for that robot's input, so the simulator marks the run ``diverged`` ("controller
 output not finite").
 
+What learning adds, and settings that learn (measured)
+------------------------------------------------------
+Measured with ``workbench study learning-ablation`` (paper graph, formation, 20 s, IAE from
+t = 0, 5 seeds, mean +- half-width of the 95 % Student-t CI; the learned attacker is DSLC's,
+trained from ``certificate`` with the defaults) and, for the settings marked *tuned*, the
+same study with ``--config`` setting ``terminal = "critic"`` and ``eta_c = 1`` for dslc and
+drhrl.
+
+* **The paper's settings** (eta = 0.02 / 0.01 / 0.01, terminal penalty) barely move the critic
+  (drift_critic 0.2-2 % over a 20 s run from ``certificate`` at 2 and 4 robots): the actor
+  settles on the greedy policy of its *initial* critic, so ``dslc``, ``drhrl`` and ``frozen``
+  differ by less than their CIs there (learned attack, beta = 1, M = 2: 8.3 +- 0.8, 8.3 +- 1.1,
+  7.9 +- 0.6).  From ``nominal`` learning is worse than not learning (M = 2, learned attack:
+  DSLC 28.2 +- 31.6 and DRHRL 23.5 +- 9.3 against frozen 15.9 +- 1.0 at beta = 0.5, 44.2 +-
+  29.8 and 46.9 +- 26.1 against 34.4 +- 0.9 at beta = 1); at 8 and 12 robots learning diverges
+  on up to 5 of 5 seeds from every init, at beta = 0 too.
+* **Why**: with the terminal penalty, the last step of every window regresses the critic onto
+  :math:`\rho + x^\top P x` with the distributed certificate's P, larger than the LQR value
+  and growing along the chain (largest eigenvalue 4.6 times the LQR's at M = 2, up to 30 times
+  at M = 8), so a critic that learns (eta_c >= 1) becomes an aggressive high-gain value and
+  destabilises the team (M = 2, beta = 0.5, linear attack, eta_c = 1: DRHRL diverges on 1 of
+  3 seeds, median IAE 18 against the frozen start's 3.2).  The retry rule (30 re-learned
+  windows while |x| <= 5), h_m = 3 and the RK4 prediction do not change that (M = 4, beta = 1,
+  linear attack, DRHRL from nominal, median IAE of 5 seeds: 28.5, 82 and 28.1 against 28.5
+  without them and 10.9 tuned); the authors' rates 0.4 / 0.2 / 0.2 with the penalty diverge on
+  1 of 3 seeds (M = 2, beta = 1; 2 of 5 with the retry rule).  With the tuned settings the retry
+  rule never fires (the predicted state stays within |x| <= 5).
+* **Tuned** (``terminal = "critic"``, eta_c = 1; the authors' 0.4 / 0.2 / 0.2 give the same):
+  DRHRL from ``nominal`` learns a policy better than its start and at least as good as the
+  LQR baseline on native teams of 2 to 12 robots: linear attack, beta = 1: 5.0 +- 1.9 (M = 2;
+  LQR 6.8 +- 4.0, frozen 11.4 +- 10.3), 10.5 +- 3.3 (M = 4; LQR 10.7 +- 5.0), 14.7 +- 2.9
+  (M = 8; LQR 19.2 +- 5.9); beta = 0.5: 9.6 +- 1.6 (M = 12; LQR 9.6 +- 1.3); beta = 0: 6.4 +-
+  0.7 (M = 8; LQR 6.3 +- 0.8), 9.5 +- 1.0 (M = 12; LQR 9.4 +- 0.9); learned attack, beta = 0.5:
+  13.0 +- 0.5 (M = 2; LQR 14.9 +- 0.7), 18.5 +- 0.5 (M = 4; LQR 21.4 +- 0.8).  Under the learned
+  attack at 8 and 12 robots it fails on some seeds (beta = 0.5, M = 8: 1 of 5 diverged; beta =
+  1, M = 12: 4 of 5).  DSLC with the same settings fails wherever R_s^-1 - beta R_a^-1 is not
+  positive definite (the paper's weights, beta >= 0.2: the game has no value, model.md): at
+  beta = 1 under the learned attack 3 of 5 seeds diverge at M = 2, 5 of 5 at M = 4.  Under the
+  ``consistent`` preset, where the game is well posed, tuned DSLC and DRHRL learn the same
+  policy to within noise (paired IAE difference, learned attack: M = 2: +0.01 +- 0.05 at
+  beta = 0.5, -0.44 +- 0.76 at beta = 1; M = 4: -0.06 +- 0.11, +1.4 +- 3.9).
+* **From ``random``** nothing learns online: in the ablation 224 of 240 learner runs diverge
+  (237 of 240 tuned) and the others end at IAE 19-950, against the LQR's 2-70.  The best found
+  is training over many short episodes (``workbench train --init random --episodes 200
+  --duration 2`` with eta_c = 1 and the terminal penalty, beta = 0): on training seed 0 the
+  policy then holds a 20 s run at IAE 4.4-5.1 (LQR 1.5-2.8, the random start 77-168), on seed
+  2 at 13-19, on seed 1 it fails (~180); 400 episodes are not better, 1 s and 3 s episodes
+  fail, and the bootstrapped critic diverges from a random (not stabilising) start.
+* **From ``zeros``** (not admissible: the open loop has integrators) learning does worse than
+  the zero policy itself (beta = 0, M = 2, 20 s: higher second-half J_c or diverged on 9 of 10
+  seeds).
+* ``certificate`` is the best *frozen* policy at 2 and 4 robots, but degrades with team size
+  (the mapped certificate fails its check; frozen IAE 18 at M = 8 and 128 at M = 12, beta = 0)
+  and learning from it diverges at 8 and 12 robots with either setting.
+
 Known limits (measured, not tuned away)
 ---------------------------------------
 * From ``init="zeros"`` (not admissible: the open loop has integrators) the learner does not

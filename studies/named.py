@@ -30,7 +30,7 @@ affine               Section VI affine formation (4 robots, arc-line reference),
 containment          Section VI containment (4 leaders, one joining at t = 10 s, 1 follower,
                      line-arc-line reference), dslc vs drhrl, beta = 0.5, 1
 learning-ablation    what learning adds: dslc, drhrl and frozen from the certificate, nominal
-                     and random inits; beta = 0, 0.5, 1; M = 2, 4, 8, 12; linear and learned
+                     and random inits, and lqr; beta = 0, 0.5, 1; M = 2, 4, 8, 12; linear and learned
                      attacks; 5 seeds; ``table_learning_ablation.csv`` and IAE-against-beta
                      figure (``--quick``: M = 2, 4, three seeds)
 ==================== =====================================================================
@@ -72,7 +72,8 @@ COMPUTE_PAIRS = ((2, 0.1), (2, 0.4), (2, 0.7), (4, 0.2), (4, 0.5), (4, 0.8), (6,
 def ablation_labels(inits=("certificate", "nominal", "random")) -> dict:
     """label -> (back-end, options, (controller, init)) of the learning-ablation grid.
 
-    dslc, drhrl and frozen for every init; ``frozen`` is DSLC's initial policy.  DRHRL's
+    dslc, drhrl and frozen for every init, and the ``lqr`` reference; ``frozen`` is DSLC's
+    initial policy.  DRHRL's
     certificate start differs from DSLC's (the beta = 0 certificate), so its own frozen start is
     the extra row ``frozen-drhrl`` / certificate (for nominal and random the two starts are the
     same policy: the same LQR, the same draws).
@@ -83,6 +84,7 @@ def ablation_labels(inits=("certificate", "nominal", "random")) -> dict:
             out[f"{ctrl}-{init}"] = (ctrl, {"init": init}, (ctrl, init))
         if init == "certificate":
             out["frozen-drhrl-certificate"] = ("frozen", {"init": init, "attacker": False}, ("frozen-drhrl", init))
+    out["lqr"] = ("lqr", {}, ("lqr", ""))   # the reference: the beta = 0 local LQR the nominal start copies
     return out
 
 
@@ -139,7 +141,7 @@ STUDIES: dict[str, Study] = {s.name: s for s in (
           {"": SweepSpec(controllers=tuple(ABLATION), robots=(2, 4, 8, 12), betas=(0.0, 0.5, 1.0), seeds=5,
                          attacks=("linear", "learned"), config=PAPER_METRICS,
                          backends={k: v[0] for k, v in ABLATION.items()},
-                         options={k: v[1] for k, v in ABLATION.items()})},
+                         options={k: v[1] for k, v in ABLATION.items() if v[1]})},
           figures=("ablation",), table="ablation", quick={"robots": (2, 4), "betas": (0.0, 0.5, 1.0), "seeds": 3}),
 )}
 
@@ -171,9 +173,40 @@ def _options_for(spec: SweepSpec, labels: tuple) -> SweepSpec:
                    max_robots={k: v for k, v in spec.max_robots.items() if k in labels})
 
 
+def with_config(spec: SweepSpec, data: dict) -> SweepSpec:
+    """``spec`` with a configuration file's settings: its controller tables become the base
+    options of every label whose back-end they name (the label's own options win), so that the
+    trainer of the learned attacker is not changed and every configuration faces the same
+    attacker; everything else (costs, timing, limits, ...) is merged into the sweep's config,
+    the training runs' included.  ``robots``, ``seed`` and the attack's model and probability
+    are the study's."""
+    from .sweep import _merge
+
+    data = dict(data)
+    tables = data.pop("controller", {}) or {}
+    for key in ("robots", "seed"):
+        data.pop(key, None)
+    if "attack" in data:
+        data["attack"] = {k: v for k, v in data["attack"].items() if k not in ("model", "probability", "policy")}
+    if not isinstance(tables, dict) or not all(isinstance(v, dict) for v in tables.values()):
+        raise ConfigError("controller", "must hold one table of options per back-end, e.g. [controller.dslc]")
+    used = {spec.backend(label) for label in spec.controllers}
+    for backend in tables:
+        if backend not in used:
+            raise ConfigError(f"controller.{backend}", f"no controller of this study uses that back-end; "
+                                                       f"its back-ends: {', '.join(sorted(used))}")
+    options = dict(spec.options)
+    for label in spec.controllers:
+        base = tables.get(spec.backend(label))
+        if base:
+            options[label] = {**base, **spec.options.get(label, {})}
+    return replace(spec, config=_merge(spec.config, data), options=options)
+
+
 def resolve(name: str, *, seeds: int | None = None, quick: bool = False, controllers: str | None = None,
-            attack: str | None = None, iae_start: float | None = None) -> dict[str, SweepSpec]:
-    """The sweeps of study ``name`` with the command's adjustments applied."""
+            attack: str | None = None, iae_start: float | None = None, config: dict | None = None) -> dict[str, SweepSpec]:
+    """The sweeps of study ``name`` with the command's adjustments applied (``config``: a
+    configuration file's contents, see :func:`with_config`)."""
     from .sweep import _merge
 
     if name not in STUDIES:
@@ -181,6 +214,8 @@ def resolve(name: str, *, seeds: int | None = None, quick: bool = False, control
     study = STUDIES[name]
     out = {}
     for sub, spec in study.sweeps.items():
+        if config:
+            spec = with_config(spec, config)
         if quick:
             spec = replace(_quick(spec), **study.quick)
         if seeds is not None:
@@ -287,7 +322,8 @@ def rbar_figure(panels: list, path, title: str = "") -> None:
 ABLATION_TABLE = "table_learning_ablation.csv"
 #: Line colour per init and line style per controller of the ablation figure.
 _INIT_COLOURS = {"certificate": "tab:blue", "nominal": "tab:orange", "random": "tab:green", "zeros": "tab:red"}
-_CTRL_STYLES = {"dslc": ("-", "o"), "drhrl": ("--", "s"), "frozen": (":", "^"), "frozen-drhrl": ((0, (1, 3)), "v")}
+_CTRL_STYLES = {"dslc": ("-", "o"), "drhrl": ("--", "s"), "frozen": (":", "^"), "frozen-drhrl": ((0, (1, 3)), "v"),
+                "lqr": ("-", "x")}
 
 
 def write_ablation_table(folder: Path, spec: SweepSpec) -> Path:
@@ -426,7 +462,7 @@ def summary_text(study: Study, folder: Path) -> str:
 def run_study(name: str, out=None, *, seeds: int | None = None, quick: bool = False, workers: int | None = None,
               scheduler: str | None = None, resume: bool = False, quiet: bool = False, progress: bool = True,
               controllers: str | None = None, attack: str | None = None, iae_start: float | None = None,
-              draw: bool = True) -> dict:
+              config: dict | None = None, draw: bool = True) -> dict:
     """Run study ``name`` into ``out`` (default ``results/NAME``); returns {sub-folder: SweepResult}.
     ``draw=False`` skips the figures."""
     from workbench.io import atomic_write_json
@@ -434,7 +470,8 @@ def run_study(name: str, out=None, *, seeds: int | None = None, quick: bool = Fa
     from .sweep import iae_start as sweep_iae_start
     from .sweep import validate
 
-    specs = resolve(name, seeds=seeds, quick=quick, controllers=controllers, attack=attack, iae_start=iae_start)
+    specs = resolve(name, seeds=seeds, quick=quick, controllers=controllers, attack=attack, iae_start=iae_start,
+                    config=config)
     for spec in specs.values():  # every sweep is checked before any of them writes
         validate(spec, plan(spec))
     study = STUDIES[name]
@@ -465,16 +502,24 @@ def run_study(name: str, out=None, *, seeds: int | None = None, quick: bool = Fa
 @click.option("--attack", default=None, help="Replace the study's attack model.")
 @click.option("--iae-start", type=float, default=None,
               help="Lower limit of the IAE integral [s] (default: the study's, 0 as in the paper).")
+@click.option("--config", "config_path", type=click.Path(dir_okay=False), default=None,
+              help="TOML file: [controller.NAME] options of the study's controllers (not of the learned "
+                   "attacker's trainer) and problem settings (costs, timing, ...).")
 @click.option("--resume", is_flag=True, help="Run only missing cells.")
 @click.option("--quiet", is_flag=True, help="Plain log lines instead of a progress bar.")
-def study(name, out, seeds, workers, scheduler, quick, controllers, attack, iae_start, resume, quiet):
+def study(name, out, seeds, workers, scheduler, quick, controllers, attack, iae_start, config_path, resume, quiet):
     """Run one of the named studies and write its CSV tables and PNG figures:
     table-performance, compute-time, scalability, mismatched-beta, attacker-linear,
     heterogeneous-beta, affine, containment (the paper's), learning-ablation."""
     if seeds is not None and seeds < 1:
         raise ConfigError("--seeds", f"must be >= 1, got {seeds}")
+    config = None
+    if config_path is not None:
+        from workbench import config as wb_config
+
+        config = wb_config.read_toml(config_path)
     results = run_study(name, out, seeds=seeds, quick=quick, workers=workers, scheduler=scheduler, resume=resume,
-                        quiet=quiet, controllers=controllers, attack=attack, iae_start=iae_start)
+                        quiet=quiet, controllers=controllers, attack=attack, iae_start=iae_start, config=config)
     for sub, res in results.items():
         click.echo(f"\n{name}{' / ' + sub if sub else ''}: {len(res.rows)} runs "
                    f"({res.counts['ok']} ok, {res.counts['diverged']} diverged, {res.counts['error']} error) -> {res.out}")

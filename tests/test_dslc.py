@@ -13,7 +13,6 @@ from workbench import AttackSpec, Problem, Reference, features
 from workbench.attacks import LearnedAttack, draw_activation
 from workbench.controller import Observation
 from workbench.errors import ConfigError
-from workbench.metrics import evaluate
 from workbench.policy import load_policy
 from workbench.problem import Costs, Limits, Timing
 from workbench.simulator import simulate
@@ -289,28 +288,64 @@ def test_manifest_records_terminal_penalty():
 
 
 # ----------------------------------------------------------------------------- the paper's claim
+def _headline(tmp_path, config=None, labels="dslc-nominal,drhrl-nominal,frozen-nominal,lqr"):
+    """The learning-ablation slice of the headline question: 2 robots, the learned attack at beta
+    0.5 and 1, 5 seeds, 20 s, IAE from t = 0; IAE per (label, beta) as [5] arrays in seed order."""
+    from dataclasses import replace
+
+    import pandas as pd
+
+    from studies import named
+    from studies.sweep import run_sweep
+
+    spec = named.resolve("learning-ablation", controllers=labels, config=config)[""]
+    spec = replace(spec, robots=(2,), betas=(0.5, 1.0), attacks=("learned",))
+    res = run_sweep(spec, tmp_path / "headline", workers=2, progress=False)
+    runs = pd.read_csv(res.out / "runs.csv")
+    return {(c, b): g.sort_values("seed").IAE.to_numpy() for (c, b), g in runs.groupby(["controller", "beta"])}
+
+
+def _paired_ci(a, b):
+    from scipy import stats
+
+    d = np.asarray(a) - np.asarray(b)
+    return d.mean(), stats.t.ppf(0.975, len(d) - 1) * d.std(ddof=1) / np.sqrt(len(d))
+
+
 @pytest.mark.slow
-@pytest.mark.xfail(strict=False, reason="claim not reproduced here: mean IAE over seeds 0-4 was DSLC 3.99 vs "
-                   "DRHRL 3.95 (DSLC lower on 1 of 5 seeds); reported, not tuned")
-def test_dslc_vs_drhrl_iae_under_learned_attack(trained, capsys):
-    """Paper claim: under the learned worst-case attack at beta = 0.5, DSLC's IAE on the
-    2-robot formation is below DRHRL's.  Both learn online from the same initial weights,
-    same initial states and activations per seed; the attack replays the trained attacker.
-    Reported honestly: the test asserts the claim on the mean over 5 seeds and prints all."""
-    _, _, path = trained
-    p = Problem(robots=2, attack=AttackSpec(model="learned", probability=0.5, policy=str(path)))
-    iae = {"dslc": [], "drhrl": []}
-    for seed in range(5):
-        rng = np.random.default_rng(100 + seed)
-        q0 = p.initial_state(rng)
-        act = draw_activation(rng, p.beta, p.timing.n_control)
-        for name in iae:
-            traj = simulate(p, make_controller(name), np.random.default_rng(seed), initial_state=q0, activation=act)
-            iae[name].append(evaluate(traj).iae)
-    with capsys.disabled():
-        print("\nIAE dslc ", np.round(iae["dslc"], 4), "mean", np.mean(iae["dslc"]))
-        print("IAE drhrl", np.round(iae["drhrl"], 4), "mean", np.mean(iae["drhrl"]))
-    assert np.mean(iae["dslc"]) < np.mean(iae["drhrl"])
+def test_dslc_does_not_learn_a_more_robust_policy_than_drhrl_from_nominal(tmp_path):
+    """The paper's claim, as the learning-ablation study measures it: both learners start from the
+    beta = 0 LQR (``nominal``, no attack knowledge), learn online with the paper's settings,
+    and face the attacker trained alongside DSLC.  Measured (mean IAE over seeds 0-4): beta =
+    0.5: DSLC 28.2, DRHRL 23.5, their frozen start 15.9; beta = 1: 44.2, 46.9, 34.4.  DSLC is not
+    better than DRHRL (paired 95 % CI of the difference +4.7 +- 25.8 and -2.7 +- 9.6 contain 0)
+    and neither beats its untrained start."""
+    iae = _headline(tmp_path)
+    for beta in (0.5, 1.0):
+        dslc, drhrl, frozen = (iae[(f"{c}-nominal", beta)] for c in ("dslc", "drhrl", "frozen"))
+        assert np.isfinite(dslc).all() and np.isfinite(drhrl).all()
+        mean, half = _paired_ci(dslc, drhrl)
+        assert abs(mean) <= half, (beta, mean, half)
+        assert dslc.mean() > frozen.mean() and drhrl.mean() > frozen.mean(), beta
+
+
+@pytest.mark.slow
+def test_with_a_learning_critic_drhrl_beats_lqr_and_dslc_fails_at_the_papers_weights(tmp_path):
+    """The same slice with the settings that learn (terminal="critic", eta_c = 1).  Measured:
+    beta = 0.5: DRHRL 13.0 +- 0.5 against LQR 14.9 +- 0.7 and its start 15.9 +- 1.0 (DSLC 12.7 +-
+    1.1, not different from DRHRL: paired -0.24 +- 0.79); beta = 1: DSLC diverges on 3 of 5 seeds,
+    where R_s^-1 - beta R_a^-1 < 0 makes its game ill-posed, DRHRL does not (median 21 against
+    LQR's 28)."""
+    tuned = {"terminal": "critic", "eta_c": 1.0}
+    iae = _headline(tmp_path, config={"controller": {"dslc": tuned, "drhrl": tuned}})
+    from studies.tables import mean_ci
+
+    drhrl, lqr = mean_ci(iae[("drhrl-nominal", 0.5)]), mean_ci(iae[("lqr", 0.5)])
+    assert drhrl[0] + drhrl[1] < lqr[0] - lqr[1], (drhrl, lqr)
+    mean, half = _paired_ci(iae[("dslc-nominal", 0.5)], iae[("drhrl-nominal", 0.5)])
+    assert abs(mean) <= half
+    assert np.isinf(iae[("dslc-nominal", 1.0)]).sum() >= 3 and np.isfinite(iae[("drhrl-nominal", 1.0)]).all()
+    assert np.median(iae[("drhrl-nominal", 1.0)]) < np.median(iae[("lqr", 1.0)])
 
 
 # ----------------------------------------------------------------------------- compiled kernel

@@ -299,3 +299,70 @@ def test_init_and_drift_reach_metrics_csv_runs_csv_and_manifest(tmp_path):
     assert runs.drift_actor[0] == f"{float(runs.drift_actor[0]):.9g}"  # numeric column, written %.9g
     with pytest.raises(ConfigError, match="--init"):
         S.spec_from_flags(controllers="lqr", robots="2", beta="0", seeds=1, attack="none", init="nominal")
+
+
+# ----------------------------------------------------------------------------- measured relationships
+def _second_half_jc(traj):
+    """J_c = int |x|^2 + 0.5 |u|^2 over the second half of the run (left rectangle rule)."""
+    k0 = len(traj.u_s) // 2
+    dt = np.diff(traj.t)[k0:]
+    u = traj.applied_input[k0:]
+    return float(np.sum((np.sum(traj.x[k0:-1] ** 2, axis=(1, 2)) + 0.5 * np.sum(u**2, axis=(1, 2))) * dt))
+
+
+def _learned_and_frozen(p, name, init, seeds=range(5), **opts):
+    out = []
+    for seed in seeds:
+        _, learned = _run(name, p, seed=seed, init=init, **opts)
+        _, frozen = _run("frozen", p, seed=seed, init=init)
+        out.append((learned, frozen))
+    return out
+
+
+def test_learning_from_zeros_does_worse_than_zero_control():
+    """Measured, and against the issue's guess: from zeros at beta = 0 (2 robots, 20 s, the paper's
+    settings) online learning ends with a *higher* second-half J_c than the zero policy it started
+    from, or diverges: on seeds 0-4 all five (9 of seeds 0-9).  Zeros is not admissible (the
+    open loop has integrators) and the critic, learning at eta_c = 0.02 from x' 0 x, gives the
+    actor no useful target before the state has grown."""
+    p = _problem(beta=0.0, attack="none", duration=20.0)
+    worse = sum(_second_half_jc(learned) > _second_half_jc(frozen) if learned.status == "ok" else True
+                for learned, frozen in _learned_and_frozen(p, "drhrl", "zeros"))
+    assert worse >= 4, worse
+
+
+def test_a_learning_critic_from_nominal_beats_its_start_under_attack():
+    """Measured: DRHRL from the nominal LQR start with a bootstrapped critic learning at eta_c = 1
+    (``terminal="critic"``; the settings the study found to learn) against the paper's linear
+    attacker at beta = 1 (2 robots, 20 s) ends below its frozen start: total IAE over seeds 0-4
+    30.6 against 83.9, lower on 4 of 5 seeds (seed 4: 3.61 against 3.44)."""
+    p = _problem(beta=1.0, duration=20.0)
+    runs = _learned_and_frozen(p, "drhrl", "nominal", terminal="critic", eta_c=1.0)
+    from workbench.metrics import MetricSettings, evaluate
+
+    ms = MetricSettings(iae_start=0.0)
+    iae = np.array([[evaluate(t, ms).iae for t in pair] for pair in runs])
+    assert all(t.status == "ok" for pair in runs for t in pair)
+    assert (iae[:, 0] < iae[:, 1]).sum() >= 4 and iae[:, 0].sum() < 0.5 * iae[:, 1].sum(), iae
+
+
+def test_dslc_critic_fails_where_the_game_is_ill_posed():
+    """Measured: with a critic that learns (terminal="critic", eta_c = 1, from nominal) DSLC fails
+    at beta = 1 under the paper's weights, where R_s^-1 - beta R_a^-1 = -8 I and the game has no
+    value (model.md): on seeds 0-9 its critic moved by more than 97 % and the run diverged (6 of
+    10) or reached IAE 280-720, while DRHRL, which ignores the attack, reached 3.6-9.1.  Under the
+    consistent preset (R_s^-1 - R_a^-1 = 8 I) DSLC and DRHRL both stay at IAE 1-3.4."""
+    from workbench.metrics import MetricSettings, evaluate
+
+    ms = MetricSettings(iae_start=0.0)
+    opts = {"terminal": "critic", "eta_c": 1.0, "init": "nominal"}
+    for preset in ("paper", "consistent"):
+        p = _problem(beta=1.0, duration=20.0, costs=Costs(preset=preset))
+        for seed in range(3):
+            c, dslc = _run("dslc", p, seed=seed, **opts)
+            _, drhrl = _run("drhrl", p, seed=seed, **opts)
+            assert drhrl.status == "ok" and evaluate(drhrl, ms).iae < 10, (preset, seed)
+            if preset == "paper":
+                assert c.summary()["drift_critic"] > 0.9 and evaluate(dslc, ms).iae > 100, seed
+            else:
+                assert dslc.status == "ok" and evaluate(dslc, ms).iae < 5, seed

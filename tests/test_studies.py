@@ -46,10 +46,10 @@ def test_learning_ablation_grid_is_the_issues():
     pairs = {named.ABLATION[label][2] for label in ab.controllers}
     assert {(c, i) for c in ("dslc", "drhrl", "frozen") for i in ("certificate", "nominal", "random")} <= pairs
     assert pairs - {(c, i) for c in ("dslc", "drhrl", "frozen") for i in ("certificate", "nominal", "random")} == {
-        ("frozen-drhrl", "certificate")}
+        ("frozen-drhrl", "certificate"), ("lqr", "")}
     for label in ab.controllers:
         backend, opts, (_, init) = named.ABLATION[label]
-        assert ab.backend(label) == backend and ab.options[label]["init"] == init
+        assert ab.backend(label) == backend and ab.options.get(label, {}).get("init", "") == init
     quick = named.resolve("learning-ablation", quick=True)[""]
     assert quick.robots == (2, 4) and quick.betas == (0.0, 0.5, 1.0) and quick.controllers == ab.controllers
 
@@ -158,3 +158,25 @@ def test_learning_ablation_table_and_what_it_measures(tmp_path):
     assert row.IAE_mean == pytest.approx(one.IAE.mean(), rel=1e-8) and row.n == len(one) == 2
     png = folder / "figures" / "learning_ablation_iae.png"
     assert png.read_bytes()[:8] == PNG and png.stat().st_size > 10000
+
+
+def test_study_config_sets_the_controllers_options_not_the_trainers(tmp_path):
+    """A study's --config: [controller.NAME] tables become the base options of the labels with that
+    back-end (a label's own options win), other settings join the sweep's config; the learned
+    attacker's trainer is untouched; a table naming no back-end of the study is an error."""
+    from workbench.errors import ConfigError
+
+    cfg = {"controller": {"drhrl": {"terminal": "critic", "eta_c": 1.0, "init": "zeros"}},
+           "costs": {"preset": "consistent"}, "robots": 7}
+    spec = named.resolve("learning-ablation", config=cfg)[""]
+    assert spec.options["drhrl-nominal"] == {"terminal": "critic", "eta_c": 1.0, "init": "nominal"}
+    assert spec.options["dslc-nominal"] == {"init": "nominal"} and spec.train_options == {}
+    assert spec.config["costs"] == {"preset": "consistent"} and "robots" not in spec.config
+    with pytest.raises(ConfigError, match="controller.drhlr"):
+        named.resolve("learning-ablation", config={"controller": {"drhlr": {"eta_c": 1.0}}})
+    toml = tmp_path / "bad.toml"
+    toml.write_text("[controller.frozen]\neta_c = 1.0\n")
+    from studies.cli import main
+
+    assert main(["study", "learning-ablation", "--quick", "--config", str(toml), "--out", str(tmp_path / "o")]) == 2
+    assert not (tmp_path / "o").exists()
