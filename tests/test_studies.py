@@ -130,7 +130,7 @@ def test_quick_table_performance_with_the_real_controllers(tmp_path):
     pytest.importorskip("solvers.drmpc")
     res = named.run_study("table-performance", tmp_path / "real", quick=True, workers=2, progress=False)
     runs = pd.read_csv(res[""].out / "runs.csv")
-    assert set(runs.controller) == {"dslc", "drhrl", "drmpc"}
+    assert set(runs.controller) == {"dslc", "drhrl", "frozen", "drmpc"}
     assert (runs.status != "error").all()
     assert len([p for p in (res[""].out / "policies").glob("*.npz") if not p.name.endswith(".initial.npz")]) == 6
 
