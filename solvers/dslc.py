@@ -184,8 +184,10 @@ drhrl.
   (M = 8; LQR 19.2 +- 5.9); beta = 0.5: 9.6 +- 1.6 (M = 12; LQR 9.6 +- 1.3); beta = 0: 6.4 +-
   0.7 (M = 8; LQR 6.3 +- 0.8), 9.5 +- 1.0 (M = 12; LQR 9.4 +- 0.9); learned attack, beta = 0.5:
   13.0 +- 0.5 (M = 2; LQR 14.9 +- 0.7), 18.5 +- 0.5 (M = 4; LQR 21.4 +- 0.8).  Under the learned
-  attack at 8 and 12 robots it fails on some seeds (beta = 0.5, M = 8: 1 of 5 diverged; beta =
-  1, M = 12: 4 of 5).  DSLC with the same settings fails wherever R_s^-1 - beta R_a^-1 is not
+  attack at beta = 1 one or two seeds blow up, so the mean is worse than LQR's while the median
+  is better (M = 4: 105 +- 207, median 30, LQR 38.7; M = 8: 155 +- 193, median 51, LQR 57.6), and
+  at 8 and 12 robots it diverges on some seeds (beta = 0.5, M = 8: 1 of 5; beta = 1, M = 12:
+  4 of 5).  DSLC with the same settings fails wherever R_s^-1 - beta R_a^-1 is not
   positive definite (the paper's weights, beta >= 0.2: the game has no value, model.md): at
   beta = 1 under the learned attack 3 of 5 seeds diverge at M = 2, 5 of 5 at M = 4.  Under the
   ``consistent`` preset, where the game is well posed, tuned DSLC and DRHRL learn the same
