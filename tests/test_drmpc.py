@@ -1,5 +1,6 @@
-"""Tests of the DRMPC back-end (solvers/drmpc.py): LQR agreement, saddle-point property,
-closed-loop convergence, attacked runs and solver-failure handling."""
+"""Tests of the DRMPC back-end (solvers/drmpc/): LQR agreement, saddle-point property, the
+honest ascent gap (a lower bound on the true gap, found by a multi-start ascent) on games with
+a known solution, closed-loop convergence, attacked runs and solver-failure handling."""
 
 from __future__ import annotations
 
@@ -80,14 +81,14 @@ def test_saddle_point_gap_on_two_robots():
     0.2: the inner maximisation is concave); best responses from a cold start reach it."""
     p = Problem(robots=2, costs=Costs(preset="consistent", attack_weight=5.0),
                 attack=AttackSpec(model="linear", probability=0.2), timing=Timing(duration=1.0))
-    c = DRMPCController(method="exchange", gap_tol=1e-8, best_responses=60)
+    c = DRMPCController(method="exchange", gap_tol=1e-8, gap_rtol=0.0, best_responses=60)
     c.reset(p, np.random.default_rng(0))
     x = np.array([[0.2, -0.1, 0.1, 0.1], [-0.1, 0.2, -0.1, 0.05]])
     c.act(_observation(p, x))
     rng = np.random.default_rng(1)
     tol = 1e-6
-    assert c.summary()["saddle_gap_max"] <= 1e-8
-    assert c.summary()["saddle_unconverged"] == 0
+    assert c.summary()["ascent_gap_max"] <= 1e-8
+    assert c.summary()["unconverged_fraction"] == 0 and c.summary()["attacked_solves"] == 2
     box_s, box_a = np.tile(p.limits.defence_box, p.timing.horizon_steps), np.tile(p.limits.attack_box, p.timing.horizon_steps)
     for i in range(2):
         s, a, theta = c.us[i].ravel(), c.ua[i].ravel(), c.last_theta[i]
@@ -109,7 +110,7 @@ def test_formation_reaches_reference_without_attack(robots):
     assert np.abs(traj.x[0]).max() > 0.1
     assert np.abs(traj.x[-1]).max() < 0.02
     s = c.summary()
-    assert s["solver_failures"] == 0 and s["saddle_gap_max"] == 0.0
+    assert s["solver_failures"] == 0 and s["attacked_solves"] == 0 and s["unconverged_fraction"] == 0.0
 
 
 @pytest.mark.parametrize("options", [{}, {"method": "exchange", "scenarios": 2, "game_iterations": 4}])
@@ -122,7 +123,8 @@ def test_attacked_cell_runs(options):
     h = c.history()
     assert h["time"].shape == (p.timing.n_control, 2)
     s = c.summary()
-    assert np.isfinite(s["saddle_gap_max"]) and s["saddle_gap_max"] >= 0
+    assert np.isfinite(s["ascent_gap_max"]) and s["ascent_gap_max"] >= 0
+    assert s["attacked_solves"] == 2 * p.timing.n_control and 0 <= s["unconverged_fraction"] <= 1
     assert s["solve_ms_median"] > 0 and s["ipopt_iter_median"] >= 1
 
 
@@ -165,22 +167,22 @@ def test_scenario_method_gap_bounds_suboptimality_at_paper_weights():
     assert traj.status == "ok"
     s = c.summary()
     assert s["solver_failures"] == 0
-    assert np.isfinite(s["saddle_gap_max"]) and np.all(c.history()["gap"] >= 0)
+    assert np.isfinite(s["ascent_gap_max"]) and np.all(c.history()["gap"] >= 0)
     loc, N = c.local, p.timing.horizon_steps
     box_s, box_a = np.tile(p.limits.defence_box, N), np.tile(p.limits.attack_box, N)
     rng = np.random.default_rng(2)
     for i in range(2):
         game, theta, u_s = c.last_games[i], c.last_theta[i], c.us[i].ravel()
         gap = float(c.history()["gap"][-1, i])
-        value = float(loc.cost(u_s, game["attack"], theta))
-        gamma = max(float(loc.cost(u_s, a, theta)) for a in game["scenarios"])
-        assert value == pytest.approx(game["value"], abs=1e-9) and value - gamma == pytest.approx(gap, abs=1e-9)
+        value = float(loc.cost(u_s, game.attack, theta))
+        gamma = max(float(loc.cost(u_s, a, theta)) for a in game.scenarios)
+        assert value == pytest.approx(game.value, abs=1e-9) and value - gamma == pytest.approx(gap, abs=1e-9)
         fixed = [c.ua[i].ravel(), -c.ua[i].ravel(), np.zeros(2 * N)] + [box_a * rng.choice([-1.0, 1.0], 2 * N) for _ in range(3)]
         for a_f in fixed:
             sol = loc.defence(x0=np.zeros(6 * N), p=np.r_[theta, a_f], lbx=np.r_[-box_s, np.full(4 * N, -np.inf)],
                               ubx=np.r_[box_s, np.full(4 * N, np.inf)], lbg=0.0, ubg=0.0)
             s_f = np.asarray(sol["x"]).ravel()[:2 * N]
-            worst_f = max(float(loc.cost(s_f, a, theta)) for a in [a_f, *game["scenarios"]])
+            worst_f = max(float(loc.cost(s_f, a, theta)) for a in [a_f, *game.scenarios])
             assert value <= worst_f + gap + 1e-6
 
 
@@ -243,7 +245,7 @@ def test_compiled_kernel_equals_reference_path():
 def test_epigraph_sqp_matches_ipopt_epigraph():
     """The SQP's defence minimises the scenario maximum: its value equals IPOPT's solution of
     the multiple-shooting epigraph NLP (same scenarios; IPOPT at the controller's tol 1e-8,
-    status checked) to 1e-7 relative, the returned certificate (predicted decrease) is below
+    status checked) to 1e-7 relative, the returned stationarity measure (predicted decrease) is below
     the tolerance it was given, and no random feasible perturbation does better."""
     p, c, loc, theta = _attacked_instance(2)
     N = c.N
@@ -251,19 +253,20 @@ def test_epigraph_sqp_matches_ipopt_epigraph():
     A = np.stack([c.box_a * rng.choice([-1.0, 1.0], 2 * N) for _ in range(2)])
     lb, ub = c.bounds_s[0][:2 * N], c.bounds_s[1][:2 * N]
     r = loc.sqp.solve(np.zeros(2 * N), A, theta, lb, ub, max_iter=50, tol=1e-12)
-    assert r["ok"] and r["decrease"] <= 1e-12 * max(1.0, r["J"].max())
+    assert r.ok and r.decrease <= 1e-12 * max(1.0, r.J.max())
     S = 2
     nlp = loc.epigraph(S)
-    sol = nlp(x0=np.zeros(2 * N + 4 * N * S + 1), p=np.r_[theta, A.ravel()], lbx=c._epi_bounds(S)[0],
-              ubx=c._epi_bounds(S)[1], lbg=np.r_[np.zeros(4 * N * S), np.full(S, -np.inf)], ubg=0.0)
+    lbx, ubx = c.game._epi_bounds(S)
+    sol = nlp(x0=np.zeros(2 * N + 4 * N * S + 1), p=np.r_[theta, A.ravel()], lbx=lbx, ubx=ubx,
+              lbg=np.r_[np.zeros(4 * N * S), np.full(S, -np.inf)], ubg=0.0)
     assert nlp.stats()["success"]
     gamma_ipopt = float(np.asarray(sol["x"]).ravel()[-1])
-    gamma_sqp = max(float(loc.cost(r["s"], a, theta)) for a in A)
+    gamma_sqp = max(float(loc.cost(r.s, a, theta)) for a in A)
     assert gamma_sqp == pytest.approx(gamma_ipopt, rel=1e-7)
-    assert np.all(r["s"] >= lb) and np.all(r["s"] <= ub)
+    assert np.all(r.s >= lb) and np.all(r.s <= ub)
     # no defence in the box does better against both scenarios: random feasible perturbations
     for _ in range(50):
-        trial = np.clip(r["s"] + 0.05 * rng.standard_normal(2 * N), lb, ub)
+        trial = np.clip(r.s + 0.05 * rng.standard_normal(2 * N), lb, ub)
         assert max(float(loc.cost(trial, a, theta)) for a in A) >= gamma_sqp - 1e-9
 
 
@@ -275,9 +278,9 @@ def test_nlp_solver_keeps_the_ipopt_epigraph():
     traj = simulate(p, c, np.random.default_rng(4))
     s = c.summary()
     assert traj.status == "ok" and s["solver_failures"] == 0
-    # the NLP path: no SQP certificate recorded, no SQP built, the manifest says which formulation
+    # the NLP path: no SQP residual recorded, no SQP built, the manifest says which formulation
     assert s["epigraph_residual_max"] == 0.0 and not c.local.has_sqp
-    assert c.manifest()["formulation"].startswith("scenario epigraph (one NLP per step)")
+    assert c.manifest()["formulation"].startswith("scenario epigraph (one NLP per round)")
     auto = make_controller("drmpc")
     simulate(p, auto, np.random.default_rng(4))
     assert auto.local.has_sqp and auto.manifest()["formulation"].startswith("scenario epigraph by condensed")
@@ -288,17 +291,19 @@ def test_unfinished_sqp_is_retried_with_ipopt(monkeypatch):
     """An SQP solve that stops unconverged (here: forced) is redone by IPOPT on the
     multiple-shooting epigraph NLP over the same scenarios; the step then counts as solved,
     with IPOPT's iterations added, and the min-max bookkeeping (gap >= 0) is unchanged."""
-    from solvers import drmpc_sqp
+    import dataclasses
 
-    real = drmpc_sqp.EpigraphSQP.solve
+    from solvers.drmpc import sqp
+
+    real = sqp.EpigraphSQP.solve
     calls = {"n": 0}
 
     def unfinished(self, *args, **kwargs):
         calls["n"] += 1
         out = real(self, *args, **{**kwargs, "max_iter": 1})
-        return {**out, "ok": False, "status": "Maximum_Iterations_Exceeded"}
+        return dataclasses.replace(out, ok=False, status="Maximum_Iterations_Exceeded")
 
-    monkeypatch.setattr(drmpc_sqp.EpigraphSQP, "solve", unfinished)
+    monkeypatch.setattr(sqp.EpigraphSQP, "solve", unfinished)
     p = Problem(robots=2, timing=Timing(duration=0.15), attack=AttackSpec(model="linear", probability=0.5))
     c = make_controller("drmpc")
     traj = simulate(p, c, np.random.default_rng(4))
@@ -322,17 +327,24 @@ def test_attacked_forced_failure_is_recorded():
 def test_compiled_and_reference_kernels_give_the_same_closed_loop():
     """Three robots (predictions exchanged), attacked: the compiled kernel and the reference
     evaluation (CasADi + numpy) give the same inputs and the same exchanged predictions for
-    every robot (each robot's own, not one robot's copied to all)."""
+    every robot (each robot's own, not one robot's copied to all).
+
+    Tolerance 1e-6 relative (it was 1e-7 with one scenario pair per step): the evaluations
+    agree to 1e-12 (test_compiled_kernel_equals_reference_path), but with 3-6 active
+    scenarios the epigraph's minimiser is flat, so two runs agree on s only to the SQP's
+    stopping test (QP optimality residual 1e-7 of the cost scale): measured 2.8e-7 relative,
+    also with tol = 1e-12; their ascent gaps agree to 3e-7 (costs 1-10 here)."""
     p = Problem(robots=3, timing=Timing(duration=0.2), attack=AttackSpec(model="linear", probability=0.5))
     runs = {}
     for kernel in ("auto", "casadi"):
         c = make_controller("drmpc", kernel=kernel)
         traj = simulate(p, c, np.random.default_rng(9))
-        runs[kernel] = (traj.u_s, c.plan_x.copy(), c.local.kernel_used)
+        runs[kernel] = (traj.u_s, c.plan_x.copy(), c.local.kernel_used, c.history()["gap"])
     if runs["auto"][2] != "c":
         pytest.skip("compiled kernel unavailable here")
     assert runs["casadi"][2] == "numpy"
-    np.testing.assert_allclose(runs["auto"][0], runs["casadi"][0], rtol=1e-7, atol=1e-9)
-    np.testing.assert_allclose(runs["auto"][1], runs["casadi"][1], rtol=1e-7, atol=1e-9)
+    np.testing.assert_allclose(runs["auto"][0], runs["casadi"][0], rtol=1e-6, atol=1e-8)
+    np.testing.assert_allclose(runs["auto"][1], runs["casadi"][1], rtol=1e-6, atol=1e-8)
+    np.testing.assert_allclose(runs["auto"][3], runs["casadi"][3], rtol=0, atol=1e-6)
     plans = runs["casadi"][1]
     assert not np.allclose(plans[0], plans[1])   # distinct robots, distinct predictions

@@ -1,4 +1,4 @@
-r"""SQP with exact condensed Hessians for DRMPC's scenario epigraph (private to :mod:`solvers.drmpc`).
+r"""SQP with exact condensed Hessians for DRMPC's scenario epigraph (part of :mod:`solvers.drmpc`).
 
 Robot i's defence against S attack scenarios :math:`a_1..a_S` is
 
@@ -42,8 +42,8 @@ block-bidiagonal matrix in numpy.
 
 Iteration (:class:`EpigraphSQP`)
 --------------------------------
-At the current s, with multipliers :math:`\mu` of the previous QP (first iteration: the worst
-scenario), solve the dense QP in :math:`z = (\delta, \tau)`
+At the current s, with multipliers :math:`\mu` of the previous QP (first iteration: those
+passed in, the previous round's or step's, else the worst scenario alone), solve the dense QP in :math:`z = (\delta, \tau)`
 
 .. math::
 
@@ -51,7 +51,8 @@ scenario), solve the dense QP in :math:`z = (\delta, \tau)`
     \quad\text{s.t.}\quad J_j + \nabla_s J_j^\top \delta - \varphi \le \tau\ (j = 1..S),
     \qquad \underline u_s \le s + \delta \le \bar u_s,
 
-:math:`H_\mu = \sum_j \mu_j H_j`, the Hessian of the epigraph's Lagrangian (so the iteration
+:math:`H_\mu = \sum_j \mu_j H_j`, the Hessian of the epigraph's Lagrangian (only the
+scenarios with :math:`\mu_j > 0` need their Hessians evaluated; so the iteration
 converges quadratically near a solution: the Gauss-Newton metric, which ignores the dynamics'
 curvature, converged only linearly, 10-40 iterations, because the scenarios' Hessians differ
 by ~25 % at the paper's attack box).  :math:`H_\mu` is made positive definite if
@@ -60,8 +61,8 @@ largest: about a quarter of the iterations at the paper's weights, mostly the fi
 solve).  DAQP (dual active set, CasADi ``conic``) solves the QP; :math:`\tau` gets the negligible weight
 ``TAU_WEIGHT`` (DAQP needs a positive definite Hessian).  Backtracking on :math:`\varphi`
 (Armijo with the model's first-order change).  Stop when the model predicts a decrease
-:math:`\le` ``tol`` :math:`\cdot \max(1, |\varphi|)`: a certificate that s is stationary for
-the scenario problem to that accuracy.
+:math:`\le` ``tol`` :math:`\cdot \max(1, |\varphi|)`: s is then stationary for the
+scenario problem to that accuracy (a local statement: the model is the convexified one).
 
 Why not the NLP solvers: IPOPT on the multiple-shooting epigraph needs ~6 iterations of ~2 ms;
 here an iteration is one compiled second-order sweep, a few numpy recursions and a 41-variable
@@ -70,6 +71,8 @@ the ordinary call's numpy -> DM conversion costs ~10x DAQP's solve at this size.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
@@ -384,19 +387,30 @@ def _eval_kernel(step0, step1, step2):
 
 
 class Context:
-    """Per-solve constants of one theta and scenario count (see :meth:`ScenarioModel.context`)."""
+    """Per-solve constants of one theta (see :meth:`ScenarioModel.context`), for any number of
+    scenarios: the reference path's tiles over S scenarios are built on first use per S."""
 
-    __slots__ = ("theta", "S", "x0", "nb", "par", "beta", "P", "P2", "nb0", "nb1", "par_tiled", "nb_pad", "ptr")
+    __slots__ = ("theta", "x0", "nb", "par", "beta", "P", "P2", "ptr", "_tiles")
 
-    def __init__(self, theta, S, x0, nb, par, beta, P, P2, nb0, nb1, par_tiled, nb_pad):
-        self.theta, self.S, self.x0, self.nb, self.par, self.beta = theta, S, x0, nb, par, beta
-        self.P, self.P2, self.nb0, self.nb1, self.par_tiled, self.nb_pad = P, P2, nb0, nb1, par_tiled, nb_pad
+    def __init__(self, theta, x0, nb, par, beta, P, P2):
+        self.theta, self.x0, self.nb, self.par, self.beta = theta, x0, nb, par, beta
+        self.P, self.P2 = P, P2
         # Addresses looked up once: ndarray.ctypes costs ~1 us per access.
         self.ptr = tuple(a.ctypes.data for a in (x0, nb, par)) + (beta,) + tuple(a.ctypes.data for a in (P, P2))
+        self._tiles: dict = {}
+
+    def tiles(self, S: int):
+        """(nb0, nb1, par_tiled, nb_pad) of the reference path for S scenarios."""
+        hit = self._tiles.get(S)
+        if hit is None:
+            N = self.par.shape[0]
+            hit = self._tiles[S] = (np.tile(self.nb[:N], (S, 1)), np.tile(self.nb[1:], (S, 1)),
+                                    np.tile(self.par, (S, 1)), np.broadcast_to(self.nb[None, :N], (S, N, self.nb.shape[1])))
+        return hit
 
 
 class ScenarioModel:
-    r"""Costs, gradients and exact Hessians of :math:`J_i(s, a_j)` for S scenarios (module docstring).
+    r"""Costs, gradients and exact Hessians of :math:`J_i(s, a_j)` for S scenarios (this module's docstring).
 
     Two implementations with the same results: the compiled kernel (``_EVAL_C`` with the
     CasADi-generated step functions; default when a C compiler works) and the reference
@@ -479,14 +493,11 @@ class ScenarioModel:
         P = theta[off + 1:off + 17].reshape(4, 4).T   # column-major in theta
         return theta[:4], nb, par, float(theta[off]), P
 
-    def context(self, theta, S: int) -> Context:
-        """Everything about theta that the evaluations of S scenarios reuse (built once per solve)."""
+    def context(self, theta) -> Context:
+        """Everything about theta that repeated evaluations reuse (built once per solve)."""
         x0, nb, par, beta, P = self.unpack(theta)
-        N = self.N
-        return Context(np.ascontiguousarray(theta, float), S, np.ascontiguousarray(x0), np.ascontiguousarray(nb),
-                       np.ascontiguousarray(par), beta, np.ascontiguousarray(P), np.ascontiguousarray(P + P.T),
-                       np.tile(nb[:N], (S, 1)), np.tile(nb[1:], (S, 1)), np.tile(par, (S, 1)),
-                       np.broadcast_to(nb[None, :N], (S, N, 4 * self.K)))
+        return Context(np.ascontiguousarray(theta, float), np.ascontiguousarray(x0), np.ascontiguousarray(nb),
+                       np.ascontiguousarray(par), beta, np.ascontiguousarray(P), np.ascontiguousarray(P + P.T))
 
     def _buffers(self, S: int, order: int):
         """Preallocated inputs and outputs of the kernel for (S, order) and their addresses."""
@@ -523,13 +534,13 @@ class ScenarioModel:
 
         ``theta`` may be a :class:`Context` of it (faster when evaluating repeatedly)."""
         S, N = A.shape[0], self.N
-        ctx = theta if isinstance(theta, Context) else self.context(theta, S)
+        ctx = theta if isinstance(theta, Context) else self.context(theta)
         if self.kernel == "c":
             out = self._eval(s, A, ctx, 0)
             return out["J"], out["X"]
         # A copy: BufferedFunction outputs are overwritten by the next call (and a caller keeps X).
         X = self._call("rollout", S, s, A, ctx.theta)[0].reshape(S, N + 1, 4).copy()
-        xn = np.concatenate([X[:, :N], ctx.nb_pad], axis=2)                         # [S, N, n]
+        xn = np.concatenate([X[:, :N], ctx.tiles(S)[3]], axis=2)                    # [S, N, n]
         sk, ak = np.asarray(s, float).reshape(N, 2), A.reshape(S, N, 2)
         xq = (xn @ self.Q * xn).sum(axis=(1, 2))
         aq = (ak @ self.R_a * ak).sum(axis=(1, 2))
@@ -542,14 +553,15 @@ class ScenarioModel:
         ``theta`` may be a :class:`Context`; ``known`` = ``costs(s, A, theta)`` if already
         computed (used by the reference path only: the kernel recomputes the rollout anyway)."""
         S, N, K = A.shape[0], self.N, self.K
-        ctx = theta if isinstance(theta, Context) else self.context(theta, S)
+        ctx = theta if isinstance(theta, Context) else self.context(theta)
         if self.kernel == "c":
             return self._eval(s, A, ctx, 2 if second else 1)
         nb, beta, P = ctx.nb, ctx.beta, ctx.P
         J, X = known if known is not None else self.costs(s, A, ctx)
         sk, ak = np.asarray(s, float).reshape(N, 2), A.reshape(S, N, 2)
         v = sk[None] + beta * ak                                                    # [S, N, 2]
-        out = self._call("second" if second else "first", S * N, X[:, :N], v, ctx.nb0, ctx.nb1, ctx.par_tiled)
+        nb0, nb1, par_tiled, _ = ctx.tiles(S)
+        out = self._call("second" if second else "first", S * N, X[:, :N], v, nb0, nb1, par_tiled)
         # Mapped outputs: horizontally concatenated column-major blocks, one per (scenario, step),
         # so a C-order reshape gives each block transposed.
         At = out[1].reshape(S, N, 4, 4)                                              # [S, N, 4, 4] = A_k^T
@@ -594,7 +606,7 @@ class ScenarioModel:
 
 
 class EpigraphSQP:
-    """SQP of :math:`\\min_s \\max_j J_i(s, a_j)` over the defence box (module docstring)."""
+    """SQP of :math:`\\min_s \\max_j J_i(s, a_j)` over the defence box (this module's docstring)."""
 
     def __init__(self, model: ScenarioModel):
         self.model = model
@@ -605,22 +617,29 @@ class EpigraphSQP:
             self._qp[S] = DenseQP(2 * self.model.N + 1, S)
         return self._qp[S]
 
-    def solve(self, s0, A, theta, lb, ub, *, max_iter: int, tol: float) -> dict:
+    def solve(self, s0, A, theta, lb, ub, *, max_iter: int, tol: float, mu0=None) -> SQPSolution:
         r"""Minimise :math:`\max_j J_i(s, a_j)` over the box [lb, ub] from s0.
 
-        Returns a dict: ``s`` [2N], ``J`` [S] and ``dJ_da`` [S, 2N] at s, ``X`` [S, N+1, 4]
-        (the scenarios' predictions), ``iterations`` (QPs solved), ``decrease`` (the last
-        model decrease :math:`\ge 0`: the stationarity certificate), ``ok``, ``status``.
+        ``mu0`` [S] (optional) warm-starts the scenario multipliers (those of a previous solve
+        over the same scenarios, 0 for new ones); without it, or if it is all zero, the first
+        iteration weights the worst scenario only.  Exact Hessians are evaluated only for the
+        scenarios with a positive multiplier (the others do not enter :math:`H_\mu`).
         """
         model = self.model
         n = 2 * model.N
         A = np.atleast_2d(np.asarray(A, float))
         S = A.shape[0]
         s = np.clip(np.asarray(s0, float), lb, ub)
-        ctx = model.context(theta, S)
-        d = model.derivatives(s, A, ctx)
-        mu = np.zeros(S)
-        mu[int(np.argmax(d["J"]))] = 1.0
+        ctx = model.context(theta)
+        known = None
+        if mu0 is not None and len(mu0) == S and np.all(np.isfinite(mu0)) and np.sum(np.maximum(mu0, 0)) > 0:
+            mu = np.maximum(np.asarray(mu0, float), 0.0)
+            mu /= mu.sum()
+        else:
+            known = model.costs(s, A, ctx)
+            mu = np.zeros(S)
+            mu[int(np.argmax(known[0]))] = 1.0
+        d, H = self._evaluate(s, A, ctx, mu, known=known)
         Hq = np.zeros((n + 1, n + 1))
         Hq[n, n] = TAU_WEIGHT
         g = np.zeros(n + 1)
@@ -633,12 +652,12 @@ class EpigraphSQP:
         decrease, status, ok, it = np.inf, "Maximum_Iterations_Exceeded", False, 0
         for it in range(1, max_iter + 1):  # SQP iterations
             J, Gs = d["J"], d["dJ_ds"]
-            if not (np.isfinite(J).all() and np.isfinite(Gs).all() and np.isfinite(d["H"]).all()):
+            if not (np.isfinite(J).all() and np.isfinite(Gs).all() and np.isfinite(H).all()):
                 status = "Invalid_Number_Detected"
                 break
             phi = float(J.max())
             scale = max(1.0, abs(phi))
-            H = _convexify(d["H"][0] if S == 1 else (mu @ d["H"].reshape(S, -1)).reshape(n, n))
+            H = _convexify(H)
             Hq[:n, :n] = H
             Aq[:, :n] = Gs
             big = 1e3 * scale   # tau is bounded only to keep the QP's box finite
@@ -667,11 +686,11 @@ class EpigraphSQP:
             if sol is None:
                 status = "QP_Failed"
                 break
+            if lam.sum() > 0:
+                mu = lam / lam.sum()
             if decrease <= tol * scale:
                 ok, status = True, "Solve_Succeeded"
                 break
-            if lam.sum() > 0:
-                mu = lam / lam.sum()
             alpha, accepted = 1.0, False
             while alpha >= MIN_STEP:  # backtracking on phi (Armijo with the model's first-order change tau)
                 trial = np.clip(s + alpha * delta, lb, ub)
@@ -685,14 +704,71 @@ class EpigraphSQP:
                 status = "Solved_To_Acceptable_Level" if ok else "Line_Search_Failed"
                 break
             s = trial
-            d = model.derivatives(s, A, ctx, known=(Jt, Xt))
-        return {"s": s, "J": d["J"], "dJ_da": d["dJ_da"], "X": d["X"], "iterations": it, "decrease": decrease,
-                "ok": ok, "status": status}
+            d, H = self._evaluate(s, A, ctx, mu, known=(Jt, Xt))
+        return SQPSolution(s=s, J=d["J"], dJ_da=d["dJ_da"], X=d["X"], iterations=it, decrease=decrease, ok=ok,
+                           status=status, mu=mu)
+
+    def _evaluate(self, s, A, ctx, mu, known=None):
+        r"""Derivatives of every scenario at s and the Lagrangian Hessian :math:`\sum_j \mu_j H_j`."""
+        model = self.model
+        active = mu > 0
+        if active.all():
+            d = model.derivatives(s, A, ctx, known=known)
+            return d, np.tensordot(mu, d["H"], axes=1)
+        # Second order only where it is weighted; first order for the rest (~6x cheaper each).
+        on, off = np.flatnonzero(active), np.flatnonzero(~active)
+        k_on = k_off = None
+        if known is not None:
+            k_on, k_off = (known[0][on], known[1][on]), (known[0][off], known[1][off])
+        d2 = model.derivatives(s, A[on], ctx, known=k_on)
+        d1 = model.derivatives(s, A[off], ctx, second=False, known=k_off)
+        d = {}
+        for key in ("J", "X", "dJ_ds", "dJ_da"):
+            v = np.empty((A.shape[0],) + d2[key].shape[1:])
+            v[on], v[off] = d2[key], d1[key]
+            d[key] = v
+        return d, np.tensordot(mu[on], d2["H"], axes=1)
+
+
+@dataclass(frozen=True, eq=False)
+class SQPSolution:
+    """Result of :meth:`EpigraphSQP.solve`.
+
+    Attributes
+    ----------
+    s : ndarray [2N]
+        The last iterate (the solution if ``ok``).
+    J : ndarray [S]
+        :math:`J_i(s, a_j)`.
+    dJ_da : ndarray [S, 2N]
+        :math:`\nabla_{u_a} J_i(s, a_j)` (the ascent's first step from each scenario).
+    X : ndarray [S, N+1, 4]
+        The scenarios' predictions.
+    iterations : int
+        QPs solved.
+    decrease : float
+        The last QP's predicted decrease (>= 0): stationarity to that accuracy.
+    ok : bool
+    status : str
+        ``"Solve_Succeeded"``, ``"Solved_To_Acceptable_Level"`` or why not.
+    mu : ndarray [S]
+        The scenario multipliers of the last QP (normalised to sum 1).
+    """
+
+    s: np.ndarray
+    J: np.ndarray
+    dJ_da: np.ndarray
+    X: np.ndarray
+    iterations: int
+    decrease: float
+    ok: bool
+    status: str
+    mu: np.ndarray
 
 
 def _convexify(H: np.ndarray) -> np.ndarray:
     """H itself if positive definite, else H with its eigenvalues replaced by their absolute
-    values, floored at ``MIN_CURVATURE`` times the largest (module docstring)."""
+    values, floored at ``MIN_CURVATURE`` times the largest (this module's docstring)."""
     # LAPACK directly: numpy.linalg's wrappers cost ~2x the 41 x 41 factorisation here.  Tried:
     # a shift ladder H + sigma I (cheaper per call) needed 1.5x the SQP iterations.
     _, info = lapack.dpotrf(H, lower=1, clean=0, overwrite_a=0)

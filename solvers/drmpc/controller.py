@@ -1,0 +1,415 @@
+r"""The DRMPC controller: settings, the distributed scheme, warm starts, records.
+
+Distributed scheme
+------------------
+Robots exchange predicted trajectories :math:`\hat x_{i,0..N}` (the expected-input rollouts of
+their plans against the best attack found) with their neighbours.  Synchronous Jacobi: in each
+of ``rounds`` rounds per control step, every robot solves its local min-max
+(:class:`solvers.drmpc.game.LocalGame`) with its neighbours' latest predictions, then all
+predictions are updated at once.  Between control steps a neighbour's plan is shifted by
+:math:`Z = t_c / T` steps (its tail held) and translated so that it starts at the neighbour's
+measured state.  There is no centralised NLP: one local solve per robot (the Python loop over
+robots is only around the solver calls).
+
+Warm start and failures
+-----------------------
+Inputs, NLP multipliers, the carried attack scenarios and their SQP multipliers are
+warm-started from the previous step's solution shifted by Z steps.  A solve whose solver does
+not succeed is recorded (step, robot, status, iterations, time; :attr:`DRMPCController.failures`),
+the robot applies its shifted previous plan, and the run continues; ``summary()["solver_failures"]``
+counts such (robot, step) pairs.  A failed attacked solve also counts as unconverged.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from workbench.controller import Controller, Observation
+from workbench.errors import ConfigError
+from workbench.terminal_penalty import terminal_penalty
+
+from .game import LocalGame, Scenarios, WarmStart, shift
+from .local import local_problem
+
+MODELS = ("nonlinear", "linear")
+METHODS = ("scenario", "exchange")
+SOLVERS = ("auto", "nlp", "sqp", "ipopt")
+KERNELS = ("auto", "c", "casadi")
+
+
+def _choice(key, value, allowed):
+    if value not in allowed:
+        raise ConfigError(f"controller.drmpc.{key}", f"must be one of {', '.join(allowed)}; got {value!r}")
+
+
+def _integer(key, value, low):
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
+        raise ConfigError(f"controller.drmpc.{key}", f"must be an integer >= {low}; got {value!r}")
+
+
+def _number(key, value, *, positive: bool):
+    ok = not isinstance(value, bool) and isinstance(value, (int, float)) and math.isfinite(value)
+    ok = ok and (value > 0 if positive else value >= 0)
+    if not ok:
+        raise ConfigError(f"controller.drmpc.{key}", f"must be a finite number {'> 0' if positive else '>= 0'}; got {value!r}")
+
+
+@dataclass(frozen=True)
+class DRMPCSettings:
+    """The validated settings of one DRMPC controller (defaults: :class:`DRMPCController`'s
+    signature, the one place they are kept; fields documented there)."""
+
+    method: str
+    solver: str
+    kernel: str
+    rounds: int
+    scenarios: int
+    refinements: int
+    game_iterations: int
+    best_responses: int
+    ascent_starts: int
+    ascent_steps: int
+    gap_tol: float
+    gap_rtol: float
+    max_iter: int
+    tol: float
+    model: str
+    warm_start: bool
+
+    def __post_init__(self):
+        _choice("method", self.method, METHODS)
+        _choice("solver", self.solver, SOLVERS)
+        _choice("kernel", self.kernel, KERNELS)
+        _choice("model", self.model, MODELS)
+        for key, low in (("rounds", 1), ("scenarios", 1), ("refinements", 0), ("game_iterations", 1),
+                         ("best_responses", 0), ("ascent_starts", 0), ("ascent_steps", 0), ("max_iter", 1)):
+            _integer(key, getattr(self, key), low)
+        _number("gap_tol", self.gap_tol, positive=True)
+        _number("gap_rtol", self.gap_rtol, positive=False)
+        _number("tol", self.tol, positive=True)
+        if not isinstance(self.warm_start, bool):
+            raise ConfigError("controller.drmpc.warm_start", f"must be true or false; got {self.warm_start!r}")
+
+
+class DRMPCController(Controller):
+    r"""Distributed min-max MPC (package docstring :mod:`solvers.drmpc` for the formulation).
+
+    The defaults are the settings every study uses; they were chosen so that at the paper's
+    weights at least 95 % of attacked solves converge (the multi-start ascent finds no attack
+    beating the defence's guaranteed value by more than the tolerance) at beta 0.5 and 1 on
+    2-6 robots under the linear and the learned attack, within the speed goal of 5 ms per
+    robot per step (package docstring, "Measured").
+
+    Parameters
+    ----------
+    method : {"scenario", "exchange"}
+        Local min-max: exchange rounds over a scenario set carried from step to step
+        (default), or best responses first and exchange rounds from scratch every step (for
+        accuracy studies, IPOPT only, ~40x slower).
+    solver : {"auto", "nlp", "sqp", "ipopt"}
+        "auto": the condensed exact-Hessian SQP for the scenario method (IPOPT as its
+        fallback); "nlp": IPOPT epigraph and sqpmethod defence; "sqp" / "ipopt": one NLP
+        plugin for all (package docstring, "Solvers").
+    kernel : {"auto", "c", "casadi"}
+        Evaluation of the SQP's scenario derivatives and of the ascent: compiled C
+        (CasADi-generated step derivatives and the horizon recursions, built once per
+        neighbourhood shape and cached on disk, :mod:`workbench.native`) when a C compiler
+        works ("auto"; "c" warns if it does not), or CasADi's virtual machine with numpy
+        recursions ("casadi", ~10x slower).
+    rounds : int
+        Synchronous Jacobi rounds of neighbour exchange per control step.
+    scenarios : int, optional
+        Most attack scenarios S carried and hedged by the epigraph problem (default 6 for
+        ``"scenario"``, 4 for ``"exchange"``).  At the paper's weights 3-5 scenarios are
+        active at the local min-max; with fewer than one more than that, the exchange step
+        has to drop an active one and the rounds cycle.
+    refinements : int
+        Scenario method: extra exchange rounds per step while the gap exceeds its tolerance
+        (the first round is the epigraph over the carried set).
+    game_iterations : int
+        Exchange method: most exchange rounds per solve.  Scenario method: most rounds at the
+        first attacked step of a run (empty scenario set).
+    best_responses : int
+        Exchange method: most Gauss-Seidel best-response rounds before the exchange rounds.
+    ascent_starts : int
+        K: random corners of the attack box, drawn from the generator given to
+        :meth:`reset`, from which the ascent starts besides the S scenarios.  0 leaves only
+        the scenarios: a local check whose gap can be tiny while a better attack exists.
+    ascent_steps : int
+        Most batched evaluations per ascent (each of the starts still moving).
+    gap_tol, gap_rtol : float
+        A solve is converged when the ascent gap :math:`V - \gamma` is at most
+        ``gap_tol + gap_rtol * max(gamma, 0)``.  Why relative: :math:`\gamma \le` the local
+        min-max value :math:`J^\star` (a relaxation), so a gap within ``gap_rtol`` of
+        :math:`\gamma` means the defence concedes to any attack the ascent finds at most
+        ``(1 + gap_rtol)`` times :math:`J^\star`; the costs range over orders of magnitude
+        with the state (1e-1 near the formation, 1e3 in a transient), so one absolute
+        tolerance is either meaningless in transients or unreachable near the formation.
+        ``gap_tol`` (cost units) covers :math:`\gamma \approx 0`.
+    max_iter : int
+        Iteration limit per solve: QPs of the epigraph SQP, iterations of IPOPT and sqpmethod.
+    tol : float
+        Epigraph SQP: stop when the QP predicts a decrease below ``tol`` times max(1, |cost|);
+        IPOPT ``tol``; sqpmethod ``tol_pr`` and ``tol_du``.
+    ipopt_options, sqp_options : dict, optional
+        Further IPOPT / sqpmethod options (override the defaults, warm-start settings included).
+    model : {"nonlinear", "linear"}
+        Prediction model: the CasADi error model, or its linearisation at the origin
+        (``A_{N_i}(p_k) x_{N_i} + B_i u``; for tests against LQR and closed-form games).
+    warm_start : bool
+        Warm-start primal values, NLP duals and SQP multipliers from the shifted previous solution.
+    """
+
+    name = "drmpc"
+
+    def __init__(self, *, method: str = "scenario", solver: str = "auto", kernel: str = "auto", rounds: int = 1,
+                 scenarios: int | None = None, refinements: int = 8, game_iterations: int = 20,
+                 best_responses: int = 3, ascent_starts: int = 8, ascent_steps: int = 8, gap_tol: float = 1e-6,
+                 gap_rtol: float = 1e-2, max_iter: int = 100, tol: float = 1e-8, ipopt_options: dict | None = None,
+                 sqp_options: dict | None = None, model: str = "nonlinear", warm_start: bool = True):
+        super().__init__()
+        if method in METHODS and scenarios is None:
+            scenarios = 6 if method == "scenario" else 4
+        self.settings = cfg = DRMPCSettings(method, solver, kernel, rounds, scenarios, refinements, game_iterations,
+                                            best_responses, ascent_starts, ascent_steps, gap_tol, gap_rtol,
+                                            max_iter, tol, model, warm_start)
+        for key, value, what in (("ipopt_options", ipopt_options, "IPOPT"), ("sqp_options", sqp_options, "sqpmethod")):
+            if value is not None and not isinstance(value, dict):
+                raise ConfigError(f"controller.drmpc.{key}", f"must be a table of {what} options; got {type(value).__name__}")
+        self.sqp = {"max_iter": int(max_iter), "tol_pr": float(tol), "tol_du": float(tol), **(sqp_options or {})}
+        ipopt = {"max_iter": int(max_iter), "tol": float(tol)}
+        if warm_start:
+            ipopt.update({"warm_start_init_point": "yes", "warm_start_bound_push": 1e-9,
+                          "warm_start_bound_frac": 1e-9, "warm_start_mult_bound_push": 1e-9,
+                          "mu_init": 1e-4})
+        ipopt.update(ipopt_options or {})
+        self.ipopt = ipopt
+        self.local = None
+        self.game = None
+
+    # ------------------------------------------------------------------ set-up
+    def reset(self, problem, rng):
+        """Build (or reuse) the local problem of the neighbourhood shape and start a run;
+        the ascent's random starts come from ``rng``."""
+        cfg = self.settings
+        p = self.problem = problem
+        t = p.timing
+        self.N, self.T, self.Z = t.horizon_steps, t.step, t.control_steps
+        # Per thread: the local problem's evaluation buffers are reused by every solve.
+        key = (threading.get_ident(), p.slots, p.convention, self.N, self.T, cfg.model, p.costs.Q_block.tobytes(),
+               p.costs.R_s.tobytes(), p.costs.R_a.tobytes(), cfg.solver, cfg.kernel,
+               repr(sorted((k, repr(v)) for k, v in self.ipopt.items())), repr(sorted((k, repr(v)) for k, v in self.sqp.items())))
+        # "auto" and "nlp" build the same NLPs ("auto" solves the scenario epigraph by the SQP).
+        nlp_solver = "auto" if cfg.solver == "nlp" else cfg.solver
+        self.local = local_problem(key, p.model, self.N, self.T, p.Q, p.costs.R_s, p.costs.R_a,
+                                   cfg.model == "linear", self.ipopt, nlp_solver, self.sqp, cfg.kernel)
+        m, N = p.robots, self.N
+        tp = terminal_penalty(p)
+        self.terminal = tp
+        self.P = np.asarray(tp.P, float)                                  # [M, 4, 4]
+        box_s, box_a = p.limits.defence_box, p.limits.attack_box
+        free = np.full(4 * N, np.inf)
+        self.bounds_s = (np.r_[-np.tile(box_s, N), -free], np.r_[np.tile(box_s, N), free])
+        self.bounds_a = (np.r_[-np.tile(box_a, N), -free], np.r_[np.tile(box_a, N), free])
+        self.attack_box_zero = not np.any(box_a > 0)
+        self.box_a = np.tile(box_a, N)
+        self.rng = rng
+        self.game = LocalGame(self.local, cfg, self.bounds_s, self.bounds_a, rng)
+        self.us = np.zeros((m, N, 2))
+        self.ua = np.zeros((m, N, 2))
+        # NLP warm start: bound multipliers of the inputs [M, N, 2] and multipliers of the
+        # shooting constraints [M, N, 4], of the defence (s) and attack (a) solvers.
+        self.duals = {"ls": np.zeros((m, N, 2)), "gs": np.zeros((m, N, 4)),
+                      "la": np.zeros((m, N, 2)), "ga": np.zeros((m, N, 4))}
+        self.plan_x = None                                                # [M, N+1, 4] predictions
+        self.scen = [Scenarios() for _ in range(m)]
+        attacked = np.any(p.beta > 0) and not self.attack_box_zero
+        # Build now what the run will use, so that solve times exclude set-up (kernel compile,
+        # DAQP instances, NLPs).
+        if self.game.use_sqp:
+            for S in range(1, cfg.scenarios + 1):
+                self.local.sqp.qp(S)
+        elif attacked:
+            for S in range(2, cfg.scenarios + 1):
+                self.local.epigraph(S)
+        self._param_cache: dict = {}
+        self.records = []                                                 # per step: dicts of [M] arrays
+        self.failures = []
+        self.last_theta = None
+        #: Per robot, the last step's :class:`~solvers.drmpc.game.GameRecord` (None if unattacked).
+        self.last_games = [None] * m
+
+    # ------------------------------------------------------------------ helpers
+    def _horizon_parameters(self, t0: float) -> np.ndarray:
+        """Model parameters along the horizon [M, N, 2K+3]."""
+        # Consecutive control steps share N - Z of their grid times: cache by grid index.
+        base = int(round(t0 / self.T))
+        if abs(t0 - base * self.T) > 1e-9 * self.T:
+            return np.stack([self.problem.model_parameters(t0 + j * self.T) for j in range(self.N)], axis=1)
+        cache = self._param_cache
+        rows = []
+        for j in range(self.N):  # loop over horizon steps
+            hit = cache.get(base + j)
+            if hit is None:
+                hit = cache[base + j] = self.problem.model_parameters((base + j) * self.T)
+            rows.append(hit)
+        for key in [k for k in cache if k < base]:
+            del cache[key]
+        return np.stack(rows, axis=1)
+
+    def _neighbour_predictions(self, coupling, plans: np.ndarray) -> np.ndarray:
+        """x_nb [M, N+1, 4K] from every robot's prediction plans [M, N+1, 4]."""
+        nb = plans[coupling.neighbours] * coupling.mask[:, :, None, None]     # [M, K, N+1, 4]
+        return nb.transpose(0, 2, 1, 3).reshape(plans.shape[0], self.N + 1, -1)
+
+    # ------------------------------------------------------------------ control
+    def act(self, obs: Observation) -> np.ndarray:
+        N, m, z = self.N, self.problem.robots, self.Z
+        if obs.step == 0 or self.plan_x is None:
+            us_prev, ua_prev = np.zeros((m, N, 2)), np.zeros((m, N, 2))
+            duals_prev = {k: np.zeros_like(v) for k, v in self.duals.items()}
+            pred = np.repeat(obs.x[:, None, :], N + 1, axis=1)                  # [M, N+1, 4]
+            scen_prev = [Scenarios() for _ in range(m)]
+        else:
+            # Warm start and fallback: the previous plan shifted by Z steps.
+            us_prev, ua_prev = shift(self.us, z), shift(self.ua, z)
+            duals_prev = {k: shift(v, z) for k, v in self.duals.items()}
+            pred = shift(self.plan_x, z)
+            pred = pred - pred[:, :1] + obs.x[:, None, :]                    # start at the measurement
+            scen_prev = [sc.shifted(z, N) for sc in self.scen]
+        params = self._horizon_parameters(obs.t)                              # [M, N, 2K+3]
+        beta = np.asarray(obs.beta, float)
+        attacked = (beta > 0) & (not self.attack_box_zero)                    # [M]
+        fallback_pred = pred.copy()
+
+        times = np.zeros(m)
+        rec = {"iterations": np.zeros(m, int), "game_rounds": np.zeros(m, int), "gap": np.full(m, np.nan),
+               "gamma": np.full(m, np.nan), "gap_tolerance": np.full(m, np.nan), "failed": np.zeros(m, bool),
+               "unconverged": np.zeros(m, bool), "scenarios": np.zeros(m, int), "epigraph_residual": np.zeros(m)}
+        us, ua = us_prev.reshape(m, -1).copy(), ua_prev.reshape(m, -1).copy()
+        duals = {k: v.reshape(m, -1).copy() for k, v in duals_prev.items()}
+        scen = list(scen_prev)
+        for _ in range(self.settings.rounds):
+            x_nb = self._neighbour_predictions(obs.coupling, pred)
+            theta = self.local.layout.pack(obs.x, x_nb, params, beta, self.P)  # [M, size]
+            results = []
+            for i in range(m):  # one local solve per robot: the loop is around solver calls only
+                warm = WarmStart(us[i], ua[i], pred[i, 1:].ravel(), {k: v[i] for k, v in duals.items()}, scen[i])
+                start = time.perf_counter()
+                results.append(self.game.solve(theta[i], bool(attacked[i]), warm))
+                times[i] += time.perf_counter() - start
+            new_pred = pred.copy()
+            for i, r in enumerate(results):  # bookkeeping of the round
+                rec["iterations"][i] += r.iterations
+                rec["game_rounds"][i] += r.rounds
+                rec["scenarios"][i] = r.n_scenarios
+                rec["epigraph_residual"][i] = r.residual
+                rec["unconverged"][i] = not r.converged
+                if r.game is not None:
+                    rec["gap"][i], rec["gamma"][i], rec["gap_tolerance"][i] = r.game.gap, r.game.gamma, r.game.tolerance
+                else:
+                    rec["gap"][i] = rec["gamma"][i] = rec["gap_tolerance"][i] = np.nan
+                if not r.ok:
+                    # Keep the shifted previous plan (inputs, duals, prediction and scenarios).
+                    rec["failed"][i] = True
+                    self.failures.append({"step": obs.step, "robot": i, "status": r.status,
+                                          "iterations": r.iterations, "time_ms": 1e3 * times[i]})
+                    us[i], ua[i] = us_prev[i].ravel(), ua_prev[i].ravel()
+                    for k in duals:
+                        duals[k][i] = duals_prev[k][i].ravel()
+                    new_pred[i] = fallback_pred[i]
+                    scen[i] = scen_prev[i]
+                else:
+                    scen[i] = r.scenarios
+                    us[i], ua[i] = r.s, r.a
+                    for k in duals:
+                        duals[k][i] = r.duals[k]
+                    new_pred[i, 1:] = r.X.reshape(N, 4)
+            pred = new_pred  # synchronous (Jacobi) update of the exchanged predictions
+            self.last_theta = theta
+            self.last_games = [r.game for r in results]
+        self.us, self.ua = us.reshape(m, N, 2), ua.reshape(m, N, 2)
+        self.duals = {k: v.reshape(self.duals[k].shape) for k, v in duals.items()}
+        self.plan_x = pred
+        self.scen = scen
+        self.records.append({"time": times, "attacked": attacked.copy(), **rec})
+        return self.us[:, 0, :].copy()
+
+    # ------------------------------------------------------------------ reporting
+    def history(self) -> dict[str, np.ndarray]:
+        """Per-step, per-robot records [steps, M], one entry per local solve.
+
+        ``time`` [s]; ``iterations`` (QPs of the SQP plus NLP iterations); ``attacked``
+        (beta_i > 0 and a nonzero attack box); ``gap`` (ascent gap :math:`V - \\gamma`, a lower
+        bound on the distance of the defence from a saddle / min-max; NaN without a game:
+        unattacked or failed), ``gamma`` (the defence's guaranteed value over its scenarios),
+        ``gap_tolerance``; ``unconverged`` (attacked: failed, or gap above its tolerance;
+        unattacked: failed); ``failed``; ``game_rounds``; ``scenarios`` (in the last epigraph);
+        ``epigraph_residual`` (the SQP's predicted decrease at exit, 0 for NLP solves).
+        """
+        if not self.records:
+            return {}
+        return {k: np.stack([r[k] for r in self.records]) for k in self.records[0]}
+
+    def summary(self) -> dict[str, float]:
+        """Per-run statistics.
+
+        ``attacked_solves`` counts the attacked local solves; ``unconverged_fraction`` (0 to 1)
+        is the fraction of them that are unconverged (0 when there are none);
+        ``ascent_gap_median`` / ``_max`` and ``ascent_gap_rel_median`` / ``_max`` (gap over
+        :math:`\\gamma`) summarise their ascent gaps (0 when there are none).  The gap is found
+        by a local (multi-start) ascent, so it is a lower bound on the true gap.
+        """
+        h = self.history()
+        if not h:
+            return {}
+        ms = 1e3 * h["time"].ravel()
+        it = h["iterations"].ravel()
+        attacked = h["attacked"].ravel()
+        gaps = h["gap"].ravel()[attacked]
+        gammas = h["gamma"].ravel()[attacked]
+        finite = np.isfinite(gaps)
+        rel = gaps[finite] / np.maximum(gammas[finite], 1e-12)
+        n_att = int(attacked.sum())
+        return {
+            "solver_failures": float(h["failed"].sum()),
+            "attacked_solves": float(n_att),
+            "unconverged_fraction": float(h["unconverged"].ravel()[attacked].mean()) if n_att else 0.0,
+            "ascent_gap_median": float(np.median(gaps[finite])) if finite.any() else 0.0,
+            "ascent_gap_max": float(gaps[finite].max()) if finite.any() else 0.0,
+            "ascent_gap_rel_median": float(np.median(rel)) if finite.any() else 0.0,
+            "ascent_gap_rel_max": float(rel.max()) if finite.any() else 0.0,
+            "solve_ms_median": float(np.median(ms)),
+            "solve_ms_p90": float(np.percentile(ms, 90)),
+            "ipopt_iter_median": float(np.median(it)),
+            "ipopt_iter_p90": float(np.percentile(it, 90)),
+            "game_rounds_median": float(np.median(h["game_rounds"])),
+            "game_rounds_p90": float(np.percentile(h["game_rounds"], 90)),
+            "epigraph_residual_max": float(h["epigraph_residual"].max()),
+            "qp_fallbacks": float(sum(q.fallbacks for q in self.local.sqp._qp.values()))
+            if self.local is not None and self.local.has_sqp else 0.0,
+        }
+
+    def manifest(self) -> dict:
+        cfg = self.settings
+        tp = getattr(self, "terminal", None)
+        use_sqp = cfg.method == "scenario" and cfg.solver == "auto"
+        formulation = ("scenario epigraph by condensed exact-Hessian SQP (DAQP), IPOPT fallback" if use_sqp
+                       else "scenario epigraph (one NLP per round)") if cfg.method == "scenario" else \
+            "best responses, then epigraph exchange (IPOPT)"
+        formulation += (f" + multi-start projected-gradient ascent ({cfg.ascent_starts} random corners + the scenarios)"
+                        "; expected dynamics u_s + beta u_a, RK4")
+        return {**dataclasses.asdict(cfg),
+                "ipopt": dict(self.ipopt), "sqp": dict(self.sqp), "formulation": formulation,
+                "converged_means": (f"ascent gap <= {cfg.gap_tol:g} + {cfg.gap_rtol:g} * max(gamma, 0): the multi-start "
+                                    "ascent found no attack beating the defence's guaranteed value by more"),
+                "kernel": {"requested": cfg.kernel, "used": getattr(self.local, "kernel_used", None),
+                           "note": getattr(self.local, "kernel_note", None)},
+                "terminal_penalty_feasible": None if tp is None else bool(tp.feasible),
+                "terminal_penalty_note": None if tp is None else tp.note}

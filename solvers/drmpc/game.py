@@ -1,0 +1,580 @@
+r"""One robot's local min-max game per control step (package docstring, "Min-max formulation").
+
+:class:`LocalGame` turns the local problem (:mod:`solvers.drmpc.local`) and the controller's
+settings into one solve per robot and step:
+
+- the *exchange rounds* (:meth:`LocalGame._rounds`), shared by both methods: the defender's
+  epigraph problem over the attack scenarios, the multi-start ascent that looks for an attack
+  beating the defence's guaranteed value :math:`\gamma`, and the exchange step that adds the
+  attack it found to the scenarios;
+- ``method="scenario"``: the rounds alone, over a scenario set carried from step to step;
+- ``method="exchange"``: Gauss-Seidel best responses first, the rounds if they do not close
+  the gap.
+
+Epigraph solves go to the condensed SQP (:mod:`solvers.drmpc.sqp`, ``solver="auto"`` with the
+scenario method) or to the multiple-shooting NLPs (IPOPT / sqpmethod).  Results are
+dataclasses (:class:`LocalSolution`, :class:`GameRecord`); the per-solve bookkeeping lives in
+a :class:`Tally`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .local import succeeded
+
+#: Initial step of the projected-gradient ascent: long enough that the first trial from any
+#: point reaches the box corner sign(dJ/da), the maximiser of the linearisation.
+FIRST_STEP = 1e3
+#: Step reduction after a rejected ascent trial (a concave direction).
+SHRINK = 0.1
+
+
+@dataclass
+class Scenarios:
+    """The attack scenarios one robot carries from step to step.
+
+    Attributes
+    ----------
+    attacks : list of ndarray [2N]
+    states : list of ndarray [4N]
+        Their predicted states x_1..x_N (warm start of the multiple-shooting NLPs; empty on
+        the SQP path, which eliminates the states).
+    duals : tuple or None
+        The epigraph NLP's duals ``(S, lam_x, lam_g)`` (NLP path).
+    mu : ndarray [S] or None
+        The epigraph SQP's scenario multipliers (SQP path).
+    """
+
+    attacks: list = field(default_factory=list)
+    states: list = field(default_factory=list)
+    duals: tuple | None = None
+    mu: np.ndarray | None = None
+
+    def copy(self) -> Scenarios:
+        return Scenarios([a.copy() for a in self.attacks], [x.copy() for x in self.states], self.duals,
+                         None if self.mu is None else self.mu.copy())
+
+    def shifted(self, z: int, N: int) -> Scenarios:
+        """The scenarios (and NLP duals) shifted forward by z steps, tails held."""
+        attacks = [shift(a.reshape(1, N, 2), z).ravel() for a in self.attacks]
+        states = [shift(x.reshape(1, N, 4), z).ravel() for x in self.states]
+        duals = self.duals
+        if duals is not None:
+            S, lx, lg = duals
+            lx = np.r_[shift(lx[:2 * N].reshape(1, N, 2), z).ravel(),
+                       shift(lx[2 * N:-1].reshape(S, N, 4), z).ravel(), lx[-1:]]
+            lg = np.r_[shift(lg[:4 * N * S].reshape(S, N, 4), z).ravel(), lg[4 * N * S:]]
+            duals = (S, lx, lg)
+        return Scenarios(attacks, states, duals, None if self.mu is None else self.mu.copy())
+
+
+@dataclass(frozen=True, eq=False)
+class GameRecord:
+    r"""The last round of one attacked solve.
+
+    Attributes
+    ----------
+    scenarios : list of ndarray [2N]
+        The attacks the defence hedged in that round.
+    gamma : float
+        The defence's guaranteed value over them, :math:`\max_j J_i(s, a_j)` (scenario rounds),
+        or the best-response value :math:`\min_{u} J_i(u, a)` (a closed best-response phase):
+        a lower bound on the local min-max value.
+    value : float
+        :math:`J_i(s, a^\star)` of the best attack the multi-start ascent found, :math:`\ge \gamma`.
+    attack : ndarray [2N]
+        :math:`a^\star`.
+    tolerance : float
+        The gap accepted as converged, ``gap_tol + gap_rtol * max(gamma, 0)``.
+    """
+
+    scenarios: list
+    gamma: float
+    value: float
+    attack: np.ndarray
+    tolerance: float
+
+    @property
+    def gap(self) -> float:
+        """``value - gamma`` >= 0: a lower bound on how far the defence is from the min-max."""
+        return self.value - self.gamma
+
+
+@dataclass
+class Tally:
+    """Running bookkeeping of one solve: solver iterations, success, the SQP's residual."""
+
+    iterations: int = 0
+    ok: bool = True
+    status: str = "Solve_Succeeded"
+    residual: float = 0.0
+
+    def fail(self, status: str) -> None:
+        self.ok, self.status = False, status
+
+
+@dataclass(frozen=True, eq=False)
+class WarmStart:
+    """What one robot's solve starts from (the previous step's solution shifted by Z steps).
+
+    ``s``, ``a`` [2N] inputs; ``X`` [4N] predicted states x_1..x_N; ``duals`` the NLPs' bound
+    and shooting multipliers (``ls``, ``gs`` of the defence, ``la``, ``ga`` of the attack);
+    ``scenarios`` the carried attack scenarios.
+    """
+
+    s: np.ndarray
+    a: np.ndarray
+    X: np.ndarray
+    duals: dict
+    scenarios: Scenarios
+
+
+@dataclass(frozen=True, eq=False)
+class LocalSolution:
+    """One robot's solve at one control step.
+
+    Attributes
+    ----------
+    s, a : ndarray [2N]
+        Defence and the best attack found against it.
+    X : ndarray [4N]
+        Expected-input prediction x_1..x_N of (s, a) (exchanged with the neighbours).
+    duals : dict
+        NLP multipliers for the next warm start (same keys as :attr:`WarmStart.duals`).
+    scenarios : Scenarios
+        The scenario set to carry to the next step.
+    attacked : bool
+        Whether the robot faces an attack (beta_i > 0 and a nonzero attack box).
+    ok : bool
+        Every solver call succeeded (else the controller falls back to the shifted plan).
+    status : str
+    iterations : int
+        QPs of the SQP plus NLP iterations.
+    rounds : int
+        Best-response and exchange rounds.
+    n_scenarios : int
+        Scenarios in the last epigraph problem.
+    residual : float
+        Largest predicted decrease at the SQP's exits (0 on the NLP path).
+    game : GameRecord or None
+        The last round (attacked, successful solves).
+    """
+
+    s: np.ndarray
+    a: np.ndarray
+    X: np.ndarray
+    duals: dict
+    scenarios: Scenarios
+    attacked: bool
+    ok: bool
+    status: str
+    iterations: int
+    rounds: int
+    n_scenarios: int
+    residual: float
+    game: GameRecord | None
+
+    @property
+    def gap(self) -> float:
+        """The ascent gap of the last round (0 without a game)."""
+        return self.game.gap if self.game is not None else 0.0
+
+    @property
+    def converged(self) -> bool:
+        """Unattacked: the solver succeeded.  Attacked: it did, and the multi-start ascent
+        found no attack beating the guaranteed value by more than the tolerance."""
+        if not self.attacked:
+            return self.ok
+        return self.ok and self.game is not None and self.game.gap <= self.game.tolerance
+
+
+@dataclass(frozen=True, eq=False)
+class _Epigraph:
+    """One epigraph solve: defence s and, at s, the scenarios' costs J [S] and attack gradients [S, 2N]."""
+
+    s: np.ndarray
+    J: np.ndarray
+    dJ_da: np.ndarray
+
+
+def shift(plan: np.ndarray, z: int) -> np.ndarray:
+    """Shift sequences [M, N, d] forward by z steps, holding the last entry."""
+    if z <= 0:
+        return plan.copy()
+    n = plan.shape[1]
+    z = min(z, n)
+    return np.concatenate([plan[:, z:], np.repeat(plan[:, -1:], z, axis=1)], axis=1)
+
+
+class LocalGame:
+    """The local min-max solver of one run (built by :meth:`DRMPCController.reset`).
+
+    Parameters
+    ----------
+    local : solvers.drmpc.local.LocalProblem
+    settings : solvers.drmpc.controller.DRMPCSettings
+    bounds_s, bounds_a : (ndarray, ndarray)
+        Lower and upper bounds of the NLP variables ``[inputs (2N), states (4N)]`` of the
+        defence and attack problems.
+    rng : numpy.random.Generator
+        Source of the ascent's random starts (the controller's, from ``reset``).
+    """
+
+    def __init__(self, local, settings, bounds_s, bounds_a, rng: np.random.Generator):
+        self.local, self.cfg, self.rng = local, settings, rng
+        self.N = local.steps
+        self.bounds_s, self.bounds_a = bounds_s, bounds_a
+        self.box_a = bounds_a[1][:2 * self.N].copy()
+        self.use_sqp = settings.method == "scenario" and settings.solver == "auto"
+        self._epi_box: dict = {}
+
+    # ------------------------------------------------------------------ entry point
+    def solve(self, theta: np.ndarray, attacked: bool, warm: WarmStart) -> LocalSolution:
+        """Robot i's local min-max from ``warm`` (package docstring, "Min-max formulation")."""
+        tally = Tally()
+        duals = dict(warm.duals)
+        if not attacked:
+            s, X = self._defence(theta, tally, warm.s, np.zeros(2 * self.N), warm.X, duals)
+            return LocalSolution(s, np.zeros(2 * self.N), X, duals, warm.scenarios, False, tally.ok, tally.status,
+                                 tally.iterations, 0, 0, tally.residual, None)
+        if self.cfg.method == "exchange":
+            return self._exchange_method(theta, tally, warm, duals)
+        scen = warm.scenarios.copy()
+        budget = self.cfg.refinements
+        if not scen.attacks:
+            scen = self._cold_start(theta, warm)
+            budget = max(budget, self.cfg.game_iterations)
+        s, a, X, scen, rounds, game = self._rounds(theta, tally, warm.s, scen, budget, duals)
+        return self._finish(theta, tally, s, a, X, duals, scen, rounds, game, warm)
+
+    # ------------------------------------------------------------------ the exchange rounds
+    def _cold_start(self, theta, warm: WarmStart) -> Scenarios:
+        """First solve of a run: one scenario, the linearised maximiser at the warm start (a box
+        corner; the rounds' multi-start ascent then adds what it finds)."""
+        J, G = self._first_order(theta)(warm.s, warm.a[:, None])
+        a0 = np.where(G[:, 0] >= 0, 1.0, -1.0) * self.box_a
+        states = [] if self.use_sqp else [warm.X.copy()]
+        return Scenarios([a0], states)
+
+    def _rounds(self, theta, tally: Tally, s, scen: Scenarios, refinements: int, duals: dict, maximiser=None):
+        r"""Up to ``refinements + 1`` rounds of: the epigraph problem over the scenarios (defence s,
+        :math:`\gamma = \max_j J_i(s, a_j)`), the multi-start ascent (:meth:`_ascent`) from every
+        scenario and ``ascent_starts`` random corners (best attack :math:`a^\star`, value V),
+        and the exchange step (:math:`a^\star` joins the scenarios, replacing the one of lowest
+        cost when S are carried); stop when :math:`V - \gamma \le` the tolerance.
+
+        ``maximiser(s, A, J)`` (exchange method): a further local maximiser, returning an
+        attack and its cost, that competes with the ascent.  Returns ``(s, a*, X*, scenarios,
+        rounds, GameRecord or None)``; X* is None on the SQP path (the caller rolls out).
+        """
+        cfg, N = self.cfg, self.N
+        f = self._first_order(theta)
+        game, a_best, X_best, rounds = None, None, None, 0
+        for rounds in range(1, refinements + 2):
+            e = self._epigraph(theta, tally, s, scen, duals)
+            if not tally.ok:
+                break
+            s = e.s
+            A = scen.attacks
+            U, Jv, J0 = self._ascent(f, s, np.stack(A, axis=1), e.J, e.dJ_da.T)
+            gamma = float(J0.max())
+            w = int(np.argmax(Jv))
+            a_best, value = U[:, w].copy(), float(Jv[w])
+            if maximiser is not None:
+                a_m, J_m, X_m = maximiser(s, A, J0)
+                if J_m > value:
+                    a_best, value, X_best = a_m, J_m, X_m
+            game = GameRecord([a.copy() for a in A], gamma, value, a_best, self.tolerance(gamma))
+            if value > gamma and not any(np.array_equal(a_best, a) for a in A):
+                self._exchange(theta, s, scen, a_best, J0)
+            if game.gap <= game.tolerance:
+                break
+        if game is not None and X_best is None and not self.use_sqp:
+            X_best = np.asarray(self.local.rollout(s, a_best, theta))[:, 1:].T.ravel()
+        return s, a_best, X_best, scen, rounds, game
+
+    def _exchange(self, theta, s, scen: Scenarios, a_new, J0) -> None:
+        """Add a_new to the scenarios (in place), replacing the one of lowest cost when full."""
+        X_new = None if self.use_sqp else np.asarray(self.local.rollout(s, a_new, theta))[:, 1:].T.ravel()
+        if len(scen.attacks) < self.cfg.scenarios:
+            scen.attacks.append(a_new.copy())
+            if X_new is not None:
+                scen.states.append(X_new)
+            if scen.mu is not None:
+                scen.mu = np.r_[scen.mu, 0.0]
+            return
+        drop = int(np.argmin(J0))
+        scen.attacks[drop] = a_new.copy()
+        if X_new is not None:
+            scen.states[drop] = X_new
+        if scen.mu is not None:
+            scen.mu[drop] = 0.0
+
+    def tolerance(self, gamma: float) -> float:
+        """Converged gap: ``gap_tol + gap_rtol * max(gamma, 0)`` (controller docstring)."""
+        return self.cfg.gap_tol + self.cfg.gap_rtol * max(gamma, 0.0)
+
+    # ------------------------------------------------------------------ the ascent
+    def _ascent(self, f, s, U, J=None, G=None):
+        r"""Multi-start local maximisation of :math:`J_i(s, \cdot)` over the attack box.
+
+        Starts: the columns of U [2N, S] (with their costs J [S] and gradients G [2N, S] if
+        known) and ``ascent_starts`` corners drawn from the controller's generator.  Projected
+        gradient ascent, batched over the starts (one evaluation per iteration of the columns
+        that move): the first trial :math:`\mathrm{clip}(a + 10^3 \nabla_a J)` is the box
+        corner :math:`\bar u_a \operatorname{sign}(\nabla_a J)` in the free coordinates, the
+        maximiser of the linearisation and an ascent step wherever J is convex in
+        :math:`u_a` (the paper's weights); a rejected trial shrinks that column's step tenfold
+        (concave directions, an interior maximiser).  A column stops when its projected step
+        does not move it (a KKT point of the box-constrained maximisation) or after
+        ``ascent_steps`` evaluations.  J never decreases.
+
+        Returns the end points U [2N, S + K], their costs [S + K] and the starting costs of
+        the S given columns [S].
+        """
+        cfg, box = self.cfg, self.box_a[:, None]
+        if J is None:
+            J, G = f(s, U)
+        J0 = np.array(J, float)
+        K = cfg.ascent_starts
+        if K:
+            R = box * (2.0 * self.rng.integers(0, 2, size=(U.shape[0], K)) - 1.0)
+            Jr, Gr = f(s, R)
+            U, J, G = np.hstack([U, R]), np.r_[J0, Jr], np.hstack([G, Gr])
+        else:
+            U, J, G = U.copy(), J0.copy(), np.array(G, float)
+        step = np.full(U.shape[1], FIRST_STEP)
+        live = np.ones(U.shape[1], bool)
+        for _ in range(cfg.ascent_steps):  # ascent iterations, vectorised over the starts
+            trial = np.clip(U + step * G, -box, box)
+            live &= np.any(trial != U, axis=0)
+            idx = np.flatnonzero(live)
+            if idx.size == 0:
+                break
+            Jt, Gt = f(s, trial[:, idx])
+            better = Jt > J[idx]
+            up = idx[better]
+            U[:, up], J[up], G[:, up] = trial[:, up], Jt[better], Gt[:, better]
+            step[idx[~better]] *= SHRINK
+        return U, J, J0
+
+    def _first_order(self, theta):
+        """``f(s, U [2N, K]) -> (J [K], dJ/da [2N, K])`` at one theta (compiled kernel on the SQP
+        path, CasADi's mapped ``value_grad`` on the NLP path)."""
+        loc = self.local
+        if self.use_sqp:
+            model = loc.scenario_model
+            ctx = model.context(theta)
+
+            def f(s, U):
+                d = model.derivatives(s, np.ascontiguousarray(U.T), ctx, second=False)
+                return d["J"], d["dJ_da"].T
+            return f
+
+        def f(s, U):
+            J, G = loc.value_grad_map(U.shape[1])(s, U, theta)
+            return np.asarray(J).ravel(), np.asarray(G)
+        return f
+
+    # ------------------------------------------------------------------ the epigraph problem
+    def _epigraph(self, theta, tally: Tally, s, scen: Scenarios, duals: dict) -> _Epigraph:
+        r""":math:`\min_{s \in \mathcal U_s} \max_j J_i(s, a_j)` over ``scen.attacks`` from s;
+        updates the warm-start fields of ``scen`` (multipliers, states, NLP duals) and the
+        defence duals in ``duals`` in place."""
+        if self.use_sqp:
+            return self._epigraph_sqp(theta, tally, s, scen)
+        return self._epigraph_nlp(theta, tally, s, scen, duals)
+
+    def _epigraph_sqp(self, theta, tally: Tally, s, scen: Scenarios) -> _Epigraph:
+        """The condensed SQP; an unfinished solve is retried with IPOPT (multiple shooting) from
+        its last iterate."""
+        loc, cfg, N = self.local, self.cfg, self.N
+        A = np.stack(scen.attacks)
+        lb, ub = self.bounds_s[0][:2 * N], self.bounds_s[1][:2 * N]
+        r = loc.sqp.solve(s, A, theta, lb, ub, max_iter=cfg.max_iter, tol=cfg.tol,
+                          mu0=scen.mu if cfg.warm_start else None)
+        tally.iterations += r.iterations
+        if r.ok:
+            tally.residual = max(tally.residual, r.decrease)
+            scen.mu = r.mu
+            return _Epigraph(r.s, r.J, r.dJ_da)
+        scen.mu = None
+        S = A.shape[0]
+        XA = [np.asarray(loc.rollout(r.s, a, theta))[:, 1:].T.ravel() for a in A]
+        if S == 1:
+            solver = loc.defence_retry
+            kw = {"x0": np.r_[r.s, XA[0]], "p": np.r_[theta, A[0]], "lbx": self.bounds_s[0],
+                  "ubx": self.bounds_s[1], "lbg": 0.0, "ubg": 0.0}
+        else:
+            solver = loc.epigraph(S)
+            kw = self._epigraph_args(theta, r.s, list(A), XA, float(r.J.max()))
+        sol = solver(**kw)
+        st = solver.stats()
+        tally.iterations += max(int(st.get("iter_count", 0)), 0)
+        if not succeeded(st):
+            tally.fail(st["return_status"])
+            return _Epigraph(r.s, r.J, r.dJ_da)
+        s1 = np.asarray(sol["x"]).ravel()[:2 * N]
+        d = loc.scenario_model.derivatives(s1, A, theta, second=False)
+        return _Epigraph(s1, d["J"], d["dJ_da"])
+
+    def _epigraph_nlp(self, theta, tally: Tally, s, scen: Scenarios, duals: dict) -> _Epigraph:
+        """The multiple-shooting NLPs: the defence best response for one scenario, the epigraph
+        NLP for several."""
+        loc, N = self.local, self.N
+        A, XA = scen.attacks, scen.states
+        if len(A) == 1:
+            s, X, ls, gs, _ = self._nlp(loc.defence, tally, s, XA[0], np.r_[theta, A[0]], self.bounds_s,
+                                        duals["ls"], duals["gs"])
+            if tally.ok:
+                scen.states = [X]
+                duals["ls"], duals["gs"] = ls, gs
+        else:
+            solver = loc.epigraph(len(A))
+            sol = solver(**self._epigraph_args(theta, s, A, XA, max(float(loc.cost(s, A[0], theta)), 0.0),
+                                               scen.duals))
+            st = solver.stats()
+            tally.iterations += max(int(st.get("iter_count", 0)), 0)
+            if not succeeded(st):
+                tally.fail(st["return_status"])
+            else:
+                z = np.asarray(sol["x"]).ravel()
+                S = len(A)
+                s = z[:2 * N]
+                scen.states = list(z[2 * N:-1].reshape(S, 4 * N))
+                scen.duals = (S, np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_g"]).ravel())
+        if not tally.ok:
+            return _Epigraph(s, np.zeros(len(A)), np.zeros((len(A), 2 * N)))
+        J, G = self._first_order(theta)(s, np.stack(A, axis=1))
+        return _Epigraph(s, J, G.T)
+
+    def _epigraph_args(self, theta, s, A, XA, gamma0: float, duals=None) -> dict:
+        """Call arguments of the S-scenario epigraph NLP from defence s, scenario attacks A and
+        their states XA, epigraph variable gamma0, and its duals (S, lam_x, lam_g) if warm."""
+        N, S = self.N, len(A)
+        lbx, ubx = self._epi_bounds(S)
+        kw = {"x0": np.r_[s, np.concatenate(XA), gamma0], "p": np.r_[theta, np.concatenate(A)],
+              "lbx": lbx, "ubx": ubx, "lbg": np.r_[np.zeros(4 * N * S), np.full(S, -np.inf)], "ubg": 0.0}
+        if self.cfg.warm_start and duals is not None and duals[0] == S:
+            kw["lam_x0"], kw["lam_g0"] = duals[1], duals[2]
+        return kw
+
+    def _epi_bounds(self, S: int):
+        if S not in self._epi_box:
+            N = self.N
+            free = np.full(4 * N * S + 1, np.inf)
+            self._epi_box[S] = (np.r_[self.bounds_s[0][:2 * N], -free], np.r_[self.bounds_s[1][:2 * N], free])
+        return self._epi_box[S]
+
+    # ------------------------------------------------------------------ NLP calls
+    def _nlp(self, solver, tally: Tally, u0, X0, p, bounds, lam_u, lam_g):
+        """One warm-started multiple-shooting NLP solve: (inputs [2N], states [4N], input-bound
+        multipliers [2N], shooting multipliers [4N], objective).  An unconverged sqpmethod
+        defence solve is retried once with IPOPT."""
+        loc, N = self.local, self.N
+        kw = {"x0": np.r_[u0, X0], "p": p, "lbx": bounds[0], "ubx": bounds[1], "lbg": 0.0, "ubg": 0.0}
+        if self.cfg.warm_start and lam_u is not None:
+            kw["lam_x0"] = np.r_[lam_u, np.zeros(4 * N)]
+            kw["lam_g0"] = lam_g
+        sol = solver(**kw)
+        st = solver.stats()
+        tally.iterations += max(int(st.get("iter_count", 0)), 0)
+        if not succeeded(st) and solver is loc.defence and loc.defence_retry is not None:
+            sol = loc.defence_retry(**kw)
+            st = loc.defence_retry.stats()
+            tally.iterations += max(int(st.get("iter_count", 0)), 0)
+        if not succeeded(st):
+            tally.fail(st["return_status"])
+        z = np.asarray(sol["x"]).ravel()
+        return z[:2 * N], z[2 * N:], np.asarray(sol["lam_x"]).ravel()[:2 * N], np.asarray(sol["lam_g"]).ravel(), \
+            float(sol["f"])
+
+    def _defence(self, theta, tally: Tally, s, a, X, duals):
+        """The defender's best response to the fixed attack a: (s, predicted states [4N])."""
+        if self.use_sqp:
+            e = self._epigraph_sqp(theta, tally, s, Scenarios([a]))
+            X = self.local.scenario_model.costs(e.s, a[None, :], theta)[1][0, 1:].ravel()
+            return e.s, X
+        s, X, duals["ls"], duals["gs"], _ = self._nlp(self.local.defence, tally, s, X, np.r_[theta, a], self.bounds_s,
+                                                      duals["ls"], duals["gs"])
+        return s, X
+
+    # ------------------------------------------------------------------ method="exchange"
+    def _exchange_method(self, theta, tally: Tally, warm: WarmStart, duals) -> LocalSolution:
+        r"""Gauss-Seidel best responses, then the exchange rounds (package docstring).
+
+        Best responses: :math:`a = \mathrm{BR}_a(s)`, :math:`s^+ = \mathrm{BR}_s(a)`; they stop
+        when :math:`J_i(s, a) - J_i(s^+, a) \le` the tolerance.  Then the multi-start ascent at
+        s checks a: :math:`\gamma = J_i(s^+, a) = \min_u J_i(u, a)` is a lower bound on the
+        min-max value, V the best cost found against s; if :math:`V - \gamma` is within the
+        tolerance, (s, a) is returned, else the exchange rounds start from the attacks seen.
+        """
+        loc, cfg = self.local, self.cfg
+        scen = warm.scenarios.copy()
+        s, X = warm.s, warm.X
+        A, XA = list(scen.attacks), list(scen.states)
+        a, X, duals["la"], duals["ga"], f_a = self._nlp(loc.attack, tally, warm.a, X, np.r_[theta, s], self.bounds_a,
+                                                        duals["la"], duals["ga"])
+        rounds, game = 0, None
+        f = self._first_order(theta)
+        for rounds in range(1, cfg.best_responses + 1):
+            s_new, X_new, ls, gs, f_s = self._nlp(loc.defence, tally, s, X, np.r_[theta, a], self.bounds_s,
+                                                  duals["ls"], duals["gs"])
+            duals["ls"], duals["gs"] = ls, gs
+            if not tally.ok:
+                break
+            if -f_a - f_s <= self.tolerance(f_s):
+                # A local saddle pair by best responses: check the attack by the multi-start ascent.
+                U, Jv, _ = self._ascent(f, s, a[:, None])
+                w = int(np.argmax(Jv))
+                value = max(float(Jv[w]), -f_a)
+                a_best = U[:, w].copy() if Jv[w] > -f_a else a
+                game = GameRecord([a.copy()], f_s, value, a_best, self.tolerance(f_s))
+                if game.gap <= game.tolerance:
+                    return self._finish(theta, tally, s, a, X, duals, Scenarios(A, XA, scen.duals), rounds, game, warm)
+                A, XA = (A + [a])[-cfg.scenarios:], (XA + [X])[-cfg.scenarios:]
+                if not np.array_equal(a_best, a):
+                    Xb = np.asarray(loc.rollout(s, a_best, theta))[:, 1:].T.ravel()
+                    A, XA = (A + [a_best])[-cfg.scenarios:], (XA + [Xb])[-cfg.scenarios:]
+                break
+            A, XA = (A + [a])[-cfg.scenarios:], (XA + [X])[-cfg.scenarios:]
+            s, X = s_new, X_new
+            a, X, duals["la"], duals["ga"], f_a = self._nlp(loc.attack, tally, a, X, np.r_[theta, s], self.bounds_a,
+                                                            duals["la"], duals["ga"])
+        else:
+            A, XA = (A + [a])[-cfg.scenarios:], (XA + [X])[-cfg.scenarios:]
+        if not tally.ok:
+            return self._finish(theta, tally, s, a, X, duals, Scenarios(A, XA, scen.duals), rounds, None, warm)
+
+        def ipopt_maximiser(s, A, J):
+            """IPOPT's local maximiser from the worst scenario (the ascent competes with it)."""
+            w = int(np.argmax(J))
+            sub = Tally()
+            a_m, X_m, duals["la"], duals["ga"], f_m = self._nlp(loc.attack, sub, A[w], scen_nlp.states[w],
+                                                                np.r_[theta, s], self.bounds_a, duals["la"], duals["ga"])
+            tally.iterations += sub.iterations
+            return (a_m, -f_m, X_m) if sub.ok else (A[w], -np.inf, None)
+
+        scen_nlp = Scenarios(A, XA, scen.duals)
+        s, a2, X2, scen_nlp, more, game = self._rounds(theta, tally, s, scen_nlp, cfg.game_iterations - 1, duals,
+                                                       maximiser=ipopt_maximiser)
+        if a2 is not None:
+            a, X = a2, X2
+        return self._finish(theta, tally, s, a, X, duals, scen_nlp, rounds + more, game, warm)
+
+    # ------------------------------------------------------------------ result
+    def _finish(self, theta, tally: Tally, s, a, X, duals, scen: Scenarios, rounds, game, warm) -> LocalSolution:
+        if not tally.ok:   # the controller applies the shifted previous plan instead
+            return LocalSolution(warm.s, warm.a, warm.X, dict(warm.duals), warm.scenarios, True, False, tally.status,
+                                 tally.iterations, rounds, len(scen.attacks), tally.residual, None)
+        if X is None:
+            X = self.local.scenario_model.costs(s, a[None, :], theta)[1][0, 1:].ravel()
+        n_scen = len(game.scenarios) if game is not None else len(scen.attacks)
+        return LocalSolution(s, a, X, duals, scen, True, True, tally.status, tally.iterations, rounds, n_scen,
+                             tally.residual, game)
+
+
+__all__ = ["GameRecord", "LocalGame", "LocalSolution", "Scenarios", "Tally", "WarmStart", "shift"]

@@ -1,0 +1,269 @@
+r"""DRMPC's local problem: one robot's parametric CasADi functions and NLPs (built once per shape).
+
+The cost, prediction and constraints are those of the formulation in :mod:`solvers.drmpc`
+(package docstring); here they become CasADi expressions (SX, ``expand``), multiple-shooting
+NLPs for IPOPT / ``sqpmethod``, and the per-step functions that :mod:`solvers.drmpc.sqp`
+compiles.
+"""
+
+from __future__ import annotations
+
+
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from .sqp import EpigraphSQP, ScenarioModel
+
+#: IPOPT statuses accepted as converged.
+SUCCESS = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+
+
+def succeeded(stats: dict) -> bool:
+    """Converged by the solver's own test (IPOPT and sqpmethod both report ``success``)."""
+    return bool(stats.get("success", stats.get("return_status") in SUCCESS))
+
+
+def rk4(dyn, x_i, u, nb0, nb1, p, dt):
+    r"""One RK4 step of robot i's error state with neighbours interpolated linearly.
+
+    Parameters
+    ----------
+    dyn : casadi.Function
+        ``(x_N [n], u [2], p) -> dx_i/dt [4]``.
+    x_i : SX [4]
+    u : SX [2]
+        Input held over the step.
+    nb0, nb1 : SX [4K]
+        Neighbour states at the start and end of the step.
+    p : SX [2K + 3]
+    dt : float
+
+    Returns
+    -------
+    SX [4]
+        :math:`x_i + \tfrac{dt}{6}(k_1 + 2k_2 + 2k_3 + k_4)`.
+    """
+    mid = 0.5 * (nb0 + nb1)
+    k1 = dyn(ca.vertcat(x_i, nb0), u, p)
+    k2 = dyn(ca.vertcat(x_i + dt / 2 * k1, mid), u, p)
+    k3 = dyn(ca.vertcat(x_i + dt / 2 * k2, mid), u, p)
+    k4 = dyn(ca.vertcat(x_i + dt * k3, nb1), u, p)
+    return x_i + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+
+@dataclass(frozen=True, eq=False)
+class Layout:
+    """Index layout of the parameter vector theta of one local problem.
+
+    ``theta = [x_0 (4), x_nb (N+1) x 4K, p (N x (2K+3)), beta (1), P (16)]``, each block
+    row-major (time first).
+    """
+
+    slots: int
+    steps: int
+
+    @property
+    def n_nb(self) -> int:
+        return (self.steps + 1) * 4 * self.slots
+
+    @property
+    def n_p(self) -> int:
+        return self.steps * (2 * self.slots + 3)
+
+    @property
+    def size(self) -> int:
+        return 4 + self.n_nb + self.n_p + 1 + 16
+
+    def pack(self, x0, x_nb, params, beta, P) -> np.ndarray:
+        """theta for every robot: x0 [M, 4], x_nb [M, N+1, 4K], params [M, N, 2K+3], beta [M], P [M, 4, 4] -> [M, size]."""
+        m = x0.shape[0]
+        return np.concatenate([x0, x_nb.reshape(m, -1), params.reshape(m, -1), beta[:, None], P.reshape(m, 16)], axis=1)
+
+
+class LocalProblem:
+    r"""One robot's parametric min-max problem for K neighbour slots (built once).
+
+    Decision vectors are the input sequences flattened row-major, ``u[2k:2k+2]`` = input of
+    step k.  Attributes ``cost(u_s, u_a, theta) -> J`` and ``rollout(u_s, u_a, theta) ->
+    X [4, N+1]`` (the expected-input prediction) and ``value_grad(u_s, u_a, theta) -> (J,
+    dJ/du_a)`` are CasADi Functions; ``defence`` and ``attack`` are the best-response solvers
+    (``p = [theta, other player's inputs]``; the attack solver minimises :math:`-J`), with the
+    plugins of ``solver`` (package docstring, "Solvers").
+    """
+
+    def __init__(self, model, steps: int, dt: float, Q: np.ndarray, R_s: np.ndarray, R_a: np.ndarray,
+                 *, linear: bool = False, ipopt: dict | None = None, solver: str = "sqp", sqp: dict | None = None,
+                 kernel: str = "auto"):
+        k, n = model.slots, model.state_dim
+        self.layout = lay = Layout(k, steps)
+        self.steps = steps
+        theta = ca.SX.sym("theta", lay.size)
+        us, ua = ca.SX.sym("u_s", 2 * steps), ca.SX.sym("u_a", 2 * steps)
+        x0 = theta[0:4]
+        off = 4
+        nb = ca.reshape(theta[off:off + lay.n_nb], 4 * k, steps + 1) if k else None  # column k = step k
+        off += lay.n_nb
+        pw = 2 * k + 3
+        par = ca.reshape(theta[off:off + lay.n_p], pw, steps)
+        off += lay.n_p
+        beta = theta[off]
+        P = ca.reshape(theta[off + 1:off + 17], 4, 4)
+
+        if linear:
+            xs, us_, ps_ = ca.SX.sym("x_N", n), ca.SX.sym("u", 2), ca.SX.sym("p", pw)
+            A, B = model.linearisation(ps_)
+            dyn = ca.Function("linear_dynamics", [xs, us_, ps_], [ca.mtimes(A, xs) + ca.mtimes(B, us_)])
+        else:
+            dyn = model.dynamics
+        empty = ca.SX(0, 1)
+        Qs, Rs, Ra = ca.DM(Q), ca.DM(R_s), ca.DM(R_a)
+
+        def shooting(u_s, u_a, X):
+            """Cost and shooting residuals of one attack scenario (multiple shooting: the
+            states x_1..x_N are decision variables, so the Hessian of the Lagrangian is
+            block-sparse; single shooting gives a dense Hessian of ~5e5 SX instructions at
+            N = 20, ~10x slower per IPOPT iteration)."""
+            x, J, res = x0, 0, []
+            for j in range(steps):  # symbolic unrolling over the horizon
+                usj, uaj = u_s[2 * j:2 * j + 2], u_a[2 * j:2 * j + 2]
+                nb0 = nb[:, j] if k else empty
+                nb1 = nb[:, j + 1] if k else empty
+                xn = ca.vertcat(x, nb0)
+                J += dt * (ca.bilin(Qs, xn, xn) + ca.bilin(Rs, usj, usj) - beta * ca.bilin(Ra, uaj, uaj))
+                res.append(X[4 * j:4 * j + 4] - rk4(dyn, x, usj + beta * uaj, nb0, nb1, par[:, j], dt))
+                x = X[4 * j:4 * j + 4]
+            return J + ca.bilin(P, x, x), ca.vertcat(*res)
+
+        # Single-shooting cost J(u_s, u_a, theta) and the expected-input prediction X [4, N+1].
+        x, J_ss, states = x0, 0, [x0]
+        for j in range(steps):
+            usj, uaj = us[2 * j:2 * j + 2], ua[2 * j:2 * j + 2]
+            nb0 = nb[:, j] if k else empty
+            nb1 = nb[:, j + 1] if k else empty
+            xn = ca.vertcat(x, nb0)
+            J_ss += dt * (ca.bilin(Qs, xn, xn) + ca.bilin(Rs, usj, usj) - beta * ca.bilin(Ra, uaj, uaj))
+            x = rk4(dyn, x, usj + beta * uaj, nb0, nb1, par[:, j], dt)
+            states.append(x)
+        J_ss += ca.bilin(P, x, x)
+        self.cost = ca.Function("cost", [us, ua, theta], [J_ss], ["u_s", "u_a", "theta"], ["J"])
+        self.rollout = ca.Function("rollout", [us, ua, theta], [ca.horzcat(*states)], ["u_s", "u_a", "theta"], ["X"])
+
+        self._ipopt_opts = {"expand": True, "print_time": False, "error_on_fail": False,
+                            "ipopt": {"print_level": 0, "sb": "yes", **(ipopt or {})}}
+        if solver == "ipopt":
+            self._plugin, self._opts = "ipopt", self._ipopt_opts
+        else:
+            # SQP (exact Hessian) with CasADi's active-set QP solver: at the 2-3 iterations a
+            # warm-started defence solve needs, IPOPT's per-call overhead dominates (module
+            # docstring, "Solvers").
+            self._plugin = "sqpmethod"
+            self._opts = {"expand": True, "print_time": False, "error_on_fail": False, "qpsol": "qrqp",
+                          "qpsol_options": {"print_iter": False, "print_header": False, "print_info": False,
+                                            "error_on_fail": False},
+                          "print_header": False, "print_iteration": False, "print_status": False,
+                          **(sqp or {})}
+        self._solver = solver
+        X = ca.SX.sym("X", 4 * steps)
+        J, g = shooting(us, ua, X)
+        self.defence = ca.nlpsol("drmpc_defence", self._plugin,
+                                 {"x": ca.vertcat(us, X), "p": ca.vertcat(theta, ua), "f": J, "g": g}, self._opts)
+        # "auto": a defence solve that sqpmethod does not converge (rare: ~1 in 500 at beta = 0,
+        # an indefinite QP far from the solution) is retried once with IPOPT.
+        self.defence_retry = (ca.nlpsol("drmpc_defence_ipopt", "ipopt",
+                                        {"x": ca.vertcat(us, X), "p": ca.vertcat(theta, ua), "f": J, "g": g},
+                                        self._ipopt_opts) if solver == "auto" else None)
+        # "auto": the attacker's problem (a maximisation: indefinite Hessian) and the epigraph
+        # go to IPOPT, whose inertia correction handles non-convexity; sqpmethod with qrqp and
+        # the exact Hessian failed or stalled on them (package docstring, "Solvers").
+        self._robust = ("ipopt", self._ipopt_opts) if solver == "auto" else (self._plugin, self._opts)
+        self.attack = ca.nlpsol("drmpc_attack", self._robust[0],
+                                {"x": ca.vertcat(ua, X), "p": ca.vertcat(theta, us), "f": -J, "g": g}, self._robust[1])
+        self._shooting, self._theta, self._us = shooting, theta, us
+        self._epigraph = {}
+        # Value and attack gradient of J (single shooting) for the cheap re-maximisation,
+        # mapped over scenario columns so that one call serves all scenarios of a robot.
+        self.value_grad = ca.Function("value_grad", [us, ua, theta], [J_ss, ca.gradient(J_ss, ua)],
+                                      ["u_s", "u_a", "theta"], ["J", "dJ_da"]).expand()
+        self._mapped = {}
+        self._sqp_parts = (dyn, k, pw, lay, dt, Q, R_s, R_a, kernel)
+        self._sqp = None
+        self.kernel_used, self.kernel_note = None, "not built (the SQP is used by solver='auto', method='scenario')"
+
+    @property
+    def has_sqp(self) -> bool:
+        return self._sqp is not None
+
+    @property
+    def sqp(self) -> EpigraphSQP:
+        """The epigraph SQP (built on first use: only ``solver="auto"`` with the scenario method
+        needs it, and its kernel costs a compile the first time on a machine)."""
+        if self._sqp is None:
+            dyn, k, pw, lay, dt, Q, R_s, R_a, kernel = self._sqp_parts
+            # One RK4 step and its first and second derivatives (solvers/drmpc_sqp.py compiles
+            # them to C with its recursions when it can).
+            xs, v1 = ca.SX.sym("x", 4), ca.SX.sym("v", 2)
+            nb0s, nb1s, ps = ca.SX.sym("nb0", 4 * k), ca.SX.sym("nb1", 4 * k), ca.SX.sym("p", pw)
+            x_next = rk4(dyn, xs, v1, nb0s, nb1s, ps, dt)
+            zv = ca.vertcat(xs, v1)
+            jac = [ca.densify(ca.jacobian(x_next, xs)), ca.densify(ca.jacobian(x_next, v1))]
+            hess = ca.horzcat(*[ca.vec(ca.densify(ca.hessian(x_next[c], zv)[0])) for c in range(4)])  # [36, 4]
+            step_in = [xs, v1, nb0s, nb1s, ps]
+            step_functions = (ca.Function("drmpc_step0", step_in, [x_next]),
+                              ca.Function("drmpc_step1", step_in, [x_next, *jac]),
+                              ca.Function("drmpc_step2", step_in, [x_next, *jac, hess]))
+            model = ScenarioModel(self.rollout, step_functions, lay, dt, Q, R_s, R_a,
+                                  kernel="numpy" if kernel == "casadi" else "auto")
+            if kernel == "c" and model.kernel != "c":
+                import warnings
+
+                warnings.warn(f"DRMPC kernel = 'c' unavailable: {model.kernel_note}", RuntimeWarning, stacklevel=3)
+            self.kernel_used, self.kernel_note = model.kernel, model.kernel_note
+            self.scenario_model = model
+            self._sqp = EpigraphSQP(model)
+        return self._sqp
+
+    def value_grad_map(self, scenarios: int) -> ca.Function:
+        """``value_grad`` over ``scenarios`` attack columns: (u_s [2N], U_a [2N, S], theta) -> (J [1, S], dJ/da [2N, S])."""
+        if scenarios not in self._mapped:
+            self._mapped[scenarios] = self.value_grad.map(scenarios, [True, False, True], [False, False])
+        return self._mapped[scenarios]
+
+    def epigraph(self, scenarios: int):
+        r"""Defender's epigraph NLP over ``scenarios`` = S attack sequences (built on first use).
+
+        :math:`\min_{u_s \in \mathcal U_s, \gamma} \gamma` s.t. :math:`J_i(u_s, a_j) \le \gamma`,
+        j = 1..S.  Variables ``[u_s (2N), X_1..X_S (4N each), gamma]``; parameters
+        ``[theta, a_1..a_S]``; constraints ``[shooting_1..S (4N each) = 0, J_j - gamma <= 0]``.
+        """
+        if scenarios not in self._epigraph:
+            n = self.steps
+            a = ca.SX.sym("a", 2 * n * scenarios)
+            Xs = ca.SX.sym("Xs", 4 * n * scenarios)
+            gamma = ca.SX.sym("gamma")
+            costs, res = [], []
+            for j in range(scenarios):  # symbolic construction over scenarios
+                J, g = self._shooting(self._us, a[2 * n * j:2 * n * (j + 1)], Xs[4 * n * j:4 * n * (j + 1)])
+                costs.append(J - gamma)
+                res.append(g)
+            nlp = {"x": ca.vertcat(self._us, Xs, gamma), "p": ca.vertcat(self._theta, a), "f": gamma,
+                   "g": ca.vertcat(*res, *costs)}
+            plugin, opts = self._robust
+            self._epigraph[scenarios] = ca.nlpsol(f"drmpc_epigraph_{scenarios}", plugin, nlp, opts)
+        return self._epigraph[scenarios]
+
+
+#: Local problems by shape and settings (thread id included: their buffers belong to one thread).
+_CACHE: dict = {}
+
+
+def local_problem(key, model, steps, dt, Q, R_s, R_a, linear, ipopt, solver="sqp", sqp=None,
+                  kernel="auto") -> LocalProblem:
+    """Build (or reuse) the local problem of one neighbourhood shape."""
+    if key not in _CACHE:
+        if len(_CACHE) > 16:
+            _CACHE.pop(next(iter(_CACHE)))
+        _CACHE[key] = LocalProblem(model, steps, dt, Q, R_s, R_a, linear=linear, ipopt=ipopt, solver=solver, sqp=sqp,
+                                   kernel=kernel)
+    return _CACHE[key]
