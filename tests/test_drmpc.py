@@ -146,7 +146,9 @@ def test_forced_solver_failure_is_recorded_and_handled(solver, iterations):
 
 
 @pytest.mark.parametrize("option, value", [("bogus", 1), ("rounds", 0), ("model", "quadratic"), ("method", "kkt"),
-                                           ("solver", "fmincon"), ("kernel", "fortran")])
+                                           ("solver", "fmincon"), ("kernel", "fortran"), ("ascent_starts", -1),
+                                           ("ascent_starts", 2.5), ("gap_rtol", -0.1), ("gap_rtol", float("nan")),
+                                           ("gap_tol", 0.0), ("scenarios", 0), ("warm_start", 1)])
 def test_options_validated(option, value):
     with pytest.raises(ConfigError, match=f"controller.drmpc.{option}"):
         make_controller("drmpc", **{option: value})
@@ -348,3 +350,214 @@ def test_compiled_and_reference_kernels_give_the_same_closed_loop():
     np.testing.assert_allclose(runs["auto"][3], runs["casadi"][3], rtol=0, atol=1e-6)
     plans = runs["casadi"][1]
     assert not np.allclose(plans[0], plans[1])   # distinct robots, distinct predictions
+
+
+# ----------------------------------------------------------------------------- honest min-max
+def _quadratic_game(p, x0, beta):
+    """J(s, a) = z'Hz/2 + g'z + c, z = [s (2N), a (2N)], of one robot with the linear model:
+    the RK4/ZOH prediction x = Fx x0 + Sx (s + beta a), written out independently of the NLP."""
+    T, N = p.timing.step, p.timing.horizon_steps
+    A, B = p.linearise(0.0)
+    Phi, Gamma = _rk4_zoh(A[0][:, :4], B[0], T)
+    Fx, Sx = np.zeros((4 * (N + 1), 4)), np.zeros((4 * (N + 1), 2 * N))
+    Fx[:4] = np.eye(4)
+    for k in range(N):
+        Fx[4 * k + 4:4 * k + 8] = Phi @ Fx[4 * k:4 * k + 4]
+        Sx[4 * k + 4:4 * k + 8] = Phi @ Sx[4 * k:4 * k + 4]
+        Sx[4 * k + 4:4 * k + 8, 2 * k:2 * k + 2] = Gamma
+    Qbar = np.zeros((4 * (N + 1),) * 2)
+    for k in range(N):
+        Qbar[4 * k:4 * k + 4, 4 * k:4 * k + 4] = T * p.Q[:4, :4]
+    Qbar[4 * N:, 4 * N:] = terminal_penalty(p).P[0]
+    W, w, c = Sx.T @ Qbar @ Sx, Sx.T @ Qbar @ Fx @ x0, float(x0 @ Fx.T @ Qbar @ Fx @ x0)
+    Rs, Ra = T * np.kron(np.eye(N), p.costs.R_s), T * np.kron(np.eye(N), p.costs.R_a)
+    H = 2 * np.block([[W + Rs, beta * W], [beta * W, beta ** 2 * W - beta * Ra]])
+    return H, 2 * np.r_[w, beta * w], c
+
+
+def _attack_value(H, g, c, s):
+    """a -> J(s, a) as (Hessian, linear term, constant) of the attack's quadratic at defence s."""
+    n = len(s)
+    return H[n:, n:], g[n:] + H[n:, :n] @ s, 0.5 * s @ H[:n, :n] @ s + g[:n] @ s + c
+
+
+def _box_qp_max(H, g, c, box):
+    """Exact max of a'Ha/2 + g'a + c over |a| <= box by enumerating the faces of the box: every
+    local maximiser is the stationary point of a face on which H is negative definite."""
+    import itertools
+
+    best, arg = -np.inf, None
+    for pattern in itertools.product((-1, 0, 1), repeat=len(g)):
+        pattern = np.array(pattern)
+        free, fixed = np.flatnonzero(pattern == 0), np.flatnonzero(pattern != 0)
+        a = np.zeros(len(g))
+        a[fixed] = pattern[fixed] * box[fixed]
+        if free.size:
+            Hff = H[np.ix_(free, free)]
+            if np.linalg.eigvalsh(Hff)[-1] >= 0:
+                continue
+            a[free] = -np.linalg.solve(Hff, g[free] + H[np.ix_(free, fixed)] @ a[fixed])
+            if np.any(np.abs(a[free]) > box[free]):
+                continue
+        value = 0.5 * a @ H @ a + g @ a + c
+        if value > best:
+            best, arg = value, a
+    return best, arg
+
+
+def test_closed_form_game_is_the_local_problem():
+    """Precondition of the tests below: the written-out quadratic equals the NLP's cost."""
+    p = Problem(robots=1, attack=AttackSpec(model="linear", probability=1.0), timing=Timing(horizon=0.15, duration=1.0))
+    x0 = np.array([0.3, -0.2, 0.1, 0.2])
+    c = DRMPCController(model="linear")
+    c.reset(p, np.random.default_rng(0))
+    c.act(_observation(p, x0[None]))
+    H, g, c0 = _quadratic_game(p, x0, 1.0)
+    rng = np.random.default_rng(1)
+    for _ in range(5):
+        z = rng.uniform(-1, 1, len(g))
+        n = len(g) // 2
+        assert 0.5 * z @ H @ z + g @ z + c0 == pytest.approx(float(c.local.cost(z[:n], z[n:], c.last_theta[0])), rel=1e-12)
+
+
+@pytest.mark.parametrize("tight", [False, True])
+def test_known_saddle_point_is_bracketed_and_the_maximiser_found(tight):
+    """Linear model, one robot, consistent weights with attack weight 5 at beta 0.2: J is
+    strictly convex in u_s and strictly concave in u_a, the saddle point (s*, a*) is the
+    stationary point of the quadratic (both inside their boxes) and J* = J(s*, a*).  DRMPC's
+    guaranteed value gamma is at most J* (to the SQP's tolerance, 1e-8 of max(1, J)), the
+    defence's true worst case V(s) = max_a J(s, a) (closed form: concave, interior) is at least
+    J*, the reported ascent gap is at most the true gap V(s) - gamma (a lower bound), and the
+    attack returned is the maximiser a*(s).  With a tight tolerance the defence approaches s*."""
+    p = Problem(robots=1, costs=Costs(preset="consistent", attack_weight=5.0),
+                attack=AttackSpec(model="linear", probability=0.2), timing=Timing(duration=1.0))
+    x0 = np.array([0.3, -0.2, 0.1, 0.2])
+    H, g, c0 = _quadratic_game(p, x0, 0.2)
+    n = len(g) // 2
+    assert np.linalg.eigvalsh(H[n:, n:])[-1] < 0 < np.linalg.eigvalsh(H[:n, :n])[0]   # convex-concave
+    z = -np.linalg.solve(H, g)
+    s_star, a_star = z[:n], z[n:]
+    J_star = 0.5 * z @ H @ z + g @ z + c0
+    assert np.all(np.abs(s_star) < np.tile(p.limits.defence_box, n // 2))
+    assert np.all(np.abs(a_star) < np.tile(p.limits.attack_box, n // 2))
+    opts = {"gap_rtol": 1e-9, "gap_tol": 1e-12, "refinements": 40} if tight else {}
+    c = DRMPCController(model="linear", **opts)
+    c.reset(p, np.random.default_rng(0))
+    c.act(_observation(p, x0[None]))
+    s, game = c.us[0].ravel(), c.last_games[0]
+    Haa, ga, ca_ = _attack_value(H, g, c0, s)
+    a_s = -np.linalg.solve(Haa, ga)                       # a*(s), interior
+    V = 0.5 * a_s @ Haa @ a_s + ga @ a_s + ca_
+    sqp_tol = 1e-8 * max(1.0, J_star)
+    assert game.gamma <= J_star + sqp_tol and J_star <= V + 1e-12
+    assert game.gap <= V - game.gamma + 1e-12              # the reported gap is a lower bound
+    np.testing.assert_allclose(c.ua[0].ravel(), a_s, atol=1e-5)
+    assert game.value == pytest.approx(V, rel=1e-9)
+    assert not c.history()["unconverged"][0, 0]
+    if tight:
+        assert V - J_star <= 1e-7 * J_star                 # the defence concedes J* (to 1e-7)
+        np.testing.assert_allclose(s, s_star, atol=1e-3)
+
+
+def test_multi_start_finds_the_maximiser_a_single_ascent_misses():
+    """Paper weights, beta 1, linear model, one robot, a 3-step horizon: J(s, .) is indefinite
+    in u_a (convex along the directions the state feels, concave along the last steps), so the
+    maximum over the box has several local maximisers.  Its exact value comes from enumerating
+    the 3^6 faces of the box.  From the corner opposite the maximiser one ascent stops at a
+    local maximum (its gap would be reported small); ``ascent_starts`` random corners find the
+    exact maximiser, and the controller's own solve reports V equal to the exact value."""
+    p = Problem(robots=1, attack=AttackSpec(model="linear", probability=1.0), timing=Timing(horizon=0.15, duration=1.0))
+    x0 = np.array([0.48, 0.43, -0.62, -0.34])
+    s = np.array([-0.3, -0.45, 0.73, 1.15, -0.66, -0.24])
+    H, g, c0 = _quadratic_game(p, x0, 1.0)
+    values = {}
+    for K in (0, 16):
+        c = DRMPCController(model="linear", ascent_starts=K)
+        c.reset(p, np.random.default_rng(0))
+        c.act(_observation(p, x0[None]))
+        box = c.box_a
+        V, a_max = _box_qp_max(*_attack_value(H, g, c0, s), box)
+        start = -np.sign(a_max) * box
+        U, J, _ = c.game._ascent(c.game._first_order(c.last_theta[0]), s, start[:, None])
+        values[K] = float(J.max())
+        assert values[K] <= V + 1e-12                      # an ascent never exceeds the maximum
+    assert values[0] < V - 1e-3 * V                        # a single ascent: a local maximum only
+    assert values[16] == pytest.approx(V, rel=1e-12)       # the multi-start: the maximiser
+    # The controller's own solve at its defence: the value it reports is the exact maximum.
+    s_c, game = c.us[0].ravel(), c.last_games[0]
+    V_c, _ = _box_qp_max(*_attack_value(H, g, c0, s_c), box)
+    assert game.value == pytest.approx(V_c, rel=1e-12) and game.gap <= V_c - game.gamma + 1e-12
+
+
+def test_unconverged_fraction_agrees_with_the_records():
+    """Per-solve records give the summary: attacked solves are those of robots with beta_i > 0
+    (here robot 0 only), unconverged = failed or gap above its tolerance, and the fraction
+    and gap statistics are over attacked solves.  No refinements, so that both outcomes occur
+    (measured: 90 % unconverged)."""
+    p = Problem(robots=2, timing=Timing(duration=0.5), attack=AttackSpec(model="linear", probability=(1.0, 0.0)))
+    c = make_controller("drmpc", refinements=0)
+    traj = simulate(p, c, np.random.default_rng(3))
+    assert traj.status == "ok"
+    h, s = c.history(), c.summary()
+    attacked = h["attacked"]
+    assert attacked[:, 0].all() and not attacked[:, 1].any()
+    unconverged = h["failed"] | ~(h["gap"] <= h["gap_tolerance"])
+    assert np.array_equal(h["unconverged"][attacked], unconverged[attacked])
+    assert np.isnan(h["gap"][:, 1]).all() and not h["unconverged"][:, 1].any()
+    assert s["attacked_solves"] == attacked.sum() == p.timing.n_control
+    assert s["unconverged_fraction"] == pytest.approx(unconverged[attacked].mean())
+    assert 0 < s["unconverged_fraction"] < 1                 # both outcomes present
+    assert s["ascent_gap_median"] == pytest.approx(np.median(h["gap"][attacked]))
+    assert s["ascent_gap_max"] == pytest.approx(np.max(h["gap"][attacked]))
+    np.testing.assert_allclose(h["gap_tolerance"][attacked], c.settings.gap_tol + c.settings.gap_rtol
+                               * np.maximum(h["gamma"][attacked], 0.0))
+
+
+def test_random_starts_come_from_the_reset_generator():
+    """Same generator seed: identical runs (bytes), whatever the global numpy RNG does; the
+    ascent's starts are drawn from the generator given to reset."""
+    p = Problem(robots=2, timing=Timing(duration=0.25), attack=AttackSpec(model="linear", probability=0.5))
+    runs = []
+    for global_seed in (1, 2):
+        np.random.seed(global_seed)
+        c = make_controller("drmpc")
+        traj = simulate(p, c, np.random.default_rng(11))
+        runs.append((traj.u_s.tobytes(), c.history()["gap"].tobytes()))
+    assert runs[0] == runs[1]
+    c = make_controller("drmpc")
+    c.reset(p, np.random.default_rng(5))
+    assert c.game.rng is c.rng
+
+
+def test_convexified_hessian_matches_the_full_eigendecomposition():
+    """The SQP's convexification (only the eigenpairs below the floor, dsyevx) equals the
+    construction with the full eigendecomposition: |eigenvalues| floored at 1e-8 ||H||_inf."""
+    from solvers.drmpc.sqp import MIN_CURVATURE, _convexify
+
+    rng = np.random.default_rng(0)
+    for k in range(20):
+        X = rng.standard_normal((40, 40))
+        w, V = np.linalg.eigh(X @ X.T)
+        w[:3] = (-1.0, -0.1, 1e-12) if k % 2 else w[:3]
+        H = (V * w) @ V.T if k % 2 else X + X.T
+        w, V = np.linalg.eigh(H)
+        floor = MIN_CURVATURE * max(np.abs(H).sum(axis=1).max(), 1.0)
+        reference = (V * np.maximum(np.abs(w), floor)) @ V.T
+        np.testing.assert_allclose(_convexify(H), reference, rtol=0, atol=1e-10 * np.abs(reference).max())
+    pd = X @ X.T + np.eye(40)
+    assert _convexify(pd) is pd
+
+
+def test_sqp_warm_multipliers_reach_the_same_defence():
+    """The epigraph SQP from warm scenario multipliers (those of a previous solve) and from
+    none reach the same scenario maximum, to the SQP's stopping test (QP optimality residual
+    1e-7 of the cost scale; measured 1.4e-8); the warm start is a start only."""
+    p, c, loc, theta = _attacked_instance(2)
+    N = c.N
+    rng = np.random.default_rng(8)
+    A = np.stack([c.box_a * rng.choice([-1.0, 1.0], 2 * N) for _ in range(4)])
+    lb, ub = c.bounds_s[0][:2 * N], c.bounds_s[1][:2 * N]
+    cold = loc.sqp.solve(np.zeros(2 * N), A, theta, lb, ub, max_iter=100, tol=1e-10)
+    warm = loc.sqp.solve(np.zeros(2 * N), A, theta, lb, ub, max_iter=100, tol=1e-10, mu0=cold.mu)
+    assert cold.ok and warm.ok and np.isclose(cold.mu.sum(), 1.0)
+    assert warm.J.max() == pytest.approx(cold.J.max(), rel=1e-7)

@@ -691,20 +691,28 @@ class EpigraphSQP:
             if decrease <= tol * scale:
                 ok, status = True, "Solve_Succeeded"
                 break
+            # Backtracking on phi (Armijo with the model's first-order change tau).  The full step
+            # is evaluated with its derivatives at once (it is accepted in most iterations), the
+            # shorter trials by their costs only.
             alpha, accepted = 1.0, False
-            while alpha >= MIN_STEP:  # backtracking on phi (Armijo with the model's first-order change tau)
-                trial = np.clip(s + alpha * delta, lb, ub)
-                Jt, Xt = model.costs(trial, A, ctx)
+            trial = np.clip(s + delta, lb, ub)
+            d_full, H_full = self._evaluate(trial, A, ctx, mu)
+            Jt, Xt = d_full["J"], d_full["X"]
+            while True:
                 if float(Jt.max()) <= phi + ARMIJO * alpha * min(tau, 0.0):
                     accepted = True
                     break
                 alpha *= 0.5
+                if alpha < MIN_STEP:
+                    break
+                trial = np.clip(s + alpha * delta, lb, ub)
+                Jt, Xt = model.costs(trial, A, ctx)
             if not accepted:
                 ok = decrease <= 1e-6 * scale   # stalled at rounding level: acceptable
                 status = "Solved_To_Acceptable_Level" if ok else "Line_Search_Failed"
                 break
             s = trial
-            d, H = self._evaluate(s, A, ctx, mu, known=(Jt, Xt))
+            d, H = (d_full, H_full) if alpha == 1.0 else self._evaluate(s, A, ctx, mu, known=(Jt, Xt))
         return SQPSolution(s=s, J=d["J"], dJ_da=d["dJ_da"], X=d["X"], iterations=it, decrease=decrease, ok=ok,
                            status=status, mu=mu)
 
@@ -712,9 +720,10 @@ class EpigraphSQP:
         r"""Derivatives of every scenario at s and the Lagrangian Hessian :math:`\sum_j \mu_j H_j`."""
         model = self.model
         active = mu > 0
+        n = A.shape[1]
         if active.all():
             d = model.derivatives(s, A, ctx, known=known)
-            return d, np.tensordot(mu, d["H"], axes=1)
+            return d, (mu @ d["H"].reshape(len(mu), -1)).reshape(n, n)
         # Second order only where it is weighted; first order for the rest (~6x cheaper each).
         on, off = np.flatnonzero(active), np.flatnonzero(~active)
         k_on = k_off = None
@@ -727,7 +736,7 @@ class EpigraphSQP:
             v = np.empty((A.shape[0],) + d2[key].shape[1:])
             v[on], v[off] = d2[key], d1[key]
             d[key] = v
-        return d, np.tensordot(mu[on], d2["H"], axes=1)
+        return d, (mu[on] @ d2["H"].reshape(len(on), -1)).reshape(n, n)
 
 
 @dataclass(frozen=True, eq=False)
@@ -767,15 +776,21 @@ class SQPSolution:
 
 
 def _convexify(H: np.ndarray) -> np.ndarray:
-    """H itself if positive definite, else H with its eigenvalues replaced by their absolute
-    values, floored at ``MIN_CURVATURE`` times the largest (this module's docstring)."""
+    r"""H itself if positive definite, else H with its eigenvalues below the floor replaced by
+    their absolute values, floored at ``MIN_CURVATURE`` times :math:`\|H\|_\infty` (an upper
+    bound of the largest; this module's docstring)."""
     # LAPACK directly: numpy.linalg's wrappers cost ~2x the 41 x 41 factorisation here.  Tried:
     # a shift ladder H + sigma I (cheaper per call) needed 1.5x the SQP iterations.
     _, info = lapack.dpotrf(H, lower=1, clean=0, overwrite_a=0)
     if info == 0:
         return H
-    w, V, info = lapack.dsyevd(H, compute_v=1, lower=1)
+    scale = max(float(np.abs(H).sum(axis=1).max()), 1.0)
+    floor = MIN_CURVATURE * scale
+    # Only the eigenpairs below the floor (typically one, 2-4 % of the largest in magnitude):
+    # ~3x cheaper than the full decomposition, and the same matrix.
+    w, V, found, _, info = lapack.dsyevx(H, compute_v=1, range="V", vl=-2.0 * scale, vu=floor, lower=1)
     if info != 0:
         w, V = np.linalg.eigh(H)
-    floor = MIN_CURVATURE * max(float(np.abs(w).max()), 1.0)
-    return (V * np.maximum(np.abs(w), floor)) @ V.T
+        found = int(np.sum(w < floor))
+    w, V = w[:found], V[:, :found]
+    return H + (V * (np.maximum(np.abs(w), floor) - w)) @ V.T
