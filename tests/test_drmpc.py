@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from solvers.drmpc import DRMPCController
+from solvers.drmpc.game import TIE
 from solvers.registry import make_controller
 from workbench import AttackSpec, Costs, Limits, Observation, Problem, Timing, simulate
 from workbench.errors import ConfigError
@@ -178,14 +179,18 @@ def test_scenario_method_gap_bounds_suboptimality_at_paper_weights():
         gap = float(c.history()["gap"][-1, i])
         value = float(loc.cost(u_s, game.attack, theta))
         gamma = max(float(loc.cost(u_s, a, theta)) for a in game.scenarios)
-        assert value == pytest.approx(game.value, abs=1e-9) and value - gamma == pytest.approx(gap, abs=1e-9)
+        # The returned attack attains the value up to the tie rule (game.TIE: when nothing beats
+        # the scenarios, the first active one is returned).
+        tie = TIE * max(1.0, abs(game.value))
+        assert game.value - tie <= value <= game.value + 1e-9
+        assert game.gamma == pytest.approx(gamma, abs=1e-9) and game.value - gamma == pytest.approx(gap, abs=1e-9)
         fixed = [c.ua[i].ravel(), -c.ua[i].ravel(), np.zeros(2 * N)] + [box_a * rng.choice([-1.0, 1.0], 2 * N) for _ in range(3)]
         for a_f in fixed:
             sol = loc.defence(x0=np.zeros(6 * N), p=np.r_[theta, a_f], lbx=np.r_[-box_s, np.full(4 * N, -np.inf)],
                               ubx=np.r_[box_s, np.full(4 * N, np.inf)], lbg=0.0, ubg=0.0)
             s_f = np.asarray(sol["x"]).ravel()[:2 * N]
             worst_f = max(float(loc.cost(s_f, a, theta)) for a in [a_f, *game.scenarios])
-            assert value <= worst_f + gap + 1e-6
+            assert game.value <= worst_f + gap + 1e-6
 
 
 # ----------------------------------------------------------------------------- epigraph SQP
@@ -451,8 +456,15 @@ def test_known_saddle_point_is_bracketed_and_the_maximiser_found(tight):
     sqp_tol = 1e-8 * max(1.0, J_star)
     assert game.gamma <= J_star + sqp_tol and J_star <= V + 1e-12
     assert game.gap <= V - game.gamma + 1e-12              # the reported gap is a lower bound
-    np.testing.assert_allclose(c.ua[0].ravel(), a_s, atol=1e-5)
-    assert game.value == pytest.approx(V, rel=1e-9)
+    assert game.value == pytest.approx(V, rel=1e-9)        # the maximum was found
+    # The returned attack is the maximiser, up to the tie rule (when nothing beats the scenarios
+    # the first active one is returned: its cost is within TIE of the maximum, so it is within
+    # sqrt(2 TIE V / curvature) of a*(s)).
+    a_ret = c.ua[0].ravel()
+    J_ret = 0.5 * a_ret @ Haa @ a_ret + ga @ a_ret + ca_
+    assert J_ret >= V - TIE * max(1.0, V)
+    curvature = -np.linalg.eigvalsh(Haa)[-1]
+    np.testing.assert_allclose(a_ret, a_s, atol=max(1e-5, np.sqrt(2 * TIE * max(1.0, V) / curvature)))
     assert not c.history()["unconverged"][0, 0]
     if tight:
         assert V - J_star <= 1e-7 * J_star                 # the defence concedes J* (to 1e-7)
@@ -531,8 +543,9 @@ def test_random_starts_come_from_the_reset_generator():
 
 def test_convexified_hessian_matches_the_full_eigendecomposition():
     """The SQP's convexification (only the eigenpairs below the floor, dsyevx) equals the
-    construction with the full eigendecomposition: |eigenvalues| floored at 1e-8 ||H||_inf."""
-    from solvers.drmpc.sqp import MIN_CURVATURE, _convexify
+    construction with the full eigendecomposition: negative eigenvalues scaled by
+    NEGATIVE_CURVATURE, all floored at 1e-8 ||H||_inf."""
+    from solvers.drmpc.sqp import MIN_CURVATURE, NEGATIVE_CURVATURE, _convexify
 
     rng = np.random.default_rng(0)
     for k in range(20):
@@ -542,7 +555,7 @@ def test_convexified_hessian_matches_the_full_eigendecomposition():
         H = (V * w) @ V.T if k % 2 else X + X.T
         w, V = np.linalg.eigh(H)
         floor = MIN_CURVATURE * max(np.abs(H).sum(axis=1).max(), 1.0)
-        reference = (V * np.maximum(np.abs(w), floor)) @ V.T
+        reference = (V * np.maximum(np.where(w < 0, NEGATIVE_CURVATURE * np.abs(w), w), floor)) @ V.T
         np.testing.assert_allclose(_convexify(H), reference, rtol=0, atol=1e-10 * np.abs(reference).max())
     pd = X @ X.T + np.eye(40)
     assert _convexify(pd) is pd

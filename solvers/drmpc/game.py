@@ -61,17 +61,27 @@ class Scenarios:
                          None if self.mu is None else self.mu.copy())
 
     def shifted(self, z: int, N: int) -> Scenarios:
-        """The scenarios (and NLP duals) shifted forward by z steps, tails held."""
+        """The scenarios (and NLP duals) shifted forward by z steps, tails held.
+
+        Attacks that differed only in their first z steps become equal: the copies are dropped
+        (a duplicate constraint only makes the epigraph QPs degenerate and takes a slot)."""
         attacks = [shift(a.reshape(1, N, 2), z).ravel() for a in self.attacks]
+        keep = [j for j, a in enumerate(attacks) if not any(np.array_equal(a, attacks[i]) for i in range(j))]
         states = [shift(x.reshape(1, N, 4), z).ravel() for x in self.states]
+        mu = None if self.mu is None else self.mu.copy()
         duals = self.duals
+        if len(keep) < len(attacks):
+            attacks = [attacks[j] for j in keep]
+            states = [states[j] for j in keep] if states else states
+            mu = None if mu is None else mu[keep]
+            duals = None
         if duals is not None:
             S, lx, lg = duals
             lx = np.r_[shift(lx[:2 * N].reshape(1, N, 2), z).ravel(),
                        shift(lx[2 * N:-1].reshape(S, N, 4), z).ravel(), lx[-1:]]
             lg = np.r_[shift(lg[:4 * N * S].reshape(S, N, 4), z).ravel(), lg[4 * N * S:]]
             duals = (S, lx, lg)
-        return Scenarios(attacks, states, duals, None if self.mu is None else self.mu.copy())
+        return Scenarios(attacks, states, duals, mu)
 
 
 @dataclass(frozen=True, eq=False)
@@ -203,6 +213,11 @@ class _Epigraph:
     dJ_da: np.ndarray
 
 
+#: Costs within this fraction of max(1, |max|) of the largest count as tied (the SQP's accuracy
+#: is 1e-8 of that scale).
+TIE = 1e-7
+
+
 def shift(plan: np.ndarray, z: int) -> np.ndarray:
     """Shift sequences [M, N, d] forward by z steps, holding the last entry."""
     if z <= 0:
@@ -285,14 +300,20 @@ class LocalGame:
             U, Jv, J0 = self._ascent(f, s, np.stack(A, axis=1), e.J, e.dJ_da.T)
             gamma = float(J0.max())
             w = int(np.argmax(Jv))
-            a_best, value = U[:, w].copy(), float(Jv[w])
+            a_top, value, X_best = U[:, w].copy(), float(Jv[w]), None
             if maximiser is not None:
                 a_m, J_m, X_m = maximiser(s, A, J0)
                 if J_m > value:
-                    a_best, value, X_best = a_m, J_m, X_m
+                    a_top, value, X_best = a_m, J_m, X_m
+            a_best, tie = a_top, TIE * max(1.0, abs(value))
+            if value - gamma <= tie:
+                # Nothing beats the scenarios: the active ones tie (exactly, at the epigraph's
+                # optimum), so the worst attack, whose prediction the neighbours see, is the
+                # first of them in scenario order rather than whichever rounding favours.
+                a_best, X_best = A[int(np.flatnonzero(J0 >= value - tie)[0])].copy(), None
             game = GameRecord([a.copy() for a in A], gamma, value, a_best, self.tolerance(gamma))
-            if value > gamma and not any(np.array_equal(a_best, a) for a in A):
-                self._exchange(theta, s, scen, a_best, J0)
+            if value > gamma and not any(np.array_equal(a_top, a) for a in A):
+                self._exchange(theta, s, scen, a_top, J0)
             if game.gap <= game.tolerance:
                 break
         if game is not None and X_best is None and not self.use_sqp:

@@ -56,9 +56,9 @@ scenarios with :math:`\mu_j > 0` need their Hessians evaluated; so the iteration
 converges quadratically near a solution: the Gauss-Newton metric, which ignores the dynamics'
 curvature, converged only linearly, 10-40 iterations, because the scenarios' Hessians differ
 by ~25 % at the paper's attack box).  :math:`H_\mu` is made positive definite if
-needed (eigenvalues replaced by their absolute values, floored at ``MIN_CURVATURE`` times the
-largest: about a quarter of the iterations at the paper's weights, mostly the first of a
-solve).  DAQP (dual active set, CasADi ``conic``) solves the QP; :math:`\tau` gets the negligible weight
+needed (negative eigenvalues replaced by a tenth of their magnitude, ``NEGATIVE_CURVATURE``,
+floored at ``MIN_CURVATURE`` times the largest: 1 % of the iterations at 2 robots, beta 0.5,
+20 % at 6 robots, 90 % at 6 robots, beta 1).  DAQP (dual active set, CasADi ``conic``) solves the QP; :math:`\tau` gets the negligible weight
 ``TAU_WEIGHT`` (DAQP needs a positive definite Hessian).  Backtracking on :math:`\varphi`
 (Armijo with the model's first-order change).  Stop when the model predicts a decrease
 :math:`\le` ``tol`` :math:`\cdot \max(1, |\varphi|)`: s is then stationary for the
@@ -84,6 +84,12 @@ from workbench.model import BufferedFunction
 TAU_WEIGHT = 1e-9
 #: Armijo fraction and smallest step of the backtracking line search.
 ARMIJO, MIN_STEP = 1e-4, 1e-6
+#: A negative eigenvalue of the QP Hessian is replaced by this fraction of its magnitude.
+#: Mirroring it (fraction 1) makes the model as curved upwards as the function is curved
+#: downwards, so steps along concave directions come out too short: measured at 6 robots,
+#: beta 1, 9.8 SQP iterations per solve on average (p90 18, tails to the limit) against 7.5
+#: (p90 12) with 0.1, and lower scenario maxima at exit.
+NEGATIVE_CURVATURE = 0.1
 #: Smallest eigenvalue of the convexified QP Hessian relative to its largest.
 MIN_CURVATURE = 1e-8
 
@@ -776,9 +782,9 @@ class SQPSolution:
 
 
 def _convexify(H: np.ndarray) -> np.ndarray:
-    r"""H itself if positive definite, else H with its eigenvalues below the floor replaced by
-    their absolute values, floored at ``MIN_CURVATURE`` times :math:`\|H\|_\infty` (an upper
-    bound of the largest; this module's docstring)."""
+    r"""H itself if positive definite; else H with each eigenvalue below the floor replaced by
+    ``NEGATIVE_CURVATURE`` times its magnitude, floored at ``MIN_CURVATURE`` times
+    :math:`\|H\|_\infty` (an upper bound of the largest; this module's docstring)."""
     # LAPACK directly: numpy.linalg's wrappers cost ~2x the 41 x 41 factorisation here.  Tried:
     # a shift ladder H + sigma I (cheaper per call) needed 1.5x the SQP iterations.
     _, info = lapack.dpotrf(H, lower=1, clean=0, overwrite_a=0)
@@ -786,11 +792,11 @@ def _convexify(H: np.ndarray) -> np.ndarray:
         return H
     scale = max(float(np.abs(H).sum(axis=1).max()), 1.0)
     floor = MIN_CURVATURE * scale
-    # Only the eigenpairs below the floor (typically one, 2-4 % of the largest in magnitude):
-    # ~3x cheaper than the full decomposition, and the same matrix.
+    # Only the eigenpairs below the floor (typically one to three, 2-40 % of the largest in
+    # magnitude): ~3x cheaper than the full decomposition, and the same matrix.
     w, V, found, _, info = lapack.dsyevx(H, compute_v=1, range="V", vl=-2.0 * scale, vu=floor, lower=1)
     if info != 0:
         w, V = np.linalg.eigh(H)
         found = int(np.sum(w < floor))
     w, V = w[:found], V[:, :found]
-    return H + (V * (np.maximum(np.abs(w), floor) - w)) @ V.T
+    return H + (V * (np.maximum(NEGATIVE_CURVATURE * np.abs(w), floor) - w)) @ V.T
