@@ -170,7 +170,7 @@ class DRMPCController(Controller):
 
     def __init__(self, *, method: str = "scenario", solver: str = "auto", kernel: str = "auto", rounds: int = 1,
                  scenarios: int | None = None, refinements: int = 8, game_iterations: int = 20,
-                 best_responses: int = 3, ascent_starts: int = 8, ascent_steps: int = 8, gap_tol: float = 1e-6,
+                 best_responses: int = 3, ascent_starts: int = 8, ascent_steps: int = 12, gap_tol: float = 1e-6,
                  gap_rtol: float = 1e-2, max_iter: int = 100, tol: float = 1e-8, ipopt_options: dict | None = None,
                  sqp_options: dict | None = None, model: str = "nonlinear", warm_start: bool = True):
         super().__init__()
