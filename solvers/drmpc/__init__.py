@@ -111,9 +111,28 @@ handles that, sqpmethod with qrqp/OSQP failed or stalled on them, also with
 ``"ipopt"`` use one plugin for all NLPs.  The exchange method always uses the NLPs (``"auto"``
 = ``"nlp"`` there).  Options: ``ipopt_options``, ``sqp_options``, ``max_iter``, ``tol``.
 
-Measured
---------
-Filled in from the measurements of issue 13 (see the controller's defaults).
+Measured (issue 13; paper weights, 2-core machine shared with other jobs)
+-------------------------------------------------------------------------
+*Convergence* (``workbench run --controller drmpc --robots M --beta B --attack A --duration 10
+--seed 7``, M = 2, 4, 6, B = 0.5, 1, A = the linear and a learned attack): unconverged fraction
+0 at beta 0.5 and 0-1.0 % at beta 1 (the previous defaults, one scenario pair per step and a
+single-start local check: 40-98 %).  The check is itself local; an independent one (256 random
+corners, 40 ascent iterations, then single-coordinate flips) over the first 3 s of the same
+runs, the hardest part, finds at most 2.8 % of the solves above tolerance (false
+convergences at most 1.7 %, at beta 1, 4-6 robots), against 92-100 % for the previous
+defaults, whose median true gap there was 35-230 % of the guaranteed value.
+
+*Speed* (``workbench bench --robots 2,6 --backends drmpc --repeats 20``, 10 runs alternating
+with the previous defaults, medians of the run medians): at beta 0.5, 2.3 ms per robot per step
+at 2 robots and 3.7 at 6 (previous: 1.9 and 2.5); at beta 1 (``--beta 1``, 6 runs), 6.1 and
+14.1 (previous: 3.5 and 3.1): at beta 1 the game needs more exchange rounds (p90 3-5) and the
+SQP meets negative curvature in 90 % of its iterations at 6 robots.
+
+*What it says about the game.*  At beta 1 the local min-max value is reached with 3-5 active
+attack scenarios and no saddle point; solving it honestly (one seed per cell) lowers the
+realised cost J_c by 8-47 % against the previous defaults in all twelve cells, lowers the IAE
+at beta 1 (by 5-34 %) and raises it in five of six cells at beta 0.5 (by 11-39 %): a min-max
+defence hedges attacks that the paper's linear and learned attackers do not make.
 """
 
 from __future__ import annotations

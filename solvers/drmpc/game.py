@@ -288,7 +288,6 @@ class LocalGame:
         attack and its cost, that competes with the ascent.  Returns ``(s, a*, X*, scenarios,
         rounds, GameRecord or None)``; X* is None on the SQP path (the caller rolls out).
         """
-        cfg, N = self.cfg, self.N
         f = self._first_order(theta)
         game, a_best, X_best, rounds = None, None, None, 0
         for rounds in range(1, refinements + 2):
@@ -580,7 +579,10 @@ class LocalGame:
                 a_best = U[:, w].copy() if Jv[w] > -f_a else a
                 game = GameRecord([a.copy()], f_s, value, a_best, self.tolerance(f_s))
                 if game.gap <= game.tolerance:
-                    return self._finish(theta, tally, s, a, X, duals, Scenarios(A, XA, scen.duals), rounds, game, warm)
+                    if a_best is not a:
+                        X = np.asarray(loc.rollout(s, a_best, theta))[:, 1:].T.ravel()
+                    return self._finish(theta, tally, s, a_best, X, duals, Scenarios(A, XA, scen.duals), rounds, game,
+                                        warm)
                 A, XA = (A + [a])[-cfg.scenarios:], (XA + [X])[-cfg.scenarios:]
                 if not np.array_equal(a_best, a):
                     Xb = np.asarray(loc.rollout(s, a_best, theta))[:, 1:].T.ravel()
