@@ -270,8 +270,8 @@ def sources() -> dict:
                                          timeout=10).stdout.strip()
     except (OSError, subprocess.SubprocessError):
         out["git_head"] = ""
-    for path in sorted((root / "solvers").glob("*.py")):
-        out[f"solvers/{path.name}"] = hashlib.sha256(path.read_bytes()).hexdigest()[:12]
+    for path in sorted((root / "solvers").rglob("*.py")):  # back-ends may be packages (solvers/drmpc/)
+        out[str(path.relative_to(root))] = hashlib.sha256(path.read_bytes()).hexdigest()[:12]
     return out
 
 

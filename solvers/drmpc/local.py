@@ -201,7 +201,7 @@ class LocalProblem:
         needs it, and its kernel costs a compile the first time on a machine)."""
         if self._sqp is None:
             dyn, k, pw, lay, dt, Q, R_s, R_a, kernel = self._sqp_parts
-            # One RK4 step and its first and second derivatives (solvers/drmpc_sqp.py compiles
+            # One RK4 step and its first and second derivatives (solvers/drmpc/sqp.py compiles
             # them to C with its recursions when it can).
             xs, v1 = ca.SX.sym("x", 4), ca.SX.sym("v", 2)
             nb0s, nb1s, ps = ca.SX.sym("nb0", 4 * k), ca.SX.sym("nb1", 4 * k), ca.SX.sym("p", pw)

@@ -169,7 +169,7 @@ class DenseQP:
 
 _EVAL_C = r"""
 /* J, predictions, gradients and exact condensed Hessians of S attack scenarios in one call
-   (solvers/drmpc_sqp.py, ScenarioModel; its numpy/CasADi path is the reference).  The RK4 step
+   (solvers/drmpc/sqp.py, ScenarioModel; its numpy/CasADi path is the reference).  The RK4 step
    and its derivatives are the CasADi-generated drmpc_step0/1/2 above (same SX expressions as
    the reference); only the recursions are written here.
    Layouts (C order): s [2N]; A [S, 2N]; x0 [4]; nb [N+1, K4]; par [N, NP]; P, P2 = P + P^T [4, 4];
