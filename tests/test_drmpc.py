@@ -4,6 +4,8 @@ a known solution, closed-loop convergence, attacked runs and solver-failure hand
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -111,7 +113,9 @@ def test_formation_reaches_reference_without_attack(robots):
     assert np.abs(traj.x[0]).max() > 0.1
     assert np.abs(traj.x[-1]).max() < 0.02
     s = c.summary()
-    assert s["solver_failures"] == 0 and s["attacked_solves"] == 0 and s["unconverged_fraction"] == 0.0
+    assert s["solver_failures"] == 0 and s["attacked_solves"] == 0
+    # Nothing was attacked, so solve quality under attack is undefined (an empty cell), not 0.
+    assert all(math.isnan(s[k]) for k in ("unconverged_fraction", "ascent_gap_median", "ascent_gap_max"))
 
 
 @pytest.mark.parametrize("options", [{}, {"method": "exchange", "scenarios": 2, "game_iterations": 4}])
@@ -574,3 +578,16 @@ def test_sqp_warm_multipliers_reach_the_same_defence():
     warm = loc.sqp.solve(np.zeros(2 * N), A, theta, lb, ub, max_iter=100, tol=1e-10, mu0=cold.mu)
     assert cold.ok and warm.ok and np.isclose(cold.mu.sum(), 1.0)
     assert warm.J.max() == pytest.approx(cold.J.max(), rel=1e-7)
+
+
+def test_run_counters_do_not_carry_over_between_runs():
+    """The QP solvers are cached per thread and shape; a run's summary must count its own
+    fallbacks only, so that a cell's numbers do not depend on what its worker ran before."""
+    p = Problem(robots=2, timing=Timing(duration=0.5), attack=AttackSpec(model="linear", probability=1.0))
+    summaries = []
+    for _ in range(3):
+        c = make_controller("drmpc")
+        simulate(p, c, np.random.default_rng(5))
+        summaries.append(c.summary())
+    for key in ("qp_fallbacks", "solver_failures", "attacked_solves", "unconverged_fraction"):
+        assert summaries[0][key] == summaries[1][key] == summaries[2][key], key

@@ -324,6 +324,9 @@ def test_dslc_does_not_learn_a_more_robust_policy_than_drhrl_from_nominal(tmp_pa
     for beta in (0.5, 1.0):
         dslc, drhrl, frozen = (iae[(f"{c}-nominal", beta)] for c in ("dslc", "drhrl", "frozen"))
         assert np.isfinite(dslc).all() and np.isfinite(drhrl).all()
+        # Not the same learner: a DSLC whose attacker term were lost would equal DRHRL exactly
+        # and pass the "no difference" check below trivially.
+        assert not np.array_equal(dslc, drhrl), beta
         mean, half = _paired_ci(dslc, drhrl)
         assert abs(mean) <= half, (beta, mean, half)
         assert dslc.mean() > frozen.mean() and drhrl.mean() > frozen.mean(), beta
@@ -342,6 +345,7 @@ def test_with_a_learning_critic_drhrl_beats_lqr_and_dslc_fails_at_the_papers_wei
 
     drhrl, lqr = mean_ci(iae[("drhrl-nominal", 0.5)]), mean_ci(iae[("lqr", 0.5)])
     assert drhrl[0] + drhrl[1] < lqr[0] - lqr[1], (drhrl, lqr)
+    assert not np.array_equal(iae[("dslc-nominal", 0.5)], iae[("drhrl-nominal", 0.5)])
     mean, half = _paired_ci(iae[("dslc-nominal", 0.5)], iae[("drhrl-nominal", 0.5)])
     assert abs(mean) <= half
     assert np.isinf(iae[("dslc-nominal", 1.0)]).sum() >= 3 and np.isfinite(iae[("drhrl-nominal", 1.0)]).all()

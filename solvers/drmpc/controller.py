@@ -103,8 +103,9 @@ class DRMPCController(Controller):
     The defaults are the settings every study uses; they were chosen so that at the paper's
     weights at least 95 % of attacked solves converge (the multi-start ascent finds no attack
     beating the defence's guaranteed value by more than the tolerance) at beta 0.5 and 1 on
-    2-6 robots under the linear and the learned attack, within the speed goal of 5 ms per
-    robot per step (package docstring, "Measured").
+    2-6 robots under the linear and the learned attack.  They meet the speed goal of 5 ms per
+    robot per step at beta 0.5 and miss it at beta 1 (6.1 ms at 2 robots, 14.1 ms at 6), where
+    the game has the most active scenarios (package docstring, "Measured").
 
     Parameters
     ----------
@@ -221,6 +222,9 @@ class DRMPCController(Controller):
         self.box_a = np.tile(box_a, N)
         self.rng = rng
         self.game = LocalGame(self.local, cfg, self.bounds_s, self.bounds_a, rng)
+        # The QP solvers live on the cached local problem, shared by every run of this shape in
+        # the thread: count this run's fallbacks from here, not the process's.
+        self._fallbacks_at_reset = self._qp_fallbacks()
         self.us = np.zeros((m, N, 2))
         self.ua = np.zeros((m, N, 2))
         # NLP warm start: bound multipliers of the inputs [M, N, 2] and multipliers of the
@@ -361,9 +365,10 @@ class DRMPCController(Controller):
         """Per-run statistics.
 
         ``attacked_solves`` counts the attacked local solves; ``unconverged_fraction`` (0 to 1)
-        is the fraction of them that are unconverged (0 when there are none);
-        ``ascent_gap_median`` / ``_max`` and ``ascent_gap_rel_median`` / ``_max`` (gap over
-        :math:`\\gamma`) summarise their ascent gaps (0 when there are none).  The gap is found
+        is the fraction of them that are unconverged; ``ascent_gap_median`` / ``_max`` and
+        ``ascent_gap_rel_median`` / ``_max`` (gap over :math:`\\gamma`) summarise their ascent
+        gaps.  Each is NaN (undefined, an empty cell in runs.csv) when there was nothing to
+        measure: no attacked solve, or no finite gap.  The gap is found
         by a local (multi-start) ascent, so it is a lower bound on the true gap.
         """
         h = self.history()
@@ -380,11 +385,11 @@ class DRMPCController(Controller):
         return {
             "solver_failures": float(h["failed"].sum()),
             "attacked_solves": float(n_att),
-            "unconverged_fraction": float(h["unconverged"].ravel()[attacked].mean()) if n_att else 0.0,
-            "ascent_gap_median": float(np.median(gaps[finite])) if finite.any() else 0.0,
-            "ascent_gap_max": float(gaps[finite].max()) if finite.any() else 0.0,
-            "ascent_gap_rel_median": float(np.median(rel)) if finite.any() else 0.0,
-            "ascent_gap_rel_max": float(rel.max()) if finite.any() else 0.0,
+            "unconverged_fraction": float(h["unconverged"].ravel()[attacked].mean()) if n_att else math.nan,
+            "ascent_gap_median": float(np.median(gaps[finite])) if finite.any() else math.nan,
+            "ascent_gap_max": float(gaps[finite].max()) if finite.any() else math.nan,
+            "ascent_gap_rel_median": float(np.median(rel)) if finite.any() else math.nan,
+            "ascent_gap_rel_max": float(rel.max()) if finite.any() else math.nan,
             "solve_ms_median": float(np.median(ms)),
             "solve_ms_p90": float(np.percentile(ms, 90)),
             "ipopt_iter_median": float(np.median(it)),
@@ -392,9 +397,14 @@ class DRMPCController(Controller):
             "game_rounds_median": float(np.median(h["game_rounds"])),
             "game_rounds_p90": float(np.percentile(h["game_rounds"], 90)),
             "epigraph_residual_max": float(h["epigraph_residual"].max()),
-            "qp_fallbacks": float(sum(q.fallbacks for q in self.local.sqp._qp.values()))
-            if self.local is not None and self.local.has_sqp else 0.0,
+            "qp_fallbacks": float(self._qp_fallbacks() - self._fallbacks_at_reset),
         }
+
+    def _qp_fallbacks(self) -> int:
+        """QRQP re-solves so far by the QP solvers of the (cached, shared) local problem."""
+        if self.local is None or not self.local.has_sqp:
+            return 0
+        return sum(q.fallbacks for q in self.local.sqp._qp.values())
 
     def manifest(self) -> dict:
         cfg = self.settings
