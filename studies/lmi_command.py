@@ -1,16 +1,20 @@
-"""``workbench lmi``: synthesise the terminal penalty (eq. Lyapunov-equation) by LMI.
+"""``workbench lmi``: synthesise and check the terminal penalty by LMI.
 
-One beta writes a JSON file with P_i, K_s, K_a, Gamma_i, tau_P, the independent residuals,
-``feasible`` and ``reason``; a range ``start:stop:step`` sweeps beta and writes a CSV with
-columns beta, feasible, reason, min_eig_P, lmi_max_eig, solve_ms.  The exit code is 0 whenever
-it ran (feasible or not) and 2 for bad input; everything is validated before anything is
-written, and files are written atomically.
+One beta writes a JSON file with P_i, K_s, K_a, Gamma_i (continuous only), tau_P, the
+recomputed residuals, the sampled-plant checks (``mean_square_radius``, ``mc_decay_rate`` and
+its interval, ``closed_loop_*``), ``inequality_holds``, ``feasible`` and ``reason``; a range
+``start:stop:step`` sweeps beta and writes a CSV with one row per beta (:data:`CSV_COLUMNS`).
+``--formulation mean-square`` (default) certifies the sampled plant; ``continuous`` is the
+paper's inequality.  The exit code is 0 whenever it ran (feasible or not) and 2 for bad input;
+everything is validated before anything is written, files are written atomically, and the
+JSON is strict (non-finite numbers are written as null).
 """
 
 from __future__ import annotations
 
 import csv
 import io
+import json
 import math
 from dataclasses import replace
 
@@ -21,11 +25,17 @@ from workbench.errors import ConfigError
 
 from . import options as O
 
+#: Columns of the sweep CSV, in order.
+CSV_COLUMNS = ("beta", "formulation", "structure", "feasible", "inequality_holds", "reason", "min_eig_P",
+               "lmi_max_eig", "tau", "mean_square_radius", "mc_decay_rate", "mc_decay_low", "mc_decay_high",
+               "closed_loop_ok", "closed_loop_rate", "solve_ms")
+
 
 def parse_range(text: str, field: str) -> list[float]:
     """A float ``"0.1"`` or an inclusive range ``"start:stop:step"`` -> the list of values
     (see :func:`studies.options.parse_values`; a comma list is accepted too)."""
     return list(O.parse_values(text, field))
+
 
 def _lmi_options(func):
     """The shared problem options, with --beta taking a float or a range."""
@@ -38,20 +48,25 @@ def _lmi_options(func):
 
 @click.command()
 @_lmi_options
+@click.option("--formulation", type=click.Choice(["mean-square", "continuous"]), default="mean-square",
+              show_default=True,
+              help="mean-square: the sampled plant (beta_t held over each step, worst-case attacker); "
+                   "continuous: the paper's inequality (attack replaced by its mean).")
 @click.option("--structure", type=click.Choice(["block", "full"]), default="block", show_default=True,
               help="block: distributed certificate (block-diagonal P, graph-structured K); full: centralised.")
 @click.option("--attacker", type=click.Choice(["worst", "fixed"]), default="worst", show_default=True,
-              help="worst: the game's maximising K_a; fixed: the configured attack.gain (labelled, not worst case).")
+              help="worst: the worst case over every attack; fixed: the configured attack.gain (labelled, not worst case).")
 @click.option("--margin", type=float, default=None, help="tau used inside the SDP (default 1e-2).")
 @click.option("--out", required=True, type=click.Path(dir_okay=False), help="Output .json (one beta) or .csv (sweep).")
 @click.option("--quiet", is_flag=True, help="No summary on stdout.")
-def lmi(beta_text, structure, attacker, margin, out, quiet, config_path, **flags):
-    """Synthesise P_i, K_s, K_a, Gamma_i, tau_P of the terminal-penalty inequality (LMI, cvxpy +
-    CLARABEL) and check them independently of the solver."""
+def lmi(beta_text, formulation, structure, attacker, margin, out, quiet, config_path, **flags):
+    """Synthesise P_i, K_s, K_a of the terminal-penalty condition (LMI, cvxpy + Clarabel) and check
+    them without trusting the solver (recomputed inequality, mean-square radius of the sampled
+    loop, Monte Carlo, a nonlinear closed-loop run)."""
     from pathlib import Path
 
     from workbench import terminal_penalty as tp
-    from workbench.io import atomic_write_json, atomic_write_text
+    from workbench.io import atomic_write_text
 
     betas = None if beta_text is None else parse_range(beta_text, "--beta")
     if betas is not None and any(not 0.0 <= b <= 1.0 for b in betas):
@@ -70,55 +85,80 @@ def lmi(beta_text, structure, attacker, margin, out, quiet, config_path, **flags
     if out_path.is_dir():
         raise ConfigError("--out", f"{out_path} is a directory")
     base = cfg.problem
+    tp.check_route(base.robots, structure=structure, formulation=formulation, attacker=attacker)
     problems = [base] if betas is None else [base.replace(attack=replace(base.attack, probability=b)) for b in betas]
-    kw = {"structure": structure, "attacker": attacker, "margin": tp.MARGIN if margin is None else margin}
+    kw = {"formulation": formulation, "structure": structure, "attacker": attacker,
+          "margin": tp.MARGIN if margin is None else margin}
 
     results = [(p, tp.synthesise_problem(p, **kw)) for p in problems]
     if sweep:
         buf = io.StringIO()
         w = csv.writer(buf, lineterminator="\n")
-        w.writerow(["beta", "feasible", "reason", "min_eig_P", "lmi_max_eig", "solve_ms"])
+        w.writerow(CSV_COLUMNS)
         for b, (_, s) in zip(betas, results):
-            w.writerow([f"{b:.12g}", s.feasible, s.reason, _num(s.residuals.get("min_eig_P")),
-                        _num(s.residuals.get("lmi_max_eig")), f"{s.solve_ms:.4g}"])
+            w.writerow([_cell(v) for v in _row(b, s)])
         atomic_write_text(out_path, buf.getvalue())
         if not quiet:
             click.echo(f"lmi sweep: task {base.task.kind}, M = {base.robots}, preset {base.costs.preset}, "
-                       f"{structure} structure, {results[0][1].attacker}")
-            click.echo(f"{'beta':>6}  {'feasible':>8}  {'min eig P':>10}  {'lmi max eig':>11}  {'ms':>7}  reason")
+                       f"{formulation} formulation, {structure} structure, {results[0][1].attacker}")
+            click.echo(f"{'beta':>6}  {'feasible':>8}  {'holds':>5}  {'rho_ms':>8}  {'min eig P':>10}  {'ms':>7}  reason")
             for b, (_, s) in zip(betas, results):
-                click.echo(f"{b:6.3g}  {str(s.feasible):>8}  {_num(s.residuals.get('min_eig_P')):>10}  "
-                           f"{_num(s.residuals.get('lmi_max_eig')):>11}  {s.solve_ms:7.0f}  {_short(s.reason)}")
+                click.echo(f"{b:6.3g}  {str(s.feasible):>8}  {str(s.inequality_holds):>5}  "
+                           f"{_num(s.checks.get('mean_square_radius')):>8}  {_num(s.residuals.get('min_eig_P')):>10}  "
+                           f"{s.solve_ms:7.0f}  {_short(s.reason)}")
             click.echo(f"-> {out_path}")
         return
     p, s = results[0]
     doc = {"command": "lmi", "task": p.task.kind, "robots": p.robots, "preset": p.costs.preset,
-           "beta": p.beta, "structure": structure, "attacker": s.attacker, "margin": kw["margin"],
-           "feasible": s.feasible, "reason": s.reason, "status": s.status, "solve_ms": s.solve_ms,
+           "beta": p.beta, "formulation": formulation, "structure": structure, "attacker": s.attacker,
+           "margin": kw["margin"], "step": p.timing.control_interval, "feasible": s.feasible,
+           "inequality_holds": s.inequality_holds, "reason": s.reason, "status": s.status, "solve_ms": s.solve_ms,
            "tau": s.tau, "P": s.P, "K_s": s.K_s, "K_a": s.K_a, "Gamma": s.Gamma, "residuals": s.residuals,
-           "R_s": p.costs.R_s, "R_a": p.costs.R_a, "Q_block": p.costs.Q_block}
+           "checks": s.checks, "R_s": p.costs.R_s, "R_a": p.costs.R_a, "Q_block": p.costs.Q_block}
     if structure == "full" and s.P_global is not None:
         doc["P_global"] = s.P_global
         doc["K_s_global"] = s.K_s_global
-    doc = _finite(doc)
-    atomic_write_json(out_path, doc)
+    atomic_write_text(out_path, json.dumps(strict(doc), indent=2, sort_keys=True, allow_nan=False) + "\n")
     if not quiet:
-        r = s.residuals
+        r, c = s.residuals, s.checks
         click.echo(f"lmi: task {p.task.kind}, M = {p.robots}, preset {p.costs.preset} (R_s = {tp._fmt(p.costs.R_s)}, "
-                   f"R_a = {tp._fmt(p.costs.R_a)}), beta = {_betas(p.beta)}, {structure} structure, {s.attacker}")
-        click.echo(f"  feasible: {s.feasible}   status: {s.status}   solve {s.solve_ms:.0f} ms")
+                   f"R_a = {tp._fmt(p.costs.R_a)}), beta = {_betas(p.beta)}, {formulation} formulation, "
+                   f"{structure} structure, {s.attacker}")
+        click.echo(f"  feasible: {s.feasible}   inequality holds: {s.inequality_holds}   status: {s.status}   "
+                   f"solve {s.solve_ms:.0f} ms")
         if s.reason:
             click.echo(f"  reason: {s.reason}")
         if r:
-            click.echo(f"  tau_P {s.tau:.3g}   lambda_max(team LHS + tau D) {_num(r.get('lmi_max_eig'))}   "
-                       f"lambda_max(sum Gamma) {_num(r.get('sum_gamma_max_eig'))}")
-            click.echo(f"  min eig P {_num(r.get('min_eig_P'))}   min eig Q* {_num(r.get('min_eig_Qstar'))}   "
-                       f"closed-loop abscissa {_num(r.get('spectral_abscissa'))}")
+            click.echo(f"  tau_P {s.tau:.3g}   lambda_max(inequality) {_num(r.get('lmi_max_eig'))}   "
+                       f"min eig P {_num(r.get('min_eig_P'))}")
+        if c:
+            click.echo(f"  sampled loop: mean-square radius {_num(c.get('mean_square_radius'))}   Monte Carlo "
+                       f"{_num(c.get('mc_decay_rate'))} [{_num(c.get('mc_decay_low'))}, {_num(c.get('mc_decay_high'))}]"
+                       f"   closed loop {_num(c.get('closed_loop_rate'))} per step (ok: {c.get('closed_loop_ok')})")
         click.echo(f"-> {out_path}")
 
 
+def _row(beta, s) -> list:
+    r, c = s.residuals, s.checks
+    return [beta, s.formulation, s.structure, s.feasible, s.inequality_holds, s.reason, r.get("min_eig_P"),
+            r.get("lmi_max_eig"), s.tau, c.get("mean_square_radius"), c.get("mc_decay_rate"), c.get("mc_decay_low"),
+            c.get("mc_decay_high"), c.get("closed_loop_ok"), c.get("closed_loop_rate"), s.solve_ms]
+
+
+def _cell(v) -> str:
+    """A CSV cell: booleans as True/False, floats to 12 significant digits, missing or non-finite empty."""
+    if v is None:
+        return ""
+    if isinstance(v, (bool, np.bool_)):
+        return str(bool(v))
+    if isinstance(v, (float, np.floating, int, np.integer)):
+        v = float(v)
+        return f"{v:.12g}" if math.isfinite(v) else ""
+    return str(v)
+
+
 def _num(v) -> str:
-    return "" if v is None or not np.isfinite(v) else f"{v:.6g}"
+    return "" if v is None or isinstance(v, (bool, np.bool_)) or not np.isfinite(v) else f"{v:.6g}"
 
 
 def _short(text: str, n: int = 70) -> str:
@@ -130,14 +170,20 @@ def _betas(beta) -> str:
     return f"{b[0]:.3g}" if b.size == 1 else "[" + ", ".join(f"{x:.3g}" for x in beta) + "]"
 
 
-def _finite(obj):
-    """NaN -> None so that the JSON is standard."""
+def strict(obj):
+    """A copy of ``obj`` that strict JSON accepts: numpy arrays and scalars to Python, numpy
+    booleans to bool, NaN and +-inf to None (``json.dumps(..., allow_nan=False)`` then cannot fail)."""
     if isinstance(obj, dict):
-        return {k: _finite(v) for k, v in obj.items()}
+        return {str(k): strict(v) for k, v in obj.items()}
     if isinstance(obj, np.ndarray):
-        return _finite(obj.tolist())
+        return strict(obj.tolist())
     if isinstance(obj, (list, tuple)):
-        return [_finite(v) for v in obj]
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
+        return [strict(v) for v in obj]
+    if isinstance(obj, (bool, np.bool_)):
+        return bool(obj)
+    if isinstance(obj, (np.integer,)):
+        return int(obj)
+    if isinstance(obj, (float, np.floating)):
+        v = float(obj)
+        return v if math.isfinite(v) else None
     return obj

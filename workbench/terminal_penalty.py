@@ -1,127 +1,57 @@
 r"""Terminal penalties P_i by LMI synthesis: one source for every back-end, cached per problem.
 
-The paper's terminal-penalty condition (eq. ``Lyapunov-equation``) asks, for every robot i,
-for P_i > 0, gains K_{N_s,i}, K_{N_a,i} acting on the padded neighbourhood state x_{N_i},
-matrices Gamma_{N_i} with sum_i Gamma_{N_i} <= 0, and tau_P > 0 with
+:func:`terminal_penalty` (called in every back-end's ``reset``) returns P_i [M, 4, 4] in the
+units of the back-ends' horizon cost J_i (the stage cost integrated over time), the defence and
+worst-case attack gains K_s, K_a [M, 2, n] on x_{N_i} that the certificate holds for, whether
+it holds, and why not.  Two formulations (``workbench lmi --formulation``):
 
-.. math::
+``mean-square`` (default)
+    The condition for the **sampled** plant: zero-order hold over the control interval T, the
+    activation beta_{t,i} ~ Bernoulli(beta_i) drawn once per step, independent across robots,
+    the worst-case (full-information) attacker, E[V(x_{k+1})] - V(x_k) <= -(stage cost over the
+    step), block-diagonal P.  Derived step by step in :mod:`workbench.certificates.mean_square`.
+``continuous``
+    The paper's inequality (eq. ``Lyapunov-equation``), the attack replaced by its mean
+    beta K_a (:mod:`workbench.certificates.continuous`).  Kept for comparison: the sampled
+    plant can contradict it (at the paper's beta = 0.1, 2 robots, the mean-square radius of its
+    sampled loop is 1.32 >= 1).
 
-    L_i := \operatorname{sym}\big(T_i^\top P_i (A_{N_i} + B_i K_{s,i} + \beta_i B_i K_{a,i})\big)
-           + Q_i^* \;\le\; -\tau_P I + \Gamma_{N_i},
-    \qquad Q_i^* = Q_i + K_{s,i}^\top R_s K_{s,i} - \beta_i K_{a,i}^\top R_a K_{a,i},
+Every result is re-checked without trusting the solver (:mod:`workbench.certificates.checks`):
+the inequality recomputed from the returned matrices, the spectral radius of the sampled
+loop's second-moment operator (``mean_square_radius``, required < 1), a Monte-Carlo estimate
+of its decay (``mc_decay_rate``) and a short run of the nonlinear plant with u_s = K_s x_{N_i}
+(``closed_loop_*``).  ``feasible`` is True only when all of them pass.
 
-where sym(M) = M + M^T (the paper's ``2 T' P B K`` read as a quadratic form), T_i = [I_4, 0] the
-selection x_i = T_i x_{N_i}, A_{N_i} [4, n] and B_i [4, 2] the linearisation at the origin
-(``problem.linearise(0)``).  **Expectation over the Bernoulli activation**: the paper's
-inequality weights the attack by beta_i; this is the expected generator of x'Px under
-u = u_s + beta_t u_a with E[beta_t] = beta_i (exact, since the derivative is linear in
-beta_t), and E[beta_t |u_a|^2_{R_a}] = beta_i |u_a|^2_{R_a}.  We use exactly that.
-
-Global form
------------
-Let E_i be the selection x_{N_i} = E_i x of the stacked team state x [4M] (zero rows on
-padding slots), S_i = T_i E_i, A the stacked linearisation (block row i = A_{N_i} E_i),
-B = blockdiag(B_i), P = blockdiag(P_i), K_s, K_a the stacked gains (block row i =
-K_{s,i} E_i).  Since sum_i S_i^T P_i S_i = P,
-
-.. math::
-
-    G := \sum_i E_i^\top L_i E_i = \operatorname{sym}\big(P(A + B K_s + B \beta K_a)\big)
-         + \bar Q + K_s^\top \bar R_s K_s - K_a^\top \beta \bar R_a K_a,
-
-with \bar Q = sum_i E_i^T Q_i E_i = blockdiag(d_j Q_block) (d_j = 1 + number of robots that
-listen to robot j), \bar R = blockdiag(R), beta = blockdiag(beta_i I_2), and the lifted
-margin sum_i E_i^T (tau I) E_i = tau D, D = blockdiag(d_j I_4).  The team condition is
-G + tau D <= 0.  The split is then **by construction**: Gamma_{N_i} := L_i + tau_P I, so the
-local inequality holds with equality and sum_i E_i^T Gamma_{N_i} E_i = G + tau_P D <= 0.
-
-The worst-case attacker
------------------------
-The attack enters G through beta (sym(P B K_a) - K_a' R_a K_a), a concave quadratic in K_a
-maximised by K_a = \bar R_a^{-1} B^T P (the game's best response, block diagonal, so robot i's
-attacker acts on x_i only: K_{a,i} = [R_a^{-1} B_i^T P_i, 0]).  Substituting the maximiser,
-
-.. math::
-
-    \operatorname{sym}(P(A + B K_s)) + \bar Q + \tau D + K_s^\top \bar R_s K_s
-    + P B \beta \bar R_a^{-1} B^\top P \le 0 .
-
-This is the certificate against the attacker the game implies, not against a weak one
-(K_a -> 0 would make Q^* trivially positive and certify nothing).  With unstructured K_s the
-minimising defence is K_s = -\bar R_s^{-1} B^T P and the condition becomes the game Riccati
-inequality A'P + PA + Q - P B (R_s^{-1} - beta R_a^{-1}) B' P <= -tau D (model.md).
-
-Convex formulation (Conte et al. 2016 change of variables)
-----------------------------------------------------------
-Following Conte, Jones, Morari and Zeilinger (2016), "Distributed synthesis and stability of
-cooperative distributed model predictive control for linear systems", take
-X = P^{-1} = blockdiag(X_i) and Y_s = K_s X with the sparsity of the graph (block (i, j)
-free only for j in {i} U N_i).  Because X is block diagonal, K_s = Y_s X^{-1} has the same
-sparsity: robot i's defence acts only on x_{N_i}.  Congruence with X turns the condition into
-
-.. math::
-
-    \begin{bmatrix}
-      AX + XA^\top + BY_s + Y_s^\top B^\top + B \beta \bar R_a^{-1} B^\top & X \bar Q_\tau^{1/2} & Y_s^\top \\
-      \bar Q_\tau^{1/2} X & -I & 0 \\
-      Y_s & 0 & -\bar R_s^{-1}
-    \end{bmatrix} \preceq 0,
-    \qquad \bar Q_\tau = \bar Q + \tau D,
-
-(Schur complement), an LMI in (X, Y_s): the worst-case attack term P B beta R_a^{-1} B' P
-becomes the constant B beta R_a^{-1} B' after congruence.  We maximise trace(X), i.e. seek the
-smallest certified P.  The reported gains are the saddle point of the left-hand side for the
-certified P: K_s = -\bar R_s^{-1} B^T P (the defender's best response; it minimises the
-left-hand side over *all* K_s, so the inequality holds for it whenever it holds for the SDP's
-Y_s X^{-1}, and because P and B are block diagonal it acts on x_i only, inside the graph
-structure) and K_a = \bar R_a^{-1} B^T P.  With them Q_i^* = Q_i + P_i B_i N_i B_i^T P_i
-(own block), N_i = R_s^{-1} - beta_i R_a^{-1}, positive definite exactly when N_i is.  The
-SDP's own structured gain Y_s X^{-1} is kept (``Synthesis.K_s_global``) and checked as well.
-tau = ``margin`` is fixed in the SDP; the reported tau_P is half the
-largest margin the returned matrices admit a posteriori, so the certificate has slack.
-
-Why the Riccati solution is comparable: the feasible set {P : Riccati inequality <= 0} has the
-stabilising solution P_+ of the game Riccati equation (with Q_tau) as its least element, so
-{X} has X_+ = P_+^{-1} as its greatest element.  With ``structure="full"`` (dense X and Y: the
-centralised linearisation) max trace(X) therefore returns X = P_+^{-1}: **the comparable
-quantity is X = P^{-1}**, compared to scipy's ``solve_continuous_are`` (tests, to 1e-6).  With
-the block-diagonal structure X <= P_+^{-1} (the distributed certificate is more conservative).
-
-A fixed attacker (``attacker="fixed"``, gain K on x_i, e.g. the paper's linear attack) gives
-sym(AX + BY + B beta K_a X) + X (Q_tau - K_a' beta R_a K_a) X + Y' R_s Y <= 0; when
-Q_tau - K_a' beta R_a K_a is indefinite its negative part is dropped (conservative).  Such a
-certificate holds only against that attacker and is labelled so.
-
-Infeasibility is explained structurally first: if N_i = R_s^{-1} - beta_i R_a^{-1} is negative
-semidefinite for every robot, the worst-case term is -P B N B' P >= 0, so A'P + PA <= -Q < 0
-would be needed, impossible because A has eigenvalues on the imaginary axis (integrators);
-if a mode of A is not stabilisable through B (PBH test), no certificate exists either.
-Otherwise the solver status is translated into words.
-
-Large teams
------------
-The centralised SDP costs about 0.1 s at M = 2, 1 s at M = 20, 6 s at M = 80.  For
-M > ``DIRECT_MAX`` with a ``paper``, ``chain`` or ``ring`` graph, :func:`terminal_penalty`
-solves a representative team of ``REPRESENTATIVE`` robots of the same preset in which robots
-HEAD..m_rep-2 share one X_i (a shift-invariant interior certificate), and maps robot i to
-i (i < HEAD), HEAD (interior) or m_rep - 1 (the last robot).  The mapped certificate is then
-re-verified on the full team when M <= ``VERIFY_MAX``; ``feasible`` reports that check, and
-``note`` and ``details`` say which mode was used.  Known limitation: along long chains the
-block-diagonal certificate needs P growing along the chain and the bound P <= P_MAX binds, so
-the mapped certificate typically fails the full-team check (reported, with P still returned).
+Module layout: :mod:`workbench.certificates.team` (the team's linear algebra, sampling),
+``continuous``, ``mean_square``, ``checks``, ``diagnosis`` (why not, in words), ``large`` (large
+teams), ``result`` (the result objects).  This module is the entry point and re-exports the
+names the back-ends and studies import.
 """
 
 from __future__ import annotations
 
-import time
-import warnings
-from dataclasses import dataclass, field, replace
+from dataclasses import replace
 from functools import lru_cache
 
 import numpy as np
-import scipy.sparse as sp
-from scipy.linalg import solve_continuous_are
 
+from .certificates import checks as _checks
+from .certificates.continuous import ATTACKERS, STRUCTURES, certify_margin, game_riccati, synthesise_continuous, verify
+from .certificates.diagnosis import (STATUS_WORDS, attack_dominance_reason, fmt as _fmt, stabilisability_reason,
+                                     status_words, structural_reason)
+from .certificates.mean_square import SampledTeam, game_riccati_discrete, sampled_attack_reason, synthesise_mean_square
+from .certificates.result import Synthesis, TerminalPenalty
+from .certificates.team import (blockdiag as _blockdiag, discretise, globalise_gain, lift, listeners, localise_gain,
+                                selection, stacked, stacked_sparse, truncation)
+from .errors import ConfigError
+
+__all__ = ["ATTACKERS", "DIRECT_MAX", "FORMULATIONS", "MARGIN", "P_MAX", "STRUCTURES", "Synthesis", "TerminalPenalty",
+           "attack_dominance_reason", "certify_margin", "discretise", "game_riccati", "game_riccati_discrete",
+           "globalise_gain", "lift", "listeners", "localise_gain", "selection", "stabilisability_reason", "stacked",
+           "stacked_sparse", "status_words", "structural_reason", "synthesise", "synthesise_problem",
+           "terminal_penalty", "verify"]
+
+FORMULATIONS = ("mean-square", "continuous")
 #: Largest team solved as one centralised SDP by :func:`terminal_penalty`.
 DIRECT_MAX = 20
 #: Size of the representative team for larger teams.
@@ -133,294 +63,46 @@ MARGIN = 1e-2
 #: Bound P_i <= P_MAX I (i.e. X_i >= I / P_MAX): a larger P is numerically meaningless and
 #: signals that the inequality is only approached at P -> infinity.
 P_MAX = 1e4
-STRUCTURES = ("block", "full")
-ATTACKERS = ("worst", "fixed")
+#: Seed of the Monte-Carlo check (a fixed seed: the same certificate gives the same bytes).
+MC_SEED = 20240611
+_STATUS_WORDS = STATUS_WORDS
 
 
-@dataclass(frozen=True, eq=False)
-class TerminalPenalty:
-    """The terminal penalties P_i [M, 4, 4] to use, whether the certificate holds, and why.
-
-    Attributes
-    ----------
-    P : array [M, 4, 4]
-        P_i (the last feasible or, if infeasible, the defence-only fallback; see ``note``).
-    feasible : bool
-        True when the inequality holds and was verified independently of the solver.
-    reason : str
-        Empty when feasible; otherwise why not, in words.
-    note : str
-        How P was obtained (mode, representative team, fallbacks).
-    details : dict
-        Scalars: residuals of the independent check, tau_P, solve time, status, mode.
-    K_s, K_a : array [M, 2, n] or None
-        Defence and attack gains on x_{N_i}.
-    Gamma : array [M, n, n] or None
-        Gamma_{N_i}.
-    tau : float
-        tau_P.
-    """
-
-    P: np.ndarray
-    feasible: bool
-    reason: str
-    note: str = ""
-    details: dict = field(default_factory=dict)
-    K_s: np.ndarray | None = None
-    K_a: np.ndarray | None = None
-    Gamma: np.ndarray | None = None
-    tau: float = 0.0
+#: Largest team of each route (dense or centralised SDPs grow like (4M)^3 and beyond): the
+#: centralised ("full") LMIs are dense, the mean-square one with one full X block per attacked
+#: robot (8.6 s at M = 4), the continuous one 5.8 s at M = 6; the block-diagonal direct SDP
+#: is sparse (Clarabel's chordal decomposition) and takes about 4 s at M = 20.
+ROUTE_MAX = {("full", "mean-square"): 4, ("full", "continuous"): 8, ("block", "mean-square"): 60,
+             ("block", "continuous"): 100}
 
 
-@dataclass(frozen=True, eq=False)
-class Synthesis:
-    """Result of :func:`synthesise` (arrays per robot, plus the raw global gains)."""
-
-    feasible: bool
-    reason: str
-    status: str
-    P: np.ndarray            # [M, 4, 4]  (full structure: block-diagonal part of P_global)
-    K_s: np.ndarray          # [M, 2, n]
-    K_a: np.ndarray          # [M, 2, n]
-    Gamma: np.ndarray        # [M, n, n]
-    tau: float
-    residuals: dict
-    solve_ms: float
-    structure: str
-    attacker: str
-    X: np.ndarray | None = None          # [4M, 4M] solver's X = P^{-1}
-    P_global: np.ndarray | None = None   # [4M, 4M]
-    K_s_global: np.ndarray | None = None  # [2M, 4M] = Y_s X^{-1}
+def check_route(robots: int, *, structure: str = "block", formulation: str = "mean-square",
+                attacker: str = "worst") -> None:
+    """Raise a one-line :class:`ConfigError` when the chosen route cannot handle the input."""
+    _check_choice("formulation", formulation, FORMULATIONS)
+    _check_choice("structure", structure, STRUCTURES)
+    _check_choice("attacker", attacker, ATTACKERS)
+    limit = ROUTE_MAX[(structure, formulation)]
+    if robots > limit:
+        raise ConfigError("--robots", f"the {structure} {formulation} LMI is solved as one SDP for at most {limit} "
+                          f"robots, got {robots}; use a smaller team" + (" or --structure block" if structure == "full"
+                                                                          else ""))
+    if attacker == "fixed" and structure == "full" and formulation == "mean-square":
+        raise ConfigError("--attacker", "fixed is supported with --structure block for the mean-square formulation "
+                          "(or use --formulation continuous)")
 
 
-# ----------------------------------------------------------------------------- structure
-def selection(coupling) -> tuple[np.ndarray, np.ndarray]:
-    """Slot -> robot map of x_{N_i}: ``idx`` [M, K+1] (own index first) and ``real`` [M, K+1]."""
-    m = coupling.robots
-    idx = np.concatenate([np.arange(m)[:, None], coupling.neighbours], axis=1)
-    real = np.concatenate([np.ones((m, 1), bool), coupling.mask], axis=1)
-    return idx, real
+def _check_choice(name, value, allowed):
+    if value not in allowed:
+        raise ConfigError(name, f"must be one of {', '.join(allowed)}; got {value!r}")
 
 
-def stacked(A_n: np.ndarray, B: np.ndarray, coupling) -> tuple[np.ndarray, np.ndarray]:
-    """Global A [4M, 4M] and B [4M, 2M] from A_{N_i} [M, 4, n], B_i [M, 4, 2] (padding dropped)."""
-    m = A_n.shape[0]
-    A = np.zeros((m, 4, m, 4))
-    Bg = np.zeros((m, 4, m, 2))
-    rows = np.arange(m)
-    idx, real = selection(coupling)
-    for s in range(idx.shape[1]):  # loop over slots, not robots
-        blk = A_n[:, :, 4 * s:4 * (s + 1)] * real[:, s, None, None]
-        np.add.at(A, (rows, slice(None), idx[:, s], slice(None)), blk)
-    Bg[rows, :, rows, :] = B
-    return A.reshape(4 * m, 4 * m), Bg.reshape(4 * m, 2 * m)
-
-
-def lift(L: np.ndarray, coupling) -> np.ndarray:
-    """sum_i E_i^T L_i E_i [4M, 4M] from local n x n matrices L [M, n, n] (padding dropped)."""
-    m = L.shape[0]
-    idx, real = selection(coupling)
-    k1 = idx.shape[1]
-    G = np.zeros((m, 4, m, 4))
-    for a in range(k1):
-        for b in range(k1):  # slot pairs, not robots
-            w = (real[:, a] & real[:, b])[:, None, None]
-            np.add.at(G, (idx[:, a], slice(None), idx[:, b], slice(None)), L[:, 4 * a:4 * a + 4, 4 * b:4 * b + 4] * w)
-    return G.reshape(4 * m, 4 * m)
-
-
-def localise_gain(K: np.ndarray, coupling) -> np.ndarray:
-    """Global gain [2M, 4M] -> local K_i [M, 2, n] on x_{N_i} (zero on padding slots)."""
-    m = coupling.robots
-    idx, real = selection(coupling)
-    K4 = K.reshape(m, 2, m, 4)
-    rows = np.arange(m)
-    blocks = K4[rows[:, None], :, idx, :] * real[..., None, None]          # [M, K+1, 2, 4]
-    return blocks.transpose(0, 2, 1, 3).reshape(m, 2, -1)
-
-
-def globalise_gain(K: np.ndarray, coupling) -> np.ndarray:
-    """Local K_i [M, 2, n] -> global [2M, 4M] (the inverse of :func:`localise_gain`)."""
-    m = coupling.robots
-    idx, real = selection(coupling)
-    out = np.zeros((m, 2, m, 4))
-    rows = np.arange(m)
-    for s in range(idx.shape[1]):
-        np.add.at(out, (rows, slice(None), idx[:, s], slice(None)), K[:, :, 4 * s:4 * s + 4] * real[:, s, None, None])
-    return out.reshape(2 * m, 4 * m)
-
-
-def listeners(coupling) -> np.ndarray:
-    """d_j = 1 + number of robots with robot j in a real neighbour slot [M]."""
-    m = coupling.robots
-    return 1.0 + np.bincount(coupling.neighbours[coupling.mask], minlength=m)
-
-
-def _blockdiag(blocks) -> np.ndarray:
-    blocks = np.asarray(blocks)
-    m, r, c = blocks.shape
-    out = np.zeros((m, r, m, c))
-    out[np.arange(m), :, np.arange(m), :] = blocks
-    return out.reshape(m * r, m * c)
-
-
-# ----------------------------------------------------------------------------- diagnosis
-def structural_reason(R_s, R_a, beta, A=None, B=None) -> str:
-    """Why no certificate can exist, in words, or "" when no structural obstruction was found.
-
-    (1) :func:`attack_dominance_reason`; (2) :func:`stabilisability_reason` (when A, B given).
-    """
-    return attack_dominance_reason(R_s, R_a, beta, A) or (stabilisability_reason(A, B) if B is not None else "")
-
-
-def attack_dominance_reason(R_s, R_a, beta, A=None) -> str:
-    """The worst-case attack cancels the defence: N_i = R_s^-1 - beta_i R_a^-1 <= 0 for every robot.
-
-    Then -P B N B' P >= 0 in the Riccati inequality, so A'P + PA <= -Q < 0 would be needed,
-    impossible for any P > 0 when A has an eigenvalue with Re >= 0 (e* (A'P + PA) e =
-    2 Re(lambda) e* P e >= 0 for its eigenvector e).
-    """
-    beta = np.atleast_1d(np.asarray(beta, float))
-    Rs_i, Ra_i = np.linalg.inv(R_s), np.linalg.inv(R_a)
-    b = np.unique(beta)
-    lam = np.array([np.linalg.eigvalsh(Rs_i - bi * Ra_i).max() for bi in b])
-    if not np.all(lam <= 1e-12):
-        return ""
-    if A is not None and np.linalg.eigvals(A).real.max() < -1e-12:
-        return ""
-    btxt = f"beta = {b[0]:.3g}" if b.size == 1 else f"beta in [{b.min():.3g}, {b.max():.3g}]"
-    return (f"R_s^-1 - beta R_a^-1 is not positive definite at {btxt} with R_s = {_fmt(R_s)} and "
-            f"R_a = {_fmt(R_a)}: the attacker's input is cheaper than the defender's, so the worst-case "
-            f"attack cancels all defence authority and no terminal penalty exists against it "
-            f"(A'P + PA <= -Q is impossible: the linearisation has integrators)")
-
-
-def stabilisability_reason(A, B) -> str:
-    """A mode of A with Re >= 0 that no input reaches (PBH rank test), in words, or ""."""
-    n = A.shape[0]
-    ev = np.linalg.eigvals(A)
-    ev = ev[ev.real >= -1e-9]
-    for lam in np.unique(np.round(ev, 8)):  # repeated integrator modes: one test each
-        rank = np.linalg.matrix_rank(np.hstack([A - lam * np.eye(n), B]), tol=1e-8)
-        if rank < n:
-            return (f"the linearised team is not stabilisable: its mode at {lam.real:.3g}{lam.imag:+.3g}j is not "
-                    f"reachable from any input (PBH rank {rank} < {n}); check the graph and the error convention")
-    return ""
-
-
-def _fmt(R) -> str:
-    R = np.asarray(R)
-    if np.allclose(R, R[0, 0] * np.eye(R.shape[0])):
-        return f"{R[0, 0]:.3g} I"
-    return np.array2string(R, precision=3, separator=", ").replace("\n", "")
-
-
-_STATUS_WORDS = {
-    "infeasible": "the solver proved the LMI infeasible: no block-diagonal P <= P_MAX I with graph-structured K_s "
-                  "satisfies the inequality against the attacker at this margin (the couplings along the graph are too "
-                  "strong for a distributed certificate; try the consistent preset, a smaller beta or a smaller team)",
-    "infeasible_inaccurate": "the solver found the LMI infeasible to reduced accuracy: numerically no certificate exists "
-                             "at this margin (the problem is at or near the feasibility boundary)",
-    "unbounded": "the SDP objective is unbounded: P^-1 can grow without limit, which means the linearisation is "
-                 "not what the formulation assumes (check the model)",
-    "unbounded_inaccurate": "the SDP objective appears unbounded (reduced accuracy)",
-    "solver_error": "the solver failed numerically (ill-conditioned data)",
-}
-
-
-# ----------------------------------------------------------------------------- Riccati
-def game_riccati(A, B, Q, R_s, R_a, beta) -> np.ndarray | None:
-    """Stabilising solution of A'P + PA + Q - P B (R_s^-1 - beta R_a^-1) B' P = 0, or None.
-
-    ``R_s``, ``R_a`` are the global (block-diagonal) weights, ``beta`` the per-input weights
-    [2M] (or a scalar).  None when R_s^-1 - beta R_a^-1 is not positive definite or scipy
-    finds no stabilising solution.
-    """
-    beta = np.broadcast_to(np.asarray(beta, float), (R_s.shape[0],))
-    N = np.linalg.inv(R_s) - np.diag(np.sqrt(beta)) @ np.linalg.inv(R_a) @ np.diag(np.sqrt(beta))
-    if np.linalg.eigvalsh((N + N.T) / 2).min() <= 0:
-        return None
-    try:
-        return solve_continuous_are(A, B, Q, np.linalg.inv(N))
-    except (np.linalg.LinAlgError, ValueError):
-        return None
-
-
-# ----------------------------------------------------------------------------- verification
-def verify(A_n, B, coupling, Q, R_s, R_a, beta, P, K_s, K_a, tau, Gamma, closed_loop: bool = True) -> dict:
-    """Recompute the inequality from the returned matrices, without the solver.
-
-    Returns
-    -------
-    dict
-        ``lmi_max_eig``: lambda_max(sum_i E_i^T (L_i + tau I) E_i), the team inequality
-        (< 0 certifies); ``split_residual``: max_i lambda_max(L_i + tau I - Gamma_i) (<= 0);
-        ``sum_gamma_max_eig``: lambda_max(sum_i E_i^T Gamma_i E_i) (<= 0); ``min_eig_P``;
-        ``min_eig_Qstar`` (over robots, real slots); ``spectral_abscissa`` of the expected
-        closed loop A + B K_s + B beta K_a, and ``spectral_abscissa_defence`` (A + B K_s) and
-        ``spectral_abscissa_attacked`` (A + B (K_s + K_a), attack always on);
-        ``attack_best_response_residual``: max |K_a,i - [R_a^-1 B_i' P_i, 0]|.
-    """
-    m, _, n = A_n.shape
-    beta = np.asarray(beta, float)
-    T = np.zeros((4, n))
-    T[:, :4] = np.eye(4)
-    Acl = A_n + np.einsum("mij,mjk->mik", B, K_s + beta[:, None, None] * K_a)          # [M, 4, n]
-    PA = np.einsum("ji,mjk,mkl->mil", T, P, Acl)                                         # [M, n, n]
-    Qstar = (Q[None] + np.einsum("mji,jk,mkl->mil", K_s, R_s, K_s)
-             - beta[:, None, None] * np.einsum("mji,jk,mkl->mil", K_a, R_a, K_a))        # [M, n, n]
-    L = PA + PA.transpose(0, 2, 1) + Qstar
-    eye = np.eye(n)
-    G = lift(L + tau * eye, coupling)
-    Gsum = lift(Gamma, coupling)
-    _, real = selection(coupling)
-    realn = np.repeat(real, 4, axis=1)                                                    # [M, n]
-    both = realn[:, :, None] & realn[:, None, :]
-    big = 1e6 * np.abs(Qstar).max(initial=1.0)
-    Qreal = np.where(both, Qstar, 0.0) + np.where(~realn, big, 0.0)[:, None, :] * np.eye(n)   # padding out of the min
-    qmin = np.linalg.eigvalsh(Qreal).min()
-    br = K_a[:, :, :4] - np.einsum("ij,mkj,mkl->mil", np.linalg.inv(R_a), B, P)
-    out = {
-        "lmi_max_eig": float(np.linalg.eigvalsh((G + G.T) / 2).max()),
-        "split_residual": float(np.linalg.eigvalsh(L + tau * eye - Gamma).max()),
-        "sum_gamma_max_eig": float(np.linalg.eigvalsh((Gsum + Gsum.T) / 2).max()),
-        "min_eig_P": float(np.linalg.eigvalsh(P).min()),
-        "min_eig_Qstar": float(qmin),
-        "attack_best_response_residual": float(np.abs(br).max() + np.abs(K_a[:, :, 4:]).max(initial=0.0)),
-    }
-    if closed_loop:
-        Ag, Bg = stacked(A_n, B, coupling)
-        Ks, Ka = globalise_gain(K_s, coupling), globalise_gain(K_a, coupling)
-        bet = np.repeat(beta, 2)[:, None]
-        out["spectral_abscissa"] = float(np.linalg.eigvals(Ag + Bg @ (Ks + bet * Ka)).real.max())
-        out["spectral_abscissa_defence"] = float(np.linalg.eigvals(Ag + Bg @ Ks).real.max())
-        out["spectral_abscissa_attacked"] = float(np.linalg.eigvals(Ag + Bg @ (Ks + Ka)).real.max())
-    return out
-
-
-def certify_margin(A_n, B, coupling, Q, R_s, R_a, beta, P, K_s, K_a) -> tuple[float, np.ndarray]:
-    """tau_P and Gamma from the returned matrices: tau_P = half the largest margin tau with
-    sum_i E_i^T (L_i + tau I) E_i <= 0 (<= 0 when there is none), Gamma_i = L_i + tau_P I."""
-    m, _, n = A_n.shape
-    beta = np.asarray(beta, float)
-    T = np.zeros((4, n))
-    T[:, :4] = np.eye(4)
-    Acl = A_n + np.einsum("mij,mjk->mik", B, K_s + beta[:, None, None] * K_a)
-    PA = np.einsum("ji,mjk,mkl->mil", T, P, Acl)
-    L = (PA + PA.transpose(0, 2, 1) + Q[None] + np.einsum("mji,jk,mkl->mil", K_s, R_s, K_s)
-         - beta[:, None, None] * np.einsum("mji,jk,mkl->mil", K_a, R_a, K_a))
-    G = lift(L, coupling)
-    dh = 1.0 / np.sqrt(np.repeat(listeners(coupling), 4))
-    tau_max = -np.linalg.eigvalsh(dh[:, None] * ((G + G.T) / 2) * dh[None, :]).max()
-    tau = 0.5 * tau_max if tau_max > 0 else 0.0
-    return float(tau), L + tau * np.eye(n)
-
-
-# ----------------------------------------------------------------------------- synthesis
-def synthesise(A_n, B, coupling, Q_block, R_s, R_a, beta, *, structure: str = "block", attacker: str = "worst",
-               attack_gain=None, margin: float = MARGIN, p_max: float = P_MAX, roles=None,
-               solver_options: dict | None = None) -> Synthesis:
-    """Solve the terminal-penalty LMI (module docstring) with cvxpy + CLARABEL.
+def synthesise(A_n, B, coupling, Q_block, R_s, R_a, beta, *, formulation: str = "mean-square", step: float = 0.05,
+               structure: str = "block", attacker: str = "worst", attack_gain=None, margin: float = MARGIN,
+               p_max: float = P_MAX, roles=None, solver_options: dict | None = None, mc_paths: int = _checks.MC_PATHS,
+               mc_seed: int = MC_SEED) -> Synthesis:
+    """Synthesise and check a certificate (matrix level; :func:`synthesise_problem` adds the
+    nonlinear closed-loop check).
 
     Parameters
     ----------
@@ -435,172 +117,78 @@ def synthesise(A_n, B, coupling, Q_block, R_s, R_a, beta, *, structure: str = "b
     R_s, R_a : array [2, 2]
     beta : array [M]
         beta_i.
+    formulation : {"mean-square", "continuous"}
+        See the module docstring.
+    step : float
+        T [s], the hold of the input and of the activation (``timing.control_interval``).
     structure : {"block", "full"}
         ``block``: X = blockdiag(X_i), Y_s graph-structured (the distributed certificate).
-        ``full``: dense X and Y_s (centralised; comparable with the game Riccati equation).
+        ``full``: dense X and Y_s (centralised; comparable with the game Riccati equations).
     attacker : {"worst", "fixed"}
-        ``worst``: the game's maximising K_a = R_a^{-1} B' P.  ``fixed``: K_a = ``attack_gain``
-        [2, 4] on x_i (a certificate against that attacker only).
+        ``worst``: the worst case over every attack.  ``fixed``: K_a = ``attack_gain`` [2, 4] on
+        x_i (a certificate against that attacker only, labelled so).
     margin : float
         tau used inside the SDP.
     p_max : float
         Bound P_i <= p_max I (X_i >= I / p_max), so that "feasible" means a usable P.
     roles : int array [M], optional
-        Robots with equal role share one X_i (block structure only): used to synthesise a
-        shift-invariant certificate for the interior of a chain (see :func:`terminal_penalty`).
+        Robots with equal role share one X_i (block structure only).
+    mc_paths, mc_seed : int
+        Monte-Carlo check: number of paths and seed of its Generator.
     """
-    import cvxpy as cp
-
-    if structure not in STRUCTURES:
-        raise ValueError(f"structure must be one of {STRUCTURES}, got {structure!r}")
-    if attacker not in ATTACKERS:
-        raise ValueError(f"attacker must be one of {ATTACKERS}, got {attacker!r}")
-    t0 = time.perf_counter()
+    _check_choice("formulation", formulation, FORMULATIONS)
+    _check_choice("structure", structure, STRUCTURES)
+    _check_choice("attacker", attacker, ATTACKERS)
     m, _, n = A_n.shape
-    N = 4 * m
     beta = np.asarray(beta, float)
-    Ag, Bg = stacked(A_n, B, coupling)
-    d = listeners(coupling)
-    Qtau = _blockdiag([d_j * (Q_block + margin * np.eye(4)) for d_j in d])               # [4M, 4M]
-    Rs_g = np.kron(np.eye(m), R_s)
-    Ra_inv_g = np.kron(np.diag(beta), np.linalg.inv(R_a))                                # beta R_a^-1
-    if attacker == "fixed":
-        Kfix = np.asarray(attack_gain, float).reshape(2, 4)
-        Ka_g = np.kron(np.eye(m), Kfix)
-        W = Qtau - Ka_g.T @ np.kron(np.diag(beta), R_a) @ Ka_g
-        w, V = np.linalg.eigh((W + W.T) / 2)
-        dropped = bool(w.min() < 0)
-        Qh = (V * np.sqrt(np.clip(w, 0, None))) @ V.T
-        Aeff = Ag + Bg @ np.kron(np.diag(beta), np.eye(2)) @ Ka_g
-        Cconst = np.zeros((N, N))
+    team = SampledTeam.build(A_n, B, coupling, Q_block, R_s, R_a, beta, step)
+    if formulation == "continuous":
+        syn = synthesise_continuous(A_n, B, coupling, Q_block, R_s, R_a, beta, structure=structure, attacker=attacker,
+                                    attack_gain=attack_gain, margin=margin, p_max=p_max, roles=roles,
+                                    solver_options=solver_options)
     else:
-        w, V = np.linalg.eigh(Qtau)
-        Qh = (V * np.sqrt(w)) @ V.T
-        Aeff = Ag
-        Cconst = Bg @ Ra_inv_g @ Bg.T
-        dropped = False
-
-    # X = P^-1 and Y_s = K_s X as affine maps of free vectors (keeps canonicalisation fast).
-    if structure == "block":
-        iu = np.triu_indices(4)
-        _, role = np.unique(np.arange(m) if roles is None else np.asarray(roles), return_inverse=True)
-        rows, cols, vals = [], [], []
-        for i in range(m):  # set-up of the sparse map, once per solve
-            for k, (a, b) in enumerate(zip(*iu)):
-                for (r, c) in {(a, b), (b, a)}:
-                    rows.append((4 * i + c) * N + 4 * i + r)   # column-major vec index
-                    cols.append(10 * role[i] + k)
-                    vals.append(1.0)
-        Sx = sp.csr_matrix((vals, (rows, cols)), shape=(N * N, 10 * (role.max() + 1)))
-        xv = cp.Variable(10 * (role.max() + 1))
-        X = cp.reshape(Sx @ xv, (N, N), order="F")
-        idx, real = selection(coupling)
-        pattern = np.zeros((m, m), bool)
-        pattern[np.repeat(np.arange(m), idx.shape[1])[real.ravel()], idx[real]] = True
-        blocks = np.argwhere(pattern)
-        rows, cols = [], []
-        for k, (i, j) in enumerate(blocks):
-            for a in range(2):
-                for b in range(4):
-                    rows.append((4 * j + b) * (2 * m) + 2 * i + a)
-                    cols.append(8 * k + 4 * a + b)
-        Sy = sp.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(2 * m * N, 8 * len(blocks)))
-        yv = cp.Variable(8 * len(blocks))
-        Y = cp.reshape(Sy @ yv, (2 * m, N), order="F")
-    else:
-        X = cp.Variable((N, N), symmetric=True)
-        Y = cp.Variable((2 * m, N))
-    As, Bs = sp.csr_matrix(Aeff), sp.csr_matrix(Bg)
-    AXBY = As @ X + Bs @ Y
-    top = AXBY + AXBY.T + Cconst
-    Rs_inv = np.kron(np.eye(m), np.linalg.inv(R_s))
-    lmi = cp.bmat([[top, X @ Qh, Y.T],
-                   [Qh @ X, -np.eye(N), np.zeros((N, 2 * m))],
-                   [Y, np.zeros((2 * m, N)), -Rs_inv]])
-    cons = [(lmi + lmi.T) / 2 << 0, X >> np.eye(N) / p_max]
-    prob = cp.Problem(cp.Maximize(cp.trace(X)), cons)
-    opts = {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10, "max_iter": 400}
-    opts.update(solver_options or {})
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", UserWarning)  # "inaccurate" is reported through the status
-            prob.solve(solver=cp.CLARABEL, **opts)
-        status = str(prob.status)
-    except cp.error.SolverError as exc:
-        status = "solver_error"
-        del exc
-    solve_ms = 1e3 * (time.perf_counter() - t0)
-    label = "worst-case attacker" if attacker == "worst" else "FIXED attacker (user-given K_a, not the worst case)"
-    empty = dict(P=np.full((m, 4, 4), np.nan), K_s=np.zeros((m, 2, n)), K_a=np.zeros((m, 2, n)),
-                 Gamma=np.zeros((m, n, n)), tau=0.0, residuals={}, solve_ms=solve_ms, structure=structure,
-                 attacker=label)
-    if status not in ("optimal", "optimal_inaccurate") or X.value is None:
-        return Synthesis(False, _STATUS_WORDS.get(status, f"solver status {status!r}"), status, **empty)
-
-    Xv = np.asarray(X.value)
-    Xv = (Xv + Xv.T) / 2
-    Pg = np.linalg.inv(Xv)
-    Pg = (Pg + Pg.T) / 2
-    Kg = np.asarray(Y.value) @ Pg
-    if structure == "block":
-        P = Pg.reshape(m, 4, m, 4)[np.arange(m), :, np.arange(m), :]                     # [M, 4, 4]
-        P = (P + P.transpose(0, 2, 1)) / 2
-        # The defender's best response to x'Px is -R_s^-1 B'P: it minimises the left-hand side
-        # for the certified P, and it is block diagonal, hence inside the graph structure.
-        K_s = np.zeros((m, 2, n))
-        K_s[:, :, :4] = -np.einsum("ij,mkj,mkl->mil", np.linalg.inv(R_s), B, P)
-        if attacker == "worst":
-            K_a = np.zeros((m, 2, n))
-            K_a[:, :, :4] = np.einsum("ij,mkj,mkl->mil", np.linalg.inv(R_a), B, P)        # best response
-        else:
-            K_a = np.zeros((m, 2, n))
-            K_a[:, :, :4] = Kfix
-        Q = np.kron(np.eye(n // 4), Q_block)
-        tau, Gamma = certify_margin(A_n, B, coupling, Q, R_s, R_a, beta, P, K_s, K_a)
-        res = verify(A_n, B, coupling, Q, R_s, R_a, beta, P, K_s, K_a, tau, Gamma)
-        # the SDP's own structured gain Y_s X^-1 certifies too (it is a feasible point)
-        res["lmi_max_eig_sdp_gain"] = verify(A_n, B, coupling, Q, R_s, R_a, beta, P, localise_gain(Kg, coupling),
-                                             K_a, tau, Gamma)["lmi_max_eig"]
+        Kfix = None
         if attacker == "fixed":
-            res.pop("attack_best_response_residual")
-        ok = res["lmi_max_eig"] < 0 and res["min_eig_P"] > 0 and res["sum_gamma_max_eig"] <= 1e-9 and tau > 0
-        reason = ""
-        if not ok:
-            reason = (f"the solver returned {status} but the independent check fails "
-                      f"(lambda_max of the team inequality {res['lmi_max_eig']:.3g}, min eig P {res['min_eig_P']:.3g})")
-        elif res["min_eig_Qstar"] <= 0:
-            ok = False
-            reason = (f"the inequality holds but Q_i* = Q_i + K_s' R_s K_s - beta K_a' R_a K_a is not positive definite "
-                      f"(min eig {res['min_eig_Qstar']:.3g}): the worst-case attack energy exceeds the state weight")
-        if dropped:
-            res["note_fixed"] = "the negative part of Q - K_a' beta R_a K_a was dropped (conservative)"
-        return Synthesis(ok, reason, status, P, K_s, K_a, Gamma, tau, res, solve_ms, structure, label,
-                         X=Xv, P_global=Pg, K_s_global=Kg)
-    # full structure: a centralised certificate; per-robot P_i are its diagonal blocks (for display)
-    P = Pg.reshape(m, 4, m, 4)[np.arange(m), :, np.arange(m), :]
-    Ka_full = np.linalg.solve(np.kron(np.eye(m), R_a), Bg.T @ Pg) if attacker == "worst" else Ka_g
-    Kg = -np.linalg.solve(Rs_g, Bg.T @ Pg)      # the defender's best response (dense here)
-    betg = np.kron(np.diag(beta), np.eye(2))
-    Acl = Ag + Bg @ (Kg + betg @ Ka_full)
-    Qg = _blockdiag([d_j * Q_block for d_j in d])
-    G = (Acl.T @ Pg + Pg @ Acl + Qg + Kg.T @ Rs_g @ Kg
-         - Ka_full.T @ betg @ np.kron(np.eye(m), R_a) @ Ka_full)
-    Dm = np.repeat(d, 4)
-    dh = 1 / np.sqrt(Dm)
-    tau_max = -np.linalg.eigvalsh(dh[:, None] * (G + G.T) / 2 * dh[None, :]).max()
-    tau = 0.5 * tau_max if tau_max > 0 else 0.0
-    res = {"lmi_max_eig": float(np.linalg.eigvalsh((G + G.T) / 2 + tau * np.diag(Dm)).max()),
-           "min_eig_P": float(np.linalg.eigvalsh(Pg).min()),
-           "spectral_abscissa": float(np.linalg.eigvals(Acl).real.max())}
-    ok = res["lmi_max_eig"] < 0 and res["min_eig_P"] > 0 and tau > 0
-    return Synthesis(ok, "" if ok else f"independent check fails after solver status {status}", status, P,
-                     np.zeros((m, 2, n)), np.zeros((m, 2, n)), np.zeros((m, n, n)), tau, res, solve_ms, structure,
-                     label, X=Xv, P_global=Pg, K_s_global=Kg)
+            Kfix = np.kron(np.eye(m), np.asarray(attack_gain, float).reshape(2, 4))
+        syn = synthesise_mean_square(team, n, structure=structure, attacker=attacker, attack_gain=Kfix, margin=margin,
+                                     p_max=p_max, roles=roles, solver_options=solver_options)
+    if not syn.inequality_holds:
+        return syn
+    return _sampled_checks(syn, team, mc_paths=mc_paths, mc_seed=mc_seed)
 
 
-def synthesise_problem(problem, *, structure: str = "block", attacker: str = "worst", margin: float = MARGIN,
-                       t: float = 0.0, roles=None) -> Synthesis:
-    """:func:`synthesise` on ``problem``'s linearisation at time ``t``, structural reasons first."""
+def _sampled_checks(syn: Synthesis, team: SampledTeam, *, mc_paths: int, mc_seed: int) -> Synthesis:
+    """Add the mean-square radius and the Monte-Carlo decay; fail the certificate if rho >= 1."""
+    beta = team.beta
+    rho, S = _checks.mean_square_radius(team.Ad, team.Bd, syn.K_s_global, syn.K_a_global, beta, return_vector=True)
+    out = {"mean_square_radius": rho}
+    out.update(_checks.mc_decay_rate(team.Ad, team.Bd, syn.K_s_global, syn.K_a_global, beta,
+                                     np.random.default_rng(mc_seed), paths=mc_paths, start=S))
+    tol = 1e-8 * rho  # a deterministic loop (beta = 0 or 1) has a zero-width interval
+    out["mc_agrees"] = bool(out["mc_decay_low"] - tol <= rho <= out["mc_decay_high"] + tol)
+    full = syn.extra.get("K_a_full_information")
+    if full is not None and syn.structure == "block" and np.any(beta > 0):
+        out["mean_square_radius_full_attacker"] = _checks.mean_square_radius(team.Ad, team.Bd, syn.K_s_global, full,
+                                                                             beta)
+    worst = max(rho, out.get("mean_square_radius_full_attacker", 0.0))
+    feasible, reason = syn.feasible, syn.reason
+    if feasible and not worst < 1:
+        feasible = False
+        which = ("with the certificate's K_s and worst-case K_a" if rho >= 1 else
+                 "with the certificate's K_s and the full-information worst-case attacker")
+        reason = (f"the {syn.formulation} inequality holds (lambda_max {syn.residuals.get('lmi_max_eig', np.nan):.3g}), "
+                  f"but the sampled plant contradicts it: the mean-square radius of the linearised sampled loop "
+                  f"{which} is {worst:.3g} >= 1 (Monte Carlo {out['mc_decay_rate']:.3g} per step)")
+    return replace(syn, feasible=feasible, reason=reason, checks=out)
+
+
+def synthesise_problem(problem, *, formulation: str = "mean-square", structure: str = "block", attacker: str = "worst",
+                       margin: float = MARGIN, t: float = 0.0, roles=None, closed_loop: bool = True) -> Synthesis:
+    """:func:`synthesise` on ``problem``'s linearisation at time ``t``, structural reasons first,
+    then the nonlinear closed-loop check (``closed_loop``)."""
+    _check_choice("formulation", formulation, FORMULATIONS)
+    _check_choice("structure", structure, STRUCTURES)
+    _check_choice("attacker", attacker, ATTACKERS)
     A_n, B = problem.linearise(t)
     coupling = problem.coupling(t)
     beta = problem.beta
@@ -609,15 +197,35 @@ def synthesise_problem(problem, *, structure: str = "block", attacker: str = "wo
     if why:
         m, _, n = A_n.shape
         return Synthesis(False, why, "structural", np.full((m, 4, 4), np.nan), np.zeros((m, 2, n)),
-                         np.zeros((m, 2, n)), np.zeros((m, n, n)), 0.0, {}, 0.0, structure, "worst-case attacker")
+                         np.zeros((m, 2, n)), None, 0.0, {}, 0.0, structure, "worst-case attacker",
+                         formulation=formulation)
     gain = problem.attack.gain if attacker == "fixed" else None
-    syn = synthesise(A_n, B, coupling, c.Q_block, c.R_s, c.R_a, beta, structure=structure, attacker=attacker,
-                     attack_gain=gain, margin=margin, roles=roles)
-    if not syn.feasible and syn.status != "optimal" and problem.robots <= 40:
-        # explain a solver infeasibility structurally when possible (PBH costs O((4M)^3) per mode)
+    syn = synthesise(A_n, B, coupling, c.Q_block, c.R_s, c.R_a, beta, formulation=formulation,
+                     step=problem.timing.control_interval, structure=structure, attacker=attacker, attack_gain=gain,
+                     margin=margin, roles=roles)
+    if not syn.inequality_holds and syn.status not in ("optimal", "optimal_inaccurate") and problem.robots <= 40:
+        # explain a solver infeasibility structurally when possible (PBH costs O((4M)^3) per mode;
+        # the sampled game's value iteration about as much per iteration)
         why = stabilisability_reason(*stacked(A_n, B, coupling))
+        if not why and formulation == "mean-square" and attacker == "worst":
+            team = SampledTeam.build(A_n, B, coupling, c.Q_block, c.R_s, c.R_a, beta, problem.timing.control_interval)
+            why = sampled_attack_reason(team)
         if why:
-            syn = replace(syn, reason=why + f" (solver status {syn.status})")
+            syn = replace(syn, reason=why + f" (solver status {syn.status})", status="structural")
+    fits = syn.structure == "block" or (syn.K_s_global is not None and
+                                        truncation(syn.K_s_global, coupling) + truncation(syn.K_a_global, coupling) == 0)
+    if closed_loop and syn.inequality_holds and not fits:
+        syn = replace(syn, checks={**syn.checks, "closed_loop_note": "not run: the centralised gains do not fit x_N_i"})
+    elif closed_loop and syn.inequality_holds:
+        cl = _checks.closed_loop(problem, syn.P, syn.K_s, syn.K_a, margin=syn.tau)
+        feasible, reason = syn.feasible, syn.reason
+        if feasible and not cl["closed_loop_ok"]:
+            feasible = False
+            reason = (f"the certificate holds on the linearisation, but the nonlinear sampled plant rejects its gains: "
+                      f"from initial errors of 1e-3, V decays at {cl['closed_loop_rate']:.4g} per step "
+                      f"(status {cl['closed_loop_status']}), slower than half the certified rate "
+                      f"({cl['closed_loop_bound']:.4g})")
+        syn = replace(syn, feasible=feasible, reason=reason, checks={**syn.checks, **cl})
     return syn
 
 
@@ -625,11 +233,13 @@ def synthesise_problem(problem, *, structure: str = "block", attacker: str = "wo
 def terminal_penalty(problem) -> TerminalPenalty:
     """Terminal penalties of ``problem`` (cached per problem; see the module docstring).
 
-    Small teams (M <= DIRECT_MAX, or a custom graph) are certified by one SDP; larger
-    paper/chain/ring teams use a representative team of REPRESENTATIVE robots whose P_i are
-    mapped by role (robot i -> min(i, m_rep - 1)) and re-verified on the full team when
+    The mean-square certificate (block-diagonal P, graph-structured K_s, worst-case attacker)
+    of the linearisation at t = 0.  Small teams (M <= DIRECT_MAX, or a custom graph) are
+    certified by one SDP; larger paper/chain/ring teams use a representative team of
+    REPRESENTATIVE robots whose P_i are mapped by role and re-verified on the full team when
     M <= VERIFY_MAX.  When no certificate exists, P falls back to the defence-only (beta = 0)
-    certificate of the same LMI, ``feasible`` is False and ``reason`` says why.
+    certificate of the same formulation (its K_s, and K_a = None), ``feasible`` is False and
+    ``reason`` says why.
     """
     return _cached(problem)
 
@@ -645,6 +255,13 @@ def role_map(m: int, m_rep: int = REPRESENTATIVE) -> np.ndarray:
     return np.where(i < HEAD, i, np.where(i == m - 1, m_rep - 1, HEAD))
 
 
+def _details(syn: Synthesis, **extra) -> dict:
+    d = {"formulation": syn.formulation, "status": syn.status, "solve_ms": syn.solve_ms, "tau_P": syn.tau,
+         "inequality_holds": syn.inequality_holds, **syn.residuals, **syn.checks}
+    d.update(extra)
+    return d
+
+
 @lru_cache(maxsize=64)
 def _cached(problem) -> TerminalPenalty:
     m = problem.robots
@@ -653,52 +270,56 @@ def _cached(problem) -> TerminalPenalty:
         rep = REPRESENTATIVE
     small = problem if rep == m else _representative(problem, rep)
     roles = None if rep == m else role_map(rep, rep)
-    syn = synthesise_problem(small, roles=roles)
-    note = f"LMI (block-diagonal X = P^-1, graph-structured K_s, worst-case attacker) on M = {small.robots}"
+    syn = synthesise_problem(small, roles=roles, closed_loop=rep == m)
+    note = (f"mean-square LMI of the sampled plant (T = {problem.timing.control_interval:g} s; block-diagonal "
+            f"X = P^-1, graph-structured K_s, worst-case attacker) on M = {small.robots}")
     if roles is not None:
         note += f" with robots {HEAD}..{rep - 2} sharing one P (shift-invariant interior)"
     fallback = ""
-    P_small = syn.P
+    P_small, K_s_small, K_a_small = syn.P, syn.K_s, syn.K_a
     if not syn.feasible:
-        defence = synthesise_problem(_with_beta(small, 0.0), roles=roles)
+        defence = synthesise_problem(_with_beta(small, 0.0), roles=roles, closed_loop=rep == m)
+        K_a_small = None
         if defence.feasible:
-            P_small = defence.P
-            fallback = "; infeasible, so P is the defence-only (beta = 0) certificate, which does not hold against the attack"
+            P_small, K_s_small = defence.P, defence.K_s
+            fallback = ("; infeasible, so P and K_s are the defence-only (beta = 0) certificate's, which does not hold "
+                        "against the attack (K_a = None)")
         else:
             P_small = np.broadcast_to(np.eye(4), (small.robots, 4, 4)).copy()
-            fallback = "; infeasible even without attack, so P = I (no certificate)"
-    details = {"mode": "direct" if rep == m else "representative", "team_solved": small.robots,
-               "status": syn.status, "solve_ms": syn.solve_ms, "tau_P": syn.tau, **syn.residuals}
+            K_s_small = None
+            fallback = "; infeasible even without attack, so P = I (no certificate; K_s = K_a = None)"
+    details = _details(syn, mode="direct" if rep == m else "representative", team_solved=small.robots)
     if rep == m:
-        return TerminalPenalty(P_small, syn.feasible, syn.reason, note + fallback, details,
-                               syn.K_s, syn.K_a, syn.Gamma, syn.tau)
+        return TerminalPenalty(P_small, syn.feasible, syn.reason, note + fallback, details, K_s_small, K_a_small,
+                               None, syn.tau)
     role = role_map(m, rep)
     P = P_small[role]
-    K_s, K_a = syn.K_s[role], syn.K_a[role]
+    K_s = None if K_s_small is None else K_s_small[role]
+    K_a = None if K_a_small is None else K_a_small[role]
     feasible, reason = syn.feasible, syn.reason
     note += f", mapped to M = {m} by role (robot i -> i for i < {HEAD}, {HEAD} inside, {rep - 1} for the last)"
     details["role_map"] = f"i<{HEAD}: i; {HEAD}<=i<M-1: {HEAD}; M-1: {rep - 1}"
     if syn.feasible and m <= VERIFY_MAX:
         A_n, B = problem.linearise(0.0)
         c = problem.costs
-        cp_ = problem.coupling(0.0)
-        tau, Gamma = certify_margin(A_n, B, cp_, problem.Q, c.R_s, c.R_a, problem.beta, P, K_s, K_a)
-        res = verify(A_n, B, cp_, problem.Q, c.R_s, c.R_a, problem.beta, P, K_s, K_a, tau, Gamma,
-                     closed_loop=m <= 60)
+        team = SampledTeam.build(A_n, B, problem.coupling(0.0), c.Q_block, c.R_s, c.R_a, problem.beta,
+                                 problem.timing.control_interval)
+        from .certificates.mean_square import verify as ms_verify
+
+        res, _ = ms_verify(team, P, globalise_gain(K_s, problem.coupling(0.0)))
         details.update({f"full_{k}": v for k, v in res.items()})
-        details["tau_P"] = tau
-        feasible = res["lmi_max_eig"] < 0 and tau > 0 and res["min_eig_Qstar"] > 0
+        feasible = bool(res["lmi_max_eig"] < 0)
+        details["tau_P"] = 0.5 * -res["lmi_max_eig"] if feasible else 0.0
         note += "; verified on the full team" if feasible else "; the mapped certificate FAILS on the full team"
         if not feasible:
-            reason = (f"the representative certificate does not extend to M = {m} (lambda_max of the team inequality "
-                      f"{res['lmi_max_eig']:.3g})")
-        return TerminalPenalty(P, feasible, reason, note + fallback, details, K_s, K_a, Gamma, tau)
+            reason = (f"the representative certificate does not extend to M = {m} (lambda_max of the sampled "
+                      f"inequality {res['lmi_max_eig']:.3g})")
+        return TerminalPenalty(P, feasible, reason, note + fallback, details, K_s, K_a, None, details["tau_P"])
     if syn.feasible:
-        # Unverified is not certified: the role-mapped certificate already fails the full-team
-        # check at M = 21 and M = 100, so it must not be reported as feasible here either.
+        # Unverified is not certified.
         feasible = False
         reason = (f"no certificate for M = {m}: the representative {rep}-robot certificate is not verified on teams "
-                  f"larger than {VERIFY_MAX} (and fails the full-team check where it was tried)")
+                  f"larger than {VERIFY_MAX}")
         note += f"; not verified on the full team (M > {VERIFY_MAX}), P is the representative team's by role"
     return TerminalPenalty(P, feasible, reason, note + fallback, details, K_s, K_a, None, syn.tau)
 
