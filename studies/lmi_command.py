@@ -26,7 +26,7 @@ from workbench.errors import ConfigError
 from . import options as O
 
 #: Columns of the sweep CSV, in order.
-CSV_COLUMNS = ("beta", "formulation", "structure", "feasible", "inequality_holds", "reason", "min_eig_P",
+CSV_COLUMNS = ("beta", "formulation", "structure", "route", "feasible", "inequality_holds", "reason", "min_eig_P",
                "lmi_max_eig", "tau", "mean_square_radius", "mc_decay_rate", "mc_decay_low", "mc_decay_high",
                "closed_loop_ok", "closed_loop_rate", "solve_ms")
 
@@ -56,10 +56,13 @@ def _lmi_options(func):
               help="block: distributed certificate (block-diagonal P, graph-structured K); full: centralised.")
 @click.option("--attacker", type=click.Choice(["worst", "fixed"]), default="worst", show_default=True,
               help="worst: the worst case over every attack; fixed: the configured attack.gain (labelled, not worst case).")
+@click.option("--route", type=click.Choice(["auto", "direct", "decomposed"]), default="auto", show_default=True,
+              help="direct: one SDP; decomposed: chordal decomposition checked on the full team (block, mean-square, "
+                   "worst case; large teams); auto: direct up to 20 robots.")
 @click.option("--margin", type=float, default=None, help="tau used inside the SDP (default 1e-2).")
 @click.option("--out", required=True, type=click.Path(dir_okay=False), help="Output .json (one beta) or .csv (sweep).")
 @click.option("--quiet", is_flag=True, help="No summary on stdout.")
-def lmi(beta_text, formulation, structure, attacker, margin, out, quiet, config_path, **flags):
+def lmi(beta_text, formulation, structure, attacker, route, margin, out, quiet, config_path, **flags):
     """Synthesise P_i, K_s, K_a of the terminal-penalty condition (LMI, cvxpy + Clarabel) and check
     them without trusting the solver (recomputed inequality, mean-square radius of the sampled
     loop, Monte Carlo, a nonlinear closed-loop run)."""
@@ -85,9 +88,9 @@ def lmi(beta_text, formulation, structure, attacker, margin, out, quiet, config_
     if out_path.is_dir():
         raise ConfigError("--out", f"{out_path} is a directory")
     base = cfg.problem
-    tp.check_route(base.robots, structure=structure, formulation=formulation, attacker=attacker)
+    route = tp.resolve_route(base.robots, structure=structure, formulation=formulation, attacker=attacker, route=route)
     problems = [base] if betas is None else [base.replace(attack=replace(base.attack, probability=b)) for b in betas]
-    kw = {"formulation": formulation, "structure": structure, "attacker": attacker,
+    kw = {"formulation": formulation, "structure": structure, "attacker": attacker, "route": route,
           "margin": tp.MARGIN if margin is None else margin}
 
     results = [(p, tp.synthesise_problem(p, **kw)) for p in problems]
@@ -100,7 +103,7 @@ def lmi(beta_text, formulation, structure, attacker, margin, out, quiet, config_
         atomic_write_text(out_path, buf.getvalue())
         if not quiet:
             click.echo(f"lmi sweep: task {base.task.kind}, M = {base.robots}, preset {base.costs.preset}, "
-                       f"{formulation} formulation, {structure} structure, {results[0][1].attacker}")
+                       f"{formulation} formulation, {structure} structure, {route} route, {results[0][1].attacker}")
             click.echo(f"{'beta':>6}  {'feasible':>8}  {'holds':>5}  {'rho_ms':>8}  {'min eig P':>10}  {'ms':>7}  reason")
             for b, (_, s) in zip(betas, results):
                 click.echo(f"{b:6.3g}  {str(s.feasible):>8}  {str(s.inequality_holds):>5}  "
@@ -110,7 +113,7 @@ def lmi(beta_text, formulation, structure, attacker, margin, out, quiet, config_
         return
     p, s = results[0]
     doc = {"command": "lmi", "task": p.task.kind, "robots": p.robots, "preset": p.costs.preset,
-           "beta": p.beta, "formulation": formulation, "structure": structure, "attacker": s.attacker,
+           "beta": p.beta, "formulation": formulation, "structure": structure, "route": route, "attacker": s.attacker,
            "margin": kw["margin"], "step": p.timing.control_interval, "feasible": s.feasible,
            "inequality_holds": s.inequality_holds, "reason": s.reason, "status": s.status, "solve_ms": s.solve_ms,
            "tau": s.tau, "P": s.P, "K_s": s.K_s, "K_a": s.K_a, "Gamma": s.Gamma, "residuals": s.residuals,
@@ -123,7 +126,7 @@ def lmi(beta_text, formulation, structure, attacker, margin, out, quiet, config_
         r, c = s.residuals, s.checks
         click.echo(f"lmi: task {p.task.kind}, M = {p.robots}, preset {p.costs.preset} (R_s = {tp._fmt(p.costs.R_s)}, "
                    f"R_a = {tp._fmt(p.costs.R_a)}), beta = {_betas(p.beta)}, {formulation} formulation, "
-                   f"{structure} structure, {s.attacker}")
+                   f"{structure} structure, {route} route, {s.attacker}")
         click.echo(f"  feasible: {s.feasible}   inequality holds: {s.inequality_holds}   status: {s.status}   "
                    f"solve {s.solve_ms:.0f} ms")
         if s.reason:
@@ -140,7 +143,7 @@ def lmi(beta_text, formulation, structure, attacker, margin, out, quiet, config_
 
 def _row(beta, s) -> list:
     r, c = s.residuals, s.checks
-    return [beta, s.formulation, s.structure, s.feasible, s.inequality_holds, s.reason, r.get("min_eig_P"),
+    return [beta, s.formulation, s.structure, s.residuals.get("route", "direct"), s.feasible, s.inequality_holds, s.reason, r.get("min_eig_P"),
             r.get("lmi_max_eig"), s.tau, c.get("mean_square_radius"), c.get("mc_decay_rate"), c.get("mc_decay_low"),
             c.get("mc_decay_high"), c.get("closed_loop_ok"), c.get("closed_loop_rate"), s.solve_ms]
 

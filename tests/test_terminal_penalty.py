@@ -375,7 +375,9 @@ def test_cli_records_the_checks(tmp_path):
 
 @pytest.mark.parametrize("bad", [["--formulation", "discrete"], ["--structure", "full", "--robots", "6"],
                                  ["--beta", "0:1:0"], ["--beta", "1:0:0.1"], ["--beta", "1.5"],
-                                 ["--robots", "200"]])
+                                 ["--robots", "2000"], ["--robots", "100", "--route", "direct"],
+                                 ["--route", "decomposed", "--structure", "full"],
+                                 ["--route", "decomposed", "--formulation", "continuous"]])
 def test_cli_bad_input_is_one_line_exit_2_nothing_written(tmp_path, capsys, bad):
     from studies.cli import main
 
@@ -406,3 +408,72 @@ def test_strict_json_converter():
 
     doc = strict({"a": np.bool_(True), "b": np.float64("nan"), "c": [np.inf, 1.0], "d": np.arange(2)})
     assert json.dumps(doc, allow_nan=False) == '{"a": true, "b": null, "c": [null, 1.0], "d": [0, 1]}'
+
+
+# ----------------------------------------------------------------------------- large teams
+def test_chordal_decomposition_known_answer():
+    # min t s.t. A + t I >= 0 for a banded A: t* = -lambda_min(A), solved through the cliques
+    import scipy.sparse as sp
+    from workbench.certificates import large, sdp
+
+    rng = np.random.default_rng(0)
+    n = 60
+    A = sp.diags([rng.standard_normal(n - k) for k in (0, 1, 2)], [0, -1, -2]).toarray()
+    A = A + np.tril(A, -1).T
+    i, j = np.tril_indices(n)
+    keep = A[i, j] != 0
+    i, j = i[keep], j[keep]
+    L = sdp.SparseLMI(n, i, j, sp.csr_matrix(((i == j).astype(float), (np.arange(len(i)), np.zeros(len(i), int))),
+                                             shape=(len(i), 1)), A[i, j])
+    cliques = large.elimination_order_and_cliques(i, j, n)
+    assert 1 < len(cliques) and max(len(c) for c in cliques) <= 4          # the band's cliques, not one cone
+    status, x, info = large.chordal_sdp(L, np.array([1.0]), sp.csr_matrix((0, 1)), np.zeros(0), [])
+    assert status == "optimal" and x[0] == pytest.approx(-np.linalg.eigvalsh(A).min(), abs=1e-6)
+    assert info["cliques"] == len(cliques)
+
+
+def test_sparse_full_team_checks_agree_with_the_dense_ones():
+    from workbench.certificates import large
+
+    p = problem(6, "consistent", 0.5)
+    s = tp.synthesise_problem(p, closed_loop=False)
+    team = team_of(p)
+    tau = large.largest_margin(team, s.P, s.K_s_global)
+    assert tau == pytest.approx(-s.residuals["lmi_max_eig"], rel=2e-3)
+    J, nx = large.joint_form(team, s.P, s.K_s_global)
+    assert large.negative_definite(J) == (np.linalg.eigvalsh(J.toarray()).max() < 0)
+    assert not large.negative_definite(J + 1.01 * abs(np.linalg.eigvalsh(J.toarray()).max()) * np.eye(J.shape[0]))
+    bound = large.radius_bound(team, s.P, s.K_s_global, s.K_a_global)
+    assert s.checks["mean_square_radius"] <= bound * (1 + 1e-6)
+
+
+def test_decomposed_route_certifies_on_the_full_team():
+    # 24 robots > DIRECT_MAX: the auto route decomposes, then checks on the full team; the dense
+    # recomputation of condition (1) agrees and the penalty is what the back-ends get.
+    from workbench.certificates import mean_square as ms
+
+    p = problem(24, "paper", 0.0, "chain")
+    s = tp.synthesise_problem(p)
+    assert s.residuals["route"] == "decomposed" and s.feasible, s.reason
+    res, _ = ms.verify(team_of(p), s.P, s.K_s_global.toarray())
+    assert res["lmi_max_eig"] < 0 and res["lmi_max_eig"] == pytest.approx(s.residuals["lmi_max_eig"], rel=2e-3)
+    assert s.checks["mean_square_radius"] < 1 and s.checks["closed_loop_ok"]
+    direct = tp.synthesise_problem(p, route="direct", closed_loop=False)
+    assert direct.feasible
+    # the decomposition is exact: the same optimum up to the solvers' accuracy (or stage 2's re-solve)
+    assert np.linalg.eigvalsh(s.P).max() == pytest.approx(np.linalg.eigvalsh(direct.P).max(), rel=0.05)
+
+
+def test_terminal_penalty_beyond_the_largest_certified_team_is_robot_local():
+    t = tp.terminal_penalty(problem(tp.LARGE_MAX + 1, "consistent", 0.5, "chain"))
+    assert t.P.shape == (tp.LARGE_MAX + 1, 4, 4) and not t.feasible and "LARGE_MAX" in t.reason
+    assert np.all(np.linalg.eigvalsh(t.P) > 0) and t.K_s is None
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("graph", ["paper", "chain"])
+def test_hundred_robot_certificate_passes_the_full_team_check(graph):
+    p = problem(100, "paper", 0.0, graph)
+    s = tp.synthesise_problem(p)
+    assert s.feasible, s.reason
+    assert s.residuals["lmi_max_eig"] < 0 and s.checks["mean_square_radius"] < 1 and s.checks["closed_loop_ok"]

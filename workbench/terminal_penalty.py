@@ -22,10 +22,21 @@ loop's second-moment operator (``mean_square_radius``, required < 1), a Monte-Ca
 of its decay (``mc_decay_rate``) and a short run of the nonlinear plant with u_s = K_s x_{N_i}
 (``closed_loop_*``).  ``feasible`` is True only when all of them pass.
 
+Routes (``route``): ``direct``, one SDP through cvxpy (Clarabel decomposes it), up to
+DIRECT_MAX = 20 robots by default; ``decomposed``, the chordal decomposition of
+:mod:`workbench.certificates.large` with a check on the full team (sparse pivots, no
+decomposition), up to LARGE_MAX = 1000 robots.  Measured (2 shared cores): 100 robots of the
+paper or chain graph at the paper's weights, beta = 0, 7-8 s; 1000 robots of a chain about
+75 s and 1.2 GB.  The block-diagonal P has to grow with the team (its largest eigenvalue about
+2.5-3 per robot on a chain, 7-8 on a ring, against about +1.8 per doubling for the centralised
+value), and with an attack its best-response attack gain then destabilises the sampled loop
+(mean-square radius 1.34 at 100 robots, paper graph, beta = 0.5), which the radius check
+reports.
+
 Module layout: :mod:`workbench.certificates.team` (the team's linear algebra, sampling),
-``continuous``, ``mean_square``, ``checks``, ``diagnosis`` (why not, in words), ``large`` (large
-teams), ``result`` (the result objects).  This module is the entry point and re-exports the
-names the back-ends and studies import.
+``sdp`` (sparse affine LMIs), ``continuous``, ``mean_square``, ``large``, ``checks``,
+``feedback``, ``diagnosis`` (why not, in words), ``result`` (the result objects).  This module
+is the entry point and re-exports the names the back-ends and studies import.
 """
 
 from __future__ import annotations
@@ -45,19 +56,23 @@ from .certificates.team import (blockdiag as _blockdiag, discretise, globalise_g
                                 selection, stacked, stacked_sparse, truncation)
 from .errors import ConfigError
 
-__all__ = ["ATTACKERS", "DIRECT_MAX", "FORMULATIONS", "MARGIN", "P_MAX", "STRUCTURES", "Synthesis", "TerminalPenalty",
+__all__ = ["ATTACKERS", "DIRECT_MAX", "FORMULATIONS", "LARGE_MAX", "MARGIN", "P_MAX", "ROUTES", "STRUCTURES",
+           "Synthesis", "TerminalPenalty", "check_route", "resolve_route",
            "attack_dominance_reason", "certify_margin", "discretise", "game_riccati", "game_riccati_discrete",
            "globalise_gain", "lift", "listeners", "localise_gain", "selection", "stabilisability_reason", "stacked",
            "stacked_sparse", "status_words", "structural_reason", "synthesise", "synthesise_problem",
            "terminal_penalty", "verify"]
 
 FORMULATIONS = ("mean-square", "continuous")
-#: Largest team solved as one centralised SDP by :func:`terminal_penalty`.
+#: ``direct``: one SDP through cvxpy (Clarabel decomposes it); ``decomposed``: the chordal
+#: decomposition of :mod:`workbench.certificates.large` with a full-team check (block
+#: structure, mean-square, worst-case attacker); ``auto``: direct up to DIRECT_MAX robots.
+ROUTES = ("auto", "direct", "decomposed")
+#: Largest team solved as one SDP by the ``auto`` route.
 DIRECT_MAX = 20
-#: Size of the representative team for larger teams.
-REPRESENTATIVE = 8
-#: Largest team on which a mapped certificate is re-verified.
-VERIFY_MAX = 100
+#: Largest team certified by :func:`terminal_penalty` (the decomposed route: about 75 s and
+#: 1.2 GB at 1000 robots on a chain); larger teams get robot-local penalties, not certified.
+LARGE_MAX = 1000
 #: Default margin tau of the SDP (units of Q).
 MARGIN = 1e-2
 #: Bound P_i <= P_MAX I (i.e. X_i >= I / P_MAX): a larger P is numerically meaningless and
@@ -73,25 +88,38 @@ _STATUS_WORDS = STATUS_WORDS
 #: robot (8.6 s at M = 4), the continuous one 5.8 s at M = 6; the block-diagonal direct SDP
 #: is sparse (Clarabel's chordal decomposition) and takes about 4 s at M = 20.
 ROUTE_MAX = {("full", "mean-square"): 4, ("full", "continuous"): 8, ("block", "mean-square"): 60,
-             ("block", "continuous"): 100}
+             ("block", "continuous"): 100, ("decomposed", "mean-square"): LARGE_MAX}
 
 
-def check_route(robots: int, *, structure: str = "block", formulation: str = "mean-square",
-                attacker: str = "worst") -> None:
-    """Raise a one-line :class:`ConfigError` when the chosen route cannot handle the input."""
+def resolve_route(robots: int, *, structure: str = "block", formulation: str = "mean-square",
+                  attacker: str = "worst", route: str = "auto") -> str:
+    """``direct`` or ``decomposed`` for these settings, or a one-line :class:`ConfigError` when
+    the route cannot handle them (team too large, or a setting the route does not support)."""
     _check_choice("formulation", formulation, FORMULATIONS)
     _check_choice("structure", structure, STRUCTURES)
     _check_choice("attacker", attacker, ATTACKERS)
-    limit = ROUTE_MAX[(structure, formulation)]
+    _check_choice("route", route, ROUTES)
+    decomposable = structure == "block" and formulation == "mean-square" and attacker == "worst"
+    if route == "decomposed" and not decomposable:
+        raise ConfigError("--route", "decomposed needs --structure block, --formulation mean-square and --attacker "
+                          "worst; use --route direct")
+    chosen = route if route != "auto" else ("decomposed" if decomposable and robots > DIRECT_MAX else "direct")
+    key = ("decomposed", formulation) if chosen == "decomposed" else (structure, formulation)
+    limit = ROUTE_MAX[key]
     if robots > limit:
-        raise ConfigError("--robots", f"the {structure} {formulation} LMI is solved as one SDP for at most {limit} "
-                          f"robots, got {robots}; use a smaller team" + (" or --structure block" if structure == "full"
-                                                                          else ""))
+        what = "the decomposed route" if chosen == "decomposed" else f"the {structure} {formulation} LMI as one SDP"
+        hint = (" or --structure block" if structure == "full" else
+                " or --route decomposed" if decomposable and chosen == "direct" else "")
+        raise ConfigError("--robots", f"{what} handles at most {limit} robots, got {robots}; use a smaller team{hint}")
     if attacker == "fixed" and structure == "full" and formulation == "mean-square":
         raise ConfigError("--attacker", "fixed is supported with --structure block for the mean-square formulation "
                           "(or use --formulation continuous)")
+    return chosen
 
 
+def check_route(robots: int, **kw) -> None:
+    """:func:`resolve_route`, for validation only."""
+    resolve_route(robots, **kw)
 def _check_choice(name, value, allowed):
     if value not in allowed:
         raise ConfigError(name, f"must be one of {', '.join(allowed)}; got {value!r}")
@@ -100,7 +128,7 @@ def _check_choice(name, value, allowed):
 def synthesise(A_n, B, coupling, Q_block, R_s, R_a, beta, *, formulation: str = "mean-square", step: float = 0.05,
                structure: str = "block", attacker: str = "worst", attack_gain=None, margin: float = MARGIN,
                p_max: float = P_MAX, roles=None, solver_options: dict | None = None, mc_paths: int = _checks.MC_PATHS,
-               mc_seed: int = MC_SEED) -> Synthesis:
+               mc_seed: int = MC_SEED, route: str = "auto") -> Synthesis:
     """Synthesise and check a certificate (matrix level; :func:`synthesise_problem` adds the
     nonlinear closed-loop check).
 
@@ -135,17 +163,21 @@ def synthesise(A_n, B, coupling, Q_block, R_s, R_a, beta, *, formulation: str = 
         Robots with equal role share one X_i (block structure only).
     mc_paths, mc_seed : int
         Monte-Carlo check: number of paths and seed of its Generator.
+    route : {"auto", "direct", "decomposed"}
+        See ``ROUTES``.
     """
-    _check_choice("formulation", formulation, FORMULATIONS)
-    _check_choice("structure", structure, STRUCTURES)
-    _check_choice("attacker", attacker, ATTACKERS)
     m, _, n = A_n.shape
+    chosen = resolve_route(m, structure=structure, formulation=formulation, attacker=attacker, route=route)
     beta = np.asarray(beta, float)
     team = SampledTeam.build(A_n, B, coupling, Q_block, R_s, R_a, beta, step)
     if formulation == "continuous":
         syn = synthesise_continuous(A_n, B, coupling, Q_block, R_s, R_a, beta, structure=structure, attacker=attacker,
                                     attack_gain=attack_gain, margin=margin, p_max=p_max, roles=roles,
                                     solver_options=solver_options)
+    elif chosen == "decomposed":
+        from .certificates.large import synthesise_large
+
+        syn = synthesise_large(team, n, margin=margin, p_max=p_max, solver_options=solver_options)
     else:
         Kfix = None
         if attacker == "fixed":
@@ -158,37 +190,60 @@ def synthesise(A_n, B, coupling, Q_block, R_s, R_a, beta, *, formulation: str = 
 
 
 def _sampled_checks(syn: Synthesis, team: SampledTeam, *, mc_paths: int, mc_seed: int) -> Synthesis:
-    """Add the mean-square radius and the Monte-Carlo decay; fail the certificate if rho >= 1."""
+    """Add the mean-square radius and the Monte-Carlo decay; fail the certificate if rho >= 1.
+
+    Up to ``checks.EXACT_RADIUS_MAX`` states the radius is computed exactly and the Monte Carlo
+    starts from its PSD eigenvector (E|x_k|^2 = rho^k exactly); above, rho is bounded by the
+    smallest c with L*(P) <= c P (``mean_square_radius`` is then that bound, flagged by
+    ``mean_square_radius_is_bound``) and the Monte Carlo measures E V(x_k) from N(0, P^-1),
+    whose per-step decay cannot exceed c."""
     beta = team.beta
-    rho, S = _checks.mean_square_radius(team.Ad, team.Bd, syn.K_s_global, syn.K_a_global, beta, return_vector=True)
-    out = {"mean_square_radius": rho}
-    out.update(_checks.mc_decay_rate(team.Ad, team.Bd, syn.K_s_global, syn.K_a_global, beta,
-                                     np.random.default_rng(mc_seed), paths=mc_paths, start=S))
-    tol = 1e-8 * rho  # a deterministic loop (beta = 0 or 1) has a zero-width interval
-    out["mc_agrees"] = bool(out["mc_decay_low"] - tol <= rho <= out["mc_decay_high"] + tol)
     full = syn.extra.get("K_a_full_information")
-    if full is not None and syn.structure == "block" and np.any(beta > 0):
-        out["mean_square_radius_full_attacker"] = _checks.mean_square_radius(team.Ad, team.Bd, syn.K_s_global, full,
-                                                                             beta)
+    rng = np.random.default_rng(mc_seed)
+    N = 4 * team.robots
+    if N <= _checks.EXACT_RADIUS_MAX:
+        rho, S = _checks.mean_square_radius(team.Ad, team.Bd, syn.K_s_global, syn.K_a_global, beta, return_vector=True)
+        out = {"mean_square_radius": rho, "mean_square_radius_is_bound": False}
+        out.update(_checks.mc_decay_rate(team.Ad, team.Bd, syn.K_s_global, syn.K_a_global, beta, rng, paths=mc_paths,
+                                         start=S))
+        tol = 1e-8 * rho  # a deterministic loop (beta = 0 or 1) has a zero-width interval
+        out["mc_agrees"] = bool(out["mc_decay_low"] - tol <= rho <= out["mc_decay_high"] + tol)
+        if full is not None and syn.structure == "block" and np.any(beta > 0):
+            out["mean_square_radius_full_attacker"] = _checks.mean_square_radius(team.Ad, team.Bd, syn.K_s_global,
+                                                                                 full, beta)
+    else:
+        from .certificates import large
+
+        rho = large.radius_bound(team, syn.P, syn.K_s_global, syn.K_a_global)
+        out = {"mean_square_radius": rho, "mean_square_radius_is_bound": True}
+        out.update(_checks.mc_decay_rate(team.Ad, team.Bd, syn.K_s_global, syn.K_a_global, beta, rng, paths=mc_paths,
+                                         start=np.linalg.inv(syn.P), weight=syn.P))
+        out["mc_agrees"] = bool(out["mc_decay_low"] <= rho * (1 + 1e-8))
+        if full is not None and np.any(beta > 0):
+            out["mean_square_radius_full_attacker"] = large.radius_bound(team, syn.P, syn.K_s_global, full)
     worst = max(rho, out.get("mean_square_radius_full_attacker", 0.0))
     feasible, reason = syn.feasible, syn.reason
     if feasible and not worst < 1:
         feasible = False
         which = ("with the certificate's K_s and worst-case K_a" if rho >= 1 else
                  "with the certificate's K_s and the full-information worst-case attacker")
+        what = ("the bound c (L*(P) <= c P) on the mean-square radius" if out["mean_square_radius_is_bound"]
+                else "the mean-square radius")
         reason = (f"the {syn.formulation} inequality holds (lambda_max {syn.residuals.get('lmi_max_eig', np.nan):.3g}), "
-                  f"but the sampled plant contradicts it: the mean-square radius of the linearised sampled loop "
+                  f"but the sampled plant contradicts it: {what} of the linearised sampled loop "
                   f"{which} is {worst:.3g} >= 1 (Monte Carlo {out['mc_decay_rate']:.3g} per step)")
+        if out["mean_square_radius_is_bound"]:
+            reason += ("; the attack gain is the best response to P, and a large block-diagonal P (it grows with the "
+                       "team) makes that attacker destabilising: not a certificate of the attacked loop")
     return replace(syn, feasible=feasible, reason=reason, checks=out)
 
 
 def synthesise_problem(problem, *, formulation: str = "mean-square", structure: str = "block", attacker: str = "worst",
-                       margin: float = MARGIN, t: float = 0.0, roles=None, closed_loop: bool = True) -> Synthesis:
+                       margin: float = MARGIN, t: float = 0.0, roles=None, closed_loop: bool = True,
+                       route: str = "auto") -> Synthesis:
     """:func:`synthesise` on ``problem``'s linearisation at time ``t``, structural reasons first,
     then the nonlinear closed-loop check (``closed_loop``)."""
-    _check_choice("formulation", formulation, FORMULATIONS)
-    _check_choice("structure", structure, STRUCTURES)
-    _check_choice("attacker", attacker, ATTACKERS)
+    resolve_route(problem.robots, structure=structure, formulation=formulation, attacker=attacker, route=route)
     A_n, B = problem.linearise(t)
     coupling = problem.coupling(t)
     beta = problem.beta
@@ -202,7 +257,7 @@ def synthesise_problem(problem, *, formulation: str = "mean-square", structure: 
     gain = problem.attack.gain if attacker == "fixed" else None
     syn = synthesise(A_n, B, coupling, c.Q_block, c.R_s, c.R_a, beta, formulation=formulation,
                      step=problem.timing.control_interval, structure=structure, attacker=attacker, attack_gain=gain,
-                     margin=margin, roles=roles)
+                     margin=margin, roles=roles, route=route)
     if not syn.inequality_holds and syn.status not in ("optimal", "optimal_inaccurate") and problem.robots <= 40:
         # explain a solver infeasibility structurally when possible (PBH costs O((4M)^3) per mode;
         # the sampled game's value iteration about as much per iteration)
@@ -234,98 +289,71 @@ def terminal_penalty(problem) -> TerminalPenalty:
     """Terminal penalties of ``problem`` (cached per problem; see the module docstring).
 
     The mean-square certificate (block-diagonal P, graph-structured K_s, worst-case attacker)
-    of the linearisation at t = 0.  Small teams (M <= DIRECT_MAX, or a custom graph) are
-    certified by one SDP; larger paper/chain/ring teams use a representative team of
-    REPRESENTATIVE robots whose P_i are mapped by role and re-verified on the full team when
-    M <= VERIFY_MAX.  When no certificate exists, P falls back to the defence-only (beta = 0)
-    certificate of the same formulation (its K_s, and K_a = None), ``feasible`` is False and
-    ``reason`` says why.
+    of the linearisation at t = 0, by the ``auto`` route: one SDP up to DIRECT_MAX robots, the
+    chordal decomposition with a full-team check up to LARGE_MAX (any graph).  When no
+    certificate exists, P and K_s fall back to the defence-only (beta = 0) certificate of the
+    same route (K_a = None), ``feasible`` is False and ``reason`` says why.  Above LARGE_MAX
+    the penalties are robot-local (each robot's own sampled LQR, coupling ignored), not
+    certified.
     """
     return _cached(problem)
-
-
-#: Interior role of the chain-like presets: robots HEAD.. M-2 share one certificate.
-HEAD = 3
-
-
-def role_map(m: int, m_rep: int = REPRESENTATIVE) -> np.ndarray:
-    """Representative robot of each robot of a team of ``m`` [M]: i for i < HEAD, the shared
-    interior role HEAD for HEAD <= i < M - 1, and the representative tail m_rep - 1 for i = M - 1."""
-    i = np.arange(m)
-    return np.where(i < HEAD, i, np.where(i == m - 1, m_rep - 1, HEAD))
 
 
 def _details(syn: Synthesis, **extra) -> dict:
     d = {"formulation": syn.formulation, "status": syn.status, "solve_ms": syn.solve_ms, "tau_P": syn.tau,
          "inequality_holds": syn.inequality_holds, **syn.residuals, **syn.checks}
     d.update(extra)
-    return d
+    return {k: v for k, v in d.items() if np.ndim(v) == 0}
 
 
 @lru_cache(maxsize=64)
 def _cached(problem) -> TerminalPenalty:
     m = problem.robots
-    rep = m
-    if m > DIRECT_MAX and problem.graph.preset in ("paper", "chain", "ring"):
-        rep = REPRESENTATIVE
-    small = problem if rep == m else _representative(problem, rep)
-    roles = None if rep == m else role_map(rep, rep)
-    syn = synthesise_problem(small, roles=roles, closed_loop=rep == m)
-    note = (f"mean-square LMI of the sampled plant (T = {problem.timing.control_interval:g} s; block-diagonal "
-            f"X = P^-1, graph-structured K_s, worst-case attacker) on M = {small.robots}")
-    if roles is not None:
-        note += f" with robots {HEAD}..{rep - 2} sharing one P (shift-invariant interior)"
+    T = problem.timing.control_interval
+    if m > LARGE_MAX:
+        return _robot_local(problem, f"M = {m} is above LARGE_MAX = {LARGE_MAX}, the largest team certified")
+    route = resolve_route(m)
+    syn = synthesise_problem(problem)
+    note = (f"mean-square LMI of the sampled plant (T = {T:g} s; block-diagonal X = P^-1, graph-structured K_s, "
+            f"worst-case attacker), {route} route on M = {m}")
+    if route == "decomposed":
+        note += " (chordal decomposition, checked on the full team)"
     fallback = ""
-    P_small, K_s_small, K_a_small = syn.P, syn.K_s, syn.K_a
+    P, K_s, K_a = syn.P, syn.K_s, syn.K_a
     if not syn.feasible:
-        defence = synthesise_problem(_with_beta(small, 0.0), roles=roles, closed_loop=rep == m)
-        K_a_small = None
+        defence = synthesise_problem(_with_beta(problem, 0.0)) if np.any(problem.beta > 0) else syn
+        K_a = None
         if defence.feasible:
-            P_small, K_s_small = defence.P, defence.K_s
+            P, K_s = defence.P, defence.K_s
             fallback = ("; infeasible, so P and K_s are the defence-only (beta = 0) certificate's, which does not hold "
                         "against the attack (K_a = None)")
         else:
-            P_small = np.broadcast_to(np.eye(4), (small.robots, 4, 4)).copy()
-            K_s_small = None
-            fallback = "; infeasible even without attack, so P = I (no certificate; K_s = K_a = None)"
-    details = _details(syn, mode="direct" if rep == m else "representative", team_solved=small.robots)
-    if rep == m:
-        return TerminalPenalty(P_small, syn.feasible, syn.reason, note + fallback, details, K_s_small, K_a_small,
-                               None, syn.tau)
-    role = role_map(m, rep)
-    P = P_small[role]
-    K_s = None if K_s_small is None else K_s_small[role]
-    K_a = None if K_a_small is None else K_a_small[role]
-    feasible, reason = syn.feasible, syn.reason
-    note += f", mapped to M = {m} by role (robot i -> i for i < {HEAD}, {HEAD} inside, {rep - 1} for the last)"
-    details["role_map"] = f"i<{HEAD}: i; {HEAD}<=i<M-1: {HEAD}; M-1: {rep - 1}"
-    if syn.feasible and m <= VERIFY_MAX:
-        A_n, B = problem.linearise(0.0)
-        c = problem.costs
-        team = SampledTeam.build(A_n, B, problem.coupling(0.0), c.Q_block, c.R_s, c.R_a, problem.beta,
-                                 problem.timing.control_interval)
-        from .certificates.mean_square import verify as ms_verify
-
-        res, _ = ms_verify(team, P, globalise_gain(K_s, problem.coupling(0.0)))
-        details.update({f"full_{k}": v for k, v in res.items()})
-        feasible = bool(res["lmi_max_eig"] < 0)
-        details["tau_P"] = 0.5 * -res["lmi_max_eig"] if feasible else 0.0
-        note += "; verified on the full team" if feasible else "; the mapped certificate FAILS on the full team"
-        if not feasible:
-            reason = (f"the representative certificate does not extend to M = {m} (lambda_max of the sampled "
-                      f"inequality {res['lmi_max_eig']:.3g})")
-        return TerminalPenalty(P, feasible, reason, note + fallback, details, K_s, K_a, None, details["tau_P"])
-    if syn.feasible:
-        # Unverified is not certified.
-        feasible = False
-        reason = (f"no certificate for M = {m}: the representative {rep}-robot certificate is not verified on teams "
-                  f"larger than {VERIFY_MAX}")
-        note += f"; not verified on the full team (M > {VERIFY_MAX}), P is the representative team's by role"
-    return TerminalPenalty(P, feasible, reason, note + fallback, details, K_s, K_a, None, syn.tau)
+            local = _robot_local(problem, "")
+            P, K_s = local.P, None
+            fallback = "; infeasible even without attack, so P is robot-local (no certificate; K_s = K_a = None)"
+    details = _details(syn, mode=route, team_solved=m)
+    return TerminalPenalty(P, syn.feasible, syn.reason, note + fallback, details, K_s, K_a, None, syn.tau)
 
 
-def _representative(problem, m_rep: int):
-    return problem.replace(robots=m_rep, attack=replace(problem.attack, probability=float(np.max(problem.beta))))
+def _robot_local(problem, reason: str) -> TerminalPenalty:
+    """P_i of each robot's own sampled LQR (A_{N_i}'s own block, the attack ignored): a penalty
+    for teams no certificate covers; it certifies nothing about the team."""
+    from scipy.linalg import solve_discrete_are
+
+    A_n, B = problem.linearise(0.0)
+    T = problem.timing.control_interval
+    c = problem.costs
+    unique, inverse = np.unique(np.round(np.concatenate([A_n[:, :, :4].reshape(len(A_n), -1),
+                                                         B.reshape(len(B), -1)], axis=1), 12), axis=0,
+                                return_inverse=True)
+    Ps = []
+    for u in unique:  # one DARE per distinct robot model (a handful), not per robot
+        Ai, Bi = u[:16].reshape(4, 4), u[16:].reshape(4, 2)
+        Ad, Bd = discretise(Ai, Bi, T)
+        Ps.append(solve_discrete_are(Ad, Bd, T * c.Q_block, T * c.R_s))
+    P = np.asarray(Ps)[inverse.ravel()]
+    return TerminalPenalty(P, False, reason, "robot-local sampled LQR penalties (not a team certificate)",
+                           {"mode": "robot-local"}, None, None, None, 0.0)
 
 
 def _with_beta(problem, beta: float):

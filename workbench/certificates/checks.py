@@ -46,6 +46,9 @@ import scipy.sparse as sp
 
 #: Largest team state dimension N = 4M for which the Kronecker matrix [N^2, N^2] is formed.
 DENSE_RADIUS_MAX = 24
+#: Largest N for which the radius is computed exactly (Arnoldi on [N^2] vectors); above it the
+#: large-team route bounds it through the certificate (``large.radius_bound``).
+EXACT_RADIUS_MAX = 160
 MC_PATHS = 10_000
 MC_STEPS = 5
 #: Largest paths x N of one Monte-Carlo batch (memory: 8 bytes each, twice).
@@ -123,7 +126,7 @@ def mean_square_radius(Ad, Bd, K_s, K_a, beta, *, return_vector: bool = False):
 
 
 def mc_decay_rate(Ad, Bd, K_s, K_a, beta, rng: np.random.Generator, *, paths: int = MC_PATHS,
-                  steps: int = MC_STEPS, start=None) -> dict:
+                  steps: int = MC_STEPS, start=None, weight=None) -> dict:
     """Monte-Carlo per-step decay of E|x_k|^2 on the linearised sampled loop (module docstring).
 
     Parameters
@@ -132,6 +135,10 @@ def mc_decay_rate(Ad, Bd, K_s, K_a, beta, rng: np.random.Generator, *, paths: in
         Initial states, then activations, in that order.
     start : array [N, N], optional
         Covariance of x_0 (default: Sigma* of :func:`mean_square_radius`).
+    weight : array [M, 4, 4], optional
+        Measure E V(x_k) = E x_k' blockdiag(weight) x_k instead of E |x_k|^2 (large teams: from
+        any start E V(x_{k+1}) <= c E V(x_k) when L*(P) <= c P, so the estimate must not exceed
+        the bound c).
 
     Returns
     -------
@@ -145,19 +152,30 @@ def mc_decay_rate(Ad, Bd, K_s, K_a, beta, rng: np.random.Generator, *, paths: in
     if start is None:
         _, start = mean_square_radius(Ad, Bd, K_s, K_a, beta, return_vector=True)
     paths = int(min(paths, max(1000, MC_BUDGET // N)))
-    w, V = np.linalg.eigh((start + start.T) / 2)
-    root = V * np.sqrt(np.clip(w, 0, None))                                             # [N, N]
-    x = rng.standard_normal((paths, N)) @ root.T                                         # [paths, N]
+    if np.ndim(start) == 3:   # a block-diagonal covariance [M, 4, 4] (large teams)
+        w, V = np.linalg.eigh((start + np.swapaxes(start, 1, 2)) / 2)
+        root = V * np.sqrt(np.clip(w, 0, None))[:, None, :]                              # [M, 4, 4]
+        x = np.einsum("mab,pmb->pma", root, rng.standard_normal((paths, m, 4))).reshape(paths, N)
+    else:
+        w, V = np.linalg.eigh((start + start.T) / 2)
+        root = V * np.sqrt(np.clip(w, 0, None))                                         # [N, N]
+        x = rng.standard_normal((paths, N)) @ root.T                                     # [paths, N]
     # F_delta = Fbar + sum_i eps_i B_d,i K_a,i with eps_i = delta_i - beta_i
     FT = Fbar.T.tocsr()
     KaT = Ka_.T.tocsr()
     BdT = Bd_.T.tocsr()
-    n0 = np.einsum("pi,pi->p", x, x)
+    def size(x):
+        if weight is None:
+            return np.einsum("pi,pi->p", x, x)
+        xr = x.reshape(len(x), m, 4)
+        return np.einsum("pma,mab,pmb->p", xr, weight, xr)
+
+    n0 = size(x)
     for _ in range(steps):
         eps = (rng.random((paths, m)) < beta[None, :]) - beta[None, :]                  # [paths, M]
         ua = np.asarray(x @ KaT) * np.repeat(eps, 2, axis=1)                            # [paths, 2M]
         x = np.asarray(x @ FT) + np.asarray(ua @ BdT)
-    nK = np.einsum("pi,pi->p", x, x)
+    nK = size(x)
     ma, mc = nK.mean(), n0.mean()
     if not (np.isfinite(ma) and ma > 0 and mc > 0):
         return {"mc_decay_rate": math.inf if not np.isfinite(ma) else 0.0, "mc_decay_low": math.nan,

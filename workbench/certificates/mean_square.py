@@ -253,92 +253,133 @@ class SDPSolution:
     size: int
 
 
-def solve(team: SampledTeam, *, structure: str = "block", margin: float, p_max: float, roles=None,
-          attack_gain=None, solver_options: dict | None = None) -> SDPSolution:
-    """Solve LMI (2) of the module docstring with cvxpy + Clarabel: max trace(X).
+@dataclass(frozen=True, eq=False)
+class LMIProblem:
+    """LMI (2) assembled for one team: the sparse matrix and where its variables live.
+
+    Attributes
+    ----------
+    lmi : SparseLMI
+        The left-hand side of (2) (>= 0 required), in the parameters z = (x-params, y-params).
+    nx, ny : int
+        Numbers of parameters of X and of Y.
+    X_params : int array [n_roles, 4, 4] (block) or [1, 4M, 4M] (full)
+        The parameter of each entry of each X_i (or of the dense X).
+    X_diag : int array [n_roles, 4] or [1, 4M]
+    Y : AffineCOO
+        Y(z) [2M, 4M].
+    roles : int array [M]
+        Role of each robot (robots of one role share X_i).
+    structure : str
+    """
+
+    lmi: sdp.SparseLMI
+    nx: int
+    ny: int
+    X_params: np.ndarray
+    X_diag: np.ndarray
+    Y: sdp.AffineCOO
+    roles: np.ndarray
+    structure: str
+
+    @property
+    def nz(self) -> int:
+        return self.nx + self.ny
+
+    def unpack(self, z):
+        """(X [M, 4, 4] or [4M, 4M], K_s = Y X^-1 [2M, 4M] sparse or dense) from the parameters."""
+        z = np.asarray(z)
+        Yv = sp.csr_matrix((self.Y.v * z[self.Y.p], (self.Y.r, self.Y.c)), shape=self.Y.shape)
+        if self.structure == "block":
+            Xr = z[self.X_params]                                                          # [roles, 4, 4]
+            Xb = Xr[self.roles]
+            Xb = (Xb + np.swapaxes(Xb, 1, 2)) / 2
+            Ks = (Yv @ sp.csr_matrix(blockdiag(np.linalg.inv(Xb)))).tocsr()
+            return Xb, Ks
+        Xv = z[self.X_params[0]]
+        Xv = (Xv + Xv.T) / 2
+        return Xv, np.linalg.solve(Xv, Yv.toarray().T).T
+
+
+def build_lmi(team: SampledTeam, *, structure: str = "block", margin: float, roles=None,
+              attack_gain=None, sigma: float | None = None, strict: float = 0.0) -> LMIProblem:
+    """LMI (2) of the module docstring as a :class:`~workbench.certificates.sdp.SparseLMI`.
 
     ``attack_gain`` [2M, 4M] (optional) fixes the attacker instead of taking the worst case: the
     attack term then enters the mean and the variance blocks through K_a X (linear in X), and
     the concave term T X K_a' bar-Delta R_a K_a X that the fixed attack's cost adds is dropped
-    where it would help (the PSD part of Q~ - K_a' bar-Delta R_a K_a is kept: conservative)."""
-    import cvxpy as cp
-
-    t0 = time.perf_counter()
+    where it would help (the PSD part of Q~ - K_a' bar-Delta R_a K_a is kept: conservative).
+    Every block is scaled by a congruence (rows and columns of b by (sigma / T)^1/2, of q and r
+    by sigma^1/2) so that all are of the size sigma of X (default T): the same LMI, better
+    conditioned for the solver.  ``strict`` > 0 asks for L(z) >= strict sigma I.
+    """
     m = team.robots
     N, T = 4 * m, team.step
+    sigma = T if sigma is None else float(sigma)
     fixed = attack_gain is not None
     act = team.active if not fixed else np.zeros(0, int)
     na = 2 * len(act)
-    sb = np.sqrt(team.beta[act])                                                       # [M_a]
     Bd = sp.csr_matrix(team.Bd)
     act_cols = (2 * act[:, None] + np.arange(2)[None]).ravel()
-    G = (Bd[:, act_cols] @ sp.diags(np.repeat(sb, 2))).tocsr()                         # B_d Delta^1/2 [N, na]
+    G = (Bd[:, act_cols] @ sp.diags(np.repeat(np.sqrt(team.beta[act]), 2))).tocsr()       # B_d Delta^1/2 [N, na]
 
-    # ---- variables: X (block diagonal or dense), Y (graph pattern or dense)
     idx, real = selection(team.coupling)
+    _, role = np.unique(np.arange(m) if roles is None else np.asarray(roles), return_inverse=True)
     if structure == "block":
-        Sx, nx, diag_idx = sdp.block_diagonal_variable(m, 4, roles)
+        Xa, nx, xdiag, xparam = sdp.block_diagonal_variable(m, 4, role)
         pattern = np.zeros((m, m), bool)
         pattern[np.repeat(np.arange(m), idx.shape[1])[real.ravel()], idx[real]] = True
     else:
-        Sx, nx, diag_idx = sdp.block_diagonal_variable(1, N)
+        Xa, nx, xdiag, xparam = sdp.block_diagonal_variable(1, N)
         pattern = np.ones((m, m), bool)
-    Sy, ny = sdp.structured_gain_variable(pattern, 2, 4, offset=nx)
-    nz = nx + ny
-    Xa = sdp.Affine(sdp.pad_columns(Sx, nz), np.zeros((N, N)))
-    Ya = sdp.Affine(Sy, np.zeros((2 * m, N)))
+    Ya, ny = sdp.structured_gain_variable(pattern, 2, 4, offset=nx)
 
-    # ---- the variance pairs (l, i): robot l's state moved by robot i's input, beta_i in (0, 1)
+    # the variance pairs (l, i): robot l's state moved by robot i's input, 0 < beta_i < 1
     rows_l, cols_i = input_blocks(Bd, m)
     pos = -np.ones(m, int)
     pos[act] = np.arange(len(act))
     keep = ((pos[cols_i] >= 0) | fixed) & (team.beta[cols_i] > 0) & (team.beta[cols_i] < 1)
     rows_l, cols_i = rows_l[keep], cols_i[keep]
-    Bd4 = Bd.toarray().reshape(m, 4, m, 2) if structure == "full" or N <= 2000 else None
-    sizes = [N, na, N]
-    Amean = team.Ad
+    Amean = sp.csr_matrix(team.Ad)
     if fixed:
         Kf = sp.csr_matrix(attack_gain)
-        Amean = (team.Ad + Bd @ sp.diags(np.repeat(team.beta, 2)) @ Kf).tocsr()
+        Amean = (Amean + Bd @ sp.diags(np.repeat(team.beta, 2)) @ Kf).tocsr()
+    sizes = [N, na, N, 0, N, 2 * m]
     blocks = {(0, 0): Xa, (2, 0): Xa.left(Amean) + Ya.left(Bd), (2, 2): Xa,
-              (1, 1): sdp.Affine.constant(np.kron(np.eye(len(act)), team.R_a), nz),
-              (2, 1): sdp.Affine.constant(G / np.sqrt(T), nz)}
-    if structure == "block" and len(rows_l):
+              (1, 1): sdp.AffineCOO.constant(sigma * sp.kron(sp.identity(len(act)), team.R_a)),
+              (2, 1): sdp.AffineCOO.constant(G * np.sqrt(sigma / T))}
+    if len(rows_l) and structure == "block":
         npair = len(rows_l)
-        bl = _bd_blocks(Bd, Bd4, rows_l, cols_i)                                           # [P, 4, 2]
+        bl = _bd_blocks(Bd, rows_l, cols_i)                                                # [P, 4, 2]
         sel = sp.csr_matrix((np.ones(4 * npair), (np.arange(4 * npair), (4 * rows_l[:, None] + np.arange(4)).ravel())),
                             shape=(4 * npair, N))
-        # blockdiag_p X_{l(p)}: the diagonal blocks of sel X sel' (its off-diagonal blocks are dropped)
-        Xp = Xa.left(sel).right(sel.T)
-        Xp = _keep_block_diagonal(Xp, 4)
-        sizes.append(4 * npair)
+        # blockdiag_p X_{l(p)}: the diagonal 4 x 4 blocks of sel X sel'
+        Xp = Xa.left(sel).right(sel.T).keep(lambda r, c: r // 4 == c // 4)
+        sizes[3] = 4 * npair
         if fixed:
             # variance of the fixed attack: sqrt(beta (1 - beta)) B_d[l, i] K_a,i X
             sig = np.sqrt(team.beta[cols_i] * (1 - team.beta[cols_i]))
-            Kf_d = Kf.toarray().reshape(m, 2, N)
-            Vf = np.einsum("p,pab,pbn->pan", sig, bl, Kf_d[cols_i]).reshape(4 * npair, N)
-            blocks[(3, 0)] = Xa.left(sp.csr_matrix(Vf))
+            Kr = sp.csr_matrix(Kf)
+            Vf = sp.vstack([sp.csr_matrix(sig[k] * bl[k]) @ Kr[2 * cols_i[k]:2 * cols_i[k] + 2] for k in range(npair)])
+            blocks[(3, 0)] = Xa.left(Vf)
         else:
             V = np.zeros((npair, 4, len(act), 2))
             V[np.arange(npair), :, pos[cols_i], :] = np.sqrt(1 - team.beta[cols_i])[:, None, None] * bl
-            blocks[(3, 1)] = sdp.Affine.constant(V.reshape(4 * npair, na) / np.sqrt(T), nz)
+            blocks[(3, 1)] = sdp.AffineCOO.constant(V.reshape(4 * npair, na) * np.sqrt(sigma / T))
         blocks[(3, 3)] = Xp
     elif structure == "full":
         if fixed:
             raise ValueError("a fixed attacker is supported with the block structure only")
         vs = [i for i in act if team.beta[i] < 1]
         if vs:
-            Xrep = Xa.left(sp.csr_matrix(np.kron(np.ones((len(vs), 1)), np.eye(N)))).right(
-                sp.csr_matrix(np.kron(np.ones((1, len(vs))), np.eye(N))))
-            Xrep = _keep_block_diagonal(Xrep, N)
+            rep = sp.csr_matrix(np.kron(np.ones((len(vs), 1)), np.eye(N)))
+            Xrep = Xa.left(rep).right(rep.T).keep(lambda r, c: r // N == c // N)
             V = np.zeros((len(vs) * N, na))
             for k, i in enumerate(vs):  # set-up of the full (small-team) formulation only
                 V[k * N:(k + 1) * N, 2 * pos[i]:2 * pos[i] + 2] = np.sqrt(1 - team.beta[i]) * Bd[:, 2 * i:2 * i + 2].toarray()
-            sizes.append(len(vs) * N)
-            blocks[(3, 1)] = sdp.Affine.constant(V / np.sqrt(T), nz)
+            sizes[3] = len(vs) * N
+            blocks[(3, 1)] = sdp.AffineCOO.constant(V * np.sqrt(sigma / T))
             blocks[(3, 3)] = Xrep
-    if len(sizes) == 3:
-        sizes.append(0)
     qtil = team.Q_blocks + margin * team.d[:, None, None] * np.eye(4)[None]
     if fixed:
         Kf_d = Kf.toarray()
@@ -347,37 +388,47 @@ def solve(team: SampledTeam, *, structure: str = "block", margin: float, p_max: 
     else:
         Qh = sp.csr_matrix(blockdiag(_sqrtm_psd(qtil)))
     Rh = sp.kron(sp.identity(m), _sqrtm_psd(team.R_s), format="csr")
-    sizes += [N, 2 * m]
-    # Scaled by a congruence (rows and columns of b by T^-1/2, of q and r by T^1/2) so that
-    # every block is of the size of X: the same LMI, better conditioned for the solver.
-    blocks[(4, 0)] = Xa.left(Qh).scale(T)
-    blocks[(4, 4)] = sdp.Affine.constant(T * np.eye(N), nz)
-    blocks[(5, 0)] = Ya.left(Rh).scale(T)
-    blocks[(5, 5)] = sdp.Affine.constant(T * np.eye(2 * m), nz)
-    if sizes[3] == 0:
-        blocks = {k: v for k, v in blocks.items() if 3 not in k}
-    lmi = sdp.symmetric_block(sizes, blocks, nz)
+    blocks[(4, 0)] = Xa.left(Qh).scale(np.sqrt(sigma * T))
+    blocks[(4, 4)] = sdp.AffineCOO.constant(sigma * sp.identity(N))
+    blocks[(5, 0)] = Ya.left(Rh).scale(np.sqrt(sigma * T))
+    blocks[(5, 5)] = sdp.AffineCOO.constant(sigma * sp.identity(2 * m))
+    lmi = sdp.assemble(sizes, blocks, nx + ny)
+    if strict:
+        # L(z) >= strict sigma I: a solver inaccuracy eps in L becomes about eps lambda_max(P)^2
+        # in condition (1) (the congruence with X = P^-1), so large teams, whose P grows with M,
+        # need (2) to hold with room to spare; in (1) this room is strict sigma P^2 >= 0.
+        lmi.c[lmi.i == lmi.j] -= strict * sigma
+    return LMIProblem(lmi, nx, ny, xparam, xdiag, Ya, role, structure)
 
-    z = cp.Variable(nz)
-    L = sdp.to_cvxpy(lmi, z)
+
+def solve(team: SampledTeam, *, structure: str = "block", margin: float, p_max: float, roles=None,
+          attack_gain=None, solver_options: dict | None = None) -> SDPSolution:
+    """Solve LMI (2) with cvxpy + Clarabel as one PSD cone (Clarabel decomposes it into its
+    chordal cliques itself).  Objective: module docstring."""
+    import cvxpy as cp
+
+    t0 = time.perf_counter()
+    prob_data = build_lmi(team, structure=structure, margin=margin, roles=roles, attack_gain=attack_gain)
+    lmi = prob_data.lmi
+    D = lmi.size
+    S, c = lmi.vec_map()
+    z = cp.Variable(prob_data.nz)
+    L = cp.reshape(S @ z + c, (D, D), order="F")
     cons = [(L + L.T) / 2 >> 0]
-    # Objective (module docstring): block structure, max t + w mean_i tr(X_i) / 4 with X_i >= t I
-    # (the largest P first, then the average size); full structure, min tr Z with
-    # [[Z, I], [I, X]] >= 0, i.e. min tr P (the least solution P_+).
     eye = np.eye(4)
     if structure == "block":
-        _, role = np.unique(np.arange(m) if roles is None else np.asarray(roles), return_inverse=True)
-        first = np.array([np.flatnonzero(role == r)[0] for r in range(role.max() + 1)])
+        role = prob_data.roles
         counts = np.bincount(role)
         t = cp.Variable()
-        for r, i in enumerate(first):  # one 4 x 4 role at a time (set-up, not a hot path)
-            Xi = sdp.to_cvxpy(Xa.left(_rows(N, 4 * i, 4)).right(_rows(N, 4 * i, 4).T), z)
+        for r in range(len(counts)):  # one 4 x 4 role at a time (set-up, not a hot path)
+            Xi = cp.reshape(z[prob_data.X_params[r].ravel()], (4, 4), order="C")
             cons.append((Xi + Xi.T) / 2 >> t * eye)
         cons.append(t >= 1 / p_max)
-        trace = sum(counts[r] * cp.sum(z[diag_idx[r]]) for r in range(len(first)))
-        objective = cp.Maximize(t + TRACE_WEIGHT * trace / N)
+        trace = counts @ cp.sum(cp.reshape(z[prob_data.X_diag.ravel()], prob_data.X_diag.shape, order="C"), axis=1)
+        objective = cp.Maximize(t + TRACE_WEIGHT * trace / (4 * team.robots))
     else:
-        Xf = sdp.to_cvxpy(Xa, z)
+        N = 4 * team.robots
+        Xf = cp.reshape(z[prob_data.X_params[0].ravel()], (N, N), order="C")
         Xf = (Xf + Xf.T) / 2
         Zf = cp.Variable((N, N), symmetric=True)  # Z >= X^-1 = P by a Schur complement
         cons += [Xf >> np.eye(N) / p_max, cp.bmat([[Zf, np.eye(N)], [np.eye(N), Xf]]) >> 0]
@@ -394,41 +445,17 @@ def solve(team: SampledTeam, *, structure: str = "block", margin: float, p_max: 
         status = "solver_error"
     solve_ms = 1e3 * (time.perf_counter() - t0)
     if status not in ("optimal", "optimal_inaccurate") or z.value is None:
-        return SDPSolution(status, None, None, solve_ms, int(sum(sizes)))
-    zv = np.asarray(z.value)
-    Xv = (Sx @ zv[:nx]).reshape(N, N, order="F")
-    Xv = (Xv + Xv.T) / 2
-    Yv = (Sy[:, nx:] @ zv[nx:]).reshape(2 * m, N, order="F")
-    if structure == "block":
-        Xb = Xv.reshape(m, 4, m, 4)[np.arange(m), :, np.arange(m), :]                # [M, 4, 4]
-        Xinv = np.linalg.inv(Xb)
-        Ks = sp.csr_matrix(Yv) @ sp.csr_matrix(blockdiag(Xinv))
-        return SDPSolution(status, Xb, sp.csr_matrix(Ks), solve_ms, int(sum(sizes)))
-    return SDPSolution(status, Xv, np.linalg.solve(Xv, Yv.T).T, solve_ms, int(sum(sizes)))
+        return SDPSolution(status, None, None, solve_ms, D)
+    X, Ks = prob_data.unpack(z.value)
+    return SDPSolution(status, X, Ks, solve_ms, D)
 
 
-def _rows(N, start, size) -> sp.csr_matrix:
-    return sp.csr_matrix((np.ones(size), (np.arange(size), start + np.arange(size))), shape=(size, N))
-
-
-def _bd_blocks(Bd, Bd4, rows_l, cols_i) -> np.ndarray:
+def _bd_blocks(Bd, rows_l, cols_i) -> np.ndarray:
     """The 4 x 2 blocks B_d[l, i] for the given pairs [P, 4, 2]."""
-    if Bd4 is not None:
-        return Bd4[rows_l, :, cols_i, :]
     Bc = sp.csr_matrix(Bd)
     r = (4 * rows_l[:, None, None] + np.arange(4)[None, :, None]) * np.ones((1, 1, 2), int)
     c = (2 * cols_i[:, None, None] + np.arange(2)[None, None, :]) * np.ones((1, 4, 1), int)
     return np.asarray(Bc[r.ravel(), c.ravel()]).reshape(len(rows_l), 4, 2)
-
-
-def _keep_block_diagonal(expr: sdp.Affine, size: int) -> sdp.Affine:
-    """Zero the entries of ``expr`` outside its diagonal blocks of ``size``."""
-    r, c = expr.shape
-    vi = np.arange(r * c)
-    i, j = vi % r, vi // r
-    keep = (i // size) == (j // size)
-    D = sp.diags(keep.astype(float))
-    return sdp.Affine((D @ expr.S).tocsr(), expr.c * keep.reshape(c, r).T)
 
 
 # ----------------------------------------------------------------------------- verification

@@ -1,0 +1,521 @@
+r"""Large teams: the mean-square LMI decomposed into its chordal cliques, and a full-team check.
+
+The LMI (2) of :mod:`workbench.certificates.mean_square` has about 24 M rows but only O(M)
+structural nonzeros: robot i's blocks touch its neighbourhood only (X block diagonal, Y and
+B_d with the graph's pattern).  As one PSD cone it cannot even be stored at 1000 robots (its
+svec has 3 10^8 entries), so it is decomposed here (:func:`chordal_sdp`):
+
+1. **Chordal extension.**  The sparsity graph of L(z) gets a fill-reducing elimination order
+   (SuperLU's minimum degree on the pattern, ``MMD_AT_PLUS_A``, factorising a diagonally
+   dominant matrix of that pattern without pivoting); the pattern of the factor is a chordal
+   extension, whose maximal cliques C_k are read off its columns (column j's structure is a
+   clique; it is maximal unless a child's structure is j plus it).  About 14 cliques of at
+   most 14 rows per robot on a chain.
+2. **Agler's theorem** (Agler, Helton, McCullough and Rodman 1988; Vandenberghe and Andersen
+   2015, "Chordal graphs and semidefinite optimization"): a matrix with a chordal pattern is
+   PSD iff it is sum_k E_k' S_k E_k with S_k PSD on the maximal cliques.  So L(z) >= 0 becomes
+   one small cone per clique, in the compact form: each position (i, j) belongs to an owner
+   clique, which carries L(z)[i, j] minus one free variable per other clique containing (i, j).
+   Exact, not a relaxation.
+3. The conic problem goes to Clarabel directly (``clarabel.DefaultSolver``, faer): cvxpy's
+   canonicalisation of 10^4 cones would cost more than the solve.
+
+**Two stages** (:func:`synthesise_large`).  In X = P^-1 coordinates the margin tau T D of
+condition (1) becomes about tau T D / lambda_max(P)^2, and the block-diagonal P grows with the
+team (hundreds at 100 robots on a chain), so stage 1's P can miss (1) on the full team by more
+than the margin although its LMI residual is 10^-7.  Stage 2 keeps stage 1's gains K_s and
+solves (1) for P itself (:func:`solve_p_form`): affine in P once K_s is fixed, and there the
+margin is not shrunk.  A retry repeats stage 1 with a larger margin and the LMI scaled to the
+X found.
+
+**The full-team check** (:func:`joint_form`, :func:`negative_definite`, :func:`largest_margin`) never uses the decomposition: the
+joint quadratic form of (1) in (x, b) is built sparse (:func:`joint_form`) and must be negative
+definite with the margin tau T D, decided by the signs of the pivots of a symmetric sparse
+factorisation (Sylvester's law of inertia; SuperLU, minimum degree, no pivoting); the largest
+margin is found by bisection (:func:`largest_margin`).  The mean-square radius of a team too
+large for the exact computation is bounded through P: L*(P) <= c P, with L* the adjoint of the
+second-moment operator, gives E V(x_k) <= c^k V(x_0) and rho(L) <= c (:func:`radius_bound`).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import scipy.sparse as sp
+
+from .mean_square import SDPSolution, SampledTeam, TRACE_WEIGHT, build_lmi
+from .team import blockdiag
+
+#: L(z) >= STRICT sigma I in the decomposed problem (see ``build_lmi``): room for the solver's
+#: inaccuracy, which the congruence magnifies by lambda_max(P)^2 in condition (1).
+STRICT = 0.0
+#: Clarabel settings of the decomposed problem.
+SOLVER_OPTIONS = {"tol_gap_abs": 1e-8, "tol_gap_rel": 1e-8, "tol_feas": 1e-8, "max_iter": 300, "direct_solve_method": "faer",
+                  "chordal_decomposition_enable": False, "presolve_enable": False}
+
+
+# ----------------------------------------------------------------------------- chordal cliques
+def elimination_order_and_cliques(i, j, size: int, seed: int = 0):
+    """Maximal cliques of a chordal extension of the pattern {(i, j)} (lower triangle).
+
+    Returns a list of int arrays (clique members, original indices).  ``seed`` fixes the
+    random values of the pattern matrix whose factor gives the extension (values only, the
+    pattern does not depend on it up to numerical cancellation, which random values avoid)."""
+    from scipy.sparse.linalg import splu
+
+    rng = np.random.default_rng(seed)
+    off = i != j
+    deg = np.bincount(np.concatenate([i[off], j[off]]), minlength=size)
+    vals = -rng.uniform(0.1, 1.0, off.sum())
+    A = sp.coo_matrix((np.concatenate([vals, vals, deg + 1.0]),
+                       (np.concatenate([i[off], j[off], np.arange(size)]),
+                        np.concatenate([j[off], i[off], np.arange(size)]))), shape=(size, size)).tocsc()
+    lu = splu(A, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+    perm = lu.perm_c                                   # new position of each original index
+    L = sp.csc_matrix(lu.L)
+    order = np.argsort(perm)                           # original index at each new position
+    # structure of column k (new numbering), below the diagonal
+    struct_len = np.diff(L.indptr) - 1
+    starts = L.indptr[:-1]
+    parent = np.full(size, -1)
+    has = struct_len > 0
+    # rows of L are sorted within columns by splu? sort to be safe, per column
+    L.sort_indices()
+    parent[has] = L.indices[starts[has] + 1]           # the first sub-diagonal row
+    maximal = np.ones(size, bool)
+    child = np.flatnonzero(parent >= 0)
+    # column p's clique {p} u struct(p) is inside child c's when |struct(c)| = |struct(p)| + 1
+    contained = struct_len[child] == struct_len[parent[child]] + 1
+    maximal[parent[child[contained]]] = False
+    cliques = []
+    for k in np.flatnonzero(maximal):  # one clique per maximal column (set-up, linear in the team)
+        members = L.indices[L.indptr[k]:L.indptr[k + 1]]
+        cliques.append(order[members])
+    return cliques
+
+
+# ----------------------------------------------------------------------------- decomposed solve
+def _svec_positions(n: int):
+    """(row, col) of the svec entries of an n x n matrix, Clarabel's order (upper triangle by
+    columns = lower triangle by rows), and the scale of each (sqrt 2 off the diagonal)."""
+    c, r = np.triu_indices(n)[::-1]                    # col-major upper: (r <= c) by columns
+    order = np.lexsort((np.minimum(r, c), np.maximum(r, c)))
+    hi, lo = np.maximum(r, c)[order], np.minimum(r, c)[order]
+    return hi, lo, np.where(hi == lo, 1.0, np.sqrt(2.0))
+
+
+def chordal_sdp(lmi, q, extra_A, extra_b, extra_cones, *, solver_options=None, verbose=False):
+    """Solve min q'x s.t. L(x[:lmi.nz]) >= 0 and extra_b - extra_A x in extra_cones, with L
+    decomposed into the maximal cliques of a chordal extension of its pattern (module docstring).
+
+    Compact form, no equality rows: each position (i, j) of the extension belongs to one or more
+    cliques; the first (its owner) carries L(x)[i, j] minus one free variable u per other
+    clique, each other clique carries its u, so the cliques sum to L(x) exactly.  ``q``,
+    ``extra_A`` cover the variables x (the u are appended).  Returns (status, x, info)."""
+    import clarabel
+
+    t0 = time.perf_counter()
+    D = lmi.size
+    n0 = len(q)
+    cliques = elimination_order_and_cliques(lmi.i, lmi.j, D)
+    hi_l, lo_l, cl_l, scale_l, cone_sizes = [], [], [], [], []
+    for k, C in enumerate(cliques):  # set-up, linear in the number of cliques
+        Cs = np.sort(C)
+        h, l_, sc = _svec_positions(len(Cs))
+        hi_l.append(Cs[h]), lo_l.append(Cs[l_]), scale_l.append(sc), cl_l.append(np.full(len(h), k))
+        cone_sizes.append(len(Cs))
+    hi, lo, scale, clq = (np.concatenate(a) for a in (hi_l, lo_l, scale_l, cl_l))
+    nrow = hi.size                                      # one cone row per (clique, position)
+    key = hi.astype(np.int64) * D + lo
+    order_k = np.lexsort((clq, key))                    # positions grouped, cliques in order
+    sorted_key = key[order_k]
+    first = np.r_[True, sorted_key[1:] != sorted_key[:-1]]
+    grp = np.cumsum(first) - 1
+    owner_of_grp = order_k[first]
+    owner_row = np.empty(nrow, int)                     # the owner's cone row of each row's position
+    owner_row[order_k] = owner_of_grp[grp]
+    is_owner = np.zeros(nrow, bool)
+    is_owner[owner_of_grp] = True
+    others = np.flatnonzero(~is_owner)
+    n_u = len(others)
+    nvar = n0 + n_u
+    u_var = np.full(nrow, -1)
+    u_var[others] = n0 + np.arange(n_u)
+    uniq_keys = sorted_key[first]
+    lmi_key = lmi.i.astype(np.int64) * D + lmi.j
+    gpos = np.searchsorted(uniq_keys, lmi_key)
+    if np.any(uniq_keys[np.minimum(gpos, len(uniq_keys) - 1)] != lmi_key):
+        raise RuntimeError("an LMI entry is outside the chordal extension (pattern factorisation failed)")
+    lmi_row = owner_of_grp[gpos]
+    # cone row r: s_r = scale_r S[r] = b_r - (A x)_r
+    Az = sp.coo_matrix(lmi.A)
+    rows = np.concatenate([lmi_row[Az.row], others, owner_row[others]])
+    cols = np.concatenate([Az.col, u_var[others], u_var[others]])
+    vals = np.concatenate([-scale[lmi_row[Az.row]] * Az.data, -scale[others], scale[owner_row[others]]])
+    A_psd = sp.coo_matrix((vals, (rows, cols)), shape=(nrow, nvar))
+    b_psd = np.zeros(nrow)
+    np.add.at(b_psd, lmi_row, scale[lmi_row] * lmi.c)
+    E = sp.csr_matrix(extra_A)
+    E = sp.csr_matrix((E.data, E.indices, E.indptr), shape=(E.shape[0], nvar))
+    A = sp.vstack([A_psd, E]).tocsc()
+    b = np.concatenate([b_psd, extra_b])
+    cones = [clarabel.PSDTriangleConeT(n) for n in cone_sizes] + list(extra_cones)
+    settings = clarabel.DefaultSettings()
+    settings.verbose = verbose
+    for k, v in {**SOLVER_OPTIONS, **(solver_options or {})}.items():
+        setattr(settings, k, v)
+    t1 = time.perf_counter()
+    sol = clarabel.DefaultSolver(sp.csc_matrix((nvar, nvar)), np.r_[q, np.zeros(n_u)], A, b, cones, settings).solve()
+    t2 = time.perf_counter()
+    status = {"Solved": "optimal", "AlmostSolved": "optimal_inaccurate", "PrimalInfeasible": "infeasible",
+              "AlmostPrimalInfeasible": "infeasible_inaccurate", "DualInfeasible": "unbounded",
+              "AlmostDualInfeasible": "unbounded_inaccurate", "MaxIterations": "user_limit",
+              "MaxTime": "user_limit", "NumericalError": "solver_error",
+              "InsufficientProgress": "solver_error"}.get(str(sol.status), str(sol.status))
+    info = {"cliques": len(cliques), "largest_clique": int(max(cone_sizes)), "lmi_size": D,
+            "setup_ms": 1e3 * (t1 - t0), "clarabel_ms": 1e3 * (t2 - t1), "iterations": int(sol.iterations)}
+    x = np.asarray(sol.x)[:n0]
+    return status, x, info
+
+
+def _svec4_rows(params, n_roles, nvar, t_index, sign_x: float, sign_t: float):
+    """Rows of A for the cones s = svec(sign_x M_r + sign_t t I) per role (4 x 4), s = -A x."""
+    hi4, lo4, sc4 = _svec_positions(4)
+    par = params[:, hi4, lo4]                                                          # [roles, 10]
+    rr = np.arange(n_roles)[:, None] * 10 + np.arange(10)[None]
+    diag4 = (hi4 == lo4).astype(float)
+    data = np.concatenate([(-sign_x * sc4[None] * np.ones((n_roles, 1))).ravel(), np.tile(-sign_t * diag4, n_roles)])
+    A = sp.coo_matrix((data, (np.concatenate([rr.ravel(), rr.ravel()]),
+                              np.concatenate([par.ravel(), np.full(rr.size, t_index)]))), shape=(10 * n_roles, nvar))
+    return A
+
+
+def solve_decomposed(team: SampledTeam, *, margin: float, p_max: float, roles=None, attack_gain=None,
+                     solver_options: dict | None = None, verbose: bool = False,
+                     sigma: float | None = None) -> tuple[SDPSolution, dict]:
+    """LMI (2) (block structure, in X = P^-1 and Y = K_s X) through :func:`chordal_sdp`.
+
+    Same objective as the direct route: max t + w mean tr X_i / 4 with X_i >= t I >= I / p_max.
+    Returns the solution (X, K_s = Y X^-1) and a dict of sizes and times."""
+    import clarabel
+
+    t0 = time.perf_counter()
+    prob = build_lmi(team, structure="block", margin=margin, roles=roles, attack_gain=attack_gain, sigma=sigma,
+                     strict=STRICT)
+    nz = prob.nz
+    counts = np.bincount(prob.roles)
+    n_roles = len(counts)
+    nvar = nz + 1                                                                      # z, t
+    A_x = _svec4_rows(prob.X_params, n_roles, nvar, nz, sign_x=1.0, sign_t=-1.0)       # X_i - t I >= 0
+    A_t = sp.coo_matrix(([-1.0], ([0], [nz])), shape=(1, nvar))                        # t >= 1 / p_max
+    q = np.zeros(nvar)
+    q[nz] = -1.0
+    np.add.at(q, prob.X_diag.ravel(), -(TRACE_WEIGHT / (4 * team.robots)) * np.repeat(counts, 4))
+    status, x, info = chordal_sdp(prob.lmi, q, sp.vstack([A_x, A_t]), np.r_[np.zeros(10 * n_roles), -1.0 / p_max],
+                                  [clarabel.PSDTriangleConeT(4)] * n_roles + [clarabel.NonnegativeConeT(1)],
+                                  solver_options=solver_options, verbose=verbose)
+    solve_ms = 1e3 * (time.perf_counter() - t0)
+    D = prob.lmi.size
+    # The solver's word is not needed: a finite last iterate (NumericalError or
+    # InsufficientProgress near the optimum happen from a few hundred robots on) is returned
+    # and decided by the full-team check.
+    if not (status in ("optimal", "optimal_inaccurate", "solver_error", "user_limit") and np.isfinite(x).all()):
+        return SDPSolution(status, None, None, solve_ms, D), info
+    try:
+        X, Ks = prob.unpack(x[:nz])
+    except np.linalg.LinAlgError:
+        return SDPSolution(status, None, None, solve_ms, D), info
+    if not np.all(np.linalg.eigvalsh(X) > 0):
+        return SDPSolution(status, None, None, solve_ms, D), info
+    return SDPSolution(status, X, Ks, solve_ms, D), info
+
+
+def p_form_lmi(team: SampledTeam, K_s, *, margin: float, roles=None):
+    """-(J(P) + tau T D_x) >= 0 as a SparseLMI in the parameters of P = blockdiag(P_i), for a
+    fixed defence gain K_s [2M, 4M]: condition (1) is affine in P once K_s is fixed, and in these
+    coordinates the margin tau T D is not shrunk by the congruence (``build_lmi``)."""
+    from . import sdp
+    from .team import input_blocks
+
+    m = team.robots
+    N, T = 4 * m, team.step
+    act = team.active
+    nb = 2 * len(act)
+    nzd = N + nb
+    Pv, npar, pdiag, pparam = sdp.block_diagonal_variable(m, 4, roles)
+    Ad, Bd = sp.csr_matrix(team.Ad), sp.csr_matrix(team.Bd)
+    K = sp.csr_matrix(K_s)
+    F = (Ad + Bd @ K).tocsr()
+    cols = (2 * act[:, None] + np.arange(2)[None]).ravel()
+    G = (Bd[:, cols] @ sp.diags(np.repeat(np.sqrt(team.beta[act]), 2))).tocsr()
+    M0 = sp.hstack([F, G]).tocsr()                                                     # [N, nzd]
+    mean = Pv.right(M0).left(M0.T)
+    Ex = sp.hstack([sp.identity(N), sp.csr_matrix((N, nb))]).tocsr()
+    total = mean + Pv.right(Ex).left(Ex.T).scale(-1.0)
+    rows_l, cols_i = input_blocks(Bd, m)
+    pos = -np.ones(m, int)
+    pos[act] = np.arange(len(act))
+    keep = (pos[cols_i] >= 0) & (team.beta[cols_i] < 1)
+    rows_l, cols_i = rows_l[keep], cols_i[keep]
+    if len(rows_l):
+        npair = len(rows_l)
+        from .mean_square import _bd_blocks
+
+        bl = _bd_blocks(Bd, rows_l, cols_i) * np.sqrt(1 - team.beta[cols_i])[:, None, None]   # [P, 4, 2]
+        r = (4 * np.arange(npair)[:, None, None] + np.arange(4)[None, :, None]) * np.ones((1, 1, 2), int)
+        c = N + (2 * pos[cols_i][:, None, None] + np.arange(2)[None, None, :]) * np.ones((1, 4, 1), int)
+        W = sp.csr_matrix((bl.ravel(), (r.ravel(), c.ravel())), shape=(4 * npair, nzd))
+        sel = sp.csr_matrix((np.ones(4 * npair), (np.arange(4 * npair), (4 * rows_l[:, None] + np.arange(4)).ravel())),
+                            shape=(4 * npair, N))
+        Pp = Pv.left(sel).right(sel.T).keep(lambda r_, c_: r_ // 4 == c_ // 4)
+        total = total + Pp.right(W).left(W.T)
+    Qbar = sp.csr_matrix(blockdiag(team.Q_blocks + margin * team.d[:, None, None] * np.eye(4)[None]))
+    Rs = sp.kron(sp.identity(m), team.R_s, format="csr")
+    C = sp.block_diag([T * (Qbar + K.T @ Rs @ K), -T * sp.kron(sp.identity(len(act)), team.R_a)]).tocsr()
+    total = total + sdp.AffineCOO.constant(C)
+    lmi = sdp.assemble([nzd], {(0, 0): total.scale(-1.0)}, npar)
+    return lmi, npar, pdiag, pparam
+
+
+def solve_p_form(team: SampledTeam, K_s, *, margin: float, roles=None, solver_options: dict | None = None,
+                 verbose: bool = False):
+    """P for a fixed K_s: min t + w mean tr P_i / 4 s.t. (1) with margin and P_i <= t I.
+    Returns (status, P [M, 4, 4] or None, info)."""
+    import clarabel
+
+    lmi, npar, pdiag, pparam = p_form_lmi(team, K_s, margin=margin, roles=roles)
+    _, role = np.unique(np.arange(team.robots) if roles is None else np.asarray(roles), return_inverse=True)
+    counts = np.bincount(role)
+    n_roles = len(counts)
+    nvar = npar + 1
+    A_p = _svec4_rows(pparam, n_roles, nvar, npar, sign_x=-1.0, sign_t=1.0)            # t I - P_i >= 0
+    q = np.zeros(nvar)
+    q[npar] = 1.0
+    np.add.at(q, pdiag.ravel(), (TRACE_WEIGHT / (4 * team.robots)) * np.repeat(counts, 4))
+    status, x, info = chordal_sdp(lmi, q, A_p, np.zeros(10 * n_roles), [clarabel.PSDTriangleConeT(4)] * n_roles,
+                                  solver_options=solver_options, verbose=verbose)
+    if not np.isfinite(x).all() or status in ("infeasible", "infeasible_inaccurate", "unbounded",
+                                                "unbounded_inaccurate"):
+        return status, None, info
+    P = x[pparam][role]
+    return status, (P + np.swapaxes(P, 1, 2)) / 2, info
+
+
+# ----------------------------------------------------------------------------- full-team check
+def joint_form(team: SampledTeam, P, K_s, K_a=None) -> tuple[sp.csr_matrix, int]:
+    """The left-hand side of (1) as one sparse symmetric matrix in z = (x, b) (tau = 0).
+
+    With ``K_a`` [2M, 4M] given, the attack is that gain (no b; condition for that attacker);
+    otherwise b is free (the worst case).  Returns (J, n_x)."""
+    m = team.robots
+    N, T = 4 * m, team.step
+    Pg = sp.csr_matrix(blockdiag(P)) if np.ndim(P) == 3 else sp.csr_matrix(P)
+    Ad, Bd = sp.csr_matrix(team.Ad), sp.csr_matrix(team.Bd)
+    K = sp.csr_matrix(K_s)
+    F = (Ad + Bd @ K).tocsr()
+    Qbar = sp.csr_matrix(blockdiag(team.Q_blocks))
+    Rs = sp.kron(sp.identity(m), team.R_s, format="csr")
+    if K_a is not None:
+        Ka = sp.csr_matrix(K_a)
+        bet = sp.diags(np.repeat(team.beta, 2))
+        Fm = (F + Bd @ bet @ Ka).tocsr()
+        J = Fm.T @ Pg @ Fm - Pg + T * (Qbar + K.T @ Rs @ K - Ka.T @ sp.kron(sp.diags(team.beta), team.R_a) @ Ka)
+        J = J + _noise_term(team, Pg, Ka)
+        return ((J + J.T) / 2).tocsr(), N
+    act = team.active
+    cols = (2 * act[:, None] + np.arange(2)[None]).ravel()
+    G = (Bd[:, cols] @ sp.diags(np.repeat(np.sqrt(team.beta[act]), 2))).tocsr()
+    H_xx = F.T @ Pg @ F - Pg + T * (Qbar + K.T @ Rs @ K)
+    H_xb = F.T @ Pg @ G
+    BPB = (Bd[:, cols].T @ Pg @ Bd[:, cols]).tocsr()
+    blk = sp.kron(sp.identity(len(act)), np.ones((2, 2)), format="csr")
+    w = np.sqrt(np.repeat(1 - team.beta[act], 2))
+    H_bb = G.T @ Pg @ G + sp.diags(w) @ BPB.multiply(blk) @ sp.diags(w) - T * sp.kron(sp.identity(len(act)), team.R_a)
+    J = sp.bmat([[H_xx, H_xb], [H_xb.T, H_bb]], format="csr")
+    return ((J + J.T) / 2).tocsr(), N
+
+
+def _noise_term(team: SampledTeam, Pg, Ka) -> sp.csr_matrix:
+    """sum_i beta_i (1 - beta_i) (B_d,i K_a,i)' P (B_d,i K_a,i) = K_n' W K_n, with
+    W = blockdiag_i(beta_i (1 - beta_i) B_d,i' P B_d,i) over the robots with 0 < beta_i < 1."""
+    var = team.beta * (1 - team.beta)
+    noisy = np.flatnonzero(var > 0)
+    N = Ka.shape[1]
+    if not len(noisy):
+        return sp.csr_matrix((N, N))
+    Bd = sp.csr_matrix(team.Bd)
+    cols = (2 * noisy[:, None] + np.arange(2)[None]).ravel()
+    BPB = (Bd[:, cols].T @ Pg @ Bd[:, cols]).tocsr()
+    blk = sp.kron(sp.identity(len(noisy)), np.ones((2, 2)), format="csr")
+    w = sp.diags(np.sqrt(np.repeat(var[noisy], 2)))
+    Kn = sp.csr_matrix(Ka)[cols]
+    return (Kn.T @ (w @ BPB.multiply(blk) @ w) @ Kn).tocsr()
+
+
+def negative_definite(J) -> bool:
+    """J < 0, decided by the pivots of a symmetric sparse factorisation of -J (no pivoting:
+    Sylvester's law of inertia).  A breakdown (zero pivot) counts as not definite."""
+    from scipy.sparse.linalg import splu
+
+    try:
+        lu = splu(sp.csc_matrix(-J), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                  options={"SymmetricMode": True})
+    except RuntimeError:
+        return False
+    if not np.array_equal(lu.perm_r, lu.perm_c):
+        return False
+    piv = lu.U.diagonal()
+    return bool(np.all(np.isfinite(piv)) and np.all(piv > 0))
+
+
+def largest_margin(team: SampledTeam, P, K_s, *, rel: float = 1e-3, hi: float = 10.0) -> float:
+    """The largest tau with J + tau T D_x < 0 (bisection with :func:`negative_definite`), or a
+    value <= 0 when J itself is not negative semidefinite: -lmi_max_eig of the direct route."""
+    J, nx = joint_form(team, P, K_s)
+    T = team.step
+    Dx = np.zeros(J.shape[0])
+    Dx[:nx] = np.repeat(team.d, 4) * T
+    shift = sp.diags(Dx)
+    if not negative_definite(J):
+        # report how far from it: the smallest tau' > 0 with J - tau' T D_x < 0
+        lo, up = 0.0, 1.0
+        while not negative_definite(J - up * shift) and up < 1e6:
+            lo, up = up, 2 * up
+        for _ in range(30):
+            mid = 0.5 * (lo + up)
+            lo, up = (mid, up) if not negative_definite(J - mid * shift) else (lo, mid)
+            if up - lo <= rel * up:
+                break
+        return -up
+    lo, up = 0.0, hi
+    while negative_definite(J + up * shift) and up < 1e6:
+        lo, up = up, 2 * up
+    for _ in range(40):
+        mid = 0.5 * (lo + up)
+        lo, up = (mid, up) if negative_definite(J + mid * shift) else (lo, mid)
+        if up - lo <= rel * max(lo, 1e-12):
+            break
+    return lo
+
+
+def worst_attack_gain(team: SampledTeam, P, K_s) -> np.ndarray:
+    """The full-information worst-case attack gain [2M, 4M] (dense) for P and K_s, sparse solve."""
+    from scipy.sparse.linalg import splu
+
+    m = team.robots
+    J, nx = joint_form(team, P, K_s)
+    act = team.active
+    Ka = np.zeros((2 * m, 4 * m))
+    if not len(act):
+        return Ka
+    H_bb = sp.csc_matrix(J[nx:, nx:])
+    H_bx = J[nx:, :nx].toarray()
+    Kb = -splu(H_bb).solve(H_bx)
+    cols = (2 * act[:, None] + np.arange(2)[None]).ravel()
+    Ka[cols] = Kb / np.repeat(np.sqrt(team.beta[act]), 2)[:, None]
+    return Ka
+
+
+def radius_bound(team: SampledTeam, P, K_s, K_a, *, rel: float = 1e-4) -> float:
+    """c with L*(P) <= c P for the loop with gains K_s, K_a (all global): rho(L) <= c.
+
+    L*(P) = Fbar' P Fbar + sum_i beta_i (1 - beta_i) (B_d,i K_a,i)' P (B_d,i K_a,i) is the
+    adjoint of the second-moment operator; L*(P) <= c P gives L*^k(P) <= c^k P, so E V(x_k)
+    <= c^k V(x_0) and rho(L) <= c.  Bisection on the pivot test of L*(P) - c P."""
+    Pg = sp.csr_matrix(blockdiag(P)) if np.ndim(P) == 3 else sp.csr_matrix(P)
+    Ad, Bd = sp.csr_matrix(team.Ad), sp.csr_matrix(team.Bd)
+    Ks, Ka = sp.csr_matrix(K_s), sp.csr_matrix(K_a)
+    Fbar = (Ad + Bd @ (Ks + sp.diags(np.repeat(team.beta, 2)) @ Ka)).tocsr()
+    Ls = Fbar.T @ Pg @ Fbar + _noise_term(team, Pg, Ka)
+    Ls = ((Ls + Ls.T) / 2).tocsr()
+    lo, up = 0.0, 1.0
+    while not negative_definite(Ls - up * Pg) and up < 1e6:
+        lo, up = up, 2 * up
+    for _ in range(60):
+        mid = 0.5 * (lo + up)
+        lo, up = (lo, mid) if negative_definite(Ls - mid * Pg) else (mid, up)
+        if up - lo <= rel * up:
+            break
+    return up
+
+
+# ----------------------------------------------------------------------------- the large-team route
+#: Margin of the retry of stage 1 relative to ``margin`` (see :func:`synthesise_large`).
+RETRY_MARGIN = 30.0
+
+
+def synthesise_large(team: SampledTeam, n: int, *, margin: float, p_max: float,
+                     solver_options: dict | None = None):
+    """The mean-square certificate of a large team, verified on the full team (a Synthesis).
+
+    Stage 1 solves LMI (2) through its chordal decomposition (:func:`solve_decomposed`) for the
+    gains K_s and P = X^-1.  In X coordinates the margin tau T D of (1) shrinks to about
+    tau T D / lambda_max(P)^2, below the solver's accuracy once P is in the hundreds, so the P
+    of stage 1 can miss (1) on the full team by more than tau.  Stage 2 then fixes K_s and
+    solves (1) for P directly (:func:`solve_p_form`, affine in P, the margin unshrunk).  If that
+    fails too, stage 1 is repeated with ``RETRY_MARGIN`` times the margin (gains with room to
+    spare) before stage 2.  Whatever P is returned, ``feasible`` is decided by
+    :func:`largest_margin` on the full team (sparse pivots), never by a solver status.
+    """
+    from .diagnosis import status_words
+    from .result import Synthesis
+    from .team import globalise_gain, localise_gain, truncation
+
+    m = team.robots
+    t0 = time.perf_counter()
+    info: dict = {"route": "decomposed"}
+    P = Ks = None
+    status = "not_run"
+    sigma = None
+    for k, m1 in enumerate((margin, RETRY_MARGIN * margin)):
+        sol, i1 = solve_decomposed(team, margin=m1, p_max=p_max, solver_options=solver_options, sigma=sigma)
+        info.update({f"stage1_{k}_{key}": v for key, v in i1.items()})
+        status = sol.status
+        # the retry scales the LMI to the size of X that the first attempt found (or expects)
+        sigma = (float(np.median(np.linalg.eigvalsh(sol.X))) if sol.X is not None
+                 else team.step / max(1.0, team.robots / 20))
+        if sol.X is None:
+            continue
+        Ks = sol.K_s
+        P1 = np.linalg.inv(sol.X)
+        P1 = (P1 + np.swapaxes(P1, 1, 2)) / 2
+        tau1 = largest_margin(team, P1, Ks)
+        info[f"stage1_{k}_margin"] = tau1
+        if tau1 > 0:
+            P, info["stage"] = P1, f"1 (attempt {k})"
+            break
+        st2, P2, i2 = solve_p_form(team, Ks, margin=margin, solver_options=solver_options)
+        info.update({f"stage2_{k}_{key}": v for key, v in i2.items()})
+        status = st2
+        if P2 is not None and np.all(np.linalg.eigvalsh(P2) > 0):
+            tau2 = largest_margin(team, P2, Ks)
+            info[f"stage2_{k}_margin"] = tau2
+            if tau2 > 0:
+                P, info["stage"] = P2, f"2 (attempt {k})"
+                break
+    solve_ms = 1e3 * (time.perf_counter() - t0)
+    label = "worst-case attacker"
+    if P is None:
+        reason = (status_words(status) if status not in ("optimal", "optimal_inaccurate") else
+                  "the decomposed SDP returned matrices that fail the full-team check, also after re-solving for P with "
+                  "the gains fixed and after a retry with a larger margin")
+        return Synthesis(False, reason + " (large-team route)", status, np.full((m, 4, 4), np.nan), np.zeros((m, 2, n)),
+                         np.zeros((m, 2, n)), None, 0.0, {**info}, solve_ms, "block", label, formulation="mean-square")
+    tau_max = largest_margin(team, P, Ks)
+    J, nx = joint_form(team, P, Ks)
+    concave = negative_definite(J[nx:, nx:]) if J.shape[0] > nx else True
+    Ka_star = worst_attack_gain(team, P, Ks)
+    coupling = team.coupling
+    K_s = localise_gain(Ks.toarray() if sp.issparse(Ks) else Ks, coupling)
+    K_a = localise_gain(Ka_star, coupling)
+    res = {"lmi_max_eig": -tau_max, "min_eig_P": float(np.linalg.eigvalsh(P).min()), "attack_concave": bool(concave),
+           "defence_gain_truncation": truncation(Ks, coupling), "attack_gain_truncation": truncation(Ka_star, coupling),
+           "max_eig_P": float(np.linalg.eigvalsh(P).max()), **info}
+    holds = bool(tau_max > 0 and concave and res["min_eig_P"] > 0)
+    tau = 0.5 * tau_max if holds else 0.0
+    return Synthesis(holds, "" if holds else "the full-team check fails (large-team route)", status, P, K_s, K_a, None,
+                     tau, res, solve_ms, "block", label, X=None, P_global=None,
+                     K_s_global=globalise_gain(K_s, coupling, sparse=True),
+                     K_a_global=globalise_gain(K_a, coupling, sparse=True), formulation="mean-square",
+                     inequality_holds=holds, extra={"K_a_full_information": Ka_star})
