@@ -278,9 +278,9 @@ def p_form_lmi(team: SampledTeam, K_s, *, margin: float, roles=None):
     return lmi, npar, pdiag, pparam
 
 
-def solve_p_form(team: SampledTeam, K_s, *, margin: float, roles=None, solver_options: dict | None = None,
-                 verbose: bool = False):
-    """P for a fixed K_s: min t + w mean tr P_i / 4 s.t. (1) with margin and P_i <= t I.
+def solve_p_form(team: SampledTeam, K_s, *, margin: float, p_max: float, roles=None,
+                 solver_options: dict | None = None, verbose: bool = False):
+    """P for a fixed K_s: min t + w mean tr P_i / 4 s.t. (1) with margin and P_i <= t I <= p_max I.
     Returns (status, P [M, 4, 4] or None, info)."""
     import clarabel
 
@@ -290,10 +290,12 @@ def solve_p_form(team: SampledTeam, K_s, *, margin: float, roles=None, solver_op
     n_roles = len(counts)
     nvar = npar + 1
     A_p = _svec4_rows(pparam, n_roles, nvar, npar, sign_x=-1.0, sign_t=1.0)            # t I - P_i >= 0
+    A_t = sp.coo_matrix(([1.0], ([0], [npar])), shape=(1, nvar))                       # p_max - t >= 0
     q = np.zeros(nvar)
     q[npar] = 1.0
     np.add.at(q, pdiag.ravel(), (TRACE_WEIGHT / (4 * team.robots)) * np.repeat(counts, 4))
-    status, x, info = chordal_sdp(lmi, q, A_p, np.zeros(10 * n_roles), [clarabel.PSDTriangleConeT(4)] * n_roles,
+    status, x, info = chordal_sdp(lmi, q, sp.vstack([A_p, A_t]), np.r_[np.zeros(10 * n_roles), p_max],
+                                  [clarabel.PSDTriangleConeT(4)] * n_roles + [clarabel.NonnegativeConeT(1)],
                                   solver_options=solver_options, verbose=verbose)
     if not np.isfinite(x).all() or status in ("infeasible", "infeasible_inaccurate", "unbounded",
                                                 "unbounded_inaccurate"):
@@ -422,14 +424,35 @@ def radius_bound(team: SampledTeam, P, K_s, K_a, *, rel: float = 1e-4) -> float:
 
     L*(P) = Fbar' P Fbar + sum_i beta_i (1 - beta_i) (B_d,i K_a,i)' P (B_d,i K_a,i) is the
     adjoint of the second-moment operator; L*(P) <= c P gives L*^k(P) <= c^k P, so E V(x_k)
-    <= c^k V(x_0) and rho(L) <= c.  Bisection on the pivot test of L*(P) - c P."""
+    <= c^k V(x_0) and rho(L) <= c.  When L*(P) - P < 0 (pivot test), c < 1 is the generalised
+    eigenvalue nearest 1 (shift-invert Lanczos); otherwise bisection on the pivot test."""
     Pg = sp.csr_matrix(blockdiag(P)) if np.ndim(P) == 3 else sp.csr_matrix(P)
     Ad, Bd = sp.csr_matrix(team.Ad), sp.csr_matrix(team.Bd)
     Ks, Ka = sp.csr_matrix(K_s), sp.csr_matrix(K_a)
     Fbar = (Ad + Bd @ (Ks + sp.diags(np.repeat(team.beta, 2)) @ Ka)).tocsr()
     Ls = Fbar.T @ Pg @ Fbar + _noise_term(team, Pg, Ka)
     Ls = ((Ls + Ls.T) / 2).tocsr()
-    lo, up = 0.0, 1.0
+    if negative_definite(Ls - Pg):
+        # every generalised eigenvalue of (L*(P), P) is below 1, so the one nearest 1 is the
+        # largest: shift-invert at 1 resolves c even when 1 - c is 1e-5 (long chains)
+        from scipy.sparse.linalg import ArpackError, ArpackNoConvergence, eigsh
+
+        try:
+            ev = eigsh(sp.csc_matrix(Ls), k=1, M=sp.csc_matrix(Pg), sigma=1.0, which="LM", return_eigenvectors=False,
+                       tol=1e-12)
+            c = float(ev.max())
+            if c < 1.0:
+                return c
+        except (ArpackError, ArpackNoConvergence, RuntimeError):  # fall back to the bisection below
+            pass
+        lo, up = 0.0, 1.0
+        for _ in range(200):  # bisection on log(1 - c): resolves 1 - c to about 1 %
+            mid = 1.0 - np.sqrt((1.0 - lo) * max(1.0 - up, 1e-16))
+            lo, up = (lo, mid) if negative_definite(Ls - mid * Pg) else (mid, up)
+            if (1.0 - lo) <= 1.01 * (1.0 - up) or 1.0 - up <= 1e-15:
+                break
+        return up
+    lo, up = 1.0, 2.0
     while not negative_definite(Ls - up * Pg) and up < 1e6:
         lo, up = up, 2 * up
     for _ in range(60):
@@ -485,7 +508,7 @@ def synthesise_large(team: SampledTeam, n: int, *, margin: float, p_max: float,
         if tau1 > 0:
             P, info["stage"] = P1, f"1 (attempt {k})"
             break
-        st2, P2, i2 = solve_p_form(team, Ks, margin=margin, solver_options=solver_options)
+        st2, P2, i2 = solve_p_form(team, Ks, margin=margin, p_max=p_max, solver_options=solver_options)
         info.update({f"stage2_{k}_{key}": v for key, v in i2.items()})
         status = st2
         if P2 is not None and np.all(np.linalg.eigvalsh(P2) > 0):
