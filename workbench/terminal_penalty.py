@@ -25,13 +25,16 @@ of its decay (``mc_decay_rate``) and a short run of the nonlinear plant with u_s
 Routes (``route``): ``direct``, one SDP through cvxpy (Clarabel decomposes it), up to
 DIRECT_MAX = 20 robots by default; ``decomposed``, the chordal decomposition of
 :mod:`workbench.certificates.large` with a check on the full team (sparse pivots, no
-decomposition), up to LARGE_MAX = 1000 robots.  Measured (2 shared cores): 100 robots of the
-paper or chain graph at the paper's weights, beta = 0, 7-8 s; 1000 robots of a chain about
-75 s and 1.2 GB.  The block-diagonal P has to grow with the team (its largest eigenvalue about
-2.5-3 per robot on a chain, 7-8 on a ring, against about +1.8 per doubling for the centralised
-value), and with an attack its best-response attack gain then destabilises the sampled loop
-(mean-square radius 1.34 at 100 robots, paper graph, beta = 0.5), which the radius check
-reports.
+decomposition), up to LARGE_MAX = 1000 robots.  Measured (2 shared cores, wall time of
+``workbench lmi`` including the checks): at the paper's weights, beta = 0, 100 robots take
+11 s (chain), 15 s (paper graph), 64 s (ring); 1000 robots 84-91 s and 1.2 GB (chain, paper
+graph), 500 s and 4.3 GB (ring, whose certificate needs P up to 1.5e4 > P_MAX).  The
+block-diagonal P has to grow with the team: its largest eigenvalue is about 52 at 20 robots,
+264-342 at 100 and 3500-4200 at 1000 (chain, paper graph; ring 134, 726), against 10-17 for
+the centralised sampled LQR value up to 160 robots (+1.8 per doubling).  With an attack the
+best-response attack gain to such a P destabilises the sampled loop (consistent weights,
+beta = 0.5: mean-square radius 1.39 at 20 robots of the paper graph, 1.34 at 100), which the
+radius check reports: not a certificate of the attacked loop.
 
 Module layout: :mod:`workbench.certificates.team` (the team's linear algebra, sampling),
 ``sdp`` (sparse affine LMIs), ``continuous``, ``mean_square``, ``large``, ``checks``,
