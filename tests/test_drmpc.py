@@ -106,7 +106,8 @@ def test_saddle_point_gap_on_two_robots():
 
 @pytest.mark.parametrize("robots", [2, 4])
 def test_formation_reaches_reference_without_attack(robots):
-    p = Problem(robots=robots, timing=Timing(duration=5.0))
+    # 7 s: with the mean-square terminal penalty the 4-robot team is at 0.043 after 5 s, 0.012 after 7 s.
+    p = Problem(robots=robots, timing=Timing(duration=7.0))
     c = make_controller("drmpc")
     traj = simulate(p, c, np.random.default_rng(3))
     assert traj.status == "ok"

@@ -106,18 +106,16 @@ def test_random_init_in_range_and_reproducible_by_seed():
 
 
 def test_certificate_init_takes_the_certificates_gains():
-    """The actor and attacker are the certificate's K_s, K_a on x_N (today K_s = -R_s^-1 B'P and
-    K_a = R_a^-1 B'P on the own block), the critic its P; consistent preset, a feasible beta."""
+    """The actor and attacker are the certificate's K_s, K_a on x_N (the gains the mean-square
+    certificate holds for: graph-structured, not -R_s^-1 B'P), the critic its P; consistent
+    preset, a feasible beta."""
     p = _problem(m=3, beta=0.5, costs=Costs(preset="consistent"))
     pen = terminal_penalty(p)
-    assert pen.feasible
+    assert pen.feasible and pen.details["mean_square_radius"] < 1
     c = make_controller("dslc", actor_features="linear", attacker_features="linear")
     c.reset(p, np.random.default_rng(0))
     np.testing.assert_array_equal(c.Ws, np.swapaxes(pen.K_s, 1, 2))
     np.testing.assert_array_equal(c.Wa, np.swapaxes(pen.K_a, 1, 2))
-    _, B = p.linearise(0.0)
-    best = -np.einsum("ab,mcb,mcd->mad", np.linalg.inv(p.costs.R_s), B, pen.P)
-    np.testing.assert_allclose(c.Ws[:, :4, :], np.swapaxes(best, 1, 2), rtol=1e-12, atol=1e-12)
     x_n = np.random.default_rng(1).normal(size=(3, p.neighbourhood_dim))
     np.testing.assert_allclose(c.critic_value(x_n), np.einsum("ma,mab,mb->m", x_n[:, :4], pen.P, x_n[:, :4]), rtol=1e-12)
 
