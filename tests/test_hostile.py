@@ -87,3 +87,29 @@ def test_output_files_follow_the_umask(tmp_path):
     assert mode("a.txt") == 0o644
     assert mode("b.json") == 0o644
     assert mode("c.txt") == 0o600
+
+
+# ---------------------------------------------------------------------------- class 6: unbounded work
+@pytest.mark.parametrize("args, field", [
+    (["run", "--robots", "200000"], "robots"),
+    (["run", "--robots", "20000", "--duration", "1000"], "timing.duration"),
+    (["bench", "--robots", "100000000"], "robots"),
+])
+def test_work_is_bounded_before_anything_is_allocated(args, field, tmp_path, capsys):
+    """A team or a run too large to record fails at construction, naming what to change."""
+    assert_refused(args + ["--out", str(tmp_path / "out")], field, tmp_path, capsys)
+
+
+def test_run_size_bound_is_the_recorded_arrays():
+    from workbench import Problem, Timing
+    from workbench.problem import MAX_RUN_BYTES
+
+    p = Problem(robots=10, timing=Timing(duration=1.0))
+    steps, m, n = p.timing.n_control + 1, p.robots, p.neighbourhood_dim
+    assert p.run_bytes == 8 * steps * m * (4 + 4 + n + 2 + 2 + 1 + 1)
+    # The largest duration that fits is accepted; twice it is not.
+    per_second = p.run_bytes / (steps * p.timing.control_interval)
+    fits = 0.9 * MAX_RUN_BYTES / per_second
+    Problem(robots=10, timing=Timing(duration=fits))
+    with pytest.raises(ConfigError, match="timing.duration"):
+        Problem(robots=10, timing=Timing(duration=2.2 * fits))

@@ -57,7 +57,7 @@ from . import validation as V
 from .attacks import AttackSpec
 from .errors import ConfigError, ConfigTypeError
 from .metrics import MetricSettings
-from .problem import Costs, InitialCondition, Limits, Problem, Timing
+from .problem import MAX_ROBOTS, Costs, InitialCondition, Limits, Problem, Timing
 from .graph import Graph
 from .reference import Reference
 from .tasks import Task
@@ -133,7 +133,7 @@ def from_dict(data: dict) -> RunConfig:
     sections = {name: _section(cls, data.get(name, {}), name) for name, cls in SECTIONS.items()}
     robots = data.get("robots")
     if robots is not None:
-        robots = V.integer("robots", robots, low=1, high=1_000_000)
+        robots = V.integer("robots", robots, low=1, high=MAX_ROBOTS)
     convention = data.get("convention", "broadcast")
     problem = Problem(robots=robots, convention=convention, **sections)
     metrics = _section(MetricSettings, data.get("metrics", {}), "metrics")

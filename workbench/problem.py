@@ -40,6 +40,12 @@ from .tasks import Task
 #: name beats a MemoryError deep inside the simulator.
 MAX_STEPS = 10_000_000
 MAX_HORIZON_STEPS = 100_000
+#: Largest team any command accepts (the benchmarks go to 10^4 robots).
+MAX_ROBOTS = 100_000
+#: Largest trajectory a run may record: the simulator preallocates its arrays, so a run that
+#: would need more fails at construction, naming the settings to change, instead of
+#: allocating gigabytes first.
+MAX_RUN_BYTES = 4 * 2**30
 
 
 @dataclass(frozen=True)
@@ -253,6 +259,13 @@ class Problem:
                 raise ConfigError(f, f"must be a {cls.__name__}, got {type(getattr(self, f)).__name__}")
         V.choice("convention", self.convention, CONVENTIONS)
         object.__setattr__(self, "robots", self.task.team_size(self.robots))
+        if self.robots > MAX_ROBOTS:
+            raise ConfigError("robots", f"at most {MAX_ROBOTS} robots are allowed, got {self.robots}")
+        need = self.run_bytes
+        if need > MAX_RUN_BYTES:
+            raise ConfigError("timing.duration", f"a run of {self.robots} robots over {self.timing.n_control} control "
+                              f"steps records about {need / 2**30:.3g} GiB; at most {MAX_RUN_BYTES / 2**30:g} GiB "
+                              "are allowed (shorten timing.duration, lengthen timing.control_interval or use fewer robots)")
         self.attack.probabilities(self.robots)  # validates the length of a beta vector
         _ = self.phases  # validates graph and task geometry now, not at first use
 
@@ -284,6 +297,14 @@ class Problem:
     def model(self) -> ErrorModel:
         """The controller-side error model (CasADi, derived by AD)."""
         return ErrorModel.build(self.slots, self.convention)
+
+    @property
+    def run_bytes(self) -> int:
+        """Bytes of the arrays a run records (poses, errors, neighbourhood states, inputs, costs),
+        from the grid alone, before anything is allocated."""
+        samples = self.timing.n_control + 1
+        per_robot = 4 + 4 + self.neighbourhood_dim + 2 + 2 + 1 + 1   # q, x, x_N, u_s, u_a, beta_t, r
+        return 8 * samples * self.robots * per_robot
 
     @property
     def beta(self) -> np.ndarray:
