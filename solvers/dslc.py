@@ -231,6 +231,7 @@ import numpy as np
 from workbench import features
 from workbench.controller import Controller, Observation
 from workbench.errors import ConfigError
+from workbench.graph import neighbour_sum  # noqa: F401  (re-exported: used by the learning pass and the tests)
 from workbench.policy import PolicyData, load_policy
 
 INITS = ("certificate", "nominal", "random", "zeros")
@@ -281,25 +282,6 @@ def quadratic_weights(S: np.ndarray) -> np.ndarray:
     n = S.shape[-1]
     a, b = np.triu_indices(n)
     return np.where(a == b, 1.0, 2.0) * S[..., a, b]
-
-
-def neighbour_sum(grad: np.ndarray, coupling) -> np.ndarray:
-    r"""G_i = sum over robots j whose x_{N_j} contains x_i of the x_i-block of grad_j.
-
-    ``grad`` [M, n] holds :math:`\nabla_{x_{N_j}} \hat J_j` row by row; slot 0 is robot j
-    itself, slot s its neighbour ``coupling.neighbours[j, s-1]`` (masked padding adds zero).
-    Returns [M, 4].
-    """
-    m, k = coupling.neighbours.shape
-    blocks = grad.reshape(m, k + 1, 4)                                       # [M, K+1, 4]
-    out = blocks[:, 0, :].copy()                                             # own slot
-    for s in range(k):  # loop over neighbour slots, not robots
-        contrib = blocks[:, s + 1, :] * coupling.mask[:, s, None]            # [M, 4]
-        # Unbuffered scatter-add (np.add.at semantics: repeated targets accumulate); bincount
-        # is the same sum, an order of magnitude faster than np.add.at for large M.
-        for c in range(4):
-            out[:, c] += np.bincount(coupling.neighbours[:, s], weights=contrib[:, c], minlength=m)
-    return out
 
 
 class BatchProgram:
@@ -488,6 +470,10 @@ class DSLCController(Controller):
 
     # ------------------------------------------------------------------ policies
     def _set_policy(self, data: PolicyData, what: str = "policy") -> None:
+        if data.role == "attacker":
+            # an attacker file's actor is all zero and its critic is the attacker's: no defence
+            raise ConfigError(what, "holds an attacker only (role 'attacker', e.g. from train-attacker), not a defence "
+                                    "to deploy; replay it with --attack learned --attack-policy")
         for kind in ("critic_features", "actor_features", "attacker_features"):
             if getattr(data, kind) != getattr(self, kind):
                 raise ConfigError(what, f"was saved with {kind} = {getattr(data, kind)!r}, the controller uses "

@@ -31,7 +31,6 @@ from workbench.adversary import INITS, PREDICTIONS, VALIDATION_EPISODES, BestRes
 from workbench.errors import ConfigError
 
 from . import options as O
-from .train_command import _check_out_file
 
 
 def curve_path(out) -> Path:
@@ -95,7 +94,7 @@ def train_attacker(against, policy, no_learn, episodes, init, prediction, eta_c,
         raise ConfigError("--validation", f"must be an integer >= 0, got {validation}")
     given = {"init": init, "prediction": prediction, "eta_c": eta_c, "eta_a": eta_a, "iterations": iterations}
     settings = BestResponseSettings(**{k: v for k, v in given.items() if v is not None})
-    path = _check_out_file(out)
+    path = O.check_out_file(out)
     curve = curve_path(path)
     if curve.is_dir():
         raise ConfigError("--out", f"{curve} (the training curve) is a directory")

@@ -102,6 +102,25 @@ def check_out_writable(out) -> None:
         raise ConfigError("--out", f"cannot write to {parent}")
 
 
+def check_out_file(out, suffix: str = ".npz", field: str = "--out") -> Path:
+    """The output file ``out`` of a command that writes one file (a policy), checked without
+    creating anything: not a directory, its folder exists and is writable, and its name ends in
+    ``suffix``.  Raises a ConfigError naming ``field``."""
+    import os
+
+    path = Path(out)
+    if path.exists() and path.is_dir():
+        raise ConfigError(field, f"{path} is a directory; give a file name such as policy{suffix}")
+    parent = path.resolve().parent
+    if not parent.is_dir():
+        raise ConfigError(field, f"folder {parent} does not exist")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise ConfigError(field, f"cannot write to {parent}")
+    if path.suffix != suffix:
+        raise ConfigError(field, f"must end in {suffix}, got {path.name!r}")
+    return path
+
+
 def parse_values(text, field: str, *, integer: bool = False) -> tuple:
     """Parse ``start:stop:step`` (stop included) or a comma list into a tuple of numbers.
 

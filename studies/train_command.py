@@ -37,22 +37,6 @@ LEARNERS = ("dslc", "drhrl")
 CURVE_COLUMNS = ("episode", "IAE", "Jc", "drift_actor", "drift_critic", "drift_attacker", "status")
 
 
-def _check_out_file(out: str) -> Path:
-    path = Path(out)
-    if path.exists() and path.is_dir():
-        raise ConfigError("--out", f"{path} is a directory; give a file name such as policy.npz")
-    parent = path.resolve().parent
-    if not parent.is_dir():
-        raise ConfigError("--out", f"folder {parent} does not exist")
-    import os
-
-    if not os.access(parent, os.W_OK | os.X_OK):
-        raise ConfigError("--out", f"cannot write to {parent}")
-    if path.suffix != ".npz":
-        raise ConfigError("--out", f"must end in .npz, got {path.name!r}")
-    return path
-
-
 def episode_rng(seed: int, episode: int):
     """Generator of training episode ``episode`` (see the module docstring)."""
     import numpy as np
@@ -193,7 +177,7 @@ def train(controller, init, episodes, out, quiet, config_path, **flags):
     if isinstance(episodes, bool) or episodes < 1 or episodes > 100_000:
         raise ConfigError("--episodes", f"must be an integer in [1, 100000], got {episodes}")
     cfg = O.load_config(config_path, **flags)
-    path = _check_out_file(out)
+    path = O.check_out_file(out)
     opts = {} if init is None else {"init": init}
     runner.build(cfg, controller, {**opts, "learn": True})   # validates the options before anything runs
     res = train_episodes(cfg, controller, opts, episodes, progress=not quiet)

@@ -12,17 +12,17 @@ import pandas as pd
 import pytest
 from scipy.linalg import solve_continuous_are
 
-from solvers.dslc import neighbour_sum as dslc_neighbour_sum
 from solvers.lqr import stacked_linearisation
 from solvers.registry import make_controller
 from studies import sweep as S
 from studies.cli import main
 from workbench import AttackSpec, Graph, Problem, features
 from workbench.adversary import (BestResponseLearner, BestResponseSettings, DefencePredictor, _policy_data,
-                                 attacker_policy, episode_rng, neighbour_sum, own_block_values, train_best_response)
+                                 attacker_policy, episode_rng, own_block_values, train_best_response)
 from workbench.attacks import AttackPolicy, LearnedAttack, draw_activation
 from workbench.controller import Controller, Observation
 from workbench.errors import ConfigError
+from workbench.graph import neighbour_sum
 from workbench.metrics import evaluate
 from workbench.policy import PolicyData, load_policy
 from workbench.problem import Costs, Limits, Timing
@@ -43,13 +43,25 @@ def _meta(path):
 
 
 # ----------------------------------------------------------------------------- pieces
-def test_neighbour_sum_agrees_with_the_learner_copy(rng):
-    """workbench.adversary.neighbour_sum is a copy of solvers.dslc's (workbench may not import
-    solvers): both give the same sums on a ring, where every robot is heard by one other."""
-    p = Problem(robots=7, graph=Graph(preset="ring"))
-    c = p.coupling(0.0)
-    grad = rng.normal(size=(7, p.neighbourhood_dim))
-    np.testing.assert_array_equal(neighbour_sum(grad, c), dslc_neighbour_sum(grad, c))
+def test_neighbour_sum_is_the_adjoint_of_gather(rng):
+    """<gather(x), g> = <x, neighbour_sum(g)> for every x and g (the one implementation, in
+    workbench.graph, shared by the learner and the best response), on a ring and on the paper's
+    graph, where robot 1 is heard by two robots."""
+    for p in (Problem(robots=7, graph=Graph(preset="ring")), Problem(robots=5)):
+        c = p.coupling(0.0)
+        x, grad = rng.normal(size=(p.robots, 4)), rng.normal(size=(p.robots, p.neighbourhood_dim))
+        np.testing.assert_allclose(np.sum(c.gather(x) * grad), np.sum(x * neighbour_sum(grad, c)), rtol=1e-12)
+
+
+def test_a_defender_refuses_an_attacker_file(tmp_path):
+    """A best-response file (role 'attacker': zero actor, the attacker's own critic) is not a
+    defence: dslc and frozen refuse it, naming their policy option."""
+    path = tmp_path / "A.npz"
+    attacker_policy(train_best_response(Problem(robots=2, attack=AttackSpec(probability=1.0), timing=Timing(duration=0.1)),
+                                        make_controller("lqr"), episodes=1, seed=0, validation=0)).save(path)
+    for name in ("dslc", "frozen"):
+        with pytest.raises(ConfigError, match=rf"controller\.{name}\.policy: holds an attacker only"):
+            make_controller(name, policy=str(path))
 
 
 def test_simulator_shows_the_attack_the_defence_just_applied():

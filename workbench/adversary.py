@@ -59,7 +59,7 @@ test needs it. Per step k:
    bootstrap, the critic's fixed point on the linearised problem is a Riccati solution (the
    known answer of the tests).
 4. Targets come from the updated critics of every robot whose value depends on :math:`x_i`:
-   :math:`G_i = \sum_{j\in\bar N_i} \partial\hat V_j/\partial x_i` (:func:`neighbour_sum`), and
+   :math:`G_i = \sum_{j\in\bar N_i} \partial\hat V_j/\partial x_i` (:func:`workbench.graph.neighbour_sum`), and
    :math:`\rho^d_{a,i} = \mathrm{clip}_{U_a}(\tfrac12 R_a^{-1} g_i^\top G_i)`.
 5. Attacker. The regression works on the clipped output, which is the input the attacker
    actually applies:
@@ -140,6 +140,7 @@ from . import validation as V
 from .attacks import AttackPolicy
 from .controller import Controller, Observation
 from .errors import ConfigError
+from .graph import neighbour_sum
 
 PREDICTIONS = ("auto", "feedback", "hold", "fitted")
 INITS = ("greedy", "linear", "zeros")
@@ -200,38 +201,17 @@ class BestResponseSettings:
         return asdict(self)
 
 
-def neighbour_sum(grad: np.ndarray, coupling) -> np.ndarray:
-    r"""Sum, over the robots j whose x_{N_j} contains x_i, of the x_i block of grad_j.
-
-    The result is :math:`G_i`. ``grad`` [M, n] holds :math:`\nabla_{x_{N_j}}\hat V_j` row by
-    row: slot 0 is robot j itself, and slot s is its neighbour ``coupling.neighbours[j, s-1]``
-    (masked padding adds zero). The scatter-add is unbuffered (``np.bincount``), so repeated
-    targets accumulate. Returns [M, 4].
-    """
-    m, k = coupling.neighbours.shape
-    blocks = grad.reshape(m, k + 1, 4)                                       # [M, K+1, 4]
-    out = blocks[:, 0, :].copy()                                             # own slot
-    for s in range(k):  # loop over neighbour slots, not robots
-        contrib = blocks[:, s + 1, :] * coupling.mask[:, s, None]            # [M, 4]
-        for c in range(4):
-            out[:, c] += np.bincount(coupling.neighbours[:, s], weights=contrib[:, c], minlength=m)
-    return out
-
-
 def own_block_values(problem) -> tuple[np.ndarray, np.ndarray]:
     """LQR value and input matrix of each robot's own linearised block.
 
     Returns (P_i [M, 4, 4], B_i [M, 4, 2]). P_i solves the CARE of A_ii, B_i, Q_block and R_s
-    at t = 0. Robots with the same role share one solve.
+    at t = 0 (:func:`workbench.riccati.local_lqr`, one solve per robot role).
     """
-    from scipy.linalg import solve_continuous_are
+    from .riccati import local_lqr
 
-    params = problem.model_parameters(0.0)
-    unique, inverse = np.unique(params, axis=0, return_inverse=True)
-    A_n, B = problem.model.linearise(unique)
-    P = np.array([solve_continuous_are(a[:, :4], b, problem.costs.Q_block, problem.costs.R_s) for a, b in zip(A_n, B)])
-    inverse = inverse.ravel()
-    return P[inverse], B[inverse]
+    A_n, B = problem.linearise(0.0)                                          # [M, 4, n], [M, 4, 2]
+    P, _ = local_lqr(A_n, B, problem.costs.Q_block, problem.costs.R_s)
+    return P, B
 
 
 class DefencePredictor:

@@ -1,13 +1,19 @@
 """Atomic file output: write to a temporary file in the same folder, then rename.
 
 A reader (or a resumed sweep) never sees a half-written file: it sees the old file or the new.
+
+``.npz`` archives are byte-reproducible: ``np.savez`` stamps every zip entry with the current
+time, so :func:`npz_bytes` rewrites the entries with the zip epoch as their timestamp; the same
+arrays give the same bytes (policy files, curve files).
 """
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import tempfile
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -43,16 +49,36 @@ def _atomic(path, write) -> None:
         raise
 
 
+#: Timestamp of every zip entry of an .npz archive (the zip epoch), so that equal arrays give equal bytes.
+ZIP_TIME = (1980, 1, 1, 0, 0, 0)
+
+
+def atomic_write_bytes(path, data: bytes) -> None:
+    """Write ``data`` to ``path`` atomically (temporary file in the same folder, then rename)."""
+    _atomic(path, lambda fh: fh.write(data))
+
+
 def atomic_write_text(path, text: str) -> None:
-    _atomic(path, lambda fh: fh.write(text.encode()))
+    atomic_write_bytes(path, text.encode())
 
 
 def atomic_write_json(path, obj) -> None:
     atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True, default=json_default) + "\n")
 
 
+def npz_bytes(arrays: dict) -> bytes:
+    """The uncompressed ``np.savez`` archive of ``arrays``, every entry stamped with :data:`ZIP_TIME`."""
+    raw, out = io.BytesIO(), io.BytesIO()
+    np.savez(raw, **arrays)
+    with zipfile.ZipFile(raw) as src, zipfile.ZipFile(out, "w", compression=zipfile.ZIP_STORED) as dst:
+        for info in src.infolist():
+            dst.writestr(zipfile.ZipInfo(info.filename, date_time=ZIP_TIME), src.read(info))
+    return out.getvalue()
+
+
 def atomic_savez(path, **arrays) -> None:
-    _atomic(path, lambda fh: np.savez(fh, **arrays))
+    """Write ``arrays`` as an .npz archive atomically and byte-reproducibly (:func:`npz_bytes`)."""
+    atomic_write_bytes(path, npz_bytes(arrays))
 
 
 def atomic_savefig(path, fig) -> None:

@@ -19,8 +19,9 @@ Keys (all plain arrays or strings, loadable with ``allow_pickle=False``):
                     ``actor`` is all zero and is not a defence)
 ==================  ======================================================================
 
-Files are byte-reproducible: the zip entries carry a fixed timestamp (``np.savez`` stamps the
-current time), so the same weights and metadata give the same bytes.
+Files are byte-reproducible (:func:`workbench.io.atomic_savez`): the zip entries carry a fixed
+timestamp (``np.savez`` stamps the current time), so the same weights and metadata give the
+same bytes.
 
 Deployment to another team size maps robot i to training robot ``min(i, M_train - 1)``: in
 the paper's graphs robots 0 and 1 hear the reference and each other, every later robot hears
@@ -29,7 +30,6 @@ one predecessor, so the last trained robot is the one whose role the extra robot
 
 from __future__ import annotations
 
-import io
 import json
 import os
 import zipfile
@@ -39,22 +39,10 @@ import numpy as np
 
 from . import features
 from .errors import ConfigError, ConfigTypeError
-from .io import _atomic
+from .io import atomic_savez
 
 FORMAT = "dslc-policy/1"
 ROLES = ("learner", "attacker")
-#: Timestamp of every zip entry (the zip epoch), so that equal contents give equal bytes.
-_ZIP_TIME = (1980, 1, 1, 0, 0, 0)
-
-
-def _npz_bytes(arrays: dict) -> bytes:
-    """The ``np.savez`` archive of ``arrays`` with every entry's timestamp set to the zip epoch."""
-    raw, out = io.BytesIO(), io.BytesIO()
-    np.savez(raw, **arrays)
-    with zipfile.ZipFile(raw) as src, zipfile.ZipFile(out, "w", compression=zipfile.ZIP_STORED) as dst:
-        for info in src.infolist():
-            dst.writestr(zipfile.ZipInfo(info.filename, date_time=_ZIP_TIME), src.read(info))
-    return out.getvalue()
 
 
 @dataclass(frozen=True, eq=False)
@@ -103,8 +91,7 @@ class PolicyData:
                       meta=np.array(json.dumps(_strict(self.meta), sort_keys=True, allow_nan=False)))
         if self.role != "learner":  # absent means learner: files of older writers stay valid
             arrays["role"] = np.array(self.role)
-        data = _npz_bytes(arrays)
-        _atomic(path, lambda fh: fh.write(data))
+        atomic_savez(path, **arrays)
 
 
 def _strict(value):
