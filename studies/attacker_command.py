@@ -27,7 +27,7 @@ from pathlib import Path
 
 import click
 
-from workbench.adversary import INITS, PREDICTIONS, VALIDATION_EPISODES, BestResponseSettings
+from workbench.adversary import EPISODES, INITS, PREDICTIONS, VALIDATION_EPISODES, BestResponseSettings
 from workbench.errors import ConfigError
 
 from . import options as O
@@ -51,7 +51,7 @@ _DEFAULTS = BestResponseSettings()
 @click.option("--policy", type=click.Path(dir_okay=False), default=None,
               help="Saved policy .npz the defender deploys (learners).")
 @click.option("--no-learn", is_flag=True, help="The defender does not learn online (learners: a frozen policy).")
-@click.option("--episodes", type=int, default=10, show_default=True, help="Training episodes K (closed-loop runs).")
+@click.option("--episodes", type=int, default=EPISODES, show_default=True, help="Training episodes K (closed-loop runs).")
 @click.option("--init", type=click.Choice(INITS), default=None, help=f"Initial attacker weights (default {_DEFAULTS.init}).")
 @click.option("--prediction", type=click.Choice(PREDICTIONS), default=None,
               help=f"Defence prediction over the window (default {_DEFAULTS.prediction}: the feedback law if any, else hold).")

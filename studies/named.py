@@ -33,7 +33,38 @@ learning-ablation    what learning adds: dslc, drhrl and frozen from the certifi
                      and random inits, and lqr; beta = 0, 0.5, 1; M = 2, 4, 8, 12; linear and learned
                      attacks; 5 seeds; ``table_learning_ablation.csv`` and IAE-against-beta
                      figure (``--quick``: M = 2, 4, three seeds)
+exploitability       every defender (dslc, drhrl, frozen, lqr, drmpc) under no attack, the
+                     paper's linear attack, the transferred DSLC-trained attacker
+                     (``dslc-learned``) and its own best-response attacker; beta = 0.5, 1;
+                     M = 2, 4; 5 seeds; ``table_exploitability.csv`` (worst attack,
+                     exploitability, whether the best response was weaker than a transferred
+                     attack) and a bar figure (``--quick``: M = 2, 1 seed, 3 training episodes)
+attack-authority     ratio = attack bound / defence bound in 0.25, 0.5, 1, 1.5, 2 (defence box
+                     fixed); lqr, frozen, dslc, drhrl, drmpc; beta = 0.5, 1; M = 2, 4; 5 seeds;
+                     unattacked and under a DSLC-trained attacker trained at each bound;
+                     ``table_attack_authority.csv``, ``breakdown_attack_authority.csv`` and
+                     IAE-against-ratio figure (``--quick``: M = 2, ratios 0.25, 1, 2, 1 seed)
 ==================== =====================================================================
+
+Adversarial studies
+-------------------
+``exploitability`` judges each defender by the worst attack it concedes
+(``/work/wt/shared/design/evaluation.md``, principle 2): the best response is trained against
+that defender (:mod:`workbench.adversary`, one training per (defender, M, beta), seeded from the
+base seed), so it is a lower bound on the damage the defender concedes; where it does less
+damage than a transferred attack its training did not converge, and the table says so
+(``best_response_weaker``) instead of reporting it as robustness.  ``exploitability`` = IAE under
+the worst attack minus IAE unattacked.
+
+``attack-authority`` varies the attack box against the fixed defence box.  Its attack is the
+attacker trained alongside DSLC *at each bound* (the issue's measurements used that attacker:
+it is the attack the paper's learner prepares for, and at every bound it sits where the
+learner's own maximiser puts it); a best response per bound and controller would cost five
+times the training of ``exploitability`` per ratio.  The unattacked runs are made at every
+bound, because DSLC's learner and DRMPC plan against the attack box even when no attack comes.
+The breakdown ratio of a (controller, beta, M) is the smallest ratio at which the median IAE
+exceeds 10 times the unattacked median at that ratio, or at least half the runs diverge
+(:func:`studies.tables.breakdown_table`).
 """
 
 from __future__ import annotations
@@ -89,6 +120,10 @@ def ablation_labels(inits=("certificate", "nominal", "random")) -> dict:
 
 
 ABLATION = ablation_labels()
+#: The defenders of the exploitability study.
+DEFENDERS = ("dslc", "drhrl", "frozen", "lqr", "drmpc")
+#: Attack bound / defence bound of the attack-authority study.
+RATIOS = (0.25, 0.5, 1.0, 1.5, 2.0)
 
 
 @dataclass(frozen=True)
@@ -101,8 +136,12 @@ class Study:
     figures: tuple = ("jp", "trajectories")
     #: Metric columns printed in the closing summary (``ablation`` also writes that table).
     table: str = "performance"
-    #: SweepSpec fields that ``--quick`` sets after the generic shrinking (:func:`_quick`).
+    #: SweepSpec fields that ``--quick`` sets after the generic shrinking (:func:`_quick`);
+    #: ``"ratios"`` replaces :attr:`ratios`.
     quick: dict = field(default_factory=dict)
+    #: Attack bounds as ratios of the defence bound (the sweep's ``attack_bounds`` are these
+    #: times the defence bound of its configuration, a configuration file's included).
+    ratios: tuple | None = None
 
 
 STUDIES: dict[str, Study] = {s.name: s for s in (
@@ -143,6 +182,16 @@ STUDIES: dict[str, Study] = {s.name: s for s in (
                          backends={k: v[0] for k, v in ABLATION.items()},
                          options={k: v[1] for k, v in ABLATION.items() if v[1]})},
           figures=("ablation",), table="ablation", quick={"robots": (2, 4), "betas": (0.0, 0.5, 1.0), "seeds": 3}),
+    Study("exploitability", "each defender under no attack, linear, the DSLC-trained attacker and its own best response",
+          {"": SweepSpec(controllers=DEFENDERS, robots=(2, 4), betas=(0.5, 1.0), seeds=5,
+                         attacks=("none", "linear", "learned", "best-response"), config=PAPER_METRICS)},
+          figures=("exploitability",), table="exploitability",
+          quick={"robots": (2,), "response_episodes": 3, "response_validation": 1}),
+    Study("attack-authority", "IAE against the attack bound / defence bound ratio, DSLC-trained attacker per bound",
+          {"": SweepSpec(controllers=("lqr", "frozen", "dslc", "drhrl", "drmpc"), robots=(2, 4), betas=(0.5, 1.0),
+                         seeds=5, attacks=("none", "learned"), config=PAPER_METRICS)},
+          figures=("authority",), table="authority", ratios=RATIOS,
+          quick={"robots": (2,), "ratios": (0.25, 1.0, 2.0)}),
 )}
 
 #: Simulated time of a ``--quick`` run (and of its training runs) [s].
@@ -154,6 +203,7 @@ def _quick(spec: SweepSpec) -> SweepSpec:
     cut = {100: 8, 1000: 12}
     config = {**spec.config, "timing": {**spec.config.get("timing", {}), "duration": QUICK_DURATION}}
     train = {**spec.train_overrides, "timing": {"duration": QUICK_DURATION}}
+    response = {**spec.response_overrides, "timing": {"duration": QUICK_DURATION}}
     betas = spec.betas if len(spec.betas) <= 2 else (spec.betas[0], spec.betas[-1])
     groups = None
     if spec.groups is not None:
@@ -163,8 +213,8 @@ def _quick(spec: SweepSpec) -> SweepSpec:
         groups = tuple(firsts.values())
     robots = tuple(dict.fromkeys(cut.get(m, m) for m in spec.robots))
     max_robots = {k: v for k, v in spec.max_robots.items()}
-    return replace(spec, config=config, train_overrides=train, betas=betas, groups=groups, robots=robots, seeds=1,
-                   max_robots=max_robots)
+    return replace(spec, config=config, train_overrides=train, response_overrides=response, betas=betas, groups=groups,
+                   robots=robots, seeds=1, max_robots=max_robots)
 
 
 def _options_for(spec: SweepSpec, labels: tuple) -> SweepSpec:
@@ -203,21 +253,67 @@ def with_config(spec: SweepSpec, data: dict) -> SweepSpec:
     return replace(spec, config=_merge(spec.config, data), options=options)
 
 
+def check_ratios(ratios) -> tuple:
+    """Validate authority ratios (ConfigError naming ``--ratios``): finite numbers > 0, each once."""
+    import math as _math
+
+    if len(ratios) == 0:
+        raise ConfigError("--ratios", "give at least one ratio > 0")
+    for r in ratios:
+        if not (isinstance(r, (int, float)) and _math.isfinite(r) and r > 0):
+            raise ConfigError("--ratios", f"every ratio (attack bound / defence bound) must be a finite number > 0, got {r!r}")
+    if len(set(ratios)) != len(ratios):
+        raise ConfigError("--ratios", f"each ratio may appear once, got {list(ratios)}")
+    return tuple(float(r) for r in ratios)
+
+
+def defence_bound(spec: SweepSpec) -> np.ndarray:
+    """The defence box [2] of a sweep's configuration (or the default)."""
+    from workbench.problem import Limits
+
+    return np.broadcast_to(np.asarray(spec.config.get("limits", {}).get("defence_bound", Limits().defence_bound),
+                                      float), (2,))
+
+
+def bounds_of_ratios(spec: SweepSpec, ratios) -> tuple:
+    """Attack bounds ratio x defence bound (one number when the channels are equal)."""
+    d = defence_bound(spec)
+    out = []
+    for r in ratios:
+        b = [float(f"{r * v:.12g}") for v in d]
+        out.append(b[0] if b[0] == b[1] else tuple(b))
+    return tuple(out)
+
+
 def resolve(name: str, *, seeds: int | None = None, quick: bool = False, controllers: str | None = None,
-            attack: str | None = None, iae_start: float | None = None, config: dict | None = None) -> dict[str, SweepSpec]:
+            attack: str | None = None, iae_start: float | None = None, config: dict | None = None,
+            ratios: tuple | None = None) -> dict[str, SweepSpec]:
     """The sweeps of study ``name`` with the command's adjustments applied (``config``: a
-    configuration file's contents, see :func:`with_config`)."""
+    configuration file's contents, see :func:`with_config`; ``ratios``: the attack-authority
+    ratios instead of the study's)."""
     from .sweep import _merge
 
     if name not in STUDIES:
         raise ConfigError("study", f"must be one of {', '.join(STUDIES)}; got {name!r}")
     study = STUDIES[name]
+    if ratios is not None:
+        if study.ratios is None:
+            raise ConfigError("--ratios", f"only for a study over attack authority (attack-authority), not {name!r}")
+        ratios = check_ratios(ratios)
+    quick_fields = {k: v for k, v in study.quick.items() if k != "ratios"}
+    chosen = ratios if ratios is not None else (study.quick.get("ratios", study.ratios) if quick else study.ratios)
     out = {}
     for sub, spec in study.sweeps.items():
         if config:
             spec = with_config(spec, config)
+        if chosen is not None:
+            # the defence box is the study's (or the configuration file's); the attack box follows the ratio
+            if "attack_bound" in spec.config.get("limits", {}):
+                limits = {k: v for k, v in spec.config["limits"].items() if k != "attack_bound"}
+                spec = replace(spec, config={**spec.config, "limits": limits})
+            spec = replace(spec, attack_bounds=bounds_of_ratios(spec, chosen))
         if quick:
-            spec = replace(_quick(spec), **study.quick)
+            spec = replace(_quick(spec), **quick_fields)
         if seeds is not None:
             spec = replace(spec, seeds=seeds)
         if controllers is not None:
@@ -256,6 +352,15 @@ def figures(study: Study, folder: Path, spec: SweepSpec) -> list[Path]:
     if "ablation" in study.figures and (folder / ABLATION_TABLE).exists():
         path = fig_dir / "learning_ablation_iae.png"
         ablation_figure(folder / ABLATION_TABLE, path)
+        written.append(path)
+    if "exploitability" in study.figures and (folder / EXPLOITABILITY_TABLE).exists():
+        path = fig_dir / "exploitability_iae.png"
+        plots.exploitability_figure(folder / EXPLOITABILITY_TABLE, path)
+        written.append(path)
+    if "authority" in study.figures and (folder / AUTHORITY_TABLE).exists():
+        path = fig_dir / "attack_authority_iae.png"
+        brk = folder / BREAKDOWN_TABLE
+        plots.authority_figure(folder / AUTHORITY_TABLE, brk if brk.exists() else None, path)
         written.append(path)
     if "compute" in study.figures:
         path = fig_dir / "compute_time.png"
@@ -350,6 +455,55 @@ def write_ablation_table(folder: Path, spec: SweepSpec) -> Path:
     path = folder / ABLATION_TABLE
     atomic_write_text(path, tables.to_csv_text(frame))
     return path
+
+
+EXPLOITABILITY_TABLE = "table_exploitability.csv"
+AUTHORITY_TABLE = "table_attack_authority.csv"
+BREAKDOWN_TABLE = "breakdown_attack_authority.csv"
+
+
+def _runs(folder: Path) -> list[dict]:
+    import pandas as pd
+
+    runs = pd.read_csv(folder / "runs.csv", keep_default_na=False, na_values=[""], dtype={"attack_bound": str})
+    return runs.to_dict("records")
+
+
+def write_exploitability_table(folder: Path, spec: SweepSpec) -> Path:
+    """``table_exploitability.csv`` from the folder's runs.csv and best-response records."""
+    from workbench.io import atomic_write_text
+
+    from . import tables
+    from .sweep import response_record
+
+    rows = _runs(folder)
+    responses = {}
+    for c in plan(spec):
+        if c.response_key and (c.label, beta_label(c.beta), c.robots) not in responses:
+            record = response_record(folder, c.response_key)
+            if record is not None:
+                responses[(c.label, beta_label(c.beta), c.robots)] = record
+    for r in rows:  # runs.csv reads beta back as a number; the records are keyed by its label
+        r["beta"] = beta_label(r["beta"]) if not isinstance(r["beta"], str) else r["beta"]
+    frame = tables.exploitability_table(rows, responses)
+    if len(frame):
+        frame["beta"] = frame["beta"].astype(float)
+    path = folder / EXPLOITABILITY_TABLE
+    atomic_write_text(path, tables.to_csv_text(frame))
+    return path
+
+
+def write_authority_tables(folder: Path, spec: SweepSpec) -> tuple[Path, Path]:
+    """``table_attack_authority.csv`` and ``breakdown_attack_authority.csv`` from runs.csv."""
+    from workbench.io import atomic_write_text
+
+    from . import tables
+
+    frame = tables.authority_table(_runs(folder), defence_bound(spec))
+    path, brk = folder / AUTHORITY_TABLE, folder / BREAKDOWN_TABLE
+    atomic_write_text(path, tables.to_csv_text(frame))
+    atomic_write_text(brk, tables.to_csv_text(tables.breakdown_table(frame)))
+    return path, brk
 
 
 def ablation_figure(table_csv, path) -> None:
@@ -452,6 +606,19 @@ def summary_text(study: Study, folder: Path) -> str:
         frame = pd.read_csv(folder / ABLATION_TABLE)
         frame = frame[["controller", "init", "attack", "beta", "robots", "IAE_mean", "IAE_ci95", "IAE_median",
                        "drift_actor_mean", "n", "diverged"]]
+    elif study.table == "exploitability":
+        frame = pd.read_csv(folder / EXPLOITABILITY_TABLE)
+        keep = ["defender", "attack", "beta", "robots", "IAE_mean", "IAE_ci95", "IAE_median", "n", "diverged",
+                "worst_attack", "exploitability", "best_response_weaker", "best_response_kept"]
+        frame = frame[[c for c in keep + ["unconverged_fraction"] if c in frame.columns]]
+    elif study.table == "authority":
+        tab = pd.read_csv(folder / AUTHORITY_TABLE)
+        tab = tab[tab.attack != "none"][["controller", "attack", "beta", "robots", "ratio", "IAE_mean", "IAE_ci95",
+                                         "IAE_median", "n", "diverged"]]
+        brk = pd.read_csv(folder / BREAKDOWN_TABLE)
+        fmt = lambda v: f"{v:.4g}"  # noqa: E731
+        return (tab.to_string(index=False, float_format=fmt) + "\n\nbreakdown ratio (median IAE > 10 x unattacked, "
+                "or half the runs diverged):\n" + brk.to_string(index=False, float_format=fmt))
     else:
         frame = pd.read_csv(folder / "table_performance.csv")
         keep = ["attack", "beta", "controller"] + [c for c in frame.columns if "_mean_" in c]
@@ -459,19 +626,25 @@ def summary_text(study: Study, folder: Path) -> str:
     return frame.to_string(index=False, float_format=lambda v: f"{v:.4g}")
 
 
+#: Writers of a study's own tables, by :attr:`Study.table`.
+TABLE_WRITERS = {"ablation": lambda folder, spec: write_ablation_table(folder, spec),
+                 "exploitability": lambda folder, spec: write_exploitability_table(folder, spec),
+                 "authority": lambda folder, spec: write_authority_tables(folder, spec)}
+
+
 def run_study(name: str, out=None, *, seeds: int | None = None, quick: bool = False, workers: int | None = None,
               scheduler: str | None = None, resume: bool = False, quiet: bool = False, progress: bool = True,
               controllers: str | None = None, attack: str | None = None, iae_start: float | None = None,
-              config: dict | None = None, draw: bool = True) -> dict:
+              config: dict | None = None, draw: bool = True, ratios: tuple | None = None) -> dict:
     """Run study ``name`` into ``out`` (default ``results/NAME``); returns {sub-folder: SweepResult}.
     ``draw=False`` skips the figures."""
     from workbench.io import atomic_write_json
 
     from .sweep import iae_start as sweep_iae_start
-    from .sweep import validate
+    from .sweep import strict_json, validate
 
     specs = resolve(name, seeds=seeds, quick=quick, controllers=controllers, attack=attack, iae_start=iae_start,
-                    config=config)
+                    config=config, ratios=ratios)
     for spec in specs.values():  # every sweep is checked before any of them writes
         validate(spec, plan(spec))
     study = STUDIES[name]
@@ -481,13 +654,21 @@ def run_study(name: str, out=None, *, seeds: int | None = None, quick: bool = Fa
         folder = root / sub if sub else root
         results[sub] = run_sweep(spec, folder, workers=workers, scheduler=scheduler, resume=resume, quiet=quiet,
                                  progress=progress, command=f"study {name}")
-        if study.table == "ablation":
-            write_ablation_table(results[sub].out, spec)
+        if study.table in TABLE_WRITERS:
+            TABLE_WRITERS[study.table](results[sub].out, spec)
         if draw:
             figures(study, results[sub].out, spec)
-    atomic_write_json(root / "study.json", {"study": name, "summary": study.summary, "quick": quick,
-                                            "iae_start": {sub or ".": sweep_iae_start(spec) for sub, spec in specs.items()},
-                                            "sweeps": {sub or ".": spec.to_dict() for sub, spec in specs.items()}})
+    record = {"study": name, "summary": study.summary, "quick": quick,
+              "iae_start": {sub or ".": sweep_iae_start(spec) for sub, spec in specs.items()},
+              "sweeps": {sub or ".": spec.to_dict() for sub, spec in specs.items()}}
+    if study.ratios is not None:
+        import pandas as pd
+
+        record["ratios"] = {sub or ".": [float(f"{b / defence_bound(spec)[0]:.12g}") if np.ndim(b) == 0 else list(b)
+                                         for b in spec.attack_bounds] for sub, spec in specs.items()}
+        record["breakdown"] = {sub or ".": pd.read_csv(results[sub].out / BREAKDOWN_TABLE).to_dict("records")
+                               for sub in specs}
+    atomic_write_json(root / "study.json", strict_json(record))
     return results
 
 
@@ -505,12 +686,16 @@ def run_study(name: str, out=None, *, seeds: int | None = None, quick: bool = Fa
 @click.option("--config", "config_path", type=click.Path(dir_okay=False), default=None,
               help="TOML file: [controller.NAME] options of the study's controllers (not of the learned "
                    "attacker's trainer) and problem settings (costs, timing, ...).")
+@click.option("--ratios", default=None,
+              help="attack-authority: attack bound / defence bound values, comma list or start:stop:step, each > 0 "
+                   "(default 0.25,0.5,1,1.5,2).")
 @click.option("--resume", is_flag=True, help="Run only missing cells.")
 @click.option("--quiet", is_flag=True, help="Plain log lines instead of a progress bar.")
-def study(name, out, seeds, workers, scheduler, quick, controllers, attack, iae_start, config_path, resume, quiet):
+def study(name, out, seeds, workers, scheduler, quick, controllers, attack, iae_start, config_path, ratios, resume, quiet):
     """Run one of the named studies and write its CSV tables and PNG figures:
     table-performance, compute-time, scalability, mismatched-beta, attacker-linear,
-    heterogeneous-beta, affine, containment (the paper's), learning-ablation."""
+    heterogeneous-beta, affine, containment (the paper's), learning-ablation, exploitability,
+    attack-authority."""
     if seeds is not None and seeds < 1:
         raise ConfigError("--seeds", f"must be >= 1, got {seeds}")
     config = None
@@ -518,8 +703,11 @@ def study(name, out, seeds, workers, scheduler, quick, controllers, attack, iae_
         from workbench import config as wb_config
 
         config = wb_config.read_toml(config_path)
+    if ratios is not None:
+        ratios = parse_values(ratios, "--ratios")
     results = run_study(name, out, seeds=seeds, quick=quick, workers=workers, scheduler=scheduler, resume=resume,
-                        quiet=quiet, controllers=controllers, attack=attack, iae_start=iae_start, config=config)
+                        quiet=quiet, controllers=controllers, attack=attack, iae_start=iae_start, config=config,
+                        ratios=ratios)
     for sub, res in results.items():
         click.echo(f"\n{name}{' / ' + sub if sub else ''}: {len(res.rows)} runs "
                    f"({res.counts['ok']} ok, {res.counts['diverged']} diverged, {res.counts['error']} error) -> {res.out}")

@@ -1,10 +1,12 @@
-r"""Attack sweeps: every controller on a grid of team sizes, attack probabilities, seeds and
-attack models, with common random numbers, durable cells and a local or Dask executor.
+r"""Attack sweeps: every controller on a grid of team sizes, attack probabilities, attack
+bounds, seeds and attack models, with common random numbers, durable cells and a local or Dask
+executor.
 
 Cells and common random numbers
 -------------------------------
-A *cell* is (controller, M, beta, seed, attack).  The cells that differ only in the controller
-form a *group*; every controller of a group gets
+A *cell* is (controller, M, beta, seed, attack) and, in a sweep with an attack-bound axis, the
+attack bound.  The cells that differ only in the controller form a *group*; every controller
+of a group gets
 
 * the same initial poses ``problem.initial_state(rng)``,
 * the same Bernoulli activation sequence ``draw_activation(rng, beta, n)`` [n, M],
@@ -15,6 +17,31 @@ because the group's generator is ``default_rng(SeedSequence(base_seed, spawn_key
 ``h`` the first 128 bits of ``sha256("attack|M|beta|seed")``: derived from the cell's values,
 never from its position in the grid or from which worker runs it.  Adding a beta value to a
 sweep therefore leaves the other cells' numbers unchanged.
+
+The attack bound
+----------------
+``attack_bounds`` (``--attack-bound``) adds the axis ``limits.attack_bound``: each value is a
+bound on both channels (or a pair), the defence box stays the configuration's.  The bound is
+*not* part of the hashed key: cells that differ only in the bound get the same initial poses,
+activations and child seeds, like the controllers of a group, so that a curve against the
+bound is a paired comparison; and a sweep without the axis (``attack_bounds = None``: the
+configuration's bound) keeps exactly the numbers, cell keys and trained policies it had before
+the axis existed.  With the axis, cell keys and training keys carry ``_a<bound>``, and each
+training run below is made per bound (with the same generator for every bound, the bound
+again being the only difference).
+
+The best-response attack
+------------------------
+``attack = "best-response"`` gives every controller its own attacker: one
+:func:`workbench.adversary.train_best_response` run per (controller label, M, beta, bound),
+against that controller built from the cell's back-end and options, for
+``response_episodes`` episodes with ``response_validation`` validation episodes per candidate
+and the :class:`~workbench.adversary.BestResponseSettings` fields of ``response_options``.  It
+is seeded from the base seed and the training key alone (``sha256("best-response|" + key)``),
+never from a cell's seed, so all seeds of that (controller, M, beta) face the same frozen
+attacker.  The attacker is saved as ``OUT/policies/best-response_<label>_M<M>_b<beta>.npz``
+(with ``.json``: training curve, validation scores and the kept candidate; ``.curve.csv``),
+reused on ``--resume``, and replayed in the cells like the learned attacker.
 
 The learned attack
 ------------------
@@ -71,11 +98,13 @@ from pathlib import Path
 import click
 import numpy as np
 
+from workbench.adversary import EPISODES as RESPONSE_EPISODES
+from workbench.adversary import VALIDATION_EPISODES as RESPONSE_VALIDATION
 from workbench.errors import ConfigError
 from workbench.io import json_default as _jsonable
 
 #: Columns of runs.csv, in order.
-RUN_COLUMNS = ("controller", "robots", "beta", "seed", "attack", "task", "IAE", "ITAE", "Jc", "completion_time",
+RUN_COLUMNS = ("controller", "robots", "beta", "seed", "attack", "attack_bound", "task", "IAE", "ITAE", "Jc", "completion_time",
                "compute_ms_median", "compute_ms_p90", "status", "diverged_at", "message")
 #: Columns of runs.csv taken from the controller's per-run ``summary()`` when it reports them
 #: (empty otherwise): the learners' initialisation and weight drift, DRMPC's solve quality.
@@ -87,7 +116,13 @@ TIMING_COLUMNS = ("compute_ms_median", "compute_ms_p90")
 #: Environment given to pool workers so that BLAS/OpenMP use one thread each.
 WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
               "VECLIB_MAXIMUM_THREADS": "1", "NUMEXPR_NUM_THREADS": "1"}
-ATTACKS = ("none", "signal", "linear", "learned")
+ATTACKS = ("none", "signal", "linear", "learned", "best-response")
+#: The attacks the plant can be trained under (no training attacker needs training itself).
+TRAIN_ATTACKS = ("none", "signal", "linear")
+#: Attacks replayed from a policy file (``attack.model = "learned"`` in the cell's configuration).
+REPLAYED = ("learned", "best-response")
+#: The attack name of the best response, and the prefix of its policy files.
+RESPONSE = "best-response"
 TRAINED = "@trained"
 #: Option value replaced by the path of the trained policy's *initial* weights (what the training
 #: run started from): the ``frozen`` row of a deployment study.
@@ -107,6 +142,17 @@ def beta_label(beta) -> str:
     if np.ndim(beta) == 0:
         return f"{float(beta):.9g}"
     return ";".join(f"{float(b):.9g}" for b in beta)
+
+
+def bound_label(bound) -> str:
+    """Canonical text of an attack bound: one number when both channels are equal, else ``a;b``."""
+    b = np.broadcast_to(np.asarray(bound, float), (2,))
+    return f"{b[0]:.9g}" if b[0] == b[1] else ";".join(f"{v:.9g}" for v in b)
+
+
+def _bound_value(bound) -> list:
+    """``limits.attack_bound`` of a bound value (scalar: both channels)."""
+    return [float(v) for v in np.broadcast_to(np.asarray(bound, float), (2,))]
 
 
 def _safe(text: str) -> str:
@@ -158,6 +204,17 @@ class SweepSpec:
         Configuration overrides of the training run (for example a longer timing.duration).
     attack_policy : str, optional
         Policy file replayed as the learned attacker of every cell (no training).
+    attack_bounds : tuple, optional
+        Attack bounds ``limits.attack_bound`` of the grid: numbers > 0 (both channels) or
+        pairs; ``None``: the configuration's bound (no axis).
+    response_episodes : int
+        Training episodes of each best-response attacker.
+    response_validation : int
+        Validation episodes per candidate of each best response (0: keep the final weights).
+    response_options : dict
+        :class:`~workbench.adversary.BestResponseSettings` fields of the best responses.
+    response_overrides : dict
+        Configuration overrides of the best-response training runs (e.g. timing.duration).
     trajectories : bool
         Write ``OUT/trajectories/<key>.csv`` for every cell.
     curves : bool
@@ -183,6 +240,11 @@ class SweepSpec:
     train_attack: str = "none"
     train_overrides: dict = field(default_factory=dict)
     attack_policy: str | None = None
+    attack_bounds: tuple | None = None
+    response_episodes: int = RESPONSE_EPISODES
+    response_validation: int = RESPONSE_VALIDATION
+    response_options: dict = field(default_factory=dict)
+    response_overrides: dict = field(default_factory=dict)
     trajectories: bool = False
     curves: bool = False
 
@@ -196,8 +258,8 @@ class SweepSpec:
                 raise ConfigError("--attack", f"must be one of {', '.join(ATTACKS)}; got {a!r}")
         if not self.attacks:
             raise ConfigError("--attack", "give at least one attack model")
-        if self.train_attack not in ATTACKS[:3]:
-            raise ConfigError("train_attack", f"must be one of {', '.join(ATTACKS[:3])}; got {self.train_attack!r}")
+        if self.train_attack not in TRAIN_ATTACKS:
+            raise ConfigError("train_attack", f"must be one of {', '.join(TRAIN_ATTACKS)}; got {self.train_attack!r}")
         if not isinstance(self.seeds, int) or self.seeds < 1:
             raise ConfigError("--seeds", f"must be an integer >= 1, got {self.seeds!r}")
         if not isinstance(self.base_seed, int) or self.base_seed < 0:
@@ -209,6 +271,13 @@ class SweepSpec:
             arr = np.atleast_1d(np.asarray(b, float))
             if arr.size == 0 or not np.all((arr >= 0) & (arr <= 1)):
                 raise ConfigError("--beta", f"every beta must be in [0, 1], got {b!r}")
+        if self.attack_bounds is not None:
+            check_bounds(self.attack_bounds)
+        for name in ("response_episodes", "response_validation"):
+            v = getattr(self, name)
+            low = 1 if name == "response_episodes" else 0
+            if isinstance(v, bool) or not isinstance(v, int) or v < low:
+                raise ConfigError(name, f"must be an integer >= {low}, got {v!r}")
 
     # ----------------------------------------------------------------- grid
     def group_list(self) -> list[tuple]:
@@ -223,12 +292,48 @@ class SweepSpec:
     def to_dict(self) -> dict:
         return json.loads(json.dumps(asdict(self), default=_jsonable, sort_keys=True))
 
+    def bound_list(self) -> list:
+        """The attack bounds of the grid (``[None]``: no axis, the configuration's bound)."""
+        return [None] if self.attack_bounds is None else list(self.attack_bounds)
+
     def fingerprint(self) -> str:
-        """sha256 of the settings that determine the cells' numbers (not the output flags)."""
+        """sha256 of the settings that determine the cells' numbers (not the output flags).
+
+        Fields added after a sweep folder was written are left out while they hold their
+        defaults, so that such a folder can still be resumed."""
         d = self.to_dict()
         d.pop("trajectories")
         d.pop("curves")
+        defaults = SweepSpec().to_dict()
+        for name in LATER_FIELDS:
+            if d[name] == defaults[name]:
+                d.pop(name)
         return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
+
+
+#: SweepSpec fields newer than the first sweep folders (left out of the fingerprint at their defaults).
+LATER_FIELDS = ("attack_bounds", "response_episodes", "response_validation", "response_options", "response_overrides")
+
+
+def check_bounds(bounds) -> tuple:
+    """Validate an attack-bound list (ConfigError naming ``--attack-bound``): not empty, every
+    value a finite number > 0 or a pair of them, no value twice."""
+    field_name = "--attack-bound"
+    if isinstance(bounds, (str, bytes)) or not hasattr(bounds, "__len__") or len(bounds) == 0:
+        raise ConfigError(field_name, f"give at least one attack bound > 0, got {bounds!r}")
+    labels = []
+    for b in bounds:
+        try:
+            arr = np.asarray(b, float)
+        except (TypeError, ValueError):
+            raise ConfigError(field_name, f"bounds are numbers > 0 (or pairs of them), got {b!r}") from None
+        if arr.shape not in ((), (2,)) or not np.all(np.isfinite(arr)) or not np.all(arr > 0):
+            raise ConfigError(field_name, f"every bound must be a finite number > 0 (or a pair of them), got {b!r}")
+        labels.append(bound_label(arr))
+    twice = sorted({lab for lab in labels if labels.count(lab) > 1})
+    if twice:
+        raise ConfigError(field_name, f"each bound may appear once, got {', '.join(twice)} more than once")
+    return tuple(bounds)
 
 
 
@@ -261,6 +366,10 @@ def group_draws(problem, seq: np.random.SeedSequence):
 
 
 # ---------------------------------------------------------------------------- planning
+def _bound_suffix(bound) -> str:
+    return "" if bound is None else f"_a{bound_label(bound).replace(';', '-')}"
+
+
 @dataclass(frozen=True)
 class Cell:
     index: int
@@ -271,17 +380,31 @@ class Cell:
     seed: int
     attack: str
     train_key: str | None
+    #: Attack bound of the cell (None: the configuration's).
+    bound: object = None
+    #: Key of the cell's best-response attacker (``attack = "best-response"``).
+    response_key: str | None = None
 
     @property
     def key(self) -> str:
         m = "task" if self.robots is None else self.robots
-        return _safe(f"{self.attack}_M{m}_b{beta_label(self.beta).replace(';', '-')}_s{self.seed}_{self.label}")
+        return _safe(f"{self.attack}_M{m}_b{beta_label(self.beta).replace(';', '-')}{_bound_suffix(self.bound)}"
+                     f"_s{self.seed}_{self.label}")
 
 
-def _train_key(spec: SweepSpec, robots, beta) -> str:
+def _train_base(spec: SweepSpec, robots, beta) -> str:
     m = spec.train_robots if spec.train_robots is not None else robots
     b = spec.train_beta if spec.train_beta is not None else beta
     return _safe(f"{spec.trainer}_M{m}_b{beta_label(b).replace(';', '-')}_{spec.train_attack}")
+
+
+def _train_key(spec: SweepSpec, robots, beta, bound=None) -> str:
+    return _train_base(spec, robots, beta) + _safe(_bound_suffix(bound))
+
+
+def _response_base(label: str, robots, beta) -> str:
+    m = "task" if robots is None else robots
+    return _safe(f"{RESPONSE}_{label}_M{m}_b{beta_label(beta).replace(';', '-')}")
 
 
 def _needs_training(spec: SweepSpec, attack: str) -> bool:
@@ -290,42 +413,71 @@ def _needs_training(spec: SweepSpec, attack: str) -> bool:
 
 
 def plan(spec: SweepSpec) -> list[Cell]:
-    """All cells in canonical order: attack, then (M, beta) group, then seed, then controller."""
+    """All cells in canonical order: attack, then (M, beta) group, then attack bound, then
+    seed, then controller."""
     cells = []
     for attack in spec.attacks:
         train = _needs_training(spec, attack)
         for m, beta in spec.group_list():
-            for seed in range(spec.seeds):
-                for label in spec.controllers:
-                    limit = spec.max_robots.get(label)
-                    if limit is not None and m is not None and m > limit:
-                        continue
-                    cells.append(Cell(len(cells), label, spec.backend(label), m, beta, seed, attack,
-                                      _train_key(spec, m, beta) if train else None))
+            for bound in spec.bound_list():
+                for seed in range(spec.seeds):
+                    for label in spec.controllers:
+                        limit = spec.max_robots.get(label)
+                        if limit is not None and m is not None and m > limit:
+                            continue
+                        response = (_response_base(label, m, beta) + _safe(_bound_suffix(bound))
+                                    if attack == RESPONSE else None)
+                        cells.append(Cell(len(cells), label, spec.backend(label), m, beta, seed, attack,
+                                          _train_key(spec, m, beta, bound) if train else None, bound, response))
     return cells
 
 
 def cell_config(spec: SweepSpec, cell: Cell, policy_path: str | None) -> dict:
-    """Configuration dictionary (file layout) of a cell."""
-    attack = {"model": cell.attack, "probability": _beta_value(cell.beta)}
-    if cell.attack == "learned":
+    """Configuration dictionary (file layout) of a cell (a best-response cell replays its
+    attacker as ``learned``)."""
+    attack = {"model": "learned" if cell.attack in REPLAYED else cell.attack, "probability": _beta_value(cell.beta)}
+    if cell.attack in REPLAYED:
         attack["policy"] = policy_path or "(not trained yet)"
     over = {"attack": attack}
     if cell.robots is not None:
         over["robots"] = cell.robots
+    if cell.bound is not None:
+        over["limits"] = {"attack_bound": _bound_value(cell.bound)}
     return _merge(spec.config, over)
+
+
+def attack_bound_of(spec: SweepSpec, bound) -> list:
+    """The attack box [2] a cell with ``bound`` uses (None: the configuration's, or the default)."""
+    if bound is not None:
+        return _bound_value(bound)
+    from workbench.problem import Limits
+
+    return _bound_value(spec.config.get("limits", {}).get("attack_bound", Limits().attack_bound))
+
+
+def response_config(spec: SweepSpec, cell: Cell) -> dict:
+    """Configuration of the best-response training of ``cell``'s (label, M, beta, bound): the
+    cell's problem with the plant not attacked by anything else, then ``response_overrides``."""
+    over = {"attack": {"model": "none", "probability": _beta_value(cell.beta)}}
+    if cell.robots is not None:
+        over["robots"] = cell.robots
+    if cell.bound is not None:
+        over["limits"] = {"attack_bound": _bound_value(cell.bound)}
+    return _merge(_merge(spec.config, over), spec.response_overrides)
 
 
 def _beta_value(beta):
     return float(beta) if np.ndim(beta) == 0 else tuple(float(b) for b in beta)
 
 
-def train_config(spec: SweepSpec, robots, beta) -> dict:
+def train_config(spec: SweepSpec, robots, beta, bound=None) -> dict:
     m = spec.train_robots if spec.train_robots is not None else robots
     b = spec.train_beta if spec.train_beta is not None else beta
     over = {"attack": {"model": spec.train_attack, "probability": _beta_value(b)}}
     if m is not None:
         over["robots"] = m
+    if bound is not None:
+        over["limits"] = {"attack_bound": _bound_value(bound)}
     return _merge(_merge(spec.config, over), spec.train_overrides)
 
 
@@ -368,16 +520,38 @@ def validate(spec: SweepSpec, cells: list[Cell]) -> None:
                                                f"{spec.trainer!r} has none")
     seen = set()
     for c in cells:
-        if (c.attack, c.robots, beta_label(c.beta)) in seen:
+        what = (c.attack, c.robots, beta_label(c.beta), None if c.bound is None else bound_label(c.bound))
+        if what in seen:
             continue
-        seen.add((c.attack, c.robots, beta_label(c.beta)))
+        seen.add(what)
         wb_config.from_dict(cell_config(spec, c, spec.attack_policy))
         if c.train_key:
-            wb_config.from_dict(train_config(spec, c.robots, c.beta))
+            wb_config.from_dict(train_config(spec, c.robots, c.beta, c.bound))
+        if c.response_key:
+            if not np.any(np.asarray(c.beta, float) > 0):
+                raise ConfigError("--beta", f"the {RESPONSE} attack needs beta > 0 (for at least one robot): an attack "
+                                            f"that is never active learns nothing; got beta {beta_label(c.beta)}")
+            wb_config.from_dict(response_config(spec, c))
+    if any(c.response_key for c in cells):
+        response_settings(spec)
     if spec.attack_policy is not None:
         from workbench.policy import load_policy
 
         load_policy(spec.attack_policy, "--attack-policy")
+
+
+def response_settings(spec: SweepSpec):
+    """The :class:`~workbench.adversary.BestResponseSettings` of ``spec.response_options``
+    (unknown keys are a ConfigError naming them)."""
+    from dataclasses import fields
+
+    from workbench.adversary import BestResponseSettings
+
+    allowed = [f.name for f in fields(BestResponseSettings)]
+    for key in spec.response_options:
+        if key not in allowed:
+            raise ConfigError(f"response_options.{key}", f"unknown option; allowed: {', '.join(allowed)}")
+    return BestResponseSettings(**spec.response_options)
 
 
 # ---------------------------------------------------------------------------- work units
@@ -413,7 +587,8 @@ def execute(job: dict) -> dict:
     """Run one job (a cell or a training run) from plain data; never raises."""
     started = time.perf_counter()
     try:
-        out = _run_train(job) if job["kind"] == "train" else _run_cell(job)
+        run = {"train": _run_train, "respond": _run_response, "cell": _run_cell}[job["kind"]]
+        out = run(job)
         out.setdefault("status", "ok")
     except Exception as exc:  # a failing cell is recorded, the sweep goes on
         out = {"status": "error", "message": f"{type(exc).__name__}: {exc}".replace("\n", " "),
@@ -462,7 +637,7 @@ def _run_cell(job: dict) -> dict:
     from workbench.simulator import Simulator
 
     if job.get("train_error"):
-        raise RuntimeError(f"training of the learned attacker failed: {job['train_error']}")
+        raise RuntimeError(f"training failed: {job['train_error']}")
     make_controller = _make(job)
     cfg = wb_config.from_dict(job["config"])
     problem = cfg.problem
@@ -516,6 +691,24 @@ def _run_train(job: dict) -> dict:
     if hasattr(ctrl, "initial_policy_data"):
         out["initial_policy"] = ctrl.initial_policy_data()
     return out
+
+
+def _run_response(job: dict) -> dict:
+    """Train one best-response attacker against the job's defender (see the module docstring)."""
+    from workbench import config as wb_config
+    from workbench.adversary import BestResponseSettings, attacker_policy, train_best_response
+
+    make_controller = _make(job)
+    cfg = wb_config.from_dict(job["config"])
+    opts = _resolve({**cfg.controller_options.get(job["backend"], {}), **job["options"]}, job.get("policy"))
+    defender = make_controller(job["backend"], **opts)
+    result = train_best_response(cfg.problem, defender, episodes=job["episodes"], seed=job["seed"],
+                                 settings=BestResponseSettings(**job["settings"]), validation=job["validation"],
+                                 metrics=cfg.metrics)
+    record = {"label": job["label"], "backend": job["backend"], "options": opts}
+    data = attacker_policy(result, defender=record, seed=job["seed"], command="sweep")
+    return {"policy": data, "curve": result.to_pandas().to_dict("records"), "selection": result.selection,
+            "prediction": result.prediction}
 
 
 # ---------------------------------------------------------------------------- executors
@@ -628,9 +821,60 @@ def _prepare(spec: SweepSpec, out: Path, resume: bool) -> None:
 
 def _load_cell(path: Path) -> dict | None:
     try:
-        return json.loads(path.read_text())
+        return json.loads(path.read_text(), object_hook=_from_strict)
     except (OSError, ValueError):
         return None  # torn or foreign file: the cell is run again
+
+
+#: Tag of a non-finite float in the sweep's JSON files (strict JSON has no inf or NaN).
+_FLOAT_TAG = "$float"
+
+
+def strict_json(obj):
+    """``obj`` with every non-finite float replaced by ``{"$float": "inf" | "-inf" | "nan"}``, so
+    that the cell and policy records are strict JSON and a diverged run's ``inf`` survives a
+    reload (:func:`_load_cell`)."""
+    if isinstance(obj, dict):
+        return {k: strict_json(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [strict_json(v) for v in obj]
+    if isinstance(obj, (float, np.floating)) and not math.isfinite(obj):
+        return {_FLOAT_TAG: "nan" if math.isnan(obj) else ("inf" if obj > 0 else "-inf")}
+    return obj
+
+
+def _from_strict(obj: dict):
+    if len(obj) == 1 and _FLOAT_TAG in obj:
+        return float(obj[_FLOAT_TAG])
+    return obj
+
+
+def response_seed(base_seed: int, key: str) -> int:
+    """The integer seed of the best response of training key ``key`` (without the bound)."""
+    return int(_keyed(base_seed, f"{RESPONSE}|{key}").generate_state(1, np.uint64)[0])
+
+
+def _save_response(pol_dir: Path, res: dict) -> None:
+    """A trained best response: its record and curve first, the policy last (its presence
+    means all three are there)."""
+    import pandas as pd
+
+    from workbench.io import atomic_write_json, atomic_write_text
+
+    from . import tables
+
+    key = res["key"]
+    atomic_write_json(pol_dir / f"{key}.json", strict_json({"selection": res["selection"], "prediction": res["prediction"],
+                                                            "curve": res["curve"], "wall_s": res["wall_s"]}))
+    curve = pd.DataFrame(res["curve"], columns=["episode", "IAE", "Jc", "status"])
+    atomic_write_text(pol_dir / f"{key}.curve.csv", tables.to_csv_text(curve))
+    res["policy"].save(pol_dir / f"{key}.npz")
+
+
+def response_record(out, key: str) -> dict | None:
+    """The ``.json`` record of the best response ``key`` in sweep folder ``out`` (None if absent)."""
+    path = Path(out) / "policies" / f"{key}.json"
+    return _load_cell(path) if path.exists() else None
 
 
 def run_sweep(spec: SweepSpec, out, *, workers: int | None = None, scheduler: str | None = None,
@@ -696,14 +940,17 @@ def _run_sweep(spec, out, cells, workers, scheduler, client, resume, quiet, prog
     atomic_write_json(out / "sweep.json", {"fingerprint": spec.fingerprint(), "spec": spec.to_dict()})
     log = _Reporter(len(cells), quiet, progress)
 
-    # 1. learned attackers / trained policies (once per training key, reused on resume)
+    # 1. learned attackers / trained policies (once per training key, reused on resume), then
+    #    best responses (once per response key); a best response whose defender deploys a
+    #    trained policy ('@trained', '@initial') waits for that training.
     policies: dict[str, str] = {}
+    responses: dict[str, str] = {}
     train_errors: dict[str, str] = {}
     if spec.attack_policy is not None:
         policy_for = {c.key: str(Path(spec.attack_policy).resolve()) for c in cells if c.attack == "learned"}
     else:
         policy_for = {}
-    train_jobs = []
+    train_jobs, response_jobs = [], []
     pol_dir = out / "policies"
     need_initial = any(v == INITIAL for opts in spec.options.values() for v in opts.values())
     for c in cells:
@@ -711,23 +958,53 @@ def _run_sweep(spec, out, cells, workers, scheduler, client, resume, quiet, prog
             path = (pol_dir / f"{c.train_key}.npz").resolve()
             policies[c.train_key] = str(path)
             if not path.exists() or (need_initial and not Path(initial_path(str(path))).exists()):
-                seq = _keyed(spec.base_seed, f"train|{c.train_key}")
+                # the bound is not in the seed's key: every bound trains from the same draws
+                seq = _keyed(spec.base_seed, f"train|{_train_base(spec, c.robots, c.beta)}")
                 train_jobs.append({"kind": "train", "key": c.train_key, "backend": spec.trainer,
                                    "registry": _registry_entry(spec.trainer),
-                                   "options": spec.train_options, "config": train_config(spec, c.robots, c.beta),
+                                   "options": spec.train_options, "config": train_config(spec, c.robots, c.beta, c.bound),
                                    "entropy": seq.entropy, "spawn_key": list(seq.spawn_key)})
-    if train_jobs:
+    if any(c.response_key for c in cells):
+        settings = response_settings(spec).to_dict()
+    for c in cells:
+        if c.response_key and c.response_key not in responses:
+            path = (pol_dir / f"{c.response_key}.npz").resolve()
+            responses[c.response_key] = str(path)
+            if not path.exists():
+                response_jobs.append({"kind": "respond", "key": c.response_key, "label": c.label, "backend": c.backend,
+                                      "registry": _registry_entry(c.backend), "options": spec.options.get(c.label, {}),
+                                      "train_key": c.train_key, "config": response_config(spec, c),
+                                      "settings": settings, "episodes": spec.response_episodes,
+                                      "validation": spec.response_validation,
+                                      "seed": response_seed(spec.base_seed, _response_base(c.label, c.robots, c.beta))})
+    waiting = [j for j in response_jobs if j["train_key"]]
+    first = train_jobs + [j for j in response_jobs if not j["train_key"]]
+    if first or waiting:
         pol_dir.mkdir(exist_ok=True)
-        log.line(f"training {len(train_jobs)} policies with {spec.trainer} (learned attacker)")
-        for res in _results(train_jobs, workers, scheduler, client):
-            if res["status"] == "error":
+    for batch in (first, waiting):
+        if not batch:
+            continue
+        for job in batch:
+            if job["kind"] == "respond" and job["train_key"]:
+                job["policy"] = policies[job["train_key"]]
+                job["train_error"] = train_errors.get(job["train_key"])
+        kinds = sum(j["kind"] == "train" for j in batch), sum(j["kind"] == "respond" for j in batch)
+        log.line(", ".join(text for n, text in ((kinds[0], f"training {kinds[0]} policies with {spec.trainer} "
+                                                           "(learned attacker)"),
+                                                (kinds[1], f"training {kinds[1]} best-response attackers")) if n))
+        for res in _results(batch, workers, scheduler, client):
+            if res.get("status") == "error":
                 train_errors[res["key"]] = res["message"]
                 log.line(f"training {res['key']} failed: {res['message']}")
                 continue
-            if "initial_policy" in res:  # first: the trained file's presence means both are done
-                res["initial_policy"].save(initial_path(str(pol_dir / f"{res['key']}.npz")))
-            res["policy"].save(pol_dir / f"{res['key']}.npz")
-            atomic_write_json(pol_dir / f"{res['key']}.json", {"metrics": res["metrics"], "wall_s": res["wall_s"]})
+            if res["kind"] == "respond":
+                _save_response(pol_dir, res)
+            else:
+                if "initial_policy" in res:  # first: the trained file's presence means both are done
+                    res["initial_policy"].save(initial_path(str(pol_dir / f"{res['key']}.npz")))
+                res["policy"].save(pol_dir / f"{res['key']}.npz")
+                atomic_write_json(pol_dir / f"{res['key']}.json",
+                                  strict_json({"metrics": res["metrics"], "wall_s": res["wall_s"]}))
             log.line(f"trained {res['key']} in {res['wall_s']:.1f} s")
 
     # 2. cells
@@ -743,11 +1020,14 @@ def _run_sweep(spec, out, cells, workers, scheduler, client, resume, quiet, prog
         if c.key in done:
             continue
         policy = policy_for.get(c.key) or (policies.get(c.train_key) if c.train_key else None)
+        attacker = responses[c.response_key] if c.response_key else policy
         seq = group_seed(spec.base_seed, c.attack, c.robots, c.beta, c.seed)
+        failed = [f"{what} {key}: {train_errors[key]}" for what, key in
+                  (("policy", c.train_key), ("best response", c.response_key)) if key in train_errors]
         jobs.append({"kind": "cell", "key": c.key, "backend": c.backend, "registry": _registry_entry(c.backend),
                      "options": spec.options.get(c.label, {}),
-                     "config": cell_config(spec, c, policy), "policy": policy,
-                     "train_error": train_errors.get(c.train_key) if c.train_key else None,
+                     "config": cell_config(spec, c, attacker), "policy": policy,
+                     "train_error": "; ".join(failed) or None,
                      "entropy": seq.entropy, "spawn_key": list(seq.spawn_key),
                      "trajectories": spec.trajectories, "curves": spec.curves})
     log.start(len(done))
@@ -765,7 +1045,7 @@ def _run_sweep(spec, out, cells, workers, scheduler, client, resume, quiet, prog
                 (out / "curves").mkdir(exist_ok=True)
                 atomic_savez(out / "curves" / f"{c.key}.npz", **res["curves"])
             # The cell file is written last: its presence means the cell and its extras are done.
-            atomic_write_json(cells_dir / f"{c.key}.json", rec)
+            atomic_write_json(cells_dir / f"{c.key}.json", strict_json(rec))
             done[c.key] = rec
             ran += 1
             log.step(c, rec)
@@ -782,9 +1062,13 @@ def _run_sweep(spec, out, cells, workers, scheduler, client, resume, quiet, prog
                 "iae_start": iae_start(spec),
                 "ran_this_invocation": ran, "resumed": bool(resume), "counts": counts,
                 "seeds": {"base_seed": spec.base_seed, "seeds": list(range(spec.seeds)),
-                          "derivation": "SeedSequence(base_seed, spawn_key=sha256('attack|M|beta|seed')[:16 bytes] as 4 uint32)"},
+                          "derivation": "SeedSequence(base_seed, spawn_key=sha256('attack|M|beta|seed')[:16 bytes] as 4 uint32)",
+                          "attack_bound": "not in the key: cells that differ only in the bound share their draws",
+                          "training": "SeedSequence(base_seed, spawn_key=sha256('train|' + key without the bound))",
+                          "best_response": "seed = first uint64 of SeedSequence(base_seed, spawn_key="
+                                           "sha256('best-response|' + key without the bound))"},
                 "policies": {k: str(Path(v).relative_to(out.resolve())) if Path(v).is_relative_to(out.resolve()) else v
-                             for k, v in policies.items()},
+                             for k, v in {**policies, **responses}.items()},
                 "executor": {"workers": workers, "scheduler": scheduler, "worker_env": WORKER_ENV},
                 "non_deterministic_columns": list(TIMING_COLUMNS),
                 "started": started, "finished": provenance.now(), **provenance.provenance()}
@@ -802,6 +1086,7 @@ def iae_start(spec: SweepSpec) -> float:
 def _record(c: Cell, res: dict, spec: SweepSpec) -> dict:
     rec = {"index": c.index, "key": c.key, "controller": c.label, "backend": c.backend, "robots": c.robots,
            "beta": beta_label(c.beta), "seed": c.seed, "attack": c.attack,
+           "attack_bound": bound_label(attack_bound_of(spec, c.bound)),
            "task": spec.config.get("task", {}).get("kind", "formation")}
     nan = math.nan
     base = {"IAE": nan, "ITAE": nan, "Jc": nan, "completion_time": nan, "compute_ms_median": nan,
@@ -903,7 +1188,8 @@ def learner_options(labels, backends: dict, init: str | None) -> dict:
 def spec_from_flags(*, controllers: str, robots: str, beta: str, seeds: int, attack: str, config_path=None,
                     task=None, preset=None, reference=None, duration=None, seed=None, attack_policy=None,
                     trajectories: bool = False, train_duration=None, init: str | None = None,
-                    iae_start: float | None = None) -> SweepSpec:
+                    iae_start: float | None = None, attack_bound: str | None = None,
+                    response_episodes: int | None = None) -> SweepSpec:
     """The sweep of the ``sweep`` command's flags (validated)."""
     from workbench import config as wb_config
 
@@ -925,9 +1211,14 @@ def spec_from_flags(*, controllers: str, robots: str, beta: str, seeds: int, att
     betas = parse_values(beta, "--beta")
     attacks = tuple(s.strip() for s in attack.split(",") if s.strip())
     train = {"timing": {"duration": train_duration}} if train_duration is not None else {}
+    bounds = None if attack_bound is None else check_bounds(parse_values(attack_bound, "--attack-bound"))
+    if "limits" in base and bounds is not None:  # the axis sets the attack box; the file keeps the rest
+        base["limits"] = {k: v for k, v in base["limits"].items() if k != "attack_bound"}
+    extra = {} if response_episodes is None else {"response_episodes": response_episodes}
     return SweepSpec(controllers=labels, robots=team, betas=betas, seeds=seeds, attacks=attacks, config=base,
                      base_seed=base_seed, attack_policy=attack_policy, trajectories=trajectories,
-                     train_overrides=train, options=learner_options(labels, {}, init))
+                     train_overrides=train, response_overrides=train, options=learner_options(labels, {}, init),
+                     attack_bounds=bounds, **extra)
 
 
 @click.command("sweep")
@@ -935,10 +1226,18 @@ def spec_from_flags(*, controllers: str, robots: str, beta: str, seeds: int, att
 @click.option("--robots", default=None, help="Team sizes: comma list or start:stop:step (default 2; fixed by affine/containment).")
 @click.option("--beta", default="0", show_default=True, help="Attack probabilities: comma list or start:stop:step (stop included).")
 @click.option("--seeds", type=int, default=1, show_default=True, help="Seeds 0..N-1 per (robots, beta).")
-@click.option("--attack", default="none", show_default=True, help="Attack model(s): none, signal, linear, learned (comma list).")
+@click.option("--attack", default="none", show_default=True,
+              help="Attack model(s): none, signal, linear, learned (the DSLC-trained attacker), best-response "
+                   "(an attacker trained against each controller) (comma list).")
+@click.option("--attack-bound", default=None,
+              help="Attack bounds |u_a| <= b on both channels: comma list or start:stop:step, each > 0 "
+                   "(default: the config's limits.attack_bound; the defence box stays the config's).")
+@click.option("--response-episodes", type=int, default=None,
+              help=f"Training episodes of each best-response attacker (default {RESPONSE_EPISODES}).")
 @click.option("--attack-policy", type=click.Path(dir_okay=False), default=None,
               help="Policy .npz replayed as the learned attacker (instead of training one per robots x beta).")
-@click.option("--train-duration", type=float, default=None, help="Simulated time of each training run [s] (learned attack).")
+@click.option("--train-duration", type=float, default=None,
+              help="Simulated time of each training run [s] (learned attack) and best-response episode.")
 @click.option("--config", "config_path", type=click.Path(dir_okay=False), default=None,
               help="TOML configuration file (robots and attack are set per cell).")
 @click.option("--task", type=click.Choice(["formation", "affine", "containment"]), default=None, help="Cooperative task.")
@@ -958,14 +1257,17 @@ def spec_from_flags(*, controllers: str, robots: str, beta: str, seeds: int, att
 @click.option("--resume", is_flag=True, help="Run only the cells missing from --out.")
 @click.option("--trajectories", is_flag=True, help="Also write trajectories/<cell>.csv.")
 @click.option("--quiet", is_flag=True, help="Plain log lines instead of a progress bar.")
-def sweep(controllers, robots, beta, seeds, attack, attack_policy, train_duration, config_path, task, preset, reference,
-          duration, init, iae_start, seed, out, workers, scheduler, scheduler_timeout, resume, trajectories, quiet):
-    """Run every controller on every (robots, beta, seed, attack) cell with common random numbers
-    and write runs.csv, table_performance.csv, compute_time.csv and manifest.json to OUT."""
+def sweep(controllers, robots, beta, seeds, attack, attack_bound, response_episodes, attack_policy, train_duration,
+          config_path, task, preset, reference, duration, init, iae_start, seed, out, workers, scheduler,
+          scheduler_timeout, resume, trajectories, quiet):
+    """Run every controller on every (robots, beta, attack bound, seed, attack) cell with common
+    random numbers and write runs.csv, table_performance.csv, compute_time.csv and manifest.json
+    to OUT."""
     spec = spec_from_flags(controllers=controllers, robots=robots, beta=beta, seeds=seeds, attack=attack,
                            config_path=config_path, task=task, preset=preset, reference=reference, duration=duration,
                            seed=seed, attack_policy=attack_policy, trajectories=trajectories,
-                           train_duration=train_duration, init=init, iae_start=iae_start)
+                           train_duration=train_duration, init=init, iae_start=iae_start, attack_bound=attack_bound,
+                           response_episodes=response_episodes)
     result = run_sweep(spec, out, workers=workers, scheduler=scheduler, resume=resume, quiet=quiet,
                        scheduler_timeout=scheduler_timeout)
     c = result.counts

@@ -1,7 +1,8 @@
 r"""Table layouts of a sweep, built from its rows (one dict per run, in canonical order).
 
 ``table_performance.csv``: the paper's table of IAE, ITAE and J_c ("Criterion for the
-assessment of the distributed control performance"): one row per (attack, beta, controller),
+assessment of the distributed control performance"): one row per (attack, beta, controller)
+(and per ``attack_bound``, a column then, when the sweep has several),
 for every team size M the columns ``IAE_mean_M{M}``, ``IAE_ci95_M{M}``, ``IAE_median_M{M}``,
 the same for ``ITAE`` and ``Jc``, ``n_M{M}`` (runs averaged) and ``diverged_M{M}`` (diverged
 runs among them); when the table shows DRMPC (a controller label starting with ``drmpc``, or any
@@ -26,7 +27,8 @@ The mean and the half-width of the 95 % confidence interval over the n seeds are
 ``inf`` and no interval; a single seed has no interval either (empty cell).  Runs whose
 status is ``error`` are left out of every statistic.
 
-``compute_time.csv``: the paper's computation-time table: one row per (attack, robots, beta),
+``compute_time.csv``: the paper's computation-time table: one row per (attack, robots, beta)
+(and ``attack_bound`` when the sweep has several),
 one column per controller holding the mean over seeds of the per-run median compute time per
 controller call [ms]; a controller not run at that size (DRMPC at 100 robots) is empty.  A
 DRMPC column is followed by ``<label>_unconverged_fraction`` (mean over seeds).
@@ -112,28 +114,37 @@ def performance_table(rows: list[dict]):
     betas = _ordered(r["beta"] for r in rows)
     controllers = _ordered(r["controller"] for r in rows)
     robots = _ordered(r["robots"] for r in rows)
+    bounds = _ordered(r.get("attack_bound") for r in rows)
     drmpc = shows_drmpc(rows)
     out = []
     for attack in attacks:
-        for beta in betas:
-            for ctrl in controllers:
-                sel = [r for r in rows if r["attack"] == attack and r["beta"] == beta and r["controller"] == ctrl]
-                if not sel:
-                    continue
-                line = {"attack": attack, "beta": beta, "controller": ctrl}
-                for m in robots:
-                    ok = [r for r in sel if r["robots"] == m and r["status"] != "error"]
-                    for metric in METRICS:
-                        for stat, value in _stats([r[metric] for r in ok]).items():
-                            line[f"{metric}_{stat}_M{m}"] = value
-                    line[f"n_M{m}"] = len(ok)
-                    line[f"diverged_M{m}"] = sum(r["status"] == "diverged" for r in ok)
-                    if drmpc:
-                        vals = [_number(r.get("unconverged_fraction")) for r in ok]
-                        vals = [v for v in vals if np.isfinite(v)]
-                        line[f"unconverged_fraction_mean_M{m}"] = float(np.mean(vals)) if vals else math.nan
-                out.append(line)
+        for bound in bounds:
+            for beta in betas:
+                for ctrl in controllers:
+                    sel = [r for r in rows if r["attack"] == attack and r.get("attack_bound") == bound
+                           and r["beta"] == beta and r["controller"] == ctrl]
+                    if sel:
+                        out.append(_performance_line(sel, robots, drmpc, attack, bound if len(bounds) > 1 else None,
+                                                     beta, ctrl))
     return pd.DataFrame(out)
+
+
+def _performance_line(sel, robots, drmpc, attack, bound, beta, ctrl) -> dict:
+    line = {"attack": attack, "beta": beta, "controller": ctrl}
+    if bound is not None:  # a sweep over attack bounds: one row per bound
+        line = {"attack": attack, "attack_bound": bound, "beta": beta, "controller": ctrl}
+    for m in robots:
+        ok = [r for r in sel if r["robots"] == m and r["status"] != "error"]
+        for metric in METRICS:
+            for stat, value in _stats([r[metric] for r in ok]).items():
+                line[f"{metric}_{stat}_M{m}"] = value
+        line[f"n_M{m}"] = len(ok)
+        line[f"diverged_M{m}"] = sum(r["status"] == "diverged" for r in ok)
+        if drmpc:
+            vals = [_number(r.get("unconverged_fraction")) for r in ok]
+            vals = [v for v in vals if np.isfinite(v)]
+            line[f"unconverged_fraction_mean_M{m}"] = float(np.mean(vals)) if vals else math.nan
+    return line
 
 
 def ablation_table(rows: list[dict], labels: dict | None = None):
@@ -180,13 +191,16 @@ def compute_time_table(rows: list[dict]):
 
     controllers = _ordered(r["controller"] for r in rows)
     drmpc = {c for c in controllers if shows_drmpc([r for r in rows if r["controller"] == c])}
-    keys = _ordered((r["attack"], r["robots"], r["beta"]) for r in rows)
+    keys = _ordered((r["attack"], r.get("attack_bound"), r["robots"], r["beta"]) for r in rows)
+    several = len({k[1] for k in keys}) > 1
     out = []
-    for attack, m, beta in keys:
+    for attack, bound, m, beta in keys:
         line = {"attack": attack, "robots": m, "beta": beta}
+        if several:
+            line = {"attack": attack, "attack_bound": bound, "robots": m, "beta": beta}
         for ctrl in controllers:
-            sel = [r for r in rows if (r["attack"], r["robots"], r["beta"], r["controller"]) == (attack, m, beta, ctrl)
-                   and r["status"] != "error"]
+            sel = [r for r in rows if (r["attack"], r.get("attack_bound"), r["robots"], r["beta"], r["controller"])
+                   == (attack, bound, m, beta, ctrl) and r["status"] != "error"]
             line[ctrl] = float(np.mean([r["compute_ms_median"] for r in sel])) if sel else math.nan
             if ctrl in drmpc:
                 vals = [v for v in (_number(r.get("unconverged_fraction")) for r in sel) if np.isfinite(v)]
@@ -198,3 +212,175 @@ def compute_time_table(rows: list[dict]):
 def to_csv_text(frame) -> str:
     """Deterministic CSV text: ``%.9g`` floats, empty cells for NaN."""
     return frame.to_csv(index=False, float_format="%.9g", na_rep="")
+
+
+# ---------------------------------------------------------------------------- adversarial tables
+#: Attack names of the adversarial tables: the sweep's ``learned`` is the attacker trained
+#: alongside DSLC and transferred to every defender.
+ATTACK_NAMES = {"learned": "dslc-learned"}
+#: Attacks transferred from elsewhere (not trained against the defender they meet).
+TRANSFERRED = ("linear", "dslc-learned")
+BEST_RESPONSE = "best-response"
+#: Breakdown: the median IAE exceeds this multiple of the unattacked median ...
+BREAKDOWN_FACTOR = 10.0
+#: ... or at least this fraction of the runs diverge.
+BREAKDOWN_DIVERGED = 0.5
+
+
+def _metric_lines(sel: list[dict], line: dict, drmpc: bool) -> dict:
+    """``line`` with mean / CI / median of IAE and J_c over ``sel``, n, diverged and (DRMPC)
+    the mean unconverged fraction."""
+    for metric in ("IAE", "Jc"):
+        for stat, value in _stats([r[metric] for r in sel]).items():
+            line[f"{metric}_{stat}"] = value
+    line["n"] = len(sel)
+    line["diverged"] = sum(r["status"] == "diverged" for r in sel)
+    if drmpc:
+        vals = [v for v in (_number(r.get("unconverged_fraction")) for r in sel) if np.isfinite(v)]
+        line["unconverged_fraction"] = float(np.mean(vals)) if vals else math.nan
+    return line
+
+
+def damage(line: dict) -> tuple:
+    """Sort key of an attack's damage on a table line: the mean IAE (inf when a run diverged),
+    then the diverged count, then the median IAE (which orders attacks whose means are inf)."""
+    def num(v):
+        v = _number(v)
+        return -math.inf if math.isnan(v) else v
+
+    return (num(line.get("IAE_mean")), int(line.get("diverged") or 0), num(line.get("IAE_median")))
+
+
+def exploitability_table(rows: list[dict], responses: dict | None = None):
+    """``table_exploitability.csv`` as a pandas DataFrame.
+
+    One row per (defender, attack, beta, robots), attacks named ``none``, ``linear``,
+    ``dslc-learned`` (the sweep's ``learned``) and ``best-response``; columns ``IAE_*`` and
+    ``Jc_*`` (mean, 95 % CI, median over the seeds), ``n``, ``diverged``, with DRMPC
+    ``unconverged_fraction``; then, repeated on every row of the (defender, beta, robots) group:
+
+    * ``worst_attack``: the attack doing most :func:`damage`;
+    * ``exploitability``: IAE_mean under the worst attack minus IAE_mean unattacked
+      (``exploitability_median`` the same with medians, finite when a mean is inf);
+    * ``best_response_margin``: best-response IAE_mean minus the largest transferred one;
+      ``best_response_weaker``: the best response did less damage than a transferred attack
+      (its training did not converge: the defender's worst case is not known, and its
+      exploitability is a lower bound set by a transferred attack);
+    * ``best_response_kept``, ``best_response_prediction``: from ``responses`` ({(defender,
+      beta, robots): record}, the sweep's best-response record): the candidate its validation
+      kept (``initial``: no learned weights beat the untrained start) and how it predicted the
+      defence (``feedback``, ``hold``, ``fitted``, ``mixed``).
+    """
+    import pandas as pd
+
+    responses = responses or {}
+    sel_rows = [r for r in rows if r["status"] != "error"]
+    drmpc = shows_drmpc(rows)
+    keys = _ordered((r["controller"], r["beta"], r["robots"]) for r in rows)
+    attacks = _ordered(r["attack"] for r in rows)
+    out = []
+    for ctrl, beta, m in keys:
+        group = {}
+        for attack in attacks:
+            sel = [r for r in sel_rows if (r["controller"], r["beta"], r["robots"], r["attack"]) == (ctrl, beta, m, attack)]
+            if not sel and not any((r["controller"], r["beta"], r["robots"], r["attack"]) == (ctrl, beta, m, attack)
+                                   for r in rows):
+                continue
+            name = ATTACK_NAMES.get(attack, attack)
+            group[name] = _metric_lines(sel, {"defender": ctrl, "attack": name, "beta": beta, "robots": m}, drmpc)
+        attacked = {k: v for k, v in group.items() if k != "none"}
+        worst = max(attacked, key=lambda k: damage(attacked[k])) if attacked else ""
+        none = group.get("none")
+        extra = {"worst_attack": worst, "exploitability": math.nan, "exploitability_median": math.nan,
+                 "best_response_margin": math.nan, "best_response_weaker": "", "best_response_kept": "",
+                 "best_response_prediction": ""}
+        if worst and none is not None:
+            for col, stat in (("exploitability", "IAE_mean"), ("exploitability_median", "IAE_median")):
+                a, b = _number(attacked[worst][stat]), _number(none[stat])
+                extra[col] = a - b if not (math.isinf(a) and math.isinf(b)) else math.nan
+        transferred = [group[k] for k in TRANSFERRED if k in group]
+        if BEST_RESPONSE in group and transferred:
+            best_t = max(transferred, key=damage)
+            br = group[BEST_RESPONSE]
+            a, b = _number(br["IAE_mean"]), _number(best_t["IAE_mean"])
+            extra["best_response_margin"] = a - b if not (math.isinf(a) and math.isinf(b)) else math.nan
+            extra["best_response_weaker"] = bool(damage(br) < damage(best_t))
+        record = responses.get((ctrl, beta, m))
+        if record is not None:
+            chosen = record.get("selection", {}).get("chosen")
+            extra["best_response_kept"] = ("initial" if chosen == "initial" else "final" if chosen == "final"
+                                           else f"episode {chosen}")
+            extra["best_response_prediction"] = record.get("prediction", {}).get("used", "")
+        for line in group.values():
+            out.append({**line, **extra})
+    return pd.DataFrame(out)
+
+
+def authority_table(rows: list[dict], defence_bound):
+    """``table_attack_authority.csv`` as a pandas DataFrame: one row per (controller, attack,
+    beta, robots, attack bound), with ``ratio`` = attack bound / defence bound (the larger
+    channel ratio where the channels differ) and the statistics of :func:`exploitability_table`'s
+    rows.  Attack ``none`` rows are the unattacked runs at that bound (a defender that plans
+    against the attack box, DSLC's learner and DRMPC, depends on it even when not attacked)."""
+    import pandas as pd
+
+    defence = np.broadcast_to(np.asarray(defence_bound, float), (2,))
+    drmpc = shows_drmpc(rows)
+    sel_rows = [r for r in rows if r["status"] != "error"]
+    keys = _ordered((r["controller"], r["attack"], r["beta"], r["robots"], r["attack_bound"]) for r in rows)
+    out = []
+    for ctrl, attack, beta, m, bound in keys:
+        sel = [r for r in sel_rows if (r["controller"], r["attack"], r["beta"], r["robots"], r["attack_bound"])
+               == (ctrl, attack, beta, m, bound)]
+        box = np.broadcast_to(np.asarray([float(v) for v in str(bound).split(";")], float), (2,))
+        ratio = float(f"{float(np.max(box / defence)):.12g}")
+        line = {"controller": ctrl, "attack": ATTACK_NAMES.get(attack, attack), "beta": beta, "robots": m,
+                "attack_bound": bound, "ratio": ratio}
+        out.append(_metric_lines(sel, line, drmpc))
+    frame = pd.DataFrame(out)
+    if len(frame):
+        order = {k: i for i, k in enumerate(_ordered(frame.controller))}
+        frame = frame.sort_values(["controller", "attack", "beta", "robots", "ratio"],
+                                  key=lambda c: c.map(order) if c.name == "controller" else c, kind="stable")
+    return frame.reset_index(drop=True)
+
+
+def breakdown_table(authority, attack: str = "dslc-learned", factor: float = BREAKDOWN_FACTOR,
+                    diverged: float = BREAKDOWN_DIVERGED):
+    """Breakdown ratio per (controller, beta, robots) from :func:`authority_table`'s frame.
+
+    The breakdown ratio is the smallest ratio at which, under ``attack``, the median IAE
+    exceeds ``factor`` times the unattacked median IAE *at the same ratio*, or at least the
+    fraction ``diverged`` of the runs diverge.  Columns: ``controller, beta, robots, attack,
+    breakdown_ratio`` (empty when no ratio of the grid breaks it), ``criterion`` (``median``,
+    ``diverged``, both joined by ``+``, or ``not reached``), ``largest_ratio`` (of the grid),
+    ``IAE_median_unattacked`` and ``IAE_median_attacked`` at the breakdown (at the largest
+    ratio when not reached).
+    """
+    import pandas as pd
+
+    out = []
+    tab = authority
+    for (ctrl, beta, m), grp in tab.groupby(["controller", "beta", "robots"], sort=False):
+        hit = grp[grp.attack == attack].sort_values("ratio")
+        base = grp[grp.attack == "none"].set_index("ratio")
+        if hit.empty:
+            continue
+        line = {"controller": ctrl, "beta": beta, "robots": m, "attack": attack, "breakdown_ratio": math.nan,
+                "criterion": "not reached", "largest_ratio": float(hit.ratio.max()),
+                "IAE_median_unattacked": math.nan, "IAE_median_attacked": math.nan}
+        for _, row in hit.iterrows():
+            ref = _number(base.IAE_median.get(row.ratio, math.nan)) if len(base) else math.nan
+            med = _number(row.IAE_median)
+            why = []
+            if np.isfinite(ref) and med > factor * ref:
+                why.append("median")
+            if row.n and row.diverged >= diverged * row.n:
+                why.append("diverged")
+            line.update(IAE_median_unattacked=ref, IAE_median_attacked=med)
+            if why:
+                line.update(breakdown_ratio=float(row.ratio), criterion="+".join(why))
+                break
+        out.append(line)
+    return pd.DataFrame(out, columns=["controller", "beta", "robots", "attack", "breakdown_ratio", "criterion",
+                                      "largest_ratio", "IAE_median_unattacked", "IAE_median_attacked"])

@@ -247,7 +247,9 @@ def test_one_worker_two_workers_and_dask_give_identical_csv(tmp_path):
     ref = deterministic_runs(one.out)
     pd.testing.assert_frame_equal(ref, deterministic_runs(two.out))
     pd.testing.assert_frame_equal(ref, deterministic_runs(dask.out))
-    strip = lambda p: "\n".join(",".join(line.split(",")[:10] + line.split(",")[12:]) for line in p.read_text().splitlines())
+    timing = [S.RUN_COLUMNS.index(c) for c in S.TIMING_COLUMNS]
+    strip = lambda p: "\n".join(",".join(v for i, v in enumerate(line.split(",")) if i not in timing)
+                                 for line in p.read_text().splitlines())
     assert strip(one.out / "runs.csv") == strip(two.out / "runs.csv") == strip(dask.out / "runs.csv")
     manifest = json.loads((two.out / "manifest.json").read_text())
     assert manifest["executor"]["worker_env"]["OMP_NUM_THREADS"] == "1"

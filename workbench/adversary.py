@@ -147,6 +147,8 @@ INITS = ("greedy", "linear", "zeros")
 MODELS = ("nonlinear", "linear")
 #: Validation episodes per candidate of :func:`train_best_response` (0: keep the final weights).
 VALIDATION_EPISODES = 2
+#: Training episodes of a best response when the caller does not say (``train-attacker`` and sweeps).
+EPISODES = 10
 #: Ridge prior of the fitted defender model: P_0 = FIT_PRIOR I (weight 1 / FIT_PRIOR on Theta = 0).
 FIT_PRIOR = 100.0
 
