@@ -132,15 +132,19 @@ def exploitability_figure(table_csv, path) -> None:
     plt.close(fig)
 
 
-def authority_figure(table_csv, breakdown_csv, path, attack: str = "dslc-learned") -> None:
+def authority_figure(table_csv, breakdown_csv, path, attack: str | None = None) -> None:
     """IAE against the authority ratio (attack bound / defence bound), one line per controller
-    (mean and 95 % CI band under ``attack``; dotted: the unattacked median), log scale, one
+    (mean and 95 % CI band under ``attack``, default :func:`studies.tables.attacked_name`;
+    dotted: the unattacked median), log scale, one
     panel per (beta, robots).  Where seeds diverged: open marker = median, x at the top =
     median inf, nd = n diverged.  A vertical tick marks each controller's breakdown ratio."""
     import pandas as pd
 
+    from .tables import attacked_name
+
     tab = pd.read_csv(table_csv)
     brk = pd.read_csv(breakdown_csv) if breakdown_csv is not None else None
+    attack = attack or attacked_name(tab) or "none"
     panels, rows, cols = _panels(tab)
     fig, axes = plt.subplots(rows, cols, figsize=(3.8 * cols, 3.1 * rows), squeeze=False, sharex=True)
     for ax, (beta, m) in zip(axes.ravel(), panels):

@@ -262,10 +262,14 @@ def exploitability_table(rows: list[dict], responses: dict | None = None):
     * ``worst_attack``: the attack doing most :func:`damage`;
     * ``exploitability``: IAE_mean under the worst attack minus IAE_mean unattacked
       (``exploitability_median`` the same with medians, finite when a mean is inf);
-    * ``best_response_margin``: best-response IAE_mean minus the largest transferred one;
-      ``best_response_weaker``: the best response did less damage than a transferred attack
-      (its training did not converge: the defender's worst case is not known, and its
-      exploitability is a lower bound set by a transferred attack);
+    * ``best_response_margin``: best-response IAE_mean minus that of the most damaging
+      transferred attack (``linear``, ``dslc-learned``), and ``best_response_margin_ci95`` the
+      combined half-width sqrt(h_br^2 + h_t^2) of their 95 % intervals (the attacks' runs have
+      their own draws, so the difference is not paired);
+      ``best_response_weaker``: the best response did less :func:`damage` than that transferred
+      attack, i.e. its training did not converge (the defender's worst case is then not known,
+      and its exploitability is a lower bound set by a transferred attack).  A margin inside its
+      interval says the two are indistinguishable with these seeds;
     * ``best_response_kept``, ``best_response_prediction``: from ``responses`` ({(defender,
       beta, robots): record}, the sweep's best-response record): the candidate its validation
       kept (``initial``: no learned weights beat the untrained start) and how it predicted the
@@ -292,7 +296,8 @@ def exploitability_table(rows: list[dict], responses: dict | None = None):
         worst = max(attacked, key=lambda k: damage(attacked[k])) if attacked else ""
         none = group.get("none")
         extra = {"worst_attack": worst, "exploitability": math.nan, "exploitability_median": math.nan,
-                 "best_response_margin": math.nan, "best_response_weaker": "", "best_response_kept": "",
+                 "best_response_margin": math.nan, "best_response_margin_ci95": math.nan, "best_response_weaker": "",
+                 "best_response_kept": "",
                  "best_response_prediction": ""}
         if worst and none is not None:
             for col, stat in (("exploitability", "IAE_mean"), ("exploitability_median", "IAE_median")):
@@ -304,6 +309,7 @@ def exploitability_table(rows: list[dict], responses: dict | None = None):
             br = group[BEST_RESPONSE]
             a, b = _number(br["IAE_mean"]), _number(best_t["IAE_mean"])
             extra["best_response_margin"] = a - b if not (math.isinf(a) and math.isinf(b)) else math.nan
+            extra["best_response_margin_ci95"] = math.hypot(_number(br["IAE_ci95"]), _number(best_t["IAE_ci95"]))
             extra["best_response_weaker"] = bool(damage(br) < damage(best_t))
         record = responses.get((ctrl, beta, m))
         if record is not None:
@@ -345,11 +351,18 @@ def authority_table(rows: list[dict], defence_bound):
     return frame.reset_index(drop=True)
 
 
-def breakdown_table(authority, attack: str = "dslc-learned", factor: float = BREAKDOWN_FACTOR,
+def attacked_name(authority) -> str | None:
+    """The attack of an authority table: ``dslc-learned`` when present, else its first attack other than ``none``."""
+    names = [a for a in dict.fromkeys(authority["attack"]) if a != "none"] if len(authority) else []
+    return "dslc-learned" if "dslc-learned" in names else (names[0] if names else None)
+
+
+def breakdown_table(authority, attack: str | None = None, factor: float = BREAKDOWN_FACTOR,
                     diverged: float = BREAKDOWN_DIVERGED):
     """Breakdown ratio per (controller, beta, robots) from :func:`authority_table`'s frame.
 
-    The breakdown ratio is the smallest ratio at which, under ``attack``, the median IAE
+    The breakdown ratio is the smallest ratio at which, under ``attack`` (default
+    :func:`attacked_name`), the median IAE
     exceeds ``factor`` times the unattacked median IAE *at the same ratio*, or at least the
     fraction ``diverged`` of the runs diverge.  Columns: ``controller, beta, robots, attack,
     breakdown_ratio`` (empty when no ratio of the grid breaks it), ``criterion`` (``median``,
@@ -361,7 +374,8 @@ def breakdown_table(authority, attack: str = "dslc-learned", factor: float = BRE
 
     out = []
     tab = authority
-    for (ctrl, beta, m), grp in tab.groupby(["controller", "beta", "robots"], sort=False):
+    attack = attack or attacked_name(tab)
+    for (ctrl, beta, m), grp in (tab.groupby(["controller", "beta", "robots"], sort=False) if attack else ()):
         hit = grp[grp.attack == attack].sort_values("ratio")
         base = grp[grp.attack == "none"].set_index("ratio")
         if hit.empty:
