@@ -59,8 +59,9 @@ the worst attack minus IAE unattacked.
 ``attack-authority`` varies the attack box against the fixed defence box.  Its attack is the
 attacker trained alongside DSLC *at each bound* (the issue's measurements used that attacker:
 it is the attack the paper's learner prepares for, and at every bound it sits where the
-learner's own maximiser puts it); a best response per bound and controller would cost five
-times the training of ``exploitability`` per ratio.  The unattacked runs are made at every
+learner's own maximiser puts it); a best response per (controller, bound) would take 100
+trainings of 32 closed-loop runs each on this grid, where the DSLC-trained attacker takes 20
+single runs.  ``--attack`` replaces it (``linear``, ``best-response``).  The unattacked runs are made at every
 bound, because DSLC's learner and DRMPC plan against the attack box even when no attack comes.
 The breakdown ratio of a (controller, beta, M) is the smallest ratio at which the median IAE
 exceeds 10 times the unattacked median at that ratio, or at least half the runs diverge

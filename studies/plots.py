@@ -7,6 +7,7 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+import matplotlib.ticker  # noqa: E402
 import numpy as np  # noqa: E402
 
 from workbench.io import atomic_savefig  # noqa: E402
@@ -60,11 +61,18 @@ CONTROLLER_COLOURS = {"lqr": "tab:gray", "frozen": "tab:green", "dslc": "tab:blu
                       "drmpc": "tab:red"}
 
 
-def _panels(tab, keys=("beta", "robots")):
+def _log_ticks(ax) -> None:
+    """Log-scale y ticks at 1, 2, 5 per decade, written as plain numbers."""
+    ax.yaxis.set_major_locator(matplotlib.ticker.LogLocator(subs=(1.0, 2.0, 5.0)))
+    ax.yaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda v, _: f"{v:g}"))
+    ax.yaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
+
+
+def _panels(tab, keys=("beta", "robots"), most: int = 2):
     import math
 
     panels = list(dict.fromkeys(zip(*(tab[k] for k in keys))))
-    cols = min(4, len(panels)) or 1
+    cols = min(most, len(panels)) or 1
     rows = math.ceil(len(panels) / cols) or 1
     return panels, rows, cols
 
@@ -113,6 +121,7 @@ def exploitability_figure(table_csv, path) -> None:
         ax.set_xticks(range(len(defenders)))
         ax.set_xticklabels(defenders, fontsize=8)
         ax.set_yscale("log")
+        _log_ticks(ax)
         if seen:
             ax.set_ylim(min(seen) / 2, max(seen) * 2)
         ax.set_title(f"beta = {beta:g}, M = {m}", fontsize=9)
@@ -121,9 +130,12 @@ def exploitability_figure(table_csv, path) -> None:
         ax.axis("off")
     for ax in axes[:, 0]:
         ax.set_ylabel("IAE")
-    handles, labels = axes.ravel()[0].get_legend_handles_labels()
-    if labels:
-        fig.legend(handles, labels, loc="lower center", ncol=len(labels), fontsize=8, bbox_to_anchor=(0.5, -0.06))
+    from matplotlib.patches import Patch
+
+    handles = [Patch(color=ATTACK_COLOURS.get(a, "k"), label=a) for a in attacks]
+    handles.append(Patch(facecolor="none", edgecolor=ATTACK_COLOURS["best-response"],
+                         label="best-response weaker than a transferred attack"))
+    fig.legend(handles=handles, loc="lower center", ncol=len(handles), fontsize=8, bbox_to_anchor=(0.5, -0.05))
     fig.suptitle("exploitability: IAE per defender and attack (mean, 95 % CI)\nhatched: median where seeds diverged "
                  "(nd = n diverged); open best-response bar: weaker than a transferred attack (training failed)",
                  fontsize=8, y=1.02)
@@ -184,6 +196,7 @@ def authority_figure(table_csv, breakdown_csv, path, attack: str | None = None) 
                     ax.plot(float(hit.breakdown_ratio.iloc[0]), 0.03 + 0.045 * k, "^", ms=5, color=colour,
                             transform=ax.get_xaxis_transform(), clip_on=False)
         ax.set_yscale("log")
+        _log_ticks(ax)
         if vals.size:
             ax.set_ylim(vals.min() / 3, vals.max() * 3)
         ax.set_title(f"beta = {beta:g}, M = {m}", fontsize=9)

@@ -698,6 +698,8 @@ def _run_response(job: dict) -> dict:
     from workbench import config as wb_config
     from workbench.adversary import BestResponseSettings, attacker_policy, train_best_response
 
+    if job.get("train_error"):
+        raise RuntimeError(f"training of the defender's policy failed: {job['train_error']}")
     make_controller = _make(job)
     cfg = wb_config.from_dict(job["config"])
     opts = _resolve({**cfg.controller_options.get(job["backend"], {}), **job["options"]}, job.get("policy"))

@@ -260,8 +260,10 @@ def exploitability_table(rows: list[dict], responses: dict | None = None):
     ``unconverged_fraction``; then, repeated on every row of the (defender, beta, robots) group:
 
     * ``worst_attack``: the attack doing most :func:`damage`;
-    * ``exploitability``: IAE_mean under the worst attack minus IAE_mean unattacked
-      (``exploitability_median`` the same with medians, finite when a mean is inf);
+    * ``exploitability``: IAE_mean under the worst attack minus IAE_mean unattacked, with
+      ``exploitability_ci95`` = sqrt(h_worst^2 + h_none^2), the half-width of the difference's
+      95 % interval when the two are treated as independent (the attacks' runs have their own
+      draws); ``exploitability_median`` the same with medians, finite when a mean is inf;
     * ``best_response_margin``: best-response IAE_mean minus that of the most damaging
       transferred attack (``linear``, ``dslc-learned``), and ``best_response_margin_ci95`` the
       combined half-width sqrt(h_br^2 + h_t^2) of their 95 % intervals (the attacks' runs have
@@ -295,7 +297,8 @@ def exploitability_table(rows: list[dict], responses: dict | None = None):
         attacked = {k: v for k, v in group.items() if k != "none"}
         worst = max(attacked, key=lambda k: damage(attacked[k])) if attacked else ""
         none = group.get("none")
-        extra = {"worst_attack": worst, "exploitability": math.nan, "exploitability_median": math.nan,
+        extra = {"worst_attack": worst, "exploitability": math.nan, "exploitability_ci95": math.nan,
+                 "exploitability_median": math.nan,
                  "best_response_margin": math.nan, "best_response_margin_ci95": math.nan, "best_response_weaker": "",
                  "best_response_kept": "",
                  "best_response_prediction": ""}
@@ -303,6 +306,7 @@ def exploitability_table(rows: list[dict], responses: dict | None = None):
             for col, stat in (("exploitability", "IAE_mean"), ("exploitability_median", "IAE_median")):
                 a, b = _number(attacked[worst][stat]), _number(none[stat])
                 extra[col] = a - b if not (math.isinf(a) and math.isinf(b)) else math.nan
+            extra["exploitability_ci95"] = math.hypot(_number(attacked[worst]["IAE_ci95"]), _number(none["IAE_ci95"]))
         transferred = [group[k] for k in TRANSFERRED if k in group]
         if BEST_RESPONSE in group and transferred:
             best_t = max(transferred, key=damage)

@@ -86,6 +86,20 @@ def test_best_response_sweep_is_identical_on_one_and_two_workers(tmp_path):
         json.loads(path.read_text(), parse_constant=lambda c: pytest.fail(f"{path.name}: non-strict JSON {c}"))
 
 
+def test_best_response_to_a_deployed_trained_policy_waits_for_its_training(tmp_path):
+    """A defender deploying '@trained' is attacked only after its policy is trained: the best
+    response's record names the trained file as the defender's policy, and the cells run."""
+    spec = _response_spec(controllers=("dslc-deployed",), seeds=1, backends={"dslc-deployed": "dslc"},
+                          options={"dslc-deployed": {"policy": "@trained", "learn": False, "kernel": "numpy"}},
+                          train_overrides={"timing": {"duration": 1.0}})
+    res = S.run_sweep(spec, tmp_path / "w", workers=1, progress=False)
+    assert res.counts["ok"] == 1
+    data = load_policy(tmp_path / "w" / "policies" / "best-response_dslc-deployed_M2_b1.npz")
+    trained = tmp_path / "w" / "policies" / "dslc_M2_b1_none.npz"
+    assert data.meta["defender"]["options"]["policy"] == str(trained.resolve()) and trained.exists()
+    assert data.meta["prediction"]["used"] == "feedback"   # a frozen deployed policy has a feedback law
+
+
 def test_diverged_cells_keep_inf_through_a_strict_json_cell_file(tmp_path):
     """A diverged cell's IAE is inf in runs.csv after a resume rebuilt it from its (strict
     JSON) cell file."""
@@ -152,7 +166,7 @@ def test_exploitability_table_worst_attack_exploitability_and_failed_training():
     tab = tables.exploitability_table(rows, responses)
     assert list(tab.columns) == ["defender", "attack", "beta", "robots", "IAE_mean", "IAE_ci95", "IAE_median",
                                  "Jc_mean", "Jc_ci95", "Jc_median", "n", "diverged", "worst_attack", "exploitability",
-                                 "exploitability_median", "best_response_margin", "best_response_margin_ci95",
+                                 "exploitability_ci95", "exploitability_median", "best_response_margin", "best_response_margin_ci95",
                                  "best_response_weaker", "best_response_kept", "best_response_prediction"]
     assert list(tab.attack[:4]) == ["none", "linear", "dslc-learned", "best-response"]
     a, b = tab[tab.defender == "A"], tab[tab.defender == "B"]
