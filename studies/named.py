@@ -40,7 +40,8 @@ exploitability       every defender (dslc, drhrl, frozen, lqr, drmpc) under no a
                      exploitability, whether the best response was weaker than a transferred
                      attack) and a bar figure (``--quick``: M = 2, 1 seed, 3 training episodes)
 attack-authority     ratio = attack bound / defence bound in 0.25, 0.5, 1, 1.5, 2 (defence box
-                     fixed); lqr, frozen, dslc, drhrl, drmpc; beta = 0.5, 1; M = 2, 4; 5 seeds;
+                     fixed); lqr, frozen, dslc, drhrl, drmpc; beta = 0.5, 1; M = 2, 4 (drmpc
+                     2 only); 5 seeds;
                      unattacked and under a DSLC-trained attacker trained at each bound;
                      ``table_attack_authority.csv``, ``breakdown_attack_authority.csv`` and
                      IAE-against-ratio figure (``--quick``: M = 2, ratios 0.25, 1, 2, 1 seed)
@@ -63,6 +64,9 @@ learner's own maximiser puts it); a best response per (controller, bound) would 
 trainings of 32 closed-loop runs each on this grid, where the DSLC-trained attacker takes 20
 single runs.  ``--attack`` replaces it (``linear``, ``best-response``).  The unattacked runs are made at every
 bound, because DSLC's learner and DRMPC plan against the attack box even when no attack comes.
+DRMPC runs on 2 robots only: its min-max over a larger attack box costs much more (measured, 2
+robots, 20 s, unattacked: 4 s per run at ratio 0.25, 15 s at 0.5 and about 95 s at 1.5 with
+beta = 1), which would make the 4-robot cells alone take hours on two cores.
 The breakdown ratio of a (controller, beta, M) is the smallest ratio at which the median IAE
 exceeds 10 times the unattacked median at that ratio, or at least half the runs diverge
 (:func:`studies.tables.breakdown_table`).
@@ -190,7 +194,7 @@ STUDIES: dict[str, Study] = {s.name: s for s in (
           quick={"robots": (2,), "response_episodes": 3, "response_validation": 1}),
     Study("attack-authority", "IAE against the attack bound / defence bound ratio, DSLC-trained attacker per bound",
           {"": SweepSpec(controllers=("lqr", "frozen", "dslc", "drhrl", "drmpc"), robots=(2, 4), betas=(0.5, 1.0),
-                         seeds=5, attacks=("none", "learned"), config=PAPER_METRICS)},
+                         seeds=5, attacks=("none", "learned"), config=PAPER_METRICS, max_robots={"drmpc": 2})},
           figures=("authority",), table="authority", ratios=RATIOS,
           quick={"robots": (2,), "ratios": (0.25, 1.0, 2.0)}),
 )}

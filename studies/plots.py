@@ -172,8 +172,10 @@ def authority_figure(table_csv, breakdown_csv, path, attack: str | None = None) 
             ax.plot(r[finite], mean[finite], "-o", ms=3, lw=1.2, color=colour, label=ctrl)
             band = finite & np.isfinite(ci)
             if band.any():
-                ax.fill_between(r[band], np.maximum(mean[band] - ci[band], 1e-9), mean[band] + ci[band],
-                                color=colour, alpha=0.13, lw=0)
+                # a lower edge at or below 0 has no place on a log axis: it is cut at the panel's bottom
+                floor = vals.min() / 3 if vals.size else 1e-9
+                ax.fill_between(r[band], np.maximum(mean[band] - ci[band], floor), mean[band] + ci[band],
+                                color=colour, alpha=0.10, lw=0)
             bad = ~finite
             med = line.IAE_median.to_numpy(float)
             for ri, mi, d in zip(r[bad], med[bad], line.diverged.to_numpy()[bad]):

@@ -366,39 +366,51 @@ def breakdown_table(authority, attack: str | None = None, factor: float = BREAKD
     """Breakdown ratio per (controller, beta, robots) from :func:`authority_table`'s frame.
 
     The breakdown ratio is the smallest ratio at which, under ``attack`` (default
-    :func:`attacked_name`), the median IAE
-    exceeds ``factor`` times the unattacked median IAE *at the same ratio*, or at least the
-    fraction ``diverged`` of the runs diverge.  Columns: ``controller, beta, robots, attack,
-    breakdown_ratio`` (empty when no ratio of the grid breaks it), ``criterion`` (``median``,
-    ``diverged``, both joined by ``+``, or ``not reached``), ``largest_ratio`` (of the grid),
-    ``IAE_median_unattacked`` and ``IAE_median_attacked`` at the breakdown (at the largest
-    ratio when not reached).
+    :func:`attacked_name`), the median IAE exceeds ``factor`` times the unattacked median IAE
+    *at the same ratio* (the same controller, configured for the same attack box, not
+    attacked), or at least the fraction ``diverged`` of the runs diverge.  A controller that
+    plans against the attack box (DRMPC, DSLC's learner) pays for a larger box even when no
+    attack comes; ``breakdown_ratio_vs_smallest`` therefore repeats the test with the
+    unattacked median at the *smallest* ratio of the grid as the reference (the two agree for
+    controllers that ignore the box: lqr, frozen).
+
+    Columns: ``controller, beta, robots, attack, breakdown_ratio`` (empty when no ratio of the
+    grid breaks it), ``criterion`` (``median``, ``diverged``, both joined by ``+``, or ``not
+    reached``), ``breakdown_ratio_vs_smallest``, ``criterion_vs_smallest``, ``largest_ratio``
+    (of the grid), ``IAE_median_unattacked`` and ``IAE_median_attacked`` at the breakdown (at
+    the largest ratio when not reached), ``IAE_median_unattacked_smallest`` (the second
+    reference).
     """
     import pandas as pd
 
     out = []
     tab = authority
     attack = attack or attacked_name(tab)
-    for (ctrl, beta, m), grp in (tab.groupby(["controller", "beta", "robots"], sort=False) if attack else ()):
-        hit = grp[grp.attack == attack].sort_values("ratio")
-        base = grp[grp.attack == "none"].set_index("ratio")
-        if hit.empty:
-            continue
-        line = {"controller": ctrl, "beta": beta, "robots": m, "attack": attack, "breakdown_ratio": math.nan,
-                "criterion": "not reached", "largest_ratio": float(hit.ratio.max()),
-                "IAE_median_unattacked": math.nan, "IAE_median_attacked": math.nan}
+
+    def first_break(hit, reference):
         for _, row in hit.iterrows():
-            ref = _number(base.IAE_median.get(row.ratio, math.nan)) if len(base) else math.nan
-            med = _number(row.IAE_median)
+            ref, med = reference(row.ratio), _number(row.IAE_median)
             why = []
             if np.isfinite(ref) and med > factor * ref:
                 why.append("median")
             if row.n and row.diverged >= diverged * row.n:
                 why.append("diverged")
-            line.update(IAE_median_unattacked=ref, IAE_median_attacked=med)
             if why:
-                line.update(breakdown_ratio=float(row.ratio), criterion="+".join(why))
-                break
-        out.append(line)
+                return float(row.ratio), "+".join(why), ref, med
+        return math.nan, "not reached", ref, med
+
+    for (ctrl, beta, m), grp in (tab.groupby(["controller", "beta", "robots"], sort=False) if attack else ()):
+        hit = grp[grp.attack == attack].sort_values("ratio")
+        base = grp[grp.attack == "none"].sort_values("ratio").set_index("ratio")
+        if hit.empty:
+            continue
+        smallest = _number(base.IAE_median.iloc[0]) if len(base) else math.nan
+        same = first_break(hit, lambda r: _number(base.IAE_median.get(r, math.nan)) if len(base) else math.nan)
+        least = first_break(hit, lambda r: smallest)
+        out.append({"controller": ctrl, "beta": beta, "robots": m, "attack": attack, "breakdown_ratio": same[0],
+                    "criterion": same[1], "breakdown_ratio_vs_smallest": least[0], "criterion_vs_smallest": least[1],
+                    "largest_ratio": float(hit.ratio.max()), "IAE_median_unattacked": same[2],
+                    "IAE_median_attacked": same[3], "IAE_median_unattacked_smallest": smallest})
     return pd.DataFrame(out, columns=["controller", "beta", "robots", "attack", "breakdown_ratio", "criterion",
-                                      "largest_ratio", "IAE_median_unattacked", "IAE_median_attacked"])
+                                      "breakdown_ratio_vs_smallest", "criterion_vs_smallest", "largest_ratio",
+                                      "IAE_median_unattacked", "IAE_median_attacked", "IAE_median_unattacked_smallest"])

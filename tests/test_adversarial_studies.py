@@ -183,7 +183,8 @@ def test_breakdown_ratio_is_the_first_ratio_past_ten_times_unattacked_or_half_di
     """X: attacked medians 5, 11, 50 against unattacked 1 -> breaks at ratio 1 (median).
     Y: 3 of 5 runs diverge at ratio 2 (median finite) -> breaks at 2 (diverged).
     W: the unattacked median grows with the ratio (1, 2, 10) and the attacked one stays below
-    ten times it (9, 15, 90): not reached, although 15 > 10 x the ratio-0.5 baseline."""
+    ten times it (9, 15, 90): not reached, although 15 > 10 x the ratio-0.5 baseline, where
+    the second column (reference: the smallest ratio's unattacked median) breaks."""
     def lines(ctrl, attack, medians, diverged=(0, 0, 0)):
         return [{"controller": ctrl, "attack": attack, "beta": 1.0, "robots": 2, "ratio": r, "IAE_median": v,
                  "n": 5, "diverged": d} for r, v, d in zip((0.5, 1.0, 2.0), medians, diverged)]
@@ -196,6 +197,9 @@ def test_breakdown_ratio_is_the_first_ratio_past_ten_times_unattacked_or_half_di
     assert brk.loc["Y", "breakdown_ratio"] == 2.0 and brk.loc["Y", "criterion"] == "diverged"
     assert np.isnan(brk.loc["W", "breakdown_ratio"]) and brk.loc["W", "criterion"] == "not reached"
     assert brk.loc["W", "largest_ratio"] == 2.0
+    # against the unattacked median at the smallest ratio (1), W breaks at ratio 1 (15 > 10)
+    assert brk.loc["W", "breakdown_ratio_vs_smallest"] == 1.0 and brk.loc["W", "IAE_median_unattacked_smallest"] == 1
+    assert brk.loc["X", "breakdown_ratio_vs_smallest"] == 1.0 and brk.loc["Y", "criterion_vs_smallest"] == "diverged"
 
 
 def test_authority_table_ratio_follows_the_defence_box():
@@ -213,6 +217,7 @@ def test_adversarial_studies_are_the_issues_grids():
     au = N.resolve("attack-authority")[""]
     assert au.controllers == ("lqr", "frozen", "dslc", "drhrl", "drmpc") and au.seeds == 5 and au.robots == (2, 4)
     assert au.attack_bounds == (0.5, 1.0, 2.0, 3.0, 4.0) and au.attacks == ("none", "learned")   # defence bound 2
+    assert au.max_robots == {"drmpc": 2}
     # a configuration's defence box is kept fixed and the attack boxes follow the ratios
     cfg = N.resolve("attack-authority", config={"limits": {"defence_bound": [1.0, 3.0], "attack_bound": [9.0, 9.0]}})[""]
     assert cfg.attack_bounds == ((0.25, 0.75), (0.5, 1.5), (1.0, 3.0), (1.5, 4.5), (2.0, 6.0))
