@@ -693,7 +693,7 @@ def run_study(name: str, out=None, *, seeds: int | None = None, quick: bool = Fa
                    "attacker's trainer) and problem settings (costs, timing, ...).")
 @click.option("--ratios", default=None,
               help="attack-authority: attack bound / defence bound values, comma list or start:stop:step, each > 0 "
-                   "(default 0.25,0.5,1,1.5,2).")
+                   f"(default {','.join(f'{r:g}' for r in RATIOS)}).")
 @click.option("--resume", is_flag=True, help="Run only missing cells.")
 @click.option("--quiet", is_flag=True, help="Plain log lines instead of a progress bar.")
 def study(name, out, seeds, workers, scheduler, quick, controllers, attack, iae_start, config_path, ratios, resume, quiet):

@@ -273,11 +273,11 @@ class SweepSpec:
                 raise ConfigError("--beta", f"every beta must be in [0, 1], got {b!r}")
         if self.attack_bounds is not None:
             check_bounds(self.attack_bounds)
-        for name in ("response_episodes", "response_validation"):
+        for name, flag, low in (("response_episodes", "--response-episodes", 1),
+                                ("response_validation", "response_validation", 0)):
             v = getattr(self, name)
-            low = 1 if name == "response_episodes" else 0
             if isinstance(v, bool) or not isinstance(v, int) or v < low:
-                raise ConfigError(name, f"must be an integer >= {low}, got {v!r}")
+                raise ConfigError(flag, f"must be an integer >= {low}, got {v!r}")
 
     # ----------------------------------------------------------------- grid
     def group_list(self) -> list[tuple]:

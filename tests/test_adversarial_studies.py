@@ -270,6 +270,7 @@ def test_quick_exploitability_writes_its_table_and_figure(tmp_path):
     (["sweep", "--attack-bound", "nan"], "--attack-bound"),
     (["sweep", "--attack-bound", ""], "--attack-bound"),
     (["sweep", "--attack", "best-response", "--beta", "0"], "--beta"),
+    (["sweep", "--attack", "best-response", "--beta", "1", "--response-episodes", "0"], "--response-episodes"),
     (["study", "attack-authority", "--ratios", "0"], "--ratios"),
     (["study", "attack-authority", "--ratios", "-0.5,1"], "--ratios"),
     (["study", "attack-authority", "--ratios", "1,1"], "--ratios"),
