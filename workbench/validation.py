@@ -47,10 +47,25 @@ def integer(field: str, value: Any, *, low: int | None = None, high: int | None 
     return v
 
 
+def did_you_mean(value: Any, allowed: Sequence[str]) -> str:
+    """``" (did you mean 'x'?)"`` for the closest allowed name, or ``""`` when none is close."""
+    import difflib
+
+    if not isinstance(value, str):
+        return ""
+    close = difflib.get_close_matches(value, list(allowed), n=1, cutoff=0.6)
+    return f" (did you mean {close[0]!r}?)" if close else ""
+
+
+def choice_error(field: str, value: Any, allowed: Sequence[str]) -> ConfigError:
+    """The one-line error for a name outside ``allowed``, with a did-you-mean when one is close."""
+    return ConfigError(field, f"must be one of {', '.join(allowed)}; got {value!r}{did_you_mean(value, allowed)}")
+
+
 def choice(field: str, value: Any, allowed: Sequence[str]) -> str:
     """One of a fixed set of names."""
     if not isinstance(value, str) or value not in allowed:
-        raise ConfigError(field, f"must be one of {', '.join(allowed)}; got {value!r}")
+        raise choice_error(field, value, allowed)
     return value
 
 
