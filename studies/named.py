@@ -2,16 +2,28 @@
 
 Each study is defined once, in :data:`STUDIES`, as one or more :class:`~studies.sweep.SweepSpec`
 plus the figures drawn from the cells' curve files; adding a study is adding one entry.
-``--quick`` shrinks a study (one seed, t_sim = 10 s, the first and last beta, 100 and 1000
-robots cut to 8 and 12, then the study's own ``quick`` fields) so that it runs in about a
-minute; it keeps the study's controllers and attack unless ``--controllers`` / ``--attack``
+``--quick`` shrinks a study (t_sim = 10 s, the first and last beta, 100 and 1000 robots cut
+to 8 and 12, one seed; then the study's own ``quick`` fields, which keep three seeds and M = 2,
+4 for ``learning-ablation``, M = 2 for ``exploitability`` and ``attack-authority``) so that it
+runs in about a minute; it keeps the study's controllers and attack unless ``--controllers`` / ``--attack``
 override them (the tests use ``--controllers lqr --attack linear``, which needs no learner).
 
 Measurement window: the paper's studies integrate the IAE from t = 0, as the paper's
 eq. assess_control_performance does (``metrics.iae_start = 0``; ``--iae-start`` changes it,
-and every sweep manifest and ``study.json`` record it).  Every table lists the ``frozen``
-row where a learner is compared (its initial policy, never updated), so a reader can see
-what learning adds.
+and every sweep manifest and ``study.json`` record it).
+
+Frozen rows (a learner's initial policy, never updated, beside the learners, so that a reader
+sees what learning adds): ``table-performance`` (``frozen``: DSLC's certificate start),
+``scalability`` and ``mismatched-beta`` (``frozen``: the weights the deployed policy's training
+started from), ``learning-ablation`` (``frozen-<init>`` for each init, and
+``frozen-drhrl-certificate``), ``exploitability`` and ``attack-authority`` (``frozen``).
+``compute-time``, ``attacker-linear``, ``heterogeneous-beta``, ``affine`` and ``containment``
+have none (``--controllers`` adds one, e.g. ``--controllers dslc,drhrl,frozen``).
+
+Every study writes, besides its own figures, the comparison figures of ``workbench plot``
+(:func:`studies.plot_command.plot_sweep`: metric against beta and against team size per
+controller with 95 % CI bands, J_p curves of every controller on one axes) and a ``.md`` and
+``.tex`` next to every ``table_*.csv`` (:func:`studies.tables.write_companions`).
 
 ==================== =====================================================================
 table-performance    IAE / ITAE / J_c of dslc, drhrl, frozen, drmpc; M = 2, 4, 6;
@@ -109,10 +121,20 @@ def ablation_labels(inits=("certificate", "nominal", "random")) -> dict:
     """label -> (back-end, options, (controller, init)) of the learning-ablation grid.
 
     dslc, drhrl and frozen for every init, and the ``lqr`` reference; ``frozen`` is DSLC's
-    initial policy.  DRHRL's
-    certificate start differs from DSLC's (the beta = 0 certificate), so its own frozen start is
-    the extra row ``frozen-drhrl`` / certificate (for nominal and random the two starts are the
-    same policy: the same LQR, the same draws).
+    initial policy.  DRHRL's certificate start is not DSLC's, so its own frozen start is the
+    extra row ``frozen-drhrl`` / certificate (for nominal and random the two starts are the same
+    policy: the same LQR, the same draws).
+
+    The two certificate starts (measured, ``solvers.dslc`` ``_init_certificate`` and
+    :func:`workbench.terminal_penalty.terminal_penalty`): DRHRL's is the beta = 0 certificate's
+    own graph-structured gain K_s.  DSLC's comes from the run's beta; with the ``paper`` cost
+    preset the mean-square certificate does not exist for any beta > 0 (measured at M = 2 and
+    4: the attack's R_a is too cheap), so the penalty falls back to the beta = 0 certificate's
+    P (``feasible`` False) and DSLC's actor is the best response -R_s^-1 B_i' P_i to that P on the own block,
+    not K_s.  The two actors therefore coincide at beta = 0 only (at beta = 0.5, M = 2 they
+    differ by 0.90 in the largest weight, and the IAE of one run by about 1 %).  Tables made
+    before the mean-square certificate showed the two rows identical at every beta; they are
+    not, with this code.
     """
     out = {}
     for init in inits:
@@ -198,6 +220,22 @@ STUDIES: dict[str, Study] = {s.name: s for s in (
           figures=("authority",), table="authority", ratios=RATIOS,
           quick={"robots": (2,), "ratios": (0.25, 1.0, 2.0)}),
 )}
+
+#: One line per study for ``workbench study --help`` (what it runs and what it writes).
+STUDY_HELP = {
+    "table-performance": "paper's IAE/ITAE/J_c table: dslc, drhrl, frozen, drmpc; M 2, 4, 6; beta 0..1",
+    "compute-time": "paper's compute-time table: dslc, drmpc per call at its (M, beta), up to M 100",
+    "scalability": "dslc trained on 2 robots, deployed on 100 and 1000, beside its untrained start",
+    "mismatched-beta": "policies trained at beta 0.4 and 0.7 deployed at other beta (M 6), with starts",
+    "attacker-linear": "dslc, drhrl, drmpc on 6 robots under the u_a = K x attacker, beta 0.5 and 1",
+    "heterogeneous-beta": "dslc on 6 robots under the paper's four per-robot beta vectors",
+    "affine": "Sec. VI affine formation (4 robots, arc-line): dslc vs drhrl, beta 0.5 and 1",
+    "containment": "Sec. VI containment (4 leaders, one joins at 10 s, 1 follower): dslc vs drhrl",
+    "learning-ablation": "what learning adds: dslc, drhrl, frozen x 3 inits and lqr, M 2-12, 5 seeds",
+    "exploitability": "each defender vs none, linear, DSLC-trained and its own best-response attack",
+    "attack-authority": "IAE against attack bound / defence bound per controller, breakdown ratios",
+}
+assert set(STUDY_HELP) == set(STUDIES), "every study needs its line in STUDY_HELP"
 
 #: Simulated time of a ``--quick`` run (and of its training runs) [s].
 QUICK_DURATION = 10.0
@@ -391,40 +429,72 @@ def figures(study: Study, folder: Path, spec: SweepSpec) -> list[Path]:
                 d = curves[c.key]
                 traj = SimpleNamespace(t=d["t"], q=d["q"], q_ref=d["q_ref"], robots=d["q"].shape[1], status=str(d["status"]))
                 path = fig_dir / f"trajectory_{c.key}.png"
-                plots.trajectory_figure(traj, path, title=f"{label}, M={traj.robots}, beta={beta_label(c.beta)}, {attack}")
+                plots.trajectory_figure(traj, path, problem=_problem_of(spec, c),
+                                        title=f"{label}, M = {traj.robots}, beta = {beta_label(c.beta)}, {attack} attack, "
+                                              f"seed {c.seed}")
                 written.append(path)
         if "rbar" in study.figures:
             sel_c = [c for c in sel if c.key in curves]
             path = fig_dir / f"rbar_{attack}_M{mname}_{label}.png"
-            rbar_figure([(f"beta={beta_label(c.beta)}", curves[c.key]) for c in sel_c], path,
-                        title=f"rbar_i, {label}, M={mname}, {attack} attack")
+            rbar_figure([(f"beta = {beta_label(c.beta)}", curves[c.key]) for c in sel_c], path,
+                        title=f"rbar_i(t), {label}, M = {mname}, {attack} attack, seed 0")
             written.append(path)
+    from .plot_command import plot_sweep
+
+    written += plot_sweep(folder, metrics=("IAE",), companions=False)
     return written
+
+
+def _problem_of(spec: SweepSpec, cell):
+    """The problem of a cell, for its figures (graph, task roles, reference); the attack is
+    left out, so that a learned attack needs no policy file here."""
+    from workbench import config as wb_config
+
+    from .sweep import cell_config
+
+    data = dict(cell_config(spec, cell, None))
+    data.pop("attack", None)
+    try:
+        return wb_config.from_dict(data).problem
+    except ConfigError:  # a figure without the graph is better than no figure
+        return None
 
 
 def rbar_figure(panels: list, path, title: str = "") -> None:
     """rbar_i(t) = |x_Ni|^2_Qi + |u_s,i|^2_Rs, one panel per beta: thin lines for (up to 100)
-    robots, the team mean in black."""
+    robots, the team mean in black; log y scale with labelled decades on every panel."""
     import matplotlib.pyplot as plt
 
     from workbench.io import atomic_savefig
 
+    from .plots import _log_ticks
+
     n = max(1, len(panels))
-    cols = min(n, 5)
+    cols = min(n, 4)
     rows = math.ceil(n / cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(3.0 * cols, 2.4 * rows), squeeze=False, sharex=True)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.3 * cols, 2.8 * rows + 0.4), squeeze=False, sharex=True)
     for ax, (label, d) in zip(axes.ravel(), panels):
         t = d["t"][: d["rbar"].shape[0]]
-        ax.plot(t, d["rbar"], lw=0.4, alpha=0.5)
-        ax.plot(t, d["rbar_mean"], "k", lw=1.2, label="mean")
+        rbar = np.asarray(d["rbar"], float)
+        ax.plot(t, rbar, lw=0.4, alpha=0.5)
+        ax.plot(t, d["rbar_mean"], "k", lw=1.2, label="team mean")
+        positive = rbar[np.isfinite(rbar) & (rbar > 0)]
+        if positive.size:
+            ax.set_yscale("log")
+            top = positive.max()
+            ax.set_ylim(max(positive.min(), top * 1e-8) / 2, top * 2)
+            _log_ticks(ax)
         ax.set_title(label, fontsize=8)
-        ax.set_yscale("symlog", linthresh=1e-3)
+        ax.set_ylabel(r"$\bar r_i = |x_{N_i}|^2_{Q_i} + |u_{s,i}|^2_{R_s}$", fontsize=7)
         ax.grid(alpha=0.3)
     for ax in axes.ravel()[len(panels):]:
         ax.axis("off")
     for ax in axes[-1]:
         ax.set_xlabel("t [s]")
-    fig.suptitle(title, y=1.03)
+    if panels:
+        axes.ravel()[0].legend(fontsize=7, loc="upper right")
+    fig.suptitle(title + " (thin: robots, black: team mean)", fontsize=9)
+    fig.tight_layout()
     atomic_savefig(path, fig)
     plt.close(fig)
 
@@ -520,13 +590,15 @@ def ablation_figure(table_csv, path) -> None:
 
     from workbench.io import atomic_savefig
 
+    from .plots import _log_ticks
+
     tab = pd.read_csv(table_csv)
     init = tab["init"].astype(object)
     tab["init"] = init.where(init.notna(), "")     # controllers without an init (lqr, drmpc)
     panels = list(dict.fromkeys(zip(tab.attack, tab.robots)))
     cols = min(4, len(panels))
     rows = math.ceil(len(panels) / cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(3.4 * cols, 2.9 * rows), squeeze=False, sharex=True)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.4 * cols, 2.9 * rows + 1.0), squeeze=False, sharex=True)
     for ax, (attack, m) in zip(axes.ravel(), panels):
         sel = tab[(tab.attack == attack) & (tab.robots == m)]
         seen = np.concatenate([sel.IAE_mean.to_numpy(float), sel.IAE_median.to_numpy(float)])
@@ -563,17 +635,19 @@ def ablation_figure(table_csv, path) -> None:
     for ax in axes.ravel()[len(panels):]:
         ax.axis("off")
     for ax in axes[-1]:
-        ax.set_xlabel("beta")
-    for ax in axes[:, 0]:
-        ax.set_ylabel("IAE")
+        ax.set_xlabel("beta (attack probability)")
+    for ax in axes.ravel()[:len(panels)]:
+        ax.set_ylabel("IAE [|x| s]")
+        _log_ticks(ax)
     handles, labels = axes.ravel()[0].get_legend_handles_labels()
-    if labels:
-        fig.legend(handles, labels, loc="lower center", ncol=min(5, len(labels)), fontsize=7,
-                   bbox_to_anchor=(0.5, -0.02 - 0.03 * math.ceil(len(labels) / 5)))
+    legend_rows = math.ceil(len(labels) / 5) if labels else 0
     fig.suptitle("learning ablation: IAE (mean, 95 % CI band; where seeds diverged: open marker = median, "
-                 "x at the top = median inf; nd = n seeds diverged)",
-                 fontsize=9, y=1.0)
-    fig.tight_layout()
+                 "x at the top = median inf; nd = n seeds diverged)", fontsize=9)
+    # the legend gets its own strip below the panels, so that it never covers the x labels
+    height = fig.get_figheight()
+    fig.tight_layout(rect=(0, min(0.5, (0.25 + 0.2 * legend_rows) / height), 1, 1))
+    if labels:
+        fig.legend(handles, labels, loc="lower center", ncol=min(5, len(labels)), fontsize=7, frameon=False)
     atomic_savefig(path, fig)
     plt.close(fig)
 
@@ -581,6 +655,7 @@ def ablation_figure(table_csv, path) -> None:
 def compute_figure(runs_csv, path) -> None:
     """Median compute time per call [ms] against team size, one line per controller."""
     import matplotlib.pyplot as plt
+    import matplotlib.ticker
     import pandas as pd
 
     from workbench.io import atomic_savefig
@@ -595,8 +670,17 @@ def compute_figure(runs_csv, path) -> None:
     ax.set_ylabel("compute time per call [ms]")
     ax.set_xscale("log")
     ax.set_yscale("log")
+    sizes = sorted(runs["robots"].unique())
+    ax.set_xticks(sizes)
+    ax.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda v, _: f"{v:g}"))
+    ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
+    from .plots import _log_ticks
+
+    _log_ticks(ax)
+    ax.set_title("median compute time per controller call (mean over seeds and beta)", fontsize=9)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
+    fig.tight_layout()
     atomic_savefig(path, fig)
     plt.close(fig)
 
@@ -661,6 +745,10 @@ def run_study(name: str, out=None, *, seeds: int | None = None, quick: bool = Fa
                                  progress=progress, command=f"study {name}")
         if study.table in TABLE_WRITERS:
             TABLE_WRITERS[study.table](results[sub].out, spec)
+        from . import tables
+
+        for table in sorted(results[sub].out.glob("table_*.csv")):
+            tables.write_companions(table)
         if draw:
             figures(study, results[sub].out, spec)
     record = {"study": name, "summary": study.summary, "quick": quick,
@@ -678,12 +766,13 @@ def run_study(name: str, out=None, *, seeds: int | None = None, quick: bool = Fa
 
 
 @click.command("study")
-@click.argument("name", type=click.Choice(list(STUDIES)))
+@click.argument("name", metavar="NAME", type=click.Choice(list(STUDIES)))
 @click.option("--out", type=click.Path(file_okay=False), default=None, help="Output folder (default results/NAME).")
 @click.option("--seeds", type=int, default=None, help="Seeds per cell (default: the study's).")
 @click.option("--workers", type=int, default=None, help="Local worker processes (default: number of cores).")
 @click.option("--scheduler", default=None, help="Dask scheduler address tcp://HOST:PORT.")
-@click.option("--quick", is_flag=True, help="Short version: 1 seed, t_sim = 10 s, fewer beta, smaller teams.")
+@click.option("--quick", is_flag=True, help="Short version: t_sim = 10 s, first and last beta, smaller teams, one seed "
+              "(learning-ablation: 3 seeds, M = 2, 4; exploitability and attack-authority: M = 2).")
 @click.option("--controllers", default=None, help="Replace the study's controllers (comma list).")
 @click.option("--attack", default=None, help="Replace the study's attack model.")
 @click.option("--iae-start", type=float, default=None,
@@ -697,10 +786,7 @@ def run_study(name: str, out=None, *, seeds: int | None = None, quick: bool = Fa
 @click.option("--resume", is_flag=True, help="Run only missing cells.")
 @click.option("--quiet", is_flag=True, help="Plain log lines instead of a progress bar.")
 def study(name, out, seeds, workers, scheduler, quick, controllers, attack, iae_start, config_path, ratios, resume, quiet):
-    """Run one of the named studies and write its CSV tables and PNG figures:
-    table-performance, compute-time, scalability, mismatched-beta, attacker-linear,
-    heterogeneous-beta, affine, containment (the paper's), learning-ablation, exploitability,
-    attack-authority."""
+    """Run the named study NAME: its runs, CSV tables (each with a .md and a .tex) and PNG figures."""
     if seeds is not None and seeds < 1:
         raise ConfigError("--seeds", f"must be >= 1, got {seeds}")
     config = None
@@ -717,3 +803,7 @@ def study(name, out, seeds, workers, scheduler, quick, controllers, attack, iae_
         click.echo(f"\n{name}{' / ' + sub if sub else ''}: {len(res.rows)} runs "
                    f"({res.counts['ok']} ok, {res.counts['diverged']} diverged, {res.counts['error']} error) -> {res.out}")
         click.echo(summary_text(STUDIES[name], res.out))
+
+
+study.help = (study.help + "\n\n\b\nSTUDIES\n"
+              + "\n".join(f"  {name:<20}{line}" for name, line in STUDY_HELP.items()))

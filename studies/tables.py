@@ -414,3 +414,209 @@ def breakdown_table(authority, attack: str | None = None, factor: float = BREAKD
     return pd.DataFrame(out, columns=["controller", "beta", "robots", "attack", "breakdown_ratio", "criterion",
                                       "breakdown_ratio_vs_smallest", "criterion_vs_smallest", "largest_ratio",
                                       "IAE_median_unattacked", "IAE_median_attacked", "IAE_median_unattacked_smallest"])
+
+
+# ---------------------------------------------------------------------------- paper tables
+#: How a table's cells are read (the note under every .md and .tex table).
+TABLE_NOTE = ("Each cell: mean over the seeds {pm} half-width of the 95 % Student-t interval, median in brackets. "
+              "A diverged run counts with the metric inf: the mean of its group is then inf (shown as inf), "
+              "the median shows the typical run, and div = diverged runs / runs counted (runs with status "
+              "error are not counted). One seed: no interval.")
+
+
+def stat_groups(columns) -> list[dict]:
+    """The statistic groups of a table's columns: every ``<name>_ci95<suffix>`` with its mean
+    (``<name>_mean<suffix>``, or ``<name><suffix>``), median (``<name>_median<suffix>``) and the
+    ``n<suffix>`` / ``diverged<suffix>`` columns of that suffix, in column order.
+
+    Returns dicts ``{"name", "suffix", "mean", "ci95", "median", "n", "diverged"}`` (column
+    names, None where absent)."""
+    import re
+
+    cols = list(columns)
+    out = []
+    for c in cols:
+        hit = re.fullmatch(r"(.+)_ci95(_M\d+)?", c)
+        if not hit:
+            continue
+        name, suffix = hit.group(1), hit.group(2) or ""
+        mean = next((m for m in (f"{name}_mean{suffix}", f"{name}{suffix}") if m in cols), None)
+        if mean is None:
+            continue
+        med = f"{name}_median{suffix}"
+        out.append({"name": name, "suffix": suffix, "mean": mean, "ci95": c, "median": med if med in cols else None,
+                    "n": f"n{suffix}" if f"n{suffix}" in cols else None,
+                    "diverged": f"diverged{suffix}" if f"diverged{suffix}" in cols else None})
+    return out
+
+
+def _fmt_number(v, spec: str = ".4g") -> str:
+    v = _number(v)
+    if math.isnan(v):
+        return "-"
+    if math.isinf(v):
+        return "inf" if v > 0 else "-inf"
+    return f"{v:{spec}}"
+
+
+def stat_cell(mean, ci, med, pm: str = "+-") -> str:
+    """``mean +- ci [median]``: ``-`` for an empty group, no interval where it is undefined,
+    ``inf [median]`` where a run diverged."""
+    mean, ci, med = _number(mean), _number(ci), _number(med)
+    if math.isnan(mean):
+        return "-"
+    text = _fmt_number(mean)
+    if math.isfinite(mean) and math.isfinite(ci):
+        text += f" {pm} {_fmt_number(ci, '.2g')}"
+    if not math.isnan(med):
+        text += f" [{_fmt_number(med)}]"
+    return text
+
+
+def _layout(frame):
+    """(key columns, stat groups, per-suffix diverged columns, other columns) of a table."""
+    groups = stat_groups(frame.columns)
+    used = set()
+    for g in groups:
+        used |= {g["mean"], g["ci95"], g["median"], g["n"], g["diverged"]} - {None}
+    suffixes = list(dict.fromkeys(g["suffix"] for g in groups))
+    first = min((list(frame.columns).index(g["mean"]) for g in groups), default=len(frame.columns))
+    keys = [c for c in list(frame.columns)[:first] if c not in used]
+    rest = [c for c in list(frame.columns)[first:] if c not in used]
+    return keys, groups, suffixes, rest
+
+
+def _plain(v) -> str:
+    if isinstance(v, float) or isinstance(v, np.floating):
+        return _fmt_number(v)
+    if v is None:
+        return "-"
+    return str(v)
+
+
+def table_cells(frame, pm: str = "+-") -> tuple[list[str], list[list[str]], list[str]]:
+    """(header, rows, column suffixes) of the paper layout of a table frame: the key columns,
+    then per suffix (team size) one ``mean +- CI [median]`` cell per metric and ``div`` (diverged
+    / n), then the table's other columns."""
+    keys, groups, suffixes, rest = _layout(frame)
+    header, spans = list(keys), []
+    for sfx in suffixes:
+        names = [g for g in groups if g["suffix"] == sfx]
+        header += [g["name"] for g in names]
+        has_div = any(g["diverged"] for g in names)
+        if has_div:
+            header.append("div")
+        spans.append(sfx)
+    header += rest
+    rows = []
+    for _, r in frame.iterrows():
+        line = [_plain(r[k]) for k in keys]
+        for sfx in suffixes:
+            names = [g for g in groups if g["suffix"] == sfx]
+            line += [stat_cell(r[g["mean"]], r[g["ci95"]], r[g["median"]] if g["median"] else math.nan, pm)
+                     for g in names]
+            div = next((g for g in names if g["diverged"]), None)
+            if div is not None:
+                d, n = r[div["diverged"]], r[div["n"]] if div["n"] else math.nan
+                line.append(f"{_fmt_number(d, '.0f')}/{_fmt_number(n, '.0f')}")
+        line += [_plain(r[c]) for c in rest]
+        rows.append(line)
+    return header, rows, suffixes
+
+
+def _spans(frame) -> list[tuple[str, int]]:
+    """(suffix label, number of columns) of each suffix block, after the key columns."""
+    keys, groups, suffixes, _ = _layout(frame)
+    out = []
+    for sfx in suffixes:
+        names = [g for g in groups if g["suffix"] == sfx]
+        out.append((sfx, len(names) + any(g["diverged"] for g in names)))
+    return out
+
+
+def markdown_table(frame, note: str = TABLE_NOTE) -> str:
+    """The table as GitHub markdown: one header row (``IAE M=2`` ...), a note under it."""
+    header, rows, _ = table_cells(frame, pm="±")
+    keys = _layout(frame)[0]
+    labels = list(header)
+    col = len(keys)
+    for sfx, width in _spans(frame):
+        for k in range(col, col + width):
+            if sfx:
+                labels[k] = f"{labels[k]} M={sfx[2:]}"
+        col += width
+    lines = ["| " + " | ".join(labels) + " |", "| " + " | ".join("---" for _ in labels) + " |"]
+    lines += ["| " + " | ".join(c.replace("|", "\\|") for c in row) + " |" for row in rows]
+    return "\n".join(lines) + f"\n\n{note.format(pm='±')}\n"
+
+
+def _tex(text: str) -> str:
+    out = str(text)
+    for a, b in (("\\", r"\textbackslash{}"), ("&", r"\&"), ("%", r"\%"), ("_", r"\_"), ("#", r"\#"),
+                 ("$", r"\$"), ("{", r"\{"), ("}", r"\}")):
+        out = out.replace(a, b)
+    return out
+
+
+def _tex_cell(text: str) -> str:
+    out = _tex(text).replace("+-", r"$\pm$")
+    return "$\\infty$" if out == "inf" else out.replace("inf [", r"$\infty$ [")
+
+
+def latex_table(frame, caption: str = "", label: str = "", note: str = TABLE_NOTE) -> str:
+    """The table as a booktabs ``table`` environment (needs ``\\usepackage{booktabs}``): a
+    spanning ``M = ..`` header with ``\\cmidrule`` per team size, ``$\\pm$`` and ``$\\infty$``,
+    the note in the caption."""
+    header, rows, _ = table_cells(frame)
+    keys = _layout(frame)[0]
+    spans = _spans(frame)
+    align = "l" * len(keys) + "r" * (len(header) - len(keys))
+    lines = ["% generated by the DSLC workbench (studies/tables.py); needs \\usepackage{booktabs}",
+             "\\begin{table}[t]", "\\centering", "\\small", f"\\begin{{tabular}}{{{align}}}", "\\toprule"]
+    if any(sfx for sfx, _ in spans):
+        top, rules, col = [""] * len(keys), [], len(keys) + 1
+        for sfx, width in spans:
+            top.append(f"\\multicolumn{{{width}}}{{c}}{{$M = {sfx[2:]}$}}" if sfx else
+                       f"\\multicolumn{{{width}}}{{c}}{{}}")
+            if sfx:
+                rules.append(f"\\cmidrule(lr){{{col}-{col + width - 1}}}")
+            col += width
+        top += [""] * (len(header) - col + 1)
+        lines.append(" & ".join(top) + " \\\\")
+        lines.append(" ".join(rules))
+    lines.append(" & ".join(_tex(h) for h in header) + " \\\\")
+    lines.append("\\midrule")
+    lines += [" & ".join(_tex_cell(c) for c in row) + " \\\\" for row in rows]
+    text = _tex((caption + " " if caption else "") + note.format(pm="+-")).replace("+-", r"$\pm$")
+    lines += ["\\bottomrule", "\\end{tabular}", f"\\caption{{{text}}}"]
+    if label:
+        lines.append(f"\\label{{{label}}}")
+    lines.append("\\end{table}")
+    return "\n".join(lines) + "\n"
+
+
+def write_companions(csv_path) -> list:
+    """``<table>.md`` and ``<table>.tex`` next to ``<table>.csv`` (atomically); returns their paths."""
+    from pathlib import Path
+
+    import pandas as pd
+
+    from workbench.io import atomic_write_text
+
+    path = Path(csv_path)
+    frame = pd.read_csv(path, keep_default_na=False, na_values=[""])
+    if frame.empty:
+        return []
+    name = path.stem
+    md, tex = path.with_suffix(".md"), path.with_suffix(".tex")
+    atomic_write_text(md, f"# {name}\n\n" + markdown_table(frame))
+    atomic_write_text(tex, latex_table(frame, caption=f"{name.replace('_', ' ')}.", label=f"tab:{name}"))
+    return [md, tex]
+
+
+def write_table(frame, csv_path) -> list:
+    """``csv_path`` (:func:`to_csv_text`) with its ``.md`` and ``.tex`` (:func:`write_companions`)."""
+    from workbench.io import atomic_write_text
+
+    atomic_write_text(csv_path, to_csv_text(frame))
+    return [csv_path, *write_companions(csv_path)]

@@ -284,7 +284,7 @@ def test_init_and_drift_reach_metrics_csv_runs_csv_and_manifest(tmp_path):
     assert main(["run", "--controller", "drhrl", "--init", "nominal", "--duration", "1", "--beta", "0.5",
                  "--attack", "linear", "--no-plot", "--quiet", "--out", str(out)]) == 0
     metrics = pd.read_csv(out / "metrics.csv")
-    assert metrics.loc[0, "init"] == "nominal" and metrics.loc[0, "drift_actor"] > 0 and "drift_attacker" not in metrics
+    assert metrics.loc[0, "init"] == "nominal" and metrics.loc[0, "drift_actor"] > 0 and np.isnan(metrics.loc[0, "drift_attacker"])
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["controller_manifest"]["init"] == "nominal" and manifest["controller_options"]["init"] == "nominal"
     spec = S.spec_from_flags(controllers="dslc,frozen,lqr", robots="2", beta="0.5", seeds=1, attack="linear",

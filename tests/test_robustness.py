@@ -446,8 +446,8 @@ def test_run_is_byte_reproducible_and_the_manifest_reruns_it(tmp_path, capsys):
     assert rerun_cfg == wb_config.load(cfg)
     res = runner.run(rerun_cfg, manifest["controller"], manifest["controller_options"])
     metrics = pd.read_csv(a / "metrics.csv")
-    for key in ("iae", "itae", "jc"):
-        assert float(f"{getattr(res.metrics, key):.9g}") == metrics.loc[0, key]
+    for key, column in (("iae", "IAE"), ("itae", "ITAE"), ("jc", "Jc")):   # metrics.csv: runs.csv's names
+        assert float(f"{getattr(res.metrics, key):.9g}") == metrics.loc[0, column]
     assert res.trajectory.status == manifest["status"]
     (tmp_path / "c2").mkdir()
     res.trajectory.to_csv(tmp_path / "c2" / "trajectory.csv")
