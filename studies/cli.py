@@ -1,7 +1,9 @@
 """The ``workbench`` command.
 
 Every subcommand validates all of its input before it writes anything; bad input prints one
-line naming the field and exits with code 2, without a traceback.
+line naming the field and exits with code 2, without a traceback.  Every ``click.Choice`` of
+every subcommand gets a did-you-mean and every ``click.Path`` the path checks
+(:func:`studies.options.upgrade_params`); an unknown subcommand gets a did-you-mean too.
 """
 
 from __future__ import annotations
@@ -34,17 +36,28 @@ class LazyGroup(click.Group):
         return sorted(set(super().list_commands(ctx)) | set(LAZY_COMMANDS))
 
     def get_command(self, ctx, name):
+        from .options import upgrade_params
+
         if name in LAZY_COMMANDS:
             import importlib
 
             module, attr = LAZY_COMMANDS[name].split(":")
             try:
-                return getattr(importlib.import_module(module), attr)
+                return upgrade_params(getattr(importlib.import_module(module), attr))
             except ModuleNotFoundError as exc:
                 if exc.name != module:
                     raise
                 return None
-        return super().get_command(ctx, name)
+        cmd = super().get_command(ctx, name)
+        return None if cmd is None else upgrade_params(cmd)
+
+    def resolve_command(self, ctx, args):
+        name = args[0] if args else None
+        if name is not None and not name.startswith("-") and self.get_command(ctx, name) is None:
+            from workbench.validation import choice_error
+
+            raise choice_error("command", name, self.list_commands(ctx))
+        return super().resolve_command(ctx, args)
 
 
 @click.group(cls=LazyGroup, context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})

@@ -7,14 +7,17 @@ its interval, ``closed_loop_*``), ``inequality_holds``, ``feasible`` and ``reaso
 ``--formulation mean-square`` (default) certifies the sampled plant; ``continuous`` is the
 paper's inequality.  The exit code is 0 whenever it ran (feasible or not) and 2 for bad input;
 everything is validated before anything is written, files are written atomically, and the
-JSON is strict (non-finite numbers are written as null).
+JSON is strict (non-finite numbers are written as null).  A sweep has at most
+:data:`studies.options.MAX_LMI_POINTS` betas and shows a progress bar on stderr (not with
+``--quiet``).  An existing ``--out`` is replaced only if an earlier ``workbench lmi`` wrote it
+(a JSON file whose ``command`` is ``lmi``, or a CSV with :data:`CSV_COLUMNS` as its header),
+or with ``--force``.
 """
 
 from __future__ import annotations
 
 import csv
 import io
-import json
 import math
 from dataclasses import replace
 
@@ -22,6 +25,7 @@ import click
 import numpy as np
 
 from workbench.errors import ConfigError
+from workbench.io import strict_json as strict  # noqa: F401  (the name this module exported before)
 
 from . import options as O
 
@@ -34,7 +38,7 @@ CSV_COLUMNS = ("beta", "formulation", "structure", "route", "feasible", "inequal
 def parse_range(text: str, field: str) -> list[float]:
     """A float ``"0.1"`` or an inclusive range ``"start:stop:step"`` -> the list of values
     (see :func:`studies.options.parse_values`; a comma list is accepted too)."""
-    return list(O.parse_values(text, field))
+    return list(O.parse_values(text, field, max_values=O.MAX_LMI_POINTS))
 
 
 def _lmi_options(func):
@@ -48,28 +52,26 @@ def _lmi_options(func):
 
 @click.command()
 @_lmi_options
-@click.option("--formulation", type=click.Choice(["mean-square", "continuous"]), default="mean-square",
+@click.option("--formulation", type=O.NameChoice(["mean-square", "continuous"]), default="mean-square",
               show_default=True,
               help="mean-square: the sampled plant (beta_t held over each step, worst-case attacker); "
                    "continuous: the paper's inequality (attack replaced by its mean).")
-@click.option("--structure", type=click.Choice(["block", "full"]), default="block", show_default=True,
+@click.option("--structure", type=O.NameChoice(["block", "full"]), default="block", show_default=True,
               help="block: distributed certificate (block-diagonal P, graph-structured K); full: centralised.")
-@click.option("--attacker", type=click.Choice(["worst", "fixed"]), default="worst", show_default=True,
+@click.option("--attacker", type=O.NameChoice(["worst", "fixed"]), default="worst", show_default=True,
               help="worst: the worst case over every attack; fixed: the configured attack.gain (labelled, not worst case).")
-@click.option("--route", type=click.Choice(["auto", "direct", "decomposed"]), default="auto", show_default=True,
+@click.option("--route", type=O.NameChoice(["auto", "direct", "decomposed"]), default="auto", show_default=True,
               help="direct: one SDP; decomposed: chordal decomposition checked on the full team (block, mean-square, "
                    "worst case; large teams); auto: direct up to 20 robots.")
 @click.option("--margin", type=float, default=None, help="tau used inside the SDP (default 1e-2).")
-@click.option("--out", required=True, type=click.Path(dir_okay=False), help="Output .json (one beta) or .csv (sweep).")
-@click.option("--quiet", is_flag=True, help="No summary on stdout.")
+@click.option("--out", required=True, help="Output .json (one beta) or .csv (sweep).")
+@click.option("--quiet", is_flag=True, help="No summary on stdout and no progress bar.")
 def lmi(beta_text, formulation, structure, attacker, route, margin, out, quiet, config_path, **flags):
     """Synthesise P_i, K_s, K_a of the terminal-penalty condition (LMI, cvxpy + Clarabel) and check
     them without trusting the solver (recomputed inequality, mean-square radius of the sampled
     loop, Monte Carlo, a nonlinear closed-loop run)."""
-    from pathlib import Path
-
     from workbench import terminal_penalty as tp
-    from workbench.io import atomic_write_text
+    from workbench.io import atomic_write_text, dumps
 
     betas = None if beta_text is None else parse_range(beta_text, "--beta")
     if betas is not None and any(not 0.0 <= b <= 1.0 for b in betas):
@@ -78,22 +80,23 @@ def lmi(beta_text, formulation, structure, attacker, route, margin, out, quiet, 
         raise ConfigError("--margin", f"must be > 0, got {margin}")
     cfg = O.load_config(config_path, **flags)
     sweep = betas is not None and (len(betas) > 1 or ":" in beta_text)
-    out_path = Path(out)
     want = ".csv" if sweep else ".json"
-    if out_path.suffix.lower() != want:
-        raise ConfigError("--out", f"must end in {want} for {'a sweep' if sweep else 'one beta'}, got {out}")
-    parent = out_path.resolve().parent
-    if not parent.is_dir():
-        raise ConfigError("--out", f"folder {parent} does not exist")
-    if out_path.is_dir():
-        raise ConfigError("--out", f"{out_path} is a directory")
+    if not str(out).lower().endswith(want):
+        raise ConfigError("--out", f"must end in {want} for {'a sweep' if sweep else 'one beta'}, got {O._clip(str(out))}")
+    out_path = O.check_out_file(out, want, "--out", ours=_ours_csv if sweep else _ours_json)
     base = cfg.problem
     route = tp.resolve_route(base.robots, structure=structure, formulation=formulation, attacker=attacker, route=route)
     problems = [base] if betas is None else [base.replace(attack=replace(base.attack, probability=b)) for b in betas]
     kw = {"formulation": formulation, "structure": structure, "attacker": attacker, "route": route,
           "margin": tp.MARGIN if margin is None else margin}
 
-    results = [(p, tp.synthesise_problem(p, **kw)) for p in problems]
+    if len(problems) > 1 and not quiet:
+        from tqdm import tqdm
+
+        points = tqdm(problems, desc=f"lmi M={base.robots}", unit="beta", dynamic_ncols=True, file=click.get_text_stream("stderr"))
+    else:
+        points = problems
+    results = [(p, tp.synthesise_problem(p, **kw)) for p in points]
     if sweep:
         buf = io.StringIO()
         w = csv.writer(buf, lineterminator="\n")
@@ -121,7 +124,7 @@ def lmi(beta_text, formulation, structure, attacker, route, margin, out, quiet, 
     if structure == "full" and s.P_global is not None:
         doc["P_global"] = s.P_global
         doc["K_s_global"] = s.K_s_global
-    atomic_write_text(out_path, json.dumps(strict(doc), indent=2, sort_keys=True, allow_nan=False) + "\n")
+    atomic_write_text(out_path, dumps(doc) + "\n")
     if not quiet:
         r, c = s.residuals, s.checks
         click.echo(f"lmi: task {p.task.kind}, M = {p.robots}, preset {p.costs.preset} (R_s = {tp._fmt(p.costs.R_s)}, "
@@ -139,6 +142,26 @@ def lmi(beta_text, formulation, structure, attacker, route, margin, out, quiet, 
                        f"{_num(c.get('mc_decay_rate'))} [{_num(c.get('mc_decay_low'))}, {_num(c.get('mc_decay_high'))}]"
                        f"   closed loop {_num(c.get('closed_loop_rate'))} per step (ok: {c.get('closed_loop_ok')})")
         click.echo(f"-> {out_path}")
+
+
+def _ours_json(path) -> bool:
+    """An existing .json that ``workbench lmi`` wrote (strict JSON with ``command = "lmi"``)."""
+    from workbench.io import read_json
+
+    try:
+        doc = read_json(path)
+    except (OSError, ValueError):
+        return False
+    return isinstance(doc, dict) and doc.get("command") == "lmi"
+
+
+def _ours_csv(path) -> bool:
+    """An existing .csv whose header is :data:`CSV_COLUMNS` (an lmi sweep)."""
+    try:
+        with open(path, encoding="utf-8") as fh:
+            return fh.readline().rstrip("\n") == ",".join(CSV_COLUMNS)
+    except (OSError, UnicodeDecodeError):
+        return False
 
 
 def _row(beta, s) -> list:
@@ -171,22 +194,3 @@ def _short(text: str, n: int = 70) -> str:
 def _betas(beta) -> str:
     b = np.unique(beta)
     return f"{b[0]:.3g}" if b.size == 1 else "[" + ", ".join(f"{x:.3g}" for x in beta) + "]"
-
-
-def strict(obj):
-    """A copy of ``obj`` that strict JSON accepts: numpy arrays and scalars to Python, numpy
-    booleans to bool, NaN and +-inf to None (``json.dumps(..., allow_nan=False)`` then cannot fail)."""
-    if isinstance(obj, dict):
-        return {str(k): strict(v) for k, v in obj.items()}
-    if isinstance(obj, np.ndarray):
-        return strict(obj.tolist())
-    if isinstance(obj, (list, tuple)):
-        return [strict(v) for v in obj]
-    if isinstance(obj, (bool, np.bool_)):
-        return bool(obj)
-    if isinstance(obj, (np.integer,)):
-        return int(obj)
-    if isinstance(obj, (float, np.floating)):
-        v = float(obj)
-        return v if math.isfinite(v) else None
-    return obj

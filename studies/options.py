@@ -1,41 +1,171 @@
 """Command-line options shared by the subcommands, and their translation into the
 configuration layout of :mod:`workbench.config` (flags override the file; the file overrides
-the dataclass defaults)."""
+the dataclass defaults).
+
+Input enters here once, before anything runs or is written:
+
+* **Names** (``--task``, ``--preset``, ``--attack``, lmi's ``--formulation`` ...) are
+  :class:`NameChoice` values: a misspelt name is one line with the allowed names and the closest
+  one (``workbench.validation.choice_error``).  The CLI gives every ``click.Choice`` of every
+  command the same treatment (:func:`upgrade_choices`).
+* **Lists and ranges** (:func:`parse_values`, :func:`parse_names`) have at most
+  :data:`MAX_LIST_VALUES` values; a value given twice is refused (floats equal to within
+  :data:`EQUAL_TOL` are the same value, and ``-0`` is ``0``), as ``--controllers lqr,lqr`` is.
+* **Input files** (``--config``, ``--policy``, ``--attack-policy``) are :class:`InputFile`
+  values: an existing regular file, readable, of bounded size, whose name the file system can
+  take (no symlink loop, no over-long name, no file where a folder should be).
+* **Output paths** go through :func:`check_out_writable` / :func:`prepare_out_dir` (folders)
+  and :func:`check_out_file` (files), see :data:`OUT_MARKERS` for when an existing folder is
+  the command's own.
+"""
 
 from __future__ import annotations
 
 import math
+import os
+import stat as _stat
 from pathlib import Path
 
 import click
 
 from workbench import config as wb_config
+from workbench import validation as V
 from workbench.attacks import MODELS as ATTACK_MODELS
 from workbench.errors import ConfigError
+from workbench.problem import MAX_ROBOTS
 from workbench.reference import KINDS as REFERENCE_KINDS
 from workbench.tasks import KINDS as TASK_KINDS
 
+#: Most values one list or range option (``--beta``, ``--robots``, ``--attack-bound`` ...) takes.
+MAX_LIST_VALUES = 1000
+#: Most beta (or robots) points one ``workbench lmi`` sweep solves (each is an SDP plus checks).
+MAX_LMI_POINTS = 201
+#: Most seeds per cell of a sweep (``--seeds``).
+MAX_SEEDS = 10_000
+#: Most cells of one sweep (controllers x robots x beta x bounds x seeds x attacks).
+MAX_CELLS = 100_000
+#: Values of a float list closer than this are the same value (a duplicate).
+EQUAL_TOL = 1e-9
+#: Largest TOML configuration file read (bytes).
+MAX_CONFIG_BYTES = 16 * 2**20
+#: Folders an output folder may never be: the file system root, its top-level folders and the
+#: home folder (checked on the resolved path; ``--force`` does not override it).
+SYSTEM_DIRS = ("/", "/bin", "/boot", "/dev", "/etc", "/home", "/lib", "/lib32", "/lib64", "/media", "/mnt", "/opt",
+               "/proc", "/root", "/run", "/sbin", "/srv", "/sys", "/tmp", "/usr", "/var")
+#: System trees nothing is ever written under.
+SYSTEM_TREES = ("/bin", "/boot", "/dev", "/etc", "/lib", "/lib32", "/lib64", "/proc", "/sbin", "/sys", "/usr")
+#: When an existing, non-empty output folder is the command's own: it holds this file and the
+#: file's ``command`` is the command (written by an earlier run of the same command, which the
+#: new run replaces).  Any other non-empty folder is refused unless ``--force`` is given.
+#: ``sweep`` and ``study`` keep their own rules (``sweep.json`` fingerprint, ``--resume``).
+OUT_MARKERS = {"run": ("manifest.json", "run"), "bench": ("bench.json", "workbench bench")}
+#: Key of click's ``ctx.meta`` under which ``--force`` is remembered.
+FORCE_KEY = "workbench.force"
+
+
+# ---------------------------------------------------------------------------- parameter types
+class NameChoice(click.Choice):
+    """``click.Choice`` whose error is one line with a did-you-mean: ``--task: must be one of
+    formation, affine, containment; got 'formaton' (did you mean 'formation'?)``."""
+
+    def convert(self, value, param, ctx):
+        if isinstance(value, str) and value in self.choices:
+            return value
+        if not self.case_sensitive and isinstance(value, str):
+            for c in self.choices:
+                if c.lower() == value.lower():
+                    return c
+        raise V.choice_error(_flag(param), value, list(self.choices))
+
+
+def _flag(param, default: str = "value") -> str:
+    if param is None:
+        return default
+    if isinstance(param, click.Argument):
+        return (param.name or default).upper()
+    longs = [o for o in param.opts if o.startswith("--")]
+    return (longs or param.opts or [default])[0]
+
+
+class SafePath(click.Path):
+    """``click.Path`` that first refuses what the file system cannot take (NUL, over-long names,
+    symlink loops, a file where a folder should be), one line naming the option."""
+
+    def convert(self, value, param, ctx):
+        text = V.path_text(_flag(param), value)
+        V.stat_path(_flag(param), text)
+        return super().convert(text, param, ctx)
+
+
+def upgrade_params(command: click.Command) -> click.Command:
+    """Give every plain ``click.Choice`` of ``command`` (and its subcommands) the one-line error
+    with a did-you-mean of :class:`NameChoice`, and every ``click.Path`` the checks of
+    :class:`SafePath`, so that commands inherit them without importing this module."""
+    for p in command.params:
+        if type(p.type) is click.Choice:
+            p.type = NameChoice(list(p.type.choices), case_sensitive=p.type.case_sensitive)
+        elif type(p.type) is click.Path:
+            t = p.type
+            p.type = SafePath(exists=t.exists, file_okay=t.file_okay, dir_okay=t.dir_okay, writable=t.writable,
+                              readable=t.readable, resolve_path=t.resolve_path, allow_dash=t.allow_dash,
+                              path_type=t.type, executable=getattr(t, "executable", False))
+    for sub in getattr(command, "commands", {}).values():
+        upgrade_params(sub)
+    return command
+
+
+upgrade_choices = upgrade_params
+
+
+class InputFile(click.ParamType):
+    """An input file option: checked by :func:`workbench.validation.input_file` (exists, a
+    regular file, readable, at most ``max_bytes``); the value stays the text given."""
+
+    name = "file"
+
+    def __init__(self, max_bytes: int | None = None):
+        self.max_bytes = max_bytes
+
+    def convert(self, value, param, ctx):
+        return V.input_file(_flag(param), value, max_bytes=self.max_bytes)
+
+
+def _remember_force(ctx, param, value):
+    if value:
+        ctx.meta[FORCE_KEY] = True
+    return value
+
+
+def force_option(func):
+    """``--force``: write into an existing non-empty folder (or over a file) that the command
+    did not make.  Files of the same names are replaced; other files are kept."""
+    return click.option("--force", is_flag=True, expose_value=False, callback=_remember_force,
+                        help="Write into a non-empty output folder (or over an output file) this command did not "
+                             "make; files of the same names are replaced, others kept.")(func)
+
 
 def problem_options(func):
-    """--config, --task, --robots, --beta, --preset, --reference, --duration, --attack, --attack-policy, --seed."""
+    """--config, --task, --robots, --beta, --preset, --reference, --duration, --attack, --attack-policy, --seed, --force."""
+    from workbench.policy import MAX_POLICY_BYTES
+
     opts = [
-        click.option("--config", "config_path", type=click.Path(dir_okay=False), default=None,
+        click.option("--config", "config_path", type=InputFile(MAX_CONFIG_BYTES), default=None,
                      help="TOML configuration file; the flags below override it."),
-        click.option("--task", type=click.Choice(TASK_KINDS), default=None, help="Cooperative task (default: formation)."),
+        click.option("--task", type=NameChoice(TASK_KINDS), default=None, help="Cooperative task (default: formation)."),
         click.option("--robots", type=int, default=None, help="Team size M (default 2; fixed by affine and containment)."),
         click.option("--beta", type=float, default=None, help="Attack probability beta in [0, 1] for every robot."),
-        click.option("--preset", type=click.Choice(["paper", "consistent"]), default=None,
+        click.option("--preset", type=NameChoice(["paper", "consistent"]), default=None,
                      help="Cost weights: the paper's (R_s=0.5I, R_a=0.1I) or consistent (R_s=0.1I, R_a=0.5I)."),
-        click.option("--reference", type=click.Choice(REFERENCE_KINDS), default=None, help="Reference trajectory (default: line)."),
+        click.option("--reference", type=NameChoice(REFERENCE_KINDS), default=None, help="Reference trajectory (default: line)."),
         click.option("--duration", type=float, default=None, help="Simulated time t_sim [s] (default 20)."),
-        click.option("--attack", type=click.Choice(ATTACK_MODELS), default=None, help="Attack model (default: none)."),
-        click.option("--attack-policy", type=click.Path(dir_okay=False), default=None,
+        click.option("--attack", type=NameChoice(ATTACK_MODELS), default=None, help="Attack model (default: none)."),
+        click.option("--attack-policy", type=InputFile(MAX_POLICY_BYTES), default=None,
                      help="Policy .npz whose attacker the 'learned' attack replays."),
         click.option("--seed", type=int, default=None, help="Seed of the run's numpy Generator (default 0)."),
     ]
     for opt in reversed(opts):
         func = opt(func)
-    return func
+    return force_option(func)
 
 
 def overrides(task=None, robots=None, beta=None, preset=None, reference=None, duration=None, attack=None,
@@ -68,66 +198,212 @@ def overrides(task=None, robots=None, beta=None, preset=None, reference=None, du
 
 
 def load_config(config_path=None, **flags) -> wb_config.RunConfig:
-    return wb_config.load(config_path, overrides(**flags))
+    """The run configuration of ``--config`` and the flags, with every policy file it names
+    checked against its use (:func:`check_policies`)."""
+    cfg = wb_config.load(config_path, overrides(**flags))
+    check_policies(cfg, attack_field="--attack-policy" if flags.get("attack_policy") is not None else "attack.policy")
+    return cfg
 
 
-def prepare_out_dir(out) -> Path:
-    """Create ``--out`` (after all validation), or raise a ConfigError naming it."""
-    path = Path(out)
-    if path.exists() and not path.is_dir():
-        raise ConfigError("--out", f"{path} exists and is not a directory")
+def check_policies(cfg: wb_config.RunConfig, *, attack_field: str = "attack.policy", echo: bool = True) -> list[str]:
+    """Check every policy file ``cfg`` names (the learned attack's, and each
+    ``[controller.NAME] policy``) with :func:`workbench.policy.check_policy_file`; print its
+    notes to stderr (``echo``) and return them."""
+    from workbench.policy import check_policy_file
+
+    notes = []
+    p = cfg.problem
+    if p.attack.model == "learned" and p.attack.policy is not None:
+        notes += check_policy_file(p.attack.policy, p, "attacker", attack_field)[1]
+    for name, opts in cfg.controller_options.items():
+        path = opts.get("policy")
+        if isinstance(path, str) and not path.startswith("@"):
+            notes += check_policy_file(path, p, "learner", f"controller.{name}.policy", controller=name)[1]
+    if echo:
+        for note in notes:
+            click.echo(f"note: {note}", err=True)
+    return notes
+
+
+# ---------------------------------------------------------------------------- output paths
+def _context():
+    ctx = click.get_current_context(silent=True)
+    return ctx
+
+
+def _command_name(command):
+    if command is not None:
+        return command
+    ctx = _context()
+    return None if ctx is None else ctx.info_name
+
+
+def _forced(force):
+    if force is not None:
+        return bool(force)
+    ctx = _context()
+    while ctx is not None:
+        if ctx.meta.get(FORCE_KEY):
+            return True
+        ctx = ctx.parent
+    return False
+
+
+def _real(text: str) -> str:
+    try:
+        return os.path.realpath(text)
+    except (OSError, RuntimeError, ValueError):
+        return os.path.abspath(text)
+
+
+def _system(real: str, *, folder: bool) -> bool:
+    home = os.path.realpath(os.path.expanduser("~"))
+    if folder and (real in SYSTEM_DIRS or real == home):
+        return True
+    return any(real == t or real.startswith(t + "/") for t in SYSTEM_TREES)
+
+
+def _nearest_existing(field: str, text: str):
+    """(path, stat) of ``text`` or of its nearest existing ancestor, each step checked."""
+    path = os.path.abspath(text)
+    while True:
+        info = V.stat_path(field, path)
+        if info is not None:
+            return path, info
+        parent = os.path.dirname(path)
+        if parent == path:
+            raise ConfigError(field, f"no existing folder above {text}")
+        path = parent
+
+
+def _is_ours(folder: Path, command: str) -> bool:
+    marker = OUT_MARKERS.get(command)
+    if marker is None:
+        return False
+    name, expected = marker
+    try:
+        from workbench.io import read_json
+
+        doc = read_json(folder / name)
+    except (OSError, ValueError):
+        return False
+    return isinstance(doc, dict) and isinstance(doc.get("command"), str) and doc["command"].startswith(expected)
+
+
+def check_out_dir(out, field: str = "--out", *, command: str | None = None, force: bool | None = None) -> Path:
+    """Raise a ConfigError naming ``field`` unless ``out`` can be used as the output folder,
+    without creating anything.
+
+    Refused: a path the file system cannot take (too long, NUL, symlink loop, a file where a
+    folder should be, no permission); an existing file; the root, a top-level or home folder,
+    or anything under a system tree (:data:`SYSTEM_DIRS`, :data:`SYSTEM_TREES`; even with
+    ``--force``); a non-empty folder that is not the command's own (:data:`OUT_MARKERS`)
+    unless ``--force``.  ``command`` and ``force`` default to the running click command and its
+    ``--force`` flag; with neither (the Python API, sweep and study) the last rule is not applied.
+    """
+    text = V.path_text(field, out)
+    where, info = _nearest_existing(field, text)
+    target = os.path.abspath(text)
+    real = _real(target)
+    if _system(real, folder=True):
+        raise ConfigError(field, f"{text} is a system folder ({real}); give a folder of its own, e.g. results/NAME")
+    if where == target:
+        if not _stat.S_ISDIR(info.st_mode):
+            raise ConfigError(field, f"{text} exists and is not a directory")
+        if not os.access(target, os.W_OK | os.X_OK):
+            raise ConfigError(field, f"cannot write to {text}: permission denied")
+        cmd = _command_name(command)
+        if cmd in OUT_MARKERS and not _forced(force):
+            try:
+                entries = [e for e in os.listdir(target)]
+            except OSError as exc:
+                raise ConfigError(field, f"cannot list {text}: {V._os_reason(exc)}") from None
+            if entries and not _is_ours(Path(target), cmd):
+                raise ConfigError(field, f"{text} is not empty and was not made by `workbench {cmd}` (no "
+                                         f"{OUT_MARKERS[cmd][0]} of it); choose a new or empty folder, or pass --force")
+    else:
+        if not _stat.S_ISDIR(info.st_mode):
+            raise ConfigError(field, f"{where} is not a directory")
+        if not os.access(where, os.W_OK | os.X_OK):
+            raise ConfigError(field, f"cannot write to {where}: permission denied")
+    return Path(text)
+
+
+def check_out_writable(out, field: str = "--out", *, command: str | None = None, force: bool | None = None) -> None:
+    """Raise unless ``--out`` could be created or written, without creating anything
+    (:func:`check_out_dir`)."""
+    check_out_dir(out, field, command=command, force=force)
+
+
+def prepare_out_dir(out, field: str = "--out", *, command: str | None = None, force: bool | None = None) -> Path:
+    """Check ``--out`` (:func:`check_out_dir`) and create it (after all validation), or raise a
+    ConfigError naming it."""
+    path = check_out_dir(out, field, command=command, force=force)
     try:
         path.mkdir(parents=True, exist_ok=True)
         probe = path / ".write-test"
         probe.write_bytes(b"")
         probe.unlink()
     except OSError as exc:
-        raise ConfigError("--out", f"cannot write to {path}: {exc.strerror}") from None
+        raise ConfigError(field, f"cannot write to {path}: {V._os_reason(exc)}") from None
     return path
 
 
-def check_out_writable(out) -> None:
-    """Raise unless ``--out`` could be created, without creating anything."""
-    path = Path(out).resolve()
-    parent = path
-    while not parent.exists():
-        parent = parent.parent
-    if parent != path and not parent.is_dir():
-        raise ConfigError("--out", f"{parent} is not a directory")
-    if path.exists() and not path.is_dir():
-        raise ConfigError("--out", f"{path} exists and is not a directory")
-    import os
+def _npz_is_policy(path: Path) -> bool:
+    import zipfile
 
-    if not os.access(parent, os.W_OK | os.X_OK):
-        raise ConfigError("--out", f"cannot write to {parent}")
+    try:
+        with zipfile.ZipFile(path) as zf:
+            return "format.npy" in zf.namelist()
+    except (OSError, zipfile.BadZipFile, ValueError):
+        return False
 
 
-def check_out_file(out, suffix: str = ".npz", field: str = "--out") -> Path:
-    """The output file ``out`` of a command that writes one file (a policy), checked without
-    creating anything: not a directory, its folder exists and is writable, and its name ends in
-    ``suffix``.  Raises a ConfigError naming ``field``."""
-    import os
-
-    path = Path(out)
-    if path.exists() and path.is_dir():
-        raise ConfigError(field, f"{path} is a directory; give a file name such as policy{suffix}")
-    parent = path.resolve().parent
-    if not parent.is_dir():
-        raise ConfigError(field, f"folder {parent} does not exist")
-    if not os.access(parent, os.W_OK | os.X_OK):
-        raise ConfigError(field, f"cannot write to {parent}")
-    if path.suffix != suffix:
+def check_out_file(out, suffix: str = ".npz", field: str = "--out", *, ours=None, force: bool | None = None) -> Path:
+    """The output file ``out`` of a command that writes one file (a policy, an LMI result),
+    checked without creating anything: a name the file system takes, not a directory or
+    device, its folder exists, is writable and is not a system folder, and its name ends in
+    ``suffix``.  An existing file is replaced only when ``ours(path)`` says the command wrote it
+    (default for ``.npz``: a policy archive) or ``--force`` is given.  Raises a ConfigError
+    naming ``field``."""
+    text = V.path_text(field, out)
+    path = Path(text)
+    if path.suffix.lower() != suffix.lower() and not path.name.lower().endswith(suffix.lower()):
         raise ConfigError(field, f"must end in {suffix}, got {path.name!r}")
+    info = V.stat_path(field, text)
+    parent_text = os.path.dirname(os.path.abspath(text))
+    parent_info = V.stat_path(field, parent_text)
+    if info is not None and _stat.S_ISDIR(info.st_mode):
+        raise ConfigError(field, f"{path} is a directory; give a file name such as policy{suffix}")
+    if parent_info is None:
+        raise ConfigError(field, f"folder {parent_text} does not exist")
+    if not _stat.S_ISDIR(parent_info.st_mode):
+        raise ConfigError(field, f"{parent_text} is not a directory")
+    if _system(_real(parent_text), folder=False) or _real(parent_text) == "/":
+        raise ConfigError(field, f"{parent_text} is a system folder; write the file somewhere of its own")
+    if not os.access(parent_text, os.W_OK | os.X_OK):
+        raise ConfigError(field, f"cannot write to {parent_text}: permission denied")
+    if info is not None:
+        if not _stat.S_ISREG(info.st_mode):
+            raise ConfigError(field, f"{path} exists and is not a regular file")
+        judge = ours if ours is not None else (_npz_is_policy if suffix == ".npz" else (lambda p: False))
+        if not _forced(force) and not judge(path):
+            raise ConfigError(field, f"{path} exists and was not written by this command; choose another name or "
+                                     f"pass --force")
     return path
 
 
-def parse_values(text, field: str, *, integer: bool = False) -> tuple:
+# ---------------------------------------------------------------------------- lists and ranges
+def parse_values(text, field: str, *, integer: bool = False, max_values: int = MAX_LIST_VALUES,
+                 unique: bool = True) -> tuple:
     """Parse ``start:stop:step`` (stop included) or a comma list into a tuple of numbers.
 
     The range is computed as ``start + k step`` for ``k = 0 .. floor((stop - start)/step + 1e-9)``
     and rounded to 12 significant digits, so ``0:1:0.1`` gives exactly the eleven values
-    0, 0.1, ..., 1 despite binary rounding.  A zero or negative step, a stop below the start and
-    malformed numbers raise :class:`ConfigError` naming ``field``.
+    0, 0.1, ..., 1 despite binary rounding.  ``-0`` is 0.  A zero or negative step, a stop below
+    the start, malformed or non-finite numbers, more than ``max_values`` values (counted before
+    any is made; :data:`MAX_LIST_VALUES` by default) and, with ``unique``, a value given twice
+    (floats within :data:`EQUAL_TOL`) raise :class:`ConfigError` naming ``field``.
 
     Examples
     --------
@@ -139,28 +415,102 @@ def parse_values(text, field: str, *, integer: bool = False) -> tuple:
     conv = int if integer else float
     kind = "integers" if integer else "numbers"
     s = str(text).strip()
+    shown = _clip(s)
     if not s:
         raise ConfigError(field, f"empty; give a comma list of {kind} or start:stop:step")
+    if len(s) > 100_000:
+        raise ConfigError(field, f"is {len(s)} characters long; give at most {max_values} values")
     try:
         if ":" in s:
             parts = s.split(":")
             if len(parts) != 3:
-                raise ConfigError(field, f"a range is start:stop:step, got {s!r}")
+                raise ConfigError(field, f"a range is start:stop:step, got {shown}")
             start, stop, step = (conv(p) for p in parts)
+            if not all(math.isfinite(v) for v in (start, stop, step)):
+                raise ConfigError(field, f"values must be finite, got {shown}")
             if not step > 0:
-                raise ConfigError(field, f"step must be > 0 in {s!r}")
+                raise ConfigError(field, f"step must be > 0 in {shown}")
             if stop < start:
-                raise ConfigError(field, f"stop must be >= start in {s!r}")
-            count = int(math.floor((stop - start) / step + 1e-9)) + 1
+                raise ConfigError(field, f"stop must be >= start in {shown}")
+            span = (stop - start) / step
+            if not math.isfinite(span) or span + 1 > max_values:
+                raise ConfigError(field, f"{shown} has {'too many' if not math.isfinite(span) else int(span + 1 + 1e-9)} "
+                                         f"values; at most {max_values} are allowed")
+            count = int(math.floor(span + 1e-9)) + 1
             values = [start + k * step for k in range(count)]
             if not integer:
-                values = [float(f"{v:.12g}") + 0.0 for v in values]
+                values = [float(f"{v:.12g}") for v in values]
         else:
-            values = [conv(p) for p in s.split(",")]
+            items = s.split(",")
+            if len(items) > max_values:
+                raise ConfigError(field, f"has {len(items)} values; at most {max_values} are allowed")
+            values = [conv(p) for p in items]
     except ValueError as exc:
         if isinstance(exc, ConfigError):
             raise
-        raise ConfigError(field, f"cannot read {s!r}; give a comma list of {kind} or start:stop:step") from None
+        raise ConfigError(field, f"cannot read {shown}; give a comma list of {kind} or start:stop:step") from None
+    except OverflowError:
+        raise ConfigError(field, f"values must be finite, got {shown}") from None
     if not all(math.isfinite(v) for v in values):
-        raise ConfigError(field, f"values must be finite, got {s!r}")
+        raise ConfigError(field, f"values must be finite, got {shown}")
+    if not integer:
+        values = [v + 0.0 for v in values]  # -0.0 + 0.0 is 0.0
+    if unique:
+        check_unique(values, field)
     return tuple(values)
+
+
+def _clip(text: str, n: int = 60) -> str:
+    """``repr`` of ``text``, shortened to about ``n`` characters for a one-line message."""
+    r = repr(text)
+    return r if len(r) <= n else r[: n - 5] + "...'"
+
+
+def check_unique(values, field: str, tol: float = EQUAL_TOL) -> None:
+    """Raise a ConfigError naming ``field`` if two of ``values`` are equal (numbers: to within
+    ``tol``); a value given twice would run the same cell twice."""
+    order = sorted(range(len(values)), key=lambda i: values[i])
+    for a, b in zip(order, order[1:]):
+        x, y = values[a], values[b]
+        same = x == y if isinstance(x, str) else abs(float(x) - float(y)) <= tol
+        if same:
+            shown = (_clip(repr(x)) if isinstance(x, str) else f"{x:.12g}") + ("" if x == y else f" and {y:.12g}")
+            raise ConfigError(field, f"{shown} given twice (values equal to within {tol:g} are the same); "
+                                     f"give each value once")
+
+
+def parse_names(text, field: str, allowed=None, *, max_values: int = MAX_LIST_VALUES) -> tuple:
+    """A comma list of names: each in ``allowed`` (if given; a misspelt name gets a
+    did-you-mean), none empty, none given twice."""
+    s = str(text).strip()
+    if not s:
+        raise ConfigError(field, "empty; give a comma list of names")
+    items = [p.strip() for p in s.split(",")]
+    if len(items) > max_values:
+        raise ConfigError(field, f"has {len(items)} names; at most {max_values} are allowed")
+    if any(not p for p in items):
+        raise ConfigError(field, f"has an empty name in {_clip(s)}")
+    if allowed is not None:
+        for p in items:
+            if p not in allowed:
+                raise V.choice_error(field, p, list(allowed))
+    check_unique(items, field)
+    return tuple(items)
+
+
+def check_seeds(seeds, field: str = "--seeds") -> int:
+    """An integer number of seeds in [1, :data:`MAX_SEEDS`]."""
+    return V.integer(field, seeds, low=1, high=MAX_SEEDS)
+
+
+def check_cell_count(axes: dict, field: str | None = None) -> int:
+    """The product of the axis lengths ``{option: count}``; a ConfigError naming ``field``
+    (default: the longest axis) when it exceeds :data:`MAX_CELLS`."""
+    total = 1
+    for n in axes.values():
+        total *= max(int(n), 0)
+    if total > MAX_CELLS:
+        name = field or max(axes, key=lambda k: axes[k])
+        shape = " x ".join(f"{n} ({k})" for k, n in axes.items())
+        raise ConfigError(name, f"the grid has {total} cells ({shape}); at most MAX_CELLS = {MAX_CELLS} are allowed")
+    return total

@@ -9,6 +9,7 @@ after the command.
 from __future__ import annotations
 
 import hashlib
+import math
 import os
 import stat
 import subprocess
@@ -27,11 +28,21 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def tree_digest(folder: Path) -> dict:
-    """{relative path: sha256 (or '<dir>')} of everything under ``folder``."""
+    """{relative path: sha256, '<dir>', '-> target' (symlinks) or '<special>'} of everything under
+    ``folder``."""
     if not folder.exists():
         return {}
-    return {str(p.relative_to(folder)): ("<dir>" if p.is_dir() else hashlib.sha256(p.read_bytes()).hexdigest())
-            for p in sorted(folder.rglob("*"))}
+    out = {}
+    for p in sorted(folder.rglob("*")):
+        if p.is_symlink():
+            out[str(p.relative_to(folder))] = f"-> {os.readlink(p)}"
+        elif p.is_dir():
+            out[str(p.relative_to(folder))] = "<dir>"
+        elif p.is_file():
+            out[str(p.relative_to(folder))] = hashlib.sha256(p.read_bytes()).hexdigest()
+        else:
+            out[str(p.relative_to(folder))] = "<special>"
+    return out
 
 
 def cli(args, capsys) -> tuple[int, str]:
@@ -113,3 +124,250 @@ def test_run_size_bound_is_the_recorded_arrays():
     Problem(robots=10, timing=Timing(duration=fits))
     with pytest.raises(ConfigError, match="timing.duration"):
         Problem(robots=10, timing=Timing(duration=2.2 * fits))
+
+
+# ---------------------------------------------------------------------------- helpers (round 2)
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from robust_helpers import hostile_policies  # noqa: E402
+
+
+def good_policy(robots=2, n=8, controller="dslc", role="learner", attacker=True):
+    from workbench.policy import PolicyData
+
+    rng = np.random.default_rng(3)
+    wa = rng.normal(0, 0.1, (robots, n, 2)) if attacker else np.zeros((robots, n, 2))
+    return PolicyData(controller, "formation", np.full(robots, 0.5), n, "quadratic", "tanh", "tanh",
+                      np.zeros((robots, n * (n + 1) // 2)), np.zeros((robots, n, 2)), wa, {}, role)
+
+
+def refused_everywhere(cases, tmp_path, capsys):
+    """Run every (argv, field) of ``cases`` through assert_refused; the whole tree is compared."""
+    for argv, field in cases:
+        assert_refused(argv, field, tmp_path, capsys)
+
+
+# ---------------------------------------------------------------------------- class 1: paths
+def _path_cases(tmp_path: Path, bad: str) -> list:
+    """Every path option of every command given ``bad``, with the field it must name."""
+    cfg = tmp_path / "ok.toml"
+    pol = tmp_path / "ok.npz"
+    return [
+        (["run", "--duration", "0.5", "--out", bad], "--out"),
+        (["run", "--duration", "0.5", "--config", bad, "--out", str(tmp_path / "o")], "--config"),
+        (["run", "--duration", "0.5", "--attack", "learned", "--attack-policy", bad, "--out", str(tmp_path / "o")],
+         "--attack-policy"),
+        (["run", "--controller", "dslc", "--policy", bad, "--duration", "0.5", "--out", str(tmp_path / "o")], "policy"),
+        (["sweep", "--duration", "0.5", "--workers", "1", "--out", bad], "--out"),
+        (["lmi", "--beta", "0.1", "--out", bad + ".json"], "--out"),
+        (["lmi", "--beta", "0.1", "--config", bad, "--out", str(tmp_path / "P.json")], "--config"),
+        (["train", "--duration", "0.5", "--out", bad + ".npz"], "--out"),
+        (["train-attacker", "--against", "lqr", "--beta", "1", "--out", bad + ".npz"], "--out"),
+        (["train-attacker", "--against", "dslc", "--beta", "1", "--policy", bad, "--out", str(pol)], "--policy"),
+        (["bench", "--robots", "2", "--repeats", "1", "--out", bad], "--out"),
+    ] if cfg else []
+
+
+@pytest.mark.parametrize("kind", ["too-long", "loop", "under-a-file", "nul"])
+def test_every_path_option_refuses_unusable_paths(kind, tmp_path, capsys):
+    (tmp_path / "loop").symlink_to(tmp_path / "loop")
+    (tmp_path / "afile").write_text("x\n")
+    bad = {"too-long": str(tmp_path / ("n" * 300)), "loop": str(tmp_path / "loop" / "x"),
+           "under-a-file": str(tmp_path / "afile" / "x"), "nul": str(tmp_path / "a\x00b")}[kind]
+    refused_everywhere(_path_cases(tmp_path, bad), tmp_path, capsys)
+
+
+def test_input_files_must_be_regular_files(tmp_path, capsys):
+    os.mkfifo(tmp_path / "fifo")       # reading it would block for ever
+    (tmp_path / "adir").mkdir()
+    for bad in (str(tmp_path / "fifo"), "/dev/zero", str(tmp_path / "adir"), str(tmp_path / "missing.toml")):
+        assert_refused(["run", "--config", bad, "--out", str(tmp_path / "o")], "--config", tmp_path, capsys)
+        assert_refused(["run", "--attack", "learned", "--attack-policy", bad, "--out", str(tmp_path / "o")],
+                       "--attack-policy", tmp_path, capsys)
+
+
+def test_system_folders_are_refused_even_with_force(tmp_path, capsys):
+    from studies.options import check_out_dir
+
+    before = sorted(os.listdir("/"))
+    for root in ("/", "/usr", "/tmp", os.path.expanduser("~")):
+        code, err = cli(["run", "--duration", "0.5", "--quiet", "--no-plot", "--force", "--out", root], capsys)
+        assert code == 2 and len(err.strip().splitlines()) == 1 and "--out" in err and "system folder" in err, err
+    assert sorted(os.listdir("/")) == before
+    with pytest.raises(ConfigError, match="--out: .*system folder"):
+        check_out_dir("/etc/workbench-results")
+    code, err = cli(["train", "--duration", "0.5", "--quiet", "--out", "/usr/policy.npz"], capsys)
+    assert code == 2 and "--out" in err and "system folder" in err
+
+
+def test_foreign_folder_needs_force_and_keeps_its_files(tmp_path, capsys):
+    out = tmp_path / "results"
+    out.mkdir()
+    (out / "thesis.tex").write_text("years of work\n")
+    argv = ["run", "--duration", "0.5", "--quiet", "--no-plot", "--out", str(out)]
+    assert_refused(argv, "--out", tmp_path, capsys)
+    # --force: written beside the foreign file, which is kept byte for byte
+    assert cli(argv + ["--force"], capsys)[0] == 0
+    assert (out / "thesis.tex").read_text() == "years of work\n"
+    assert (out / "manifest.json").exists()
+    # a folder run made is run's own: a second run replaces its files without --force
+    mine = tmp_path / "mine"
+    assert cli(["run", "--duration", "0.5", "--quiet", "--no-plot", "--out", str(mine)], capsys)[0] == 0
+    assert cli(["run", "--duration", "0.5", "--quiet", "--no-plot", "--seed", "3", "--out", str(mine)], capsys)[0] == 0
+    # a sweep folder is not run's
+    sweep = tmp_path / "sweep"
+    sweep.mkdir()
+    (sweep / "manifest.json").write_text('{"command": "sweep"}\n')
+    assert_refused(["run", "--duration", "0.5", "--out", str(sweep)], "--out", tmp_path, capsys)
+    # a file that is not a policy is not overwritten by train unless --force
+    victim = tmp_path / "data.npz"
+    np.savez(victim, x=np.arange(3))
+    assert_refused(["train", "--duration", "0.5", "--quiet", "--out", str(victim)], "--out", tmp_path, capsys)
+    victim_json = tmp_path / "notes.json"
+    victim_json.write_text('{"mine": true}\n')
+    assert_refused(["lmi", "--beta", "0.1", "--quiet", "--out", str(victim_json)], "--out", tmp_path, capsys)
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root ignores permissions")
+def test_permission_denied_is_one_line(tmp_path, capsys):
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    locked.chmod(0o500)
+    try:
+        assert_refused(["run", "--duration", "0.5", "--out", str(locked / "o")], "--out", tmp_path, capsys)
+        assert_refused(["train", "--duration", "0.5", "--out", str(locked / "p.npz")], "--out", tmp_path, capsys)
+    finally:
+        locked.chmod(0o700)
+
+
+# ---------------------------------------------------------------------------- class 3: policy files
+HOSTILE = ["deflate", "huge-shape", "huge-robots", "huge-text", "lying-shape", "object", "complex", "missing-actor",
+           "bad-header", "not-npy", "many-members", "nan-beta", "deep-meta", "meta-list", "neighbourhood-5",
+           "neighbourhood-huge", "truncated", "empty-file"]
+
+
+@pytest.mark.parametrize("kind", HOSTILE)
+def test_hostile_policy_is_refused_on_every_route(kind, tmp_path, capsys):
+    """--policy, --attack-policy (run and sweep), [controller.dslc] policy and [attack] policy
+    all read through the one loader: one line naming the route, nothing written."""
+    path = hostile_policies(tmp_path / "pol", good_policy())[kind]
+    cfg_ctrl = tmp_path / "ctrl.toml"
+    cfg_ctrl.write_text(f"[controller.dslc]\npolicy = '{path}'\nlearn = false\n")
+    cfg_att = tmp_path / "att.toml"
+    cfg_att.write_text(f"[attack]\nmodel = 'learned'\npolicy = '{path}'\nprobability = 1.0\n")
+    out = str(tmp_path / "o")
+    refused_everywhere([
+        (["run", "--controller", "dslc", "--policy", str(path), "--no-learn", "--duration", "0.5", "--out", out], "policy"),
+        (["run", "--attack", "learned", "--attack-policy", str(path), "--duration", "0.5", "--out", out], "--attack-policy"),
+        (["run", "--controller", "dslc", "--config", str(cfg_ctrl), "--duration", "0.5", "--out", out],
+         "controller.dslc.policy"),
+        (["run", "--config", str(cfg_att), "--duration", "0.5", "--out", out], "attack.policy"),
+        (["sweep", "--attack", "learned", "--attack-policy", str(path), "--beta", "1", "--duration", "0.5",
+          "--workers", "1", "--out", out], "--attack-policy"),
+        (["train-attacker", "--against", "dslc", "--policy", str(path), "--beta", "1", "--out",
+          str(tmp_path / "A.npz")], "--policy"),
+    ], tmp_path, capsys)
+
+
+def test_policy_use_is_checked_and_legitimate_transfers_are_noted(tmp_path, capsys):
+    from workbench import Problem
+    from workbench.policy import check_policy_file
+
+    attacker_only = tmp_path / "attacker.npz"
+    good_policy(role="attacker").save(attacker_only)
+    no_attacker = tmp_path / "drhrl.npz"
+    good_policy(controller="drhrl", attacker=False).save(no_attacker)
+    wide = tmp_path / "wide.npz"
+    good_policy(n=12).save(wide)
+    out = str(tmp_path / "o")
+    refused_everywhere([
+        (["run", "--controller", "dslc", "--policy", str(attacker_only), "--duration", "0.5", "--out", out], "policy"),
+        (["run", "--attack", "learned", "--attack-policy", str(no_attacker), "--duration", "0.5", "--out", out],
+         "--attack-policy"),
+        (["run", "--attack", "learned", "--attack-policy", str(wide), "--duration", "0.5", "--out", out],
+         "--attack-policy"),
+    ], tmp_path, capsys)
+    # trained at beta 0.5 on formation, used at beta 0.9 on formation by drhrl: noted, not refused
+    ok = tmp_path / "ok.npz"
+    good_policy().save(ok)
+    data, notes = check_policy_file(ok, Problem(robots=3, attack={"probability": 0.9} and None or Problem().attack),
+                                    "learner", "--policy", controller="drhrl")
+    assert data.trained_robots == 2
+    assert any("beta 0.5" in n for n in notes) and any("deployed by drhrl" in n for n in notes)
+    code, err = cli(["run", "--attack", "learned", "--attack-policy", str(ok), "--beta", "0.9", "--duration", "0.5",
+                     "--quiet", "--no-plot", "--out", out], capsys)
+    assert code == 0
+    assert err.strip().splitlines() == [f"note: --attack-policy: {ok} was trained at beta 0.5, used at beta 0.9"]
+
+
+# ---------------------------------------------------------------------------- class 6: unbounded work
+@pytest.mark.parametrize("args, field", [
+    (["lmi", "--beta", "0:1:1e-9", "--out", "{tmp}/s.csv"], "--beta"),
+    (["lmi", "--robots", "5000", "--beta", "0.1", "--out", "{tmp}/P.json"], "--robots"),
+    (["lmi", "--beta", "0:1e308:1e-308", "--out", "{tmp}/s.csv"], "--beta"),
+    (["sweep", "--beta", "0:1:1e-13", "--out", "{tmp}/o"], "--beta"),
+    (["sweep", "--robots", "1:100000000000000:1", "--out", "{tmp}/o"], "--robots"),
+    (["sweep", "--robots", "2," * 5000 + "3", "--out", "{tmp}/o"], "--robots"),
+    (["sweep", "--attack-bound", "0.001:1000:0.001", "--out", "{tmp}/o"], "--attack-bound"),
+])
+def test_lists_and_ranges_are_bounded_before_any_work(args, field, tmp_path, capsys):
+    assert_refused([a.replace("{tmp}", str(tmp_path)) for a in args], field, tmp_path, capsys)
+
+
+def test_list_bounds_are_the_named_constants():
+    from studies import options as O
+
+    assert len(O.parse_values(f"0:{O.MAX_LIST_VALUES - 1}:1", "--robots", integer=True)) == O.MAX_LIST_VALUES
+    with pytest.raises(ConfigError, match=f"at most {O.MAX_LIST_VALUES}"):
+        O.parse_values(f"0:{O.MAX_LIST_VALUES}:1", "--robots", integer=True)
+    with pytest.raises(ConfigError, match=f"at most MAX_CELLS = {O.MAX_CELLS}"):
+        O.check_cell_count({"--controllers": 10, "--seeds": O.MAX_CELLS // 10 + 1})
+    assert O.check_cell_count({"--controllers": 10, "--seeds": O.MAX_CELLS // 10}) == O.MAX_CELLS
+    with pytest.raises(ConfigError, match="--seeds"):
+        O.check_seeds(O.MAX_SEEDS + 1)
+
+
+# ---------------------------------------------------------------------------- class 7: duplicates
+@pytest.mark.parametrize("args, field", [
+    (["sweep", "--robots", "2,2"], "--robots"),
+    (["sweep", "--beta", "0.5,0.5"], "--beta"),
+    (["sweep", "--beta", "0.1,0.1000000001"], "--beta"),
+    (["sweep", "--beta", "0,-0"], "--beta"),
+    (["sweep", "--attack-bound", "1,1.0"], "--attack-bound"),
+    (["sweep", "--controllers", "lqr,lqr"], "--controllers"),
+    (["lmi", "--beta", "0.2,0.2"], "--beta"),
+])
+def test_a_value_given_twice_is_refused(args, field, tmp_path, capsys):
+    suffix = ["--out", str(tmp_path / ("s.csv" if args[0] == "lmi" else "o"))]
+    assert_refused(args + ["--duration", "0.5"] * (args[0] == "sweep") + suffix, field, tmp_path, capsys)
+
+
+def test_minus_zero_is_zero_and_close_floats_are_one_value():
+    from studies.options import EQUAL_TOL, parse_values
+
+    (zero,) = parse_values("-0", "--beta")
+    assert zero == 0.0 and math.copysign(1.0, zero) == 1.0
+    assert parse_values("0.1,0.1000001", "--beta") == (0.1, 0.1000001)     # 1e-7 apart: two values
+    with pytest.raises(ConfigError):
+        parse_values(f"0.1,{0.1 + EQUAL_TOL / 2}", "--beta")
+
+
+# ---------------------------------------------------------------------------- did-you-mean
+@pytest.mark.parametrize("args, field, hint", [
+    (["run", "--task", "formaton"], "--task", "formation"),
+    (["run", "--preset", "consistant"], "--preset", "consistent"),
+    (["run", "--attack", "linaer"], "--attack", "linear"),
+    (["run", "--reference", "circel"], "--reference", "circle"),
+    (["lmi", "--formulation", "mean-sqare", "--beta", "0.1"], "--formulation", "mean-square"),
+    (["lmi", "--route", "decomposd", "--beta", "0.1"], "--route", "decomposed"),
+    (["sweep", "--task", "containmnt"], "--task", "containment"),
+    (["train-attacker", "--against", "lqr", "--prediction", "fited"], "--prediction", "fitted"),
+    (["study", "scalabilty"], "NAME", "scalability"),
+    (["swep"], "command", "sweep"),
+])
+def test_misspelt_names_get_the_closest_name(args, field, hint, tmp_path, capsys):
+    out = ["--out", str(tmp_path / ("P.json" if args[0] == "lmi" else "o.npz" if args[0] == "train-attacker" else "o"))]
+    before = tree_digest(tmp_path)
+    code, err = cli(args + (out if args[0] not in ("study", "swep") else []), capsys)
+    assert code == 2 and len(err.strip().splitlines()) == 1, err
+    assert field in err and f"did you mean {hint!r}" in err, err
+    assert tree_digest(tmp_path) == before

@@ -185,12 +185,12 @@ def test_bad_config_file_cli_and_api(tmp_path, capsys, monkeypatch, name, text, 
                                   "--out", str(out), "--quiet", "--no-plot"])
     assert_one_line(code, err, field)
     assert not out.exists()
-    # CLI, --out pre-existing with a file: listing and bytes unchanged
+    # CLI, --out pre-existing with a file (--force: a foreign folder is taken): listing and bytes unchanged
     out.mkdir()
     (out / "keep.txt").write_text("results of yesterday\n")
     before = snapshot(out)
     code, err = run_main(capsys, ["run", "--config", str(cfg), "--controller", controller, *short,
-                                  "--out", str(out), "--quiet", "--no-plot"])
+                                  "--out", str(out), "--quiet", "--no-plot", "--force"])
     assert_one_line(code, err, field)
     assert snapshot(out) == before
     assert not (tmp_path / "PWNED").exists()
@@ -441,7 +441,9 @@ def test_run_is_byte_reproducible_and_the_manifest_reruns_it(tmp_path, capsys):
     ma, mb = (pd.read_csv(p / "metrics.csv").drop(columns=["compute_ms_median", "compute_ms_p90"]) for p in (a, b))
     pd.testing.assert_frame_equal(ma, mb)
     # Rerun from the manifest alone: its resolved config (every default filled in) and options.
-    manifest = json.loads((a / "manifest.json").read_text())
+    from workbench.io import NONFINITE, read_json
+
+    manifest = read_json(a / "manifest.json", nonfinite=NONFINITE)   # strict JSON: null where inf was
     rerun_cfg = wb_config.from_dict(manifest["config"])
     assert rerun_cfg == wb_config.load(cfg)
     res = runner.run(rerun_cfg, manifest["controller"], manifest["controller_options"])

@@ -2,6 +2,18 @@
 
 A reader (or a resumed sweep) never sees a half-written file: it sees the old file or the new.
 
+JSON is strict (RFC 8259): :func:`strict_json` is the one sanitiser (numpy arrays, scalars and
+booleans to Python, paths to text, NaN and +-inf to ``null``), :func:`dumps` and
+:func:`atomic_write_json` write through it with ``allow_nan=False``, and :func:`read_json` /
+:func:`loads` reject the ``NaN`` and ``Infinity`` literals that Python's ``json`` would accept.
+Because ``null`` cannot say *which* non-finite number it was, a reader names the fields where
+``null`` stands for one: ``read_json(path, nonfinite={"IAE": math.inf, "ITAE": math.inf})``
+maps a ``null`` under those keys (at any depth) back to the given value (see
+:func:`restore_nonfinite`); ``read_json(path, nonfinite=NONFINITE)`` does it for every such
+field the workbench writes (:data:`NONFINITE`), e.g. to rebuild a run's configuration from its
+manifest.  Files written before this rule by the sweep (a non-finite float as
+``{"$float": "inf"}``) are read back the same way.
+
 ``.npz`` archives are byte-reproducible: ``np.savez`` stamps every zip entry with the current
 time, so :func:`npz_bytes` rewrites the entries with the zip epoch as their timestamp; the same
 arrays give the same bytes (policy files, curve files).
@@ -11,6 +23,7 @@ from __future__ import annotations
 
 import io
 import json
+import math
 import os
 import tempfile
 import zipfile
@@ -63,7 +76,110 @@ def atomic_write_text(path, text: str) -> None:
 
 
 def atomic_write_json(path, obj) -> None:
-    atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True, default=json_default) + "\n")
+    """Write ``obj`` as strict JSON (:func:`dumps`), atomically."""
+    atomic_write_text(path, dumps(obj) + "\n")
+
+
+# ---------------------------------------------------------------------------- strict JSON
+#: Tag of a non-finite float in sweep files written before strict JSON meant null (still read).
+LEGACY_FLOAT_TAG = "$float"
+
+
+def strict_json(obj):
+    """A copy of ``obj`` that strict JSON accepts.
+
+    Mappings -> dicts with string keys, tuples/lists/sets/arrays -> lists, numpy scalars ->
+    ``int``/``float``/``bool``, ``os.PathLike`` -> ``str``, and every non-finite float (NaN,
+    +inf, -inf) -> ``None``.  ``json.dumps(strict_json(x), allow_nan=False)`` cannot fail on a
+    number; anything else it cannot serialise raises ``TypeError`` naming the type.
+
+    Examples
+    --------
+    >>> strict_json({"a": np.float64("inf"), "b": np.array([1, 2]), "c": np.bool_(True)})
+    {'a': None, 'b': [1, 2], 'c': True}
+    """
+    if isinstance(obj, dict):
+        return {str(k) if not isinstance(k, str) else k: strict_json(v) for k, v in obj.items()}
+    if isinstance(obj, (bool, np.bool_)):
+        return bool(obj)
+    if isinstance(obj, (float, np.floating)):
+        v = float(obj)
+        return v if math.isfinite(v) else None
+    if isinstance(obj, (int, np.integer)):
+        return int(obj)
+    if isinstance(obj, np.ndarray):
+        return strict_json(obj.tolist())
+    if isinstance(obj, (list, tuple, set, frozenset)):
+        return [strict_json(v) for v in (sorted(obj) if isinstance(obj, (set, frozenset)) else obj)]
+    if isinstance(obj, os.PathLike):
+        return os.fspath(obj)
+    if isinstance(obj, np.generic):  # np.str_ and friends
+        return obj.item()
+    return obj
+
+
+def dumps(obj, *, indent: int | None = 2) -> str:
+    """Strict JSON text of ``obj`` (through :func:`strict_json`; keys sorted)."""
+    return json.dumps(strict_json(obj), indent=indent, sort_keys=True, allow_nan=False, default=json_default)
+
+
+def _no_constants(name):
+    raise ValueError(f"{name} is not JSON (strict JSON has no NaN or Infinity literals)")
+
+
+#: Fields of the workbench's JSON files whose ``null`` stands for a non-finite number, and that
+#: number: a diverged run's IAE, ITAE and J_c are +inf (:mod:`workbench.metrics`; both the
+#: runs.csv and the metrics.csv spellings), and a ``null`` inside ``reference.segments`` is the
+#: last segment's infinite duration.  Completion and compute times are NaN when undefined, which
+#: a reader may keep as ``None`` or map with ``{"completion_time": math.nan}``.
+NONFINITE = {"IAE": math.inf, "ITAE": math.inf, "Jc": math.inf, "iae": math.inf, "itae": math.inf, "jc": math.inf,
+             "segments": math.inf}
+
+
+def _fill(value, fill):
+    if value is None:
+        return fill
+    if isinstance(value, list):
+        return [_fill(v, fill) for v in value]
+    return value
+
+
+def restore_nonfinite(obj, nonfinite: dict):
+    """``obj`` with ``null`` under the keys of ``nonfinite`` replaced by their values, at any
+    depth, including inside lists held by such a key (``{"IAE": math.inf}``: a null IAE was an
+    infinite one; ``{"segments": math.inf}``: ``[[null, 0, 0]]`` -> ``[[inf, 0, 0]]``); legacy
+    ``{"$float": "inf"}`` tags become floats wherever they are.  :data:`NONFINITE` lists the
+    workbench's own such fields."""
+    if isinstance(obj, dict):
+        if len(obj) == 1 and LEGACY_FLOAT_TAG in obj and obj[LEGACY_FLOAT_TAG] in ("inf", "-inf", "nan"):
+            return float(obj[LEGACY_FLOAT_TAG])
+        out = {}
+        for k, v in obj.items():
+            v = restore_nonfinite(v, nonfinite)
+            out[k] = _fill(v, nonfinite[k]) if k in nonfinite else v
+        return out
+    if isinstance(obj, list):
+        return [restore_nonfinite(v, nonfinite) for v in obj]
+    return obj
+
+
+def loads(text, *, nonfinite: dict | None = None):
+    """Parse strict JSON: ``NaN``, ``Infinity`` and ``-Infinity`` are errors (``ValueError``).
+
+    ``nonfinite`` maps keys whose ``null`` means a non-finite number to that number
+    (:func:`restore_nonfinite`).  Nesting too deep for the parser is a ``ValueError`` too.
+    """
+    try:
+        obj = json.loads(text, parse_constant=_no_constants)
+    except RecursionError:
+        raise ValueError("JSON nested too deeply") from None
+    return restore_nonfinite(obj, nonfinite or {})
+
+
+def read_json(path, *, nonfinite: dict | None = None):
+    """Read the strict JSON file ``path`` (:func:`loads`); raises ``OSError`` or ``ValueError``
+    (``json.JSONDecodeError`` is one) for a missing, unreadable or non-strict file."""
+    return loads(Path(path).read_text(encoding="utf-8"), nonfinite=nonfinite)
 
 
 def npz_bytes(arrays: dict) -> bytes:
@@ -87,11 +203,8 @@ def atomic_savefig(path, fig) -> None:
 
 
 def json_default(obj):
-    """``json.dumps`` fallback for numpy arrays and scalars and paths."""
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, (np.floating, np.integer)):
-        return obj.item()
-    if isinstance(obj, Path):
-        return str(obj)
+    """``json.dumps`` fallback for numpy arrays, scalars and booleans and paths (non-finite
+    numbers become null: prefer :func:`strict_json` on the whole object)."""
+    if isinstance(obj, (np.ndarray, np.generic, os.PathLike)):
+        return strict_json(obj)
     raise TypeError(f"not JSON serialisable: {type(obj).__name__}")

@@ -94,46 +94,175 @@ class PolicyData:
         atomic_savez(path, **arrays)
 
 
+#: Hard cap on the bytes of one policy file and on the declared size of its arrays together.
+MAX_POLICY_BYTES = 1 << 30
+#: Largest number of members of a policy archive (a policy has 13).
+MAX_MEMBERS = 64
+#: Longest text member (format, controller, task, feature kinds, role), in characters.
+MAX_NAME_CHARS = 256
+#: Longest ``meta`` JSON text, in characters.
+MAX_META_CHARS = 1 << 20
+#: Largest team a policy can have been trained on (the problem's own bound).
+from .problem import MAX_ROBOTS as MAX_TRAINED_ROBOTS  # noqa: E402
+
+REQUIRED = ("format", "controller", "task", "beta", "neighbourhood", "critic_features", "actor_features",
+            "attacker_features", "critic", "actor", "attacker", "meta")
+_TEXT = ("format", "controller", "task", "critic_features", "actor_features", "attacker_features", "role")
+#: Uses of a policy file (:func:`check_policy_file`): deployed as a defence, or replayed as an attack.
+USES = ("learner", "attacker")
+
+
 def _strict(value):
-    """``value`` with every non-finite float replaced by None (strict JSON has no NaN or inf)."""
-    if isinstance(value, dict):
-        return {k: _strict(v) for k, v in value.items()}
-    if isinstance(value, np.ndarray):
-        return _strict(value.tolist())
-    if isinstance(value, (list, tuple)):
-        return [_strict(v) for v in value]
-    if isinstance(value, (float, np.floating)):
-        return float(value) if np.isfinite(value) else None
-    if isinstance(value, np.integer):
-        return int(value)
-    if isinstance(value, os.PathLike):
-        return os.fspath(value)
-    return value
+    """Strict-JSON copy of ``value`` (:func:`workbench.io.strict_json`)."""
+    from .io import strict_json
+
+    return strict_json(value)
+
+
+class _Bad(Exception):
+    """A malformed policy archive (turned into one ConfigError line by :func:`load_policy`)."""
+
+
+def _header(fh, name: str):
+    """(shape, fortran_order, dtype) of the .npy member ``name``, from its header alone."""
+    fmt = np.lib.format
+    version = fmt.read_magic(fh)
+    if version == (1, 0):
+        shape, fortran, dtype = fmt.read_array_header_1_0(fh, max_header_size=10_000)
+    elif version == (2, 0):
+        shape, fortran, dtype = fmt.read_array_header_2_0(fh, max_header_size=10_000)
+    else:
+        raise _Bad(f"member {name!r} has unsupported .npy version {version}")
+    if dtype.hasobject:
+        raise _Bad(f"member {name!r} holds Python objects (loading it would need pickle)")
+    if dtype.kind not in "biufU":
+        raise _Bad(f"member {name!r} has dtype {dtype.str}; expected numbers or text")
+    if len(shape) > 3 or any(d < 0 for d in shape):
+        raise _Bad(f"member {name!r} has shape {shape}")
+    return shape, fortran, dtype
+
+
+def _expect(name: str, shape: tuple, dtype, small: dict) -> None:
+    """Bound ``name``'s declared shape before its data is read: text and scalars are scalars of
+    bounded length; weights and beta have the shapes the scalar members imply."""
+    if name in _TEXT or name == "meta":
+        limit = MAX_META_CHARS if name == "meta" else MAX_NAME_CHARS
+        if shape != () or dtype.kind != "U" or dtype.itemsize // 4 > limit:
+            raise _Bad(f"member {name!r} must be a text of at most {limit} characters")
+        return
+    if name == "neighbourhood":
+        if shape != () or dtype.kind not in "iu":
+            raise _Bad("member 'neighbourhood' must be an integer")
+        return
+    if dtype.kind not in "iuf":
+        raise _Bad(f"member {name!r} must be numeric")
+    n = small["neighbourhood"]
+    try:
+        f = {"critic": features.count(small["critic_features"], n), "actor": features.count(small["actor_features"], n),
+             "attacker": features.count(small["attacker_features"], n)}
+    except ValueError as exc:
+        raise _Bad(str(exc)) from None
+    want = {"beta": 1, "critic": 2, "actor": 3, "attacker": 3}.get(name)
+    if want is None:
+        return  # an unknown member: bounded by the byte cap only (newer writers may add members)
+    if len(shape) != want or not 1 <= shape[0] <= MAX_TRAINED_ROBOTS:
+        raise _Bad(f"member {name!r} has shape {shape}; expected {want} axes and 1 to {MAX_TRAINED_ROBOTS} robots")
+    m = shape[0]
+    full = {"beta": (m,), "critic": (m, f["critic"]), "actor": (m, f["actor"], 2), "attacker": (m, f["attacker"], 2)}[name]
+    if shape != full:
+        raise _Bad(f"weight shapes do not match its features: {name} has shape {shape}, expected {full}")
+    small.setdefault("robots", m)
+    if m != small["robots"]:
+        raise _Bad(f"member {name!r} is for {m} robots, other members for {small['robots']}")
+
+
+def _read_archive(path) -> dict:
+    """The members of the policy archive at ``path``, each header read and bounded before its
+    data; raises :class:`_Bad`, ``OSError`` or a zip/zlib error for a malformed file."""
+    import zlib  # noqa: F401  (zlib.error is caught by the caller)
+
+    with open(path, "rb") as raw:
+        with zipfile.ZipFile(raw) as zf:
+            infos = zf.infolist()
+            if len(infos) > MAX_MEMBERS:
+                raise _Bad(f"{len(infos)} members; a policy has at most {MAX_MEMBERS}")
+            names = [i.filename for i in infos]
+            if len(set(names)) != len(names):
+                raise _Bad("duplicate member names")
+            by_name = {}
+            for info in infos:
+                if info.flag_bits & 0x1:
+                    raise _Bad(f"member {info.filename!r} is encrypted")
+                if not info.filename.endswith(".npy"):
+                    raise _Bad(f"member {info.filename!r} is not an .npy array")
+                by_name[info.filename[:-4]] = info
+            if sum(i.file_size for i in infos) > MAX_POLICY_BYTES:
+                raise _Bad(f"members declare more than {MAX_POLICY_BYTES} bytes")
+            missing = [k for k in REQUIRED if k not in by_name]
+            if missing:
+                raise _Bad(f"not a policy file (missing {', '.join(missing)})")
+            # scalars and texts first: they bound the shapes of the arrays
+            order = [k for k in _TEXT + ("neighbourhood", "meta") if k in by_name]
+            order += [k for k in by_name if k not in order]
+            small, data, total = {}, {}, 0
+            for name in order:
+                info = by_name[name]
+                with zf.open(info) as fh:
+                    shape, fortran, dtype = _header(fh, name)
+                    _expect(name, shape, dtype, small)
+                    count = int(np.prod(shape, dtype=np.int64)) if shape else 1
+                    nbytes = count * dtype.itemsize
+                    total += nbytes
+                    if nbytes > info.file_size or total > MAX_POLICY_BYTES:
+                        raise _Bad(f"member {name!r} declares {nbytes} bytes, more than the archive holds")
+                    buf = fh.read(nbytes)
+                    if len(buf) != nbytes:
+                        raise _Bad(f"member {name!r} is truncated")
+                arr = np.frombuffer(buf, dtype=dtype, count=count).reshape(shape, order="F" if fortran else "C")
+                arr = arr.astype(dtype.newbyteorder("="), copy=True)
+                data[name] = arr
+                if name in _TEXT:
+                    small[name] = str(arr)
+                elif name == "neighbourhood":
+                    n = int(arr)
+                    if not (4 <= n <= 4 * MAX_TRAINED_ROBOTS and n % 4 == 0):
+                        raise _Bad(f"neighbourhood must be 4 (K + 1) for K >= 0 neighbour slots, got {n}")
+                    small[name] = n
+                if name == "format" and small["format"] != FORMAT:
+                    raise _Bad(f"has format {small['format']!r}, expected {FORMAT!r}")
+    return data
 
 
 def load_policy(path, what: str = "policy") -> PolicyData:
-    """Read a policy file; a missing, unreadable or malformed file raises :class:`ConfigError`."""
+    """Read a policy file without pickle; a missing, unreadable or malformed file raises
+    :class:`ConfigError` naming ``what`` and the file.
+
+    The archive is read with :mod:`zipfile` and each member's ``.npy`` header
+    (:func:`numpy.lib.format.read_magic` and ``read_array_header_*``) before its data: texts and
+    scalars are bounded first, and the weights' declared shapes must be those that the feature
+    kinds and the neighbourhood dimension imply, for 1 to ``MAX_TRAINED_ROBOTS`` robots, with at
+    most :data:`MAX_POLICY_BYTES` in all.  Object arrays, corrupt deflate streams, bad CRCs,
+    truncated members, non-finite weights and ill-formed meta are all one-line errors.
+    """
+    from .validation import input_file
+
     if not isinstance(path, (str, os.PathLike)):
         raise ConfigTypeError(what, f"must be the path of a policy .npz file, got {type(path).__name__} {path!r}")
+    input_file(what, path, max_bytes=MAX_POLICY_BYTES)
     try:
-        z = np.load(path, allow_pickle=False)
-        if not isinstance(z, np.lib.npyio.NpzFile):  # a bare .npy array is not a policy
-            raise ConfigError(what, f"{path} is not a policy file (a single array, not an .npz archive)")
-        with z:
-            data = {k: z[k] for k in z.files}
-    except ConfigError:
-        raise
+        data = _read_archive(path)
+    except _Bad as exc:
+        raise ConfigError(what, f"{path}: {exc}") from None
     except FileNotFoundError:
         raise ConfigError(what, f"file not found: {path}") from None
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
-        raise ConfigError(what, f"cannot read {path} as a policy file ({type(exc).__name__})") from None
-    required = ("format", "controller", "task", "beta", "neighbourhood", "critic_features", "actor_features",
-                "attacker_features", "critic", "actor", "attacker", "meta")
-    missing = [k for k in required if k not in data]
-    if missing:
-        raise ConfigError(what, f"{path} is not a policy file (missing {', '.join(missing)})")
-    if str(data["format"]) != FORMAT:
-        raise ConfigError(what, f"{path} has format {str(data['format'])!r}, expected {FORMAT!r}")
+    except zipfile.BadZipFile:
+        raise ConfigError(what, f"{path} is not a policy file (not a valid .npz archive)") from None
+    except Exception as exc:  # zlib.error, OSError, EOFError, NotImplementedError (zip method), ValueError (header)
+        if isinstance(exc, (ConfigError, KeyboardInterrupt)):
+            raise
+        detail = str(exc).splitlines()[0][:120] if str(exc) else ""
+        raise ConfigError(what, f"cannot read {path} as a policy file ({type(exc).__name__}"
+                                f"{': ' + detail if detail else ''})") from None
     try:
         return _parse(data, path, what)
     except ConfigError:
@@ -145,23 +274,80 @@ def load_policy(path, what: str = "policy") -> PolicyData:
 def _parse(data: dict, path, what: str) -> PolicyData:
     n = int(data["neighbourhood"])
     kinds = {k: str(data[k]) for k in ("critic_features", "actor_features", "attacker_features")}
-    try:
-        f_c, f_s, f_a = (features.count(kinds[k], n) for k in ("critic_features", "actor_features", "attacker_features"))
-    except ValueError as exc:
-        raise ConfigError(what, f"{path}: {exc}") from None
     actor, attacker, critic = (np.asarray(data[k], float) for k in ("actor", "attacker", "critic"))
-    m = actor.shape[0] if actor.ndim == 3 else -1
-    if actor.shape != (m, f_s, 2) or attacker.shape != (m, f_a, 2) or critic.shape != (m, f_c) or m < 1:
-        raise ConfigError(what, f"{path}: weight shapes {actor.shape}, {attacker.shape}, {critic.shape} do not match its features")
     if not all(np.isfinite(w).all() for w in (actor, attacker, critic)):
         raise ConfigError(what, f"{path}: weights contain non-finite numbers")
+    beta = np.asarray(data["beta"], float)
+    if not np.all(np.isfinite(beta) & (beta >= 0) & (beta <= 1)):
+        raise ConfigError(what, f"{path}: training beta must be in [0, 1]")
     try:
-        meta = json.loads(str(data["meta"]))
-    except json.JSONDecodeError:
-        raise ConfigError(what, f"{path}: meta is not valid JSON") from None
+        from .io import loads
+
+        meta = loads(str(data["meta"]))
+    except ValueError:
+        try:  # older writers: NaN literals in meta (read, then kept strict)
+            meta = _strict(json.loads(str(data["meta"])))
+        except (ValueError, RecursionError):
+            raise ConfigError(what, f"{path}: meta is not valid JSON") from None
+    if not isinstance(meta, dict):
+        raise ConfigError(what, f"{path}: meta must be a JSON object, got {type(meta).__name__}")
     role = str(data["role"]) if "role" in data else "learner"
     if role not in ROLES:
         raise ConfigError(what, f"{path}: role must be one of {', '.join(ROLES)}; got {role!r}")
-    return PolicyData(str(data["controller"]), str(data["task"]), np.asarray(data["beta"], float), n,
+    return PolicyData(str(data["controller"]), str(data["task"]), beta, n,
                       kinds["critic_features"], kinds["actor_features"], kinds["attacker_features"],
                       critic, actor, attacker, meta, role)
+
+
+def check_policy_file(path, problem, role: str = "learner", field: str = "policy", *,
+                      controller: str | None = None) -> tuple[PolicyData, list[str]]:
+    """Load the policy at ``path`` (:func:`load_policy`) and check it against its use on
+    ``problem``, before anything runs or is written.
+
+    Parameters
+    ----------
+    path : path
+    problem : workbench.Problem
+        The team it is used on.
+    role : {"learner", "attacker"}
+        ``learner``: deployed as a defence (``--policy``, ``[controller.*] policy``);
+        ``attacker``: its attacker replayed (``--attack-policy``, ``attack.policy``).
+    field : str
+        The option named in errors.
+    controller : str, optional
+        The back-end deploying it (``learner`` use): a different trainer is a note.
+
+    Returns
+    -------
+    (PolicyData, notes)
+        ``notes`` are one-line remarks for stderr about legitimate but notable uses.
+
+    Refused (ConfigError naming ``field``): a malformed file; a neighbourhood dimension other
+    than the team's (the weights cannot be evaluated); an attacker-only file deployed as a
+    defence; a file whose attacker weights are all zero (a DRHRL policy) replayed as an attack.
+    Noted, not refused: a task, beta or trainer other than the file's.  Deploying a policy
+    trained at another beta is the mismatched-beta study, transferring a formation policy to
+    another task with the same neighbourhood is a transfer study, and a DSLC policy deployed by
+    DRHRL (which drops the attacker) is an ablation: all are questions a researcher asks.
+    """
+    if role not in USES:
+        raise ConfigError("role", f"must be one of {', '.join(USES)}; got {role!r}")
+    data = load_policy(path, field)
+    data.check_compatible(problem.neighbourhood_dim, field)
+    if role == "learner" and data.role == "attacker":
+        raise ConfigError(field, f"{path} holds an attacker only (role 'attacker', e.g. from train-attacker), not a "
+                                 f"defence to deploy; replay it with --attack learned --attack-policy")
+    if role == "attacker" and not np.any(data.attacker):
+        raise ConfigError(field, f"{path} holds no attacker (every attacker weight is zero, as {data.controller} "
+                                 f"policies have); train one with dslc or train-attacker")
+    notes = []
+    if data.task != problem.task.kind:
+        notes.append(f"{field}: {path} was trained on task {data.task!r}, used on {problem.task.kind!r}")
+    trained = np.unique(np.round(data.beta, 9))
+    used = np.unique(np.round(np.asarray(problem.beta, float), 9))
+    if trained.shape != used.shape or not np.allclose(trained, used, rtol=0, atol=1e-9):
+        fmt = lambda b: ",".join(f"{v:g}" for v in b)  # noqa: E731
+        notes.append(f"{field}: {path} was trained at beta {fmt(trained)}, used at beta {fmt(used)}")
+    if role == "learner" and controller is not None and data.controller != controller:
+        notes.append(f"{field}: {path} was trained by {data.controller}, deployed by {controller}")
+    return data, notes

@@ -59,7 +59,11 @@ def did_you_mean(value: Any, allowed: Sequence[str]) -> str:
 
 def choice_error(field: str, value: Any, allowed: Sequence[str]) -> ConfigError:
     """The one-line error for a name outside ``allowed``, with a did-you-mean when one is close."""
-    return ConfigError(field, f"must be one of {', '.join(allowed)}; got {value!r}{did_you_mean(value, allowed)}")
+    shown = repr(value)
+    if len(shown) > 80:
+        shown = shown[:75] + "...'"
+    hint = did_you_mean(value, allowed) if isinstance(value, str) and len(value) <= 200 else ""
+    return ConfigError(field, f"must be one of {', '.join(allowed)}; got {shown}{hint}")
 
 
 def choice(field: str, value: Any, allowed: Sequence[str]) -> str:
@@ -111,3 +115,91 @@ def reject_unknown(cls: type, data: dict, prefix: str) -> None:
     for key in data:
         if key not in known:
             raise ConfigError(f"{prefix}{key}", f"unknown key; allowed keys: {', '.join(known)}")
+
+
+# ---------------------------------------------------------------------------- paths
+#: Longest path accepted, in bytes (Linux PATH_MAX is 4096; a component is at most 255).
+MAX_PATH_BYTES = 4096
+MAX_NAME_BYTES = 255
+
+
+def _os_reason(exc: BaseException) -> str:
+    """What an OSError (or the RuntimeError of a symlink loop) means, in words."""
+    import errno
+
+    if isinstance(exc, RuntimeError):
+        return "symlink loop"
+    code = getattr(exc, "errno", None)
+    return {errno.ENAMETOOLONG: "name too long", errno.ELOOP: "symlink loop", errno.ENOTDIR: "a part of it is not a directory",
+            errno.EACCES: "permission denied", errno.EPERM: "permission denied", errno.ENOENT: "does not exist",
+            errno.EROFS: "read-only file system", errno.ENOSPC: "no space left"}.get(code) or (
+        getattr(exc, "strerror", None) or type(exc).__name__)
+
+
+def path_text(field: str, value: Any) -> str:
+    """``value`` as a path string, refusing what no file system accepts: not text, empty, a NUL
+    byte, not encodable, longer than :data:`MAX_PATH_BYTES` or a component longer than
+    :data:`MAX_NAME_BYTES`."""
+    import os
+
+    if not isinstance(value, (str, os.PathLike)):
+        raise ConfigTypeError(field, f"must be a path, got {type(value).__name__} {value!r}")
+    text = os.fspath(value)
+    if isinstance(text, bytes):
+        text = os.fsdecode(text)
+    if not text.strip():
+        raise ConfigError(field, "must be a path, got an empty string")
+    if "\x00" in text:
+        raise ConfigError(field, "path contains a NUL byte")
+    try:
+        raw = os.fsencode(text)
+    except UnicodeError:
+        raise ConfigError(field, f"path {text!r} cannot be encoded for this file system") from None
+    if len(raw) > MAX_PATH_BYTES:
+        raise ConfigError(field, f"path is {len(raw)} bytes long; at most {MAX_PATH_BYTES} are allowed (name too long)")
+    longest = max(len(part) for part in raw.split(b"/"))
+    if longest > MAX_NAME_BYTES:
+        raise ConfigError(field, f"a name in the path is {longest} bytes long; at most {MAX_NAME_BYTES} are allowed "
+                                 f"(name too long)")
+    return text
+
+
+def stat_path(field: str, text: str):
+    """``os.stat`` of ``text`` (following symlinks), or None when nothing is there; any other
+    failure (symlink loop, a file where a folder should be, permission) is a ConfigError."""
+    import errno
+    import os
+
+    try:
+        return os.stat(text)
+    except FileNotFoundError:
+        if os.path.islink(text):
+            raise ConfigError(field, f"{text} is a broken symbolic link") from None
+        return None
+    except OSError as exc:
+        if exc.errno == errno.ENOTDIR:
+            raise ConfigError(field, f"{text}: a part of the path is a file, not a directory") from None
+        raise ConfigError(field, f"{text}: {_os_reason(exc)}") from None
+    except ValueError as exc:  # embedded NUL and friends
+        raise ConfigError(field, f"{text}: {exc}") from None
+
+
+def input_file(field: str, path: Any, *, max_bytes: int | None = None) -> str:
+    """An existing, readable regular file (not a folder, FIFO or device), at most ``max_bytes``
+    long; returns the path text or raises a ConfigError naming ``field``."""
+    import os
+    import stat as st
+
+    text = path_text(field, path)
+    info = stat_path(field, text)
+    if info is None:
+        raise ConfigError(field, f"file not found: {text}")
+    if st.S_ISDIR(info.st_mode):
+        raise ConfigError(field, f"{text} is a directory, not a file")
+    if not st.S_ISREG(info.st_mode):
+        raise ConfigError(field, f"{text} is not a regular file (a device, FIFO or socket)")
+    if max_bytes is not None and info.st_size > max_bytes:
+        raise ConfigError(field, f"{text} is {info.st_size} bytes; at most {max_bytes} are allowed")
+    if not os.access(text, os.R_OK):
+        raise ConfigError(field, f"cannot read {text}: permission denied")
+    return text
