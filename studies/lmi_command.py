@@ -35,6 +35,14 @@ CSV_COLUMNS = ("beta", "formulation", "structure", "route", "feasible", "inequal
                "closed_loop_ok", "closed_loop_rate", "solve_ms")
 
 
+#: Team size from which lmi prints a time and memory estimate (decomposed route).
+ESTIMATE_FROM = 100
+#: Measured cost of the decomposed route per robot (``workbench.terminal_penalty``: 84-91 s and
+#: 1.2 GB at 1000 robots, 11-15 s at 100, chain and paper graph).
+SECONDS_PER_ROBOT = 0.09
+MIB_PER_ROBOT = 1.2
+
+
 def parse_range(text: str, field: str) -> list[float]:
     """A float ``"0.1"`` or an inclusive range ``"start:stop:step"`` -> the list of values
     (see :func:`studies.options.parse_values`; a comma list is accepted too)."""
@@ -90,6 +98,12 @@ def lmi(beta_text, formulation, structure, attacker, route, margin, out, quiet, 
     kw = {"formulation": formulation, "structure": structure, "attacker": attacker, "route": route,
           "margin": tp.MARGIN if margin is None else margin}
 
+    if route == "decomposed" and base.robots >= ESTIMATE_FROM and not quiet:
+        # linear in M from the measurements in workbench.terminal_penalty (chain / paper graph, 2 shared cores)
+        per_point = base.robots * SECONDS_PER_ROBOT
+        click.echo(f"note: {len(problems)} x {base.robots} robots on the decomposed route: about "
+                   f"{len(problems) * per_point:.0f} s and {base.robots * MIB_PER_ROBOT / 1024:.1f} GB (chain or paper "
+                   f"graph; a ring takes about 5 times longer)", err=True)
     if len(problems) > 1 and not quiet:
         from tqdm import tqdm
 

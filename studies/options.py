@@ -99,11 +99,19 @@ class SafePath(click.Path):
 
 def upgrade_params(command: click.Command) -> click.Command:
     """Give every plain ``click.Choice`` of ``command`` (and its subcommands) the one-line error
-    with a did-you-mean of :class:`NameChoice`, and every ``click.Path`` the checks of
-    :class:`SafePath`, so that commands inherit them without importing this module."""
+    with a did-you-mean of :class:`NameChoice`, every ``click.Path`` named ``--config``,
+    ``--policy`` or ``--attack-policy`` the input-file checks of :class:`InputFile` (a FIFO would
+    block the reader for ever), and every other ``click.Path`` the checks of :class:`SafePath`,
+    so that commands inherit them without importing this module."""
+    from workbench.policy import MAX_POLICY_BYTES
+
+    inputs = {"--config": MAX_CONFIG_BYTES, "--policy": MAX_POLICY_BYTES, "--attack-policy": MAX_POLICY_BYTES}
     for p in command.params:
+        flag = _flag(p)
         if type(p.type) is click.Choice:
             p.type = NameChoice(list(p.type.choices), case_sensitive=p.type.case_sensitive)
+        elif type(p.type) is click.Path and flag in inputs:
+            p.type = InputFile(inputs[flag])
         elif type(p.type) is click.Path:
             t = p.type
             p.type = SafePath(exists=t.exists, file_okay=t.file_okay, dir_okay=t.dir_okay, writable=t.writable,
@@ -177,7 +185,7 @@ def overrides(task=None, robots=None, beta=None, preset=None, reference=None, du
         if task in ("affine", "containment") and reference is None:
             out.setdefault("reference", {})["kind"] = "arc-line" if task == "affine" else "line-arc-line"
     if robots is not None:
-        out["robots"] = robots
+        out["robots"] = V.integer("--robots", robots, low=1, high=MAX_ROBOTS)
     if beta is not None:
         out.setdefault("attack", {})["probability"] = beta
     if preset is not None:
@@ -191,8 +199,7 @@ def overrides(task=None, robots=None, beta=None, preset=None, reference=None, du
     if attack_policy is not None:
         out.setdefault("attack", {})["policy"] = attack_policy
     if seed is not None:
-        if seed < 0:
-            raise ConfigError("--seed", f"must be >= 0, got {seed}")
+        V.integer("--seed", seed, low=0, high=2**63 - 1)
         out["seed"] = seed
     return out
 
@@ -290,6 +297,22 @@ def _is_ours(folder: Path, command: str) -> bool:
     return isinstance(doc, dict) and isinstance(doc.get("command"), str) and doc["command"].startswith(expected)
 
 
+def _manifest_owner(folder: Path) -> str | None:
+    """The command whose manifest.json ``folder`` holds (its first word: ``run``, ``sweep``,
+    ``study``), ``"unknown"`` for an unreadable one, None when there is none."""
+    path = folder / "manifest.json"
+    if not os.path.lexists(path):
+        return None
+    try:
+        from workbench.io import read_json
+
+        doc = read_json(path)
+    except (OSError, ValueError):
+        return "unknown"
+    cmd = doc.get("command") if isinstance(doc, dict) else None
+    return cmd.split()[0] if isinstance(cmd, str) and cmd.split() else "unknown"
+
+
 def check_out_dir(out, field: str = "--out", *, command: str | None = None, force: bool | None = None) -> Path:
     """Raise a ConfigError naming ``field`` unless ``out`` can be used as the output folder,
     without creating anything.
@@ -297,8 +320,9 @@ def check_out_dir(out, field: str = "--out", *, command: str | None = None, forc
     Refused: a path the file system cannot take (too long, NUL, symlink loop, a file where a
     folder should be, no permission); an existing file; the root, a top-level or home folder,
     or anything under a system tree (:data:`SYSTEM_DIRS`, :data:`SYSTEM_TREES`; even with
-    ``--force``); a non-empty folder that is not the command's own (:data:`OUT_MARKERS`)
-    unless ``--force``.  ``command`` and ``force`` default to the running click command and its
+    ``--force``); a folder holding another command's ``manifest.json`` (a sweep resumed into a
+    run's folder would overwrite it); a non-empty folder that is not the command's own
+    (:data:`OUT_MARKERS`) unless ``--force``.  ``command`` and ``force`` default to the running click command and its
     ``--force`` flag; with neither (the Python API, sweep and study) the last rule is not applied.
     """
     text = V.path_text(field, out)
@@ -313,6 +337,10 @@ def check_out_dir(out, field: str = "--out", *, command: str | None = None, forc
         if not os.access(target, os.W_OK | os.X_OK):
             raise ConfigError(field, f"cannot write to {text}: permission denied")
         cmd = _command_name(command)
+        owner = _manifest_owner(Path(target))
+        if cmd is not None and owner is not None and owner != cmd and not _forced(force):
+            raise ConfigError(field, f"{text} holds the output of `workbench {owner}` (its manifest.json); "
+                                     f"choose another folder" + (", or pass --force" if cmd in OUT_MARKERS else ""))
         if cmd in OUT_MARKERS and not _forced(force):
             try:
                 entries = [e for e in os.listdir(target)]
@@ -374,7 +402,7 @@ def check_out_file(out, suffix: str = ".npz", field: str = "--out", *, ours=None
     parent_text = os.path.dirname(os.path.abspath(text))
     parent_info = V.stat_path(field, parent_text)
     if info is not None and _stat.S_ISDIR(info.st_mode):
-        raise ConfigError(field, f"{path} is a directory; give a file name such as policy{suffix}")
+        raise ConfigError(field, f"{path} is a directory; give a file name ending in {suffix}")
     if parent_info is None:
         raise ConfigError(field, f"folder {parent_text} does not exist")
     if not _stat.S_ISDIR(parent_info.st_mode):

@@ -289,10 +289,15 @@ def test_policy_use_is_checked_and_legitimate_transfers_are_noted(tmp_path, caps
     # trained at beta 0.5 on formation, used at beta 0.9 on formation by drhrl: noted, not refused
     ok = tmp_path / "ok.npz"
     good_policy().save(ok)
-    data, notes = check_policy_file(ok, Problem(robots=3, attack={"probability": 0.9} and None or Problem().attack),
-                                    "learner", "--policy", controller="drhrl")
+    from workbench import AttackSpec
+
+    data, notes = check_policy_file(ok, Problem(robots=3, attack=AttackSpec(probability=0.9)), "learner", "--policy",
+                                    controller="drhrl")
     assert data.trained_robots == 2
-    assert any("beta 0.5" in n for n in notes) and any("deployed by drhrl" in n for n in notes)
+    assert notes == [f"--policy: {ok} was trained at beta 0.5, used at beta 0.9",
+                     f"--policy: {ok} was trained by dslc, deployed by drhrl"]
+    assert check_policy_file(ok, Problem(robots=2, attack=AttackSpec(probability=0.5)), "learner", "--policy",
+                             controller="dslc")[1] == []
     code, err = cli(["run", "--attack", "learned", "--attack-policy", str(ok), "--beta", "0.9", "--duration", "0.5",
                      "--quiet", "--no-plot", "--out", out], capsys)
     assert code == 0
@@ -371,3 +376,13 @@ def test_misspelt_names_get_the_closest_name(args, field, hint, tmp_path, capsys
     assert code == 2 and len(err.strip().splitlines()) == 1, err
     assert field in err and f"did you mean {hint!r}" in err, err
     assert tree_digest(tmp_path) == before
+
+
+# ---------------------------------------------------------------------------- class 8 (shared part)
+def test_no_command_writes_over_another_commands_manifest(tmp_path, capsys):
+    """`sweep --resume` into a folder that `run` made would overwrite run's manifest.json."""
+    out = tmp_path / "run-folder"
+    assert cli(["run", "--duration", "0.5", "--quiet", "--no-plot", "--out", str(out)], capsys)[0] == 0
+    assert_refused(["sweep", "--resume", "--duration", "0.5", "--workers", "1", "--quiet", "--out", str(out)], "--out",
+                   tmp_path, capsys)
+    assert_refused(["bench", "--robots", "2", "--repeats", "1", "--out", str(out)], "--out", tmp_path, capsys)

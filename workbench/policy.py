@@ -23,6 +23,13 @@ Files are byte-reproducible (:func:`workbench.io.atomic_savez`): the zip entries
 timestamp (``np.savez`` stamps the current time), so the same weights and metadata give the
 same bytes.
 
+Reading (:func:`load_policy`, the one reader on every route: ``--policy``, ``--attack-policy``,
+``[controller.*] policy``, ``[attack] policy``, sweeps) never unpickles and never trusts a
+declared size: the archive is opened with :mod:`zipfile`, each member's ``.npy`` header is read
+before its data, the texts and scalars are bounded first, and the weights' shapes must be the
+ones the feature kinds and the neighbourhood dimension imply (at most :data:`MAX_POLICY_BYTES`
+in all).  :func:`check_policy_file` then checks the file against its use.
+
 Deployment to another team size maps robot i to training robot ``min(i, M_train - 1)``: in
 the paper's graphs robots 0 and 1 hear the reference and each other, every later robot hears
 one predecessor, so the last trained robot is the one whose role the extra robots share.
@@ -40,6 +47,7 @@ import numpy as np
 from . import features
 from .errors import ConfigError, ConfigTypeError
 from .io import atomic_savez
+from .problem import MAX_ROBOTS
 
 FORMAT = "dslc-policy/1"
 ROLES = ("learner", "attacker")
@@ -103,7 +111,7 @@ MAX_NAME_CHARS = 256
 #: Longest ``meta`` JSON text, in characters.
 MAX_META_CHARS = 1 << 20
 #: Largest team a policy can have been trained on (the problem's own bound).
-from .problem import MAX_ROBOTS as MAX_TRAINED_ROBOTS  # noqa: E402
+MAX_TRAINED_ROBOTS = MAX_ROBOTS
 
 REQUIRED = ("format", "controller", "task", "beta", "neighbourhood", "critic_features", "actor_features",
             "attacker_features", "critic", "actor", "attacker", "meta")
