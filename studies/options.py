@@ -232,6 +232,22 @@ def check_policies(cfg: wb_config.RunConfig, *, attack_field: str = "attack.poli
     return notes
 
 
+def check_policy_option(policy, cfg: wb_config.RunConfig, controller: str, field: str = "--policy",
+                        *, echo: bool = True) -> list[str]:
+    """Check a ``--policy`` file deployed by ``controller`` on ``cfg.problem``
+    (:func:`workbench.policy.check_policy_file`, role ``learner``) before anything runs; print
+    its notes to stderr (``echo``) and return them.  ``None`` checks nothing."""
+    if policy is None:
+        return []
+    from workbench.policy import check_policy_file
+
+    notes = check_policy_file(policy, cfg.problem, "learner", field, controller=controller)[1]
+    if echo:
+        for note in notes:
+            click.echo(f"note: {note}", err=True)
+    return notes
+
+
 # ---------------------------------------------------------------------------- output paths
 def _context():
     ctx = click.get_current_context(silent=True)
