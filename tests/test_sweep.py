@@ -341,3 +341,31 @@ def test_sweep_command_end_to_end(tmp_path):
     assert len(list((out / "trajectories").glob("*.csv"))) == 3
     assert main(argv) == 2                                  # existing cells, no --resume
     assert main(argv + ["--resume"]) == 0
+
+
+# ---------------------------------------------------------------------------- numbers unchanged
+#: runs.csv of this sweep at commit a7a5dc8 (before studies/sweep.py became a package), without
+#: the measured compute-time columns: tests/data/sweep_fixture_runs.csv.
+FIXTURE_COMMIT = "a7a5dc8eb96fd0e51aafc00da90221bfeb9ce9f9"
+
+
+def fixture_spec() -> S.SweepSpec:
+    return S.SweepSpec(controllers=("lqr", "dslc"), seeds=1, attacks=("linear", "learned"), attack_bounds=(0.5, 1.0),
+                       groups=((2, 0.3), (2, (0.2, 0.8))),
+                       config={"timing": {"duration": 1.0}, "metrics": {"iae_start": 0.0}}, base_seed=3,
+                       train_overrides={"timing": {"duration": 0.5}})
+
+
+def test_runs_csv_is_byte_identical_to_the_fixture(tmp_path):
+    """The learned attacker's training, per-robot beta, the bound axis and the learners' summary
+    columns: every number of runs.csv equals the one captured before the refactor, byte for byte."""
+    import csv
+    import io
+    from pathlib import Path
+
+    res = S.run_sweep(fixture_spec(), tmp_path / "fx", workers=1, progress=False)
+    rows = list(csv.reader(io.StringIO((res.out / "runs.csv").read_text())))
+    drop = [rows[0].index(c) for c in S.TIMING_COLUMNS]
+    buf = io.StringIO()
+    csv.writer(buf, lineterminator="\n").writerows([v for i, v in enumerate(r) if i not in drop] for r in rows)
+    assert buf.getvalue() == (Path(__file__).parent / "data" / "sweep_fixture_runs.csv").read_text()
