@@ -1,14 +1,34 @@
 """Registry of controller back-ends by name.
 
+A controller name is one of
+
+* a registered name (the built-ins below, or one added by :func:`register`);
+* ``package.module:Class``: the class ``Class`` of an importable module (a plug-in that is
+  not installed as a package: put its folder on ``PYTHONPATH``);
+* the name of an entry point in the group :data:`ENTRY_POINT_GROUP` of an installed package,
+  whose value is ``package.module:Class``::
+
+      [project.entry-points."dslc_workbench.controllers"]
+      my-mpc = "my_package.control:MyMPC"
+
 Back-ends are imported lazily, so that listing or validating names does not import CasADi
-NLP builders or learners that the run will not use.
+NLP builders or learners that the run will not use.  :func:`entry` gives the
+``(module, class, defaults)`` triple of any name, which a study ships to its worker processes
+so that names registered at run time resolve there too (see ``docs/plugins.md``).
 """
 
 from __future__ import annotations
 
 import importlib
+import inspect
+import re
 
 from workbench.errors import ConfigError
+
+#: Entry-point group through which installed packages register controller back-ends.
+ENTRY_POINT_GROUP = "dslc_workbench.controllers"
+#: ``package.module:Class``.
+_QUALIFIED = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)*:[A-Za-z_][A-Za-z0-9_]*$")
 
 _REGISTRY: dict[str, tuple[str, str, dict]] = {
     "lqr": ("solvers.lqr", "LQRController", {}),
@@ -25,31 +45,72 @@ def register(name: str, module: str, cls: str, **defaults) -> None:
     _REGISTRY[name] = (module, cls, defaults)
 
 
+def entry_points() -> dict[str, str]:
+    """``{name: "module:Class"}`` of the installed packages' :data:`ENTRY_POINT_GROUP` entries."""
+    from importlib.metadata import entry_points as installed
+
+    return {ep.name: ep.value for ep in installed(group=ENTRY_POINT_GROUP)}
+
+
+def _lookup(name: str, field: str) -> tuple[str, str, dict]:
+    if not isinstance(name, str):
+        raise ConfigError(field, f"must be a controller name, got {type(name).__name__} {name!r}")
+    if name in _REGISTRY:
+        return _REGISTRY[name]
+    if ":" in name:
+        if not _QUALIFIED.match(name):
+            raise ConfigError(field, f"a plug-in controller is package.module:Class, got {name!r}")
+        module, cls = name.split(":")
+        return module, cls, {}
+    plugins = entry_points()
+    if name in plugins and _QUALIFIED.match(plugins[name]):
+        module, cls = plugins[name].split(":")
+        register(name, module, cls)  # resolved once; shipped to workers by entry()
+        return _REGISTRY[name]
+    from workbench.validation import choice_error
+
+    raise choice_error(field, name, available() + ("package.module:Class",))
+
+
 def entry(name: str) -> tuple[str, str, dict]:
-    """``(module, class name, default options)`` registered under ``name`` (to ship to workers)."""
-    controller_class(name)  # validates the name
-    module, cls, defaults = _REGISTRY[name]
+    """``(module, class name, default options)`` of ``name`` (to ship to workers)."""
+    controller_class(name)  # validates the name and that the class imports
+    module, cls, defaults = _lookup(name, "controller")
     return module, cls, dict(defaults)
 
 
 def available() -> tuple[str, ...]:
-    """Registered names, in registration order."""
-    return tuple(_REGISTRY)
+    """Registered names, in registration order, then installed plug-ins not yet resolved."""
+    return tuple(_REGISTRY) + tuple(sorted(set(entry_points()) - set(_REGISTRY)))
 
 
-def controller_class(name: str):
-    if name not in _REGISTRY:
-        raise ConfigError("controller", f"must be one of {', '.join(_REGISTRY)}; got {name!r}")
-    module, cls, _ = _REGISTRY[name]
-    return getattr(importlib.import_module(module), cls)
+def controller_class(name: str, field: str = "controller"):
+    """The class registered under ``name`` (ConfigError naming ``field`` if there is none).
+
+    A missing optional dependency of a built-in back-end propagates as ModuleNotFoundError; a
+    plug-in that cannot be imported, or that is not a controller class, is a ConfigError."""
+    module, cls, _ = _lookup(name, field)
+    builtin = module.startswith("solvers.")
+    try:
+        obj = getattr(importlib.import_module(module), cls)
+    except ModuleNotFoundError as exc:
+        if builtin and exc.name != module:
+            raise
+        raise ConfigError(field, f"cannot import {module} for controller {name!r} ({exc}); is it installed "
+                                 "or on PYTHONPATH?") from None
+    except AttributeError:
+        raise ConfigError(field, f"module {module} has no class {cls!r} (controller {name!r})") from None
+    except ImportError as exc:
+        raise ConfigError(field, f"cannot import {module} for controller {name!r} ({exc})".replace("\n", " ")) from None
+    if not (inspect.isclass(obj) and callable(getattr(obj, "reset", None)) and callable(getattr(obj, "act", None))):
+        raise ConfigError(field, f"{module}:{cls} is not a controller class (it needs reset(problem, rng) and act(obs))")
+    return obj
 
 
 def make_controller(name: str, **options):
     """A new controller ``name`` configured with keyword ``options`` (unknown ones are rejected)."""
-    import inspect
-
     cls = controller_class(name)
-    merged = {**_REGISTRY[name][2], **options}
+    merged = {**_lookup(name, "controller")[2], **options}
     allowed = [p.name for p in inspect.signature(cls.__init__).parameters.values() if p.kind is p.KEYWORD_ONLY]
     for key in merged:
         if key not in allowed:

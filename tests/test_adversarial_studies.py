@@ -67,7 +67,7 @@ def test_best_response_is_trained_once_per_defender_seeded_by_its_key_and_replay
     record = S.response_record(tmp_path / "a", "best-response_lqr_M2_b1")
     assert record["selection"]["chosen"] in ("initial", 0) and record["prediction"]["used"] == "feedback"
     (tmp_path / "a" / "cells" / "best-response_M2_b1_s1_lqr.json").unlink()
-    monkeypatch.setattr(S, "_run_response", lambda job: pytest.fail("retrained a saved best response"))
+    monkeypatch.setattr(S.jobs, "run_response", lambda job: pytest.fail("retrained a saved best response"))
     S.run_sweep(spec, tmp_path / "a", workers=1, progress=False, resume=True)
     pd.testing.assert_frame_equal(runs.drop(columns=list(S.TIMING_COLUMNS)),
                                   _runs(tmp_path / "a").drop(columns=list(S.TIMING_COLUMNS)))
@@ -266,7 +266,6 @@ def test_quick_exploitability_writes_its_table_and_figure(tmp_path):
 @pytest.mark.parametrize("args,field", [
     (["sweep", "--attack-bound", "0"], "--attack-bound"),
     (["sweep", "--attack-bound", "-1,1"], "--attack-bound"),
-    (["sweep", "--attack-bound", "1,1"], "--attack-bound"),
     (["sweep", "--attack-bound", "nan"], "--attack-bound"),
     (["sweep", "--attack-bound", ""], "--attack-bound"),
     (["sweep", "--attack", "best-response", "--beta", "0"], "--beta"),

@@ -369,3 +369,50 @@ def test_runs_csv_is_byte_identical_to_the_fixture(tmp_path):
     buf = io.StringIO()
     csv.writer(buf, lineterminator="\n").writerows([v for i, v in enumerate(r) if i not in drop] for r in rows)
     assert buf.getvalue() == (Path(__file__).parent / "data" / "sweep_fixture_runs.csv").read_text()
+
+
+# ---------------------------------------------------------------------------- --config honoured
+RING = """robots = 8
+[graph]
+preset = "ring"
+[timing]
+duration = 0.5
+[attack]
+model = "linear"
+probability = [0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8]
+"""
+
+
+def test_sweep_config_robots_and_per_robot_beta_attack_are_honoured(tmp_path, capsys):
+    """The issue's case: ring.toml with 8 robots and a per-robot linear attack ran 2 robots
+    unattacked.  Now the file applies where no flag is given, and a flag overrides it."""
+    from studies.cli import main
+
+    ring = tmp_path / "ring.toml"
+    ring.write_text(RING)
+    assert main(["sweep", "--config", str(ring), "--out", str(tmp_path / "a"), "--workers", "1", "--quiet"]) == 0
+    capsys.readouterr()
+    runs = pd.read_csv(tmp_path / "a" / "runs.csv", keep_default_na=False)
+    assert runs[["robots", "beta", "attack"]].values.tolist() == [[8, "0.1;0.2;0.3;0.4;0.5;0.6;0.7;0.8", "linear"]]
+    from_file = S.spec_from_flags(controllers="lqr", config_path=ring)
+    cfg = wb_config.from_dict(S.cell_config(from_file, S.plan(from_file)[0], None))
+    assert cfg.problem.robots == 8 and cfg.problem.attack.model == "linear" and cfg.problem.graph.preset == "ring"
+    np.testing.assert_array_equal(cfg.problem.beta, np.arange(1, 9) / 10)
+    sp = S.spec_from_flags(controllers="lqr", config_path=ring, robots="4", beta="0.5", attack="signal")
+    assert (sp.robots, sp.betas, sp.attacks) == ((4,), (0.5,), ("signal",))
+    # a flag that contradicts the file's per-robot vector is one line, nothing written
+    code = main(["sweep", "--config", str(ring), "--robots", "4", "--out", str(tmp_path / "b")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "attack.probability" in err[0] and not (tmp_path / "b").exists()
+
+
+def test_per_robot_beta_vectors_from_the_flag(tmp_path):
+    assert S.command.parse_betas("[0.1,0.9],[0.5, 0.5],0.3") == ((0.1, 0.9), (0.5, 0.5), 0.3)
+    for bad in ("[0.1,0.9", "[]", "[0:1:0.5]", "0.1]", "[0.1,2][3]"):
+        with pytest.raises(ConfigError, match="--beta"):
+            S.command.parse_betas(bad)
+    sp = S.spec_from_flags(controllers="lqr", beta="[0.1,0.9],[0.9,0.1]", attack="linear", duration=1.0)
+    assert sp.robots == (2,)                                   # the vectors' length
+    res = S.run_sweep(sp, tmp_path / "v", workers=1, progress=False)
+    assert [r["beta"] for r in res.rows] == ["0.1;0.9", "0.9;0.1"]
+    assert res.rows[0]["Jc"] != res.rows[1]["Jc"]

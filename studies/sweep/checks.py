@@ -1,0 +1,131 @@
+"""Everything about a sweep that can be checked before its folder is made: every cell's
+configuration, every controller's options, the trainer's interface, the best-response
+settings and every policy file against the teams it will meet (raises ConfigError)."""
+
+from __future__ import annotations
+
+import inspect
+
+import numpy as np
+
+from workbench.errors import ConfigError
+
+from .cells import Cell, cell_config, response_config, train_config, uses_initial
+from .spec import PLACEHOLDERS, RESPONSE, SweepSpec, beta_label, bound_label
+
+
+def check_policy(path, problem, field: str, role: str = "attacker"):
+    """The policy file ``path``, read (headers before data) and checked against ``problem``'s
+    neighbourhood dimension; a ConfigError naming ``field`` otherwise.
+
+    The one place a sweep checks a policy file: it switches to
+    ``workbench.policy.check_policy_file`` when that exists."""
+    from workbench import policy as wb_policy
+
+    checker = getattr(wb_policy, "check_policy_file", None)
+    if checker is not None:
+        return checker(path, problem, role, field)
+    data = wb_policy.load_policy(path, field)
+    data.check_compatible(problem.neighbourhood_dim, field)
+    return data
+
+
+def option_names(backend: str, field: str) -> tuple:
+    """The keyword options of ``backend``'s constructor (ConfigError naming ``field`` if the
+    back-end is unknown or cannot be imported)."""
+    from solvers.registry import controller_class
+
+    try:
+        cls = controller_class(backend, field)
+    except ModuleNotFoundError as exc:
+        raise ConfigError(field, f"back-end {backend!r} is not available ({exc.name} is not installed)") from None
+    return cls, [p.name for p in inspect.signature(cls.__init__).parameters.values() if p.kind is p.KEYWORD_ONLY]
+
+
+def _check_keys(backend: str, options: dict, field: str):
+    cls, allowed = option_names(backend, field)
+    for key in options:
+        if key not in allowed:
+            raise ConfigError(f"controller.{backend}.{key}", f"unknown option; allowed: {', '.join(allowed) or 'none'}")
+    return cls
+
+
+def _check_controllers(spec: SweepSpec) -> None:
+    from solvers.registry import make_controller
+
+    base_opts = spec.config.get("controller", {})
+    for label in spec.controllers:
+        backend = spec.backend(label)
+        opts = {**base_opts.get(backend, {}), **spec.options.get(label, {})}
+        _check_keys(backend, opts, "--controllers")
+        if not any(v in PLACEHOLDERS for v in opts.values()):
+            make_controller(backend, **opts)  # option values are checked by the constructor
+
+
+def _check_trainer(spec: SweepSpec) -> None:
+    base_opts = spec.config.get("controller", {})
+    cls = _check_keys(spec.trainer, {**base_opts.get(spec.trainer, {}), **spec.train_options}, "--attack")
+    if not hasattr(cls, "policy_data"):
+        raise ConfigError("--attack", f"trainer {spec.trainer!r} has no policy_data(); it cannot provide a learned attacker")
+    if uses_initial(spec) and not hasattr(cls, "initial_policy_data"):
+        raise ConfigError("--controllers", f"'@initial' needs a trainer with initial_policy_data(); {spec.trainer!r} has none")
+
+
+def _deployed_policies(spec: SweepSpec, label: str) -> list:
+    """Policy files a label's options name (not placeholders): checked against every team."""
+    opts = {**spec.config.get("controller", {}).get(spec.backend(label), {}), **spec.options.get(label, {})}
+    value = opts.get("policy")
+    return [value] if isinstance(value, str) and value not in PLACEHOLDERS else []
+
+
+def _check_problem(spec: SweepSpec, c: Cell, labels: list) -> None:
+    """The configurations of ``c``'s (attack, M, beta, bound) and the policy files it meets."""
+    from workbench import config as wb_config
+
+    problem = wb_config.from_dict(cell_config(spec, c, spec.attack_policy)).problem
+    if c.attack == "learned" and spec.attack_policy is not None:
+        check_policy(spec.attack_policy, problem, "--attack-policy")
+    for label in labels:
+        for path in _deployed_policies(spec, label):
+            check_policy(path, problem, f"controller.{spec.backend(label)}.policy", role="learner")
+    if c.train_key:
+        wb_config.from_dict(train_config(spec, c.robots, c.beta, c.bound))
+    if c.response_key:
+        if not np.any(np.asarray(c.beta, float) > 0):
+            raise ConfigError("--beta", f"the {RESPONSE} attack needs beta > 0 (for at least one robot): an attack "
+                                        f"that is never active learns nothing; got beta {beta_label(c.beta)}")
+        wb_config.from_dict(response_config(spec, c))
+
+
+def validate(spec: SweepSpec, cells: list[Cell]) -> None:
+    """Build every cell's configuration and check every controller's options and every policy
+    file, before any output is written (raises ConfigError)."""
+    _check_controllers(spec)
+    if any(c.train_key for c in cells):
+        _check_trainer(spec)
+    seen: dict[tuple, list] = {}
+    for c in cells:
+        what = (c.attack, c.robots, beta_label(c.beta), None if c.bound is None else bound_label(c.bound))
+        seen.setdefault(what, (c, []))[1].append(c.label)
+    for c, labels in seen.values():
+        _check_problem(spec, c, sorted(set(labels)))
+    if any(c.response_key for c in cells):
+        response_settings(spec)
+    if spec.attack_policy is not None and not any(c.attack == "learned" for c in cells):
+        from workbench.policy import load_policy
+
+        load_policy(spec.attack_policy, "--attack-policy")
+
+
+def response_settings(spec: SweepSpec):
+    """The :class:`~workbench.adversary.BestResponseSettings` of ``spec.response_options``
+    (unknown keys are a ConfigError naming them)."""
+    from dataclasses import fields
+
+    from workbench.adversary import BestResponseSettings
+
+    allowed = [f.name for f in fields(BestResponseSettings)]
+    for key in spec.response_options:
+        if key not in allowed:
+            raise ConfigError(f"response_options.{key}", f"unknown option; allowed: {', '.join(allowed)}")
+    return BestResponseSettings(**spec.response_options)

@@ -1,0 +1,307 @@
+"""Running a sweep: check everything, then train the attackers and policies the cells need,
+then run the cells, then rebuild runs.csv, the tables and the manifest from the cell files."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import click
+
+from workbench.errors import ConfigError
+
+from . import store
+from .cells import (Cell, cell_config, group_seed, initial_path, keyed, plan, response_base, response_config,
+                    response_seed, train_base, train_config, uses_initial)
+from .checks import response_settings, validate
+from .executors import SCHEDULER_TIMEOUT, WORKER_ENV, connect, results
+from .jobs import attach, registry_entry
+from .spec import INITIAL, PLACEHOLDERS, TRAINED, SweepSpec, iae_start
+
+
+@dataclass
+class SweepResult:
+    """What :func:`run_sweep` returns: the output folder, the rows of runs.csv (canonical
+    order), how many cells ran in this invocation and the count of each status."""
+
+    out: Path
+    rows: list
+    ran: int
+    counts: dict
+
+    @property
+    def all_failed(self) -> bool:
+        """Whether every cell of the sweep is an error (the command then exits non-zero)."""
+        return bool(self.rows) and self.counts["error"] == len(self.rows)
+
+
+def resolve(opts: dict, policy_path: str | None) -> dict:
+    """``opts`` with ``"@trained"`` / ``"@initial"`` replaced by the trained policy's paths."""
+    if any(v in PLACEHOLDERS for v in opts.values()) and policy_path is None:
+        raise RuntimeError("option '@trained' or '@initial' used but no trained policy is available")
+    paths = {TRAINED: policy_path, INITIAL: initial_path(policy_path) if policy_path else None}
+    return {k: (paths[v] if isinstance(v, str) and v in paths else v) for k, v in opts.items()}
+
+
+def _options(spec: SweepSpec, label: str, policy_path: str | None) -> dict:
+    """A label's options over its back-end's config table, placeholders resolved."""
+    base = spec.config.get("controller", {}).get(spec.backend(label), {})
+    return resolve({**base, **spec.options.get(label, {})}, policy_path)
+
+
+def run_sweep(spec: SweepSpec, out, *, workers: int | None = None, scheduler: str | None = None,
+              resume: bool = False, quiet: bool = False, progress: bool = True, command: str = "sweep",
+              scheduler_timeout: float = SCHEDULER_TIMEOUT, client=None,
+              _interrupt_after: int | None = None) -> SweepResult:
+    """Run (or finish, with ``resume``) the sweep ``spec`` into the folder ``out``.
+
+    Parameters
+    ----------
+    spec : SweepSpec
+    out : path
+        Output folder (created).  See :mod:`studies.sweep.store` for what it holds and when
+        it may be written.
+    workers : int, optional
+        Local worker processes (default ``os.cpu_count()``; 1 = in this process).
+    scheduler : str, optional
+        ``tcp://HOST:PORT`` of a Dask scheduler; overrides ``workers``.
+    scheduler_timeout : float
+        Seconds allowed for connecting to ``scheduler`` (default :data:`SCHEDULER_TIMEOUT`);
+        the connection is made before anything is written to ``out``.
+    client : dask.distributed.Client, optional
+        An open client to run on instead of ``scheduler`` (left open).
+    resume : bool
+        Run only the cells without a valid cell file.
+    quiet : bool
+        Plain log lines instead of a progress bar; ``progress=False`` silences both.
+    _interrupt_after : int, optional
+        Test hook: raise KeyboardInterrupt after that many cells were persisted (a simulated
+        Ctrl-C or kill).
+    """
+    from .. import options as O
+
+    workers = (os.cpu_count() or 1) if workers is None else workers
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ConfigError("--workers", f"must be an integer >= 1, got {workers!r}")
+    cells = plan(spec)
+    validate(spec, cells)
+    out = Path(out)
+    O.check_out_writable(out)
+    store.prepare(spec, out, resume)
+    # Connect before anything is created under out: an unreachable scheduler leaves no trace.
+    own = client is None and scheduler is not None
+    if own:
+        client = connect(scheduler, scheduler_timeout)
+    try:
+        run = _Run(spec, O.prepare_out_dir(out), cells, workers, client, quiet, progress)
+        return run.all(resume, command, scheduler, _interrupt_after)
+    finally:
+        if own:
+            client.close()
+
+
+class _Run:
+    """One invocation of a sweep into a checked folder (see :func:`run_sweep`)."""
+
+    def __init__(self, spec, out, cells, workers, client, quiet, progress):
+        self.spec, self.out, self.cells, self.workers, self.client = spec, out, cells, workers, client
+        self.log = _Reporter(len(cells), quiet, progress)
+        self.pol_dir = out / "policies"
+        self.policies: dict[str, str] = {}
+        self.responses: dict[str, str] = {}
+        self.train_errors: dict[str, str] = {}
+
+    def all(self, resume, command, scheduler, interrupt_after) -> SweepResult:
+        from workbench.io import atomic_write_json
+
+        from .. import provenance
+
+        started = provenance.now()
+        (self.out / "cells").mkdir(exist_ok=True)
+        atomic_write_json(self.out / "sweep.json", {"fingerprint": self.spec.fingerprint(), "spec": self.spec.to_dict()})
+        self.train()
+        done = {c.key: rec for c in self.cells
+                if (rec := store.load_cell(self.out / "cells" / f"{c.key}.json", c)) is not None} if resume else {}
+        ran = self.run_cells(done, interrupt_after)
+        rows = [store.row(done[c.key]) for c in self.cells]
+        store.write_outputs(rows, self.out)
+        counts = {s: sum(r["status"] == s for r in rows) for s in store.STATUSES}
+        manifest = self.manifest(command, scheduler, resume, ran, counts)
+        atomic_write_json(self.out / "manifest.json", {**manifest, "started": started, "finished": provenance.now(),
+                                                       **provenance.provenance()})
+        return SweepResult(self.out, rows, ran, counts)
+
+    # ----------------------------------------------------------------- training
+    def train(self) -> None:
+        """Learned attackers / trained policies (once per training key, reused on resume), then
+        best responses (once per response key); a best response whose defender deploys a
+        trained policy ('@trained', '@initial') waits for that training."""
+        train_jobs, response_jobs = self.train_jobs(), self.response_jobs()
+        waiting = [j for j in response_jobs if j["train_key"]]
+        first = train_jobs + [j for j in response_jobs if not j["train_key"]]
+        if first or waiting:
+            self.pol_dir.mkdir(exist_ok=True)
+        for batch in (first, waiting):
+            if batch:
+                self.run_training([self.ready(job) for job in batch])
+
+    def train_jobs(self) -> list[dict]:
+        spec, jobs = self.spec, []
+        for c in self.cells:
+            if not c.train_key or c.train_key in self.policies:
+                continue
+            path = (self.pol_dir / f"{c.train_key}.npz").resolve()
+            self.policies[c.train_key] = str(path)
+            if store.policy_usable(path) and (not uses_initial(spec) or store.policy_usable(Path(initial_path(str(path))))):
+                continue
+            # the bound is not in the seed's key: every bound trains from the same draws
+            seq = keyed(spec.base_seed, f"train|{train_base(spec, c.robots, c.beta)}")
+            jobs.append({"kind": "train", "key": c.train_key, "backend": spec.trainer,
+                         "registry": registry_entry(spec.trainer), "options": spec.train_options,
+                         "config": train_config(spec, c.robots, c.beta, c.bound),
+                         "entropy": seq.entropy, "spawn_key": list(seq.spawn_key)})
+        return jobs
+
+    def response_jobs(self) -> list[dict]:
+        spec, jobs = self.spec, []
+        settings = response_settings(spec).to_dict() if any(c.response_key for c in self.cells) else None
+        for c in self.cells:
+            if not c.response_key or c.response_key in self.responses:
+                continue
+            path = (self.pol_dir / f"{c.response_key}.npz").resolve()
+            self.responses[c.response_key] = str(path)
+            if store.policy_usable(path):
+                continue
+            jobs.append({"kind": "respond", "key": c.response_key, "label": c.label, "backend": c.backend,
+                         "registry": registry_entry(c.backend), "train_key": c.train_key,
+                         "config": response_config(spec, c), "settings": settings,
+                         "episodes": spec.response_episodes, "validation": spec.response_validation,
+                         "seed": response_seed(spec.base_seed, response_base(c.label, c.robots, c.beta))})
+        return jobs
+
+    def ready(self, job: dict) -> dict:
+        """A training job with its defender's options resolved and its files attached."""
+        if job["kind"] == "respond":
+            policy = self.policies.get(job["train_key"]) if job["train_key"] else None
+            job = {**job, "train_error": self.train_errors.get(job["train_key"])}
+            try:
+                job["options"] = _options(self.spec, job["label"], policy)
+            except RuntimeError as exc:
+                job["options"], job["train_error"] = {}, str(exc)
+            job["recorded_options"] = job["options"]
+        return attach(job)
+
+    def run_training(self, batch: list[dict]) -> None:
+        n_train, n_resp = sum(j["kind"] == "train" for j in batch), sum(j["kind"] == "respond" for j in batch)
+        self.log.line(", ".join(text for n, text in (
+            (n_train, f"training {n_train} policies with {self.spec.trainer} (learned attacker)"),
+            (n_resp, f"training {n_resp} best-response attackers")) if n))
+        for res in results(batch, self.workers, self.client):
+            if res.get("status") == "error":
+                self.train_errors[res["key"]] = res["message"]
+                self.log.line(f"training {res['key']} failed: {res['message']}")
+                continue
+            (store.save_response if res["kind"] == "respond" else store.save_training)(self.pol_dir, res)
+            self.log.line(f"trained {res['key']} in {res['wall_s']:.1f} s")
+
+    # ----------------------------------------------------------------- cells
+    def cell_job(self, c: Cell) -> dict:
+        spec = self.spec
+        if c.attack == "learned" and spec.attack_policy is not None:
+            policy = str(Path(spec.attack_policy).resolve())
+        else:
+            policy = self.policies.get(c.train_key) if c.train_key else None
+        attacker = self.responses[c.response_key] if c.response_key else policy
+        seq = group_seed(spec.base_seed, c.attack, c.robots, c.beta, c.seed)
+        failed = [f"{what} {key}: {self.train_errors[key]}" for what, key in
+                  (("policy", c.train_key), ("best response", c.response_key)) if key in self.train_errors]
+        job = {"kind": "cell", "key": c.key, "backend": c.backend, "registry": registry_entry(c.backend),
+               "config": cell_config(spec, c, attacker), "train_error": "; ".join(failed) or None,
+               "entropy": seq.entropy, "spawn_key": list(seq.spawn_key),
+               "trajectories": spec.trajectories, "curves": spec.curves}
+        try:
+            job["options"] = _options(spec, c.label, self.policies.get(c.train_key) if c.train_key else None)
+        except RuntimeError as exc:
+            job["options"], job["train_error"] = {}, str(exc)
+        return attach(job)
+
+    def run_cells(self, done: dict, interrupt_after: int | None) -> int:
+        """Run every cell without a valid record into ``done``; returns how many ran."""
+        by_key = {c.key: c for c in self.cells}
+        jobs = (self.cell_job(c) for c in self.cells if c.key not in done)
+        self.log.start(len(done))
+        ran = 0
+        try:
+            for res in results(list(jobs), self.workers, self.client):
+                c = by_key[res["key"]]
+                rec = store.make_record(c, res, self.spec)
+                store.save_cell(self.out, c, rec, res)
+                done[c.key] = rec
+                ran += 1
+                self.log.step(c, rec)
+                if interrupt_after is not None and ran >= interrupt_after:
+                    raise KeyboardInterrupt
+        finally:
+            self.log.close()
+        return ran
+
+    # ----------------------------------------------------------------- record
+    def manifest(self, command, scheduler, resume, ran, counts) -> dict:
+        spec, root = self.spec, self.out.resolve()
+        return {"command": command, "spec": spec.to_dict(), "fingerprint": spec.fingerprint(), "cells": len(self.cells),
+                "iae_start": iae_start(spec), "ran_this_invocation": ran, "resumed": bool(resume), "counts": counts,
+                "seeds": {"base_seed": spec.base_seed, "seeds": list(range(spec.seeds)),
+                          "derivation": "SeedSequence(base_seed, spawn_key=sha256('attack|M|beta|seed')[:16 bytes] as 4 uint32)",
+                          "attack_bound": "not in the key: cells that differ only in the bound share their draws",
+                          "training": "SeedSequence(base_seed, spawn_key=sha256('train|' + key without the bound))",
+                          "best_response": "seed = first uint64 of SeedSequence(base_seed, spawn_key="
+                                           "sha256('best-response|' + key without the bound))"},
+                "policies": {k: str(Path(v).relative_to(root)) if Path(v).is_relative_to(root) else v
+                             for k, v in {**self.policies, **self.responses}.items()},
+                "executor": {"workers": self.workers, "scheduler": scheduler, "worker_env": WORKER_ENV},
+                "non_deterministic_columns": list(store.TIMING_COLUMNS)}
+
+
+class _Reporter:
+    """tqdm bar (cells done / total, ETA) or plain log lines (``quiet``)."""
+
+    def __init__(self, total: int, quiet: bool, enabled: bool):
+        self.total, self.quiet, self.enabled = total, quiet, enabled
+        self.bar, self.count = None, 0
+
+    def line(self, text: str) -> None:
+        if self.enabled:
+            if self.bar is not None:
+                self.bar.write(text)
+            else:
+                click.echo(text, err=True)
+
+    def start(self, already: int) -> None:
+        self.count = already
+        if not self.enabled:
+            return
+        if self.quiet:
+            click.echo(f"{already}/{self.total} cells already done", err=True)
+        else:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=self.total, initial=already, unit="cell", desc="sweep", dynamic_ncols=True)
+
+    def step(self, cell: Cell, rec: dict) -> None:
+        self.count += 1
+        if not self.enabled:
+            return
+        failed = rec["status"] == "error"
+        if self.bar is not None:
+            self.bar.update(1)
+            if failed:
+                self.bar.write(f"cell {cell.key}: error: {rec['message']}")
+        else:
+            click.echo(f"[{self.count}/{self.total}] {cell.key}: {rec['status']}"
+                       + (f" ({rec['message']})" if failed else ""), err=True)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None

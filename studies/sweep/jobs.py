@@ -1,0 +1,201 @@
+"""The work units of a sweep, as plain data in and plain data out.
+
+A job is a dict: its ``kind`` (``cell``, ``train``, ``respond``), its key, the back-end's
+registry entry (``module:Class`` and defaults, so that plug-ins and names registered at run
+time exist in spawned and Dask workers), its configuration in the TOML layout, and the bytes
+of every policy file it reads (:func:`attach`).  :func:`execute` runs one anywhere -- in this
+process, a pool worker or a Dask worker in another working directory without access to the
+sweep's folder -- and returns the result as data; it never raises.
+
+A cell is one :func:`studies.runner.run` from the group's common random numbers; its row is
+the run's :meth:`~workbench.metrics.Metrics.to_dict`.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import time
+import traceback
+from pathlib import Path
+
+import numpy as np
+
+#: Trajectory positions are kept in the curve files only up to this team size.
+CURVE_MAX_POSES = 20
+#: At most this many per-robot rbar_i curves are kept (evenly spaced robots).
+CURVE_MAX_ROBOTS = 100
+#: runs.csv names of the :class:`~workbench.metrics.Metrics` fields that it spells differently.
+METRIC_NAMES = {"iae": "IAE", "itae": "ITAE", "jc": "Jc"}
+#: A policy file shipped inside a job: ``{"$file": name}`` stands for the file's path.
+FILE_TAG = "$file"
+
+
+# ---------------------------------------------------------------------------- shipping files
+def registry_entry(name: str) -> list:
+    """``[module, class, defaults]`` of a registry name (or ``module:Class``)."""
+    from solvers import registry
+
+    module, cls, defaults = registry.entry(name)
+    return [module, cls, defaults]
+
+
+def attach(job: dict) -> dict:
+    """``job`` with every policy path it names (``config.attack.policy``, ``config.controller.*.
+    policy``, ``options.policy``) replaced by ``{"$file": name}`` and the file's bytes in
+    ``job["files"][name]``, so that the job runs where the path does not exist.  A path that
+    does not exist here is left as it is (the worker reports it)."""
+    files = {}
+
+    def ship(value):
+        if not isinstance(value, str) or not Path(value).is_file():
+            return value
+        name = f"{len(files)}-{Path(value).name}"
+        files[name] = Path(value).read_bytes()
+        return {FILE_TAG: name}
+
+    config = dict(job["config"])
+    if "attack" in config:
+        config["attack"] = {k: ship(v) if k == "policy" else v for k, v in config["attack"].items()}
+    if "controller" in config:
+        config["controller"] = {b: {k: ship(v) if k == "policy" else v for k, v in o.items()}
+                                for b, o in config["controller"].items()}
+    options = {k: ship(v) if k == "policy" else v for k, v in job.get("options", {}).items()}
+    return {**job, "config": config, "options": options, "files": files}
+
+
+def _materialise(job: dict, folder: str) -> dict:
+    """``job`` with its shipped files written under ``folder`` and their tags replaced by paths."""
+    paths = {}
+    for name, data in job.get("files", {}).items():
+        paths[name] = os.path.join(folder, name)
+        with open(paths[name], "wb") as fh:
+            fh.write(data)
+
+    def path(value):
+        return paths[value[FILE_TAG]] if isinstance(value, dict) and set(value) == {FILE_TAG} else value
+
+    def walk(obj):
+        if isinstance(obj, dict):
+            return path(obj) if set(obj) == {FILE_TAG} else {k: walk(v) for k, v in obj.items()}
+        return obj
+
+    return {**job, "config": walk(job["config"]), "options": walk(job.get("options", {}))}
+
+
+def _register(job: dict) -> None:
+    """Register the job's back-end in this process if it is unknown here or differs."""
+    from solvers import registry
+
+    entry = job.get("registry")
+    if entry is None:
+        return
+    name = job["backend"]
+    if name not in registry._REGISTRY or list(registry._REGISTRY[name][0:2]) != entry[0:2]:
+        registry.register(name, entry[0], entry[1], **entry[2])
+
+
+# ---------------------------------------------------------------------------- running a job
+def execute(job: dict) -> dict:
+    """Run one job (a cell or a training run) from plain data; never raises."""
+    started = time.perf_counter()
+    try:
+        run = {"train": run_train, "respond": run_response, "cell": run_cell}[job["kind"]]
+        _register(job)
+        with tempfile.TemporaryDirectory(prefix="sweep-job-") as folder:
+            out = run(_materialise(job, folder))
+        out.setdefault("status", "ok")
+    except Exception as exc:  # a failing cell is recorded, the sweep goes on
+        out = {"status": "error", "message": f"{type(exc).__name__}: {exc}".replace("\n", " "),
+               "traceback": traceback.format_exc()}
+    out["key"] = job["key"]
+    out["kind"] = job["kind"]
+    out["wall_s"] = time.perf_counter() - started
+    return out
+
+
+def _seed_sequence(job: dict) -> np.random.SeedSequence:
+    return np.random.SeedSequence(job["entropy"], spawn_key=tuple(job["spawn_key"]))
+
+
+def metrics_row(metrics) -> dict:
+    """A run's :meth:`Metrics.to_dict` under the names of runs.csv (IAE, ITAE, Jc, ...)."""
+    return {METRIC_NAMES.get(k, k): v for k, v in metrics.to_dict().items()}
+
+
+def run_cell(job: dict) -> dict:
+    """One cell: the group's initial poses, activations and child-seed generator, then
+    :func:`studies.runner.run`."""
+    from workbench import config as wb_config
+
+    from .. import runner
+    from .cells import group_draws
+
+    if job.get("train_error"):
+        raise RuntimeError(f"training failed: {job['train_error']}")
+    cfg = wb_config.from_dict(job["config"])
+    q0, act, rng = group_draws(cfg.problem, _seed_sequence(job))
+    # runner.run seeds with default_rng(seed), which returns a Generator unchanged: the run
+    # goes on drawing from the group's generator after its common numbers
+    result = runner.run(cfg, job["backend"], job["options"], initial_state=q0, activation=act, seed=rng)
+    traj = result.trajectory
+    out = {"robots": cfg.problem.robots, "task": cfg.problem.task.kind, "message": traj.reason,
+           "metrics": metrics_row(result.metrics)}
+    if job.get("trajectories"):
+        out["trajectory_csv"] = traj.to_pandas().to_csv(index=False, float_format="%.9g")
+    if job.get("curves"):
+        out["curves"] = curves(traj, cfg.problem)
+    return out
+
+
+def curves(traj, problem) -> dict:
+    """J_p(t), rbar_i(t) (a subset of robots plus mean and max over all) and, for small teams,
+    the poses: what the figures need, without the full trajectory."""
+    from workbench.metrics import cost_to_go, running_cost
+
+    rbar = running_cost(traj, problem)                                              # [n, M]
+    m = traj.robots
+    sel = np.unique(np.linspace(0, m - 1, min(m, CURVE_MAX_ROBOTS)).astype(int))
+    out = {"t": traj.t, "Jp": cost_to_go(traj), "rbar": rbar[:, sel].astype(np.float32), "rbar_robots": sel,
+           "rbar_mean": rbar.mean(axis=1) if m else rbar[:, :0], "rbar_max": rbar.max(axis=1) if rbar.size else rbar[:, 0],
+           "q_ref": traj.q_ref, "status": np.array(traj.status)}
+    if m <= CURVE_MAX_POSES:
+        out["q"] = traj.q
+    return out
+
+
+def run_train(job: dict) -> dict:
+    """One training run of the trainer: its final and initial weights, and its metrics."""
+    from workbench import config as wb_config
+
+    from .. import runner
+
+    cfg = wb_config.from_dict(job["config"])
+    result = runner.run(cfg, job["backend"], job["options"], seed=np.random.default_rng(_seed_sequence(job)))
+    ctrl = result.controller
+    out = {"policy": ctrl.policy_data(),
+           "metrics": {k: v for k, v in result.metrics.to_dict().items() if not isinstance(v, dict)}}
+    if hasattr(ctrl, "initial_policy_data"):
+        out["initial_policy"] = ctrl.initial_policy_data()
+    return out
+
+
+def run_response(job: dict) -> dict:
+    """Train one best-response attacker against the job's defender."""
+    from workbench import config as wb_config
+    from workbench.adversary import BestResponseSettings, attacker_policy, train_best_response
+
+    from .. import runner
+
+    if job.get("train_error"):
+        raise RuntimeError(f"training of the defender's policy failed: {job['train_error']}")
+    cfg = wb_config.from_dict(job["config"])
+    defender, _ = runner.build(cfg, job["backend"], job["options"])
+    result = train_best_response(cfg.problem, defender, episodes=job["episodes"], seed=job["seed"],
+                                 settings=BestResponseSettings(**job["settings"]), validation=job["validation"],
+                                 metrics=cfg.metrics)
+    opts = {**cfg.controller_options.get(job["backend"], {}), **job["options"]}
+    record = {"label": job["label"], "backend": job["backend"], "options": job.get("recorded_options", opts)}
+    data = attacker_policy(result, defender=record, seed=job["seed"], command="sweep")
+    return {"policy": data, "curve": result.to_pandas().to_dict("records"), "selection": result.selection,
+            "prediction": result.prediction}

@@ -1,0 +1,265 @@
+"""The sweep folder: what it holds, when it may be written, and how its cells are read back.
+
+Layout: ``sweep.json`` (the spec and its fingerprint, written first), ``cells/<key>.json`` (one
+per finished cell, atomic, written last of a cell's files), ``policies/`` (trained attackers
+and policies), ``trajectories/``, ``curves/``, and ``runs.csv``, ``table_performance.csv``,
+``compute_time.csv``, ``manifest.json`` rebuilt from the cells at the end.
+
+Rules
+-----
+* A sweep writes into a new or empty folder, or -- with ``resume`` -- into a folder whose
+  ``sweep.json`` names the same sweep (same fingerprint).  Any other folder (one that ``run``
+  made, a sweep.json that is not a sweep record, another sweep's) is refused with one line
+  naming ``--out`` before anything is touched.
+* A cell file is used only if it reads as a record of *that* cell: a JSON object with the
+  cell's key, controller, beta, seed and attack, a known ``status``, numeric metrics and text
+  messages.  Anything else (torn JSON, ``[1, 2, 3]``, a missing status, a non-numeric metric,
+  a directory in its place) is torn: the cell is run again.  runs.csv is written only from
+  validated records, and a fresh record is validated before its file is written.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from numbers import Real
+from pathlib import Path
+
+import numpy as np
+
+from workbench.errors import ConfigError
+
+from .cells import Cell, attack_bound_of, initial_path
+from .spec import SweepSpec, beta_label, bound_label
+
+#: Columns of runs.csv, in order.
+RUN_COLUMNS = ("controller", "robots", "beta", "seed", "attack", "attack_bound", "task", "IAE", "ITAE", "Jc",
+               "completion_time", "compute_ms_median", "compute_ms_p90", "status", "diverged_at", "message")
+#: Columns of runs.csv taken from the controller's per-run ``summary()`` when it reports them
+#: (empty otherwise): the learners' initialisation and weight drift, DRMPC's solve quality.
+SUMMARY_COLUMNS = ("init", "drift_actor", "drift_critic", "drift_attacker", "unconverged_fraction",
+                   "ascent_gap_median", "ascent_gap_max")
+RUN_COLUMNS = RUN_COLUMNS + SUMMARY_COLUMNS
+#: Measured wall-time columns: the only ones of runs.csv that differ between repeated sweeps.
+TIMING_COLUMNS = ("compute_ms_median", "compute_ms_p90")
+#: Numeric columns of a cell record (NaN allowed: an error cell has none of them).
+NUMERIC = ("IAE", "ITAE", "Jc", "completion_time", "compute_ms_median", "compute_ms_p90", "diverged_at")
+STATUSES = ("ok", "diverged", "error")
+#: Tag of a non-finite float in the sweep's JSON files (strict JSON has no inf or NaN).
+FLOAT_TAG = "$float"
+
+
+# ---------------------------------------------------------------------------- strict JSON
+def strict_json(obj):
+    """``obj`` with every non-finite float replaced by ``{"$float": "inf" | "-inf" | "nan"}``, so
+    that the cell and policy records are strict JSON and a diverged run's ``inf`` survives a
+    reload (:func:`read_json`)."""
+    if isinstance(obj, dict):
+        return {k: strict_json(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [strict_json(v) for v in obj]
+    if isinstance(obj, (float, np.floating)) and not math.isfinite(obj):
+        return {FLOAT_TAG: "nan" if math.isnan(obj) else ("inf" if obj > 0 else "-inf")}
+    return obj
+
+
+def _from_strict(obj: dict):
+    if len(obj) == 1 and FLOAT_TAG in obj and obj[FLOAT_TAG] in ("nan", "inf", "-inf"):
+        return float(obj[FLOAT_TAG])
+    return obj
+
+
+def read_json(path: Path):
+    """The JSON value of ``path`` (tagged floats restored), or None if it cannot be read."""
+    try:
+        return json.loads(Path(path).read_text(), object_hook=_from_strict)
+    except (OSError, ValueError, RecursionError):
+        return None
+
+
+# ---------------------------------------------------------------------------- the folder
+def _refuse(text: str) -> ConfigError:
+    return ConfigError("--out", f"{text}; choose a new or empty folder (nothing was changed)")
+
+
+def prepare(spec: SweepSpec, out: Path, resume: bool) -> None:
+    """Check that the sweep may write into ``out`` (see the module rules); touches nothing."""
+    meta = out / "sweep.json"
+    if not out.exists() or (out.is_dir() and not any(out.iterdir())):
+        return
+    if not out.is_dir():
+        raise _refuse(f"{out} exists and is not a folder")
+    if not meta.exists():
+        raise _refuse(f"{out} is not empty and holds no sweep.json (not a sweep folder)")
+    record = read_json(meta) if meta.is_file() else None
+    if not isinstance(record, dict) or not isinstance(record.get("fingerprint"), str):
+        raise _refuse(f"{meta} is not a sweep record")
+    if record["fingerprint"] != spec.fingerprint():
+        raise _refuse(f"{out} holds a different sweep (other settings)")
+    cells = out / "cells"
+    if cells.exists() and not cells.is_dir():
+        raise _refuse(f"{cells} is not a folder")
+    if not resume and cells.is_dir() and any(cells.iterdir()):
+        raise ConfigError("--out", f"{out} already holds cells of this sweep; pass --resume to finish it or choose "
+                                   "another folder")
+
+
+def policy_usable(path: Path) -> bool:
+    """Whether a saved policy can be reused on resume (a damaged one is trained again)."""
+    from workbench.policy import load_policy
+
+    if not path.is_file():
+        return False
+    try:
+        load_policy(path, "policy")
+    except ConfigError:
+        return False
+    return True
+
+
+# ---------------------------------------------------------------------------- cell records
+def make_record(c: Cell, res: dict, spec: SweepSpec) -> dict:
+    """The cell file's record of a job result: the cell's identity, then its metrics (a
+    controller's summary counters cannot overwrite the identity)."""
+    rec = {"index": c.index, "key": c.key, "controller": c.label, "backend": c.backend, "robots": c.robots,
+           "beta": beta_label(c.beta), "seed": c.seed, "attack": c.attack,
+           "attack_bound": bound_label(attack_bound_of(spec, c.bound)),
+           "task": spec.config.get("task", {}).get("kind", "formation")}
+    rec.update({k: math.nan for k in NUMERIC})
+    rec["message"] = ""
+    identity = set(rec) - set(NUMERIC) - {"message", "robots", "task"}
+    metrics = res.get("metrics", {})
+    rec.update({k: v for k, v in res.items() if k not in ("trajectory_csv", "curves", "kind", "key", "metrics")})
+    rec.update({k: v for k, v in metrics.items() if k not in identity})
+    problem = check_record(rec, c)
+    if problem is not None:
+        rec = {k: rec[k] for k in identity | {"robots", "task"}}
+        rec.update({k: math.nan for k in NUMERIC})
+        rec.update(status="error", message=f"invalid cell record: {problem}")
+    return rec
+
+
+def _number(v) -> bool:
+    return isinstance(v, Real) and not isinstance(v, bool)
+
+
+def check_record(rec, c: Cell) -> str | None:
+    """What is wrong with ``rec`` as the record of cell ``c`` (None: it is valid)."""
+    if not isinstance(rec, dict):
+        return f"not a JSON object ({type(rec).__name__})"
+    want = {"key": c.key, "controller": c.label, "beta": beta_label(c.beta), "seed": c.seed, "attack": c.attack}
+    if c.robots is not None:
+        want["robots"] = c.robots
+    for k, v in want.items():
+        if rec.get(k) != v or type(rec.get(k)) is bool:
+            return f"{k} is {rec.get(k)!r}, not {v!r}"
+    if rec.get("status") not in STATUSES:
+        return f"status is {rec.get('status')!r}, not one of {', '.join(STATUSES)}"
+    bad = [k for k in NUMERIC if not _number(rec.get(k))]
+    extra = rec.get("extra", {})
+    if not isinstance(extra, dict):
+        return "extra is not an object"
+    summary = [rec.get(k, extra.get(k)) for k in SUMMARY_COLUMNS[1:]]
+    bad += [k for k, v in zip(SUMMARY_COLUMNS[1:], summary) if v is not None and not _number(v)]
+    if bad:
+        return f"non-numeric {', '.join(bad)}"
+    if not isinstance(rec.get("message"), str) or not isinstance(rec.get("init", extra.get("init", "")), str):
+        return "message or init is not text"
+    robots = rec.get("robots")
+    if not ((isinstance(robots, int) and not isinstance(robots, bool)) or (robots is None and c.robots is None)):
+        return f"robots is {robots!r}"
+    if not isinstance(rec.get("attack_bound"), str):
+        return "attack_bound is not text"
+    return None
+
+
+def load_cell(path: Path, c: Cell) -> dict | None:
+    """The validated record of ``c`` at ``path``, or None (absent or torn: run it again)."""
+    if not path.is_file():
+        return None
+    rec = read_json(path)
+    return rec if check_record(rec, c) is None else None
+
+
+def clear_torn(path: Path) -> None:
+    """Make room for a cell file where something that is not one stands: a directory is moved
+    aside to ``<key>.json.torn[N]`` (kept, never deleted); a file is simply overwritten."""
+    if path.is_dir() or path.is_symlink():
+        target, n = path.with_name(path.name + ".torn"), 1
+        while target.exists() or target.is_symlink():
+            target, n = path.with_name(f"{path.name}.torn{n}"), n + 1
+        path.rename(target)
+
+
+def save_cell(out: Path, c: Cell, rec: dict, res: dict) -> None:
+    """Write a cell's extras, then its record (its presence means the cell is done)."""
+    from workbench.io import atomic_savez, atomic_write_json, atomic_write_text
+
+    if "trajectory_csv" in res:
+        (out / "trajectories").mkdir(exist_ok=True)
+        atomic_write_text(out / "trajectories" / f"{c.key}.csv", res["trajectory_csv"])
+    if "curves" in res:
+        (out / "curves").mkdir(exist_ok=True)
+        atomic_savez(out / "curves" / f"{c.key}.npz", **res["curves"])
+    path = out / "cells" / f"{c.key}.json"
+    clear_torn(path)
+    atomic_write_json(path, strict_json(rec))
+
+
+def row(rec: dict) -> dict:
+    """The runs.csv row of a validated record (older records keep summaries under ``extra``)."""
+    extra = rec.get("extra") or {}
+    # summary columns a controller does not report are empty: "" (text) or NaN (numbers, so
+    # that the column stays numeric and is written %.9g like the others)
+    missing = {k: ("" if k == "init" else math.nan) for k in SUMMARY_COLUMNS}
+    return {k: rec.get(k, extra.get(k, missing.get(k))) for k in RUN_COLUMNS}
+
+
+def write_outputs(rows: list[dict], out: Path) -> None:
+    """runs.csv, table_performance.csv and compute_time.csv from the rows (canonical order)."""
+    import pandas as pd
+
+    from workbench.io import atomic_write_text
+
+    from .. import tables
+
+    frame = pd.DataFrame(rows, columns=list(RUN_COLUMNS))
+    atomic_write_text(out / "runs.csv", tables.to_csv_text(frame))
+    atomic_write_text(out / "table_performance.csv", tables.to_csv_text(tables.performance_table(rows)))
+    atomic_write_text(out / "compute_time.csv", tables.to_csv_text(tables.compute_time_table(rows)))
+
+
+# ---------------------------------------------------------------------------- policies
+def save_training(pol_dir: Path, res: dict) -> None:
+    """A trained policy: its initial weights and record first, the policy last (its presence
+    means all are there)."""
+    from workbench.io import atomic_write_json
+
+    if "initial_policy" in res:
+        res["initial_policy"].save(initial_path(str(pol_dir / f"{res['key']}.npz")))
+    atomic_write_json(pol_dir / f"{res['key']}.json", strict_json({"metrics": res["metrics"], "wall_s": res["wall_s"]}))
+    res["policy"].save(pol_dir / f"{res['key']}.npz")
+
+
+def save_response(pol_dir: Path, res: dict) -> None:
+    """A trained best response: its record and curve first, the policy last (its presence
+    means all three are there)."""
+    import pandas as pd
+
+    from workbench.io import atomic_write_json, atomic_write_text
+
+    from .. import tables
+
+    key = res["key"]
+    atomic_write_json(pol_dir / f"{key}.json", strict_json({"selection": res["selection"], "prediction": res["prediction"],
+                                                            "curve": res["curve"], "wall_s": res["wall_s"]}))
+    curve = pd.DataFrame(res["curve"], columns=["episode", "IAE", "Jc", "status"])
+    atomic_write_text(pol_dir / f"{key}.curve.csv", tables.to_csv_text(curve))
+    res["policy"].save(pol_dir / f"{key}.npz")
+
+
+def response_record(out, key: str) -> dict | None:
+    """The ``.json`` record of the best response ``key`` in sweep folder ``out`` (None if absent)."""
+    path = Path(out) / "policies" / f"{key}.json"
+    rec = read_json(path) if path.is_file() else None
+    return rec if isinstance(rec, dict) else None

@@ -1,0 +1,137 @@
+"""Plug-in controllers: ``package.module:Class`` names and the ``dslc_workbench.controllers``
+entry-point group, through run, sweep and study, in this process and in spawned workers."""
+
+from __future__ import annotations
+
+import json
+import textwrap
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from solvers import registry
+from studies import sweep as S
+from studies.cli import main
+
+PLUGIN = '''
+"""A proportional controller outside the workbench (a user's package)."""
+import numpy as np
+
+from workbench.controller import Controller
+
+
+class Gain(Controller):
+    name = "gain"
+
+    def __init__(self, *, gain: float = 1.0):
+        super().__init__()
+        self.gain = float(gain)
+
+    def reset(self, problem, rng):
+        self.k = -self.gain * np.array([[0.0, 0.8, 1.5, 0.0], [1.0, 0.0, 0.0, 1.0]])
+
+    def act(self, obs):
+        return obs.x @ self.k.T                                                   # [M, 2]
+
+    def summary(self):
+        return {"plugin_calls": 1.0}
+
+
+NotAController = 3
+'''
+
+
+@pytest.fixture
+def plugin(tmp_path, monkeypatch):
+    """``myplug.ctrl:Gain`` importable here (sys.path) and in subprocesses (PYTHONPATH)."""
+    root = tmp_path / "plugins"
+    (root / "myplug").mkdir(parents=True)
+    (root / "myplug" / "__init__.py").write_text("")
+    (root / "myplug" / "ctrl.py").write_text(textwrap.dedent(PLUGIN))
+    monkeypatch.syspath_prepend(str(root))
+    monkeypatch.setenv("PYTHONPATH", str(root))
+    return "myplug.ctrl:Gain"
+
+
+def one_line(capsys, argv, *needles):
+    code = main(argv)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "Traceback" not in err[0], err
+    for needle in needles:
+        assert needle in err[0], err
+    return err[0]
+
+
+def test_module_class_names_resolve_and_carry_their_options(plugin):
+    from myplug.ctrl import Gain
+
+    assert registry.controller_class(plugin) is Gain
+    assert registry.make_controller(plugin, gain=2.0).gain == 2.0
+    assert registry.entry(plugin) == ("myplug.ctrl", "Gain", {})
+
+
+def test_run_and_sweep_with_two_spawned_workers(plugin, tmp_path, capsys):
+    """A spawned worker knows nothing of this process's registry: it imports the class from the
+    entry the job carries.  The numbers are those of the in-process run."""
+    assert main(["run", "--controller", plugin, "--duration", "0.5", "--no-plot", "--quiet",
+                 "--out", str(tmp_path / "run")]) == 0
+    assert json.loads((tmp_path / "run" / "manifest.json").read_text())["controller"] == plugin
+    argv = ["sweep", "--controllers", f"{plugin},lqr", "--beta", "0.3,0.6", "--attack", "linear", "--duration", "0.5",
+            "--quiet"]
+    assert main([*argv, "--workers", "2", "--out", str(tmp_path / "w2")]) == 0
+    assert main([*argv, "--workers", "1", "--out", str(tmp_path / "w1")]) == 0
+    two = pd.read_csv(tmp_path / "w2" / "runs.csv").drop(columns=list(S.TIMING_COLUMNS))
+    one = pd.read_csv(tmp_path / "w1" / "runs.csv").drop(columns=list(S.TIMING_COLUMNS))
+    pd.testing.assert_frame_equal(one, two)
+    assert list(two.controller) == [plugin, "lqr", plugin, "lqr"] and set(two.status) == {"ok"}
+    assert two[two.controller == plugin].Jc.ne(two[two.controller == "lqr"].Jc.values).all()
+
+
+def test_entry_point_names_reach_spawned_workers(plugin, tmp_path, monkeypatch):
+    monkeypatch.setattr(registry, "entry_points", lambda: {"gain-plugin": plugin})
+    monkeypatch.delitem(registry._REGISTRY, "gain-plugin", raising=False)
+    assert "gain-plugin" in registry.available()
+    sp = S.SweepSpec(controllers=("gain-plugin",), betas=(0.5,), seeds=2, attacks=("linear",),
+                     config={"timing": {"duration": 0.5}})
+    res = S.run_sweep(sp, tmp_path / "ep", workers=2, progress=False)
+    assert [r["status"] for r in res.rows] == ["ok", "ok"]
+    cell = json.loads(next((tmp_path / "ep" / "cells").glob("*.json")).read_text())
+    assert cell["plugin_calls"] == 1.0                          # the plug-in's summary reached the record
+    monkeypatch.delitem(registry._REGISTRY, "gain-plugin")
+
+
+def test_study_with_a_plugin_controller(plugin, tmp_path):
+    from studies.named import run_study
+
+    res = run_study("attacker-linear", tmp_path / "study", quick=True, controllers=f"{plugin},lqr", workers=2,
+                    progress=False, draw=False)
+    rows = res[""].rows
+    assert {r["controller"] for r in rows} == {plugin, "lqr"} and {r["status"] for r in rows} == {"ok"}
+
+
+def test_misspelt_and_broken_names_are_one_line(plugin, tmp_path, capsys):
+    out = str(tmp_path / "x")
+    one_line(capsys, ["run", "--controller", "lqrr", "--out", out], "controller", "did you mean", "'lqr'")
+    one_line(capsys, ["sweep", "--controllers", "dsl", "--out", out], "--controllers", "dslc")
+    one_line(capsys, ["sweep", "--controllers", "myplug.ctrl:Gian", "--out", out], "--controllers", "no class 'Gian'")
+    one_line(capsys, ["sweep", "--controllers", "myplug.ctrl:NotAController", "--out", out], "not a controller class")
+    one_line(capsys, ["sweep", "--controllers", "no_such_pkg.mod:X", "--out", out], "cannot import no_such_pkg.mod")
+    one_line(capsys, ["sweep", "--controllers", "my-plug:3x", "--out", out], "package.module:Class")
+    assert not (tmp_path / "x").exists()
+
+
+def test_examples_custom_controller_is_a_plugin(tmp_path):
+    """The documented example class runs by its module:Class name (examples/ on sys.path)."""
+    from pathlib import Path
+
+    examples = Path(__file__).resolve().parents[1] / "examples"
+    import sys
+
+    sys.path.insert(0, str(examples))
+    try:
+        ctrl = registry.make_controller("custom_controller:ProportionalController", heading_gain=2.0)
+        assert ctrl.gain[0, 2] == -2.0
+    finally:
+        sys.path.remove(str(examples))
+    assert np.isfinite(ctrl.gain).all()
