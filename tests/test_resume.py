@@ -134,7 +134,8 @@ def test_every_damaged_cell_is_rerun_and_runs_csv_is_byte_identical(tmp_path):
 
 
 def test_runs_csv_is_not_written_from_a_cell_that_fails_validation(tmp_path):
-    """A damaged cell of a sweep that stops before it is rerun leaves runs.csv as it was."""
+    """A resumed sweep interrupted after rerunning its damaged cell leaves runs.csv as it was:
+    runs.csv is written only once every cell has a validated record."""
     sp = spec()
     res = S.run_sweep(sp, tmp_path / "s", workers=1, progress=False)
     before = (res.out / "runs.csv").read_bytes()
@@ -214,3 +215,16 @@ def test_equal_axis_values_make_one_cell(tmp_path):
     assert groups.group_list() == [(2, 0.5), (3, 0.5), (2, (0.2, 0.0))]
     res = S.run_sweep(sp, tmp_path / "d", workers=1, progress=False)
     assert len(res.rows) == 4
+
+
+def test_a_study_root_with_foreign_files_is_refused(tmp_path):
+    """store.check_study_folder: the rule for a study whose sweeps live in sub-folders."""
+    root = tmp_path / "study"
+    S.store.check_study_folder(root, ("a", "b"), resume=False)            # new: fine
+    root.mkdir()
+    (root / "a").mkdir()
+    (root / "study.json").write_text("{}")
+    S.store.check_study_folder(root, ("a", "b"), resume=True)             # its own parts: fine
+    (root / "manifest.json").write_text("{}")                               # what `run` writes
+    with pytest.raises(ConfigError, match="--out.*'manifest.json'"):
+        S.store.check_study_folder(root, ("a", "b"), resume=True)

@@ -104,6 +104,21 @@ def prepare(spec: SweepSpec, out: Path, resume: bool) -> None:
                                    "another folder")
 
 
+def check_study_folder(root: Path, subs, resume: bool) -> None:
+    """The rule of :func:`prepare` for the root folder of a study whose sweeps live in the
+    sub-folders ``subs`` (``""``: the root itself, which :func:`prepare` checks): the root may
+    hold only ``study.json`` and those sub-folders, each then checked by :func:`prepare`.
+    Touches nothing."""
+    root = Path(root)
+    if "" in subs or not root.exists():
+        return
+    if not root.is_dir():
+        raise _refuse(f"{root} exists and is not a folder")
+    foreign = sorted({p.name for p in root.iterdir()} - {"study.json", *subs})
+    if foreign:
+        raise _refuse(f"{root} holds {foreign[0]!r}, which is not part of this study")
+
+
 def policy_usable(path: Path) -> bool:
     """Whether a saved policy can be reused on resume (a damaged one is trained again)."""
     from workbench.policy import load_policy
