@@ -135,3 +135,21 @@ def test_examples_custom_controller_is_a_plugin(tmp_path):
     finally:
         sys.path.remove(str(examples))
     assert np.isfinite(ctrl.gain).all()
+
+
+def test_the_protocol_example_of_docs_plugins_runs(tmp_path):
+    """The controller class printed in docs/plugins.md is a working controller."""
+    import re
+    from pathlib import Path
+
+    from workbench import Problem, Timing, evaluate, simulate
+
+    text = (Path(__file__).resolve().parents[1] / "docs" / "plugins.md").read_text()
+    block = re.search(r"```python\n(.*?)```", text, re.S).group(1)
+    namespace = {}
+    exec(compile(block, "docs/plugins.md", "exec"), namespace)  # noqa: S102  (our own documentation)
+    ctrl = namespace["Proportional"](gain=1.0)
+    problem = Problem(robots=3, timing=Timing(duration=2.0))
+    metrics = evaluate(simulate(problem, ctrl, np.random.default_rng(0)))
+    zero = evaluate(simulate(problem, namespace["Proportional"](gain=0.0), np.random.default_rng(0)))
+    assert metrics.status == "ok" and metrics.jc < zero.jc                  # the feedback reduces the cost

@@ -416,3 +416,19 @@ def test_per_robot_beta_vectors_from_the_flag(tmp_path):
     res = S.run_sweep(sp, tmp_path / "v", workers=1, progress=False)
     assert [r["beta"] for r in res.rows] == ["0.1;0.9", "0.9;0.1"]
     assert res.rows[0]["Jc"] != res.rows[1]["Jc"]
+
+
+@pytest.mark.parametrize("toml,field", [
+    ('robots = "eight"\n', "robots"),
+    ('robots = 0\n', "robots"),
+    ('[attack]\nmodel = "lineer"\n', "attack.model"),
+    ('[attack]\nprobability = "high"\n', "attack.probability"),
+    ('[attack]\nprobability = [0.5, 1.5]\n', "attack.probability"),
+    ('attack = 3\n', "attack"),
+])
+def test_bad_sweep_config_values_are_named_by_their_file_field(tmp_path, toml, field):
+    path = tmp_path / "bad.toml"
+    path.write_text(toml)
+    with pytest.raises(ConfigError) as err:
+        S.spec_from_flags(controllers="lqr", config_path=path)
+    assert str(err.value).split(":")[0] == field

@@ -6,6 +6,7 @@ from __future__ import annotations
 import re
 
 import click
+import numpy as np
 
 from workbench.adversary import EPISODES as RESPONSE_EPISODES
 from workbench.errors import ConfigError
@@ -62,12 +63,35 @@ def parse_betas(text) -> tuple:
     return tuple(values)
 
 
+def _file_values(base: dict) -> tuple:
+    """The file's ``[attack]`` table and ``robots``, removed from ``base`` and checked under
+    their own names (``attack.model``, ``attack.probability``, ``robots``)."""
+    from workbench import validation as V
+    from workbench.problem import MAX_ROBOTS
+
+    from .spec import ATTACKS
+
+    file_attack = base.pop("attack", {})
+    if not isinstance(file_attack, dict):
+        raise ConfigError("attack", f"must be a table, got {file_attack!r}")
+    file_robots = base.pop("robots", None)
+    if file_robots is not None:
+        file_robots = V.integer("robots", file_robots, low=1, high=MAX_ROBOTS)
+    if "model" in file_attack:
+        V.choice("attack.model", file_attack["model"], ATTACKS)
+    if "probability" in file_attack:
+        beta = V.matrix("attack.probability", file_attack["probability"])
+        if beta.ndim > 1 or not np.all((beta >= 0) & (beta <= 1)):
+            raise ConfigError("attack.probability", f"must be in [0, 1] (a number or one per robot), "
+                                                    f"got {file_attack['probability']!r}")
+    return dict(file_attack), file_robots
+
+
 def _from_file(base: dict, robots, beta, attack, attack_policy, fixed: bool) -> tuple:
     """The team sizes, betas, attacks and attack policy of the flags, each taken from the
     configuration file's ``robots`` and ``[attack]`` where its flag is not given; the file's
     ``[attack]`` keeps only the model's own parameters (the sweep sets the rest per cell)."""
-    file_attack = dict(base.pop("attack", {}) or {})
-    file_robots = base.pop("robots", None)
+    file_attack, file_robots = _file_values(base)
     betas = parse_betas(beta) if beta is not None else (file_attack.get("probability", 0.0),)
     betas = tuple(tuple(b) if isinstance(b, list) else b for b in betas)
     attacks = attack if attack is not None else file_attack.get("model", "none")
