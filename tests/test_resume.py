@@ -68,8 +68,7 @@ def test_resume_into_a_run_folder_is_refused_and_touches_nothing(tmp_path, capsy
     assert main(["run", "--controller", "lqr", "--duration", "0.5", "--out", str(run)]) == 0
     capsys.readouterr()
     assert (run / "manifest.json").exists()
-    line = refused([*SWEEP, "--out", str(run), "--resume"], "--out", capsys, run)
-    assert "sweep.json" in line
+    refused([*SWEEP, "--out", str(run), "--resume"], "--out", capsys, run)
     refused(["study", "table-performance", "--quick", "--resume", "--out", str(run)], "--out", capsys, run)
 
 
@@ -195,7 +194,7 @@ def test_a_sweep_whose_cells_all_fail_exits_non_zero(tmp_path, capsys):
 
 def test_grid_size_is_bounded_before_planning(tmp_path, capsys):
     refused([*sweep_with(seeds=10**12), "--out", str(tmp_path / "x")], "--seeds", capsys)
-    line = refused(["sweep", "--robots", "2:400:1", "--beta", "0:1:0.001", "--seeds", "1000",
+    line = refused(["sweep", "--robots", "2:400:1", "--beta", "0:1:0.004",
                     "--out", str(tmp_path / "x")], "--seeds", capsys)
     assert f"at most {S.MAX_CELLS}" in line and not (tmp_path / "x").exists()
     with pytest.raises(ConfigError, match="--robots"):

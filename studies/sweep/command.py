@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import math
 import re
 
 import click
@@ -41,6 +42,17 @@ def learner_options(labels, backends: dict, init: str | None) -> dict:
     return out
 
 
+def _vector(text: str) -> tuple:
+    """The numbers of a per-robot vector (entries may repeat: two robots may share a beta)."""
+    try:
+        values = tuple(float(v) + 0.0 for v in text.split(","))
+    except ValueError:
+        raise ConfigError("--beta", f"cannot read [{text}]; a per-robot vector lists numbers such as [0.1,0.9]") from None
+    if not all(math.isfinite(v) for v in values):
+        raise ConfigError("--beta", f"values must be finite, got [{text}]")
+    return values
+
+
 def parse_betas(text) -> tuple:
     """``--beta``: numbers (comma list or start:stop:step), or per-robot vectors in brackets
     (``[0.1,0.9]`` or ``[0.1,0.9],[0.5,0.5],0.3``)."""
@@ -57,7 +69,7 @@ def parse_betas(text) -> tuple:
             inner = t[1:-1].strip()
             if not inner or ":" in inner:
                 raise ConfigError("--beta", f"a per-robot vector lists one number per robot, got {t!r}")
-            values.append(parse_values(inner, "--beta"))
+            values.append(_vector(inner))
         else:
             values.extend(parse_values(t, "--beta"))
     return tuple(values)
