@@ -23,8 +23,9 @@ def check_policy(path, problem, field: str, role: str = "attacker"):
     from workbench import policy as wb_policy
 
     checker = getattr(wb_policy, "check_policy_file", None)
-    if checker is not None:
-        return checker(path, problem, role, field)
+    if checker is not None:  # (PolicyData, notes); the notes are the cells' business, not the sweep's
+        data, _notes = checker(path, problem, role, field)
+        return data
     data = wb_policy.load_policy(path, field)
     data.check_compatible(problem.neighbourhood_dim, field)
     return data
