@@ -341,3 +341,94 @@ def test_sweep_command_end_to_end(tmp_path):
     assert len(list((out / "trajectories").glob("*.csv"))) == 3
     assert main(argv) == 2                                  # existing cells, no --resume
     assert main(argv + ["--resume"]) == 0
+
+
+# ---------------------------------------------------------------------------- numbers unchanged
+#: runs.csv of this sweep at commit a7a5dc8 (before studies/sweep.py became a package), without
+#: the measured compute-time columns: tests/data/sweep_fixture_runs.csv.
+FIXTURE_COMMIT = "a7a5dc8eb96fd0e51aafc00da90221bfeb9ce9f9"
+
+
+def fixture_spec() -> S.SweepSpec:
+    return S.SweepSpec(controllers=("lqr", "dslc"), seeds=1, attacks=("linear", "learned"), attack_bounds=(0.5, 1.0),
+                       groups=((2, 0.3), (2, (0.2, 0.8))),
+                       config={"timing": {"duration": 1.0}, "metrics": {"iae_start": 0.0}}, base_seed=3,
+                       train_overrides={"timing": {"duration": 0.5}})
+
+
+def test_runs_csv_is_byte_identical_to_the_fixture(tmp_path):
+    """The learned attacker's training, per-robot beta, the bound axis and the learners' summary
+    columns: every number of runs.csv equals the one captured before the refactor, byte for byte."""
+    import csv
+    import io
+    from pathlib import Path
+
+    res = S.run_sweep(fixture_spec(), tmp_path / "fx", workers=1, progress=False)
+    rows = list(csv.reader(io.StringIO((res.out / "runs.csv").read_text())))
+    drop = [rows[0].index(c) for c in S.TIMING_COLUMNS]
+    buf = io.StringIO()
+    csv.writer(buf, lineterminator="\n").writerows([v for i, v in enumerate(r) if i not in drop] for r in rows)
+    assert buf.getvalue() == (Path(__file__).parent / "data" / "sweep_fixture_runs.csv").read_text()
+
+
+# ---------------------------------------------------------------------------- --config honoured
+RING = """robots = 8
+[graph]
+preset = "ring"
+[timing]
+duration = 0.5
+[attack]
+model = "linear"
+probability = [0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8]
+"""
+
+
+def test_sweep_config_robots_and_per_robot_beta_attack_are_honoured(tmp_path, capsys):
+    """The issue's case: ring.toml with 8 robots and a per-robot linear attack ran 2 robots
+    unattacked.  Now the file applies where no flag is given, and a flag overrides it."""
+    from studies.cli import main
+
+    ring = tmp_path / "ring.toml"
+    ring.write_text(RING)
+    assert main(["sweep", "--config", str(ring), "--out", str(tmp_path / "a"), "--workers", "1", "--quiet"]) == 0
+    capsys.readouterr()
+    runs = pd.read_csv(tmp_path / "a" / "runs.csv", keep_default_na=False)
+    assert runs[["robots", "beta", "attack"]].values.tolist() == [[8, "0.1;0.2;0.3;0.4;0.5;0.6;0.7;0.8", "linear"]]
+    from_file = S.spec_from_flags(controllers="lqr", config_path=ring)
+    cfg = wb_config.from_dict(S.cell_config(from_file, S.plan(from_file)[0], None))
+    assert cfg.problem.robots == 8 and cfg.problem.attack.model == "linear" and cfg.problem.graph.preset == "ring"
+    np.testing.assert_array_equal(cfg.problem.beta, np.arange(1, 9) / 10)
+    sp = S.spec_from_flags(controllers="lqr", config_path=ring, robots="4", beta="0.5", attack="signal")
+    assert (sp.robots, sp.betas, sp.attacks) == ((4,), (0.5,), ("signal",))
+    # a flag that contradicts the file's per-robot vector is one line, nothing written
+    code = main(["sweep", "--config", str(ring), "--robots", "4", "--out", str(tmp_path / "b")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "attack.probability" in err[0] and not (tmp_path / "b").exists()
+
+
+def test_per_robot_beta_vectors_from_the_flag(tmp_path):
+    assert S.command.parse_betas("[0.1,0.9],[0.5, 0.5],0.3") == ((0.1, 0.9), (0.5, 0.5), 0.3)
+    for bad in ("[0.1,0.9", "[]", "[0:1:0.5]", "0.1]", "[0.1,2][3]"):
+        with pytest.raises(ConfigError, match="--beta"):
+            S.command.parse_betas(bad)
+    sp = S.spec_from_flags(controllers="lqr", beta="[0.1,0.9],[0.9,0.1]", attack="linear", duration=1.0)
+    assert sp.robots == (2,)                                   # the vectors' length
+    res = S.run_sweep(sp, tmp_path / "v", workers=1, progress=False)
+    assert [r["beta"] for r in res.rows] == ["0.1;0.9", "0.9;0.1"]
+    assert res.rows[0]["Jc"] != res.rows[1]["Jc"]
+
+
+@pytest.mark.parametrize("toml,field", [
+    ('robots = "eight"\n', "robots"),
+    ('robots = 0\n', "robots"),
+    ('[attack]\nmodel = "lineer"\n', "attack.model"),
+    ('[attack]\nprobability = "high"\n', "attack.probability"),
+    ('[attack]\nprobability = [0.5, 1.5]\n', "attack.probability"),
+    ('attack = 3\n', "attack"),
+])
+def test_bad_sweep_config_values_are_named_by_their_file_field(tmp_path, toml, field):
+    path = tmp_path / "bad.toml"
+    path.write_text(toml)
+    with pytest.raises(ConfigError) as err:
+        S.spec_from_flags(controllers="lqr", config_path=path)
+    assert str(err.value).split(":")[0] == field
