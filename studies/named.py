@@ -738,6 +738,12 @@ def run_study(name: str, out=None, *, seeds: int | None = None, quick: bool = Fa
         validate(spec, plan(spec))
     study = STUDIES[name]
     root = Path(out) if out is not None else Path("results") / name
+    from .sweep import store
+
+    # every folder is checked before any sweep writes: a study never writes into a foreign folder
+    store.check_study_folder(root, tuple(specs), resume)
+    for sub, spec in specs.items():
+        store.prepare(spec, root / sub if sub else root, resume)
     results = {}
     for sub, spec in specs.items():
         folder = root / sub if sub else root

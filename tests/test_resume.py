@@ -227,3 +227,19 @@ def test_a_study_root_with_foreign_files_is_refused(tmp_path):
     (root / "manifest.json").write_text("{}")                               # what `run` writes
     with pytest.raises(ConfigError, match="--out.*'manifest.json'"):
         S.store.check_study_folder(root, ("a", "b"), resume=True)
+
+
+def test_a_multi_sweep_study_resumed_into_a_run_folder_touches_nothing(tmp_path, capsys):
+    """mismatched-beta has two sub-sweeps: its folder rule is checked before any training."""
+    out = tmp_path / "run"
+    assert main(["run", "--robots", "2", "--duration", "0.2", "--no-plot", "--quiet", "--out", str(out)]) == 0
+    refused(["study", "mismatched-beta", "--quick", "--resume", "--out", str(out)], "--out", capsys, out)
+
+
+def test_a_plain_sweep_writes_its_table_as_md_and_tex(tmp_path):
+    out = tmp_path / "s"
+    assert main(["sweep", "--controllers", "lqr", "--robots", "2", "--beta", "0,0.5", "--seeds", "2",
+                 "--attack", "linear", "--duration", "0.5", "--workers", "1", "--quiet", "--out", str(out)]) == 0
+    md = (out / "table_performance.md").read_text()
+    tex = (out / "table_performance.tex").read_text()
+    assert "lqr" in md and "\\toprule" in tex and "\\bottomrule" in tex

@@ -240,7 +240,7 @@ def write_outputs(rows: list[dict], out: Path) -> None:
 
     frame = pd.DataFrame(rows, columns=list(RUN_COLUMNS))
     atomic_write_text(out / "runs.csv", tables.to_csv_text(frame))
-    atomic_write_text(out / "table_performance.csv", tables.to_csv_text(tables.performance_table(rows)))
+    tables.write_table(tables.performance_table(rows), out / "table_performance.csv")
     atomic_write_text(out / "compute_time.csv", tables.to_csv_text(tables.compute_time_table(rows)))
 
 
