@@ -82,7 +82,7 @@ def _flag(param, default: str = "value") -> str:
     if param is None:
         return default
     if isinstance(param, click.Argument):
-        return (param.name or default).upper()
+        return param.metavar or (param.name or default).upper()
     longs = [o for o in param.opts if o.startswith("--")]
     return (longs or param.opts or [default])[0]
 
