@@ -250,8 +250,8 @@ def check_policy_option(policy, cfg: wb_config.RunConfig, controller: str, field
 
 # ---------------------------------------------------------------------------- output paths
 def _context():
-    ctx = click.get_current_context(silent=True)
-    return ctx
+    """The running click context (None from the Python API)."""
+    return click.get_current_context(silent=True)
 
 
 def _command_name(command):
@@ -262,6 +262,7 @@ def _command_name(command):
 
 
 def _forced(force):
+    """``force`` if given, else whether the running command got ``--force``."""
     if force is not None:
         return bool(force)
     ctx = _context()
