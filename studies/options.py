@@ -518,8 +518,10 @@ def check_unique(values, field: str, tol: float = EQUAL_TOL) -> None:
     for a, b in zip(order, order[1:]):
         x, y = values[a], values[b]
         same = x == y if isinstance(x, str) else abs(float(x) - float(y)) <= tol
+        if same and isinstance(x, str):
+            raise ConfigError(field, f"{_clip(x)} given twice; give each name once")
         if same:
-            shown = (_clip(repr(x)) if isinstance(x, str) else f"{x:.12g}") + ("" if x == y else f" and {y:.12g}")
+            shown = f"{x:.12g}" + ("" if x == y else f" and {y:.12g}")
             raise ConfigError(field, f"{shown} given twice (values equal to within {tol:g} are the same); "
                                      f"give each value once")
 

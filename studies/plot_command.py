@@ -18,7 +18,6 @@ A figure whose axis has a single value (one beta, one team size) is not drawn.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import click
@@ -28,6 +27,21 @@ from workbench.errors import ConfigError
 
 #: Metrics drawn by default.
 METRICS = ("IAE", "Jc")
+#: Metrics ``--metric`` may name (columns of runs.csv).
+ALLOWED_METRICS = ("IAE", "ITAE", "Jc", "completion_time", "compute_ms_median")
+
+
+def _read_record(path: Path, what: str) -> dict:
+    """A folder's JSON record (strict), or a ConfigError naming DIR."""
+    from workbench.io import read_json
+
+    try:
+        record = read_json(path)
+    except (OSError, ValueError, RecursionError) as exc:
+        raise ConfigError("DIR", f"{path} is not a readable {what} ({type(exc).__name__})") from None
+    if not isinstance(record, dict):
+        raise ConfigError("DIR", f"{path} is not a {what} (a JSON object)")
+    return record
 
 
 def trajectory_from_csv(path):
@@ -63,7 +77,9 @@ def plot_run(folder: Path) -> list[Path]:
     from . import plots
     from .sweep import beta_label
 
-    manifest = json.loads((folder / "manifest.json").read_text())
+    manifest = _read_record(folder / "manifest.json", "run manifest")
+    if not isinstance(manifest.get("config"), dict):
+        raise ConfigError("DIR", f"{folder / 'manifest.json'} has no config table (not a run manifest)")
     cfg = wb_config.from_dict(manifest["config"])
     traj = trajectory_from_csv(folder / "trajectory.csv")
     p = cfg.problem
@@ -78,13 +94,10 @@ def plot_run(folder: Path) -> list[Path]:
 
 
 def _cells(folder: Path) -> list[dict]:
-    out = []
-    for path in sorted((folder / "cells").glob("*.json")):
-        try:
-            out.append(json.loads(path.read_text()))
-        except (OSError, ValueError):
-            continue
-    return out
+    from .sweep.store import read_json  # cell records keep a diverged run's inf
+
+    records = (read_json(path) for path in sorted((folder / "cells").glob("*.json")))
+    return [r for r in records if isinstance(r, dict) and "key" in r]
 
 
 def jp_panels(folder: Path, seed: int = 0) -> list:
@@ -121,7 +134,13 @@ def plot_sweep(folder: Path, metrics=METRICS, companions: bool = True) -> list[P
 
     from . import plots, tables
 
-    runs = pd.read_csv(folder / "runs.csv", keep_default_na=False, na_values=[""], dtype={"beta": str})
+    try:
+        runs = pd.read_csv(folder / "runs.csv", keep_default_na=False, na_values=[""], dtype={"beta": str})
+    except (OSError, ValueError) as exc:
+        raise ConfigError("DIR", f"{folder / 'runs.csv'} is not readable as CSV ({type(exc).__name__})") from None
+    missing = [c for c in ("controller", "attack", "beta", "robots", *metrics) if c not in runs]
+    if missing:  # checked before figures/ is made
+        raise ConfigError("DIR", f"{folder / 'runs.csv'} has no column {missing[0]!r} (not a sweep's runs.csv)")
     fig_dir = folder / "figures"
     fig_dir.mkdir(exist_ok=True)
     written = []
@@ -133,9 +152,6 @@ def plot_sweep(folder: Path, metrics=METRICS, companions: bool = True) -> list[P
     else:
         panels = (("attack", "robots"), ("attack", "beta"))
     for metric in metrics:
-        if metric not in runs:
-            raise ConfigError("--metric", f"runs.csv has no column {metric!r}; allowed: IAE, ITAE, Jc, "
-                                          "completion_time, compute_ms_median")
         for x, panel, name in (("beta", panels[0], f"{metric}_vs_beta.png"),
                                ("robots", panels[1], f"{metric}_vs_robots.png")):
             path = fig_dir / name
@@ -162,13 +178,13 @@ def plot_folder(folder, metrics=METRICS) -> list[Path]:
     if (folder / "runs.csv").exists():
         return plot_sweep(folder, metrics)
     if (folder / "study.json").exists():
-        record = json.loads((folder / "study.json").read_text())
-        written = []
-        for sub in record.get("sweeps", {}):
-            sweep_dir = folder if sub == "." else folder / sub
-            if (sweep_dir / "runs.csv").exists():
-                written += plot_sweep(sweep_dir, metrics)
-        return written
+        record = _read_record(folder / "study.json", "study record")
+        sweeps = record.get("sweeps")
+        dirs = [folder if sub == "." else folder / sub for sub in sweeps] if isinstance(sweeps, dict) else []
+        dirs = [d for d in dirs if (d / "runs.csv").exists()]
+        if not dirs:
+            raise ConfigError("DIR", f"{folder / 'study.json'} names no sweep folder with a runs.csv")
+        return [path for d in dirs for path in plot_sweep(d, metrics)]
     raise ConfigError("DIR", f"{folder} is not a run, sweep or study folder (no trajectory.csv with manifest.json, "
                              "runs.csv or study.json)")
 
@@ -182,8 +198,8 @@ def plot(folder, metric):
     against beta per controller (95 % CI bands), against team size, J_p curves of every
     controller on one axes; trajectory.png and signals.png for a run folder.  Also writes the
     .md and .tex next to every table_*.csv."""
-    metrics = tuple(s.strip() for s in metric.split(",") if s.strip())
-    if not metrics:
-        raise ConfigError("--metric", "give at least one metric: IAE, ITAE, Jc, completion_time, compute_ms_median")
+    from .options import parse_names
+
+    metrics = parse_names(metric, "--metric", ALLOWED_METRICS)
     for path in plot_folder(folder, metrics):
         click.echo(str(path))

@@ -155,8 +155,9 @@ def run(controller, policy, no_learn, init, out, no_plot, quiet, config_path, **
         opts["learn"] = False
     if init is not None:
         opts["init"] = init
+    O.check_policy_option(policy, cfg, controller)
+    ctrl, attack = runner.build(cfg, controller, opts)  # bad options are named before the folder rule
     O.check_out_writable(out)
-    ctrl, attack = runner.build(cfg, controller, opts)
     started = provenance.now()
     with progress_bar(cfg.problem.timing.n_control, controller, quiet) as bar:
         result = runner.run(cfg, controller, opts, built=(ctrl, ProgressAttack(attack, bar)))

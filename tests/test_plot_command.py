@@ -75,3 +75,35 @@ def test_plot_refuses_a_folder_that_is_none(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "DIR" in err[0] and "not a run, sweep or study folder" in err[0]
     assert main(["plot", str(tmp_path / "missing")]) == 2
+
+
+@pytest.mark.parametrize("make", ["bad_manifest", "manifest_without_config", "empty_study", "foreign_csv"])
+def test_a_damaged_folder_is_one_line_and_gets_no_figures(tmp_path, capsys, make):
+    from studies.cli import main
+
+    d = tmp_path / make
+    d.mkdir()
+    if make == "bad_manifest":
+        (d / "manifest.json").write_text("{bad")
+        (d / "trajectory.csv").write_text("")
+    elif make == "manifest_without_config":
+        (d / "manifest.json").write_text("{}")
+        (d / "trajectory.csv").write_text("")
+    elif make == "empty_study":
+        (d / "study.json").write_text("{}")
+    else:
+        (d / "runs.csv").write_text("a,b\n1,2\n")
+    before = sorted(p.name for p in d.iterdir())
+    assert main(["plot", str(d)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "DIR" in err[0] and "Traceback" not in err[0]
+    assert sorted(p.name for p in d.iterdir()) == before
+
+
+def test_a_misspelt_metric_is_refused_with_a_suggestion(tmp_path, capsys):
+    from studies.cli import main
+
+    (tmp_path / "runs.csv").write_text("controller,attack,beta,robots,IAE\nlqr,none,0,2,1.0\n")
+    assert main(["plot", str(tmp_path), "--metric", "IEA"]) == 2
+    assert "did you mean 'IAE'" in capsys.readouterr().err
+    assert not (tmp_path / "figures").exists()

@@ -143,8 +143,10 @@ def spec_from_flags(*, controllers: str, robots: str | None = None, beta: str | 
     fixed = base.get("task", {}).get("kind") in ("affine", "containment")
     team, betas, attacks, attack_policy = _from_file(base, robots, beta, attack, attack_policy, fixed)
     base_seed = int(base.pop("seed", 0)) if seed is None else int(seed)
-    labels = tuple(s.strip() for s in controllers.split(",") if s.strip())
-    attacks = tuple(s.strip() for s in attacks.split(",") if s.strip()) if isinstance(attacks, str) else (attacks,)
+    from .spec import ATTACKS
+
+    labels = O.parse_names(controllers, "--controllers")
+    attacks = O.parse_names(attacks, "--attack", ATTACKS) if isinstance(attacks, str) else (attacks,)
     train = {"timing": {"duration": train_duration}} if train_duration is not None else {}
     bounds = None if attack_bound is None else check_bounds(parse_values(attack_bound, "--attack-bound"))
     if "limits" in base and bounds is not None:  # the axis sets the attack box; the file keeps the rest
