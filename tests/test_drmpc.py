@@ -9,6 +9,8 @@ import math
 import numpy as np
 import pytest
 
+from conftest import kernel_unavailable
+
 from solvers.drmpc import DRMPCController
 from solvers.drmpc.game import TIE
 from solvers.registry import make_controller
@@ -241,7 +243,7 @@ def test_compiled_kernel_equals_reference_path():
     p, c, loc, theta = _attacked_instance(2)
     model = loc.scenario_model
     if model.kernel != "c":
-        pytest.skip(f"compiled kernel unavailable here: {model.kernel_note}")
+        kernel_unavailable(f"{model.kernel_note}")
     rng = np.random.default_rng(6)
     s, A = 0.5 * rng.standard_normal(2 * c.N), rng.uniform(-1, 1, size=(2, 2 * c.N))
     fast = model.derivatives(s, A, theta)
@@ -353,7 +355,7 @@ def test_compiled_and_reference_kernels_give_the_same_closed_loop():
         traj = simulate(p, c, np.random.default_rng(9))
         runs[kernel] = (traj.u_s, c.plan_x.copy(), c.local.kernel_used, c.history()["gap"])
     if runs["auto"][2] != "c":
-        pytest.skip("compiled kernel unavailable here")
+        kernel_unavailable("no compiled kernel")
     assert runs["casadi"][2] == "numpy"
     np.testing.assert_allclose(runs["auto"][0], runs["casadi"][0], rtol=1e-6, atol=1e-8)
     np.testing.assert_allclose(runs["auto"][1], runs["casadi"][1], rtol=1e-6, atol=1e-8)

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+
+from conftest import kernel_unavailable
 from scipy.linalg import solve_continuous_are
 
 from solvers.dslc import BatchProgram, _programs, neighbour_sum
@@ -359,7 +361,7 @@ def _kernel_or_skip(p):
     try:
         dslc_kernel.kernel_for(p.model)
     except dslc_kernel.KernelUnavailable as exc:
-        pytest.skip(f"C kernel unavailable here: {exc}")
+        kernel_unavailable(f"{exc}")
 
 
 def _team(m=6):

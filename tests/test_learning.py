@@ -8,6 +8,8 @@ import json
 import numpy as np
 import pandas as pd
 import pytest
+
+from conftest import kernel_unavailable
 from scipy.linalg import solve_continuous_are
 
 from solvers.dslc import RANDOM_SCALE, nominal_problem, relative_drift
@@ -213,7 +215,7 @@ def test_retry_bound_tracking_agrees_between_kernel_and_numpy():
     try:
         dslc_kernel.kernel_for(p.model)
     except dslc_kernel.KernelUnavailable as exc:
-        pytest.skip(f"C kernel unavailable here: {exc}")
+        kernel_unavailable(f"{exc}")
     x0 = np.random.default_rng(3).uniform(-0.8, 0.8, (13, 4))
     got = {}
     for kernel in ("numpy", "c"):

@@ -8,6 +8,8 @@ import ctypes
 import numpy as np
 import pytest
 
+from conftest import kernel_unavailable
+
 from workbench.native import CompilerUnavailable, compile_library
 
 SOURCE = "double twice(double x) { return 2.0 * x; }\n"
@@ -18,7 +20,7 @@ def test_compile_library_builds_once_and_caches(tmp_path, monkeypatch):
     try:
         lib = compile_library(SOURCE, prefix="t")
     except CompilerUnavailable as exc:
-        pytest.skip(f"no C compiler here: {exc}")
+        kernel_unavailable(f"{exc}")
     assert lib.parent == tmp_path and lib.name.startswith("t_")
     f = ctypes.CDLL(str(lib)).twice
     f.restype, f.argtypes = ctypes.c_double, [ctypes.c_double]
@@ -40,7 +42,7 @@ def test_broken_source_is_a_clear_error(tmp_path, monkeypatch):
     try:
         compile_library(SOURCE, prefix="ok")
     except CompilerUnavailable as exc:
-        pytest.skip(f"no C compiler here: {exc}")
+        kernel_unavailable(f"{exc}")
     with pytest.raises(CompilerUnavailable, match="failed"):
         compile_library("this is not C", prefix="bad")
 
