@@ -271,7 +271,10 @@ def nominal_problem(problem):
 
 def relative_drift(w0: np.ndarray, w1: np.ndarray) -> float:
     """||w1 - w0||_F / max(||w0||_F, ||w1||_F), 0 when both are zero (NaN if either is not finite)."""
-    scale = max(float(np.linalg.norm(w0)), float(np.linalg.norm(w1)))
+    n0, n1 = float(np.linalg.norm(w0)), float(np.linalg.norm(w1))
+    if not (math.isfinite(n0) and math.isfinite(n1)):
+        return math.nan   # max() would drop a NaN norm (max(0.0, nan) is 0.0)
+    scale = max(n0, n1)
     if scale == 0.0:
         return 0.0
     return float(np.linalg.norm(np.asarray(w1) - np.asarray(w0))) / scale
@@ -358,10 +361,10 @@ def _programs(model):
     """(xdot program, xdot-and-g program) of the error model, or None if not replayable."""
     import casadi as ca
 
-    n, k = model.state_dim, model.slots
-    xn, u, p = ca.SX.sym("x_N", n), ca.SX.sym("u", 2), ca.SX.sym("p", 2 * k + 3)
+    n, nu = model.state_dim, model.nu
+    xn, u, p = ca.SX.sym("x_N", n), ca.SX.sym("u", nu), ca.SX.sym("p", model.n_params)
     xdot = model.dynamics(xn, u, p)
-    g = ca.reshape(model.input_matrix(xn, p), 8, 1)
+    g = ca.reshape(model.input_matrix(xn, p), model.nx * nu, 1)
     try:
         return (BatchProgram(ca.Function("xdot", [xn, u, p], [xdot])),
                 BatchProgram(ca.Function("xdot_g", [xn, u, p], [xdot, g])))
@@ -545,7 +548,8 @@ class DSLCController(Controller):
 
         self.problem = p = problem
         m, n = p.robots, p.neighbourhood_dim
-        self.n = n
+        self.n, self.nx, self.nu = n, p.robot.NX, p.robot.NU
+        nu = self.nu
         self.T, self.N = p.timing.step, p.timing.horizon_steps
         self.beta = np.asarray(p.beta, float)                                    # [M]
         self.box_s, self.box_a = p.limits.defence_box, p.limits.attack_box
@@ -553,17 +557,17 @@ class DSLCController(Controller):
         self.R_s_inv, self.R_a_inv = np.linalg.inv(self.R_s), np.linalg.inv(self.R_a)
         # DRHRL knows nothing about the attack: its penalty (and certificate start) is beta = 0's.
         self.penalty = terminal_penalty(p if self.attacker else nominal_problem(p))
-        self.P = self.penalty.P                                                  # [M, 4, 4]
+        self.P = self.penalty.P                                                  # [M, NX, NX]
         fc, fs, fa = (features.count(k, n) for k in (self.critic_features, self.actor_features, self.attacker_features))
         if self._policy is not None:
             self._weights_from_policy(m)
         elif self.init == "zeros":
-            self.Wc, self.Ws, self.Wa = np.zeros((m, fc)), np.zeros((m, fs, 2)), np.zeros((m, fa, 2))
+            self.Wc, self.Ws, self.Wa = np.zeros((m, fc)), np.zeros((m, fs, nu)), np.zeros((m, fa, nu))
         elif self.init == "random":
             h = RANDOM_SCALE
             self.Wc = rng.uniform(-h, h, (m, fc))
-            self.Ws = rng.uniform(-h, h, (m, fs, 2))
-            self.Wa = rng.uniform(-h, h, (m, fa, 2)) if self.attacker else np.zeros((m, fa, 2))
+            self.Ws = rng.uniform(-h, h, (m, fs, nu))
+            self.Wa = rng.uniform(-h, h, (m, fa, nu)) if self.attacker else np.zeros((m, fa, nu))
         elif self.init == "nominal":
             self._init_nominal(m, n, fc, fs, fa)
         else:
@@ -613,7 +617,7 @@ class DSLCController(Controller):
             self.kernel_used = "c"
             self.kernel_note = f"{self._kernel.variant}: {self._kernel.path}"
             m = self.problem.robots
-            box_s, box_a = np.broadcast_to(self.box_s, 2), np.broadcast_to(self.box_a, 2)
+            box_s, box_a = np.broadcast_to(self.box_s, self.nu), np.broadcast_to(self.box_a, self.nu)
             consts = (np.ascontiguousarray(self.P, float), np.ascontiguousarray(self.Q, float),
                       np.ascontiguousarray(np.concatenate([np.ravel(a) for a in (self.R_s, self.R_a, self.R_s_inv,
                                                                                  self.R_a_inv)]), float),
@@ -622,7 +626,7 @@ class DSLCController(Controller):
                       self.attacker)
             self._kws = dslc_kernel.Workspace(m, self.problem.slots, self.N, consts, self.actor_features,
                                               self.attacker_features, self.terminal == "penalty",
-                                              track_bound=self.retries > 0)
+                                              track_bound=self.retries > 0, nx=self.nx, nu=self.nu)
             self._kbox_s = np.array(box_s, float)
             self._kphi = np.zeros((m, self.n))
             self._kbox_addr, self._kphi_addr = self._kbox_s.ctypes.data, self._kphi.ctypes.data
@@ -640,36 +644,38 @@ class DSLCController(Controller):
 
     def _init_certificate(self, m, n, fc, fs, fa):
         pen = self.penalty
+        nx, nu = self.nx, self.nu
         S = np.zeros((m, n, n))
-        S[:, :4, :4] = self.P
+        S[:, :nx, :nx] = self.P
         self.Wc = self._critic_weights_from_matrix(S, fc)
         K_s, K_a = pen.K_s, pen.K_a
-        usable = (pen.feasible and K_s is not None and K_a is not None and K_s.shape == (m, 2, n)
+        usable = (pen.feasible and K_s is not None and K_a is not None and K_s.shape == (m, nu, n)
                   and np.isfinite(K_s).all() and np.isfinite(K_a).all())
         if not usable:  # not a certificate: the best responses to the P that is returned
-            _, B = self.problem.linearise(0.0)                                    # [M, 4, 2]
-            BtP = np.einsum("mab,mac->mbc", B, self.P)                            # [M, 2, 4]
-            K_s, K_a = np.zeros((m, 2, n)), np.zeros((m, 2, n))
-            K_s[:, :, :4] = -np.einsum("ab,mbc->mac", self.R_s_inv, BtP)
-            K_a[:, :, :4] = np.einsum("ab,mbc->mac", self.R_a_inv, BtP)
+            _, B = self.problem.linearise(0.0)                                    # [M, NX, NU]
+            BtP = np.einsum("mab,mac->mbc", B, self.P)                            # [M, NU, NX]
+            K_s, K_a = np.zeros((m, nu, n)), np.zeros((m, nu, n))
+            K_s[:, :, :nx] = -np.einsum("ab,mbc->mac", self.R_s_inv, BtP)
+            K_a[:, :, :nx] = np.einsum("ab,mbc->mac", self.R_a_inv, BtP)
         self.Ws = self._policy_weights_from_gain(K_s, self.actor_features, fs)
         self.Wa = (self._policy_weights_from_gain(K_a, self.attacker_features, fa)
-                   if self.attacker else np.zeros((m, fa, 2)))
+                   if self.attacker else np.zeros((m, fa, nu)))
 
     def _init_nominal(self, m, n, fc, fs, fa):
         from workbench.riccati import local_lqr
 
-        A_n, B = self.problem.linearise(0.0)                                      # [M, 4, n], [M, 4, 2]
-        P0, K0 = local_lqr(A_n, B, self.problem.costs.Q_block, self.R_s)          # [M, 4, 4], [M, 2, 4]
+        nx, nu = self.nx, self.nu
+        A_n, B = self.problem.linearise(0.0)                                      # [M, NX, n], [M, NX, NU]
+        P0, K0 = local_lqr(A_n, B, self.problem.costs.Q_block, self.R_s)          # [M, NX, NX], [M, NU, NX]
         S = np.zeros((m, n, n))
-        S[:, :4, :4] = P0
+        S[:, :nx, :nx] = P0
         self.Wc = self._critic_weights_from_matrix(S, fc)
-        K_s, K_a = np.zeros((m, 2, n)), np.zeros((m, 2, n))
-        K_s[:, :, :4] = -K0
-        K_a[:, :, :4] = np.einsum("ab,mcb,mcd->mad", self.R_a_inv, B, P0)         # R_a^-1 B' P0
+        K_s, K_a = np.zeros((m, nu, n)), np.zeros((m, nu, n))
+        K_s[:, :, :nx] = -K0
+        K_a[:, :, :nx] = np.einsum("ab,mcb,mcd->mad", self.R_a_inv, B, P0)        # R_a^-1 B' P0
         self.Ws = self._policy_weights_from_gain(K_s, self.actor_features, fs)
         self.Wa = (self._policy_weights_from_gain(K_a, self.attacker_features, fa)
-                   if self.attacker else np.zeros((m, fa, 2)))
+                   if self.attacker else np.zeros((m, fa, nu)))
 
     def _critic_weights_from_matrix(self, S, fc):
         if self.critic_features == "quadratic":
@@ -677,9 +683,9 @@ class DSLCController(Controller):
         return np.zeros((S.shape[0], fc))  # no exact representation: start from zero
 
     def _policy_weights_from_gain(self, K, kind, count):
-        """Weights [M, F, 2] with W' phi(x_N) ~ K x_N near the origin (K [M, 2, n]; quadratic
+        """Weights [M, F, NU] with W' phi(x_N) ~ K x_N near the origin (K [M, NU, n]; quadratic
         features cannot represent a linear law: zeros)."""
-        W = np.zeros((K.shape[0], count, 2))
+        W = np.zeros((K.shape[0], count, K.shape[1]))
         if kind in ("tanh", "linear"):
             W[:, :K.shape[2], :] = np.swapaxes(K, 1, 2)
         return W
@@ -726,7 +732,7 @@ class DSLCController(Controller):
         return hit
 
     def _xdot_g(self, x_n, u, params, need_g):
-        """dx/dt [M, 4] (and g [M, 4, 2] if ``need_g``) under the prediction model."""
+        """dx/dt [M, NX] (and g [M, NX, NU] if ``need_g``) under the prediction model."""
         if self.prediction == "linear":
             A, B = self._linear(params)
             return np.einsum("man,mn->ma", A, x_n) + np.einsum("mab,mb->ma", B, u), B
@@ -735,11 +741,11 @@ class DSLCController(Controller):
             return model.xdot(x_n, u, params), (model.g(x_n, params) if need_g else None)
         if need_g:
             xdot, g = self._programs[1](x_n, u, params)
-            return xdot, g.reshape(-1, 2, 4).transpose(0, 2, 1)
+            return xdot, g.reshape(-1, self.nu, self.nx).transpose(0, 2, 1)
         return self._programs[0](x_n, u, params)[0], None
 
     def _step(self, x, x_n, u, coupling, params):
-        """x(t + T) [M, 4] from x(t) with u held, and g(x_N(t)) [M, 4, 2]."""
+        """x(t + T) [M, NX] from x(t) with u held, and g(x_N(t)) [M, NX, NU]."""
         T = self.T
         k1, g = self._xdot_g(x_n, u, params, True)
         if self.integrator == "euler":
@@ -753,7 +759,7 @@ class DSLCController(Controller):
     @staticmethod
     def _outputs(kind, W, x_n):
         phi = features.evaluate(kind, x_n)                                        # [M, F]
-        return phi, np.matmul(phi[:, None, :], W)[:, 0, :]                        # [M, 2]
+        return phi, np.matmul(phi[:, None, :], W)[:, 0, :]                        # [M, NU]
 
     @staticmethod
     def _quad(x, S):
@@ -807,7 +813,7 @@ class DSLCController(Controller):
         self.last_pass_xmax = float(self._kws.xmax[0]) if self.retries > 0 else math.nan
 
     def learning_pass(self, t0: float, x0: np.ndarray) -> None:
-        """One forward-in-time pass over [t0, t0 + t_p] from the team state x0 [M, 4]."""
+        """One forward-in-time pass over [t0, t0 + t_p] from the team state x0 [M, NX]."""
         if self._kernel is not None:
             return self._learning_pass_kernel(t0, x0)
         T, N, beta = self.T, self.N, self.beta
@@ -821,14 +827,14 @@ class DSLCController(Controller):
         for k in range(N):  # horizon steps
             t = t0 + k * T
             phi_s, us_raw = self._outputs(self.actor_features, self.Ws, x_n)
-            us = np.clip(us_raw, -self.box_s, self.box_s)                          # [M, 2]
+            us = np.clip(us_raw, -self.box_s, self.box_s)                          # [M, NU]
             if self.attacker:
                 phi_a, ua_raw = self._outputs(self.attacker_features, self.Wa, x_n)
-                ua = np.clip(ua_raw, -self.box_a, self.box_a)                      # [M, 2]
+                ua = np.clip(ua_raw, -self.box_a, self.box_a)                      # [M, NU]
                 u = us + beta[:, None] * ua                                        # expected input
             else:
                 u = us
-            x_next, g = self._step(x, x_n, u, coupling, params)                    # [M, 4], [M, 4, 2]
+            x_next, g = self._step(x, x_n, u, coupling, params)                    # [M, NX], [M, NX, NU]
             if track:
                 v = float(np.abs(x_next).max())
                 if not v <= xmax:
@@ -854,8 +860,8 @@ class DSLCController(Controller):
             td_sq += float(np.mean(zeta**2))
             # 3. targets from the critics of every robot that has i in its neighbourhood
             grad = self._critic_gradient(x_n)                                      # [M, n]
-            G = neighbour_sum(grad, coupling)                                      # [M, 4]
-            gG = np.matmul(G[:, None, :], g)[:, 0, :]                              # [M, 2] = g_i' G_i
+            G = neighbour_sum(grad, coupling)                                      # [M, NX]
+            gG = np.matmul(G[:, None, :], g)[:, 0, :]                              # [M, NU] = g_i' G_i
             target_s = np.clip(-0.5 * gG @ self.R_s_inv.T, -self.box_s, self.box_s)
             # 4. actor and attacker
             self.Ws = self.Ws + self.eta_s * phi_s[:, :, None] * (target_s - us_raw)[:, None, :]
@@ -904,14 +910,14 @@ class DSLCController(Controller):
                 us = np.clip(us, -self.box_s, self.box_s)
         else:
             _, us = self._outputs(self.actor_features, self.Ws, obs.x_n)
-            us = np.clip(us, -self.box_s, self.box_s)                              # [M, 2]
+            us = np.clip(us, -self.box_s, self.box_s)                              # [M, NU]
         if self._frozen.any():
             us[self._frozen] = np.nan  # the simulator marks the run diverged
         self._stability(obs, J)
         return us
 
     def _act_kernel(self, x_n: np.ndarray) -> tuple[np.ndarray, float]:
-        """(u_s [M, 2], J) of the compiled kernel at x_n (C-contiguous float64 [M, n]).
+        """(u_s [M, NU], J) of the compiled kernel at x_n (C-contiguous float64 [M, n]).
 
         Addresses of the persistent arrays are cached, ``ndarray.ctypes.data`` costs ~2 us each
         (~20% of the call at M = 1000): the weights' until they are rebound (reset, load).
@@ -921,7 +927,7 @@ class DSLCController(Controller):
             self.Ws, self.Wc = np.ascontiguousarray(self.Ws, float), np.ascontiguousarray(self.Wc, float)
             self._kact = (self.Ws, self.Wc, self.Ws.ctypes.data, self.Wc.ctypes.data)
         m, n = x_n.shape
-        us = np.empty((m, 2))
+        us = np.empty((m, self.nu))
         x_addr = phi_addr = address(x_n)
         tanh = self.actor_features == "tanh"
         if tanh and not kernel.tanh_in_c:  # else the kernel computes the features itself
@@ -951,7 +957,7 @@ class DSLCController(Controller):
         return np.clip(us, -self.box_s, self.box_s)
 
     def attack_action(self, x_n: np.ndarray) -> np.ndarray:
-        """The learned attacker's input clip(W_a' phi_a(x_N)) [M, 2] (zeros for DRHRL)."""
+        """The learned attacker's input clip(W_a' phi_a(x_N)) [M, NU] (zeros for DRHRL)."""
         _, ua = self._outputs(self.attacker_features, self.Wa, x_n)
         return np.clip(ua, -self.box_a, self.box_a)
 

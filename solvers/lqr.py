@@ -8,7 +8,7 @@ Riccati equation :math:`A_{ii}^\top P_i + P_i A_{ii} + Q - P_i B_i R_s^{-1} B_i^
 Robots with equal model parameters share one solve, so set-up costs one CARE per distinct
 role, not per robot.
 
-``mode="central"``: one CARE for the stacked linearisation of the whole team (A is 4M x 4M;
+``mode="central"``: one CARE for the stacked linearisation of the whole team (A is NX M x NX M;
 for small teams and as a reference).
 
 Gains are recomputed when the reference's speed or yaw rate, or the task phase, changes.
@@ -21,24 +21,12 @@ from scipy.linalg import solve_continuous_are
 
 from workbench.controller import Controller, Observation
 from workbench.errors import ConfigError
+from workbench.certificates.team import stacked
 from workbench.riccati import local_lqr
 
 
-def stacked_linearisation(A_n: np.ndarray, B: np.ndarray, coupling) -> tuple[np.ndarray, np.ndarray]:
-    """Global A [4M, 4M] and B [4M, 2M] from the local A_{N_i} [M, 4, n], B_i [M, 4, 2]."""
-    m, _, n = A_n.shape
-    k = coupling.slots
-    A = np.zeros((m, 4, m, 4))
-    rows = np.arange(m)
-    A[rows, :, rows, :] += A_n[:, :, :4]
-    for s in range(k):  # loop over neighbour slots, not robots
-        cols = coupling.neighbours[:, s]
-        blk = A_n[:, :, 4 * (s + 1):4 * (s + 2)] * coupling.mask[:, s, None, None]
-        np.add.at(A, (rows, slice(None), cols, slice(None)), blk)
-    Bg = np.zeros((m, 4, m, 2))
-    Bg[rows, :, rows, :] = B
-    return A.reshape(4 * m, 4 * m), Bg.reshape(4 * m, 2 * m)
-
+#: The stacked linearisation [NX M, NX M], [NX M, NU M] (one implementation, in workbench).
+stacked_linearisation = stacked
 
 class LQRController(Controller):
     """Linear-quadratic regulator on the linearisation (see the module docstring).
@@ -73,19 +61,19 @@ class LQRController(Controller):
             A, Bg = stacked_linearisation(A_n, B, obs.coupling)
             m = p.robots
             P = solve_continuous_are(A, Bg, np.kron(np.eye(m), p.costs.Q_block), np.kron(np.eye(m), R))
-            self._gain = np.linalg.solve(np.kron(np.eye(m), R), Bg.T @ P)                 # [2M, 4M]
+            self._gain = np.linalg.solve(np.kron(np.eye(m), R), Bg.T @ P)                 # [NU M, NX M]
         else:
             unique, inverse = np.unique(obs.params, axis=0, return_inverse=True)
             A_n, B = p.model.linearise(unique)
-            _, gains = local_lqr(A_n, B, p.costs.Q_block, R)                             # [U, 2, 4]
-            self._gain = gains[inverse.ravel()]                                          # [M, 2, 4]
+            _, gains = local_lqr(A_n, B, p.costs.Q_block, R)                             # [U, NU, NX]
+            self._gain = gains[inverse.ravel()]                                          # [M, NU, NX]
         self._key = key
         return self._gain
 
     def act(self, obs: Observation) -> np.ndarray:
         K = self._gains(obs)
         if self.mode == "central":
-            return -(K @ obs.x.ravel()).reshape(-1, 2)
+            return -(K @ obs.x.ravel()).reshape(obs.x.shape[0], -1)
         return -np.einsum("mij,mj->mi", K, obs.x)
 
     def feedback(self, obs: Observation) -> np.ndarray:

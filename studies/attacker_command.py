@@ -7,7 +7,10 @@ The defender can be any registered back-end (``workbench controllers``), configu
 mathematics is in :mod:`workbench.adversary`. Against a state-feedback defender the learner
 predicts the defence with the defender's own law. Against any other defender it holds the
 defender's last applied input over the window, or, with ``--prediction fitted``, uses a linear
-model fitted to what it observes. The file's meta records which prediction was used.
+model fitted to what it observes. The file's meta records which prediction was used. A learner
+defender (dslc, drhrl) learns online by default, so it has no fixed law and is predicted by
+``hold`` (or ``fitted``); ``--no-learn`` attacks its frozen policy through its feedback law. The
+meta's ``defender.learns_online`` and ``defender.note`` say which.
 
 ``--validation V`` (default 2) replays each candidate frozen on V validation episodes and keeps
 the one doing the most damage. The candidates are the initial weights and the weights after
@@ -23,6 +26,7 @@ line naming the field, exits with code 2 and writes nothing.
 from __future__ import annotations
 
 import hashlib
+import sys
 from pathlib import Path
 
 import click
@@ -113,7 +117,9 @@ def train_attacker(against, policy, no_learn, episodes, init, prediction, eta_c,
     # ---- training
     from tqdm import tqdm
 
-    bar = tqdm(total=episodes, unit="episode", desc=f"best response to {against}", disable=quiet, dynamic_ncols=True)
+    # disable=None: no bar when stderr is not a terminal (pipes, logs, CI)
+    bar = tqdm(total=episodes, unit="episode", desc=f"best response to {against}", disable=True if quiet else None,
+               dynamic_ncols=True, file=sys.stderr)
 
     def progress(record):
         bar.set_postfix(IAE=f"{record.IAE:.4g}", status=record.status, refresh=False)
@@ -127,8 +133,16 @@ def train_attacker(against, policy, no_learn, episodes, init, prediction, eta_c,
         bar.close()
 
     # ---- output
+    learning = bool(getattr(defender, "learning", False))
     defender_record = {"name": against, "options": options, "manifest": defender.manifest(),
-                       "policy_sha256": _sha256(policy) if policy is not None else None}
+                       "policy_sha256": _sha256(policy) if policy is not None else None,
+                       "learns_online": learning}
+    if learning:
+        # A learner that learns online has no fixed feedback law (Controller.feedback is None),
+        # so the attacker cannot evaluate it over its window: it predicts it by `hold` or `fitted`.
+        defender_record["note"] = (f"{against} learned online during training (learn = true): the attacker "
+                                   f"predicted it by {result.prediction['used']!r}, not by its policy; pass --no-learn "
+                                   "to attack its frozen policy through its feedback law")
     data = attacker_policy(result, defender=defender_record, seed=cfg.seed, git_commit=provenance.git_commit(),
                            command="train-attacker")
     data.save(path)

@@ -165,41 +165,33 @@ def bench_problem(robots: int, *, beta: float = 0.5, steps: int = 10):
 
 
 def observation(problem, q: np.ndarray, t: float, step: int = 0):
-    """The Observation the simulator would build at time t from poses q [M, 4]."""
-    from workbench.controller import Observation
-    from workbench.model import error_state
+    """The Observation the simulator would build at time t from poses q [M, NQ]
+    (:meth:`workbench.simulator.Simulator.observe`)."""
+    from workbench.simulator import Simulator
 
-    coupling = problem.coupling(t)
-    x = error_state(q, problem.reference.sample(t).q, coupling, problem.convention)
-    return Observation(t, step, x, coupling.gather(x), problem.model_parameters(t), coupling, problem.beta)
+    return Simulator(problem, None).observe(q, t, step)
 
 
 def _time_simulator(problem, rng: np.random.Generator) -> tuple[np.ndarray, str]:
     """Per-step times [s] of the simulator's own work at u_s = 0 (see the module docstring)."""
-    from workbench.attacks import draw_activation, make_attack
-    from workbench.simulator import rk4_step
+    from workbench.attacks import draw_activation
+    from workbench.simulator import Simulator
 
     p, timing = problem, problem.timing
     n = timing.n_control
     q = p.initial_state(rng)
     act = draw_activation(rng, p.beta, n)
-    attack = make_attack(p.attack)
-    attack.reset(p, np.random.default_rng(rng.integers(2**63)))
+    sim = Simulator(p, None)
+    sim.attack.reset(p, np.random.default_rng(rng.integers(2**63)))
     box_a = p.limits.attack_box
-    h = timing.step / timing.substeps
-    n_sub = timing.control_steps * timing.substeps
-    us = np.zeros((p.robots, 2))
+    us = np.zeros((p.robots, p.robot.NU))
     times = np.zeros(n)
     for k in range(n):
         t = k * timing.control_interval
         start = time.perf_counter()
-        obs = observation(p, q, t, k)
-        ua = np.clip(attack(t, obs.x, obs.x_n), -box_a, box_a)
-        u = us + act[k][:, None] * ua
-        tau = t
-        for _ in range(n_sub):
-            q = rk4_step(q, u, tau, h, p.reference)
-            tau += h
+        obs = sim.observe(q, t, k)
+        ua = np.clip(sim.attack(t, obs.x, obs.x_n), -box_a, box_a)
+        q = sim.advance(q, us + act[k][:, None] * ua, t)
         times[k] = time.perf_counter() - start
         if not np.isfinite(q).all():
             return times[:k + 1], "diverged"

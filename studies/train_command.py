@@ -10,10 +10,12 @@ Episodes
 --------
 ``--episodes K`` runs K episodes of the configured problem, each from fresh initial poses and
 activations, the weights carried over from one episode to the next (the controller is reset
-with the previous episode's final weights as its policy).  Episode e draws from
-``default_rng(seed)`` for e = 0 (so one episode is the single training run) and from
-``default_rng(SeedSequence(seed, spawn_key=(e,)))`` after it: the same seed gives the same
-episodes and the same policy.  Next to the policy, ``<stem>.curve.csv`` has one row per
+with the previous episode's final weights as its policy).  Episodes are numbered e = 1..K (the
+curve's ``episode`` column, as for ``workbench train-attacker``); episode 1 draws from
+``default_rng(seed)`` (so one episode is the single training run) and episode e > 1 from
+``default_rng(SeedSequence(seed, spawn_key=(e - 1,)))``: the same seed gives the same episodes
+and the same policy.  The policy's meta records ``init``, the initialisation of episode 1 (later
+episodes start from the previous one's weights).  Next to the policy, ``<stem>.curve.csv`` has one row per
 episode run, with the columns :data:`CURVE_COLUMNS` (IAE and J_c of the episode, with the
 configured ``metrics.iae_start``; the drifts of that episode, from its start to its end; status
 ``ok`` or ``diverged``), and ``<stem>.curve.png`` draws them.  A diverged episode (the plant left
@@ -24,6 +26,7 @@ policy written is the last finite one, the weights the diverged episode started 
 from __future__ import annotations
 
 import math
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -38,12 +41,12 @@ CURVE_COLUMNS = ("episode", "IAE", "Jc", "drift_actor", "drift_critic", "drift_a
 
 
 def episode_rng(seed: int, episode: int):
-    """Generator of training episode ``episode`` (see the module docstring)."""
+    """Generator of training episode ``episode`` = 1, 2, ... (see the module docstring)."""
     import numpy as np
 
-    if episode == 0:
+    if episode == 1:
         return np.random.default_rng(seed)
-    return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(episode,)))
+    return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(episode - 1,)))
 
 
 def train_episodes(cfg, controller: str, options: dict, episodes: int, progress: bool = False):
@@ -66,9 +69,11 @@ def train_episodes(cfg, controller: str, options: dict, episodes: int, progress:
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=episodes, unit="episode", desc=f"train {controller}", dynamic_ncols=True)
+        # disable=None: no bar when stderr is not a terminal (pipes, logs, CI)
+        bar = tqdm(total=episodes, unit="episode", desc=f"train {controller}", dynamic_ncols=True, disable=None,
+                   file=sys.stderr)
     try:
-        for e in range(episodes):
+        for e in range(1, episodes + 1):
             traj = Simulator(cfg.problem, ctrl, attack).run(episode_rng(cfg.seed, e))
             metrics = evaluate(traj, cfg.metrics)
             last = runner.RunResult(traj, metrics, ctrl, attack)
@@ -76,7 +81,7 @@ def train_episodes(cfg, controller: str, options: dict, episodes: int, progress:
             finite = not ctrl.summary()["learner_nonfinite"] and all(np.isfinite(w).all() for w in (ctrl.Wc, ctrl.Ws, ctrl.Wa))
             status = "ok" if traj.status == "ok" and finite else "diverged"
             drift = ctrl.drift()
-            rows.append({"episode": e + 1, "IAE": metrics.iae, "Jc": metrics.jc,
+            rows.append({"episode": e, "IAE": metrics.iae, "Jc": metrics.jc,
                          "drift_actor": drift["drift_actor"], "drift_critic": drift["drift_critic"],
                          "drift_attacker": drift.get("drift_attacker", math.nan), "status": status})
             if bar is not None:
@@ -86,7 +91,7 @@ def train_episodes(cfg, controller: str, options: dict, episodes: int, progress:
                 policy = ctrl.initial_policy_data()   # the weights this episode started from
                 break
             policy = ctrl.policy_data()
-            if e + 1 < episodes:
+            if e < episodes:
                 ctrl.set_policy(policy)
     finally:
         if bar is not None:
@@ -184,7 +189,7 @@ def train(controller, init, episodes, out, quiet, config_path, **flags):
     rows, policy, last, stopped = res.rows, res.policy, res.last, res.stopped
     p = cfg.problem
     policy = type(policy)(**{**policy.__dict__, "meta": {
-        **policy.meta, "seed": cfg.seed, "episodes": len(rows), "episodes_asked": episodes,
+        **policy.meta, "init": res.init, "seed": cfg.seed, "episodes": len(rows), "episodes_asked": episodes,
         "status": "diverged" if stopped else "ok", "reason": last.trajectory.reason, "duration": p.timing.duration,
         "attack": p.attack.model, "iae": last.metrics.iae, "git_commit": provenance.git_commit()}})
     import pandas as pd

@@ -225,7 +225,7 @@ def test_the_kept_candidate_is_the_one_doing_most_validation_damage():
     result = train_best_response(p, lqr, episodes=3, seed=1, settings=BestResponseSettings(init="zeros"), validation=2)
     sel = result.selection
     scores = [c["IAE"] for c in sel["validation_IAE"]]
-    assert [c["candidate"] for c in sel["validation_IAE"]] == ["initial", 0, 1, 2]
+    assert [c["candidate"] for c in sel["validation_IAE"]] == ["initial", 1, 2, 3]
     chosen = [c["candidate"] for c in sel["validation_IAE"]].index(sel["chosen"])
     assert scores[chosen] == max(scores)
     again = [evaluate(Simulator(p, lqr, LearnedAttack(_policy_data(result.learner))).run(
@@ -249,7 +249,7 @@ def test_train_attacker_is_reproducible_and_replays_identically_on_any_worker_co
     assert a.read_bytes() == b.read_bytes()
     assert (a.parent / "A.curve.csv").read_bytes() == (b.parent / "A.curve.csv").read_bytes()
     curve = pd.read_csv(a.parent / "A.curve.csv")
-    assert list(curve.columns) == ["episode", "IAE", "Jc", "status"] and list(curve.episode) == [0, 1]
+    assert list(curve.columns) == ["episode", "IAE", "Jc", "status"] and list(curve.episode) == [1, 2]
     data = load_policy(a)
     assert data.role == "attacker" and data.controller == "best-response" and not data.actor.any()
     meta = _meta(a)
@@ -294,7 +294,7 @@ def test_a_diverged_episode_is_recorded_and_training_goes_on(tmp_path):
                       "--config", str(cfg), "--init", "linear") == 0
     curve = pd.read_csv(tmp_path / "A.curve.csv")
     diverged = curve.status == "diverged"
-    assert list(curve.episode) == [0, 1, 2] and diverged.iloc[:-1].any()
+    assert list(curve.episode) == [1, 2, 3] and diverged.iloc[:-1].any()
     assert np.isinf(curve.IAE[diverged]).all() and np.isfinite(curve.IAE[~diverged]).all()
     data = load_policy(out)  # the loader rejects non-finite weights
     assert np.abs(data.attacker).max() > 0
@@ -366,3 +366,28 @@ def test_policy_files_do_not_depend_on_the_clock(tmp_path, monkeypatch):
     back = load_policy(tmp_path / "now.npz")
     assert back.role == "learner" and "role" not in np.load(tmp_path / "now.npz").files
     assert back.meta == {"iae": None}
+
+
+def test_fitted_prediction_uses_a_one_sample_fit_in_its_first_window():
+    """The ``fitted`` predictor updates its recursive least squares before the first window:
+    Theta = z u' / (|z|^2 + lambda / 100), z = [x_N(t0), 1] (one RLS step from the prior
+    Theta = 0, P = 100 I), and the window's law is u(t0) + Theta[:-1]' (x_N - x_N(t0)), clipped."""
+    from workbench.adversary import DefencePredictor
+    from workbench.controller import Observation
+
+    p = Problem(robots=2, attack=AttackSpec(probability=0.5))
+    rng = np.random.default_rng(0)
+    lqr = make_controller("lqr")
+    lqr.reset(p, rng)
+    pred = DefencePredictor(lqr, mode="fitted", box=(10.0, 10.0), forgetting=0.9)
+    coupling = p.coupling(0.0)
+    x = rng.normal(scale=0.3, size=(2, 4))
+    obs = Observation(0.0, 0, x, coupling.gather(x), p.model_parameters(0.0), coupling, p.beta)
+    u0 = rng.normal(size=(2, 2))
+    assert pred.begin(obs, u0) == "fitted" and pred.counts["fitted"] == 1
+    z = np.concatenate([obs.x_n, np.ones((2, 1))], axis=1)
+    want = z[:, :, None] * u0[:, None, :] / (np.sum(z * z, axis=1) + 0.9 / 100)[:, None, None]
+    np.testing.assert_allclose(pred._theta, want, rtol=1e-12, atol=1e-15)
+    dx = rng.normal(scale=0.1, size=obs.x_n.shape)
+    got = pred(0.0, x, obs.x_n + dx, obs.params, coupling)
+    np.testing.assert_allclose(got, u0 + np.einsum("ma,mak->mk", dx, want[:, :-1, :]), rtol=1e-12)

@@ -4,6 +4,7 @@ drift, the frozen back-end, the retry rule and training over episodes."""
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import pandas as pd
@@ -162,6 +163,9 @@ def test_drift_is_zero_without_learning_and_positive_with_it():
     assert s["init"] == "zeros" and s["drift_actor"] > 0 and s["drift_critic"] > 0 and s["drift_attacker"] > 0
     assert relative_drift(np.zeros(3), np.zeros(3)) == 0.0
     assert relative_drift(np.zeros(3), np.ones(3)) == 1.0
+    # a non-finite end (or start) is NaN, also from a zero start (max(0.0, nan) would be 0.0)
+    assert math.isnan(relative_drift(np.zeros(3), np.array([0.0, np.nan, 0.0])))
+    assert math.isnan(relative_drift(np.array([np.inf, 0.0]), np.zeros(2)))
     assert relative_drift(np.ones(2), -np.ones(2)) == 2.0
 
 
@@ -242,7 +246,7 @@ def test_train_episodes_reproducible_with_one_curve_row_each(tmp_path):
     for key in ("actor", "critic", "attacker"):
         np.testing.assert_array_equal(a[key], b[key])
     meta = json.loads(str(a["meta"]))
-    assert meta["episodes"] == 3 and meta["init"] == "policy" and meta["status"] == "ok"
+    assert meta["episodes"] == 3 and meta["init"] == "nominal" and meta["status"] == "ok"   # episode 1's init
     assert (tmp_path / "a.curve.png").stat().st_size > 2000
     # episodes differ in their initial conditions: the IAE is not the same number three times
     assert curve.IAE.nunique() == 3

@@ -88,3 +88,25 @@ def test_api_rejects_unknown_keyword_arguments():
     with pytest.raises(ConfigError):
         from solvers import make_controller
         make_controller("lqr", gain=3)
+
+
+def test_degenerate_sizes_are_refused_with_one_line():
+    """A run shorter than one control step would simulate nothing and report IAE 0 (issue 16):
+    refused, naming timing.duration; an initial spread beyond MAX_SPREAD would overflow the
+    error map (RuntimeWarnings): refused, naming initial.spread."""
+    import warnings
+
+    from workbench.errors import ConfigError
+    from workbench.problem import MAX_SPREAD, InitialCondition, Timing
+
+    with pytest.raises(ConfigError, match=r"^timing\.duration: must be at least one control interval"):
+        Timing(duration=1e-300)
+    with pytest.raises(ConfigError, match=r"^timing\.duration"):
+        Timing(duration=0.04, control_interval=0.05)
+    assert Timing(duration=0.05).n_control == 1
+    for spread in (1e308, (0.5, 1e308, 0.5, 0.5), MAX_SPREAD * 2):
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            with pytest.raises(ConfigError, match=r"^initial\.spread: must be in \[0, "):
+                InitialCondition(spread=spread)
+    assert InitialCondition(spread=MAX_SPREAD).half_widths(3).tolist() == [MAX_SPREAD] * 3

@@ -80,13 +80,17 @@ Predicting the defender over the window (``prediction``)
 * ``feedback`` evaluates the defender's state-feedback law, :meth:`Controller.feedback`, at the
   predicted states. A best response may know the policy it attacks.
 * ``hold`` holds the defender's input just applied at :math:`t_0` over the window.
-* ``fitted`` holds the input just applied and adds a linear response to the predicted deviation:
-  :math:`u_s(x_N) = u_s(t_0) + (x_N - x_N(t_0))^\top K_i`. :math:`K_i` comes from the defender's
-  observed behaviour. It is a recursive least-squares fit of :math:`u_{s,i} \approx [x_{N_i}, 1]\Theta_i`
-  over the measured states and the applied inputs, per robot, with forgetting factor
-  ``forgetting`` per control step. The fit starts from a ridge prior :math:`\Theta = 0`,
-  :math:`P = 100 I`. It carries over between episodes: the defender is the same one. The first
-  window is therefore ``hold``. The fit needs no policy, only what the attacker observes.
+* ``fitted`` holds the input just applied and adds a linear response to the predicted deviation,
+  clipped to the defence box: :math:`u_s(x_N) = \mathrm{clip}(u_s(t_0) + K_i^\top (x_N - x_N(t_0)))`.
+  :math:`K_i` is the state part of :math:`\Theta_i` (all rows but the last), a recursive
+  least-squares fit of :math:`u_{s,i} \approx [x_{N_i}, 1]\Theta_i` over the measured states and
+  the applied inputs, per robot, with forgetting factor ``forgetting`` per control step,
+  updated at the start of every window (the sample of :math:`t_0` included) before it is used.
+  The fit starts from a ridge prior :math:`\Theta = 0`, :math:`P = 100 I`, so the first window
+  already uses a one-sample fit, not the hold: :math:`\Theta = z u_s^\top / (|z|^2 + \lambda / 100)`
+  with :math:`z = [x_N(t_0), 1]` (nearly the minimum-norm fit of that sample), and ``counts``
+  records it as ``fitted``. The fit carries over between episodes (the defender is the same one). It needs
+  no policy, only what the attacker observes.
 * ``auto`` (the default) uses ``feedback`` at every window where ``feedback(obs)`` at the
   measured state is not ``None``, and ``hold`` otherwise.
 
@@ -206,12 +210,12 @@ class BestResponseSettings:
 def own_block_values(problem) -> tuple[np.ndarray, np.ndarray]:
     """LQR value and input matrix of each robot's own linearised block.
 
-    Returns (P_i [M, 4, 4], B_i [M, 4, 2]). P_i solves the CARE of A_ii, B_i, Q_block and R_s
+    Returns (P_i [M, NX, NX], B_i [M, NX, NU]). P_i solves the CARE of A_ii, B_i, Q_block and R_s
     at t = 0 (:func:`workbench.riccati.local_lqr`, one solve per robot role).
     """
     from .riccati import local_lqr
 
-    A_n, B = problem.linearise(0.0)                                          # [M, 4, n], [M, 4, 2]
+    A_n, B = problem.linearise(0.0)                                          # [M, NX, n], [M, NX, NU]
     P, _ = local_lqr(A_n, B, problem.costs.Q_block, problem.costs.R_s)
     return P, B
 
@@ -224,7 +228,7 @@ class DefencePredictor:
     defender : Controller
         The fixed defender. Only its side-effect-free :meth:`Controller.feedback` is called.
     mode : {"auto", "feedback", "hold", "fitted"}
-    box : array [2]
+    box : array [NU]
         Defence box. Predictions are clipped to it, as the simulator clips the applied input.
     forgetting : float
         Forgetting factor of the ``fitted`` model.
@@ -251,7 +255,7 @@ class DefencePredictor:
 
     # ------------------------------------------------------------------ windows
     def begin(self, obs: Observation, applied: np.ndarray) -> str:
-        """Start a window at the measured ``obs``, where the defender applied ``applied`` [M, 2]
+        """Start a window at the measured ``obs``, where the defender applied ``applied`` [M, NU]
         (already clipped). Returns the prediction used for this window."""
         applied = np.array(applied, float)
         feedback = self.defender.feedback(obs) if self.mode in ("auto", "feedback") else None
@@ -277,14 +281,14 @@ class DefencePredictor:
         return window
 
     def _law(self, x_n: np.ndarray) -> np.ndarray:
-        """The hold or fitted prediction [M, 2] at x_N [M, n]."""
+        """The hold or fitted prediction [M, NU] at x_N [M, n]."""
         if self.window == "hold":
             return self._held
-        du = np.einsum("ma,mak->mk", x_n - self._x0, self._gain)                  # [M, 2]
+        du = np.einsum("ma,mak->mk", x_n - self._x0, self._gain)                  # [M, NU]
         return np.clip(self._held + du, -self.box, self.box)
 
     def __call__(self, t: float, x: np.ndarray, x_n: np.ndarray, params: np.ndarray, coupling) -> np.ndarray:
-        """u_s [M, 2] predicted at time t and predicted state x [M, 4], x_N [M, n]."""
+        """u_s [M, NU] predicted at time t and predicted state x [M, NX], x_N [M, n]."""
         if self.window == "feedback":
             obs = Observation(t, self._obs.step, x, x_n, params, coupling, self._obs.beta)
             return np.clip(self.defender.feedback(obs), -self.box, self.box)
@@ -294,13 +298,13 @@ class DefencePredictor:
         """One recursive least-squares step of u ~ [x_N, 1] Theta per robot, with forgetting."""
         m, n = x_n.shape
         if self._theta is None:
-            self._theta = np.zeros((m, n + 1, 2))
+            self._theta = np.zeros((m, n + 1, u.shape[1]))
             self._P = np.broadcast_to(FIT_PRIOR * np.eye(n + 1), (m, n + 1, n + 1)).copy()
         lam = self.forgetting
         z = np.concatenate([x_n, np.ones((m, 1))], axis=1)                       # [M, n+1]
         Pz = np.einsum("mab,mb->ma", self._P, z)                                 # [M, n+1]
         k = Pz / (lam + np.sum(z * Pz, axis=1))[:, None]                         # [M, n+1]
-        err = u - np.einsum("ma,mak->mk", z, self._theta)                        # [M, 2]
+        err = u - np.einsum("ma,mak->mk", z, self._theta)                        # [M, NU]
         self._theta = self._theta + k[:, :, None] * err[:, None, :]
         self._P = (self._P - k[:, :, None] * Pz[:, None, :]) / lam
 
@@ -337,21 +341,22 @@ class BestResponseLearner:
         self.settings = s = settings if settings is not None else BestResponseSettings()
         self.problem = problem
         m, n = problem.robots, problem.neighbourhood_dim
+        nx, nu = problem.robot.NX, problem.robot.NU
         self.n = n
         self.Wc = np.zeros((m, features.count(s.critic_features, n)))
-        self.Wa = np.zeros((m, features.count(s.attacker_features, n), 2))
+        self.Wa = np.zeros((m, features.count(s.attacker_features, n), nu))
         if s.init != "zeros":
-            P, B = own_block_values(problem)                                     # [M, 4, 4], [M, 4, 2]
+            P, B = own_block_values(problem)                                     # [M, NX, NX], [M, NX, NU]
             if s.critic_features == "quadratic":
                 S = np.zeros((m, n, n))
-                S[:, :4, :4] = P
+                S[:, :nx, :nx] = P
                 a, b = np.triu_indices(n)
                 self.Wc = np.where(a == b, 1.0, 2.0) * S[..., a, b]
             if s.init == "greedy":
-                gain = np.einsum("ab,mcb,mcd->mad", np.linalg.inv(problem.costs.R_a), B, P)   # [M, 2, 4]
+                gain = np.einsum("ab,mcb,mcd->mad", np.linalg.inv(problem.costs.R_a), B, P)   # [M, NU, NX]
             else:
-                gain = np.broadcast_to(np.array(problem.attack.gain, float), (m, 2, 4))
-            self.Wa[:, :4, :] = np.swapaxes(gain, 1, 2)
+                gain = np.broadcast_to(problem.attack.gain_for(problem.robot), (m, nu, nx))
+            self.Wa[:, :nx, :] = np.swapaxes(gain, 1, 2)
         self.T, self.N = problem.timing.step, problem.timing.horizon_steps
         self.beta = np.asarray(problem.beta, float)                              # [M]
         self.box_a = problem.limits.attack_box
@@ -383,7 +388,7 @@ class BestResponseLearner:
         return A[inverse], B[inverse]
 
     def _drift_and_input(self, x_n, params, lin):
-        """f [M, 4] and g [M, 4, 2] of the prediction model at x_N [M, n]."""
+        """f [M, NX] and g [M, NX, NU] of the prediction model at x_N [M, n]."""
         if lin is not None:
             A, B = lin
             return np.einsum("man,mn->ma", A, x_n), B
@@ -392,9 +397,9 @@ class BestResponseLearner:
 
     # ------------------------------------------------------------------ learning
     def learning_pass(self, t0: float, x0: np.ndarray, predict) -> None:
-        """One forward-in-time pass over [t0, t0 + t_p] from the team state x0 [M, 4].
+        """One forward-in-time pass over [t0, t0 + t_p] from the team state x0 [M, NX].
 
-        ``predict(t, x, x_n, params, coupling)`` gives the defence u_s [M, 2] at a predicted
+        ``predict(t, x, x_n, params, coupling)`` gives the defence u_s [M, NU] at a predicted
         state, for example a :class:`DefencePredictor` after ``begin``.
         """
         s = self.settings
@@ -407,12 +412,12 @@ class BestResponseLearner:
         phi_c = features.evaluate(s.critic_features, x_n)                         # [M, F_c]
         td_sq = 0.0
         for k in range(self.N):  # horizon steps
-            us = predict(t0 + k * T, x, x_n, params, coupling)                    # [M, 2]
+            us = predict(t0 + k * T, x, x_n, params, coupling)                    # [M, NU]
             phi_a = features.evaluate(s.attacker_features, x_n)                   # [M, F_a]
-            ua = np.clip(np.matmul(phi_a[:, None, :], Wa)[:, 0, :], -self.box_a, self.box_a)   # [M, 2]
-            f, g = self._drift_and_input(x_n, params, lin)                        # [M, 4], [M, 4, 2]
+            ua = np.clip(np.matmul(phi_a[:, None, :], Wa)[:, 0, :], -self.box_a, self.box_a)   # [M, NU]
+            f, g = self._drift_and_input(x_n, params, lin)                        # [M, NX], [M, NX, NU]
             u = us + beta[:, None] * ua                                           # expected input
-            x_next = x + T * (f + np.matmul(g, u[:, :, None])[:, :, 0])           # [M, 4]
+            x_next = x + T * (f + np.matmul(g, u[:, :, None])[:, :, 0])           # [M, NX]
             coupling_next, params_next, lin_next = self._at(j0 + k + 1)
             x_n_next = coupling_next.gather(x_next)                               # [M, n]
             rho = (0.5 * T * (_quad(x_n, self.Q) + _quad(x_n_next, self.Q))
@@ -422,8 +427,8 @@ class BestResponseLearner:
             zeta = rho + np.sum(sigma * Wc, axis=1)                               # [M]
             Wc = Wc - s.eta_c * sigma * (zeta / (1.0 + np.sum(sigma * sigma, axis=1)) ** 2)[:, None]
             td_sq += float(np.mean(zeta**2))
-            G = neighbour_sum(features.value_gradient(s.critic_features, Wc, x_n), coupling)   # [M, 4]
-            gG = np.matmul(G[:, None, :], g)[:, 0, :]                             # [M, 2] = g_i' G_i
+            G = neighbour_sum(features.value_gradient(s.critic_features, Wc, x_n), coupling)   # [M, NX]
+            gG = np.matmul(G[:, None, :], g)[:, 0, :]                             # [M, NU] = g_i' G_i
             target = np.clip(0.5 * gG @ self.R_a_inv.T, -self.box_a, self.box_a)
             Wa = Wa + s.eta_a * phi_a[:, :, None] * (target - ua)[:, None, :]
             x, x_n, coupling, params, lin, phi_c = x_next, x_n_next, coupling_next, params_next, lin_next, phi_c_next
@@ -435,7 +440,7 @@ class BestResponseLearner:
             self.nonfinite_passes += 1
 
     def action(self, x_n: np.ndarray) -> np.ndarray:
-        """The attacker's input clip(W_a' phi_a(x_N)) [M, 2]."""
+        """The attacker's input clip(W_a' phi_a(x_N)) [M, NU]."""
         phi = features.evaluate(self.settings.attacker_features, x_n)
         return np.clip(np.matmul(phi[:, None, :], self.Wa)[:, 0, :], -self.box_a, self.box_a)
 
@@ -550,11 +555,12 @@ def train_best_response(problem, defender: Controller, *, episodes: int, seed: i
                         callback=None) -> BestResponse:
     """Learn the best-response attacker against ``defender`` over ``episodes`` closed-loop runs.
 
-    Episode k simulates ``problem`` with ``defender`` and with a :class:`LearningAttack`. The
-    simulator resets the defender, so it starts afresh in every episode. The attack acts on the
-    plant through the usual Bernoulli activation and attack box, and the episode draws from
-    :func:`episode_rng` ``(seed, k)``. The attacker's weights carry over from one episode to
-    the next.
+    Episode e = 1..K simulates ``problem`` with ``defender`` and with a :class:`LearningAttack`.
+    The simulator resets the defender, so it starts afresh in every episode. The attack acts on
+    the plant through the usual Bernoulli activation and attack box, and episode e draws from
+    :func:`episode_rng` ``(seed, e - 1)``. The attacker's weights carry over from one episode to
+    the next. Curve rows and selection candidates are numbered by e (1-based, as the training
+    curve of ``workbench train``; candidate ``"initial"`` is the start).
 
     A diverged episode is a success for the attacker. It is recorded (IAE = J_c = inf) and
     training goes on. Every episode starts from a fresh initial condition, and the weights stay
@@ -610,11 +616,11 @@ def train_best_response(problem, defender: Controller, *, episodes: int, seed: i
 
     consider("initial")
     curve = []
-    for k in range(episodes):
+    for k in range(episodes):  # curve rows and candidates are numbered from 1, as in `workbench train`
         traj = Simulator(problem, defender, attack).run(episode_rng(seed, k))
         m = evaluate(traj, metrics)
-        curve.append(EpisodeRecord(k, m.iae, m.jc, m.status))
-        consider(k)
+        curve.append(EpisodeRecord(k + 1, m.iae, m.jc, m.status))
+        consider(k + 1)
         if callback is not None:
             callback(curve[-1])
     chosen = "final"

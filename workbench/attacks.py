@@ -21,7 +21,7 @@ from .errors import ConfigError
 
 MODELS = ("none", "signal", "linear", "learned")
 #: The paper's destabilising linear attacker (Appendix, "other destabilizing attack policies").
-PAPER_ATTACK_GAIN = ((0.5, 1.0, 0.1, 0.5), (0.2, 0.7, 0.3, 1.0))
+PAPER_ATTACK_GAIN = ((0.5, 1.0, 0.1, 0.5), (0.2, 0.7, 0.3, 1.0))   # = robots.Unicycle.attack_gain
 
 
 @dataclass(frozen=True)
@@ -35,10 +35,12 @@ class AttackSpec:
         per robot.  ``linear``: u_a = K x_i.  ``learned``: a saved DSLC attacker (``policy``).
     probability : float or sequence of M floats
         beta_i in [0, 1]: a scalar for all robots or one per robot.
-    gain : 2 x 4
-        K of the linear attacker (default: the paper's).
-    amplitude : (float, float)
-        Signal amplitudes [rad/s, m/s^2].
+    gain : NU x NX, optional
+        K of the linear attacker.  Default: the robot model's ``attack_gain`` (for the
+        unicycle the paper's, :data:`PAPER_ATTACK_GAIN`); checked against the robot's
+        dimensions by the problem.
+    amplitude : NU floats
+        Signal amplitudes per input channel (unicycle: [rad/s, m/s^2]).
     frequency : float
         Signal frequency [Hz].
     policy : str, optional
@@ -47,8 +49,8 @@ class AttackSpec:
 
     model: str = "none"
     probability: object = 0.0
-    gain: tuple = PAPER_ATTACK_GAIN
-    amplitude: tuple[float, float] = (1.0, 1.0)
+    gain: tuple | None = None
+    amplitude: tuple[float, ...] = (1.0, 1.0)
     frequency: float = 0.2
     policy: str | None = None
 
@@ -62,11 +64,25 @@ class AttackSpec:
             if np.any((beta < 0) | (beta > 1)):
                 raise ConfigError("attack.probability", f"every beta_i must be in [0, 1], got {beta.tolist()}")
             object.__setattr__(self, "probability", V.freeze(beta))
-        object.__setattr__(self, "gain", V.freeze(V.matrix("attack.gain", self.gain, (2, 4))))
-        object.__setattr__(self, "amplitude", V.freeze(V.matrix("attack.amplitude", self.amplitude, (2,))))
+        if self.gain is not None:
+            object.__setattr__(self, "gain", V.freeze(V.matrix("attack.gain", self.gain, (None, None))))
+        object.__setattr__(self, "amplitude", V.freeze(V.matrix("attack.amplitude", self.amplitude, (None,))))
         V.real("attack.frequency", self.frequency, low=0.0)
         if self.model == "learned" and self.policy is None:
             raise ConfigError("attack.policy", "model 'learned' needs a policy file (attack.policy or --attack-policy)")
+
+    def check_dimensions(self, robot) -> None:
+        """Raise for a gain or amplitude that does not fit the robot model's (NU, NX)."""
+        if self.gain is not None and np.shape(self.gain) != (robot.NU, robot.NX):
+            raise ConfigError("attack.gain", f"must be {robot.NU} x {robot.NX} for the {robot.kind} (inputs "
+                              f"{', '.join(robot.input_names)}; states {', '.join(robot.state_names)}), "
+                              f"got {' x '.join(map(str, np.shape(self.gain)))}")
+        if len(self.amplitude) != robot.NU:
+            raise ConfigError("attack.amplitude", f"needs {robot.NU} entries for the {robot.kind}, got {len(self.amplitude)}")
+
+    def gain_for(self, robot) -> np.ndarray:
+        """K [NU, NX] of the linear attacker: the configured one, else the robot's default."""
+        return np.array(robot.attack_gain if self.gain is None else self.gain, float)
 
     def probabilities(self, robots: int) -> np.ndarray:
         """beta_i for a team of ``robots`` [M]."""
@@ -92,19 +108,25 @@ class AttackPolicy:
         """Prepare for a run of ``problem``; draw any random parameters from ``rng``."""
 
     def observe(self, obs, u_s: np.ndarray) -> None:
-        """See the observation and the defence u_s [M, 2] (clipped) just applied, before
+        """See the observation and the defence u_s [M, NU] (clipped) just applied, before
         ``__call__`` at the same step (a learning attacker learns here; default: nothing)."""
 
     def __call__(self, t: float, x: np.ndarray, x_n: np.ndarray) -> np.ndarray:
-        """Unclipped attack input u_a [M, 2] from time t, x [M, 4], x_N [M, n]."""
+        """Unclipped attack input u_a [M, NU] from time t, x [M, NX], x_N [M, n]."""
         raise NotImplementedError
 
 
 class NoAttack(AttackPolicy):
     name = "none"
 
+    def __init__(self):
+        self.nu = 2
+
+    def reset(self, problem, rng):
+        self.nu = problem.robot.NU
+
     def __call__(self, t, x, x_n):
-        return np.zeros((x.shape[0], 2))
+        return np.zeros((x.shape[0], self.nu))
 
 
 class SignalAttack(AttackPolicy):
@@ -118,7 +140,7 @@ class SignalAttack(AttackPolicy):
         self.phase = None
 
     def reset(self, problem, rng):
-        self.phase = rng.uniform(0.0, 2 * np.pi, size=(problem.robots, 2))
+        self.phase = rng.uniform(0.0, 2 * np.pi, size=(problem.robots, problem.robot.NU))
 
     def __call__(self, t, x, x_n):
         return self.amplitude * np.sin(2 * np.pi * self.frequency * t + self.phase)
@@ -129,8 +151,12 @@ class LinearAttack(AttackPolicy):
 
     name = "linear"
 
-    def __init__(self, gain):
-        self.gain = np.asarray(gain, float)
+    def __init__(self, gain=None):
+        self.configured = None if gain is None else np.asarray(gain, float)
+        self.gain = self.configured
+
+    def reset(self, problem, rng):
+        self.gain = problem.attack.gain_for(problem.robot) if self.configured is None else self.configured
 
     def __call__(self, t, x, x_n):
         return x @ self.gain.T

@@ -8,6 +8,9 @@ parses it and builds it)::
     convention = "broadcast"
     seed = 1
 
+    [robot]
+    kind = "unicycle"          # or "kinematic-unicycle" (workbench/robots/)
+
     [task]
     kind = "formation"
 
@@ -59,12 +62,15 @@ from .errors import ConfigError, ConfigTypeError
 from .metrics import MetricSettings
 from .problem import MAX_ROBOTS, Costs, InitialCondition, Limits, Problem, Timing
 from .graph import Graph
+from .robots import DEFAULT as DEFAULT_ROBOT, KINDS as ROBOT_KINDS
 from .reference import Reference
 from .tasks import Task
 
 SECTIONS = {"task": Task, "graph": Graph, "reference": Reference, "timing": Timing, "costs": Costs,
             "limits": Limits, "attack": AttackSpec, "initial": InitialCondition}
-TOP_LEVEL = ("robots", "convention", "seed", "metrics", "controller", *SECTIONS)
+TOP_LEVEL = ("robots", "convention", "robot", "seed", "metrics", "controller", *SECTIONS)
+#: Fields of the settings dataclasses that a file does not set (derived by the problem).
+DERIVED = {"costs": ("dims",)}
 
 
 @dataclass(frozen=True)
@@ -88,6 +94,9 @@ def _section(cls, data: Any, name: str):
     if not isinstance(data, dict):
         raise ConfigTypeError(name, f"must be a table of settings, got {type(data).__name__}")
     V.reject_unknown(cls, data, f"{name}.")
+    for key in DERIVED.get(name, ()):
+        if key in data:
+            raise ConfigError(f"{name}.{key}", "is derived from the robot model ([robot] kind), not a setting")
     try:
         return cls(**{k: _tuples(v) for k, v in data.items()})
     except ConfigError:
@@ -135,7 +144,14 @@ def from_dict(data: dict) -> RunConfig:
     if robots is not None:
         robots = V.integer("robots", robots, low=1, high=MAX_ROBOTS)
     convention = data.get("convention", "broadcast")
-    problem = Problem(robots=robots, convention=convention, **sections)
+    robot = data.get("robot", {})
+    if not isinstance(robot, dict):
+        raise ConfigTypeError("robot", f"must be a table with the key kind, got {type(robot).__name__}")
+    for key in robot:
+        if key != "kind":
+            raise ConfigError(f"robot.{key}", "unknown key; allowed keys: kind")
+    kind = V.choice("robot.kind", robot.get("kind", DEFAULT_ROBOT), tuple(ROBOT_KINDS))
+    problem = Problem(robots=robots, convention=convention, robot_kind=kind, **sections)
     metrics = _section(MetricSettings, data.get("metrics", {}), "metrics")
     options = data.get("controller", {})
     if not isinstance(options, dict) or not all(isinstance(v, dict) for v in options.values()):
@@ -155,9 +171,9 @@ def to_dict(cfg: RunConfig) -> dict:
     from dataclasses import asdict
 
     p = cfg.problem
-    out = {"robots": p.robots, "convention": p.convention, "seed": cfg.seed,
+    out = {"robots": p.robots, "convention": p.convention, "robot": {"kind": p.robot_kind}, "seed": cfg.seed,
            "metrics": asdict(cfg.metrics), "controller": cfg.controller_options}
     for name in SECTIONS:
         sec = getattr(p, name)
-        out[name] = {f.name: getattr(sec, f.name) for f in fields(sec) if f.init}
+        out[name] = {f.name: getattr(sec, f.name) for f in fields(sec) if f.init and f.name not in DERIVED.get(name, ())}
     return out

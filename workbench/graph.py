@@ -206,28 +206,29 @@ class Coupling:
         return cls(neighbours, mask, weights, lead, offsets, bias)
 
     def gather(self, x: np.ndarray) -> np.ndarray:
-        """x_{N_i} for every robot: [M, 4] -> [M, 4 (K + 1)], own state first, zeros on padding."""
-        nb = x[self.neighbours] * self.mask[..., None]          # [M, K, 4]
+        """x_{N_i} for every robot: [M, NX] -> [M, NX (K + 1)], own state first, zeros on padding."""
+        nb = x[self.neighbours] * self.mask[..., None]          # [M, K, NX]
         return np.concatenate([x[:, None, :], nb], axis=1).reshape(x.shape[0], -1)
 
 
 def neighbour_sum(grad: np.ndarray, coupling: Coupling) -> np.ndarray:
     r"""G_i = sum over the robots j whose x_{N_j} contains x_i of the x_i block of grad_j.
 
-    The adjoint of :meth:`Coupling.gather`: for every x [M, 4] and grad [M, n],
+    The adjoint of :meth:`Coupling.gather`: for every x [M, NX] and grad [M, n],
     ``sum(gather(x) * grad) == sum(x * neighbour_sum(grad, coupling))``.  The learners use it
     to collect :math:`G_i = \sum_{j \in \bar N_i} \partial \hat V_j / \partial x_i` from the
     critics' gradients :math:`\nabla_{x_{N_j}} \hat V_j` (``grad`` row j; slot 0 is robot j
     itself, slot s its neighbour ``coupling.neighbours[j, s-1]``; masked padding adds zero).
-    Returns [M, 4].
+    Returns [M, NX].
     """
     m, k = coupling.neighbours.shape
-    blocks = grad.reshape(m, k + 1, 4)                                       # [M, K+1, 4]
+    nx = grad.shape[1] // (k + 1)
+    blocks = grad.reshape(m, k + 1, nx)                                      # [M, K+1, NX]
     out = blocks[:, 0, :].copy()                                             # own slot
     for s in range(k):  # loop over neighbour slots, not robots
-        contrib = blocks[:, s + 1, :] * coupling.mask[:, s, None]            # [M, 4]
+        contrib = blocks[:, s + 1, :] * coupling.mask[:, s, None]            # [M, NX]
         # Unbuffered scatter-add (np.add.at semantics: repeated targets accumulate); bincount
         # is the same sum, an order of magnitude faster than np.add.at for large M.
-        for c in range(4):
+        for c in range(nx):
             out[:, c] += np.bincount(coupling.neighbours[:, s], weights=contrib[:, c], minlength=m)
     return out

@@ -1,8 +1,11 @@
-"""The unicycle plant, the error maps, and the controller-side error model.
+"""The controller-side error model, derived from a robot model (:mod:`workbench.robots`).
 
-Conventions (CONTRIBUTING.md): poses ``q`` are ``[p_x, p_y, theta, v]`` per robot, error states
-``x`` are 4 per robot, inputs ``u = [u_1, u_2] = [omega_r - omega_i, a_r - a_i]`` are defined
-relative to the reference, so that ``omega_i = omega_r - u_1`` and ``a_i = a_r - u_2``.
+The plants and error maps live in :mod:`workbench.robots`, one module per robot kind; this
+module keeps the 4-state unicycle's functions under their old names (``plant_rhs``,
+``error_state``, ``desired_poses``) and derives, for any kind, the controller-side model.
+For the default unicycle, poses ``q`` are ``[p_x, p_y, theta, v]``, error states ``x`` are 4 per
+robot, inputs ``u = [u_1, u_2] = [omega_r - omega_i, a_r - a_i]`` are defined relative to the
+reference, so that ``omega_i = omega_r - u_1`` and ``a_i = a_r - u_2``.
 
 The plant (ground truth) is simulated in poses; the error state is a measurement of the poses
 (docs/model.md).  The controller-side model
@@ -14,7 +17,7 @@ copied from the paper (whose Appendix A is wrong, docs/model.md).  The derivatio
 canonical configuration: x is invariant under a common rigid motion of the reference and the
 team, so the reference is placed at the origin with heading 0, every position at the origin,
 and the constant formation bias b_i is chosen so that the error map returns the given x_i.
-Then th_i = -x_i3, v_i = v_r - x_i4 and likewise for the neighbours (broadcast convention), and
+Then (unicycle) th_i = -x_i3, v_i = v_r - x_i4 (``RobotModel.canonical_pose``) and likewise for the neighbours (broadcast convention), and
 
     dx_i/dt = (d h_i / d z) dz/dt,   z = (q_i, q_{N_i}, q_r),
 
@@ -34,102 +37,57 @@ import casadi as ca
 import numpy as np
 
 from .graph import Coupling
+from .robots import CONVENTIONS, RobotModel, get as robot_model, wrap_angle
+from .robots.base import unicycle_reference_rhs
+from .replay import BatchProgram  # noqa: F401  (re-exported)
 
-CONVENTIONS = ("broadcast", "literal")
+UNICYCLE = robot_model("unicycle")
 
 
-# ----------------------------------------------------------------------------- plant
+# ----------------------------------------------------------------------------- plant (unicycle)
 def plant_rhs(q: np.ndarray, yaw_rate: np.ndarray, acceleration: np.ndarray) -> np.ndarray:
-    """Unicycle kinematics ``dq/dt`` for all robots: q [M, 4], yaw_rate [M], acceleration [M]."""
-    th, v = q[:, 2], q[:, 3]
-    return np.stack([v * np.cos(th), v * np.sin(th), yaw_rate, acceleration], axis=1)
-
-
-def wrap_angle(a):
-    """Wrap angles to (-pi, pi]."""
-    return np.pi - np.mod(np.pi - np.asarray(a, dtype=float), 2 * np.pi)
+    """Unicycle kinematics ``dq/dt`` for all robots: q [M, 4], yaw_rate [M], acceleration [M]
+    (the 4-state unicycle's plant with u_ref = 0, i.e. the applied yaw rate and acceleration)."""
+    u = -np.stack([np.broadcast_to(yaw_rate, q.shape[:1]), np.broadcast_to(acceleration, q.shape[:1])], axis=1)
+    return UNICYCLE.plant_rhs(q, np.zeros(2), u)
 
 
 # ----------------------------------------------------------------------------- error map
-def error_state(q: np.ndarray, q_ref: np.ndarray, coupling: Coupling, convention: str = "broadcast") -> np.ndarray:
-    """Error states of all robots.
-
-    Parameters
-    ----------
-    q : array [M, 4]
-        Robot poses.
-    q_ref : array [4]
-        Reference pose.
-    coupling : Coupling
-        Weights, neighbour slots and formation bias of the current task phase.
-    convention : {"broadcast", "literal"}
-        ``broadcast`` (default): x_i3 = theta_r - theta_i, x_i4 = v_r - v_i for every robot.
-        ``literal``: the paper's eq. (error) read literally, x_i3, x_i4 scaled by c_i.
-
-    Returns
-    -------
-    x : array [M, 4]
-        ``x_i = [R(theta_i) s_i, wrap(theta_r - theta_i), v_r - v_i]`` with
-        ``s_i = c_i (p_r - p_i) + sum_j w_ij (p_j - p_i) + b_i``.
-    """
-    p = q[:, :2]                                                                  # [M, 2]
-    s = (coupling.leader_weight[:, None] * (q_ref[None, :2] - p)
-         + (coupling.weights[..., None] * (p[coupling.neighbours] - p[:, None, :])).sum(axis=1)
-         + coupling.bias)                                                         # [M, 2]
-    cos, sin = np.cos(q[:, 2]), np.sin(q[:, 2])
-    x = np.empty((q.shape[0], 4))
-    x[:, 0] = cos * s[:, 0] + sin * s[:, 1]
-    x[:, 1] = -sin * s[:, 0] + cos * s[:, 1]
-    x[:, 2] = wrap_angle(q_ref[2] - q[:, 2])
-    x[:, 3] = q_ref[3] - q[:, 3]
-    if convention == "literal":
-        x[:, 2:] *= coupling.leader_weight[:, None]
-    return x
+def error_state(q: np.ndarray, q_ref: np.ndarray, coupling: Coupling, convention: str = "broadcast",
+                robot: RobotModel = UNICYCLE) -> np.ndarray:
+    """Error states of all robots [M, NX] (:meth:`workbench.robots.base.RobotModel.error_state`)."""
+    return robot.error_state(q, q_ref, coupling, convention)
 
 
-def desired_poses(q_ref: np.ndarray, coupling: Coupling) -> np.ndarray:
-    """Poses at which the error is zero: the reference pose shifted by each robot's offset [M, 4]."""
-    q = np.tile(q_ref, (coupling.robots, 1))
-    q[:, :2] += coupling.offsets
-    return q
+def desired_poses(q_ref: np.ndarray, coupling: Coupling, robot: RobotModel = UNICYCLE) -> np.ndarray:
+    """Poses at which the error is zero: the reference pose shifted by each robot's offset [M, NQ]."""
+    return robot.desired_poses(q_ref, coupling)
 
 
 # ----------------------------------------------------------------------------- CasADi model
-def _casadi_error_map(qi, qn, qr, bias, c, w, cn, convention):
-    """Symbolic error map of one robot with K neighbour slots (qn is 4K, stacked)."""
-    k = w.shape[0]
-    s = c * (qr[0:2] - qi[0:2]) + bias
-    for j in range(k):  # symbolic construction over slots, not robots
-        s += w[j] * (qn[4 * j:4 * j + 2] - qi[0:2])
-    cth, sth = ca.cos(qi[2]), ca.sin(qi[2])
-    dth = ca.atan2(ca.sin(qr[2] - qi[2]), ca.cos(qr[2] - qi[2]))
-    dv = qr[3] - qi[3]
-    scale = c if convention == "literal" else 1.0
-    return ca.vertcat(cth * s[0] + sth * s[1], -sth * s[0] + cth * s[1], scale * dth, scale * dv)
-
-
-def _casadi_plant(q, yaw_rate, acceleration):
-    return ca.vertcat(q[3] * ca.cos(q[2]), q[3] * ca.sin(q[2]), yaw_rate, acceleration)
-
-
 @dataclass(frozen=True, eq=False)
 class ErrorModel:
-    """Controller-side error model for robots with K neighbour slots.
+    """Controller-side error model of one robot kind for robots with K neighbour slots.
 
     Attributes
     ----------
     slots : int
-        K.  The neighbourhood state x_{N_i} has dimension ``n = 4 (K + 1)``, own state first.
+        K.  The neighbourhood state x_{N_i} has dimension ``n = NX (K + 1)``, own state first.
     convention : str
         ``broadcast`` or ``literal``.
     dynamics : casadi.Function
-        ``(x_N [n], u [2], p [2K + 3]) -> dx_i/dt [4]``.
+        ``(x_N [n], u [NU], p [2K + 3]) -> dx_i/dt [NX]`` (neighbours at their nominal inputs).
     drift : casadi.Function
-        ``(x_N, p) -> f_i [4]``.
+        ``(x_N, p) -> f_i [NX]``.
     input_matrix : casadi.Function
-        ``(x_N, p) -> g_i [4, 2]``.
+        ``(x_N, p) -> g_i [NX, NU]``.
     linearisation : casadi.Function
-        ``(p) -> (A_{N_i} [4, n], B_i [4, 2])`` at x_N = 0, u = 0.
+        ``(p) -> (A_{N_i} [NX, n], B_i [NX, NU])`` at x_N = 0, u = 0.
+    robot : RobotModel
+        The robot kind (dimensions ``NX``, ``NU``).
+    coupled : casadi.Function
+        ``(x_N, u_N [NU (K + 1)], p) -> dx_i/dt``: with the neighbours' inputs (own first); equal
+        to ``dynamics`` when they are zero, and independent of them for the 4-state unicycle.
 
     The parameter vector is ``p = [c_i, w_i1 .. w_iK, c_j1 .. c_jK, v_r, omega_r]`` (the
     neighbours' leader access c_j is used by the literal convention only); build it with
@@ -142,60 +100,72 @@ class ErrorModel:
     drift: ca.Function
     input_matrix: ca.Function
     linearisation: ca.Function
+    robot: RobotModel = UNICYCLE
+    coupled: ca.Function | None = None
+
+    @property
+    def nx(self) -> int:
+        return self.robot.NX
+
+    @property
+    def nu(self) -> int:
+        return self.robot.NU
+
+    @property
+    def n_params(self) -> int:
+        return 2 * self.slots + 3
 
     @property
     def state_dim(self) -> int:
-        return 4 * (self.slots + 1)
+        return self.robot.NX * (self.slots + 1)
 
     @staticmethod
     @lru_cache(maxsize=None)
-    def build(slots: int, convention: str = "broadcast") -> "ErrorModel":
-        """Derive the model by automatic differentiation (cached per (K, convention))."""
-        k = slots
-        qi, qn, qr = ca.SX.sym("q_i", 4), ca.SX.sym("q_n", 4 * k), ca.SX.sym("q_r", 4)
+    def build(slots: int, convention: str = "broadcast", robot: RobotModel = UNICYCLE) -> "ErrorModel":
+        """Derive the model by automatic differentiation (cached per (K, convention, robot))."""
+        k, nq, nx, nu = slots, robot.NQ, robot.NX, robot.NU
+        qi, qn, qr = ca.SX.sym("q_i", nq), ca.SX.sym("q_n", nq * k), ca.SX.sym("q_r", 4)
         bias = ca.SX.sym("b", 2)
         c, w, cn = ca.SX.sym("c"), ca.SX.sym("w", k), ca.SX.sym("c_n", k)
         vr, wr, ar = ca.SX.sym("v_r"), ca.SX.sym("omega_r"), ca.SX.sym("a_r")
-        u = ca.SX.sym("u", 2)
-        h = _casadi_error_map(qi, qn, qr, bias, c, w, cn, convention)
+        u, un = ca.SX.sym("u", nu), ca.SX.sym("u_n", nu * k)
+        h = robot.error_map(qi, qn, qr, bias, c, w, convention)
         z = ca.vertcat(qi, qn, qr)
-        # Neighbours' yaw rates and accelerations do not enter: Lambda_1 keeps only their
-        # positions.  Zeros stand in for them.
-        zdot = ca.vertcat(_casadi_plant(qi, wr - u[0], ar - u[1]),
-                          *[_casadi_plant(qn[4 * j:4 * j + 4], 0, 0) for j in range(k)],
-                          _casadi_plant(qr, wr, ar))
-        hdot = ca.jtimes(h, z, zdot)
+        u_ref = ca.vertcat(*robot.reference_inputs(qr[3], wr, ar))
+
+        def flow(neighbour_inputs):
+            return ca.vertcat(robot.plant(qi, u_ref, u),
+                              *[robot.plant(qn[nq * j:nq * j + nq], u_ref, neighbour_inputs(j)) for j in range(k)],
+                              unicycle_reference_rhs(qr, wr, ar))
+
+        # The model: neighbours at their nominal inputs (u_j = 0); coupled: with their inputs.
+        hdot = ca.jtimes(h, z, flow(lambda j: ca.DM.zeros(nu)))
+        hdot_coupled = ca.jtimes(h, z, flow(lambda j: un[nu * j:nu * j + nu]))
 
         # Canonical configuration consistent with x_N (see module docstring).
-        xn = ca.SX.sym("x_N", 4 * (k + 1))
-
-        def recover(x3, x4, weight):
-            if convention == "broadcast":
-                return -x3, vr - x4
-            known = ca.fabs(weight) > 0
-            safe = ca.if_else(known, weight, 1.0)
-            return ca.if_else(known, -x3 / safe, 0.0), ca.if_else(known, vr - x4 / safe, vr)
-
-        th_i, v_i = recover(xn[2], xn[3], c)
-        nb = []
-        for j in range(k):
-            th_j, v_j = recover(xn[4 * (j + 1) + 2], xn[4 * (j + 1) + 3], cn[j])
-            nb.append(ca.vertcat(0, 0, th_j, v_j))
+        xn = ca.SX.sym("x_N", nx * (k + 1))
+        rest_i = robot.canonical_pose(xn[0:nx], vr, c, convention)
+        th_i = rest_i[0]
+        nb = [ca.vertcat(0, 0, *robot.canonical_pose(xn[nx * (j + 1):nx * (j + 2)], vr, cn[j], convention))
+              for j in range(k)]
         bias_val = ca.vertcat(ca.cos(th_i) * xn[0] - ca.sin(th_i) * xn[1], ca.sin(th_i) * xn[0] + ca.cos(th_i) * xn[1])
         olds = ca.vertcat(qi, qr, qn, bias, ar)
-        news = ca.vertcat(ca.vertcat(0, 0, th_i, v_i), ca.vertcat(0, 0, 0, vr), *(nb or [ca.SX(0, 1)]), bias_val, 0)  # a_r cancels exactly
+        news = ca.vertcat(ca.vertcat(0, 0, *rest_i), ca.vertcat(0, 0, 0, vr), *(nb or [ca.SX(0, 1)]), bias_val, 0)  # a_r cancels exactly
         xdot = ca.substitute(hdot, olds, news)
         p = ca.vertcat(c, w, cn, vr, wr)
         dyn = ca.Function("error_dynamics", [xn, u, p], [ca.densify(xdot)], ["x_N", "u", "p"], ["xdot"])
-        f = ca.substitute(xdot, u, ca.DM.zeros(2))
+        u_all = ca.vertcat(u, un)
+        coupled = ca.Function("coupled_error_dynamics", [xn, u_all, p],
+                              [ca.densify(ca.substitute(hdot_coupled, olds, news))], ["x_N", "u_N", "p"], ["xdot"])
+        f = ca.substitute(xdot, u, ca.DM.zeros(nu))
         g = ca.jacobian(xdot, u)
         drift = ca.Function("drift", [xn, p], [ca.densify(f)], ["x_N", "p"], ["f"])
         inp = ca.Function("input_matrix", [xn, p], [ca.densify(g)], ["x_N", "p"], ["g"])
-        zero_x, zero_u = ca.DM.zeros(xn.shape[0]), ca.DM.zeros(2)
+        zero_x, zero_u = ca.DM.zeros(xn.shape[0]), ca.DM.zeros(nu)
         a_mat = ca.substitute(ca.jacobian(xdot, xn), ca.vertcat(xn, u), ca.vertcat(zero_x, zero_u))
         b_mat = ca.substitute(g, ca.vertcat(xn, u), ca.vertcat(zero_x, zero_u))
         lin = ca.Function("linearisation", [p], [ca.densify(a_mat), ca.densify(b_mat)], ["p"], ["A", "B"])
-        return ErrorModel(k, convention, dyn, drift, inp, lin)
+        return ErrorModel(k, convention, dyn, drift, inp, lin, robot, coupled)
 
     # ------------------------------------------------------------------ batched numpy
     @staticmethod
@@ -207,19 +177,19 @@ class ErrorModel:
                                np.full((m, 1), speed), np.full((m, 1), yaw_rate)], axis=1)
 
     def f(self, x_n: np.ndarray, params: np.ndarray) -> np.ndarray:
-        """Drift of every robot: x_N [M, n], params [M, 2K + 3] -> f [M, 4]."""
+        """Drift of every robot: x_N [M, n], params [M, 2K + 3] -> f [M, NX]."""
         return _evaluator(self, "drift", x_n.shape[0], threading.get_ident())(x_n, params)
 
     def g(self, x_n: np.ndarray, params: np.ndarray) -> np.ndarray:
-        """Input matrices of every robot: -> g [M, 4, 2]."""
+        """Input matrices of every robot: -> g [M, NX, NU]."""
         return _evaluator(self, "input_matrix", x_n.shape[0], threading.get_ident())(x_n, params).transpose(0, 2, 1)
 
     def xdot(self, x_n: np.ndarray, u: np.ndarray, params: np.ndarray) -> np.ndarray:
-        """dx_i/dt of every robot: x_N [M, n], u [M, 2], params -> [M, 4]."""
+        """dx_i/dt of every robot: x_N [M, n], u [M, NU], params -> [M, NX]."""
         return _evaluator(self, "dynamics", x_n.shape[0], threading.get_ident())(x_n, u, params)
 
     def linearise(self, params: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """A_{N_i} [M, 4, n] and B_i [M, 4, 2] of every robot at the origin."""
+        """A_{N_i} [M, NX, n] and B_i [M, NX, NU] of every robot at the origin."""
         out = [self.linearisation(p) for p in np.atleast_2d(params)]  # setup only: one call per robot
         return np.array([np.asarray(a) for a, _ in out]), np.array([np.asarray(b) for _, b in out])
 

@@ -4,6 +4,7 @@ A :class:`Problem` is a frozen composition of settings dataclasses, each validat
 construction and each owning its defaults:
 
 ============  =================================================================
+``robot_kind`` the robot model (:mod:`workbench.robots`): ``unicycle``, ``kinematic-unicycle``
 ``task``      :class:`~workbench.tasks.Task`: formation, affine, containment
 ``graph``     :class:`~workbench.graph.Graph`: neighbour sets and leader access
 ``reference`` :class:`~workbench.reference.Reference`: the virtual leader
@@ -30,8 +31,9 @@ from . import validation as V
 from .attacks import AttackSpec
 from .errors import ConfigError
 from .graph import Coupling, Graph
-from .model import CONVENTIONS, ErrorModel, desired_poses
+from .model import CONVENTIONS, ErrorModel
 from .reference import Reference
+from .robots import DEFAULT as DEFAULT_ROBOT, KINDS as ROBOT_KINDS, RobotModel, get as robot_model
 from .tasks import Task
 
 
@@ -46,6 +48,9 @@ MAX_ROBOTS = 100_000
 #: would need more fails at construction, naming the settings to change, instead of
 #: allocating gigabytes first.
 MAX_RUN_BYTES = 4 * 2**30
+#: Largest initial offset half-width [m, rad, m/s]: beyond it poses lose every digit of the
+#: formation and products in the error map overflow.
+MAX_SPREAD = 1e6
 
 
 @dataclass(frozen=True)
@@ -78,6 +83,9 @@ class Timing:
         V.real("timing.control_interval", self.control_interval, low=0.0, low_open=True)
         V.real("timing.duration", self.duration, low=0.0, low_open=True)
         V.integer("timing.substeps", self.substeps, low=1, high=1000)
+        if self.duration < self.control_interval * (1 - 1e-9):
+            raise ConfigError("timing.duration", f"must be at least one control interval (timing.control_interval = "
+                              f"{self.control_interval:g} s), got {self.duration:g} s")
         if self.duration / self.step > MAX_STEPS:
             raise ConfigError("timing.duration", f"gives {self.duration / self.step:.3g} steps of timing.step = "
                               f"{self.step:g} s; at most {MAX_STEPS} are allowed")
@@ -122,42 +130,56 @@ class Costs:
     ----------
     preset : {"paper", "consistent"}
         Fills the weights not given explicitly.
-    state_weight : 4 x 4 or scalar, optional
+    state_weight : NX x NX or scalar, optional
         Per-robot block of Q_i; Q_i = blockdiag(state_weight, ..., state_weight) over N_i
-        (paper: Q_i = I_8 with one neighbour).
-    defence_weight : 2 x 2 or scalar, optional
+        (paper: Q_i = I_8 with one neighbour).  A scalar s means s I.
+    defence_weight : NU x NU or scalar, optional
         R_s.
-    attack_weight : 2 x 2 or scalar, optional
+    attack_weight : NU x NU or scalar, optional
         R_a.
+    dims : (int, int)
+        (NX, NU) of the robot model, set by :class:`Problem` from its robot (not a
+        configuration key); the unicycle's by default.
     """
 
     preset: str = "paper"
     state_weight: object = None
     defence_weight: object = None
     attack_weight: object = None
+    dims: tuple[int, int] = (4, 2)
 
     def __post_init__(self):
         V.choice("costs.preset", self.preset, tuple(COST_PRESETS))
         base = COST_PRESETS[self.preset]
-        for name, n in (("state_weight", 4), ("defence_weight", 2), ("attack_weight", 2)):
+        nx, nu = self.dims
+        for name, n in (("state_weight", nx), ("defence_weight", nu), ("attack_weight", nu)):
             value = getattr(self, name)
             value = base[name] if value is None else value
-            object.__setattr__(self, name, V.freeze(V.spd(f"costs.{name}", value, n)))
+            if np.isscalar(value):   # kept as given: s I of whatever the robot's dimension
+                object.__setattr__(self, name, V.real(f"costs.{name}", value, low=0.0, low_open=True))
+            else:
+                object.__setattr__(self, name, V.freeze(V.spd(f"costs.{name}", value, n)))
+
+    def _matrix(self, value, n: int) -> np.ndarray:
+        return value * np.eye(n) if np.isscalar(value) else np.array(value)
 
     @property
     def Q_block(self) -> np.ndarray:
-        return np.array(self.state_weight)
+        """Per-robot block of Q_i [NX, NX]."""
+        return self._matrix(self.state_weight, self.dims[0])
 
     @property
     def R_s(self) -> np.ndarray:
-        return np.array(self.defence_weight)
+        """[NU, NU]."""
+        return self._matrix(self.defence_weight, self.dims[1])
 
     @property
     def R_a(self) -> np.ndarray:
-        return np.array(self.attack_weight)
+        """[NU, NU]."""
+        return self._matrix(self.attack_weight, self.dims[1])
 
     def Q(self, slots: int) -> np.ndarray:
-        """Q_i for a neighbourhood of ``slots`` neighbours: [4 (K+1), 4 (K+1)]."""
+        """Q_i for a neighbourhood of ``slots`` neighbours: [NX (K+1), NX (K+1)]."""
         return np.kron(np.eye(slots + 1), self.Q_block)
 
 
@@ -170,10 +192,10 @@ class Limits:
 
     Parameters
     ----------
-    defence_bound : (float, float)
-        |u_s,1| <= [rad/s], |u_s,2| <= [m/s^2].
-    attack_bound : (float, float)
-        |u_a,1| <= [rad/s], |u_a,2| <= [m/s^2].
+    defence_bound : NU floats
+        |u_s,c| <= bound_c per input channel (unicycle: [rad/s], [m/s^2]).
+    attack_bound : NU floats
+        |u_a,c| <= bound_c.
     divergence_bound : float
         A run stops as ``diverged`` when any |x_i| entry exceeds this.
     """
@@ -184,7 +206,7 @@ class Limits:
 
     def __post_init__(self):
         for name in ("defence_bound", "attack_bound"):
-            arr = V.matrix(f"limits.{name}", getattr(self, name), (2,))
+            arr = V.matrix(f"limits.{name}", getattr(self, name), (None,))
             if np.any(arr < 0):
                 raise ConfigError(f"limits.{name}", f"must be >= 0, got {arr.tolist()}")
             object.__setattr__(self, name, V.freeze(arr))
@@ -205,18 +227,27 @@ class InitialCondition:
 
     Parameters
     ----------
-    spread : (float, float, float, float)
-        Half-widths of the uniform offsets of (p_x [m], p_y [m], theta [rad], v [m/s]) from the
-        desired pose at t = 0 (paper: 0.5 each).
+    spread : float or NQ floats
+        Half-widths of the uniform offsets of the pose coordinates (unicycle: p_x [m], p_y [m],
+        theta [rad], v [m/s]) from the desired pose at t = 0; a scalar applies to every
+        coordinate (paper: 0.5 each).  At most :data:`MAX_SPREAD`.
     """
 
-    spread: tuple[float, float, float, float] = (0.5, 0.5, 0.5, 0.5)
+    spread: float | tuple[float, ...] = 0.5
 
     def __post_init__(self):
-        arr = V.matrix("initial.spread", self.spread, (4,))
-        if np.any(arr < 0):
-            raise ConfigError("initial.spread", f"must be >= 0, got {arr.tolist()}")
+        if np.isscalar(self.spread):
+            arr = np.array(V.real("initial.spread", self.spread))
+        else:
+            arr = V.matrix("initial.spread", self.spread, (None,))
+        if np.any(arr < 0) or np.any(arr > MAX_SPREAD):
+            raise ConfigError("initial.spread", f"must be in [0, {MAX_SPREAD:g}], got {arr.tolist()}")
         object.__setattr__(self, "spread", V.freeze(arr))
+
+    def half_widths(self, nq: int) -> np.ndarray:
+        """The spread of each of the ``nq`` pose coordinates [nq]."""
+        arr = np.asarray(self.spread, float)
+        return np.full(nq, float(arr)) if arr.ndim == 0 else arr
 
 
 @dataclass(frozen=True)
@@ -230,6 +261,8 @@ class Problem:
     convention : {"broadcast", "literal"}
         Error-state convention (docs/model.md).  ``broadcast``: x_i3, x_i4 relative to the
         reference for every robot (closes the dynamics in x_{N_i}).
+    robot_kind : {"unicycle", "kinematic-unicycle"}
+        The robot model (:mod:`workbench.robots`; ``[robot] kind`` in a configuration file).
     task, graph, reference, timing, costs, limits, attack, initial
         The settings dataclasses (see the module docstring).
 
@@ -243,6 +276,7 @@ class Problem:
 
     robots: int | None = None
     convention: str = "broadcast"
+    robot_kind: str = DEFAULT_ROBOT
     task: Task = field(default_factory=Task)
     graph: Graph = field(default_factory=Graph)
     reference: Reference = field(default_factory=Reference)
@@ -258,6 +292,19 @@ class Problem:
             if not isinstance(getattr(self, f), cls):
                 raise ConfigError(f, f"must be a {cls.__name__}, got {type(getattr(self, f)).__name__}")
         V.choice("convention", self.convention, CONVENTIONS)
+        V.choice("robot.kind", self.robot_kind, tuple(ROBOT_KINDS))
+        robot = self.robot
+        if self.costs.dims != (robot.NX, robot.NU):
+            object.__setattr__(self, "costs", replace(self.costs, dims=(robot.NX, robot.NU)))
+        for name in ("defence_bound", "attack_bound"):
+            if len(getattr(self.limits, name)) != robot.NU:
+                raise ConfigError(f"limits.{name}", f"needs {robot.NU} entries (one per input of the {robot.kind}: "
+                                  f"{', '.join(robot.input_names)}), got {len(getattr(self.limits, name))}")
+        self.attack.check_dimensions(robot)
+        spread = np.asarray(self.initial.spread)
+        if spread.ndim and spread.shape != (robot.NQ,):
+            raise ConfigError("initial.spread", f"needs one number or {robot.NQ} (one per pose coordinate of the "
+                              f"{robot.kind}: {', '.join(robot.pose_names)}), got {spread.size}")
         object.__setattr__(self, "robots", self.task.team_size(self.robots))
         if self.robots > MAX_ROBOTS:
             raise ConfigError("robots", f"at most {MAX_ROBOTS} robots are allowed, got {self.robots}")
@@ -289,21 +336,27 @@ class Problem:
         return self.phases[0][1].slots
 
     @property
+    def robot(self) -> RobotModel:
+        """The robot model (dimensions ``NX``, ``NU``, the CasADi plant and error map)."""
+        return robot_model(self.robot_kind)
+
+    @property
     def neighbourhood_dim(self) -> int:
-        """n = 4 (K + 1), the dimension of x_{N_i}."""
-        return 4 * (self.slots + 1)
+        """n = NX (K + 1), the dimension of x_{N_i}."""
+        return self.robot.NX * (self.slots + 1)
 
     @cached_property
     def model(self) -> ErrorModel:
         """The controller-side error model (CasADi, derived by AD)."""
-        return ErrorModel.build(self.slots, self.convention)
+        return ErrorModel.build(self.slots, self.convention, self.robot)
 
     @property
     def run_bytes(self) -> int:
         """Bytes of the arrays a run records (poses, errors, neighbourhood states, inputs, costs),
         from the grid alone, before anything is allocated."""
         samples = self.timing.n_control + 1
-        per_robot = 4 + 4 + self.neighbourhood_dim + 2 + 2 + 1 + 1   # q, x, x_N, u_s, u_a, beta_t, r
+        r = self.robot
+        per_robot = r.NQ + r.NX + self.neighbourhood_dim + 2 * r.NU + 1 + 1   # q, x, x_N, u_s, u_a, beta_t, r
         return 8 * samples * self.robots * per_robot
 
     @property
@@ -322,13 +375,13 @@ class Problem:
         return ErrorModel.parameters(self.coupling(t), float(ref.q[3]), float(ref.yaw_rate))
 
     def linearise(self, t: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
-        """A_{N_i} [M, 4, n] and B_i [M, 4, 2] at the origin, at the reference of time ``t``."""
+        """A_{N_i} [M, NX, n] and B_i [M, NX, NU] at the origin, at the reference of time ``t``."""
         return self.model.linearise(self.model_parameters(t))
 
     def initial_state(self, rng: np.random.Generator) -> np.ndarray:
-        """Initial poses [M, 4]: desired poses at t = 0 plus uniform offsets in [-spread, spread]."""
-        q0 = desired_poses(self.reference.sample(0.0).q, self.coupling(0.0))
-        spread = np.array(self.initial.spread)
+        """Initial poses [M, NQ]: desired poses at t = 0 plus uniform offsets in [-spread, spread]."""
+        q0 = self.robot.desired_poses(self.reference.sample(0.0).q, self.coupling(0.0))
+        spread = self.initial.half_widths(self.robot.NQ)
         return q0 + rng.uniform(-1.0, 1.0, size=q0.shape) * spread
 
     def replace(self, **changes) -> "Problem":

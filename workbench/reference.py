@@ -109,6 +109,13 @@ class Reference:
         k = max(bisect.bisect_right(starts, t) - 1, 0)
         return rates[k, 0], rates[k, 1]
 
+    def inputs(self, t: float) -> tuple[float, float, float]:
+        """Speed, yaw rate and acceleration at a scalar time ``t`` (the plant's RK stages: a robot
+        model's nominal inputs are functions of these)."""
+        starts, states, rates = self._plan
+        k = max(bisect.bisect_right(starts, t) - 1, 0)
+        return float(states[k, 3] + rates[k, 1] * (t - starts[k])), rates[k, 0], rates[k, 1]
+
     def sample(self, t) -> ReferenceSample:
         """Reference state, yaw rate and acceleration at time(s) ``t`` [s] (scalar or array)."""
         starts, states, rates = self._plan

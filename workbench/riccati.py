@@ -3,7 +3,7 @@ robot role, shared by the LQR baseline and the learners' ``nominal`` initialisat
 may not import each other's modules).
 
 Each robot keeps only its own block of the linearisation,
-:math:`\dot x_i \approx A_{ii} x_i + B_i u_i` with :math:`A_{ii}` the first four columns of
+:math:`\dot x_i \approx A_{ii} x_i + B_i u_i` with :math:`A_{ii}` the first NX columns of
 :math:`A_{N_i}` (the neighbours' terms are treated as disturbances), and solves
 
 .. math::
@@ -27,28 +27,29 @@ def local_lqr(A_n: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> t
 
     Parameters
     ----------
-    A_n : array [M, 4, n]
-        A_{N_i} (only the own block ``A_n[:, :, :4]`` is used).
-    B : array [M, 4, 2]
+    A_n : array [M, NX, n]
+        A_{N_i} (only the own block ``A_n[:, :, :NX]`` is used).
+    B : array [M, NX, NU]
         B_i.
-    Q : array [4, 4]
+    Q : array [NX, NX]
         State weight of one robot (``costs.Q_block``).
-    R : array [2, 2]
+    R : array [NU, NU]
         Input weight (``costs.R_s``).
 
     Returns
     -------
-    P : array [M, 4, 4]
+    P : array [M, NX, NX]
         Stabilising solutions P_i.
-    K : array [M, 2, 4]
+    K : array [M, NU, NX]
         Gains K_i = R^-1 B_i' P_i (the control is u_i = -K_i x_i).
     """
-    A = np.ascontiguousarray(A_n[:, :, :4], float)                                 # [M, 4, 4]
-    B = np.ascontiguousarray(B, float)                                               # [M, 4, 2]
-    keys = np.concatenate([A.reshape(len(A), -1), B.reshape(len(B), -1)], axis=1)    # [M, 24]
+    nx = B.shape[1]
+    A = np.ascontiguousarray(A_n[:, :, :nx], float)                                # [M, NX, NX]
+    B = np.ascontiguousarray(B, float)                                               # [M, NX, NU]
+    keys = np.concatenate([A.reshape(len(A), -1), B.reshape(len(B), -1)], axis=1)    # [M, NX (NX + NU)]
     unique, first, inverse = np.unique(keys, axis=0, return_index=True, return_inverse=True)
-    P_u = np.array([solve_continuous_are(A[i], B[i], Q, R) for i in first])          # [U, 4, 4] one per role
+    P_u = np.array([solve_continuous_are(A[i], B[i], Q, R) for i in first])          # [U, NX, NX] one per role
     P_u = 0.5 * (P_u + P_u.transpose(0, 2, 1))
-    K_u = np.linalg.solve(R, np.einsum("mab,mac->mbc", B[first], P_u))              # [U, 2, 4]
+    K_u = np.linalg.solve(R, np.einsum("mab,mac->mbc", B[first], P_u))              # [U, NU, NX]
     inverse = inverse.ravel()
     return P_u[inverse], K_u[inverse]

@@ -1,4 +1,4 @@
-"""Closed-loop simulation on the true unicycle plant, batched over robots.
+"""Closed-loop simulation on the true plant of the problem's robot model, batched over robots.
 
 Per control step t_k = k t_c (do-mpc style: configure, then ``run``):
 
@@ -6,10 +6,11 @@ Per control step t_k = k t_c (do-mpc style: configure, then ``run``):
 2. ``u_s = clip(controller.act(obs), defence box)``, timed;
 3. ``attack.observe(obs, u_s)`` (a learning attacker learns against the defence just applied),
    then ``u_a = clip(attack(t, x, x_N), attack box)``; ``beta_t`` from the pre-drawn activations;
-4. apply ``u = u_s + beta_t u_a`` as ``omega_i = omega_r - u_1``, ``a_i = a_r - u_2``, held over
-   t_c, and integrate the plant with RK4 (Z x substeps steps; the reference's yaw rate and
-   acceleration are evaluated at every RK stage, so a reference segment switch inside a step
-   is honoured).
+4. apply ``u = u_s + beta_t u_a`` relative to the reference's nominal inputs (unicycle:
+   ``omega_i = omega_r - u_1``, ``a_i = a_r - u_2``), held over t_c, and integrate the plant
+   (the robot model's CasADi plant replayed on [M] columns) with RK4 (Z x substeps steps; the
+   reference's nominal inputs are evaluated at every RK stage, so a reference segment switch
+   inside a step is honoured).
 
 The error ODE is never integrated as the plant (docs/model.md).  A run whose state becomes
 non-finite or leaves ``limits.divergence_bound`` stops and is marked ``diverged``.
@@ -23,16 +24,17 @@ import numpy as np
 
 from .attacks import AttackPolicy, NoAttack, draw_activation, make_attack
 from .controller import Controller, Observation
-from .model import error_state, plant_rhs
+from .robots import RobotModel, get as robot_model
 from .trajectory import Trajectory
 
 
-def rk4_step(q: np.ndarray, u: np.ndarray, t: float, dt: float, reference) -> np.ndarray:
-    """One RK4 step of the plant for all robots: q [M, 4], u [M, 2] (held), reference at t."""
+def rk4_step(q: np.ndarray, u: np.ndarray, t: float, dt: float, reference,
+             robot: RobotModel | None = None) -> np.ndarray:
+    """One RK4 step of the plant for all robots: q [M, NQ], u [M, NU] (held), reference at t."""
+    robot = robot_model() if robot is None else robot
 
     def rhs(tau, state):
-        yaw_rate, acceleration = reference.rates(tau)
-        return plant_rhs(state, yaw_rate - u[:, 0], acceleration - u[:, 1])
+        return robot.plant_rhs(state, robot.reference_inputs(*reference.inputs(tau)), u)
 
     k1 = rhs(t, q)
     k2 = rhs(t + dt / 2, q + dt / 2 * k1)
@@ -52,10 +54,30 @@ class Simulator:
         Default: built from ``problem.attack``.
     """
 
-    def __init__(self, problem, controller: Controller, attack: AttackPolicy | None = None):
+    def __init__(self, problem, controller: Controller | None, attack: AttackPolicy | None = None):
         self.problem = problem
         self.controller = controller
         self.attack = attack if attack is not None else make_attack(problem.attack)
+
+    # ------------------------------------------------------------------ one step, for callers that drive the loop
+    def observe(self, q: np.ndarray, t: float, step: int = 0) -> Observation:
+        """The observation at time ``t`` of the poses ``q`` [M, NQ]: x = h(q, q_r) [M, NX] and
+        x_N [M, n] (what :meth:`run` hands the controller at control step ``step``)."""
+        p = self.problem
+        coupling = p.coupling(t)
+        x = p.robot.error_state(q, p.reference.sample(t).q, coupling, p.convention)      # [M, NX]
+        return Observation(t, step, x, coupling.gather(x), p.model_parameters(t), coupling, p.beta)
+
+    def advance(self, q: np.ndarray, u: np.ndarray, t: float) -> np.ndarray:
+        """The poses one control interval after ``t`` with the input ``u`` [M, NU] held (RK4)."""
+        p = self.problem
+        timing = p.timing
+        h = timing.step / timing.substeps
+        tau = t
+        for _ in range(timing.control_steps * timing.substeps):
+            q = rk4_step(q, u, tau, h, p.reference, p.robot)
+            tau += h
+        return q
 
     def run(self, rng: np.random.Generator, *, initial_state: np.ndarray | None = None,
             activation: np.ndarray | None = None) -> Trajectory:
@@ -78,23 +100,22 @@ class Simulator:
         self.attack.reset(p, np.random.default_rng(rng.integers(2**63)))
         self.controller.reset(p, np.random.default_rng(rng.integers(2**63)))
 
-        dim = p.neighbourhood_dim
+        dim, robot = p.neighbourhood_dim, p.robot
+        nq, nx, nu = robot.NQ, robot.NX, robot.NU
         t_grid = np.arange(n + 1) * timing.control_interval
-        qs, xs, xns = np.zeros((n + 1, m, 4)), np.zeros((n + 1, m, 4)), np.zeros((n + 1, m, dim))
+        qs, xs, xns = np.zeros((n + 1, m, nq)), np.zeros((n + 1, m, nx)), np.zeros((n + 1, m, dim))
         q_ref = np.zeros((n + 1, 4))
-        u_s, u_a, r = np.zeros((n, m, 2)), np.zeros((n, m, 2)), np.zeros((n, m))
+        u_s, u_a, r = np.zeros((n, m, nu)), np.zeros((n, m, nu)), np.zeros((n, m))
         compute = np.zeros(n)
         box_s, box_a = p.limits.defence_box, p.limits.attack_box
         Q, R_s, R_a = p.Q, p.costs.R_s, p.costs.R_a
-        h = timing.step / timing.substeps
-        n_sub = timing.control_steps * timing.substeps
         status, diverged_at, reason = "ok", float("nan"), ""
         last = n
         for k in range(n + 1):
             t = t_grid[k]
             coupling = p.coupling(t)
             ref = p.reference.sample(t)
-            x = error_state(q, ref.q, coupling, p.convention)                   # [M, 4]
+            x = robot.error_state(q, ref.q, coupling, p.convention)             # [M, NX]
             x_n = coupling.gather(x)                                             # [M, n]
             qs[k], xs[k], xns[k], q_ref[k] = q, x, x_n, ref.q
             if not (np.isfinite(q).all() and np.isfinite(x).all()):
@@ -112,23 +133,19 @@ class Simulator:
             if not np.isfinite(us).all():
                 status, diverged_at, reason, last = "diverged", t, "controller output not finite", k
                 break
-            us = np.clip(us, -box_s, box_s)                                      # [M, 2]
+            us = np.clip(us, -box_s, box_s)                                      # [M, NU]
             self.attack.observe(obs, us)
-            ua = np.clip(self.attack(t, x, x_n), -box_a, box_a)                  # [M, 2]
+            ua = np.clip(self.attack(t, x, x_n), -box_a, box_a)                  # [M, NU]
             bt = act[k]
             u_s[k], u_a[k] = us, ua
             r[k] = (np.einsum("ma,ab,mb->m", x_n, Q, x_n) + np.einsum("ma,ab,mb->m", us, R_s, us)
                     - bt * np.einsum("ma,ab,mb->m", ua, R_a, ua))
-            u = us + bt[:, None] * ua
-            tau = t
-            for _ in range(n_sub):
-                q = rk4_step(q, u, tau, h, p.reference)
-                tau += h
+            q = self.advance(q, us + bt[:, None] * ua, t)
         # States for samples 0 .. last (the diverging one included), inputs for 0 .. last - 1.
         k = last
         traj = Trajectory(t_grid[:k + 1], qs[:k + 1], xs[:k + 1], xns[:k + 1], q_ref[:k + 1],
                           u_s[:k], u_a[:k], act[:k].astype(float), r[:k], compute[:k],
-                          status, diverged_at, reason, self.controller.summary())
+                          status, diverged_at, reason, self.controller.summary(), robot.pose_names)
         return traj
 
 

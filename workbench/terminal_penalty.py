@@ -169,8 +169,16 @@ def synthesise(A_n, B, coupling, Q_block, R_s, R_a, beta, *, formulation: str = 
     route : {"auto", "direct", "decomposed"}
         See ``ROUTES``.
     """
-    m, _, n = A_n.shape
+    m, nx, n = A_n.shape
+    nu = B.shape[2]
     chosen = resolve_route(m, structure=structure, formulation=formulation, attacker=attacker, route=route)
+    if (nx, nu) != (4, 2) and (formulation == "continuous" or chosen == "decomposed"):
+        # The continuous formulation and the large-team route still index the unicycle's 4 x 2
+        # blocks; the direct mean-square route (every team of up to ROUTE_MAX robots) is general.
+        what = "formulation 'continuous'" if formulation == "continuous" else f"the {chosen} route"
+        raise ConfigError("formulation" if formulation == "continuous" else "route",
+                          f"{what} supports the 4-state unicycle only (NX = 4, NU = 2), got NX = {nx}, NU = {nu}; "
+                          "use the mean-square formulation on the direct route")
     beta = np.asarray(beta, float)
     team = SampledTeam.build(A_n, B, coupling, Q_block, R_s, R_a, beta, step)
     if formulation == "continuous":
@@ -184,7 +192,7 @@ def synthesise(A_n, B, coupling, Q_block, R_s, R_a, beta, *, formulation: str = 
     else:
         Kfix = None
         if attacker == "fixed":
-            Kfix = np.kron(np.eye(m), np.asarray(attack_gain, float).reshape(2, 4))
+            Kfix = np.kron(np.eye(m), np.asarray(attack_gain, float).reshape(nu, nx))
         syn = synthesise_mean_square(team, n, structure=structure, attacker=attacker, attack_gain=Kfix, margin=margin,
                                      p_max=p_max, roles=roles, solver_options=solver_options)
     if not syn.inequality_holds:
@@ -203,7 +211,7 @@ def _sampled_checks(syn: Synthesis, team: SampledTeam, *, mc_paths: int, mc_seed
     beta = team.beta
     full = syn.extra.get("K_a_full_information")
     rng = np.random.default_rng(mc_seed)
-    N = 4 * team.robots
+    N = team.nx * team.robots
     if N <= _checks.EXACT_RADIUS_MAX:
         rho, S = _checks.mean_square_radius(team.Ad, team.Bd, syn.K_s_global, syn.K_a_global, beta, return_vector=True)
         out = {"mean_square_radius": rho, "mean_square_radius_is_bound": False}
@@ -254,10 +262,11 @@ def synthesise_problem(problem, *, formulation: str = "mean-square", structure: 
     why = attack_dominance_reason(c.R_s, c.R_a, beta, None) if attacker == "worst" else ""
     if why:
         m, _, n = A_n.shape
-        return Synthesis(False, why, "structural", np.full((m, 4, 4), np.nan), np.zeros((m, 2, n)),
-                         np.zeros((m, 2, n)), None, 0.0, {}, 0.0, structure, "worst-case attacker",
+        nx, nu = B.shape[1], B.shape[2]
+        return Synthesis(False, why, "structural", np.full((m, nx, nx), np.nan), np.zeros((m, nu, n)),
+                         np.zeros((m, nu, n)), None, 0.0, {}, 0.0, structure, "worst-case attacker",
                          formulation=formulation)
-    gain = problem.attack.gain if attacker == "fixed" else None
+    gain = problem.attack.gain_for(problem.robot) if attacker == "fixed" else None
     syn = synthesise(A_n, B, coupling, c.Q_block, c.R_s, c.R_a, beta, formulation=formulation,
                      step=problem.timing.control_interval, structure=structure, attacker=attacker, attack_gain=gain,
                      margin=margin, roles=roles, route=route)
@@ -316,6 +325,9 @@ def _cached(problem) -> TerminalPenalty:
     if m > LARGE_MAX:
         return _robot_local(problem, f"M = {m} is above LARGE_MAX = {LARGE_MAX}, the largest team certified")
     route = resolve_route(m)
+    robot = problem.robot
+    if route == "decomposed" and (robot.NX, robot.NU) != (4, 2):
+        return _robot_local(problem, f"the large-team route supports the 4-state unicycle only, not the {robot.kind}")
     syn = synthesise_problem(problem)
     note = (f"mean-square LMI of the sampled plant (T = {T:g} s; block-diagonal X = P^-1, graph-structured K_s, "
             f"worst-case attacker), {route} route on M = {m}")
@@ -346,12 +358,13 @@ def _robot_local(problem, reason: str) -> TerminalPenalty:
     A_n, B = problem.linearise(0.0)
     T = problem.timing.control_interval
     c = problem.costs
-    unique, inverse = np.unique(np.round(np.concatenate([A_n[:, :, :4].reshape(len(A_n), -1),
+    nx, nu = B.shape[1], B.shape[2]
+    unique, inverse = np.unique(np.round(np.concatenate([A_n[:, :, :nx].reshape(len(A_n), -1),
                                                          B.reshape(len(B), -1)], axis=1), 12), axis=0,
                                 return_inverse=True)
     Ps = []
     for u in unique:  # one DARE per distinct robot model (a handful), not per robot
-        Ai, Bi = u[:16].reshape(4, 4), u[16:].reshape(4, 2)
+        Ai, Bi = u[:nx * nx].reshape(nx, nx), u[nx * nx:].reshape(nx, nu)
         Ad, Bd = discretise(Ai, Bi, T)
         Ps.append(solve_discrete_are(Ad, Bd, T * c.Q_block, T * c.R_s))
     P = np.asarray(Ps)[inverse.ravel()]

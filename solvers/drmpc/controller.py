@@ -213,9 +213,10 @@ class DRMPCController(Controller):
         m, N = p.robots, self.N
         tp = terminal_penalty(p)
         self.terminal = tp
-        self.P = np.asarray(tp.P, float)                                  # [M, 4, 4]
+        self.P = np.asarray(tp.P, float)                                  # [M, NX, NX]
+        nx, nu = p.robot.NX, p.robot.NU
         box_s, box_a = p.limits.defence_box, p.limits.attack_box
-        free = np.full(4 * N, np.inf)
+        free = np.full(nx * N, np.inf)
         self.bounds_s = (np.r_[-np.tile(box_s, N), -free], np.r_[np.tile(box_s, N), free])
         self.bounds_a = (np.r_[-np.tile(box_a, N), -free], np.r_[np.tile(box_a, N), free])
         self.attack_box_zero = not np.any(box_a > 0)
@@ -225,13 +226,13 @@ class DRMPCController(Controller):
         # The QP solvers live on the cached local problem, shared by every run of this shape in
         # the thread: count this run's fallbacks from here, not the process's.
         self._fallbacks_at_reset = self._qp_fallbacks()
-        self.us = np.zeros((m, N, 2))
-        self.ua = np.zeros((m, N, 2))
-        # NLP warm start: bound multipliers of the inputs [M, N, 2] and multipliers of the
-        # shooting constraints [M, N, 4], of the defence (s) and attack (a) solvers.
-        self.duals = {"ls": np.zeros((m, N, 2)), "gs": np.zeros((m, N, 4)),
-                      "la": np.zeros((m, N, 2)), "ga": np.zeros((m, N, 4))}
-        self.plan_x = None                                                # [M, N+1, 4] predictions
+        self.us = np.zeros((m, N, nu))
+        self.ua = np.zeros((m, N, nu))
+        # NLP warm start: bound multipliers of the inputs [M, N, NU] and multipliers of the
+        # shooting constraints [M, N, NX], of the defence (s) and attack (a) solvers.
+        self.duals = {"ls": np.zeros((m, N, nu)), "gs": np.zeros((m, N, nx)),
+                      "la": np.zeros((m, N, nu)), "ga": np.zeros((m, N, nx))}
+        self.plan_x = None                                                # [M, N+1, NX] predictions
         self.scen = [Scenarios() for _ in range(m)]
         attacked = np.any(p.beta > 0) and not self.attack_box_zero
         # Build now what the run will use, so that solve times exclude set-up (kernel compile,
@@ -268,17 +269,17 @@ class DRMPCController(Controller):
         return np.stack(rows, axis=1)
 
     def _neighbour_predictions(self, coupling, plans: np.ndarray) -> np.ndarray:
-        """x_nb [M, N+1, 4K] from every robot's prediction plans [M, N+1, 4]."""
-        nb = plans[coupling.neighbours] * coupling.mask[:, :, None, None]     # [M, K, N+1, 4]
+        """x_nb [M, N+1, NX K] from every robot's prediction plans [M, N+1, NX]."""
+        nb = plans[coupling.neighbours] * coupling.mask[:, :, None, None]     # [M, K, N+1, NX]
         return nb.transpose(0, 2, 1, 3).reshape(plans.shape[0], self.N + 1, -1)
 
     # ------------------------------------------------------------------ control
     def act(self, obs: Observation) -> np.ndarray:
         N, m, z = self.N, self.problem.robots, self.Z
         if obs.step == 0 or self.plan_x is None:
-            us_prev, ua_prev = np.zeros((m, N, 2)), np.zeros((m, N, 2))
+            us_prev, ua_prev = np.zeros_like(self.us), np.zeros_like(self.ua)
             duals_prev = {k: np.zeros_like(v) for k, v in self.duals.items()}
-            pred = np.repeat(obs.x[:, None, :], N + 1, axis=1)                  # [M, N+1, 4]
+            pred = np.repeat(obs.x[:, None, :], N + 1, axis=1)                  # [M, N+1, NX]
             scen_prev = [Scenarios() for _ in range(m)]
         else:
             # Warm start and fallback: the previous plan shifted by Z steps.
@@ -286,7 +287,7 @@ class DRMPCController(Controller):
             duals_prev = {k: shift(v, z) for k, v in self.duals.items()}
             pred = shift(self.plan_x, z)
             pred = pred - pred[:, :1] + obs.x[:, None, :]                    # start at the measurement
-            scen_prev = [sc.shifted(z, N) for sc in self.scen]
+            scen_prev = [sc.shifted(z, N, *self.us.shape[2:], obs.x.shape[1]) for sc in self.scen]
         params = self._horizon_parameters(obs.t)                              # [M, N, 2K+3]
         beta = np.asarray(obs.beta, float)
         attacked = (beta > 0) & (not self.attack_box_zero)                    # [M]
@@ -334,11 +335,11 @@ class DRMPCController(Controller):
                     us[i], ua[i] = r.s, r.a
                     for k in duals:
                         duals[k][i] = r.duals[k]
-                    new_pred[i, 1:] = r.X.reshape(N, 4)
+                    new_pred[i, 1:] = r.X.reshape(N, -1)
             pred = new_pred  # synchronous (Jacobi) update of the exchanged predictions
             self.last_theta = theta
             self.last_games = [r.game for r in results]
-        self.us, self.ua = us.reshape(m, N, 2), ua.reshape(m, N, 2)
+        self.us, self.ua = us.reshape(self.us.shape), ua.reshape(self.ua.shape)
         self.duals = {k: v.reshape(self.duals[k].shape) for k, v in duals.items()}
         self.plan_x = pred
         self.scen = scen

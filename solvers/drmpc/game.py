@@ -60,14 +60,14 @@ class Scenarios:
         return Scenarios([a.copy() for a in self.attacks], [x.copy() for x in self.states], self.duals,
                          None if self.mu is None else self.mu.copy())
 
-    def shifted(self, z: int, N: int) -> Scenarios:
+    def shifted(self, z: int, N: int, nu: int = 2, nx: int = 4) -> Scenarios:
         """The scenarios (and NLP duals) shifted forward by z steps, tails held.
 
         Attacks that differed only in their first z steps become equal: the copies are dropped
         (a duplicate constraint only makes the epigraph QPs degenerate and takes a slot)."""
-        attacks = [shift(a.reshape(1, N, 2), z).ravel() for a in self.attacks]
+        attacks = [shift(a.reshape(1, N, nu), z).ravel() for a in self.attacks]
         keep = [j for j, a in enumerate(attacks) if not any(np.array_equal(a, attacks[i]) for i in range(j))]
-        states = [shift(x.reshape(1, N, 4), z).ravel() for x in self.states]
+        states = [shift(x.reshape(1, N, nx), z).ravel() for x in self.states]
         mu = None if self.mu is None else self.mu.copy()
         duals = self.duals
         if len(keep) < len(attacks):
@@ -77,9 +77,9 @@ class Scenarios:
             duals = None
         if duals is not None:
             S, lx, lg = duals
-            lx = np.r_[shift(lx[:2 * N].reshape(1, N, 2), z).ravel(),
-                       shift(lx[2 * N:-1].reshape(S, N, 4), z).ravel(), lx[-1:]]
-            lg = np.r_[shift(lg[:4 * N * S].reshape(S, N, 4), z).ravel(), lg[4 * N * S:]]
+            lx = np.r_[shift(lx[:nu * N].reshape(1, N, nu), z).ravel(),
+                       shift(lx[nu * N:-1].reshape(S, N, nx), z).ravel(), lx[-1:]]
+            lg = np.r_[shift(lg[:nx * N * S].reshape(S, N, nx), z).ravel(), lg[nx * N * S:]]
             duals = (S, lx, lg)
         return Scenarios(attacks, states, duals, mu)
 
@@ -244,8 +244,9 @@ class LocalGame:
     def __init__(self, local, settings, bounds_s, bounds_a, rng: np.random.Generator):
         self.local, self.cfg, self.rng = local, settings, rng
         self.N = local.steps
+        self.nx, self.nu = local.layout.nx, local.layout.nu
         self.bounds_s, self.bounds_a = bounds_s, bounds_a
-        self.box_a = bounds_a[1][:2 * self.N].copy()
+        self.box_a = bounds_a[1][:self.nu * self.N].copy()
         self.use_sqp = settings.method == "scenario" and settings.solver == "auto"
         self._epi_box: dict = {}
 
@@ -255,8 +256,8 @@ class LocalGame:
         tally = Tally()
         duals = dict(warm.duals)
         if not attacked:
-            s, X = self._defence(theta, tally, warm.s, np.zeros(2 * self.N), warm.X, duals)
-            return LocalSolution(s, np.zeros(2 * self.N), X, duals, warm.scenarios, False, tally.ok, tally.status,
+            s, X = self._defence(theta, tally, warm.s, np.zeros(self.nu * self.N), warm.X, duals)
+            return LocalSolution(s, np.zeros(self.nu * self.N), X, duals, warm.scenarios, False, tally.ok, tally.status,
                                  tally.iterations, 0, 0, tally.residual, None)
         if self.cfg.method == "exchange":
             return self._exchange_method(theta, tally, warm, duals)
@@ -438,7 +439,7 @@ class LocalGame:
         its last iterate."""
         loc, cfg, N = self.local, self.cfg, self.N
         A = np.stack(scen.attacks)
-        lb, ub = self.bounds_s[0][:2 * N], self.bounds_s[1][:2 * N]
+        lb, ub = self.bounds_s[0][:self.nu * N], self.bounds_s[1][:self.nu * N]
         r = loc.sqp.solve(s, A, theta, lb, ub, max_iter=cfg.max_iter, tol=cfg.tol,
                           mu0=scen.mu if cfg.warm_start else None)
         tally.iterations += r.iterations
@@ -462,7 +463,7 @@ class LocalGame:
         if not succeeded(st):
             tally.fail(st["return_status"])
             return _Epigraph(r.s, r.J, r.dJ_da)
-        s1 = np.asarray(sol["x"]).ravel()[:2 * N]
+        s1 = np.asarray(sol["x"]).ravel()[:self.nu * N]
         d = loc.scenario_model.derivatives(s1, A, theta, second=False)
         return _Epigraph(s1, d["J"], d["dJ_da"])
 
@@ -488,11 +489,11 @@ class LocalGame:
             else:
                 z = np.asarray(sol["x"]).ravel()
                 S = len(A)
-                s = z[:2 * N]
-                scen.states = list(z[2 * N:-1].reshape(S, 4 * N))
+                s = z[:self.nu * N]
+                scen.states = list(z[self.nu * N:-1].reshape(S, self.nx * N))
                 scen.duals = (S, np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_g"]).ravel())
         if not tally.ok:
-            return _Epigraph(s, np.zeros(len(A)), np.zeros((len(A), 2 * N)))
+            return _Epigraph(s, np.zeros(len(A)), np.zeros((len(A), self.nu * N)))
         J, G = self._first_order(theta)(s, np.stack(A, axis=1))
         return _Epigraph(s, J, G.T)
 
@@ -502,7 +503,7 @@ class LocalGame:
         N, S = self.N, len(A)
         lbx, ubx = self._epi_bounds(S)
         kw = {"x0": np.r_[s, np.concatenate(XA), gamma0], "p": np.r_[theta, np.concatenate(A)],
-              "lbx": lbx, "ubx": ubx, "lbg": np.r_[np.zeros(4 * N * S), np.full(S, -np.inf)], "ubg": 0.0}
+              "lbx": lbx, "ubx": ubx, "lbg": np.r_[np.zeros(self.nx * N * S), np.full(S, -np.inf)], "ubg": 0.0}
         if self.cfg.warm_start and duals is not None and duals[0] == S:
             kw["lam_x0"], kw["lam_g0"] = duals[1], duals[2]
         return kw
@@ -510,8 +511,8 @@ class LocalGame:
     def _epi_bounds(self, S: int):
         if S not in self._epi_box:
             N = self.N
-            free = np.full(4 * N * S + 1, np.inf)
-            self._epi_box[S] = (np.r_[self.bounds_s[0][:2 * N], -free], np.r_[self.bounds_s[1][:2 * N], free])
+            free = np.full(self.nx * N * S + 1, np.inf)
+            self._epi_box[S] = (np.r_[self.bounds_s[0][:self.nu * N], -free], np.r_[self.bounds_s[1][:self.nu * N], free])
         return self._epi_box[S]
 
     # ------------------------------------------------------------------ NLP calls
@@ -522,7 +523,7 @@ class LocalGame:
         loc, N = self.local, self.N
         kw = {"x0": np.r_[u0, X0], "p": p, "lbx": bounds[0], "ubx": bounds[1], "lbg": 0.0, "ubg": 0.0}
         if self.cfg.warm_start and lam_u is not None:
-            kw["lam_x0"] = np.r_[lam_u, np.zeros(4 * N)]
+            kw["lam_x0"] = np.r_[lam_u, np.zeros(self.nx * N)]
             kw["lam_g0"] = lam_g
         sol = solver(**kw)
         st = solver.stats()
@@ -534,7 +535,7 @@ class LocalGame:
         if not succeeded(st):
             tally.fail(st["return_status"])
         z = np.asarray(sol["x"]).ravel()
-        return z[:2 * N], z[2 * N:], np.asarray(sol["lam_x"]).ravel()[:2 * N], np.asarray(sol["lam_g"]).ravel(), \
+        return z[:self.nu * N], z[self.nu * N:], np.asarray(sol["lam_x"]).ravel()[:self.nu * N], np.asarray(sol["lam_g"]).ravel(), \
             float(sol["f"])
 
     def _defence(self, theta, tally: Tally, s, a, X, duals):

@@ -31,9 +31,9 @@ def rk4(dyn, x_i, u, nb0, nb1, p, dt):
     Parameters
     ----------
     dyn : casadi.Function
-        ``(x_N [n], u [2], p) -> dx_i/dt [4]``.
-    x_i : SX [4]
-    u : SX [2]
+        ``(x_N [n], u [NU], p) -> dx_i/dt [NX]``.
+    x_i : SX [NX]
+    u : SX [NU]
         Input held over the step.
     nb0, nb1 : SX [4K]
         Neighbour states at the start and end of the step.
@@ -57,37 +57,43 @@ def rk4(dyn, x_i, u, nb0, nb1, p, dt):
 class Layout:
     """Index layout of the parameter vector theta of one local problem.
 
-    ``theta = [x_0 (4), x_nb (N+1) x 4K, p (N x (2K+3)), beta (1), P (16)]``, each block
-    row-major (time first).
+    ``theta = [x_0 (NX), x_nb (N+1) x NX K, p (N x (2K+3)), beta (1), P (NX^2)]``, each block
+    row-major (time first).  NX, NU are the robot model's dimensions (unicycle: 4, 2).
     """
 
     slots: int
     steps: int
+    nx: int = 4
+    nu: int = 2
+
+    @property
+    def n_params(self) -> int:
+        return 2 * self.slots + 3
 
     @property
     def n_nb(self) -> int:
-        return (self.steps + 1) * 4 * self.slots
+        return (self.steps + 1) * self.nx * self.slots
 
     @property
     def n_p(self) -> int:
-        return self.steps * (2 * self.slots + 3)
+        return self.steps * self.n_params
 
     @property
     def size(self) -> int:
-        return 4 + self.n_nb + self.n_p + 1 + 16
+        return self.nx + self.n_nb + self.n_p + 1 + self.nx * self.nx
 
     def pack(self, x0, x_nb, params, beta, P) -> np.ndarray:
-        """theta for every robot: x0 [M, 4], x_nb [M, N+1, 4K], params [M, N, 2K+3], beta [M], P [M, 4, 4] -> [M, size]."""
+        """theta for every robot: x0 [M, NX], x_nb [M, N+1, NX K], params [M, N, 2K+3], beta [M], P [M, NX, NX] -> [M, size]."""
         m = x0.shape[0]
-        return np.concatenate([x0, x_nb.reshape(m, -1), params.reshape(m, -1), beta[:, None], P.reshape(m, 16)], axis=1)
+        return np.concatenate([x0, x_nb.reshape(m, -1), params.reshape(m, -1), beta[:, None], P.reshape(m, -1)], axis=1)
 
 
 class LocalProblem:
     r"""One robot's parametric min-max problem for K neighbour slots (built once).
 
-    Decision vectors are the input sequences flattened row-major, ``u[2k:2k+2]`` = input of
-    step k.  Attributes ``cost(u_s, u_a, theta) -> J`` and ``rollout(u_s, u_a, theta) ->
-    X [4, N+1]`` (the expected-input prediction) and ``value_grad(u_s, u_a, theta) -> (J,
+    Decision vectors are the input sequences flattened row-major, ``u[NU k:NU k + NU]`` = input
+    of step k.  Attributes ``cost(u_s, u_a, theta) -> J`` and ``rollout(u_s, u_a, theta) ->
+    X [NX, N+1]`` (the expected-input prediction) and ``value_grad(u_s, u_a, theta) -> (J,
     dJ/du_a)`` are CasADi Functions; ``defence`` and ``attack`` are the best-response solvers
     (``p = [theta, other player's inputs]``; the attack solver minimises :math:`-J`), with the
     plugins of ``solver`` (package docstring, "Solvers").
@@ -96,23 +102,23 @@ class LocalProblem:
     def __init__(self, model, steps: int, dt: float, Q: np.ndarray, R_s: np.ndarray, R_a: np.ndarray,
                  *, linear: bool = False, ipopt: dict | None = None, solver: str = "sqp", sqp: dict | None = None,
                  kernel: str = "auto"):
-        k, n = model.slots, model.state_dim
-        self.layout = lay = Layout(k, steps)
+        k, n, nx, nu = model.slots, model.state_dim, model.nx, model.nu
+        self.layout = lay = Layout(k, steps, nx, nu)
         self.steps = steps
         theta = ca.SX.sym("theta", lay.size)
-        us, ua = ca.SX.sym("u_s", 2 * steps), ca.SX.sym("u_a", 2 * steps)
-        x0 = theta[0:4]
-        off = 4
-        nb = ca.reshape(theta[off:off + lay.n_nb], 4 * k, steps + 1) if k else None  # column k = step k
+        us, ua = ca.SX.sym("u_s", nu * steps), ca.SX.sym("u_a", nu * steps)
+        x0 = theta[0:nx]
+        off = nx
+        nb = ca.reshape(theta[off:off + lay.n_nb], nx * k, steps + 1) if k else None  # column k = step k
         off += lay.n_nb
-        pw = 2 * k + 3
+        pw = lay.n_params
         par = ca.reshape(theta[off:off + lay.n_p], pw, steps)
         off += lay.n_p
         beta = theta[off]
-        P = ca.reshape(theta[off + 1:off + 17], 4, 4)
+        P = ca.reshape(theta[off + 1:off + 1 + nx * nx], nx, nx)
 
         if linear:
-            xs, us_, ps_ = ca.SX.sym("x_N", n), ca.SX.sym("u", 2), ca.SX.sym("p", pw)
+            xs, us_, ps_ = ca.SX.sym("x_N", n), ca.SX.sym("u", nu), ca.SX.sym("p", pw)
             A, B = model.linearisation(ps_)
             dyn = ca.Function("linear_dynamics", [xs, us_, ps_], [ca.mtimes(A, xs) + ca.mtimes(B, us_)])
         else:
@@ -127,19 +133,19 @@ class LocalProblem:
             N = 20, ~10x slower per IPOPT iteration)."""
             x, J, res = x0, 0, []
             for j in range(steps):  # symbolic unrolling over the horizon
-                usj, uaj = u_s[2 * j:2 * j + 2], u_a[2 * j:2 * j + 2]
+                usj, uaj = u_s[nu * j:nu * j + nu], u_a[nu * j:nu * j + nu]
                 nb0 = nb[:, j] if k else empty
                 nb1 = nb[:, j + 1] if k else empty
                 xn = ca.vertcat(x, nb0)
                 J += dt * (ca.bilin(Qs, xn, xn) + ca.bilin(Rs, usj, usj) - beta * ca.bilin(Ra, uaj, uaj))
-                res.append(X[4 * j:4 * j + 4] - rk4(dyn, x, usj + beta * uaj, nb0, nb1, par[:, j], dt))
-                x = X[4 * j:4 * j + 4]
+                res.append(X[nx * j:nx * j + nx] - rk4(dyn, x, usj + beta * uaj, nb0, nb1, par[:, j], dt))
+                x = X[nx * j:nx * j + nx]
             return J + ca.bilin(P, x, x), ca.vertcat(*res)
 
-        # Single-shooting cost J(u_s, u_a, theta) and the expected-input prediction X [4, N+1].
+        # Single-shooting cost J(u_s, u_a, theta) and the expected-input prediction X [NX, N+1].
         x, J_ss, states = x0, 0, [x0]
         for j in range(steps):
-            usj, uaj = us[2 * j:2 * j + 2], ua[2 * j:2 * j + 2]
+            usj, uaj = us[nu * j:nu * j + nu], ua[nu * j:nu * j + nu]
             nb0 = nb[:, j] if k else empty
             nb1 = nb[:, j + 1] if k else empty
             xn = ca.vertcat(x, nb0)
@@ -165,7 +171,7 @@ class LocalProblem:
                           "print_header": False, "print_iteration": False, "print_status": False,
                           **(sqp or {})}
         self._solver = solver
-        X = ca.SX.sym("X", 4 * steps)
+        X = ca.SX.sym("X", nx * steps)
         J, g = shooting(us, ua, X)
         self.defence = ca.nlpsol("drmpc_defence", self._plugin,
                                  {"x": ca.vertcat(us, X), "p": ca.vertcat(theta, ua), "f": J, "g": g}, self._opts)
@@ -203,12 +209,14 @@ class LocalProblem:
             dyn, k, pw, lay, dt, Q, R_s, R_a, kernel = self._sqp_parts
             # One RK4 step and its first and second derivatives (solvers/drmpc/sqp.py compiles
             # them to C with its recursions when it can).
-            xs, v1 = ca.SX.sym("x", 4), ca.SX.sym("v", 2)
-            nb0s, nb1s, ps = ca.SX.sym("nb0", 4 * k), ca.SX.sym("nb1", 4 * k), ca.SX.sym("p", pw)
+            nx, nu = lay.nx, lay.nu
+            xs, v1 = ca.SX.sym("x", nx), ca.SX.sym("v", nu)
+            nb0s, nb1s, ps = ca.SX.sym("nb0", nx * k), ca.SX.sym("nb1", nx * k), ca.SX.sym("p", pw)
             x_next = rk4(dyn, xs, v1, nb0s, nb1s, ps, dt)
             zv = ca.vertcat(xs, v1)
             jac = [ca.densify(ca.jacobian(x_next, xs)), ca.densify(ca.jacobian(x_next, v1))]
-            hess = ca.horzcat(*[ca.vec(ca.densify(ca.hessian(x_next[c], zv)[0])) for c in range(4)])  # [36, 4]
+            hess = ca.horzcat(*[ca.vec(ca.densify(ca.hessian(x_next[c], zv)[0]))
+                                for c in range(nx)])                                # [(NX + NU)^2, NX]
             step_in = [xs, v1, nb0s, nb1s, ps]
             step_functions = (ca.Function("drmpc_step0", step_in, [x_next]),
                               ca.Function("drmpc_step1", step_in, [x_next, *jac]),
@@ -225,7 +233,7 @@ class LocalProblem:
         return self._sqp
 
     def value_grad_map(self, scenarios: int) -> ca.Function:
-        """``value_grad`` over ``scenarios`` attack columns: (u_s [2N], U_a [2N, S], theta) -> (J [1, S], dJ/da [2N, S])."""
+        """``value_grad`` over ``scenarios`` attack columns: (u_s [NU N], U_a [NU N, S], theta) -> (J [1, S], dJ/da [NU N, S])."""
         if scenarios not in self._mapped:
             self._mapped[scenarios] = self.value_grad.map(scenarios, [True, False, True], [False, False])
         return self._mapped[scenarios]
@@ -234,17 +242,17 @@ class LocalProblem:
         r"""Defender's epigraph NLP over ``scenarios`` = S attack sequences (built on first use).
 
         :math:`\min_{u_s \in \mathcal U_s, \gamma} \gamma` s.t. :math:`J_i(u_s, a_j) \le \gamma`,
-        j = 1..S.  Variables ``[u_s (2N), X_1..X_S (4N each), gamma]``; parameters
-        ``[theta, a_1..a_S]``; constraints ``[shooting_1..S (4N each) = 0, J_j - gamma <= 0]``.
+        j = 1..S.  Variables ``[u_s (NU N), X_1..X_S (NX N each), gamma]``; parameters
+        ``[theta, a_1..a_S]``; constraints ``[shooting_1..S (NX N each) = 0, J_j - gamma <= 0]``.
         """
         if scenarios not in self._epigraph:
-            n = self.steps
-            a = ca.SX.sym("a", 2 * n * scenarios)
-            Xs = ca.SX.sym("Xs", 4 * n * scenarios)
+            n, nx, nu = self.steps, self.layout.nx, self.layout.nu
+            a = ca.SX.sym("a", nu * n * scenarios)
+            Xs = ca.SX.sym("Xs", nx * n * scenarios)
             gamma = ca.SX.sym("gamma")
             costs, res = [], []
             for j in range(scenarios):  # symbolic construction over scenarios
-                J, g = self._shooting(self._us, a[2 * n * j:2 * n * (j + 1)], Xs[4 * n * j:4 * n * (j + 1)])
+                J, g = self._shooting(self._us, a[nu * n * j:nu * n * (j + 1)], Xs[nx * n * j:nx * n * (j + 1)])
                 costs.append(J - gamma)
                 res.append(g)
             nlp = {"x": ca.vertcat(self._us, Xs, gamma), "p": ca.vertcat(self._theta, a), "f": gamma,

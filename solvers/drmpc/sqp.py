@@ -35,7 +35,8 @@ Hessian in s is the condensed sum
 the selector of :math:`s_k`.  CasADi supplies only the per-step quantities (:math:`F_k`,
 :math:`A_k, B_k` and the four 6 x 6 Hessians of :math:`F_k`, by AD).  Default path: one C
 call per evaluation, the CasADi-generated step functions plus the recursions written in C
-(``_EVAL_C``, compiled once per neighbourhood shape through :mod:`workbench.native`; ~10x the
+(``scenario_eval.c``, sized by #defines, compiled once per neighbourhood shape through
+:mod:`workbench.native`; ~10x the
 speed of the reference).  Reference path (no compiler, or ``kernel="casadi"``): CasADi's
 virtual machine for the step functions, the recursions as two solves with the lifted
 block-bidiagonal matrix in numpy.
@@ -72,12 +73,14 @@ the ordinary call's numpy -> DM conversion costs ~10x DAQP's solve at this size.
 
 from __future__ import annotations
 
+import ctypes
 from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
 from scipy.linalg import lapack
 
+from workbench import native
 from workbench.model import BufferedFunction
 
 #: Weight of tau^2 / 2 in the QP (DAQP needs H > 0; tau is O(the decrease), so negligible).
@@ -167,197 +170,11 @@ class DenseQP:
         return bool(np.isfinite(z).all() and (z - lbx).min() >= -tol and (ubx - z).min() >= -tol)
 
 
-_EVAL_C = r"""
-/* J, predictions, gradients and exact condensed Hessians of S attack scenarios in one call
-   (solvers/drmpc/sqp.py, ScenarioModel; its numpy/CasADi path is the reference).  The RK4 step
-   and its derivatives are the CasADi-generated drmpc_step0/1/2 above (same SX expressions as
-   the reference); only the recursions are written here.
-   Layouts (C order): s [2N]; A [S, 2N]; x0 [4]; nb [N+1, K4]; par [N, NP]; P, P2 = P + P^T [4, 4];
-   Q [n, n]; Rs, Ra [2, 2]; L0 [6, 6].  Outputs: J [S]; X [S, N+1, 4]; (order >= 1) dJds, dJda
-   [S, 2N]; (order 2) H [S, 2N, 2N].  Generated blocks are column-major: A_k [4, 4], B_k [4, 2],
-   D_k [36, 4] (column c = vec of Hess F_c). */
-/* out[a][j] = sum_b M[a rs + b cs] S[b][j], a, b < 4, j < cols (rows of length m).  Written
-   as axpy row updates (no reductions) so that the compiler vectorises them without
-   reassociation. */
-__attribute__((optimize("O3")))
-static void left4(double* restrict out, const double* M, long long rs, long long cs, const double* restrict S,
-                  long long m, long long cols) {
-    long long a, b, j;
-    for (a = 0; a < 4; a++) {
-        double* oa = out + a * m;
-        for (j = 0; j < cols; j++) oa[j] = 0.0;
-        for (b = 0; b < 4; b++) {
-            const double coef = M[a * rs + b * cs];
-            const double* sb = S + b * m;
-            for (j = 0; j < cols; j++) oa[j] += coef * sb[j];
-        }
-    }
-}
+def _eval_source(step0, step1, step2, layout) -> tuple[str, int, int]:
+    """C source of the evaluation kernel for one shape (the CasADi-generated step functions, the
+    sizes as #defines, then ``scenario_eval.c``), and the lengths of its work vectors."""
+    from importlib.resources import files
 
-/* H[i][j] += sum_a S[a][i] LS[a][j] for i < rows, i <= j < cols: the upper triangle only. */
-__attribute__((optimize("O3")))
-static void upper_add(double* restrict H, const double* restrict S, const double* restrict LS, long long m,
-                      long long rows, long long cols) {
-    long long a, i, j;
-    for (a = 0; a < 4; a++) {
-        const double* sa = S + a * m;
-        const double* la = LS + a * m;
-        for (i = 0; i < rows; i++) {
-            const double coef = sa[i];
-            double* hi = H + i * m;
-            for (j = i; j < cols; j++) hi[j] += coef * la[j];
-        }
-    }
-}
-
-/* O3 for this function only: its row updates vectorise (with alias checks) at -O3, not at the
-   -O2 that keeps the generated code's compile time short. */
-__attribute__((optimize("O3")))
-static void drmpc_condense(long long N, long long K4, const double* X, const double* nb, const double* Ab,
-                           const double* Bb, const double* D, const double* Q, const double* P2,
-                           const double* L0, double T, double* lam, double* BtL, double* restrict Hs,
-                           double* restrict work, long long second) {
-    long long k, a, b, c, i, j, v, w;
-    const long long n = 4 + K4, m = 2 * N;
-    /* lambda_N = (P + P^T) x_N; lambda_k = 2T Q_{i.} x_{N_i,k} + A_k^T lambda_{k+1} (lam[k-1] = lambda_k) */
-    for (a = 0; a < 4; a++) {
-        double acc = 0.0;
-        for (b = 0; b < 4; b++) acc += P2[a * 4 + b] * X[N * 4 + b];
-        lam[(N - 1) * 4 + a] = acc;
-    }
-    for (k = N - 1; k >= 1; k--) {
-        const double* xk = X + k * 4;
-        const double* nk = nb + k * K4;
-        const double* l1 = lam + k * 4;
-        for (a = 0; a < 4; a++) {
-            double acc = 0.0;
-            for (b = 0; b < 4; b++) acc += Q[a * n + b] * xk[b];
-            for (b = 0; b < K4; b++) acc += Q[a * n + 4 + b] * nk[b];
-            acc *= 2.0 * T;
-            for (c = 0; c < 4; c++) acc += Ab[k * 16 + a * 4 + c] * l1[c];
-            lam[(k - 1) * 4 + a] = acc;
-        }
-    }
-    for (k = 0; k < N; k++)
-        for (v = 0; v < 2; v++) {
-            double acc = 0.0;
-            for (c = 0; c < 4; c++) acc += Bb[k * 8 + v * 4 + c] * lam[k * 4 + c];
-            BtL[k * 2 + v] = acc;
-        }
-    if (!second) return;
-    {
-        double* Sk = work;             /* [4, m] sensitivity of x_k */
-        double* Sn = work + 4 * m;     /* [4, m] of x_{k+1} */
-        double* LS = work + 8 * m;     /* [4, m] */
-        double L[36];
-        for (i = 0; i < m * m; i++) Hs[i] = 0.0;
-        for (i = 0; i < 4 * m; i++) Sk[i] = 0.0;
-        for (k = 0; k < N; k++) {
-            const double* Dk = D + k * 144;
-            const double* l1 = lam + k * 4;
-            const long long q = 2 * k;    /* S_k has nonzero columns 0..q-1 only */
-            for (i = 0; i < 36; i++) {
-                double acc = L0[i];
-                for (c = 0; c < 4; c++) acc += l1[c] * Dk[c * 36 + (i % 6) * 6 + i / 6];
-                L[i] = acc;
-            }
-            /* H += S_k^T Lxx S_k + S_k^T Lxv E_k (+ transpose, by the mirroring) + Lvv */
-            left4(LS, L, 6, 1, Sk, m, q);
-            for (a = 0; a < 4; a++) {
-                LS[a * m + q] = L[a * 6 + 4];
-                LS[a * m + q + 1] = L[a * 6 + 5];
-            }
-            upper_add(Hs, Sk, LS, m, q, q + 2);
-            for (v = 0; v < 2; v++)
-                for (w = v; w < 2; w++) Hs[(q + v) * m + q + w] += L[(4 + v) * 6 + 4 + w];
-            /* S_{k+1} = A_k S_k + B_k E_k (A_k column-major) */
-            left4(Sn, Ab + k * 16, 1, 4, Sk, m, q);
-            for (a = 0; a < 4; a++) {
-                for (j = q + 2; j < m; j++) Sn[a * m + j] = 0.0;
-                for (v = 0; v < 2; v++) Sn[a * m + q + v] = Bb[k * 8 + v * 4 + a];
-            }
-            { double* t = Sk; Sk = Sn; Sn = t; }
-        }
-        /* terminal: S_N^T (P + P^T) S_N */
-        left4(LS, P2, 4, 1, Sk, m, m);
-        upper_add(Hs, Sk, LS, m, m, m);
-        for (i = 0; i < m; i++)
-            for (j = 0; j < i; j++) Hs[i * m + j] = Hs[j * m + i];
-    }
-}
-
-static double quad(const double* x, const double* M, long long n) {
-    long long a, b;
-    double acc = 0.0;
-    for (a = 0; a < n; a++) {
-        double r = 0.0;
-        for (b = 0; b < n; b++) r += M[a * n + b] * x[b];
-        acc += x[a] * r;
-    }
-    return acc;
-}
-
-/* Returns 0, or 1 if a generated function failed. */
-int drmpc_eval(long long S, long long N, long long K4, long long NP, long long order, const double* s,
-               const double* A, const double* x0, const double* nb, const double* par, double beta,
-               const double* P, const double* P2, const double* Q, const double* Rs, const double* Ra,
-               const double* L0, double T, double* J, double* X, double* dJds, double* dJda, double* H,
-               double* work, long long* iwork) {
-    const long long n = 4 + K4, m = 2 * N;
-    double* gw = work;                               /* generated functions' work vector */
-    double* Ab = gw + DRMPC_NW;                      /* [N, 16] */
-    double* Bb = Ab + N * 16;                        /* [N, 8] */
-    double* Db = Bb + N * 8;                         /* [N, 144] */
-    double* lam = Db + N * 144;                      /* [N, 4] */
-    double* BtL = lam + N * 4;                       /* [N, 2] */
-    double* cw = BtL + N * 2;                        /* condensing: 12 m */
-    double xn[64], v[2];
-    const double* arg[DRMPC_NARG];
-    double* res[DRMPC_NRES];
-    long long j, k, c;
-    if (n > 64) return 1;   /* ScenarioModel falls back before this can happen */
-    for (j = 0; j < S; j++) {
-        const double* a = A + j * m;
-        double* x = X + j * (N + 1) * 4;
-        double Jj = 0.0;
-        for (c = 0; c < 4; c++) x[c] = x0[c];
-        for (k = 0; k < N; k++) {
-            const double* xk = x + k * 4;
-            int rc;
-            for (c = 0; c < 2; c++) v[c] = s[2 * k + c] + beta * a[2 * k + c];
-            arg[0] = xk; arg[1] = v; arg[2] = nb + k * K4; arg[3] = nb + (k + 1) * K4; arg[4] = par + k * NP;
-            res[0] = x + (k + 1) * 4;
-            if (order == 0) {
-                rc = drmpc_step0(arg, res, iwork, gw, 0);
-            } else {
-                res[1] = Ab + k * 16; res[2] = Bb + k * 8;
-                if (order == 1) rc = drmpc_step1(arg, res, iwork, gw, 0);
-                else { res[3] = Db + k * 144; rc = drmpc_step2(arg, res, iwork, gw, 0); }
-            }
-            if (rc) return 1;
-            for (c = 0; c < 4; c++) xn[c] = xk[c];
-            for (c = 0; c < K4; c++) xn[4 + c] = nb[k * K4 + c];
-            Jj += T * (quad(xn, Q, n) + quad(s + 2 * k, Rs, 2) - beta * quad(a + 2 * k, Ra, 2));
-        }
-        J[j] = Jj + quad(x + N * 4, P, 4);
-        if (order == 0) continue;
-        drmpc_condense(N, K4, x, nb, Ab, Bb, Db, Q, P2, L0, T, lam, BtL, order == 2 ? H + j * m * m : H, cw,
-                       order == 2);
-        for (k = 0; k < N; k++)
-            for (c = 0; c < 2; c++) {
-                double rs = Rs[c * 2] * s[2 * k] + Rs[c * 2 + 1] * s[2 * k + 1];
-                double ra = Ra[c * 2] * a[2 * k] + Ra[c * 2 + 1] * a[2 * k + 1];
-                dJds[j * m + 2 * k + c] = BtL[2 * k + c] + 2.0 * T * rs;
-                dJda[j * m + 2 * k + c] = beta * BtL[2 * k + c] - 2.0 * T * beta * ra;
-            }
-    }
-    return 0;
-}
-"""
-
-
-def _eval_source(step0, step1, step2) -> tuple[str, int]:
-    """C source of the evaluation kernel for one shape, and the lengths of its work vectors."""
     fns = (step0, step1, step2)
     cg = ca.CodeGenerator("drmpc_eval_gen", {"with_header": False, "casadi_real": "double",
                                              "casadi_int": "long long int"})
@@ -365,30 +182,37 @@ def _eval_source(step0, step1, step2) -> tuple[str, int]:
         cg.add(f)
     nw = max(int(f.sz_w()) for f in fns)
     defs = (f"#define DRMPC_NW {max(nw, 1)}\n#define DRMPC_NARG {max(int(f.sz_arg()) for f in fns)}\n"
-            f"#define DRMPC_NRES {max(int(f.sz_res()) for f in fns)}\n")
-    return cg.dump() + "\n" + defs + _EVAL_C, max(nw, 1), max(max(int(f.sz_iw()) for f in fns), 1)
+            f"#define DRMPC_NRES {max(int(f.sz_res()) for f in fns)}\n"
+            f"#define NX {layout.nx}\n#define NU {layout.nu}\n#define K4 {layout.nx * layout.slots}\n"
+            f"#define NP {layout.n_params}\n")
+    body = files("solvers.drmpc").joinpath("scenario_eval.c").read_text()
+    return cg.dump() + "\n" + defs + body, max(nw, 1), max(max(int(f.sz_iw()) for f in fns), 1)
 
 
-#: Compiler flags of the evaluation kernel (-O2: the generated derivatives are straight-line
-#: code; the recursions vectorise as written; no fast-math).
-EVAL_FLAGS = ("-O2", "-fPIC", "-shared", "-ffp-contract=off", "-fno-math-errno")
+class EvalArgs(ctypes.Structure):
+    """The argument struct ``drmpc_args`` of ``scenario_eval.c`` (the same fields, in order)."""
+
+    _d, _p, _ll = ctypes.c_double, ctypes.c_void_p, ctypes.c_longlong
+    _fields_ = [("S", _ll), ("N", _ll), ("order", _ll), ("s", _p), ("A", _p), ("x0", _p), ("nb", _p), ("par", _p),
+                ("beta", _d), ("P", _p), ("P2", _p), ("Q", _p), ("Rs", _p), ("Ra", _p), ("L0", _p), ("T", _d),
+                ("J", _p), ("X", _p), ("dJds", _p), ("dJda", _p), ("H", _p), ("work", _p), ("iwork", _p)]
 
 
-def _eval_kernel(step0, step1, step2):
+#: Compiler flags of the evaluation kernel: :data:`workbench.native.DEFAULT_FLAGS` (-O2: the
+#: generated derivatives are straight-line code; the recursions vectorise as written; no fast-math).
+EVAL_FLAGS = native.DEFAULT_FLAGS
+
+
+def _eval_kernel(step0, step1, step2, layout):
     """(ctypes function, work length, iwork length, note) or (None, 0, 0, reason)."""
-    import ctypes
-
-    from workbench.native import CompilerUnavailable, compile_library
-
     try:
-        source, nw, niw = _eval_source(step0, step1, step2)
-        lib = ctypes.CDLL(str(compile_library(source, flags=EVAL_FLAGS, prefix="drmpc_eval")))
-    except (CompilerUnavailable, OSError) as exc:
+        source, nw, niw = _eval_source(step0, step1, step2, layout)
+        lib = ctypes.CDLL(str(native.compile_library(source, flags=EVAL_FLAGS, prefix="drmpc_eval")))
+    except (native.CompilerUnavailable, OSError) as exc:
         return None, 0, 0, str(exc)
     fn = lib.drmpc_eval
-    ll, d, vp = ctypes.c_longlong, ctypes.c_double, ctypes.c_void_p
     fn.restype = ctypes.c_int
-    fn.argtypes = [ll, ll, ll, ll, ll, vp, vp, vp, vp, vp, d, vp, vp, vp, vp, vp, vp, d, vp, vp, vp, vp, vp, vp, vp]
+    fn.argtypes = [ctypes.POINTER(EvalArgs)]
     return fn, nw, niw, "compiled C (CasADi-generated step derivatives + recursions)"
 
 
@@ -418,7 +242,7 @@ class Context:
 class ScenarioModel:
     r"""Costs, gradients and exact Hessians of :math:`J_i(s, a_j)` for S scenarios (this module's docstring).
 
-    Two implementations with the same results: the compiled kernel (``_EVAL_C`` with the
+    Two implementations with the same results: the compiled kernel (``scenario_eval.c`` with the
     CasADi-generated step functions; default when a C compiler works) and the reference
     (CasADi functions evaluated by CasADi, recursions in numpy as a lifted LU).
 
@@ -441,27 +265,27 @@ class ScenarioModel:
 
     def __init__(self, rollout, steps, layout, T: float, Q, R_s, R_a, *, kernel: str = "auto"):
         self.N, self.K, self.layout, self.T = layout.steps, layout.slots, layout, float(T)
+        nx, nu = self.nx, self.nu = layout.nx, layout.nu
         self._fn = {"rollout": rollout, "first": steps[1], "second": steps[2]}
         self._mapped: dict = {}
         self.Q = np.ascontiguousarray(Q, float)
         self.R_s, self.R_a = np.ascontiguousarray(R_s, float), np.ascontiguousarray(R_a, float)
-        self._L0 = np.zeros((6, 6))
-        self._L0[:4, :4] = 2 * self.T * self.Q[:4, :4]
-        self._L0[4:, 4:] = 2 * self.T * self.R_s
+        nz = nx + nu
+        self._L0 = np.zeros((nz, nz))
+        self._L0[:nx, :nx] = 2 * self.T * self.Q[:nx, :nx]
+        self._L0[nx:, nx:] = 2 * self.T * self.R_s
         N = self.N
         self.kernel, self.kernel_note = "numpy", "reference: CasADi functions, numpy recursions"
-        if kernel != "numpy" and 4 * (self.K + 1) > 64:
-            self.kernel_note += f" (neighbourhood dimension {4 * (self.K + 1)} > 64, the compiled kernel's limit)"
+        if kernel != "numpy" and nx * (self.K + 1) > 64:
+            self.kernel_note += f" (neighbourhood dimension {nx * (self.K + 1)} > 64, the compiled kernel's limit)"
         elif kernel != "numpy":
-            fn, nw, niw, note = _eval_kernel(*steps)
+            fn, nw, niw, note = _eval_kernel(*steps, layout)
             if fn is not None:
                 self._kernel, self.kernel, self.kernel_note = fn, "c", note
-                self._work = np.zeros(nw + N * (16 + 8 + 144 + 4 + 2) + 12 * 2 * N)
+                self._work = np.zeros(nw + N * (nx * nx + nx * nu + nz * nz * nx + nx + nu) + 3 * nx * nu * N)
                 self._iwork = np.zeros(niw, np.int64)
                 self._none = np.zeros(1)
                 self._bufs: dict = {}
-                self._ptr_const = tuple(a.ctypes.data for a in (self.Q, self.R_s, self.R_a, self._L0)) + (self.T,)
-                self._ptr_work = (self._work.ctypes.data, self._iwork.ctypes.data)
             else:
                 self.kernel_note += f" ({note})"
         # Index sets of the lifted block matrices of the reference path (block sub-diagonal
@@ -473,11 +297,11 @@ class ScenarioModel:
             j = (c * (blk[shift:] - shift)[:, None, None] + 0 * np.arange(rows)[None, :, None] + np.arange(cols)[None, None, :])
             return i.ravel(), j.ravel()
 
-        self._sub_rows, self._sub_cols = blocks(4, 4, 4, 4, shift=1)
-        self._sub_rows = self._sub_rows + 4
-        self._bd4_rows, self._bd4_cols = blocks(4, 4, 4, 4)
-        self._diag_rows, self._diag_cols = blocks(4, 2, 4, 2)
-        self._bd2_rows, self._bd2_cols = blocks(2, 2, 2, 2)
+        self._sub_rows, self._sub_cols = blocks(nx, nx, nx, nx, shift=1)
+        self._sub_rows = self._sub_rows + nx
+        self._bd4_rows, self._bd4_cols = blocks(nx, nx, nx, nx)
+        self._diag_rows, self._diag_cols = blocks(nx, nu, nx, nu)
+        self._bd2_rows, self._bd2_cols = blocks(nu, nu, nu, nu)
 
     def _call(self, kind: str, count: int, *args):
         key = (kind, count)
@@ -489,15 +313,15 @@ class ScenarioModel:
         return f(*args)
 
     def unpack(self, theta):
-        """x0 [4], neighbour predictions [N+1, 4K], parameters [N, 2K+3], beta, P [4, 4] from theta."""
-        lay, N, K = self.layout, self.N, self.K
+        """x0 [NX], neighbour predictions [N+1, NX K], parameters [N, 2K+3], beta, P [NX, NX] from theta."""
+        lay, N, K, nx = self.layout, self.N, self.K, self.nx
         theta = np.asarray(theta, float)
-        off = 4 + lay.n_nb
-        nb = theta[4:off].reshape(N + 1, 4 * K)
-        par = theta[off:off + lay.n_p].reshape(N, 2 * K + 3)
+        off = nx + lay.n_nb
+        nb = theta[nx:off].reshape(N + 1, nx * K)
+        par = theta[off:off + lay.n_p].reshape(N, lay.n_params)
         off += lay.n_p
-        P = theta[off + 1:off + 17].reshape(4, 4).T   # column-major in theta
-        return theta[:4], nb, par, float(theta[off]), P
+        P = theta[off + 1:off + 1 + nx * nx].reshape(nx, nx).T   # column-major in theta
+        return theta[:nx], nb, par, float(theta[off]), P
 
     def context(self, theta) -> Context:
         """Everything about theta that repeated evaluations reuse (built once per solve)."""
@@ -506,26 +330,31 @@ class ScenarioModel:
                        np.ascontiguousarray(par), beta, np.ascontiguousarray(P), np.ascontiguousarray(P + P.T))
 
     def _buffers(self, S: int, order: int):
-        """Preallocated inputs and outputs of the kernel for (S, order) and their addresses."""
+        """Preallocated inputs and outputs of the kernel for (S, order) and their argument struct
+        (every field but the context's, which :meth:`_eval` sets per call)."""
         key = (S, order)
         hit = self._bufs.get(key)
         if hit is None:
-            N, m = self.N, 2 * self.N
-            arrays = [np.zeros(m), np.zeros((S, m)), np.zeros(S), np.zeros((S, N + 1, 4))]
+            N, m = self.N, self.nu * self.N
+            arrays = [np.zeros(m), np.zeros((S, m)), np.zeros(S), np.zeros((S, N + 1, self.nx))]
             arrays += [np.zeros((S, m)), np.zeros((S, m))] if order else [self._none, self._none]
             arrays += [np.zeros((S, m, m))] if order == 2 else [self._none]
-            hit = self._bufs[key] = (arrays, tuple(a.ctypes.data for a in arrays))
+            s_in, a_in, J, X, gs, ga, H = (a.ctypes.data for a in arrays)
+            args = EvalArgs(S=S, N=N, order=order, s=s_in, A=a_in, Q=self.Q.ctypes.data, Rs=self.R_s.ctypes.data,
+                            Ra=self.R_a.ctypes.data, L0=self._L0.ctypes.data, T=self.T, J=J, X=X, dJds=gs, dJda=ga,
+                            H=H, work=self._work.ctypes.data, iwork=self._iwork.ctypes.data)
+            hit = self._bufs[key] = (arrays, args, ctypes.byref(args))
         return hit
 
     def _eval(self, s, A, ctx, order: int) -> dict:
         """The compiled kernel: order 0 (J, X), 1 (+ gradients), 2 (+ Hessians); fresh arrays."""
         S = A.shape[0]
-        (s_in, a_in, J, X, gs, ga, H), ptr = self._buffers(S, order)
+        (s_in, a_in, J, X, gs, ga, H), args, ref = self._buffers(S, order)
         s_in[...] = s
         a_in[...] = A
-        # Addresses cached per buffer: ndarray.ctypes costs ~2 us per access on these machines.
-        rc = self._kernel(S, self.N, 4 * self.K, 2 * self.K + 3, order, ptr[0], ptr[1], *ctx.ptr, *self._ptr_const,
-                          *ptr[2:], *self._ptr_work)
+        # Addresses cached per buffer and per context: ndarray.ctypes costs ~2 us per access.
+        args.x0, args.nb, args.par, args.beta, args.P, args.P2 = ctx.ptr
+        rc = self._kernel(ref)
         if rc:
             raise RuntimeError("the compiled DRMPC evaluation kernel failed")
         out = {"J": J.copy(), "X": X.copy()}
@@ -545,9 +374,9 @@ class ScenarioModel:
             out = self._eval(s, A, ctx, 0)
             return out["J"], out["X"]
         # A copy: BufferedFunction outputs are overwritten by the next call (and a caller keeps X).
-        X = self._call("rollout", S, s, A, ctx.theta)[0].reshape(S, N + 1, 4).copy()
+        X = self._call("rollout", S, s, A, ctx.theta)[0].reshape(S, N + 1, self.nx).copy()
         xn = np.concatenate([X[:, :N], ctx.tiles(S)[3]], axis=2)                    # [S, N, n]
-        sk, ak = np.asarray(s, float).reshape(N, 2), A.reshape(S, N, 2)
+        sk, ak = np.asarray(s, float).reshape(N, self.nu), A.reshape(S, N, self.nu)
         xq = (xn @ self.Q * xn).sum(axis=(1, 2))
         aq = (ak @ self.R_a * ak).sum(axis=(1, 2))
         J = self.T * (xq + float((sk @ self.R_s * sk).sum()) - ctx.beta * aq) + ((X[:, N] @ ctx.P) * X[:, N]).sum(axis=1)
@@ -563,49 +392,51 @@ class ScenarioModel:
         if self.kernel == "c":
             return self._eval(s, A, ctx, 2 if second else 1)
         nb, beta, P = ctx.nb, ctx.beta, ctx.P
+        nx, nu = self.nx, self.nu
+        nz = nx + nu
         J, X = known if known is not None else self.costs(s, A, ctx)
-        sk, ak = np.asarray(s, float).reshape(N, 2), A.reshape(S, N, 2)
-        v = sk[None] + beta * ak                                                    # [S, N, 2]
+        sk, ak = np.asarray(s, float).reshape(N, nu), A.reshape(S, N, nu)
+        v = sk[None] + beta * ak                                                    # [S, N, NU]
         nb0, nb1, par_tiled, _ = ctx.tiles(S)
         out = self._call("second" if second else "first", S * N, X[:, :N], v, nb0, nb1, par_tiled)
         # Mapped outputs: horizontally concatenated column-major blocks, one per (scenario, step),
         # so a C-order reshape gives each block transposed.
-        At = out[1].reshape(S, N, 4, 4)                                              # [S, N, 4, 4] = A_k^T
-        Bt = out[2].reshape(S, N, 2, 4)                                              # [S, N, 2, 4] = B_k^T
+        At = out[1].reshape(S, N, nx, nx)                                            # [S, N, NX, NX] = A_k^T
+        Bt = out[2].reshape(S, N, nu, nx)                                            # [S, N, NU, NX] = B_k^T
         # Lifted linearisation over the stacked states x_1..x_N: (I - Alift) dX = Blift ds, with
         # A_k on the block sub-diagonal and B_k on the block diagonal; two solves with it replace
         # the step-by-step recursions (costates lambda_k, then sensitivities S_k).
-        n4 = 4 * N
+        n4 = nx * N
         I_A = np.broadcast_to(np.eye(n4), (S, n4, n4)).copy()
         r, c = self._sub_rows, self._sub_cols
         I_A[:, r, c] = -At[:, 1:].transpose(0, 1, 3, 2).reshape(S, -1)
-        Blift = np.zeros((S, n4, 2 * N))
+        Blift = np.zeros((S, n4, nu * N))
         Blift[:, self._diag_rows, self._diag_cols] = Bt.transpose(0, 1, 3, 2).reshape(S, -1)
-        xn = np.concatenate([X[:, :N], np.broadcast_to(nb[None, :N], (S, N, 4 * K))], axis=2)
-        g = np.empty((S, N, 4))                                                      # dJ/dx_1..x_N (explicit)
-        g[:, :N - 1] = (2 * self.T) * (xn[:, 1:] @ self.Q[:, :4])
+        xn = np.concatenate([X[:, :N], np.broadcast_to(nb[None, :N], (S, N, nx * K))], axis=2)
+        g = np.empty((S, N, nx))                                                     # dJ/dx_1..x_N (explicit)
+        g[:, :N - 1] = (2 * self.T) * (xn[:, 1:] @ self.Q[:, :nx])
         g[:, N - 1] = X[:, N] @ (P + P.T)
-        lam = np.linalg.solve(I_A.transpose(0, 2, 1), g.reshape(S, n4, 1))[..., 0].reshape(S, N, 4)  # lambda_1..N
-        BtL = (Bt @ lam[..., None])[..., 0]                                          # [S, N, 2]
+        lam = np.linalg.solve(I_A.transpose(0, 2, 1), g.reshape(S, n4, 1))[..., 0].reshape(S, N, nx)  # lambda_1..N
+        BtL = (Bt @ lam[..., None])[..., 0]                                          # [S, N, NU]
         res = {"J": J, "X": X,
-               "dJ_ds": (BtL + (2 * self.T) * (sk @ self.R_s)[None]).reshape(S, 2 * N),
-               "dJ_da": (beta * BtL - (2 * self.T * beta) * (ak @ self.R_a)).reshape(S, 2 * N)}
+               "dJ_ds": (BtL + (2 * self.T) * (sk @ self.R_s)[None]).reshape(S, nu * N),
+               "dJ_da": (beta * BtL - (2 * self.T * beta) * (ak @ self.R_a)).reshape(S, nu * N)}
         if not second:
             return res
-        Sx = np.linalg.solve(I_A, Blift)                                             # [S, 4N, 2N]: S_1..S_N
-        D = out[3].reshape(S, N, 4, 36)                                              # column c = vec(Hess F_c)
-        L = self._L0 + (lam[:, :, None, :] @ D).reshape(S, N, 6, 6)                  # [S, N, 6, 6] (symmetric)
+        Sx = np.linalg.solve(I_A, Blift)                                             # [S, NX N, NU N]: S_1..S_N
+        D = out[3].reshape(S, N, nx, nz * nz)                                        # column c = vec(Hess F_c)
+        L = self._L0 + (lam[:, :, None, :] @ D).reshape(S, N, nz, nz)                # [S, N, nz, nz] (symmetric)
         Lxx = np.zeros((S, n4, n4))
-        Lxx[:, self._bd4_rows, self._bd4_cols] = L[:, :, :4, :4].reshape(S, -1)
-        Lxv = np.zeros((S, n4, 2 * N))
-        Lxv[:, self._diag_rows, self._diag_cols] = L[:, :, :4, 4:].reshape(S, -1)
-        Sp = np.zeros((S, n4, 2 * N))                                               # S_0..S_{N-1}
-        Sp[:, 4:] = Sx[:, :-4]
+        Lxx[:, self._bd4_rows, self._bd4_cols] = L[:, :, :nx, :nx].reshape(S, -1)
+        Lxv = np.zeros((S, n4, nu * N))
+        Lxv[:, self._diag_rows, self._diag_cols] = L[:, :, :nx, nx:].reshape(S, -1)
+        Sp = np.zeros((S, n4, nu * N))                                              # S_0..S_{N-1}
+        Sp[:, nx:] = Sx[:, :-nx]
         SpT = Sp.transpose(0, 2, 1)
         cross = SpT @ Lxv
         H = SpT @ Lxx @ Sp + cross + cross.transpose(0, 2, 1)
-        H[:, self._bd2_rows, self._bd2_cols] += L[:, :, 4:, 4:].reshape(S, -1)
-        SN = Sx[:, -4:]
+        H[:, self._bd2_rows, self._bd2_cols] += L[:, :, nx:, nx:].reshape(S, -1)
+        SN = Sx[:, -nx:]
         H += SN.transpose(0, 2, 1) @ (P + P.T) @ SN
         res["H"] = 0.5 * (H + H.transpose(0, 2, 1))
         return res
@@ -620,7 +451,7 @@ class EpigraphSQP:
 
     def qp(self, S: int) -> DenseQP:
         if S not in self._qp:
-            self._qp[S] = DenseQP(2 * self.model.N + 1, S)
+            self._qp[S] = DenseQP(self.model.nu * self.model.N + 1, S)
         return self._qp[S]
 
     def solve(self, s0, A, theta, lb, ub, *, max_iter: int, tol: float, mu0=None) -> SQPSolution:
@@ -632,7 +463,7 @@ class EpigraphSQP:
         scenarios with a positive multiplier (the others do not enter :math:`H_\mu`).
         """
         model = self.model
-        n = 2 * model.N
+        n = model.nu * model.N
         A = np.atleast_2d(np.asarray(A, float))
         S = A.shape[0]
         s = np.clip(np.asarray(s0, float), lb, ub)

@@ -64,7 +64,7 @@ def _mean_and_noise(Ad, Bd, K_s, K_a, beta):
     0 < beta_i < 1."""
     m = len(beta)
     Ad, Bd, Ks, Ka = (sp.csr_matrix(_dense(M)) if not sp.issparse(M) else M.tocsr() for M in (Ad, Bd, K_s, K_a))
-    bet = sp.diags(np.repeat(beta, 2))
+    bet = sp.diags(np.repeat(beta, Bd.shape[1] // m))
     Fbar = (Ad + Bd @ (Ks + bet @ Ka)).tocsr()
     var = beta * (1 - beta)
     noisy = np.flatnonzero(var > 0)
@@ -74,11 +74,12 @@ def _mean_and_noise(Ad, Bd, K_s, K_a, beta):
 def second_moment_operator(Ad, Bd, K_s, K_a, beta):
     """The map Sigma -> L(Sigma) (module docstring) on dense symmetric [N, N] arrays."""
     Fbar, Bd, Ka, var, noisy, m = _mean_and_noise(Ad, Bd, K_s, K_a, beta)
-    cols = (2 * noisy[:, None] + np.arange(2)[None]).ravel()
-    Bn = Bd[:, cols].tocsc()                                                           # [N, 2 n_noisy]
-    Kn = Ka[cols].tocsr()                                                              # [2 n_noisy, N]
-    w = np.repeat(var[noisy], 2)
-    blk = np.kron(np.eye(len(noisy)), np.ones((2, 2))).astype(bool)
+    nu = Bd.shape[1] // m
+    cols = (nu * noisy[:, None] + np.arange(nu)[None]).ravel()
+    Bn = Bd[:, cols].tocsc()                                                           # [N, NU n_noisy]
+    Kn = Ka[cols].tocsr()                                                              # [NU n_noisy, N]
+    w = np.repeat(var[noisy], nu)
+    blk = np.kron(np.eye(len(noisy)), np.ones((nu, nu))).astype(bool)
 
     def apply(S):
         out = Fbar @ (Fbar @ S).T
@@ -98,8 +99,9 @@ def mean_square_radius(Ad, Bd, K_s, K_a, beta, *, return_vector: bool = False):
         Fbar, Bd_, Ka_, var, noisy, m = _mean_and_noise(Ad, Bd, K_s, K_a, beta)
         Fd = Fbar.toarray()
         L = np.kron(Fd, Fd)
+        nu = Bd_.shape[1] // m
         for i in noisy:  # noise terms of the small dense operator (N <= 24: at most 6 robots)
-            G = Bd_[:, 2 * i:2 * i + 2].toarray() @ Ka_[2 * i:2 * i + 2].toarray()
+            G = Bd_[:, nu * i:nu * i + nu].toarray() @ Ka_[nu * i:nu * i + nu].toarray()
             L += var[i] * np.kron(G, G)
         ev, vec = np.linalg.eig(L)
     else:
@@ -152,10 +154,11 @@ def mc_decay_rate(Ad, Bd, K_s, K_a, beta, rng: np.random.Generator, *, paths: in
     if start is None:
         _, start = mean_square_radius(Ad, Bd, K_s, K_a, beta, return_vector=True)
     paths = int(min(paths, max(1000, MC_BUDGET // N)))
-    if np.ndim(start) == 3:   # a block-diagonal covariance [M, 4, 4] (large teams)
+    nx, nu = N // m, Bd_.shape[1] // m
+    if np.ndim(start) == 3:   # a block-diagonal covariance [M, NX, NX] (large teams)
         w, V = np.linalg.eigh((start + np.swapaxes(start, 1, 2)) / 2)
-        root = V * np.sqrt(np.clip(w, 0, None))[:, None, :]                              # [M, 4, 4]
-        x = np.einsum("mab,pmb->pma", root, rng.standard_normal((paths, m, 4))).reshape(paths, N)
+        root = V * np.sqrt(np.clip(w, 0, None))[:, None, :]                              # [M, NX, NX]
+        x = np.einsum("mab,pmb->pma", root, rng.standard_normal((paths, m, nx))).reshape(paths, N)
     else:
         w, V = np.linalg.eigh((start + start.T) / 2)
         root = V * np.sqrt(np.clip(w, 0, None))                                         # [N, N]
@@ -167,13 +170,13 @@ def mc_decay_rate(Ad, Bd, K_s, K_a, beta, rng: np.random.Generator, *, paths: in
     def size(x):
         if weight is None:
             return np.einsum("pi,pi->p", x, x)
-        xr = x.reshape(len(x), m, 4)
+        xr = x.reshape(len(x), m, nx)
         return np.einsum("pma,mab,pmb->p", xr, weight, xr)
 
     n0 = size(x)
     for _ in range(steps):
         eps = (rng.random((paths, m)) < beta[None, :]) - beta[None, :]                  # [paths, M]
-        ua = np.asarray(x @ KaT) * np.repeat(eps, 2, axis=1)                            # [paths, 2M]
+        ua = np.asarray(x @ KaT) * np.repeat(eps, nu, axis=1)                           # [paths, NU M]
         x = np.asarray(x @ FT) + np.asarray(ua @ BdT)
     nK = size(x)
     ma, mc = nK.mean(), n0.mean()
@@ -189,7 +192,7 @@ def mc_decay_rate(Ad, Bd, K_s, K_a, beta, rng: np.random.Generator, *, paths: in
 
 
 def closed_loop(problem, P, K_s, K_a, *, margin: float = 0.0, duration: float = 2.0,
-                spread=(1e-3, 1e-3, 1e-3, 1e-3), seed: int = 0) -> dict:
+                spread=1e-3, seed: int = 0) -> dict:
     """The nonlinear closed-loop check (module docstring).
 
     Parameters
@@ -201,7 +204,7 @@ def closed_loop(problem, P, K_s, K_a, *, margin: float = 0.0, duration: float = 
         The certified tau_P (enters the certified rate c_0).
     duration : float
         Length of each run [s].
-    spread : 4 floats
+    spread : float or NQ floats
         Half-widths of the initial offsets (problem.initial.spread units).
     seed : int
         Seed of the Generator of both runs (initial state, then activations).
@@ -220,10 +223,10 @@ def closed_loop(problem, P, K_s, K_a, *, margin: float = 0.0, duration: float = 
     from .feedback import LinearFeedback, LinearNeighbourhoodAttack
 
     timing = replace(problem.timing, duration=max(duration, problem.timing.control_interval))
-    base = problem.replace(timing=timing, initial=InitialCondition(spread=tuple(spread)))
+    base = problem.replace(timing=timing, initial=InitialCondition(spread=spread if np.isscalar(spread) else tuple(spread)))
     T = timing.control_interval
     d = 1.0 + np.bincount(base.coupling(0.0).neighbours[base.coupling(0.0).mask], minlength=problem.robots)
-    W = d[:, None, None] * (problem.costs.Q_block[None] + margin * np.eye(4)[None])
+    W = d[:, None, None] * (problem.costs.Q_block[None] + margin * np.eye(problem.robot.NX)[None])
     Li = np.linalg.inv(np.linalg.cholesky(P))
     c0 = T * float(np.linalg.eigvalsh(Li @ W @ np.swapaxes(Li, 1, 2)).min())
     bound = 1.0 - 0.5 * min(c0, 1.0)

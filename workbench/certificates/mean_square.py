@@ -214,6 +214,16 @@ class SampledTeam:
         return len(self.beta)
 
     @property
+    def nx(self) -> int:
+        """State dimension per robot (the robot model's NX)."""
+        return self.Q_blocks.shape[1]
+
+    @property
+    def nu(self) -> int:
+        """Input dimension per robot (NU)."""
+        return self.R_s.shape[0]
+
+    @property
     def active(self) -> np.ndarray:
         """Robots with beta_i > 0 (the only ones with an attack term)."""
         return np.flatnonzero(self.beta > 0)
@@ -313,26 +323,26 @@ def build_lmi(team: SampledTeam, *, structure: str = "block", margin: float, rol
     by sigma^1/2) so that all are of the size sigma of X (default T): the same LMI, better
     conditioned for the solver.  ``strict`` > 0 asks for L(z) >= strict sigma I.
     """
-    m = team.robots
-    N, T = 4 * m, team.step
+    m, ds, du = team.robots, team.nx, team.nu
+    N, T = ds * m, team.step
     sigma = T if sigma is None else float(sigma)
     fixed = attack_gain is not None
     act = team.active if not fixed else np.zeros(0, int)
-    na = 2 * len(act)
+    na = du * len(act)
     Bd = sp.csr_matrix(team.Bd)
-    act_cols = (2 * act[:, None] + np.arange(2)[None]).ravel()
-    G = (Bd[:, act_cols] @ sp.diags(np.repeat(np.sqrt(team.beta[act]), 2))).tocsr()       # B_d Delta^1/2 [N, na]
+    act_cols = (du * act[:, None] + np.arange(du)[None]).ravel()
+    G = (Bd[:, act_cols] @ sp.diags(np.repeat(np.sqrt(team.beta[act]), du))).tocsr()      # B_d Delta^1/2 [N, na]
 
     idx, real = selection(team.coupling)
     _, role = np.unique(np.arange(m) if roles is None else np.asarray(roles), return_inverse=True)
     if structure == "block":
-        Xa, nx, xdiag, xparam = sdp.block_diagonal_variable(m, 4, role)
+        Xa, nx, xdiag, xparam = sdp.block_diagonal_variable(m, ds, role)
         pattern = np.zeros((m, m), bool)
         pattern[np.repeat(np.arange(m), idx.shape[1])[real.ravel()], idx[real]] = True
     else:
         Xa, nx, xdiag, xparam = sdp.block_diagonal_variable(1, N)
         pattern = np.ones((m, m), bool)
-    Ya, ny = sdp.structured_gain_variable(pattern, 2, 4, offset=nx)
+    Ya, ny = sdp.structured_gain_variable(pattern, du, ds, offset=nx)
 
     # the variance pairs (l, i): robot l's state moved by robot i's input, 0 < beta_i < 1
     rows_l, cols_i = input_blocks(Bd, m)
@@ -343,29 +353,29 @@ def build_lmi(team: SampledTeam, *, structure: str = "block", margin: float, rol
     Amean = sp.csr_matrix(team.Ad)
     if fixed:
         Kf = sp.csr_matrix(attack_gain)
-        Amean = (Amean + Bd @ sp.diags(np.repeat(team.beta, 2)) @ Kf).tocsr()
-    sizes = [N, na, N, 0, N, 2 * m]
+        Amean = (Amean + Bd @ sp.diags(np.repeat(team.beta, du)) @ Kf).tocsr()
+    sizes = [N, na, N, 0, N, du * m]
     blocks = {(0, 0): Xa, (2, 0): Xa.left(Amean) + Ya.left(Bd), (2, 2): Xa,
               (1, 1): sdp.AffineCOO.constant(sigma * sp.kron(sp.identity(len(act)), team.R_a)),
               (2, 1): sdp.AffineCOO.constant(G * np.sqrt(sigma / T))}
     if len(rows_l) and structure == "block":
         npair = len(rows_l)
-        bl = _bd_blocks(Bd, rows_l, cols_i)                                                # [P, 4, 2]
-        sel = sp.csr_matrix((np.ones(4 * npair), (np.arange(4 * npair), (4 * rows_l[:, None] + np.arange(4)).ravel())),
-                            shape=(4 * npair, N))
-        # blockdiag_p X_{l(p)}: the diagonal 4 x 4 blocks of sel X sel'
-        Xp = Xa.left(sel).right(sel.T).keep(lambda r, c: r // 4 == c // 4)
-        sizes[3] = 4 * npair
+        bl = _bd_blocks(Bd, rows_l, cols_i, ds, du)                                        # [P, NX, NU]
+        sel = sp.csr_matrix((np.ones(ds * npair), (np.arange(ds * npair), (ds * rows_l[:, None] + np.arange(ds)).ravel())),
+                            shape=(ds * npair, N))
+        # blockdiag_p X_{l(p)}: the diagonal NX x NX blocks of sel X sel'
+        Xp = Xa.left(sel).right(sel.T).keep(lambda r, c: r // ds == c // ds)
+        sizes[3] = ds * npair
         if fixed:
             # variance of the fixed attack: sqrt(beta (1 - beta)) B_d[l, i] K_a,i X
             sig = np.sqrt(team.beta[cols_i] * (1 - team.beta[cols_i]))
             Kr = sp.csr_matrix(Kf)
-            Vf = sp.vstack([sp.csr_matrix(sig[k] * bl[k]) @ Kr[2 * cols_i[k]:2 * cols_i[k] + 2] for k in range(npair)])
+            Vf = sp.vstack([sp.csr_matrix(sig[k] * bl[k]) @ Kr[du * cols_i[k]:du * cols_i[k] + du] for k in range(npair)])
             blocks[(3, 0)] = Xa.left(Vf)
         else:
-            V = np.zeros((npair, 4, len(act), 2))
+            V = np.zeros((npair, ds, len(act), du))
             V[np.arange(npair), :, pos[cols_i], :] = np.sqrt(1 - team.beta[cols_i])[:, None, None] * bl
-            blocks[(3, 1)] = sdp.AffineCOO.constant(V.reshape(4 * npair, na) * np.sqrt(sigma / T))
+            blocks[(3, 1)] = sdp.AffineCOO.constant(V.reshape(ds * npair, na) * np.sqrt(sigma / T))
         blocks[(3, 3)] = Xp
     elif structure == "full":
         if fixed:
@@ -376,11 +386,12 @@ def build_lmi(team: SampledTeam, *, structure: str = "block", margin: float, rol
             Xrep = Xa.left(rep).right(rep.T).keep(lambda r, c: r // N == c // N)
             V = np.zeros((len(vs) * N, na))
             for k, i in enumerate(vs):  # set-up of the full (small-team) formulation only
-                V[k * N:(k + 1) * N, 2 * pos[i]:2 * pos[i] + 2] = np.sqrt(1 - team.beta[i]) * Bd[:, 2 * i:2 * i + 2].toarray()
+                V[k * N:(k + 1) * N, du * pos[i]:du * pos[i] + du] = (np.sqrt(1 - team.beta[i])
+                                                                      * Bd[:, du * i:du * i + du].toarray())
             sizes[3] = len(vs) * N
             blocks[(3, 1)] = sdp.AffineCOO.constant(V * np.sqrt(sigma / T))
             blocks[(3, 3)] = Xrep
-    qtil = team.Q_blocks + margin * team.d[:, None, None] * np.eye(4)[None]
+    qtil = team.Q_blocks + margin * team.d[:, None, None] * np.eye(ds)[None]
     if fixed:
         Kf_d = Kf.toarray()
         W = blockdiag(qtil) - Kf_d.T @ np.kron(np.diag(team.beta), team.R_a) @ Kf_d
@@ -391,7 +402,7 @@ def build_lmi(team: SampledTeam, *, structure: str = "block", margin: float, rol
     blocks[(4, 0)] = Xa.left(Qh).scale(np.sqrt(sigma * T))
     blocks[(4, 4)] = sdp.AffineCOO.constant(sigma * sp.identity(N))
     blocks[(5, 0)] = Ya.left(Rh).scale(np.sqrt(sigma * T))
-    blocks[(5, 5)] = sdp.AffineCOO.constant(sigma * sp.identity(2 * m))
+    blocks[(5, 5)] = sdp.AffineCOO.constant(sigma * sp.identity(du * m))
     lmi = sdp.assemble(sizes, blocks, nx + ny)
     if strict:
         # L(z) >= strict sigma I: a solver inaccuracy eps in L becomes about eps lambda_max(P)^2
@@ -415,19 +426,20 @@ def solve(team: SampledTeam, *, structure: str = "block", margin: float, p_max: 
     z = cp.Variable(prob_data.nz)
     L = cp.reshape(S @ z + c, (D, D), order="F")
     cons = [(L + L.T) / 2 >> 0]
-    eye = np.eye(4)
+    ds = team.nx
+    eye = np.eye(ds)
     if structure == "block":
         role = prob_data.roles
         counts = np.bincount(role)
         t = cp.Variable()
-        for r in range(len(counts)):  # one 4 x 4 role at a time (set-up, not a hot path)
-            Xi = cp.reshape(z[prob_data.X_params[r].ravel()], (4, 4), order="C")
+        for r in range(len(counts)):  # one NX x NX role at a time (set-up, not a hot path)
+            Xi = cp.reshape(z[prob_data.X_params[r].ravel()], (ds, ds), order="C")
             cons.append((Xi + Xi.T) / 2 >> t * eye)
         cons.append(t >= 1 / p_max)
         trace = counts @ cp.sum(cp.reshape(z[prob_data.X_diag.ravel()], prob_data.X_diag.shape, order="C"), axis=1)
-        objective = cp.Maximize(t + TRACE_WEIGHT * trace / (4 * team.robots))
+        objective = cp.Maximize(t + TRACE_WEIGHT * trace / (ds * team.robots))
     else:
-        N = 4 * team.robots
+        N = ds * team.robots
         Xf = cp.reshape(z[prob_data.X_params[0].ravel()], (N, N), order="C")
         Xf = (Xf + Xf.T) / 2
         Zf = cp.Variable((N, N), symmetric=True)  # Z >= X^-1 = P by a Schur complement
@@ -450,12 +462,12 @@ def solve(team: SampledTeam, *, structure: str = "block", margin: float, p_max: 
     return SDPSolution(status, X, Ks, solve_ms, D)
 
 
-def _bd_blocks(Bd, rows_l, cols_i) -> np.ndarray:
-    """The 4 x 2 blocks B_d[l, i] for the given pairs [P, 4, 2]."""
+def _bd_blocks(Bd, rows_l, cols_i, nx: int = 4, nu: int = 2) -> np.ndarray:
+    """The NX x NU blocks B_d[l, i] for the given pairs [P, NX, NU]."""
     Bc = sp.csr_matrix(Bd)
-    r = (4 * rows_l[:, None, None] + np.arange(4)[None, :, None]) * np.ones((1, 1, 2), int)
-    c = (2 * cols_i[:, None, None] + np.arange(2)[None, None, :]) * np.ones((1, 4, 1), int)
-    return np.asarray(Bc[r.ravel(), c.ravel()]).reshape(len(rows_l), 4, 2)
+    r = (nx * rows_l[:, None, None] + np.arange(nx)[None, :, None]) * np.ones((1, 1, nu), int)
+    c = (nu * cols_i[:, None, None] + np.arange(nu)[None, None, :]) * np.ones((1, nx, 1), int)
+    return np.asarray(Bc[r.ravel(), c.ravel()]).reshape(len(rows_l), nx, nu)
 
 
 # ----------------------------------------------------------------------------- verification
@@ -475,8 +487,8 @@ def quadratic_form(team: SampledTeam, P, K_s, attack_gain=None) -> QuadraticForm
 
     ``P`` is [M, 4, 4] (block diagonal) or [4M, 4M]; ``K_s`` the global gain [2M, 4M];
     ``attack_gain`` [2M, 4M] a fixed attacker (then there is no b and H_xb, H_bb are empty)."""
-    m = team.robots
-    N, T = 4 * m, team.step
+    m, _nx, _nu = team.robots, team.nx, team.nu
+    N, T = _nx * m, team.step
     Pg = blockdiag(P) if np.ndim(P) == 3 else np.asarray(P)
     Ad, Bd = team.Ad.toarray(), team.Bd.toarray()
     K = K_s.toarray() if sp.issparse(K_s) else np.asarray(K_s)
@@ -485,23 +497,23 @@ def quadratic_form(team: SampledTeam, P, K_s, attack_gain=None) -> QuadraticForm
     Rs = np.kron(np.eye(m), team.R_s)
     if attack_gain is not None:
         Kf = attack_gain.toarray() if sp.issparse(attack_gain) else np.asarray(attack_gain)
-        bet = np.repeat(team.beta, 2)
+        bet = np.repeat(team.beta, _nu)
         Fm = F + Bd @ (bet[:, None] * Kf)
         H_xx = Fm.T @ Pg @ Fm - Pg + T * (Qbar + K.T @ Rs @ K - Kf.T @ np.kron(np.diag(team.beta), team.R_a) @ Kf)
         for i in np.flatnonzero((team.beta > 0) & (team.beta < 1)):  # set-up-sized loop (fixed attacker only)
-            G = Bd[:, 2 * i:2 * i + 2] @ Kf[2 * i:2 * i + 2]
+            G = Bd[:, _nu * i:_nu * i + _nu] @ Kf[_nu * i:_nu * i + _nu]
             H_xx = H_xx + team.beta[i] * (1 - team.beta[i]) * G.T @ Pg @ G
         return QuadraticForm((H_xx + H_xx.T) / 2, np.zeros((N, 0)), np.zeros((0, 0)))
     H_xx = F.T @ Pg @ F - Pg + T * (Qbar + K.T @ Rs @ K)
     act = team.active
     sb = np.sqrt(team.beta[act])
-    cols = (2 * act[:, None] + np.arange(2)[None]).ravel()
-    G = Bd[:, cols] * np.repeat(sb, 2)[None, :]
+    cols = (_nu * act[:, None] + np.arange(_nu)[None]).ravel()
+    G = Bd[:, cols] * np.repeat(sb, _nu)[None, :]
     H_xb = F.T @ Pg @ G
     BPB = Bd[:, cols].T @ Pg @ Bd[:, cols]                                               # [na, na]
     H_bb = G.T @ Pg @ G - T * np.kron(np.eye(len(act)), team.R_a)
-    w = np.repeat(1 - team.beta[act], 2)
-    blk = np.kron(np.eye(len(act)), np.ones((2, 2))).astype(bool)
+    w = np.repeat(1 - team.beta[act], _nu)
+    blk = np.kron(np.eye(len(act)), np.ones((_nu, _nu))).astype(bool)
     H_bb = H_bb + np.where(blk, BPB, 0.0) * np.sqrt(w[:, None] * w[None, :])
     return QuadraticForm((H_xx + H_xx.T) / 2, H_xb, (H_bb + H_bb.T) / 2)
 
@@ -520,12 +532,12 @@ def verify(team: SampledTeam, P, K_s, attack_gain=None) -> tuple[dict, np.ndarra
         The worst-case (full-information) attack gain a* = K_a x for this P and K_s (zero rows
         for robots with beta_i = 0); ``attack_gain`` itself when it is given.
     """
-    m = team.robots
-    N, T = 4 * m, team.step
+    m, _nx, _nu = team.robots, team.nx, team.nu
+    N, T = _nx * m, team.step
     H = quadratic_form(team, P, K_s, attack_gain)
     act = team.active if attack_gain is None else np.zeros(0, int)
     out = {"min_eig_P": float(np.min(np.linalg.eigvalsh(P if np.ndim(P) == 3 else np.asarray(P))))}
-    Ka = np.zeros((2 * m, N))
+    Ka = np.zeros((_nu * m, N))
     if attack_gain is not None:
         Ka = attack_gain.toarray() if sp.issparse(attack_gain) else np.asarray(attack_gain, float)
     if len(act):
@@ -536,11 +548,11 @@ def verify(team: SampledTeam, P, K_s, attack_gain=None) -> tuple[dict, np.ndarra
             return out, Ka
         Kb = -np.linalg.solve(H.H_bb, H.H_xb.T)                                          # b* = Kb x
         Hx = H.H_xx + H.H_xb @ Kb
-        cols = (2 * act[:, None] + np.arange(2)[None]).ravel()
-        Ka[cols] = Kb / np.repeat(np.sqrt(team.beta[act]), 2)[:, None]
+        cols = (_nu * act[:, None] + np.arange(_nu)[None]).ravel()
+        Ka[cols] = Kb / np.repeat(np.sqrt(team.beta[act]), _nu)[:, None]
     else:
         Hx = H.H_xx
-    dh = 1 / np.sqrt(np.repeat(team.d, 4))
+    dh = 1 / np.sqrt(np.repeat(team.d, _nx))
     out["lmi_max_eig"] = float(np.linalg.eigvalsh(dh[:, None] * ((Hx + Hx.T) / 2) * dh[None, :]).max() / T)
     return out, Ka
 
@@ -573,11 +585,12 @@ def game_value_iteration(Ad, Bd, Q, R_s, R_a, beta, *, tol: float = 1e-12, max_i
     n = Ad.shape[0]
     beta = np.asarray(beta, float)
     act = np.flatnonzero(beta > 0)
-    cols = (2 * act[:, None] + np.arange(2)[None]).ravel()
-    G = Bd[:, cols] * np.repeat(np.sqrt(beta[act]), 2)[None, :]
+    _nu = Bd.shape[1] // len(beta)   # inputs per robot
+    cols = (_nu * act[:, None] + np.arange(_nu)[None]).ravel()
+    G = Bd[:, cols] * np.repeat(np.sqrt(beta[act]), _nu)[None, :]
     Ra = R_a[np.ix_(cols, cols)]
-    w = np.repeat(1 - beta[act], 2)
-    blk = np.kron(np.eye(len(act)), np.ones((2, 2))).astype(bool)
+    w = np.repeat(1 - beta[act], _nu)
+    blk = np.kron(np.eye(len(act)), np.ones((_nu, _nu))).astype(bool)
     nu = Bd.shape[1]
     P = np.zeros((n, n))
     for k in range(max_iter):
@@ -607,7 +620,7 @@ def sampled_attack_reason(team: SampledTeam) -> str:
     dominance"): if a k-step value P_k makes the attacker's problem convex, every certificate
     (P >= P_k, any structure) does too.  Teams above ``VALUE_ITERATION_MAX`` robots are not
     tested (the iteration is dense)."""
-    m = team.robots
+    m, _nu = team.robots, team.nu
     if m > VALUE_ITERATION_MAX or not len(team.active):
         return ""
     T = team.step
@@ -617,7 +630,7 @@ def sampled_attack_reason(team: SampledTeam) -> str:
     if P is not None or k >= 20000:
         return ""
     act = team.active
-    curv = max(float(np.linalg.eigvalsh(np.linalg.solve(team.R_a, Bd[:, 2 * i:2 * i + 2].T @ Pk @ Bd[:, 2 * i:2 * i + 2])
+    curv = max(float(np.linalg.eigvalsh(np.linalg.solve(team.R_a, Bd[:, _nu * i:_nu * i + _nu].T @ Pk @ Bd[:, _nu * i:_nu * i + _nu])
                                         ).max()) for i in act) / T  # one 2 x 2 per attacked robot
     return (f"in the sampled plant the worst-case attack is unbounded at beta = {_betas(team.beta)}: after {k} steps "
             f"the game's value P_k (value iteration on the centralised sampled linearisation, T = {T:g} s) already makes "
@@ -650,12 +663,12 @@ def synthesise_mean_square(team: SampledTeam, n: int, *, structure: str = "block
     from .result import Synthesis
     from .team import globalise_gain, localise_gain, truncation
 
-    m = team.robots
+    m, _nx, _nu = team.robots, team.nx, team.nu
     label = "worst-case attacker" if attacker == "worst" else "FIXED attacker (user-given K_a, not the worst case)"
     fixed = attack_gain if attacker == "fixed" else None
     sol = solve(team, structure=structure, margin=margin, p_max=p_max, roles=roles, attack_gain=fixed,
                 solver_options=solver_options)
-    empty = dict(P=np.full((m, 4, 4), np.nan), K_s=np.zeros((m, 2, n)), K_a=np.zeros((m, 2, n)), Gamma=None,
+    empty = dict(P=np.full((m, _nx, _nx), np.nan), K_s=np.zeros((m, _nu, n)), K_a=np.zeros((m, _nu, n)), Gamma=None,
                  tau=0.0, residuals={"lmi_size": sol.size}, solve_ms=sol.solve_ms, structure=structure, attacker=label)
     if sol.X is None:
         return Synthesis(False, status_words(sol.status), sol.status, **empty, formulation="mean-square")
@@ -668,7 +681,7 @@ def synthesise_mean_square(team: SampledTeam, n: int, *, structure: str = "block
     else:
         Pg = np.linalg.inv(sol.X)
         Pg = (Pg + Pg.T) / 2
-        P = Pg.reshape(m, 4, m, 4)[np.arange(m), :, np.arange(m), :]
+        P = Pg.reshape(m, _nx, m, _nx)[np.arange(m), :, np.arange(m), :]
         Pcheck = Pg
     Ks_g = sol.K_s.toarray() if sp.issparse(sol.K_s) else np.asarray(sol.K_s)
     res, Ka_star = verify(team, Pcheck, Ks_g, fixed)

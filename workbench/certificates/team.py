@@ -1,11 +1,13 @@
 r"""Linear algebra of the team: selections, stacked (global) matrices, lifted sums, sampling.
 
-Notation (used by every module of :mod:`workbench.certificates`): the team state
-x = col(x_0, ..., x_{M-1}) [4M]; robot i's padded neighbourhood state x_{N_i} = E_i x [n],
-n = 4 (K + 1), own state first (padding slots are zero rows of E_i); A_{N_i} [4, n] and
-B_i [4, 2] the linearisation at the reference (``problem.linearise``); the stacked A [4M, 4M]
-(block row i = A_{N_i} E_i) and B = blockdiag(B_i) [4M, 2M]; d_j = 1 + the number of robots
-listening to robot j, so that sum_i E_i^T (I_{K+1} kron Q) E_i = blockdiag(d_j Q).
+Notation (used by every module of :mod:`workbench.certificates`; NX, NU are the robot
+model's dimensions, 4 and 2 for the unicycle): the team state x = col(x_0, ..., x_{M-1})
+[NX M]; robot i's padded neighbourhood state x_{N_i} = E_i x [n], n = NX (K + 1), own state
+first (padding slots are zero rows of E_i); A_{N_i} [NX, n] and B_i [NX, NU] the linearisation
+at the reference (``problem.linearise``); the stacked A [NX M, NX M] (block row i = A_{N_i} E_i)
+and B = blockdiag(B_i) [NX M, NU M]; d_j = 1 + the number of robots listening to robot j, so
+that sum_i E_i^T (I_{K+1} kron Q) E_i = blockdiag(d_j Q).  The dimensions are read from the
+shapes of the arrays passed in.
 
 Dense helpers (``stacked``, ``lift``) are for teams of up to a few hundred robots; the
 ``*_sparse`` variants build the same matrices as ``scipy.sparse`` arrays from the edge lists
@@ -27,64 +29,69 @@ def selection(coupling) -> tuple[np.ndarray, np.ndarray]:
 
 
 def stacked(A_n: np.ndarray, B: np.ndarray, coupling) -> tuple[np.ndarray, np.ndarray]:
-    """Global A [4M, 4M] and B [4M, 2M] from A_{N_i} [M, 4, n], B_i [M, 4, 2] (padding dropped)."""
+    """Global A [NX M, NX M] and B [NX M, NU M] from A_{N_i} [M, NX, n], B_i [M, NX, NU] (padding dropped)."""
     A, Bg = stacked_sparse(A_n, B, coupling)
     return A.toarray(), Bg.toarray()
 
 
 def stacked_sparse(A_n: np.ndarray, B: np.ndarray, coupling) -> tuple[sp.csr_matrix, sp.csr_matrix]:
     """:func:`stacked` as CSR matrices (duplicate slots are summed, as in the dense version)."""
-    m, _, n = A_n.shape
+    m, nx, n = A_n.shape
+    nu = B.shape[2]
     idx, real = selection(coupling)
     k1 = idx.shape[1]
-    # entry (robot i, row a, slot s, column b) -> (4 i + a, 4 idx[i, s] + b)
-    ii, aa, ss, bb = np.meshgrid(np.arange(m), np.arange(4), np.arange(k1), np.arange(4), indexing="ij")
-    vals = A_n.reshape(m, 4, k1, 4) * real[:, None, :, None]
-    rows = 4 * ii + aa
-    cols = 4 * idx[ii, ss] + bb
+    # entry (robot i, row a, slot s, column b) -> (NX i + a, NX idx[i, s] + b)
+    ii, aa, ss, bb = np.meshgrid(np.arange(m), np.arange(nx), np.arange(k1), np.arange(nx), indexing="ij")
+    vals = A_n.reshape(m, nx, k1, nx) * real[:, None, :, None]
+    rows = nx * ii + aa
+    cols = nx * idx[ii, ss] + bb
     keep = vals != 0
-    A = sp.csr_matrix((vals[keep], (rows[keep], cols[keep])), shape=(4 * m, 4 * m))
-    bi, ba, bc = np.meshgrid(np.arange(m), np.arange(4), np.arange(2), indexing="ij")
-    Bg = sp.csr_matrix((B.ravel(), ((4 * bi + ba).ravel(), (2 * bi + bc).ravel())), shape=(4 * m, 2 * m))
+    A = sp.csr_matrix((vals[keep], (rows[keep], cols[keep])), shape=(nx * m, nx * m))
+    bi, ba, bc = np.meshgrid(np.arange(m), np.arange(nx), np.arange(nu), indexing="ij")
+    Bg = sp.csr_matrix((B.ravel(), ((nx * bi + ba).ravel(), (nu * bi + bc).ravel())), shape=(nx * m, nu * m))
     Bg.eliminate_zeros()
     return A, Bg
 
 
 def lift(L: np.ndarray, coupling) -> np.ndarray:
-    """sum_i E_i^T L_i E_i [4M, 4M] from local n x n matrices L [M, n, n] (padding dropped)."""
+    """sum_i E_i^T L_i E_i [NX M, NX M] from local n x n matrices L [M, n, n] (padding dropped)."""
     m = L.shape[0]
     idx, real = selection(coupling)
     k1 = idx.shape[1]
-    G = np.zeros((m, 4, m, 4))
+    nx = L.shape[1] // k1
+    G = np.zeros((m, nx, m, nx))
     for a in range(k1):
         for b in range(k1):  # slot pairs, not robots
             w = (real[:, a] & real[:, b])[:, None, None]
-            np.add.at(G, (idx[:, a], slice(None), idx[:, b], slice(None)), L[:, 4 * a:4 * a + 4, 4 * b:4 * b + 4] * w)
-    return G.reshape(4 * m, 4 * m)
+            np.add.at(G, (idx[:, a], slice(None), idx[:, b], slice(None)),
+                      L[:, nx * a:nx * a + nx, nx * b:nx * b + nx] * w)
+    return G.reshape(nx * m, nx * m)
 
 
 def localise_gain(K: np.ndarray, coupling) -> np.ndarray:
-    """Global gain [2M, 4M] -> local K_i [M, 2, n] on x_{N_i} (zero on padding slots).
+    """Global gain [NU M, NX M] -> local K_i [M, NU, n] on x_{N_i} (zero on padding slots).
 
     Entries of K outside robot i's neighbourhood are dropped (see :func:`truncation`)."""
     m = coupling.robots
     idx, real = selection(coupling)
     K = K.toarray() if sp.issparse(K) else np.asarray(K)
-    K4 = K.reshape(m, 2, m, 4)
+    nu, nx = K.shape[0] // m, K.shape[1] // m
+    K4 = K.reshape(m, nu, m, nx)
     rows = np.arange(m)
-    blocks = K4[rows[:, None], :, idx, :] * real[..., None, None]          # [M, K+1, 2, 4]
-    return blocks.transpose(0, 2, 1, 3).reshape(m, 2, -1)
+    blocks = K4[rows[:, None], :, idx, :] * real[..., None, None]          # [M, K+1, NU, NX]
+    return blocks.transpose(0, 2, 1, 3).reshape(m, nu, -1)
 
 
 def globalise_gain(K: np.ndarray, coupling, sparse: bool = False):
-    """Local K_i [M, 2, n] -> global [2M, 4M] (the inverse of :func:`localise_gain`)."""
-    m, _, n = K.shape
+    """Local K_i [M, NU, n] -> global [NU M, NX M] (the inverse of :func:`localise_gain`)."""
+    m, nu, n = K.shape
     idx, real = selection(coupling)
     k1 = idx.shape[1]
-    ii, aa, ss, bb = np.meshgrid(np.arange(m), np.arange(2), np.arange(k1), np.arange(4), indexing="ij")
-    vals = K.reshape(m, 2, k1, 4) * real[:, None, :, None]
+    nx = n // k1
+    ii, aa, ss, bb = np.meshgrid(np.arange(m), np.arange(nu), np.arange(k1), np.arange(nx), indexing="ij")
+    vals = K.reshape(m, nu, k1, nx) * real[:, None, :, None]
     keep = vals != 0
-    out = sp.csr_matrix((vals[keep], ((2 * ii + aa)[keep], (4 * idx[ii, ss] + bb)[keep])), shape=(2 * m, 4 * m))
+    out = sp.csr_matrix((vals[keep], ((nu * ii + aa)[keep], (nx * idx[ii, ss] + bb)[keep])), shape=(nu * m, nx * m))
     return out if sparse else out.toarray()
 
 
@@ -112,9 +119,10 @@ def blockdiag(blocks) -> np.ndarray:
 
 
 def team_weights(Q_block, coupling, margin: float = 0.0) -> np.ndarray:
-    """Per-robot blocks of sum_i E_i^T Q_i E_i + margin D: d_j (Q + margin I) [M, 4, 4]."""
+    """Per-robot blocks of sum_i E_i^T Q_i E_i + margin D: d_j (Q + margin I) [M, NX, NX]."""
     d = listeners(coupling)
-    return d[:, None, None] * (np.asarray(Q_block)[None] + margin * np.eye(4)[None])
+    Q_block = np.asarray(Q_block)
+    return d[:, None, None] * (Q_block[None] + margin * np.eye(Q_block.shape[0])[None])
 
 
 # ----------------------------------------------------------------------------- sampling
@@ -153,12 +161,13 @@ def input_blocks(Bd, m: int) -> tuple[np.ndarray, np.ndarray]:
     listen to it, so B_d has the graph's pattern (not blockdiag(B_i) as in continuous time).
     Returns ``(rows, cols)`` [P] (robot l, robot i), sorted by i then l.
     """
+    nx, nu = Bd.shape[0] // m, Bd.shape[1] // m
     if sp.issparse(Bd):
         Bc = sp.coo_matrix(Bd)
         keep = Bc.data != 0
-        pairs = np.unique(np.stack([Bc.row[keep] // 4, Bc.col[keep] // 2], axis=1), axis=0)
+        pairs = np.unique(np.stack([Bc.row[keep] // nx, Bc.col[keep] // nu], axis=1), axis=0)
     else:
-        nz = np.abs(np.asarray(Bd)).reshape(m, 4, m, 2).max(axis=(1, 3)) > 0
+        nz = np.abs(np.asarray(Bd)).reshape(m, nx, m, nu).max(axis=(1, 3)) > 0
         pairs = np.argwhere(nz)
     order = np.lexsort((pairs[:, 0], pairs[:, 1]))
     return pairs[order, 0], pairs[order, 1]

@@ -1,0 +1,105 @@
+"""CasADi SX Functions evaluated over a batch of robots with numpy: one walker over the
+instruction list, two consumers (this numpy replay and the C emitter of the DSLC kernel).
+
+``Function.map`` interprets the instruction list once per robot (about 1 us per robot for the
+error model); replaying the same instruction list on [M] columns costs a fixed number of numpy
+operations whatever M is.  The expression is the CasADi model itself, nothing is hand-written.
+"""
+
+from __future__ import annotations
+
+from typing import Iterator, NamedTuple
+
+import numpy as np
+
+
+class Instruction(NamedTuple):
+    """One SX instruction: ``op`` is CasADi's name (``OP_ADD``, ...); ``kind`` is ``input``
+    (``arg`` = (input index, nonzero)), ``output`` (``out`` = (output index, nonzero), ``arg`` =
+    (work slot,)), ``const`` (``value``) or ``op`` (``arg`` = work slots); ``out`` is a work
+    slot otherwise."""
+
+    kind: str
+    op: str
+    out: tuple
+    arg: tuple
+    value: float = 0.0
+
+
+def instructions(function) -> Iterator[Instruction]:
+    """The instruction list of an SX ``function`` as :class:`Instruction` tuples."""
+    import casadi as ca
+
+    names = {getattr(ca, k): k for k in dir(ca) if k.startswith("OP_")}
+    for k in range(function.n_instructions()):
+        op = names.get(function.instruction_id(k), "?")
+        i, o = tuple(function.instruction_input(k)), tuple(function.instruction_output(k))
+        if op == "OP_CONST":
+            yield Instruction("const", op, o, (), float(function.instruction_constant(k)))
+        elif op == "OP_INPUT":
+            yield Instruction("input", op, o, i)
+        elif op == "OP_OUTPUT":
+            yield Instruction("output", op, o, i)
+        else:
+            yield Instruction("op", op, o, i)
+
+
+class BatchProgram:
+    """An SX Function evaluated over M robots, one vectorised numpy operation per instruction.
+
+    An operation this replayer does not know raises ``NotImplementedError`` at construction
+    (callers fall back to ``Function.map``).
+    """
+
+    UNARY = {"OP_NEG": np.negative, "OP_SIN": np.sin, "OP_COS": np.cos, "OP_TAN": np.tan, "OP_SQRT": np.sqrt,
+             "OP_SQ": np.square, "OP_FABS": np.abs, "OP_EXP": np.exp, "OP_LOG": np.log, "OP_TANH": np.tanh,
+             "OP_TWICE": lambda a: 2.0 * a, "OP_ASSIGN": lambda a: a, "OP_NOT": lambda a: (a == 0).astype(float),
+             "OP_ATAN": np.arctan, "OP_SIGN": np.sign, "OP_FLOOR": np.floor, "OP_CEIL": np.ceil}
+    BINARY = {"OP_ADD": np.add, "OP_SUB": np.subtract, "OP_MUL": np.multiply, "OP_DIV": np.divide,
+              "OP_ATAN2": np.arctan2, "OP_POW": np.power, "OP_CONSTPOW": np.power, "OP_FMIN": np.minimum,
+              "OP_FMAX": np.maximum, "OP_LT": lambda a, b: (a < b).astype(float),
+              "OP_LE": lambda a, b: (a <= b).astype(float), "OP_EQ": lambda a, b: (a == b).astype(float),
+              "OP_NE": lambda a, b: (a != b).astype(float),
+              "OP_AND": lambda a, b: ((a != 0) & (b != 0)).astype(float),
+              "OP_OR": lambda a, b: ((a != 0) | (b != 0)).astype(float),
+              "OP_IF_ELSE_ZERO": lambda c, a: np.where(c != 0, a, 0.0)}
+
+    def __init__(self, function):
+        self.n_work = function.sz_w()
+        self.out_sizes = [function.nnz_out(i) for i in range(function.n_out())]
+        if any(function.nnz_out(i) != function.numel_out(i) for i in range(function.n_out())):
+            raise NotImplementedError("sparse outputs")
+        prog = []
+        for ins in instructions(function):
+            if ins.kind == "const":
+                prog.append(("const", ins.out[0], ins.value))
+            elif ins.kind == "input":
+                prog.append(("input", ins.out[0], (ins.arg[0], ins.arg[1])))
+            elif ins.kind == "output":
+                prog.append(("output", (ins.out[0], ins.out[1]), ins.arg[0]))
+            elif ins.op in self.UNARY:
+                prog.append(("unary", ins.out[0], (self.UNARY[ins.op], ins.arg[0])))
+            elif ins.op in self.BINARY:
+                prog.append(("binary", ins.out[0], (self.BINARY[ins.op], ins.arg[0], ins.arg[1])))
+            else:
+                raise NotImplementedError(ins.op)
+        self.program = prog
+
+    def __call__(self, *args: np.ndarray) -> list[np.ndarray]:
+        """args: [M, size_in] arrays -> outputs [M, size_out] (column-major entries)."""
+        m = args[0].shape[0]
+        cols = [np.ascontiguousarray(a.T) for a in args]                         # [size_in, M]
+        w = [None] * self.n_work
+        outs = [np.zeros((m, s)) for s in self.out_sizes]
+        for kind, dst, arg in self.program:
+            if kind == "binary":
+                w[dst] = arg[0](w[arg[1]], w[arg[2]])
+            elif kind == "unary":
+                w[dst] = arg[0](w[arg[1]])
+            elif kind == "input":
+                w[dst] = cols[arg[0]][arg[1]]
+            elif kind == "const":
+                w[dst] = np.full(m, arg)
+            else:
+                outs[dst[0]][:, dst[1]] = w[arg]
+        return outs
