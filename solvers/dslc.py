@@ -224,15 +224,20 @@ Known limits (measured, not tuned away)
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass, fields
 from importlib import metadata
+from os import PathLike
 
 import numpy as np
 
 from workbench import features
 from workbench.controller import Controller, Observation
-from workbench.errors import ConfigError
+from workbench import validation as V
+from workbench.errors import ConfigError, ConfigTypeError
+from workbench.settings import KERNELS as SETTINGS_KERNELS, boolean, build, kernel_choice, kernel_manifest, keyword_signature
 from workbench.graph import neighbour_sum  # noqa: F401  (re-exported: used by the learning pass and the tests)
 from workbench.policy import PolicyData, load_policy
+from workbench.replay import BatchProgram  # noqa: F401  (re-exported: the error model replayed on [M] columns)
 
 INITS = ("certificate", "nominal", "random", "zeros")
 #: Half-width of the uniform ``random`` initial weights (the authors' public code).
@@ -240,23 +245,103 @@ RANDOM_SCALE = 0.05
 TERMINALS = ("penalty", "critic")
 PREDICTIONS = ("model", "linear")
 INTEGRATORS = ("euler", "rk4")
-KERNELS = ("auto", "c", "numpy")
+KERNELS = SETTINGS_KERNELS
 
 
-def _check_real(field, value, low=0.0, strict=True):
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise ConfigError(field, f"must be a real number, got {value!r}") from None
-    if isinstance(value, bool) or not math.isfinite(v) or (v <= low if strict else v < low):
-        raise ConfigError(field, f"must be a finite number {'>' if strict else '>='} {low}, got {value!r}")
-    return v
+@dataclass(frozen=True)
+class DSLCSettings:
+    """Settings of the DSLC / DRHRL learner (every default here, once; the constructor's keyword
+    options are these fields, :func:`workbench.settings.keyword_signature`).
+
+    Attributes
+    ----------
+    attacker : bool
+        True: DSLC (learns a worst-case attacker).  False: DRHRL (no attack in learning).
+    iterations : int
+        h_m, learning passes over the prediction window per control time (paper: 1 is enough
+        because weights carry over between windows), in [1, 1000].
+    eta_c, eta_s, eta_a : float
+        Learning rates of critic, actor, attacker (paper: 0.02, 0.01, 0.01), per update, >= 0
+        (zero rates are allowed: a learner that never moves, drift exactly 0, is a useful control).
+    critic_features, actor_features, attacker_features : {"quadratic", "tanh", "linear"}
+    policy : str, optional
+        Saved policy (.npz) to start from; its feature kinds must match.
+    learn : bool
+        Online learning on (True) or a frozen policy (False).
+    init : {"certificate", "nominal", "random", "zeros"}
+        Initial weights when no policy is given (module docstring).
+    terminal : {"penalty", "critic"}
+        Value at t0 + t_p: the terminal penalty x_i' P_i x_i or the critic (bootstrapped).
+    prediction : {"model", "linear"}
+        Prediction model: the CasADi error model or its linearisation.
+    integrator : {"euler", "rk4"}
+        Integration of the nonlinear prediction model over each T.
+    retries : int
+        Re-learned windows per pass while the predicted state leaves ``retry_bound`` (0: off;
+        the authors' code: up to 30), in [0, 1000].
+    retry_bound : float
+        Bound (> 0) on every component of the predicted error state |x_i,c| of the retry rule
+        (the authors' code: 5).
+    stability_margin, stability_rate, stability_floor : float
+        kappa (> 0), lambda [1/s] (>= 0) and epsilon (>= 0) of the practical stability bound J^b(t).
+    kernel : {"auto", "c", "reference"}
+        Implementation of the learning pass and of the act (:data:`workbench.settings.KERNELS`;
+        ``numpy`` is accepted for ``reference``).  ``"reference"``: the batched numpy path.
+        ``"c"``: the compiled kernel of :mod:`solvers.dslc_kernel` (the same arithmetic;
+        agreement to ~1e-13 relative on the test teams, the last bits of sin/cos/tanh differing
+        where glibc's vector maths library is used; CasADi-generated C of the same error
+        model); if it cannot be used (no C compiler, or a configuration it does not cover) a
+        ``RuntimeWarning`` says why and the reference is used.  ``"auto"`` (default): the
+        kernel when available, silently the reference otherwise.  The manifest records what
+        was used and why.
+    """
+
+    attacker: bool = True
+    iterations: int = 1
+    eta_c: float = 0.02
+    eta_s: float = 0.01
+    eta_a: float = 0.01
+    critic_features: str = "quadratic"
+    actor_features: str = "tanh"
+    attacker_features: str = "tanh"
+    policy: str | None = None
+    learn: bool = True
+    init: str = "certificate"
+    terminal: str = "penalty"
+    prediction: str = "model"
+    integrator: str = "euler"
+    retries: int = 0
+    retry_bound: float = 5.0
+    stability_margin: float = 2.0
+    stability_rate: float = 0.1
+    stability_floor: float = 0.01
+    kernel: str = "auto"
+
+    def __post_init__(self):
+        put = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731
+        boolean("attacker", self.attacker)
+        boolean("learn", self.learn)
+        put("iterations", V.integer("iterations", self.iterations, low=1, high=1000))
+        put("retries", V.integer("retries", self.retries, low=0, high=1000))
+        for key in ("eta_c", "eta_s", "eta_a", "stability_rate", "stability_floor"):
+            put(key, V.real(key, getattr(self, key), low=0.0))
+        for key in ("retry_bound", "stability_margin"):
+            put(key, V.real(key, getattr(self, key), low=0.0, low_open=True))
+        for key in ("critic_features", "actor_features", "attacker_features"):
+            V.choice(key, getattr(self, key), features.KINDS)
+        for key, allowed in (("init", INITS), ("terminal", TERMINALS), ("prediction", PREDICTIONS),
+                             ("integrator", INTEGRATORS)):
+            V.choice(key, getattr(self, key), allowed)
+        if self.policy is not None:
+            if not isinstance(self.policy, (str, PathLike)):
+                raise ConfigTypeError("policy", f"must be a file path, got {type(self.policy).__name__}")
+            put("policy", str(self.policy))
+        put("kernel", kernel_choice(self.kernel))
 
 
-def _check_choice(field, value, allowed):
-    if value not in allowed:
-        raise ConfigError(field, f"must be one of {', '.join(allowed)}; got {value!r}")
-    return value
+#: The options of the ``frozen`` back-end: the initial policy's, no learning ones.
+FROZEN_OPTIONS = ("attacker", "init", "policy", "critic_features", "actor_features", "attacker_features",
+                  "stability_margin", "stability_rate", "stability_floor", "kernel")
 
 
 def nominal_problem(problem):
@@ -287,76 +372,6 @@ def quadratic_weights(S: np.ndarray) -> np.ndarray:
     return np.where(a == b, 1.0, 2.0) * S[..., a, b]
 
 
-class BatchProgram:
-    """A CasADi SX Function evaluated over a batch of robots with numpy, one vectorised numpy
-    operation per SX instruction.
-
-    CasADi's ``Function.map`` interprets the instruction list once per robot (about 1 us per
-    robot for the error model); replaying the same instruction list on [M] columns costs a
-    fixed ~80 numpy operations whatever M is.  The expression is the AD-derived model itself
-    (no hand-written dynamics); an operation this replayer does not know raises
-    ``NotImplementedError`` and the caller falls back to ``Function.map``.
-    """
-
-    _UNARY = {"OP_NEG": np.negative, "OP_SIN": np.sin, "OP_COS": np.cos, "OP_TAN": np.tan, "OP_SQRT": np.sqrt,
-              "OP_SQ": np.square, "OP_FABS": np.abs, "OP_EXP": np.exp, "OP_LOG": np.log, "OP_TANH": np.tanh,
-              "OP_TWICE": lambda a: 2.0 * a, "OP_ASSIGN": lambda a: a, "OP_NOT": lambda a: (a == 0).astype(float),
-              "OP_ATAN": np.arctan, "OP_SIGN": np.sign, "OP_FLOOR": np.floor, "OP_CEIL": np.ceil}
-    _BINARY = {"OP_ADD": np.add, "OP_SUB": np.subtract, "OP_MUL": np.multiply, "OP_DIV": np.divide,
-               "OP_ATAN2": np.arctan2, "OP_POW": np.power, "OP_CONSTPOW": np.power, "OP_FMIN": np.minimum,
-               "OP_FMAX": np.maximum, "OP_LT": lambda a, b: (a < b).astype(float),
-               "OP_LE": lambda a, b: (a <= b).astype(float), "OP_EQ": lambda a, b: (a == b).astype(float),
-               "OP_NE": lambda a, b: (a != b).astype(float),
-               "OP_AND": lambda a, b: ((a != 0) & (b != 0)).astype(float),
-               "OP_OR": lambda a, b: ((a != 0) | (b != 0)).astype(float),
-               "OP_IF_ELSE_ZERO": lambda c, a: np.where(c != 0, a, 0.0)}
-
-    def __init__(self, function):
-        import casadi as ca
-
-        names = {getattr(ca, k): k for k in dir(ca) if k.startswith("OP_")}
-        self.n_work = function.sz_w()
-        self.out_sizes = [function.nnz_out(i) for i in range(function.n_out())]
-        if any(function.nnz_out(i) != function.numel_out(i) for i in range(function.n_out())):
-            raise NotImplementedError("sparse outputs")
-        prog = []
-        for k in range(function.n_instructions()):
-            op = names.get(function.instruction_id(k), "?")
-            i, o = function.instruction_input(k), function.instruction_output(k)
-            if op == "OP_CONST":
-                prog.append(("const", o[0], float(function.instruction_constant(k))))
-            elif op == "OP_INPUT":
-                prog.append(("input", o[0], (i[0], i[1])))
-            elif op == "OP_OUTPUT":
-                prog.append(("output", (o[0], o[1]), i[0]))
-            elif op in self._UNARY:
-                prog.append(("unary", o[0], (self._UNARY[op], i[0])))
-            elif op in self._BINARY:
-                prog.append(("binary", o[0], (self._BINARY[op], i[0], i[1])))
-            else:
-                raise NotImplementedError(op)
-        self.program = prog
-
-    def __call__(self, *args: np.ndarray) -> list[np.ndarray]:
-        """args: [M, size_in] arrays -> outputs [M, size_out] (column-major entries)."""
-        m = args[0].shape[0]
-        cols = [np.ascontiguousarray(a.T) for a in args]                         # [size_in, M]
-        w = [None] * self.n_work
-        outs = [np.zeros((m, s)) for s in self.out_sizes]
-        for kind, dst, arg in self.program:
-            if kind == "binary":
-                w[dst] = arg[0](w[arg[1]], w[arg[2]])
-            elif kind == "unary":
-                w[dst] = arg[0](w[arg[1]])
-            elif kind == "input":
-                w[dst] = cols[arg[0]][arg[1]]
-            elif kind == "const":
-                w[dst] = np.full(m, arg)
-            else:
-                outs[dst[0]][:, dst[1]] = w[arg]
-        return outs
-
-
 def _programs(model):
     """(xdot program, xdot-and-g program) of the error model, or None if not replayable."""
     import casadi as ca
@@ -375,96 +390,36 @@ def _programs(model):
 class DSLCController(Controller):
     """Attacker-actor-critic learner (DSLC) or actor-critic learner (DRHRL, ``attacker=False``).
 
-    See the module docstring for the mathematics.
-
-    Parameters
-    ----------
-    attacker : bool
-        True: DSLC (learns a worst-case attacker).  False: DRHRL (no attack in learning).
-    iterations : int
-        h_m, learning passes over the prediction window per control time (paper: 1 is enough
-        because weights carry over between windows; default 1).
-    eta_c, eta_s, eta_a : float
-        Learning rates of critic, actor, attacker (paper: 0.02, 0.01, 0.01), per update.
-    critic_features, actor_features, attacker_features : {"quadratic", "tanh", "linear"}
-    policy : str, optional
-        Saved policy (.npz) to start from; its feature kinds must match.
-    learn : bool
-        Online learning on (True) or a frozen policy (False).
-    init : {"certificate", "nominal", "random", "zeros"}
-        Initial weights when no policy is given (module docstring).
-    terminal : {"penalty", "critic"}
-        Value at t0 + t_p: the terminal penalty x_i' P_i x_i or the critic (bootstrapped).
-    prediction : {"model", "linear"}
-        Prediction model: the CasADi error model or its linearisation.
-    integrator : {"euler", "rk4"}
-        Integration of the nonlinear prediction model over each T (default euler).
-    retries : int
-        Re-learned windows per pass while the predicted state leaves ``retry_bound`` (0: off;
-        the authors' code: up to 30).
-    retry_bound : float
-        Bound on every component of the predicted error state |x_i,c| of the retry rule
-        (the authors' code: 5).
-    stability_margin, stability_rate, stability_floor : float
-        kappa, lambda [1/s] and epsilon of the practical stability bound J^b(t).
-    kernel : {"auto", "c", "numpy"}
-        Implementation of the learning pass and of the act.  ``"numpy"``: the batched numpy
-        reference.  ``"c"``: the compiled kernel of :mod:`solvers.dslc_kernel` (the same
-        arithmetic; agreement to ~1e-13 relative on the test teams, the last bits of
-        sin/cos/tanh differing where glibc's vector maths library is used; CasADi-generated C
-        of the same error model); if it cannot be used (no C compiler, or a configuration it
-        does not cover) a ``RuntimeWarning`` says why and numpy is used.  ``"auto"``
-        (default): the kernel when available, silently numpy otherwise.  The manifest records
-        what was used and why.
+    See the module docstring for the mathematics.  The keyword options are the fields of
+    :class:`DSLCSettings` (documented there, with their defaults); the validated settings are
+    ``self.settings``.
     """
 
     name = "dslc"
     learns = True
 
-    def __init__(self, *, attacker: bool = True, iterations: int = 1, eta_c: float = 0.02, eta_s: float = 0.01,
-                 eta_a: float = 0.01, critic_features: str = "quadratic", actor_features: str = "tanh",
-                 attacker_features: str = "tanh", policy: str | None = None, learn: bool = True,
-                 init: str = "certificate", terminal: str = "penalty", prediction: str = "model",
-                 integrator: str = "euler", retries: int = 0, retry_bound: float = 5.0,
-                 stability_margin: float = 2.0, stability_rate: float = 0.1, stability_floor: float = 0.01,
-                 kernel: str = "auto"):
+    def __init__(self, **options):
+        variant = self._variant(options.get("attacker", True) if isinstance(options.get("attacker", True), bool) else True)
+        self._configure(build(DSLCSettings, options, f"controller.{variant}."))
+
+    __init__.__signature__ = keyword_signature(DSLCSettings)
+
+    def _configure(self, settings: DSLCSettings) -> None:
         super().__init__()
-        if not isinstance(attacker, bool):
-            raise ConfigError(f"controller.{self._variant(True)}.attacker", f"must be true or false, got {attacker!r}")
-        self.attacker = attacker
-        self.name = self._variant(attacker)
-        f = f"controller.{self.name}."
-        if isinstance(iterations, bool) or not isinstance(iterations, (int, np.integer)) or not 1 <= iterations <= 1000:
-            raise ConfigError(f + "iterations", f"must be an integer in [1, 1000], got {iterations!r}")
-        self.iterations = int(iterations)
-        # Zero rates are allowed: a learner that never moves (drift exactly 0) is a useful control.
-        self.eta_c = _check_real(f + "eta_c", eta_c, strict=False)
-        self.eta_s = _check_real(f + "eta_s", eta_s, strict=False)
-        self.eta_a = _check_real(f + "eta_a", eta_a, strict=False)
-        if isinstance(retries, bool) or not isinstance(retries, (int, np.integer)) or not 0 <= retries <= 1000:
-            raise ConfigError(f + "retries", f"must be an integer in [0, 1000], got {retries!r}")
-        self.retries = int(retries)
-        self.retry_bound = _check_real(f + "retry_bound", retry_bound)
-        self.critic_features = _check_choice(f + "critic_features", critic_features, features.KINDS)
-        self.actor_features = _check_choice(f + "actor_features", actor_features, features.KINDS)
-        self.attacker_features = _check_choice(f + "attacker_features", attacker_features, features.KINDS)
-        if not isinstance(learn, bool):
-            raise ConfigError(f + "learn", f"must be true or false, got {learn!r}")
-        self.learning = learn
-        self.init = _check_choice(f + "init", init, INITS)
-        self.terminal = _check_choice(f + "terminal", terminal, TERMINALS)
-        self.prediction = _check_choice(f + "prediction", prediction, PREDICTIONS)
-        self.integrator = _check_choice(f + "integrator", integrator, INTEGRATORS)
-        self.stability_margin = _check_real(f + "stability_margin", stability_margin)
-        self.stability_rate = _check_real(f + "stability_rate", stability_rate, strict=False)
-        self.stability_floor = _check_real(f + "stability_floor", stability_floor, strict=False)
-        self.kernel = _check_choice(f + "kernel", kernel, KERNELS)
-        self.kernel_used, self.kernel_note = "numpy", ""
+        self.settings = s = settings
+        self.attacker = s.attacker
+        self.name = self._variant(s.attacker)
+        for f in fields(DSLCSettings):   # the settings as attributes (the learning code reads them)
+            if f.name not in ("attacker", "learn", "policy"):
+                setattr(self, f.name, getattr(s, f.name))
+        self.learning = s.learn
+        self.kernel_used, self.kernel_note = "reference", ""
         self._kernel = None
-        self.policy_path = None if policy is None else str(policy)
+        self.policy_path = s.policy
         self._policy = None
-        if policy is not None:
-            self._set_policy(load_policy(policy, f + "policy"), f + "policy")
+        if s.policy is not None:
+            what = f"controller.{self.name}.policy"
+            self._set_policy(load_policy(s.policy, what), what)
         self.problem = None
 
     @staticmethod
@@ -492,6 +447,16 @@ class DSLCController(Controller):
     def policy_data(self, **meta) -> PolicyData:
         """The current weights as a :class:`~workbench.policy.PolicyData` (``meta`` is merged in)."""
         return self._policy_data(self.Wc, self.Ws, self.Wa, meta)
+
+    def weights(self) -> dict[str, np.ndarray]:
+        """Copies of the current weights: ``critic`` [M, F_c], ``actor`` [M, F_s, NU], ``attacker``
+        [M, F_a, NU] (:class:`workbench.controller.Learner`)."""
+        return {"critic": np.array(self.Wc, float), "actor": np.array(self.Ws, float),
+                "attacker": np.array(self.Wa, float)}
+
+    def weights_finite(self) -> bool:
+        """Every weight finite, and no robot's learning stopped on a non-finite update."""
+        return (not self.learner_nonfinite and all(np.isfinite(w).all() for w in (self.Wc, self.Ws, self.Wa)))
 
     def initial_policy_data(self, **meta) -> PolicyData:
         """The weights the last :meth:`reset` started from (the ``frozen`` policy of this run)."""
@@ -595,8 +560,8 @@ class DSLCController(Controller):
 
     def _select_kernel(self) -> None:
         """Use the compiled kernel if asked for and possible (see the ``kernel`` option)."""
-        self._kernel, self.kernel_used, self.kernel_note = None, "numpy", ""
-        if self.kernel == "numpy":
+        self._kernel, self.kernel_used, self.kernel_note = None, "reference", ""
+        if self.kernel == "reference":
             return
         from solvers import dslc_kernel
 
@@ -635,11 +600,11 @@ class DSLCController(Controller):
             self._kcoupling: dict = {}
             self._kparams: dict = {}
             return
-        self.kernel_note = "numpy fallback: " + "; ".join(why)
+        self.kernel_note = "numpy reference (fallback): " + "; ".join(why)
         if self.kernel == "c":
             import warnings
 
-            warnings.warn(f"controller.{self.name}.kernel = 'c' unavailable, using numpy: {'; '.join(why)}",
+            warnings.warn(f"controller.{self.name}.kernel = 'c' unavailable, using the numpy reference: {'; '.join(why)}",
                           RuntimeWarning, stacklevel=3)
 
     def _init_certificate(self, m, n, fc, fs, fa):
@@ -993,8 +958,7 @@ class DSLCController(Controller):
                "learn": self.learning, "init": self.init_label,
                "policy": self.policy_path, "terminal": self.terminal, "prediction": self.prediction,
                "integrator": self.integrator, "retries": self.retries, "retry_bound": self.retry_bound,
-               "kernel": {"option": self.kernel, "used": self.kernel_used,
-                                                           "note": self.kernel_note},
+               "kernel": kernel_manifest(self.kernel, self.kernel_used, self.kernel_note),
                "update_discretisation": "one update per T, gain = learning rate",
                "expected_dynamics": "f + g (u_s + beta u_a), cost - beta |u_a|^2_Ra",
                "stability_bound": {"kappa": self.stability_margin, "lambda": self.stability_rate,
@@ -1020,14 +984,10 @@ class FrozenController(DSLCController):
     name = "frozen"
     learns = False
 
-    def __init__(self, *, attacker: bool = True, init: str = "certificate", policy: str | None = None,
-                 critic_features: str = "quadratic", actor_features: str = "tanh", attacker_features: str = "tanh",
-                 stability_margin: float = 2.0, stability_rate: float = 0.1, stability_floor: float = 0.01,
-                 kernel: str = "auto"):
-        super().__init__(attacker=attacker, init=init, policy=policy, critic_features=critic_features,
-                         actor_features=actor_features, attacker_features=attacker_features, learn=False,
-                         stability_margin=stability_margin, stability_rate=stability_rate,
-                         stability_floor=stability_floor, kernel=kernel)
+    def __init__(self, **options):
+        self._configure(build(DSLCSettings, options, "controller.frozen.", allowed=FROZEN_OPTIONS, learn=False))
+
+    __init__.__signature__ = keyword_signature(DSLCSettings, FROZEN_OPTIONS)
 
     @staticmethod
     def _variant(attacker: bool) -> str:

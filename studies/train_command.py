@@ -32,6 +32,7 @@ from pathlib import Path
 
 import click
 
+from workbench.controller import Learner
 from workbench.errors import ConfigError
 
 from . import options as O
@@ -56,7 +57,6 @@ def train_episodes(cfg, controller: str, options: dict, episodes: int, progress:
     -------
     TrainResult
     """
-    import numpy as np
 
     from workbench.metrics import evaluate
     from workbench.simulator import Simulator
@@ -64,6 +64,8 @@ def train_episodes(cfg, controller: str, options: dict, episodes: int, progress:
     from . import runner
 
     ctrl, attack = runner.build(cfg, controller, {**options, "learn": True})
+    if not isinstance(ctrl, Learner):
+        raise ConfigError("--controller", f"{controller!r} is not a learner (it has no policy to train)")
     rows, policy, last, init = [], None, None, None
     bar = None
     if progress:
@@ -78,7 +80,7 @@ def train_episodes(cfg, controller: str, options: dict, episodes: int, progress:
             metrics = evaluate(traj, cfg.metrics)
             last = runner.RunResult(traj, metrics, ctrl, attack)
             init = init or ctrl.init_label
-            finite = not ctrl.summary()["learner_nonfinite"] and all(np.isfinite(w).all() for w in (ctrl.Wc, ctrl.Ws, ctrl.Wa))
+            finite = ctrl.weights_finite()
             status = "ok" if traj.status == "ok" and finite else "diverged"
             drift = ctrl.drift()
             rows.append({"episode": e, "IAE": metrics.iae, "Jc": metrics.jc,

@@ -247,7 +247,7 @@ def test_compiled_kernel_equals_reference_path():
     rng = np.random.default_rng(6)
     s, A = 0.5 * rng.standard_normal(2 * c.N), rng.uniform(-1, 1, size=(2, 2 * c.N))
     fast = model.derivatives(s, A, theta)
-    model.kernel = "numpy"
+    model.kernel = "reference"
     try:
         slow = model.derivatives(s, A, theta)
     finally:
@@ -356,7 +356,7 @@ def test_compiled_and_reference_kernels_give_the_same_closed_loop():
         runs[kernel] = (traj.u_s, c.plan_x.copy(), c.local.kernel_used, c.history()["gap"])
     if runs["auto"][2] != "c":
         kernel_unavailable("no compiled kernel")
-    assert runs["casadi"][2] == "numpy"
+    assert runs["casadi"][2] == "reference"
     np.testing.assert_allclose(runs["auto"][0], runs["casadi"][0], rtol=1e-6, atol=1e-8)
     np.testing.assert_allclose(runs["auto"][1], runs["casadi"][1], rtol=1e-6, atol=1e-8)
     np.testing.assert_allclose(runs["auto"][3], runs["casadi"][3], rtol=0, atol=1e-6)

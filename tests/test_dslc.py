@@ -377,7 +377,8 @@ def _three_passes(variant, terminal, attacker_features, p, kernel="c", build=Non
     x0 = np.random.default_rng(5).uniform(-0.6, 0.6, (p.robots, 4))
     c = make_controller(variant, init="random", terminal=terminal, attacker_features=attacker_features, kernel=kernel)
     c.reset(p, np.random.default_rng(1))
-    assert c.kernel_used == kernel and c.manifest()["kernel"]["used"] == kernel
+    used = "reference" if kernel == "numpy" else kernel   # "numpy" is accepted for "reference"
+    assert c.kernel_used == used and c.manifest()["kernel"]["used"] == used
     if build is not None:
         name, source, libs = build
         c._kernel = dslc_kernel.Kernel(dslc_kernel.compile_library(source, libs=libs), name)
@@ -493,12 +494,13 @@ def test_c_kernel_falls_back_with_a_clear_message(monkeypatch):
     monkeypatch.setattr(dslc_kernel, "kernel_for", unavailable)
     p = Problem(robots=2)
     c = make_controller("dslc", kernel="c")
-    with pytest.warns(RuntimeWarning, match="kernel = 'c' unavailable, using numpy: C compiler"):
+    with pytest.warns(RuntimeWarning, match="kernel = 'c' unavailable, using the numpy reference: C compiler"):
         c.reset(p, np.random.default_rng(0))
-    assert c.kernel_used == "numpy" and "not found" in c.manifest()["kernel"]["note"]
+    kernel = c.manifest()["kernel"]
+    assert kernel == {"requested": "c", "used": "reference", "note": kernel["note"]} and "not found" in kernel["note"]
     auto = make_controller("dslc")  # default "auto": silent fallback, recorded
     auto.reset(p, np.random.default_rng(0))
-    assert auto.kernel_used == "numpy" and auto.kernel_note.startswith("numpy fallback")
+    assert auto.kernel_used == "reference" and auto.kernel_note.startswith("numpy reference (fallback)")
     with pytest.raises(ConfigError, match="kernel"):
         make_controller("dslc", kernel="numba")
 
@@ -507,7 +509,7 @@ def test_c_kernel_unsupported_configuration_uses_numpy():
     c = make_controller("dslc", integrator="rk4", kernel="c")
     with pytest.warns(RuntimeWarning, match="integrator='rk4'"):
         c.reset(Problem(robots=2), np.random.default_rng(0))
-    assert c.kernel_used == "numpy"
+    assert c.kernel_used == "reference"
 
 
 def test_c_kernel_survives_parameter_cache_eviction():

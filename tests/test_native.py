@@ -62,7 +62,7 @@ def test_drmpc_falls_back_to_casadi_without_a_compiler(tmp_path, monkeypatch):
             c = drmpc.DRMPCController(kernel="c")
             c.reset(p, np.random.default_rng(0))
         kernel = c.manifest()["kernel"]
-        assert kernel["used"] == "numpy" and "not found" in kernel["note"]
+        assert kernel["requested"] == "c" and kernel["used"] == "reference" and "not found" in kernel["note"]
         traj = simulate(p, c, np.random.default_rng(1))
         assert traj.status == "ok" and c.summary()["solver_failures"] == 0
     finally:

@@ -194,7 +194,7 @@ def test_kinematic_drmpc_kernel_equals_reference_and_ad(request):
     theta = lay.pack(x0, x_nb, params, np.array([0.5]), c.P[:1])[0]
     s, A = 0.4 * rng.standard_normal(2 * N), rng.uniform(-1, 1, (3, 2 * N))
     fast = model.derivatives(s, A, theta)
-    model.kernel = "numpy"
+    model.kernel = "reference"
     try:
         slow = model.derivatives(s, A, theta)
     finally:

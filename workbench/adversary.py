@@ -227,11 +227,12 @@ class DefencePredictor:
     ----------
     defender : Controller
         The fixed defender. Only its side-effect-free :meth:`Controller.feedback` is called.
-    mode : {"auto", "feedback", "hold", "fitted"}
+    mode : {"auto", "feedback", "hold", "fitted"}, optional
+        Default: :attr:`BestResponseSettings.prediction`.
     box : array [NU]
         Defence box. Predictions are clipped to it, as the simulator clips the applied input.
-    forgetting : float
-        Forgetting factor of the ``fitted`` model.
+    forgetting : float, optional
+        Forgetting factor of the ``fitted`` model (default: :attr:`BestResponseSettings.forgetting`).
 
     Attributes
     ----------
@@ -239,7 +240,11 @@ class DefencePredictor:
         Windows predicted by each method.
     """
 
-    def __init__(self, defender: Controller, mode: str = "auto", box=(np.inf, np.inf), forgetting: float = 0.98):
+    def __init__(self, defender: Controller, mode: str | None = None, box=(np.inf, np.inf),
+                 forgetting: float | None = None):
+        # Defaults: BestResponseSettings's (kept there only).
+        mode = BestResponseSettings.prediction if mode is None else mode
+        forgetting = BestResponseSettings.forgetting if forgetting is None else forgetting
         self.defender = defender
         self.mode = V.choice("attacker.prediction", mode, PREDICTIONS)
         self.box = np.asarray(box, float)

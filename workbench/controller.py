@@ -15,6 +15,7 @@ Life cycle::
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 
@@ -72,11 +73,11 @@ class Controller:
         raise NotImplementedError
 
     def act(self, obs: Observation) -> np.ndarray:
-        """Defence input u_s [M, 2] for the observation (the simulator clips it to its box)."""
+        """Defence input u_s [M, NU] for the observation (the simulator clips it to its box)."""
         raise NotImplementedError
 
     def feedback(self, obs: Observation) -> np.ndarray | None:
-        """The defence u_s [M, 2] the current policy gives at ``obs``, without side effects.
+        """The defence u_s [M, NU] the current policy gives at ``obs``, without side effects.
 
         A state-feedback controller (a policy u_s = pi(x_{N_i}, params) that does not depend on
         the controller's history) returns what :meth:`act` would return with learning off,
@@ -104,3 +105,34 @@ class Controller:
     def manifest(self) -> dict:
         """Settings and decisions worth recording in a run's manifest."""
         return {}
+
+
+@runtime_checkable
+class Learner(Protocol):
+    """What studies need from a learning back-end (``isinstance(controller, Learner)``), beyond
+    :class:`Controller`: its policy as data, its weights, and whether they are finite.
+
+    Implemented by :class:`solvers.dslc.DSLCController` (dslc, drhrl, frozen); a plug-in
+    learner implements the same methods to be trained by ``workbench train`` and swept with
+    its policies recorded.
+    """
+
+    learns: bool
+
+    def policy_data(self, **meta):
+        """The current weights as a :class:`~workbench.policy.PolicyData` (``meta`` merged in)."""
+
+    def initial_policy_data(self, **meta):
+        """The weights the last ``reset`` started from."""
+
+    def set_policy(self, data) -> None:
+        """Start every later ``reset`` from the weights of ``data`` (a warm start)."""
+
+    def weights(self) -> dict[str, np.ndarray]:
+        """Copies of the current weights by name (e.g. ``critic``, ``actor``, ``attacker``)."""
+
+    def weights_finite(self) -> bool:
+        """Whether every weight is finite (a learner whose update diverged is not)."""
+
+    def drift(self) -> dict[str, float]:
+        """Relative weight drift since ``reset``, by ``drift_<name>``."""

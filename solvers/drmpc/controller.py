@@ -30,8 +30,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from workbench import validation as V
 from workbench.controller import Controller, Observation
-from workbench.errors import ConfigError
+from workbench.errors import ConfigError, ConfigTypeError
+from workbench.settings import KERNELS as SETTINGS_KERNELS, boolean, build, kernel_choice, kernel_manifest, keyword_signature
 from workbench.terminal_penalty import terminal_penalty
 
 from .game import LocalGame, Scenarios, WarmStart, shift
@@ -40,61 +42,51 @@ from .local import local_problem
 MODELS = ("nonlinear", "linear")
 METHODS = ("scenario", "exchange")
 SOLVERS = ("auto", "nlp", "sqp", "ipopt")
-KERNELS = ("auto", "c", "casadi")
-
-
-def _choice(key, value, allowed):
-    if value not in allowed:
-        raise ConfigError(f"controller.drmpc.{key}", f"must be one of {', '.join(allowed)}; got {value!r}")
-
-
-def _integer(key, value, low):
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
-        raise ConfigError(f"controller.drmpc.{key}", f"must be an integer >= {low}; got {value!r}")
-
-
-def _number(key, value, *, positive: bool):
-    ok = not isinstance(value, bool) and isinstance(value, (int, float)) and math.isfinite(value)
-    ok = ok and (value > 0 if positive else value >= 0)
-    if not ok:
-        raise ConfigError(f"controller.drmpc.{key}", f"must be a finite number {'> 0' if positive else '>= 0'}; got {value!r}")
+KERNELS = SETTINGS_KERNELS
 
 
 @dataclass(frozen=True)
 class DRMPCSettings:
-    """The validated settings of one DRMPC controller (defaults: :class:`DRMPCController`'s
-    signature, the one place they are kept; fields documented there)."""
+    """The settings of one DRMPC controller, each default once (fields documented in
+    :class:`DRMPCController`; its keyword options are these fields)."""
 
-    method: str
-    solver: str
-    kernel: str
-    rounds: int
-    scenarios: int
-    refinements: int
-    game_iterations: int
-    best_responses: int
-    ascent_starts: int
-    ascent_steps: int
-    gap_tol: float
-    gap_rtol: float
-    max_iter: int
-    tol: float
-    model: str
-    warm_start: bool
+    method: str = "scenario"
+    solver: str = "auto"
+    kernel: str = "auto"
+    rounds: int = 1
+    scenarios: int | None = None
+    refinements: int = 8
+    game_iterations: int = 20
+    best_responses: int = 3
+    ascent_starts: int = 8
+    ascent_steps: int = 12
+    gap_tol: float = 1e-6
+    gap_rtol: float = 1e-2
+    max_iter: int = 100
+    tol: float = 1e-8
+    ipopt_options: dict | None = None
+    sqp_options: dict | None = None
+    model: str = "nonlinear"
+    warm_start: bool = True
 
     def __post_init__(self):
-        _choice("method", self.method, METHODS)
-        _choice("solver", self.solver, SOLVERS)
-        _choice("kernel", self.kernel, KERNELS)
-        _choice("model", self.model, MODELS)
+        V.choice("method", self.method, METHODS)
+        V.choice("solver", self.solver, SOLVERS)
+        V.choice("model", self.model, MODELS)
+        object.__setattr__(self, "kernel", kernel_choice(self.kernel))
+        if self.scenarios is None:   # the method's default (class docstring)
+            object.__setattr__(self, "scenarios", 6 if self.method == "scenario" else 4)
         for key, low in (("rounds", 1), ("scenarios", 1), ("refinements", 0), ("game_iterations", 1),
                          ("best_responses", 0), ("ascent_starts", 0), ("ascent_steps", 0), ("max_iter", 1)):
-            _integer(key, getattr(self, key), low)
-        _number("gap_tol", self.gap_tol, positive=True)
-        _number("gap_rtol", self.gap_rtol, positive=False)
-        _number("tol", self.tol, positive=True)
-        if not isinstance(self.warm_start, bool):
-            raise ConfigError("controller.drmpc.warm_start", f"must be true or false; got {self.warm_start!r}")
+            object.__setattr__(self, key, V.integer(key, getattr(self, key), low=low))
+        object.__setattr__(self, "gap_tol", V.real("gap_tol", self.gap_tol, low=0.0, low_open=True))
+        object.__setattr__(self, "gap_rtol", V.real("gap_rtol", self.gap_rtol, low=0.0))
+        object.__setattr__(self, "tol", V.real("tol", self.tol, low=0.0, low_open=True))
+        boolean("warm_start", self.warm_start)
+        for key, what in (("ipopt_options", "IPOPT"), ("sqp_options", "sqpmethod")):
+            value = getattr(self, key)
+            if value is not None and not isinstance(value, dict):
+                raise ConfigTypeError(key, f"must be a table of {what} options; got {type(value).__name__}")
 
 
 class DRMPCController(Controller):
@@ -117,12 +109,12 @@ class DRMPCController(Controller):
         "auto": the condensed exact-Hessian SQP for the scenario method (IPOPT as its
         fallback); "nlp": IPOPT epigraph and sqpmethod defence; "sqp" / "ipopt": one NLP
         plugin for all (package docstring, "Solvers").
-    kernel : {"auto", "c", "casadi"}
+    kernel : {"auto", "c", "reference"}
         Evaluation of the SQP's scenario derivatives and of the ascent: compiled C
         (CasADi-generated step derivatives and the horizon recursions, built once per
         neighbourhood shape and cached on disk, :mod:`workbench.native`) when a C compiler
         works ("auto"; "c" warns if it does not), or CasADi's virtual machine with numpy
-        recursions ("casadi", ~10x slower).
+        recursions ("reference", ~10x slower; ``casadi`` is accepted for it).
     rounds : int
         Synchronous Jacobi rounds of neighbour exchange per control step.
     scenarios : int, optional
@@ -169,20 +161,11 @@ class DRMPCController(Controller):
 
     name = "drmpc"
 
-    def __init__(self, *, method: str = "scenario", solver: str = "auto", kernel: str = "auto", rounds: int = 1,
-                 scenarios: int | None = None, refinements: int = 8, game_iterations: int = 20,
-                 best_responses: int = 3, ascent_starts: int = 8, ascent_steps: int = 12, gap_tol: float = 1e-6,
-                 gap_rtol: float = 1e-2, max_iter: int = 100, tol: float = 1e-8, ipopt_options: dict | None = None,
-                 sqp_options: dict | None = None, model: str = "nonlinear", warm_start: bool = True):
+    def __init__(self, **options):
         super().__init__()
-        if method in METHODS and scenarios is None:
-            scenarios = 6 if method == "scenario" else 4
-        self.settings = cfg = DRMPCSettings(method, solver, kernel, rounds, scenarios, refinements, game_iterations,
-                                            best_responses, ascent_starts, ascent_steps, gap_tol, gap_rtol,
-                                            max_iter, tol, model, warm_start)
-        for key, value, what in (("ipopt_options", ipopt_options, "IPOPT"), ("sqp_options", sqp_options, "sqpmethod")):
-            if value is not None and not isinstance(value, dict):
-                raise ConfigError(f"controller.drmpc.{key}", f"must be a table of {what} options; got {type(value).__name__}")
+        self.settings = cfg = build(DRMPCSettings, options, "controller.drmpc.")
+        max_iter, tol, warm_start = cfg.max_iter, cfg.tol, cfg.warm_start
+        ipopt_options, sqp_options = cfg.ipopt_options, cfg.sqp_options
         self.sqp = {"max_iter": int(max_iter), "tol_pr": float(tol), "tol_du": float(tol), **(sqp_options or {})}
         ipopt = {"max_iter": int(max_iter), "tol": float(tol)}
         if warm_start:
@@ -193,6 +176,8 @@ class DRMPCController(Controller):
         self.ipopt = ipopt
         self.local = None
         self.game = None
+
+    __init__.__signature__ = keyword_signature(DRMPCSettings)
 
     # ------------------------------------------------------------------ set-up
     def reset(self, problem, rng):
@@ -420,7 +405,7 @@ class DRMPCController(Controller):
                 "ipopt": dict(self.ipopt), "sqp": dict(self.sqp), "formulation": formulation,
                 "converged_means": (f"ascent gap <= {cfg.gap_tol:g} + {cfg.gap_rtol:g} * max(gamma, 0): the multi-start "
                                     "ascent found no attack beating the defence's guaranteed value by more"),
-                "kernel": {"requested": cfg.kernel, "used": getattr(self.local, "kernel_used", None),
-                           "note": getattr(self.local, "kernel_note", None)},
+                "kernel": kernel_manifest(cfg.kernel, getattr(self.local, "kernel_used", None),
+                                          getattr(self.local, "kernel_note", None)),
                 "terminal_penalty_feasible": None if tp is None else bool(tp.feasible),
                 "terminal_penalty_note": None if tp is None else tp.note}

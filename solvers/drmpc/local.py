@@ -222,7 +222,7 @@ class LocalProblem:
                               ca.Function("drmpc_step1", step_in, [x_next, *jac]),
                               ca.Function("drmpc_step2", step_in, [x_next, *jac, hess]))
             model = ScenarioModel(self.rollout, step_functions, lay, dt, Q, R_s, R_a,
-                                  kernel="numpy" if kernel == "casadi" else "auto")
+                                  kernel="reference" if kernel == "reference" else "auto")
             if kernel == "c" and model.kernel != "c":
                 import warnings
 

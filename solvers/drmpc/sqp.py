@@ -259,7 +259,7 @@ class ScenarioModel:
     Q : ndarray [n, n]
         State weight over :math:`x_{N_i}`.
     R_s, R_a : ndarray [2, 2]
-    kernel : {"auto", "numpy"}
+    kernel : {"auto", "reference"}
         "auto": the compiled kernel if it builds, else the reference.
     """
 
@@ -275,10 +275,10 @@ class ScenarioModel:
         self._L0[:nx, :nx] = 2 * self.T * self.Q[:nx, :nx]
         self._L0[nx:, nx:] = 2 * self.T * self.R_s
         N = self.N
-        self.kernel, self.kernel_note = "numpy", "reference: CasADi functions, numpy recursions"
-        if kernel != "numpy" and nx * (self.K + 1) > 64:
+        self.kernel, self.kernel_note = "reference", "reference: CasADi functions, numpy recursions"
+        if kernel != "reference" and nx * (self.K + 1) > 64:
             self.kernel_note += f" (neighbourhood dimension {nx * (self.K + 1)} > 64, the compiled kernel's limit)"
-        elif kernel != "numpy":
+        elif kernel != "reference":
             fn, nw, niw, note = _eval_kernel(*steps, layout)
             if fn is not None:
                 self._kernel, self.kernel, self.kernel_note = fn, "c", note
