@@ -237,6 +237,7 @@ from workbench.errors import ConfigError, ConfigTypeError
 from workbench.settings import KERNELS as SETTINGS_KERNELS, boolean, build, kernel_choice, kernel_manifest, keyword_signature
 from workbench.graph import neighbour_sum  # noqa: F401  (re-exported: used by the learning pass and the tests)
 from workbench.policy import PolicyData, load_policy
+from workbench.robots import check_policy_robot
 from workbench.replay import BatchProgram  # noqa: F401  (re-exported: the error model replayed on [M] columns)
 
 INITS = ("certificate", "nominal", "random", "zeros")
@@ -474,7 +475,8 @@ class DSLCController(Controller):
                 versions[pkg] = metadata.version(pkg)
             except metadata.PackageNotFoundError:
                 versions[pkg] = "not installed"
-        info = {"robots": p.robots, "slots": p.slots, "convention": p.convention, "preset": p.costs.preset,
+        info = {"robot": p.robot_kind, "robots": p.robots, "slots": p.slots, "convention": p.convention,
+                "preset": p.costs.preset,
                 "reference": p.reference.kind, "step": p.timing.step, "horizon": p.timing.horizon,
                 "iterations": self.iterations, "eta": [self.eta_c, self.eta_s, self.eta_a], "init": self.init_label,
                 "terminal": self.terminal, "prediction": self.prediction, "versions": versions}
@@ -501,6 +503,7 @@ class DSLCController(Controller):
 
     def _weights_from_policy(self, m: int) -> None:
         data = self._policy
+        check_policy_robot(data, self.problem, f"controller.{self.name}.policy")
         data.check_compatible(self.problem.neighbourhood_dim, f"controller.{self.name}.policy")
         idx = data.robot_map(m)
         self.Wc, self.Ws, self.Wa = data.critic[idx].copy(), data.actor[idx].copy(), data.attacker[idx].copy()

@@ -228,3 +228,25 @@ def test_robot_kind_from_config_and_errors():
         Problem(robots=2, robot_kind=KIN, attack=AttackSpec(model="linear", gain=((1, 0, 0, 0), (0, 1, 0, 0))))
     with pytest.raises(ConfigError, match=r"^initial\.spread: needs one number or 3"):
         config.from_dict({"robot": {"kind": KIN}, "initial": {"spread": [0.5, 0.5, 0.5, 0.5]}})
+
+
+def test_a_policy_deploys_only_on_its_robot_kind(tmp_path):
+    """A policy's meta records its robot kind; deploying it on another kind is one line naming
+    the policy, even where the neighbourhood dimensions agree (kinematic K = 3 and unicycle
+    K = 2 both give n = 12).  Files without the record are the unicycle's."""
+    from workbench.errors import ConfigError
+    from workbench.policy import load_policy
+
+    kin = Problem(robots=4, robot_kind=KIN, graph=Graph(preset="ring"))    # K = 2: n = 9
+    c = make_controller("dslc", kernel="reference")
+    c.reset(kin, np.random.default_rng(0))
+    path = tmp_path / "kin.npz"
+    c.save(path)
+    data = load_policy(path)
+    assert data.meta["robot"] == KIN
+    uni = Problem(robots=4, graph=Graph(preset="ring"))
+    with pytest.raises(ConfigError, match=r"^controller\.dslc\.policy: was trained for the robot kind 'kinematic-unicycle'"):
+        make_controller("dslc", policy=str(path)).reset(uni, np.random.default_rng(0))
+    deploy = make_controller("dslc", policy=str(path), learn=False)
+    deploy.reset(kin, np.random.default_rng(0))
+    np.testing.assert_array_equal(deploy.Ws, c.Ws)

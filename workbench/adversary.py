@@ -552,7 +552,7 @@ def _policy_data(learner: BestResponseLearner, meta: dict | None = None):
     p, s = learner.problem, learner.settings
     return PolicyData("best-response", p.task.kind, np.asarray(p.beta, float), p.neighbourhood_dim, s.critic_features,
                       s.attacker_features, s.attacker_features, learner.Wc.copy(), np.zeros_like(learner.Wa),
-                      learner.Wa.copy(), meta or {}, role="attacker")
+                      learner.Wa.copy(), {"robot": p.robot_kind, **(meta or {})}, role="attacker")
 
 
 def train_best_response(problem, defender: Controller, *, episodes: int, seed: int,

@@ -172,6 +172,9 @@ class LearnedAttack(AttackPolicy):
         self.weights = None
 
     def reset(self, problem, rng):
+        from .robots import check_policy_robot
+
+        check_policy_robot(self.policy, problem, "attack.policy")
         self.policy.check_compatible(problem.neighbourhood_dim, "attack.policy")
         self.weights = self.policy.attacker[self.policy.robot_map(problem.robots)]     # [M, F, 2]
 

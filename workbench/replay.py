@@ -65,41 +65,61 @@ class BatchProgram:
               "OP_IF_ELSE_ZERO": lambda c, a: np.where(c != 0, a, 0.0)}
 
     def __init__(self, function):
-        self.n_work = function.sz_w()
         self.out_sizes = [function.nnz_out(i) for i in range(function.n_out())]
         if any(function.nnz_out(i) != function.numel_out(i) for i in range(function.n_out())):
             raise NotImplementedError("sparse outputs")
-        prog = []
+        # CasADi's work slots resolved once into single-assignment positions of one flat list
+        # (inputs, then constants, then every operation's result), so a call is one loop over
+        # the operations with no dispatch on instruction kinds.
+        inputs, consts, ops, outputs = [], [], [], []
+        slot: dict[int, tuple[str, int]] = {}
         for ins in instructions(function):
-            if ins.kind == "const":
-                prog.append(("const", ins.out[0], ins.value))
-            elif ins.kind == "input":
-                prog.append(("input", ins.out[0], (ins.arg[0], ins.arg[1])))
+            if ins.kind == "input":
+                slot[ins.out[0]] = ("in", len(inputs))
+                inputs.append((ins.arg[0], ins.arg[1]))
+            elif ins.kind == "const":
+                slot[ins.out[0]] = ("const", len(consts))
+                consts.append(ins.value)
             elif ins.kind == "output":
-                prog.append(("output", (ins.out[0], ins.out[1]), ins.arg[0]))
+                outputs.append((ins.out[0], ins.out[1], slot[ins.arg[0]]))
             elif ins.op in self.UNARY:
-                prog.append(("unary", ins.out[0], (self.UNARY[ins.op], ins.arg[0])))
+                ops.append((self.UNARY[ins.op], slot[ins.arg[0]], None))
+                slot[ins.out[0]] = ("op", len(ops) - 1)
             elif ins.op in self.BINARY:
-                prog.append(("binary", ins.out[0], (self.BINARY[ins.op], ins.arg[0], ins.arg[1])))
+                ops.append((self.BINARY[ins.op], slot[ins.arg[0]], slot[ins.arg[1]]))
+                slot[ins.out[0]] = ("op", len(ops) - 1)
             else:
                 raise NotImplementedError(ins.op)
-        self.program = prog
+        n_in, n_c = len(inputs), len(consts)
+        pos = lambda src: src[1] + {"in": 0, "const": n_in, "op": n_in + n_c}[src[0]]  # noqa: E731
+        self._inputs, self._consts = inputs, consts
+        self._ops = [(fn, n_in + n_c + k, pos(a), -1 if b is None else pos(b)) for k, (fn, a, b) in enumerate(ops)]
+        self._outputs = [(o, e, pos(src)) for o, e, src in outputs]
+        self._size = n_in + n_c + len(ops)
+        self.program = self._ops
 
     def __call__(self, *args: np.ndarray) -> list[np.ndarray]:
         """args: [M, size_in] arrays -> outputs [M, size_out] (column-major entries)."""
         m = args[0].shape[0]
         cols = [np.ascontiguousarray(a.T) for a in args]                         # [size_in, M]
-        w = [None] * self.n_work
         outs = [np.zeros((m, s)) for s in self.out_sizes]
-        for kind, dst, arg in self.program:
-            if kind == "binary":
-                w[dst] = arg[0](w[arg[1]], w[arg[2]])
-            elif kind == "unary":
-                w[dst] = arg[0](w[arg[1]])
-            elif kind == "input":
-                w[dst] = cols[arg[0]][arg[1]]
-            elif kind == "const":
-                w[dst] = np.full(m, arg)
-            else:
-                outs[dst[0]][:, dst[1]] = w[arg]
+        self._run(cols, [o.T for o in outs], m)
         return outs
+
+    def rows(self, *args, m: int) -> list[np.ndarray]:
+        """The same on rows: each argument indexable by entry (an array [size_in, M], whose rows
+        are robots' columns, or a sequence of scalars shared by every robot) -> outputs
+        [size_out, M].  No transposes: for callers that keep their state entry-major."""
+        outs = [np.empty((s, m)) for s in self.out_sizes]
+        self._run(args, outs, m)
+        return outs
+
+    def _run(self, cols, outs, m: int) -> None:
+        """Replay on entry-indexable inputs ``cols``, writing output entry e of output o to
+        ``outs[o][e]`` (broadcast if the instruction's value is a scalar)."""
+        env = [cols[a][e] for a, e in self._inputs] + [np.full(m, c) for c in self._consts]
+        env.extend([None] * len(self._ops))
+        for fn, out, a, b in self._ops:
+            env[out] = fn(env[a]) if b < 0 else fn(env[a], env[b])
+        for o, e, k in self._outputs:
+            outs[o][e] = env[k]

@@ -30,17 +30,22 @@ from .trajectory import Trajectory
 
 def rk4_step(q: np.ndarray, u: np.ndarray, t: float, dt: float, reference,
              robot: RobotModel | None = None) -> np.ndarray:
-    """One RK4 step of the plant for all robots: q [M, NQ], u [M, NU] (held), reference at t."""
+    """One RK4 step of the plant for all robots: q [M, NQ], u [M, NU] (held), reference at t.
+
+    The stages run entry-major ([NQ, M]: one row per pose coordinate, the replayed plant's
+    layout), elementwise the same arithmetic as on [M, NQ]."""
     robot = robot_model() if robot is None else robot
+    uT = u.T                                                                     # [NU, M]
 
-    def rhs(tau, state):
-        return robot.plant_rhs(state, robot.reference_inputs(*reference.inputs(tau)), u)
+    def rhs(tau, state):                                                         # [NQ, M] -> [NQ, M]
+        return robot.plant_rows(state, robot.reference_inputs(*reference.inputs(tau)), uT)
 
-    k1 = rhs(t, q)
-    k2 = rhs(t + dt / 2, q + dt / 2 * k1)
-    k3 = rhs(t + dt / 2, q + dt / 2 * k2)
-    k4 = rhs(t + dt, q + dt * k3)
-    return q + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    qT = q.T                                                                     # [NQ, M]
+    k1 = rhs(t, qT)
+    k2 = rhs(t + dt / 2, qT + dt / 2 * k1)
+    k3 = rhs(t + dt / 2, qT + dt / 2 * k2)
+    k4 = rhs(t + dt, qT + dt * k3)
+    return np.ascontiguousarray((qT + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)).T)
 
 
 class Simulator:

@@ -16,6 +16,18 @@ KINDS: dict[str, RobotModel] = {m.kind: m for m in (Unicycle(), KinematicUnicycl
 DEFAULT = "unicycle"
 
 
+def check_policy_robot(data, problem, what: str = "policy") -> None:
+    """Raise unless the policy ``data`` was trained for ``problem``'s robot kind (its meta's
+    ``robot``; files written before robot kinds existed are the unicycle's).  The neighbourhood
+    dimension alone cannot tell: 4 (K + 1) for the unicycle equals 3 (K' + 1) for other K'."""
+    from ..errors import ConfigError
+
+    kind = (data.meta or {}).get("robot", DEFAULT)
+    if kind != problem.robot_kind:
+        raise ConfigError(what, f"was trained for the robot kind {kind!r}, this problem's robot is "
+                                f"{problem.robot_kind!r} ([robot] kind)")
+
+
 def get(kind: str = DEFAULT) -> RobotModel:
     """The model of robot ``kind`` (one line error naming ``robot.kind`` for an unknown kind)."""
     from .. import validation as V
@@ -24,4 +36,5 @@ def get(kind: str = DEFAULT) -> RobotModel:
     return KINDS[kind]
 
 
-__all__ = ["CONVENTIONS", "DEFAULT", "KINDS", "KinematicUnicycle", "RobotModel", "Unicycle", "get", "wrap_angle"]
+__all__ = ["CONVENTIONS", "DEFAULT", "KINDS", "KinematicUnicycle", "RobotModel", "Unicycle", "check_policy_robot", "get",
+           "wrap_angle"]

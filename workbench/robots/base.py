@@ -141,6 +141,10 @@ class RobotModel:
         m = q.shape[0]
         return self._plant_program(q, np.broadcast_to(np.asarray(u_ref, float), (m, self.NU)), u)[0]
 
+    def plant_rows(self, q_rows: np.ndarray, u_ref, u_rows: np.ndarray) -> np.ndarray:
+        """:meth:`plant_rhs` entry-major: q [NQ, M], u_ref [NU] (scalars), u [NU, M] -> [NQ, M]."""
+        return self._plant_program.rows(q_rows, u_ref, u_rows, m=q_rows.shape[1])[0]
+
     def reference_pose(self, q_ref: np.ndarray) -> np.ndarray:
         """The robot pose [NQ] that coincides with the reference pose [4]."""
         return np.asarray(q_ref, float)[:self.NQ]
