@@ -224,15 +224,21 @@ Known limits (measured, not tuned away)
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass, fields
 from importlib import metadata
+from os import PathLike
 
 import numpy as np
 
 from workbench import features
 from workbench.controller import Controller, Observation
-from workbench.errors import ConfigError
+from workbench import validation as V
+from workbench.errors import ConfigError, ConfigTypeError
+from workbench.settings import KERNELS as SETTINGS_KERNELS, boolean, build, kernel_choice, kernel_manifest, keyword_signature
 from workbench.graph import neighbour_sum  # noqa: F401  (re-exported: used by the learning pass and the tests)
 from workbench.policy import PolicyData, load_policy
+from workbench.robots import check_policy_robot
+from workbench.replay import BatchProgram  # noqa: F401  (re-exported: the error model replayed on [M] columns)
 
 INITS = ("certificate", "nominal", "random", "zeros")
 #: Half-width of the uniform ``random`` initial weights (the authors' public code).
@@ -240,23 +246,103 @@ RANDOM_SCALE = 0.05
 TERMINALS = ("penalty", "critic")
 PREDICTIONS = ("model", "linear")
 INTEGRATORS = ("euler", "rk4")
-KERNELS = ("auto", "c", "numpy")
+KERNELS = SETTINGS_KERNELS
 
 
-def _check_real(field, value, low=0.0, strict=True):
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise ConfigError(field, f"must be a real number, got {value!r}") from None
-    if isinstance(value, bool) or not math.isfinite(v) or (v <= low if strict else v < low):
-        raise ConfigError(field, f"must be a finite number {'>' if strict else '>='} {low}, got {value!r}")
-    return v
+@dataclass(frozen=True)
+class DSLCSettings:
+    """Settings of the DSLC / DRHRL learner (every default here, once; the constructor's keyword
+    options are these fields, :func:`workbench.settings.keyword_signature`).
+
+    Attributes
+    ----------
+    attacker : bool
+        True: DSLC (learns a worst-case attacker).  False: DRHRL (no attack in learning).
+    iterations : int
+        h_m, learning passes over the prediction window per control time (paper: 1 is enough
+        because weights carry over between windows), in [1, 1000].
+    eta_c, eta_s, eta_a : float
+        Learning rates of critic, actor, attacker (paper: 0.02, 0.01, 0.01), per update, >= 0
+        (zero rates are allowed: a learner that never moves, drift exactly 0, is a useful control).
+    critic_features, actor_features, attacker_features : {"quadratic", "tanh", "linear"}
+    policy : str, optional
+        Saved policy (.npz) to start from; its feature kinds must match.
+    learn : bool
+        Online learning on (True) or a frozen policy (False).
+    init : {"certificate", "nominal", "random", "zeros"}
+        Initial weights when no policy is given (module docstring).
+    terminal : {"penalty", "critic"}
+        Value at t0 + t_p: the terminal penalty x_i' P_i x_i or the critic (bootstrapped).
+    prediction : {"model", "linear"}
+        Prediction model: the CasADi error model or its linearisation.
+    integrator : {"euler", "rk4"}
+        Integration of the nonlinear prediction model over each T.
+    retries : int
+        Re-learned windows per pass while the predicted state leaves ``retry_bound`` (0: off;
+        the authors' code: up to 30), in [0, 1000].
+    retry_bound : float
+        Bound (> 0) on every component of the predicted error state |x_i,c| of the retry rule
+        (the authors' code: 5).
+    stability_margin, stability_rate, stability_floor : float
+        kappa (> 0), lambda [1/s] (>= 0) and epsilon (>= 0) of the practical stability bound J^b(t).
+    kernel : {"auto", "c", "reference"}
+        Implementation of the learning pass and of the act (:data:`workbench.settings.KERNELS`;
+        ``numpy`` is accepted for ``reference``).  ``"reference"``: the batched numpy path.
+        ``"c"``: the compiled kernel of :mod:`solvers.dslc_kernel` (the same arithmetic;
+        agreement to ~1e-13 relative on the test teams, the last bits of sin/cos/tanh differing
+        where glibc's vector maths library is used; CasADi-generated C of the same error
+        model); if it cannot be used (no C compiler, or a configuration it does not cover) a
+        ``RuntimeWarning`` says why and the reference is used.  ``"auto"`` (default): the
+        kernel when available, silently the reference otherwise.  The manifest records what
+        was used and why.
+    """
+
+    attacker: bool = True
+    iterations: int = 1
+    eta_c: float = 0.02
+    eta_s: float = 0.01
+    eta_a: float = 0.01
+    critic_features: str = "quadratic"
+    actor_features: str = "tanh"
+    attacker_features: str = "tanh"
+    policy: str | None = None
+    learn: bool = True
+    init: str = "certificate"
+    terminal: str = "penalty"
+    prediction: str = "model"
+    integrator: str = "euler"
+    retries: int = 0
+    retry_bound: float = 5.0
+    stability_margin: float = 2.0
+    stability_rate: float = 0.1
+    stability_floor: float = 0.01
+    kernel: str = "auto"
+
+    def __post_init__(self):
+        put = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731
+        boolean("attacker", self.attacker)
+        boolean("learn", self.learn)
+        put("iterations", V.integer("iterations", self.iterations, low=1, high=1000))
+        put("retries", V.integer("retries", self.retries, low=0, high=1000))
+        for key in ("eta_c", "eta_s", "eta_a", "stability_rate", "stability_floor"):
+            put(key, V.real(key, getattr(self, key), low=0.0))
+        for key in ("retry_bound", "stability_margin"):
+            put(key, V.real(key, getattr(self, key), low=0.0, low_open=True))
+        for key in ("critic_features", "actor_features", "attacker_features"):
+            V.choice(key, getattr(self, key), features.KINDS)
+        for key, allowed in (("init", INITS), ("terminal", TERMINALS), ("prediction", PREDICTIONS),
+                             ("integrator", INTEGRATORS)):
+            V.choice(key, getattr(self, key), allowed)
+        if self.policy is not None:
+            if not isinstance(self.policy, (str, PathLike)):
+                raise ConfigTypeError("policy", f"must be a file path, got {type(self.policy).__name__}")
+            put("policy", str(self.policy))
+        put("kernel", kernel_choice(self.kernel))
 
 
-def _check_choice(field, value, allowed):
-    if value not in allowed:
-        raise ConfigError(field, f"must be one of {', '.join(allowed)}; got {value!r}")
-    return value
+#: The options of the ``frozen`` back-end: the initial policy's, no learning ones.
+FROZEN_OPTIONS = ("attacker", "init", "policy", "critic_features", "actor_features", "attacker_features",
+                  "stability_margin", "stability_rate", "stability_floor", "kernel")
 
 
 def nominal_problem(problem):
@@ -271,7 +357,10 @@ def nominal_problem(problem):
 
 def relative_drift(w0: np.ndarray, w1: np.ndarray) -> float:
     """||w1 - w0||_F / max(||w0||_F, ||w1||_F), 0 when both are zero (NaN if either is not finite)."""
-    scale = max(float(np.linalg.norm(w0)), float(np.linalg.norm(w1)))
+    n0, n1 = float(np.linalg.norm(w0)), float(np.linalg.norm(w1))
+    if not (math.isfinite(n0) and math.isfinite(n1)):
+        return math.nan   # max() would drop a NaN norm (max(0.0, nan) is 0.0)
+    scale = max(n0, n1)
     if scale == 0.0:
         return 0.0
     return float(np.linalg.norm(np.asarray(w1) - np.asarray(w0))) / scale
@@ -284,84 +373,14 @@ def quadratic_weights(S: np.ndarray) -> np.ndarray:
     return np.where(a == b, 1.0, 2.0) * S[..., a, b]
 
 
-class BatchProgram:
-    """A CasADi SX Function evaluated over a batch of robots with numpy, one vectorised numpy
-    operation per SX instruction.
-
-    CasADi's ``Function.map`` interprets the instruction list once per robot (about 1 us per
-    robot for the error model); replaying the same instruction list on [M] columns costs a
-    fixed ~80 numpy operations whatever M is.  The expression is the AD-derived model itself
-    (no hand-written dynamics); an operation this replayer does not know raises
-    ``NotImplementedError`` and the caller falls back to ``Function.map``.
-    """
-
-    _UNARY = {"OP_NEG": np.negative, "OP_SIN": np.sin, "OP_COS": np.cos, "OP_TAN": np.tan, "OP_SQRT": np.sqrt,
-              "OP_SQ": np.square, "OP_FABS": np.abs, "OP_EXP": np.exp, "OP_LOG": np.log, "OP_TANH": np.tanh,
-              "OP_TWICE": lambda a: 2.0 * a, "OP_ASSIGN": lambda a: a, "OP_NOT": lambda a: (a == 0).astype(float),
-              "OP_ATAN": np.arctan, "OP_SIGN": np.sign, "OP_FLOOR": np.floor, "OP_CEIL": np.ceil}
-    _BINARY = {"OP_ADD": np.add, "OP_SUB": np.subtract, "OP_MUL": np.multiply, "OP_DIV": np.divide,
-               "OP_ATAN2": np.arctan2, "OP_POW": np.power, "OP_CONSTPOW": np.power, "OP_FMIN": np.minimum,
-               "OP_FMAX": np.maximum, "OP_LT": lambda a, b: (a < b).astype(float),
-               "OP_LE": lambda a, b: (a <= b).astype(float), "OP_EQ": lambda a, b: (a == b).astype(float),
-               "OP_NE": lambda a, b: (a != b).astype(float),
-               "OP_AND": lambda a, b: ((a != 0) & (b != 0)).astype(float),
-               "OP_OR": lambda a, b: ((a != 0) | (b != 0)).astype(float),
-               "OP_IF_ELSE_ZERO": lambda c, a: np.where(c != 0, a, 0.0)}
-
-    def __init__(self, function):
-        import casadi as ca
-
-        names = {getattr(ca, k): k for k in dir(ca) if k.startswith("OP_")}
-        self.n_work = function.sz_w()
-        self.out_sizes = [function.nnz_out(i) for i in range(function.n_out())]
-        if any(function.nnz_out(i) != function.numel_out(i) for i in range(function.n_out())):
-            raise NotImplementedError("sparse outputs")
-        prog = []
-        for k in range(function.n_instructions()):
-            op = names.get(function.instruction_id(k), "?")
-            i, o = function.instruction_input(k), function.instruction_output(k)
-            if op == "OP_CONST":
-                prog.append(("const", o[0], float(function.instruction_constant(k))))
-            elif op == "OP_INPUT":
-                prog.append(("input", o[0], (i[0], i[1])))
-            elif op == "OP_OUTPUT":
-                prog.append(("output", (o[0], o[1]), i[0]))
-            elif op in self._UNARY:
-                prog.append(("unary", o[0], (self._UNARY[op], i[0])))
-            elif op in self._BINARY:
-                prog.append(("binary", o[0], (self._BINARY[op], i[0], i[1])))
-            else:
-                raise NotImplementedError(op)
-        self.program = prog
-
-    def __call__(self, *args: np.ndarray) -> list[np.ndarray]:
-        """args: [M, size_in] arrays -> outputs [M, size_out] (column-major entries)."""
-        m = args[0].shape[0]
-        cols = [np.ascontiguousarray(a.T) for a in args]                         # [size_in, M]
-        w = [None] * self.n_work
-        outs = [np.zeros((m, s)) for s in self.out_sizes]
-        for kind, dst, arg in self.program:
-            if kind == "binary":
-                w[dst] = arg[0](w[arg[1]], w[arg[2]])
-            elif kind == "unary":
-                w[dst] = arg[0](w[arg[1]])
-            elif kind == "input":
-                w[dst] = cols[arg[0]][arg[1]]
-            elif kind == "const":
-                w[dst] = np.full(m, arg)
-            else:
-                outs[dst[0]][:, dst[1]] = w[arg]
-        return outs
-
-
 def _programs(model):
     """(xdot program, xdot-and-g program) of the error model, or None if not replayable."""
     import casadi as ca
 
-    n, k = model.state_dim, model.slots
-    xn, u, p = ca.SX.sym("x_N", n), ca.SX.sym("u", 2), ca.SX.sym("p", 2 * k + 3)
+    n, nu = model.state_dim, model.nu
+    xn, u, p = ca.SX.sym("x_N", n), ca.SX.sym("u", nu), ca.SX.sym("p", model.n_params)
     xdot = model.dynamics(xn, u, p)
-    g = ca.reshape(model.input_matrix(xn, p), 8, 1)
+    g = ca.reshape(model.input_matrix(xn, p), model.nx * nu, 1)
     try:
         return (BatchProgram(ca.Function("xdot", [xn, u, p], [xdot])),
                 BatchProgram(ca.Function("xdot_g", [xn, u, p], [xdot, g])))
@@ -372,96 +391,36 @@ def _programs(model):
 class DSLCController(Controller):
     """Attacker-actor-critic learner (DSLC) or actor-critic learner (DRHRL, ``attacker=False``).
 
-    See the module docstring for the mathematics.
-
-    Parameters
-    ----------
-    attacker : bool
-        True: DSLC (learns a worst-case attacker).  False: DRHRL (no attack in learning).
-    iterations : int
-        h_m, learning passes over the prediction window per control time (paper: 1 is enough
-        because weights carry over between windows; default 1).
-    eta_c, eta_s, eta_a : float
-        Learning rates of critic, actor, attacker (paper: 0.02, 0.01, 0.01), per update.
-    critic_features, actor_features, attacker_features : {"quadratic", "tanh", "linear"}
-    policy : str, optional
-        Saved policy (.npz) to start from; its feature kinds must match.
-    learn : bool
-        Online learning on (True) or a frozen policy (False).
-    init : {"certificate", "nominal", "random", "zeros"}
-        Initial weights when no policy is given (module docstring).
-    terminal : {"penalty", "critic"}
-        Value at t0 + t_p: the terminal penalty x_i' P_i x_i or the critic (bootstrapped).
-    prediction : {"model", "linear"}
-        Prediction model: the CasADi error model or its linearisation.
-    integrator : {"euler", "rk4"}
-        Integration of the nonlinear prediction model over each T (default euler).
-    retries : int
-        Re-learned windows per pass while the predicted state leaves ``retry_bound`` (0: off;
-        the authors' code: up to 30).
-    retry_bound : float
-        Bound on every component of the predicted error state |x_i,c| of the retry rule
-        (the authors' code: 5).
-    stability_margin, stability_rate, stability_floor : float
-        kappa, lambda [1/s] and epsilon of the practical stability bound J^b(t).
-    kernel : {"auto", "c", "numpy"}
-        Implementation of the learning pass and of the act.  ``"numpy"``: the batched numpy
-        reference.  ``"c"``: the compiled kernel of :mod:`solvers.dslc_kernel` (the same
-        arithmetic; agreement to ~1e-13 relative on the test teams, the last bits of
-        sin/cos/tanh differing where glibc's vector maths library is used; CasADi-generated C
-        of the same error model); if it cannot be used (no C compiler, or a configuration it
-        does not cover) a ``RuntimeWarning`` says why and numpy is used.  ``"auto"``
-        (default): the kernel when available, silently numpy otherwise.  The manifest records
-        what was used and why.
+    See the module docstring for the mathematics.  The keyword options are the fields of
+    :class:`DSLCSettings` (documented there, with their defaults); the validated settings are
+    ``self.settings``.
     """
 
     name = "dslc"
     learns = True
 
-    def __init__(self, *, attacker: bool = True, iterations: int = 1, eta_c: float = 0.02, eta_s: float = 0.01,
-                 eta_a: float = 0.01, critic_features: str = "quadratic", actor_features: str = "tanh",
-                 attacker_features: str = "tanh", policy: str | None = None, learn: bool = True,
-                 init: str = "certificate", terminal: str = "penalty", prediction: str = "model",
-                 integrator: str = "euler", retries: int = 0, retry_bound: float = 5.0,
-                 stability_margin: float = 2.0, stability_rate: float = 0.1, stability_floor: float = 0.01,
-                 kernel: str = "auto"):
+    def __init__(self, **options):
+        variant = self._variant(options.get("attacker", True) if isinstance(options.get("attacker", True), bool) else True)
+        self._configure(build(DSLCSettings, options, f"controller.{variant}."))
+
+    __init__.__signature__ = keyword_signature(DSLCSettings)
+
+    def _configure(self, settings: DSLCSettings) -> None:
         super().__init__()
-        if not isinstance(attacker, bool):
-            raise ConfigError(f"controller.{self._variant(True)}.attacker", f"must be true or false, got {attacker!r}")
-        self.attacker = attacker
-        self.name = self._variant(attacker)
-        f = f"controller.{self.name}."
-        if isinstance(iterations, bool) or not isinstance(iterations, (int, np.integer)) or not 1 <= iterations <= 1000:
-            raise ConfigError(f + "iterations", f"must be an integer in [1, 1000], got {iterations!r}")
-        self.iterations = int(iterations)
-        # Zero rates are allowed: a learner that never moves (drift exactly 0) is a useful control.
-        self.eta_c = _check_real(f + "eta_c", eta_c, strict=False)
-        self.eta_s = _check_real(f + "eta_s", eta_s, strict=False)
-        self.eta_a = _check_real(f + "eta_a", eta_a, strict=False)
-        if isinstance(retries, bool) or not isinstance(retries, (int, np.integer)) or not 0 <= retries <= 1000:
-            raise ConfigError(f + "retries", f"must be an integer in [0, 1000], got {retries!r}")
-        self.retries = int(retries)
-        self.retry_bound = _check_real(f + "retry_bound", retry_bound)
-        self.critic_features = _check_choice(f + "critic_features", critic_features, features.KINDS)
-        self.actor_features = _check_choice(f + "actor_features", actor_features, features.KINDS)
-        self.attacker_features = _check_choice(f + "attacker_features", attacker_features, features.KINDS)
-        if not isinstance(learn, bool):
-            raise ConfigError(f + "learn", f"must be true or false, got {learn!r}")
-        self.learning = learn
-        self.init = _check_choice(f + "init", init, INITS)
-        self.terminal = _check_choice(f + "terminal", terminal, TERMINALS)
-        self.prediction = _check_choice(f + "prediction", prediction, PREDICTIONS)
-        self.integrator = _check_choice(f + "integrator", integrator, INTEGRATORS)
-        self.stability_margin = _check_real(f + "stability_margin", stability_margin)
-        self.stability_rate = _check_real(f + "stability_rate", stability_rate, strict=False)
-        self.stability_floor = _check_real(f + "stability_floor", stability_floor, strict=False)
-        self.kernel = _check_choice(f + "kernel", kernel, KERNELS)
-        self.kernel_used, self.kernel_note = "numpy", ""
+        self.settings = s = settings
+        self.attacker = s.attacker
+        self.name = self._variant(s.attacker)
+        for f in fields(DSLCSettings):   # the settings as attributes (the learning code reads them)
+            if f.name not in ("attacker", "learn", "policy"):
+                setattr(self, f.name, getattr(s, f.name))
+        self.learning = s.learn
+        self.kernel_used, self.kernel_note = "reference", ""
         self._kernel = None
-        self.policy_path = None if policy is None else str(policy)
+        self.policy_path = s.policy
         self._policy = None
-        if policy is not None:
-            self._set_policy(load_policy(policy, f + "policy"), f + "policy")
+        if s.policy is not None:
+            what = f"controller.{self.name}.policy"
+            self._set_policy(load_policy(s.policy, what), what)
         self.problem = None
 
     @staticmethod
@@ -490,6 +449,16 @@ class DSLCController(Controller):
         """The current weights as a :class:`~workbench.policy.PolicyData` (``meta`` is merged in)."""
         return self._policy_data(self.Wc, self.Ws, self.Wa, meta)
 
+    def weights(self) -> dict[str, np.ndarray]:
+        """Copies of the current weights: ``critic`` [M, F_c], ``actor`` [M, F_s, NU], ``attacker``
+        [M, F_a, NU] (:class:`workbench.controller.Learner`)."""
+        return {"critic": np.array(self.Wc, float), "actor": np.array(self.Ws, float),
+                "attacker": np.array(self.Wa, float)}
+
+    def weights_finite(self) -> bool:
+        """Every weight finite, and no robot's learning stopped on a non-finite update."""
+        return (not self.learner_nonfinite and all(np.isfinite(w).all() for w in (self.Wc, self.Ws, self.Wa)))
+
     def initial_policy_data(self, **meta) -> PolicyData:
         """The weights the last :meth:`reset` started from (the ``frozen`` policy of this run)."""
         if self.problem is None:
@@ -506,7 +475,8 @@ class DSLCController(Controller):
                 versions[pkg] = metadata.version(pkg)
             except metadata.PackageNotFoundError:
                 versions[pkg] = "not installed"
-        info = {"robots": p.robots, "slots": p.slots, "convention": p.convention, "preset": p.costs.preset,
+        info = {"robot": p.robot_kind, "robots": p.robots, "slots": p.slots, "convention": p.convention,
+                "preset": p.costs.preset,
                 "reference": p.reference.kind, "step": p.timing.step, "horizon": p.timing.horizon,
                 "iterations": self.iterations, "eta": [self.eta_c, self.eta_s, self.eta_a], "init": self.init_label,
                 "terminal": self.terminal, "prediction": self.prediction, "versions": versions}
@@ -533,6 +503,7 @@ class DSLCController(Controller):
 
     def _weights_from_policy(self, m: int) -> None:
         data = self._policy
+        check_policy_robot(data, self.problem, f"controller.{self.name}.policy")
         data.check_compatible(self.problem.neighbourhood_dim, f"controller.{self.name}.policy")
         idx = data.robot_map(m)
         self.Wc, self.Ws, self.Wa = data.critic[idx].copy(), data.actor[idx].copy(), data.attacker[idx].copy()
@@ -545,7 +516,8 @@ class DSLCController(Controller):
 
         self.problem = p = problem
         m, n = p.robots, p.neighbourhood_dim
-        self.n = n
+        self.n, self.nx, self.nu = n, p.robot.NX, p.robot.NU
+        nu = self.nu
         self.T, self.N = p.timing.step, p.timing.horizon_steps
         self.beta = np.asarray(p.beta, float)                                    # [M]
         self.box_s, self.box_a = p.limits.defence_box, p.limits.attack_box
@@ -553,17 +525,17 @@ class DSLCController(Controller):
         self.R_s_inv, self.R_a_inv = np.linalg.inv(self.R_s), np.linalg.inv(self.R_a)
         # DRHRL knows nothing about the attack: its penalty (and certificate start) is beta = 0's.
         self.penalty = terminal_penalty(p if self.attacker else nominal_problem(p))
-        self.P = self.penalty.P                                                  # [M, 4, 4]
+        self.P = self.penalty.P                                                  # [M, NX, NX]
         fc, fs, fa = (features.count(k, n) for k in (self.critic_features, self.actor_features, self.attacker_features))
         if self._policy is not None:
             self._weights_from_policy(m)
         elif self.init == "zeros":
-            self.Wc, self.Ws, self.Wa = np.zeros((m, fc)), np.zeros((m, fs, 2)), np.zeros((m, fa, 2))
+            self.Wc, self.Ws, self.Wa = np.zeros((m, fc)), np.zeros((m, fs, nu)), np.zeros((m, fa, nu))
         elif self.init == "random":
             h = RANDOM_SCALE
             self.Wc = rng.uniform(-h, h, (m, fc))
-            self.Ws = rng.uniform(-h, h, (m, fs, 2))
-            self.Wa = rng.uniform(-h, h, (m, fa, 2)) if self.attacker else np.zeros((m, fa, 2))
+            self.Ws = rng.uniform(-h, h, (m, fs, nu))
+            self.Wa = rng.uniform(-h, h, (m, fa, nu)) if self.attacker else np.zeros((m, fa, nu))
         elif self.init == "nominal":
             self._init_nominal(m, n, fc, fs, fa)
         else:
@@ -591,8 +563,8 @@ class DSLCController(Controller):
 
     def _select_kernel(self) -> None:
         """Use the compiled kernel if asked for and possible (see the ``kernel`` option)."""
-        self._kernel, self.kernel_used, self.kernel_note = None, "numpy", ""
-        if self.kernel == "numpy":
+        self._kernel, self.kernel_used, self.kernel_note = None, "reference", ""
+        if self.kernel == "reference":
             return
         from solvers import dslc_kernel
 
@@ -613,7 +585,7 @@ class DSLCController(Controller):
             self.kernel_used = "c"
             self.kernel_note = f"{self._kernel.variant}: {self._kernel.path}"
             m = self.problem.robots
-            box_s, box_a = np.broadcast_to(self.box_s, 2), np.broadcast_to(self.box_a, 2)
+            box_s, box_a = np.broadcast_to(self.box_s, self.nu), np.broadcast_to(self.box_a, self.nu)
             consts = (np.ascontiguousarray(self.P, float), np.ascontiguousarray(self.Q, float),
                       np.ascontiguousarray(np.concatenate([np.ravel(a) for a in (self.R_s, self.R_a, self.R_s_inv,
                                                                                  self.R_a_inv)]), float),
@@ -622,7 +594,7 @@ class DSLCController(Controller):
                       self.attacker)
             self._kws = dslc_kernel.Workspace(m, self.problem.slots, self.N, consts, self.actor_features,
                                               self.attacker_features, self.terminal == "penalty",
-                                              track_bound=self.retries > 0)
+                                              track_bound=self.retries > 0, nx=self.nx, nu=self.nu)
             self._kbox_s = np.array(box_s, float)
             self._kphi = np.zeros((m, self.n))
             self._kbox_addr, self._kphi_addr = self._kbox_s.ctypes.data, self._kphi.ctypes.data
@@ -631,45 +603,47 @@ class DSLCController(Controller):
             self._kcoupling: dict = {}
             self._kparams: dict = {}
             return
-        self.kernel_note = "numpy fallback: " + "; ".join(why)
+        self.kernel_note = "numpy reference (fallback): " + "; ".join(why)
         if self.kernel == "c":
             import warnings
 
-            warnings.warn(f"controller.{self.name}.kernel = 'c' unavailable, using numpy: {'; '.join(why)}",
+            warnings.warn(f"controller.{self.name}.kernel = 'c' unavailable, using the numpy reference: {'; '.join(why)}",
                           RuntimeWarning, stacklevel=3)
 
     def _init_certificate(self, m, n, fc, fs, fa):
         pen = self.penalty
+        nx, nu = self.nx, self.nu
         S = np.zeros((m, n, n))
-        S[:, :4, :4] = self.P
+        S[:, :nx, :nx] = self.P
         self.Wc = self._critic_weights_from_matrix(S, fc)
         K_s, K_a = pen.K_s, pen.K_a
-        usable = (pen.feasible and K_s is not None and K_a is not None and K_s.shape == (m, 2, n)
+        usable = (pen.feasible and K_s is not None and K_a is not None and K_s.shape == (m, nu, n)
                   and np.isfinite(K_s).all() and np.isfinite(K_a).all())
         if not usable:  # not a certificate: the best responses to the P that is returned
-            _, B = self.problem.linearise(0.0)                                    # [M, 4, 2]
-            BtP = np.einsum("mab,mac->mbc", B, self.P)                            # [M, 2, 4]
-            K_s, K_a = np.zeros((m, 2, n)), np.zeros((m, 2, n))
-            K_s[:, :, :4] = -np.einsum("ab,mbc->mac", self.R_s_inv, BtP)
-            K_a[:, :, :4] = np.einsum("ab,mbc->mac", self.R_a_inv, BtP)
+            _, B = self.problem.linearise(0.0)                                    # [M, NX, NU]
+            BtP = np.einsum("mab,mac->mbc", B, self.P)                            # [M, NU, NX]
+            K_s, K_a = np.zeros((m, nu, n)), np.zeros((m, nu, n))
+            K_s[:, :, :nx] = -np.einsum("ab,mbc->mac", self.R_s_inv, BtP)
+            K_a[:, :, :nx] = np.einsum("ab,mbc->mac", self.R_a_inv, BtP)
         self.Ws = self._policy_weights_from_gain(K_s, self.actor_features, fs)
         self.Wa = (self._policy_weights_from_gain(K_a, self.attacker_features, fa)
-                   if self.attacker else np.zeros((m, fa, 2)))
+                   if self.attacker else np.zeros((m, fa, nu)))
 
     def _init_nominal(self, m, n, fc, fs, fa):
         from workbench.riccati import local_lqr
 
-        A_n, B = self.problem.linearise(0.0)                                      # [M, 4, n], [M, 4, 2]
-        P0, K0 = local_lqr(A_n, B, self.problem.costs.Q_block, self.R_s)          # [M, 4, 4], [M, 2, 4]
+        nx, nu = self.nx, self.nu
+        A_n, B = self.problem.linearise(0.0)                                      # [M, NX, n], [M, NX, NU]
+        P0, K0 = local_lqr(A_n, B, self.problem.costs.Q_block, self.R_s)          # [M, NX, NX], [M, NU, NX]
         S = np.zeros((m, n, n))
-        S[:, :4, :4] = P0
+        S[:, :nx, :nx] = P0
         self.Wc = self._critic_weights_from_matrix(S, fc)
-        K_s, K_a = np.zeros((m, 2, n)), np.zeros((m, 2, n))
-        K_s[:, :, :4] = -K0
-        K_a[:, :, :4] = np.einsum("ab,mcb,mcd->mad", self.R_a_inv, B, P0)         # R_a^-1 B' P0
+        K_s, K_a = np.zeros((m, nu, n)), np.zeros((m, nu, n))
+        K_s[:, :, :nx] = -K0
+        K_a[:, :, :nx] = np.einsum("ab,mcb,mcd->mad", self.R_a_inv, B, P0)        # R_a^-1 B' P0
         self.Ws = self._policy_weights_from_gain(K_s, self.actor_features, fs)
         self.Wa = (self._policy_weights_from_gain(K_a, self.attacker_features, fa)
-                   if self.attacker else np.zeros((m, fa, 2)))
+                   if self.attacker else np.zeros((m, fa, nu)))
 
     def _critic_weights_from_matrix(self, S, fc):
         if self.critic_features == "quadratic":
@@ -677,9 +651,9 @@ class DSLCController(Controller):
         return np.zeros((S.shape[0], fc))  # no exact representation: start from zero
 
     def _policy_weights_from_gain(self, K, kind, count):
-        """Weights [M, F, 2] with W' phi(x_N) ~ K x_N near the origin (K [M, 2, n]; quadratic
+        """Weights [M, F, NU] with W' phi(x_N) ~ K x_N near the origin (K [M, NU, n]; quadratic
         features cannot represent a linear law: zeros)."""
-        W = np.zeros((K.shape[0], count, 2))
+        W = np.zeros((K.shape[0], count, K.shape[1]))
         if kind in ("tanh", "linear"):
             W[:, :K.shape[2], :] = np.swapaxes(K, 1, 2)
         return W
@@ -726,7 +700,7 @@ class DSLCController(Controller):
         return hit
 
     def _xdot_g(self, x_n, u, params, need_g):
-        """dx/dt [M, 4] (and g [M, 4, 2] if ``need_g``) under the prediction model."""
+        """dx/dt [M, NX] (and g [M, NX, NU] if ``need_g``) under the prediction model."""
         if self.prediction == "linear":
             A, B = self._linear(params)
             return np.einsum("man,mn->ma", A, x_n) + np.einsum("mab,mb->ma", B, u), B
@@ -735,11 +709,11 @@ class DSLCController(Controller):
             return model.xdot(x_n, u, params), (model.g(x_n, params) if need_g else None)
         if need_g:
             xdot, g = self._programs[1](x_n, u, params)
-            return xdot, g.reshape(-1, 2, 4).transpose(0, 2, 1)
+            return xdot, g.reshape(-1, self.nu, self.nx).transpose(0, 2, 1)
         return self._programs[0](x_n, u, params)[0], None
 
     def _step(self, x, x_n, u, coupling, params):
-        """x(t + T) [M, 4] from x(t) with u held, and g(x_N(t)) [M, 4, 2]."""
+        """x(t + T) [M, NX] from x(t) with u held, and g(x_N(t)) [M, NX, NU]."""
         T = self.T
         k1, g = self._xdot_g(x_n, u, params, True)
         if self.integrator == "euler":
@@ -753,7 +727,7 @@ class DSLCController(Controller):
     @staticmethod
     def _outputs(kind, W, x_n):
         phi = features.evaluate(kind, x_n)                                        # [M, F]
-        return phi, np.matmul(phi[:, None, :], W)[:, 0, :]                        # [M, 2]
+        return phi, np.matmul(phi[:, None, :], W)[:, 0, :]                        # [M, NU]
 
     @staticmethod
     def _quad(x, S):
@@ -807,7 +781,7 @@ class DSLCController(Controller):
         self.last_pass_xmax = float(self._kws.xmax[0]) if self.retries > 0 else math.nan
 
     def learning_pass(self, t0: float, x0: np.ndarray) -> None:
-        """One forward-in-time pass over [t0, t0 + t_p] from the team state x0 [M, 4]."""
+        """One forward-in-time pass over [t0, t0 + t_p] from the team state x0 [M, NX]."""
         if self._kernel is not None:
             return self._learning_pass_kernel(t0, x0)
         T, N, beta = self.T, self.N, self.beta
@@ -821,14 +795,14 @@ class DSLCController(Controller):
         for k in range(N):  # horizon steps
             t = t0 + k * T
             phi_s, us_raw = self._outputs(self.actor_features, self.Ws, x_n)
-            us = np.clip(us_raw, -self.box_s, self.box_s)                          # [M, 2]
+            us = np.clip(us_raw, -self.box_s, self.box_s)                          # [M, NU]
             if self.attacker:
                 phi_a, ua_raw = self._outputs(self.attacker_features, self.Wa, x_n)
-                ua = np.clip(ua_raw, -self.box_a, self.box_a)                      # [M, 2]
+                ua = np.clip(ua_raw, -self.box_a, self.box_a)                      # [M, NU]
                 u = us + beta[:, None] * ua                                        # expected input
             else:
                 u = us
-            x_next, g = self._step(x, x_n, u, coupling, params)                    # [M, 4], [M, 4, 2]
+            x_next, g = self._step(x, x_n, u, coupling, params)                    # [M, NX], [M, NX, NU]
             if track:
                 v = float(np.abs(x_next).max())
                 if not v <= xmax:
@@ -854,8 +828,8 @@ class DSLCController(Controller):
             td_sq += float(np.mean(zeta**2))
             # 3. targets from the critics of every robot that has i in its neighbourhood
             grad = self._critic_gradient(x_n)                                      # [M, n]
-            G = neighbour_sum(grad, coupling)                                      # [M, 4]
-            gG = np.matmul(G[:, None, :], g)[:, 0, :]                              # [M, 2] = g_i' G_i
+            G = neighbour_sum(grad, coupling)                                      # [M, NX]
+            gG = np.matmul(G[:, None, :], g)[:, 0, :]                              # [M, NU] = g_i' G_i
             target_s = np.clip(-0.5 * gG @ self.R_s_inv.T, -self.box_s, self.box_s)
             # 4. actor and attacker
             self.Ws = self.Ws + self.eta_s * phi_s[:, :, None] * (target_s - us_raw)[:, None, :]
@@ -904,14 +878,14 @@ class DSLCController(Controller):
                 us = np.clip(us, -self.box_s, self.box_s)
         else:
             _, us = self._outputs(self.actor_features, self.Ws, obs.x_n)
-            us = np.clip(us, -self.box_s, self.box_s)                              # [M, 2]
+            us = np.clip(us, -self.box_s, self.box_s)                              # [M, NU]
         if self._frozen.any():
             us[self._frozen] = np.nan  # the simulator marks the run diverged
         self._stability(obs, J)
         return us
 
     def _act_kernel(self, x_n: np.ndarray) -> tuple[np.ndarray, float]:
-        """(u_s [M, 2], J) of the compiled kernel at x_n (C-contiguous float64 [M, n]).
+        """(u_s [M, NU], J) of the compiled kernel at x_n (C-contiguous float64 [M, n]).
 
         Addresses of the persistent arrays are cached, ``ndarray.ctypes.data`` costs ~2 us each
         (~20% of the call at M = 1000): the weights' until they are rebound (reset, load).
@@ -921,7 +895,7 @@ class DSLCController(Controller):
             self.Ws, self.Wc = np.ascontiguousarray(self.Ws, float), np.ascontiguousarray(self.Wc, float)
             self._kact = (self.Ws, self.Wc, self.Ws.ctypes.data, self.Wc.ctypes.data)
         m, n = x_n.shape
-        us = np.empty((m, 2))
+        us = np.empty((m, self.nu))
         x_addr = phi_addr = address(x_n)
         tanh = self.actor_features == "tanh"
         if tanh and not kernel.tanh_in_c:  # else the kernel computes the features itself
@@ -951,7 +925,7 @@ class DSLCController(Controller):
         return np.clip(us, -self.box_s, self.box_s)
 
     def attack_action(self, x_n: np.ndarray) -> np.ndarray:
-        """The learned attacker's input clip(W_a' phi_a(x_N)) [M, 2] (zeros for DRHRL)."""
+        """The learned attacker's input clip(W_a' phi_a(x_N)) [M, NU] (zeros for DRHRL)."""
         _, ua = self._outputs(self.attacker_features, self.Wa, x_n)
         return np.clip(ua, -self.box_a, self.box_a)
 
@@ -987,8 +961,7 @@ class DSLCController(Controller):
                "learn": self.learning, "init": self.init_label,
                "policy": self.policy_path, "terminal": self.terminal, "prediction": self.prediction,
                "integrator": self.integrator, "retries": self.retries, "retry_bound": self.retry_bound,
-               "kernel": {"option": self.kernel, "used": self.kernel_used,
-                                                           "note": self.kernel_note},
+               "kernel": kernel_manifest(self.kernel, self.kernel_used, self.kernel_note),
                "update_discretisation": "one update per T, gain = learning rate",
                "expected_dynamics": "f + g (u_s + beta u_a), cost - beta |u_a|^2_Ra",
                "stability_bound": {"kappa": self.stability_margin, "lambda": self.stability_rate,
@@ -1014,14 +987,10 @@ class FrozenController(DSLCController):
     name = "frozen"
     learns = False
 
-    def __init__(self, *, attacker: bool = True, init: str = "certificate", policy: str | None = None,
-                 critic_features: str = "quadratic", actor_features: str = "tanh", attacker_features: str = "tanh",
-                 stability_margin: float = 2.0, stability_rate: float = 0.1, stability_floor: float = 0.01,
-                 kernel: str = "auto"):
-        super().__init__(attacker=attacker, init=init, policy=policy, critic_features=critic_features,
-                         actor_features=actor_features, attacker_features=attacker_features, learn=False,
-                         stability_margin=stability_margin, stability_rate=stability_rate,
-                         stability_floor=stability_floor, kernel=kernel)
+    def __init__(self, **options):
+        self._configure(build(DSLCSettings, options, "controller.frozen.", allowed=FROZEN_OPTIONS, learn=False))
+
+    __init__.__signature__ = keyword_signature(DSLCSettings, FROZEN_OPTIONS)
 
     @staticmethod
     def _variant(attacker: bool) -> str:

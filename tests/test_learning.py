@@ -4,10 +4,13 @@ drift, the frozen back-end, the retry rule and training over episodes."""
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import pandas as pd
 import pytest
+
+from conftest import kernel_unavailable
 from scipy.linalg import solve_continuous_are
 
 from solvers.dslc import RANDOM_SCALE, nominal_problem, relative_drift
@@ -160,6 +163,9 @@ def test_drift_is_zero_without_learning_and_positive_with_it():
     assert s["init"] == "zeros" and s["drift_actor"] > 0 and s["drift_critic"] > 0 and s["drift_attacker"] > 0
     assert relative_drift(np.zeros(3), np.zeros(3)) == 0.0
     assert relative_drift(np.zeros(3), np.ones(3)) == 1.0
+    # a non-finite end (or start) is NaN, also from a zero start (max(0.0, nan) would be 0.0)
+    assert math.isnan(relative_drift(np.zeros(3), np.array([0.0, np.nan, 0.0])))
+    assert math.isnan(relative_drift(np.array([np.inf, 0.0]), np.zeros(2)))
     assert relative_drift(np.ones(2), -np.ones(2)) == 2.0
 
 
@@ -213,7 +219,7 @@ def test_retry_bound_tracking_agrees_between_kernel_and_numpy():
     try:
         dslc_kernel.kernel_for(p.model)
     except dslc_kernel.KernelUnavailable as exc:
-        pytest.skip(f"C kernel unavailable here: {exc}")
+        kernel_unavailable(f"{exc}")
     x0 = np.random.default_rng(3).uniform(-0.8, 0.8, (13, 4))
     got = {}
     for kernel in ("numpy", "c"):
@@ -240,7 +246,7 @@ def test_train_episodes_reproducible_with_one_curve_row_each(tmp_path):
     for key in ("actor", "critic", "attacker"):
         np.testing.assert_array_equal(a[key], b[key])
     meta = json.loads(str(a["meta"]))
-    assert meta["episodes"] == 3 and meta["init"] == "policy" and meta["status"] == "ok"
+    assert meta["episodes"] == 3 and meta["init"] == "nominal" and meta["status"] == "ok"   # episode 1's init
     assert (tmp_path / "a.curve.png").stat().st_size > 2000
     # episodes differ in their initial conditions: the IAE is not the same number three times
     assert curve.IAE.nunique() == 3
