@@ -129,7 +129,7 @@ def lmi(beta_text, formulation, structure, attacker, route, margin, out, quiet, 
             click.echo(f"-> {out_path}")
         return
     p, s = results[0]
-    doc = {"command": "lmi", "task": p.task.kind, "robots": p.robots, "preset": p.costs.preset,
+    doc = {"command": "lmi", "robot": p.robot_kind, "task": p.task.kind, "robots": p.robots, "preset": p.costs.preset,
            "beta": p.beta, "formulation": formulation, "structure": structure, "route": route, "attacker": s.attacker,
            "margin": kw["margin"], "step": p.timing.control_interval, "feasible": s.feasible,
            "inequality_holds": s.inequality_holds, "reason": s.reason, "status": s.status, "solve_ms": s.solve_ms,

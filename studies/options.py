@@ -34,6 +34,7 @@ from workbench.attacks import MODELS as ATTACK_MODELS
 from workbench.errors import ConfigError
 from workbench.problem import MAX_ROBOTS
 from workbench.reference import KINDS as REFERENCE_KINDS
+from workbench.robots import DEFAULT as DEFAULT_ROBOT, KINDS as ROBOT_KINDS
 from workbench.tasks import KINDS as TASK_KINDS
 
 #: Most values one list or range option (``--beta``, ``--robots``, ``--attack-bound`` ...) takes.
@@ -153,12 +154,15 @@ def force_option(func):
 
 
 def problem_options(func):
-    """--config, --task, --robots, --beta, --preset, --reference, --duration, --attack, --attack-policy, --seed, --force."""
+    """--config, --robot, --task, --robots, --beta, --preset, --reference, --duration, --attack, --attack-policy,
+    --seed, --force."""
     from workbench.policy import MAX_POLICY_BYTES
 
     opts = [
         click.option("--config", "config_path", type=InputFile(MAX_CONFIG_BYTES), default=None,
                      help="TOML configuration file; the flags below override it."),
+        click.option("--robot", type=NameChoice(list(ROBOT_KINDS)), default=None,
+                     help=f"Robot model (workbench/robots; default: {DEFAULT_ROBOT}, the [robot] kind of --config)."),
         click.option("--task", type=NameChoice(TASK_KINDS), default=None, help="Cooperative task (default: formation)."),
         click.option("--robots", type=int, default=None, help="Team size M (default 2; fixed by affine and containment)."),
         click.option("--beta", type=float, default=None, help="Attack probability beta in [0, 1] for every robot."),
@@ -177,9 +181,11 @@ def problem_options(func):
 
 
 def overrides(task=None, robots=None, beta=None, preset=None, reference=None, duration=None, attack=None,
-              attack_policy=None, seed=None) -> dict:
+              attack_policy=None, seed=None, robot=None) -> dict:
     """Flags -> a dictionary in the configuration file's layout (only the flags given)."""
     out: dict = {}
+    if robot is not None:
+        out["robot"] = {"kind": robot}
     if task is not None:
         out.setdefault("task", {})["kind"] = task
         if task in ("affine", "containment") and reference is None:

@@ -62,12 +62,23 @@ def trajectory_from_csv(path):
     def block(cols):
         return frame[list(cols)].to_numpy(float).reshape(k, m, len(cols))
 
-    q, x = block(("px", "py", "theta", "v")), block(("x1", "x2", "x3", "x4"))
-    inputs = block(("us1", "us2", "ua1", "ua2", "beta_t", "r"))
+    def numbered(prefix):  # x1..x{NX}, us1..us{NU}, ua1..ua{NU}: the model's own dimensions
+        return [c for c in frame.columns if c.startswith(prefix) and c[len(prefix):].isdigit()]
+
+    cols = list(frame.columns)
+    try:
+        pose = cols[cols.index("robot") + 1: cols.index("x1")]
+        us, ua = numbered("us"), numbered("ua")
+        q, x = block(pose), block(numbered("x"))
+        inputs = block((*us, *ua, "beta_t", "r"))
+    except (KeyError, ValueError):
+        raise ConfigError(str(path), "is not a run's trajectory.csv (columns t, robot, pose, x1.., us1.., ua1.., "
+                                     "beta_t, r)") from None
+    nu = len(us)
     n = int(np.isfinite(inputs[:, 0, 0]).sum())
-    return Trajectory(t=t, q=q, x=x, x_n=np.zeros((k, m, 0)), q_ref=np.full((k, 4), np.nan),
-                      u_s=inputs[:n, :, 0:2], u_a=inputs[:n, :, 2:4], beta_t=inputs[:n, :, 4], r=inputs[:n, :, 5],
-                      compute_s=np.zeros(n))
+    return Trajectory(t=t, q=q, x=x, x_n=np.zeros((k, m, 0)), q_ref=np.full((k, len(pose)), np.nan),
+                      u_s=inputs[:n, :, :nu], u_a=inputs[:n, :, nu:2 * nu], beta_t=inputs[:n, :, 2 * nu],
+                      r=inputs[:n, :, 2 * nu + 1], compute_s=np.zeros(n))
 
 
 def plot_run(folder: Path) -> list[Path]:
@@ -89,7 +100,7 @@ def plot_run(folder: Path) -> list[Path]:
              f"beta = {beta_label(p.attack.probability)}, {p.attack.model} attack")
     out = [folder / "trajectory.png", folder / "signals.png"]
     plots.trajectory_figure(traj, out[0], title=title, problem=p)
-    plots.signals_figure(traj, out[1], title=title)
+    plots.signals_figure(traj, out[1], title=title, robot=p.robot)
     return out
 
 

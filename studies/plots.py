@@ -202,26 +202,31 @@ def _shown_robots(m: int, most: int = SIGNAL_ROBOTS) -> np.ndarray:
     return np.unique(np.linspace(0, m - 1, min(m, most)).astype(int))
 
 
-def signals_figure(traj, path, title: str = ""):
+def signals_figure(traj, path, title: str = "", robot=None):
     """Signals over time, one colour per robot (as in :func:`trajectory_figure`):
 
-    1. the error norm |x_i(t)| of each robot (log scale; its entries mix m, rad and m/s);
-    2. the yaw-rate channel [rad/s] and 3. the acceleration channel [m/s^2]: the defence
-       input u_s (solid) and the applied input u = u_s + beta_t u_a (thin, dotted), held over
-       each control interval;
+    1. the error norm |x_i(t)| of each robot (log scale; its entries mix the pose units);
+    2. one panel per input channel of the robot model ``robot`` (default: the dynamic unicycle:
+       yaw rate [rad/s] and acceleration [m/s^2]): the defence input u_s (solid) and the
+       applied input u = u_s + beta_t u_a (thin, dotted), held over each control interval;
     4. the attack activations beta_t of every robot (dark: attack applied at that step), with
        each robot's activation rate.
 
     At most :data:`SIGNAL_ROBOTS` robots (evenly spaced) are drawn in panels 1-3; panel 4
     shows every robot.
     """
+    if robot is None:
+        from workbench.robots import get as robot_model
+
+        robot = robot_model()
     m = traj.robots
     show = _shown_robots(m)
     colours = robot_colours(m)
     n = traj.u_s.shape[0]
     t_in = traj.t[:n]
-    fig, axes = plt.subplots(4, 1, figsize=(7.6, 8.2), sharex=True,
-                             gridspec_kw={"height_ratios": (1.3, 1.0, 1.0, 0.45 + 0.6 * min(m, 20) / 20)})
+    nu = traj.u_s.shape[2]
+    fig, axes = plt.subplots(2 + nu, 1, figsize=(7.6, 4.6 + 1.8 * nu), sharex=True,
+                             gridspec_kw={"height_ratios": (1.3, *([1.0] * nu), 0.45 + 0.6 * min(m, 20) / 20)})
     err = np.sqrt((traj.x ** 2).sum(axis=2))                                    # [n + 1, M]
     ax = axes[0]
     for i in show:
@@ -231,10 +236,12 @@ def signals_figure(traj, path, title: str = ""):
         ax.set_yscale("log")
         ax.set_ylim(max(positive.min(), positive.max() * 1e-6) / 1.5, positive.max() * 1.5)
         _log_ticks(ax)
-    ax.set_ylabel("|x_i|  [m, rad, m/s]", fontsize=8)
+    ax.set_ylabel(f"|x_i|  [{', '.join(dict.fromkeys(robot.pose_units))}]", fontsize=8)
     ax.grid(alpha=0.3, which="both")
     applied = traj.applied_input
-    for ax, ch, name in ((axes[1], 0, "yaw-rate channel u_1 [rad/s]"), (axes[2], 1, "acceleration channel u_2 [m/s^2]")):
+    channels = [(axes[1 + ch], ch, f"{robot.input_names[ch].replace('_', ' ')} channel u_{ch + 1} "
+                                   f"[{robot.input_units[ch]}]") for ch in range(nu)]
+    for ax, ch, name in channels:
         for i in show:
             ax.plot(t_in, traj.u_s[:, i, ch], color=colours[i], lw=1.0, drawstyle="steps-post")
             ax.plot(t_in, applied[:, i, ch], color=colours[i], lw=0.7, ls=":", drawstyle="steps-post")
@@ -245,7 +252,7 @@ def signals_figure(traj, path, title: str = ""):
     axes[1].legend(handles=[Line2D([], [], color="0.2", lw=1.0, label="u_s (defence)"),
                             Line2D([], [], color="0.2", lw=0.7, ls=":", label="u = u_s + beta_t u_a (applied)")],
                    fontsize=7, loc="upper right")
-    ax = axes[3]
+    ax = axes[-1]
     if n:
         dt = np.diff(traj.t[: n + 1]).mean() if n else 1.0
         ax.imshow(traj.beta_t.T, aspect="auto", interpolation="nearest", cmap="Greys", vmin=0, vmax=1,
@@ -258,7 +265,7 @@ def signals_figure(traj, path, title: str = ""):
     ax.set_xlabel("t [s]")
     if m <= LEGEND_ROBOTS:
         axes[0].legend(fontsize=6, ncol=min(6, len(show)), loc="upper right")
-    shown = "" if len(show) == m else f" ({len(show)} of {m} robots in the top three panels)"
+    shown = "" if len(show) == m else f" ({len(show)} of {m} robots in the signal panels)"
     fig.suptitle((title or f"{m} robots") + shown, fontsize=9)
     fig.tight_layout()
     atomic_savefig(path, fig)

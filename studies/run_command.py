@@ -181,7 +181,7 @@ def run(controller, policy, no_learn, init, out, no_plot, quiet, config_path, **
         title = f"{controller}, {p.task.kind}, M = {p.robots}, beta = {beta_label(p.attack.probability)}, " \
                 f"{p.attack.model} attack"
         plots.trajectory_figure(result.trajectory, path / "trajectory.png", title=title, problem=p)
-        plots.signals_figure(result.trajectory, path / "signals.png", title=title)
+        plots.signals_figure(result.trajectory, path / "signals.png", title=title, robot=cfg.problem.robot)
     if not quiet:
         m = result.metrics
         status = m.status if not warnings else f"{m.status}, with solver warnings"

@@ -55,13 +55,14 @@ def test_plot_run_folder_redraws_its_figures(tmp_path):
     assert (out / "trajectory.png").read_bytes()[:8] == PNG and (out / "signals.png").read_bytes()[:8] == PNG
 
 
-def test_trajectory_from_csv_round_trips(tmp_path):
+@pytest.mark.parametrize("kind", ["unicycle", "kinematic-unicycle"])
+def test_trajectory_from_csv_round_trips(tmp_path, kind):
     from studies import runner
     from studies.plot_command import trajectory_from_csv
     from workbench import config as wb_config
 
-    cfg = wb_config.from_dict({"robots": 2, "timing": {"duration": 0.5}, "attack": {"model": "linear",
-                                                                                    "probability": 0.5}})
+    cfg = wb_config.from_dict({"robots": 2, "robot": {"kind": kind}, "timing": {"duration": 0.5},
+                               "attack": {"model": "linear", "probability": 0.5}})
     traj = runner.run(cfg, "lqr").trajectory
     traj.to_csv(tmp_path / "t.csv")
     back = trajectory_from_csv(tmp_path / "t.csv")
@@ -107,3 +108,16 @@ def test_a_misspelt_metric_is_refused_with_a_suggestion(tmp_path, capsys):
     assert main(["plot", str(tmp_path), "--metric", "IEA"]) == 2
     assert "did you mean 'IAE'" in capsys.readouterr().err
     assert not (tmp_path / "figures").exists()
+
+
+def test_signals_panels_follow_the_robot_model(tmp_path):
+    """One input panel per channel, labelled with the model's names and units."""
+    from studies import plots, runner
+    from workbench import config as wb_config
+
+    cfg = wb_config.from_dict({"robots": 2, "robot": {"kind": "kinematic-unicycle"}, "timing": {"duration": 0.5}})
+    traj = runner.run(cfg, "lqr").trajectory
+    fig = plots.signals_figure(traj, tmp_path / "s.png", robot=cfg.problem.robot)
+    labels = [ax.get_ylabel() for ax in fig.axes]
+    assert len(fig.axes) == 2 + cfg.problem.robot.NU
+    assert "speed channel u_2 [m/s]" in labels and "[m, rad]" in labels[0]

@@ -233,12 +233,22 @@ def _read_archive(path) -> dict:
                     small[name] = str(arr)
                 elif name == "neighbourhood":
                     n = int(arr)
-                    if not (4 <= n <= 4 * MAX_TRAINED_ROBOTS and n % 4 == 0):
-                        raise _Bad(f"neighbourhood must be 4 (K + 1) for K >= 0 neighbour slots, got {n}")
+                    dims = _state_dims()
+                    if not (min(dims) <= n <= max(dims) * MAX_TRAINED_ROBOTS and any(n % d == 0 for d in dims)):
+                        raise _Bad(f"neighbourhood must be NX (K + 1) for K >= 0 neighbour slots, NX one of "
+                                   f"{sorted(set(dims))} (the robot models' state dimensions), got {n}")
                     small[name] = n
                 if name == "format" and small["format"] != FORMAT:
                     raise _Bad(f"has format {small['format']!r}, expected {FORMAT!r}")
     return data
+
+
+def _state_dims() -> tuple[int, ...]:
+    """The state dimension NX of every registered robot model (bounds a file's neighbourhood
+    before its robot kind, in the meta, is read)."""
+    from .robots import KINDS, get
+
+    return tuple(get(kind).NX for kind in KINDS)
 
 
 def load_policy(path, what: str = "policy") -> PolicyData:
@@ -341,6 +351,9 @@ def check_policy_file(path, problem, role: str = "learner", field: str = "policy
     if role not in USES:
         raise ConfigError("role", f"must be one of {', '.join(USES)}; got {role!r}")
     data = load_policy(path, field)
+    from .robots import check_policy_robot
+
+    check_policy_robot(data, problem, field)  # first: the dimension alone can mislead across robot kinds
     data.check_compatible(problem.neighbourhood_dim, field)
     if role == "learner" and data.role == "attacker":
         raise ConfigError(field, f"{path} holds an attacker only (role 'attacker', e.g. from train-attacker), not a "

@@ -125,7 +125,7 @@ def _from_file(base: dict, robots, beta, attack, attack_policy, fixed: bool) -> 
 
 
 def spec_from_flags(*, controllers: str, robots: str | None = None, beta: str | None = None, seeds: int = 1,
-                    attack: str | None = None, config_path=None, task=None, preset=None, reference=None,
+                    attack: str | None = None, config_path=None, robot=None, task=None, preset=None, reference=None,
                     duration=None, seed=None, attack_policy=None, trajectories: bool = False, train_duration=None,
                     init: str | None = None, iae_start: float | None = None, attack_bound: str | None = None,
                     response_episodes: int | None = None) -> SweepSpec:
@@ -137,7 +137,7 @@ def spec_from_flags(*, controllers: str, robots: str | None = None, beta: str | 
     from .. import options as O
 
     base = wb_config.read_toml(config_path) if config_path is not None else {}
-    base = _merge(base, O.overrides(task=task, preset=preset, reference=reference, duration=duration))
+    base = _merge(base, O.overrides(robot=robot, task=task, preset=preset, reference=reference, duration=duration))
     if iae_start is not None:
         base = _merge(base, {"metrics": {"iae_start": iae_start}})
     fixed = base.get("task", {}).get("kind") in ("affine", "containment")
@@ -183,6 +183,8 @@ def spec_from_flags(*, controllers: str, robots: str | None = None, beta: str | 
 @click.option("--config", "config_path", type=click.Path(dir_okay=False), default=None,
               help="TOML configuration file; its robots and [attack] apply where --robots, --beta, --attack, "
                    "--attack-policy are not given.")
+@click.option("--robot", type=click.Choice(["unicycle", "kinematic-unicycle"]), default=None,
+              help="Robot model (default: the config's [robot] kind, else unicycle).")
 @click.option("--task", type=click.Choice(["formation", "affine", "containment"]), default=None, help="Cooperative task.")
 @click.option("--preset", type=click.Choice(["paper", "consistent"]), default=None, help="Cost weights.")
 @click.option("--reference", default=None, help="Reference trajectory kind.")
@@ -201,14 +203,14 @@ def spec_from_flags(*, controllers: str, robots: str | None = None, beta: str | 
 @click.option("--trajectories", is_flag=True, help="Also write trajectories/<cell>.csv.")
 @click.option("--quiet", is_flag=True, help="Plain log lines instead of a progress bar.")
 def sweep(controllers, robots, beta, seeds, attack, attack_bound, response_episodes, attack_policy, train_duration,
-          config_path, task, preset, reference, duration, init, iae_start, seed, out, workers, scheduler,
+          config_path, robot, task, preset, reference, duration, init, iae_start, seed, out, workers, scheduler,
           scheduler_timeout, resume, trajectories, quiet):
     """Run every controller on every (robots, beta, attack bound, seed, attack) cell with common
     random numbers and write runs.csv, table_performance.csv, compute_time.csv and manifest.json
     to OUT."""
     spec = spec_from_flags(controllers=controllers, robots=robots, beta=beta, seeds=seeds, attack=attack,
-                           config_path=config_path, task=task, preset=preset, reference=reference, duration=duration,
-                           seed=seed, attack_policy=attack_policy, trajectories=trajectories,
+                           config_path=config_path, robot=robot, task=task, preset=preset, reference=reference,
+                           duration=duration, seed=seed, attack_policy=attack_policy, trajectories=trajectories,
                            train_duration=train_duration, init=init, iae_start=iae_start, attack_bound=attack_bound,
                            response_episodes=response_episodes)
     result = run_sweep(spec, out, workers=workers, scheduler=scheduler, resume=resume, quiet=quiet,
