@@ -344,7 +344,7 @@ def check_out_dir(out, field: str = "--out", *, command: str | None = None, forc
     folder should be, no permission); an existing file; the root, a top-level or home folder,
     or anything under a system tree (:data:`SYSTEM_DIRS`, :data:`SYSTEM_TREES`; even with
     ``--force``); a folder holding another command's ``manifest.json`` (a sweep resumed into a
-    run's folder would overwrite it); a non-empty folder that is not the command's own
+    run's folder would overwrite it; also refused with ``--force``); a non-empty folder that is not the command's own
     (:data:`OUT_MARKERS`) unless ``--force``.  ``command`` and ``force`` default to the running click command and its
     ``--force`` flag; with neither (the Python API, sweep and study) the last rule is not applied.
     """
@@ -361,9 +361,9 @@ def check_out_dir(out, field: str = "--out", *, command: str | None = None, forc
             raise ConfigError(field, f"cannot write to {text}: permission denied")
         cmd = _command_name(command)
         owner = _manifest_owner(Path(target))
-        if cmd is not None and owner is not None and owner != cmd and not _forced(force):
+        if cmd is not None and owner is not None and owner != cmd:  # absolute: --force never takes another's output
             raise ConfigError(field, f"{text} holds the output of `workbench {owner}` (its manifest.json); "
-                                     f"choose another folder" + (", or pass --force" if cmd in OUT_MARKERS else ""))
+                                     f"choose another folder")
         if cmd in OUT_MARKERS and not _forced(force):
             try:
                 entries = [e for e in os.listdir(target)]
@@ -437,6 +437,8 @@ def check_out_file(out, suffix: str = ".npz", field: str = "--out", *, ours=None
     if info is not None:
         if not _stat.S_ISREG(info.st_mode):
             raise ConfigError(field, f"{path} exists and is not a regular file")
+        if path.name == "manifest.json" and _manifest_owner(path.parent) is not None:
+            raise ConfigError(field, f"{path} is the manifest of another command's output; choose another name")
         judge = ours if ours is not None else (_npz_is_policy if suffix == ".npz" else (lambda p: False))
         if not _forced(force) and not judge(path):
             raise ConfigError(field, f"{path} exists and was not written by this command; choose another name or "

@@ -243,3 +243,48 @@ def test_a_plain_sweep_writes_its_table_as_md_and_tex(tmp_path):
     md = (out / "table_performance.md").read_text()
     tex = (out / "table_performance.tex").read_text()
     assert "lqr" in md and "\\toprule" in tex and "\\bottomrule" in tex
+
+
+@pytest.mark.parametrize("damage", ["cells_link", "runs_csv_dir"])
+def test_resume_never_writes_through_links_or_over_folders(tmp_path, capsys, damage):
+    flags = ["sweep", "--controllers", "lqr", "--beta", "0,1", "--attack", "linear", "--duration", "0.3",
+             "--workers", "1", "--quiet"]
+    other = tmp_path / "run"
+    assert main(["run", "--duration", "0.3", "--no-plot", "--quiet", "--out", str(other)]) == 0
+    out = tmp_path / "s"
+    assert main([*flags, "--out", str(out)]) == 0
+    capsys.readouterr()
+    if damage == "cells_link":
+        import shutil
+
+        shutil.rmtree(out / "cells")
+        (out / "cells").symlink_to(other, target_is_directory=True)
+    else:
+        (out / "runs.csv").unlink()
+        (out / "runs.csv").mkdir()
+    before_other = tree_digest(other)
+    refused([*flags, "--resume", "--out", str(out)], "--out", capsys, out)
+    assert tree_digest(other) == before_other
+
+
+def test_a_long_per_robot_beta_vector_gets_a_hashed_key(tmp_path):
+    """40 robots with 9-digit betas: the key (a file name) stays short, the record keeps the vector."""
+    betas = np.random.default_rng(0).uniform(0, 1, 40).round(9)
+    out = tmp_path / "v"
+    assert main(["sweep", "--beta", "[" + ",".join(f"{b:.9f}" for b in betas) + "]", "--attack", "linear",
+                 "--duration", "0.3", "--workers", "1", "--quiet", "--out", str(out)]) == 0
+    (cell,) = list((out / "cells").glob("*.json"))
+    assert len(cell.name) < 100
+    rows = list(csv.DictReader((out / "runs.csv").open()))
+    assert rows[0]["status"] == "ok" and rows[0]["robots"] == "40"
+    assert np.allclose([float(v) for v in rows[0]["beta"].split(";")], betas)
+
+
+def test_force_never_takes_another_commands_output(tmp_path, capsys):
+    run_dir, sweep_dir = tmp_path / "r", tmp_path / "s"
+    assert main(["run", "--duration", "0.3", "--no-plot", "--quiet", "--out", str(run_dir)]) == 0
+    assert main(["sweep", "--duration", "0.3", "--workers", "1", "--quiet", "--out", str(sweep_dir)]) == 0
+    capsys.readouterr()
+    refused(["run", "--force", "--duration", "0.3", "--out", str(sweep_dir)], "--out", capsys, sweep_dir)
+    refused(["lmi", "--robots", "2", "--beta", "0", "--force", "--out", str(run_dir / "manifest.json")], "--out",
+            capsys, run_dir)

@@ -432,3 +432,19 @@ def test_bad_sweep_config_values_are_named_by_their_file_field(tmp_path, toml, f
     with pytest.raises(ConfigError) as err:
         S.spec_from_flags(controllers="lqr", config_path=path)
     assert str(err.value).split(":")[0] == field
+
+
+@pytest.mark.parametrize("text, field", [("seed = 'x'", "seed"), ("seed = 1.5", "seed"),
+                                         ("[attack]\nprobability = '0.5'", "attack.probability"),
+                                         ("[attack]\nprobability = true", "attack.probability"),
+                                         ("[attack]\nprobability = []", "attack.probability")])
+def test_sweep_config_values_are_checked_as_run_checks_them(tmp_path, capsys, text, field):
+    from studies.cli import main
+
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(text + "\n")
+    out = tmp_path / "s"
+    assert main(["sweep", "--config", str(cfg), "--duration", "0.3", "--quiet", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"error: {field}:"), err
+    assert not out.exists()

@@ -78,15 +78,29 @@ class Cell:
     @property
     def key(self) -> str:
         m = "task" if self.robots is None else self.robots
-        return safe(f"{self.attack}_M{m}_b{beta_label(self.beta).replace(';', '-')}{bound_suffix(self.bound)}"
+        return safe(f"{self.attack}_M{m}_b{key_beta(self.beta)}{bound_suffix(self.bound)}"
                     f"_s{self.seed}_{self.label}")
+
+
+#: Longest beta label written into a cell key as it is; longer ones (per-robot vectors of
+#: large teams) are replaced by a hash, so that file names stay within the file system's limit.
+KEY_BETA_CHARS = 48
+
+
+def key_beta(beta) -> str:
+    """The beta part of a cell key: the label (``;`` -> ``-``), or ``v`` + 16 hex digits of its
+    sha256 when it is longer than :data:`KEY_BETA_CHARS` (the record keeps the full beta)."""
+    label = beta_label(beta).replace(";", "-")
+    if len(label) <= KEY_BETA_CHARS:
+        return label
+    return "v" + hashlib.sha256(label.encode()).hexdigest()[:16]
 
 
 def train_base(spec: SweepSpec, robots, beta) -> str:
     """Key of a training run without its bound (the bound is not in the training's seed)."""
     m = spec.train_robots if spec.train_robots is not None else robots
     b = spec.train_beta if spec.train_beta is not None else beta
-    return safe(f"{spec.trainer}_M{m}_b{beta_label(b).replace(';', '-')}_{spec.train_attack}")
+    return safe(f"{spec.trainer}_M{m}_b{key_beta(b)}_{spec.train_attack}")
 
 
 def train_key(spec: SweepSpec, robots, beta, bound=None) -> str:
@@ -95,7 +109,7 @@ def train_key(spec: SweepSpec, robots, beta, bound=None) -> str:
 
 def response_base(label: str, robots, beta) -> str:
     m = "task" if robots is None else robots
-    return safe(f"{RESPONSE}_{label}_M{m}_b{beta_label(beta).replace(';', '-')}")
+    return safe(f"{RESPONSE}_{label}_M{m}_b{key_beta(beta)}")
 
 
 def needs_training(spec: SweepSpec, attack: str) -> bool:

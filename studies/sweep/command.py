@@ -10,6 +10,7 @@ import click
 import numpy as np
 
 from workbench.adversary import EPISODES as RESPONSE_EPISODES
+from workbench import validation as V
 from workbench.errors import ConfigError
 
 from ..options import parse_values
@@ -78,7 +79,6 @@ def parse_betas(text) -> tuple:
 def _file_values(base: dict) -> tuple:
     """The file's ``[attack]`` table and ``robots``, removed from ``base`` and checked under
     their own names (``attack.model``, ``attack.probability``, ``robots``)."""
-    from workbench import validation as V
     from workbench.problem import MAX_ROBOTS
 
     from .spec import ATTACKS
@@ -92,10 +92,12 @@ def _file_values(base: dict) -> tuple:
     if "model" in file_attack:
         V.choice("attack.model", file_attack["model"], ATTACKS)
     if "probability" in file_attack:
-        beta = V.matrix("attack.probability", file_attack["probability"])
-        if beta.ndim > 1 or not np.all((beta >= 0) & (beta <= 1)):
-            raise ConfigError("attack.probability", f"must be in [0, 1] (a number or one per robot), "
-                                                    f"got {file_attack['probability']!r}")
+        value = file_attack["probability"]
+        items = value if isinstance(value, list) else [value]
+        if not items:
+            raise ConfigError("attack.probability", "must be a number in [0, 1] or one per robot, got []")
+        for x in items:  # V.real refuses text and booleans, which V.matrix would convert
+            V.real("attack.probability", x, low=0.0, high=1.0)
     return dict(file_attack), file_robots
 
 
@@ -142,7 +144,7 @@ def spec_from_flags(*, controllers: str, robots: str | None = None, beta: str | 
         base = _merge(base, {"metrics": {"iae_start": iae_start}})
     fixed = base.get("task", {}).get("kind") in ("affine", "containment")
     team, betas, attacks, attack_policy = _from_file(base, robots, beta, attack, attack_policy, fixed)
-    base_seed = int(base.pop("seed", 0)) if seed is None else int(seed)
+    base_seed = V.integer("seed", base.pop("seed", 0), low=0, high=2**63 - 1) if seed is None else int(seed)
     from .spec import ATTACKS
 
     labels = O.parse_names(controllers, "--controllers")

@@ -96,9 +96,15 @@ def prepare(spec: SweepSpec, out: Path, resume: bool) -> None:
         raise _refuse(f"{meta} is not a sweep record")
     if record["fingerprint"] != spec.fingerprint():
         raise _refuse(f"{out} holds a different sweep (other settings)")
+    for name in ("cells", "policies", "curves", "trajectories", "figures", "runs.csv", "sweep.json", "manifest.json"):
+        if (out / name).is_symlink():  # a resume must never write through a link into another folder
+            raise _refuse(f"{out / name} is a symbolic link")
     cells = out / "cells"
     if cells.exists() and not cells.is_dir():
         raise _refuse(f"{cells} is not a folder")
+    for name in ("runs.csv", "table_performance.csv", "compute_time.csv", "manifest.json"):
+        if (out / name).exists() and not (out / name).is_file():
+            raise _refuse(f"{out / name} is not a file")
     if not resume and cells.is_dir() and any(cells.iterdir()):
         raise ConfigError("--out", f"{out} already holds cells of this sweep; pass --resume to finish it or choose "
                                    "another folder")
