@@ -59,12 +59,24 @@ class LazyGroup(click.Group):
             raise choice_error("command", name, self.list_commands(ctx))
         return super().resolve_command(ctx, args)
 
+    def format_commands(self, ctx, formatter):
+        """Each command's first sentence whole (click cuts it at 45 characters)."""
+        rows = []
+        for name in self.list_commands(ctx):
+            cmd = self.get_command(ctx, name)
+            if cmd is not None and not cmd.hidden:
+                rows.append((name, cmd.get_short_help_str(limit=300)))
+        if rows:
+            with formatter.section("Commands"):
+                formatter.write_dl(rows)
+
 
 @click.group(cls=LazyGroup, context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
 @click.version_option(package_name="dslc-workbench")
 def cli():
     """Comparison workbench for distributed secure control of multi-robot teams under
-    stealthy actuator attacks: DSLC (attacker-actor-critic), DRHRL, DRMPC (CasADi/IPOPT min-max)
+    stealthy actuator attacks: DSLC (attacker-actor-critic), DRHRL, DRMPC (CasADi min-max MPC:
+    exact-Hessian SQP, IPOPT as fallback)
     and an LQR baseline on one common problem definition."""
 
 

@@ -25,6 +25,7 @@ import click
 import numpy as np
 
 from workbench.errors import ConfigError
+from workbench.terminal_penalty import MARGIN
 from workbench.io import strict_json as strict  # noqa: F401  (the name this module exported before)
 
 from . import options as O
@@ -71,7 +72,7 @@ def _lmi_options(func):
 @click.option("--route", type=O.NameChoice(["auto", "direct", "decomposed"]), default="auto", show_default=True,
               help="direct: one SDP; decomposed: chordal decomposition checked on the full team (block, mean-square, "
                    "worst case; large teams); auto: direct up to 20 robots.")
-@click.option("--margin", type=float, default=None, help="tau used inside the SDP (default 1e-2).")
+@click.option("--margin", type=float, default=None, help=f"tau used inside the SDP (default {MARGIN:g}).")
 @click.option("--out", required=True, help="Output .json (one beta) or .csv (sweep).")
 @click.option("--quiet", is_flag=True, help="No summary on stdout and no progress bar.")
 def lmi(beta_text, formulation, structure, attacker, route, margin, out, quiet, config_path, **flags):

@@ -32,7 +32,7 @@ from workbench import config as wb_config
 from workbench import validation as V
 from workbench.attacks import MODELS as ATTACK_MODELS
 from workbench.errors import ConfigError
-from workbench.problem import MAX_ROBOTS
+from workbench.problem import MAX_ROBOTS, Timing
 from workbench.reference import KINDS as REFERENCE_KINDS
 from workbench.robots import DEFAULT as DEFAULT_ROBOT, KINDS as ROBOT_KINDS
 from workbench.tasks import KINDS as TASK_KINDS
@@ -169,7 +169,8 @@ def problem_options(func):
         click.option("--preset", type=NameChoice(["paper", "consistent"]), default=None,
                      help="Cost weights: the paper's (R_s=0.5I, R_a=0.1I) or consistent (R_s=0.1I, R_a=0.5I)."),
         click.option("--reference", type=NameChoice(REFERENCE_KINDS), default=None, help="Reference trajectory (default: line)."),
-        click.option("--duration", type=float, default=None, help="Simulated time t_sim [s] (default 20)."),
+        click.option("--duration", type=float, default=None,
+                     help=f"Simulated time t_sim [s] (default {Timing.duration:g})."),
         click.option("--attack", type=NameChoice(ATTACK_MODELS), default=None, help="Attack model (default: none)."),
         click.option("--attack-policy", type=InputFile(MAX_POLICY_BYTES), default=None,
                      help="Policy .npz whose attacker the 'learned' attack replays."),

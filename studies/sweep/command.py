@@ -12,6 +12,7 @@ import numpy as np
 from workbench.adversary import EPISODES as RESPONSE_EPISODES
 from workbench import validation as V
 from workbench.errors import ConfigError
+from workbench.metrics import MetricSettings
 
 from ..options import parse_values
 from .cells import merge as _merge
@@ -194,7 +195,8 @@ def spec_from_flags(*, controllers: str, robots: str | None = None, beta: str | 
 @click.option("--init", "init", default=None,
               help="Initial weights of the learners and frozen: certificate (default), nominal, random, zeros.")
 @click.option("--iae-start", type=float, default=None,
-              help="Lower limit of the IAE integral [s] (default: the config's metrics.iae_start, 1 s).")
+              help=f"Lower limit of the IAE integral [s] (default: the config's metrics.iae_start, "
+                   f"{MetricSettings.iae_start:g} s).")
 @click.option("--seed", type=int, default=None, help="Base seed of every cell's SeedSequence (default: the config's, 0).")
 @click.option("--out", required=True, type=click.Path(file_okay=False), help="Output folder, e.g. results/NAME.")
 @click.option("--workers", type=int, default=None, help="Local worker processes (default: number of cores; 1 = in-process).")
