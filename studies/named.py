@@ -705,14 +705,18 @@ def summary_text(study: Study, folder: Path) -> str:
         tab = tab[tab.attack != "none"][["controller", "attack", "beta", "robots", "ratio", "IAE_mean", "IAE_ci95",
                                          "IAE_median", "n", "diverged"]]
         brk = pd.read_csv(folder / BREAKDOWN_TABLE)
-        fmt = lambda v: f"{v:.4g}"  # noqa: E731
-        return (tab.to_string(index=False, float_format=fmt) + "\n\nbreakdown ratio (median IAE > 10 x unattacked, "
-                "or half the runs diverged):\n" + brk.to_string(index=False, float_format=fmt))
+        return (tab.to_string(index=False, float_format=_shown, na_rep="-") + "\n\nbreakdown ratio (median IAE > 10 x "
+                "unattacked, or half the runs diverged):\n" + brk.to_string(index=False, float_format=_shown, na_rep="-"))
     else:
         frame = pd.read_csv(folder / "table_performance.csv")
         keep = ["attack", "beta", "controller"] + [c for c in frame.columns if "_mean_" in c]
         frame = frame[keep]
-    return frame.to_string(index=False, float_format=lambda v: f"{v:.4g}")
+    return frame.to_string(index=False, float_format=_shown, na_rep="-")
+
+
+def _shown(v) -> str:
+    """A number as the summaries print it: 4 significant digits, undefined as ``-``."""
+    return "-" if v != v else f"{v:.4g}"
 
 
 #: Writers of a study's own tables, by :attr:`Study.table`.
