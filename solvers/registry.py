@@ -62,57 +62,89 @@ def _lookup(name: str, field: str) -> tuple[str, str, dict]:
             raise ConfigError(field, f"a plug-in controller is package.module:Class, got {name!r}")
         module, cls = name.split(":")
         return module, cls, {}
-    plugins = entry_points()
+    plugins = entry_points()  # scanned once per lookup
     if name in plugins and _QUALIFIED.match(plugins[name]):
         module, cls = plugins[name].split(":")
         register(name, module, cls)  # resolved once; shipped to workers by entry()
         return _REGISTRY[name]
     from workbench.validation import choice_error
 
-    raise choice_error(field, name, available() + ("package.module:Class",))
+    raise choice_error(field, name, _names(plugins) + ("package.module:Class",))
+
+
+def _one_line(exc: BaseException) -> str:
+    return f"{type(exc).__name__}: {exc}".replace("\n", " ").strip()
+
+
+def _resolve(name: str, field: str):
+    """``(module, class name, defaults, class)`` of ``name``: one lookup, one import."""
+    module, cls, defaults = _lookup(name, field)
+    builtin = module.startswith("solvers.")
+    try:
+        imported = importlib.import_module(module)
+    except ModuleNotFoundError as exc:
+        if builtin and exc.name != module:  # a built-in's optional dependency: the caller names it
+            raise
+        raise ConfigError(field, f"cannot import {module} for controller {name!r} ({exc}); is it installed "
+                                 "or on PYTHONPATH?") from None
+    except Exception as exc:  # a plug-in's SyntaxError or whatever its import raises
+        if builtin:
+            raise
+        raise ConfigError(field, f"cannot import {module} for controller {name!r}: {_one_line(exc)}") from None
+    obj = getattr(imported, cls, None)
+    if obj is None:
+        raise ConfigError(field, f"module {module} has no class {cls!r} (controller {name!r})")
+    if not (inspect.isclass(obj) and callable(getattr(obj, "reset", None)) and callable(getattr(obj, "act", None))):
+        raise ConfigError(field, f"{module}:{cls} is not a controller class (it needs reset(problem, rng) and act(obs))")
+    try:
+        required = [p.name for p in inspect.signature(obj).parameters.values()
+                    if p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD) and p.default is p.empty]
+    except (TypeError, ValueError):  # no signature to read: construction will tell
+        required = []
+    if required:
+        raise ConfigError(field, f"{module}:{cls} cannot be a controller: its constructor needs positional "
+                                 f"argument(s) {', '.join(required)}; controllers take keyword options only")
+    return module, cls, defaults, obj
 
 
 def entry(name: str) -> tuple[str, str, dict]:
-    """``(module, class name, default options)`` of ``name`` (to ship to workers)."""
-    controller_class(name)  # validates the name and that the class imports
-    module, cls, defaults = _lookup(name, "controller")
+    """``(module, class name, default options)`` of ``name`` (to ship to workers); validates the
+    name and that the class imports."""
+    module, cls, defaults, _ = _resolve(name, "controller")
     return module, cls, dict(defaults)
+
+
+def _names(plugins: dict) -> tuple[str, ...]:
+    return tuple(_REGISTRY) + tuple(sorted(set(plugins) - set(_REGISTRY)))
 
 
 def available() -> tuple[str, ...]:
     """Registered names, in registration order, then installed plug-ins not yet resolved."""
-    return tuple(_REGISTRY) + tuple(sorted(set(entry_points()) - set(_REGISTRY)))
+    return _names(entry_points())
 
 
 def controller_class(name: str, field: str = "controller"):
     """The class registered under ``name`` (ConfigError naming ``field`` if there is none).
 
     A missing optional dependency of a built-in back-end propagates as ModuleNotFoundError; a
-    plug-in that cannot be imported, or that is not a controller class, is a ConfigError."""
-    module, cls, _ = _lookup(name, field)
-    builtin = module.startswith("solvers.")
-    try:
-        obj = getattr(importlib.import_module(module), cls)
-    except ModuleNotFoundError as exc:
-        if builtin and exc.name != module:
-            raise
-        raise ConfigError(field, f"cannot import {module} for controller {name!r} ({exc}); is it installed "
-                                 "or on PYTHONPATH?") from None
-    except AttributeError:
-        raise ConfigError(field, f"module {module} has no class {cls!r} (controller {name!r})") from None
-    except ImportError as exc:
-        raise ConfigError(field, f"cannot import {module} for controller {name!r} ({exc})".replace("\n", " ")) from None
-    if not (inspect.isclass(obj) and callable(getattr(obj, "reset", None)) and callable(getattr(obj, "act", None))):
-        raise ConfigError(field, f"{module}:{cls} is not a controller class (it needs reset(problem, rng) and act(obs))")
-    return obj
+    plug-in that cannot be imported (whatever its import raises), that is not a controller
+    class, or whose constructor needs positional arguments, is a ConfigError."""
+    return _resolve(name, field)[3]
 
 
 def make_controller(name: str, **options):
-    """A new controller ``name`` configured with keyword ``options`` (unknown ones are rejected)."""
-    cls = controller_class(name)
-    merged = {**_lookup(name, "controller")[2], **options}
+    """A new controller ``name`` configured with keyword ``options`` (unknown ones are rejected;
+    a TypeError from the constructor is a ConfigError naming ``controller.<name>``)."""
+    _, _, defaults, cls = _resolve(name, "controller")
+    merged = {**defaults, **options}
     allowed = [p.name for p in inspect.signature(cls.__init__).parameters.values() if p.kind is p.KEYWORD_ONLY]
     for key in merged:
         if key not in allowed:
             raise ConfigError(f"controller.{name}.{key}", f"unknown option; allowed: {', '.join(allowed) or 'none'}")
-    return cls(**merged)
+    try:
+        return cls(**merged)
+    except ConfigError:  # the constructor's own named refusal (ConfigTypeError is a TypeError too)
+        raise
+    except TypeError as exc:  # a required keyword option not given, or a plug-in's own signature
+        raise ConfigError(f"controller.{name}", f"cannot be constructed with options {sorted(merged)}: "
+                                                f"{_one_line(exc)}") from None

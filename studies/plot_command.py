@@ -11,13 +11,18 @@ the files already there (nothing is simulated).
   controller on one axes per (attack, M, beta) (``jp_compare.png``, seed 0, from ``curves/``
   or ``trajectories/``), and next to every ``table_*.csv`` its ``.md`` and ``.tex``
   (:func:`studies.tables.write_companions`);
-* a **study** folder (``study.json``): every sweep folder in it.
+* a **study** folder (``study.json``): every sweep folder it names (each must lie inside DIR).
 
-A figure whose axis has a single value (one beta, one team size) is not drawn.
+A figure whose axis has a single value (one beta, one team size) is not drawn.  Files of the
+same names are replaced; nothing else is touched.  Everything a figure is drawn from is read and
+checked before the first file is written, so a damaged folder is refused (one line naming DIR)
+with nothing written; a cell record that cannot be read at all (torn, to be run again by
+``sweep --resume``) is skipped.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import click
@@ -29,6 +34,12 @@ from workbench.errors import ConfigError
 METRICS = ("IAE", "Jc")
 #: Metrics ``--metric`` may name (columns of runs.csv).
 ALLOWED_METRICS = ("IAE", "ITAE", "Jc", "completion_time", "compute_ms_median")
+#: What a run's trajectory.csv holds (:meth:`workbench.trajectory.Trajectory.to_csv`).
+TRAJECTORY_LAYOUT = "columns t, robot, pose, x1.., us1.., ua1.., beta_t, r, all numeric, every robot at every t"
+
+
+def _refuse(path, text: str) -> ConfigError:
+    return ConfigError("DIR", f"{path} {text}")
 
 
 def _read_record(path: Path, what: str) -> dict:
@@ -38,42 +49,69 @@ def _read_record(path: Path, what: str) -> dict:
     try:
         record = read_json(path)
     except (OSError, ValueError, RecursionError) as exc:
-        raise ConfigError("DIR", f"{path} is not a readable {what} ({type(exc).__name__})") from None
+        raise _refuse(path, f"is not a readable {what} ({type(exc).__name__})") from None
     if not isinstance(record, dict):
-        raise ConfigError("DIR", f"{path} is not a {what} (a JSON object)")
+        raise _refuse(path, f"is not a {what} (a JSON object)")
     return record
+
+
+def _read_csv(path: Path, **kwargs):
+    """``pandas.read_csv(path)``, or a ConfigError naming DIR (unreadable, empty, not CSV)."""
+    import pandas as pd
+
+    try:
+        return pd.read_csv(path, **kwargs)
+    except (OSError, ValueError) as exc:  # EmptyDataError, ParserError, UnicodeDecodeError are ValueErrors
+        raise _refuse(path, f"is not readable as CSV ({type(exc).__name__})") from None
+
+
+def _check_targets(folder: Path, paths) -> None:
+    """Every file about to be written is a file or absent, and inside ``folder``."""
+    root = folder.resolve()
+    for path in paths:
+        if path.exists() and not path.is_file():
+            raise _refuse(path, "is in the way and is not a file; move it away (nothing was written)")
+        if not path.resolve().is_relative_to(root):
+            raise _refuse(path, f"leads outside {folder} (a link?); nothing was written")
 
 
 def trajectory_from_csv(path):
     """A :class:`~workbench.trajectory.Trajectory` rebuilt from a ``trajectory.csv`` (the run
-    layout; ``x_n`` and the compute times are not in the file and come back empty / zero)."""
-    import pandas as pd
+    layout, :data:`TRAJECTORY_LAYOUT`; ``x_n`` and the compute times are not in the file and
+    come back empty / zero).  A file of another shape is a ConfigError naming DIR."""
+    from pandas.api.types import is_bool_dtype, is_numeric_dtype
 
     from workbench.trajectory import Trajectory
 
-    frame = pd.read_csv(path)
-    t = np.unique(frame.t.to_numpy(float))
-    m = int(frame.robot.max()) + 1
-    k = len(t)
-    if len(frame) != k * m:
-        raise ConfigError(str(path), f"expected {k} x {m} rows (t x robot), got {len(frame)}")
-    frame = frame.sort_values(["t", "robot"], kind="stable")
-
-    def block(cols):
-        return frame[list(cols)].to_numpy(float).reshape(k, m, len(cols))
+    path = Path(path)
+    frame = _read_csv(path)
+    cols = [str(c) for c in frame.columns]
 
     def numbered(prefix):  # x1..x{NX}, us1..us{NU}, ua1..ua{NU}: the model's own dimensions
-        return [c for c in frame.columns if c.startswith(prefix) and c[len(prefix):].isdigit()]
+        return [c for c in cols if c.startswith(prefix) and c[len(prefix):].isdigit()]
 
-    cols = list(frame.columns)
-    try:
-        pose = cols[cols.index("robot") + 1: cols.index("x1")]
-        us, ua = numbered("us"), numbered("ua")
-        q, x = block(pose), block(numbered("x"))
-        inputs = block((*us, *ua, "beta_t", "r"))
-    except (KeyError, ValueError):
-        raise ConfigError(str(path), "is not a run's trajectory.csv (columns t, robot, pose, x1.., us1.., ua1.., "
-                                     "beta_t, r)") from None
+    us, ua, xs = numbered("us"), numbered("ua"), numbered("x")
+    shaped = (not frame.empty and {"t", "robot", "x1", "beta_t", "r"} <= set(cols) and us and len(us) == len(ua)
+              and cols.index("robot") + 3 <= cols.index("x1")  # p_x, p_y, theta at least
+              and all(is_numeric_dtype(frame[c]) and not is_bool_dtype(frame[c]) for c in cols))
+    if shaped:
+        t_all, robot = frame["t"].to_numpy(float), frame["robot"].to_numpy(float)
+        shaped = np.isfinite(t_all).all() and (robot >= 0).all() and (robot == np.round(robot)).all()
+    if not shaped:
+        raise _refuse(path, f"is not a run's trajectory.csv ({TRAJECTORY_LAYOUT})")
+    t = np.unique(t_all)
+    m, k = int(robot.max()) + 1, len(t)
+    frame = frame.sort_values(["t", "robot"], kind="stable")
+    if len(frame) != k * m or not (frame["robot"].to_numpy(float) == np.tile(np.arange(m), k)).all():
+        raise _refuse(path, f"is not a run's trajectory.csv: expected each of robots 0..{m - 1} once at each of "
+                            f"{k} times, got {len(frame)} rows")
+
+    def block(names):
+        return frame[list(names)].to_numpy(float).reshape(k, m, len(names))
+
+    pose = cols[cols.index("robot") + 1: cols.index("x1")]
+    q, x = block(pose), block(xs)
+    inputs = block((*us, *ua, "beta_t", "r"))
     nu = len(us)
     n = int(np.isfinite(inputs[:, 0, 0]).sum())
     return Trajectory(t=t, q=q, x=x, x_n=np.zeros((k, m, 0)), q_ref=np.full((k, len(pose)), np.nan),
@@ -88,27 +126,79 @@ def plot_run(folder: Path) -> list[Path]:
     from . import plots
     from .sweep import beta_label
 
-    manifest = _read_record(folder / "manifest.json", "run manifest")
+    manifest_path = folder / "manifest.json"
+    manifest = _read_record(manifest_path, "run manifest")
     if not isinstance(manifest.get("config"), dict):
-        raise ConfigError("DIR", f"{folder / 'manifest.json'} has no config table (not a run manifest)")
-    cfg = wb_config.from_dict(manifest["config"])
+        raise _refuse(manifest_path, "has no config table (not a run manifest)")
+    try:
+        cfg = wb_config.from_dict(manifest["config"])
+    except ConfigError as exc:
+        raise _refuse(manifest_path, f"has an invalid config ({exc})") from None
     traj = trajectory_from_csv(folder / "trajectory.csv")
     p = cfg.problem
+    want = (p.robots, p.robot.NQ, p.robot.NX, p.robot.NU)
+    got = (traj.q.shape[1], traj.q.shape[2], traj.x.shape[2], traj.u_s.shape[2])
+    if got != want:
+        raise _refuse(folder / "trajectory.csv", f"does not match its manifest: (robots, NQ, NX, NU) = {got}, the "
+                                                 f"manifest's {p.robot.kind} team has {want}")
+    out = [folder / "trajectory.png", folder / "signals.png"]
+    _check_targets(folder, out)
     traj.q_ref = np.stack([p.reference.sample(float(t)).q for t in traj.t])
     traj.status = manifest.get("status", "ok")
     title = (f"{manifest.get('controller', '?')}, {p.task.kind}, M = {p.robots}, "
              f"beta = {beta_label(p.attack.probability)}, {p.attack.model} attack")
-    out = [folder / "trajectory.png", folder / "signals.png"]
     plots.trajectory_figure(traj, out[0], title=title, problem=p)
     plots.signals_figure(traj, out[1], title=title, robot=p.robot)
     return out
 
 
+def _plain_name(key) -> bool:
+    """``key`` can name a file inside a folder (no separator, no ``..``)."""
+    return (isinstance(key, str) and key not in ("", ".") and ".." not in key
+            and not any(s in key for s in ("/", "\\", "\0")))
+
+
+def _cell_problem(rec: dict) -> str | None:
+    """What is wrong with the fields of a cell record that plot uses (None: nothing)."""
+    if not _plain_name(rec.get("key")):
+        return f"key {rec.get('key')!r} is not a plain file name"
+    for name, kind in (("seed", int), ("index", int), ("robots", int), ("status", str), ("attack", str),
+                       ("beta", str), ("controller", str)):
+        value = rec.get(name, 0 if name == "index" else None)
+        if not isinstance(value, kind) or isinstance(value, bool):
+            return f"{name} is {value!r}, not {kind.__name__}"
+    return None
+
+
 def _cells(folder: Path) -> list[dict]:
+    """The cell records of a sweep folder; one that cannot be read (torn: ``sweep --resume`` runs
+    it again) is skipped, one with unusable fields is a ConfigError naming DIR."""
     from .sweep.store import read_json  # cell records keep a diverged run's inf
 
-    records = (read_json(path) for path in sorted((folder / "cells").glob("*.json")))
-    return [r for r in records if isinstance(r, dict) and "key" in r]
+    cells = []
+    for path in sorted((folder / "cells").glob("*.json")):
+        rec = read_json(path) if path.is_file() else None
+        if not isinstance(rec, dict):
+            continue
+        problem = _cell_problem(rec)
+        if problem:
+            raise _refuse(path, f"is not a cell record: {problem}")
+        cells.append(rec)
+    return cells
+
+
+def _curve(path: Path):
+    """``(t, J_p)`` of a ``curves/<key>.npz``, or a ConfigError naming DIR."""
+    import zipfile
+
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            t, jp = np.asarray(z["t"], float), np.asarray(z["Jp"], float)
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
+        raise _refuse(path, f"is not a J_p curve (npz with t and Jp; {type(exc).__name__})") from None
+    if t.ndim != 1 or t.shape != jp.shape or not np.isfinite(t).all():
+        raise _refuse(path, f"is not a J_p curve (t and Jp of one length, t finite; got {t.shape} and {jp.shape})")
+    return t, jp
 
 
 def jp_panels(folder: Path, seed: int = 0) -> list:
@@ -120,84 +210,132 @@ def jp_panels(folder: Path, seed: int = 0) -> list:
     several = len({str(c.get("attack_bound")) for c in cells}) > 1
     panels: dict = {}
     for cell in cells:
-        if cell.get("seed") != seed or cell.get("status") == "error":
+        if cell["seed"] != seed or cell["status"] == "error":
             continue
         key = cell["key"]
         curve, csv = folder / "curves" / f"{key}.npz", folder / "trajectories" / f"{key}.csv"
         if curve.exists():
-            with np.load(curve, allow_pickle=False) as z:
-                t, jp = z["t"], z["Jp"]
+            t, jp = _curve(curve)
         elif csv.exists():
             traj = trajectory_from_csv(csv)
             t, jp = traj.t, cost_to_go(traj)
         else:
             continue
-        bound = f", attack bound {cell['attack_bound']}" if several else ""
+        bound = f", attack bound {cell.get('attack_bound')}" if several else ""
         name = f"{cell['attack']} attack, M = {cell['robots']}, beta = {cell['beta']}{bound}"
         panels.setdefault(name, {})[cell["controller"]] = (t, jp)
     return [(name, lines) for name, lines in panels.items()]
 
 
-def plot_sweep(folder: Path, metrics=METRICS, companions: bool = True) -> list[Path]:
-    """The comparison figures and (``companions``) the table companions of one sweep folder
-    (module docstring)."""
-    import pandas as pd
+@dataclass
+class _SweepPlan:
+    """Everything one sweep folder's figures are drawn from, read and checked (nothing written)."""
 
-    from . import plots, tables
+    folder: Path
+    runs: object
+    metrics: tuple
+    panels: tuple
+    jp: list
+    tables: list = field(default_factory=list)
 
-    try:
-        runs = pd.read_csv(folder / "runs.csv", keep_default_na=False, na_values=[""], dtype={"beta": str})
-    except (OSError, ValueError) as exc:
-        raise ConfigError("DIR", f"{folder / 'runs.csv'} is not readable as CSV ({type(exc).__name__})") from None
+
+def _plan_sweep(folder: Path, metrics=METRICS, companions: bool = True) -> _SweepPlan:
+    from pandas.api.types import is_bool_dtype, is_numeric_dtype
+
+    runs_path = folder / "runs.csv"
+    runs = _read_csv(runs_path, keep_default_na=False, na_values=[""], dtype={"beta": str})
     missing = [c for c in ("controller", "attack", "beta", "robots", *metrics) if c not in runs]
-    if missing:  # checked before figures/ is made
-        raise ConfigError("DIR", f"{folder / 'runs.csv'} has no column {missing[0]!r} (not a sweep's runs.csv)")
+    if missing:
+        raise _refuse(runs_path, f"has no column {missing[0]!r} (not a sweep's runs.csv)")
+    if runs.empty:
+        raise _refuse(runs_path, "has no runs")
+    for name in ("robots", *metrics):
+        if not is_numeric_dtype(runs[name]) or is_bool_dtype(runs[name]):
+            bad = next((v for v in runs[name] if not isinstance(v, (int, float))), runs[name].iloc[0])
+            raise _refuse(runs_path, f"column {name!r} is not numeric (holds {bad!r})")
     fig_dir = folder / "figures"
-    fig_dir.mkdir(exist_ok=True)
-    written = []
+    if fig_dir.exists() and not fig_dir.is_dir():
+        raise _refuse(fig_dir, "is not a folder; move it away (nothing was written)")
     bounds = "attack_bound" in runs and runs["attack_bound"].astype(str).nunique() > 1
     if bounds:  # a sweep over attack bounds: one panel per bound, one line per controller and attack
         if runs["attack"].nunique() > 1:
-            runs["controller"] = runs["controller"] + ", " + runs["attack"]
+            runs["controller"] = runs["controller"].astype(str) + ", " + runs["attack"].astype(str)
         panels = (("attack_bound", "robots"), ("attack_bound", "beta"))
     else:
         panels = (("attack", "robots"), ("attack", "beta"))
-    for metric in metrics:
-        for x, panel, name in (("beta", panels[0], f"{metric}_vs_beta.png"),
-                               ("robots", panels[1], f"{metric}_vs_robots.png")):
-            path = fig_dir / name
-            if plots.metric_figure(runs, path, metric=metric, x=x, panel=panel):
-                written.append(path)
-    panels = jp_panels(folder)
-    if panels:
-        path = fig_dir / "jp_compare.png"
-        plots.jp_comparison_figure(panels, path)
-        written.append(path)
+    tables = []
     for table in sorted(folder.glob("table_*.csv")) if companions else ():
+        if not table.is_file():
+            raise _refuse(table, "is not a file")
+        _read_csv(table, keep_default_na=False, na_values=[""])  # what write_companions reads
+        tables.append(table)
+    targets = [fig_dir / f"{m}_vs_{x}.png" for m in metrics for x in ("beta", "robots")]
+    targets += [fig_dir / "jp_compare.png", *(t.with_suffix(s) for t in tables for s in (".md", ".tex"))]
+    if not fig_dir.resolve().is_relative_to(folder.resolve()):
+        raise _refuse(fig_dir, f"leads outside {folder} (a link?); nothing was written")
+    _check_targets(folder, targets)
+    return _SweepPlan(folder, runs, tuple(metrics), panels, jp_panels(folder), tables)
+
+
+def _draw_sweep(plan: _SweepPlan) -> list[Path]:
+    from . import plots, tables
+
+    fig_dir = plan.folder / "figures"
+    fig_dir.mkdir(exist_ok=True)
+    written = []
+    for metric in plan.metrics:
+        for x, panel, name in (("beta", plan.panels[0], f"{metric}_vs_beta.png"),
+                               ("robots", plan.panels[1], f"{metric}_vs_robots.png")):
+            path = fig_dir / name
+            if plots.metric_figure(plan.runs, path, metric=metric, x=x, panel=panel):
+                written.append(path)
+    if plan.jp:
+        path = fig_dir / "jp_compare.png"
+        plots.jp_comparison_figure(plan.jp, path)
+        written.append(path)
+    for table in plan.tables:
         written.extend(tables.write_companions(table))
     return written
 
 
+def plot_sweep(folder: Path, metrics=METRICS, companions: bool = True) -> list[Path]:
+    """The comparison figures and (``companions``) the table companions of one sweep folder
+    (module docstring); the folder is checked whole before anything is written."""
+    return _draw_sweep(_plan_sweep(Path(folder), metrics, companions))
+
+
+def study_sweeps(folder: Path) -> list[Path]:
+    """The sweep folders (with a runs.csv) a study folder's ``study.json`` names, each required
+    to lie inside ``folder`` (a ConfigError naming DIR otherwise)."""
+    record = _read_record(folder / "study.json", "study record")
+    sweeps = record.get("sweeps")
+    root, dirs = folder.resolve(), []
+    for sub in sweeps if isinstance(sweeps, dict) else ():
+        where = (folder / sub).resolve() if isinstance(sub, str) and sub and "\0" not in sub else None
+        if where is None or not where.is_relative_to(root):
+            raise _refuse(folder / "study.json", f"names sweep folder {sub!r}, which is not inside {folder}")
+        if (where / "runs.csv").exists() and where not in dirs:
+            dirs.append(where)
+    if not dirs:
+        raise _refuse(folder / "study.json", "names no sweep folder with a runs.csv")
+    return [folder / d.relative_to(root) for d in dirs]
+
+
 def plot_folder(folder, metrics=METRICS) -> list[Path]:
     """Every figure :mod:`this module <studies.plot_command>` draws for ``folder``; a
-    ConfigError naming DIR when it is none of a run, sweep or study folder."""
+    ConfigError naming DIR when it is none of a run, sweep or study folder, or is damaged."""
     folder = Path(folder)
     if not folder.is_dir():
-        raise ConfigError("DIR", f"{folder} is not a folder")
+        raise _refuse(folder, "is not a folder")
     if (folder / "trajectory.csv").exists() and (folder / "manifest.json").exists():
         return plot_run(folder)
     if (folder / "runs.csv").exists():
         return plot_sweep(folder, metrics)
     if (folder / "study.json").exists():
-        record = _read_record(folder / "study.json", "study record")
-        sweeps = record.get("sweeps")
-        dirs = [folder if sub == "." else folder / sub for sub in sweeps] if isinstance(sweeps, dict) else []
-        dirs = [d for d in dirs if (d / "runs.csv").exists()]
-        if not dirs:
-            raise ConfigError("DIR", f"{folder / 'study.json'} names no sweep folder with a runs.csv")
-        return [path for d in dirs for path in plot_sweep(d, metrics)]
-    raise ConfigError("DIR", f"{folder} is not a run, sweep or study folder (no trajectory.csv with manifest.json, "
-                             "runs.csv or study.json)")
+        plans = [_plan_sweep(d, metrics) for d in study_sweeps(folder)]  # every sweep checked first
+        return [path for plan in plans for path in _draw_sweep(plan)]
+    raise _refuse(folder, "is not a run, sweep or study folder (no trajectory.csv with manifest.json, "
+                          "runs.csv or study.json)")
 
 
 @click.command("plot")
@@ -205,10 +343,20 @@ def plot_folder(folder, metrics=METRICS) -> list[Path]:
 @click.option("--metric", "metric", default=",".join(METRICS), show_default=True,
               help="Comma list of runs.csv metrics to draw: IAE, ITAE, Jc, completion_time, compute_ms_median.")
 def plot(folder, metric):
-    """Draw the comparison figures of a run, sweep or study folder DIR from its files: metric
-    against beta per controller (95 % CI bands), against team size, J_p curves of every
-    controller on one axes; trajectory.png and signals.png for a run folder.  Also writes the
-    .md and .tex next to every table_*.csv."""
+    """Draw the comparison figures of a run, sweep or study folder DIR from the files in it
+    (nothing is simulated).
+
+    \b
+    sweep folder (runs.csv): writes into DIR/figures/
+      <metric>_vs_beta.png, <metric>_vs_robots.png (95 % CI bands)
+      and jp_compare.png, and the .md and .tex next to each table_*.csv
+    study folder (study.json): the same in each sweep folder it names
+      (each inside DIR)
+    run folder (trajectory.csv, manifest.json): writes DIR/trajectory.png
+      and DIR/signals.png
+
+    Files of the same names are replaced; nothing else is written.  A damaged folder is
+    refused, with one line naming DIR, before anything is written."""
     from .options import parse_names
 
     metrics = parse_names(metric, "--metric", ALLOWED_METRICS)

@@ -121,3 +121,137 @@ def test_signals_panels_follow_the_robot_model(tmp_path):
     labels = [ax.get_ylabel() for ax in fig.axes]
     assert len(fig.axes) == 2 + cfg.problem.robot.NU
     assert "speed channel u_2 [m/s]" in labels and "[m, rad]" in labels[0]
+
+
+# ---------------------------------------------------------------------------- hostile folders
+def tree(root):
+    """{relative path: bytes, or None for a folder} of everything under ``root``."""
+    return {str(p.relative_to(root)): (None if p.is_dir() else p.read_bytes()) for p in sorted(root.rglob("*"))}
+
+
+def refused(capsys, folder, *watch):
+    """`plot folder` is one line naming DIR, exit 2, and leaves ``watch`` (default: folder) as it was."""
+    watch = watch or (folder,)
+    before = [tree(w) for w in watch]
+    code = main(["plot", str(folder), "--metric", "IAE"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1, err
+    assert "DIR: " in err[0] and "Traceback" not in err[0], err
+    assert [tree(w) for w in watch] == before
+    return err[0]
+
+
+def _edit_json(path, change):
+    import json
+
+    rec = json.loads(path.read_text())
+    change(rec)
+    path.write_text(json.dumps(rec))
+
+
+SEED0 = "linear_M2_b1_s0_lqr"
+
+
+@pytest.mark.parametrize("damage, needle", [
+    ("figures_is_a_file", "figures is not a folder"),
+    ("figure_is_a_folder", "jp_compare.png is in the way"),
+    ("table_companion_is_a_folder", "table_performance.md is in the way"),
+    ("metric_holds_text", "column 'IAE' is not numeric"),
+    ("robots_holds_text", "column 'robots' is not numeric"),
+    ("trajectories_csv_empty", "is not readable as CSV"),
+    ("trajectories_csv_only_t_robot", "is not a run's trajectory.csv"),
+    ("curve_npz_corrupt", "is not a J_p curve"),
+    ("curve_npz_without_jp", "is not a J_p curve"),
+    ("cell_without_attack", "attack is None"),
+    ("cell_key_climbs_out", "is not a plain file name"),
+    ("cell_key_absolute", "is not a plain file name"),
+])
+def test_a_damaged_sweep_folder_is_refused_before_anything_is_written(sweep_dir, tmp_path, capsys, damage, needle):
+    import shutil
+
+    d = tmp_path / "sw"
+    shutil.copytree(sweep_dir, d)
+    shutil.rmtree(d / "figures", ignore_errors=True)
+    if damage == "figures_is_a_file":
+        (d / "figures").write_text("not a folder")
+    elif damage == "figure_is_a_folder":
+        (d / "figures" / "jp_compare.png").mkdir(parents=True)
+    elif damage == "table_companion_is_a_folder":
+        (d / "table_performance.md").unlink()
+        (d / "table_performance.md").mkdir()
+    elif damage in ("metric_holds_text", "robots_holds_text"):
+        runs = pd.read_csv(d / "runs.csv", dtype=str, keep_default_na=False)
+        runs.loc[3, "IAE" if damage == "metric_holds_text" else "robots"] = "lots"
+        runs.to_csv(d / "runs.csv", index=False)
+    elif damage == "trajectories_csv_empty":
+        (d / "trajectories" / f"{SEED0}.csv").write_text("")
+    elif damage == "trajectories_csv_only_t_robot":
+        (d / "trajectories" / f"{SEED0}.csv").write_text("t,robot\n")
+    elif damage == "curve_npz_corrupt":
+        (d / "curves").mkdir()
+        (d / "curves" / f"{SEED0}.npz").write_bytes(b"PK\x03\x04 not a zip archive")
+    elif damage == "curve_npz_without_jp":
+        (d / "curves").mkdir()
+        np.savez(d / "curves" / f"{SEED0}.npz", t=np.arange(3.0))
+    elif damage == "cell_without_attack":
+        _edit_json(d / "cells" / f"{SEED0}.json", lambda r: r.pop("attack"))
+    else:
+        escape = "../../escaped" if damage == "cell_key_climbs_out" else str(tmp_path / "escaped")
+        _edit_json(d / "cells" / f"{SEED0}.json", lambda r: r.update(key=escape))
+        (tmp_path / "escaped.csv").write_bytes((d / "trajectories" / f"{SEED0}.csv").read_bytes())
+    err = refused(capsys, d, tmp_path)
+    assert needle in err, err
+
+
+@pytest.mark.parametrize("where", ["absolute", "parent"])
+def test_a_study_naming_a_sweep_outside_dir_is_refused(sweep_dir, tmp_path, capsys, where):
+    """study.json's sweeps must stay inside DIR: neither the outside folder nor the inside one
+    (checked first) gets a file."""
+    import json
+    import shutil
+
+    outside, study = tmp_path / "other", tmp_path / "study"
+    shutil.copytree(sweep_dir, outside)
+    shutil.copytree(sweep_dir, study / "inner")
+    name = str(outside) if where == "absolute" else "../other"
+    (study / "study.json").write_text(json.dumps({"sweeps": {"inner": {}, name: {}}}))
+    err = refused(capsys, study, tmp_path)
+    assert "not inside" in err and repr(name) in err
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("plotrun") / "run"
+    assert main(["run", "--robots", "2", "--duration", "0.5", "--no-plot", "--quiet", "--out", str(out)]) == 0
+    return out
+
+
+@pytest.mark.parametrize("damage, needle", [
+    ("empty", "is not readable as CSV"),
+    ("no_state_columns", "is not a run's trajectory.csv"),
+    ("robot_is_text", "is not a run's trajectory.csv"),
+    ("a_row_missing", "expected each of robots 0..1 once"),
+    ("another_team", "does not match its manifest"),
+    ("png_is_a_folder", "trajectory.png is in the way"),
+])
+def test_a_damaged_run_folder_is_refused_before_anything_is_written(run_dir, tmp_path, capsys, damage, needle):
+    import shutil
+
+    d = tmp_path / "run"
+    shutil.copytree(run_dir, d)
+    csv = d / "trajectory.csv"
+    frame = pd.read_csv(csv)
+    if damage == "empty":
+        csv.write_text("")
+    elif damage == "no_state_columns":
+        frame.drop(columns=["x1", "x2"]).to_csv(csv, index=False)
+    elif damage == "robot_is_text":
+        frame.assign(robot="x").to_csv(csv, index=False)
+    elif damage == "a_row_missing":
+        frame.iloc[1:].to_csv(csv, index=False)
+    elif damage == "another_team":
+        frame[frame.robot == 0].to_csv(csv, index=False)
+    else:
+        (d / "trajectory.png").mkdir()
+    err = refused(capsys, d)
+    assert needle in err and "trajectory" in err, err

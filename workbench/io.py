@@ -11,8 +11,10 @@ Because ``null`` cannot say *which* non-finite number it was, a reader names the
 maps a ``null`` under those keys (at any depth) back to the given value (see
 :func:`restore_nonfinite`); ``read_json(path, nonfinite=NONFINITE)`` does it for every such
 field the workbench writes (:data:`NONFINITE`), e.g. to rebuild a run's configuration from its
-manifest.  Files written before this rule by the sweep (a non-finite float as
-``{"$float": "inf"}``) are read back the same way.
+manifest.  The sweep's cell and policy records (studies/sweep/store.py) keep a second,
+lossless strict form on purpose, a non-finite float as ``{"$float": "inf" | "-inf" | "nan"}``:
+there a diverged run's ``inf`` and an error cell's ``nan`` must stay apart through a resume,
+which ``null`` cannot do; :func:`restore_nonfinite` reads those tags too.
 
 ``.npz`` archives are byte-reproducible: ``np.savez`` stamps every zip entry with the current
 time, so :func:`npz_bytes` rewrites the entries with the zip epoch as their timestamp; the same
