@@ -39,6 +39,18 @@ class Gain(Controller):
 
 
 NotAController = 3
+
+
+class NeedsProblem(Gain):
+    """A constructor with a positional argument: not something the registry can build."""
+
+    def __init__(self, problem, *, gain: float = 1.0):
+        super().__init__(gain=gain)
+
+
+class NeedsGain(Gain):
+    def __init__(self, *, gain: float):
+        super().__init__(gain=gain)
 '''
 
 
@@ -49,6 +61,8 @@ def plugin(tmp_path, monkeypatch):
     (root / "myplug").mkdir(parents=True)
     (root / "myplug" / "__init__.py").write_text("")
     (root / "myplug" / "ctrl.py").write_text(textwrap.dedent(PLUGIN))
+    (root / "myplug" / "typo.py").write_text("class Broken(:\n    pass\n")
+    (root / "myplug" / "raises.py").write_text("raise RuntimeError('licence server\\nunreachable')\n")
     monkeypatch.syspath_prepend(str(root))
     monkeypatch.setenv("PYTHONPATH", str(root))
     return "myplug.ctrl:Gain"
@@ -153,3 +167,51 @@ def test_the_protocol_example_of_docs_plugins_runs(tmp_path):
     metrics = evaluate(simulate(problem, ctrl, np.random.default_rng(0)))
     zero = evaluate(simulate(problem, namespace["Proportional"](gain=0.0), np.random.default_rng(0)))
     assert metrics.status == "ok" and metrics.jc < zero.jc                  # the feedback reduces the cost
+
+
+@pytest.mark.parametrize("module, needle", [("typo", "SyntaxError"), ("raises", "RuntimeError: licence server unreachable")])
+def test_a_plugin_that_fails_to_import_is_one_line(plugin, tmp_path, capsys, module, needle):
+    """Whatever a plug-in module raises at import, run and sweep print one line naming the field."""
+    out = tmp_path / "x"
+    name = f"myplug.{module}:Broken"
+    one_line(capsys, ["run", "--controller", name, "--out", str(out)], "controller", f"cannot import myplug.{module}",
+             needle)
+    one_line(capsys, ["sweep", "--controllers", name, "--out", str(out)], "--controllers", needle)
+    assert not out.exists()
+
+
+def test_a_plugin_constructor_with_a_positional_argument_is_one_line(plugin, tmp_path, capsys):
+    out = tmp_path / "x"
+    name = "myplug.ctrl:NeedsProblem"
+    one_line(capsys, ["run", "--controller", name, "--out", str(out)], "controller", "positional argument(s) problem")
+    one_line(capsys, ["sweep", "--controllers", name, "--out", str(out)], "--controllers", "positional argument(s)")
+    assert not out.exists()
+
+
+def test_a_constructor_type_error_names_the_controller(plugin):
+    """A required keyword option left out: the constructor's TypeError becomes a ConfigError."""
+    from workbench.errors import ConfigError
+
+    with pytest.raises(ConfigError) as err:
+        registry.make_controller("myplug.ctrl:NeedsGain")
+    assert err.value.field == "controller.myplug.ctrl:NeedsGain" and "TypeError" in str(err.value)
+    assert registry.make_controller("myplug.ctrl:NeedsGain", gain=3.0).gain == 3.0
+
+
+def test_entry_scans_the_entry_points_once(plugin, monkeypatch):
+    from workbench.errors import ConfigError
+
+    scans = []
+
+    def installed():
+        scans.append(1)
+        return {"gain-plugin": plugin}
+
+    monkeypatch.setattr(registry, "entry_points", installed)
+    monkeypatch.delitem(registry._REGISTRY, "gain-plugin", raising=False)
+    assert registry.entry("gain-plugin") == ("myplug.ctrl", "Gain", {}) and len(scans) == 1
+    assert registry.entry("gain-plugin") == ("myplug.ctrl", "Gain", {}) and len(scans) == 1  # registered now
+    with pytest.raises(ConfigError, match="gain-plugin"):  # the unknown name's list of choices: the same scan
+        registry.entry("gain-plugn")
+    assert len(scans) == 2
+    monkeypatch.delitem(registry._REGISTRY, "gain-plugin")
