@@ -165,6 +165,8 @@ def _cell_problem(rec: dict) -> str | None:
     for name, kind in (("seed", int), ("index", int), ("robots", int), ("status", str), ("attack", str),
                        ("beta", str), ("controller", str)):
         value = rec.get(name, 0 if name == "index" else None)
+        if name == "robots" and value is None:  # a cell whose team size the sweep left open (check_record)
+            continue
         if not isinstance(value, kind) or isinstance(value, bool):
             return f"{name} is {value!r}, not {kind.__name__}"
     return None
