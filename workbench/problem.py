@@ -335,7 +335,7 @@ class Problem:
         """K: neighbour slots per robot (fixed for the whole run)."""
         return self.phases[0][1].slots
 
-    @property
+    @cached_property
     def robot(self) -> RobotModel:
         """The robot model (dimensions ``NX``, ``NU``, the CasADi plant and error map)."""
         return robot_model(self.robot_kind)

@@ -36,15 +36,13 @@ def rk4_step(q: np.ndarray, u: np.ndarray, t: float, dt: float, reference,
     layout), elementwise the same arithmetic as on [M, NQ]."""
     robot = robot_model() if robot is None else robot
     uT = u.T                                                                     # [NU, M]
-
-    def rhs(tau, state):                                                         # [NQ, M] -> [NQ, M]
-        return robot.plant_rows(state, robot.reference_inputs(*reference.inputs(tau)), uT)
-
+    plant, nominal = robot.plant_rows, robot.reference_inputs
+    u0, uh, u1 = (nominal(*reference.inputs(tau)) for tau in (t, t + dt / 2, t + dt))   # stages 1, 2-3, 4
     qT = q.T                                                                     # [NQ, M]
-    k1 = rhs(t, qT)
-    k2 = rhs(t + dt / 2, qT + dt / 2 * k1)
-    k3 = rhs(t + dt / 2, qT + dt / 2 * k2)
-    k4 = rhs(t + dt, qT + dt * k3)
+    k1 = plant(qT, u0, uT)
+    k2 = plant(qT + dt / 2 * k1, uh, uT)
+    k3 = plant(qT + dt / 2 * k2, uh, uT)
+    k4 = plant(qT + dt * k3, u1, uT)
     return np.ascontiguousarray((qT + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)).T)
 
 
