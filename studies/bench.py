@@ -72,6 +72,8 @@ import numpy as np
 
 from workbench.errors import ConfigError
 
+from .options import force_option
+
 BACKENDS = ("dslc", "dslc-deploy", "drhrl", "drmpc", "simulator")
 #: Registry name and options of each timed back-end.
 _CONTROLLERS = {
@@ -425,13 +427,6 @@ def plot(rows, path) -> None:
         plt.close(fig)
 
 
-def _parse_list(field, text, cast):
-    try:
-        return tuple(cast(s.strip()) for s in text.split(",") if s.strip())
-    except ValueError:
-        raise ConfigError(field, f"must be a comma list, got {text!r}") from None
-
-
 @click.command()
 @click.option("--robots", "robots_text", default=",".join(map(str, DEFAULT_ROBOTS)), show_default=True,
               help="Comma list of team sizes M.")
@@ -445,14 +440,15 @@ def _parse_list(field, text, cast):
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of every run.")
 @click.option("--out", type=click.Path(file_okay=False), required=True, help="Output folder (bench.csv, bench.png, bench.json).")
 @click.option("--quiet", is_flag=True, help="No table on stdout.")
+@force_option
 def bench(robots_text, repeats, warmup, backends_text, drmpc_max, iterations, beta, seed, out, quiet):
     """Time DSLC (learning and deployment), DRHRL, DRMPC and the bare simulator step on the
     same problems, for each team size; write bench.csv, bench.png and bench.json."""
-    from studies.options import check_out_writable, prepare_out_dir
+    from studies.options import check_out_writable, parse_names, parse_values, prepare_out_dir
     from workbench.io import atomic_write_json, atomic_write_text
 
-    robots = _parse_list("--robots", robots_text, int)
-    backends = _parse_list("--backends", backends_text, str)
+    robots = parse_values(robots_text, "--robots", integer=True)  # bounded and deduplicated like every list
+    backends = parse_names(backends_text, "--backends", BACKENDS)
     if seed < 0:
         raise ConfigError("--seed", f"must be >= 0, got {seed}")
     check_inputs(robots, repeats, backends, drmpc_max, warmup, beta, iterations)

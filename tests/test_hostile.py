@@ -105,6 +105,9 @@ def test_output_files_follow_the_umask(tmp_path):
     (["run", "--robots", "200000"], "robots"),
     (["run", "--robots", "20000", "--duration", "1000"], "timing.duration"),
     (["bench", "--robots", "100000000"], "robots"),
+    (["bench", "--robots", ",".join(str(m) for m in range(2, 1100))], "--robots"),
+    (["bench", "--robots", "2,2"], "--robots"),
+    (["bench", "--backends", "dslx"], "--backends"),
 ])
 def test_work_is_bounded_before_anything_is_allocated(args, field, tmp_path, capsys):
     """A team or a run too large to record fails at construction, naming what to change."""
