@@ -135,7 +135,7 @@ def controller_class(name: str, field: str = "controller"):
 def make_controller(name: str, **options):
     """A new controller ``name`` configured with keyword ``options`` (unknown ones are rejected;
     a TypeError from the constructor is a ConfigError naming ``controller.<name>``)."""
-    _, _, defaults, cls = _resolve(name, "controller")
+    module, _, defaults, cls = _resolve(name, "controller")
     merged = {**defaults, **options}
     allowed = [p.name for p in inspect.signature(cls.__init__).parameters.values() if p.kind is p.KEYWORD_ONLY]
     for key in merged:
@@ -148,3 +148,7 @@ def make_controller(name: str, **options):
     except TypeError as exc:  # a required keyword option not given, or a plug-in's own signature
         raise ConfigError(f"controller.{name}", f"cannot be constructed with options {sorted(merged)}: "
                                                 f"{_one_line(exc)}") from None
+    except Exception as exc:  # a plug-in's constructor failing is the plug-in's bug, named in one line
+        if module.startswith("solvers."):
+            raise
+        raise ConfigError(f"controller.{name}", f"constructor raised {_one_line(exc)}") from None

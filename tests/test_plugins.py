@@ -63,6 +63,7 @@ def plugin(tmp_path, monkeypatch):
     (root / "myplug" / "ctrl.py").write_text(textwrap.dedent(PLUGIN))
     (root / "myplug" / "typo.py").write_text("class Broken(:\n    pass\n")
     (root / "myplug" / "raises.py").write_text("raise RuntimeError('licence server\\nunreachable')\n")
+    (root / "myplug" / "bad.py").write_text(BAD_PLUGINS)
     monkeypatch.syspath_prepend(str(root))
     monkeypatch.setenv("PYTHONPATH", str(root))
     return "myplug.ctrl:Gain"
@@ -215,3 +216,39 @@ def test_entry_scans_the_entry_points_once(plugin, monkeypatch):
         registry.entry("gain-plugn")
     assert len(scans) == 2
     monkeypatch.delitem(registry._REGISTRY, "gain-plugin")
+
+
+BAD_PLUGINS = """
+import numpy as np
+from workbench.controller import Controller
+
+
+class WrongShape(Controller):
+    def reset(self, problem, rng):
+        pass
+
+    def act(self, obs):
+        return np.zeros(3)
+
+    def manifest(self):
+        return {}
+
+
+class Raises(Controller):
+    def __init__(self):
+        raise RuntimeError("no licence")
+
+    def reset(self, problem, rng):
+        pass
+
+    def act(self, obs):
+        return np.zeros((obs.x.shape[0], 2))
+"""
+
+
+@pytest.mark.parametrize("cls, needles", [("WrongShape", ("controller:", "(3,)", "(2, 2)")),
+                                          ("Raises", ("controller.myplug.bad:Raises", "RuntimeError: no licence"))])
+def test_a_plugin_that_fails_at_run_time_is_one_line(plugin, tmp_path, capsys, cls, needles):
+    out = tmp_path / "o"
+    one_line(capsys, ["run", "--controller", f"myplug.bad:{cls}", "--duration", "0.3", "--out", str(out)], *needles)
+    assert not out.exists()

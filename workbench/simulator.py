@@ -24,6 +24,7 @@ import numpy as np
 
 from .attacks import AttackPolicy, NoAttack, draw_activation, make_attack
 from .controller import Controller, Observation
+from .errors import ConfigError
 from .robots import RobotModel, get as robot_model
 from .trajectory import Trajectory
 
@@ -133,6 +134,9 @@ class Simulator:
             start = time.perf_counter()
             us = self.controller.act(obs)
             compute[k] = time.perf_counter() - start
+            if np.shape(us) != (m, nu):  # a plug-in's wrong shape would otherwise broadcast silently or fail deep
+                raise ConfigError("controller", f"{type(self.controller).__name__}.act returned shape "
+                                                f"{np.shape(us)}; expected ({m}, {nu}) = (robots, inputs)")
             if not np.isfinite(us).all():
                 status, diverged_at, reason, last = "diverged", t, "controller output not finite", k
                 break
