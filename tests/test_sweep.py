@@ -448,3 +448,14 @@ def test_sweep_config_values_are_checked_as_run_checks_them(tmp_path, capsys, te
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith(f"error: {field}:"), err
     assert not out.exists()
+
+
+@pytest.mark.parametrize("flags", [["--beta", "[0.1,0.9]", "--robots", "3"], ["--beta", "[0.1,0.9],[0.1,0.2,0.3]"]])
+def test_per_robot_vectors_of_the_flag_are_checked_under_its_name(tmp_path, capsys, flags):
+    from studies.cli import main
+
+    out = tmp_path / "s"
+    assert main(["sweep", *flags, "--duration", "0.3", "--quiet", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: --beta:"), err
+    assert not out.exists()

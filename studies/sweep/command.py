@@ -121,6 +121,14 @@ def _from_file(base: dict, robots, beta, attack, attack_policy, fixed: bool) -> 
     else:  # no team size anywhere: the length of the per-robot vectors, else 2
         lengths = {len(b) for b in betas if isinstance(b, tuple)}
         team = (lengths.pop(),) if len(lengths) == 1 and all(isinstance(b, tuple) for b in betas) else (2,)
+    vectors = [b for b in betas if isinstance(b, tuple)]
+    if vectors and beta is not None and not fixed:  # the flag's vectors are checked under the flag's name
+        sizes = [m for m in team if m is not None]    # (a task's own size is checked by the problem)
+        if len({len(b) for b in vectors}) > 1 or any(len(b) != m for b in vectors for m in sizes):
+            raise ConfigError("--beta", f"each per-robot vector needs one entry per robot (team sizes "
+                                        f"{', '.join(map(str, sizes))}), got lengths "
+                                        f"{', '.join(str(len(b)) for b in vectors)}; give scalar betas to sweep "
+                                        f"several team sizes")
     own = {k: v for k, v in file_attack.items() if k not in ("model", "probability", "policy")}
     if own:
         base["attack"] = own
