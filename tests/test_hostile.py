@@ -230,11 +230,14 @@ def test_foreign_folder_needs_force_and_keeps_its_files(tmp_path, capsys):
     assert_refused(["lmi", "--beta", "0.1", "--quiet", "--out", str(victim_json)], "--out", tmp_path, capsys)
 
 
-@pytest.mark.skipif(os.geteuid() == 0, reason="root ignores permissions")
-def test_permission_denied_is_one_line(tmp_path, capsys):
+def test_permission_denied_is_one_line(tmp_path, capsys, monkeypatch):
     locked = tmp_path / "locked"
     locked.mkdir()
     locked.chmod(0o500)
+    if os.geteuid() == 0:  # root ignores the mode: deny through os.access, which the checks consult
+        real_access = os.access
+        monkeypatch.setattr(os, "access", lambda path, mode, *a, **k: False if str(path).startswith(str(locked))
+                            else real_access(path, mode, *a, **k))
     try:
         assert_refused(["run", "--duration", "0.5", "--out", str(locked / "o")], "--out", tmp_path, capsys)
         assert_refused(["train", "--duration", "0.5", "--out", str(locked / "p.npz")], "--out", tmp_path, capsys)

@@ -196,14 +196,24 @@ def test_bad_config_file_cli_and_api(tmp_path, capsys, monkeypatch, name, text, 
     assert not (tmp_path / "PWNED").exists()
 
 
-def test_config_directory_and_unreadable_file(tmp_path, capsys):
+def test_config_directory_and_unreadable_file(tmp_path, capsys, monkeypatch):
     with pytest.raises(ConfigError, match="^config: cannot read"):
         wb_config.load(tmp_path)                                # a directory in place of the file
-    if os.geteuid() == 0:
-        pytest.skip("running as root: chmod 000 does not stop root from reading (directory case checked above)")
     cfg = tmp_path / "locked.toml"
     cfg.write_text("robots = 2\n")
     cfg.chmod(0)
+    if os.geteuid() == 0:  # root reads a mode-000 file: make every read of it fail as it would for a user
+        from pathlib import Path
+
+        real_read, real_open, real_access = Path.read_bytes, Path.open, os.access
+
+        def denied(path):
+            raise PermissionError(13, "Permission denied", str(path))
+
+        monkeypatch.setattr(Path, "read_bytes", lambda self: denied(self) if self == cfg else real_read(self))
+        monkeypatch.setattr(Path, "open", lambda self, *a, **k: denied(self) if self == cfg else real_open(self, *a, **k))
+        monkeypatch.setattr(os, "access", lambda path, mode, *a, **k: False if str(path) == str(cfg)
+                            else real_access(path, mode, *a, **k))
     try:
         with pytest.raises(ConfigError, match="^config: cannot read"):
             wb_config.load(cfg)
