@@ -112,7 +112,6 @@ inequality, recomputed from P, K_s, K_a) is the one that carries information.
 from __future__ import annotations
 
 import time
-import warnings
 
 import numpy as np
 import scipy.sparse as sp
@@ -120,6 +119,7 @@ from scipy.linalg import solve_continuous_are
 
 from .diagnosis import status_words
 from .result import Synthesis
+from .sdp import solve_clarabel
 from .team import blockdiag as _blockdiag
 from .team import globalise_gain, lift, listeners, localise_gain, selection, stacked
 
@@ -312,16 +312,8 @@ def synthesise_continuous(A_n, B, coupling, Q_block, R_s, R_a, beta, *, structur
                    [Y, np.zeros((2 * m, N)), -Rs_inv]])
     cons = [(lmi + lmi.T) / 2 << 0, X >> np.eye(N) / p_max]
     prob = cp.Problem(cp.Maximize(cp.trace(X)), cons)
-    opts = {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10, "max_iter": 400}
-    opts.update(solver_options or {})
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", UserWarning)  # "inaccurate" is reported through the status
-            prob.solve(solver=cp.CLARABEL, **opts)
-        status = str(prob.status)
-    except cp.error.SolverError as exc:
-        status = "solver_error"
-        del exc
+    status = solve_clarabel(prob, {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10, "max_iter": 400},
+                            solver_options)
     solve_ms = 1e3 * (time.perf_counter() - t0)
     label = "worst-case attacker" if attacker == "worst" else "FIXED attacker (user-given K_a, not the worst case)"
     empty = dict(P=np.full((m, 4, 4), np.nan), K_s=np.zeros((m, 2, n)), K_a=np.zeros((m, 2, n)),

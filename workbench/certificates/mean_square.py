@@ -166,7 +166,6 @@ saddle-point attacker, so the mean-square radius with it is checked rather than 
 from __future__ import annotations
 
 import time
-import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -446,15 +445,7 @@ def solve(team: SampledTeam, *, structure: str = "block", margin: float, p_max: 
         cons += [Xf >> np.eye(N) / p_max, cp.bmat([[Zf, np.eye(N)], [np.eye(N), Xf]]) >> 0]
         objective = cp.Minimize(cp.trace(Zf))
     prob = cp.Problem(objective, cons)
-    opts = dict(SOLVER_OPTIONS)
-    opts.update(solver_options or {})
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", UserWarning)  # "inaccurate" is reported through the status
-            prob.solve(solver=cp.CLARABEL, **opts)
-        status = str(prob.status)
-    except cp.error.SolverError:
-        status = "solver_error"
+    status = sdp.solve_clarabel(prob, SOLVER_OPTIONS, solver_options)
     solve_ms = 1e3 * (time.perf_counter() - t0)
     if status not in ("optimal", "optimal_inaccurate") or z.value is None:
         return SDPSolution(status, None, None, solve_ms, D)

@@ -16,6 +16,23 @@ import numpy as np
 import scipy.sparse as sp
 
 
+def solve_clarabel(prob, options: dict, overrides: dict | None = None) -> str:
+    """Solve the cvxpy problem ``prob`` with Clarabel (``options`` updated by ``overrides``) and
+    return its status; a solver failure is the status ``"solver_error"``, never an exception."""
+    import warnings
+
+    import cvxpy as cp
+
+    opts = {**options, **(overrides or {})}
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)  # "inaccurate" is reported through the status
+            prob.solve(solver=cp.CLARABEL, **opts)
+        return str(prob.status)
+    except cp.error.SolverError:
+        return "solver_error"
+
+
 def _expand(indptr, indices, data, keys):
     """For each k in ``keys``, the (index, value) pairs of row/column k of a compressed matrix.
     Returns (owner [n], index [n], value [n]): owner points back into ``keys``."""
