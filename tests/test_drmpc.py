@@ -497,7 +497,7 @@ def test_multi_start_finds_the_maximiser_a_single_ascent_misses():
         box = c.box_a
         V, a_max = _box_qp_max(*_attack_value(H, g, c0, s), box)
         start = -np.sign(a_max) * box
-        U, J, _ = c.game._ascent(c.game._first_order(c.last_theta[0]), s, start[:, None])
+        U, J, _ = c.game._ascent(c.game.attack_costs(c.last_theta[0]), s, start[:, None])
         values[K] = float(J.max())
         assert values[K] <= V + 1e-12                      # an ascent never exceeds the maximum
     assert values[0] < V - 1e-3 * V                        # a single ascent: a local maximum only

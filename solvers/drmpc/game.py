@@ -13,8 +13,13 @@ settings into one solve per robot and step:
 
 Epigraph solves go to the condensed SQP (:mod:`solvers.drmpc.sqp`, ``solver="auto"`` with the
 scenario method) or to the multiple-shooting NLPs (IPOPT / sqpmethod).  Results are
-dataclasses (:class:`LocalSolution`, :class:`GameRecord`); the per-solve bookkeeping lives in
-a :class:`Tally`.
+dataclasses: :class:`GameOutcome` (where a game ended), :class:`GameRecord` (its last round),
+:class:`LocalSolution` (what the controller receives), :class:`NLPSolve` (one NLP call); the
+per-solve bookkeeping lives in a :class:`Tally`.  The scenario and exchange methods share the
+exchange rounds, the exchange step (:meth:`Scenarios.add`) and the start
+(:meth:`LocalGame._starting_scenarios`: the carried set, or the cold start at the first
+attacked solve; the exchange method starts from the carried set too, its best responses in
+the cold start's place).
 """
 
 from __future__ import annotations
@@ -59,6 +64,32 @@ class Scenarios:
     def copy(self) -> Scenarios:
         return Scenarios([a.copy() for a in self.attacks], [x.copy() for x in self.states], self.duals,
                          None if self.mu is None else self.mu.copy())
+
+    def add(self, attack: np.ndarray, states, capacity: int, drop: int | None = None) -> None:
+        """The exchange step, in place: ``attack`` [2N] (and its predicted states [4N], None on
+        the SQP path) joins the scenarios; when ``capacity`` are carried it replaces the one at
+        index ``drop`` (the scenario method: the one of lowest cost) or, without ``drop``, the
+        oldest (the exchange method's best responses: the list stays ordered by age).  A new
+        scenario's SQP multiplier starts at 0."""
+        attack = attack.copy()
+        if len(self.attacks) < capacity:
+            self.attacks.append(attack)
+            if states is not None:
+                self.states.append(states)
+            if self.mu is not None:
+                self.mu = np.r_[self.mu, 0.0]
+        elif drop is None:
+            self.attacks = self.attacks[1:] + [attack]
+            if states is not None:
+                self.states = self.states[1:] + [states]
+            if self.mu is not None:
+                self.mu = np.r_[self.mu[1:], 0.0]
+        else:
+            self.attacks[drop] = attack
+            if states is not None:
+                self.states[drop] = states
+            if self.mu is not None:
+                self.mu[drop] = 0.0
 
     def shifted(self, z: int, N: int, nu: int = 2, nx: int = 4) -> Scenarios:
         """The scenarios (and NLP duals) shifted forward by z steps, tails held.
@@ -213,6 +244,60 @@ class _Epigraph:
     dJ_da: np.ndarray
 
 
+@dataclass(frozen=True, eq=False)
+class GameOutcome:
+    r"""Where one attacked solve's game ended (the exchange rounds or the best responses).
+
+    Attributes
+    ----------
+    s : ndarray [2N]
+        The defence.
+    a : ndarray [2N] or None
+        The best attack found against it (None if the first epigraph solve failed).
+    X : ndarray [4N] or None
+        Its predicted states x_1..x_N; None when they are still to be rolled out (SQP path).
+    scenarios : Scenarios
+        The scenario set after the last exchange step (carried to the next step).
+    rounds : int
+        Best-response and exchange rounds run.
+    game : GameRecord or None
+        The last round's record (None if no round finished, or if the best responses ran out
+        without a pair to check).
+    """
+
+    s: np.ndarray
+    a: np.ndarray | None
+    X: np.ndarray | None
+    scenarios: Scenarios
+    rounds: int = 0
+    game: GameRecord | None = None
+
+
+@dataclass(frozen=True, eq=False)
+class NLPSolve:
+    """One multiple-shooting NLP solve (:meth:`LocalGame._nlp`).
+
+    Attributes
+    ----------
+    u : ndarray [2N]
+        The player's inputs.
+    X : ndarray [4N]
+        The predicted states x_1..x_N.
+    lam_u : ndarray [2N]
+        Multipliers of the input bounds.
+    lam_g : ndarray [4N]
+        Multipliers of the shooting constraints.
+    f : float
+        The objective (:math:`J_i` for the defence, :math:`-J_i` for the attack).
+    """
+
+    u: np.ndarray
+    X: np.ndarray
+    lam_u: np.ndarray
+    lam_g: np.ndarray
+    f: float
+
+
 #: Costs within this fraction of max(1, |max|) of the largest count as tied (the SQP's accuracy
 #: is 1e-8 of that scale).
 TIE = 1e-7
@@ -225,6 +310,26 @@ def shift(plan: np.ndarray, z: int) -> np.ndarray:
     n = plan.shape[1]
     z = min(z, n)
     return np.concatenate([plan[:, z:], np.repeat(plan[:, -1:], z, axis=1)], axis=1)
+
+
+class AttackCosts:
+    r"""The attacker's first-order oracle at one theta: ``(s, U [2N, K]) -> (J [K], dJ/da [2N, K])``.
+
+    The compiled scenario kernel (SQP path, :class:`solvers.drmpc.sqp.ScenarioModel`) or
+    CasADi's mapped ``value_grad`` (NLP path); :math:`J_i(s, a)` and
+    :math:`\nabla_{u_a} J_i(s, a)` for every column a of U.
+    """
+
+    def __init__(self, local, theta, compiled: bool):
+        self.local, self.theta, self.compiled = local, theta, compiled
+        self.ctx = local.scenario_model.context(theta) if compiled else None
+
+    def __call__(self, s, U):
+        if self.compiled:
+            d = self.local.scenario_model.derivatives(s, np.ascontiguousarray(U.T), self.ctx, second=False)
+            return d["J"], d["dJ_da"].T
+        J, G = self.local.value_grad_map(U.shape[1])(s, U, self.theta)
+        return np.asarray(J).ravel(), np.asarray(G)
 
 
 class LocalGame:
@@ -260,86 +365,91 @@ class LocalGame:
             return LocalSolution(s, np.zeros(self.nu * self.N), X, duals, warm.scenarios, False, tally.ok, tally.status,
                                  tally.iterations, 0, 0, tally.residual, None)
         if self.cfg.method == "exchange":
-            return self._exchange_method(theta, tally, warm, duals)
-        scen = warm.scenarios.copy()
-        budget = self.cfg.refinements
-        if not scen.attacks:
-            scen = self._cold_start(theta, warm)
-            budget = max(budget, self.cfg.game_iterations)
-        s, a, X, scen, rounds, game = self._rounds(theta, tally, warm.s, scen, budget, duals)
-        return self._finish(theta, tally, s, a, X, duals, scen, rounds, game, warm)
+            out = self._exchange_method(theta, tally, warm, duals)
+        else:
+            scen, budget = self._starting_scenarios(theta, warm)
+            out = self._rounds(theta, tally, GameOutcome(warm.s, None, None, scen), budget, duals)
+        return self._finish(theta, tally, out, duals, warm)
+
+    def attack_costs(self, theta) -> AttackCosts:
+        """The first-order oracle of the attacker at theta (:class:`AttackCosts`)."""
+        return AttackCosts(self.local, theta, self.use_sqp)
+
+    def tolerance(self, gamma: float) -> float:
+        """Converged gap: ``gap_tol + gap_rtol * max(gamma, 0)`` (controller docstring)."""
+        return self.cfg.gap_tol + self.cfg.gap_rtol * max(gamma, 0.0)
 
     # ------------------------------------------------------------------ the exchange rounds
-    def _cold_start(self, theta, warm: WarmStart) -> Scenarios:
-        """First solve of a run: one scenario, the linearised maximiser at the warm start (a box
-        corner; the rounds' multi-start ascent then adds what it finds)."""
-        J, G = self._first_order(theta)(warm.s, warm.a[:, None])
+    def _starting_scenarios(self, theta, warm: WarmStart) -> tuple[Scenarios, int]:
+        """The scenarios a solve starts from and its refinement budget: the carried set, or, at
+        the first attacked solve of a run (nothing carried), the cold start: one scenario, the
+        linearised maximiser at the warm start (a box corner; the rounds' multi-start ascent
+        then adds what it finds), with ``max(refinements, game_iterations)`` rounds."""
+        if warm.scenarios.attacks:
+            return warm.scenarios.copy(), self.cfg.refinements
+        J, G = self.attack_costs(theta)(warm.s, warm.a[:, None])
         a0 = np.where(G[:, 0] >= 0, 1.0, -1.0) * self.box_a
         states = [] if self.use_sqp else [warm.X.copy()]
-        return Scenarios([a0], states)
+        return Scenarios([a0], states), max(self.cfg.refinements, self.cfg.game_iterations)
 
-    def _rounds(self, theta, tally: Tally, s, scen: Scenarios, refinements: int, duals: dict, maximiser=None):
-        r"""Up to ``refinements + 1`` rounds of: the epigraph problem over the scenarios (defence s,
-        :math:`\gamma = \max_j J_i(s, a_j)`), the multi-start ascent (:meth:`_ascent`) from every
-        scenario and ``ascent_starts`` random corners (best attack :math:`a^\star`, value V),
-        and the exchange step (:math:`a^\star` joins the scenarios, replacing the one of lowest
-        cost when S are carried); stop when :math:`V - \gamma \le` the tolerance.
-
-        ``maximiser(s, A, J)`` (exchange method): a further local maximiser, returning an
-        attack and its cost, that competes with the ascent.  Returns ``(s, a*, X*, scenarios,
-        rounds, GameRecord or None)``; X* is None on the SQP path (the caller rolls out).
-        """
-        f = self._first_order(theta)
+    def _rounds(self, theta, tally: Tally, start: GameOutcome, refinements: int, duals: dict) -> GameOutcome:
+        r"""Up to ``refinements + 1`` exchange rounds from ``start`` (its defence and scenarios;
+        the scenarios are updated in place): the epigraph problem over the scenarios (defence
+        s, :math:`\gamma = \max_j J_i(s, a_j)`), the multi-start ascent (:meth:`_ascent`),
+        with IPOPT's re-maximisation competing on the exchange method (:meth:`_nlp_maximiser`),
+        and the exchange step (:meth:`Scenarios.add`); stop when :math:`V - \gamma \le` the
+        tolerance.  The outcome's rounds count these rounds only; its X is None on the SQP path
+        (:meth:`_finish` rolls out)."""
+        f = self.attack_costs(theta)
+        s, scen = start.s, start.scenarios
         game, a_best, X_best, rounds = None, None, None, 0
         for rounds in range(1, refinements + 2):
             e = self._epigraph(theta, tally, s, scen, duals)
             if not tally.ok:
                 break
             s = e.s
-            A = scen.attacks
-            U, Jv, J0 = self._ascent(f, s, np.stack(A, axis=1), e.J, e.dJ_da.T)
-            gamma = float(J0.max())
-            w = int(np.argmax(Jv))
-            a_top, value, X_best = U[:, w].copy(), float(Jv[w]), None
-            if maximiser is not None:
-                a_m, J_m, X_m = maximiser(s, A, J0)
-                if J_m > value:
-                    a_top, value, X_best = a_m, J_m, X_m
-            a_best, tie = a_top, TIE * max(1.0, abs(value))
-            if value - gamma <= tie:
-                # Nothing beats the scenarios: the active ones tie (exactly, at the epigraph's
-                # optimum), so the worst attack, whose prediction the neighbours see, is the
-                # first of them in scenario order rather than whichever rounding favours.
-                a_best, X_best = A[int(np.flatnonzero(J0 >= value - tie)[0])].copy(), None
-            game = GameRecord([a.copy() for a in A], gamma, value, a_best, self.tolerance(gamma))
-            if value > gamma and not any(np.array_equal(a_top, a) for a in A):
-                self._exchange(theta, s, scen, a_top, J0)
+            game, X_best = self._round(theta, tally, f, e, scen, duals)
+            a_best = game.attack
             if game.gap <= game.tolerance:
                 break
         if game is not None and X_best is None and not self.use_sqp:
             X_best = np.asarray(self.local.rollout(s, a_best, theta))[:, 1:].T.ravel()
-        return s, a_best, X_best, scen, rounds, game
+        return GameOutcome(s, a_best, X_best, scen, rounds, game)
 
-    def _exchange(self, theta, s, scen: Scenarios, a_new, J0) -> None:
-        """Add a_new to the scenarios (in place), replacing the one of lowest cost when full."""
-        X_new = None if self.use_sqp else np.asarray(self.local.rollout(s, a_new, theta))[:, 1:].T.ravel()
-        if len(scen.attacks) < self.cfg.scenarios:
-            scen.attacks.append(a_new.copy())
-            if X_new is not None:
-                scen.states.append(X_new)
-            if scen.mu is not None:
-                scen.mu = np.r_[scen.mu, 0.0]
-            return
-        drop = int(np.argmin(J0))
-        scen.attacks[drop] = a_new.copy()
-        if X_new is not None:
-            scen.states[drop] = X_new
-        if scen.mu is not None:
-            scen.mu[drop] = 0.0
+    def _round(self, theta, tally: Tally, f: AttackCosts, e: _Epigraph, scen: Scenarios, duals: dict):
+        """The ascent and exchange step of one round after its epigraph solve e: (GameRecord,
+        the best attack's states or None)."""
+        A = scen.attacks
+        U, Jv, J0 = self._ascent(f, e.s, np.stack(A, axis=1), e.J, e.dJ_da.T)
+        gamma = float(J0.max())
+        w = int(np.argmax(Jv))
+        a_top, value, X_best = U[:, w].copy(), float(Jv[w]), None
+        if self.cfg.method == "exchange":
+            a_m, J_m, X_m = self._nlp_maximiser(theta, tally, e.s, scen, J0, duals)
+            if J_m > value:
+                a_top, value, X_best = a_m, J_m, X_m
+        a_best, tie = a_top, TIE * max(1.0, abs(value))
+        if value - gamma <= tie:
+            # Nothing beats the scenarios: the active ones tie (exactly, at the epigraph's
+            # optimum), so the worst attack, whose prediction the neighbours see, is the
+            # first of them in scenario order rather than whichever rounding favours.
+            a_best, X_best = A[int(np.flatnonzero(J0 >= value - tie)[0])].copy(), None
+        game = GameRecord([a.copy() for a in A], gamma, value, a_best, self.tolerance(gamma))
+        if value > gamma and not any(np.array_equal(a_top, a) for a in A):
+            X_new = None if self.use_sqp else np.asarray(self.local.rollout(e.s, a_top, theta))[:, 1:].T.ravel()
+            scen.add(a_top, X_new, self.cfg.scenarios, drop=int(np.argmin(J0)))
+        return game, X_best
 
-    def tolerance(self, gamma: float) -> float:
-        """Converged gap: ``gap_tol + gap_rtol * max(gamma, 0)`` (controller docstring)."""
-        return self.cfg.gap_tol + self.cfg.gap_rtol * max(gamma, 0.0)
+    def _nlp_maximiser(self, theta, tally: Tally, s, scen: Scenarios, J, duals: dict):
+        """IPOPT's local maximiser at s from the worst scenario (exchange method: it competes with
+        the ascent): (attack, cost, states), or (that scenario, -inf, None) if IPOPT fails."""
+        w = int(np.argmax(J))
+        sub = Tally()
+        r = self._nlp(self.local.attack, sub, scen.attacks[w], scen.states[w], np.r_[theta, s], self.bounds_a,
+                      duals["la"], duals["ga"])
+        duals["la"], duals["ga"] = r.lam_u, r.lam_g
+        tally.iterations += sub.iterations
+        return (r.u, -r.f, r.X) if sub.ok else (scen.attacks[w], -np.inf, None)
 
     # ------------------------------------------------------------------ the ascent
     def _ascent(self, f, s, U, J=None, G=None, gamma=None):
@@ -356,11 +466,8 @@ class LocalGame:
           wherever J is convex in :math:`u_a` (mostly, at the paper's weights);
         - an accepted trial doubles t (at most :math:`10^3`);
         - a rejected one (a concave direction: the maximiser has interior coordinates) is
-          replaced by the maximiser :math:`a + \tau d` of the quadratic through
-          :math:`J(a)`, :math:`\nabla_a J(a)^\top d` and :math:`J(a + d)` along its
-          displacement d, :math:`\tau \in [0.01, 0.5]` (0.1 if the fit is not concave), and t
-          is scaled by :math:`\tau`.  Measured at 6 robots, beta 1: this reaches in 8
-          evaluations what shrinking t tenfold per rejection reached in 40.
+          replaced by the maximiser of the quadratic fit along its displacement
+          (:meth:`_retreat`).
 
         A start stops when its trial does not move it (a KKT point of the box-constrained
         maximisation), when a step gains less than ``MIN_GAIN`` times the gap tolerance at
@@ -370,22 +477,13 @@ class LocalGame:
         Returns the end points U [2N, S + K], their costs [S + K] and the starting costs of
         the S given columns [S].
         """
-        cfg, box = self.cfg, self.box_a[:, None]
-        if J is None:
-            J, G = f(s, U)
-        J0 = np.array(J, float)
+        box = self.box_a[:, None]
+        U, J, G, J0 = self._ascent_starts(f, s, U, J, G)
         min_gain = MIN_GAIN * self.tolerance(float(J0.max()) if gamma is None else gamma)
-        K = cfg.ascent_starts
-        if K:
-            R = box * (2.0 * self.rng.integers(0, 2, size=(U.shape[0], K)) - 1.0)
-            Jr, Gr = f(s, R)
-            U, J, G = np.hstack([U, R]), np.r_[J0, Jr], np.hstack([G, Gr])
-        else:
-            U, J, G = U.copy(), J0.copy(), np.array(G, float)
         step = np.full(U.shape[1], FIRST_STEP)
         trial = np.clip(U + step * G, -box, box)
         live = np.ones(U.shape[1], bool)
-        for _ in range(cfg.ascent_steps):  # ascent iterations, vectorised over the starts
+        for _ in range(self.cfg.ascent_steps):  # ascent iterations, vectorised over the starts
             live &= np.any(trial != U, axis=0)
             idx = np.flatnonzero(live)
             if idx.size == 0:
@@ -397,33 +495,39 @@ class LocalGame:
             U[:, up], J[up], G[:, up] = trial[:, up], Jt[better], Gt[:, better]
             step[up] = np.minimum(GROW * step[up], FIRST_STEP)
             trial[:, up] = np.clip(U[:, up] + step[up] * G[:, up], -box, box)
-            # Rejected: back to the maximiser of the quadratic fit along the displacement d.
-            d = trial[:, down] - U[:, down]
-            slope = np.einsum("ij,ij->j", G[:, down], d)                    # dJ/dtau at tau = 0
-            curv = 2.0 * (Jt[~better] - J[down] - slope)                     # d2J/dtau2
-            fit = (curv < 0) & (slope > 0)
-            tau = np.where(fit, np.clip(slope / np.where(fit, -curv, 1.0), TAU_MIN, TAU_MAX), SHRINK)
-            trial[:, down] = U[:, down] + tau * d
-            step[down] *= tau
+            self._retreat(U, J, G, trial, step, down, Jt[~better])
         return U, J, J0
 
-    def _first_order(self, theta):
-        """``f(s, U [2N, K]) -> (J [K], dJ/da [2N, K])`` at one theta (compiled kernel on the SQP
-        path, CasADi's mapped ``value_grad`` on the NLP path)."""
-        loc = self.local
-        if self.use_sqp:
-            model = loc.scenario_model
-            ctx = model.context(theta)
+    def _ascent_starts(self, f, s, U, J, G):
+        """The ascent's starts: the given columns U (J, G evaluated if None) and ``ascent_starts``
+        random corners of the box.  Returns (U, J, G) of all starts (fresh arrays) and J0, the
+        costs of the given columns."""
+        if J is None:
+            J, G = f(s, U)
+        J0 = np.array(J, float)
+        K = self.cfg.ascent_starts
+        if not K:
+            return U.copy(), J0.copy(), np.array(G, float), J0
+        box = self.box_a[:, None]
+        R = box * (2.0 * self.rng.integers(0, 2, size=(U.shape[0], K)) - 1.0)
+        Jr, Gr = f(s, R)
+        return np.hstack([U, R]), np.r_[J0, Jr], np.hstack([G, Gr]), J0
 
-            def f(s, U):
-                d = model.derivatives(s, np.ascontiguousarray(U.T), ctx, second=False)
-                return d["J"], d["dJ_da"].T
-            return f
-
-        def f(s, U):
-            J, G = loc.value_grad_map(U.shape[1])(s, U, theta)
-            return np.asarray(J).ravel(), np.asarray(G)
-        return f
+    @staticmethod
+    def _retreat(U, J, G, trial, step, down, J_down):
+        r"""Rejected trials of the starts ``down`` (costs ``J_down``): back, in place, to the
+        maximiser :math:`a + \tau d` of the quadratic through :math:`J(a)`,
+        :math:`\nabla_a J(a)^\top d` and :math:`J(a + d)` along the displacement d,
+        :math:`\tau \in [0.01, 0.5]` (0.1 if the fit is not concave); the step is scaled by
+        :math:`\tau`.  Measured at 6 robots, beta 1: this reaches in 8 evaluations what shrinking
+        the step tenfold per rejection reached in 40."""
+        d = trial[:, down] - U[:, down]
+        slope = np.einsum("ij,ij->j", G[:, down], d)                    # dJ/dtau at tau = 0
+        curv = 2.0 * (J_down - J[down] - slope)                          # d2J/dtau2
+        fit = (curv < 0) & (slope > 0)
+        tau = np.where(fit, np.clip(slope / np.where(fit, -curv, 1.0), TAU_MIN, TAU_MAX), SHRINK)
+        trial[:, down] = U[:, down] + tau * d
+        step[down] *= tau
 
     # ------------------------------------------------------------------ the epigraph problem
     def _epigraph(self, theta, tally: Tally, s, scen: Scenarios, duals: dict) -> _Epigraph:
@@ -435,8 +539,7 @@ class LocalGame:
         return self._epigraph_nlp(theta, tally, s, scen, duals)
 
     def _epigraph_sqp(self, theta, tally: Tally, s, scen: Scenarios) -> _Epigraph:
-        """The condensed SQP; an unfinished solve is retried with IPOPT (multiple shooting) from
-        its last iterate."""
+        """The condensed SQP; an unfinished solve is retried with IPOPT (:meth:`_epigraph_retry`)."""
         loc, cfg, N = self.local, self.cfg, self.N
         A = np.stack(scen.attacks)
         lb, ub = self.bounds_s[0][:self.nu * N], self.bounds_s[1][:self.nu * N]
@@ -448,6 +551,12 @@ class LocalGame:
             scen.mu = r.mu
             return _Epigraph(r.s, r.J, r.dJ_da)
         scen.mu = None
+        return self._epigraph_retry(theta, tally, A, r)
+
+    def _epigraph_retry(self, theta, tally: Tally, A, r) -> _Epigraph:
+        """IPOPT on the multiple-shooting NLP (the defence for one scenario, the epigraph for
+        several) from the unfinished SQP solve r, its states from r's rollouts."""
+        loc, N = self.local, self.N
         S = A.shape[0]
         XA = [np.asarray(loc.rollout(r.s, a, theta))[:, 1:].T.ravel() for a in A]
         if S == 1:
@@ -473,11 +582,11 @@ class LocalGame:
         loc, N = self.local, self.N
         A, XA = scen.attacks, scen.states
         if len(A) == 1:
-            s, X, ls, gs, _ = self._nlp(loc.defence, tally, s, XA[0], np.r_[theta, A[0]], self.bounds_s,
-                                        duals["ls"], duals["gs"])
+            r = self._nlp(loc.defence, tally, s, XA[0], np.r_[theta, A[0]], self.bounds_s, duals["ls"], duals["gs"])
+            s = r.u
             if tally.ok:
-                scen.states = [X]
-                duals["ls"], duals["gs"] = ls, gs
+                scen.states = [r.X]
+                duals["ls"], duals["gs"] = r.lam_u, r.lam_g
         else:
             solver = loc.epigraph(len(A))
             sol = solver(**self._epigraph_args(theta, s, A, XA, max(float(loc.cost(s, A[0], theta)), 0.0),
@@ -494,7 +603,7 @@ class LocalGame:
                 scen.duals = (S, np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_g"]).ravel())
         if not tally.ok:
             return _Epigraph(s, np.zeros(len(A)), np.zeros((len(A), self.nu * N)))
-        J, G = self._first_order(theta)(s, np.stack(A, axis=1))
+        J, G = self.attack_costs(theta)(s, np.stack(A, axis=1))
         return _Epigraph(s, J, G.T)
 
     def _epigraph_args(self, theta, s, A, XA, gamma0: float, duals=None) -> dict:
@@ -516,10 +625,9 @@ class LocalGame:
         return self._epi_box[S]
 
     # ------------------------------------------------------------------ NLP calls
-    def _nlp(self, solver, tally: Tally, u0, X0, p, bounds, lam_u, lam_g):
-        """One warm-started multiple-shooting NLP solve: (inputs [2N], states [4N], input-bound
-        multipliers [2N], shooting multipliers [4N], objective).  An unconverged sqpmethod
-        defence solve is retried once with IPOPT."""
+    def _nlp(self, solver, tally: Tally, u0, X0, p, bounds, lam_u, lam_g) -> NLPSolve:
+        """One warm-started multiple-shooting NLP solve (:class:`NLPSolve`).  An unconverged
+        sqpmethod defence solve is retried once with IPOPT."""
         loc, N = self.local, self.N
         kw = {"x0": np.r_[u0, X0], "p": p, "lbx": bounds[0], "ubx": bounds[1], "lbg": 0.0, "ubg": 0.0}
         if self.cfg.warm_start and lam_u is not None:
@@ -535,8 +643,9 @@ class LocalGame:
         if not succeeded(st):
             tally.fail(st["return_status"])
         z = np.asarray(sol["x"]).ravel()
-        return z[:self.nu * N], z[self.nu * N:], np.asarray(sol["lam_x"]).ravel()[:self.nu * N], np.asarray(sol["lam_g"]).ravel(), \
-            float(sol["f"])
+        n = self.nu * N
+        return NLPSolve(z[:n], z[n:], np.asarray(sol["lam_x"]).ravel()[:n], np.asarray(sol["lam_g"]).ravel(),
+                        float(sol["f"]))
 
     def _defence(self, theta, tally: Tally, s, a, X, duals):
         """The defender's best response to the fixed attack a: (s, predicted states [4N])."""
@@ -544,86 +653,87 @@ class LocalGame:
             e = self._epigraph_sqp(theta, tally, s, Scenarios([a]))
             X = self.local.scenario_model.costs(e.s, a[None, :], theta)[1][0, 1:].ravel()
             return e.s, X
-        s, X, duals["ls"], duals["gs"], _ = self._nlp(self.local.defence, tally, s, X, np.r_[theta, a], self.bounds_s,
-                                                      duals["ls"], duals["gs"])
-        return s, X
+        r = self._nlp(self.local.defence, tally, s, X, np.r_[theta, a], self.bounds_s, duals["ls"], duals["gs"])
+        duals["ls"], duals["gs"] = r.lam_u, r.lam_g
+        return r.u, r.X
+
+    def _attack(self, theta, tally: Tally, a, X, s, duals) -> NLPSolve:
+        """The attacker's best response to the fixed defence s (IPOPT, from a and states X)."""
+        r = self._nlp(self.local.attack, tally, a, X, np.r_[theta, s], self.bounds_a, duals["la"], duals["ga"])
+        duals["la"], duals["ga"] = r.lam_u, r.lam_g
+        return r
 
     # ------------------------------------------------------------------ method="exchange"
-    def _exchange_method(self, theta, tally: Tally, warm: WarmStart, duals) -> LocalSolution:
-        r"""Gauss-Seidel best responses, then the exchange rounds (package docstring).
+    def _exchange_method(self, theta, tally: Tally, warm: WarmStart, duals) -> GameOutcome:
+        r"""Gauss-Seidel best responses (:meth:`_best_responses`), then, unless they closed the
+        gap, the exchange rounds (:meth:`_rounds`) from the attacks seen (package docstring)."""
+        out = self._best_responses(theta, tally, warm, duals)
+        if not tally.ok or (out.game is not None and out.game.gap <= out.game.tolerance):
+            return out
+        more = self._rounds(theta, tally, out, self.cfg.game_iterations - 1, duals)
+        a, X = (more.a, more.X) if more.a is not None else (out.a, out.X)
+        return GameOutcome(more.s, a, X, more.scenarios, out.rounds + more.rounds, more.game)
 
-        Best responses: :math:`a = \mathrm{BR}_a(s)`, :math:`s^+ = \mathrm{BR}_s(a)`; they stop
-        when :math:`J_i(s, a) - J_i(s^+, a) \le` the tolerance.  Then the multi-start ascent at
-        s checks a: :math:`\gamma = J_i(s^+, a) = \min_u J_i(u, a)` is a lower bound on the
-        min-max value, V the best cost found against s; if :math:`V - \gamma` is within the
-        tolerance, (s, a) is returned, else the exchange rounds start from the attacks seen.
-        """
-        loc, cfg = self.local, self.cfg
-        scen = warm.scenarios.copy()
-        s, X = warm.s, warm.X
-        A, XA = list(scen.attacks), list(scen.states)
-        a, X, duals["la"], duals["ga"], f_a = self._nlp(loc.attack, tally, warm.a, X, np.r_[theta, s], self.bounds_a,
-                                                        duals["la"], duals["ga"])
-        rounds, game = 0, None
-        f = self._first_order(theta)
-        for rounds in range(1, cfg.best_responses + 1):
-            s_new, X_new, ls, gs, f_s = self._nlp(loc.defence, tally, s, X, np.r_[theta, a], self.bounds_s,
-                                                  duals["ls"], duals["gs"])
-            duals["ls"], duals["gs"] = ls, gs
+    def _best_responses(self, theta, tally: Tally, warm: WarmStart, duals) -> GameOutcome:
+        r"""At most ``best_responses`` rounds of :math:`a = \mathrm{BR}_a(s)`,
+        :math:`s^+ = \mathrm{BR}_s(a)`, from the warm start; each attack joins the scenarios
+        (the carried ones first; :meth:`Scenarios.add`, the oldest dropped when full).  They
+        stop when :math:`J_i(s, a) - J_i(s^+, a) \le` the tolerance; then the multi-start ascent
+        at s checks a (:meth:`_check_pair`).  The outcome holds (s, a) and, if the check ran,
+        its GameRecord (converged if its gap is within the tolerance)."""
+        cap = self.cfg.scenarios
+        pool = warm.scenarios.copy()
+        s = warm.s
+        br = self._attack(theta, tally, warm.a, warm.X, s, duals)
+        a, X = br.u, br.X
+        rounds = 0
+        for rounds in range(1, self.cfg.best_responses + 1):
+            d = self._nlp(self.local.defence, tally, s, X, np.r_[theta, a], self.bounds_s, duals["ls"], duals["gs"])
+            duals["ls"], duals["gs"] = d.lam_u, d.lam_g
             if not tally.ok:
                 break
-            if -f_a - f_s <= self.tolerance(f_s):
-                # A local saddle pair by best responses: check the attack by the multi-start ascent.
-                U, Jv, _ = self._ascent(f, s, a[:, None], gamma=f_s)
-                w = int(np.argmax(Jv))
-                value = max(float(Jv[w]), -f_a)
-                a_best = U[:, w].copy() if Jv[w] > -f_a else a
-                game = GameRecord([a.copy()], f_s, value, a_best, self.tolerance(f_s))
-                if game.gap <= game.tolerance:
-                    if a_best is not a:
-                        X = np.asarray(loc.rollout(s, a_best, theta))[:, 1:].T.ravel()
-                    return self._finish(theta, tally, s, a_best, X, duals, Scenarios(A, XA, scen.duals), rounds, game,
-                                        warm)
-                A, XA = (A + [a])[-cfg.scenarios:], (XA + [X])[-cfg.scenarios:]
-                if not np.array_equal(a_best, a):
-                    Xb = np.asarray(loc.rollout(s, a_best, theta))[:, 1:].T.ravel()
-                    A, XA = (A + [a_best])[-cfg.scenarios:], (XA + [Xb])[-cfg.scenarios:]
-                break
-            A, XA = (A + [a])[-cfg.scenarios:], (XA + [X])[-cfg.scenarios:]
-            s, X = s_new, X_new
-            a, X, duals["la"], duals["ga"], f_a = self._nlp(loc.attack, tally, a, X, np.r_[theta, s], self.bounds_a,
-                                                            duals["la"], duals["ga"])
+            if -br.f - d.f <= self.tolerance(d.f):
+                return self._check_pair(theta, s, a, X, -br.f, d.f, pool, rounds)
+            pool.add(a, X, cap)
+            s = d.u
+            br = self._attack(theta, tally, a, d.X, s, duals)
+            a, X = br.u, br.X
         else:
-            A, XA = (A + [a])[-cfg.scenarios:], (XA + [X])[-cfg.scenarios:]
-        if not tally.ok:
-            return self._finish(theta, tally, s, a, X, duals, Scenarios(A, XA, scen.duals), rounds, None, warm)
+            pool.add(a, X, cap)
+        return GameOutcome(s, a, X, pool, rounds, None)
 
-        def ipopt_maximiser(s, A, J):
-            """IPOPT's local maximiser from the worst scenario (the ascent competes with it)."""
-            w = int(np.argmax(J))
-            sub = Tally()
-            a_m, X_m, duals["la"], duals["ga"], f_m = self._nlp(loc.attack, sub, A[w], scen_nlp.states[w],
-                                                                np.r_[theta, s], self.bounds_a, duals["la"], duals["ga"])
-            tally.iterations += sub.iterations
-            return (a_m, -f_m, X_m) if sub.ok else (A[w], -np.inf, None)
-
-        scen_nlp = Scenarios(A, XA, scen.duals)
-        s, a2, X2, scen_nlp, more, game = self._rounds(theta, tally, s, scen_nlp, cfg.game_iterations - 1, duals,
-                                                       maximiser=ipopt_maximiser)
-        if a2 is not None:
-            a, X = a2, X2
-        return self._finish(theta, tally, s, a, X, duals, scen_nlp, rounds + more, game, warm)
+    def _check_pair(self, theta, s, a, X, value_a, gamma, pool: Scenarios, rounds: int) -> GameOutcome:
+        r"""The multi-start ascent at s from the best response a (cost ``value_a``) against
+        :math:`\gamma = \min_u J_i(u, a)`, a lower bound on the min-max value.  Converged: (s,
+        the best attack found) with its GameRecord.  Else a (and the better attack, if any)
+        join the pool and the record shows the gap."""
+        U, Jv, _ = self._ascent(self.attack_costs(theta), s, a[:, None], gamma=gamma)
+        w = int(np.argmax(Jv))
+        value = max(float(Jv[w]), value_a)
+        a_best = U[:, w].copy() if Jv[w] > value_a else a
+        game = GameRecord([a.copy()], gamma, value, a_best, self.tolerance(gamma))
+        if game.gap <= game.tolerance:
+            if a_best is not a:
+                X = np.asarray(self.local.rollout(s, a_best, theta))[:, 1:].T.ravel()
+            return GameOutcome(s, a_best, X, pool, rounds, game)
+        pool.add(a, X, self.cfg.scenarios)
+        if not np.array_equal(a_best, a):
+            pool.add(a_best, np.asarray(self.local.rollout(s, a_best, theta))[:, 1:].T.ravel(), self.cfg.scenarios)
+        return GameOutcome(s, a, X, pool, rounds, game)
 
     # ------------------------------------------------------------------ result
-    def _finish(self, theta, tally: Tally, s, a, X, duals, scen: Scenarios, rounds, game, warm) -> LocalSolution:
+    def _finish(self, theta, tally: Tally, out: GameOutcome, duals, warm: WarmStart) -> LocalSolution:
+        """The solve's :class:`LocalSolution` from its outcome (the warm start if a solver failed)."""
         if not tally.ok:   # the controller applies the shifted previous plan instead
             return LocalSolution(warm.s, warm.a, warm.X, dict(warm.duals), warm.scenarios, True, False, tally.status,
-                                 tally.iterations, rounds, len(scen.attacks), tally.residual, None)
+                                 tally.iterations, out.rounds, len(out.scenarios.attacks), tally.residual, None)
+        X = out.X
         if X is None:
-            X = self.local.scenario_model.costs(s, a[None, :], theta)[1][0, 1:].ravel()
-        n_scen = len(game.scenarios) if game is not None else len(scen.attacks)
-        return LocalSolution(s, a, X, duals, scen, True, True, tally.status, tally.iterations, rounds, n_scen,
-                             tally.residual, game)
+            X = self.local.scenario_model.costs(out.s, out.a[None, :], theta)[1][0, 1:].ravel()
+        n_scen = len(out.game.scenarios) if out.game is not None else len(out.scenarios.attacks)
+        return LocalSolution(out.s, out.a, X, duals, out.scenarios, True, True, tally.status, tally.iterations,
+                             out.rounds, n_scen, tally.residual, out.game)
 
 
-__all__ = ["GameRecord", "LocalGame", "LocalSolution", "Scenarios", "Tally", "WarmStart", "shift"]
+__all__ = ["AttackCosts", "GameOutcome", "GameRecord", "LocalGame", "LocalSolution", "NLPSolve", "Scenarios", "Tally",
+           "WarmStart", "shift"]
