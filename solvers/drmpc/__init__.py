@@ -138,8 +138,8 @@ defence hedges attacks that the paper's linear and learned attackers do not make
 from __future__ import annotations
 
 from .controller import DRMPCController, DRMPCSettings
-from .game import GameRecord, LocalGame, LocalSolution, Scenarios
+from .game import GameOutcome, GameRecord, LocalGame, LocalSolution, Scenarios
 from .local import _CACHE, Layout, LocalProblem, rk4
 
-__all__ = ["DRMPCController", "DRMPCSettings", "GameRecord", "Layout", "LocalGame", "LocalProblem", "LocalSolution",
+__all__ = ["DRMPCController", "DRMPCSettings", "GameOutcome", "GameRecord", "Layout", "LocalGame", "LocalProblem", "LocalSolution",
            "Scenarios", "rk4", "_CACHE"]

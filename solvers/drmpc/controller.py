@@ -276,7 +276,6 @@ class DRMPCController(Controller):
         params = self._horizon_parameters(obs.t)                              # [M, N, 2K+3]
         beta = np.asarray(obs.beta, float)
         attacked = (beta > 0) & (not self.attack_box_zero)                    # [M]
-        fallback_pred = pred.copy()
 
         times = np.zeros(m)
         rec = {"iterations": np.zeros(m, int), "game_rounds": np.zeros(m, int), "gap": np.full(m, np.nan),
@@ -285,6 +284,7 @@ class DRMPCController(Controller):
         us, ua = us_prev.reshape(m, -1).copy(), ua_prev.reshape(m, -1).copy()
         duals = {k: v.reshape(m, -1).copy() for k, v in duals_prev.items()}
         scen = list(scen_prev)
+        prev = (us_prev, ua_prev, duals_prev, pred.copy(), scen_prev)   # the fallback plan
         for _ in range(self.settings.rounds):
             x_nb = self._neighbour_predictions(obs.coupling, pred)
             theta = self.local.layout.pack(obs.x, x_nb, params, beta, self.P)  # [M, size]
@@ -294,34 +294,8 @@ class DRMPCController(Controller):
                 start = time.perf_counter()
                 results.append(self.game.solve(theta[i], bool(attacked[i]), warm))
                 times[i] += time.perf_counter() - start
-            new_pred = pred.copy()
-            for i, r in enumerate(results):  # bookkeeping of the round
-                rec["iterations"][i] += r.iterations
-                rec["game_rounds"][i] += r.rounds
-                rec["scenarios"][i] = r.n_scenarios
-                rec["epigraph_residual"][i] = r.residual
-                rec["unconverged"][i] = not r.converged
-                if r.game is not None:
-                    rec["gap"][i], rec["gamma"][i], rec["gap_tolerance"][i] = r.game.gap, r.game.gamma, r.game.tolerance
-                else:
-                    rec["gap"][i] = rec["gamma"][i] = rec["gap_tolerance"][i] = np.nan
-                if not r.ok:
-                    # Keep the shifted previous plan (inputs, duals, prediction and scenarios).
-                    rec["failed"][i] = True
-                    self.failures.append({"step": obs.step, "robot": i, "status": r.status,
-                                          "iterations": r.iterations, "time_ms": 1e3 * times[i]})
-                    us[i], ua[i] = us_prev[i].ravel(), ua_prev[i].ravel()
-                    for k in duals:
-                        duals[k][i] = duals_prev[k][i].ravel()
-                    new_pred[i] = fallback_pred[i]
-                    scen[i] = scen_prev[i]
-                else:
-                    scen[i] = r.scenarios
-                    us[i], ua[i] = r.s, r.a
-                    for k in duals:
-                        duals[k][i] = r.duals[k]
-                    new_pred[i, 1:] = r.X.reshape(N, -1)
-            pred = new_pred  # synchronous (Jacobi) update of the exchanged predictions
+            # Synchronous (Jacobi) update of the exchanged predictions.
+            pred = self._take(obs.step, results, times, rec, us, ua, duals, scen, pred, prev)
             self.last_theta = theta
             self.last_games = [r.game for r in results]
         self.us, self.ua = us.reshape(self.us.shape), ua.reshape(self.ua.shape)
@@ -330,6 +304,40 @@ class DRMPCController(Controller):
         self.scen = scen
         self.records.append({"time": times, "attacked": attacked.copy(), **rec})
         return self.us[:, 0, :].copy()
+
+    def _take(self, step, results, times, rec, us, ua, duals, scen, pred, prev) -> np.ndarray:
+        """Record one Jacobi round's solves in ``rec`` and take their plans into us, ua, duals,
+        scen (in place); a failed solve keeps the shifted previous plan ``prev`` (inputs, duals,
+        prediction and scenarios).  Returns the new predictions [M, N+1, NX]."""
+        us_prev, ua_prev, duals_prev, fallback_pred, scen_prev = prev
+        N = self.N
+        new_pred = pred.copy()
+        for i, r in enumerate(results):  # bookkeeping of the round
+            rec["iterations"][i] += r.iterations
+            rec["game_rounds"][i] += r.rounds
+            rec["scenarios"][i] = r.n_scenarios
+            rec["epigraph_residual"][i] = r.residual
+            rec["unconverged"][i] = not r.converged
+            if r.game is not None:
+                rec["gap"][i], rec["gamma"][i], rec["gap_tolerance"][i] = r.game.gap, r.game.gamma, r.game.tolerance
+            else:
+                rec["gap"][i] = rec["gamma"][i] = rec["gap_tolerance"][i] = np.nan
+            if not r.ok:
+                rec["failed"][i] = True
+                self.failures.append({"step": step, "robot": i, "status": r.status,
+                                      "iterations": r.iterations, "time_ms": 1e3 * times[i]})
+                us[i], ua[i] = us_prev[i].ravel(), ua_prev[i].ravel()
+                for k in duals:
+                    duals[k][i] = duals_prev[k][i].ravel()
+                new_pred[i] = fallback_pred[i]
+                scen[i] = scen_prev[i]
+            else:
+                scen[i] = r.scenarios
+                us[i], ua[i] = r.s, r.a
+                for k in duals:
+                    duals[k][i] = r.duals[k]
+                new_pred[i, 1:] = r.X.reshape(N, -1)
+        return new_pred
 
     # ------------------------------------------------------------------ reporting
     def history(self) -> dict[str, np.ndarray]:

@@ -102,60 +102,89 @@ class LocalProblem:
     def __init__(self, model, steps: int, dt: float, Q: np.ndarray, R_s: np.ndarray, R_a: np.ndarray,
                  *, linear: bool = False, ipopt: dict | None = None, solver: str = "sqp", sqp: dict | None = None,
                  kernel: str = "auto"):
-        k, n, nx, nu = model.slots, model.state_dim, model.nx, model.nu
+        k, nx, nu = model.slots, model.nx, model.nu
         self.layout = lay = Layout(k, steps, nx, nu)
-        self.steps = steps
-        theta = ca.SX.sym("theta", lay.size)
-        us, ua = ca.SX.sym("u_s", nu * steps), ca.SX.sym("u_a", nu * steps)
-        x0 = theta[0:nx]
-        off = nx
-        nb = ca.reshape(theta[off:off + lay.n_nb], nx * k, steps + 1) if k else None  # column k = step k
-        off += lay.n_nb
-        pw = lay.n_params
-        par = ca.reshape(theta[off:off + lay.n_p], pw, steps)
-        off += lay.n_p
-        beta = theta[off]
-        P = ca.reshape(theta[off + 1:off + 1 + nx * nx], nx, nx)
-
-        if linear:
-            xs, us_, ps_ = ca.SX.sym("x_N", n), ca.SX.sym("u", nu), ca.SX.sym("p", pw)
-            A, B = model.linearisation(ps_)
-            dyn = ca.Function("linear_dynamics", [xs, us_, ps_], [ca.mtimes(A, xs) + ca.mtimes(B, us_)])
-        else:
-            dyn = model.dynamics
-        empty = ca.SX(0, 1)
-        Qs, Rs, Ra = ca.DM(Q), ca.DM(R_s), ca.DM(R_a)
-
-        def shooting(u_s, u_a, X):
-            """Cost and shooting residuals of one attack scenario (multiple shooting: the
-            states x_1..x_N are decision variables, so the Hessian of the Lagrangian is
-            block-sparse; single shooting gives a dense Hessian of ~5e5 SX instructions at
-            N = 20, ~10x slower per IPOPT iteration)."""
-            x, J, res = x0, 0, []
-            for j in range(steps):  # symbolic unrolling over the horizon
-                usj, uaj = u_s[nu * j:nu * j + nu], u_a[nu * j:nu * j + nu]
-                nb0 = nb[:, j] if k else empty
-                nb1 = nb[:, j + 1] if k else empty
-                xn = ca.vertcat(x, nb0)
-                J += dt * (ca.bilin(Qs, xn, xn) + ca.bilin(Rs, usj, usj) - beta * ca.bilin(Ra, uaj, uaj))
-                res.append(X[nx * j:nx * j + nx] - rk4(dyn, x, usj + beta * uaj, nb0, nb1, par[:, j], dt))
-                x = X[nx * j:nx * j + nx]
-            return J + ca.bilin(P, x, x), ca.vertcat(*res)
-
-        # Single-shooting cost J(u_s, u_a, theta) and the expected-input prediction X [NX, N+1].
-        x, J_ss, states = x0, 0, [x0]
-        for j in range(steps):
-            usj, uaj = us[nu * j:nu * j + nu], ua[nu * j:nu * j + nu]
-            nb0 = nb[:, j] if k else empty
-            nb1 = nb[:, j + 1] if k else empty
-            xn = ca.vertcat(x, nb0)
-            J_ss += dt * (ca.bilin(Qs, xn, xn) + ca.bilin(Rs, usj, usj) - beta * ca.bilin(Ra, uaj, uaj))
-            x = rk4(dyn, x, usj + beta * uaj, nb0, nb1, par[:, j], dt)
-            states.append(x)
-        J_ss += ca.bilin(P, x, x)
+        self.steps, self.dt = steps, dt
+        self._theta = theta = ca.SX.sym("theta", lay.size)
+        self._us = us = ca.SX.sym("u_s", nu * steps)
+        ua = ca.SX.sym("u_a", nu * steps)
+        self._x0, self._nb, self._par, self._beta, P = self._unpack(theta)
+        self._P = P
+        self._dyn = dyn = self._dynamics(model, linear)
+        self._Qs, self._Rs, self._Ra = ca.DM(Q), ca.DM(R_s), ca.DM(R_a)
+        J_ss, states = self._single_shooting(us, ua)
         self.cost = ca.Function("cost", [us, ua, theta], [J_ss], ["u_s", "u_a", "theta"], ["J"])
         self.rollout = ca.Function("rollout", [us, ua, theta], [ca.horzcat(*states)], ["u_s", "u_a", "theta"], ["X"])
+        self._set_plugins(solver, ipopt, sqp)
+        self._build_best_responses(us, ua)
+        self._epigraph = {}
+        # Value and attack gradient of J (single shooting) for the cheap re-maximisation,
+        # mapped over scenario columns so that one call serves all scenarios of a robot.
+        self.value_grad = ca.Function("value_grad", [us, ua, theta], [J_ss, ca.gradient(J_ss, ua)],
+                                      ["u_s", "u_a", "theta"], ["J", "dJ_da"]).expand()
+        self._mapped = {}
+        self._sqp_parts = (dyn, k, lay.n_params, lay, dt, Q, R_s, R_a, kernel)
+        self._sqp = None
+        self.kernel_used, self.kernel_note = None, "not built (the SQP is used by solver='auto', method='scenario')"
 
+    def _unpack(self, theta):
+        """Symbolic blocks of theta (:class:`Layout`): x0 [NX], neighbours [NX K, N+1] (column k =
+        step k; None without neighbours), parameters [2K+3, N], beta, P [NX, NX]."""
+        lay, nx, k, steps = self.layout, self.layout.nx, self.layout.slots, self.steps
+        off = nx
+        nb = ca.reshape(theta[off:off + lay.n_nb], nx * k, steps + 1) if k else None
+        off += lay.n_nb
+        par = ca.reshape(theta[off:off + lay.n_p], lay.n_params, steps)
+        off += lay.n_p
+        return theta[0:nx], nb, par, theta[off], ca.reshape(theta[off + 1:off + 1 + nx * nx], nx, nx)
+
+    def _dynamics(self, model, linear: bool):
+        """``(x_N, u, p) -> dx_i/dt``: the error model, or its linearisation at the origin."""
+        if not linear:
+            return model.dynamics
+        pw = self.layout.n_params
+        xs, us_, ps_ = ca.SX.sym("x_N", model.state_dim), ca.SX.sym("u", model.nu), ca.SX.sym("p", pw)
+        A, B = model.linearisation(ps_)
+        return ca.Function("linear_dynamics", [xs, us_, ps_], [ca.mtimes(A, xs) + ca.mtimes(B, us_)])
+
+    def _step(self, j: int, x, u_s, u_a):
+        """Stage j: its cost :math:`T(\\|x_{N_i}\\|^2_Q + \\|s\\|^2_{R_s} - \\beta\\|a\\|^2_{R_a})`
+        and the RK4 prediction of x_{j+1} under the expected input s + beta a."""
+        nu, nb = self.layout.nu, self._nb
+        usj, uaj = u_s[nu * j:nu * j + nu], u_a[nu * j:nu * j + nu]
+        nb0 = nb[:, j] if nb is not None else ca.SX(0, 1)
+        nb1 = nb[:, j + 1] if nb is not None else ca.SX(0, 1)
+        xn = ca.vertcat(x, nb0)
+        beta = self._beta
+        ell = self.dt * (ca.bilin(self._Qs, xn, xn) + ca.bilin(self._Rs, usj, usj) - beta * ca.bilin(self._Ra, uaj, uaj))
+        return ell, rk4(self._dyn, x, usj + beta * uaj, nb0, nb1, self._par[:, j], self.dt)
+
+    def _single_shooting(self, u_s, u_a):
+        """The single-shooting cost J(u_s, u_a, theta) and the prediction [x_0..x_N]."""
+        x, J, states = self._x0, 0, [self._x0]
+        for j in range(self.steps):  # symbolic unrolling over the horizon
+            ell, x = self._step(j, x, u_s, u_a)
+            J += ell
+            states.append(x)
+        return J + ca.bilin(self._P, x, x), states
+
+    def _shooting(self, u_s, u_a, X):
+        """Cost and shooting residuals of one attack scenario (multiple shooting: the states
+        x_1..x_N are decision variables, so the Hessian of the Lagrangian is block-sparse;
+        single shooting gives a dense Hessian of ~5e5 SX instructions at N = 20, ~10x slower
+        per IPOPT iteration)."""
+        nx = self.layout.nx
+        x, J, res = self._x0, 0, []
+        for j in range(self.steps):  # symbolic unrolling over the horizon
+            ell, x_next = self._step(j, x, u_s, u_a)
+            J += ell
+            res.append(X[nx * j:nx * j + nx] - x_next)
+            x = X[nx * j:nx * j + nx]
+        return J + ca.bilin(self._P, x, x), ca.vertcat(*res)
+
+    def _set_plugins(self, solver: str, ipopt: dict | None, sqp: dict | None) -> None:
+        """NLP plugins and options: IPOPT's, the best responses' (``solver``), and the robust ones
+        of the attacker's problem and the epigraph (``_robust``)."""
         self._ipopt_opts = {"expand": True, "print_time": False, "error_on_fail": False,
                             "ipopt": {"print_level": 0, "sb": "yes", **(ipopt or {})}}
         if solver == "ipopt":
@@ -171,31 +200,25 @@ class LocalProblem:
                           "print_header": False, "print_iteration": False, "print_status": False,
                           **(sqp or {})}
         self._solver = solver
-        X = ca.SX.sym("X", nx * steps)
-        J, g = shooting(us, ua, X)
+        # "auto": the attacker's problem (a maximisation: indefinite Hessian) and the epigraph
+        # go to IPOPT, whose inertia correction handles non-convexity; sqpmethod with qrqp and
+        # the exact Hessian failed or stalled on them (package docstring, "Solvers").
+        self._robust = ("ipopt", self._ipopt_opts) if solver == "auto" else (self._plugin, self._opts)
+
+    def _build_best_responses(self, us, ua) -> None:
+        """The defence and attack NLPs (multiple shooting, ``p = [theta, other player's inputs]``)."""
+        X = ca.SX.sym("X", self.layout.nx * self.steps)
+        J, g = self._shooting(us, ua, X)
+        theta = self._theta
         self.defence = ca.nlpsol("drmpc_defence", self._plugin,
                                  {"x": ca.vertcat(us, X), "p": ca.vertcat(theta, ua), "f": J, "g": g}, self._opts)
         # "auto": a defence solve that sqpmethod does not converge (rare: ~1 in 500 at beta = 0,
         # an indefinite QP far from the solution) is retried once with IPOPT.
         self.defence_retry = (ca.nlpsol("drmpc_defence_ipopt", "ipopt",
                                         {"x": ca.vertcat(us, X), "p": ca.vertcat(theta, ua), "f": J, "g": g},
-                                        self._ipopt_opts) if solver == "auto" else None)
-        # "auto": the attacker's problem (a maximisation: indefinite Hessian) and the epigraph
-        # go to IPOPT, whose inertia correction handles non-convexity; sqpmethod with qrqp and
-        # the exact Hessian failed or stalled on them (package docstring, "Solvers").
-        self._robust = ("ipopt", self._ipopt_opts) if solver == "auto" else (self._plugin, self._opts)
+                                        self._ipopt_opts) if self._solver == "auto" else None)
         self.attack = ca.nlpsol("drmpc_attack", self._robust[0],
                                 {"x": ca.vertcat(ua, X), "p": ca.vertcat(theta, us), "f": -J, "g": g}, self._robust[1])
-        self._shooting, self._theta, self._us = shooting, theta, us
-        self._epigraph = {}
-        # Value and attack gradient of J (single shooting) for the cheap re-maximisation,
-        # mapped over scenario columns so that one call serves all scenarios of a robot.
-        self.value_grad = ca.Function("value_grad", [us, ua, theta], [J_ss, ca.gradient(J_ss, ua)],
-                                      ["u_s", "u_a", "theta"], ["J", "dJ_da"]).expand()
-        self._mapped = {}
-        self._sqp_parts = (dyn, k, pw, lay, dt, Q, R_s, R_a, kernel)
-        self._sqp = None
-        self.kernel_used, self.kernel_note = None, "not built (the SQP is used by solver='auto', method='scenario')"
 
     @property
     def has_sqp(self) -> bool:

@@ -442,6 +442,50 @@ class ScenarioModel:
         return res
 
 
+class _QPData:
+    r"""The QP of one SQP solve over S scenarios in :math:`z = (\delta, \tau)` (module docstring),
+    its arrays allocated once and refilled per iteration."""
+
+    def __init__(self, n: int, S: int, qp: DenseQP):
+        self.n, self.qp = n, qp
+        self.H = np.zeros((n + 1, n + 1))
+        self.H[n, n] = TAU_WEIGHT
+        self.g = np.zeros(n + 1)
+        self.g[n] = 1.0
+        self.A = np.empty((S, n + 1))
+        self.A[:, n] = -1.0
+        self.lba = np.full(S, -np.inf)
+        self.lbx, self.ubx = np.empty(n + 1), np.empty(n + 1)
+
+    def step(self, H, J, Gs, phi, s, lb, ub, scale, tol):
+        """(delta, |multipliers|, tau, predicted decrease) of the QP at s, or None if no QP
+        solver returns a feasible point.  A DAQP answer that predicts an increase (delta = 0
+        predicts none), or one about to certify convergence, is checked against the QP's
+        optimality conditions and redone by QRQP if they fail."""
+        n, qp = self.n, self.qp
+        self.H[:n, :n] = H
+        self.A[:, :n] = Gs
+        big = 1e3 * scale   # tau is bounded only to keep the QP's box finite
+        np.subtract(lb, s, out=self.lbx[:n])
+        np.subtract(ub, s, out=self.ubx[:n])
+        self.lbx[n], self.ubx[n] = -big, big
+        args = (self.H, self.g, self.A, self.lba, phi - J, self.lbx, self.ubx)
+        sol = qp.solve(*args)
+        for attempt in ("daqp", "qrqp"):
+            if sol is None:
+                return None
+            delta, lam = sol[0][:n], np.abs(sol[1])
+            # The model's change, from delta (tau itself is only as exact as the QP tolerance).
+            tau = float(np.max(J - phi + Gs @ delta))
+            model_change = tau + 0.5 * float(delta @ H @ delta)
+            decrease = max(-model_change, 0.0)
+            doubtful = model_change > 1e-9 * scale or decrease <= tol * scale
+            if attempt == "qrqp" or not doubtful or qp.kkt_residual(*args[:3], sol[0], sol[1], *args[3:]) <= 1e-7 * scale:
+                break
+            sol = qp.solve(*args, solver="qrqp")
+        return delta, lam, tau, decrease
+
+
 class EpigraphSQP:
     """SQP of :math:`\\min_s \\max_j J_i(s, a_j)` over the defence box (this module's docstring)."""
 
@@ -461,31 +505,15 @@ class EpigraphSQP:
         over the same scenarios, 0 for new ones); without it, or if it is all zero, the first
         iteration weights the worst scenario only.  Exact Hessians are evaluated only for the
         scenarios with a positive multiplier (the others do not enter :math:`H_\mu`).
+        ``theta`` may be a :class:`Context` of it.
         """
         model = self.model
-        n = model.nu * model.N
         A = np.atleast_2d(np.asarray(A, float))
-        S = A.shape[0]
         s = np.clip(np.asarray(s0, float), lb, ub)
-        ctx = model.context(theta)
-        known = None
-        if mu0 is not None and len(mu0) == S and np.all(np.isfinite(mu0)) and np.sum(np.maximum(mu0, 0)) > 0:
-            mu = np.maximum(np.asarray(mu0, float), 0.0)
-            mu /= mu.sum()
-        else:
-            known = model.costs(s, A, ctx)
-            mu = np.zeros(S)
-            mu[int(np.argmax(known[0]))] = 1.0
+        ctx = theta if isinstance(theta, Context) else model.context(theta)
+        mu, known = self._initial_multipliers(s, A, ctx, mu0)
         d, H = self._evaluate(s, A, ctx, mu, known=known)
-        Hq = np.zeros((n + 1, n + 1))
-        Hq[n, n] = TAU_WEIGHT
-        g = np.zeros(n + 1)
-        g[n] = 1.0
-        Aq = np.empty((S, n + 1))
-        Aq[:, n] = -1.0
-        lba = np.full(S, -np.inf)
-        lbx, ubx = np.empty(n + 1), np.empty(n + 1)
-        qp = self.qp(S)
+        qp = _QPData(model.nu * model.N, A.shape[0], self.qp(A.shape[0]))
         decrease, status, ok, it = np.inf, "Maximum_Iterations_Exceeded", False, 0
         for it in range(1, max_iter + 1):  # SQP iterations
             J, Gs = d["J"], d["dJ_ds"]
@@ -494,64 +522,53 @@ class EpigraphSQP:
                 break
             phi = float(J.max())
             scale = max(1.0, abs(phi))
-            H = _convexify(H)
-            Hq[:n, :n] = H
-            Aq[:, :n] = Gs
-            big = 1e3 * scale   # tau is bounded only to keep the QP's box finite
-            np.subtract(lb, s, out=lbx[:n])
-            np.subtract(ub, s, out=ubx[:n])
-            lbx[n], ubx[n] = -big, big
-            qp_args = (Hq, g, Aq, lba, phi - J, lbx, ubx)
-            sol = qp.solve(*qp_args)
-            delta = decrease = None
-            for attempt in ("daqp", "qrqp"):
-                if sol is None:
-                    break
-                delta, lam = sol[0][:n], np.abs(sol[1])
-                # The model's change, from delta (tau itself is only as exact as the QP tolerance).
-                tau = float(np.max(J - phi + Gs @ delta))
-                model_change = tau + 0.5 * float(delta @ H @ delta)
-                decrease = max(-model_change, 0.0)
-                # A QP answer that predicts an increase (delta = 0 predicts none), or one about
-                # to certify convergence, is checked against the QP's optimality conditions and
-                # redone by QRQP if they fail.
-                doubtful = model_change > 1e-9 * scale or decrease <= tol * scale
-                if attempt == "qrqp" or not doubtful or \
-                        qp.kkt_residual(Hq, g, Aq, sol[0], sol[1], lba, phi - J, lbx, ubx) <= 1e-7 * scale:
-                    break
-                sol = qp.solve(*qp_args, solver="qrqp")
-            if sol is None:
-                status = "QP_Failed"
+            step = qp.step(_convexify(H), J, Gs, phi, s, lb, ub, scale, tol)
+            if step is None:
+                decrease, status = None, "QP_Failed"
                 break
+            delta, lam, tau, decrease = step
             if lam.sum() > 0:
                 mu = lam / lam.sum()
             if decrease <= tol * scale:
                 ok, status = True, "Solve_Succeeded"
                 break
-            # Backtracking on phi (Armijo with the model's first-order change tau).  The full step
-            # is evaluated with its derivatives at once (it is accepted in most iterations), the
-            # shorter trials by their costs only.
-            alpha, accepted = 1.0, False
-            trial = np.clip(s + delta, lb, ub)
-            d_full, H_full = self._evaluate(trial, A, ctx, mu)
-            Jt, Xt = d_full["J"], d_full["X"]
-            while True:
-                if float(Jt.max()) <= phi + ARMIJO * alpha * min(tau, 0.0):
-                    accepted = True
-                    break
-                alpha *= 0.5
-                if alpha < MIN_STEP:
-                    break
-                trial = np.clip(s + alpha * delta, lb, ub)
-                Jt, Xt = model.costs(trial, A, ctx)
-            if not accepted:
+            accepted = self._line_search(s, delta, tau, phi, A, ctx, mu, lb, ub)
+            if accepted is None:
                 ok = decrease <= 1e-6 * scale   # stalled at rounding level: acceptable
                 status = "Solved_To_Acceptable_Level" if ok else "Line_Search_Failed"
                 break
-            s = trial
-            d, H = (d_full, H_full) if alpha == 1.0 else self._evaluate(s, A, ctx, mu, known=(Jt, Xt))
+            s, d, H = accepted
         return SQPSolution(s=s, J=d["J"], dJ_da=d["dJ_da"], X=d["X"], iterations=it, decrease=decrease, ok=ok,
                            status=status, mu=mu)
+
+    def _initial_multipliers(self, s, A, ctx, mu0):
+        """(mu [S] summing to 1, known costs or None): mu0 if usable, else the worst scenario at s."""
+        S = A.shape[0]
+        if mu0 is not None and len(mu0) == S and np.all(np.isfinite(mu0)) and np.sum(np.maximum(mu0, 0)) > 0:
+            mu = np.maximum(np.asarray(mu0, float), 0.0)
+            return mu / mu.sum(), None
+        known = self.model.costs(s, A, ctx)
+        mu = np.zeros(S)
+        mu[int(np.argmax(known[0]))] = 1.0
+        return mu, known
+
+    def _line_search(self, s, delta, tau, phi, A, ctx, mu, lb, ub):
+        """Backtracking on phi (Armijo with the model's first-order change tau): (s, derivatives,
+        Lagrangian Hessian) at the accepted point, or None.  The full step is evaluated with its
+        derivatives at once (it is accepted in most iterations), shorter trials by their costs."""
+        alpha = 1.0
+        trial = np.clip(s + delta, lb, ub)
+        d_full, H_full = self._evaluate(trial, A, ctx, mu)
+        Jt, Xt = d_full["J"], d_full["X"]
+        while float(Jt.max()) > phi + ARMIJO * alpha * min(tau, 0.0):
+            alpha *= 0.5
+            if alpha < MIN_STEP:
+                return None
+            trial = np.clip(s + alpha * delta, lb, ub)
+            Jt, Xt = self.model.costs(trial, A, ctx)
+        if alpha == 1.0:
+            return trial, d_full, H_full
+        return (trial, *self._evaluate(trial, A, ctx, mu, known=(Jt, Xt)))
 
     def _evaluate(self, s, A, ctx, mu, known=None):
         r"""Derivatives of every scenario at s and the Lagrangian Hessian :math:`\sum_j \mu_j H_j`."""
