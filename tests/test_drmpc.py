@@ -256,6 +256,93 @@ def test_compiled_kernel_equals_reference_path():
         np.testing.assert_allclose(fast[key], slow[key], rtol=1e-12, atol=1e-13)
 
 
+def test_weighted_lagrangian_hessian_equals_reference_path():
+    """The SQP's one-call Lagrangian evaluation (compiled: Hessians only where mu_j > 0, the sum
+    sum_j mu_j H_j formed in C) equals the reference path's per-scenario Hessians weighted in
+    numpy, and its first-order outputs equal the plain kernel's, to 1e-12."""
+    p, c, loc, theta = _attacked_instance(2)
+    model, sqp = loc.scenario_model, loc.sqp
+    if model.kernel != "c":
+        kernel_unavailable(f"{model.kernel_note}")
+    rng = np.random.default_rng(7)
+    ctx = model.context(theta)
+    s, A = 0.5 * rng.standard_normal(2 * c.N), rng.uniform(-1, 1, size=(4, 2 * c.N))
+    mu = np.array([0.6, 0.0, 0.4, 0.0])
+    fast, H_fast = sqp._evaluate(s, A, ctx, mu)
+    model.kernel = "reference"
+    try:
+        slow, H_slow = sqp._evaluate(s, A, ctx, mu)
+    finally:
+        model.kernel = "c"
+    np.testing.assert_allclose(H_fast, H_slow, rtol=0, atol=1e-12 * np.abs(H_slow).max())
+    assert np.abs(H_fast).max() > 0
+    plain = model.derivatives(s, A, ctx)
+    np.testing.assert_allclose(H_fast, np.tensordot(mu, plain["H"], axes=1), rtol=0, atol=1e-12 * np.abs(H_slow).max())
+    for key in ("J", "X", "dJ_ds", "dJ_da"):
+        np.testing.assert_allclose(fast[key], slow[key], rtol=1e-12, atol=1e-13, err_msg=key)
+
+
+@pytest.mark.parametrize("robots", [1, 3])
+def test_compiled_ascent_equals_the_batched_reference(robots):
+    """The multi-start ascent run start by start in C (``drmpc_ascent``) ends at the points and
+    costs of the batched numpy loop over the same starts (the S given columns, then the same
+    random corners: the generator is rewound), to 1e-12; J never decreases from a start."""
+    p, c, loc, theta = _attacked_instance(robots)
+    model, game = loc.scenario_model, c.game
+    if model.kernel != "c":
+        kernel_unavailable(f"{model.kernel_note}")
+    rng = np.random.default_rng(8)
+    s = 0.5 * rng.standard_normal(2 * c.N)
+    U0 = c.box_a[:, None] * rng.uniform(-1, 1, size=(2 * c.N, 3))
+    state = game.rng.bit_generator.state
+    fast = game._ascent(game.attack_costs(theta), s, U0)
+    game.rng.bit_generator.state = state
+    model.kernel = "reference"
+    try:
+        game._costs = None
+        slow = game._ascent(game.attack_costs(theta), s, U0)
+    finally:
+        model.kernel = "c"
+        game._costs = None
+    assert fast[0].shape == slow[0].shape == (2 * c.N, 3 + c.settings.ascent_starts)
+    np.testing.assert_allclose(fast[0], slow[0], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(fast[1], slow[1], rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(fast[2], slow[2], rtol=1e-12, atol=0)
+    assert np.all(fast[1][:3] >= fast[2])                  # the ascent never lowers J
+    assert np.all(np.abs(fast[0]) <= c.box_a[:, None])     # inside the attack box
+
+
+def test_early_epigraph_stop_is_charged_to_the_gap():
+    """In a game the epigraph SQP stops once its predicted decrease is below epigraph_fraction
+    of the gap tolerance.  Against the same SQP run to 1e-12 from the same start (4 corner
+    scenarios, 6 instances): its value exceeds the exact one by at most the residual it reports
+    (to within its superlinear convergence: a factor 2), the residual is within the fraction,
+    and the defences agree to the gap tolerance's order; the game's recorded tolerance is the
+    full tolerance less that residual."""
+    p, c, loc, theta = _attacked_instance(3)
+    game, sqp, cfg = c.game, loc.sqp, c.settings
+    lb, ub = game.bounds_s[0][:2 * c.N], game.bounds_s[1][:2 * c.N]
+    f = 1e-2
+    rng = np.random.default_rng(0)
+    saved = 0
+    for _ in range(6):
+        A = game.box_a * np.sign(rng.standard_normal((4, 2 * c.N)))
+        s0 = 0.3 * rng.standard_normal(2 * c.N)
+        exact = sqp.solve(s0, A, theta, lb, ub, max_iter=100, tol=1e-12)
+        early = sqp.solve(s0, A, theta, lb, ub, max_iter=100, tol=cfg.tol, gap_tol=(f * cfg.gap_tol, f * cfg.gap_rtol))
+        assert exact.ok and early.ok
+        gap_tol = game.tolerance(float(early.J.max()))
+        assert early.decrease <= f * gap_tol
+        assert -1e-12 <= early.J.max() - exact.J.max() <= 2 * early.decrease + 1e-12
+        np.testing.assert_allclose(early.s, exact.s, atol=1e-2)
+        saved += exact.iterations - early.iterations
+    assert saved > 0
+    g = c.last_games[-1]
+    f = cfg.epigraph_fraction
+    floor = (1 - f) * game.tolerance(g.gamma) - cfg.tol * max(1.0, abs(g.gamma))
+    assert floor <= g.tolerance <= game.tolerance(g.gamma)
+
+
 def test_epigraph_sqp_matches_ipopt_epigraph():
     """The SQP's defence minimises the scenario maximum: its value equals IPOPT's solution of
     the multiple-shooting epigraph NLP (same scenarios; IPOPT at the controller's tol 1e-8,
@@ -528,8 +615,14 @@ def test_unconverged_fraction_agrees_with_the_records():
     assert 0 < s["unconverged_fraction"] < 1                 # both outcomes present
     assert s["ascent_gap_median"] == pytest.approx(np.median(h["gap"][attacked]))
     assert s["ascent_gap_max"] == pytest.approx(np.max(h["gap"][attacked]))
-    np.testing.assert_allclose(h["gap_tolerance"][attacked], c.settings.gap_tol + c.settings.gap_rtol
-                               * np.maximum(h["gamma"][attacked], 0.0))
+    # The tolerance, less the epigraph SQP's residual charged to the gap (at most
+    # epigraph_fraction of it, or tol times the cost scale; the residual recorded per solve
+    # bounds the last round's).
+    full = c.settings.gap_tol + c.settings.gap_rtol * np.maximum(h["gamma"][attacked], 0.0)
+    tol = h["gap_tolerance"][attacked]
+    floor = (1 - c.settings.epigraph_fraction) * full - c.settings.tol * np.maximum(1.0, np.abs(h["gamma"][attacked]))
+    assert np.all(tol <= full) and np.all(tol >= floor)
+    assert np.all(tol >= full - h["epigraph_residual"][attacked] - 1e-15)
 
 
 def test_random_starts_come_from_the_reset_generator():

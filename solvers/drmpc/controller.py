@@ -62,6 +62,7 @@ class DRMPCSettings:
     ascent_steps: int = 12
     gap_tol: float = 1e-6
     gap_rtol: float = 1e-2
+    epigraph_fraction: float = 0.0
     max_iter: int = 100
     tol: float = 1e-8
     ipopt_options: dict | None = None
@@ -81,6 +82,8 @@ class DRMPCSettings:
             object.__setattr__(self, key, V.integer(key, getattr(self, key), low=low))
         object.__setattr__(self, "gap_tol", V.real("gap_tol", self.gap_tol, low=0.0, low_open=True))
         object.__setattr__(self, "gap_rtol", V.real("gap_rtol", self.gap_rtol, low=0.0))
+        object.__setattr__(self, "epigraph_fraction", V.real("epigraph_fraction", self.epigraph_fraction, low=0.0,
+                                                             high=0.5))
         object.__setattr__(self, "tol", V.real("tol", self.tol, low=0.0, low_open=True))
         boolean("warm_start", self.warm_start)
         for key, what in (("ipopt_options", "IPOPT"), ("sqp_options", "sqpmethod")):
@@ -145,6 +148,11 @@ class DRMPCController(Controller):
         with the state (1e-1 near the formation, 1e3 in a transient), so one absolute
         tolerance is either meaningless in transients or unreachable near the formation.
         ``gap_tol`` (cost units) covers :math:`\gamma \approx 0`.
+    epigraph_fraction : float
+        Scenario method with the SQP: in a game the epigraph SQP stops once its predicted
+        decrease is below this fraction of the gap tolerance (or below ``tol``), and that
+        decrease is charged to the gap (the solve's tolerance is reduced by it), so the
+        convergence test holds for the exact epigraph value.  0 solves every epigraph to ``tol``.
     max_iter : int
         Iteration limit per solve: QPs of the epigraph SQP, iterations of IPOPT and sqpmethod.
     tol : float

@@ -132,7 +132,10 @@ class GameRecord:
     attack : ndarray [2N]
         :math:`a^\star`.
     tolerance : float
-        The gap accepted as converged, ``gap_tol + gap_rtol * max(gamma, 0)``.
+        The gap accepted as converged: ``gap_tol + gap_rtol * max(gamma, 0)``, less the epigraph
+        SQP's residual in scenario rounds (its predicted decrease at exit, at most
+        ``epigraph_fraction`` of the former), so that the gap would be within
+        ``gap_tol + gap_rtol * max(gamma, 0)`` for the exact epigraph solution too.
     """
 
     scenarios: list
@@ -242,6 +245,7 @@ class _Epigraph:
     s: np.ndarray
     J: np.ndarray
     dJ_da: np.ndarray
+    residual: float = 0.0     # the SQP's predicted decrease at exit (0 for IPOPT / sqpmethod solves)
 
 
 @dataclass(frozen=True, eq=False)
@@ -331,6 +335,18 @@ class AttackCosts:
         J, G = self.local.value_grad_map(U.shape[1])(s, U, self.theta)
         return np.asarray(J).ravel(), np.asarray(G)
 
+    @property
+    def kernel(self) -> bool:
+        """Whether the whole ascent can run in the compiled kernel (:meth:`ascend`)."""
+        return self.compiled and self.local.scenario_model.kernel == "c"
+
+    def ascend(self, s, U, J, G, box, steps: int, min_gain: float):
+        """The compiled multi-start ascent from the starts U [2N, K] (costs J, gradients G):
+        (end points [2N, K], costs [K]); :meth:`LocalGame._ascent` is its reference."""
+        return self.local.scenario_model.ascend(s, U, J, G, self.ctx, box, steps=steps, min_gain=min_gain,
+                                                first_step=FIRST_STEP, grow=GROW, tau_min=TAU_MIN, tau_max=TAU_MAX,
+                                                shrink=SHRINK)
+
 
 class LocalGame:
     """The local min-max solver of one run (built by :meth:`DRMPCController.reset`).
@@ -354,10 +370,12 @@ class LocalGame:
         self.box_a = bounds_a[1][:self.nu * self.N].copy()
         self.use_sqp = settings.method == "scenario" and settings.solver == "auto"
         self._epi_box: dict = {}
+        self._costs: AttackCosts | None = None
 
     # ------------------------------------------------------------------ entry point
     def solve(self, theta: np.ndarray, attacked: bool, warm: WarmStart) -> LocalSolution:
         """Robot i's local min-max from ``warm`` (package docstring, "Min-max formulation")."""
+        self._costs = None   # a new theta: the oracle's context is rebuilt once for this solve
         tally = Tally()
         duals = dict(warm.duals)
         if not attacked:
@@ -372,8 +390,12 @@ class LocalGame:
         return self._finish(theta, tally, out, duals, warm)
 
     def attack_costs(self, theta) -> AttackCosts:
-        """The first-order oracle of the attacker at theta (:class:`AttackCosts`)."""
-        return AttackCosts(self.local, theta, self.use_sqp)
+        """The first-order oracle of the attacker at theta (:class:`AttackCosts`), reused within a
+        solve (the same theta object): its context is built once per solve."""
+        last = self._costs
+        if last is None or last.theta is not theta:
+            last = self._costs = AttackCosts(self.local, theta, self.use_sqp)
+        return last
 
     def tolerance(self, gamma: float) -> float:
         """Converged gap: ``gap_tol + gap_rtol * max(gamma, 0)`` (controller docstring)."""
@@ -434,7 +456,9 @@ class LocalGame:
             # optimum), so the worst attack, whose prediction the neighbours see, is the
             # first of them in scenario order rather than whichever rounding favours.
             a_best, X_best = A[int(np.flatnonzero(J0 >= value - tie)[0])].copy(), None
-        game = GameRecord([a.copy() for a in A], gamma, value, a_best, self.tolerance(gamma))
+        # The epigraph's residual is charged to the gap: gamma is within it of the exact epigraph
+        # value, so a gap within the tolerance less it holds for the exact value too.
+        game = GameRecord([a.copy() for a in A], gamma, value, a_best, max(self.tolerance(gamma) - e.residual, 0.0))
         if value > gamma and not any(np.array_equal(a_top, a) for a in A):
             X_new = None if self.use_sqp else np.asarray(self.local.rollout(e.s, a_top, theta))[:, 1:].T.ravel()
             scen.add(a_top, X_new, self.cfg.scenarios, drop=int(np.argmin(J0)))
@@ -480,6 +504,8 @@ class LocalGame:
         box = self.box_a[:, None]
         U, J, G, J0 = self._ascent_starts(f, s, U, J, G)
         min_gain = MIN_GAIN * self.tolerance(float(J0.max()) if gamma is None else gamma)
+        if f.kernel:
+            return (*f.ascend(s, U, J, G, self.box_a, self.cfg.ascent_steps, min_gain), J0)
         step = np.full(U.shape[1], FIRST_STEP)
         trial = np.clip(U + step * G, -box, box)
         live = np.ones(U.shape[1], bool)
@@ -538,18 +564,23 @@ class LocalGame:
             return self._epigraph_sqp(theta, tally, s, scen)
         return self._epigraph_nlp(theta, tally, s, scen, duals)
 
-    def _epigraph_sqp(self, theta, tally: Tally, s, scen: Scenarios) -> _Epigraph:
-        """The condensed SQP; an unfinished solve is retried with IPOPT (:meth:`_epigraph_retry`)."""
+    def _epigraph_sqp(self, theta, tally: Tally, s, scen: Scenarios, game: bool = True) -> _Epigraph:
+        """The condensed SQP; an unfinished solve is retried with IPOPT (:meth:`_epigraph_retry`).
+
+        In a game (``game``) it stops once its predicted decrease is below ``epigraph_fraction``
+        of the gap tolerance at the current value (or below ``tol``): :meth:`_round` charges that
+        decrease to the gap, so a solve loses no accuracy it is judged by."""
         loc, cfg, N = self.local, self.cfg, self.N
         A = np.stack(scen.attacks)
         lb, ub = self.bounds_s[0][:self.nu * N], self.bounds_s[1][:self.nu * N]
-        r = loc.sqp.solve(s, A, theta, lb, ub, max_iter=cfg.max_iter, tol=cfg.tol,
-                          mu0=scen.mu if cfg.warm_start else None)
+        f = cfg.epigraph_fraction if game else 0.0
+        r = loc.sqp.solve(s, A, self.attack_costs(theta).ctx, lb, ub, max_iter=cfg.max_iter, tol=cfg.tol,
+                          mu0=scen.mu if cfg.warm_start else None, gap_tol=(f * cfg.gap_tol, f * cfg.gap_rtol))
         tally.iterations += r.iterations
         if r.ok:
             tally.residual = max(tally.residual, r.decrease)
             scen.mu = r.mu
-            return _Epigraph(r.s, r.J, r.dJ_da)
+            return _Epigraph(r.s, r.J, r.dJ_da, r.decrease)
         scen.mu = None
         return self._epigraph_retry(theta, tally, A, r)
 
@@ -650,8 +681,8 @@ class LocalGame:
     def _defence(self, theta, tally: Tally, s, a, X, duals):
         """The defender's best response to the fixed attack a: (s, predicted states [4N])."""
         if self.use_sqp:
-            e = self._epigraph_sqp(theta, tally, s, Scenarios([a]))
-            X = self.local.scenario_model.costs(e.s, a[None, :], theta)[1][0, 1:].ravel()
+            e = self._epigraph_sqp(theta, tally, s, Scenarios([a]), game=False)
+            X = self.local.scenario_model.costs(e.s, a[None, :], self.attack_costs(theta).ctx)[1][0, 1:].ravel()
             return e.s, X
         r = self._nlp(self.local.defence, tally, s, X, np.r_[theta, a], self.bounds_s, duals["ls"], duals["gs"])
         duals["ls"], duals["gs"] = r.lam_u, r.lam_g
@@ -729,7 +760,7 @@ class LocalGame:
                                  tally.iterations, out.rounds, len(out.scenarios.attacks), tally.residual, None)
         X = out.X
         if X is None:
-            X = self.local.scenario_model.costs(out.s, out.a[None, :], theta)[1][0, 1:].ravel()
+            X = self.local.scenario_model.costs(out.s, out.a[None, :], self.attack_costs(theta).ctx)[1][0, 1:].ravel()
         n_scen = len(out.game.scenarios) if out.game is not None else len(out.scenarios.attacks)
         return LocalSolution(out.s, out.a, X, duals, out.scenarios, True, True, tally.status, tally.iterations,
                              out.rounds, n_scen, tally.residual, out.game)

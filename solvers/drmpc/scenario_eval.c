@@ -8,7 +8,8 @@
    DRMPC_NW / NARG / NRES (the generated functions' work vectors).  NZ = NX + NU.
    Layouts (C order): s [NU N]; A [S, NU N]; x0 [NX]; nb [N+1, K4]; par [N, NP]; P, P2 = P + P^T
    [NX, NX]; Q [n, n]; Rs, Ra [NU, NU]; L0 [NZ, NZ].  Outputs: J [S]; X [S, N+1, NX]; (order >= 1)
-   dJds, dJda [S, NU N]; (order 2) H [S, NU N, NU N].  Generated blocks are column-major: A_k
+   dJds, dJda [S, NU N]; (order 2) H [S, NU N, NU N], or with weights mu the Lagrangian Hessian
+   H [NU N, NU N] (the SQP's H_mu; work then holds NU N x NU N more).  Generated blocks are column-major: A_k
    [NX, NX], B_k [NX, NU], D_k [NZ^2, NX] (column c = vec of Hess F_c).
    The arguments are one struct, mirrored in sqp.py by a ctypes.Structure (EvalArgs). */
 
@@ -23,6 +24,8 @@ typedef struct {
     double T;
     double *J, *X, *dJds, *dJda, *H, *work;
     long long* iwork;
+    const double* mu;   /* order 2: NULL, or scenario weights [S]: H [NU N, NU N] = sum_j mu_j H_j,
+                           Hessians only where mu_j > 0 (first order elsewhere) */
 } drmpc_args;
 
 /* out[a][j] = sum_b M[a rs + b cs] S[b][j], a, b < NX, j < cols (rows of length m).  Written
@@ -163,12 +166,17 @@ int drmpc_eval(const drmpc_args* g) {
     double* lam = Db + N * NZ * NZ * NX;             /* [N, NX] */
     double* BtL = lam + N * NX;                      /* [N, NU] */
     double* cw = BtL + N * NU;                       /* condensing: 3 NX m */
+    double* Hj = cw + 3 * NX * m;                    /* [m, m]: one scenario's Hessian when weighted */
+    const int weighted = order == 2 && g->mu != 0;
     double xn[64], v[NU];
     const double* arg[DRMPC_NARG];
     double* res[DRMPC_NRES];
     long long j, k, c;
     if (n > 64) return 1;   /* ScenarioModel falls back before this can happen */
+    if (weighted)
+        for (k = 0; k < m * m; k++) g->H[k] = 0.0;
     for (j = 0; j < S; j++) {
+        const long long ord = weighted && !(g->mu[j] > 0) ? 1 : order;
         const double* a = A + j * m;
         double* x = g->X + j * (N + 1) * NX;
         double Jj = 0.0;
@@ -179,11 +187,11 @@ int drmpc_eval(const drmpc_args* g) {
             for (c = 0; c < NU; c++) v[c] = s[NU * k + c] + beta * a[NU * k + c];
             arg[0] = xk; arg[1] = v; arg[2] = nb + k * K4; arg[3] = nb + (k + 1) * K4; arg[4] = par + k * NP;
             res[0] = x + (k + 1) * NX;
-            if (order == 0) {
+            if (ord == 0) {
                 rc = drmpc_step0(arg, res, g->iwork, gw, 0);
             } else {
                 res[1] = Ab + k * NX * NX; res[2] = Bb + k * NX * NU;
-                if (order == 1) rc = drmpc_step1(arg, res, g->iwork, gw, 0);
+                if (ord == 1) rc = drmpc_step1(arg, res, g->iwork, gw, 0);
                 else { res[3] = Db + k * NZ * NZ * NX; rc = drmpc_step2(arg, res, g->iwork, gw, 0); }
             }
             if (rc) return 1;
@@ -192,9 +200,11 @@ int drmpc_eval(const drmpc_args* g) {
             Jj += T * (quad(xn, g->Q, n) + quad(s + NU * k, Rs, NU) - beta * quad(a + NU * k, Ra, NU));
         }
         g->J[j] = Jj + quad(x + N * NX, g->P, NX);
-        if (order == 0) continue;
-        drmpc_condense(N, x, nb, Ab, Bb, Db, g->Q, g->P2, g->L0, T, lam, BtL, order == 2 ? g->H + j * m * m : g->H,
-                       cw, order == 2);
+        if (ord == 0) continue;
+        drmpc_condense(N, x, nb, Ab, Bb, Db, g->Q, g->P2, g->L0, T, lam, BtL,
+                       weighted ? Hj : (ord == 2 ? g->H + j * m * m : g->H), cw, ord == 2);
+        if (weighted && ord == 2)
+            for (k = 0; k < m * m; k++) g->H[k] += g->mu[j] * Hj[k];
         for (k = 0; k < N; k++)
             for (c = 0; c < NU; c++) {
                 double rs = row_dot(Rs, c, s + NU * k);
@@ -202,6 +212,69 @@ int drmpc_eval(const drmpc_args* g) {
                 g->dJds[j * m + NU * k + c] = BtL[NU * k + c] + 2.0 * T * rs;
                 g->dJda[j * m + NU * k + c] = beta * BtL[NU * k + c] - 2.0 * T * beta * ra;
             }
+    }
+    return 0;
+}
+
+/* The multi-start projected-gradient ascent of solvers/drmpc/game.py (LocalGame._ascent; its
+   numpy loop is the reference), one start after another: each start's iterations are
+   independent of the others', so this equals the batched loop.  ev: an S = 1, order 1
+   evaluation whose A is the trial buffer and whose J, dJda receive the trial's cost and
+   gradient.  U, G [K, NU N] (start-major) and J [K] are the starts, updated in place. */
+typedef struct {
+    drmpc_args* ev;
+    long long K, steps;
+    double *U, *J, *G;
+    const double* box;
+    double min_gain, first_step, grow, tau_min, tau_max, shrink;
+    double* d;
+} drmpc_ascent_args;
+
+static inline double clip_box(double v, double b) { return v < -b ? -b : (v > b ? b : v); }
+
+int drmpc_ascent(const drmpc_ascent_args* g) {
+    drmpc_args* ev = g->ev;
+    const long long m = NU * ev->N;
+    double* trial = (double*)ev->A;
+    double* d = g->d;
+    const double* box = g->box;
+    long long k, it, i;
+    for (k = 0; k < g->K; k++) {
+        double* u = g->U + k * m;
+        double* gr = g->G + k * m;
+        double Jk = g->J[k], step = g->first_step;
+        for (i = 0; i < m; i++) trial[i] = clip_box(u[i] + step * gr[i], box[i]);
+        for (it = 0; it < g->steps; it++) {
+            int moved = 0;
+            double Jt;
+            for (i = 0; i < m; i++)
+                if (trial[i] != u[i]) { moved = 1; break; }
+            if (!moved) break;                         /* a KKT point of the box-constrained problem */
+            if (drmpc_eval(ev)) return 1;
+            Jt = ev->J[0];
+            if (Jt > Jk) {
+                const double gain = Jt - Jk;
+                for (i = 0; i < m; i++) { u[i] = trial[i]; gr[i] = ev->dJda[i]; }
+                Jk = Jt;
+                if (gain < g->min_gain) break;
+                step = g->grow * step < g->first_step ? g->grow * step : g->first_step;
+                for (i = 0; i < m; i++) trial[i] = clip_box(u[i] + step * gr[i], box[i]);
+            } else {
+                /* back to the maximiser of the quadratic fit along the displacement d */
+                double slope = 0.0, curv, tau;
+                for (i = 0; i < m; i++) { d[i] = trial[i] - u[i]; slope += gr[i] * d[i]; }
+                curv = 2.0 * (Jt - Jk - slope);
+                if (curv < 0 && slope > 0) {
+                    tau = slope / -curv;
+                    tau = tau < g->tau_min ? g->tau_min : (tau > g->tau_max ? g->tau_max : tau);
+                } else {
+                    tau = g->shrink;
+                }
+                for (i = 0; i < m; i++) trial[i] = u[i] + tau * d[i];
+                step *= tau;
+            }
+        }
+        g->J[k] = Jk;
     }
     return 0;
 }

@@ -195,7 +195,16 @@ class EvalArgs(ctypes.Structure):
     _d, _p, _ll = ctypes.c_double, ctypes.c_void_p, ctypes.c_longlong
     _fields_ = [("S", _ll), ("N", _ll), ("order", _ll), ("s", _p), ("A", _p), ("x0", _p), ("nb", _p), ("par", _p),
                 ("beta", _d), ("P", _p), ("P2", _p), ("Q", _p), ("Rs", _p), ("Ra", _p), ("L0", _p), ("T", _d),
-                ("J", _p), ("X", _p), ("dJds", _p), ("dJda", _p), ("H", _p), ("work", _p), ("iwork", _p)]
+                ("J", _p), ("X", _p), ("dJds", _p), ("dJda", _p), ("H", _p), ("work", _p), ("iwork", _p), ("mu", _p)]
+
+
+class AscentArgs(ctypes.Structure):
+    """The argument struct ``drmpc_ascent_args`` of ``scenario_eval.c`` (the same fields, in order)."""
+
+    _d, _p, _ll = ctypes.c_double, ctypes.c_void_p, ctypes.c_longlong
+    _fields_ = [("ev", _p), ("K", _ll), ("steps", _ll), ("U", _p), ("J", _p), ("G", _p), ("box", _p),
+                ("min_gain", _d), ("first_step", _d), ("grow", _d), ("tau_min", _d), ("tau_max", _d), ("shrink", _d),
+                ("d", _p)]
 
 
 #: Compiler flags of the evaluation kernel: :data:`workbench.native.DEFAULT_FLAGS` (-O2: the
@@ -213,7 +222,10 @@ def _eval_kernel(step0, step1, step2, layout):
     fn = lib.drmpc_eval
     fn.restype = ctypes.c_int
     fn.argtypes = [ctypes.POINTER(EvalArgs)]
-    return fn, nw, niw, "compiled C (CasADi-generated step derivatives + recursions)"
+    asc = lib.drmpc_ascent
+    asc.restype = ctypes.c_int
+    asc.argtypes = [ctypes.POINTER(AscentArgs)]
+    return (fn, asc), nw, niw, "compiled C (CasADi-generated step derivatives + recursions)"
 
 
 class Context:
@@ -281,8 +293,8 @@ class ScenarioModel:
         elif kernel != "reference":
             fn, nw, niw, note = _eval_kernel(*steps, layout)
             if fn is not None:
-                self._kernel, self.kernel, self.kernel_note = fn, "c", note
-                self._work = np.zeros(nw + N * (nx * nx + nx * nu + nz * nz * nx + nx + nu) + 3 * nx * nu * N)
+                (self._kernel, self._ascent_kernel), self.kernel, self.kernel_note = fn, "c", note
+                self._work = np.zeros(nw + N * (nx * nx + nx * nu + nz * nz * nx + nx + nu) + 3 * nx * nu * N + (nu * N) ** 2)
                 self._iwork = np.zeros(niw, np.int64)
                 self._none = np.zeros(1)
                 self._bufs: dict = {}
@@ -329,29 +341,37 @@ class ScenarioModel:
         return Context(np.ascontiguousarray(theta, float), np.ascontiguousarray(x0), np.ascontiguousarray(nb),
                        np.ascontiguousarray(par), beta, np.ascontiguousarray(P), np.ascontiguousarray(P + P.T))
 
-    def _buffers(self, S: int, order: int):
+    def _buffers(self, S: int, order: int, weighted: bool = False):
         """Preallocated inputs and outputs of the kernel for (S, order) and their argument struct
-        (every field but the context's, which :meth:`_eval` sets per call)."""
-        key = (S, order)
+        (every field but the context's, which :meth:`_eval` sets per call).  ``weighted`` (order
+        2): H is the one Lagrangian Hessian [2N, 2N] and the scenario weights [S] come last."""
+        key = (S, order, weighted)
         hit = self._bufs.get(key)
         if hit is None:
             N, m = self.N, self.nu * self.N
             arrays = [np.zeros(m), np.zeros((S, m)), np.zeros(S), np.zeros((S, N + 1, self.nx))]
             arrays += [np.zeros((S, m)), np.zeros((S, m))] if order else [self._none, self._none]
-            arrays += [np.zeros((S, m, m))] if order == 2 else [self._none]
+            arrays += [np.zeros((m, m)) if weighted else np.zeros((S, m, m))] if order == 2 else [self._none]
             s_in, a_in, J, X, gs, ga, H = (a.ctypes.data for a in arrays)
             args = EvalArgs(S=S, N=N, order=order, s=s_in, A=a_in, Q=self.Q.ctypes.data, Rs=self.R_s.ctypes.data,
                             Ra=self.R_a.ctypes.data, L0=self._L0.ctypes.data, T=self.T, J=J, X=X, dJds=gs, dJda=ga,
                             H=H, work=self._work.ctypes.data, iwork=self._iwork.ctypes.data)
+            if weighted:
+                arrays.append(np.zeros(S))
+                args.mu = arrays[-1].ctypes.data
             hit = self._bufs[key] = (arrays, args, ctypes.byref(args))
         return hit
 
-    def _eval(self, s, A, ctx, order: int) -> dict:
-        """The compiled kernel: order 0 (J, X), 1 (+ gradients), 2 (+ Hessians); fresh arrays."""
+    def _eval(self, s, A, ctx, order: int, mu=None) -> dict:
+        """The compiled kernel: order 0 (J, X), 1 (+ gradients), 2 (+ Hessians, or with weights
+        mu [S] the Lagrangian Hessian); fresh arrays."""
         S = A.shape[0]
-        (s_in, a_in, J, X, gs, ga, H), args, ref = self._buffers(S, order)
+        arrays, args, ref = self._buffers(S, order, mu is not None)
+        s_in, a_in, J, X, gs, ga, H = arrays[:7]
         s_in[...] = s
         a_in[...] = A
+        if mu is not None:
+            arrays[7][...] = mu
         # Addresses cached per buffer and per context: ndarray.ctypes costs ~2 us per access.
         args.x0, args.nb, args.par, args.beta, args.P, args.P2 = ctx.ptr
         rc = self._kernel(ref)
@@ -363,6 +383,25 @@ class ScenarioModel:
         if order == 2:
             out["H"] = H.copy()          # symmetric by construction (upper triangle mirrored)
         return out
+
+    def ascend(self, s, U, J, G, ctx, box, *, steps: int, min_gain: float, first_step: float, grow: float,
+               tau_min: float, tau_max: float, shrink: float) -> tuple[np.ndarray, np.ndarray]:
+        """The compiled multi-start ascent (``drmpc_ascent``; :meth:`solvers.drmpc.game.LocalGame._ascent`
+        is its reference and documents the iteration): starts U [2N, K] with costs J [K] and
+        gradients G [2N, K] at defence s -> end points [2N, K] and their costs [K] (fresh arrays)."""
+        (s_in, _, _, _, _, _, _), args, _ = self._buffers(1, 1)
+        s_in[...] = s
+        args.x0, args.nb, args.par, args.beta, args.P, args.P2 = ctx.ptr
+        Uc, Gc = np.ascontiguousarray(U.T, float), np.ascontiguousarray(G.T, float)    # [K, 2N] start-major
+        Jc = np.array(J, float)
+        box = np.ascontiguousarray(box, float)
+        d = np.empty(U.shape[0])
+        aa = AscentArgs(ev=ctypes.addressof(args), K=U.shape[1], steps=steps, U=Uc.ctypes.data, J=Jc.ctypes.data,
+                        G=Gc.ctypes.data, box=box.ctypes.data, min_gain=min_gain, first_step=first_step, grow=grow,
+                        tau_min=tau_min, tau_max=tau_max, shrink=shrink, d=d.ctypes.data)
+        if self._ascent_kernel(ctypes.byref(aa)):
+            raise RuntimeError("the compiled DRMPC ascent kernel failed")
+        return Uc.T.copy(), Jc
 
     def costs(self, s, A, theta) -> tuple[np.ndarray, np.ndarray]:
         """J [S] and the predicted states X [S, N+1, 4] of the scenarios A [S, 2N] at defence s.
@@ -498,14 +537,16 @@ class EpigraphSQP:
             self._qp[S] = DenseQP(self.model.nu * self.model.N + 1, S)
         return self._qp[S]
 
-    def solve(self, s0, A, theta, lb, ub, *, max_iter: int, tol: float, mu0=None) -> SQPSolution:
+    def solve(self, s0, A, theta, lb, ub, *, max_iter: int, tol: float, mu0=None, gap_tol=(0.0, 0.0)) -> SQPSolution:
         r"""Minimise :math:`\max_j J_i(s, a_j)` over the box [lb, ub] from s0.
 
         ``mu0`` [S] (optional) warm-starts the scenario multipliers (those of a previous solve
         over the same scenarios, 0 for new ones); without it, or if it is all zero, the first
         iteration weights the worst scenario only.  Exact Hessians are evaluated only for the
         scenarios with a positive multiplier (the others do not enter :math:`H_\mu`).
-        ``theta`` may be a :class:`Context` of it.
+        ``theta`` may be a :class:`Context` of it.  Stop when the QP predicts a decrease of at
+        most ``max(tol * max(1, |phi|), a + r * max(phi, 0))`` with ``(a, r) = gap_tol`` (a game's
+        share of its gap tolerance, :meth:`solvers.drmpc.game.LocalGame._epigraph_sqp`).
         """
         model = self.model
         A = np.atleast_2d(np.asarray(A, float))
@@ -522,14 +563,15 @@ class EpigraphSQP:
                 break
             phi = float(J.max())
             scale = max(1.0, abs(phi))
-            step = qp.step(_convexify(H), J, Gs, phi, s, lb, ub, scale, tol)
+            stop = max(tol * scale, gap_tol[0] + gap_tol[1] * max(phi, 0.0))
+            step = qp.step(_convexify(H), J, Gs, phi, s, lb, ub, scale, stop / scale)
             if step is None:
                 decrease, status = None, "QP_Failed"
                 break
             delta, lam, tau, decrease = step
             if lam.sum() > 0:
                 mu = lam / lam.sum()
-            if decrease <= tol * scale:
+            if decrease <= stop:
                 ok, status = True, "Solve_Succeeded"
                 break
             accepted = self._line_search(s, delta, tau, phi, A, ctx, mu, lb, ub)
@@ -571,8 +613,12 @@ class EpigraphSQP:
         return (trial, *self._evaluate(trial, A, ctx, mu, known=(Jt, Xt)))
 
     def _evaluate(self, s, A, ctx, mu, known=None):
-        r"""Derivatives of every scenario at s and the Lagrangian Hessian :math:`\sum_j \mu_j H_j`."""
+        r"""Derivatives of every scenario at s and the Lagrangian Hessian :math:`\sum_j \mu_j H_j`
+        (compiled: one kernel call, Hessians only where :math:`\mu_j > 0`, summed in C)."""
         model = self.model
+        if model.kernel == "c":
+            d = model._eval(s, A, ctx, 2, mu=mu)
+            return d, d["H"]
         active = mu > 0
         n = A.shape[1]
         if active.all():
