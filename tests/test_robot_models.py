@@ -28,10 +28,6 @@ RUNS = [
     ("drhrl_2_linear_c", "drhrl", {"kernel": "c"}, 2, "linear", 0.5),
     ("drhrl_2_numpy", "drhrl", {"kernel": "numpy"}, 2, "none", 0.0),
     ("frozen_3_linear", "frozen", {}, 3, "linear", 0.5),
-    # drmpc_2_c re-recorded by drmpc2 (stage B of issue 13; key drmpc_2_c/recorded_at): the
-    # epigraph SQP's early stop (DRMPCSettings.epigraph_fraction, charged to the gap) changes
-    # the attacked solves' iterates; with epigraph_fraction=0 the new code gives the old record
-    # to 7e-16.  drmpc_2_casadi (unattacked) is unchanged.
     ("drmpc_2_c", "drmpc", {"kernel": "c"}, 2, "linear", 0.5),
     ("drmpc_2_casadi", "drmpc", {"kernel": "casadi"}, 2, "none", 0.0),
 ]

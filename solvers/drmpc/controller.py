@@ -62,7 +62,7 @@ class DRMPCSettings:
     ascent_steps: int = 12
     gap_tol: float = 1e-6
     gap_rtol: float = 1e-2
-    epigraph_fraction: float = 1e-2
+    epigraph_fraction: float = 0.0
     max_iter: int = 100
     tol: float = 1e-8
     ipopt_options: dict | None = None
