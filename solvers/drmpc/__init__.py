@@ -68,8 +68,8 @@ J_i(s, u_a) \ge J^\star` is what the defence s concedes.  So :math:`V(s) - \gamm
 suboptimality of s as a min-max defence.  :math:`V(s)` itself is a maximisation of a convex
 function over a box (combinatorial: :math:`2^{2N}` corners), so it is estimated by a
 **multi-start ascent** (:meth:`solvers.drmpc.game.LocalGame._ascent`): projected gradient
-ascent from every scenario and from ``ascent_starts`` random corners of the box, batched in
-one compiled evaluation per iteration.  Its best value :math:`\hat V \le V` gives the
+ascent from every scenario and from ``ascent_starts`` random corners of the box, the whole
+ascent one compiled call (``drmpc_ascent``; the batched numpy loop is its reference).  Its best value :math:`\hat V \le V` gives the
 recorded *ascent gap* :math:`\hat V - \gamma \ge 0`, a **lower bound** on the true gap
 :math:`V - \gamma`: a large ascent gap proves the defence is that far from the min-max; a small
 one says that the K + S starts found no better attack, which is evidence, not a proof.  A
@@ -122,11 +122,21 @@ runs, the hardest part, finds at most 2.8 % of the solves above tolerance (false
 convergences at most 1.7 %, at beta 1, 4-6 robots), against 92-100 % for the previous
 defaults, whose median true gap there was 35-230 % of the guaranteed value.
 
-*Speed* (``workbench bench --robots 2,6 --backends drmpc --repeats 20``, 10 runs alternating
-with the previous defaults, medians of the run medians): at beta 0.5, 2.3 ms per robot per step
-at 2 robots and 3.7 at 6 (previous: 1.9 and 2.5); at beta 1 (``--beta 1``, 6 runs), 6.1 and
-14.1 (previous: 3.5 and 3.1): at beta 1 the game needs more exchange rounds (p90 3-5) and the
-SQP meets negative curvature in 90 % of its iterations at 6 robots.
+*Speed* (the bench's problem and steps, ``workbench bench --robots 2,6 --backends drmpc
+--repeats 20 --beta B``, timed by the thread's CPU time of each control step, 5 rounds
+alternating with the code before the compiled ascent, medians of the round medians; wall
+times on the shared machine were 3-6x these and too noisy to compare): per robot per step at
+beta 0.5 1.6 ms at 2 robots and 1.65 at 6 (before: 2.0 and 2.1); at beta 1 2.5 and 4.6
+(before: 3.55 and 5.7).  Where the time goes at 6 robots, beta 1 (CPU time per solve, 5.3 ms
+mean over the bench's 23 steps): the epigraph SQP 4.2 ms (5.9 QPs per epigraph, 1.6 exchange
+rounds per solve; per QP: the compiled derivatives and Lagrangian Hessian 0.12 ms, DAQP 0.14,
+the convexification 0.07, Python 0.07), the multi-start ascent 0.7 ms per solve (before, in
+numpy: 1.3).  At beta 1 the game needs more exchange rounds (p90 3-5) and the SQP meets
+negative curvature in about half its iterations.  Stopping the epigraph SQP early
+(``epigraph_fraction`` = 1e-2, its residual charged to the gap) saves a quarter of the QPs and
+keeps every solve converged, but raised the realised cost J_c in 9 of 12 cells (up to 2.7x)
+and the IAE in 2 (by up to 56 %): the defence is sensitive to the epigraph's last digits, so
+the default solves every epigraph to ``tol``.
 
 *What it says about the game.*  At beta 1 the local min-max value is reached with 3-5 active
 attack scenarios and no saddle point; solving it honestly (one seed per cell) lowers the

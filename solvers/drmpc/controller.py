@@ -98,9 +98,10 @@ class DRMPCController(Controller):
     The defaults are the settings every study uses; they were chosen so that at the paper's
     weights at least 95 % of attacked solves converge (the multi-start ascent finds no attack
     beating the defence's guaranteed value by more than the tolerance) at beta 0.5 and 1 on
-    2-6 robots under the linear and the learned attack.  They meet the speed goal of 5 ms per
-    robot per step at beta 0.5 and miss it at beta 1 (6.1 ms at 2 robots, 14.1 ms at 6), where
-    the game has the most active scenarios (package docstring, "Measured").
+    2-6 robots under the linear and the learned attack.  Their median CPU time per robot per
+    step on the bench's problem is 1.6 ms at beta 0.5 and 2.5 / 4.6 ms at beta 1 (2 / 6 robots),
+    within the 5 ms goal; wall time on a shared machine is larger (package docstring,
+    "Measured").
 
     Parameters
     ----------

@@ -498,6 +498,10 @@ class LocalGame:
         ``gamma`` (default: the largest starting cost of the given columns), or after
         ``ascent_steps`` evaluations.  J never decreases.
 
+        With the compiled kernel the iterations run in C, start by start (each start's
+        iterations are independent of the others', so this is the same iteration;
+        :meth:`AttackCosts.ascend`); the loop below is its reference.
+
         Returns the end points U [2N, S + K], their costs [S + K] and the starting costs of
         the S given columns [S].
         """

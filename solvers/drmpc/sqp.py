@@ -34,7 +34,9 @@ Hessian in s is the condensed sum
 :math:`S_k = \partial x_k / \partial s` (:math:`S_{k+1} = A_k S_k + B_k E_k`), :math:`E_k`
 the selector of :math:`s_k`.  CasADi supplies only the per-step quantities (:math:`F_k`,
 :math:`A_k, B_k` and the four 6 x 6 Hessians of :math:`F_k`, by AD).  Default path: one C
-call per evaluation, the CasADi-generated step functions plus the recursions written in C
+call per evaluation (in the SQP one call per iterate: every scenario's costs and gradients,
+Hessians only where :math:`\mu_j > 0`, and :math:`H_\mu = \sum_j \mu_j H_j` formed in C),
+the CasADi-generated step functions plus the recursions written in C
 (``scenario_eval.c``, sized by #defines, compiled once per neighbourhood shape through
 :mod:`workbench.native`; ~10x the
 speed of the reference).  Reference path (no compiler, or ``kernel="casadi"``): CasADi's
