@@ -215,8 +215,24 @@ def load_config(config_path=None, **flags) -> wb_config.RunConfig:
     """The run configuration of ``--config`` and the flags, with every policy file it names
     checked against its use (:func:`check_policies`)."""
     cfg = wb_config.load(config_path, overrides(**flags))
+    check_controller_tables(cfg)
+    if config_path is not None and "iae_start" in (wb_config.read_toml(config_path).get("metrics") or {}):
+        if cfg.metrics.iae_start >= cfg.problem.timing.duration:  # empty integrals: every IAE would be 0
+            raise ConfigError("metrics.iae_start", f"must be < timing.duration = {cfg.problem.timing.duration:g} "
+                                                   f"s, got {cfg.metrics.iae_start:g}")
     check_policies(cfg, attack_field="--attack-policy" if flags.get("attack_policy") is not None else "attack.policy")
     return cfg
+
+
+def check_controller_tables(cfg: wb_config.RunConfig) -> None:
+    """Every ``[controller.NAME]`` table names a back-end and its options construct it, whether or
+    not this command uses it: a misspelt table (``[controller.dslcc]``) or option is refused in
+    one line instead of silently leaving the defaults in force."""
+    from solvers import registry
+
+    for name, opts in cfg.controller_options.items():
+        registry.controller_class(name, f"controller.{name}")
+        registry.make_controller(name, **opts)
 
 
 def check_policies(cfg: wb_config.RunConfig, *, attack_field: str = "attack.policy", echo: bool = True) -> list[str]:
@@ -237,6 +253,39 @@ def check_policies(cfg: wb_config.RunConfig, *, attack_field: str = "attack.poli
         for note in notes:
             click.echo(f"note: {note}", err=True)
     return notes
+
+
+def input_files(cfg: wb_config.RunConfig, config_path=None, **named) -> dict:
+    """The files a command reads, ``{field: path}``: ``--config``, the learned attack's policy,
+    each ``[controller.NAME] policy`` and the ``named`` ones (``{"--policy": path}``), for
+    :func:`check_out_file`'s ``inputs``."""
+    files = {"--config": config_path, **named}
+    if cfg.problem.attack.policy is not None:
+        files.setdefault("attack.policy", cfg.problem.attack.policy)
+    for name, opts in cfg.controller_options.items():
+        path = opts.get("policy")
+        if isinstance(path, str) and not path.startswith("@"):
+            files[f"controller.{name}.policy"] = path
+    return {k: v for k, v in files.items() if v is not None}
+
+
+def check_flags_accepted(controller: str, **given) -> None:
+    """Refuse, naming the flag, a command-line flag that ``controller`` has no option for
+    (``given``: ``{"--policy": ("policy", value)}``; a value of None or False is not given), before
+    anything is loaded or printed."""
+    import inspect
+
+    from solvers import registry
+
+    cls = registry.controller_class(controller, "--controller")
+    try:
+        accepted = {p.name for p in inspect.signature(cls.__init__).parameters.values() if p.kind is p.KEYWORD_ONLY}
+    except (TypeError, ValueError):
+        return
+    for flag, (key, value) in given.items():
+        if value is not None and value is not False and key not in accepted:
+            raise ConfigError(flag, f"controller {controller!r} has no {key!r} option (it is not a learner); "
+                                    f"drop {flag} or choose a controller that takes it")
 
 
 def check_policy_option(policy, cfg: wb_config.RunConfig, controller: str, field: str = "--policy",
@@ -411,15 +460,50 @@ def _npz_is_policy(path: Path) -> bool:
         return False
 
 
-def check_out_file(out, suffix: str = ".npz", field: str = "--out", *, ours=None, force: bool | None = None) -> Path:
+def policy_written_by(command: str):
+    """Ownership test for :func:`check_out_file`: whether an existing ``.npz`` is a policy
+    archive whose meta says ``command`` wrote it (``"command": "train"``).  A defender written
+    by ``train`` is therefore never silently replaced by ``train-attacker`` and the other way
+    round, and neither replaces a sweep's policies or an archive of unknown origin."""
+    def judge(path: Path) -> bool:
+        import json
+        import zipfile
+
+        try:
+            with zipfile.ZipFile(path) as zf:
+                if "meta.npy" not in zf.namelist():
+                    return False
+            import numpy as np
+
+            with np.load(path, allow_pickle=False) as data:
+                meta = json.loads(str(data["meta"]))
+        except (OSError, zipfile.BadZipFile, ValueError, KeyError, TypeError):
+            return False
+        return isinstance(meta, dict) and meta.get("command") == command
+    return judge
+
+
+def _same_file(a, b) -> bool:
+    try:
+        return os.path.samefile(a, b)
+    except (OSError, ValueError, TypeError):
+        return False
+
+
+def check_out_file(out, suffix: str = ".npz", field: str = "--out", *, ours=None, force: bool | None = None,
+                   inputs: dict | None = None) -> Path:
     """The output file ``out`` of a command that writes one file (a policy, an LMI result),
     checked without creating anything: a name the file system takes, not a directory or
     device, its folder exists, is writable and is not a system folder, and its name ends in
     ``suffix``.  An existing file is replaced only when ``ours(path)`` says the command wrote it
-    (default for ``.npz``: a policy archive) or ``--force`` is given.  Raises a ConfigError
-    naming ``field``."""
+    (default for ``.npz``: a policy archive) or ``--force`` is given; never when it is one of the
+    command's ``inputs`` (``{field: path}``, e.g. ``{"--policy": ...}``), ``--force`` or not.
+    Raises a ConfigError naming ``field``."""
     text = V.path_text(field, out)
     path = Path(text)
+    for name, given in (inputs or {}).items():
+        if given is not None and _same_file(text, given):
+            raise ConfigError(field, f"{path} is also the {name} input of this command; choose another name")
     if path.suffix.lower() != suffix.lower() and not path.name.lower().endswith(suffix.lower()):
         raise ConfigError(field, f"must end in {suffix}, got {path.name!r}")
     info = V.stat_path(field, text)

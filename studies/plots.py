@@ -96,11 +96,15 @@ def _snapshot(ax, traj, k: int, problem, colours, roles, size: float = 28, label
     ref = traj.q_ref[k, :2]
     m = pts.shape[0]
     if problem is not None:
+        from matplotlib.collections import LineCollection
+
         i, j, lead = _edges(problem, float(traj.t[k]), m)
-        for a, b in zip(i, j):
-            ax.plot(*np.stack([pts[a], pts[b]]).T, color="0.35", lw=0.8, zorder=2)
-        for a in lead:
-            ax.plot(*np.stack([ref, pts[a]]).T, color="0.55", lw=0.7, ls=":", zorder=2)
+        # one collection per kind of link: a 20000-robot team has ~10^5 edges per panel
+        ax.add_collection(LineCollection(np.stack([pts[i], pts[j]], axis=1), colors="0.35", lw=0.8, zorder=2),
+                          autolim=False)
+        lead = np.asarray(lead, dtype=int)
+        ax.add_collection(LineCollection(np.stack([np.broadcast_to(ref, (len(lead), 2)), pts[lead]], axis=1),
+                                         colors="0.55", lw=0.7, linestyles=":", zorder=2), autolim=False)
     ax.scatter(*ref, marker="*", s=size * 3, color="k", zorder=5)
     if roles is None:
         ax.scatter(pts[:, 0], pts[:, 1], s=size, color=colours, edgecolor="k", linewidth=0.4, zorder=4)

@@ -147,6 +147,8 @@ def run(controller, policy, no_learn, init, out, no_plot, quiet, config_path, **
     if no_learn and controller == "frozen":
         raise ConfigError("--no-learn", "frozen never learns (it is the learner's initial policy); "
                                         "drop --no-learn, or deploy with --controller dslc or drhrl")
+    O.check_flags_accepted(controller, **{"--policy": ("policy", policy), "--no-learn": ("learn", no_learn),
+                                          "--init": ("init", init)})
     cfg = O.load_config(config_path, **flags)
     opts = {}
     if policy is not None:
@@ -174,7 +176,10 @@ def run(controller, policy, no_learn, init, out, no_plot, quiet, config_path, **
                 "seed": cfg.seed, "status": result.trajectory.status, "reason": result.trajectory.reason,
                 "warnings": warnings, "started": started, "finished": provenance.now(), **provenance.provenance()}
     atomic_write_json(path / "manifest.json", manifest)
-    if not no_plot:
+    if no_plot:  # figures of an earlier run in this folder would contradict the new data
+        for name in ("trajectory.png", "signals.png"):
+            (path / name).unlink(missing_ok=True)
+    else:
         p = cfg.problem
         from .sweep import beta_label
 

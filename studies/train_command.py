@@ -184,14 +184,14 @@ def train(controller, init, episodes, out, quiet, config_path, **flags):
     if isinstance(episodes, bool) or episodes < 1 or episodes > 100_000:
         raise ConfigError("--episodes", f"must be an integer in [1, 100000], got {episodes}")
     cfg = O.load_config(config_path, **flags)
-    path = O.check_out_file(out)
+    path = O.check_out_file(out, ours=O.policy_written_by("train"), inputs=O.input_files(cfg, config_path))
     opts = {} if init is None else {"init": init}
     runner.build(cfg, controller, {**opts, "learn": True})   # validates the options before anything runs
     res = train_episodes(cfg, controller, opts, episodes, progress=not quiet)
     rows, policy, last, stopped = res.rows, res.policy, res.last, res.stopped
     p = cfg.problem
     policy = type(policy)(**{**policy.__dict__, "meta": {
-        **policy.meta, "init": res.init, "seed": cfg.seed, "episodes": len(rows), "episodes_asked": episodes,
+        **policy.meta, "command": "train", "init": res.init, "seed": cfg.seed, "episodes": len(rows), "episodes_asked": episodes,
         "status": "diverged" if stopped else "ok", "reason": last.trajectory.reason, "duration": p.timing.duration,
         "attack": p.attack.model, "iae": last.metrics.iae, "git_commit": provenance.git_commit()}})
     import pandas as pd

@@ -58,8 +58,12 @@ def test_trajectory_figure_fits_the_data_and_names_every_robot(tmp_path):
         assert (lim[1] - lim[0]) - (hi - lo) <= 0.2 * span.max() + 0.11       # ... without metres of empty space
     # snapshot panels: the graph's 3 edges between robots are drawn in each
     snap = fig.axes[1]
-    grey = [ln for ln in snap.lines if ln.get_color() == "0.35"]
-    assert len(grey) == len(plots._edges(p, 0.0, 4)[0])
+    from matplotlib.collections import LineCollection
+    from matplotlib.colors import to_rgba
+
+    grey = [c for c in snap.collections if isinstance(c, LineCollection)
+            and np.allclose(c.get_colors()[0], to_rgba("0.35"))]
+    assert len(grey) == 1 and len(grey[0].get_segments()) == len(plots._edges(p, 0.0, 4)[0])
     _labelled(fig)
 
 

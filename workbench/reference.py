@@ -18,7 +18,7 @@ from typing import NamedTuple
 import numpy as np
 
 from . import validation as V
-from .errors import ConfigError
+from .errors import ConfigError, ConfigTypeError
 
 KINDS = ("line", "circle", "arc-line", "line-arc-line", "segments")
 
@@ -88,12 +88,10 @@ class Reference:
             speed = 0.2
             segs = [(5.5, 0.0, 0.0), (11.0, 0.29, 0.0), (math.inf, 0.0, 0.0)]
         else:
-            segs = [tuple(V.matrix(f"reference.segments[{k}]", s, (3,))) for k, s in enumerate(self.segments)]
-            if not segs:
+            if isinstance(self.segments, (str, bytes)) or not len(self.segments):
                 raise ConfigError("reference.segments", "must list at least one (duration, yaw_rate, acceleration)")
+            segs = [self._segment(k, s, last=k == len(self.segments) - 1) for k, s in enumerate(self.segments)]
             for k, (d, w, a) in enumerate(segs):
-                if not d > 0:
-                    raise ConfigError(f"reference.segments[{k}]", f"duration must be > 0, got {d}")
                 if w != 0 and a != 0:
                     raise ConfigError(f"reference.segments[{k}]", "a segment may turn or accelerate, not both")
         # Precompute the state at each segment boundary (closed form).
@@ -102,6 +100,26 @@ class Reference:
             states.append(_advance(states[-1], d, w, a))
             starts.append(starts[-1] + d)
         object.__setattr__(self, "_plan", (np.array(starts), np.array(states), np.array([s[1:] for s in segs], dtype=float)))
+
+    @staticmethod
+    def _segment(k: int, seg, last: bool) -> tuple[float, float, float]:
+        """Segment ``k`` as (duration, yaw_rate, acceleration): rates finite, duration > 0 and
+        finite, except the last one's, which may be ``inf`` (it is extended for ever anyway)."""
+        field = f"reference.segments[{k}]"
+        try:
+            arr = np.array(seg, dtype=float)
+        except (TypeError, ValueError):
+            raise ConfigTypeError(field, f"must be (duration, yaw_rate, acceleration), got {seg!r}") from None
+        if arr.shape != (3,):
+            raise ConfigError(field, f"must be (duration, yaw_rate, acceleration), got shape "
+                                     f"{'x'.join(map(str, arr.shape)) or 'scalar'}")
+        d, w, a = (float(x) for x in arr)
+        if not (math.isfinite(w) and math.isfinite(a)):
+            raise ConfigError(field, "yaw_rate and acceleration must be finite")
+        if not (d > 0 and (math.isfinite(d) or (last and d == math.inf))):
+            allowed = "> 0 (inf allowed for the last segment)" if last else "> 0 and finite"
+            raise ConfigError(field, f"duration must be {allowed}, got {d}")
+        return d, w, a
 
     def rates(self, t: float) -> tuple[float, float]:
         """Yaw rate and acceleration at a scalar time ``t`` (the plant's RK stages need only these)."""
