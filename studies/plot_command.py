@@ -255,6 +255,14 @@ def _plan_sweep(folder: Path, metrics=METRICS, companions: bool = True) -> _Swee
         if not is_numeric_dtype(runs[name]) or is_bool_dtype(runs[name]):
             bad = next((v for v in runs[name] if not isinstance(v, (int, float))), runs[name].iloc[0])
             raise _refuse(runs_path, f"column {name!r} is not numeric (holds {bad!r})")
+    for name in ("controller", "attack", "beta", "robots"):  # every run row names its cell
+        blank = runs[name].isna() | (runs[name].astype(str).str.strip() == "")
+        if blank.any():
+            raise _refuse(runs_path, f"line {int(blank.to_numpy().argmax()) + 2} has no {name!r} (a damaged row)")
+    robots = runs["robots"].to_numpy(dtype=float)
+    if not ((robots >= 1) & (robots == robots.round())).all():
+        raise _refuse(runs_path, f"line {int(((robots < 1) | (robots != robots.round())).argmax()) + 2} has "
+                                 f"robots = {robots[(robots < 1) | (robots != robots.round())][0]:g}, not a team size")
     fig_dir = folder / "figures"
     if fig_dir.exists() and not fig_dir.is_dir():
         raise _refuse(fig_dir, "is not a folder; move it away (nothing was written)")

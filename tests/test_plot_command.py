@@ -158,6 +158,8 @@ SEED0 = "linear_M2_b1_s0_lqr"
     ("table_companion_is_a_folder", "table_performance.md is in the way"),
     ("metric_holds_text", "column 'IAE' is not numeric"),
     ("robots_holds_text", "column 'robots' is not numeric"),
+    ("garbage_row_appended", "has no 'attack' (a damaged row)"),
+    ("robots_not_a_team_size", "has robots = 2.5, not a team size"),
     ("trajectories_csv_empty", "is not readable as CSV"),
     ("trajectories_csv_only_t_robot", "is not a run's trajectory.csv"),
     ("curve_npz_corrupt", "is not a J_p curve"),
@@ -182,6 +184,13 @@ def test_a_damaged_sweep_folder_is_refused_before_anything_is_written(sweep_dir,
     elif damage in ("metric_holds_text", "robots_holds_text"):
         runs = pd.read_csv(d / "runs.csv", dtype=str, keep_default_na=False)
         runs.loc[3, "IAE" if damage == "metric_holds_text" else "robots"] = "lots"
+        runs.to_csv(d / "runs.csv", index=False)
+    elif damage == "garbage_row_appended":
+        with open(d / "runs.csv", "a") as f:
+            f.write("garbage\n")
+    elif damage == "robots_not_a_team_size":
+        runs = pd.read_csv(d / "runs.csv", dtype=str, keep_default_na=False)
+        runs.loc[2, "robots"] = "2.5"
         runs.to_csv(d / "runs.csv", index=False)
     elif damage == "trajectories_csv_empty":
         (d / "trajectories" / f"{SEED0}.csv").write_text("")
