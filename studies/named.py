@@ -271,16 +271,20 @@ def with_config(spec: SweepSpec, data: dict) -> SweepSpec:
     options of every label whose back-end they name (the label's own options win), so that the
     trainer of the learned attacker is not changed and every configuration faces the same
     attacker; everything else (costs, timing, limits, ...) is merged into the sweep's config,
-    the training runs' included.  ``robots``, ``seed`` and the attack's model and probability
-    are the study's."""
+    the training runs' included.  ``robots``, ``seed`` and the attack's model, probability and
+    policy are the study's: a file that sets them is refused (one line naming the key)."""
     from .sweep import _merge
 
     data = dict(data)
     tables = data.pop("controller", {}) or {}
-    for key in ("robots", "seed"):
-        data.pop(key, None)
-    if "attack" in data:
-        data["attack"] = {k: v for k, v in data["attack"].items() if k not in ("model", "probability", "policy")}
+    for key in ("robots", "seed"):  # refused, not dropped: the user would believe them in force
+        if key in data:
+            raise ConfigError(key, f"a study sets its own {key}; remove {key!r} from --config")
+    if isinstance(data.get("attack"), dict):
+        for key in ("model", "probability", "policy"):
+            if key in data["attack"]:
+                raise ConfigError(f"attack.{key}", f"a study sets its own attack {key}; remove it from --config "
+                                                   f"(--attack replaces the study's attack model)")
     if not isinstance(tables, dict) or not all(isinstance(v, dict) for v in tables.values()):
         raise ConfigError("controller", "must hold one table of options per back-end, e.g. [controller.dslc]")
     used = {spec.backend(label) for label in spec.controllers}

@@ -167,11 +167,15 @@ def test_study_config_sets_the_controllers_options_not_the_trainers(tmp_path):
     from workbench.errors import ConfigError
 
     cfg = {"controller": {"drhrl": {"terminal": "critic", "eta_c": 1.0, "init": "zeros"}},
-           "costs": {"preset": "consistent"}, "robots": 7}
+           "costs": {"preset": "consistent"}}
     spec = named.resolve("learning-ablation", config=cfg)[""]
     assert spec.options["drhrl-nominal"] == {"terminal": "critic", "eta_c": 1.0, "init": "nominal"}
     assert spec.options["dslc-nominal"] == {"init": "nominal"} and spec.train_options == {}
     assert spec.config["costs"] == {"preset": "consistent"} and "robots" not in spec.config
+    for key, extra in (("robots", {"robots": 7}), ("seed", {"seed": 3}), ("attack.probability",
+                       {"attack": {"probability": 0.3}})):    # the study's own: refused, not dropped
+        with pytest.raises(ConfigError, match=f"^{key}: a study sets its own"):
+            named.resolve("learning-ablation", config={**cfg, **extra})
     with pytest.raises(ConfigError, match="controller.drhlr"):
         named.resolve("learning-ablation", config={"controller": {"drhlr": {"eta_c": 1.0}}})
     toml = tmp_path / "bad.toml"
