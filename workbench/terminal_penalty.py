@@ -172,13 +172,11 @@ def synthesise(A_n, B, coupling, Q_block, R_s, R_a, beta, *, formulation: str = 
     m, nx, n = A_n.shape
     nu = B.shape[2]
     chosen = resolve_route(m, structure=structure, formulation=formulation, attacker=attacker, route=route)
-    if (nx, nu) != (4, 2) and (formulation == "continuous" or chosen == "decomposed"):
-        # The continuous formulation and the large-team route still index the unicycle's 4 x 2
-        # blocks; the direct mean-square route (every team of up to ROUTE_MAX robots) is general.
-        what = "formulation 'continuous'" if formulation == "continuous" else f"the {chosen} route"
-        raise ConfigError("formulation" if formulation == "continuous" else "route",
-                          f"{what} supports the 4-state unicycle only (NX = 4, NU = 2), got NX = {nx}, NU = {nu}; "
-                          "use the mean-square formulation on the direct route")
+    if (nx, nu) != (4, 2) and formulation == "continuous":
+        # The continuous formulation still indexes the unicycle's 4 x 2 blocks; both
+        # mean-square routes read NX and NU from the matrices.
+        raise ConfigError("formulation", f"'continuous' supports the 4-state unicycle only (NX = 4, NU = 2), got "
+                          f"NX = {nx}, NU = {nu}; use the mean-square formulation")
     beta = np.asarray(beta, float)
     team = SampledTeam.build(A_n, B, coupling, Q_block, R_s, R_a, beta, step)
     if formulation == "continuous":
@@ -325,9 +323,6 @@ def _cached(problem) -> TerminalPenalty:
     if m > LARGE_MAX:
         return _robot_local(problem, f"M = {m} is above LARGE_MAX = {LARGE_MAX}, the largest team certified")
     route = resolve_route(m)
-    robot = problem.robot
-    if route == "decomposed" and (robot.NX, robot.NU) != (4, 2):
-        return _robot_local(problem, f"the large-team route supports the 4-state unicycle only, not the {robot.kind}")
     syn = synthesise_problem(problem)
     note = (f"mean-square LMI of the sampled plant (T = {T:g} s; block-diagonal X = P^-1, graph-structured K_s, "
             f"worst-case attacker), {route} route on M = {m}")

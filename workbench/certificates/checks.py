@@ -171,7 +171,7 @@ def mc_decay_rate(Ad, Bd, K_s, K_a, beta, rng: np.random.Generator, *, paths: in
         if weight is None:
             return np.einsum("pi,pi->p", x, x)
         xr = x.reshape(len(x), m, nx)
-        return np.einsum("pma,mab,pmb->p", xr, weight, xr)
+        return np.einsum("pmb,pmb->p", np.einsum("pma,mab->pmb", xr, weight), xr)
 
     n0 = size(x)
     for _ in range(steps):

@@ -40,6 +40,7 @@ second-moment operator, gives E V(x_k) <= c^k V(x_0) and rho(L) <= c (:func:`rad
 from __future__ import annotations
 
 import time
+from functools import lru_cache
 
 import numpy as np
 import scipy.sparse as sp
@@ -53,6 +54,11 @@ STRICT = 0.0
 #: Clarabel settings of the decomposed problem.
 SOLVER_OPTIONS = {"tol_gap_abs": 1e-8, "tol_gap_rel": 1e-8, "tol_feas": 1e-8, "max_iter": 300, "direct_solve_method": "faer",
                   "chordal_decomposition_enable": False, "presolve_enable": False}
+#: Stage 1 only has to deliver gains (stage 2 re-solves P and the full-team check decides), so
+#: it stops earlier: 24 instead of 28 iterations at 100 robots, lambda_max(P) within 4 %.
+STAGE1_OPTIONS = {"tol_gap_abs": 1e-5, "tol_gap_rel": 1e-5, "tol_feas": 1e-6}
+#: Stage 2 (P for fixed gains): its margin is checked on the full team afterwards.
+STAGE2_OPTIONS = {"tol_gap_abs": 1e-7, "tol_gap_rel": 1e-7, "tol_feas": 1e-7}
 
 
 # ----------------------------------------------------------------------------- chordal cliques
@@ -95,7 +101,67 @@ def elimination_order_and_cliques(i, j, size: int, seed: int = 0):
     return cliques
 
 
+def _robot_graph(coupling) -> sp.csr_matrix:
+    """The undirected communication graph [M, M] (an edge where one robot hears the other)."""
+    m = coupling.robots
+    rows = np.repeat(np.arange(m), coupling.slots)[coupling.mask.ravel()]
+    cols = coupling.neighbours[coupling.mask]
+    G = sp.coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(m, m)).tocsr()
+    return ((G + G.T) > 0).astype(float).tocsr()
+
+
+def cut_entries(a, b, coupling, hops: int = 8) -> np.ndarray:
+    """Which entries (robots a [E], b [E]) couple robots only through a cycle of the graph.
+
+    With T a breadth-first spanning tree of the communication graph G (from robot 0), an entry
+    is *cut* when its robots are further apart in T than in G: the coupling runs through an
+    edge outside T (a ring's closing edge).  Tree-like graphs (chain, paper graph) have none."""
+    from scipy.sparse.csgraph import breadth_first_tree, dijkstra
+
+    off = a != b
+    cut = np.zeros(len(a), bool)
+    if not off.any():
+        return cut
+    G = _robot_graph(coupling)
+    T = breadth_first_tree(G, 0, directed=False)
+    T = ((T + T.T) > 0).astype(float)
+    if T.nnz == G.nnz:
+        return cut
+    src, inv = np.unique(a[off], return_inverse=True)
+    dG = dijkstra(G, indices=src, unweighted=True, limit=hops)
+    dT = dijkstra(T, indices=src, unweighted=True, limit=hops)
+    cut[off] = dT[inv, b[off]] > dG[inv, b[off]]
+    return cut
+
+
+def clique_cover(lmi, row_robot, coupling) -> tuple[list, int]:
+    """Cliques for :func:`chordal_sdp`: exact on tree-like graphs, a sufficient cover on others.
+
+    The entries of L that couple robots through a cycle of the graph (:func:`cut_entries`) are
+    taken out of the pattern before its chordal extension; each pair of robots they couple gets
+    one more clique, the rows of its cut entries.  Without cut entries this is Agler's exact
+    decomposition.  With them, L = sum_k E_k' S_k E_k with S_k >= 0 still implies L >= 0, but
+    not conversely (the cover is not the clique set of a chordal pattern): a sufficient
+    condition, which avoids the fill-in that doubles the cliques of a ring (its chordal
+    extension carries the ring's other side in every clique).  Returns (cliques, cut robot
+    pairs)."""
+    a, b = row_robot[lmi.i], row_robot[lmi.j]
+    cut = cut_entries(a, b, coupling)
+    cliques = elimination_order_and_cliques(lmi.i[~cut], lmi.j[~cut], lmi.size)
+    if not cut.any():
+        return cliques, 0
+    m = coupling.robots
+    key = np.minimum(a[cut], b[cut]).astype(np.int64) * m + np.maximum(a[cut], b[cut])
+    order = np.argsort(key, kind="stable")
+    ci, cj, key = lmi.i[cut][order], lmi.j[cut][order], key[order]
+    bounds = np.flatnonzero(np.r_[True, key[1:] != key[:-1], True])
+    for s0, s1 in zip(bounds[:-1], bounds[1:]):  # one clique per cut robot pair (a handful)
+        cliques.append(np.unique(np.r_[ci[s0:s1], cj[s0:s1]]))
+    return cliques, len(bounds) - 1
+
+
 # ----------------------------------------------------------------------------- decomposed solve
+@lru_cache(maxsize=None)
 def _svec_positions(n: int):
     """(row, col) of the svec entries of an n x n matrix, Clarabel's order (upper triangle by
     columns = lower triangle by rows), and the scale of each (sqrt 2 off the diagonal)."""
@@ -105,7 +171,7 @@ def _svec_positions(n: int):
     return hi, lo, np.where(hi == lo, 1.0, np.sqrt(2.0))
 
 
-def chordal_sdp(lmi, q, extra_A, extra_b, extra_cones, *, solver_options=None, verbose=False):
+def chordal_sdp(lmi, q, extra_A, extra_b, extra_cones, *, solver_options=None, verbose=False, cliques=None):
     """Solve min q'x s.t. L(x[:lmi.nz]) >= 0 and extra_b - extra_A x in extra_cones, with L
     decomposed into the maximal cliques of a chordal extension of its pattern (module docstring).
 
@@ -118,7 +184,8 @@ def chordal_sdp(lmi, q, extra_A, extra_b, extra_cones, *, solver_options=None, v
     t0 = time.perf_counter()
     D = lmi.size
     n0 = len(q)
-    cliques = elimination_order_and_cliques(lmi.i, lmi.j, D)
+    if cliques is None:
+        cliques = elimination_order_and_cliques(lmi.i, lmi.j, D)
     hi_l, lo_l, cl_l, scale_l, cone_sizes = [], [], [], [], []
     for k, C in enumerate(cliques):  # set-up, linear in the number of cliques
         Cs = np.sort(C)
@@ -179,16 +246,35 @@ def chordal_sdp(lmi, q, extra_A, extra_b, extra_cones, *, solver_options=None, v
     return status, x, info
 
 
-def _svec4_rows(params, n_roles, nvar, t_index, sign_x: float, sign_t: float):
-    """Rows of A for the cones s = svec(sign_x M_r + sign_t t I) per role (4 x 4), s = -A x."""
-    hi4, lo4, sc4 = _svec_positions(4)
-    par = params[:, hi4, lo4]                                                          # [roles, 10]
-    rr = np.arange(n_roles)[:, None] * 10 + np.arange(10)[None]
-    diag4 = (hi4 == lo4).astype(float)
-    data = np.concatenate([(-sign_x * sc4[None] * np.ones((n_roles, 1))).ravel(), np.tile(-sign_t * diag4, n_roles)])
-    A = sp.coo_matrix((data, (np.concatenate([rr.ravel(), rr.ravel()]),
-                              np.concatenate([par.ravel(), np.full(rr.size, t_index)]))), shape=(10 * n_roles, nvar))
-    return A
+def _svec_block_rows(params, n_roles, nvar, t_index, sign_x: float, sign_t: float):
+    """Rows of A for the cones s = svec(sign_x M_r + sign_t t I) per role (NX x NX), s = -A x."""
+    n = params.shape[1]
+    hi, lo, sc = _svec_positions(n)
+    k = len(hi)
+    par = params[:, hi, lo]                                                            # [roles, k]
+    rr = np.arange(n_roles)[:, None] * k + np.arange(k)[None]
+    diag = (hi == lo).astype(float)
+    data = np.concatenate([(-sign_x * sc[None] * np.ones((n_roles, 1))).ravel(), np.tile(-sign_t * diag, n_roles)])
+    return sp.coo_matrix((data, (np.concatenate([rr.ravel(), rr.ravel()]),
+                                 np.concatenate([par.ravel(), np.full(rr.size, t_index)]))), shape=(k * n_roles, nvar))
+
+
+def _bounded_blocks(params, counts, nvar, t_index, *, lower: bool, bound: float, q_sign: float, nx: int, m: int):
+    """The constraints and objective shared by both stages: every block (X_i or P_i) on the
+    right side of t I, t against ``bound``, and q = q_sign (t + w mean tr / NX) (minimised)."""
+    import clarabel
+
+    n_roles = len(counts)
+    sign = 1.0 if lower else -1.0
+    A_b = _svec_block_rows(params, n_roles, nvar, t_index, sign_x=sign, sign_t=-sign)  # +-(M_r - t I) >= 0
+    A_t = sp.coo_matrix(([-sign], ([0], [t_index])), shape=(1, nvar))                  # +-(t - bound) >= 0
+    q = np.zeros(nvar)
+    q[t_index] = q_sign
+    diag = params[:, np.arange(nx), np.arange(nx)]
+    np.add.at(q, diag.ravel(), q_sign * (TRACE_WEIGHT / (nx * m)) * np.repeat(counts, nx))
+    k = nx * (nx + 1) // 2
+    cones = [clarabel.PSDTriangleConeT(nx)] * n_roles + [clarabel.NonnegativeConeT(1)]
+    return sp.vstack([A_b, A_t]), np.r_[np.zeros(k * n_roles), -sign * bound], cones, q
 
 
 def solve_decomposed(team: SampledTeam, *, margin: float, p_max: float, roles=None, attack_gain=None,
@@ -196,83 +282,108 @@ def solve_decomposed(team: SampledTeam, *, margin: float, p_max: float, roles=No
                      sigma: float | None = None) -> tuple[SDPSolution, dict]:
     """LMI (2) (block structure, in X = P^-1 and Y = K_s X) through :func:`chordal_sdp`.
 
-    Same objective as the direct route: max t + w mean tr X_i / 4 with X_i >= t I >= I / p_max.
+    Same objective as the direct route: max t + w mean tr X_i / NX with X_i >= t I >= I / p_max.
     Returns the solution (X, K_s = Y X^-1) and a dict of sizes and times."""
-    import clarabel
-
     t0 = time.perf_counter()
     prob = build_lmi(team, structure="block", margin=margin, roles=roles, attack_gain=attack_gain, sigma=sigma,
                      strict=STRICT)
     nz = prob.nz
-    counts = np.bincount(prob.roles)
-    n_roles = len(counts)
-    nvar = nz + 1                                                                      # z, t
-    A_x = _svec4_rows(prob.X_params, n_roles, nvar, nz, sign_x=1.0, sign_t=-1.0)       # X_i - t I >= 0
-    A_t = sp.coo_matrix(([-1.0], ([0], [nz])), shape=(1, nvar))                        # t >= 1 / p_max
-    q = np.zeros(nvar)
-    q[nz] = -1.0
-    np.add.at(q, prob.X_diag.ravel(), -(TRACE_WEIGHT / (4 * team.robots)) * np.repeat(counts, 4))
-    status, x, info = chordal_sdp(prob.lmi, q, sp.vstack([A_x, A_t]), np.r_[np.zeros(10 * n_roles), -1.0 / p_max],
-                                  [clarabel.PSDTriangleConeT(4)] * n_roles + [clarabel.NonnegativeConeT(1)],
-                                  solver_options=solver_options, verbose=verbose)
-    solve_ms = 1e3 * (time.perf_counter() - t0)
+    A, b, cones, q = _bounded_blocks(prob.X_params, np.bincount(prob.roles), nz + 1, nz, lower=True,
+                                     bound=1.0 / p_max, q_sign=-1.0, nx=team.nx, m=team.robots)
+    cliques, cut = clique_cover(prob.lmi, prob.row_robot, team.coupling)
+    status, x, info = chordal_sdp(prob.lmi, q, A, b, cones, solver_options={**STAGE1_OPTIONS, **(solver_options or {})},
+                                  verbose=verbose, cliques=cliques)
+    info["cut_pairs"] = cut
+    return _stage_one_solution(prob, status, x, 1e3 * (time.perf_counter() - t0)), info
+
+
+def _stage_one_solution(prob, status, x, solve_ms) -> SDPSolution:
+    """X and K_s = Y X^-1 from stage 1's last iterate, or no solution when it is unusable.
+
+    The solver's word is not needed: a finite last iterate (NumericalError or
+    InsufficientProgress near the optimum happen from a few hundred robots on) is returned and
+    decided by the full-team check."""
     D = prob.lmi.size
-    # The solver's word is not needed: a finite last iterate (NumericalError or
-    # InsufficientProgress near the optimum happen from a few hundred robots on) is returned
-    # and decided by the full-team check.
     if not (status in ("optimal", "optimal_inaccurate", "solver_error", "user_limit") and np.isfinite(x).all()):
-        return SDPSolution(status, None, None, solve_ms, D), info
+        return SDPSolution(status, None, None, solve_ms, D)
     try:
-        X, Ks = prob.unpack(x[:nz])
+        X, Ks = prob.unpack(x[:prob.nz])
     except np.linalg.LinAlgError:
-        return SDPSolution(status, None, None, solve_ms, D), info
+        return SDPSolution(status, None, None, solve_ms, D)
     if not np.all(np.linalg.eigvalsh(X) > 0):
-        return SDPSolution(status, None, None, solve_ms, D), info
-    return SDPSolution(status, X, Ks, solve_ms, D), info
+        return SDPSolution(status, None, None, solve_ms, D)
+    return SDPSolution(status, X, Ks, solve_ms, D)
+
+
+def _attack_columns(team: SampledTeam, robots=None) -> np.ndarray:
+    """Columns of B_d (inputs) of ``robots`` (default: the attacked ones), NU per robot."""
+    r = team.active if robots is None else np.asarray(robots, int)
+    return (team.nu * r[:, None] + np.arange(team.nu)[None]).ravel()
+
+
+def _mean_terms(team: SampledTeam, K_s):
+    """F = A_d + B_d K_s [N, N] and G = B_d bar-Delta^1/2 on the attacked inputs [N, NU M_a]."""
+    Ad, Bd = sp.csr_matrix(team.Ad), sp.csr_matrix(team.Bd)
+    F = (Ad + Bd @ sp.csr_matrix(K_s)).tocsr()
+    cols = _attack_columns(team)
+    G = (Bd[:, cols] @ sp.diags(np.repeat(np.sqrt(team.beta[team.active]), team.nu))).tocsr()
+    return F, G
+
+
+def _variance_pairs(team: SampledTeam, Bd):
+    """The pairs (l, i) of the variance term in P coordinates: robot l moved by robot i's
+    attacked input, 0 < beta_i < 1; with ``pos`` [M], robot i's index among the attacked."""
+    from .team import input_blocks
+
+    act = team.active
+    pos = -np.ones(team.robots, int)
+    pos[act] = np.arange(len(act))
+    rows_l, cols_i = input_blocks(Bd, team.robots)
+    keep = (pos[cols_i] >= 0) & (team.beta[cols_i] < 1)
+    return rows_l[keep], cols_i[keep], pos
+
+
+def _variance_form(team: SampledTeam, Pv, Bd, nzd: int):
+    """sum_p M_p' P_l(p) M_p (module docstring of ``mean_square``) as an AffineCOO in P."""
+    from .mean_square import _bd_blocks
+
+    nx, nu, N = team.nx, team.nu, team.nx * team.robots
+    rows_l, cols_i, pos = _variance_pairs(team, Bd)
+    if not len(rows_l):
+        return None
+    npair = len(rows_l)
+    bl = _bd_blocks(Bd, rows_l, cols_i, nx, nu) * np.sqrt(1 - team.beta[cols_i])[:, None, None]   # [pairs, NX, NU]
+    r = (nx * np.arange(npair)[:, None, None] + np.arange(nx)[None, :, None]) * np.ones((1, 1, nu), int)
+    c = N + (nu * pos[cols_i][:, None, None] + np.arange(nu)[None, None, :]) * np.ones((1, nx, 1), int)
+    W = sp.csr_matrix((bl.ravel(), (r.ravel(), c.ravel())), shape=(nx * npair, nzd))
+    sel = sp.csr_matrix((np.ones(nx * npair), (np.arange(nx * npair), (nx * rows_l[:, None] + np.arange(nx)).ravel())),
+                        shape=(nx * npair, N))
+    Pp = Pv.left(sel).right(sel.T).keep(lambda r_, c_: r_ // nx == c_ // nx)
+    return Pp.right(W).left(W.T)
 
 
 def p_form_lmi(team: SampledTeam, K_s, *, margin: float, roles=None):
     """-(J(P) + tau T D_x) >= 0 as a SparseLMI in the parameters of P = blockdiag(P_i), for a
-    fixed defence gain K_s [2M, 4M]: condition (1) is affine in P once K_s is fixed, and in these
-    coordinates the margin tau T D is not shrunk by the congruence (``build_lmi``)."""
+    fixed defence gain K_s [NU M, NX M]: condition (1) is affine in P once K_s is fixed, and in
+    these coordinates the margin tau T D is not shrunk by the congruence (``build_lmi``)."""
     from . import sdp
-    from .team import input_blocks
 
-    m = team.robots
-    N, T = 4 * m, team.step
-    act = team.active
-    nb = 2 * len(act)
+    m, nx = team.robots, team.nx
+    N, T = nx * m, team.step
+    nb = team.nu * len(team.active)
     nzd = N + nb
-    Pv, npar, pdiag, pparam = sdp.block_diagonal_variable(m, 4, roles)
-    Ad, Bd = sp.csr_matrix(team.Ad), sp.csr_matrix(team.Bd)
-    K = sp.csr_matrix(K_s)
-    F = (Ad + Bd @ K).tocsr()
-    cols = (2 * act[:, None] + np.arange(2)[None]).ravel()
-    G = (Bd[:, cols] @ sp.diags(np.repeat(np.sqrt(team.beta[act]), 2))).tocsr()
+    Pv, npar, pdiag, pparam = sdp.block_diagonal_variable(m, nx, roles)
+    F, G = _mean_terms(team, K_s)
     M0 = sp.hstack([F, G]).tocsr()                                                     # [N, nzd]
-    mean = Pv.right(M0).left(M0.T)
     Ex = sp.hstack([sp.identity(N), sp.csr_matrix((N, nb))]).tocsr()
-    total = mean + Pv.right(Ex).left(Ex.T).scale(-1.0)
-    rows_l, cols_i = input_blocks(Bd, m)
-    pos = -np.ones(m, int)
-    pos[act] = np.arange(len(act))
-    keep = (pos[cols_i] >= 0) & (team.beta[cols_i] < 1)
-    rows_l, cols_i = rows_l[keep], cols_i[keep]
-    if len(rows_l):
-        npair = len(rows_l)
-        from .mean_square import _bd_blocks
-
-        bl = _bd_blocks(Bd, rows_l, cols_i) * np.sqrt(1 - team.beta[cols_i])[:, None, None]   # [P, 4, 2]
-        r = (4 * np.arange(npair)[:, None, None] + np.arange(4)[None, :, None]) * np.ones((1, 1, 2), int)
-        c = N + (2 * pos[cols_i][:, None, None] + np.arange(2)[None, None, :]) * np.ones((1, 4, 1), int)
-        W = sp.csr_matrix((bl.ravel(), (r.ravel(), c.ravel())), shape=(4 * npair, nzd))
-        sel = sp.csr_matrix((np.ones(4 * npair), (np.arange(4 * npair), (4 * rows_l[:, None] + np.arange(4)).ravel())),
-                            shape=(4 * npair, N))
-        Pp = Pv.left(sel).right(sel.T).keep(lambda r_, c_: r_ // 4 == c_ // 4)
-        total = total + Pp.right(W).left(W.T)
-    Qbar = sp.csr_matrix(blockdiag(team.Q_blocks + margin * team.d[:, None, None] * np.eye(4)[None]))
+    total = Pv.right(M0).left(M0.T) + Pv.right(Ex).left(Ex.T).scale(-1.0)
+    var = _variance_form(team, Pv, sp.csr_matrix(team.Bd), nzd)
+    if var is not None:
+        total = total + var
+    K = sp.csr_matrix(K_s)
+    Qbar = sp.csr_matrix(blockdiag(team.Q_blocks + margin * team.d[:, None, None] * np.eye(nx)[None]))
     Rs = sp.kron(sp.identity(m), team.R_s, format="csr")
-    C = sp.block_diag([T * (Qbar + K.T @ Rs @ K), -T * sp.kron(sp.identity(len(act)), team.R_a)]).tocsr()
+    C = sp.block_diag([T * (Qbar + K.T @ Rs @ K), -T * sp.kron(sp.identity(len(team.active)), team.R_a)]).tocsr()
     total = total + sdp.AffineCOO.constant(C)
     lmi = sdp.assemble([nzd], {(0, 0): total.scale(-1.0)}, npar)
     return lmi, npar, pdiag, pparam
@@ -280,23 +391,17 @@ def p_form_lmi(team: SampledTeam, K_s, *, margin: float, roles=None):
 
 def solve_p_form(team: SampledTeam, K_s, *, margin: float, p_max: float, roles=None,
                  solver_options: dict | None = None, verbose: bool = False):
-    """P for a fixed K_s: min t + w mean tr P_i / 4 s.t. (1) with margin and P_i <= t I <= p_max I.
-    Returns (status, P [M, 4, 4] or None, info)."""
-    import clarabel
-
+    """P for a fixed K_s: min t + w mean tr P_i / NX s.t. (1) with margin and P_i <= t I <= p_max I.
+    Returns (status, P [M, NX, NX] or None, info)."""
     lmi, npar, pdiag, pparam = p_form_lmi(team, K_s, margin=margin, roles=roles)
     _, role = np.unique(np.arange(team.robots) if roles is None else np.asarray(roles), return_inverse=True)
-    counts = np.bincount(role)
-    n_roles = len(counts)
-    nvar = npar + 1
-    A_p = _svec4_rows(pparam, n_roles, nvar, npar, sign_x=-1.0, sign_t=1.0)            # t I - P_i >= 0
-    A_t = sp.coo_matrix(([1.0], ([0], [npar])), shape=(1, nvar))                       # p_max - t >= 0
-    q = np.zeros(nvar)
-    q[npar] = 1.0
-    np.add.at(q, pdiag.ravel(), (TRACE_WEIGHT / (4 * team.robots)) * np.repeat(counts, 4))
-    status, x, info = chordal_sdp(lmi, q, sp.vstack([A_p, A_t]), np.r_[np.zeros(10 * n_roles), p_max],
-                                  [clarabel.PSDTriangleConeT(4)] * n_roles + [clarabel.NonnegativeConeT(1)],
-                                  solver_options=solver_options, verbose=verbose)
+    A, b, cones, q = _bounded_blocks(pparam, np.bincount(role), npar + 1, npar, lower=False, bound=p_max,
+                                     q_sign=1.0, nx=team.nx, m=team.robots)
+    row_robot = np.r_[np.arange(team.nx * team.robots) // team.nx, np.repeat(team.active, team.nu)]
+    cliques, cut = clique_cover(lmi, row_robot, team.coupling)
+    status, x, info = chordal_sdp(lmi, q, A, b, cones, solver_options={**STAGE2_OPTIONS, **(solver_options or {})},
+                                  verbose=verbose, cliques=cliques)
+    info["cut_pairs"] = cut
     if not np.isfinite(x).all() or status in ("infeasible", "infeasible_inaccurate", "unbounded",
                                                 "unbounded_inaccurate"):
         return status, None, info
@@ -308,31 +413,29 @@ def solve_p_form(team: SampledTeam, K_s, *, margin: float, p_max: float, roles=N
 def joint_form(team: SampledTeam, P, K_s, K_a=None) -> tuple[sp.csr_matrix, int]:
     """The left-hand side of (1) as one sparse symmetric matrix in z = (x, b) (tau = 0).
 
-    With ``K_a`` [2M, 4M] given, the attack is that gain (no b; condition for that attacker);
-    otherwise b is free (the worst case).  Returns (J, n_x)."""
-    m = team.robots
-    N, T = 4 * m, team.step
+    With ``K_a`` [NU M, NX M] given, the attack is that gain (no b; condition for that
+    attacker); otherwise b is free (the worst case).  Returns (J, N = NX M)."""
+    m, nu = team.robots, team.nu
+    N, T = team.nx * m, team.step
     Pg = sp.csr_matrix(blockdiag(P)) if np.ndim(P) == 3 else sp.csr_matrix(P)
-    Ad, Bd = sp.csr_matrix(team.Ad), sp.csr_matrix(team.Bd)
+    Bd = sp.csr_matrix(team.Bd)
     K = sp.csr_matrix(K_s)
-    F = (Ad + Bd @ K).tocsr()
+    F, G = _mean_terms(team, K)
     Qbar = sp.csr_matrix(blockdiag(team.Q_blocks))
     Rs = sp.kron(sp.identity(m), team.R_s, format="csr")
     if K_a is not None:
         Ka = sp.csr_matrix(K_a)
-        bet = sp.diags(np.repeat(team.beta, 2))
-        Fm = (F + Bd @ bet @ Ka).tocsr()
+        Fm = (F + Bd @ sp.diags(np.repeat(team.beta, nu)) @ Ka).tocsr()
         J = Fm.T @ Pg @ Fm - Pg + T * (Qbar + K.T @ Rs @ K - Ka.T @ sp.kron(sp.diags(team.beta), team.R_a) @ Ka)
         J = J + _noise_term(team, Pg, Ka)
         return ((J + J.T) / 2).tocsr(), N
     act = team.active
-    cols = (2 * act[:, None] + np.arange(2)[None]).ravel()
-    G = (Bd[:, cols] @ sp.diags(np.repeat(np.sqrt(team.beta[act]), 2))).tocsr()
+    cols = _attack_columns(team)
     H_xx = F.T @ Pg @ F - Pg + T * (Qbar + K.T @ Rs @ K)
     H_xb = F.T @ Pg @ G
     BPB = (Bd[:, cols].T @ Pg @ Bd[:, cols]).tocsr()
-    blk = sp.kron(sp.identity(len(act)), np.ones((2, 2)), format="csr")
-    w = np.sqrt(np.repeat(1 - team.beta[act], 2))
+    blk = sp.kron(sp.identity(len(act)), np.ones((nu, nu)), format="csr")
+    w = np.sqrt(np.repeat(1 - team.beta[act], nu))
     H_bb = G.T @ Pg @ G + sp.diags(w) @ BPB.multiply(blk) @ sp.diags(w) - T * sp.kron(sp.identity(len(act)), team.R_a)
     J = sp.bmat([[H_xx, H_xb], [H_xb.T, H_bb]], format="csr")
     return ((J + J.T) / 2).tocsr(), N
@@ -341,16 +444,17 @@ def joint_form(team: SampledTeam, P, K_s, K_a=None) -> tuple[sp.csr_matrix, int]
 def _noise_term(team: SampledTeam, Pg, Ka) -> sp.csr_matrix:
     """sum_i beta_i (1 - beta_i) (B_d,i K_a,i)' P (B_d,i K_a,i) = K_n' W K_n, with
     W = blockdiag_i(beta_i (1 - beta_i) B_d,i' P B_d,i) over the robots with 0 < beta_i < 1."""
+    nu = team.nu
     var = team.beta * (1 - team.beta)
     noisy = np.flatnonzero(var > 0)
     N = Ka.shape[1]
     if not len(noisy):
         return sp.csr_matrix((N, N))
     Bd = sp.csr_matrix(team.Bd)
-    cols = (2 * noisy[:, None] + np.arange(2)[None]).ravel()
+    cols = _attack_columns(team, noisy)
     BPB = (Bd[:, cols].T @ Pg @ Bd[:, cols]).tocsr()
-    blk = sp.kron(sp.identity(len(noisy)), np.ones((2, 2)), format="csr")
-    w = sp.diags(np.sqrt(np.repeat(var[noisy], 2)))
+    blk = sp.kron(sp.identity(len(noisy)), np.ones((nu, nu)), format="csr")
+    w = sp.diags(np.sqrt(np.repeat(var[noisy], nu)))
     Kn = sp.csr_matrix(Ka)[cols]
     return (Kn.T @ (w @ BPB.multiply(blk) @ w) @ Kn).tocsr()
 
@@ -371,25 +475,29 @@ def negative_definite(J) -> bool:
     return bool(np.all(np.isfinite(piv)) and np.all(piv > 0))
 
 
-def largest_margin(team: SampledTeam, P, K_s, *, rel: float = 1e-3, hi: float = 10.0) -> float:
+def _margin_shift(team: SampledTeam, J, nx: int) -> sp.dia_matrix:
+    """T D_x on the x part of z = (x, b): the margin's direction in condition (1)."""
+    Dx = np.zeros(J.shape[0])
+    Dx[:nx] = np.repeat(team.d, team.nx) * team.step
+    return sp.diags(Dx)
+
+
+def holds_with_margin(team: SampledTeam, P, K_s, margin: float) -> bool:
+    """One pivot test: J + margin T D_x < 0 on the full team (cheaper than :func:`largest_margin`)."""
+    J, nx = joint_form(team, P, K_s)
+    return negative_definite(J + margin * _margin_shift(team, J, nx))
+
+
+def largest_margin(team: SampledTeam, P, K_s, *, rel: float = 1e-3, hi: float = 10.0, J=None) -> float:
     """The largest tau with J + tau T D_x < 0 (bisection with :func:`negative_definite`), or a
     value <= 0 when J itself is not negative semidefinite: -lmi_max_eig of the direct route."""
-    J, nx = joint_form(team, P, K_s)
-    T = team.step
-    Dx = np.zeros(J.shape[0])
-    Dx[:nx] = np.repeat(team.d, 4) * T
-    shift = sp.diags(Dx)
+    if J is None:
+        J, nx = joint_form(team, P, K_s)
+    else:
+        nx = team.nx * team.robots
+    shift = _margin_shift(team, J, nx)
     if not negative_definite(J):
-        # report how far from it: the smallest tau' > 0 with J - tau' T D_x < 0
-        lo, up = 0.0, 1.0
-        while not negative_definite(J - up * shift) and up < 1e6:
-            lo, up = up, 2 * up
-        for _ in range(30):
-            mid = 0.5 * (lo + up)
-            lo, up = (mid, up) if not negative_definite(J - mid * shift) else (lo, mid)
-            if up - lo <= rel * up:
-                break
-        return -up
+        return -_bisect(lambda t: negative_definite(J - t * shift), rel, iters=30)
     lo, up = 0.0, hi
     while negative_definite(J + up * shift) and up < 1e6:
         lo, up = up, 2 * up
@@ -401,21 +509,35 @@ def largest_margin(team: SampledTeam, P, K_s, *, rel: float = 1e-3, hi: float = 
     return lo
 
 
-def worst_attack_gain(team: SampledTeam, P, K_s) -> np.ndarray:
-    """The full-information worst-case attack gain [2M, 4M] (dense) for P and K_s, sparse solve."""
+def _bisect(ok, rel: float, iters: int) -> float:
+    """The smallest t > 0 with ok(t) (doubling, then bisection to ``rel``)."""
+    lo, up = 0.0, 1.0
+    while not ok(up) and up < 1e6:
+        lo, up = up, 2 * up
+    for _ in range(iters):
+        mid = 0.5 * (lo + up)
+        lo, up = (mid, up) if not ok(mid) else (lo, mid)
+        if up - lo <= rel * up:
+            break
+    return up
+
+
+def worst_attack_gain(team: SampledTeam, P, K_s, J=None) -> np.ndarray:
+    """The full-information worst-case attack gain [NU M, NX M] (dense) for P and K_s, sparse solve."""
     from scipy.sparse.linalg import splu
 
-    m = team.robots
-    J, nx = joint_form(team, P, K_s)
+    m, nu = team.robots, team.nu
     act = team.active
-    Ka = np.zeros((2 * m, 4 * m))
+    Ka = np.zeros((nu * m, team.nx * m))
     if not len(act):
         return Ka
+    if J is None:
+        J, _ = joint_form(team, P, K_s)
+    nx = team.nx * m
     H_bb = sp.csc_matrix(J[nx:, nx:])
     H_bx = J[nx:, :nx].toarray()
     Kb = -splu(H_bb).solve(H_bx)
-    cols = (2 * act[:, None] + np.arange(2)[None]).ravel()
-    Ka[cols] = Kb / np.repeat(np.sqrt(team.beta[act]), 2)[:, None]
+    Ka[_attack_columns(team)] = Kb / np.repeat(np.sqrt(team.beta[act]), nu)[:, None]
     return Ka
 
 
@@ -429,29 +551,12 @@ def radius_bound(team: SampledTeam, P, K_s, K_a, *, rel: float = 1e-4) -> float:
     Pg = sp.csr_matrix(blockdiag(P)) if np.ndim(P) == 3 else sp.csr_matrix(P)
     Ad, Bd = sp.csr_matrix(team.Ad), sp.csr_matrix(team.Bd)
     Ks, Ka = sp.csr_matrix(K_s), sp.csr_matrix(K_a)
-    Fbar = (Ad + Bd @ (Ks + sp.diags(np.repeat(team.beta, 2)) @ Ka)).tocsr()
+    Fbar = (Ad + Bd @ (Ks + sp.diags(np.repeat(team.beta, team.nu)) @ Ka)).tocsr()
     Ls = Fbar.T @ Pg @ Fbar + _noise_term(team, Pg, Ka)
     Ls = ((Ls + Ls.T) / 2).tocsr()
     if negative_definite(Ls - Pg):
-        # every generalised eigenvalue of (L*(P), P) is below 1, so the one nearest 1 is the
-        # largest: shift-invert at 1 resolves c even when 1 - c is 1e-5 (long chains)
-        from scipy.sparse.linalg import ArpackError, ArpackNoConvergence, eigsh
-
-        try:
-            ev = eigsh(sp.csc_matrix(Ls), k=1, M=sp.csc_matrix(Pg), sigma=1.0, which="LM", return_eigenvectors=False,
-                       tol=1e-12)
-            c = float(ev.max())
-            if c < 1.0:
-                return c
-        except (ArpackError, ArpackNoConvergence, RuntimeError):  # fall back to the bisection below
-            pass
-        lo, up = 0.0, 1.0
-        for _ in range(200):  # bisection on log(1 - c): resolves 1 - c to about 1 %
-            mid = 1.0 - np.sqrt((1.0 - lo) * max(1.0 - up, 1e-16))
-            lo, up = (lo, mid) if negative_definite(Ls - mid * Pg) else (mid, up)
-            if (1.0 - lo) <= 1.01 * (1.0 - up) or 1.0 - up <= 1e-15:
-                break
-        return up
+        c = _nearest_one(Ls, Pg)
+        return c if c is not None else _contraction_bisection(Ls, Pg)
     lo, up = 1.0, 2.0
     while not negative_definite(Ls - up * Pg) and up < 1e6:
         lo, up = up, 2 * up
@@ -459,6 +564,31 @@ def radius_bound(team: SampledTeam, P, K_s, K_a, *, rel: float = 1e-4) -> float:
         mid = 0.5 * (lo + up)
         lo, up = (lo, mid) if negative_definite(Ls - mid * Pg) else (mid, up)
         if up - lo <= rel * up:
+            break
+    return up
+
+
+def _nearest_one(Ls, Pg):
+    """The generalised eigenvalue of (L*(P), P) nearest 1, when every one is below 1: then it is
+    the largest, and shift-invert at 1 resolves it even when 1 - c is 1e-5 (long chains)."""
+    from scipy.sparse.linalg import ArpackError, ArpackNoConvergence, eigsh
+
+    try:
+        ev = eigsh(sp.csc_matrix(Ls), k=1, M=sp.csc_matrix(Pg), sigma=1.0, which="LM", return_eigenvectors=False,
+                   tol=1e-12)
+    except (ArpackError, ArpackNoConvergence, RuntimeError):
+        return None
+    c = float(ev.max())
+    return c if c < 1.0 else None
+
+
+def _contraction_bisection(Ls, Pg) -> float:
+    """c < 1 with L*(P) <= c P by bisection on log(1 - c) (resolves 1 - c to about 1 %)."""
+    lo, up = 0.0, 1.0
+    for _ in range(200):
+        mid = 1.0 - np.sqrt((1.0 - lo) * max(1.0 - up, 1e-16))
+        lo, up = (lo, mid) if negative_definite(Ls - mid * Pg) else (mid, up)
+        if (1.0 - lo) <= 1.01 * (1.0 - up) or 1.0 - up <= 1e-15:
             break
     return up
 
@@ -472,8 +602,8 @@ def synthesise_large(team: SampledTeam, n: int, *, margin: float, p_max: float,
                      solver_options: dict | None = None):
     """The mean-square certificate of a large team, verified on the full team (a Synthesis).
 
-    Stage 1 solves LMI (2) through its chordal decomposition (:func:`solve_decomposed`) for the
-    gains K_s and P = X^-1.  In X coordinates the margin tau T D of (1) shrinks to about
+    Stage 1 solves LMI (2) through its decomposition (:func:`solve_decomposed`) for the gains
+    K_s and P = X^-1.  In X coordinates the margin tau T D of (1) shrinks to about
     tau T D / lambda_max(P)^2, below the solver's accuracy once P is in the hundreds, so the P
     of stage 1 can miss (1) on the full team by more than tau.  Stage 2 then fixes K_s and
     solves (1) for P directly (:func:`solve_p_form`, affine in P, the margin unshrunk).  If that
@@ -481,16 +611,21 @@ def synthesise_large(team: SampledTeam, n: int, *, margin: float, p_max: float,
     spare) before stage 2.  Whatever P is returned, ``feasible`` is decided by
     :func:`largest_margin` on the full team (sparse pivots), never by a solver status.
     """
-    from .diagnosis import status_words
-    from .result import Synthesis
-    from .team import globalise_gain, localise_gain, truncation
-
-    m = team.robots
     t0 = time.perf_counter()
     info: dict = {"route": "decomposed"}
+    P, Ks, status = _two_stages(team, margin=margin, p_max=p_max, solver_options=solver_options, info=info)
+    info["decomposition"] = _decomposition_words(info)
+    solve_ms = 1e3 * (time.perf_counter() - t0)
+    if P is None:
+        return _no_certificate(team, n, status, info, solve_ms)
+    return _full_team_result(team, P, Ks, status, info, solve_ms)
+
+
+def _two_stages(team: SampledTeam, *, margin: float, p_max: float, solver_options, info: dict):
+    """(P, K_s, status) of the first attempt whose P passes the full-team test with the margin
+    (stage 1's P, else stage 2's), or (None, K_s, status)."""
     P = Ks = None
-    status = "not_run"
-    sigma = None
+    status, sigma = "not_run", None
     for k, m1 in enumerate((margin, RETRY_MARGIN * margin)):
         sol, i1 = solve_decomposed(team, margin=m1, p_max=p_max, solver_options=solver_options, sigma=sigma)
         info.update({f"stage1_{k}_{key}": v for key, v in i1.items()})
@@ -503,42 +638,61 @@ def synthesise_large(team: SampledTeam, n: int, *, margin: float, p_max: float,
         Ks = sol.K_s
         P1 = np.linalg.inv(sol.X)
         P1 = (P1 + np.swapaxes(P1, 1, 2)) / 2
-        tau1 = largest_margin(team, P1, Ks)
-        info[f"stage1_{k}_margin"] = tau1
-        if tau1 > 0:
-            P, info["stage"] = P1, f"1 (attempt {k})"
-            break
+        if holds_with_margin(team, P1, Ks, 0.5 * margin):
+            info["stage"] = f"1 (attempt {k})"
+            return P1, Ks, status
         st2, P2, i2 = solve_p_form(team, Ks, margin=margin, p_max=p_max, solver_options=solver_options)
         info.update({f"stage2_{k}_{key}": v for key, v in i2.items()})
         status = st2
-        if P2 is not None and np.all(np.linalg.eigvalsh(P2) > 0):
-            tau2 = largest_margin(team, P2, Ks)
-            info[f"stage2_{k}_margin"] = tau2
-            if tau2 > 0:
-                P, info["stage"] = P2, f"2 (attempt {k})"
-                break
-    solve_ms = 1e3 * (time.perf_counter() - t0)
-    label = "worst-case attacker"
-    if P is None:
-        reason = (status_words(status) if status not in ("optimal", "optimal_inaccurate") else
-                  "the decomposed SDP returned matrices that fail the full-team check, also after re-solving for P with "
-                  "the gains fixed and after a retry with a larger margin")
-        return Synthesis(False, reason + " (large-team route)", status, np.full((m, 4, 4), np.nan), np.zeros((m, 2, n)),
-                         np.zeros((m, 2, n)), None, 0.0, {**info}, solve_ms, "block", label, formulation="mean-square")
-    tau_max = largest_margin(team, P, Ks)
+        if P2 is not None and np.all(np.linalg.eigvalsh(P2) > 0) and holds_with_margin(team, P2, Ks, 0.0):
+            info["stage"] = f"2 (attempt {k})"
+            return P2, Ks, status
+    return None, Ks, status
+
+
+def _decomposition_words(info: dict) -> str:
+    """What the decomposition was: exact (Agler) or a sufficient cover (cut robot pairs)."""
+    cut = max((v for k, v in info.items() if k.endswith("_cut_pairs")), default=0)
+    if not cut:
+        return "chordal (exact, Agler)"
+    return (f"chordal cover with {cut} robot pairs of a cycle of the graph cut out (sufficient, not necessary: "
+            "the full-team check decides)")
+
+
+def _no_certificate(team: SampledTeam, n: int, status: str, info: dict, solve_ms: float):
+    from .diagnosis import status_words
+    from .result import Synthesis
+
+    m, nx, nu = team.robots, team.nx, team.nu
+    reason = (status_words(status) if status not in ("optimal", "optimal_inaccurate") else
+              "the decomposed SDP returned matrices that fail the full-team check, also after re-solving for P with "
+              "the gains fixed and after a retry with a larger margin")
+    return Synthesis(False, reason + " (large-team route)", status, np.full((m, nx, nx), np.nan), np.zeros((m, nu, n)),
+                     np.zeros((m, nu, n)), None, 0.0, {**info}, solve_ms, "block", "worst-case attacker",
+                     formulation="mean-square")
+
+
+def _full_team_result(team: SampledTeam, P, Ks, status: str, info: dict, solve_ms: float):
+    """The Synthesis of a P that passed: the largest margin, the attacker's concavity and the
+    worst-case attack gain, all on the full team (one joint form, sparse pivots)."""
+    from .result import Synthesis
+    from .team import globalise_gain, localise_gain, truncation
+
     J, nx = joint_form(team, P, Ks)
+    tau_max = largest_margin(team, P, Ks, J=J)
     concave = negative_definite(J[nx:, nx:]) if J.shape[0] > nx else True
-    Ka_star = worst_attack_gain(team, P, Ks)
+    Ka_star = worst_attack_gain(team, P, Ks, J=J)
     coupling = team.coupling
     K_s = localise_gain(Ks.toarray() if sp.issparse(Ks) else Ks, coupling)
     K_a = localise_gain(Ka_star, coupling)
-    res = {"lmi_max_eig": -tau_max, "min_eig_P": float(np.linalg.eigvalsh(P).min()), "attack_concave": bool(concave),
+    eig = np.linalg.eigvalsh(P)
+    res = {"lmi_max_eig": -tau_max, "min_eig_P": float(eig.min()), "attack_concave": bool(concave),
            "defence_gain_truncation": truncation(Ks, coupling), "attack_gain_truncation": truncation(Ka_star, coupling),
-           "max_eig_P": float(np.linalg.eigvalsh(P).max()), **info}
+           "max_eig_P": float(eig.max()), "full_team_check": "sparse pivots of condition (1) on all robots", **info}
     holds = bool(tau_max > 0 and concave and res["min_eig_P"] > 0)
     tau = 0.5 * tau_max if holds else 0.0
     return Synthesis(holds, "" if holds else "the full-team check fails (large-team route)", status, P, K_s, K_a, None,
-                     tau, res, solve_ms, "block", label, X=None, P_global=None,
+                     tau, res, solve_ms, "block", "worst-case attacker", X=None, P_global=None,
                      K_s_global=globalise_gain(K_s, coupling, sparse=True),
                      K_a_global=globalise_gain(K_a, coupling, sparse=True), formulation="mean-square",
                      inequality_holds=holds, extra={"K_a_full_information": Ka_star})

@@ -280,6 +280,8 @@ class LMIProblem:
     roles : int array [M]
         Role of each robot (robots of one role share X_i).
     structure : str
+    row_robot : int array [D]
+        The robot each row of the LMI belongs to (for the clique cover of the large route).
     """
 
     lmi: sdp.SparseLMI
@@ -290,6 +292,7 @@ class LMIProblem:
     Y: sdp.AffineCOO
     roles: np.ndarray
     structure: str
+    row_robot: np.ndarray | None = None
 
     @property
     def nz(self) -> int:
@@ -408,7 +411,9 @@ def build_lmi(team: SampledTeam, *, structure: str = "block", margin: float, rol
         # in condition (1) (the congruence with X = P^-1), so large teams, whose P grows with M,
         # need (2) to hold with room to spare; in (1) this room is strict sigma P^2 >= 0.
         lmi.c[lmi.i == lmi.j] -= strict * sigma
-    return LMIProblem(lmi, nx, ny, xparam, xdiag, Ya, role, structure)
+    owner = [np.arange(N) // ds, np.repeat(act, du), np.arange(N) // ds, np.repeat(rows_l, ds) if sizes[3] and
+             structure == "block" else np.zeros(sizes[3], int), np.arange(N) // ds, np.arange(du * m) // du]
+    return LMIProblem(lmi, nx, ny, xparam, xdiag, Ya, role, structure, np.concatenate(owner).astype(int))
 
 
 def solve(team: SampledTeam, *, structure: str = "block", margin: float, p_max: float, roles=None,

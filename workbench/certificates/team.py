@@ -135,14 +135,12 @@ def discretise(A, B, step: float):
     exactly: with the states ordered (positions; headings and speeds), A = [[W, C], [0, 0]] with
     W block diagonal (the reference's rotation), so every power of A, and of the augmented
     matrix, is [[W^k, W^{k-1} C], [0, 0]] with the pattern of [W, C].  The sparse path therefore
-    costs O(nnz), about 1 s at 1000 robots.
+    costs O(nnz) (:func:`sparse_expm`), a fraction of a second at 1000 robots.
     """
     n, k = B.shape
     if sp.issparse(A) or sp.issparse(B):
-        from scipy.sparse.linalg import expm as sparse_expm
-
-        aug = sp.bmat([[sp.csr_matrix(A), sp.csr_matrix(B)], [None, sp.csr_matrix((k, k))]]).tocsc() * step
-        E = sparse_expm(aug).tocsr()
+        aug = sp.bmat([[sp.csr_matrix(A), sp.csr_matrix(B)], [None, sp.csr_matrix((k, k))]]).tocsr() * step
+        E = sparse_expm(aug)
         E.data[np.abs(E.data) < 1e-300] = 0.0
         E.eliminate_zeros()
         return E[:n, :n].tocsr(), E[:n, n:].tocsr()
@@ -152,6 +150,35 @@ def discretise(A, B, step: float):
     aug[:n, :n], aug[:n, n:] = A, B
     E = expm(aug * step)
     return E[:n, :n], E[:n, n:]
+
+
+def sparse_expm(M, *, tol: float = 1e-17) -> sp.csr_matrix:
+    """e^M of a sparse M by its Taylor series after scaling by 2^-s (||M / 2^s||_1 <= 1/2),
+    then squaring s times.
+
+    The series converges to ``tol`` relative in about 15 sparse products, each O(nnz) when the
+    powers of M keep its pattern (the unicycle's sampling matrices, see :func:`discretise`);
+    scipy's Pade approximant instead solves with one right-hand side per column (3 s at 1000
+    robots).  A series whose terms fill in (more than 50 times the entries of M) falls back
+    to scipy's ``expm``."""
+    M = sp.csr_matrix(M)
+    norm = float(abs(M).sum(axis=0).max()) if M.nnz else 0.0
+    s = int(np.ceil(np.log2(norm / 0.5))) if norm > 0.5 else 0
+    Ms = M / 2.0**s
+    E = sp.identity(M.shape[0], format="csr")
+    term = E
+    for k in range(1, 60):
+        term = (term @ Ms) / k
+        E = E + term
+        if term.nnz > 50 * max(M.nnz, M.shape[0]):
+            from scipy.sparse.linalg import expm
+
+            return sp.csr_matrix(expm(M.tocsc()))
+        if not term.nnz or abs(term).max() <= tol * abs(E).max():
+            break
+    for _ in range(s):
+        E = E @ E
+    return E.tocsr()
 
 
 def input_blocks(Bd, m: int) -> tuple[np.ndarray, np.ndarray]:

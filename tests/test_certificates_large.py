@@ -1,0 +1,114 @@
+"""The large-team certificate route: the direct Clarabel build against the cvxpy reference, the
+clique cover (exact on tree-like graphs, a restriction on rings), other robot models, limits."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from workbench import AttackSpec, Problem
+from workbench import terminal_penalty as tp
+from workbench.certificates import large
+from workbench.certificates import mean_square as ms
+from workbench.graph import Graph
+from workbench.problem import Costs
+
+TIGHT = {"tol_gap_abs": 1e-9, "tol_gap_rel": 1e-9, "tol_feas": 1e-9}
+
+
+def problem(m, graph="chain", beta=0.0, preset="paper", robot="unicycle"):
+    return Problem(robots=m, costs=Costs(preset=preset), attack=AttackSpec(probability=beta), graph=Graph(preset=graph),
+                   robot_kind=robot)
+
+
+def team_of(p):
+    A_n, B = p.linearise()
+    c = p.costs
+    return ms.SampledTeam.build(A_n, B, p.coupling(0.0), c.Q_block, c.R_s, c.R_a, p.beta, p.timing.control_interval)
+
+
+def objective(X) -> float:
+    """The block structure's objective, t + w mean tr X_i / NX with t = min_i lambda_min(X_i)."""
+    nx = X.shape[1]
+    return float(np.linalg.eigvalsh(X).min() + ms.TRACE_WEIGHT * np.trace(X, axis1=1, axis2=2).mean() / nx)
+
+
+@pytest.mark.parametrize("graph,beta,preset", [("chain", 0.0, "paper"), ("paper", 0.3, "consistent")])
+def test_direct_clarabel_build_equals_the_cvxpy_reference(graph, beta, preset):
+    # the same LMI (2) and objective: once as one cvxpy cone (Clarabel decomposes it), once
+    # built for Clarabel directly over the cliques of its chordal extension (exact: Agler)
+    team = team_of(problem(5, graph, beta, preset))
+    ref = ms.solve(team, margin=tp.MARGIN, p_max=tp.P_MAX)
+    sol, info = large.solve_decomposed(team, margin=tp.MARGIN, p_max=tp.P_MAX, solver_options=TIGHT)
+    assert info["cut_pairs"] == 0 and info["cliques"] > 1
+    assert objective(sol.X) == pytest.approx(objective(ref.X), rel=1e-5)
+
+
+def test_clique_cover_is_exact_on_tree_graphs_and_a_restriction_on_a_ring():
+    for graph in ("chain", "paper"):
+        prob = ms.build_lmi(team_of(problem(8, graph)), margin=tp.MARGIN)
+        assert large.clique_cover(prob.lmi, prob.row_robot, team_of(problem(8, graph)).coupling)[1] == 0
+    team = team_of(problem(8, "ring"))
+    prob = ms.build_lmi(team, margin=tp.MARGIN)
+    cliques, cut = large.clique_cover(prob.lmi, prob.row_robot, team.coupling)
+    exact = large.elimination_order_and_cliques(prob.lmi.i, prob.lmi.j, prob.lmi.size)
+    assert cut > 0 and max(map(len, cliques)) < max(map(len, exact))            # no fill across the ring
+    covered, _ = large.solve_decomposed(team, margin=tp.MARGIN, p_max=tp.P_MAX, solver_options=TIGHT)
+    # the cover's feasible set lies inside the exact one: its optimum cannot be better
+    import clarabel  # noqa: F401  (the exact solve below goes through the same chordal_sdp)
+
+    nz = prob.nz
+    A, b, cones, q = large._bounded_blocks(prob.X_params, np.bincount(prob.roles), nz + 1, nz, lower=True,
+                                           bound=1.0 / tp.P_MAX, q_sign=-1.0, nx=team.nx, m=team.robots)
+    status, x, _ = large.chordal_sdp(prob.lmi, q, A, b, cones, solver_options=TIGHT)
+    X_exact, _ = prob.unpack(x[:nz])
+    assert status in ("optimal", "optimal_inaccurate")
+    assert objective(covered.X) <= objective(X_exact) * (1 + 1e-6)
+
+
+def test_ring_certificate_by_the_cover_passes_the_full_team_check():
+    p = problem(10, "ring")
+    s = tp.synthesise_problem(p, closed_loop=False, route="decomposed")
+    assert s.feasible and s.residuals["route"] == "decomposed", s.reason
+    assert "sufficient" in s.residuals["decomposition"]
+    res, _ = ms.verify(team_of(p), s.P, s.K_s_global.toarray())     # dense recomputation, no decomposition
+    assert res["lmi_max_eig"] < 0 and s.checks["mean_square_radius"] < 1
+
+
+@pytest.mark.parametrize("beta,preset", [(0.0, "paper"), (0.3, "consistent")])
+def test_kinematic_robot_certifies_through_the_decomposed_route(beta, preset):
+    p = problem(4, "ring", beta, preset, robot="kinematic-unicycle")
+    s = tp.synthesise_problem(p, route="decomposed")
+    assert s.P.shape == (4, 3, 3) and s.K_s.shape[1] == 2
+    assert s.feasible and s.inequality_holds, s.reason
+    assert s.checks["mean_square_radius"] < 1 and s.checks["closed_loop_ok"]
+    res, _ = ms.verify(team_of(p), s.P, s.K_s_global.toarray())
+    assert res["lmi_max_eig"] < 0
+
+
+def test_kinematic_learners_above_the_direct_route_get_a_certificate_not_robot_local_penalties():
+    p = problem(tp.DIRECT_MAX + 2, "chain", robot="kinematic-unicycle")
+    t = tp.terminal_penalty(p)
+    assert t.details["mode"] == "decomposed" and t.feasible, t.reason
+    assert t.P.shape == (tp.DIRECT_MAX + 2, 3, 3) and t.K_s is not None
+
+
+@pytest.mark.parametrize("bad", [["--robots", "1001", "--route", "decomposed"], ["--robots", "61", "--route", "direct"],
+                                 ["--robot", "kinematic-unicycle", "--robots", "9", "--structure", "full"]])
+def test_too_large_team_for_the_route_is_one_line_exit_2_nothing_written(tmp_path, capsys, bad):
+    from studies.cli import main
+
+    target = tmp_path / "P.json"
+    assert main(["lmi", "--beta", "0", *bad, "--quiet", "--out", str(target)]) == 2
+    assert not target.exists()
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "robots" in err
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("graph", ["paper", "chain", "ring"])
+def test_thousand_robot_certificate_passes_the_full_team_check(graph):
+    s = tp.synthesise_problem(problem(1000, graph), closed_loop=False)
+    assert s.residuals["lmi_max_eig"] < 0 or not s.feasible
+    if graph != "ring":
+        assert s.feasible, s.reason
