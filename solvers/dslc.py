@@ -595,10 +595,10 @@ class DSLCController(Controller):
             self._kws = dslc_kernel.Workspace(m, self.problem.slots, self.N, consts, self.actor_features,
                                               self.attacker_features, self.terminal == "penalty",
                                               track_bound=self.retries > 0, nx=self.nx, nu=self.nu)
-            self._kbox_s = np.array(box_s, float)
             self._kphi = np.zeros((m, self.n))
-            self._kbox_addr, self._kphi_addr = self._kbox_s.ctypes.data, self._kphi.ctypes.data
-            self._kact = (None, None, 0, 0)                    # (Ws, Wc, their addresses)
+            self._kphi_addr = self._kphi.ctypes.data
+            self._kact = dslc_kernel.ActArgs(self._kernel, m, self.n, np.array(box_s, float),
+                                             self.actor_features == "tanh")
             self._kaddress = dslc_kernel.address
             self._kcoupling: dict = {}
             self._kparams: dict = {}
@@ -890,19 +890,17 @@ class DSLCController(Controller):
         Addresses of the persistent arrays are cached, ``ndarray.ctypes.data`` costs ~2 us each
         (~20% of the call at M = 1000): the weights' until they are rebound (reset, load).
         """
-        kernel, address = self._kernel, self._kaddress
-        if self.Ws is not self._kact[0] or self.Wc is not self._kact[1]:
+        act, address = self._kact, self._kaddress
+        bound_s, bound_c = act.bound
+        if self.Ws is not bound_s or self.Wc is not bound_c:
             self.Ws, self.Wc = np.ascontiguousarray(self.Ws, float), np.ascontiguousarray(self.Wc, float)
-            self._kact = (self.Ws, self.Wc, self.Ws.ctypes.data, self.Wc.ctypes.data)
-        m, n = x_n.shape
-        us = np.empty((m, self.nu))
+            act.bind(self.Ws, self.Wc)
+        us = np.empty((x_n.shape[0], self.nu))
         x_addr = phi_addr = address(x_n)
-        tanh = self.actor_features == "tanh"
-        if tanh and not kernel.tanh_in_c:  # else the kernel computes the features itself
+        if self.actor_features == "tanh" and not self._kernel.tanh_in_c:  # else the kernel computes them itself
             phi_addr = self._kphi_addr
             np.tanh(x_n, out=self._kphi)
-        J = kernel.act(m, n, x_addr, phi_addr, self._kact[2], self._kbox_addr, self._kact[3], address(us), int(tanh))
-        return us, J
+        return us, act(x_addr, phi_addr, address(us))
 
     def _stability(self, obs: Observation, J: float | None = None) -> None:
         if J is None:

@@ -440,16 +440,6 @@ double dslc_pass(long long M, dslc_ws* ws, const double* x0, double* Wc, double*
 
 int dslc_tanh_in_c(void) { return DSLC_TANH_IN_C; }
 
-/* Sizes this library was built for (checked by dslc_kernel.py against its ctypes mirror). */
-long long dslc_sizes(long long which) {
-    switch (which) {
-        case 0: return NX;
-        case 1: return NU;
-        case 2: return K;
-        case 3: return (long long)sizeof(dslc_ws);
-        default: return -1;
-    }
-}
 
 /* Deployment: u_s = clip(W_s' phi_s) [M, NU] and J = sum_i W_c,i' phi_c(x_N,i) (quadratic critic).
    phi_s [M, n] comes from the caller, or (feat_tanh, with libmvec's tanh) is computed here block by
@@ -477,10 +467,25 @@ static inline void act_robot(const double* xi, const double* phi, const double* 
     *Ji = J;
 }
 
+/* The arguments of dslc_act, mirrored in dslc_kernel.py by ActStruct (its size is checked at load):
+   xn [M, n] (n must be NN), phis [M, n] the actor features (unused when feat_tanh and the library
+   computes tanh itself), Ws [M, n, NU], box [NU], Wc [M, FF], us [M, NU] written. */
+typedef struct {
+    const double* xn;
+    const double* phis;
+    const double* Ws;
+    const double* box;
+    const double* Wc;
+    double* us;
+    long long M, n, feat_tanh;
+} dslc_act_args;
+
 DSLC_CLONES
-double dslc_act(long long M, long long n, const double* xn, const double* phis, const double* Ws, const double* box,
-                const double* Wc, double* us, long long feat_tanh) {
-    const int own = DSLC_TANH_IN_C && feat_tanh;
+double dslc_act(const dslc_act_args* args) {
+    const long long M = args->M, n = args->n;
+    const double *xn = args->xn, *phis = args->phis, *Ws = args->Ws, *box = args->box, *Wc = args->Wc;
+    double* us = args->us;
+    const int own = DSLC_TANH_IN_C && args->feat_tanh;
     long long i, r, e;
     double J = 0.0;
     if (n != NN) {
@@ -503,4 +508,16 @@ double dslc_act(long long M, long long n, const double* xn, const double* phis, 
         }
     }
     return J;
+}
+
+/* Sizes this library was built for (checked by dslc_kernel.py against its ctypes mirror). */
+long long dslc_sizes(long long which) {
+    switch (which) {
+        case 0: return NX;
+        case 1: return NU;
+        case 2: return K;
+        case 3: return (long long)sizeof(dslc_ws);
+        case 4: return (long long)sizeof(dslc_act_args);
+        default: return -1;
+    }
 }

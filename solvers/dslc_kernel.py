@@ -197,6 +197,14 @@ class WorkspaceStruct(ctypes.Structure):
                 ("attacker_linear", _ll), ("track_bound", _ll), ("scratch", _p), ("xmax", _p)]
 
 
+class ActStruct(ctypes.Structure):
+    """``dslc_act_args`` of ``dslc_kernel.c``: the deployment act's arguments (its size is checked at load)."""
+
+    _p, _ll = ctypes.c_void_p, ctypes.c_longlong
+    _fields_ = [("xn", _p), ("phis", _p), ("Ws", _p), ("box", _p), ("Wc", _p), ("us", _p), ("M", _ll), ("n", _ll),
+                ("feat_tanh", _ll)]
+
+
 class Kernel:
     """ctypes bindings of the compiled step, pack and act functions for one error model."""
 
@@ -205,9 +213,11 @@ class Kernel:
         vp, ll, d = ctypes.c_void_p, ctypes.c_longlong, ctypes.c_double
         sizes = lib.dslc_sizes
         sizes.restype, sizes.argtypes = ll, [ll]
-        if sizes(3) != ctypes.sizeof(WorkspaceStruct) or (dims is not None and tuple(sizes(i) for i in range(3)) != dims):
-            raise KernelUnavailable(f"{path}: built for (NX, NU, K) = {tuple(sizes(i) for i in range(3))} and a "
-                                    f"{sizes(3)}-byte workspace, expected {dims} and {ctypes.sizeof(WorkspaceStruct)}")
+        structs = (sizes(3), sizes(4))
+        expected = (ctypes.sizeof(WorkspaceStruct), ctypes.sizeof(ActStruct))
+        if structs != expected or (dims is not None and tuple(sizes(i) for i in range(3)) != dims):
+            raise KernelUnavailable(f"{path}: built for (NX, NU, K) = {tuple(sizes(i) for i in range(3))} and "
+                                    f"(workspace, act) structs of {structs} bytes, expected {dims} and {expected}")
         self.step = lib.dslc_step
         self.step.restype = d
         self.step.argtypes = [ll, ll, vp]
@@ -219,10 +229,34 @@ class Kernel:
         self.pass_.argtypes = [ll, vp, vp, vp, vp, vp]
         self.act = lib.dslc_act
         self.act.restype = d
-        self.act.argtypes = [ll, ll, vp, vp, vp, vp, vp, vp, ll]
+        self.act.argtypes = [vp]
         #: True: the library computes tanh itself (libmvec); else numpy's np.tanh is used.
         self.tanh_in_c = bool(lib.dslc_tanh_in_c())
         self.path, self.variant = str(path), variant
+
+
+class ActArgs:
+    """The arguments of the deployment act for one team (:class:`ActStruct`), kept between calls:
+    :meth:`__call__` writes only the addresses that change (features, output) and the weights'
+    when :meth:`bind` is given new arrays."""
+
+    def __init__(self, kernel: Kernel, m: int, n: int, box_s: np.ndarray, feat_tanh: bool):
+        self.kernel = kernel
+        self.box = np.ascontiguousarray(box_s, float)
+        self.struct = ActStruct(box=self.box.ctypes.data, M=m, n=n, feat_tanh=int(feat_tanh))
+        self.ptr_addr = ctypes.addressof(self.struct)
+        self.bound: tuple = (None, None)                     # (W_s, W_c) whose addresses are written
+
+    def bind(self, Ws: np.ndarray, Wc: np.ndarray) -> None:
+        """Point the struct at C-contiguous float64 weights W_s [M, n, NU], W_c [M, F]."""
+        self.struct.Ws, self.struct.Wc = Ws.ctypes.data, Wc.ctypes.data
+        self.bound = (Ws, Wc)
+
+    def __call__(self, x_addr: int, phi_addr: int, us_addr: int) -> float:
+        """J; writes u_s [M, NU] at ``us_addr`` from x_N [M, n] and the actor features [M, n]."""
+        s = self.struct
+        s.xn, s.phis, s.us = x_addr, phi_addr, us_addr
+        return self.kernel.act(self.ptr_addr)
 
 
 def _aligned(count: int) -> np.ndarray:
