@@ -11,6 +11,9 @@ A controller name is one of
       [project.entry-points."dslc_workbench.controllers"]
       my-mpc = "my_package.control:MyMPC"
 
+A registered back-end may also declare the rows it contributes to ``workbench bench``
+(:class:`BenchVariant`, :func:`bench_variants`), so that the benchmark lists no back-end by name.
+
 Back-ends are imported lazily, so that listing or validating names does not import CasADi
 NLP builders or learners that the run will not use.  :func:`entry` gives the
 ``(module, class, defaults)`` triple of any name, which a study ships to its worker processes
@@ -22,6 +25,9 @@ from __future__ import annotations
 import importlib
 import inspect
 import re
+from dataclasses import dataclass, field
+from types import MappingProxyType
+from typing import Mapping
 
 from workbench.errors import ConfigError
 
@@ -30,19 +36,75 @@ ENTRY_POINT_GROUP = "dslc_workbench.controllers"
 #: ``package.module:Class``.
 _QUALIFIED = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)*:[A-Za-z_][A-Za-z0-9_]*$")
 
-_REGISTRY: dict[str, tuple[str, str, dict]] = {
-    "lqr": ("solvers.lqr", "LQRController", {}),
-    "dslc": ("solvers.dslc", "DSLCController", {}),
-    "drhrl": ("solvers.dslc", "DSLCController", {"attacker": False}),
-    # the learner's initial policy, never updated (what learning adds is dslc/drhrl - frozen)
-    "frozen": ("solvers.dslc", "FrozenController", {}),
-    "drmpc": ("solvers.drmpc", "DRMPCController", {}),
-}
 
 
-def register(name: str, module: str, cls: str, **defaults) -> None:
-    """Register ``module:cls`` under ``name`` with default keyword options."""
+@dataclass(frozen=True)
+class BenchVariant:
+    """One row kind of ``workbench bench`` that a registered back-end declares.
+
+    Attributes
+    ----------
+    label : str
+        The row's ``backend`` name (unique over all back-ends, not ``simulator``).
+    options : mapping
+        Keyword options over the registered defaults (e.g. ``{"learn": False}``).
+    iterations : bool
+        The back-end takes bench's ``--iterations`` as its ``iterations`` option (h_m passes of
+        a learner per control call), recorded in the row's note.
+    capped : bool
+        Runs only for M <= bench's ``--drmpc-max`` (an NLP per robot and step: costly at large
+        M); larger teams get a ``skipped`` row with the reason.
+    ratio_to : str or None
+        Label of the row whose median at the same M divides this row's (the
+        ``ratio_drmpc_dslc`` column).
+    """
+
+    label: str
+    options: Mapping = field(default_factory=dict)
+    iterations: bool = False
+    capped: bool = False
+    ratio_to: str | None = None
+
+    def __post_init__(self):
+        object.__setattr__(self, "options", MappingProxyType(dict(self.options)))
+
+
+_REGISTRY: dict[str, tuple[str, str, dict]] = {}
+_BENCH: dict[str, tuple[BenchVariant, ...]] = {}
+
+
+def register(name: str, module: str, cls: str, *, bench_variants=(), **defaults) -> None:
+    """Register ``module:cls`` under ``name`` with default keyword options and the
+    :class:`BenchVariant` rows it contributes to ``workbench bench`` (none by default)."""
+    variants = tuple(bench_variants)
+    taken = {v.label: other for other, vs in _BENCH.items() if other != name for v in vs}
+    for v in variants:
+        if not isinstance(v, BenchVariant):
+            raise TypeError(f"bench_variants of {name!r}: expected BenchVariant, got {type(v).__name__}")
+        if v.label in taken or v.label == "simulator":
+            raise ValueError(f"bench label {v.label!r} of {name!r} is already used by {taken.get(v.label, 'bench')!r}")
+    if len({v.label for v in variants}) != len(variants):
+        raise ValueError(f"bench_variants of {name!r}: labels must be distinct")
     _REGISTRY[name] = (module, cls, defaults)
+    _BENCH[name] = variants
+
+
+def bench_variants() -> dict[str, tuple[str, BenchVariant]]:
+    """``{label: (registered name, variant)}`` of every declared bench row, in registration order."""
+    return {v.label: (name, v) for name, vs in _BENCH.items() if name in _REGISTRY for v in vs}
+
+
+register("lqr", "solvers.lqr", "LQRController")
+register("dslc", "solvers.dslc", "DSLCController", bench_variants=(
+    BenchVariant("dslc", {"learn": True}, iterations=True),           # control step with online learning
+    BenchVariant("dslc-deploy", {"learn": False}),                    # deployment: the actor only
+))
+register("drhrl", "solvers.dslc", "DSLCController", attacker=False,
+         bench_variants=(BenchVariant("drhrl", {"learn": True}, iterations=True),))
+# the learner's initial policy, never updated (what learning adds is dslc/drhrl - frozen)
+register("frozen", "solvers.dslc", "FrozenController")
+register("drmpc", "solvers.drmpc", "DRMPCController",
+         bench_variants=(BenchVariant("drmpc", capped=True, ratio_to="dslc"),))
 
 
 def entry_points() -> dict[str, str]:
@@ -107,6 +169,15 @@ def _resolve(name: str, field: str):
     return module, cls, defaults, obj
 
 
+def is_builtin(name: str) -> bool:
+    """Whether ``name`` resolves to one of this package's back-ends (``solvers.*``): their
+    failures are bugs to trace, a plug-in's are reported in one line naming it."""
+    try:
+        return _lookup(name, "controller")[0].startswith("solvers.")
+    except ConfigError:
+        return False
+
+
 def entry(name: str) -> tuple[str, str, dict]:
     """``(module, class name, default options)`` of ``name`` (to ship to workers); validates the
     name and that the class imports."""
@@ -132,15 +203,30 @@ def controller_class(name: str, field: str = "controller"):
     return _resolve(name, field)[3]
 
 
+def option_names(cls) -> list[str]:
+    """The keyword options of a controller class (its constructor's keyword-only parameters)."""
+    return [p.name for p in inspect.signature(cls.__init__).parameters.values() if p.kind is p.KEYWORD_ONLY]
+
+
+def check_options(name: str, options: dict, field: str = "controller"):
+    """The class of ``name`` after checking that every key of ``options`` (over the registered
+    defaults) is one of its keyword options: a ConfigError naming ``controller.<name>.<key>``
+    otherwise (the name itself is checked as by :func:`controller_class`, naming ``field``).
+    Values are the constructor's to check."""
+    _, _, defaults, cls = _resolve(name, field)
+    allowed = option_names(cls)
+    for key in {**defaults, **options}:
+        if key not in allowed:
+            raise ConfigError(f"controller.{name}.{key}", f"unknown option; allowed: {', '.join(allowed) or 'none'}")
+    return cls
+
+
 def make_controller(name: str, **options):
     """A new controller ``name`` configured with keyword ``options`` (unknown ones are rejected;
     a TypeError from the constructor is a ConfigError naming ``controller.<name>``)."""
     module, _, defaults, cls = _resolve(name, "controller")
     merged = {**defaults, **options}
-    allowed = [p.name for p in inspect.signature(cls.__init__).parameters.values() if p.kind is p.KEYWORD_ONLY]
-    for key in merged:
-        if key not in allowed:
-            raise ConfigError(f"controller.{name}.{key}", f"unknown option; allowed: {', '.join(allowed) or 'none'}")
+    check_options(name, options)
     try:
         return cls(**merged)
     except ConfigError:  # the constructor's own named refusal (ConfigTypeError is a TypeError too)

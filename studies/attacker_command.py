@@ -70,15 +70,34 @@ _DEFAULTS = BestResponseSettings()
 def train_attacker(against, policy, no_learn, episodes, init, prediction, eta_c, eta_a, iterations, validation, out, quiet,
                    config_path, **flags):
     """Learn the best-response attacker against the defender AGAINST and save it to OUT."""
-    import numpy as np
-
-    from solvers.registry import available
-    from workbench.adversary import attacker_policy, train_best_response
-    from workbench.policy import load_policy
+    from workbench.adversary import attacker_policy
 
     from . import provenance, runner
 
-    # ---- validation: everything before the first episode
+    cfg, settings, path = _check_request(against, episodes, validation, out, config_path, flags,
+                                         {"init": init, "prediction": prediction, "eta_c": eta_c, "eta_a": eta_a,
+                                          "iterations": iterations})
+    opts = _defender_options(policy, no_learn, cfg.problem)
+    defender, _ = runner.build(cfg, against, opts)
+    result = _train(cfg, defender, against, episodes, settings, validation, quiet)
+    record = _defender_record(against, {**cfg.controller_options.get(against, {}), **opts}, defender, policy, result)
+    data = attacker_policy(result, defender=record, seed=cfg.seed, git_commit=provenance.git_commit(),
+                           command="train-attacker")
+    data.save(path)
+    from workbench.io import atomic_write_text
+
+    atomic_write_text(curve_path(path), result.to_pandas().to_csv(index=False, float_format="%.9g"))
+    if not quiet:
+        click.echo(_summary(against, episodes, result, path))
+
+
+def _check_request(against, episodes, validation, out, config_path, flags, given) -> tuple:
+    """(configuration, BestResponseSettings, output path): every input checked before the first
+    episode (ConfigError naming the field)."""
+    import numpy as np
+
+    from solvers.registry import available
+
     for flag, name in (("attack", "--attack"), ("attack_policy", "--attack-policy")):
         if flags.get(flag) is not None:
             raise ConfigError(name, "train-attacker learns its own attack; leave it out (replay the result with "
@@ -96,12 +115,17 @@ def train_attacker(against, policy, no_learn, episodes, init, prediction, eta_c,
         raise ConfigError("--episodes", f"must be an integer >= 1, got {episodes}")
     if validation is not None and validation < 0:
         raise ConfigError("--validation", f"must be an integer >= 0, got {validation}")
-    given = {"init": init, "prediction": prediction, "eta_c": eta_c, "eta_a": eta_a, "iterations": iterations}
     settings = BestResponseSettings(**{k: v for k, v in given.items() if v is not None})
     path = O.check_out_file(out)
-    curve = curve_path(path)
-    if curve.is_dir():
-        raise ConfigError("--out", f"{curve} (the training curve) is a directory")
+    if curve_path(path).is_dir():
+        raise ConfigError("--out", f"{curve_path(path)} (the training curve) is a directory")
+    return cfg, settings, path
+
+
+def _defender_options(policy, no_learn: bool, problem) -> dict:
+    """The defender's options from ``--policy`` (checked against the team) and ``--no-learn``."""
+    from workbench.policy import load_policy
+
     opts = {}
     if policy is not None:
         data = load_policy(policy, "--policy")
@@ -111,13 +135,16 @@ def train_attacker(against, policy, no_learn, episodes, init, prediction, eta_c,
         opts["policy"] = str(Path(policy).resolve())
     if no_learn:
         opts["learn"] = False
-    defender, _ = runner.build(cfg, against, opts)
-    options = {**cfg.controller_options.get(against, {}), **opts}
+    return opts
 
-    # ---- training
+
+def _train(cfg, defender, against: str, episodes: int, settings, validation, quiet: bool):
+    """:func:`workbench.adversary.train_best_response` with a progress bar (none when quiet or
+    when stderr is not a terminal)."""
     from tqdm import tqdm
 
-    # disable=None: no bar when stderr is not a terminal (pipes, logs, CI)
+    from workbench.adversary import train_best_response
+
     bar = tqdm(total=episodes, unit="episode", desc=f"best response to {against}", disable=True if quiet else None,
                dynamic_ncols=True, file=sys.stderr)
 
@@ -127,35 +154,36 @@ def train_attacker(against, policy, no_learn, episodes, init, prediction, eta_c,
 
     try:
         extra = {} if validation is None else {"validation": validation}
-        result = train_best_response(problem, defender, episodes=episodes, seed=cfg.seed, settings=settings,
-                                     metrics=cfg.metrics, callback=progress, **extra)
+        return train_best_response(cfg.problem, defender, episodes=episodes, seed=cfg.seed, settings=settings,
+                                   metrics=cfg.metrics, callback=progress, **extra)
     finally:
         bar.close()
 
-    # ---- output
+
+def _defender_record(against: str, options: dict, defender, policy, result) -> dict:
+    """The defender as the attack file's meta records it (name, options, manifest, policy hash,
+    whether it learned online and what that means for the prediction)."""
+    # Controller.learning (on for a learner that learns online); a plug-in need not subclass Controller
     learning = bool(getattr(defender, "learning", False))
-    defender_record = {"name": against, "options": options, "manifest": defender.manifest(),
-                       "policy_sha256": _sha256(policy) if policy is not None else None,
-                       "learns_online": learning}
+    record = {"name": against, "options": options, "manifest": defender.manifest(),
+              "policy_sha256": _sha256(policy) if policy is not None else None, "learns_online": learning}
     if learning:
         # A learner that learns online has no fixed feedback law (Controller.feedback is None),
         # so the attacker cannot evaluate it over its window: it predicts it by `hold` or `fitted`.
-        defender_record["note"] = (f"{against} learned online during training (learn = true): the attacker "
-                                   f"predicted it by {result.prediction['used']!r}, not by its policy; pass --no-learn "
-                                   "to attack its frozen policy through its feedback law")
-    data = attacker_policy(result, defender=defender_record, seed=cfg.seed, git_commit=provenance.git_commit(),
-                           command="train-attacker")
-    data.save(path)
-    from workbench.io import atomic_write_text
+        record["note"] = (f"{against} learned online during training (learn = true): the attacker "
+                          f"predicted it by {result.prediction['used']!r}, not by its policy; pass --no-learn "
+                          "to attack its frozen policy through its feedback law")
+    return record
 
-    atomic_write_text(curve, result.to_pandas().to_csv(index=False, float_format="%.9g"))
-    if not quiet:
-        last = result.curve[-1]
-        diverged = sum(r.status != "ok" for r in result.curve)
-        chosen = result.selection["chosen"]
-        kept = "final weights" if chosen == "final" else f"kept {chosen if chosen == 'initial' else f'episode {chosen}'}"
-        click.echo(f"best response to {against}: {episodes} episodes ({diverged} diverged), last IAE {last.IAE:.4g}, "
-                   f"prediction {result.prediction['used']}, {kept} -> {path}")
+
+def _summary(against: str, episodes: int, result, path) -> str:
+    """The one-line summary printed after training."""
+    last = result.curve[-1]
+    diverged = sum(r.status != "ok" for r in result.curve)
+    chosen = result.selection["chosen"]
+    kept = "final weights" if chosen == "final" else f"kept {chosen if chosen == 'initial' else f'episode {chosen}'}"
+    return (f"best response to {against}: {episodes} episodes ({diverged} diverged), last IAE {last.IAE:.4g}, "
+            f"prediction {result.prediction['used']}, {kept} -> {path}")
 
 
 # The problem flags are shared with `run`; these two make no sense here (the attack is what is

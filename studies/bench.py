@@ -3,7 +3,9 @@ r"""``workbench bench``: every back-end's control step timed side by side on the
 For each team size M one :class:`~workbench.Problem` is built (the paper graph, a formation,
 attack probability :math:`\beta`, the paper's linear attack) and every selected back-end runs
 on it through the registry and the common :class:`~workbench.controller.Controller`
-interface, in one process:
+interface, in one process.  The rows are the bench variants each registered back-end declares
+(:class:`solvers.registry.BenchVariant`: its options, whether ``--iterations`` applies, whether
+``--drmpc-max`` caps it, which row its ratio column divides by); the built-ins declare
 
 ``dslc``
     DSLC control step with online learning (``iterations`` = :math:`h_m` passes over
@@ -15,6 +17,9 @@ interface, in one process:
 ``drmpc``
     DRMPC step (CasADi/IPOPT min-max per robot); only for M <= ``--drmpc-max`` (default 6),
     larger teams get a ``skipped`` row with the reason.
+
+and the bench adds its own
+
 ``simulator``
     The bare simulator step without any controller: measurement :math:`x = h(q, q_r)`,
     the gather of :math:`x_{N_i}`, the model parameters, the attack, and the RK4 integration
@@ -74,14 +79,20 @@ from workbench.errors import ConfigError
 
 from .options import force_option
 
-BACKENDS = ("dslc", "dslc-deploy", "drhrl", "drmpc", "simulator")
-#: Registry name and options of each timed back-end.
-_CONTROLLERS = {
-    "dslc": ("dslc", {"learn": True}),
-    "dslc-deploy": ("dslc", {"learn": False}),
-    "drhrl": ("drhrl", {"learn": True}),
-    "drmpc": ("drmpc", {}),
-}
+#: The bench's own row: the bare simulator step, no controller.
+SIMULATOR = "simulator"
+
+
+def known_backends() -> tuple[str, ...]:
+    """The row labels: every registered back-end's declared bench variants
+    (:func:`solvers.registry.bench_variants`, in registration order), then ``simulator``."""
+    from solvers.registry import bench_variants
+
+    return (*bench_variants(), SIMULATOR)
+
+
+#: The labels at import (the CLI's default and help); :func:`known_backends` sees later registrations.
+BACKENDS = known_backends()
 #: The CSV columns, in order (documented in the module docstring and BASELINE.md).
 COLUMNS = ("backend", "robots", "repeats", "median_ms", "p10_ms", "p90_ms", "median_us_per_robot",
            "p10_us_per_robot", "p90_us_per_robot", "peak_mib", "maxrss_mib", "exponent_m100",
@@ -281,16 +292,16 @@ def check_inputs(robots, repeats, backends, drmpc_max, warmup, beta, iterations)
                              ("--iterations", iterations, 1)):
         if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
             raise ConfigError(name, f"must be an integer >= {low}, got {value!r}")
-    backends = tuple(backends)
-    bad = [b for b in backends if b not in BACKENDS]
+    backends, known = tuple(backends), known_backends()
+    bad = [b for b in backends if b not in known]
     if not backends or bad or len(set(backends)) != len(backends):
-        raise ConfigError("--backends", f"must be distinct names among {', '.join(BACKENDS)}; got {','.join(backends)!r}")
+        raise ConfigError("--backends", f"must be distinct names among {', '.join(known)}; got {','.join(backends)!r}")
     if isinstance(beta, bool) or not isinstance(beta, (int, float)) or not 0.0 <= beta <= 1.0:
         raise ConfigError("--beta", f"must be a number in [0, 1], got {beta!r}")
     return tuple(int(m) for m in robots), backends
 
 
-def run_bench(robots=DEFAULT_ROBOTS, *, repeats: int = 20, backends=BACKENDS, drmpc_max: int = 6, warmup: int = 3,
+def run_bench(robots=DEFAULT_ROBOTS, *, repeats: int = 20, backends=None, drmpc_max: int = 6, warmup: int = 3,
               beta: float = 0.5, iterations: int = 1, seed: int = 0, progress=None) -> list[dict]:
     """Time every back-end at every team size; return one row (dict over :data:`COLUMNS`) each.
 
@@ -300,72 +311,93 @@ def run_bench(robots=DEFAULT_ROBOTS, *, repeats: int = 20, backends=BACKENDS, dr
         Team sizes M.
     repeats : int
         Timed control steps per (back-end, M), after ``warmup`` untimed ones.
-    backends : sequence of str
-        Subset of :data:`BACKENDS`.
+    backends : sequence of str, optional
+        Subset of :func:`known_backends` (default: all).
     drmpc_max : int
-        Largest M at which DRMPC runs (larger: a ``skipped`` row).
+        Largest M at which a ``capped`` back-end (DRMPC) runs (larger: a ``skipped`` row).
     beta : float
         Attack probability of every robot.
     iterations : int
-        h_m of the learners (DSLC, DRHRL).
+        h_m of the back-ends whose bench variant declares ``iterations`` (DSLC, DRHRL).
     seed : int
         Seed of every run's Generator (the same initial state and activations for every back-end).
     progress : callable, optional
         Called with a one-line message before each measurement.
     """
+    backends = known_backends() if backends is None else backends
     robots, backends = check_inputs(robots, repeats, backends, drmpc_max, warmup, beta, iterations)
-    from solvers.registry import make_controller
-    from workbench.simulator import simulate
+    from solvers.registry import bench_variants
 
+    variants = bench_variants()
     say = progress or (lambda msg: None)
     rows = []
     for m in robots:
         problem = bench_problem(m, beta=beta, steps=warmup + repeats)
-        for backend in backends:
-            say(f"{backend} M={m}")
-            if backend == "simulator":
+        for label in backends:
+            say(f"{label} M={m}")
+            if label == SIMULATOR:
                 times, status = _time_simulator(problem, np.random.default_rng(seed))
-                rows.append(_row(backend, m, times[warmup:], status=status,
+                rows.append(_row(label, m, times[warmup:], status=status,
                                  note="measure + gather + params + attack + RK4 over t_c; no controller"))
-                continue
-            if backend == "drmpc" and m > drmpc_max:
-                rows.append(_row(backend, m, status="skipped", note=f"M = {m} > --drmpc-max {drmpc_max}"))
-                continue
-            name, opts = _CONTROLLERS[backend]
-            if name in ("dslc", "drhrl"):
-                opts = {**opts, "iterations": iterations}
-            try:
-                factory = (lambda name=name, opts=opts: make_controller(name, **opts))
-                factory()  # import and option check before any timing
-            except (ImportError, ConfigError, TypeError) as exc:
-                rows.append(_row(backend, m, status="skipped", note=f"unavailable: {type(exc).__name__}: {exc}"))
-                continue
-            try:
-                traj = simulate(problem, factory(), np.random.default_rng(seed))
-                samples = traj.compute_s[warmup:]
-                note = f"iterations={iterations}" if name in ("dslc", "drhrl") else ""
-                if traj.status != "ok":
-                    note = f"{note}; {traj.status}: {traj.reason}".lstrip("; ")
-                peak = _peak_mib(problem, factory, seed)
-                rows.append(_row(backend, m, samples, peak, status=traj.status, note=note))
-            except Exception as exc:  # a failing back-end is a row, not a lost benchmark
-                rows.append(_row(backend, m, status="error", note=f"{type(exc).__name__}: {exc}"))
-    _annotate(rows)
+            else:
+                name, variant = variants[label]
+                rows.append(_controller_row(problem, label, name, variant, warmup=warmup, drmpc_max=drmpc_max,
+                                            iterations=iterations, seed=seed))
+    _annotate(rows, {label: v.ratio_to for label, (_, v) in variants.items() if v.ratio_to})
     return rows
 
 
-def _annotate(rows: list[dict]) -> None:
-    """Fill the per-back-end exponent and the DRMPC / DSLC ratios in place."""
+def _controller_row(problem, label: str, name: str, variant, *, warmup: int, drmpc_max: int, iterations: int,
+                    seed: int) -> dict:
+    """The row of one declared bench variant at one team size (skipped, error or timed)."""
+    from solvers.registry import make_controller
+
+    m = problem.robots
+    if variant.capped and m > drmpc_max:
+        return _row(label, m, status="skipped", note=f"M = {m} > --drmpc-max {drmpc_max}")
+    opts = {**variant.options, **({"iterations": iterations} if variant.iterations else {})}
+    try:
+        factory = (lambda: make_controller(name, **opts))
+        factory()  # import and option check before any timing
+    except (ImportError, ConfigError, TypeError) as exc:
+        return _row(label, m, status="skipped", note=f"unavailable: {type(exc).__name__}: {exc}")
+    try:
+        return _timed_row(problem, label, factory, warmup=warmup, seed=seed,
+                          note=f"iterations={iterations}" if variant.iterations else "")
+    except Exception as exc:  # a failing back-end is a row, not a lost benchmark
+        return _row(label, m, status="error", note=f"{type(exc).__name__}: {exc}")
+
+
+def _timed_row(problem, label: str, factory, *, warmup: int, seed: int, note: str) -> dict:
+    """A closed loop of a fresh controller (its act times after ``warmup``) and its memory pass."""
+    from workbench.simulator import simulate
+
+    traj = simulate(problem, factory(), np.random.default_rng(seed))
+    if traj.status != "ok":
+        note = f"{note}; {traj.status}: {traj.reason}".lstrip("; ")
+    peak = _peak_mib(problem, factory, seed)
+    return _row(label, problem.robots, traj.compute_s[warmup:], peak, status=traj.status, note=note)
+
+
+def _annotate(rows: list[dict], ratio_to: dict | None = None) -> None:
+    """Fill the per-back-end exponent and the ratio column in place: a row whose label has an
+    entry in ``ratio_to`` (default: the registry's declared ``ratio_to``) gets its median over
+    that label's median at the same M."""
+    if ratio_to is None:
+        from solvers.registry import bench_variants
+
+        ratio_to = {label: v.ratio_to for label, (_, v) in bench_variants().items() if v.ratio_to}
     for backend in {r["backend"] for r in rows}:
         mine = [r for r in rows if r["backend"] == backend and r["repeats"] > 0]
         a = loglog_exponent([r["robots"] for r in mine], [r["median_ms"] for r in mine])
         for r in rows:
             if r["backend"] == backend:
                 r["exponent_m100"] = a
-    dslc = {r["robots"]: r["median_ms"] for r in rows if r["backend"] == "dslc" and r["repeats"] > 0}
+    medians = {(r["backend"], r["robots"]): r["median_ms"] for r in rows if r["repeats"] > 0}
     for r in rows:
-        if r["backend"] == "drmpc" and r["repeats"] > 0 and r["robots"] in dslc:
-            r["ratio_drmpc_dslc"] = r["median_ms"] / dslc[r["robots"]]
+        base = medians.get((ratio_to.get(r["backend"]), r["robots"]))
+        if r["repeats"] > 0 and base is not None:
+            r["ratio_drmpc_dslc"] = r["median_ms"] / base
 
 
 # --------------------------------------------------------------------------- output
@@ -405,7 +437,7 @@ def plot(rows, path) -> None:
     from workbench.io import atomic_savefig
 
     fig, ax = plt.subplots(figsize=(6.4, 4.4))
-    for backend in BACKENDS:
+    for backend in dict.fromkeys(r["backend"] for r in rows):
         mine = sorted((r for r in rows if r["backend"] == backend and r["repeats"] > 0), key=lambda r: r["robots"])
         if not mine:
             continue
@@ -432,8 +464,8 @@ def plot(rows, path) -> None:
               help="Comma list of team sizes M.")
 @click.option("--repeats", type=int, default=20, show_default=True, help="Timed control steps per back-end and M.")
 @click.option("--warmup", type=int, default=3, show_default=True, help="Untimed control steps before them.")
-@click.option("--backends", "backends_text", default=",".join(BACKENDS), show_default=True,
-              help=f"Comma list among {', '.join(BACKENDS)}.")
+@click.option("--backends", "backends_text", default=None, show_default=",".join(BACKENDS),
+              help=f"Comma list among {', '.join(BACKENDS)} (the registered back-ends' bench variants).")
 @click.option("--drmpc-max", type=int, default=6, show_default=True, help="Largest M at which DRMPC runs.")
 @click.option("--iterations", type=int, default=1, show_default=True, help="h_m of DSLC and DRHRL.")
 @click.option("--beta", type=float, default=0.5, show_default=True, help="Attack probability of every robot.")
@@ -448,7 +480,8 @@ def bench(robots_text, repeats, warmup, backends_text, drmpc_max, iterations, be
     from workbench.io import atomic_write_json, atomic_write_text
 
     robots = parse_values(robots_text, "--robots", integer=True)  # bounded and deduplicated like every list
-    backends = parse_names(backends_text, "--backends", BACKENDS)
+    known = known_backends()
+    backends = parse_names(",".join(known) if backends_text is None else backends_text, "--backends", known)
     if seed < 0:
         raise ConfigError("--seed", f"must be >= 0, got {seed}")
     check_inputs(robots, repeats, backends, drmpc_max, warmup, beta, iterations)

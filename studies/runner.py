@@ -7,9 +7,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from solvers.registry import make_controller
+from solvers.registry import is_builtin, make_controller
 from workbench import config as wb_config
 from workbench.attacks import make_attack
+from workbench.controller import ActError
+from workbench.errors import ConfigError
 from workbench.metrics import Metrics, evaluate
 from workbench.simulator import Simulator
 from workbench.trajectory import Trajectory
@@ -36,5 +38,11 @@ def run(cfg: wb_config.RunConfig, controller: str, options: dict | None = None, 
     """Simulate ``controller`` on ``cfg.problem`` with a Generator seeded by ``seed`` (default cfg.seed)."""
     ctrl, att = built if built is not None else build(cfg, controller, options, attack)
     rng = np.random.default_rng(cfg.seed if seed is None else seed)
-    traj = Simulator(cfg.problem, ctrl, att).run(rng, initial_state=initial_state, activation=activation)
+    try:
+        traj = Simulator(cfg.problem, ctrl, att).run(rng, initial_state=initial_state, activation=activation)
+    except ActError as exc:
+        if is_builtin(controller):  # our bug: keep the traceback
+            raise
+        # a plug-in's act failing is the plug-in's bug, named in one line (its traceback stays the cause)
+        raise ConfigError(f"controller.{controller}", str(exc)) from exc
     return RunResult(traj, evaluate(traj, cfg.metrics), ctrl, att)

@@ -3,6 +3,8 @@ assertions)."""
 
 import csv
 import math
+import sys
+import types
 
 import numpy as np
 import pytest
@@ -82,3 +84,64 @@ def test_ratio_and_exponent_annotation():
     assert rows[0]["exponent_m100"] == pytest.approx(1.0)
     assert rows[2]["ratio_drmpc_dslc"] == pytest.approx(50.0)
     assert math.isnan(rows[3]["ratio_drmpc_dslc"])
+
+
+class _Toy:
+    """A plug-in controller for the bench: u_s = -x_i[:, :NU]; records the options it was built with."""
+
+    built: list = []
+
+    def __init__(self, *, iterations: int = 1, gain: float = 1.0):
+        _Toy.built.append({"iterations": iterations, "gain": gain})
+        self.gain = gain
+
+    def reset(self, problem, rng):
+        self.nu = problem.robot.NU
+
+    def act(self, obs):
+        return -self.gain * obs.x[:, :self.nu]
+
+    def summary(self):
+        return {}
+
+
+@pytest.fixture
+def toy_backend(monkeypatch):
+    from solvers import registry
+
+    monkeypatch.setattr(registry, "_REGISTRY", dict(registry._REGISTRY))
+    monkeypatch.setattr(registry, "_BENCH", dict(registry._BENCH))
+    module = types.ModuleType("bench_toy_plugin")
+    module._Toy = _Toy
+    monkeypatch.setitem(sys.modules, "bench_toy_plugin", module)
+    registry.register("toy", "bench_toy_plugin", "_Toy", gain=0.5, bench_variants=(
+        registry.BenchVariant("toy-learn", {"gain": 0.25}, iterations=True, ratio_to="toy-fixed"),
+        registry.BenchVariant("toy-fixed", capped=True)))
+    _Toy.built.clear()
+    return registry
+
+
+def test_a_registered_backend_declares_its_bench_rows(toy_backend):
+    """A back-end registered with bench variants gets its rows with no edit to studies/bench.py:
+    its options over the registered defaults, --iterations where declared, the --drmpc-max cap
+    where declared, and the ratio column against the declared row."""
+    assert {"toy-learn", "toy-fixed"} <= set(B.known_backends())
+    rows = B.run_bench([2, 3], repeats=2, warmup=0, backends=["toy-learn", "toy-fixed"], iterations=4,
+                       drmpc_max=2)
+    by = {(r["backend"], r["robots"]): r for r in rows}
+    assert by["toy-learn", 2]["status"] == "ok" and by["toy-learn", 2]["note"] == "iterations=4"
+    assert by["toy-fixed", 2]["status"] == "ok" and by["toy-fixed", 2]["note"] == ""
+    assert by["toy-fixed", 3]["status"] == "skipped" and "--drmpc-max 2" in by["toy-fixed", 3]["note"]
+    assert {"iterations": 4, "gain": 0.25} in _Toy.built      # the variant's options over the defaults
+    assert {"iterations": 1, "gain": 0.5} in _Toy.built       # no iterations knob: the default stays
+    learn, fixed = by["toy-learn", 2], by["toy-fixed", 2]
+    assert learn["ratio_drmpc_dslc"] == pytest.approx(learn["median_ms"] / fixed["median_ms"])
+    assert math.isnan(by["toy-learn", 3]["ratio_drmpc_dslc"])  # nothing to divide by at M = 3
+
+
+def test_bench_labels_must_be_unique(toy_backend):
+    with pytest.raises(ValueError, match="already used"):
+        toy_backend.register("toy2", "bench_toy_plugin", "_Toy", bench_variants=(toy_backend.BenchVariant("dslc"),))
+    with pytest.raises(ValueError, match="already used"):
+        toy_backend.register("toy3", "bench_toy_plugin", "_Toy",
+                             bench_variants=(toy_backend.BenchVariant("simulator"),))

@@ -234,6 +234,19 @@ class WrongShape(Controller):
         return {}
 
 
+class ActRaises(Controller):
+    # fails in its second control call (a bug in the plug-in's own act)
+
+    def reset(self, problem, rng):
+        self.calls = 0
+
+    def act(self, obs):
+        self.calls += 1
+        if self.calls == 2:
+            raise KeyError("gain table")
+        return np.zeros((obs.x.shape[0], 2))
+
+
 class Raises(Controller):
     def __init__(self):
         raise RuntimeError("no licence")
@@ -247,8 +260,24 @@ class Raises(Controller):
 
 
 @pytest.mark.parametrize("cls, needles", [("WrongShape", ("controller:", "(3,)", "(2, 2)")),
-                                          ("Raises", ("controller.myplug.bad:Raises", "RuntimeError: no licence"))])
+                                          ("Raises", ("controller.myplug.bad:Raises", "RuntimeError: no licence")),
+                                          ("ActRaises", ("controller.myplug.bad:ActRaises", "ActRaises.act raised",
+                                                         "control step 1", "KeyError: 'gain table'"))])
 def test_a_plugin_that_fails_at_run_time_is_one_line(plugin, tmp_path, capsys, cls, needles):
     out = tmp_path / "o"
     one_line(capsys, ["run", "--controller", f"myplug.bad:{cls}", "--duration", "0.3", "--out", str(out)], *needles)
     assert not out.exists()
+
+
+def test_a_plugin_act_that_raises_in_a_sweep_is_a_recorded_cell_with_its_traceback(plugin, tmp_path):
+    """In a sweep the same failure is a failing cell (the sweep goes on) whose record keeps the
+    plug-in's own traceback, and a built-in's failure is not turned into a one-line error."""
+    sp = S.SweepSpec(controllers=("myplug.bad:ActRaises",), robots=(2,), betas=(0.5,), seeds=1, attacks=("none",),
+                     config={"timing": {"duration": 0.3}})
+    res = S.run_sweep(sp, tmp_path / "s", workers=1, progress=False)
+    assert res.counts["error"] == 1
+    rec = json.loads(next((res.out / "cells").glob("*.json")).read_text())
+    assert "ActRaises.act raised at control step 1" in rec["message"]
+    assert "KeyError: 'gain table'" in rec["traceback"] and "in act" in rec["traceback"]
+    assert registry.is_builtin("dslc") and not registry.is_builtin("myplug.bad:ActRaises")
+

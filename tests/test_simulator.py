@@ -90,3 +90,37 @@ def test_divergence_is_detected(rng):
     traj = simulate(problem, make_controller("lqr"), rng)
     assert traj.status == "diverged" and traj.diverged_at == 0.0
     assert traj.u_s.shape[0] == traj.t.shape[0] - 1
+
+
+@pytest.mark.parametrize("robot", ["unicycle", "kinematic-unicycle"])
+def test_rk4_step_is_the_written_formula_bit_for_bit(robot):
+    """The in-place, entry-major RK4 update is q + h/6 (k1 + 2 k2 + 2 k3 + k4) to the last bit,
+    on a reference segment switch inside the step too (stages at t, t + h/2, t + h)."""
+    from workbench.robots import get
+
+    model, ref = get(robot), Reference(kind="arc-line")
+    rng = np.random.default_rng(5)
+    q, u = rng.normal(size=(7, model.NQ)), rng.normal(size=(7, model.NU))
+    switch = ref._plan[0][1]
+    for t, h in ((0.3, 0.05), (switch - 0.02, 0.05)):
+        f = lambda tau, s: model.plant_rhs(s, model.reference_inputs(*ref.inputs(tau)), u)  # noqa: E731
+        k1 = f(t, q)
+        k2 = f(t + h / 2, q + h / 2 * k1)
+        k3 = f(t + h / 2, q + h / 2 * k2)
+        k4 = f(t + h, q + h * k3)
+        np.testing.assert_array_equal(rk4_step(q, u, t, h, ref, model), q + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4))
+
+
+@pytest.mark.parametrize("task,reference", [("formation", "circle"), ("containment", "line-arc-line")])
+def test_observation_parameters_are_the_problems(task, reference):
+    """The simulator's observation carries exactly Problem.model_parameters(t) (it samples the
+    reference once for both the measurement and the parameters)."""
+    from workbench.simulator import Simulator
+
+    p = Problem(robots=5, task=Task(kind=task), reference=Reference(kind=reference), timing=Timing(duration=12.0))
+    sim, q = Simulator(p, None), p.initial_state(np.random.default_rng(1))
+    for t in np.linspace(0.0, 12.0, 41):
+        obs = sim.observe(q, float(t))
+        np.testing.assert_array_equal(obs.params, p.model_parameters(float(t)))
+        np.testing.assert_array_equal(obs.x, p.robot.error_state(q, p.reference.sample(float(t)).q, p.coupling(float(t)),
+                                                                 p.convention))

@@ -61,8 +61,24 @@ class FakeTrainer(Controller):
     def act(self, obs):
         return np.zeros((obs.x.shape[0], 2))
 
-    def policy_data(self):
+    def policy_data(self, **meta):
         return handmade_policy(self.problem.robots, self.problem.neighbourhood_dim, seed=11, controller="dslc")
+
+    # the rest of workbench.controller.Learner, which a trainer must implement
+    initial_policy_data = policy_data
+
+    def set_policy(self, data):
+        pass
+
+    def weights(self):
+        data = self.policy_data()
+        return {"critic": data.Wc, "actor": data.Ws, "attacker": data.Wa}
+
+    def weights_finite(self):
+        return True
+
+    def drift(self):
+        return {}
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -173,9 +189,25 @@ def test_trainer_is_run_once_per_robots_and_beta(tmp_path):
     res = S.run_sweep(sp, tmp_path / "t", workers=1, progress=False)
     assert set(r["status"] for r in res.rows) == {"ok"}
     pols = sorted(p.name for p in (res.out / "policies").glob("*.npz"))
-    assert pols == ["fake-trainer_M2_b0.4_none.npz", "fake-trainer_M2_b0.9_none.npz"]
+    assert pols == ["fake-trainer_M2_b0.4_none.initial.npz", "fake-trainer_M2_b0.4_none.npz",
+                    "fake-trainer_M2_b0.9_none.initial.npz", "fake-trainer_M2_b0.9_none.npz"]
     manifest = json.loads((res.out / "manifest.json").read_text())
     assert set(manifest["policies"]) == {"fake-trainer_M2_b0.4_none", "fake-trainer_M2_b0.9_none"}
+
+
+def test_a_trainer_that_is_not_a_learner_is_refused_before_any_output(tmp_path):
+    """The trainer is checked against workbench.controller.Learner (not by probing attributes):
+    LQR cannot provide a learned attacker, and nothing is written."""
+    from workbench.controller import LEARNER_METHODS, is_learner
+
+    assert is_learner(FakeTrainer) and is_learner(registry.controller_class("dslc"))
+    assert not is_learner(registry.controller_class("lqr"))
+    assert set(LEARNER_METHODS) == {"policy_data", "initial_policy_data", "set_policy", "weights", "weights_finite",
+                                    "drift"}
+    sp = spec(attacks=("learned",), robots=(2,), betas=(0.4,), seeds=1, trainer="lqr")
+    with pytest.raises(ConfigError, match="--attack.*not a learner"):
+        S.run_sweep(sp, tmp_path / "t", workers=1, progress=False)
+    assert not (tmp_path / "t").exists()
 
 
 def test_trained_option_and_training_knobs_are_resolved(tmp_path):
@@ -220,6 +252,40 @@ def test_resume_into_a_different_sweep_is_refused(tmp_path):
     (tmp_path / "other" / "notes.txt").write_text("x")
     with pytest.raises(ConfigError, match="--out.*not empty"):
         S.run_sweep(spec(seeds=1), tmp_path / "other", workers=1, progress=False)
+
+
+def test_force_starts_over_in_a_folder_of_another_sweep_and_says_so(tmp_path, capsys):
+    """--force discards the earlier sweep's store (its cells would otherwise be mixed with the
+    new ones), keeps other files, says what it discarded; the result equals a fresh sweep."""
+    folder = tmp_path / "o"
+    S.run_sweep(spec(seeds=1, robots=(3,)), folder, workers=1, progress=False)
+    (folder / "notes.txt").write_text("mine")
+    (folder / "figures").mkdir()
+    (folder / "figures" / "old.png").write_bytes(b"x")
+    old_cells = {p.name for p in (folder / "cells").glob("*.json")}
+    with pytest.raises(ConfigError, match="--force.*--resume"):
+        S.run_sweep(spec(seeds=1, robots=(2,)), folder, workers=1, progress=False, force=True, resume=True)
+    assert {p.name for p in (folder / "cells").glob("*.json")} == old_cells          # nothing touched
+    forced = S.run_sweep(spec(seeds=1, robots=(2,)), folder, workers=1, progress=True, quiet=True, force=True)
+    err = capsys.readouterr().err
+    assert "--force: discarding the earlier sweep" in err and "cells" in err and "runs.csv" in err
+    fresh = S.run_sweep(spec(seeds=1, robots=(2,)), tmp_path / "fresh", workers=1, progress=False)
+    pd.testing.assert_frame_equal(deterministic_runs(forced.out), deterministic_runs(fresh.out))
+    assert not old_cells & {p.name for p in (folder / "cells").glob("*.json")}
+    assert (folder / "notes.txt").read_text() == "mine" and not (folder / "figures").exists()
+    manifest = json.loads((folder / "manifest.json").read_text())
+    assert "cells" in manifest["discarded"] and "sweep.json" in manifest["discarded"]
+    # the same sweep again with --force: started over, every cell run again
+    assert S.run_sweep(spec(seeds=1, robots=(2,)), folder, workers=1, progress=False, force=True).ran == len(forced.rows)
+
+
+def test_force_never_takes_another_commands_folder(tmp_path):
+    folder = tmp_path / "run"
+    folder.mkdir()
+    (folder / "manifest.json").write_text(json.dumps({"command": "run"}))
+    with pytest.raises(ConfigError, match="--out.*workbench run"):
+        S.run_sweep(spec(seeds=1, robots=(2,)), folder, workers=1, progress=False, force=True)
+    assert sorted(p.name for p in folder.iterdir()) == ["manifest.json"]
 
 
 def test_failing_cell_is_recorded_and_the_sweep_goes_on(tmp_path):
@@ -459,3 +525,19 @@ def test_per_robot_vectors_of_the_flag_are_checked_under_its_name(tmp_path, caps
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: --beta:"), err
     assert not out.exists()
+
+
+def test_sweep_cli_force_and_resume(tmp_path, capsys):
+    from studies.cli import main
+
+    out = tmp_path / "cli"
+    argv = ["sweep", "--controllers", "lqr", "--robots", "2", "--beta", "0.5", "--seeds", "1", "--attack", "none",
+            "--duration", "0.3", "--workers", "1", "--quiet", "--out", str(out)]
+    assert main(argv) == 0
+    capsys.readouterr()
+    assert main(argv) == 2 and "pass --resume" in capsys.readouterr().err      # finished cells are never re-run silently
+    assert main([*argv, "--force", "--resume"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--force" in err[0] and "--resume" in err[0]
+    assert main([*argv, "--force"]) == 0
+    assert "--force: discarding the earlier sweep" in capsys.readouterr().err

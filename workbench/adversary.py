@@ -598,7 +598,6 @@ def train_best_response(problem, defender: Controller, *, episodes: int, seed: i
     callback : callable, optional
         Called with each :class:`EpisodeRecord` as its episode ends (progress bars).
     """
-    from .attacks import LearnedAttack
     from .metrics import evaluate
     from .simulator import Simulator
 
@@ -606,38 +605,50 @@ def train_best_response(problem, defender: Controller, *, episodes: int, seed: i
     V.integer("validation", validation, low=0)
     learner = BestResponseLearner(problem, settings)
     attack = LearningAttack(learner, defender)
-    candidates = []
-
-    def consider(label):
-        if not validation:
-            return
-        frozen = LearnedAttack(_policy_data(learner))
-        runs = [evaluate(Simulator(problem, defender, frozen).run(episode_rng(seed, v, validation=True)), metrics)
-                for v in range(validation)]
-        diverged_at = [r.diverged_at for r in runs if r.status != "ok"]
-        score = {"candidate": label, "IAE": float(np.mean([r.iae for r in runs])), "diverged": len(diverged_at),
-                 "mean_diverged_at": float(np.mean(diverged_at)) if diverged_at else math.nan}
-        candidates.append((score, learner.Wc.copy(), learner.Wa.copy()))
-
-    consider("initial")
+    candidates = []   # (score, W_c, W_a) of the initial weights and of the weights after each episode
+    if validation:
+        candidates.append(_candidate(problem, defender, learner, "initial", seed, validation, metrics))
     curve = []
     for k in range(episodes):  # curve rows and candidates are numbered from 1, as in `workbench train`
-        traj = Simulator(problem, defender, attack).run(episode_rng(seed, k))
-        m = evaluate(traj, metrics)
+        m = evaluate(Simulator(problem, defender, attack).run(episode_rng(seed, k)), metrics)
         curve.append(EpisodeRecord(k + 1, m.iae, m.jc, m.status))
-        consider(k + 1)
+        if validation:
+            candidates.append(_candidate(problem, defender, learner, k + 1, seed, validation, metrics))
         if callback is not None:
             callback(curve[-1])
     chosen = "final"
     if candidates:
-        def strength(i):  # more damage; among diverging ones, more and earlier divergences
-            c = candidates[i][0]
-            return (c["IAE"], c["diverged"], -c["mean_diverged_at"] if c["diverged"] else 0.0, -i)
-
-        score, learner.Wc, learner.Wa = candidates[max(range(len(candidates)), key=strength)]
+        score, learner.Wc, learner.Wa = candidates[_strongest([c[0] for c in candidates])]
         chosen = score["candidate"]
     selection = {"validation_episodes": validation, "chosen": chosen, "validation_IAE": [c[0] for c in candidates]}
     return BestResponse(learner, curve, attack.predictor.to_dict(), selection)
+
+
+def _candidate(problem, defender: Controller, learner: BestResponseLearner, label, seed: int, validation: int,
+               metrics) -> tuple[dict, np.ndarray, np.ndarray]:
+    """(score, W_c, W_a) of the learner's current weights replayed frozen on the ``validation``
+    episodes (:class:`~workbench.attacks.LearnedAttack`, as a saved attacker would be)."""
+    from .attacks import LearnedAttack
+    from .metrics import evaluate
+    from .simulator import Simulator
+
+    frozen = LearnedAttack(_policy_data(learner))
+    runs = [evaluate(Simulator(problem, defender, frozen).run(episode_rng(seed, v, validation=True)), metrics)
+            for v in range(validation)]
+    diverged_at = [r.diverged_at for r in runs if r.status != "ok"]
+    score = {"candidate": label, "IAE": float(np.mean([r.iae for r in runs])), "diverged": len(diverged_at),
+             "mean_diverged_at": float(np.mean(diverged_at)) if diverged_at else math.nan}
+    return score, learner.Wc.copy(), learner.Wa.copy()
+
+
+def _strongest(scores: list[dict]) -> int:
+    """Index of the strongest candidate: the largest mean IAE; among diverging ones, more and
+    earlier divergences; then the earlier candidate."""
+    def strength(i):
+        c = scores[i]
+        return (c["IAE"], c["diverged"], -c["mean_diverged_at"] if c["diverged"] else 0.0, -i)
+
+    return max(range(len(scores)), key=strength)
 
 
 def attacker_policy(result: BestResponse, **meta):

@@ -53,6 +53,16 @@ class Observation:
     beta: np.ndarray
 
 
+class ActError(RuntimeError):
+    """A controller's :meth:`Controller.act` raised during a simulation (the original exception
+    is ``__cause__``; ``controller`` is its class name, ``step`` and ``t`` the control call)."""
+
+    def __init__(self, controller: str, step: int, t: float, cause: BaseException):
+        self.controller, self.step, self.t = controller, int(step), float(t)
+        what = f"{type(cause).__name__}: {cause}".replace("\n", " ").strip()
+        super().__init__(f"{controller}.act raised at control step {self.step} (t = {self.t:g} s): {what}")
+
+
 class Controller:
     """Base class of all back-ends.
 
@@ -136,3 +146,19 @@ class Learner(Protocol):
 
     def drift(self) -> dict[str, float]:
         """Relative weight drift since ``reset``, by ``drift_<name>``."""
+
+
+#: The methods of :class:`Learner` (besides the ``learns`` attribute).
+LEARNER_METHODS = tuple(k for k, v in vars(Learner).items() if not k.startswith("_") and callable(v))
+
+
+def is_learner(candidate) -> bool:
+    """Whether a controller, or a controller class, implements :class:`Learner`.
+
+    An instance is checked with ``isinstance(candidate, Learner)``; a class (which a study
+    checks before it builds anything) must declare ``learns`` and every method of
+    :data:`LEARNER_METHODS` as a callable."""
+    if not isinstance(candidate, type):
+        return isinstance(candidate, Learner)
+    return hasattr(candidate, "learns") and all(callable(getattr(candidate, k, None)) for k in LEARNER_METHODS)
+

@@ -1,7 +1,7 @@
 r"""Performance metrics of a run (the paper's eq. assess_control_performance).
 
-With the stacked error x = col(x_i) in R^{4M}, the applied input u = u_s + beta_t u_a in
-R^{2M}, Q = I_{4M} and R = 0.5 I_{2M}:
+With the stacked error x = col(x_i) in R^{NX M}, the applied input u = u_s + beta_t u_a in
+R^{NU M}, Q = I and R = 0.5 I (the paper's unicycle: NX = 4, NU = 2):
 
 .. math::
 
@@ -9,8 +9,13 @@ R^{2M}, Q = I_{4M} and R = 0.5 I_{2M}:
     \mathrm{ITAE} = \int_0^{t_{sim}} \tau \|x\| d\tau,\quad
     J_c = \int_0^{t_{sim}} \|x\|_Q^2 + \|u\|_R^2 d\tau,
 
-with t_0 = ``iae_start`` (1 s: the paper's experiments start the IAE at 1 s to discount the
-random initial condition).  State terms use the trapezoidal rule over the samples; input terms
+with t_0 = ``iae_start``.  The paper's eq. assess_control_performance and its simulation table
+(Sec. "Comparative Results") integrate the IAE from t = 0; its real-robot experiments
+(Sec. "Real-World Experiments", table d_Index_Experiment) record it from t = 1 s "to eliminate
+statistical errors caused by different initial conditions".  The default here, 1 s, follows
+the experiments (a single run's IAE then does not depend on its random initial spread); the
+named studies that reproduce the simulation table set ``iae_start = 0``
+(``studies.named.PAPER_METRICS``).  State terms use the trapezoidal rule over the samples; input terms
 the left rectangle rule, because inputs are held over each control interval.  A diverged run
 has IAE = ITAE = J_c = inf: a truncated integral would flatter it.
 
@@ -38,11 +43,12 @@ class MetricSettings:
     Parameters
     ----------
     iae_start : float
-        Lower limit of the IAE integral [s].
+        Lower limit t_0 of the IAE integral [s] (1 s as in the paper's experiments; 0 as in its
+        eq. assess_control_performance and simulation table).
     state_weight : float
-        Q = state_weight I_{4M} in J_c.
+        Q = state_weight I_{NX M} in J_c.
     input_weight : float
-        R = input_weight I_{2M} in J_c.
+        R = input_weight I_{NU M} in J_c.
     completion_tolerance : float
         Position-error threshold of the completion time [m].
     """

@@ -23,28 +23,44 @@ import time
 import numpy as np
 
 from .attacks import AttackPolicy, NoAttack, draw_activation, make_attack
-from .controller import Controller, Observation
+from .controller import ActError, Controller, Observation
 from .errors import ConfigError
+from .model import ErrorModel
 from .robots import RobotModel, get as robot_model
 from .trajectory import Trajectory
 
 
 def rk4_step(q: np.ndarray, u: np.ndarray, t: float, dt: float, reference,
              robot: RobotModel | None = None) -> np.ndarray:
-    """One RK4 step of the plant for all robots: q [M, NQ], u [M, NU] (held), reference at t.
-
-    The stages run entry-major ([NQ, M]: one row per pose coordinate, the replayed plant's
-    layout), elementwise the same arithmetic as on [M, NQ]."""
+    """One RK4 step of the plant for all robots: q [M, NQ], u [M, NU] (held), reference at t."""
     robot = robot_model() if robot is None else robot
-    uT = u.T                                                                     # [NU, M]
+    q_rows = _rk4_rows(np.ascontiguousarray(q.T, float), np.ascontiguousarray(u.T, float), t, dt, reference, robot)
+    return np.ascontiguousarray(q_rows.T)
+
+
+def _rk4_rows(q: np.ndarray, u: np.ndarray, t: float, dt: float, reference, robot: RobotModel) -> np.ndarray:
+    """:func:`rk4_step` entry-major: q [NQ, M], u [NU, M] C-contiguous (one row per coordinate, the
+    replayed plant's layout) -> [NQ, M].
+
+    The stages' nominal inputs are the reference's at t, t + dt/2 (stages 2 and 3) and t + dt.
+    The update q + dt/6 (k1 + 2 k2 + 2 k3 + k4) is accumulated in place in k2, operation by
+    operation the same IEEE arithmetic as the written expression (only the operands of
+    commutative operations are swapped), without its temporaries."""
     plant, nominal = robot.plant_rows, robot.reference_inputs
-    u0, uh, u1 = (nominal(*reference.inputs(tau)) for tau in (t, t + dt / 2, t + dt))   # stages 1, 2-3, 4
-    qT = q.T                                                                     # [NQ, M]
-    k1 = plant(qT, u0, uT)
-    k2 = plant(qT + dt / 2 * k1, uh, uT)
-    k3 = plant(qT + dt / 2 * k2, uh, uT)
-    k4 = plant(qT + dt * k3, u1, uT)
-    return np.ascontiguousarray((qT + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)).T)
+    u0, uh, u1 = (nominal(*reference.inputs(tau)) for tau in (t, t + dt / 2, t + dt))
+    k1 = plant(q, u0, u)
+    k2 = plant(q + dt / 2 * k1, uh, u)
+    k3 = plant(q + dt / 2 * k2, uh, u)
+    k4 = plant(q + dt * k3, u1, u)
+    acc = k2                                   # a fresh array of the plant: free to overwrite
+    acc *= 2
+    acc += k1
+    k3 *= 2
+    acc += k3
+    acc += k4
+    acc *= dt / 6
+    acc += q
+    return acc
 
 
 class Simulator:
@@ -67,10 +83,7 @@ class Simulator:
     def observe(self, q: np.ndarray, t: float, step: int = 0) -> Observation:
         """The observation at time ``t`` of the poses ``q`` [M, NQ]: x = h(q, q_r) [M, NX] and
         x_N [M, n] (what :meth:`run` hands the controller at control step ``step``)."""
-        p = self.problem
-        coupling = p.coupling(t)
-        x = p.robot.error_state(q, p.reference.sample(t).q, coupling, p.convention)      # [M, NX]
-        return Observation(t, step, x, coupling.gather(x), p.model_parameters(t), coupling, p.beta)
+        return self._observe(q, t, step)[0]
 
     def advance(self, q: np.ndarray, u: np.ndarray, t: float) -> np.ndarray:
         """The poses one control interval after ``t`` with the input ``u`` [M, NU] held (RK4)."""
@@ -78,10 +91,11 @@ class Simulator:
         timing = p.timing
         h = timing.step / timing.substeps
         tau = t
+        q_rows, u_rows = np.ascontiguousarray(q.T, float), np.ascontiguousarray(u.T, float)   # [NQ, M], [NU, M]
         for _ in range(timing.control_steps * timing.substeps):
-            q = rk4_step(q, u, tau, h, p.reference, p.robot)
+            q_rows = _rk4_rows(q_rows, u_rows, tau, h, p.reference, p.robot)
             tau += h
-        return q
+        return np.ascontiguousarray(q_rows.T)
 
     def run(self, rng: np.random.Generator, *, initial_state: np.ndarray | None = None,
             activation: np.ndarray | None = None) -> Trajectory:
@@ -90,70 +104,116 @@ class Simulator:
         Random numbers are drawn from ``rng`` in a fixed order: initial state, activation
         sequence, attack parameters, then controller.  Passing ``initial_state`` and
         ``activation`` explicitly (as a study cell does, to give every controller the same
-        ones) skips their draws.
+        ones) skips their draws.  A controller whose ``act`` raises stops the run with
+        :class:`~workbench.controller.ActError` (the original exception as its cause).
         """
         p = self.problem
-        timing = p.timing
-        n = timing.n_control
-        m = p.robots
+        n = p.timing.n_control
+        q, act = self._start(rng, initial_state, activation)
+        log = _Log(p)
+        end = (n, "ok", float("nan"), "")      # (last sample, status, diverged_at, reason)
+        for k in range(n + 1):
+            t = log.t[k]
+            obs, q_ref = self._observe(q, t, k)
+            log.state(k, q, obs, q_ref)
+            reason = self._state_fault(q, obs.x)
+            if reason:
+                end = (k, "diverged", t, reason)
+                break
+            if k == n:
+                break
+            us = self._defence(obs, log, k)
+            if us is None:
+                end = (k, "diverged", t, "controller output not finite")
+                break
+            self.attack.observe(obs, us)
+            ua = np.clip(self.attack(t, obs.x, obs.x_n), -p.limits.attack_box, p.limits.attack_box)   # [M, NU]
+            log.inputs(k, obs.x_n, us, ua, act[k])
+            q = self.advance(q, us + act[k][:, None] * ua, t)
+        return log.trajectory(*end, act, self.controller.summary())
+
+    def _start(self, rng, initial_state, activation) -> tuple[np.ndarray, np.ndarray]:
+        """Initial poses [M, NQ] and activations [N, M], then the attack's and the controller's
+        resets, drawing from ``rng`` in the documented order."""
+        p = self.problem
+        n, m = p.timing.n_control, p.robots
         q = p.initial_state(rng) if initial_state is None else np.array(initial_state, float)
-        beta = p.beta
-        act = draw_activation(rng, beta, n) if activation is None else np.asarray(activation, bool)
+        act = draw_activation(rng, p.beta, n) if activation is None else np.asarray(activation, bool)
         if act.shape != (n, m):
             raise ValueError(f"activation: expected shape ({n}, {m}), got {act.shape}")
         self.attack.reset(p, np.random.default_rng(rng.integers(2**63)))
         self.controller.reset(p, np.random.default_rng(rng.integers(2**63)))
+        return q, act
 
-        dim, robot = p.neighbourhood_dim, p.robot
-        nq, nx, nu = robot.NQ, robot.NX, robot.NU
-        t_grid = np.arange(n + 1) * timing.control_interval
-        qs, xs, xns = np.zeros((n + 1, m, nq)), np.zeros((n + 1, m, nx)), np.zeros((n + 1, m, dim))
-        q_ref = np.zeros((n + 1, 4))
-        u_s, u_a, r = np.zeros((n, m, nu)), np.zeros((n, m, nu)), np.zeros((n, m))
-        compute = np.zeros(n)
-        box_s, box_a = p.limits.defence_box, p.limits.attack_box
-        Q, R_s, R_a = p.Q, p.costs.R_s, p.costs.R_a
-        status, diverged_at, reason = "ok", float("nan"), ""
-        last = n
-        for k in range(n + 1):
-            t = t_grid[k]
-            coupling = p.coupling(t)
-            ref = p.reference.sample(t)
-            x = robot.error_state(q, ref.q, coupling, p.convention)             # [M, NX]
-            x_n = coupling.gather(x)                                             # [M, n]
-            qs[k], xs[k], xns[k], q_ref[k] = q, x, x_n, ref.q
-            if not (np.isfinite(q).all() and np.isfinite(x).all()):
-                status, diverged_at, reason, last = "diverged", t, "state not finite", k
-                break
-            if np.abs(x).max() > p.limits.divergence_bound:
-                status, diverged_at, reason, last = "diverged", t, f"|x| > {p.limits.divergence_bound}", k
-                break
-            if k == n:
-                break
-            obs = Observation(t, k, x, x_n, p.model_parameters(t), coupling, beta)
-            start = time.perf_counter()
+    def _observe(self, q: np.ndarray, t: float, step: int) -> tuple[Observation, np.ndarray]:
+        """:meth:`observe` and the reference pose [4] it measured against."""
+        p = self.problem
+        coupling = p.coupling(t)
+        ref = p.reference.sample(t)
+        x = p.robot.error_state(q, ref.q, coupling, p.convention)                        # [M, NX]
+        # = p.model_parameters(t) (tied by tests/test_simulator.py) from the reference sampled once:
+        # a sample costs ~30 us, a fifth of the bare simulator step at M = 100
+        params = ErrorModel.parameters(coupling, float(ref.q[3]), float(ref.yaw_rate))  # [M, 2K + 3]
+        return Observation(t, step, x, coupling.gather(x), params, coupling, p.beta), ref.q
+
+    def _state_fault(self, q: np.ndarray, x: np.ndarray) -> str:
+        """Why the state ends the run ('' while it is finite and inside the divergence bound)."""
+        if not (np.isfinite(q).all() and np.isfinite(x).all()):
+            return "state not finite"
+        bound = self.problem.limits.divergence_bound
+        return f"|x| > {bound}" if np.abs(x).max() > bound else ""
+
+    def _defence(self, obs: Observation, log: "_Log", k: int) -> np.ndarray | None:
+        """The controller's u_s [M, NU] clipped to the defence box (its act timed into ``log``);
+        ``None`` if it is not finite."""
+        p = self.problem
+        start = time.perf_counter()
+        try:
             us = self.controller.act(obs)
-            compute[k] = time.perf_counter() - start
-            if np.shape(us) != (m, nu):  # a plug-in's wrong shape would otherwise broadcast silently or fail deep
-                raise ConfigError("controller", f"{type(self.controller).__name__}.act returned shape "
-                                                f"{np.shape(us)}; expected ({m}, {nu}) = (robots, inputs)")
-            if not np.isfinite(us).all():
-                status, diverged_at, reason, last = "diverged", t, "controller output not finite", k
-                break
-            us = np.clip(us, -box_s, box_s)                                      # [M, NU]
-            self.attack.observe(obs, us)
-            ua = np.clip(self.attack(t, x, x_n), -box_a, box_a)                  # [M, NU]
-            bt = act[k]
-            u_s[k], u_a[k] = us, ua
-            r[k] = (np.einsum("ma,ab,mb->m", x_n, Q, x_n) + np.einsum("ma,ab,mb->m", us, R_s, us)
-                    - bt * np.einsum("ma,ab,mb->m", ua, R_a, ua))
-            q = self.advance(q, us + bt[:, None] * ua, t)
-        # States for samples 0 .. last (the diverging one included), inputs for 0 .. last - 1.
+        except Exception as exc:
+            raise ActError(type(self.controller).__name__, k, obs.t, exc) from exc
+        log.compute[k] = time.perf_counter() - start
+        m, nu = p.robots, p.robot.NU
+        if np.shape(us) != (m, nu):  # a plug-in's wrong shape would otherwise broadcast silently or fail deep
+            raise ConfigError("controller", f"{type(self.controller).__name__}.act returned shape "
+                                            f"{np.shape(us)}; expected ({m}, {nu}) = (robots, inputs)")
+        if not np.isfinite(us).all():
+            return None
+        return np.clip(us, -p.limits.defence_box, p.limits.defence_box)                   # [M, NU]
+
+
+class _Log:
+    """The buffers of one run, cut to the samples reached by :meth:`trajectory`."""
+
+    def __init__(self, problem):
+        p, timing = problem, problem.timing
+        n, m, robot = timing.n_control, p.robots, p.robot
+        nq, nx, nu = robot.NQ, robot.NX, robot.NU
+        self.problem = p
+        self.t = np.arange(n + 1) * timing.control_interval
+        self.q, self.x = np.zeros((n + 1, m, nq)), np.zeros((n + 1, m, nx))
+        self.x_n = np.zeros((n + 1, m, p.neighbourhood_dim))
+        self.q_ref = np.zeros((n + 1, 4))
+        self.u_s, self.u_a, self.r = np.zeros((n, m, nu)), np.zeros((n, m, nu)), np.zeros((n, m))
+        self.compute = np.zeros(n)
+
+    def state(self, k: int, q, obs: Observation, q_ref) -> None:
+        self.q[k], self.x[k], self.x_n[k], self.q_ref[k] = q, obs.x, obs.x_n, q_ref
+
+    def inputs(self, k: int, x_n, us, ua, active) -> None:
+        """The inputs of step k and its reward r = x_N' Q x_N + u_s' R_s u_s - beta_t u_a' R_a u_a."""
+        p = self.problem
+        Q, R_s, R_a = p.Q, p.costs.R_s, p.costs.R_a
+        self.u_s[k], self.u_a[k] = us, ua
+        self.r[k] = (np.einsum("ma,ab,mb->m", x_n, Q, x_n) + np.einsum("ma,ab,mb->m", us, R_s, us)
+                     - active * np.einsum("ma,ab,mb->m", ua, R_a, ua))
+
+    def trajectory(self, last: int, status: str, diverged_at: float, reason: str, act, summary) -> Trajectory:
+        """States for samples 0 .. last (the diverging one included), inputs for 0 .. last - 1."""
         k = last
-        traj = Trajectory(t_grid[:k + 1], qs[:k + 1], xs[:k + 1], xns[:k + 1], q_ref[:k + 1],
-                          u_s[:k], u_a[:k], act[:k].astype(float), r[:k], compute[:k],
-                          status, diverged_at, reason, self.controller.summary(), robot.pose_names)
-        return traj
+        return Trajectory(self.t[:k + 1], self.q[:k + 1], self.x[:k + 1], self.x_n[:k + 1], self.q_ref[:k + 1],
+                          self.u_s[:k], self.u_a[:k], act[:k].astype(float), self.r[:k], self.compute[:k],
+                          status, diverged_at, reason, summary, self.problem.robot.pose_names)
 
 
 def simulate(problem, controller: Controller, rng: np.random.Generator, attack: AttackPolicy | None = None,

@@ -4,13 +4,12 @@ settings and every policy file against the teams it will meet (raises ConfigErro
 
 from __future__ import annotations
 
-import inspect
-
 import numpy as np
 
+from workbench.controller import LEARNER_METHODS, is_learner
 from workbench.errors import ConfigError
 
-from .cells import Cell, cell_config, response_config, train_config, uses_initial
+from .cells import Cell, cell_config, response_config, train_config
 from .spec import PLACEHOLDERS, RESPONSE, SweepSpec, beta_label, bound_label
 
 
@@ -31,24 +30,15 @@ def check_policy(path, problem, field: str, role: str = "attacker"):
     return data
 
 
-def option_names(backend: str, field: str) -> tuple:
-    """The keyword options of ``backend``'s constructor (ConfigError naming ``field`` if the
-    back-end is unknown or cannot be imported)."""
-    from solvers.registry import controller_class
+def _check_keys(backend: str, options: dict, field: str):
+    """The class of ``backend`` with ``options``' keys checked (:func:`solvers.registry.check_options`);
+    a back-end whose optional dependency is missing is a ConfigError naming ``field``."""
+    from solvers.registry import check_options
 
     try:
-        cls = controller_class(backend, field)
+        return check_options(backend, options, field)
     except ModuleNotFoundError as exc:
         raise ConfigError(field, f"back-end {backend!r} is not available ({exc.name} is not installed)") from None
-    return cls, [p.name for p in inspect.signature(cls.__init__).parameters.values() if p.kind is p.KEYWORD_ONLY]
-
-
-def _check_keys(backend: str, options: dict, field: str):
-    cls, allowed = option_names(backend, field)
-    for key in options:
-        if key not in allowed:
-            raise ConfigError(f"controller.{backend}.{key}", f"unknown option; allowed: {', '.join(allowed) or 'none'}")
-    return cls
 
 
 def _check_controllers(spec: SweepSpec) -> None:
@@ -66,10 +56,9 @@ def _check_controllers(spec: SweepSpec) -> None:
 def _check_trainer(spec: SweepSpec) -> None:
     base_opts = spec.config.get("controller", {})
     cls = _check_keys(spec.trainer, {**base_opts.get(spec.trainer, {}), **spec.train_options}, "--attack")
-    if not hasattr(cls, "policy_data"):
-        raise ConfigError("--attack", f"trainer {spec.trainer!r} has no policy_data(); it cannot provide a learned attacker")
-    if uses_initial(spec) and not hasattr(cls, "initial_policy_data"):
-        raise ConfigError("--controllers", f"'@initial' needs a trainer with initial_policy_data(); {spec.trainer!r} has none")
+    if not is_learner(cls):
+        raise ConfigError("--attack", f"trainer {spec.trainer!r} is not a learner (workbench.controller.Learner: "
+                                      f"{', '.join(LEARNER_METHODS)}); it cannot provide a learned attacker")
 
 
 def _deployed_policies(spec: SweepSpec, label: str) -> list:

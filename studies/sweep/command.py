@@ -212,11 +212,14 @@ def spec_from_flags(*, controllers: str, robots: str | None = None, beta: str | 
 @click.option("--scheduler-timeout", type=float, default=SCHEDULER_TIMEOUT, show_default=True,
               help="Seconds allowed for connecting to --scheduler (checked before anything is written).")
 @click.option("--resume", is_flag=True, help="Run only the cells missing from --out.")
+@click.option("--force", is_flag=True,
+              help="Start over in a non-empty --out: discard the sweep it holds (cells, policies, tables, "
+                   "manifest; said on stderr and in the manifest), keep other files. Excludes --resume.")
 @click.option("--trajectories", is_flag=True, help="Also write trajectories/<cell>.csv.")
 @click.option("--quiet", is_flag=True, help="Plain log lines instead of a progress bar.")
 def sweep(controllers, robots, beta, seeds, attack, attack_bound, response_episodes, attack_policy, train_duration,
           config_path, robot, task, preset, reference, duration, init, iae_start, seed, out, workers, scheduler,
-          scheduler_timeout, resume, trajectories, quiet):
+          scheduler_timeout, resume, force, trajectories, quiet):
     """Run every controller on every (robots, beta, attack bound, seed, attack) cell with common
     random numbers and write runs.csv, table_performance.csv, compute_time.csv and manifest.json
     to OUT."""
@@ -225,7 +228,7 @@ def sweep(controllers, robots, beta, seeds, attack, attack_bound, response_episo
                            duration=duration, seed=seed, attack_policy=attack_policy, trajectories=trajectories,
                            train_duration=train_duration, init=init, iae_start=iae_start, attack_bound=attack_bound,
                            response_episodes=response_episodes)
-    result = run_sweep(spec, out, workers=workers, scheduler=scheduler, resume=resume, quiet=quiet,
+    result = run_sweep(spec, out, workers=workers, scheduler=scheduler, resume=resume, force=force, quiet=quiet,
                        scheduler_timeout=scheduler_timeout)
     c = result.counts
     click.echo(f"{len(result.rows)} runs ({c['ok']} ok, {c['diverged']} diverged, {c['error']} error; "

@@ -51,7 +51,8 @@ def _options(spec: SweepSpec, label: str, policy_path: str | None) -> dict:
 
 
 def run_sweep(spec: SweepSpec, out, *, workers: int | None = None, scheduler: str | None = None,
-              resume: bool = False, quiet: bool = False, progress: bool = True, command: str = "sweep",
+              resume: bool = False, force: bool = False, quiet: bool = False, progress: bool = True,
+              command: str = "sweep",
               scheduler_timeout: float = SCHEDULER_TIMEOUT, client=None,
               _interrupt_after: int | None = None) -> SweepResult:
     """Run (or finish, with ``resume``) the sweep ``spec`` into the folder ``out``.
@@ -73,6 +74,10 @@ def run_sweep(spec: SweepSpec, out, *, workers: int | None = None, scheduler: st
         An open client to run on instead of ``scheduler`` (left open).
     resume : bool
         Run only the cells without a valid cell file.
+    force : bool
+        Start over in a non-empty ``out``: whatever sweep it holds is discarded (after every
+        check; said on stderr unless ``progress=False``, and recorded in the manifest's
+        ``discarded``), other files are kept.  Excludes ``resume``.
     quiet : bool
         Plain log lines instead of a progress bar; ``progress=False`` silences both.
     _interrupt_after : int, optional
@@ -88,17 +93,30 @@ def run_sweep(spec: SweepSpec, out, *, workers: int | None = None, scheduler: st
     validate(spec, cells)
     out = Path(out)
     O.check_out_writable(out)
-    store.prepare(spec, out, resume)
+    stale = store.prepare(spec, out, resume, force)
     # Connect before anything is created under out: an unreachable scheduler leaves no trace.
     own = client is None and scheduler is not None
     if own:
         client = connect(scheduler, scheduler_timeout)
     try:
+        _discard(stale, out, progress)
         run = _Run(spec, O.prepare_out_dir(out), cells, workers, client, quiet, progress)
+        run.discarded = [p.name for p in stale]
         return run.all(resume, command, scheduler, _interrupt_after)
     finally:
         if own:
             client.close()
+
+
+def _discard(stale: list, out: Path, progress: bool) -> None:
+    """Remove an earlier sweep's store entries (``force``), saying so on stderr unless silenced."""
+    if not stale:
+        return
+    if progress:
+        import click
+
+        click.echo(f"--force: discarding the earlier sweep in {out}: {', '.join(p.name for p in stale)}", err=True)
+    store.discard(stale)
 
 
 class _Run:
@@ -111,6 +129,7 @@ class _Run:
         self.policies: dict[str, str] = {}
         self.responses: dict[str, str] = {}
         self.train_errors: dict[str, str] = {}
+        self.discarded: list[str] = []          # entries of an earlier sweep removed by force
 
     def all(self, resume, command, scheduler, interrupt_after) -> SweepResult:
         from workbench.io import atomic_write_json
@@ -251,6 +270,7 @@ class _Run:
         spec, root = self.spec, self.out.resolve()
         return {"command": command, "spec": spec.to_dict(), "fingerprint": spec.fingerprint(), "cells": len(self.cells),
                 "iae_start": iae_start(spec), "ran_this_invocation": ran, "resumed": bool(resume), "counts": counts,
+                "discarded": self.discarded,
                 "seeds": {"base_seed": spec.base_seed, "seeds": list(range(spec.seeds)),
                           "derivation": "SeedSequence(base_seed, spawn_key=sha256('attack|M|beta|seed')[:16 bytes] as 4 uint32)",
                           "attack_bound": "not in the key: cells that differ only in the bound share their draws",

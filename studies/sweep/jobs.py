@@ -167,17 +167,17 @@ def curves(traj, problem) -> dict:
 def run_train(job: dict) -> dict:
     """One training run of the trainer: its final and initial weights, and its metrics."""
     from workbench import config as wb_config
+    from workbench.controller import Learner
 
     from .. import runner
 
     cfg = wb_config.from_dict(job["config"])
     result = runner.run(cfg, job["backend"], job["options"], seed=np.random.default_rng(_seed_sequence(job)))
     ctrl = result.controller
-    out = {"policy": ctrl.policy_data(),
-           "metrics": {k: v for k, v in result.metrics.to_dict().items() if not isinstance(v, dict)}}
-    if hasattr(ctrl, "initial_policy_data"):
-        out["initial_policy"] = ctrl.initial_policy_data()
-    return out
+    if not isinstance(ctrl, Learner):  # checks.validate refuses such a trainer before any job runs
+        raise TypeError(f"trainer {job['backend']!r} is not a workbench.controller.Learner")
+    return {"policy": ctrl.policy_data(), "initial_policy": ctrl.initial_policy_data(),
+            "metrics": {k: v for k, v in result.metrics.to_dict().items() if not isinstance(v, dict)}}
 
 
 def run_response(job: dict) -> dict:

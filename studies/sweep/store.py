@@ -10,7 +10,9 @@ Rules
 * A sweep writes into a new or empty folder, or -- with ``resume`` -- into a folder whose
   ``sweep.json`` names the same sweep (same fingerprint).  Any other folder (one that ``run``
   made, a sweep.json that is not a sweep record, another sweep's) is refused with one line
-  naming ``--out`` before anything is touched.
+  naming ``--out`` before anything is touched.  With ``force`` (``workbench sweep --force``)
+  the sweep starts over instead: the entries of an earlier sweep (:data:`STORE_ENTRIES`) are
+  discarded, after every check and said on stderr and in the manifest, and other files kept.
 * A cell file is used only if it reads as a record of *that* cell: a JSON object with the
   cell's key, controller, beta, seed and attack, a known ``status``, numeric metrics and text
   messages.  Anything else (torn JSON, ``[1, 2, 3]``, a missing status, a non-numeric metric,
@@ -82,13 +84,50 @@ def _refuse(text: str) -> ConfigError:
     return ConfigError("--out", f"{text}; choose a new or empty folder (nothing was changed)")
 
 
-def prepare(spec: SweepSpec, out: Path, resume: bool) -> None:
-    """Check that the sweep may write into ``out`` (see the module rules); touches nothing."""
-    meta = out / "sweep.json"
+#: What a sweep writes into its folder (the layout above, and ``workbench plot``'s figures of it):
+#: what ``force`` discards before starting over.
+STORE_ENTRIES = ("sweep.json", "manifest.json", "runs.csv", "table_performance.csv", "table_performance.md",
+                 "table_performance.tex", "compute_time.csv", "cells", "policies", "trajectories", "curves", "figures")
+
+
+def prepare(spec: SweepSpec, out: Path, resume: bool, force: bool = False) -> list[Path]:
+    """Check that the sweep may write into ``out`` (see the module rules); touches nothing.
+
+    With ``force`` (``--force``: start over) a non-empty folder is taken whatever sweep it
+    holds: the returned entries of :data:`STORE_ENTRIES` that exist are to be discarded
+    (:func:`discard`) before the sweep starts; other files are kept.  ``force`` and ``resume``
+    exclude each other.  Without ``force`` the list is empty."""
+    if force and resume:
+        raise ConfigError("--force", "starts the sweep over, discarding what --out holds, and --resume finishes it; "
+                                     "give one of them")
     if not out.exists() or (out.is_dir() and not any(out.iterdir())):
-        return
+        return []
     if not out.is_dir():
         raise _refuse(f"{out} exists and is not a folder")
+    if force:
+        from ..options import _manifest_owner
+
+        owner = _manifest_owner(out)
+        if owner not in (None, "sweep"):  # as for every command: --force never takes another command's output
+            raise _refuse(f"{out} holds the output of `workbench {owner}` (its manifest.json), not a sweep's")
+        return [out / name for name in STORE_ENTRIES if (out / name).exists() or (out / name).is_symlink()]
+    _check_resumable(spec, out, resume)
+    return []
+
+
+def discard(entries: list[Path]) -> None:
+    """Remove the store entries of an earlier sweep (a symbolic link itself, never its target)."""
+    import shutil
+
+    for path in entries:
+        if path.is_symlink() or not path.is_dir():
+            path.unlink(missing_ok=True)
+        else:
+            shutil.rmtree(path)
+
+
+def _check_resumable(spec: SweepSpec, out: Path, resume: bool) -> None:
+    meta = out / "sweep.json"
     if not meta.exists():
         raise _refuse(f"{out} is not empty and holds no sweep.json (not a sweep folder)")
     record = read_json(meta) if meta.is_file() else None
