@@ -5,7 +5,7 @@ local problem per neighbourhood shape, built once and solved many times.  Module
 :mod:`~solvers.drmpc.local` (the CasADi functions and NLPs), :mod:`~solvers.drmpc.sqp` (the
 condensed epigraph SQP and its compiled kernel), :mod:`~solvers.drmpc.game` (the local
 min-max per robot and step), :mod:`~solvers.drmpc.controller` (settings, distributed scheme,
-records).
+records), :mod:`~solvers.drmpc.options` (checks of the IPOPT / sqpmethod option tables).
 
 Local problem of robot i
 ------------------------
@@ -109,7 +109,9 @@ multiple-shooting NLPs (their exact Hessians are indefinite; IPOPT's inertia cor
 handles that, sqpmethod with qrqp/OSQP failed or stalled on them, also with
 ``convexify_strategy``, and a Gauss-Newton Hessian needed 3x the iterations).  ``"sqp"`` /
 ``"ipopt"`` use one plugin for all NLPs.  The exchange method always uses the NLPs (``"auto"``
-= ``"nlp"`` there).  Options: ``ipopt_options``, ``sqp_options``, ``max_iter``, ``tol``.
+= ``"nlp"`` there).  Options: ``ipopt_options``, ``sqp_options`` (checked against IPOPT's and
+CasADi's own option lists when the settings are built, :mod:`solvers.drmpc.options`),
+``max_iter``, ``tol``.
 
 Measured (issue 13; paper weights, 2-core machine shared with other jobs)
 -------------------------------------------------------------------------

@@ -38,6 +38,7 @@ from workbench.terminal_penalty import terminal_penalty
 
 from .game import LocalGame, Scenarios, WarmStart, shift
 from .local import local_problem
+from .options import check_ipopt_options, check_sqp_options
 
 MODELS = ("nonlinear", "linear")
 METHODS = ("scenario", "exchange")
@@ -86,10 +87,13 @@ class DRMPCSettings:
                                                              high=0.5))
         object.__setattr__(self, "tol", V.real("tol", self.tol, low=0.0, low_open=True))
         boolean("warm_start", self.warm_start)
-        for key, what in (("ipopt_options", "IPOPT"), ("sqp_options", "sqpmethod")):
+        for key, what, check in (("ipopt_options", "IPOPT", check_ipopt_options),
+                                 ("sqp_options", "sqpmethod", check_sqp_options)):
             value = getattr(self, key)
             if value is not None and not isinstance(value, dict):
                 raise ConfigTypeError(key, f"must be a table of {what} options; got {type(value).__name__}")
+            if value is not None:   # against the solver's own option list, with a test solve (.options)
+                object.__setattr__(self, key, check(key, value))
 
 
 class DRMPCController(Controller):
@@ -160,7 +164,10 @@ class DRMPCController(Controller):
         Epigraph SQP: stop when the QP predicts a decrease below ``tol`` times max(1, |cost|);
         IPOPT ``tol``; sqpmethod ``tol_pr`` and ``tol_du``.
     ipopt_options, sqp_options : dict, optional
-        Further IPOPT / sqpmethod options (override the defaults, warm-start settings included).
+        Further IPOPT options / CasADi sqpmethod options (override the defaults, warm-start
+        settings included).  Checked when the settings are built against IPOPT's and CasADi's
+        own option lists, with one test solve of a one-variable NLP (:mod:`solvers.drmpc.options`):
+        a bad name, type or range is a ConfigError naming ``ipopt_options.<name>``.
     model : {"nonlinear", "linear"}
         Prediction model: the CasADi error model, or its linearisation at the origin
         (``A_{N_i}(p_k) x_{N_i} + B_i u``; for tests against LQR and closed-form games).
