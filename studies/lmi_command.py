@@ -103,8 +103,8 @@ def lmi(beta_text, formulation, structure, attacker, route, margin, out, quiet, 
         # linear in M from the measurements in workbench.terminal_penalty (chain / paper graph, 2 shared cores)
         per_point = base.robots * SECONDS_PER_ROBOT
         click.echo(f"note: {len(problems)} x {base.robots} robots on the decomposed route: about "
-                   f"{len(problems) * per_point:.0f} s and {base.robots * MIB_PER_ROBOT / 1024:.1f} GB (chain or paper "
-                   f"graph; a ring takes about 5 times longer)", err=True)
+                   f"{len(problems) * per_point:.0f} s and {base.robots * MIB_PER_ROBOT / 1024:.1f} GB (chain, ring or "
+                   f"paper graph, on an idle machine)", err=True)
     if len(problems) > 1 and not quiet:
         from tqdm import tqdm
 
@@ -120,14 +120,7 @@ def lmi(beta_text, formulation, structure, attacker, route, margin, out, quiet, 
             w.writerow([_cell(v) for v in _row(b, s)])
         atomic_write_text(out_path, buf.getvalue())
         if not quiet:
-            click.echo(f"lmi sweep: task {base.task.kind}, M = {base.robots}, preset {base.costs.preset}, "
-                       f"{formulation} formulation, {structure} structure, {route} route, {results[0][1].attacker}")
-            click.echo(f"{'beta':>6}  {'feasible':>8}  {'holds':>5}  {'rho_ms':>8}  {'min eig P':>10}  {'ms':>7}  reason")
-            for b, (_, s) in zip(betas, results):
-                click.echo(f"{b:6.3g}  {str(s.feasible):>8}  {str(s.inequality_holds):>5}  "
-                           f"{_num(s.checks.get('mean_square_radius')):>8}  {_num(s.residuals.get('min_eig_P')):>10}  "
-                           f"{s.solve_ms:7.0f}  {_short(s.reason)}")
-            click.echo(f"-> {out_path}")
+            _echo_sweep(base, betas, results, out_path, formulation=formulation, structure=structure, route=route)
         return
     p, s = results[0]
     doc = {"command": "lmi", "robot": p.robot_kind, "task": p.task.kind, "robots": p.robots, "preset": p.costs.preset,
@@ -141,22 +134,41 @@ def lmi(beta_text, formulation, structure, attacker, route, margin, out, quiet, 
         doc["K_s_global"] = s.K_s_global
     atomic_write_text(out_path, dumps(doc) + "\n")
     if not quiet:
-        r, c = s.residuals, s.checks
-        click.echo(f"lmi: task {p.task.kind}, M = {p.robots}, preset {p.costs.preset} (R_s = {tp._fmt(p.costs.R_s)}, "
-                   f"R_a = {tp._fmt(p.costs.R_a)}), beta = {_betas(p.beta)}, {formulation} formulation, "
-                   f"{structure} structure, {route} route, {s.attacker}")
-        click.echo(f"  feasible: {s.feasible}   inequality holds: {s.inequality_holds}   status: {s.status}   "
-                   f"solve {s.solve_ms:.0f} ms")
-        if s.reason:
-            click.echo(f"  reason: {s.reason}")
-        if r:
-            click.echo(f"  tau_P {s.tau:.3g}   lambda_max(inequality) {_num(r.get('lmi_max_eig'))}   "
-                       f"min eig P {_num(r.get('min_eig_P'))}")
-        if c:
-            click.echo(f"  sampled loop: mean-square radius {_num(c.get('mean_square_radius'))}   Monte Carlo "
-                       f"{_num(c.get('mc_decay_rate'))} [{_num(c.get('mc_decay_low'))}, {_num(c.get('mc_decay_high'))}]"
-                       f"   closed loop {_num(c.get('closed_loop_rate'))} per step (ok: {c.get('closed_loop_ok')})")
-        click.echo(f"-> {out_path}")
+        _echo_one(p, s, out_path, formulation=formulation, structure=structure, route=route)
+
+
+def _echo_sweep(base, betas, results, out_path, *, formulation, structure, route) -> None:
+    """The sweep's summary table on stdout."""
+    click.echo(f"lmi sweep: task {base.task.kind}, M = {base.robots}, preset {base.costs.preset}, "
+               f"{formulation} formulation, {structure} structure, {route} route, {results[0][1].attacker}")
+    click.echo(f"{'beta':>6}  {'feasible':>8}  {'holds':>5}  {'rho_ms':>8}  {'min eig P':>10}  {'ms':>7}  reason")
+    for b, (_, s) in zip(betas, results):
+        click.echo(f"{b:6.3g}  {str(s.feasible):>8}  {str(s.inequality_holds):>5}  "
+                   f"{_num(s.checks.get('mean_square_radius')):>8}  {_num(s.residuals.get('min_eig_P')):>10}  "
+                   f"{s.solve_ms:7.0f}  {_short(s.reason)}")
+    click.echo(f"-> {out_path}")
+
+
+def _echo_one(p, s, out_path, *, formulation, structure, route) -> None:
+    """The one-beta summary on stdout."""
+    from workbench import terminal_penalty as tp
+
+    r, c = s.residuals, s.checks
+    click.echo(f"lmi: task {p.task.kind}, M = {p.robots}, preset {p.costs.preset} (R_s = {tp._fmt(p.costs.R_s)}, "
+               f"R_a = {tp._fmt(p.costs.R_a)}), beta = {_betas(p.beta)}, {formulation} formulation, "
+               f"{structure} structure, {route} route, {s.attacker}")
+    click.echo(f"  feasible: {s.feasible}   inequality holds: {s.inequality_holds}   status: {s.status}   "
+               f"solve {s.solve_ms:.0f} ms")
+    if s.reason:
+        click.echo(f"  reason: {s.reason}")
+    if r:
+        click.echo(f"  tau_P {s.tau:.3g}   lambda_max(inequality) {_num(r.get('lmi_max_eig'))}   "
+                   f"min eig P {_num(r.get('min_eig_P'))}")
+    if c:
+        click.echo(f"  sampled loop: mean-square radius {_num(c.get('mean_square_radius'))}   Monte Carlo "
+                   f"{_num(c.get('mc_decay_rate'))} [{_num(c.get('mc_decay_low'))}, {_num(c.get('mc_decay_high'))}]"
+                   f"   closed loop {_num(c.get('closed_loop_rate'))} per step (ok: {c.get('closed_loop_ok')})")
+    click.echo(f"-> {out_path}")
 
 
 def _ours_json(path) -> bool:

@@ -86,6 +86,19 @@ def test_kinematic_robot_certifies_through_the_decomposed_route(beta, preset):
     assert res["lmi_max_eig"] < 0
 
 
+def test_kinematic_robot_certifies_through_the_continuous_formulation():
+    p = problem(4, "paper", 0.1, "consistent", robot="kinematic-unicycle")
+    s = tp.synthesise_problem(p, formulation="continuous")
+    assert s.P.shape == (4, 3, 3) and s.Gamma.shape == (4, 6, 6)
+    assert s.feasible and s.inequality_holds, s.reason
+    assert s.checks["mean_square_radius"] < 1 and s.checks["closed_loop_ok"]
+    # the continuous inequality recomputed from the returned matrices, without the solver
+    A_n, B = p.linearise()
+    res = tp.verify(A_n, B, p.coupling(0.0), np.kron(np.eye(2), p.costs.Q_block), p.costs.R_s, p.costs.R_a, p.beta,
+                    s.P, s.K_s, s.K_a, s.tau, s.Gamma)
+    assert res["lmi_max_eig"] < 0 and res["min_eig_P"] > 0
+
+
 def test_kinematic_learners_above_the_direct_route_get_a_certificate_not_robot_local_penalties():
     p = problem(tp.DIRECT_MAX + 2, "chain", robot="kinematic-unicycle")
     t = tp.terminal_penalty(p)

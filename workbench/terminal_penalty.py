@@ -23,9 +23,15 @@ of its decay (``mc_decay_rate``) and a short run of the nonlinear plant with u_s
 (``closed_loop_*``).  ``feasible`` is True only when all of them pass.
 
 Routes (``route``): ``direct``, one SDP through cvxpy (Clarabel decomposes it), up to
-DIRECT_MAX = 20 robots by default; ``decomposed``, the chordal decomposition of
-:mod:`workbench.certificates.large` with a check on the full team (sparse pivots, no
-decomposition), up to LARGE_MAX = 1000 robots.  Measured (2 shared cores, wall time of
+DIRECT_MAX = 20 robots by default; ``decomposed``, the decomposition of
+:mod:`workbench.certificates.large` built for Clarabel directly, with a check on the full
+team (sparse pivots, no decomposition), up to LARGE_MAX = 1000 robots.  On tree-like graphs
+(chain, paper graph) the decomposition is exact (Agler); on graphs with cycles (ring) the
+couplings that close a cycle get their own cliques instead of the fill-in of a chordal
+extension: sufficient, not necessary, and the full-team check decides (the JSON records
+``decomposition`` and ``full_team_check``).  Both mean-square routes read NX and NU from the
+matrices, as the continuous formulation does (the kinematic unicycle certifies on each).  The measurements below are of the
+exact chordal route before this change (d395fe4); the ring now costs about what a chain does.  Measured (2 shared cores, wall time of
 ``workbench lmi`` including the checks): at the paper's weights, beta = 0, 100 robots take
 11 s (chain), 15 s (paper graph), 64 s (ring); 1000 robots 84-91 s and 1.2 GB (chain, paper
 graph), 500 s and 4.3 GB (ring, whose certificate needs P up to 1.5e4 > P_MAX).  The
@@ -172,11 +178,6 @@ def synthesise(A_n, B, coupling, Q_block, R_s, R_a, beta, *, formulation: str = 
     m, nx, n = A_n.shape
     nu = B.shape[2]
     chosen = resolve_route(m, structure=structure, formulation=formulation, attacker=attacker, route=route)
-    if (nx, nu) != (4, 2) and formulation == "continuous":
-        # The continuous formulation still indexes the unicycle's 4 x 2 blocks; both
-        # mean-square routes read NX and NU from the matrices.
-        raise ConfigError("formulation", f"'continuous' supports the 4-state unicycle only (NX = 4, NU = 2), got "
-                          f"NX = {nx}, NU = {nu}; use the mean-square formulation")
     beta = np.asarray(beta, float)
     team = SampledTeam.build(A_n, B, coupling, Q_block, R_s, R_a, beta, step)
     if formulation == "continuous":

@@ -112,6 +112,7 @@ inequality, recomputed from P, K_s, K_a) is the one that carries information.
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
@@ -157,11 +158,11 @@ def verify(A_n, B, coupling, Q, R_s, R_a, beta, P, K_s, K_a, tau, Gamma, closed_
         ``spectral_abscissa_attacked`` (A + B (K_s + K_a), attack always on);
         ``attack_best_response_residual``: max |K_a,i - [R_a^-1 B_i' P_i, 0]|.
     """
-    m, _, n = A_n.shape
+    m, nx, n = A_n.shape
+    nu = B.shape[2]
     beta = np.asarray(beta, float)
-    T = np.zeros((4, n))
-    T[:, :4] = np.eye(4)
-    Acl = A_n + np.einsum("mij,mjk->mik", B, K_s + beta[:, None, None] * K_a)          # [M, 4, n]
+    T = np.eye(nx, n)                                                                    # x_i = T x_{N_i}
+    Acl = A_n + np.einsum("mij,mjk->mik", B, K_s + beta[:, None, None] * K_a)          # [M, NX, n]
     PA = np.einsum("ji,mjk,mkl->mil", T, P, Acl)                                         # [M, n, n]
     Qstar = (Q[None] + np.einsum("mji,jk,mkl->mil", K_s, R_s, K_s)
              - beta[:, None, None] * np.einsum("mji,jk,mkl->mil", K_a, R_a, K_a))        # [M, n, n]
@@ -169,22 +170,22 @@ def verify(A_n, B, coupling, Q, R_s, R_a, beta, P, K_s, K_a, tau, Gamma, closed_
     eye = np.eye(n)
     G = lift(L + tau * eye, coupling)
     _, real = selection(coupling)
-    realn = np.repeat(real, 4, axis=1)                                                    # [M, n]
+    realn = np.repeat(real, nx, axis=1)                                                   # [M, n]
     both = realn[:, :, None] & realn[:, None, :]
     big = 1e6 * np.abs(Qstar).max(initial=1.0)
     Qreal = np.where(both, Qstar, 0.0) + np.where(~realn, big, 0.0)[:, None, :] * np.eye(n)   # padding out of the min
     qmin = np.linalg.eigvalsh(Qreal).min()
-    br = K_a[:, :, :4] - np.einsum("ij,mkj,mkl->mil", np.linalg.inv(R_a), B, P)
+    br = K_a[:, :, :nx] - np.einsum("ij,mkj,mkl->mil", np.linalg.inv(R_a), B, P)
     out = {
         "lmi_max_eig": float(np.linalg.eigvalsh((G + G.T) / 2).max()),
         "min_eig_P": float(np.linalg.eigvalsh(P).min()),
         "min_eig_Qstar": float(qmin),
-        "attack_best_response_residual": float(np.abs(br).max() + np.abs(K_a[:, :, 4:]).max(initial=0.0)),
+        "attack_best_response_residual": float(np.abs(br).max() + np.abs(K_a[:, :, nx:]).max(initial=0.0)),
     }
     if closed_loop:
         Ag, Bg = stacked(A_n, B, coupling)
         Ks, Ka = globalise_gain(K_s, coupling), globalise_gain(K_a, coupling)
-        bet = np.repeat(beta, 2)[:, None]
+        bet = np.repeat(beta, nu)[:, None]
         out["spectral_abscissa"] = float(np.linalg.eigvals(Ag + Bg @ (Ks + bet * Ka)).real.max())
         out["spectral_abscissa_defence"] = float(np.linalg.eigvals(Ag + Bg @ Ks).real.max())
         out["spectral_abscissa_attacked"] = float(np.linalg.eigvals(Ag + Bg @ (Ks + Ka)).real.max())
@@ -194,16 +195,15 @@ def verify(A_n, B, coupling, Q, R_s, R_a, beta, P, K_s, K_a, tau, Gamma, closed_
 def certify_margin(A_n, B, coupling, Q, R_s, R_a, beta, P, K_s, K_a) -> tuple[float, np.ndarray]:
     """tau_P and Gamma from the returned matrices: tau_P = half the largest margin tau with
     sum_i E_i^T (L_i + tau I) E_i <= 0 (<= 0 when there is none), Gamma_i = L_i + tau_P I."""
-    m, _, n = A_n.shape
+    m, nx, n = A_n.shape
     beta = np.asarray(beta, float)
-    T = np.zeros((4, n))
-    T[:, :4] = np.eye(4)
+    T = np.eye(nx, n)
     Acl = A_n + np.einsum("mij,mjk->mik", B, K_s + beta[:, None, None] * K_a)
     PA = np.einsum("ji,mjk,mkl->mil", T, P, Acl)
     L = (PA + PA.transpose(0, 2, 1) + Q[None] + np.einsum("mji,jk,mkl->mil", K_s, R_s, K_s)
          - beta[:, None, None] * np.einsum("mji,jk,mkl->mil", K_a, R_a, K_a))
     G = lift(L, coupling)
-    dh = 1.0 / np.sqrt(np.repeat(listeners(coupling), 4))
+    dh = 1.0 / np.sqrt(np.repeat(listeners(coupling), nx))
     tau_max = -np.linalg.eigvalsh(dh[:, None] * ((G + G.T) / 2) * dh[None, :]).max()
     tau = 0.5 * tau_max if tau_max > 0 else 0.0
     return float(tau), L + tau * np.eye(n)
@@ -212,20 +212,20 @@ def certify_margin(A_n, B, coupling, Q, R_s, R_a, beta, P, K_s, K_a) -> tuple[fl
 # ----------------------------------------------------------------------------- synthesis
 def synthesise_continuous(A_n, B, coupling, Q_block, R_s, R_a, beta, *, structure: str = "block",
                           attacker: str = "worst", attack_gain=None, margin: float, p_max: float, roles=None,
-               solver_options: dict | None = None) -> Synthesis:
+                          solver_options: dict | None = None) -> Synthesis:
     """Solve the terminal-penalty LMI (module docstring) with cvxpy + CLARABEL.
 
     Parameters
     ----------
-    A_n : array [M, 4, n]
+    A_n : array [M, NX, n]
         A_{N_i}.
-    B : array [M, 4, 2]
+    B : array [M, NX, NU]
         B_i.
     coupling : Coupling
         Neighbour structure of the linearisation.
-    Q_block : array [4, 4]
+    Q_block : array [NX, NX]
         Per-robot block of Q_i (Q_i = I_{K+1} kron Q_block).
-    R_s, R_a : array [2, 2]
+    R_s, R_a : array [NU, NU]
     beta : array [M]
         beta_i.
     structure : {"block", "full"}
@@ -233,147 +233,184 @@ def synthesise_continuous(A_n, B, coupling, Q_block, R_s, R_a, beta, *, structur
         ``full``: dense X and Y_s (centralised; comparable with the game Riccati equation).
     attacker : {"worst", "fixed"}
         ``worst``: the game's maximising K_a = R_a^{-1} B' P.  ``fixed``: K_a = ``attack_gain``
-        [2, 4] on x_i (a certificate against that attacker only).
+        [NU, NX] on x_i (a certificate against that attacker only).
     margin : float
         tau used inside the SDP.
     p_max : float
         Bound P_i <= p_max I (X_i >= I / p_max), so that "feasible" means a usable P.
     roles : int array [M], optional
-        Robots with equal role share one X_i (block structure only): used to synthesise a
-        shift-invariant certificate for the interior of a chain (see :func:`terminal_penalty`).
+        Robots with equal role share one X_i (block structure only).
     """
-    import cvxpy as cp
-
     if structure not in STRUCTURES:
         raise ValueError(f"structure must be one of {STRUCTURES}, got {structure!r}")
     if attacker not in ATTACKERS:
         raise ValueError(f"attacker must be one of {ATTACKERS}, got {attacker!r}")
     t0 = time.perf_counter()
-    m, _, n = A_n.shape
-    N = 4 * m
+    m, nx, n = A_n.shape
+    nu = B.shape[2]
     beta = np.asarray(beta, float)
     Ag, Bg = stacked(A_n, B, coupling)
-    d = listeners(coupling)
-    Qtau = _blockdiag([d_j * (Q_block + margin * np.eye(4)) for d_j in d])               # [4M, 4M]
-    Rs_g = np.kron(np.eye(m), R_s)
-    Ra_inv_g = np.kron(np.diag(beta), np.linalg.inv(R_a))                                # beta R_a^-1
-    if attacker == "fixed":
-        Kfix = np.asarray(attack_gain, float).reshape(2, 4)
-        Ka_g = np.kron(np.eye(m), Kfix)
-        W = Qtau - Ka_g.T @ np.kron(np.diag(beta), R_a) @ Ka_g
-        w, V = np.linalg.eigh((W + W.T) / 2)
-        dropped = bool(w.min() < 0)
-        Qh = (V * np.sqrt(np.clip(w, 0, None))) @ V.T
-        Aeff = Ag + Bg @ np.kron(np.diag(beta), np.eye(2)) @ Ka_g
-        Cconst = np.zeros((N, N))
-    else:
-        w, V = np.linalg.eigh(Qtau)
-        Qh = (V * np.sqrt(w)) @ V.T
-        Aeff = Ag
-        Cconst = Bg @ Ra_inv_g @ Bg.T
-        dropped = False
-
-    # X = P^-1 and Y_s = K_s X as affine maps of free vectors (keeps canonicalisation fast).
-    if structure == "block":
-        iu = np.triu_indices(4)
-        _, role = np.unique(np.arange(m) if roles is None else np.asarray(roles), return_inverse=True)
-        rows, cols, vals = [], [], []
-        for i in range(m):  # set-up of the sparse map, once per solve
-            for k, (a, b) in enumerate(zip(*iu)):
-                for (r, c) in {(a, b), (b, a)}:
-                    rows.append((4 * i + c) * N + 4 * i + r)   # column-major vec index
-                    cols.append(10 * role[i] + k)
-                    vals.append(1.0)
-        Sx = sp.csr_matrix((vals, (rows, cols)), shape=(N * N, 10 * (role.max() + 1)))
-        xv = cp.Variable(10 * (role.max() + 1))
-        X = cp.reshape(Sx @ xv, (N, N), order="F")
-        idx, real = selection(coupling)
-        pattern = np.zeros((m, m), bool)
-        pattern[np.repeat(np.arange(m), idx.shape[1])[real.ravel()], idx[real]] = True
-        blocks = np.argwhere(pattern)
-        rows, cols = [], []
-        for k, (i, j) in enumerate(blocks):
-            for a in range(2):
-                for b in range(4):
-                    rows.append((4 * j + b) * (2 * m) + 2 * i + a)
-                    cols.append(8 * k + 4 * a + b)
-        Sy = sp.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(2 * m * N, 8 * len(blocks)))
-        yv = cp.Variable(8 * len(blocks))
-        Y = cp.reshape(Sy @ yv, (2 * m, N), order="F")
-    else:
-        X = cp.Variable((N, N), symmetric=True)
-        Y = cp.Variable((2 * m, N))
-    As, Bs = sp.csr_matrix(Aeff), sp.csr_matrix(Bg)
-    AXBY = As @ X + Bs @ Y
-    top = AXBY + AXBY.T + Cconst
-    Rs_inv = np.kron(np.eye(m), np.linalg.inv(R_s))
-    lmi = cp.bmat([[top, X @ Qh, Y.T],
-                   [Qh @ X, -np.eye(N), np.zeros((N, 2 * m))],
-                   [Y, np.zeros((2 * m, N)), -Rs_inv]])
-    cons = [(lmi + lmi.T) / 2 << 0, X >> np.eye(N) / p_max]
-    prob = cp.Problem(cp.Maximize(cp.trace(X)), cons)
+    w = _weights(Ag, Bg, coupling, Q_block, R_a, beta, margin=margin, attacker=attacker, attack_gain=attack_gain)
+    X, Y, prob = _continuous_sdp(Bg, w, coupling, R_s, m, nx, nu, structure=structure, roles=roles, p_max=p_max)
     status = solve_clarabel(prob, {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10, "max_iter": 400},
                             solver_options)
     solve_ms = 1e3 * (time.perf_counter() - t0)
     label = "worst-case attacker" if attacker == "worst" else "FIXED attacker (user-given K_a, not the worst case)"
-    empty = dict(P=np.full((m, 4, 4), np.nan), K_s=np.zeros((m, 2, n)), K_a=np.zeros((m, 2, n)),
-                 Gamma=np.zeros((m, n, n)), tau=0.0, residuals={}, solve_ms=solve_ms, structure=structure,
-                 attacker=label)
     if status not in ("optimal", "optimal_inaccurate") or X.value is None:
+        empty = dict(P=np.full((m, nx, nx), np.nan), K_s=np.zeros((m, nu, n)), K_a=np.zeros((m, nu, n)),
+                     Gamma=np.zeros((m, n, n)), tau=0.0, residuals={}, solve_ms=solve_ms, structure=structure,
+                     attacker=label)
         return Synthesis(False, status_words(status), status, **empty, formulation="continuous")
-
     Xv = np.asarray(X.value)
     Xv = (Xv + Xv.T) / 2
     Pg = np.linalg.inv(Xv)
     Pg = (Pg + Pg.T) / 2
     Kg = np.asarray(Y.value) @ Pg
+    head = (status, solve_ms, label, Xv, Pg, Kg)
     if structure == "block":
-        P = Pg.reshape(m, 4, m, 4)[np.arange(m), :, np.arange(m), :]                     # [M, 4, 4]
-        P = (P + P.transpose(0, 2, 1)) / 2
-        # The defender's best response to x'Px is -R_s^-1 B'P: it minimises the left-hand side
-        # for the certified P, and it is block diagonal, hence inside the graph structure.
-        K_s = np.zeros((m, 2, n))
-        K_s[:, :, :4] = -np.einsum("ij,mkj,mkl->mil", np.linalg.inv(R_s), B, P)
-        if attacker == "worst":
-            K_a = np.zeros((m, 2, n))
-            K_a[:, :, :4] = np.einsum("ij,mkj,mkl->mil", np.linalg.inv(R_a), B, P)        # best response
-        else:
-            K_a = np.zeros((m, 2, n))
-            K_a[:, :, :4] = Kfix
-        Q = np.kron(np.eye(n // 4), Q_block)
-        tau, Gamma = certify_margin(A_n, B, coupling, Q, R_s, R_a, beta, P, K_s, K_a)
-        res = verify(A_n, B, coupling, Q, R_s, R_a, beta, P, K_s, K_a, tau, Gamma)
-        # the SDP's own structured gain Y_s X^-1 certifies too (it is a feasible point)
-        res["lmi_max_eig_sdp_gain"] = verify(A_n, B, coupling, Q, R_s, R_a, beta, P, localise_gain(Kg, coupling),
-                                             K_a, tau, Gamma)["lmi_max_eig"]
-        if attacker == "fixed":
-            res.pop("attack_best_response_residual")
-        ok = res["lmi_max_eig"] < 0 and res["min_eig_P"] > 0 and tau > 0
-        reason = ""
-        if not ok:
-            reason = (f"the solver returned {status} but the independent check fails "
-                      f"(lambda_max of the team inequality {res['lmi_max_eig']:.3g}, min eig P {res['min_eig_P']:.3g})")
-        elif res["min_eig_Qstar"] <= 0:
-            ok = False
-            reason = (f"the inequality holds but Q_i* = Q_i + K_s' R_s K_s - beta K_a' R_a K_a is not positive definite "
-                      f"(min eig {res['min_eig_Qstar']:.3g}): the worst-case attack energy exceeds the state weight")
-        if dropped:
-            res["note_fixed"] = "the negative part of Q - K_a' beta R_a K_a was dropped (conservative)"
-        return Synthesis(ok, reason, status, P, K_s, K_a, Gamma, tau, res, solve_ms, structure, label,
-                         X=Xv, P_global=Pg, K_s_global=globalise_gain(K_s, coupling),
-                         K_a_global=globalise_gain(K_a, coupling), formulation="continuous",
-                         inequality_holds=bool(res["lmi_max_eig"] < 0 and tau > 0),
-                         extra={"K_s_sdp": Kg})
-    # full structure: a centralised certificate; per-robot P_i are its diagonal blocks (for display)
-    P = Pg.reshape(m, 4, m, 4)[np.arange(m), :, np.arange(m), :]
-    Ka_full = np.linalg.solve(np.kron(np.eye(m), R_a), Bg.T @ Pg) if attacker == "worst" else Ka_g
+        return _block_result(A_n, B, coupling, Q_block, R_s, R_a, beta, attacker, w, head)
+    return _full_result(Ag, Bg, coupling, Q_block, R_s, R_a, beta, attacker, w, head)
+
+
+@dataclass(frozen=True)
+class _Weights:
+    """The constant parts of the continuous LMI: Q_tau^1/2 (after the fixed attack's cost), the
+    drift (with the fixed attack's mean), the worst attack's B beta R_a^-1 B', K_a (fixed)."""
+
+    Qh: np.ndarray
+    Aeff: np.ndarray
+    Cconst: np.ndarray
+    Ka_g: np.ndarray | None
+    Kfix: np.ndarray | None
+    dropped: bool
+    d: np.ndarray
+
+
+def _weights(Ag, Bg, coupling, Q_block, R_a, beta, *, margin, attacker, attack_gain) -> _Weights:
+    m = len(beta)
+    nx, nu = Q_block.shape[0], R_a.shape[0]
+    N = nx * m
+    d = listeners(coupling)
+    Qtau = _blockdiag([d_j * (Q_block + margin * np.eye(nx)) for d_j in d])              # [N, N]
+    if attacker == "fixed":
+        Kfix = np.asarray(attack_gain, float).reshape(nu, nx)
+        Ka_g = np.kron(np.eye(m), Kfix)
+        W = Qtau - Ka_g.T @ np.kron(np.diag(beta), R_a) @ Ka_g
+        ev, V = np.linalg.eigh((W + W.T) / 2)
+        Qh = (V * np.sqrt(np.clip(ev, 0, None))) @ V.T
+        Aeff = Ag + Bg @ np.kron(np.diag(beta), np.eye(nu)) @ Ka_g
+        return _Weights(Qh, Aeff, np.zeros((N, N)), Ka_g, Kfix, bool(ev.min() < 0), d)
+    ev, V = np.linalg.eigh(Qtau)
+    Cconst = Bg @ np.kron(np.diag(beta), np.linalg.inv(R_a)) @ Bg.T                       # B beta R_a^-1 B'
+    return _Weights((V * np.sqrt(ev)) @ V.T, Ag, Cconst, None, None, False, d)
+
+
+def _structured_variables(coupling, m: int, nx: int, nu: int, roles):
+    """X = blockdiag(X_i) [N, N] and Y_s [NU M, N] (graph-structured) as affine maps of free
+    vectors (keeps cvxpy's canonicalisation fast)."""
+    import cvxpy as cp
+
+    N = nx * m
+    _, role = np.unique(np.arange(m) if roles is None else np.asarray(roles), return_inverse=True)
+    iu = np.triu_indices(nx)
+    k = len(iu[0])
+    pidx = np.zeros((nx, nx), int)
+    pidx[iu], pidx[iu[::-1]] = np.arange(k), np.arange(k)
+    i, r, c = np.meshgrid(np.arange(m), np.arange(nx), np.arange(nx), indexing="ij")
+    rows = ((nx * i + c) * N + nx * i + r).ravel()                                       # column-major vec index
+    Sx = sp.csr_matrix((np.ones(rows.size), (rows, (k * role[i] + pidx[r, c]).ravel())), shape=(N * N, k * (role.max() + 1)))
+    xv = cp.Variable(Sx.shape[1])
+    X = cp.reshape(Sx @ xv, (N, N), order="F")
+    idx, real = selection(coupling)
+    pattern = np.zeros((m, m), bool)
+    pattern[np.repeat(np.arange(m), idx.shape[1])[real.ravel()], idx[real]] = True
+    blocks = np.argwhere(pattern)
+    kb, a, b = np.meshgrid(np.arange(len(blocks)), np.arange(nu), np.arange(nx), indexing="ij")
+    rows = ((nx * blocks[kb, 1] + b) * (nu * m) + nu * blocks[kb, 0] + a).ravel()
+    Sy = sp.csr_matrix((np.ones(rows.size), (rows, (nu * nx * kb + nx * a + b).ravel())),
+                       shape=(nu * m * N, nu * nx * len(blocks)))
+    yv = cp.Variable(Sy.shape[1])
+    return X, cp.reshape(Sy @ yv, (nu * m, N), order="F")
+
+
+def _continuous_sdp(Bg, w: _Weights, coupling, R_s, m: int, nx: int, nu: int, *, structure, roles, p_max):
+    """(X, Y_s, cvxpy problem) of the continuous LMI (module docstring), objective max tr X."""
+    import cvxpy as cp
+
+    N = nx * m
+    if structure == "block":
+        X, Y = _structured_variables(coupling, m, nx, nu, roles)
+    else:
+        X, Y = cp.Variable((N, N), symmetric=True), cp.Variable((nu * m, N))
+    AXBY = sp.csr_matrix(w.Aeff) @ X + sp.csr_matrix(Bg) @ Y
+    Rs_inv = np.kron(np.eye(m), np.linalg.inv(R_s))
+    lmi = cp.bmat([[AXBY + AXBY.T + w.Cconst, X @ w.Qh, Y.T],
+                   [w.Qh @ X, -np.eye(N), np.zeros((N, nu * m))],
+                   [Y, np.zeros((nu * m, N)), -Rs_inv]])
+    cons = [(lmi + lmi.T) / 2 << 0, X >> np.eye(N) / p_max]
+    return X, Y, cp.Problem(cp.Maximize(cp.trace(X)), cons)
+
+
+def _diagonal_blocks(Pg, m: int, nx: int) -> np.ndarray:
+    P = Pg.reshape(m, nx, m, nx)[np.arange(m), :, np.arange(m), :]                       # [M, NX, NX]
+    return (P + P.transpose(0, 2, 1)) / 2
+
+
+def _block_result(A_n, B, coupling, Q_block, R_s, R_a, beta, attacker, w: _Weights, head) -> Synthesis:
+    """The block certificate: the players' best responses to P = blockdiag(P_i), rechecked."""
+    status, solve_ms, label, Xv, Pg, Kg = head
+    m, nx, n = A_n.shape
+    nu = B.shape[2]
+    P = _diagonal_blocks(Pg, m, nx)
+    # The defender's best response to x'Px is -R_s^-1 B'P: it minimises the left-hand side
+    # for the certified P, and it is block diagonal, hence inside the graph structure.
+    K_s, K_a = np.zeros((m, nu, n)), np.zeros((m, nu, n))
+    K_s[:, :, :nx] = -np.einsum("ij,mkj,mkl->mil", np.linalg.inv(R_s), B, P)
+    K_a[:, :, :nx] = np.einsum("ij,mkj,mkl->mil", np.linalg.inv(R_a), B, P) if attacker == "worst" else w.Kfix
+    Q = np.kron(np.eye(n // nx), Q_block)
+    tau, Gamma = certify_margin(A_n, B, coupling, Q, R_s, R_a, beta, P, K_s, K_a)
+    res = verify(A_n, B, coupling, Q, R_s, R_a, beta, P, K_s, K_a, tau, Gamma)
+    # the SDP's own structured gain Y_s X^-1 certifies too (it is a feasible point)
+    res["lmi_max_eig_sdp_gain"] = verify(A_n, B, coupling, Q, R_s, R_a, beta, P, localise_gain(Kg, coupling),
+                                         K_a, tau, Gamma)["lmi_max_eig"]
+    if attacker == "fixed":
+        res.pop("attack_best_response_residual")
+    ok, reason = _block_verdict(res, status, tau)
+    if w.dropped:
+        res["note_fixed"] = "the negative part of Q - K_a' beta R_a K_a was dropped (conservative)"
+    return Synthesis(ok, reason, status, P, K_s, K_a, Gamma, tau, res, solve_ms, "block", label,
+                     X=Xv, P_global=Pg, K_s_global=globalise_gain(K_s, coupling),
+                     K_a_global=globalise_gain(K_a, coupling), formulation="continuous",
+                     inequality_holds=bool(res["lmi_max_eig"] < 0 and tau > 0), extra={"K_s_sdp": Kg})
+
+
+def _block_verdict(res: dict, status: str, tau: float) -> tuple[bool, str]:
+    ok = res["lmi_max_eig"] < 0 and res["min_eig_P"] > 0 and tau > 0
+    if not ok:
+        return False, (f"the solver returned {status} but the independent check fails (lambda_max of the team "
+                       f"inequality {res['lmi_max_eig']:.3g}, min eig P {res['min_eig_P']:.3g})")
+    if res["min_eig_Qstar"] <= 0:
+        return False, (f"the inequality holds but Q_i* = Q_i + K_s' R_s K_s - beta K_a' R_a K_a is not positive "
+                       f"definite (min eig {res['min_eig_Qstar']:.3g}): the worst-case attack energy exceeds the "
+                       "state weight")
+    return True, ""
+
+
+def _full_result(Ag, Bg, coupling, Q_block, R_s, R_a, beta, attacker, w: _Weights, head) -> Synthesis:
+    """The centralised certificate; its per-robot P_i are the diagonal blocks (for display)."""
+    status, solve_ms, label, Xv, Pg, _ = head
+    m = len(beta)
+    nx, nu = Q_block.shape[0], R_s.shape[0]
+    n = nx * (coupling.slots + 1)
+    P = Pg.reshape(m, nx, m, nx)[np.arange(m), :, np.arange(m), :]
+    Rs_g = np.kron(np.eye(m), R_s)
+    Ka_full = np.linalg.solve(np.kron(np.eye(m), R_a), Bg.T @ Pg) if attacker == "worst" else w.Ka_g
     Kg = -np.linalg.solve(Rs_g, Bg.T @ Pg)      # the defender's best response (dense here)
-    betg = np.kron(np.diag(beta), np.eye(2))
+    betg = np.kron(np.diag(beta), np.eye(nu))
     Acl = Ag + Bg @ (Kg + betg @ Ka_full)
-    Qg = _blockdiag([d_j * Q_block for d_j in d])
-    G = (Acl.T @ Pg + Pg @ Acl + Qg + Kg.T @ Rs_g @ Kg
-         - Ka_full.T @ betg @ np.kron(np.eye(m), R_a) @ Ka_full)
-    Dm = np.repeat(d, 4)
+    Qg = _blockdiag([d_j * Q_block for d_j in w.d])
+    G = Acl.T @ Pg + Pg @ Acl + Qg + Kg.T @ Rs_g @ Kg - Ka_full.T @ betg @ np.kron(np.eye(m), R_a) @ Ka_full
+    Dm = np.repeat(w.d, nx)
     dh = 1 / np.sqrt(Dm)
     tau_max = -np.linalg.eigvalsh(dh[:, None] * (G + G.T) / 2 * dh[None, :]).max()
     tau = 0.5 * tau_max if tau_max > 0 else 0.0
@@ -383,6 +420,5 @@ def synthesise_continuous(A_n, B, coupling, Q_block, R_s, R_a, beta, *, structur
     ok = res["lmi_max_eig"] < 0 and res["min_eig_P"] > 0 and tau > 0
     return Synthesis(ok, "" if ok else f"independent check fails after solver status {status}", status, P,
                      localise_gain(Kg, coupling), localise_gain(Ka_full, coupling), np.zeros((m, n, n)), tau, res,
-                     solve_ms, structure, label, X=Xv, P_global=Pg, K_s_global=Kg, K_a_global=Ka_full,
+                     solve_ms, "full", label, X=Xv, P_global=Pg, K_s_global=Kg, K_a_global=Ka_full,
                      formulation="continuous", inequality_holds=bool(ok))
-

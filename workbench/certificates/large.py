@@ -173,56 +173,21 @@ def _svec_positions(n: int):
 
 def chordal_sdp(lmi, q, extra_A, extra_b, extra_cones, *, solver_options=None, verbose=False, cliques=None):
     """Solve min q'x s.t. L(x[:lmi.nz]) >= 0 and extra_b - extra_A x in extra_cones, with L
-    decomposed into the maximal cliques of a chordal extension of its pattern (module docstring).
+    decomposed into ``cliques`` (default: the maximal cliques of a chordal extension of its
+    pattern, module docstring), built for Clarabel directly.
 
-    Compact form, no equality rows: each position (i, j) of the extension belongs to one or more
+    Compact form, no equality rows: each position (i, j) of the cover belongs to one or more
     cliques; the first (its owner) carries L(x)[i, j] minus one free variable u per other
     clique, each other clique carries its u, so the cliques sum to L(x) exactly.  ``q``,
     ``extra_A`` cover the variables x (the u are appended).  Returns (status, x, info)."""
     import clarabel
 
     t0 = time.perf_counter()
-    D = lmi.size
     n0 = len(q)
     if cliques is None:
-        cliques = elimination_order_and_cliques(lmi.i, lmi.j, D)
-    hi_l, lo_l, cl_l, scale_l, cone_sizes = [], [], [], [], []
-    for k, C in enumerate(cliques):  # set-up, linear in the number of cliques
-        Cs = np.sort(C)
-        h, l_, sc = _svec_positions(len(Cs))
-        hi_l.append(Cs[h]), lo_l.append(Cs[l_]), scale_l.append(sc), cl_l.append(np.full(len(h), k))
-        cone_sizes.append(len(Cs))
-    hi, lo, scale, clq = (np.concatenate(a) for a in (hi_l, lo_l, scale_l, cl_l))
-    nrow = hi.size                                      # one cone row per (clique, position)
-    key = hi.astype(np.int64) * D + lo
-    order_k = np.lexsort((clq, key))                    # positions grouped, cliques in order
-    sorted_key = key[order_k]
-    first = np.r_[True, sorted_key[1:] != sorted_key[:-1]]
-    grp = np.cumsum(first) - 1
-    owner_of_grp = order_k[first]
-    owner_row = np.empty(nrow, int)                     # the owner's cone row of each row's position
-    owner_row[order_k] = owner_of_grp[grp]
-    is_owner = np.zeros(nrow, bool)
-    is_owner[owner_of_grp] = True
-    others = np.flatnonzero(~is_owner)
-    n_u = len(others)
+        cliques = elimination_order_and_cliques(lmi.i, lmi.j, lmi.size)
+    A_psd, b_psd, cone_sizes, n_u = _compact_cones(lmi, cliques, n0)
     nvar = n0 + n_u
-    u_var = np.full(nrow, -1)
-    u_var[others] = n0 + np.arange(n_u)
-    uniq_keys = sorted_key[first]
-    lmi_key = lmi.i.astype(np.int64) * D + lmi.j
-    gpos = np.searchsorted(uniq_keys, lmi_key)
-    if np.any(uniq_keys[np.minimum(gpos, len(uniq_keys) - 1)] != lmi_key):
-        raise RuntimeError("an LMI entry is outside the chordal extension (pattern factorisation failed)")
-    lmi_row = owner_of_grp[gpos]
-    # cone row r: s_r = scale_r S[r] = b_r - (A x)_r
-    Az = sp.coo_matrix(lmi.A)
-    rows = np.concatenate([lmi_row[Az.row], others, owner_row[others]])
-    cols = np.concatenate([Az.col, u_var[others], u_var[others]])
-    vals = np.concatenate([-scale[lmi_row[Az.row]] * Az.data, -scale[others], scale[owner_row[others]]])
-    A_psd = sp.coo_matrix((vals, (rows, cols)), shape=(nrow, nvar))
-    b_psd = np.zeros(nrow)
-    np.add.at(b_psd, lmi_row, scale[lmi_row] * lmi.c)
     E = sp.csr_matrix(extra_A)
     E = sp.csr_matrix((E.data, E.indices, E.indptr), shape=(E.shape[0], nvar))
     A = sp.vstack([A_psd, E]).tocsc()
@@ -235,15 +200,56 @@ def chordal_sdp(lmi, q, extra_A, extra_b, extra_cones, *, solver_options=None, v
     t1 = time.perf_counter()
     sol = clarabel.DefaultSolver(sp.csc_matrix((nvar, nvar)), np.r_[q, np.zeros(n_u)], A, b, cones, settings).solve()
     t2 = time.perf_counter()
-    status = {"Solved": "optimal", "AlmostSolved": "optimal_inaccurate", "PrimalInfeasible": "infeasible",
-              "AlmostPrimalInfeasible": "infeasible_inaccurate", "DualInfeasible": "unbounded",
-              "AlmostDualInfeasible": "unbounded_inaccurate", "MaxIterations": "user_limit",
-              "MaxTime": "user_limit", "NumericalError": "solver_error",
-              "InsufficientProgress": "solver_error"}.get(str(sol.status), str(sol.status))
-    info = {"cliques": len(cliques), "largest_clique": int(max(cone_sizes)), "lmi_size": D,
+    info = {"cliques": len(cliques), "largest_clique": int(max(cone_sizes)), "lmi_size": lmi.size,
             "setup_ms": 1e3 * (t1 - t0), "clarabel_ms": 1e3 * (t2 - t1), "iterations": int(sol.iterations)}
-    x = np.asarray(sol.x)[:n0]
-    return status, x, info
+    return CLARABEL_STATUS.get(str(sol.status), str(sol.status)), np.asarray(sol.x)[:n0], info
+
+
+#: Clarabel's statuses in cvxpy's words (the ones the rest of the package reads).
+CLARABEL_STATUS = {"Solved": "optimal", "AlmostSolved": "optimal_inaccurate", "PrimalInfeasible": "infeasible",
+                   "AlmostPrimalInfeasible": "infeasible_inaccurate", "DualInfeasible": "unbounded",
+                   "AlmostDualInfeasible": "unbounded_inaccurate", "MaxIterations": "user_limit",
+                   "MaxTime": "user_limit", "NumericalError": "solver_error", "InsufficientProgress": "solver_error"}
+
+
+def _compact_cones(lmi, cliques, n0: int):
+    """The PSD cone rows of the compact form: (A [rows, n0 + n_u], b [rows], cone sizes, n_u),
+    one row per (clique, position), s_r = scale_r S[r] = b_r - (A x)_r."""
+    D = lmi.size
+    hi_l, lo_l, cl_l, scale_l, cone_sizes = [], [], [], [], []
+    for k, C in enumerate(cliques):  # set-up, linear in the number of cliques
+        Cs = np.sort(C)
+        h, l_, sc = _svec_positions(len(Cs))
+        hi_l.append(Cs[h]), lo_l.append(Cs[l_]), scale_l.append(sc), cl_l.append(np.full(len(h), k))
+        cone_sizes.append(len(Cs))
+    hi, lo, scale, clq = (np.concatenate(a) for a in (hi_l, lo_l, scale_l, cl_l))
+    nrow = hi.size
+    key = hi.astype(np.int64) * D + lo
+    order_k = np.lexsort((clq, key))                    # positions grouped, cliques in order
+    sorted_key = key[order_k]
+    first = np.r_[True, sorted_key[1:] != sorted_key[:-1]]
+    owner_of_grp = order_k[first]
+    owner_row = np.empty(nrow, int)                     # the owner's cone row of each row's position
+    owner_row[order_k] = owner_of_grp[np.cumsum(first) - 1]
+    is_owner = np.zeros(nrow, bool)
+    is_owner[owner_of_grp] = True
+    others = np.flatnonzero(~is_owner)
+    u_var = np.full(nrow, -1)
+    u_var[others] = n0 + np.arange(len(others))
+    uniq_keys = sorted_key[first]
+    lmi_key = lmi.i.astype(np.int64) * D + lmi.j
+    gpos = np.searchsorted(uniq_keys, lmi_key)
+    if np.any(uniq_keys[np.minimum(gpos, len(uniq_keys) - 1)] != lmi_key):
+        raise RuntimeError("an LMI entry is outside the clique cover (pattern factorisation failed)")
+    lmi_row = owner_of_grp[gpos]
+    Az = sp.coo_matrix(lmi.A)
+    rows = np.concatenate([lmi_row[Az.row], others, owner_row[others]])
+    cols = np.concatenate([Az.col, u_var[others], u_var[others]])
+    vals = np.concatenate([-scale[lmi_row[Az.row]] * Az.data, -scale[others], scale[owner_row[others]]])
+    A_psd = sp.coo_matrix((vals, (rows, cols)), shape=(nrow, n0 + len(others)))
+    b_psd = np.zeros(nrow)
+    np.add.at(b_psd, lmi_row, scale[lmi_row] * lmi.c)
+    return A_psd, b_psd, cone_sizes, len(others)
 
 
 def _svec_block_rows(params, n_roles, nvar, t_index, sign_x: float, sign_t: float):
@@ -624,7 +630,7 @@ def synthesise_large(team: SampledTeam, n: int, *, margin: float, p_max: float,
 def _two_stages(team: SampledTeam, *, margin: float, p_max: float, solver_options, info: dict):
     """(P, K_s, status) of the first attempt whose P passes the full-team test with the margin
     (stage 1's P, else stage 2's), or (None, K_s, status)."""
-    P = Ks = None
+    Ks = None
     status, sigma = "not_run", None
     for k, m1 in enumerate((margin, RETRY_MARGIN * margin)):
         sol, i1 = solve_decomposed(team, margin=m1, p_max=p_max, solver_options=solver_options, sigma=sigma)

@@ -317,24 +317,44 @@ def build_lmi(team: SampledTeam, *, structure: str = "block", margin: float, rol
               attack_gain=None, sigma: float | None = None, strict: float = 0.0) -> LMIProblem:
     """LMI (2) of the module docstring as a :class:`~workbench.certificates.sdp.SparseLMI`.
 
-    ``attack_gain`` [2M, 4M] (optional) fixes the attacker instead of taking the worst case: the
-    attack term then enters the mean and the variance blocks through K_a X (linear in X), and
-    the concave term T X K_a' bar-Delta R_a K_a X that the fixed attack's cost adds is dropped
-    where it would help (the PSD part of Q~ - K_a' bar-Delta R_a K_a is kept: conservative).
-    Every block is scaled by a congruence (rows and columns of b by (sigma / T)^1/2, of q and r
-    by sigma^1/2) so that all are of the size sigma of X (default T): the same LMI, better
-    conditioned for the solver.  ``strict`` > 0 asks for L(z) >= strict sigma I.
+    ``attack_gain`` [NU M, NX M] (optional) fixes the attacker instead of taking the worst
+    case: the attack term then enters the mean and the variance blocks through K_a X (linear in
+    X), and the concave term T X K_a' bar-Delta R_a K_a X that the fixed attack's cost adds is
+    dropped where it would help (the PSD part of Q~ - K_a' bar-Delta R_a K_a is kept:
+    conservative).  Every block is scaled by a congruence (rows and columns of b by
+    (sigma / T)^1/2, of q and r by sigma^1/2) so that all are of the size sigma of X (default
+    T): the same LMI, better conditioned for the solver.  ``strict`` > 0 asks for
+    L(z) >= strict sigma I.
     """
     m, ds, du = team.robots, team.nx, team.nu
-    N, T = ds * m, team.step
-    sigma = T if sigma is None else float(sigma)
+    N = ds * m
+    sigma = team.step if sigma is None else float(sigma)
     fixed = attack_gain is not None
     act = team.active if not fixed else np.zeros(0, int)
-    na = du * len(act)
+    Xa, nx, xdiag, xparam, Ya, ny, role = _variables(team, structure, roles)
     Bd = sp.csr_matrix(team.Bd)
-    act_cols = (du * act[:, None] + np.arange(du)[None]).ravel()
-    G = (Bd[:, act_cols] @ sp.diags(np.repeat(np.sqrt(team.beta[act]), du))).tocsr()      # B_d Delta^1/2 [N, na]
+    Amean = sp.csr_matrix(team.Ad)
+    if fixed:
+        Amean = (Amean + Bd @ sp.diags(np.repeat(team.beta, du)) @ sp.csr_matrix(attack_gain)).tocsr()
+    sizes = [N, du * len(act), N, 0, N, du * m]
+    blocks = _mean_blocks(team, Xa, Ya, Amean, act, sigma)
+    rows_l = _add_variance_blocks(team, blocks, sizes, Xa, act, sigma, structure, attack_gain)
+    _add_cost_blocks(team, blocks, Xa, Ya, margin, sigma, attack_gain)
+    lmi = sdp.assemble(sizes, blocks, nx + ny)
+    if strict:
+        # L(z) >= strict sigma I: a solver inaccuracy eps in L becomes about eps lambda_max(P)^2
+        # in condition (1) (the congruence with X = P^-1), so large teams, whose P grows with M,
+        # need (2) to hold with room to spare; in (1) this room is strict sigma P^2 >= 0.
+        lmi.c[lmi.i == lmi.j] -= strict * sigma
+    owner = [np.arange(N) // ds, np.repeat(act, du), np.arange(N) // ds,
+             np.repeat(rows_l, ds) if structure == "block" else np.zeros(sizes[3], int),
+             np.arange(N) // ds, np.arange(du * m) // du]
+    return LMIProblem(lmi, nx, ny, xparam, xdiag, Ya, role, structure, np.concatenate(owner).astype(int))
 
+
+def _variables(team: SampledTeam, structure: str, roles):
+    """X (block diagonal, or dense) and the structured Y = K_s X as affine maps of the parameters."""
+    m, ds, du = team.robots, team.nx, team.nu
     idx, real = selection(team.coupling)
     _, role = np.unique(np.arange(m) if roles is None else np.asarray(roles), return_inverse=True)
     if structure == "block":
@@ -342,60 +362,87 @@ def build_lmi(team: SampledTeam, *, structure: str = "block", margin: float, rol
         pattern = np.zeros((m, m), bool)
         pattern[np.repeat(np.arange(m), idx.shape[1])[real.ravel()], idx[real]] = True
     else:
-        Xa, nx, xdiag, xparam = sdp.block_diagonal_variable(1, N)
+        Xa, nx, xdiag, xparam = sdp.block_diagonal_variable(1, ds * m)
         pattern = np.ones((m, m), bool)
     Ya, ny = sdp.structured_gain_variable(pattern, du, ds, offset=nx)
+    return Xa, nx, xdiag, xparam, Ya, ny, role
 
-    # the variance pairs (l, i): robot l's state moved by robot i's input, 0 < beta_i < 1
+
+def _mean_blocks(team: SampledTeam, Xa, Ya, Amean, act, sigma: float) -> dict:
+    """The blocks of (2) without the variance and the cost: X, A_d X + B_d Y, T R_a and
+    B_d bar-Delta^1/2 (rows 0-2 of the module docstring's matrix)."""
+    du, T = team.nu, team.step
+    Bd = sp.csr_matrix(team.Bd)
+    act_cols = (du * act[:, None] + np.arange(du)[None]).ravel()
+    G = (Bd[:, act_cols] @ sp.diags(np.repeat(np.sqrt(team.beta[act]), du))).tocsr()     # B_d Delta^1/2 [N, na]
+    return {(0, 0): Xa, (2, 0): Xa.left(Amean) + Ya.left(Bd), (2, 2): Xa,
+            (1, 1): sdp.AffineCOO.constant(sigma * sp.kron(sp.identity(len(act)), team.R_a)),
+            (2, 1): sdp.AffineCOO.constant(G * np.sqrt(sigma / T))}
+
+
+def _add_variance_blocks(team: SampledTeam, blocks: dict, sizes: list, Xa, act, sigma: float, structure: str,
+                         attack_gain) -> np.ndarray:
+    """Row block 3, the activation's variance: one X_l per pair (block structure) or one full X
+    per attacked robot (full structure).  Returns the robot l of each pair (block)."""
+    m, ds, du = team.robots, team.nx, team.nu
+    N, T = ds * m, team.step
+    fixed = attack_gain is not None
+    Bd = sp.csr_matrix(team.Bd)
     rows_l, cols_i = input_blocks(Bd, m)
     pos = -np.ones(m, int)
     pos[act] = np.arange(len(act))
     keep = ((pos[cols_i] >= 0) | fixed) & (team.beta[cols_i] > 0) & (team.beta[cols_i] < 1)
     rows_l, cols_i = rows_l[keep], cols_i[keep]
-    Amean = sp.csr_matrix(team.Ad)
+    if structure == "full":
+        _add_full_variance(team, blocks, sizes, Xa, act, pos, sigma, fixed)
+        return rows_l[:0]
+    if not len(rows_l):
+        return rows_l
+    npair = len(rows_l)
+    bl = _bd_blocks(Bd, rows_l, cols_i, ds, du)                                            # [P, NX, NU]
+    sel = sp.csr_matrix((np.ones(ds * npair), (np.arange(ds * npair), (ds * rows_l[:, None] + np.arange(ds)).ravel())),
+                        shape=(ds * npair, N))
+    sizes[3] = ds * npair
     if fixed:
-        Kf = sp.csr_matrix(attack_gain)
-        Amean = (Amean + Bd @ sp.diags(np.repeat(team.beta, du)) @ Kf).tocsr()
-    sizes = [N, na, N, 0, N, du * m]
-    blocks = {(0, 0): Xa, (2, 0): Xa.left(Amean) + Ya.left(Bd), (2, 2): Xa,
-              (1, 1): sdp.AffineCOO.constant(sigma * sp.kron(sp.identity(len(act)), team.R_a)),
-              (2, 1): sdp.AffineCOO.constant(G * np.sqrt(sigma / T))}
-    if len(rows_l) and structure == "block":
-        npair = len(rows_l)
-        bl = _bd_blocks(Bd, rows_l, cols_i, ds, du)                                        # [P, NX, NU]
-        sel = sp.csr_matrix((np.ones(ds * npair), (np.arange(ds * npair), (ds * rows_l[:, None] + np.arange(ds)).ravel())),
-                            shape=(ds * npair, N))
-        # blockdiag_p X_{l(p)}: the diagonal NX x NX blocks of sel X sel'
-        Xp = Xa.left(sel).right(sel.T).keep(lambda r, c: r // ds == c // ds)
-        sizes[3] = ds * npair
-        if fixed:
-            # variance of the fixed attack: sqrt(beta (1 - beta)) B_d[l, i] K_a,i X
-            sig = np.sqrt(team.beta[cols_i] * (1 - team.beta[cols_i]))
-            Kr = sp.csr_matrix(Kf)
-            Vf = sp.vstack([sp.csr_matrix(sig[k] * bl[k]) @ Kr[du * cols_i[k]:du * cols_i[k] + du] for k in range(npair)])
-            blocks[(3, 0)] = Xa.left(Vf)
-        else:
-            V = np.zeros((npair, ds, len(act), du))
-            V[np.arange(npair), :, pos[cols_i], :] = np.sqrt(1 - team.beta[cols_i])[:, None, None] * bl
-            blocks[(3, 1)] = sdp.AffineCOO.constant(V.reshape(ds * npair, na) * np.sqrt(sigma / T))
-        blocks[(3, 3)] = Xp
-    elif structure == "full":
-        if fixed:
-            raise ValueError("a fixed attacker is supported with the block structure only")
-        vs = [i for i in act if team.beta[i] < 1]
-        if vs:
-            rep = sp.csr_matrix(np.kron(np.ones((len(vs), 1)), np.eye(N)))
-            Xrep = Xa.left(rep).right(rep.T).keep(lambda r, c: r // N == c // N)
-            V = np.zeros((len(vs) * N, na))
-            for k, i in enumerate(vs):  # set-up of the full (small-team) formulation only
-                V[k * N:(k + 1) * N, du * pos[i]:du * pos[i] + du] = (np.sqrt(1 - team.beta[i])
-                                                                      * Bd[:, du * i:du * i + du].toarray())
-            sizes[3] = len(vs) * N
-            blocks[(3, 1)] = sdp.AffineCOO.constant(V * np.sqrt(sigma / T))
-            blocks[(3, 3)] = Xrep
+        # variance of the fixed attack: sqrt(beta (1 - beta)) B_d[l, i] K_a,i X
+        sig = np.sqrt(team.beta[cols_i] * (1 - team.beta[cols_i]))
+        Kr = sp.csr_matrix(attack_gain)
+        Vf = sp.vstack([sp.csr_matrix(sig[k] * bl[k]) @ Kr[du * cols_i[k]:du * cols_i[k] + du] for k in range(npair)])
+        blocks[(3, 0)] = Xa.left(Vf)
+    else:
+        V = np.zeros((npair, ds, len(act), du))
+        V[np.arange(npair), :, pos[cols_i], :] = np.sqrt(1 - team.beta[cols_i])[:, None, None] * bl
+        blocks[(3, 1)] = sdp.AffineCOO.constant(V.reshape(ds * npair, du * len(act)) * np.sqrt(sigma / T))
+    # blockdiag_p X_{l(p)}: the diagonal NX x NX blocks of sel X sel'
+    blocks[(3, 3)] = Xa.left(sel).right(sel.T).keep(lambda r, c: r // ds == c // ds)
+    return rows_l
+
+
+def _add_full_variance(team: SampledTeam, blocks: dict, sizes: list, Xa, act, pos, sigma: float, fixed: bool):
+    """The full structure's variance: one dense X block per attacked robot with beta_i < 1."""
+    if fixed:
+        raise ValueError("a fixed attacker is supported with the block structure only")
+    N, du, T = team.nx * team.robots, team.nu, team.step
+    Bd = sp.csr_matrix(team.Bd)
+    vs = [i for i in act if team.beta[i] < 1]
+    if not vs:
+        return
+    rep = sp.csr_matrix(np.kron(np.ones((len(vs), 1)), np.eye(N)))
+    V = np.zeros((len(vs) * N, du * len(act)))
+    for k, i in enumerate(vs):  # set-up of the full (small-team) formulation only
+        V[k * N:(k + 1) * N, du * pos[i]:du * pos[i] + du] = np.sqrt(1 - team.beta[i]) * Bd[:, du * i:du * i + du].toarray()
+    sizes[3] = len(vs) * N
+    blocks[(3, 1)] = sdp.AffineCOO.constant(V * np.sqrt(sigma / T))
+    blocks[(3, 3)] = Xa.left(rep).right(rep.T).keep(lambda r, c: r // N == c // N)
+
+
+def _add_cost_blocks(team: SampledTeam, blocks: dict, Xa, Ya, margin: float, sigma: float, attack_gain):
+    """Row blocks 4 and 5, the stage cost: sqrt(T) Q~^1/2 X and sqrt(T) R_s^1/2 Y against sigma I."""
+    m, ds, du = team.robots, team.nx, team.nu
+    N, T = ds * m, team.step
     qtil = team.Q_blocks + margin * team.d[:, None, None] * np.eye(ds)[None]
-    if fixed:
-        Kf_d = Kf.toarray()
+    if attack_gain is not None:
+        Kf_d = sp.csr_matrix(attack_gain).toarray()
         W = blockdiag(qtil) - Kf_d.T @ np.kron(np.diag(team.beta), team.R_a) @ Kf_d
         Qh = sp.csr_matrix(_sqrtm_psd(W))
     else:
@@ -405,15 +452,6 @@ def build_lmi(team: SampledTeam, *, structure: str = "block", margin: float, rol
     blocks[(4, 4)] = sdp.AffineCOO.constant(sigma * sp.identity(N))
     blocks[(5, 0)] = Ya.left(Rh).scale(np.sqrt(sigma * T))
     blocks[(5, 5)] = sdp.AffineCOO.constant(sigma * sp.identity(du * m))
-    lmi = sdp.assemble(sizes, blocks, nx + ny)
-    if strict:
-        # L(z) >= strict sigma I: a solver inaccuracy eps in L becomes about eps lambda_max(P)^2
-        # in condition (1) (the congruence with X = P^-1), so large teams, whose P grows with M,
-        # need (2) to hold with room to spare; in (1) this room is strict sigma P^2 >= 0.
-        lmi.c[lmi.i == lmi.j] -= strict * sigma
-    owner = [np.arange(N) // ds, np.repeat(act, du), np.arange(N) // ds, np.repeat(rows_l, ds) if sizes[3] and
-             structure == "block" else np.zeros(sizes[3], int), np.arange(N) // ds, np.arange(du * m) // du]
-    return LMIProblem(lmi, nx, ny, xparam, xdiag, Ya, role, structure, np.concatenate(owner).astype(int))
 
 
 def solve(team: SampledTeam, *, structure: str = "block", margin: float, p_max: float, roles=None,
