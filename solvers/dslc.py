@@ -597,8 +597,7 @@ class DSLCController(Controller):
                                               track_bound=self.retries > 0, nx=self.nx, nu=self.nu)
             self._kphi = np.zeros((m, self.n))
             self._kphi_addr = self._kphi.ctypes.data
-            self._kact = dslc_kernel.ActArgs(self._kernel, m, self.n, np.array(box_s, float),
-                                             self.actor_features == "tanh")
+            self._kact = dslc_kernel.ActArgs(m, self.n, np.array(box_s, float), self.actor_features == "tanh")
             self._kaddress = dslc_kernel.address
             self._kcoupling: dict = {}
             self._kparams: dict = {}
@@ -900,7 +899,7 @@ class DSLCController(Controller):
         if self.actor_features == "tanh" and not self._kernel.tanh_in_c:  # else the kernel computes them itself
             phi_addr = self._kphi_addr
             np.tanh(x_n, out=self._kphi)
-        return us, act(x_addr, phi_addr, address(us))
+        return us, act(self._kernel, x_addr, phi_addr, address(us))
 
     def _stability(self, obs: Observation, J: float | None = None) -> None:
         if J is None:

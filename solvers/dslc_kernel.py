@@ -240,8 +240,7 @@ class ActArgs:
     :meth:`__call__` writes only the addresses that change (features, output) and the weights'
     when :meth:`bind` is given new arrays."""
 
-    def __init__(self, kernel: Kernel, m: int, n: int, box_s: np.ndarray, feat_tanh: bool):
-        self.kernel = kernel
+    def __init__(self, m: int, n: int, box_s: np.ndarray, feat_tanh: bool):
         self.box = np.ascontiguousarray(box_s, float)
         self.struct = ActStruct(box=self.box.ctypes.data, M=m, n=n, feat_tanh=int(feat_tanh))
         self.ptr_addr = ctypes.addressof(self.struct)
@@ -252,11 +251,12 @@ class ActArgs:
         self.struct.Ws, self.struct.Wc = Ws.ctypes.data, Wc.ctypes.data
         self.bound = (Ws, Wc)
 
-    def __call__(self, x_addr: int, phi_addr: int, us_addr: int) -> float:
-        """J; writes u_s [M, NU] at ``us_addr`` from x_N [M, n] and the actor features [M, n]."""
+    def __call__(self, kernel: Kernel, x_addr: int, phi_addr: int, us_addr: int) -> float:
+        """J of ``kernel``'s act; writes u_s [M, NU] at ``us_addr`` from x_N [M, n] and the actor
+        features [M, n]."""
         s = self.struct
         s.xn, s.phis, s.us = x_addr, phi_addr, us_addr
-        return self.kernel.act(self.ptr_addr)
+        return kernel.act(self.ptr_addr)
 
 
 def _aligned(count: int) -> np.ndarray:

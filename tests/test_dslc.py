@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -537,3 +539,24 @@ def test_c_kernel_survives_parameter_cache_eviction():
         out[kernel] = (c.Wc.copy(), c.Ws.copy(), c.Wa.copy())
     for a, b in zip(out["numpy"], out["c"]):
         np.testing.assert_allclose(b, a, rtol=1e-10, atol=1e-12)
+
+
+def test_c_kernel_refuses_a_library_whose_structs_differ_from_their_mirrors(monkeypatch):
+    """Both C structs (the pass's workspace and the act's arguments) are checked against their
+    ctypes mirrors when a library loads: a mirror with one field more is refused, naming sizes."""
+    import ctypes
+
+    from solvers import dslc_kernel
+
+    p = _team(6)
+    _kernel_or_skip(p)
+    path = Path(dslc_kernel.kernel_for(p.model).path)
+    dims = (p.robot.NX, p.robot.NU, p.slots)
+    dslc_kernel.Kernel(path, dims=dims)                                      # the mirrors match
+
+    class Longer(ctypes.Structure):
+        _fields_ = [*dslc_kernel.ActStruct._fields_, ("extra", ctypes.c_longlong)]
+
+    monkeypatch.setattr(dslc_kernel, "ActStruct", Longer)
+    with pytest.raises(dslc_kernel.KernelUnavailable, match="act\\) structs"):
+        dslc_kernel.Kernel(path, dims=dims)

@@ -14,19 +14,12 @@ from .spec import PLACEHOLDERS, RESPONSE, SweepSpec, beta_label, bound_label
 
 
 def check_policy(path, problem, field: str, role: str = "attacker"):
-    """The policy file ``path``, read (headers before data) and checked against ``problem``'s
-    neighbourhood dimension; a ConfigError naming ``field`` otherwise.
+    """The policy file ``path``, read (headers before data) and checked against ``problem``
+    (:func:`workbench.policy.check_policy_file`); a ConfigError naming ``field`` otherwise.
+    The notes it returns are the cells' business, not the sweep's."""
+    from workbench.policy import check_policy_file
 
-    The one place a sweep checks a policy file: it switches to
-    ``workbench.policy.check_policy_file`` when that exists."""
-    from workbench import policy as wb_policy
-
-    checker = getattr(wb_policy, "check_policy_file", None)
-    if checker is not None:  # (PolicyData, notes); the notes are the cells' business, not the sweep's
-        data, _notes = checker(path, problem, role, field)
-        return data
-    data = wb_policy.load_policy(path, field)
-    data.check_compatible(problem.neighbourhood_dim, field)
+    data, _notes = check_policy_file(path, problem, role, field)
     return data
 
 
