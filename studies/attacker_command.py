@@ -47,6 +47,8 @@ def _sha256(path) -> str:
 
 
 _DEFAULTS = BestResponseSettings()
+#: Most episodes one command trains (as ``workbench train``): a bound a run can reach.
+MAX_EPISODES = 100_000
 
 
 @click.command("train-attacker")
@@ -74,7 +76,7 @@ def train_attacker(against, policy, no_learn, episodes, init, prediction, eta_c,
 
     from . import provenance, runner
 
-    cfg, settings, path = _check_request(against, episodes, validation, out, config_path, flags,
+    cfg, settings, path = _check_request(against, episodes, validation, out, config_path, flags, policy,
                                          {"init": init, "prediction": prediction, "eta_c": eta_c, "eta_a": eta_a,
                                           "iterations": iterations})
     opts = _defender_options(policy, no_learn, cfg.problem)
@@ -91,12 +93,12 @@ def train_attacker(against, policy, no_learn, episodes, init, prediction, eta_c,
         click.echo(_summary(against, episodes, result, path))
 
 
-def _check_request(against, episodes, validation, out, config_path, flags, given) -> tuple:
+def _check_request(against, episodes, validation, out, config_path, flags, policy, given) -> tuple:
     """(configuration, BestResponseSettings, output path): every input checked before the first
     episode (ConfigError naming the field)."""
     import numpy as np
 
-    from solvers.registry import available
+    from solvers.registry import controller_class
 
     for flag, name in (("attack", "--attack"), ("attack_policy", "--attack-policy")):
         if flags.get(flag) is not None:
@@ -109,14 +111,14 @@ def _check_request(against, episodes, validation, out, config_path, flags, given
                                           f"{problem.attack.model!r} (leave attack.model at 'none')")
     if not np.any(problem.beta > 0):
         raise ConfigError("--beta", "must be > 0 (for at least one robot): an attack that is never active learns nothing")
-    if against not in available():
-        raise ConfigError("--against", f"must be one of {', '.join(available())}; got {against!r}")
-    if episodes < 1:
-        raise ConfigError("--episodes", f"must be an integer >= 1, got {episodes}")
+    controller_class(against, "--against")  # registered names and package.module:Class plug-ins
+    if isinstance(episodes, bool) or not 1 <= episodes <= MAX_EPISODES:
+        raise ConfigError("--episodes", f"must be an integer in [1, {MAX_EPISODES}], got {episodes}")
     if validation is not None and validation < 0:
         raise ConfigError("--validation", f"must be an integer >= 0, got {validation}")
     settings = BestResponseSettings(**{k: v for k, v in given.items() if v is not None})
-    path = O.check_out_file(out)
+    path = O.check_out_file(out, ours=O.policy_written_by("train-attacker"),
+                            inputs=O.input_files(cfg, config_path, **{"--policy": policy}))
     if curve_path(path).is_dir():
         raise ConfigError("--out", f"{curve_path(path)} (the training curve) is a directory")
     return cfg, settings, path

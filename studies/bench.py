@@ -452,7 +452,8 @@ def plot(rows, path) -> None:
     ax.set_xlabel("robots M")
     ax.set_ylabel("time per control step [ms] (median, p10-p90)")
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=8)
+    if ax.get_legend_handles_labels()[0]:  # every row skipped (e.g. --drmpc-max 0): nothing to name
+        ax.legend(fontsize=8)
     try:
         atomic_savefig(path, fig)
     finally:

@@ -79,7 +79,7 @@ def train_episodes(cfg, controller: str, options: dict, episodes: int, progress:
             traj = Simulator(cfg.problem, ctrl, attack).run(episode_rng(cfg.seed, e))
             metrics = evaluate(traj, cfg.metrics)
             last = runner.RunResult(traj, metrics, ctrl, attack)
-            init = init or ctrl.init_label
+            init = init or ctrl.summary().get("init")  # the Controller interface, not an attribute of one class
             finite = ctrl.weights_finite()
             status = "ok" if traj.status == "ok" and finite else "diverged"
             drift = ctrl.drift()

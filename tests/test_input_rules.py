@@ -105,3 +105,64 @@ def test_no_plot_rerun_removes_the_figures_of_the_earlier_run(tmp_path, capsys):
     assert _cli(capsys, "run", "--duration", "0.5", "--seed", "1", "--out", str(out), "--quiet",
                 "--no-plot")[0] == 0
     assert not (out / "trajectory.png").exists() and not (out / "signals.png").exists()
+
+
+def _attacker(out, *extra):
+    return ["train-attacker", "--against", "lqr", "--beta", "0.5", "--episodes", "1", "--duration", "0.4",
+            "--validation", "0", "--quiet", "--out", str(out), *extra]
+
+
+def test_train_and_train_attacker_do_not_replace_each_others_files(tmp_path, capsys):
+    att, pol = tmp_path / "a.npz", tmp_path / "p.npz"
+    assert _cli(capsys, *_attacker(att))[0] == 0
+    assert _cli(capsys, *_attacker(att))[0] == 0                                 # its own file: replaced
+    assert _cli(capsys, *_train(pol))[0] == 0
+    for args, victim in ((_train(att), att), (_attacker(pol), pol)):
+        before = victim.read_bytes()
+        code, err = _cli(capsys, *args)
+        assert code == 2 and "was not written by this command" in err and victim.read_bytes() == before
+
+
+def test_train_attacker_never_overwrites_the_defence_it_deploys(tmp_path, capsys):
+    pol = tmp_path / "p.npz"
+    assert _cli(capsys, *_train(pol))[0] == 0
+    before = pol.read_bytes()
+    args = ["train-attacker", "--against", "dslc", "--policy", str(pol), "--no-learn", "--beta", "0.5",
+            "--episodes", "1", "--duration", "0.4", "--quiet", "--out", str(pol), "--force"]
+    code, err = _cli(capsys, *args)
+    assert code == 2 and "is also the --policy input" in err and pol.read_bytes() == before
+
+
+@pytest.mark.parametrize("args, field", [
+    (("--episodes", str(10**12)), "--episodes"),
+    (("--against", "nosuch_pkg:Thing"), "--against"),
+])
+def test_train_attacker_bounds_and_plug_in_names(tmp_path, capsys, args, field):
+    base = ["train-attacker", "--against", "lqr", "--beta", "0.5", "--episodes", "1", "--duration", "0.4",
+            "--quiet", "--out", str(tmp_path / "a.npz")]
+    i = base.index(args[0])
+    base[i + 1] = args[1]
+    code, err = _cli(capsys, *base)
+    assert code == 2 and err.startswith(f"error: {field}:") and err.count("\n") == 0
+    assert not (tmp_path / "a.npz").exists()
+
+
+def test_sweep_checks_unused_controller_tables_and_names_train_duration(tmp_path, capsys):
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[controller.dslcc]\niterations = 5\n")
+    out = tmp_path / "sw"
+    code, err = _cli(capsys, "sweep", "--controllers", "lqr", "--config", str(cfg), "--duration", "0.2",
+                     "--out", str(out), "--workers", "1")
+    assert code == 2 and err.startswith("error: controller.dslcc") and not out.exists()
+    code, err = _cli(capsys, "sweep", "--controllers", "dslc", "--attack", "learned", "--train-duration", "-1",
+                     "--duration", "0.2", "--out", str(out), "--workers", "1")
+    assert code == 2 and err.startswith("error: --train-duration:") and not out.exists()
+
+
+def test_a_cell_record_with_a_nan_literal_is_not_read_back(tmp_path):
+    from studies.sweep.store import read_json
+
+    good, bad = tmp_path / "good.json", tmp_path / "bad.json"
+    good.write_text('{"IAE": {"$float": "nan"}, "n": 1}')
+    bad.write_text('{"IAE": NaN, "n": 1}')
+    assert np.isnan(read_json(good)["IAE"]) and read_json(bad) is None

@@ -401,6 +401,9 @@ class BestResponseLearner:
         return model.f(x_n, params), model.g(x_n, params)
 
     # ------------------------------------------------------------------ learning
+    # a pass whose weights overflow is detected and counted (``nonfinite_passes``) and its
+    # weights discarded; numpy's overflow warnings would only repeat that on stderr
+    @np.errstate(over="ignore", invalid="ignore")
     def learning_pass(self, t0: float, x0: np.ndarray, predict) -> None:
         """One forward-in-time pass over [t0, t0 + t_p] from the team state x0 [M, NX].
 

@@ -44,6 +44,14 @@ def _check_controllers(spec: SweepSpec) -> None:
         _check_keys(backend, opts, "--controllers")
         if not any(v in PLACEHOLDERS for v in opts.values()):
             make_controller(backend, **opts)  # option values are checked by the constructor
+    if not isinstance(base_opts, dict):
+        raise ConfigError("controller", "must hold one table of options per back-end, e.g. [controller.dslc]")
+    for backend, opts in base_opts.items():  # the tables no label uses: a typo must not pass silently
+        if not isinstance(opts, dict):
+            raise ConfigError(f"controller.{backend}", "must be a table of options")
+        _check_keys(backend, opts, f"controller.{backend}")
+        if not any(v in PLACEHOLDERS for v in opts.values()):
+            make_controller(backend, **opts)
 
 
 def _check_trainer(spec: SweepSpec) -> None:

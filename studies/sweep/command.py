@@ -158,6 +158,8 @@ def spec_from_flags(*, controllers: str, robots: str | None = None, beta: str | 
 
     labels = O.parse_names(controllers, "--controllers")
     attacks = O.parse_names(attacks, "--attack", ATTACKS) if isinstance(attacks, str) else (attacks,)
+    if train_duration is not None:
+        V.real("--train-duration", train_duration, low=0.0, low_open=True)
     train = {"timing": {"duration": train_duration}} if train_duration is not None else {}
     bounds = None if attack_bound is None else check_bounds(parse_values(attack_bound, "--attack-bound"))
     if "limits" in base and bounds is not None:  # the axis sets the attack box; the file keeps the rest

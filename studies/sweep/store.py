@@ -71,10 +71,15 @@ def _from_strict(obj: dict):
     return obj
 
 
+def _no_literal(name: str):
+    """NaN / Infinity literals are not JSON: a record holding one was not written by the store."""
+    raise ValueError(f"non-JSON literal {name}")
+
+
 def read_json(path: Path):
     """The JSON value of ``path`` (tagged floats restored), or None if it cannot be read."""
     try:
-        return json.loads(Path(path).read_text(), object_hook=_from_strict)
+        return json.loads(Path(path).read_text(), object_hook=_from_strict, parse_constant=_no_literal)
     except (OSError, ValueError, RecursionError):
         return None
 
