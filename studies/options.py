@@ -231,8 +231,8 @@ def check_controller_tables(cfg: wb_config.RunConfig) -> None:
     from solvers import registry
 
     for name, opts in cfg.controller_options.items():
-        registry.controller_class(name, f"controller.{name}")
-        registry.make_controller(name, **opts)
+        registry.check_options(name, opts, f"controller.{name}")  # the name, then the keys
+        registry.make_controller(name, **opts)                    # the values
 
 
 def check_policies(cfg: wb_config.RunConfig, *, attack_field: str = "attack.policy", echo: bool = True) -> list[str]:
@@ -273,15 +273,9 @@ def check_flags_accepted(controller: str, **given) -> None:
     """Refuse, naming the flag, a command-line flag that ``controller`` has no option for
     (``given``: ``{"--policy": ("policy", value)}``; a value of None or False is not given), before
     anything is loaded or printed."""
-    import inspect
-
     from solvers import registry
 
-    cls = registry.controller_class(controller, "--controller")
-    try:
-        accepted = {p.name for p in inspect.signature(cls.__init__).parameters.values() if p.kind is p.KEYWORD_ONLY}
-    except (TypeError, ValueError):
-        return
+    accepted = registry.option_names(registry.controller_class(controller, "--controller"))
     for flag, (key, value) in given.items():
         if value is not None and value is not False and key not in accepted:
             raise ConfigError(flag, f"controller {controller!r} has no {key!r} option (it is not a learner); "
@@ -466,18 +460,11 @@ def policy_written_by(command: str):
     by ``train`` is therefore never silently replaced by ``train-attacker`` and the other way
     round, and neither replaces a sweep's policies or an archive of unknown origin."""
     def judge(path: Path) -> bool:
-        import json
-        import zipfile
+        from workbench.policy import load_policy
 
-        try:
-            with zipfile.ZipFile(path) as zf:
-                if "meta.npy" not in zf.namelist():
-                    return False
-            import numpy as np
-
-            with np.load(path, allow_pickle=False) as data:
-                meta = json.loads(str(data["meta"]))
-        except (OSError, zipfile.BadZipFile, ValueError, KeyError, TypeError):
+        try:  # the one reader of policy files; anything it refuses is not the command's own
+            meta = load_policy(path, "--out").meta
+        except ConfigError:
             return False
         return isinstance(meta, dict) and meta.get("command") == command
     return judge

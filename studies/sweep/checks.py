@@ -38,15 +38,18 @@ def _check_controllers(spec: SweepSpec) -> None:
     from solvers.registry import make_controller
 
     base_opts = spec.config.get("controller", {})
+    if not isinstance(base_opts, dict):
+        raise ConfigError("controller", "must hold one table of options per back-end, e.g. [controller.dslc]")
     for label in spec.controllers:
         backend = spec.backend(label)
         opts = {**base_opts.get(backend, {}), **spec.options.get(label, {})}
         _check_keys(backend, opts, "--controllers")
         if not any(v in PLACEHOLDERS for v in opts.values()):
             make_controller(backend, **opts)  # option values are checked by the constructor
-    if not isinstance(base_opts, dict):
-        raise ConfigError("controller", "must hold one table of options per back-end, e.g. [controller.dslc]")
+    used = {spec.backend(label) for label in spec.controllers}
     for backend, opts in base_opts.items():  # the tables no label uses: a typo must not pass silently
+        if backend in used:
+            continue
         if not isinstance(opts, dict):
             raise ConfigError(f"controller.{backend}", "must be a table of options")
         _check_keys(backend, opts, f"controller.{backend}")
