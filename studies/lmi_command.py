@@ -25,7 +25,7 @@ import click
 import numpy as np
 
 from workbench.errors import ConfigError
-from workbench.terminal_penalty import MARGIN
+from workbench.terminal_penalty import MARGIN, P_MAX
 from workbench.io import strict_json as strict  # noqa: F401  (the name this module exported before)
 
 from . import options as O
@@ -38,9 +38,9 @@ CSV_COLUMNS = ("beta", "formulation", "structure", "route", "feasible", "inequal
 
 #: Team size from which lmi prints a time and memory estimate (decomposed route).
 ESTIMATE_FROM = 100
-#: Measured cost of the decomposed route per robot (``workbench.terminal_penalty``: 84-91 s and
-#: 1.2 GB at 1000 robots, 11-15 s at 100, chain and paper graph).
-SECONDS_PER_ROBOT = 0.09
+#: Measured cost of the decomposed route per robot (docs/findings.md section 4, quiet machine:
+#: 56-57 s and 1.14 GB at 1000 robots, 4.4-4.9 s at 100, chain and paper graph; a ring 71 s).
+SECONDS_PER_ROBOT = 0.06
 MIB_PER_ROBOT = 1.2
 
 
@@ -73,9 +73,12 @@ def _lmi_options(func):
               help="direct: one SDP; decomposed: chordal decomposition checked on the full team (block, mean-square, "
                    "worst case; large teams); auto: direct up to 20 robots.")
 @click.option("--margin", type=float, default=None, help=f"tau used inside the SDP (default {MARGIN:g}).")
+@click.option("--p-max", "p_max", type=float, default=None,
+              help=f"Bound P_i <= p_max I of the SDP (default {P_MAX:g}); lambda_max(P) grows with the team, "
+                   "a 1000-robot ring needs about 1.2e4.")
 @click.option("--out", required=True, help="Output .json (one beta) or .csv (sweep).")
 @click.option("--quiet", is_flag=True, help="No summary on stdout and no progress bar.")
-def lmi(beta_text, formulation, structure, attacker, route, margin, out, quiet, config_path, **flags):
+def lmi(beta_text, formulation, structure, attacker, route, margin, p_max, out, quiet, config_path, **flags):
     """Synthesise P_i, K_s, K_a of the terminal-penalty condition (LMI, cvxpy + Clarabel) and check
     them without trusting the solver (recomputed inequality, mean-square radius of the sampled
     loop, Monte Carlo, a nonlinear closed-loop run)."""
@@ -87,6 +90,8 @@ def lmi(beta_text, formulation, structure, attacker, route, margin, out, quiet, 
         raise ConfigError("--beta", f"every beta must be in [0, 1], got {beta_text!r}")
     if margin is not None and not (math.isfinite(margin) and margin > 0):
         raise ConfigError("--margin", f"must be > 0, got {margin}")
+    if p_max is not None and not (math.isfinite(p_max) and p_max > 0):
+        raise ConfigError("--p-max", f"must be a finite number > 0, got {p_max}")
     cfg = O.load_config(config_path, **flags)
     sweep = betas is not None and (len(betas) > 1 or ":" in beta_text)
     want = ".csv" if sweep else ".json"
@@ -97,14 +102,14 @@ def lmi(beta_text, formulation, structure, attacker, route, margin, out, quiet, 
     route = tp.resolve_route(base.robots, structure=structure, formulation=formulation, attacker=attacker, route=route)
     problems = [base] if betas is None else [base.replace(attack=replace(base.attack, probability=b)) for b in betas]
     kw = {"formulation": formulation, "structure": structure, "attacker": attacker, "route": route,
-          "margin": tp.MARGIN if margin is None else margin}
+          "margin": tp.MARGIN if margin is None else margin, "p_max": tp.P_MAX if p_max is None else p_max}
 
     if route == "decomposed" and base.robots >= ESTIMATE_FROM and not quiet:
-        # linear in M from the measurements in workbench.terminal_penalty (chain / paper graph, 2 shared cores)
+        # linear in M from the measurements in docs/findings.md (chain / paper graph, 2 cores)
         per_point = base.robots * SECONDS_PER_ROBOT
         click.echo(f"note: {len(problems)} x {base.robots} robots on the decomposed route: about "
-                   f"{len(problems) * per_point:.0f} s and {base.robots * MIB_PER_ROBOT / 1024:.1f} GB (chain, ring or "
-                   f"paper graph, on an idle machine)", err=True)
+                   f"{len(problems) * per_point:.0f} s and {base.robots * MIB_PER_ROBOT / 1024:.1f} GB (chain or "
+                   f"paper graph, on an idle machine; a ring about 1.3x the time)", err=True)
     if len(problems) > 1 and not quiet:
         from tqdm import tqdm
 
@@ -125,7 +130,7 @@ def lmi(beta_text, formulation, structure, attacker, route, margin, out, quiet, 
     p, s = results[0]
     doc = {"command": "lmi", "robot": p.robot_kind, "task": p.task.kind, "robots": p.robots, "preset": p.costs.preset,
            "beta": p.beta, "formulation": formulation, "structure": structure, "route": route, "attacker": s.attacker,
-           "margin": kw["margin"], "step": p.timing.control_interval, "feasible": s.feasible,
+           "margin": kw["margin"], "p_max": kw["p_max"], "step": p.timing.control_interval, "feasible": s.feasible,
            "inequality_holds": s.inequality_holds, "reason": s.reason, "status": s.status, "solve_ms": s.solve_ms,
            "tau": s.tau, "P": s.P, "K_s": s.K_s, "K_a": s.K_a, "Gamma": s.Gamma, "residuals": s.residuals,
            "checks": s.checks, "R_s": p.costs.R_s, "R_a": p.costs.R_a, "Q_block": p.costs.Q_block}

@@ -118,10 +118,33 @@ def test_too_large_team_for_the_route_is_one_line_exit_2_nothing_written(tmp_pat
     assert len(err.splitlines()) == 1 and "robots" in err
 
 
+@pytest.mark.parametrize("value", ["0", "-1", "nan", "inf"])
+def test_bad_p_max_is_one_line_exit_2_nothing_written(tmp_path, capsys, value):
+    from studies.cli import main
+
+    target = tmp_path / "P.json"
+    assert main(["lmi", "--beta", "0", "--p-max", value, "--quiet", "--out", str(target)]) == 2
+    assert not target.exists()
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "--p-max" in err
+
+
+def test_p_max_bounds_the_certificate_and_a_failure_names_it():
+    # the objective minimises max_i lambda_max(P_i), so a bound below the optimum is infeasible
+    p = problem(tp.DIRECT_MAX + 10, "chain")
+    s = tp.synthesise_problem(p, closed_loop=False)
+    lam = s.residuals["max_eig_P"]
+    assert s.feasible and lam <= tp.P_MAX
+    loose = tp.synthesise_problem(p, closed_loop=False, p_max=1.5 * lam)
+    assert loose.feasible and loose.residuals["max_eig_P"] <= 1.5 * lam
+    tight = tp.synthesise_problem(p, closed_loop=False, p_max=0.5 * lam)
+    assert not tight.feasible and f"p_max = {0.5 * lam:g}" in tight.reason
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("graph", ["paper", "chain", "ring"])
 def test_thousand_robot_certificate_passes_the_full_team_check(graph):
-    s = tp.synthesise_problem(problem(1000, graph), closed_loop=False)
-    assert s.residuals["lmi_max_eig"] < 0 or not s.feasible
-    if graph != "ring":
-        assert s.feasible, s.reason
+    # the ring's block-diagonal P needs lambda_max about 1.2e4 at 1000 robots (docs/findings.md)
+    s = tp.synthesise_problem(problem(1000, graph), closed_loop=False, p_max=2e4 if graph == "ring" else tp.P_MAX)
+    assert s.feasible, s.reason
+    assert s.residuals["lmi_max_eig"] < 0 and s.residuals["max_eig_P"] <= (2e4 if graph == "ring" else tp.P_MAX)

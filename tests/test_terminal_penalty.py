@@ -226,6 +226,26 @@ def test_mean_square_radius_and_monte_carlo_on_a_scalar_known_answer():
     assert mc["mc_decay_low"] <= rho <= mc["mc_decay_high"] and mc["mc_paths"] == 10_000
 
 
+def test_monte_carlo_of_a_block_weight_from_a_block_start_agrees_with_the_second_moment_recursion():
+    # the large-team form: E V(x_k) with V = x' blockdiag(W_i) x, x_0 ~ N(0, blockdiag(S_i));
+    # exactly E V(x_k) = tr(W L^k(S)), L the second-moment operator, noise from 0 < beta < 1
+    p = problem(4, "consistent", 0.5, "chain")
+    s = tp.synthesise_problem(p, closed_loop=False)
+    team = team_of(p)
+    S_blocks = np.linalg.inv(s.P)                                                       # [M, 4, 4]
+    apply, _ = checks.second_moment_operator(team.Ad, team.Bd, s.K_s_global, s.K_a_global, p.beta)
+    S = tp._blockdiag(S_blocks)
+    W = tp._blockdiag(s.P)
+    v0 = np.trace(W @ S)
+    for _ in range(checks.MC_STEPS):
+        S = apply(S)
+    exact = (np.trace(W @ S) / v0) ** (1 / checks.MC_STEPS)
+    mc = checks.mc_decay_rate(team.Ad, team.Bd, s.K_s_global, s.K_a_global, p.beta, np.random.default_rng(3),
+                              start=S_blocks, weight=s.P)
+    assert mc["mc_decay_low"] <= exact <= mc["mc_decay_high"]
+    assert mc["mc_decay_high"] - mc["mc_decay_low"] < 0.05 * exact
+
+
 def test_radius_by_arnoldi_equals_the_kronecker_matrix():
     p = problem(8, "consistent", 0.5)       # N = 32 > DENSE_RADIUS_MAX: the matrix-free route
     s = tp.synthesise_problem(p, closed_loop=False)

@@ -30,17 +30,18 @@ team (sparse pivots, no decomposition), up to LARGE_MAX = 1000 robots.  On tree-
 couplings that close a cycle get their own cliques instead of the fill-in of a chordal
 extension: sufficient, not necessary, and the full-team check decides (the JSON records
 ``decomposition`` and ``full_team_check``).  Both mean-square routes read NX and NU from the
-matrices, as the continuous formulation does (the kinematic unicycle certifies on each).  The measurements below are of the
-exact chordal route before this change (d395fe4); the ring now costs about what a chain does.  Measured (2 shared cores, wall time of
-``workbench lmi`` including the checks): at the paper's weights, beta = 0, 100 robots take
-11 s (chain), 15 s (paper graph), 64 s (ring); 1000 robots 84-91 s and 1.2 GB (chain, paper
-graph), 500 s and 4.3 GB (ring, whose certificate needs P up to 1.5e4 > P_MAX).  The
-block-diagonal P has to grow with the team: its largest eigenvalue is about 52 at 20 robots,
-264-342 at 100 and 3500-4200 at 1000 (chain, paper graph; ring 134, 726), against 10-17 for
-the centralised sampled LQR value up to 160 robots (+1.8 per doubling).  With an attack the
-best-response attack gain to such a P destabilises the sampled loop (consistent weights,
-beta = 0.5: mean-square radius 1.39 at 20 robots of the paper graph, 1.34 at 100), which the
-radius check reports: not a certificate of the attacked loop.
+matrices, as the continuous formulation does (the kinematic unicycle certifies on each).
+Measured on a quiet 2-core machine (wall time of ``workbench lmi`` including the checks, paper
+weights, beta = 0; docs/findings.md section 4): 100 robots 4.4-5.3 s, 1000 robots 56-57 s and
+1.14 GB (chain, paper graph).  The block-diagonal P has to grow with the team: its largest
+eigenvalue grows about 4.5 per robot along a chain or the paper graph (275-342 at 100 robots,
+4493-4600 at 1000) and 11.3 per robot around a ring (699 at 100, 1.13e4 at 1000), against
+10-17 for the centralised sampled LQR value up to 160 robots.  A ring therefore has no
+certificate below ``P_MAX`` from about 890 robots; ``p_max`` (``lmi --p-max``) raises the bound
+(a 1000-robot ring certifies with 2e4 in 71 s).  With an attack the best-response attack gain
+to such a P destabilises the sampled loop (consistent weights, beta = 0.5, paper graph: exact
+mean-square radius 1.39 at 20 robots, 1.27 at 100), which the radius check reports: not a
+certificate of the attacked loop.
 
 Module layout: :mod:`workbench.certificates.team` (the team's linear algebra, sampling),
 ``sdp`` (sparse affine LMIs), ``continuous``, ``mean_square``, ``large``, ``checks``,
@@ -237,20 +238,23 @@ def _sampled_checks(syn: Synthesis, team: SampledTeam, *, mc_paths: int, mc_seed
         feasible = False
         which = ("with the certificate's K_s and worst-case K_a" if rho >= 1 else
                  "with the certificate's K_s and the full-information worst-case attacker")
-        what = ("the bound c (L*(P) <= c P) on the mean-square radius" if out["mean_square_radius_is_bound"]
-                else "the mean-square radius")
-        reason = (f"the {syn.formulation} inequality holds (lambda_max {syn.residuals.get('lmi_max_eig', np.nan):.3g}), "
-                  f"but the sampled plant contradicts it: {what} of the linearised sampled loop "
-                  f"{which} is {worst:.3g} >= 1 (Monte Carlo {out['mc_decay_rate']:.3g} per step)")
+        holds = f"the {syn.formulation} inequality holds (lambda_max {syn.residuals.get('lmi_max_eig', np.nan):.3g}), "
         if out["mean_square_radius_is_bound"]:
-            reason += ("; the attack gain is the best response to P, and a large block-diagonal P (it grows with the "
-                       "team) makes that attacker destabilising: not a certificate of the attacked loop")
+            # a bound >= 1 does not contradict the certificate, and a Monte Carlo from N(0, P^-1)
+            # does not bound the radius from below: say "not verified", not "contradicted"
+            reason = (holds + f"but the mean-square stability of the linearised sampled loop {which} is not verified: "
+                      f"the bound c (L*(P) <= c P) on its mean-square radius is {worst:.3g} >= 1 (Monte Carlo from "
+                      f"N(0, P^-1): {out['mc_decay_rate']:.3g} per step, not a bound); the attack gain is the best "
+                      "response to P, which a large block-diagonal P (it grows with the team) can make destabilising")
+        else:
+            reason = (holds + f"but the sampled plant contradicts it: the mean-square radius of the linearised sampled "
+                      f"loop {which} is {worst:.3g} >= 1 (Monte Carlo {out['mc_decay_rate']:.3g} per step)")
     return replace(syn, feasible=feasible, reason=reason, checks=out)
 
 
 def synthesise_problem(problem, *, formulation: str = "mean-square", structure: str = "block", attacker: str = "worst",
-                       margin: float = MARGIN, t: float = 0.0, roles=None, closed_loop: bool = True,
-                       route: str = "auto") -> Synthesis:
+                       margin: float = MARGIN, p_max: float = P_MAX, t: float = 0.0, roles=None,
+                       closed_loop: bool = True, route: str = "auto") -> Synthesis:
     """:func:`synthesise` on ``problem``'s linearisation at time ``t``, structural reasons first,
     then the nonlinear closed-loop check (``closed_loop``)."""
     resolve_route(problem.robots, structure=structure, formulation=formulation, attacker=attacker, route=route)
@@ -268,7 +272,7 @@ def synthesise_problem(problem, *, formulation: str = "mean-square", structure: 
     gain = problem.attack.gain_for(problem.robot) if attacker == "fixed" else None
     syn = synthesise(A_n, B, coupling, c.Q_block, c.R_s, c.R_a, beta, formulation=formulation,
                      step=problem.timing.control_interval, structure=structure, attacker=attacker, attack_gain=gain,
-                     margin=margin, roles=roles, route=route)
+                     margin=margin, p_max=p_max, roles=roles, route=route)
     if not syn.inequality_holds and syn.status not in ("optimal", "optimal_inaccurate") and problem.robots <= 40:
         # explain a solver infeasibility structurally when possible (PBH costs O((4M)^3) per mode;
         # the sampled game's value iteration about as much per iteration)

@@ -155,29 +155,33 @@ def mc_decay_rate(Ad, Bd, K_s, K_a, beta, rng: np.random.Generator, *, paths: in
         _, start = mean_square_radius(Ad, Bd, K_s, K_a, beta, return_vector=True)
     paths = int(min(paths, max(1000, MC_BUDGET // N)))
     nx, nu = N // m, Bd_.shape[1] // m
+    # states are columns [N, paths]: CSR products then run row by row over contiguous memory,
+    # with no transposed copy of the 10^7-entry state per product
     if np.ndim(start) == 3:   # a block-diagonal covariance [M, NX, NX] (large teams)
         w, V = np.linalg.eigh((start + np.swapaxes(start, 1, 2)) / 2)
         root = V * np.sqrt(np.clip(w, 0, None))[:, None, :]                              # [M, NX, NX]
-        x = np.einsum("mab,pmb->pma", root, rng.standard_normal((paths, m, nx))).reshape(paths, N)
+        draw = rng.standard_normal((paths, m, nx))
+        x = np.ascontiguousarray(np.einsum("mab,pmb->map", root, draw).reshape(N, paths))  # [N, paths]
     else:
         w, V = np.linalg.eigh((start + start.T) / 2)
         root = V * np.sqrt(np.clip(w, 0, None))                                         # [N, N]
-        x = rng.standard_normal((paths, N)) @ root.T                                     # [paths, N]
+        x = root @ rng.standard_normal((paths, N)).T                                     # [N, paths]
     # F_delta = Fbar + sum_i eps_i B_d,i K_a,i with eps_i = delta_i - beta_i
-    FT = Fbar.T.tocsr()
-    KaT = Ka_.T.tocsr()
-    BdT = Bd_.T.tocsr()
+    Fbar, Ka_, Bd_ = Fbar.tocsr(), Ka_.tocsr(), Bd_.tocsr()
+
     def size(x):
         if weight is None:
-            return np.einsum("pi,pi->p", x, x)
-        xr = x.reshape(len(x), m, nx)
-        return np.einsum("pmb,pmb->p", np.einsum("pma,mab->pmb", xr, weight), xr)
+            return np.einsum("ip,ip->p", x, x)
+        xr = x.reshape(m, nx, len(x[0]))
+        return np.einsum("mbp,mbp->p", np.einsum("mab,map->mbp", weight, xr), xr)
 
     n0 = size(x)
     for _ in range(steps):
         eps = (rng.random((paths, m)) < beta[None, :]) - beta[None, :]                  # [paths, M]
-        ua = np.asarray(x @ KaT) * np.repeat(eps, nu, axis=1)                           # [paths, NU M]
-        x = np.asarray(x @ FT) + np.asarray(ua @ BdT)
+        x_next = Fbar @ x
+        if len(noisy):   # eps is exactly 0 for every robot with beta_i in {0, 1}
+            x_next += Bd_ @ ((Ka_ @ x) * np.repeat(eps.T, nu, axis=0))                  # [NU M, paths]
+        x = x_next
     nK = size(x)
     ma, mc = nK.mean(), n0.mean()
     if not (np.isfinite(ma) and ma > 0 and mc > 0):

@@ -57,8 +57,20 @@ SOLVER_OPTIONS = {"tol_gap_abs": 1e-8, "tol_gap_rel": 1e-8, "tol_feas": 1e-8, "m
 #: Stage 1 only has to deliver gains (stage 2 re-solves P and the full-team check decides), so
 #: it stops earlier: 24 instead of 28 iterations at 100 robots, lambda_max(P) within 4 %.
 STAGE1_OPTIONS = {"tol_gap_abs": 1e-5, "tol_gap_rel": 1e-5, "tol_feas": 1e-6}
-#: Stage 2 (P for fixed gains): its margin is checked on the full team afterwards.
-STAGE2_OPTIONS = {"tol_gap_abs": 1e-7, "tol_gap_rel": 1e-7, "tol_feas": 1e-7}
+#: Stage 2 (P for fixed gains): its margin is checked on the full team afterwards.  Without
+#: iterative refinement (a third of its interior-point time at 1000 robots) it reaches the same
+#: P, lambda_max(P) equal to 1e-6 at 100-1000 robots, in one or two fewer iterations.  Stage 1
+#: keeps it: there the steps without refinement end at other gains (lambda_max of the final P
+#: moved by -7 % to +11 % at 100 and 1000 robots), and stage 2 then needed a retry at 300 robots.
+#: QDLDL instead of faer: equal objectives to 1e-5, and faer's factorisation of the ring's KKT
+#: system is 2.7x slower (300 robots: 10.1 s against 3.8 s; chain 3.1 s against 2.6 s).
+STAGE2_OPTIONS = {"tol_gap_abs": 1e-7, "tol_gap_rel": 1e-7, "tol_feas": 1e-7, "iterative_refinement_enable": False,
+                  "direct_solve_method": "qdldl"}
+#: Stage 2 again when the solve without refinement fails numerically: attacked teams (100 robots,
+#: beta 0.5, consistent weights) need the refined steps.
+STAGE2_REFINED = {"iterative_refinement_enable": True}
+#: Statuses of a numerical failure (not a proof of infeasibility).
+NUMERICAL_FAILURE = ("solver_error", "user_limit")
 
 
 # ----------------------------------------------------------------------------- chordal cliques
@@ -623,7 +635,7 @@ def synthesise_large(team: SampledTeam, n: int, *, margin: float, p_max: float,
     info["decomposition"] = _decomposition_words(info)
     solve_ms = 1e3 * (time.perf_counter() - t0)
     if P is None:
-        return _no_certificate(team, n, status, info, solve_ms)
+        return _no_certificate(team, n, status, info, solve_ms, p_max)
     return _full_team_result(team, P, Ks, status, info, solve_ms)
 
 
@@ -648,6 +660,10 @@ def _two_stages(team: SampledTeam, *, margin: float, p_max: float, solver_option
             info["stage"] = f"1 (attempt {k})"
             return P1, Ks, status
         st2, P2, i2 = solve_p_form(team, Ks, margin=margin, p_max=p_max, solver_options=solver_options)
+        if st2 in NUMERICAL_FAILURE:
+            st2, P2, i2 = solve_p_form(team, Ks, margin=margin, p_max=p_max,
+                                       solver_options={**(solver_options or {}), **STAGE2_REFINED})
+            i2["refined"] = True
         info.update({f"stage2_{k}_{key}": v for key, v in i2.items()})
         status = st2
         if P2 is not None and np.all(np.linalg.eigvalsh(P2) > 0) and holds_with_margin(team, P2, Ks, 0.0):
@@ -665,7 +681,10 @@ def _decomposition_words(info: dict) -> str:
             "the full-team check decides)")
 
 
-def _no_certificate(team: SampledTeam, n: int, status: str, info: dict, solve_ms: float):
+def _no_certificate(team: SampledTeam, n: int, status: str, info: dict, solve_ms: float, p_max: float):
+    """The failed Synthesis.  Its reason names the bound p_max: the block-diagonal P grows with
+    the team, and the measured failures of large teams (a 1000-robot ring: numerical error at
+    p_max = 1e4, a certificate with lambda_max(P) = 1.17e4 at p_max = 1e5) were the bound."""
     from .diagnosis import status_words
     from .result import Synthesis
 
@@ -673,7 +692,9 @@ def _no_certificate(team: SampledTeam, n: int, status: str, info: dict, solve_ms
     reason = (status_words(status) if status not in ("optimal", "optimal_inaccurate") else
               "the decomposed SDP returned matrices that fail the full-team check, also after re-solving for P with "
               "the gains fixed and after a retry with a larger margin")
-    return Synthesis(False, reason + " (large-team route)", status, np.full((m, nx, nx), np.nan), np.zeros((m, nu, n)),
+    reason += (f" (large-team route; lambda_max(P) of a block-diagonal certificate grows with the team and may need "
+               f"more than p_max = {p_max:g}, which lmi --p-max raises)")
+    return Synthesis(False, reason, status, np.full((m, nx, nx), np.nan), np.zeros((m, nu, n)),
                      np.zeros((m, nu, n)), None, 0.0, {**info}, solve_ms, "block", "worst-case attacker",
                      formulation="mean-square")
 
