@@ -85,8 +85,9 @@ DIRECT_MAX = 20
 LARGE_MAX = 1000
 #: Default margin tau of the SDP (units of Q).
 MARGIN = 1e-2
-#: Bound P_i <= P_MAX I (i.e. X_i >= I / P_MAX): a larger P is numerically meaningless and
-#: signals that the inequality is only approached at P -> infinity.
+#: Bound P_i <= P_MAX I (i.e. X_i >= I / P_MAX) by default: a larger P usually signals that the
+#: inequality is only approached at P -> infinity.  Long teams are the exception (lambda_max(P)
+#: grows with the team, module docstring), hence the ``p_max`` argument and ``lmi --p-max``.
 P_MAX = 1e4
 #: Seed of the Monte-Carlo check (a fixed seed: the same certificate gives the same bytes).
 MC_SEED = 20240611

@@ -64,8 +64,8 @@ def fmt(R) -> str:
 
 
 STATUS_WORDS = {
-    "infeasible": "the solver proved the LMI infeasible: no block-diagonal P <= P_MAX I with graph-structured K_s "
-                  "satisfies the inequality against the attacker at this margin (the couplings along the graph are too "
+    "infeasible": "the solver proved the LMI infeasible: no block-diagonal P <= p_max I (default P_MAX = 1e4) with "
+                  "graph-structured K_s satisfies the inequality against the attacker at this margin (the couplings along the graph are too "
                   "strong for a distributed certificate; try the consistent preset, a smaller beta or a smaller team)",
     "infeasible_inaccurate": "the solver found the LMI infeasible to reduced accuracy: numerically no certificate exists "
                              "at this margin (the problem is at or near the feasibility boundary)",
