@@ -33,7 +33,7 @@ from . import options as O
 #: Columns of the sweep CSV, in order.
 CSV_COLUMNS = ("beta", "formulation", "structure", "route", "feasible", "inequality_holds", "reason", "min_eig_P",
                "lmi_max_eig", "tau", "mean_square_radius", "mc_decay_rate", "mc_decay_low", "mc_decay_high",
-               "closed_loop_ok", "closed_loop_rate", "solve_ms")
+               "closed_loop_ok", "closed_loop_rate", "solve_ms", "margin", "p_max")
 
 
 #: Team size from which lmi prints a time and memory estimate (decomposed route).
@@ -75,7 +75,7 @@ def _lmi_options(func):
 @click.option("--margin", type=float, default=None, help=f"tau used inside the SDP (default {MARGIN:g}).")
 @click.option("--p-max", "p_max", type=float, default=None,
               help=f"Bound P_i <= p_max I of the SDP (default {P_MAX:g}); lambda_max(P) grows with the team, "
-                   "a 1000-robot ring needs about 1.2e4.")
+                   "a 1000-robot ring certifies with 2e4 (lambda_max(P) 1.13e4).")
 @click.option("--out", required=True, help="Output .json (one beta) or .csv (sweep).")
 @click.option("--quiet", is_flag=True, help="No summary on stdout and no progress bar.")
 def lmi(beta_text, formulation, structure, attacker, route, margin, p_max, out, quiet, config_path, **flags):
@@ -122,7 +122,7 @@ def lmi(beta_text, formulation, structure, attacker, route, margin, p_max, out, 
         w = csv.writer(buf, lineterminator="\n")
         w.writerow(CSV_COLUMNS)
         for b, (_, s) in zip(betas, results):
-            w.writerow([_cell(v) for v in _row(b, s)])
+            w.writerow([_cell(v) for v in _row(b, s) + [kw["margin"], kw["p_max"]]])
         atomic_write_text(out_path, buf.getvalue())
         if not quiet:
             _echo_sweep(base, betas, results, out_path, formulation=formulation, structure=structure, route=route)

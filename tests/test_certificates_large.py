@@ -141,10 +141,39 @@ def test_p_max_bounds_the_certificate_and_a_failure_names_it():
     assert not tight.feasible and f"p_max = {0.5 * lam:g}" in tight.reason
 
 
+@pytest.mark.parametrize("p_max", [5.0, 8.0])
+def test_no_certificate_exceeds_the_bound_it_was_asked_for(p_max):
+    # a solver stopping on a numerical error can leave a P that passes the full-team check but
+    # exceeds p_max (it did at 4 robots of the attacked paper graph: lambda_max 13.7 for p_max 5)
+    s = tp.synthesise_problem(problem(4, "paper", beta=0.5, preset="consistent"), route="decomposed", p_max=p_max,
+                              closed_loop=False)
+    assert not s.feasible or s.residuals["max_eig_P"] <= p_max * (1 + 1e-5)
+    if not s.feasible:
+        assert f"p_max = {p_max:g}" in s.reason
+
+
+def test_direct_route_failure_names_a_non_default_p_max_and_the_api_rejects_a_bad_one():
+    p = problem(2, "chain")
+    s = tp.synthesise_problem(p, closed_loop=False, p_max=1.0)   # below min eig P = 1.1 of the default
+    assert not s.feasible and "p_max = 1" in s.reason
+    for bad in (0.0, -1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="p_max"):
+            tp.synthesise_problem(p, closed_loop=False, p_max=bad)
+
+
+def test_a_radius_bound_at_or_above_one_is_reported_as_not_verified_not_as_contradicted():
+    # above EXACT_RADIUS_MAX states only a bound c on the radius is computed: c >= 1 decides
+    # nothing, so the certificate is refused as unverified (attacked paper graph, 42 robots)
+    s = tp.synthesise_problem(problem(42, "paper", beta=0.5, preset="consistent"), closed_loop=False)
+    c = s.checks
+    assert s.inequality_holds and c["mean_square_radius_is_bound"] and c["mean_square_radius"] >= 1
+    assert not s.feasible and "not verified" in s.reason and "contradicts" not in s.reason
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("graph", ["paper", "chain", "ring"])
 def test_thousand_robot_certificate_passes_the_full_team_check(graph):
-    # the ring's block-diagonal P needs lambda_max about 1.2e4 at 1000 robots (docs/findings.md)
+    # the route finds the 1000-robot ring's block-diagonal P with lambda_max 1.13e4 (docs/findings.md)
     s = tp.synthesise_problem(problem(1000, graph), closed_loop=False, p_max=2e4 if graph == "ring" else tp.P_MAX)
     assert s.feasible, s.reason
     assert s.residuals["lmi_max_eig"] < 0 and s.residuals["max_eig_P"] <= (2e4 if graph == "ring" else tp.P_MAX)

@@ -228,22 +228,64 @@ def test_mean_square_radius_and_monte_carlo_on_a_scalar_known_answer():
 
 def test_monte_carlo_of_a_block_weight_from_a_block_start_agrees_with_the_second_moment_recursion():
     # the large-team form: E V(x_k) with V = x' blockdiag(W_i) x, x_0 ~ N(0, blockdiag(S_i));
-    # exactly E V(x_k) = tr(W L^k(S)), L the second-moment operator, noise from 0 < beta < 1
+    # exactly E V(x_k) = tr(W L^k(S)), L the second-moment operator.  Distinct beta_i and a strong
+    # attack gain make the activation noise visible: the noise-free value lies outside the interval.
     p = problem(4, "consistent", 0.5, "chain")
     s = tp.synthesise_problem(p, closed_loop=False)
     team = team_of(p)
+    beta = np.array([0.05, 0.5, 0.15, 0.3])
+    K_a = 4.0 * s.K_a_global
     S_blocks = np.linalg.inv(s.P)                                                       # [M, 4, 4]
-    apply, _ = checks.second_moment_operator(team.Ad, team.Bd, s.K_s_global, s.K_a_global, p.beta)
-    S = tp._blockdiag(S_blocks)
-    W = tp._blockdiag(s.P)
+
+    def exact(b):
+        apply, _ = checks.second_moment_operator(team.Ad, team.Bd, s.K_s_global, K_a, b)
+        S, W = tp._blockdiag(S_blocks), tp._blockdiag(s.P)
+        v0 = np.trace(W @ S)
+        for _ in range(checks.MC_STEPS):
+            S = apply(S)
+        return (np.trace(W @ S) / v0) ** (1 / checks.MC_STEPS)
+
+    mc = checks.mc_decay_rate(team.Ad, team.Bd, s.K_s_global, K_a, beta, np.random.default_rng(3),
+                              start=S_blocks, weight=s.P)
+    assert mc["mc_decay_low"] <= exact(beta) <= mc["mc_decay_high"]
+    # the same mean closed loop without the activation noise: beta in {0, 1} has none, so put
+    # the mean beta_i K_a,i into K_s and leave no attacked robot
+    Fbar_gain = s.K_s_global + np.repeat(beta, 2)[:, None] * K_a
+    apply0, _ = checks.second_moment_operator(team.Ad, team.Bd, Fbar_gain, K_a, np.zeros(4))
+    S, W = tp._blockdiag(S_blocks), tp._blockdiag(s.P)
     v0 = np.trace(W @ S)
     for _ in range(checks.MC_STEPS):
-        S = apply(S)
-    exact = (np.trace(W @ S) / v0) ** (1 / checks.MC_STEPS)
-    mc = checks.mc_decay_rate(team.Ad, team.Bd, s.K_s_global, s.K_a_global, p.beta, np.random.default_rng(3),
-                              start=S_blocks, weight=s.P)
-    assert mc["mc_decay_low"] <= exact <= mc["mc_decay_high"]
-    assert mc["mc_decay_high"] - mc["mc_decay_low"] < 0.05 * exact
+        S = apply0(S)
+    noise_free = (np.trace(W @ S) / v0) ** (1 / checks.MC_STEPS)
+    assert not mc["mc_decay_low"] <= noise_free <= mc["mc_decay_high"]
+    # and draw for draw equal to the plain per-path, per-robot formula x+ = (F + sum_i eps_i B_i K_a,i) x
+    assert mc["mc_decay_rate"] == pytest.approx(
+        reference_mc_rate(team, s.K_s_global, K_a, beta, np.random.default_rng(3), S_blocks, s.P, mc["mc_paths"]),
+        rel=1e-10)
+
+
+def reference_mc_rate(team, K_s, K_a, beta, rng, S_blocks, W, paths):
+    """The Monte-Carlo rate of ``checks.mc_decay_rate`` (block start, block weight) in its plainest
+    form, drawing the same numbers in the same order: dense matrices, one robot at a time."""
+    Ad, Bd = team.Ad.toarray(), team.Bd.toarray()
+    m, nx, nu = len(beta), team.nx, team.nu
+    F = Ad + Bd @ (K_s + np.repeat(beta, nu)[:, None] * K_a)
+    w, V = np.linalg.eigh((S_blocks + np.swapaxes(S_blocks, 1, 2)) / 2)
+    draw = rng.standard_normal((paths, m, nx))
+    x = np.concatenate([draw[:, i] @ (V[i] * np.sqrt(np.clip(w[i], 0, None))).T for i in range(m)], axis=1)
+
+    def size(x):
+        return sum(np.einsum("pa,ab,pb->p", x[:, nx * i:nx * i + nx], W[i], x[:, nx * i:nx * i + nx]) for i in range(m))
+
+    n0 = size(x)
+    for _ in range(checks.MC_STEPS):
+        eps = (rng.random((paths, m)) < beta[None, :]) - beta[None, :]
+        x_next = x @ F.T
+        for i in range(m):
+            cols = slice(nu * i, nu * i + nu)
+            x_next += eps[:, i:i + 1] * (x @ K_a[cols].T @ Bd[:, cols].T)
+        x = x_next
+    return float(np.exp(np.log(size(x).mean() / n0.mean()) / checks.MC_STEPS))
 
 
 def test_radius_by_arnoldi_equals_the_kronecker_matrix():

@@ -36,9 +36,10 @@ weights, beta = 0; docs/findings.md section 4): 100 robots 4.4-5.3 s, 1000 robot
 1.14 GB (chain, paper graph).  The block-diagonal P has to grow with the team: its largest
 eigenvalue grows about 4.5 per robot along a chain or the paper graph (275-342 at 100 robots,
 4493-4600 at 1000) and 11.3 per robot around a ring (699 at 100, 1.13e4 at 1000), against
-10-17 for the centralised sampled LQR value up to 160 robots.  A ring therefore has no
-certificate below ``P_MAX`` from about 890 robots; ``p_max`` (``lmi --p-max``) raises the bound
-(a 1000-robot ring certifies with 2e4 in 71 s).  With an attack the best-response attack gain
+10-17 for the centralised sampled LQR value up to 160 robots.  This route therefore finds no
+ring certificate below ``P_MAX`` from about 890 robots (a limit of the route at its
+tolerances: a stage 1 solved to 1e-8 lowers lambda_max(P) by 20-25 % on chains);
+``p_max`` (``lmi --p-max``) raises the bound (a 1000-robot ring certifies with 2e4 in 71 s).  With an attack the best-response attack gain
 to such a P destabilises the sampled loop (consistent weights, beta = 0.5, paper graph: exact
 mean-square radius 1.39 at 20 robots, 1.27 at 100), which the radius check reports: not a
 certificate of the attacked loop.
@@ -179,6 +180,9 @@ def synthesise(A_n, B, coupling, Q_block, R_s, R_a, beta, *, formulation: str = 
     """
     m, nx, n = A_n.shape
     nu = B.shape[2]
+    for name, value in (("margin", margin), ("p_max", p_max)):
+        if not (np.isfinite(value) and value > 0):
+            raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
     chosen = resolve_route(m, structure=structure, formulation=formulation, attacker=attacker, route=route)
     beta = np.asarray(beta, float)
     team = SampledTeam.build(A_n, B, coupling, Q_block, R_s, R_a, beta, step)
@@ -197,6 +201,8 @@ def synthesise(A_n, B, coupling, Q_block, R_s, R_a, beta, *, formulation: str = 
         syn = synthesise_mean_square(team, n, structure=structure, attacker=attacker, attack_gain=Kfix, margin=margin,
                                      p_max=p_max, roles=roles, solver_options=solver_options)
     if not syn.inequality_holds:
+        if p_max != P_MAX and "p_max" not in syn.reason:
+            syn = replace(syn, reason=f"{syn.reason} (with the bound P_i <= p_max I, p_max = {p_max:g})")
         return syn
     return _sampled_checks(syn, team, mc_paths=mc_paths, mc_seed=mc_seed)
 

@@ -71,6 +71,8 @@ STAGE2_OPTIONS = {"tol_gap_abs": 1e-7, "tol_gap_rel": 1e-7, "tol_feas": 1e-7, "i
 STAGE2_REFINED = {"iterative_refinement_enable": True}
 #: Statuses of a numerical failure (not a proof of infeasibility).
 NUMERICAL_FAILURE = ("solver_error", "user_limit")
+#: A returned P may exceed p_max by this much (relative): the solvers' feasibility tolerance.
+P_MAX_RTOL = 1e-5
 
 
 # ----------------------------------------------------------------------------- chordal cliques
@@ -641,9 +643,19 @@ def synthesise_large(team: SampledTeam, n: int, *, margin: float, p_max: float,
 
 def _two_stages(team: SampledTeam, *, margin: float, p_max: float, solver_options, info: dict):
     """(P, K_s, status) of the first attempt whose P passes the full-team test with the margin
-    (stage 1's P, else stage 2's), or (None, K_s, status)."""
+    (stage 1's P, else stage 2's) within the bound p_max, or (None, K_s, status).
+
+    A solver that stops early (numerical error) can leave a P that passes the test but exceeds
+    p_max; it is refused, as the bound is part of what the caller asked for."""
     Ks = None
     status, sigma = "not_run", None
+
+    def usable(P, tau) -> bool:
+        if P is None:
+            return False
+        eig = np.linalg.eigvalsh(P)
+        return bool(np.all(eig > 0) and eig.max() <= p_max * (1 + P_MAX_RTOL) and holds_with_margin(team, P, Ks, tau))
+
     for k, m1 in enumerate((margin, RETRY_MARGIN * margin)):
         sol, i1 = solve_decomposed(team, margin=m1, p_max=p_max, solver_options=solver_options, sigma=sigma)
         info.update({f"stage1_{k}_{key}": v for key, v in i1.items()})
@@ -656,17 +668,18 @@ def _two_stages(team: SampledTeam, *, margin: float, p_max: float, solver_option
         Ks = sol.K_s
         P1 = np.linalg.inv(sol.X)
         P1 = (P1 + np.swapaxes(P1, 1, 2)) / 2
-        if holds_with_margin(team, P1, Ks, 0.5 * margin):
+        if usable(P1, 0.5 * margin):
             info["stage"] = f"1 (attempt {k})"
             return P1, Ks, status
         st2, P2, i2 = solve_p_form(team, Ks, margin=margin, p_max=p_max, solver_options=solver_options)
-        if st2 in NUMERICAL_FAILURE:
+        if st2 in NUMERICAL_FAILURE and not usable(P2, 0.0):
+            info.update({f"stage2_{k}_unrefined_{key}": i2[key] for key in ("iterations", "clarabel_ms")})
+            info[f"stage2_{k}_unrefined_status"] = st2
             st2, P2, i2 = solve_p_form(team, Ks, margin=margin, p_max=p_max,
                                        solver_options={**(solver_options or {}), **STAGE2_REFINED})
-            i2["refined"] = True
         info.update({f"stage2_{k}_{key}": v for key, v in i2.items()})
         status = st2
-        if P2 is not None and np.all(np.linalg.eigvalsh(P2) > 0) and holds_with_margin(team, P2, Ks, 0.0):
+        if usable(P2, 0.0):
             info["stage"] = f"2 (attempt {k})"
             return P2, Ks, status
     return None, Ks, status
@@ -683,8 +696,9 @@ def _decomposition_words(info: dict) -> str:
 
 def _no_certificate(team: SampledTeam, n: int, status: str, info: dict, solve_ms: float, p_max: float):
     """The failed Synthesis.  Its reason names the bound p_max: the block-diagonal P grows with
-    the team, and the measured failures of large teams (a 1000-robot ring: numerical error at
-    p_max = 1e4, a certificate with lambda_max(P) = 1.17e4 at p_max = 1e5) were the bound."""
+    the team, and the measured failure of a large team was the bound (a 1000-robot ring:
+    numerical error at p_max = 1e4; certificates with lambda_max(P) = 1.13e4 at p_max = 2e4 and
+    1.17e4 at p_max = 1e5)."""
     from .diagnosis import status_words
     from .result import Synthesis
 
