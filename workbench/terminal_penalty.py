@@ -37,8 +37,8 @@ weights, beta = 0; docs/findings.md section 4): 100 robots 4.4-5.3 s, 1000 robot
 eigenvalue grows about 4.5 per robot along a chain or the paper graph (275-342 at 100 robots,
 4493-4600 at 1000) and 11.3 per robot around a ring (699 at 100, 1.13e4 at 1000), against
 10-17 for the centralised sampled LQR value up to 160 robots.  This route therefore finds no
-ring certificate below ``P_MAX`` from about 890 robots (a limit of the route at its
-tolerances: a stage 1 solved to 1e-8 lowers lambda_max(P) by 20-25 % on chains);
+ring certificate below ``P_MAX`` from about 890 robots (a limit of the route, not a proof
+that none exists: a stage 1 solved to 1e-8 lowers lambda_max(P) by 20-25 % on chains);
 ``p_max`` (``lmi --p-max``) raises the bound (a 1000-robot ring certifies with 2e4 in 71 s).  With an attack the best-response attack gain
 to such a P destabilises the sampled loop (consistent weights, beta = 0.5, paper graph: exact
 mean-square radius 1.39 at 20 robots, 1.27 at 100), which the radius check reports: not a
