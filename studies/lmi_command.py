@@ -74,8 +74,8 @@ def _lmi_options(func):
                    "worst case; large teams); auto: direct up to 20 robots.")
 @click.option("--margin", type=float, default=None, help=f"tau used inside the SDP (default {MARGIN:g}).")
 @click.option("--p-max", "p_max", type=float, default=None,
-              help=f"Bound P_i <= p_max I of the SDP (default {P_MAX:g}); lambda_max(P) grows with the team, "
-                   "a 1000-robot ring certifies with 2e4 (lambda_max(P) 1.13e4).")
+              help=f"Bound P_i <= p_max I of the SDP (default: [costs] terminal_bound of --config, {P_MAX:g}); "
+                   "lambda_max(P) grows with the team, a 1000-robot ring certifies with 2e4 (lambda_max(P) 1.13e4).")
 @click.option("--out", required=True, help="Output .json (one beta) or .csv (sweep).")
 @click.option("--quiet", is_flag=True, help="No summary on stdout and no progress bar.")
 def lmi(beta_text, formulation, structure, attacker, route, margin, p_max, out, quiet, config_path, **flags):
@@ -102,7 +102,8 @@ def lmi(beta_text, formulation, structure, attacker, route, margin, p_max, out, 
     route = tp.resolve_route(base.robots, structure=structure, formulation=formulation, attacker=attacker, route=route)
     problems = [base] if betas is None else [base.replace(attack=replace(base.attack, probability=b)) for b in betas]
     kw = {"formulation": formulation, "structure": structure, "attacker": attacker, "route": route,
-          "margin": tp.MARGIN if margin is None else margin, "p_max": tp.P_MAX if p_max is None else p_max}
+          "margin": tp.MARGIN if margin is None else margin,
+          "p_max": base.costs.terminal_bound if p_max is None else p_max}
 
     if route == "decomposed" and base.robots >= ESTIMATE_FROM and not quiet:
         # linear in M from the measurements in docs/findings.md (chain / paper graph, 2 cores)

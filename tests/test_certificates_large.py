@@ -161,6 +161,21 @@ def test_direct_route_failure_names_a_non_default_p_max_and_the_api_rejects_a_ba
             tp.synthesise_problem(p, closed_loop=False, p_max=bad)
 
 
+def test_the_back_ends_penalty_takes_the_problems_terminal_bound(tmp_path, capsys):
+    from studies.cli import main
+
+    assert tp.terminal_penalty(problem(2, "chain")).feasible
+    tight = Problem(robots=2, costs=Costs(terminal_bound=1.0), graph=Graph(preset="chain"))
+    t = tp.terminal_penalty(tight)
+    assert not t.feasible and "p_max = 1" in t.reason
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[costs]\nterminal_bound = 0\n")
+    target = tmp_path / "P.json"
+    assert main(["lmi", "--beta", "0", "--config", str(bad), "--quiet", "--out", str(target)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "costs.terminal_bound" in err and not target.exists()
+
+
 def test_a_radius_bound_at_or_above_one_is_reported_as_not_verified_not_as_contradicted():
     # above EXACT_RADIUS_MAX states only a bound c on the radius is computed: c >= 1 decides
     # nothing, so the certificate is refused as unverified (attacked paper graph, 42 robots)

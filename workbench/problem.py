@@ -137,6 +137,11 @@ class Costs:
         R_s.
     attack_weight : NU x NU or scalar, optional
         R_a.
+    terminal_bound : float
+        The bound P_i <= terminal_bound I of the terminal penalty x_i'P_i x_i that the
+        certificate synthesises (``workbench.terminal_penalty``; ``lmi --p-max`` overrides it).
+        A larger P usually means the inequality is only approached as P grows without bound,
+        but the block-diagonal P of a long team grows with it: a 1000-robot ring needs 2e4.
     dims : (int, int)
         (NX, NU) of the robot model, set by :class:`Problem` from its robot (not a
         configuration key); the unicycle's by default.
@@ -146,10 +151,13 @@ class Costs:
     state_weight: object = None
     defence_weight: object = None
     attack_weight: object = None
+    terminal_bound: float = 1e4
     dims: tuple[int, int] = (4, 2)
 
     def __post_init__(self):
         V.choice("costs.preset", self.preset, tuple(COST_PRESETS))
+        object.__setattr__(self, "terminal_bound", V.real("costs.terminal_bound", self.terminal_bound, low=0.0,
+                                                          low_open=True))
         base = COST_PRESETS[self.preset]
         nx, nu = self.dims
         for name, n in (("state_weight", nx), ("defence_weight", nu), ("attack_weight", nu)):

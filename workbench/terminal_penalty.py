@@ -66,6 +66,7 @@ from .certificates.result import Synthesis, TerminalPenalty
 from .certificates.team import (blockdiag as _blockdiag, discretise, globalise_gain, lift, listeners, localise_gain,
                                 selection, stacked, stacked_sparse, truncation)
 from .errors import ConfigError
+from .problem import Costs
 
 __all__ = ["ATTACKERS", "DIRECT_MAX", "FORMULATIONS", "LARGE_MAX", "MARGIN", "P_MAX", "ROUTES", "STRUCTURES",
            "Synthesis", "TerminalPenalty", "check_route", "resolve_route",
@@ -88,8 +89,9 @@ LARGE_MAX = 1000
 MARGIN = 1e-2
 #: Bound P_i <= P_MAX I (i.e. X_i >= I / P_MAX) by default: a larger P usually signals that the
 #: inequality is only approached at P -> infinity.  Long teams are the exception (lambda_max(P)
-#: grows with the team, module docstring), hence the ``p_max`` argument and ``lmi --p-max``.
-P_MAX = 1e4
+#: grows with the team, module docstring), hence ``costs.terminal_bound`` of a problem (its
+#: default is this value, defined there), the ``p_max`` argument and ``lmi --p-max``.
+P_MAX = Costs.__dataclass_fields__["terminal_bound"].default
 #: Seed of the Monte-Carlo check (a fixed seed: the same certificate gives the same bytes).
 MC_SEED = 20240611
 _STATUS_WORDS = STATUS_WORDS
@@ -260,10 +262,12 @@ def _sampled_checks(syn: Synthesis, team: SampledTeam, *, mc_paths: int, mc_seed
 
 
 def synthesise_problem(problem, *, formulation: str = "mean-square", structure: str = "block", attacker: str = "worst",
-                       margin: float = MARGIN, p_max: float = P_MAX, t: float = 0.0, roles=None,
+                       margin: float = MARGIN, p_max: float | None = None, t: float = 0.0, roles=None,
                        closed_loop: bool = True, route: str = "auto") -> Synthesis:
     """:func:`synthesise` on ``problem``'s linearisation at time ``t``, structural reasons first,
-    then the nonlinear closed-loop check (``closed_loop``)."""
+    then the nonlinear closed-loop check (``closed_loop``).  ``p_max`` defaults to the problem's
+    ``costs.terminal_bound``."""
+    p_max = problem.costs.terminal_bound if p_max is None else p_max
     resolve_route(problem.robots, structure=structure, formulation=formulation, attacker=attacker, route=route)
     A_n, B = problem.linearise(t)
     coupling = problem.coupling(t)
