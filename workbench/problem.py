@@ -141,7 +141,8 @@ class Costs:
         The bound P_i <= terminal_bound I of the terminal penalty x_i'P_i x_i that the
         certificate synthesises (``workbench.terminal_penalty``; ``lmi --p-max`` overrides it).
         A larger P usually means the inequality is only approached as P grows without bound,
-        but the block-diagonal P of a long team grows with it: a 1000-robot ring needs 2e4.
+        but the block-diagonal P of a long team grows with it: a 1000-robot ring certifies
+        with 2e4 (lambda_max(P) = 1.13e4, docs/findings.md section 4).
     dims : (int, int)
         (NX, NU) of the robot model, set by :class:`Problem` from its robot (not a
         configuration key); the unicycle's by default.

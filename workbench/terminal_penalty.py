@@ -39,8 +39,9 @@ eigenvalue grows about 4.5 per robot along a chain or the paper graph (275-342 a
 10-17 for the centralised sampled LQR value up to 160 robots.  This route therefore finds no
 ring certificate below ``P_MAX`` from about 890 robots (a limit of the route, not a proof
 that none exists: a stage 1 solved to 1e-8 lowers lambda_max(P) by 20-25 % on chains);
-``p_max`` (``lmi --p-max``) raises the bound (a 1000-robot ring certifies with 2e4 in 71 s).  With an attack the best-response attack gain
-to such a P destabilises the sampled loop (consistent weights, beta = 0.5, paper graph: exact
+``costs.terminal_bound`` (``lmi --p-max``) raises the bound (a 1000-robot ring certifies with
+2e4 in 71 s).  With an attack the best-response attack gain to such a P destabilises the
+sampled loop (consistent weights, beta = 0.5, paper graph: exact
 mean-square radius 1.39 at 20 robots, 1.27 at 100), which the radius check reports: not a
 certificate of the attacked loop.
 

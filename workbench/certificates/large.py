@@ -707,7 +707,7 @@ def _no_certificate(team: SampledTeam, n: int, status: str, info: dict, solve_ms
               "the decomposed SDP returned matrices that fail the full-team check, also after re-solving for P with "
               "the gains fixed and after a retry with a larger margin")
     reason += (f" (large-team route; lambda_max(P) of a block-diagonal certificate grows with the team and may need "
-               f"more than p_max = {p_max:g}, which lmi --p-max raises)")
+               f"more than p_max = {p_max:g}, which [costs] terminal_bound or lmi --p-max raises)")
     return Synthesis(False, reason, status, np.full((m, nx, nx), np.nan), np.zeros((m, nu, n)),
                      np.zeros((m, nu, n)), None, 0.0, {**info}, solve_ms, "block", "worst-case attacker",
                      formulation="mean-square")
