@@ -650,11 +650,11 @@ def _two_stages(team: SampledTeam, *, margin: float, p_max: float, solver_option
     Ks = None
     status, sigma = "not_run", None
 
-    def usable(P, tau) -> bool:
+    def usable(P, K_s, tau) -> bool:
         if P is None:
             return False
         eig = np.linalg.eigvalsh(P)
-        return bool(np.all(eig > 0) and eig.max() <= p_max * (1 + P_MAX_RTOL) and holds_with_margin(team, P, Ks, tau))
+        return bool(np.all(eig > 0) and eig.max() <= p_max * (1 + P_MAX_RTOL) and holds_with_margin(team, P, K_s, tau))
 
     for k, m1 in enumerate((margin, RETRY_MARGIN * margin)):
         sol, i1 = solve_decomposed(team, margin=m1, p_max=p_max, solver_options=solver_options, sigma=sigma)
@@ -668,18 +668,18 @@ def _two_stages(team: SampledTeam, *, margin: float, p_max: float, solver_option
         Ks = sol.K_s
         P1 = np.linalg.inv(sol.X)
         P1 = (P1 + np.swapaxes(P1, 1, 2)) / 2
-        if usable(P1, 0.5 * margin):
+        if usable(P1, Ks, 0.5 * margin):
             info["stage"] = f"1 (attempt {k})"
             return P1, Ks, status
         st2, P2, i2 = solve_p_form(team, Ks, margin=margin, p_max=p_max, solver_options=solver_options)
-        if st2 in NUMERICAL_FAILURE and not usable(P2, 0.0):
+        if st2 in NUMERICAL_FAILURE and not usable(P2, Ks, 0.0):
             info.update({f"stage2_{k}_unrefined_{key}": i2[key] for key in ("iterations", "clarabel_ms")})
             info[f"stage2_{k}_unrefined_status"] = st2
             st2, P2, i2 = solve_p_form(team, Ks, margin=margin, p_max=p_max,
                                        solver_options={**(solver_options or {}), **STAGE2_REFINED})
         info.update({f"stage2_{k}_{key}": v for key, v in i2.items()})
         status = st2
-        if usable(P2, 0.0):
+        if usable(P2, Ks, 0.0):
             info["stage"] = f"2 (attempt {k})"
             return P2, Ks, status
     return None, Ks, status
