@@ -75,7 +75,7 @@ def _lmi_options(func):
 @click.option("--margin", type=float, default=None, help=f"tau used inside the SDP (default {MARGIN:g}).")
 @click.option("--p-max", "p_max", type=float, default=None,
               help=f"Bound P_i <= p_max I of the SDP (default: [costs] terminal_bound of --config, {P_MAX:g}); "
-                   "lambda_max(P) grows with the team, a 1000-robot ring certifies with 2e4 (lambda_max(P) 1.13e4).")
+                   "lambda_max(P) grows with the team, a 1000-robot ring needs 1.17e4.")
 @click.option("--out", required=True, help="Output .json (one beta) or .csv (sweep).")
 @click.option("--quiet", is_flag=True, help="No summary on stdout and no progress bar.")
 def lmi(beta_text, formulation, structure, attacker, route, margin, p_max, out, quiet, config_path, **flags):

@@ -53,17 +53,20 @@ def test_clique_cover_is_exact_on_tree_graphs_and_a_restriction_on_a_ring():
     cliques, cut = large.clique_cover(prob.lmi, prob.row_robot, team.coupling)
     exact = large.elimination_order_and_cliques(prob.lmi.i, prob.lmi.j, prob.lmi.size)
     assert cut > 0 and max(map(len, cliques)) < max(map(len, exact))            # no fill across the ring
-    covered, _ = large.solve_decomposed(team, margin=tp.MARGIN, p_max=tp.P_MAX, solver_options=TIGHT)
-    # the cover's feasible set lies inside the exact one: its optimum cannot be better
-    import clarabel  # noqa: F401  (the exact solve below goes through the same chordal_sdp)
-
     nz = prob.nz
     A, b, cones, q = large._bounded_blocks(prob.X_params, np.bincount(prob.roles), nz + 1, nz, lower=True,
                                            bound=1.0 / tp.P_MAX, q_sign=-1.0, nx=team.nx, m=team.robots)
-    status, x, _ = large.chordal_sdp(prob.lmi, q, A, b, cones, solver_options=TIGHT)
-    X_exact, _ = prob.unpack(x[:nz])
-    assert status in ("optimal", "optimal_inaccurate")
-    assert objective(covered.X) <= objective(X_exact) * (1 + 1e-6)
+    st_cover, x_cover, _ = large.chordal_sdp(prob.lmi, q, A, b, cones, solver_options=TIGHT, cliques=cliques)
+    st_exact, x_exact, _ = large.chordal_sdp(prob.lmi, q, A, b, cones, solver_options=TIGHT)
+    assert st_cover == "optimal" and st_exact in ("optimal", "optimal_inaccurate")
+    # a restriction: the cover's solution satisfies the undecomposed LMI (up to the solver's
+    # feasibility tolerance), so its cliques sum to L(z) >= 0
+    L = prob.lmi.dense(x_cover[:nz])
+    assert np.linalg.eigvalsh(L).min() >= -1e-8 * np.abs(L).max()
+    # and on this ring not a costly one: the optima agree to the solvers' accuracy (measured 1e-6
+    # relative, on either side; the objectives are of order 0.04)
+    X_cover, X_exact = prob.unpack(x_cover[:nz])[0], prob.unpack(x_exact[:nz])[0]
+    assert objective(X_cover) == pytest.approx(objective(X_exact), rel=1e-4)
 
 
 def test_ring_certificate_by_the_cover_passes_the_full_team_check():
@@ -188,7 +191,8 @@ def test_a_radius_bound_at_or_above_one_is_reported_as_not_verified_not_as_contr
 @pytest.mark.slow
 @pytest.mark.parametrize("graph", ["paper", "chain", "ring"])
 def test_thousand_robot_certificate_passes_the_full_team_check(graph):
-    # the route finds the 1000-robot ring's block-diagonal P with lambda_max 1.13e4 (docs/findings.md)
-    s = tp.synthesise_problem(problem(1000, graph), closed_loop=False, p_max=2e4 if graph == "ring" else tp.P_MAX)
+    # at the default bound, also the ring (its block-diagonal P needs lambda_max 1.17e4, above
+    # the former default 1e4: docs/findings.md section 4)
+    s = tp.synthesise_problem(problem(1000, graph), closed_loop=False)
     assert s.feasible, s.reason
-    assert s.residuals["lmi_max_eig"] < 0 and s.residuals["max_eig_P"] <= (2e4 if graph == "ring" else tp.P_MAX)
+    assert s.residuals["lmi_max_eig"] < 0 and s.residuals["max_eig_P"] <= tp.P_MAX

@@ -236,11 +236,13 @@ def test_save_then_load_gives_identical_actions(trained, rng):
     data = load_policy(path)
     assert data.controller == "dslc" and data.task == "formation" and data.neighbourhood == 8
     np.testing.assert_array_equal(data.beta, [0.5, 0.5])
-    # The exported attacker, replayed by the attack model, equals the controller's attacker.
+    # The exported attacker, replayed by the attack model, equals the controller's attacker (to
+    # rounding: the two evaluate the same features and weights in different orders, 1 ulp apart)
     att = LearnedAttack(data)
     att.reset(p, np.random.default_rng(0))
     x_n = p.coupling(0.0).gather(x)
-    np.testing.assert_array_equal(np.clip(att(0.0, x, x_n), -p.limits.attack_box, p.limits.attack_box), c.attack_action(x_n))
+    np.testing.assert_allclose(np.clip(att(0.0, x, x_n), -p.limits.attack_box, p.limits.attack_box),
+                               c.attack_action(x_n), rtol=1e-14, atol=1e-15)
 
 
 def test_feature_mismatch_is_a_config_error(trained):

@@ -2,7 +2,9 @@
 kinematic unicycle passes the model tests the 4-state one passes.
 
 ``tests/data/unicycle_before.npz`` holds trajectories recorded on the code before the robot
-models were introduced (the commit is stored in the file; the capture script replays ``RUNS``).
+models were introduced (the commit is stored in the file; the capture script replays ``RUNS``),
+with the terminal-penalty bound of that code (``RECORDED_TERMINAL_BOUND``; the default is 1e5
+since, which moves the back-ends' terminal penalties P by up to 1.5e-3 relative).
 """
 
 from __future__ import annotations
@@ -14,9 +16,12 @@ import numpy as np
 import pytest
 
 from workbench import AttackSpec, Problem, Timing, simulate
+from workbench.problem import Costs
 from solvers import make_controller
 
 BEFORE = Path(__file__).parent / "data" / "unicycle_before.npz"
+#: The bound P_i <= p_max I of the terminal penalties when the trajectories were recorded.
+RECORDED_TERMINAL_BOUND = 1e4
 
 RUNS = [
     # name, controller, options, robots, attack model, beta
@@ -45,7 +50,8 @@ def test_unicycle_trajectories_unchanged(spec, before, request):
     name, controller, options, robots, attack, beta = spec
     if options.get("kernel") == "c":
         request.getfixturevalue("compiler")
-    problem = Problem(robots=robots, timing=Timing(duration=1.0), attack=AttackSpec(model=attack, probability=beta))
+    problem = Problem(robots=robots, timing=Timing(duration=1.0), attack=AttackSpec(model=attack, probability=beta),
+                      costs=Costs(terminal_bound=RECORDED_TERMINAL_BOUND))
     with warnings.catch_warnings():
         warnings.simplefilter("error", RuntimeWarning)   # kernel="c" warns if it falls back
         traj = simulate(problem, make_controller(controller, **options), np.random.default_rng(3))

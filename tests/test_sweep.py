@@ -418,8 +418,13 @@ FIXTURE_COMMIT = "a7a5dc8eb96fd0e51aafc00da90221bfeb9ce9f9"
 def fixture_spec() -> S.SweepSpec:
     return S.SweepSpec(controllers=("lqr", "dslc"), seeds=1, attacks=("linear", "learned"), attack_bounds=(0.5, 1.0),
                        groups=((2, 0.3), (2, (0.2, 0.8))),
-                       config={"timing": {"duration": 1.0}, "metrics": {"iae_start": 0.0}}, base_seed=3,
-                       train_overrides={"timing": {"duration": 0.5}})
+                       config={"timing": {"duration": 1.0}, "metrics": {"iae_start": 0.0},
+                               "costs": {"terminal_bound": RECORDED_TERMINAL_BOUND}},
+                       base_seed=3, train_overrides={"timing": {"duration": 0.5}})
+
+
+#: The terminal-penalty bound when the fixture was captured (the default is 1e5 since).
+RECORDED_TERMINAL_BOUND = 1e4
 
 
 def test_runs_csv_is_byte_identical_to_the_fixture(tmp_path):

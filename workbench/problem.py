@@ -140,9 +140,12 @@ class Costs:
     terminal_bound : float
         The bound P_i <= terminal_bound I of the terminal penalty x_i'P_i x_i that the
         certificate synthesises (``workbench.terminal_penalty``; ``lmi --p-max`` overrides it).
-        A larger P usually means the inequality is only approached as P grows without bound,
-        but the block-diagonal P of a long team grows with it: a 1000-robot ring certifies
-        with 2e4 (lambda_max(P) = 1.13e4, docs/findings.md section 4).
+        A P at the bound usually means the inequality is only approached as P grows without
+        bound.  The default 1e5 leaves room for long teams, whose block-diagonal P grows with
+        the team: about 4.5 per robot along a chain, 11.3 around a ring (a 1000-robot ring
+        needs lambda_max(P) = 1.17e4, docs/findings.md section 4).  On 2-6 robots the
+        certificates do not depend on it: the same feasibility with 1e4 and 1e5 at every beta
+        of 0, 0.1, ..., 1, both presets and formulations.
     dims : (int, int)
         (NX, NU) of the robot model, set by :class:`Problem` from its robot (not a
         configuration key); the unicycle's by default.
@@ -152,7 +155,7 @@ class Costs:
     state_weight: object = None
     defence_weight: object = None
     attack_weight: object = None
-    terminal_bound: float = 1e4
+    terminal_bound: float = 1e5
     dims: tuple[int, int] = (4, 2)
 
     def __post_init__(self):

@@ -36,11 +36,12 @@ weights, beta = 0; docs/findings.md section 4): 100 robots 4.4-5.3 s, 1000 robot
 1.14 GB (chain, paper graph).  The block-diagonal P has to grow with the team: its largest
 eigenvalue grows about 4.5 per robot along a chain or the paper graph (275-342 at 100 robots,
 4493-4600 at 1000) and 11.3 per robot around a ring (699 at 100, 1.13e4 at 1000), against
-10-17 for the centralised sampled LQR value up to 160 robots.  This route therefore finds no
-ring certificate below ``P_MAX`` from about 890 robots (a limit of the route, not a proof
-that none exists: a stage 1 solved to 1e-8 lowers lambda_max(P) by 20-25 % on chains);
-``costs.terminal_bound`` (``lmi --p-max``) raises the bound (a 1000-robot ring certifies with
-2e4 in 71 s).  With an attack the best-response attack gain to such a P destabilises the
+10-17 for the centralised sampled LQR value up to 160 robots.  With the bound at 1e4 this route
+found no ring certificate from about 890 robots on (a limit of the route, not a proof that
+none exists: a stage 1 solved to 1e-8 lowers lambda_max(P) by 20-25 % on chains), so
+``P_MAX`` is 1e5, 8.5 times what the 1000-robot ring needs (1.17e4); the
+certificates of 2-6 robots do not depend on it (docs/findings.md section 4), and
+``costs.terminal_bound`` (``lmi --p-max``) sets another.  With an attack the best-response attack gain to such a P destabilises the
 sampled loop (consistent weights, beta = 0.5, paper graph: exact
 mean-square radius 1.39 at 20 robots, 1.27 at 100), which the radius check reports: not a
 certificate of the attacked loop.
@@ -88,10 +89,10 @@ DIRECT_MAX = 20
 LARGE_MAX = 1000
 #: Default margin tau of the SDP (units of Q).
 MARGIN = 1e-2
-#: Bound P_i <= P_MAX I (i.e. X_i >= I / P_MAX) by default: a larger P usually signals that the
-#: inequality is only approached at P -> infinity.  Long teams are the exception (lambda_max(P)
-#: grows with the team, module docstring), hence ``costs.terminal_bound`` of a problem (its
-#: default is this value, defined there), the ``p_max`` argument and ``lmi --p-max``.
+#: Bound P_i <= P_MAX I (i.e. X_i >= I / P_MAX) by default: a P at the bound usually signals
+#: that the inequality is only approached at P -> infinity, but lambda_max(P) of a long team
+#: grows with the team (module docstring), hence 1e5; ``costs.terminal_bound`` of a problem
+#: holds it (this is its default, defined there), the ``p_max`` argument and ``lmi --p-max``.
 P_MAX = Costs.__dataclass_fields__["terminal_bound"].default
 #: Seed of the Monte-Carlo check (a fixed seed: the same certificate gives the same bytes).
 MC_SEED = 20240611

@@ -4,6 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..problem import Costs
+
+#: The default bound P_i <= p_max I, named in the words below.
+_P_MAX = Costs.__dataclass_fields__["terminal_bound"].default
+
 
 def structural_reason(R_s, R_a, beta, A=None, B=None) -> str:
     """Why no certificate can exist, in words, or "" when no structural obstruction was found.
@@ -64,8 +69,8 @@ def fmt(R) -> str:
 
 
 STATUS_WORDS = {
-    "infeasible": "the solver proved the LMI infeasible: no block-diagonal P <= p_max I (default P_MAX = 1e4) with "
-                  "graph-structured K_s satisfies the inequality against the attacker at this margin (the couplings along the graph are too "
+    "infeasible": f"the solver proved the LMI infeasible: no block-diagonal P <= p_max I (default P_MAX = {_P_MAX:g}) "
+                  "with graph-structured K_s satisfies the inequality against the attacker at this margin (the couplings along the graph are too "
                   "strong for a distributed certificate; try the consistent preset, a smaller beta or a smaller team)",
     "infeasible_inaccurate": "the solver found the LMI infeasible to reduced accuracy: numerically no certificate exists "
                              "at this margin (the problem is at or near the feasibility boundary)",
