@@ -156,7 +156,14 @@ Measured with ``workbench study learning-ablation`` (paper graph, formation, 20 
 t = 0, 5 seeds, mean +- half-width of the 95 % Student-t CI; the learned attacker is DSLC's,
 trained from ``certificate`` with the defaults) and, for the settings marked *tuned*, the
 same study with ``--config`` setting ``terminal = "critic"`` and ``eta_c = 1`` for dslc and
-drhrl.
+drhrl.  These figures were taken with the continuous-formulation terminal penalty, before
+the mean-square certificate became the default (commit 1ea0142).  Re-measured since on the
+headline slice (M = 2, learned attack, from ``nominal``; the two slow tests of
+``tests/test_dslc.py``): paper settings, beta = 0.5: DSLC 16.5 +- 2.1, DRHRL 20.6 +- 5.4,
+frozen 15.7 +- 0.9; beta = 1: DSLC diverges on 1 of 5 seeds, DRHRL 33.5 +- 2.2, frozen 34.3 +-
+1.4.  Tuned, beta = 0.5: DRHRL 13.0 +- 0.6 (LQR 14.8 +- 0.7); beta = 1: DSLC diverges on 5 of
+5, DRHRL on 2 of 5 (median 22.9, LQR 28.2).  The conclusions below hold on this slice; the
+other figures were not re-measured.
 
 * **The paper's settings** (eta = 0.02 / 0.01 / 0.01, terminal penalty) barely move the critic
   (drift_critic 0.2-2 % over a 20 s run from ``certificate`` at 2 and 4 robots): the actor

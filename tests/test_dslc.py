@@ -322,29 +322,40 @@ def _paired_ci(a, b):
 def test_dslc_does_not_learn_a_more_robust_policy_than_drhrl_from_nominal(tmp_path):
     """The paper's claim, as the learning-ablation study measures it: both learners start from the
     beta = 0 LQR (``nominal``, no attack knowledge), learn online with the paper's settings,
-    and face the attacker trained alongside DSLC.  Measured (mean IAE over seeds 0-4): beta =
-    0.5: DSLC 28.2, DRHRL 23.5, their frozen start 15.9; beta = 1: 44.2, 46.9, 34.4.  DSLC is not
-    better than DRHRL (paired 95 % CI of the difference +4.7 +- 25.8 and -2.7 +- 9.6 contain 0)
-    and neither beats its untrained start."""
+    and face the attacker trained alongside DSLC.  Measured with the mean-square terminal
+    penalty (IAE over seeds 0-4, mean +- 95 % half-width): beta = 0.5: DSLC 16.5 +- 2.1, DRHRL
+    20.6 +- 5.4, their frozen start 15.7 +- 0.9 (paired DSLC - DRHRL -4.2 +- 4.6); beta = 1:
+    DSLC diverges on 1 of 5 seeds (32.0, 24.5, 33.6, 40.8 on the others), DRHRL 33.5 +- 2.2,
+    frozen 34.3 +- 1.4.  DSLC is not better than DRHRL (it diverges at least as often, and where
+    both are finite the paired 95 % CI of the difference is not below 0), and neither learner
+    is better than its untrained start (the same test against frozen)."""
     iae = _headline(tmp_path)
+
+    def not_better(a, b):
+        ok = np.isfinite(a) & np.isfinite(b)
+        assert ok.sum() >= 4
+        mean, half = _paired_ci(a[ok], b[ok])
+        return mean + half >= 0
+
     for beta in (0.5, 1.0):
         dslc, drhrl, frozen = (iae[(f"{c}-nominal", beta)] for c in ("dslc", "drhrl", "frozen"))
-        assert np.isfinite(dslc).all() and np.isfinite(drhrl).all()
+        assert np.isfinite(drhrl).all() and np.isfinite(frozen).all()
         # Not the same learner: a DSLC whose attacker term were lost would equal DRHRL exactly
-        # and pass the "no difference" check below trivially.
+        # and pass the "not better" checks below trivially.
         assert not np.array_equal(dslc, drhrl), beta
-        mean, half = _paired_ci(dslc, drhrl)
-        assert abs(mean) <= half, (beta, mean, half)
-        assert dslc.mean() > frozen.mean() and drhrl.mean() > frozen.mean(), beta
+        assert (~np.isfinite(dslc)).sum() >= (~np.isfinite(drhrl)).sum(), beta
+        assert not_better(dslc, drhrl), beta
+        assert not_better(dslc, frozen) and not_better(drhrl, frozen), beta
 
 
 @pytest.mark.slow
 def test_with_a_learning_critic_drhrl_beats_lqr_and_dslc_fails_at_the_papers_weights(tmp_path):
-    """The same slice with the settings that learn (terminal="critic", eta_c = 1).  Measured:
-    beta = 0.5: DRHRL 13.0 +- 0.5 against LQR 14.9 +- 0.7 and its start 15.9 +- 1.0 (DSLC 12.7 +-
-    1.1, not different from DRHRL: paired -0.24 +- 0.79); beta = 1: DSLC diverges on 3 of 5 seeds,
-    where R_s^-1 - beta R_a^-1 < 0 makes its game ill-posed, DRHRL does not (median 21 against
-    LQR's 28)."""
+    """The same slice with the settings that learn (terminal="critic", eta_c = 1).  Measured with
+    the mean-square terminal penalty: beta = 0.5: DRHRL 13.0 +- 0.6 against LQR 14.8 +- 0.7 and
+    its start 15.7 +- 0.9 (DSLC 13.3 +- 1.5, not different from DRHRL: paired +0.29 +- 1.3);
+    beta = 1: DSLC diverges on 5 of 5 seeds, where R_s^-1 - beta R_a^-1 < 0 makes its game
+    ill-posed, DRHRL on 2 of 5 (none with the continuous penalty before commit 1ea0142), and
+    its median, 22.9, is below LQR's 28.2."""
     tuned = {"terminal": "critic", "eta_c": 1.0}
     iae = _headline(tmp_path, config={"controller": {"dslc": tuned, "drhrl": tuned}})
     from studies.tables import mean_ci
@@ -354,7 +365,8 @@ def test_with_a_learning_critic_drhrl_beats_lqr_and_dslc_fails_at_the_papers_wei
     assert not np.array_equal(iae[("dslc-nominal", 0.5)], iae[("drhrl-nominal", 0.5)])
     mean, half = _paired_ci(iae[("dslc-nominal", 0.5)], iae[("drhrl-nominal", 0.5)])
     assert abs(mean) <= half
-    assert np.isinf(iae[("dslc-nominal", 1.0)]).sum() >= 3 and np.isfinite(iae[("drhrl-nominal", 1.0)]).all()
+    diverged_dslc, diverged_drhrl = (int(np.isinf(iae[(f"{c}-nominal", 1.0)]).sum()) for c in ("dslc", "drhrl"))
+    assert diverged_dslc >= 3 and diverged_drhrl < diverged_dslc
     assert np.median(iae[("drhrl-nominal", 1.0)]) < np.median(iae[("lqr", 1.0)])
 
 
