@@ -158,6 +158,12 @@ def _resolve(name: str, field: str):
         raise ConfigError(field, f"module {module} has no class {cls!r} (controller {name!r})")
     if not (inspect.isclass(obj) and callable(getattr(obj, "reset", None)) and callable(getattr(obj, "act", None))):
         raise ConfigError(field, f"{module}:{cls} is not a controller class (it needs reset(problem, rng) and act(obs))")
+    from workbench.controller import Controller
+
+    unimplemented = [m for m in ("reset", "act") if getattr(obj, m) is getattr(Controller, m)]
+    if unimplemented:
+        raise ConfigError(field, f"{module}:{cls} does not implement {' and '.join(unimplemented)} (the base class's "
+                                 "raise NotImplementedError); name a subclass that does")
     try:
         required = [p.name for p in inspect.signature(obj).parameters.values()
                     if p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD) and p.default is p.empty]

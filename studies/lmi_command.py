@@ -97,7 +97,8 @@ def lmi(beta_text, formulation, structure, attacker, route, margin, p_max, out, 
     want = ".csv" if sweep else ".json"
     if not str(out).lower().endswith(want):
         raise ConfigError("--out", f"must end in {want} for {'a sweep' if sweep else 'one beta'}, got {O._clip(str(out))}")
-    out_path = O.check_out_file(out, want, "--out", ours=_ours_csv if sweep else _ours_json)
+    out_path = O.check_out_file(out, want, "--out", ours=_ours_csv if sweep else _ours_json,
+                                inputs=O.input_files(cfg, config_path))
     base = cfg.problem
     route = tp.resolve_route(base.robots, structure=structure, formulation=formulation, attacker=attacker, route=route)
     problems = [base] if betas is None else [base.replace(attack=replace(base.attack, probability=b)) for b in betas]

@@ -159,6 +159,9 @@ def test_direct_route_failure_names_a_non_default_p_max_and_the_api_rejects_a_ba
     p = problem(2, "chain")
     s = tp.synthesise_problem(p, closed_loop=False, p_max=1.0)   # below min eig P = 1.1 of the default
     assert not s.feasible and "p_max = 1" in s.reason
+    # an infeasible status whose canned words mention p_max I still gets the value named
+    s = tp.synthesise_problem(problem(2, "paper", preset="consistent"), closed_loop=False, p_max=1e-3)
+    assert s.status == "infeasible" and "p_max = 0.001" in s.reason
     for bad in (0.0, -1.0, float("nan"), float("inf")):
         with pytest.raises(ValueError, match="p_max"):
             tp.synthesise_problem(p, closed_loop=False, p_max=bad)
@@ -196,3 +199,16 @@ def test_thousand_robot_certificate_passes_the_full_team_check(graph):
     s = tp.synthesise_problem(problem(1000, graph), closed_loop=False)
     assert s.feasible, s.reason
     assert s.residuals["lmi_max_eig"] < 0 and s.residuals["max_eig_P"] <= tp.P_MAX
+
+
+@pytest.mark.parametrize("name", ["c.json", "c.csv"])
+def test_lmi_never_writes_over_its_own_config(tmp_path, capsys, name):
+    from studies.cli import main
+
+    config = tmp_path / name
+    config.write_text("robots = 2\n")
+    beta = "0:0.1:0.1" if name.endswith(".csv") else "0.1"
+    assert main(["lmi", "--config", str(config), "--beta", beta, "--out", str(config), "--force", "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "--out" in err and "--config" in err
+    assert config.read_text() == "robots = 2\n"

@@ -281,3 +281,10 @@ def test_a_plugin_act_that_raises_in_a_sweep_is_a_recorded_cell_with_its_traceba
     assert "KeyError: 'gain table'" in rec["traceback"] and "in act" in rec["traceback"]
     assert registry.is_builtin("dslc") and not registry.is_builtin("myplug.bad:ActRaises")
 
+
+
+def test_the_abstract_base_class_is_not_a_controller(tmp_path, capsys):
+    out = tmp_path / "x"
+    one_line(capsys, ["run", "--controller", "workbench.controller:Controller", "--out", str(out)], "controller",
+             "does not implement reset and act")
+    assert not out.exists()

@@ -110,3 +110,27 @@ def test_degenerate_sizes_are_refused_with_one_line():
             with pytest.raises(ConfigError, match=r"^initial\.spread: must be in \[0, "):
                 InitialCondition(spread=spread)
     assert InitialCondition(spread=MAX_SPREAD).half_widths(3).tolist() == [MAX_SPREAD] * 3
+
+
+@pytest.mark.parametrize("key,value", [("adjacency", [[0, 1], [1, 0]]), ("leader_access", [5, 5])])
+def test_a_custom_graph_key_on_a_preset_is_named_itself(key, value):
+    with pytest.raises(ConfigError) as e:
+        Graph(preset="paper", **{key: value})
+    assert e.value.field == f"graph.{key}" and "custom" in str(e.value)
+
+
+@pytest.mark.parametrize("text,field,hint", [("[attack]\nmodle = 'linear'\n", "attack.modle", "model"),
+                                             ("[timing]\nduraton = 1.0\n", "timing.duraton", "duration"),
+                                             ("[atack]\nmodel = 'linear'\n", "atack", "attack")])
+def test_a_misspelt_key_gets_a_did_you_mean(tmp_path, text, field, hint):
+    path = tmp_path / "c.toml"
+    path.write_text(text)
+    with pytest.raises(ConfigError) as e:
+        config.load(path)
+    assert e.value.field == field and f"(did you mean {hint!r}?)" in str(e.value)
+
+
+def test_a_byte_order_mark_is_not_an_error(tmp_path):
+    path = tmp_path / "c.toml"
+    path.write_bytes(b"\xef\xbb\xbfrobots = 3\n")
+    assert config.load(path).problem.robots == 3

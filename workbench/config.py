@@ -115,7 +115,8 @@ def read_toml(path) -> dict:
     except OSError as exc:
         raise ConfigError("config", f"cannot read {p}: {exc.strerror}") from None
     try:
-        return tomllib.loads(text.decode("utf-8"))
+        # utf-8-sig: a byte-order mark, which some editors write, is not TOML but not an error either
+        return tomllib.loads(text.decode("utf-8-sig"))
     except UnicodeDecodeError:
         raise ConfigError("config", f"{p} is not UTF-8 text") from None
     except tomllib.TOMLDecodeError as exc:

@@ -4,7 +4,8 @@ Every user-facing validation failure raises :class:`ConfigError`, a ``ValueError
 message is one line that names the offending field and the allowed values.  The CLI turns it
 into that line on stderr and exit code 2, without a traceback.  A message of the documented
 form ``must be one of a, b, c; got 'x'`` gets the closest allowed name appended
-(``(did you mean 'a'?)``), so every name check has a did-you-mean wherever it is raised.
+(``(did you mean 'a'?)``), so every name check has a did-you-mean wherever it is raised; so
+does an unknown key, ``unknown key; allowed keys: a, b, c`` (the key is the field's last part).
 """
 
 from __future__ import annotations
@@ -14,18 +15,25 @@ import re
 #: The documented shape of a bad-name message, ``must be one of a, b, c; got 'x'``: any error of
 #: that shape gets the closest allowed name appended, whichever module raised it.
 _CHOICE = re.compile(r"must be one of (?P<allowed>[^;]+); got (?P<q>['\"])(?P<value>[^'\"]{1,200})(?P=q)$")
+#: An unknown configuration key, ``unknown key; allowed keys: a, b, c``: the key is the last
+#: part of the field's dotted name.
+_UNKNOWN_KEY = re.compile(r"^unknown key; allowed keys: (?P<allowed>.+)$")
 
 
-def _hint(message: str) -> str:
+def _hint(field: str, message: str) -> str:
     if "did you mean" in message:
         return ""
     m = _CHOICE.search(message)
+    value = m.group("value") if m else None
     if m is None:
-        return ""
+        m = _UNKNOWN_KEY.search(message)
+        if m is None:
+            return ""
+        value = field.rsplit(".", 1)[-1]
     import difflib
 
     allowed = [a.strip() for a in m.group("allowed").split(",")]
-    close = difflib.get_close_matches(m.group("value"), allowed, n=1, cutoff=0.6)
+    close = difflib.get_close_matches(value, allowed, n=1, cutoff=0.6)
     return f" (did you mean {close[0]!r}?)" if close else ""
 
 
@@ -41,7 +49,7 @@ class ConfigError(ValueError):
     """
 
     def __init__(self, field: str, message: str):
-        message = str(message) + _hint(str(message))
+        message = str(message) + _hint(str(field), str(message))
         self.field = field
         self.reason = message
         super().__init__(f"{field}: {message}")

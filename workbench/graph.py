@@ -63,8 +63,10 @@ class Graph:
                                   f"at robot {int(np.argmax(lead < 0))}")
             object.__setattr__(self, "adjacency", V.freeze(adj))
             object.__setattr__(self, "leader_access", V.freeze(lead))
-        elif self.adjacency is not None or self.leader_access is not None:
-            raise ConfigError("graph.adjacency", f"is only used with preset 'custom', not {self.preset!r}")
+        else:
+            for name in ("adjacency", "leader_access"):
+                if getattr(self, name) is not None:
+                    raise ConfigError(f"graph.{name}", f"is only used with preset 'custom', not {self.preset!r}")
 
     def edges(self, robots: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Edge lists for a team of ``robots``: (i [E], j [E], w_ij [E], leader access c [M]).
