@@ -206,8 +206,8 @@ def synthesise(A_n, B, coupling, Q_block, R_s, R_a, beta, *, formulation: str = 
                                      p_max=p_max, roles=roles, solver_options=solver_options)
     if not syn.inequality_holds:
         if p_max != P_MAX and f"p_max = {p_max:g}" not in syn.reason:
-            syn = replace(syn, reason=f"{syn.reason} (with the bound P_i <= p_max I, p_max = {p_max:g}, not the default "
-                                      f"{P_MAX:g}: a smaller bound can be the cause)")
+            cause = f", below the default {P_MAX:g}: the bound can be the cause" if p_max < P_MAX else ""
+            syn = replace(syn, reason=f"{syn.reason} (with the bound P_i <= p_max I, p_max = {p_max:g}{cause})")
         return syn
     return _sampled_checks(syn, team, mc_paths=mc_paths, mc_seed=mc_seed)
 
