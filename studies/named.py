@@ -388,6 +388,22 @@ def _pick(values: list, most: int = 3) -> list:
     return [values[0], values[len(values) // 2], values[-1]]
 
 
+#: Figures :func:`figures` draws under fixed names.
+FIXED_FIGURES = ("learning_ablation_iae.png", "exploitability_iae.png", "attack_authority_iae.png", "compute_time.png")
+
+
+def figure_names(cells) -> list[str]:
+    """Every name in ``figures/`` that :func:`figures` can draw for a sweep of these cells
+    (whatever the study): what ``sweep --force`` discards of an earlier sweep's figures."""
+    names = list(FIXED_FIGURES)
+    for c in cells:
+        mname = "task" if c.robots is None else c.robots
+        names += [f"jp_{c.attack}_M{mname}_{c.label}.png", f"rbar_{c.attack}_M{mname}_{c.label}.png"]
+        if c.seed == 0:
+            names.append(f"trajectory_{c.key}.png")
+    return list(dict.fromkeys(names))
+
+
 def figures(study: Study, folder: Path, spec: SweepSpec) -> list[Path]:
     """Draw the study's figures for one sweep folder; returns the PNG paths written."""
     from . import plots
@@ -397,20 +413,20 @@ def figures(study: Study, folder: Path, spec: SweepSpec) -> list[Path]:
     fig_dir.mkdir(exist_ok=True)
     cells = [c for c in plan(spec) if c.seed == 0]
     if "ablation" in study.figures and (folder / ABLATION_TABLE).exists():
-        path = fig_dir / "learning_ablation_iae.png"
+        path = fig_dir / FIXED_FIGURES[0]
         ablation_figure(folder / ABLATION_TABLE, path)
         written.append(path)
     if "exploitability" in study.figures and (folder / EXPLOITABILITY_TABLE).exists():
-        path = fig_dir / "exploitability_iae.png"
+        path = fig_dir / FIXED_FIGURES[1]
         plots.exploitability_figure(folder / EXPLOITABILITY_TABLE, path)
         written.append(path)
     if "authority" in study.figures and (folder / AUTHORITY_TABLE).exists():
-        path = fig_dir / "attack_authority_iae.png"
+        path = fig_dir / FIXED_FIGURES[2]
         brk = folder / BREAKDOWN_TABLE
         plots.authority_figure(folder / AUTHORITY_TABLE, brk if brk.exists() else None, path)
         written.append(path)
     if "compute" in study.figures:
-        path = fig_dir / "compute_time.png"
+        path = fig_dir / FIXED_FIGURES[3]
         compute_figure(folder / "runs.csv", path)
         written.append(path)
     groups = {}

@@ -272,7 +272,8 @@ def test_force_starts_over_in_a_folder_of_another_sweep_and_says_so(tmp_path, ca
     fresh = S.run_sweep(spec(seeds=1, robots=(2,)), tmp_path / "fresh", workers=1, progress=False)
     pd.testing.assert_frame_equal(deterministic_runs(forced.out), deterministic_runs(fresh.out))
     assert not old_cells & {p.name for p in (folder / "cells").glob("*.json")}
-    assert (folder / "notes.txt").read_text() == "mine" and not (folder / "figures").exists()
+    # a file the sweep did not write is kept, in its sub-folders too
+    assert (folder / "notes.txt").read_text() == "mine" and (folder / "figures" / "old.png").read_bytes() == b"x"
     manifest = json.loads((folder / "manifest.json").read_text())
     assert "cells" in manifest["discarded"] and "sweep.json" in manifest["discarded"]
     # the same sweep again with --force: started over, every cell run again

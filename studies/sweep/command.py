@@ -215,8 +215,9 @@ def spec_from_flags(*, controllers: str, robots: str | None = None, beta: str | 
               help="Seconds allowed for connecting to --scheduler (checked before anything is written).")
 @click.option("--resume", is_flag=True, help="Run only the cells missing from --out.")
 @click.option("--force", is_flag=True,
-              help="Start over in a non-empty --out: discard the sweep it holds (cells, policies, tables, "
-                   "manifest; said on stderr and in the manifest), keep other files. Excludes --resume.")
+              help="Start over in a non-empty --out: discard the files the sweep named by its sweep.json wrote "
+                   "(its cells, policies, tables, figures, manifest; said on stderr and in the manifest), keep "
+                   "every other file. Excludes --resume.")
 @click.option("--trajectories", is_flag=True, help="Also write trajectories/<cell>.csv.")
 @click.option("--quiet", is_flag=True, help="Plain log lines instead of a progress bar.")
 def sweep(controllers, robots, beta, seeds, attack, attack_bound, response_episodes, attack_policy, train_duration,

@@ -99,24 +99,31 @@ def run_sweep(spec: SweepSpec, out, *, workers: int | None = None, scheduler: st
     if own:
         client = connect(scheduler, scheduler_timeout)
     try:
-        _discard(stale, out, progress)
+        discarded = _discard(stale, out, progress)
         run = _Run(spec, O.prepare_out_dir(out), cells, workers, client, quiet, progress)
-        run.discarded = [p.name for p in stale]
+        run.discarded, run.fresh = discarded, force
         return run.all(resume, command, scheduler, _interrupt_after)
     finally:
         if own:
             client.close()
 
 
-def _discard(stale: list, out: Path, progress: bool) -> None:
-    """Remove an earlier sweep's store entries (``force``), saying so on stderr unless silenced."""
+def _discard(stale: list, out: Path, progress: bool) -> list[str]:
+    """Remove an earlier sweep's files (``force``), saying so on stderr unless silenced;
+    returns the top-level names touched."""
     if not stale:
-        return
+        return []
     if progress:
         import click
 
-        click.echo(f"--force: discarding the earlier sweep in {out}: {', '.join(p.name for p in stale)}", err=True)
-    store.discard(stale)
+        counts: dict[str, int] = {}
+        for p in stale:
+            top = p.relative_to(out).parts[0]
+            counts[top] = counts.get(top, 0) + 1
+        what = ", ".join(f"{top} ({n} files)" if top in store.SUB_FOLDERS else top
+                         for top, n in counts.items())
+        click.echo(f"--force: discarding the earlier sweep in {out}: {what}", err=True)
+    return store.discard(stale, out)
 
 
 class _Run:
@@ -130,6 +137,7 @@ class _Run:
         self.responses: dict[str, str] = {}
         self.train_errors: dict[str, str] = {}
         self.discarded: list[str] = []          # entries of an earlier sweep removed by force
+        self.fresh = False                      # force: a policy file already there is not reused
 
     def all(self, resume, command, scheduler, interrupt_after) -> SweepResult:
         from workbench.io import atomic_write_json
@@ -172,7 +180,9 @@ class _Run:
                 continue
             path = (self.pol_dir / f"{c.train_key}.npz").resolve()
             self.policies[c.train_key] = str(path)
-            if store.policy_usable(path) and (not uses_initial(spec) or store.policy_usable(Path(initial_path(str(path))))):
+            reusable = store.policy_usable(path) and (not uses_initial(spec)
+                                                      or store.policy_usable(Path(initial_path(str(path)))))
+            if reusable and not self.fresh:
                 continue
             # the bound is not in the seed's key: every bound trains from the same draws
             seq = keyed(spec.base_seed, f"train|{train_base(spec, c.robots, c.beta)}")
@@ -190,7 +200,7 @@ class _Run:
                 continue
             path = (self.pol_dir / f"{c.response_key}.npz").resolve()
             self.responses[c.response_key] = str(path)
-            if store.policy_usable(path):
+            if not self.fresh and store.policy_usable(path):
                 continue
             jobs.append({"kind": "respond", "key": c.response_key, "label": c.label, "backend": c.backend,
                          "registry": registry_entry(c.backend), "train_key": c.train_key,

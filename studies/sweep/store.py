@@ -11,8 +11,11 @@ Rules
   ``sweep.json`` names the same sweep (same fingerprint).  Any other folder (one that ``run``
   made, a sweep.json that is not a sweep record, another sweep's) is refused with one line
   naming ``--out`` before anything is touched.  With ``force`` (``workbench sweep --force``)
-  the sweep starts over instead: the entries of an earlier sweep (:data:`STORE_ENTRIES`) are
-  discarded, after every check and said on stderr and in the manifest, and other files kept.
+  the sweep starts over instead: the files that the sweep named by the folder's ``sweep.json``
+  wrote (:func:`written_by`: its top-level files, its cells', policies' and figures' files by
+  name) are discarded, after every check and said on stderr and in the manifest; every other
+  file is kept, inside ``cells/``, ``policies/`` ... too, and a folder without a sweep record
+  loses nothing.  Trained policies already in the folder are not reused under ``force``.
 * A cell file is used only if it reads as a record of *that* cell: a JSON object with the
   cell's key, controller, beta, seed and attack, a known ``status``, numeric metrics and text
   messages.  Anything else (torn JSON, ``[1, 2, 3]``, a missing status, a non-numeric metric,
@@ -31,7 +34,7 @@ import numpy as np
 
 from workbench.errors import ConfigError
 
-from .cells import Cell, attack_bound_of, initial_path
+from .cells import Cell, attack_bound_of, initial_path, plan
 from .spec import SweepSpec, beta_label, bound_label
 
 #: Columns of runs.csv, in order.
@@ -89,19 +92,79 @@ def _refuse(text: str) -> ConfigError:
     return ConfigError("--out", f"{text}; choose a new or empty folder (nothing was changed)")
 
 
-#: What a sweep writes into its folder (the layout above, and ``workbench plot``'s figures of it):
-#: what ``force`` discards before starting over.
-STORE_ENTRIES = ("sweep.json", "manifest.json", "runs.csv", "table_performance.csv", "table_performance.md",
-                 "table_performance.tex", "compute_time.csv", "cells", "policies", "trajectories", "curves", "figures")
+#: The top-level files a sweep writes into its folder (the layout above, the named studies'
+#: tables and ``workbench plot``'s companions of them).
+TOP_FILES = ("sweep.json", "manifest.json", "runs.csv", "compute_time.csv", "table_performance.csv",
+             "table_learning_ablation.csv", "table_exploitability.csv", "table_attack_authority.csv",
+             "breakdown_attack_authority.csv")
+#: The sub-folders a sweep writes into (only its own files in them are ever removed).
+SUB_FOLDERS = ("cells", "policies", "trajectories", "curves", "figures")
+#: What ``force`` would discard before this rule existed: kept for the names in messages.
+STORE_ENTRIES = TOP_FILES + SUB_FOLDERS
+
+
+def _companions(name: str) -> tuple:
+    return (name, name[:-4] + ".md", name[:-4] + ".tex") if name.startswith("table_") else (name,)
+
+
+def earlier_spec(out: Path) -> SweepSpec | None:
+    """The spec of the sweep whose ``sweep.json`` is in ``out`` (None: no sweep record there).
+
+    A record that names a sweep but does not rebuild to the same fingerprint is refused (one
+    line naming ``--out``): what that sweep wrote cannot be told from other files."""
+    meta = out / "sweep.json"
+    record = read_json(meta) if meta.is_file() and not meta.is_symlink() else None
+    if not isinstance(record, dict) or not isinstance(record.get("fingerprint"), str) \
+            or not isinstance(record.get("spec"), dict):
+        return None
+    try:
+        spec = SweepSpec(**record["spec"])
+        same = spec.fingerprint() == record["fingerprint"]
+    except (ConfigError, TypeError, ValueError, KeyError, AttributeError):
+        same = False
+    if not same:
+        raise _refuse(f"{meta} records a sweep this version cannot rebuild, so --force cannot tell which files it "
+                      f"wrote; move them away yourself")
+    return spec
+
+
+def written_by(spec: SweepSpec, out: Path) -> list[Path]:
+    """The files in ``out`` that the sweep ``spec`` (or ``workbench plot`` / ``study`` of it)
+    writes and that exist as regular files: its top-level files, its cells' files in
+    ``cells/``, ``trajectories/``, ``curves/``, its policies and its figures, by name.  Other
+    files, inside those sub-folders too, are not listed."""
+    from .. import named
+    from ..plot_command import ALLOWED_METRICS
+
+    cells = plan(spec)
+    names = [n for top in TOP_FILES for n in _companions(top)]
+    for c in cells:
+        names += [f"cells/{c.key}.json", f"trajectories/{c.key}.csv", f"curves/{c.key}.npz"]
+        if c.train_key:
+            names += [f"policies/{c.train_key}{ext}" for ext in (".npz", ".json", ".initial.npz")]
+        if c.response_key:
+            names += [f"policies/{c.response_key}{ext}" for ext in (".npz", ".json", ".curve.csv")]
+    names += [f"figures/{m}_vs_{x}.png" for m in ALLOWED_METRICS for x in ("beta", "robots")]
+    names += [f"figures/{n}" for n in ("jp_compare.png", *named.figure_names(cells))]
+    seen, out_paths = set(), []
+    for name in names:
+        path = out / name
+        if name not in seen and path.is_file() and not path.is_symlink():
+            seen.add(name)
+            out_paths.append(path)
+    return out_paths
 
 
 def prepare(spec: SweepSpec, out: Path, resume: bool, force: bool = False) -> list[Path]:
     """Check that the sweep may write into ``out`` (see the module rules); touches nothing.
 
-    With ``force`` (``--force``: start over) a non-empty folder is taken whatever sweep it
-    holds: the returned entries of :data:`STORE_ENTRIES` that exist are to be discarded
-    (:func:`discard`) before the sweep starts; other files are kept.  ``force`` and ``resume``
-    exclude each other.  Without ``force`` the list is empty."""
+    With ``force`` (``--force``: start over) a non-empty folder is taken unless it is another
+    command's: the files that the sweep recorded in its ``sweep.json`` wrote
+    (:func:`written_by`) are returned, to be discarded (:func:`discard`) before the sweep
+    starts; every other file is kept, inside the sweep's sub-folders too.  A folder with no
+    sweep record loses nothing (the sweep writes beside its files, replacing only files of the
+    names it writes).  ``force`` and ``resume`` exclude each other.  Without ``force`` the
+    list is empty."""
     if force and resume:
         raise ConfigError("--force", "starts the sweep over, discarding what --out holds, and --resume finishes it; "
                                      "give one of them")
@@ -115,20 +178,33 @@ def prepare(spec: SweepSpec, out: Path, resume: bool, force: bool = False) -> li
         owner = _manifest_owner(out)
         if owner not in (None, "sweep"):  # as for every command: --force never takes another command's output
             raise _refuse(f"{out} holds the output of `workbench {owner}` (its manifest.json), not a sweep's")
-        return [out / name for name in STORE_ENTRIES if (out / name).exists() or (out / name).is_symlink()]
+        for name in STORE_ENTRIES:
+            path = out / name
+            if path.is_symlink():  # never written through, never followed
+                raise _refuse(f"{path} is a symbolic link")
+            if path.exists() and (name in SUB_FOLDERS) != path.is_dir():
+                raise _refuse(f"{path} is not a {'folder' if name in SUB_FOLDERS else 'file'}")
+        earlier = earlier_spec(out)
+        return [] if earlier is None else written_by(earlier, out)
     _check_resumable(spec, out, resume)
     return []
 
 
-def discard(entries: list[Path]) -> None:
-    """Remove the store entries of an earlier sweep (a symbolic link itself, never its target)."""
-    import shutil
-
+def discard(entries: list[Path], out: Path) -> list[str]:
+    """Remove the files of an earlier sweep (:func:`written_by`), then those of its sub-folders
+    that are left empty; returns the top-level names touched (for the message and the
+    manifest)."""
+    touched = []
     for path in entries:
-        if path.is_symlink() or not path.is_dir():
-            path.unlink(missing_ok=True)
-        else:
-            shutil.rmtree(path)
+        path.unlink(missing_ok=True)
+        top = path.relative_to(out).parts[0]
+        if top not in touched:
+            touched.append(top)
+    for name in SUB_FOLDERS:
+        folder = out / name
+        if name in touched and folder.is_dir() and not folder.is_symlink() and not any(folder.iterdir()):
+            folder.rmdir()
+    return touched
 
 
 def _check_resumable(spec: SweepSpec, out: Path, resume: bool) -> None:
