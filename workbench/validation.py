@@ -73,8 +73,35 @@ def choice(field: str, value: Any, allowed: Sequence[str]) -> str:
     return value
 
 
+def _non_numeric_leaf(value: Any, where: tuple = ()):
+    """``(index, leaf)`` of the first boolean or text leaf of a nested list / array (None if
+    there is none): numpy would read ``true`` as 1 and ``"1.5"`` as 1.5, which the scalar
+    checks (:func:`real`) refuse."""
+    if isinstance(value, np.ndarray):
+        if value.dtype.kind not in "bUSO" or value.size == 0:
+            return None
+        value = value.tolist()  # (an empty boolean array is an empty array, refused by its shape)
+    if isinstance(value, (bool, np.bool_, str, bytes)):
+        return where, value
+    if isinstance(value, (list, tuple)):
+        for i, item in enumerate(value):
+            found = _non_numeric_leaf(item, where + (i,))
+            if found is not None:
+                return found
+    return None
+
+
 def matrix(field: str, value: Any, shape: tuple[int | None, ...] | None = None) -> np.ndarray:
-    """A finite float array of the given shape (``None`` entries are free)."""
+    """A finite float array of the given shape (``None`` entries are free); booleans and text
+    are refused at any depth, as :func:`real` refuses them as scalars."""
+    found = _non_numeric_leaf(value)
+    if found is not None:
+        where, leaf = found
+        at = "".join(f"[{int(i)}]" for i in where)
+        kind = "a boolean" if isinstance(leaf, (bool, np.bool_)) else "text"
+        shown = repr(leaf.item() if isinstance(leaf, np.generic) else leaf)
+        shown = shown if len(shown) <= 40 else shown[:35] + "...'"
+        raise ConfigTypeError(field, f"must be numbers; entry {at or '(the value)'} is {kind} ({shown})")
     try:
         arr = np.array(value, dtype=float)
     except (TypeError, ValueError):
