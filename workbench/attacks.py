@@ -60,9 +60,17 @@ class AttackSpec:
             V.real("attack.probability", self.probability, low=0.0, high=1.0)
             object.__setattr__(self, "probability", float(self.probability))
         else:
+            from .problem import MAX_ROBOTS  # (problem imports this module)
+
+            n = len(self.probability) if hasattr(self.probability, "__len__") else 0
+            if n > MAX_ROBOTS:  # counted before any entry is converted
+                raise ConfigError("attack.probability", f"a beta vector has one entry per robot, at most {MAX_ROBOTS} "
+                                                        f"(MAX_ROBOTS); got {n}")
             beta = V.matrix("attack.probability", self.probability, (None,))
-            if np.any((beta < 0) | (beta > 1)):
-                raise ConfigError("attack.probability", f"every beta_i must be in [0, 1], got {beta.tolist()}")
+            bad = np.flatnonzero((beta < 0) | (beta > 1))
+            if bad.size:
+                raise ConfigError("attack.probability", f"every beta_i must be in [0, 1], got beta_{bad[0]} = "
+                                                        f"{beta[bad[0]]:g}")
             object.__setattr__(self, "probability", V.freeze(beta))
         if self.gain is not None:
             object.__setattr__(self, "gain", V.freeze(V.matrix("attack.gain", self.gain, (None, None))))
