@@ -113,6 +113,13 @@ class Timing:
         return int(math.floor(self.duration / self.control_interval + 1e-9))
 
 
+#: Largest ratio of the cost weights' eigenvalues (Q_block, R_s and R_a together), and the
+#: range [1/MAX_WEIGHT_SPREAD, MAX_WEIGHT_SPREAD] of each.  The LQR's DARE and the
+#: certificate's game Riccati and SDP lose about log10(spread) of the 16 digits of a double: at
+#: 1e8 (the square root of 1/eps) half remain, which is the SDP solver's own accuracy (Clarabel,
+#: 1e-8); measured, the LQR's DARE fails at a spread of 1e16 (R_s = 1e-16 I), not at 1e12.
+MAX_WEIGHT_SPREAD = 1e8
+
 COST_PRESETS = {
     # The paper's eq. (control_parameter_1).  With these the game is ill-posed for beta >= 0.2
     # (docs/model.md): R_s^-1 - beta R_a^-1 = (2 - 10 beta) I.
@@ -171,6 +178,30 @@ class Costs:
                 object.__setattr__(self, name, V.real(f"costs.{name}", value, low=0.0, low_open=True))
             else:
                 object.__setattr__(self, name, V.freeze(V.spd(f"costs.{name}", value, n)))
+
+        self._check_conditioning()
+
+    def _check_conditioning(self) -> None:
+        """Every eigenvalue of Q_block, R_s, R_a in [1/MAX_WEIGHT_SPREAD, MAX_WEIGHT_SPREAD], and
+        the largest over the smallest of all three at most MAX_WEIGHT_SPREAD (the controllers
+        depend on the weights' ratios only; the spread is what the solvers must resolve)."""
+        nx, nu = self.dims
+        eig = {name: np.linalg.eigvalsh(self._matrix(getattr(self, name), n))
+               for name, n in (("state_weight", nx), ("defence_weight", nu), ("attack_weight", nu))}
+        lo, hi = 1.0 / MAX_WEIGHT_SPREAD, MAX_WEIGHT_SPREAD
+        for name, e in eig.items():
+            if e.min() < lo or e.max() > hi:
+                raise ConfigError(f"costs.{name}", f"eigenvalues must be in [{lo:g}, {hi:g}], got {e.min():.3g} .. "
+                                                   f"{e.max():.3g} (scale all weights together: only their ratios "
+                                                   f"change the controllers)")
+        small = min(eig, key=lambda k: eig[k].min())
+        large = max(eig, key=lambda k: eig[k].max())
+        spread = eig[large].max() / eig[small].min()
+        if spread > MAX_WEIGHT_SPREAD:
+            worst = small if abs(math.log(eig[small].min())) >= abs(math.log(eig[large].max())) else large
+            raise ConfigError(f"costs.{worst}", f"the weights' eigenvalues span {eig[small].min():.3g} ({small}) to "
+                                                f"{eig[large].max():.3g} ({large}), a ratio of {spread:.3g}; at most "
+                                                f"{MAX_WEIGHT_SPREAD:g} (MAX_WEIGHT_SPREAD)")
 
     def _matrix(self, value, n: int) -> np.ndarray:
         return value * np.eye(n) if np.isscalar(value) else np.array(value)
@@ -326,6 +357,7 @@ class Problem:
                               f"steps records about {need / 2**30:.3g} GiB; at most {MAX_RUN_BYTES / 2**30:g} GiB "
                               "are allowed (shorten timing.duration, lengthen timing.control_interval or use fewer robots)")
         self.attack.probabilities(self.robots)  # validates the length of a beta vector
+        self.reference.check_timing(self.timing.step, self.timing.duration)
         _ = self.phases  # validates graph and task geometry now, not at first use
 
     # ------------------------------------------------------------------ derived

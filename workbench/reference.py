@@ -21,6 +21,17 @@ from . import validation as V
 from .errors import ConfigError, ConfigTypeError
 
 KINDS = ("line", "circle", "arc-line", "line-arc-line", "segments")
+#: Largest reference speed |v_r| [m/s], at the start and anywhere in a run (accelerating
+#: segments included).  Three orders of magnitude above any wheeled robot (the paper drives at
+#: 0.2-0.5 m/s); the error model's entries grow with v_r, and far beyond this the LQR's DARE
+#: and the learners' terminal penalty fail (measured: LinAlgError at v_r = 1e50, not at 1e10),
+#: so the bound refuses nothing a robot can do and everything the solvers cannot represent.
+MAX_SPEED = 1e3
+#: Largest heading change of the reference per plant step, |omega_r| T [rad]: half a turn.
+#: The error state wraps headings to (-pi, pi] at every step, so a reference turning faster is
+#: sampled ambiguously (aliased): its error cannot be measured, let alone controlled.  (The
+#: LQR's Schur reordering fails at omega_r = 5e5 rad/s, far beyond.)
+MAX_TURN_PER_STEP = math.pi
 
 
 class ReferenceSample(NamedTuple):
@@ -62,7 +73,7 @@ class Reference:
     def __post_init__(self):
         V.choice("reference.kind", self.kind, KINDS)
         start = V.matrix("reference.start", self.start, (3,))
-        speed = V.real("reference.speed", self.speed)
+        speed = V.real("reference.speed", self.speed, low=-MAX_SPEED, high=MAX_SPEED)
         V.real("reference.radius", self.radius, low=0.0, low_open=True)
         if self.kind == "line":
             segs = [(math.inf, 0.0, 0.0)]
@@ -120,6 +131,31 @@ class Reference:
             allowed = "> 0 (inf allowed for the last segment)" if last else "> 0 and finite"
             raise ConfigError(field, f"duration must be {allowed}, got {d}")
         return d, w, a
+
+    def check_timing(self, step: float, duration: float) -> None:
+        """Refuse (one line naming the field) a reference that turns more than
+        :data:`MAX_TURN_PER_STEP` per plant step ``step`` [s], or whose speed leaves
+        [-MAX_SPEED, MAX_SPEED] within ``duration`` [s] (an accelerating segment)."""
+        starts, states, rates = self._plan
+        limit = MAX_TURN_PER_STEP / step
+        for k in range(len(starts)):
+            if starts[k] >= duration and k > 0:
+                break
+            w, a = rates[k]
+            end = min(starts[k + 1] if k + 1 < len(starts) else math.inf, duration)
+            v_end = states[k, 3] + a * (end - starts[k])
+            # the user's own segments, the circle's radius; a preset path only through the step
+            field = {"segments": f"reference.segments[{k}]", "circle": "reference.radius"}.get(self.kind, "timing.step")
+            if not abs(w) <= limit:
+                if self.kind == "circle":
+                    raise ConfigError("reference.radius", f"turns the reference by |speed| T / radius = {abs(w) * step:.3g} "
+                                                          f"rad per step of timing.step = {step:g} s; at most pi "
+                                                          f"(radius >= {abs(states[0, 3]) * step / math.pi:.3g} m)")
+                raise ConfigError(field, f"yaw_rate {w:.3g} rad/s turns the reference by {abs(w) * step:.3g} rad per "
+                                         f"step of timing.step = {step:g} s; at most pi (|yaw_rate| <= {limit:.4g} rad/s)")
+            if not abs(v_end) <= MAX_SPEED:
+                raise ConfigError(field, f"accelerates the reference to {v_end:.3g} m/s by t = {end:g} s; |speed| must "
+                                         f"stay <= {MAX_SPEED:g} m/s (MAX_SPEED)")
 
     def rates(self, t: float) -> tuple[float, float]:
         """Yaw rate and acceleration at a scalar time ``t`` (the plant's RK stages need only these)."""
