@@ -46,6 +46,18 @@ SOLVERS = ("auto", "nlp", "sqp", "ipopt")
 KERNELS = SETTINGS_KERNELS
 
 
+#: Upper bounds of the integer settings.  Each of these multiplies the work of every control
+#: step of every robot: ``scenarios`` copies of the N-step prediction in the epigraph NLP
+#: (its variables and memory grow linearly: 10^8 scenarios end in ``std::bad_alloc`` after
+#: 30 s), ``rounds`` / ``refinements`` full local solves per step, ``game_iterations``,
+#: ``best_responses``, ``ascent_starts`` and ``ascent_steps`` solves of the inner game.  1000
+#: is 40 to 1000 times the defaults and already minutes per control step; more is a typo.
+#: ``max_iter`` is per solve: IPOPT's own default is 3000, and a solve that has not converged
+#: in 10^4 iterations (QPs of the SQP) does not converge.
+MAX_LOOP = 1000
+MAX_SOLVER_ITER = 10_000
+
+
 @dataclass(frozen=True)
 class DRMPCSettings:
     """The settings of one DRMPC controller, each default once (fields documented in
@@ -78,9 +90,11 @@ class DRMPCSettings:
         object.__setattr__(self, "kernel", kernel_choice(self.kernel))
         if self.scenarios is None:   # the method's default (class docstring)
             object.__setattr__(self, "scenarios", 6 if self.method == "scenario" else 4)
-        for key, low in (("rounds", 1), ("scenarios", 1), ("refinements", 0), ("game_iterations", 1),
-                         ("best_responses", 0), ("ascent_starts", 0), ("ascent_steps", 0), ("max_iter", 1)):
-            object.__setattr__(self, key, V.integer(key, getattr(self, key), low=low))
+        for key, low, high in (("rounds", 1, MAX_LOOP), ("scenarios", 1, MAX_LOOP), ("refinements", 0, MAX_LOOP),
+                               ("game_iterations", 1, MAX_LOOP), ("best_responses", 0, MAX_LOOP),
+                               ("ascent_starts", 0, MAX_LOOP), ("ascent_steps", 0, MAX_LOOP),
+                               ("max_iter", 1, MAX_SOLVER_ITER)):
+            object.__setattr__(self, key, V.integer(key, getattr(self, key), low=low, high=high))
         object.__setattr__(self, "gap_tol", V.real("gap_tol", self.gap_tol, low=0.0, low_open=True))
         object.__setattr__(self, "gap_rtol", V.real("gap_rtol", self.gap_rtol, low=0.0))
         object.__setattr__(self, "epigraph_fraction", V.real("epigraph_fraction", self.epigraph_fraction, low=0.0,
