@@ -281,11 +281,17 @@ def sources() -> dict:
 
 
 # --------------------------------------------------------------------------- the benchmark
-def check_inputs(robots, repeats, backends, drmpc_max, warmup, beta, iterations) -> tuple:
-    """Validate the options; raise ConfigError naming the field."""
+def check_inputs(robots, repeats, backends, drmpc_max, warmup, beta, iterations, seed: int = 0) -> tuple:
+    """Validate the options; raise ConfigError naming the field.  ``seed`` is a Generator's
+    seed as every command takes it: an integer in [0, 2^63 - 1] (what a TOML file can hold)."""
+    from workbench import validation as V
+    from workbench.problem import MAX_ROBOTS
+
+    V.integer("--seed", seed, low=0, high=2**63 - 1)
     robots = tuple(robots)
-    if not robots or any(isinstance(m, bool) or not isinstance(m, (int, np.integer)) or m < 1 for m in robots):
-        raise ConfigError("--robots", f"must be a comma list of integers >= 1, got {robots!r}")
+    if not robots or any(isinstance(m, bool) or not isinstance(m, (int, np.integer)) or not 1 <= m <= MAX_ROBOTS
+                         for m in robots):
+        raise ConfigError("--robots", f"must be a comma list of integers in 1..{MAX_ROBOTS} (MAX_ROBOTS), got {robots!r}")
     if len(set(robots)) != len(robots):
         raise ConfigError("--robots", f"sizes must be distinct, got {robots!r}")
     for name, value, low in (("--repeats", repeats, 1), ("--warmup", warmup, 0), ("--drmpc-max", drmpc_max, 0),
@@ -325,7 +331,7 @@ def run_bench(robots=DEFAULT_ROBOTS, *, repeats: int = 20, backends=None, drmpc_
         Called with a one-line message before each measurement.
     """
     backends = known_backends() if backends is None else backends
-    robots, backends = check_inputs(robots, repeats, backends, drmpc_max, warmup, beta, iterations)
+    robots, backends = check_inputs(robots, repeats, backends, drmpc_max, warmup, beta, iterations, seed)
     from solvers.registry import bench_variants
 
     variants = bench_variants()
@@ -483,9 +489,7 @@ def bench(robots_text, repeats, warmup, backends_text, drmpc_max, iterations, be
     robots = parse_values(robots_text, "--robots", integer=True)  # bounded and deduplicated like every list
     known = known_backends()
     backends = parse_names(",".join(known) if backends_text is None else backends_text, "--backends", known)
-    if seed < 0:
-        raise ConfigError("--seed", f"must be >= 0, got {seed}")
-    check_inputs(robots, repeats, backends, drmpc_max, warmup, beta, iterations)
+    check_inputs(robots, repeats, backends, drmpc_max, warmup, beta, iterations, seed)
     check_out_writable(out)
     threads = pin_threads(1)
     say = None if quiet else (lambda msg: click.echo(f"  timing {msg}", err=True))

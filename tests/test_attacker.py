@@ -258,7 +258,7 @@ def test_train_attacker_is_reproducible_and_replays_identically_on_any_worker_co
     assert meta["problem"]["beta"] == [1.0, 1.0] and meta["problem"]["attack_bound"] == [1.0, 1.0]
 
     spec = S.SweepSpec(controllers=("lqr", "drhrl"), robots=(2, 3), betas=(1.0,), seeds=2, attacks=("learned",),
-                       config={"timing": {"duration": 1.0}}, attack_policy=str(a),
+                       config={"timing": {"duration": 1.0}, "metrics": {"iae_start": 0.0}}, attack_policy=str(a),
                        options={"drhrl": {"learn": False, "kernel": "numpy"}})
     frames = []
     for workers in (1, 2):

@@ -55,7 +55,7 @@ def test_jobs_carry_their_files_and_the_numbers_equal_one_process(tmp_path, clus
     lqr, with curves and trajectories; --out is relative to the client's working directory."""
     _, client, cwds = cluster
     sp = S.SweepSpec(controllers=("lqr", "deployed", "frozen"), robots=(2,), betas=(0.5,), seeds=2,
-                     attacks=("learned",), config={"timing": {"duration": 0.5}},
+                     attacks=("learned",), config={"timing": {"duration": 0.5}, "metrics": {"iae_start": 0.0}},
                      train_overrides={"timing": {"duration": 0.5}}, curves=True, trajectories=True, **DEPLOYED)
     ref = S.run_sweep(sp, tmp_path / "local", workers=1, progress=False)
     client_dir = tmp_path / "client"
@@ -95,7 +95,7 @@ def test_an_attack_policy_given_by_a_relative_path_reaches_the_workers(tmp_path,
                np.zeros((2, n, 2)), rng.normal(0, 0.5, (2, n, 2)), {}).save(tmp_path / "attacker.npz")
     monkeypatch.chdir(tmp_path)
     sp = S.SweepSpec(controllers=("lqr",), betas=(1.0,), seeds=2, attacks=("learned", "none"),
-                     attack_policy="attacker.npz", config={"timing": {"duration": 1.0}})
+                     attack_policy="attacker.npz", config={"timing": {"duration": 1.0}, "metrics": {"iae_start": 0.0}})
     local = S.run_sweep(sp, "local", workers=1, progress=False)
     remote = S.run_sweep(sp, "remote", client=client, progress=False)
     frame = deterministic(remote.out)

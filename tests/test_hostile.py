@@ -160,7 +160,7 @@ def _path_cases(tmp_path: Path, bad: str) -> list:
         (["run", "--duration", "0.5", "--attack", "learned", "--attack-policy", bad, "--out", str(tmp_path / "o")],
          "--attack-policy"),
         (["run", "--controller", "dslc", "--policy", bad, "--duration", "0.5", "--out", str(tmp_path / "o")], "policy"),
-        (["sweep", "--duration", "0.5", "--workers", "1", "--out", bad], "--out"),
+        (["sweep", "--duration", "0.5", "--iae-start", "0", "--workers", "1", "--out", bad], "--out"),
         (["lmi", "--beta", "0.1", "--out", bad + ".json"], "--out"),
         (["lmi", "--beta", "0.1", "--config", bad, "--out", str(tmp_path / "P.json")], "--config"),
         (["train", "--duration", "0.5", "--out", bad + ".npz"], "--out"),
@@ -267,7 +267,7 @@ def test_hostile_policy_is_refused_on_every_route(kind, tmp_path, capsys):
         (["run", "--controller", "dslc", "--config", str(cfg_ctrl), "--duration", "0.5", "--out", out],
          "controller.dslc.policy"),
         (["run", "--config", str(cfg_att), "--duration", "0.5", "--out", out], "attack.policy"),
-        (["sweep", "--attack", "learned", "--attack-policy", str(path), "--beta", "1", "--duration", "0.5",
+        (["sweep", "--attack", "learned", "--attack-policy", str(path), "--beta", "1", "--duration", "0.5", "--iae-start", "0",
           "--workers", "1", "--out", out], "--attack-policy"),
         (["train-attacker", "--against", "dslc", "--policy", str(path), "--beta", "1", "--out",
           str(tmp_path / "A.npz")], "--policy"),
@@ -349,7 +349,7 @@ def test_list_bounds_are_the_named_constants():
 ])
 def test_a_value_given_twice_is_refused(args, field, tmp_path, capsys):
     suffix = ["--out", str(tmp_path / ("s.csv" if args[0] == "lmi" else "o"))]
-    assert_refused(args + ["--duration", "0.5"] * (args[0] == "sweep") + suffix, field, tmp_path, capsys)
+    assert_refused(args + ["--duration", "0.5", "--iae-start", "0"] * (args[0] == "sweep") + suffix, field, tmp_path, capsys)
 
 
 def test_minus_zero_is_zero_and_close_floats_are_one_value():
@@ -389,6 +389,6 @@ def test_no_command_writes_over_another_commands_manifest(tmp_path, capsys):
     """`sweep --resume` into a folder that `run` made would overwrite run's manifest.json."""
     out = tmp_path / "run-folder"
     assert cli(["run", "--duration", "0.5", "--quiet", "--no-plot", "--out", str(out)], capsys)[0] == 0
-    assert_refused(["sweep", "--resume", "--duration", "0.5", "--workers", "1", "--quiet", "--out", str(out)], "--out",
+    assert_refused(["sweep", "--resume", "--duration", "0.5", "--iae-start", "0", "--workers", "1", "--quiet", "--out", str(out)], "--out",
                    tmp_path, capsys)
     assert_refused(["bench", "--robots", "2", "--repeats", "1", "--out", str(out)], "--out", tmp_path, capsys)

@@ -151,11 +151,11 @@ def test_sweep_checks_unused_controller_tables_and_names_train_duration(tmp_path
     cfg = tmp_path / "c.toml"
     cfg.write_text("[controller.dslcc]\niterations = 5\n")
     out = tmp_path / "sw"
-    code, err = _cli(capsys, "sweep", "--controllers", "lqr", "--config", str(cfg), "--duration", "0.2",
+    code, err = _cli(capsys, "sweep", "--controllers", "lqr", "--config", str(cfg), "--duration", "0.2", "--iae-start", "0",
                      "--out", str(out), "--workers", "1")
     assert code == 2 and err.startswith("error: controller.dslcc") and not out.exists()
     code, err = _cli(capsys, "sweep", "--controllers", "dslc", "--attack", "learned", "--train-duration", "-1",
-                     "--duration", "0.2", "--out", str(out), "--workers", "1")
+                     "--duration", "0.2", "--iae-start", "0", "--out", str(out), "--workers", "1")
     assert code == 2 and err.startswith("error: --train-duration:") and not out.exists()
 
 

@@ -294,7 +294,7 @@ def test_init_and_drift_reach_metrics_csv_runs_csv_and_manifest(tmp_path):
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["controller_manifest"]["init"] == "nominal" and manifest["controller_options"]["init"] == "nominal"
     spec = S.spec_from_flags(controllers="dslc,frozen,lqr", robots="2", beta="0.5", seeds=1, attack="linear",
-                             duration=1.0, init="random")
+                             duration=1.0, iae_start=0.0, init="random")
     assert spec.options == {"dslc": {"init": "random"}, "frozen": {"init": "random"}}
     res = S.run_sweep(spec, tmp_path / "sw", workers=1, progress=False)
     runs = pd.read_csv(res.out / "runs.csv", keep_default_na=False)

@@ -16,7 +16,7 @@ PNG = b"\x89PNG\r\n\x1a\n"
 def sweep_dir(tmp_path_factory):
     out = tmp_path_factory.mktemp("plot") / "sw"
     assert main(["sweep", "--controllers", "lqr,frozen", "--robots", "2,3", "--beta", "0,1", "--seeds", "2",
-                 "--attack", "linear", "--duration", "1", "--trajectories", "--workers", "1", "--quiet",
+                 "--attack", "linear", "--duration", "1", "--iae-start", "0", "--trajectories", "--workers", "1", "--quiet",
                  "--out", str(out)]) == 0
     return out
 

@@ -92,7 +92,7 @@ def test_run_and_sweep_with_two_spawned_workers(plugin, tmp_path, capsys):
     assert main(["run", "--controller", plugin, "--duration", "0.5", "--no-plot", "--quiet",
                  "--out", str(tmp_path / "run")]) == 0
     assert json.loads((tmp_path / "run" / "manifest.json").read_text())["controller"] == plugin
-    argv = ["sweep", "--controllers", f"{plugin},lqr", "--beta", "0.3,0.6", "--attack", "linear", "--duration", "0.5",
+    argv = ["sweep", "--controllers", f"{plugin},lqr", "--beta", "0.3,0.6", "--attack", "linear", "--duration", "0.5", "--iae-start", "0",
             "--quiet"]
     assert main([*argv, "--workers", "2", "--out", str(tmp_path / "w2")]) == 0
     assert main([*argv, "--workers", "1", "--out", str(tmp_path / "w1")]) == 0
@@ -108,7 +108,7 @@ def test_entry_point_names_reach_spawned_workers(plugin, tmp_path, monkeypatch):
     monkeypatch.delitem(registry._REGISTRY, "gain-plugin", raising=False)
     assert "gain-plugin" in registry.available()
     sp = S.SweepSpec(controllers=("gain-plugin",), betas=(0.5,), seeds=2, attacks=("linear",),
-                     config={"timing": {"duration": 0.5}})
+                     config={"timing": {"duration": 0.5}, "metrics": {"iae_start": 0.0}})
     res = S.run_sweep(sp, tmp_path / "ep", workers=2, progress=False)
     assert [r["status"] for r in res.rows] == ["ok", "ok"]
     cell = json.loads(next((tmp_path / "ep" / "cells").glob("*.json")).read_text())
@@ -273,7 +273,7 @@ def test_a_plugin_act_that_raises_in_a_sweep_is_a_recorded_cell_with_its_traceba
     """In a sweep the same failure is a failing cell (the sweep goes on) whose record keeps the
     plug-in's own traceback, and a built-in's failure is not turned into a one-line error."""
     sp = S.SweepSpec(controllers=("myplug.bad:ActRaises",), robots=(2,), betas=(0.5,), seeds=1, attacks=("none",),
-                     config={"timing": {"duration": 0.3}})
+                     config={"timing": {"duration": 0.3}, "metrics": {"iae_start": 0.0}})
     res = S.run_sweep(sp, tmp_path / "s", workers=1, progress=False)
     assert res.counts["error"] == 1
     rec = json.loads(next((res.out / "cells").glob("*.json")).read_text())

@@ -19,7 +19,7 @@ from workbench.controller import Controller
 from workbench.errors import ConfigError
 from workbench.policy import PolicyData
 
-SHORT = {"timing": {"duration": 0.5}}
+SHORT = {"timing": {"duration": 0.5}, "metrics": {"iae_start": 0.0}}  # an IAE window of 0.5 s
 
 
 def tree_digest(folder: Path) -> dict:
@@ -51,7 +51,7 @@ def spec(**kw) -> S.SweepSpec:
 
 
 SWEEP = ["sweep", "--controllers", "lqr", "--robots", "2", "--beta", "0.3,0.8", "--seeds", "2", "--attack", "linear",
-         "--duration", "0.5", "--workers", "1", "--quiet"]
+         "--duration", "0.5", "--iae-start", "0", "--workers", "1", "--quiet"]
 
 
 def sweep_with(**flags) -> list:
@@ -185,7 +185,7 @@ def test_attack_policy_of_another_neighbourhood_is_refused_before_the_folder(tmp
 
 def test_a_sweep_whose_cells_all_fail_exits_non_zero(tmp_path, capsys):
     with pytest.raises(SystemExit) as exit_:
-        main(["sweep", "--controllers", f"{__name__}:TextSummary", "--beta", "0.5", "--duration", "0.5",
+        main(["sweep", "--controllers", f"{__name__}:TextSummary", "--beta", "0.5", "--duration", "0.5", "--iae-start", "0",
               "--workers", "1", "--quiet", "--out", str(tmp_path / "f")])
     err = capsys.readouterr().err
     assert exit_.value.code == 1 and "all 1 cells failed" in err.strip().splitlines()[-1]
@@ -239,7 +239,7 @@ def test_a_multi_sweep_study_resumed_into_a_run_folder_touches_nothing(tmp_path,
 def test_a_plain_sweep_writes_its_table_as_md_and_tex(tmp_path):
     out = tmp_path / "s"
     assert main(["sweep", "--controllers", "lqr", "--robots", "2", "--beta", "0,0.5", "--seeds", "2",
-                 "--attack", "linear", "--duration", "0.5", "--workers", "1", "--quiet", "--out", str(out)]) == 0
+                 "--attack", "linear", "--duration", "0.5", "--iae-start", "0", "--workers", "1", "--quiet", "--out", str(out)]) == 0
     md = (out / "table_performance.md").read_text()
     tex = (out / "table_performance.tex").read_text()
     assert "lqr" in md and "\\toprule" in tex and "\\bottomrule" in tex
@@ -247,7 +247,7 @@ def test_a_plain_sweep_writes_its_table_as_md_and_tex(tmp_path):
 
 @pytest.mark.parametrize("damage", ["cells_link", "runs_csv_dir"])
 def test_resume_never_writes_through_links_or_over_folders(tmp_path, capsys, damage):
-    flags = ["sweep", "--controllers", "lqr", "--beta", "0,1", "--attack", "linear", "--duration", "0.3",
+    flags = ["sweep", "--controllers", "lqr", "--beta", "0,1", "--attack", "linear", "--duration", "0.3", "--iae-start", "0",
              "--workers", "1", "--quiet"]
     other = tmp_path / "run"
     assert main(["run", "--duration", "0.3", "--no-plot", "--quiet", "--out", str(other)]) == 0
@@ -272,7 +272,7 @@ def test_a_long_per_robot_beta_vector_gets_a_hashed_key(tmp_path):
     betas = np.random.default_rng(0).uniform(0, 1, 40).round(9)
     out = tmp_path / "v"
     assert main(["sweep", "--beta", "[" + ",".join(f"{b:.9f}" for b in betas) + "]", "--attack", "linear",
-                 "--duration", "0.3", "--workers", "1", "--quiet", "--out", str(out)]) == 0
+                 "--duration", "0.3", "--iae-start", "0", "--workers", "1", "--quiet", "--out", str(out)]) == 0
     (cell,) = list((out / "cells").glob("*.json"))
     assert len(cell.name) < 100
     rows = list(csv.DictReader((out / "runs.csv").open()))
@@ -283,7 +283,7 @@ def test_a_long_per_robot_beta_vector_gets_a_hashed_key(tmp_path):
 def test_force_never_takes_another_commands_output(tmp_path, capsys):
     run_dir, sweep_dir = tmp_path / "r", tmp_path / "s"
     assert main(["run", "--duration", "0.3", "--no-plot", "--quiet", "--out", str(run_dir)]) == 0
-    assert main(["sweep", "--duration", "0.3", "--workers", "1", "--quiet", "--out", str(sweep_dir)]) == 0
+    assert main(["sweep", "--duration", "0.3", "--iae-start", "0", "--workers", "1", "--quiet", "--out", str(sweep_dir)]) == 0
     capsys.readouterr()
     refused(["run", "--force", "--duration", "0.3", "--out", str(sweep_dir)], "--out", capsys, sweep_dir)
     refused(["lmi", "--robots", "2", "--beta", "0", "--force", "--out", str(run_dir / "manifest.json")], "--out",

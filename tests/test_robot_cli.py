@@ -58,7 +58,7 @@ def test_a_sweep_runs_the_kinematic_robot(tmp_path):
 
     out = tmp_path / "sw"
     assert main(["sweep", "--robot", "kinematic-unicycle", "--controllers", "lqr,frozen", "--robots", "2",
-                 "--beta", "0,0.5", "--attack", "linear", "--duration", "0.5", "--workers", "1", "--quiet",
+                 "--beta", "0,0.5", "--attack", "linear", "--duration", "0.5", "--iae-start", "0", "--workers", "1", "--quiet",
                  "--out", str(out)]) == 0
     rows = list(csv.DictReader((out / "runs.csv").open()))
     assert len(rows) == 4 and {r["status"] for r in rows} == {"ok"}

@@ -249,14 +249,14 @@ def _cli_cases(tmp: Path):
     blocker = tmp / "blocker"
     blocker.write_text("a file in the way\n")
     port = closed_port()
-    sweep = ["sweep", "--duration", "1", "--workers", "1", "--quiet"]
+    sweep = ["sweep", "--duration", "1", "--iae-start", "0", "--workers", "1", "--quiet"]
     return [
         ("sweep-range-reversed", [*sweep, "--beta", "1:0:0.1"], "--beta", None),
         ("sweep-range-zero-step", [*sweep, "--robots", "2:4:0"], "--robots", None),
         ("sweep-robots-reversed", [*sweep, "--robots", "3:2:1"], "--robots", None),
         ("sweep-robots-zero", [*sweep, "--robots", "0"], "--robots", None),
         ("sweep-seeds-zero", [*sweep, "--seeds", "0"], "--seeds", None),
-        ("sweep-workers-zero", ["sweep", "--duration", "1", "--workers", "0", "--quiet"], "--workers", None),
+        ("sweep-workers-zero", ["sweep", "--duration", "1", "--iae-start", "0", "--workers", "0", "--quiet"], "--workers", None),
         ("sweep-duplicate-controllers", [*sweep, "--controllers", "lqr,lqr"], "--controllers", None),
         ("sweep-unknown-controller", [*sweep, "--controllers", "lqr,pid"], "controller", None),
         ("sweep-unknown-attack", [*sweep, "--attack", "jamming"], "--attack", None),
@@ -308,7 +308,7 @@ def test_unreachable_scheduler_leaves_no_trace_subprocess(tmp_path):
     """The reported bug: the sweep exited 2 but had already made OUT/cells and OUT/sweep.json."""
     out = tmp_path / "o"
     res = subprocess.run([sys.executable, "-m", "studies.cli", "sweep", "--scheduler", f"tcp://127.0.0.1:{closed_port()}",
-                          "--scheduler-timeout", "1", "--duration", "1", "--out", str(out)],
+                          "--scheduler-timeout", "1", "--duration", "1", "--iae-start", "0", "--out", str(out)],
                          capture_output=True, text=True, cwd=REPO)
     assert res.returncode == 2 and "Traceback" not in res.stderr
     assert len(res.stderr.strip().splitlines()) == 1 and "--scheduler" in res.stderr
@@ -351,7 +351,7 @@ def test_injected_nan_input_is_diverged_in_run_and_recorded_in_sweep(tmp_path):
     assert res.trajectory.status == "diverged" and res.trajectory.reason == "controller output not finite"
     assert res.metrics.diverged_at == pytest.approx(2 * cfg.problem.timing.control_interval)
     sp = S.SweepSpec(controllers=("lqr", "nan-at-3"), robots=(2,), betas=(0.5,), seeds=2, attacks=("linear",),
-                     config={"timing": {"duration": 1.0}})
+                     config={"timing": {"duration": 1.0}, "metrics": {"iae_start": 0.0}})
     out = S.run_sweep(sp, tmp_path / "s", workers=1, progress=False)
     frame = pd.read_csv(out.out / "runs.csv", keep_default_na=False)
     assert list(frame.status) == ["ok", "diverged", "ok", "diverged"]
@@ -608,7 +608,8 @@ def test_policy_save_interrupted_mid_write_keeps_the_old_policy(tmp_path, monkey
 def test_sweep_tables_rewrite_interrupted_keeps_the_old_runs_csv(tmp_path, monkeypatch):
     import workbench.io as wio
 
-    sp = S.SweepSpec(controllers=("lqr",), robots=(2,), betas=(0.5,), attacks=("linear",), config={"timing": {"duration": 1.0}})
+    sp = S.SweepSpec(controllers=("lqr",), robots=(2,), betas=(0.5,), attacks=("linear",),
+                     config={"timing": {"duration": 1.0}, "metrics": {"iae_start": 0.0}})
     res = S.run_sweep(sp, tmp_path / "s", workers=1, progress=False)
     before = snapshot(res.out)
     real = wio.os.replace

@@ -58,7 +58,7 @@ def outputs(tmp_path_factory):
                            "--out", str(root / "ta" / "A.npz"), *short],
         "sweep": ["sweep", "--controllers", "lqr,dslc,nan-at-3", "--attack", "none,learned,best-response",
                   "--beta", "0.5", "--train-duration", "1", "--response-episodes", "1", "--workers", "1",
-                  "--out", str(root / "sweep"), *short],
+                  "--out", str(root / "sweep"), "--iae-start", "0", *short],
         "bench": ["bench", "--robots", "2", "--repeats", "1", "--warmup", "0", "--backends", "simulator",
                   "--out", str(root / "bench"), "--quiet"],
     }

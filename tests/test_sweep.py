@@ -449,6 +449,8 @@ RING = """robots = 8
 preset = "ring"
 [timing]
 duration = 0.5
+[metrics]
+iae_start = 0.0
 [attack]
 model = "linear"
 probability = [0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8]
@@ -483,7 +485,7 @@ def test_per_robot_beta_vectors_from_the_flag(tmp_path):
     for bad in ("[0.1,0.9", "[]", "[0:1:0.5]", "0.1]", "[0.1,2][3]"):
         with pytest.raises(ConfigError, match="--beta"):
             S.command.parse_betas(bad)
-    sp = S.spec_from_flags(controllers="lqr", beta="[0.1,0.9],[0.9,0.1]", attack="linear", duration=1.0)
+    sp = S.spec_from_flags(controllers="lqr", beta="[0.1,0.9],[0.9,0.1]", attack="linear", duration=1.0, iae_start=0.0)
     assert sp.robots == (2,)                                   # the vectors' length
     res = S.run_sweep(sp, tmp_path / "v", workers=1, progress=False)
     assert [r["beta"] for r in res.rows] == ["0.1;0.9", "0.9;0.1"]
@@ -516,7 +518,7 @@ def test_sweep_config_values_are_checked_as_run_checks_them(tmp_path, capsys, te
     cfg = tmp_path / "c.toml"
     cfg.write_text(text + "\n")
     out = tmp_path / "s"
-    assert main(["sweep", "--config", str(cfg), "--duration", "0.3", "--quiet", "--out", str(out)]) == 2
+    assert main(["sweep", "--config", str(cfg), "--duration", "0.3", "--iae-start", "0", "--quiet", "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith(f"error: {field}:"), err
     assert not out.exists()
@@ -527,7 +529,7 @@ def test_per_robot_vectors_of_the_flag_are_checked_under_its_name(tmp_path, caps
     from studies.cli import main
 
     out = tmp_path / "s"
-    assert main(["sweep", *flags, "--duration", "0.3", "--quiet", "--out", str(out)]) == 2
+    assert main(["sweep", *flags, "--duration", "0.3", "--iae-start", "0", "--quiet", "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: --beta:"), err
     assert not out.exists()
@@ -538,7 +540,7 @@ def test_sweep_cli_force_and_resume(tmp_path, capsys):
 
     out = tmp_path / "cli"
     argv = ["sweep", "--controllers", "lqr", "--robots", "2", "--beta", "0.5", "--seeds", "1", "--attack", "none",
-            "--duration", "0.3", "--workers", "1", "--quiet", "--out", str(out)]
+            "--duration", "0.3", "--iae-start", "0", "--workers", "1", "--quiet", "--out", str(out)]
     assert main(argv) == 0
     capsys.readouterr()
     assert main(argv) == 2 and "pass --resume" in capsys.readouterr().err      # finished cells are never re-run silently

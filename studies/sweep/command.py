@@ -14,7 +14,7 @@ from workbench import validation as V
 from workbench.errors import ConfigError
 from workbench.metrics import MetricSettings
 
-from ..options import parse_values
+from ..options import MAX_LIST_VALUES, parse_values
 from .cells import merge as _merge
 from .driver import run_sweep
 from .executors import SCHEDULER_TIMEOUT
@@ -45,9 +45,16 @@ def learner_options(labels, backends: dict, init: str | None) -> dict:
 
 
 def _vector(text: str) -> tuple:
-    """The numbers of a per-robot vector (entries may repeat: two robots may share a beta)."""
+    """The numbers of a per-robot vector (entries may repeat: two robots may share a beta), at
+    most MAX_ROBOTS of them (counted before any is converted)."""
+    from workbench.problem import MAX_ROBOTS
+
+    items = text.split(",")
+    if len(items) > MAX_ROBOTS:
+        raise ConfigError("--beta", f"a per-robot vector has one entry per robot, at most {MAX_ROBOTS} (MAX_ROBOTS); "
+                                    f"got {len(items)}")
     try:
-        values = tuple(float(v) + 0.0 for v in text.split(","))
+        values = tuple(float(v) + 0.0 for v in items)
     except ValueError:
         raise ConfigError("--beta", f"cannot read [{text}]; a per-robot vector lists numbers such as [0.1,0.9]") from None
     if not all(math.isfinite(v) for v in values):
@@ -65,6 +72,8 @@ def parse_betas(text) -> tuple:
     squeeze = lambda text: re.sub(r"\s+", "", text)  # noqa: E731
     if squeeze(",".join(tokens)) != squeeze(s) or not tokens:
         raise ConfigError("--beta", f"cannot read {s!r}; give numbers, or per-robot vectors such as [0.1,0.9]")
+    if len(tokens) > MAX_LIST_VALUES:
+        raise ConfigError("--beta", f"has {len(tokens)} values; at most {MAX_LIST_VALUES} are allowed")
     values = []
     for t in (t.strip() for t in tokens):
         if t.startswith("["):

@@ -38,6 +38,11 @@ PLACEHOLDERS = (TRAINED, INITIAL)
 #: At most this many cells per sweep (attacks x (M, beta) groups x bounds x seeds x controllers):
 #: every cell is a file, and a grid beyond this is a typo, not a study.
 MAX_CELLS = 100_000
+#: Largest ``base_seed``: what a TOML file (a signed 64-bit integer) and every other command take.
+MAX_BASE_SEED = 2**63 - 1
+#: At most this many best-response training (and validation) episodes, the cap of
+#: ``train-attacker --episodes``: beyond it a typo would run for days.
+MAX_RESPONSE_EPISODES = 100_000
 #: SweepSpec fields newer than the first sweep folders (left out of the fingerprint at their defaults).
 LATER_FIELDS = ("attack_bounds", "response_episodes", "response_validation", "response_options", "response_overrides")
 
@@ -185,6 +190,7 @@ class SweepSpec:
         self._check_counts()
         self._normalise_axes()
         self._check_size()
+        self._check_iae_window()
 
     def _check_names(self) -> None:
         if not self.controllers or isinstance(self.controllers, str):
@@ -200,14 +206,18 @@ class SweepSpec:
         choice("train_attack", self.train_attack, TRAIN_ATTACKS)
 
     def _check_counts(self) -> None:
-        for name, flag, low in (("seeds", "--seeds", 1), ("base_seed", "--seed", 0),
-                                ("response_episodes", "--response-episodes", 1),
-                                ("response_validation", "response_validation", 0)):
+        from workbench.validation import integer
+
+        from ..options import check_seeds
+
+        for name, flag, low, high in (("seeds", "--seeds", 1, None), ("base_seed", "--seed", 0, MAX_BASE_SEED),
+                                      ("response_episodes", "--response-episodes", 1, MAX_RESPONSE_EPISODES),
+                                      ("response_validation", "response_validation", 0, MAX_RESPONSE_EPISODES)):
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < low:
+            if isinstance(v, bool) or not isinstance(v, int):  # a float would reach range() and the keys
                 raise ConfigError(flag, f"must be an integer >= {low}, got {v!r}")
-        if self.seeds > MAX_CELLS:
-            raise ConfigError("--seeds", f"at most {MAX_CELLS} cells per sweep (MAX_CELLS), got {self.seeds} seeds")
+            integer(flag, v, low=low, high=high)
+        check_seeds(self.seeds, "--seeds")  # MAX_SEEDS, as for every command
 
     def _normalise_axes(self) -> None:
         """Merge repeated axis values (first kept) and replace -0 by 0, checking each value."""
@@ -234,6 +244,25 @@ class SweepSpec:
             raise ConfigError("--seeds", f"the grid has {n} cells ({len(self.attacks)} attacks x {len(self.group_list())} "
                                          f"(robots, beta) x {len(self.bound_list())} bounds x {self.seeds} seeds x "
                                          f"{len(self.controllers)} controllers); at most {MAX_CELLS} (MAX_CELLS)")
+
+    def _check_iae_window(self) -> None:
+        """The IAE integrates from ``metrics.iae_start`` to the end of the run: a start at or
+        after ``timing.duration`` leaves no window and every cell's IAE would be 0.  Checked
+        for the cells' configuration and, with a best-response attack (whose candidates are
+        scored by IAE), for its training runs'.  Values that are not numbers are left to the
+        dataclasses, which name them when a cell's problem is built."""
+        configs = [("", self.config)]
+        if RESPONSE in self.attacks and self.response_overrides:
+            from .cells import merge
+
+            configs.append(("best-response training ", merge(self.config, self.response_overrides)))
+        for what, config in configs:
+            start, duration = iae_window(config)
+            if start is not None and duration is not None and not start < duration:
+                raise ConfigError("metrics.iae_start", f"must be < timing.duration = {duration:g} s of the {what}runs "
+                                                       f"(the IAE integrates from iae_start to the end: an empty "
+                                                       f"window makes every IAE 0); got {start:g} s (--iae-start or "
+                                                       f"[metrics] iae_start; --duration or [timing] duration)")
 
     # ----------------------------------------------------------------- grid
     def group_list(self) -> list[tuple]:
@@ -275,6 +304,9 @@ def _check_team(m) -> None:
 
 
 def _check_beta(b) -> None:
+    if isinstance(b, (tuple, list)) and len(b) > MAX_ROBOTS:  # before converting any entry
+        raise ConfigError("--beta", f"a per-robot vector has one entry per robot, at most {MAX_ROBOTS} (MAX_ROBOTS); "
+                                    f"got {len(b)}")
     try:
         arr = np.atleast_1d(np.asarray(b, float))
     except (TypeError, ValueError):
@@ -304,3 +336,17 @@ def iae_start(spec: SweepSpec) -> float:
     from workbench.metrics import MetricSettings
 
     return float(spec.config.get("metrics", {}).get("iae_start", MetricSettings().iae_start))
+
+
+def iae_window(config: dict) -> tuple:
+    """(iae_start, duration) [s] of a configuration dictionary, each from the file's layout or
+    its dataclass default; None for a value that is not a number (the dataclass refuses it)."""
+    from workbench.metrics import MetricSettings
+    from workbench.problem import Timing
+
+    def number(table: str, key: str, default: float):
+        section = config.get(table, {})
+        value = section.get(key, default) if isinstance(section, dict) else default
+        return float(value) if isinstance(value, (int, float)) and not isinstance(value, bool) else None
+
+    return number("metrics", "iae_start", MetricSettings().iae_start), number("timing", "duration", Timing().duration)
