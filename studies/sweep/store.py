@@ -99,7 +99,8 @@ TOP_FILES = ("sweep.json", "manifest.json", "runs.csv", "compute_time.csv", "tab
              "breakdown_attack_authority.csv")
 #: The sub-folders a sweep writes into (only its own files in them are ever removed).
 SUB_FOLDERS = ("cells", "policies", "trajectories", "curves", "figures")
-#: What ``force`` would discard before this rule existed: kept for the names in messages.
+#: Every name a sweep writes at its folder's top level: under ``force`` none may be a symbolic
+#: link, nor a file where a folder belongs (or the reverse).
 STORE_ENTRIES = TOP_FILES + SUB_FOLDERS
 
 
