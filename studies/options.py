@@ -364,6 +364,12 @@ def _is_ours(folder: Path, command: str) -> bool:
     return isinstance(doc, dict) and isinstance(doc.get("command"), str) and doc["command"].startswith(expected)
 
 
+def folder_is_own(folder, command: str) -> bool:
+    """Whether ``folder`` holds the marker of an earlier output of ``command``
+    (:data:`OUT_MARKERS`): its files of the command's names are then that command's own."""
+    return _is_ours(Path(folder), command)
+
+
 def _manifest_owner(folder: Path) -> str | None:
     """The command whose manifest.json ``folder`` holds (its first word: ``run``, ``sweep``,
     ``study``), ``"unknown"`` for an unreadable one, None when there is none."""
@@ -380,7 +386,8 @@ def _manifest_owner(folder: Path) -> str | None:
     return cmd.split()[0] if isinstance(cmd, str) and cmd.split() else "unknown"
 
 
-def check_out_dir(out, field: str = "--out", *, command: str | None = None, force: bool | None = None) -> Path:
+def check_out_dir(out, field: str = "--out", *, command: str | None = None, force: bool | None = None,
+                  files=()) -> Path:
     """Raise a ConfigError naming ``field`` unless ``out`` can be used as the output folder,
     without creating anything.
 
@@ -391,6 +398,9 @@ def check_out_dir(out, field: str = "--out", *, command: str | None = None, forc
     run's folder would overwrite it; also refused with ``--force``); a non-empty folder that is not the command's own
     (:data:`OUT_MARKERS`) unless ``--force``.  ``command`` and ``force`` default to the running click command and its
     ``--force`` flag; with neither (the Python API, sweep and study) the last rule is not applied.
+    ``files`` are the names the command writes into the folder: each that exists must be a
+    regular file (or a link to one), so that a folder named ``metrics.csv`` in the way is
+    refused here, before the work, instead of failing the command half-way through writing.
     """
     text = V.path_text(field, out)
     where, info = _nearest_existing(field, text)
@@ -416,6 +426,12 @@ def check_out_dir(out, field: str = "--out", *, command: str | None = None, forc
             if entries and not _is_ours(Path(target), cmd):
                 raise ConfigError(field, f"{text} is not empty and was not made by `workbench {cmd}` (no "
                                          f"{OUT_MARKERS[cmd][0]} of it); choose a new or empty folder, or pass --force")
+        for name in files:
+            where_file = os.path.join(target, name)
+            if os.path.lexists(where_file) and not os.path.isfile(where_file):
+                kind = "a directory" if os.path.isdir(where_file) else "not a regular file"
+                raise ConfigError(field, f"{os.path.join(text, name)} is in the way ({kind}); the command writes "
+                                         f"a file of that name: move it away (nothing was written)")
     else:
         if not _stat.S_ISDIR(info.st_mode):
             raise ConfigError(field, f"{where} is not a directory")
@@ -424,16 +440,18 @@ def check_out_dir(out, field: str = "--out", *, command: str | None = None, forc
     return Path(text)
 
 
-def check_out_writable(out, field: str = "--out", *, command: str | None = None, force: bool | None = None) -> None:
+def check_out_writable(out, field: str = "--out", *, command: str | None = None, force: bool | None = None,
+                       files=()) -> None:
     """Raise unless ``--out`` could be created or written, without creating anything
     (:func:`check_out_dir`)."""
-    check_out_dir(out, field, command=command, force=force)
+    check_out_dir(out, field, command=command, force=force, files=files)
 
 
-def prepare_out_dir(out, field: str = "--out", *, command: str | None = None, force: bool | None = None) -> Path:
+def prepare_out_dir(out, field: str = "--out", *, command: str | None = None, force: bool | None = None,
+                    files=()) -> Path:
     """Check ``--out`` (:func:`check_out_dir`) and create it (after all validation), or raise a
     ConfigError naming it."""
-    path = check_out_dir(out, field, command=command, force=force)
+    path = check_out_dir(out, field, command=command, force=force, files=files)
     try:
         path.mkdir(parents=True, exist_ok=True)
         probe = path / ".write-test"

@@ -21,6 +21,10 @@ from . import options as O
 UNCONVERGED_WARNING = 0.05
 #: A progress bar appears only after the run has taken this long [s] (and only on a terminal).
 PROGRESS_DELAY = 3.0
+#: The figures a run draws (``--no-plot`` skips them).
+FIGURES = ("trajectory.png", "signals.png")
+#: Every file a run writes into its folder.
+RUN_FILES = ("trajectory.csv", "metrics.csv", "manifest.json", *FIGURES)
 
 
 def metrics_row(cfg, controller: str, metrics, reason: str = "") -> dict:
@@ -159,11 +163,13 @@ def run(controller, policy, no_learn, init, out, no_plot, quiet, config_path, **
         opts["init"] = init
     O.check_policy_option(policy, cfg, controller)
     ctrl, attack = runner.build(cfg, controller, opts)  # bad options are named before the folder rule
-    O.check_out_writable(out)
+    O.check_out_writable(out, files=RUN_FILES)
+    # the folder's figures are an earlier run's (and --no-plot removes them) only if it is a run folder
+    earlier_run = O.folder_is_own(out, "run")
     started = provenance.now()
     with progress_bar(cfg.problem.timing.n_control, controller, quiet) as bar:
         result = runner.run(cfg, controller, opts, built=(ctrl, ProgressAttack(attack, bar)))
-    path = O.prepare_out_dir(out)
+    path = O.prepare_out_dir(out, files=RUN_FILES)
     result.trajectory.to_csv(path / "trajectory.csv")
     import pandas as pd
 
@@ -176,17 +182,23 @@ def run(controller, policy, no_learn, init, out, no_plot, quiet, config_path, **
                 "seed": cfg.seed, "status": result.trajectory.status, "reason": result.trajectory.reason,
                 "warnings": warnings, "started": started, "finished": provenance.now(), **provenance.provenance()}
     atomic_write_json(path / "manifest.json", manifest)
-    if no_plot:  # figures of an earlier run in this folder would contradict the new data
-        for name in ("trajectory.png", "signals.png"):
-            (path / name).unlink(missing_ok=True)
+    if no_plot:
+        for name in FIGURES:
+            if not (path / name).exists():
+                continue
+            if earlier_run:  # an earlier run's figure would contradict the new data
+                (path / name).unlink()
+            else:  # not this command's (the folder was entered with --force): kept, as --force promises
+                click.echo(f"note: kept {path / name} (not made by workbench run); it does not show this run",
+                           err=True)
     else:
         p = cfg.problem
         from .sweep import beta_label
 
         title = f"{controller}, {p.task.kind}, M = {p.robots}, beta = {beta_label(p.attack.probability)}, " \
                 f"{p.attack.model} attack"
-        plots.trajectory_figure(result.trajectory, path / "trajectory.png", title=title, problem=p)
-        plots.signals_figure(result.trajectory, path / "signals.png", title=title, robot=cfg.problem.robot)
+        plots.trajectory_figure(result.trajectory, path / FIGURES[0], title=title, problem=p)
+        plots.signals_figure(result.trajectory, path / FIGURES[1], title=title, robot=cfg.problem.robot)
     if not quiet:
         m = result.metrics
         status = m.status if not warnings else f"{m.status}, with solver warnings"
