@@ -66,13 +66,42 @@ def _read_csv(path: Path, **kwargs):
 
 
 def _check_targets(folder: Path, paths) -> None:
-    """Every file about to be written is a file or absent, and inside ``folder``."""
+    """Every file about to be written is a file or absent, inside ``folder``, and its folder (or,
+    for ``figures/`` not made yet, the nearest existing one) can be written
+    (:func:`_check_writable`)."""
     root = folder.resolve()
+    places = []
     for path in paths:
         if path.exists() and not path.is_file():
             raise _refuse(path, "is in the way and is not a file; move it away (nothing was written)")
         if not path.resolve().is_relative_to(root):
             raise _refuse(path, f"leads outside {folder} (a link?); nothing was written")
+        place = path.parent
+        while not place.exists() and place != folder:
+            place = place.parent
+        if place not in places:
+            places.append(place)
+    for place in places:
+        _check_writable(place)
+
+
+def _check_writable(place: Path) -> None:
+    """``place`` takes a new file: permission (``os.access``) and a probe file created and removed
+    at once, which also finds a read-only file system or a full disk; a ConfigError naming DIR
+    otherwise."""
+    import os
+    import tempfile
+
+    from workbench.validation import _os_reason
+
+    if not os.access(place, os.W_OK | os.X_OK):
+        raise _refuse(place, "cannot be written: permission denied (nothing was written)")
+    try:
+        fd, name = tempfile.mkstemp(dir=place, prefix=".write-test-")
+        os.close(fd)
+        os.unlink(name)
+    except OSError as exc:
+        raise _refuse(place, f"cannot be written: {_os_reason(exc)} (nothing was written)") from None
 
 
 def trajectory_from_csv(path):
@@ -367,8 +396,15 @@ def plot(folder, metric):
 
     Files of the same names are replaced; nothing else is written.  A damaged folder is
     refused, with one line naming DIR, before anything is written."""
+    from workbench.validation import _os_reason
+
     from .options import parse_names
 
     metrics = parse_names(metric, "--metric", ALLOWED_METRICS)
-    for path in plot_folder(folder, metrics):
+    try:
+        written = plot_folder(folder, metrics)
+    except OSError as exc:  # checked writable before; the disk filled or the folder changed meanwhile
+        raise _refuse(folder, f"could not be written to ({_os_reason(exc)}); every file written is whole "
+                              f"(atomic), the rest were not written") from None
+    for path in written:
         click.echo(str(path))
