@@ -27,19 +27,26 @@ from __future__ import annotations
 
 import hashlib
 import sys
+from dataclasses import fields
 from pathlib import Path
 
 import click
 
-from workbench.adversary import EPISODES, INITS, PREDICTIONS, VALIDATION_EPISODES, BestResponseSettings
+from workbench.adversary import EPISODES, INITS, PREDICTIONS, VALIDATION_EPISODES, BestResponseSettings, EpisodeRecord
 from workbench.errors import ConfigError
 
 from . import options as O
 
 
+#: The training curve written next to the attack policy ``A.npz``.
+CURVE_SUFFIX = ".curve.csv"
+#: Its columns (:meth:`workbench.adversary.BestResponse.to_pandas`: the fields of an episode record).
+CURVE_COLUMNS = tuple(f.name for f in fields(EpisodeRecord))
+
+
 def curve_path(out) -> Path:
     """``A.npz`` -> ``A.curve.csv``."""
-    return Path(out).with_suffix(".curve.csv")
+    return O.companion_path(out, CURVE_SUFFIX)
 
 
 def _sha256(path) -> str:
@@ -114,13 +121,13 @@ def _check_request(against, episodes, validation, out, config_path, flags, polic
     controller_class(against, "--against")  # registered names and package.module:Class plug-ins
     if isinstance(episodes, bool) or not 1 <= episodes <= MAX_EPISODES:
         raise ConfigError("--episodes", f"must be an integer in [1, {MAX_EPISODES}], got {episodes}")
-    if validation is not None and validation < 0:
-        raise ConfigError("--validation", f"must be an integer >= 0, got {validation}")
+    if validation is not None and (isinstance(validation, bool) or not 0 <= validation <= MAX_EPISODES):
+        raise ConfigError("--validation", f"must be an integer in [0, {MAX_EPISODES}], got {validation}")
     settings = BestResponseSettings(**{k: v for k, v in given.items() if v is not None})
-    path = O.check_out_file(out, ours=O.policy_written_by("train-attacker"),
-                            inputs=O.input_files(cfg, config_path, **{"--policy": policy}))
-    if curve_path(path).is_dir():
-        raise ConfigError("--out", f"{curve_path(path)} (the training curve) is a directory")
+    inputs = O.input_files(cfg, config_path, **{"--policy": policy})
+    path = O.check_out_file(out, ours=O.policy_written_by("train-attacker"), inputs=inputs)
+    O.check_companion_files(path, (CURVE_SUFFIX,), "train-attacker", inputs=inputs,
+                            headers={CURVE_SUFFIX: ",".join(CURVE_COLUMNS)})
     return cfg, settings, path
 
 

@@ -488,6 +488,63 @@ def policy_written_by(command: str):
     return judge
 
 
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def _head(path: Path, most: int) -> bytes | None:
+    """The first ``most`` bytes of ``path`` (None when it cannot be read)."""
+    try:
+        with open(path, "rb") as fh:
+            return fh.read(most)
+    except OSError:
+        return None
+
+
+def _first_line(path: Path, most: int = 4096) -> bytes | None:
+    head = _head(path, most)
+    return None if head is None else head.split(b"\n", 1)[0].rstrip(b"\r")
+
+
+def companion_written_by(main: Path, command: str, *, header: str | None = None):
+    """Ownership test for :func:`check_out_file` of a file written next to a command's main
+    output (train's ``<stem>.curve.csv`` and ``<stem>.curve.png``): it is the command's own when
+    the main output beside it is (:func:`policy_written_by`) and the file is of the kind the
+    command writes there: a CSV whose first line is ``header``, or a PNG.  Anything else (a
+    foreign file that happens to have the name, a curve next to a policy of unknown origin)
+    needs ``--force``."""
+    main_is_ours = policy_written_by(command)
+
+    def judge(path: Path) -> bool:
+        if header is not None:
+            kind_ok = _first_line(path) == header.encode()
+        else:
+            kind_ok = _head(path, len(PNG_SIGNATURE)) == PNG_SIGNATURE
+        return kind_ok and main_is_ours(Path(main))
+    return judge
+
+
+def companion_path(main, suffix: str) -> Path:
+    """``A.npz`` -> ``A<suffix>`` (``.curve.csv``, ``.curve.png``)."""
+    return Path(main).with_suffix(suffix)
+
+
+def check_companion_files(main, suffixes, command: str, *, inputs: dict | None = None,
+                          headers: dict | None = None, field: str = "--out",
+                          force: bool | None = None) -> list[Path]:
+    """The files a command writes next to its main output ``main`` (``suffixes``:
+    ``(".curve.csv", ".curve.png")``), each checked as the main output is
+    (:func:`check_out_file`, before the work): never one of the command's ``inputs`` (``--force``
+    or not), never a directory or device, and an existing one replaced only when it is the
+    command's own (:func:`companion_written_by`; ``headers``: ``{suffix: CSV header}``) or with
+    ``--force``."""
+    out = []
+    for suffix in suffixes:
+        path = companion_path(main, suffix)
+        judge = companion_written_by(Path(main), command, header=(headers or {}).get(suffix))
+        out.append(check_out_file(path, suffix, field, ours=judge, force=force, inputs=inputs))
+    return out
+
+
 def _same_file(a, b) -> bool:
     try:
         return os.path.samefile(a, b)

@@ -28,7 +28,6 @@ from __future__ import annotations
 import math
 import sys
 from dataclasses import dataclass
-from pathlib import Path
 
 import click
 
@@ -39,6 +38,8 @@ from . import options as O
 
 LEARNERS = ("dslc", "drhrl")
 CURVE_COLUMNS = ("episode", "IAE", "Jc", "drift_actor", "drift_critic", "drift_attacker", "status")
+#: The files written next to the policy ``<stem>.npz``: its learning curve and the curve's figure.
+CURVE_SUFFIXES = (".curve.csv", ".curve.png")
 
 
 def episode_rng(seed: int, episode: int):
@@ -184,7 +185,10 @@ def train(controller, init, episodes, out, quiet, config_path, **flags):
     if isinstance(episodes, bool) or episodes < 1 or episodes > 100_000:
         raise ConfigError("--episodes", f"must be an integer in [1, 100000], got {episodes}")
     cfg = O.load_config(config_path, **flags)
-    path = O.check_out_file(out, ours=O.policy_written_by("train"), inputs=O.input_files(cfg, config_path))
+    inputs = O.input_files(cfg, config_path)
+    path = O.check_out_file(out, ours=O.policy_written_by("train"), inputs=inputs)
+    curve_csv, curve_png = O.check_companion_files(path, CURVE_SUFFIXES, "train", inputs=inputs,
+                                                   headers={".curve.csv": ",".join(CURVE_COLUMNS)})
     opts = {} if init is None else {"init": init}
     runner.build(cfg, controller, {**opts, "learn": True})   # validates the options before anything runs
     res = train_episodes(cfg, controller, opts, episodes, progress=not quiet)
@@ -197,8 +201,6 @@ def train(controller, init, episodes, out, quiet, config_path, **flags):
     import pandas as pd
 
     frame = pd.DataFrame(rows, columns=list(CURVE_COLUMNS))
-    stem = path.with_suffix("")
-    curve_csv, curve_png = Path(f"{stem}.curve.csv"), Path(f"{stem}.curve.png")
     policy.save(path)
     atomic_write_text(curve_csv, tables.to_csv_text(frame))
     curve_figure(rows, curve_png, title=f"{controller} from {res.init}, M={p.robots}, beta={p.attack.probability}, "
