@@ -92,12 +92,17 @@ def train_attacker(against, policy, no_learn, episodes, init, prediction, eta_c,
     record = _defender_record(against, {**cfg.controller_options.get(against, {}), **opts}, defender, policy, result)
     data = attacker_policy(result, defender=record, seed=cfg.seed, git_commit=provenance.git_commit(),
                            command="train-attacker")
+    iae_note = O.iae_window_note(cfg)
+    if iae_note:  # the selection by validation IAE had nothing to compare
+        data = type(data)(**{**data.__dict__, "meta": {**data.meta, "warnings": [iae_note]}})
     data.save(path)
     from workbench.io import atomic_write_text
 
     atomic_write_text(curve_path(path), result.to_pandas().to_csv(index=False, float_format="%.9g"))
     if not quiet:
         click.echo(_summary(against, episodes, result, path))
+        if iae_note:
+            click.echo(f"  warning: {iae_note}")
 
 
 def _check_request(against, episodes, validation, out, config_path, flags, policy, given) -> tuple:

@@ -62,6 +62,14 @@ SYSTEM_TREES = ("/bin", "/boot", "/dev", "/etc", "/lib", "/lib32", "/lib64", "/p
 OUT_MARKERS = {"run": ("manifest.json", "run"), "bench": ("bench.json", "workbench bench")}
 #: Key of click's ``ctx.meta`` under which ``--force`` is remembered.
 FORCE_KEY = "workbench.force"
+#: Commands that load a run configuration but compute no metric (no IAE window to check).
+NO_METRICS_COMMANDS = ("lmi",)
+#: What a run whose IAE window is empty under the *default* ``metrics.iae_start`` gets
+#: (:func:`load_config`): ``"note"``, the command runs and records the warning of
+#: :func:`iae_window_note` (run: manifest ``warnings`` and summary; train, train-attacker: summary
+#: and the policy's meta ``warnings``), or ``"refuse"``, one line and exit 2 before any work.  A
+#: window emptied by an ``iae_start`` the configuration sets is always refused.
+DEFAULT_IAE_WINDOW = "note"
 
 
 # ---------------------------------------------------------------------------- parameter types
@@ -211,17 +219,73 @@ def overrides(task=None, robots=None, beta=None, preset=None, reference=None, du
     return out
 
 
-def load_config(config_path=None, **flags) -> wb_config.RunConfig:
+def load_config(config_path=None, *, evaluates: bool | None = None, **flags) -> wb_config.RunConfig:
     """The run configuration of ``--config`` and the flags, with every policy file it names
-    checked against its use (:func:`check_policies`)."""
+    checked against its use (:func:`check_policies`) and, when the command computes the metrics
+    (``evaluates``; default: every command but those in :data:`NO_METRICS_COMMANDS`), its IAE
+    window checked (:func:`check_iae_window`) whatever set ``timing.duration`` (the file, the
+    ``--duration`` flag or the default): an ``iae_start`` the file sets is refused when the
+    window is empty; the default ``iae_start`` gets what :data:`DEFAULT_IAE_WINDOW` says."""
     cfg = wb_config.load(config_path, overrides(**flags))
     check_controller_tables(cfg)
-    if config_path is not None and "iae_start" in (wb_config.read_toml(config_path).get("metrics") or {}):
-        if cfg.metrics.iae_start >= cfg.problem.timing.duration:  # empty integrals: every IAE would be 0
-            raise ConfigError("metrics.iae_start", f"must be < timing.duration = {cfg.problem.timing.duration:g} "
-                                                   f"s, got {cfg.metrics.iae_start:g}")
+    if evaluates is None:
+        evaluates = _command_name(None) not in NO_METRICS_COMMANDS
+    if evaluates:
+        given = wb_config.read_toml(config_path) if config_path is not None else {}
+        iae_given = isinstance(given.get("metrics"), dict) and "iae_start" in given["metrics"]
+        if iae_given or DEFAULT_IAE_WINDOW == "refuse":
+            duration_field = "--duration" if flags.get("duration") is not None else "timing.duration"
+            check_iae_window(cfg.metrics.iae_start, cfg.problem.timing, duration_field=duration_field,
+                             iae_field="metrics.iae_start" if iae_given else None)
     check_policies(cfg, attack_field="--attack-policy" if flags.get("attack_policy") is not None else "attack.policy")
     return cfg
+
+
+def iae_window_note(cfg: wb_config.RunConfig) -> str | None:
+    """The warning a command records when its IAE window is empty under the default
+    ``metrics.iae_start`` (:data:`DEFAULT_IAE_WINDOW` = ``"note"``), None when the window is
+    not empty."""
+    timing = cfg.problem.timing
+    limit = iae_window_limit(timing)
+    if cfg.metrics.iae_start <= limit + 1e-12:
+        return None
+    return (f"IAE is 0 by construction: its window [metrics.iae_start = {cfg.metrics.iae_start:g} s (default), "
+            f"t_sim = {timing.duration:g} s] holds no control interval; give --duration >= "
+            f"{cfg.metrics.iae_start + timing.control_interval:g} or set [metrics] iae_start <= {max(limit, 0):g} in --config")
+
+
+def iae_window_limit(timing) -> float:
+    """The largest ``metrics.iae_start`` [s] that leaves the IAE integral at least one sample
+    interval on the run's grid ``t_k = k t_c``, k = 0 .. n_control: the start of the last
+    control interval, (n_control - 1) t_c."""
+    return (timing.n_control - 1) * timing.control_interval
+
+
+def check_iae_window(iae_start: float, timing, *, iae_field: str | None = "metrics.iae_start",
+                     duration_field: str = "timing.duration") -> None:
+    """Raise a ConfigError unless the IAE integral over [``iae_start``, t_sim] holds at least one
+    sample interval of the run's grid (:func:`iae_window_limit`); otherwise every IAE would be 0
+    and every comparison built on it meaningless.
+
+    The error names ``iae_field`` when the user set ``metrics.iae_start`` (a config file, a
+    flag such as the sweep's ``--iae-start``); with ``iae_field=None`` (the default
+    ``iae_start`` is in force) it names ``duration_field`` (``--duration`` or
+    ``timing.duration``) and the ``iae_start`` it must exceed.  The sweep and the named
+    studies can call it on each cell's configuration with their own field names.
+    """
+    limit = iae_window_limit(timing)
+    if iae_start <= limit + 1e-12:
+        return
+    t_c, duration = timing.control_interval, timing.duration
+    if iae_field is not None:
+        raise ConfigError(iae_field, f"must be in [0, {limit:g}] s for timing.duration = {duration:g} s (the IAE "
+                                     f"window [iae_start, t_sim] must hold one control interval of {t_c:g} s, else "
+                                     f"every IAE is 0), got {iae_start:g}")
+    need = iae_start + t_c
+    raise ConfigError(duration_field, f"must be >= {need:g} s with the default metrics.iae_start = {iae_start:g} s "
+                                      f"(the IAE window [iae_start, t_sim] must hold one control interval of "
+                                      f"{t_c:g} s, else every IAE is 0), got {duration:g}; or set a smaller "
+                                      f"[metrics] iae_start in --config")
 
 
 def check_controller_tables(cfg: wb_config.RunConfig) -> None:

@@ -193,11 +193,13 @@ def train(controller, init, episodes, out, quiet, config_path, **flags):
     runner.build(cfg, controller, {**opts, "learn": True})   # validates the options before anything runs
     res = train_episodes(cfg, controller, opts, episodes, progress=not quiet)
     rows, policy, last, stopped = res.rows, res.policy, res.last, res.stopped
+    iae_note = O.iae_window_note(cfg)
     p = cfg.problem
     policy = type(policy)(**{**policy.__dict__, "meta": {
         **policy.meta, "command": "train", "init": res.init, "seed": cfg.seed, "episodes": len(rows), "episodes_asked": episodes,
         "status": "diverged" if stopped else "ok", "reason": last.trajectory.reason, "duration": p.timing.duration,
-        "attack": p.attack.model, "iae": last.metrics.iae, "git_commit": provenance.git_commit()}})
+        "attack": p.attack.model, "iae": last.metrics.iae, "git_commit": provenance.git_commit(),
+        **({"warnings": [iae_note]} if iae_note else {})}})
     import pandas as pd
 
     frame = pd.DataFrame(rows, columns=list(CURVE_COLUMNS))
@@ -212,3 +214,5 @@ def train(controller, init, episodes, out, quiet, config_path, **flags):
         click.echo(f"{controller}: trained on {p.task.kind}, M={p.robots}, beta={p.attack.probability}, "
                    f"{len(rows)} x {p.timing.duration:g} s; {what}, "
                    f"last drift actor {rows[-1]['drift_actor']:.3g} -> {path}, {curve_csv.name}, {curve_png.name}")
+        if iae_note:
+            click.echo(f"  warning: {iae_note}")
