@@ -86,16 +86,14 @@ def _check_targets(folder: Path, paths) -> None:
 
 
 def _check_writable(place: Path) -> None:
-    """``place`` takes a new file: permission (``os.access``) and a probe file created and removed
-    at once, which also finds a read-only file system or a full disk; a ConfigError naming DIR
-    otherwise."""
+    """``place`` takes a new file: a probe file created and removed at once, which finds a
+    permission denied, a read-only file system or a full disk and names which; a ConfigError
+    naming DIR otherwise."""
     import os
     import tempfile
 
     from workbench.validation import _os_reason
 
-    if not os.access(place, os.W_OK | os.X_OK):
-        raise _refuse(place, "cannot be written: permission denied (nothing was written)")
     try:
         fd, name = tempfile.mkstemp(dir=place, prefix=".write-test-")
         os.close(fd)

@@ -217,7 +217,8 @@ def test_plot_on_a_read_only_folder_is_one_line(cfg, tmp_path, capsys, read_only
     ok(["run", "--config", cfg, *SHORT, "--quiet", "--no-plot", "--out", out], capsys)
     read_only(out)
     try:
-        assert_refused(["plot", str(out)], "DIR", tmp_path, capsys)
+        line = assert_refused(["plot", str(out)], "DIR", tmp_path, capsys)
+        assert ("read-only file system" if os.geteuid() == 0 else "permission denied") in line
     finally:
         if os.geteuid() != 0:
             out.chmod(0o755)
