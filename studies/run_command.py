@@ -136,7 +136,9 @@ def progress_bar(total: int, label: str, quiet: bool):
 @click.option("--init", "init", default=None,
               help="Initial weights of a learner (dslc, drhrl, frozen): certificate (default), nominal, random, zeros.")
 @click.option("--out", required=True, type=click.Path(file_okay=False), help="Output folder.")
-@click.option("--no-plot", is_flag=True, help="Skip trajectory.png and signals.png.")
+@click.option("--no-plot", is_flag=True,
+              help="Skip trajectory.png and signals.png (an earlier run's in OUT are removed, other files of "
+                   "those names kept).")
 @click.option("--quiet", is_flag=True, help="No summary on stdout and no progress bar.")
 def run(controller, policy, no_learn, init, out, no_plot, quiet, config_path, **flags):
     """Simulate one closed-loop run and write trajectory.csv, metrics.csv (runs.csv's columns),
