@@ -62,6 +62,14 @@ SYSTEM_TREES = ("/bin", "/boot", "/dev", "/etc", "/lib", "/lib32", "/lib64", "/p
 OUT_MARKERS = {"run": ("manifest.json", "run"), "bench": ("bench.json", "workbench bench")}
 #: Key of click's ``ctx.meta`` under which ``--force`` is remembered.
 FORCE_KEY = "workbench.force"
+#: Commands that load a run configuration but compute no metric (no IAE window to check).
+NO_METRICS_COMMANDS = ("lmi",)
+#: What a run whose IAE window is empty under the *default* ``metrics.iae_start`` gets
+#: (:func:`load_config`): ``"note"``, the command runs and records the warning of
+#: :func:`iae_window_note` (run: manifest ``warnings`` and summary; train, train-attacker: summary
+#: and the policy's meta ``warnings``), or ``"refuse"``, one line and exit 2 before any work.  A
+#: window emptied by an ``iae_start`` the configuration sets is always refused.
+DEFAULT_IAE_WINDOW = "note"
 
 
 # ---------------------------------------------------------------------------- parameter types
@@ -211,17 +219,73 @@ def overrides(task=None, robots=None, beta=None, preset=None, reference=None, du
     return out
 
 
-def load_config(config_path=None, **flags) -> wb_config.RunConfig:
+def load_config(config_path=None, *, evaluates: bool | None = None, **flags) -> wb_config.RunConfig:
     """The run configuration of ``--config`` and the flags, with every policy file it names
-    checked against its use (:func:`check_policies`)."""
+    checked against its use (:func:`check_policies`) and, when the command computes the metrics
+    (``evaluates``; default: every command but those in :data:`NO_METRICS_COMMANDS`), its IAE
+    window checked (:func:`check_iae_window`) whatever set ``timing.duration`` (the file, the
+    ``--duration`` flag or the default): an ``iae_start`` the file sets is refused when the
+    window is empty; the default ``iae_start`` gets what :data:`DEFAULT_IAE_WINDOW` says."""
     cfg = wb_config.load(config_path, overrides(**flags))
     check_controller_tables(cfg)
-    if config_path is not None and "iae_start" in (wb_config.read_toml(config_path).get("metrics") or {}):
-        if cfg.metrics.iae_start >= cfg.problem.timing.duration:  # empty integrals: every IAE would be 0
-            raise ConfigError("metrics.iae_start", f"must be < timing.duration = {cfg.problem.timing.duration:g} "
-                                                   f"s, got {cfg.metrics.iae_start:g}")
+    if evaluates is None:
+        evaluates = _command_name(None) not in NO_METRICS_COMMANDS
+    if evaluates:
+        given = wb_config.read_toml(config_path) if config_path is not None else {}
+        iae_given = isinstance(given.get("metrics"), dict) and "iae_start" in given["metrics"]
+        if iae_given or DEFAULT_IAE_WINDOW == "refuse":
+            duration_field = "--duration" if flags.get("duration") is not None else "timing.duration"
+            check_iae_window(cfg.metrics.iae_start, cfg.problem.timing, duration_field=duration_field,
+                             iae_field="metrics.iae_start" if iae_given else None)
     check_policies(cfg, attack_field="--attack-policy" if flags.get("attack_policy") is not None else "attack.policy")
     return cfg
+
+
+def iae_window_note(cfg: wb_config.RunConfig) -> str | None:
+    """The warning a command records when its IAE window is empty under the default
+    ``metrics.iae_start`` (:data:`DEFAULT_IAE_WINDOW` = ``"note"``), None when the window is
+    not empty."""
+    timing = cfg.problem.timing
+    limit = iae_window_limit(timing)
+    if cfg.metrics.iae_start <= limit + 1e-12:
+        return None
+    return (f"IAE is 0 by construction: its window [metrics.iae_start = {cfg.metrics.iae_start:g} s (default), "
+            f"t_sim = {timing.duration:g} s] holds no control interval; give --duration >= "
+            f"{cfg.metrics.iae_start + timing.control_interval:g} or set [metrics] iae_start <= {max(limit, 0):g} in --config")
+
+
+def iae_window_limit(timing) -> float:
+    """The largest ``metrics.iae_start`` [s] that leaves the IAE integral at least one sample
+    interval on the run's grid ``t_k = k t_c``, k = 0 .. n_control: the start of the last
+    control interval, (n_control - 1) t_c."""
+    return (timing.n_control - 1) * timing.control_interval
+
+
+def check_iae_window(iae_start: float, timing, *, iae_field: str | None = "metrics.iae_start",
+                     duration_field: str = "timing.duration") -> None:
+    """Raise a ConfigError unless the IAE integral over [``iae_start``, t_sim] holds at least one
+    sample interval of the run's grid (:func:`iae_window_limit`); otherwise every IAE would be 0
+    and every comparison built on it meaningless.
+
+    The error names ``iae_field`` when the user set ``metrics.iae_start`` (a config file, a
+    flag such as the sweep's ``--iae-start``); with ``iae_field=None`` (the default
+    ``iae_start`` is in force) it names ``duration_field`` (``--duration`` or
+    ``timing.duration``) and the ``iae_start`` it must exceed.  The sweep and the named
+    studies can call it on each cell's configuration with their own field names.
+    """
+    limit = iae_window_limit(timing)
+    if iae_start <= limit + 1e-12:
+        return
+    t_c, duration = timing.control_interval, timing.duration
+    if iae_field is not None:
+        raise ConfigError(iae_field, f"must be in [0, {limit:g}] s for timing.duration = {duration:g} s (the IAE "
+                                     f"window [iae_start, t_sim] must hold one control interval of {t_c:g} s, else "
+                                     f"every IAE is 0), got {iae_start:g}")
+    need = iae_start + t_c
+    raise ConfigError(duration_field, f"must be >= {need:g} s with the default metrics.iae_start = {iae_start:g} s "
+                                      f"(the IAE window [iae_start, t_sim] must hold one control interval of "
+                                      f"{t_c:g} s, else every IAE is 0), got {duration:g}; or set a smaller "
+                                      f"[metrics] iae_start in --config")
 
 
 def check_controller_tables(cfg: wb_config.RunConfig) -> None:
@@ -364,6 +428,12 @@ def _is_ours(folder: Path, command: str) -> bool:
     return isinstance(doc, dict) and isinstance(doc.get("command"), str) and doc["command"].startswith(expected)
 
 
+def folder_is_own(folder, command: str) -> bool:
+    """Whether ``folder`` holds the marker of an earlier output of ``command``
+    (:data:`OUT_MARKERS`): its files of the command's names are then that command's own."""
+    return _is_ours(Path(folder), command)
+
+
 def _manifest_owner(folder: Path) -> str | None:
     """The command whose manifest.json ``folder`` holds (its first word: ``run``, ``sweep``,
     ``study``), ``"unknown"`` for an unreadable one, None when there is none."""
@@ -380,7 +450,8 @@ def _manifest_owner(folder: Path) -> str | None:
     return cmd.split()[0] if isinstance(cmd, str) and cmd.split() else "unknown"
 
 
-def check_out_dir(out, field: str = "--out", *, command: str | None = None, force: bool | None = None) -> Path:
+def check_out_dir(out, field: str = "--out", *, command: str | None = None, force: bool | None = None,
+                  files=()) -> Path:
     """Raise a ConfigError naming ``field`` unless ``out`` can be used as the output folder,
     without creating anything.
 
@@ -391,6 +462,9 @@ def check_out_dir(out, field: str = "--out", *, command: str | None = None, forc
     run's folder would overwrite it; also refused with ``--force``); a non-empty folder that is not the command's own
     (:data:`OUT_MARKERS`) unless ``--force``.  ``command`` and ``force`` default to the running click command and its
     ``--force`` flag; with neither (the Python API, sweep and study) the last rule is not applied.
+    ``files`` are the names the command writes into the folder: each that exists must be a
+    regular file (or a link to one), so that a folder named ``metrics.csv`` in the way is
+    refused here, before the work, instead of failing the command half-way through writing.
     """
     text = V.path_text(field, out)
     where, info = _nearest_existing(field, text)
@@ -416,6 +490,12 @@ def check_out_dir(out, field: str = "--out", *, command: str | None = None, forc
             if entries and not _is_ours(Path(target), cmd):
                 raise ConfigError(field, f"{text} is not empty and was not made by `workbench {cmd}` (no "
                                          f"{OUT_MARKERS[cmd][0]} of it); choose a new or empty folder, or pass --force")
+        for name in files:
+            where_file = os.path.join(target, name)
+            if os.path.lexists(where_file) and not os.path.isfile(where_file):
+                kind = "a directory" if os.path.isdir(where_file) else "not a regular file"
+                raise ConfigError(field, f"{os.path.join(text, name)} is in the way ({kind}); the command writes "
+                                         f"a file of that name: move it away (nothing was written)")
     else:
         if not _stat.S_ISDIR(info.st_mode):
             raise ConfigError(field, f"{where} is not a directory")
@@ -424,16 +504,18 @@ def check_out_dir(out, field: str = "--out", *, command: str | None = None, forc
     return Path(text)
 
 
-def check_out_writable(out, field: str = "--out", *, command: str | None = None, force: bool | None = None) -> None:
+def check_out_writable(out, field: str = "--out", *, command: str | None = None, force: bool | None = None,
+                       files=()) -> None:
     """Raise unless ``--out`` could be created or written, without creating anything
     (:func:`check_out_dir`)."""
-    check_out_dir(out, field, command=command, force=force)
+    check_out_dir(out, field, command=command, force=force, files=files)
 
 
-def prepare_out_dir(out, field: str = "--out", *, command: str | None = None, force: bool | None = None) -> Path:
+def prepare_out_dir(out, field: str = "--out", *, command: str | None = None, force: bool | None = None,
+                    files=()) -> Path:
     """Check ``--out`` (:func:`check_out_dir`) and create it (after all validation), or raise a
     ConfigError naming it."""
-    path = check_out_dir(out, field, command=command, force=force)
+    path = check_out_dir(out, field, command=command, force=force, files=files)
     try:
         path.mkdir(parents=True, exist_ok=True)
         probe = path / ".write-test"
@@ -468,6 +550,63 @@ def policy_written_by(command: str):
             return False
         return isinstance(meta, dict) and meta.get("command") == command
     return judge
+
+
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def _head(path: Path, most: int) -> bytes | None:
+    """The first ``most`` bytes of ``path`` (None when it cannot be read)."""
+    try:
+        with open(path, "rb") as fh:
+            return fh.read(most)
+    except OSError:
+        return None
+
+
+def _first_line(path: Path, most: int = 4096) -> bytes | None:
+    head = _head(path, most)
+    return None if head is None else head.split(b"\n", 1)[0].rstrip(b"\r")
+
+
+def companion_written_by(main: Path, command: str, *, header: str | None = None):
+    """Ownership test for :func:`check_out_file` of a file written next to a command's main
+    output (train's ``<stem>.curve.csv`` and ``<stem>.curve.png``): it is the command's own when
+    the main output beside it is (:func:`policy_written_by`) and the file is of the kind the
+    command writes there: a CSV whose first line is ``header``, or a PNG.  Anything else (a
+    foreign file that happens to have the name, a curve next to a policy of unknown origin)
+    needs ``--force``."""
+    main_is_ours = policy_written_by(command)
+
+    def judge(path: Path) -> bool:
+        if header is not None:
+            kind_ok = _first_line(path) == header.encode()
+        else:
+            kind_ok = _head(path, len(PNG_SIGNATURE)) == PNG_SIGNATURE
+        return kind_ok and main_is_ours(Path(main))
+    return judge
+
+
+def companion_path(main, suffix: str) -> Path:
+    """``A.npz`` -> ``A<suffix>`` (``.curve.csv``, ``.curve.png``)."""
+    return Path(main).with_suffix(suffix)
+
+
+def check_companion_files(main, suffixes, command: str, *, inputs: dict | None = None,
+                          headers: dict | None = None, field: str = "--out",
+                          force: bool | None = None) -> list[Path]:
+    """The files a command writes next to its main output ``main`` (``suffixes``:
+    ``(".curve.csv", ".curve.png")``), each checked as the main output is
+    (:func:`check_out_file`, before the work): never one of the command's ``inputs`` (``--force``
+    or not), never a directory or device, and an existing one replaced only when it is the
+    command's own (:func:`companion_written_by`; ``headers``: ``{suffix: CSV header}``) or with
+    ``--force``."""
+    out = []
+    for suffix in suffixes:
+        path = companion_path(main, suffix)
+        judge = companion_written_by(Path(main), command, header=(headers or {}).get(suffix))
+        out.append(check_out_file(path, suffix, field, ours=judge, force=force, inputs=inputs))
+    return out
 
 
 def _same_file(a, b) -> bool:

@@ -21,6 +21,10 @@ from . import options as O
 UNCONVERGED_WARNING = 0.05
 #: A progress bar appears only after the run has taken this long [s] (and only on a terminal).
 PROGRESS_DELAY = 3.0
+#: The figures a run draws (``--no-plot`` skips them).
+FIGURES = ("trajectory.png", "signals.png")
+#: Every file a run writes into its folder.
+RUN_FILES = ("trajectory.csv", "metrics.csv", "manifest.json", *FIGURES)
 
 
 def metrics_row(cfg, controller: str, metrics, reason: str = "") -> dict:
@@ -132,7 +136,9 @@ def progress_bar(total: int, label: str, quiet: bool):
 @click.option("--init", "init", default=None,
               help="Initial weights of a learner (dslc, drhrl, frozen): certificate (default), nominal, random, zeros.")
 @click.option("--out", required=True, type=click.Path(file_okay=False), help="Output folder.")
-@click.option("--no-plot", is_flag=True, help="Skip trajectory.png and signals.png.")
+@click.option("--no-plot", is_flag=True,
+              help="Skip trajectory.png and signals.png (an earlier run's in OUT are removed, other files of "
+                   "those names kept).")
 @click.option("--quiet", is_flag=True, help="No summary on stdout and no progress bar.")
 def run(controller, policy, no_learn, init, out, no_plot, quiet, config_path, **flags):
     """Simulate one closed-loop run and write trajectory.csv, metrics.csv (runs.csv's columns),
@@ -159,11 +165,13 @@ def run(controller, policy, no_learn, init, out, no_plot, quiet, config_path, **
         opts["init"] = init
     O.check_policy_option(policy, cfg, controller)
     ctrl, attack = runner.build(cfg, controller, opts)  # bad options are named before the folder rule
-    O.check_out_writable(out)
+    O.check_out_writable(out, files=RUN_FILES)
+    # the folder's figures are an earlier run's (and --no-plot removes them) only if it is a run folder
+    earlier_run = O.folder_is_own(out, "run")
     started = provenance.now()
     with progress_bar(cfg.problem.timing.n_control, controller, quiet) as bar:
         result = runner.run(cfg, controller, opts, built=(ctrl, ProgressAttack(attack, bar)))
-    path = O.prepare_out_dir(out)
+    path = O.prepare_out_dir(out, files=RUN_FILES)
     result.trajectory.to_csv(path / "trajectory.csv")
     import pandas as pd
 
@@ -171,22 +179,30 @@ def run(controller, policy, no_learn, init, out, no_plot, quiet, config_path, **
     atomic_write_text(path / "metrics.csv", tables.to_csv_text(pd.DataFrame([row])))
     ctrl_manifest = result.controller.manifest()
     warnings = solver_warnings(result.metrics.extra, ctrl_manifest)
+    iae_note = O.iae_window_note(cfg)
     manifest = {"command": "run", "controller": controller, "controller_options": opts,
                 "controller_manifest": ctrl_manifest, "config": wb_config.to_dict(cfg),
                 "seed": cfg.seed, "status": result.trajectory.status, "reason": result.trajectory.reason,
-                "warnings": warnings, "started": started, "finished": provenance.now(), **provenance.provenance()}
+                "warnings": warnings + ([iae_note] if iae_note else []), "started": started,
+                "finished": provenance.now(), **provenance.provenance()}
     atomic_write_json(path / "manifest.json", manifest)
-    if no_plot:  # figures of an earlier run in this folder would contradict the new data
-        for name in ("trajectory.png", "signals.png"):
-            (path / name).unlink(missing_ok=True)
+    if no_plot:
+        for name in FIGURES:
+            if not (path / name).exists():
+                continue
+            if earlier_run:  # an earlier run's figure would contradict the new data
+                (path / name).unlink()
+            else:  # not this command's (the folder was entered with --force): kept, as --force promises
+                click.echo(f"note: kept {path / name} (not made by workbench run); it does not show this run",
+                           err=True)
     else:
         p = cfg.problem
         from .sweep import beta_label
 
         title = f"{controller}, {p.task.kind}, M = {p.robots}, beta = {beta_label(p.attack.probability)}, " \
                 f"{p.attack.model} attack"
-        plots.trajectory_figure(result.trajectory, path / "trajectory.png", title=title, problem=p)
-        plots.signals_figure(result.trajectory, path / "signals.png", title=title, robot=cfg.problem.robot)
+        plots.trajectory_figure(result.trajectory, path / FIGURES[0], title=title, problem=p)
+        plots.signals_figure(result.trajectory, path / FIGURES[1], title=title, robot=cfg.problem.robot)
     if not quiet:
         m = result.metrics
         status = m.status if not warnings else f"{m.status}, with solver warnings"
@@ -195,5 +211,5 @@ def run(controller, policy, no_learn, init, out, no_plot, quiet, config_path, **
                    f"compute median {fmt(m.compute_ms_median, '.3g', 'ms')}  -> {path}")
         if result.trajectory.reason:
             click.echo(f"  stopped: {result.trajectory.reason} at t = {fmt(m.diverged_at, '.3g', 's')}")
-        for w in warnings:
+        for w in warnings + ([iae_note] if iae_note else []):
             click.echo(f"  warning: {w}")
