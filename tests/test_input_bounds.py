@@ -89,8 +89,12 @@ def test_sweep_refuses_an_empty_iae_window(tmp_path, capsys, flags):
 
 
 def test_sweepspec_refuses_an_empty_iae_window_whatever_the_source():
-    with pytest.raises(ConfigError, match=r"metrics.iae_start: must be < timing.duration = 0.5 s"):
+    with pytest.raises(ConfigError, match=r"metrics.iae_start: must be <= 0.45 s, the start of the last control"):
         S.SweepSpec(config={"timing": {"duration": 0.5}})                     # default iae_start 1 s
+    # the limit is the start of the last control interval (the run's grid), as for run
+    with pytest.raises(ConfigError, match=r"metrics.iae_start"):
+        S.SweepSpec(config={"timing": {"duration": 1.0}, "metrics": {"iae_start": 0.96}})
+    S.SweepSpec(config={"timing": {"duration": 1.0}, "metrics": {"iae_start": 0.95}})
     with pytest.raises(ConfigError, match=r"metrics.iae_start"):
         S.SweepSpec(config={"timing": {"duration": 5.0}, "metrics": {"iae_start": 5.0}})
     with pytest.raises(ConfigError, match=r"best-response training runs"):       # its candidates are scored by IAE

@@ -256,11 +256,17 @@ class SweepSpec:
             from .cells import merge
 
             configs.append(("best-response training ", merge(self.config, self.response_overrides)))
+        from ..options import iae_window_limit
+
         for what, config in configs:
             start, duration = iae_window(config)
-            if start is not None and duration is not None and not start < duration:
-                raise ConfigError("metrics.iae_start", f"must be < timing.duration = {duration:g} s of the {what}runs "
-                                                       f"(the IAE integrates from iae_start to the end: an empty "
+            if start is None or duration is None:
+                continue
+            limit = iae_window_limit(_timing(config)) if _timing(config) is not None else duration
+            if start > limit + 1e-12:
+                raise ConfigError("metrics.iae_start", f"must be <= {max(limit, 0):g} s, the start of the last control "
+                                                       f"interval of the {what}runs (timing.duration = {duration:g} s; "
+                                                       f"the IAE integrates from iae_start to the end: an empty "
                                                        f"window makes every IAE 0); got {start:g} s (--iae-start or "
                                                        f"[metrics] iae_start; --duration or [timing] duration)")
 
@@ -336,6 +342,18 @@ def iae_start(spec: SweepSpec) -> float:
     from workbench.metrics import MetricSettings
 
     return float(spec.config.get("metrics", {}).get("iae_start", MetricSettings().iae_start))
+
+
+def _timing(config: dict):
+    """The Timing of a configuration dictionary, or None when its [timing] table does not build
+    one (the cells' dataclasses then name the bad value)."""
+    from workbench.problem import Timing
+
+    section = config.get("timing", {})
+    try:
+        return Timing(**section) if isinstance(section, dict) else None
+    except (ConfigError, TypeError, ValueError):
+        return None
 
 
 def iae_window(config: dict) -> tuple:
