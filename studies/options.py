@@ -64,12 +64,6 @@ OUT_MARKERS = {"run": ("manifest.json", "run"), "bench": ("bench.json", "workben
 FORCE_KEY = "workbench.force"
 #: Commands that load a run configuration but compute no metric (no IAE window to check).
 NO_METRICS_COMMANDS = ("lmi",)
-#: What a run whose IAE window is empty under the *default* ``metrics.iae_start`` gets
-#: (:func:`load_config`): ``"note"``, the command runs and records the warning of
-#: :func:`iae_window_note` (run: manifest ``warnings`` and summary; train, train-attacker: summary
-#: and the policy's meta ``warnings``), or ``"refuse"``, one line and exit 2 before any work.  A
-#: window emptied by an ``iae_start`` the configuration sets is always refused.
-DEFAULT_IAE_WINDOW = "note"
 
 
 # ---------------------------------------------------------------------------- parameter types
@@ -225,7 +219,10 @@ def load_config(config_path=None, *, evaluates: bool | None = None, **flags) -> 
     (``evaluates``; default: every command but those in :data:`NO_METRICS_COMMANDS`), its IAE
     window checked (:func:`check_iae_window`) whatever set ``timing.duration`` (the file, the
     ``--duration`` flag or the default): an ``iae_start`` the file sets is refused when the
-    window is empty; the default ``iae_start`` gets what :data:`DEFAULT_IAE_WINDOW` says."""
+    window is empty.  Under the default ``iae_start`` a short run is a look at a trajectory,
+    not a measurement: the command goes on and records the warning of :func:`iae_window_note`
+    (run: manifest ``warnings`` and summary; train, train-attacker: summary and the policy's
+    meta ``warnings``)."""
     cfg = wb_config.load(config_path, overrides(**flags))
     check_controller_tables(cfg)
     if evaluates is None:
@@ -233,18 +230,15 @@ def load_config(config_path=None, *, evaluates: bool | None = None, **flags) -> 
     if evaluates:
         given = wb_config.read_toml(config_path) if config_path is not None else {}
         iae_given = isinstance(given.get("metrics"), dict) and "iae_start" in given["metrics"]
-        if iae_given or DEFAULT_IAE_WINDOW == "refuse":
-            duration_field = "--duration" if flags.get("duration") is not None else "timing.duration"
-            check_iae_window(cfg.metrics.iae_start, cfg.problem.timing, duration_field=duration_field,
-                             iae_field="metrics.iae_start" if iae_given else None)
+        if iae_given:
+            check_iae_window(cfg.metrics.iae_start, cfg.problem.timing)
     check_policies(cfg, attack_field="--attack-policy" if flags.get("attack_policy") is not None else "attack.policy")
     return cfg
 
 
 def iae_window_note(cfg: wb_config.RunConfig) -> str | None:
     """The warning a command records when its IAE window is empty under the default
-    ``metrics.iae_start`` (:data:`DEFAULT_IAE_WINDOW` = ``"note"``), None when the window is
-    not empty."""
+    ``metrics.iae_start`` (:func:`load_config`), None when the window is not empty."""
     timing = cfg.problem.timing
     limit = iae_window_limit(timing)
     if cfg.metrics.iae_start <= limit + 1e-12:
@@ -261,31 +255,15 @@ def iae_window_limit(timing) -> float:
     return (timing.n_control - 1) * timing.control_interval
 
 
-def check_iae_window(iae_start: float, timing, *, iae_field: str | None = "metrics.iae_start",
-                     duration_field: str = "timing.duration") -> None:
-    """Raise a ConfigError unless the IAE integral over [``iae_start``, t_sim] holds at least one
-    sample interval of the run's grid (:func:`iae_window_limit`); otherwise every IAE would be 0
-    and every comparison built on it meaningless.
-
-    The error names ``iae_field`` when the user set ``metrics.iae_start`` (a config file, a
-    flag such as the sweep's ``--iae-start``); with ``iae_field=None`` (the default
-    ``iae_start`` is in force) it names ``duration_field`` (``--duration`` or
-    ``timing.duration``) and the ``iae_start`` it must exceed.  The sweep and the named
-    studies can call it on each cell's configuration with their own field names.
-    """
+def check_iae_window(iae_start: float, timing, *, iae_field: str = "metrics.iae_start") -> None:
+    """Raise a ConfigError naming ``iae_field`` unless the IAE integral over [``iae_start``,
+    t_sim] holds at least one sample interval of the run's grid (:func:`iae_window_limit`);
+    otherwise every IAE would be 0 and every comparison built on it meaningless."""
     limit = iae_window_limit(timing)
-    if iae_start <= limit + 1e-12:
-        return
-    t_c, duration = timing.control_interval, timing.duration
-    if iae_field is not None:
-        raise ConfigError(iae_field, f"must be in [0, {limit:g}] s for timing.duration = {duration:g} s (the IAE "
-                                     f"window [iae_start, t_sim] must hold one control interval of {t_c:g} s, else "
-                                     f"every IAE is 0), got {iae_start:g}")
-    need = iae_start + t_c
-    raise ConfigError(duration_field, f"must be >= {need:g} s with the default metrics.iae_start = {iae_start:g} s "
-                                      f"(the IAE window [iae_start, t_sim] must hold one control interval of "
-                                      f"{t_c:g} s, else every IAE is 0), got {duration:g}; or set a smaller "
-                                      f"[metrics] iae_start in --config")
+    if iae_start > limit + 1e-12:
+        raise ConfigError(iae_field, f"must be in [0, {limit:g}] s for timing.duration = {timing.duration:g} s (the "
+                                     f"IAE window [iae_start, t_sim] must hold one control interval of "
+                                     f"{timing.control_interval:g} s, else every IAE is 0), got {iae_start:g}")
 
 
 def check_controller_tables(cfg: wb_config.RunConfig) -> None:

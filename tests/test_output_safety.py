@@ -266,7 +266,7 @@ def test_an_iae_start_that_empties_the_window_is_refused_whatever_sets_the_durat
 
 def test_the_default_iae_start_with_a_short_run_is_recorded_not_silent(cfg, tmp_path, capsys):
     """With the default iae_start (1 s) and --duration 1 the IAE is 0 by construction: the run
-    goes on (DEFAULT_IAE_WINDOW = "note") and says so in its summary and its manifest; a
+    goes on and says so in its summary and its manifest; a
     policy's meta records it too."""
     from workbench.io import read_json
     from workbench.policy import load_policy
@@ -280,17 +280,6 @@ def test_the_default_iae_start_with_a_short_run_is_recorded_not_silent(cfg, tmp_
     assert read_json(tmp_path / "fine" / "manifest.json")["warnings"] == []
     ok(["train", *SHORT, "--quiet", "--out", tmp_path / "p.npz"], capsys)
     assert "IAE is 0 by construction" in load_policy(tmp_path / "p.npz", "p").meta["warnings"][0]
-
-
-@pytest.mark.parametrize("command", ["run", "train", "train-attacker"])
-def test_refusing_the_default_iae_window_names_the_duration(command, tmp_path, capsys, monkeypatch):
-    monkeypatch.setattr(O, "DEFAULT_IAE_WINDOW", "refuse")
-    base = _iae_base(command, tmp_path / ("o" if command == "run" else "o.npz"))
-    line = assert_refused([*base, "--duration", "1"], "--duration", tmp_path, capsys)
-    assert "must be >= 1.05" in line
-    short = tmp_path / "short.toml"
-    short.write_text("[timing]\nduration = 0.5\n")
-    assert_refused([*base, "--config", short], "timing.duration", tmp_path, capsys)
 
 
 def test_lmi_computes_no_metric_and_skips_the_iae_window(tmp_path, capsys):
