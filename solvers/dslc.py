@@ -156,14 +156,14 @@ Measured with ``workbench study learning-ablation`` (paper graph, formation, 20 
 t = 0, 5 seeds, mean +- half-width of the 95 % Student-t CI; the learned attacker is DSLC's,
 trained from ``certificate`` with the defaults) and, for the settings marked *tuned*, the
 same study with ``--config`` setting ``terminal = "critic"`` and ``eta_c = 1`` for dslc and
-drhrl.  These figures were taken with the continuous-formulation terminal penalty, before
-the mean-square certificate became the default (commit 1ea0142).  Re-measured since on the
-headline slice (M = 2, learned attack, from ``nominal``; the two slow tests of
-``tests/test_dslc.py``): paper settings, beta = 0.5: DSLC 16.5 +- 2.1, DRHRL 20.6 +- 5.4,
-frozen 15.7 +- 0.9; beta = 1: DSLC diverges on 1 of 5 seeds, DRHRL 33.5 +- 2.2, frozen 34.3 +-
-1.4.  Tuned, beta = 0.5: DRHRL 13.0 +- 0.6 (LQR 14.8 +- 0.7); beta = 1: DSLC diverges on 5 of
-5, DRHRL on 2 of 5 (median 22.9, LQR 28.2).  The conclusions below hold on this slice; the
-other figures were not re-measured.
+drhrl.  Most figures below were taken with the continuous-formulation terminal penalty,
+before the mean-square certificate became the default (commit 1ea0142); the study re-run since
+(docs/findings.md section 3, commit 3d7028e) keeps the conclusions, and its figures are the
+current ones: e.g. M = 2, learned attack, from ``nominal``: paper settings, beta = 0.5: DSLC
+16.5 +- 2.1, DRHRL 20.6 +- 5.4, frozen 15.7 +- 0.9; beta = 1: DSLC diverges on 1 of 5 seeds,
+DRHRL 33.5 +- 2.2, frozen 34.3 +- 1.4.  Tuned, beta = 0.5: DRHRL 13.0 +- 0.6 (LQR 14.8 +- 0.7);
+beta = 1: DSLC diverges on 5 of 5, DRHRL on 2 of 5 (median 22.9, LQR 28.2).  The two slow
+tests of ``tests/test_dslc.py`` check this slice.
 
 * **The paper's settings** (eta = 0.02 / 0.01 / 0.01, terminal penalty) barely move the critic
   (drift_critic 0.2-2 % over a 20 s run from ``certificate`` at 2 and 4 robots): the actor
@@ -193,15 +193,16 @@ other figures were not re-measured.
   13.0 +- 0.5 (M = 2; LQR 14.9 +- 0.7), 18.5 +- 0.5 (M = 4; LQR 21.4 +- 0.8).  Under the learned
   attack at beta = 1 one or two seeds blow up, so the mean is worse than LQR's while the median
   is better (M = 4: 105 +- 207, median 30, LQR 38.7; M = 8: 155 +- 193, median 51, LQR 57.6), and
-  at 8 and 12 robots it diverges on some seeds (beta = 0.5, M = 8: 1 of 5; beta = 1, M = 12:
-  4 of 5).  DSLC with the same settings fails wherever R_s^-1 - beta R_a^-1 is not
+  at 12 robots it diverges on some seeds (beta = 1, M = 12: 3 of 5; at 3d7028e, 0 of 5 at
+  M = 8, beta = 0.5).  DSLC with the same settings fails wherever R_s^-1 - beta R_a^-1 is not
   positive definite (the paper's weights, beta >= 0.2: the game has no value, model.md): at
-  beta = 1 under the learned attack 3 of 5 seeds diverge at M = 2, 5 of 5 at M = 4.  Under the
+  beta = 1 under the learned attack 5 of 5 seeds diverge at M = 2 (3 of 5 before 1ea0142), 5 of 5
+  at M = 4.  Under the
   ``consistent`` preset, where the game is well posed, tuned DSLC and DRHRL learn the same
   policy to within noise (paired IAE difference, learned attack: M = 2: +0.01 +- 0.05 at
   beta = 0.5, -0.44 +- 0.76 at beta = 1; M = 4: -0.06 +- 0.11, +1.4 +- 3.9).
-* **From ``random``** nothing learns online: in the ablation 224 of 240 learner runs diverge
-  (237 of 240 tuned) and the others end at IAE 19-950, against the LQR's 2-70.  The best found
+* **From ``random``** nothing learns online: in the ablation 232 of 240 learner runs diverge
+  (238 of 240 tuned, commit 3d7028e) and the others end at IAE 19-950, against the LQR's 2-70.  The best found
   is training over many short episodes (``workbench train --init random --episodes 200
   --duration 2`` with eta_c = 1 and the terminal penalty, beta = 0): on training seed 0 the
   policy then holds a 20 s run at IAE 4.4-5.1 (LQR 1.5-2.8, the random start 77-168), on seed
