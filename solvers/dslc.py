@@ -196,8 +196,8 @@ tests of ``tests/test_dslc.py`` check this slice.
   at 12 robots it diverges on some seeds (beta = 1, M = 12: 3 of 5; at 3d7028e, 0 of 5 at
   M = 8, beta = 0.5).  DSLC with the same settings fails wherever R_s^-1 - beta R_a^-1 is not
   positive definite (the paper's weights, beta >= 0.2: the game has no value, model.md): at
-  beta = 1 under the learned attack 5 of 5 seeds diverge at M = 2 (3 of 5 before 1ea0142), 5 of 5
-  at M = 4.  Under the
+  beta = 1 under the learned attack 5 of 5 seeds diverge at M = 2 and 4 of 5 at M = 4 (commit
+  3d7028e; 3 and 5 of 5 before 1ea0142).  Under the
   ``consistent`` preset, where the game is well posed, tuned DSLC and DRHRL learn the same
   policy to within noise (paired IAE difference, learned attack: M = 2: +0.01 +- 0.05 at
   beta = 0.5, -0.44 +- 0.76 at beta = 1; M = 4: -0.06 +- 0.11, +1.4 +- 3.9).
