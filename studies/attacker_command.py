@@ -83,6 +83,7 @@ def train_attacker(against, policy, no_learn, episodes, init, prediction, eta_c,
 
     from . import provenance, runner
 
+    O.check_flags_accepted(against, "--against", **{"--policy": ("policy", policy), "--no-learn": ("learn", no_learn)})
     cfg, settings, path = _check_request(against, episodes, validation, out, config_path, flags, policy,
                                          {"init": init, "prediction": prediction, "eta_c": eta_c, "eta_a": eta_a,
                                           "iterations": iterations})

@@ -232,6 +232,10 @@ def load_config(config_path=None, *, evaluates: bool | None = None, **flags) -> 
         iae_given = isinstance(given.get("metrics"), dict) and "iae_start" in given["metrics"]
         if iae_given:
             check_iae_window(cfg.metrics.iae_start, cfg.problem.timing)
+    if flags.get("attack_policy") is not None and cfg.problem.attack.model != "learned":
+        # a flag that would silently change nothing
+        raise ConfigError("--attack-policy", f"is only used by the learned attack (--attack learned); the attack "
+                                             f"model is {cfg.problem.attack.model!r}")
     check_policies(cfg, attack_field="--attack-policy" if flags.get("attack_policy") is not None else "attack.policy")
     return cfg
 
@@ -311,13 +315,18 @@ def input_files(cfg: wb_config.RunConfig, config_path=None, **named) -> dict:
     return {k: v for k, v in files.items() if v is not None}
 
 
-def check_flags_accepted(controller: str, **given) -> None:
+def check_flags_accepted(controller: str, field: str = "--controller", **given) -> None:
     """Refuse, naming the flag, a command-line flag that ``controller`` has no option for
     (``given``: ``{"--policy": ("policy", value)}``; a value of None or False is not given), before
-    anything is loaded or printed."""
+    anything is loaded or printed; ``--no-learn`` with ``frozen``, which never learns, too.
+    ``field`` names the flag that chose the controller (``--against`` for train-attacker)."""
     from solvers import registry
 
-    accepted = registry.option_names(registry.controller_class(controller, "--controller"))
+    no_learn = given.get("--no-learn", (None, None))[1]
+    if no_learn and controller == "frozen":
+        raise ConfigError("--no-learn", "frozen never learns (it is the learner's initial policy); "
+                                        "drop --no-learn, or deploy with dslc or drhrl")
+    accepted = registry.option_names(registry.controller_class(controller, field))
     for flag, (key, value) in given.items():
         if value is not None and value is not False and key not in accepted:
             raise ConfigError(flag, f"controller {controller!r} has no {key!r} option (it is not a learner); "

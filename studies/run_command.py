@@ -145,14 +145,10 @@ def run(controller, policy, no_learn, init, out, no_plot, quiet, config_path, **
     manifest.json, trajectory.png and signals.png to OUT.  A progress bar appears on stderr
     when the run takes longer than a few seconds."""
     from workbench import config as wb_config
-    from workbench.errors import ConfigError
     from workbench.io import atomic_write_json, atomic_write_text
 
     from . import plots, provenance, runner, tables
 
-    if no_learn and controller == "frozen":
-        raise ConfigError("--no-learn", "frozen never learns (it is the learner's initial policy); "
-                                        "drop --no-learn, or deploy with --controller dslc or drhrl")
     O.check_flags_accepted(controller, **{"--policy": ("policy", policy), "--no-learn": ("learn", no_learn),
                                           "--init": ("init", init)})
     cfg = O.load_config(config_path, **flags)

@@ -312,7 +312,7 @@ def _policy(path, n):
 @pytest.mark.parametrize("case,field", [
     ("--against pid", "--against"),
     ("--against dslc --policy {shape}", "--policy"),
-    ("--against lqr --policy {fits}", "controller.lqr.policy"),
+    ("--against lqr --policy {fits}", "--policy: controller 'lqr' has no 'policy' option"),
     ("--against dslc --policy {attacker}", "--policy"),
     ("--against lqr --out-name A.csv", "--out"),
     ("--against lqr --out-name sub", "--out"),
@@ -391,3 +391,22 @@ def test_fitted_prediction_uses_a_one_sample_fit_in_its_first_window():
     dx = rng.normal(scale=0.1, size=obs.x_n.shape)
     got = pred(0.0, x, obs.x_n + dx, obs.params, coupling)
     np.testing.assert_allclose(got, u0 + np.einsum("ma,mak->mk", dx, want[:, :-1, :]), rtol=1e-12)
+
+
+@pytest.mark.parametrize("against,flags,field,needle", [
+    ("frozen", ["--no-learn"], "--no-learn", "frozen never learns"),
+    ("lqr", ["--policy", "{policy}"], "--policy", "has no 'policy' option"),
+    ("lqr", ["--no-learn"], "--no-learn", "has no 'learn' option"),
+])
+def test_train_attacker_names_the_flag_its_defender_cannot_take(tmp_path, capsys, against, flags, field, needle):
+    from studies.cli import main
+
+    policy = tmp_path / "d.npz"
+    policy.write_bytes(b"not read: the flag is refused first")
+    out = tmp_path / "A.npz"
+    argv = ["train-attacker", "--against", against, *[f.format(policy=policy) for f in flags], "--beta", "1",
+            "--episodes", "1", "--out", str(out)]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"error: {field}:") and needle in err[0] and "controller." not in err[0]
+    assert not out.exists()

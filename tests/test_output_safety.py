@@ -286,3 +286,14 @@ def test_lmi_computes_no_metric_and_skips_the_iae_window(tmp_path, capsys):
     out = tmp_path / "c.json"
     ok(["lmi", "--beta", "0.1", "--duration", "0.5", "--quiet", "--out", out], capsys)
     assert out.is_file()
+
+
+@pytest.mark.parametrize("command", ["run", "train"])
+def test_an_attack_policy_the_attack_model_ignores_is_refused(command, tmp_path, capsys):
+    policy = tmp_path / "A.npz"
+    policy.write_bytes(b"never read")
+    out = tmp_path / ("o" if command == "run" else "p.npz")
+    extra = ["--controller", "lqr"] if command == "run" else []
+    line = assert_refused([command, *extra, "--attack", "linear", "--beta", "0.5", "--attack-policy", policy,
+                           *SHORT, "--out", out], "--attack-policy", tmp_path, capsys)
+    assert "learned" in line
