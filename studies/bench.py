@@ -281,6 +281,10 @@ def sources() -> dict:
 
 
 # --------------------------------------------------------------------------- the benchmark
+#: Most timed (``--repeats``) or untimed (``--warmup``) control steps per (back-end, M).
+MAX_BENCH_STEPS = 10_000
+
+
 def check_inputs(robots, repeats, backends, drmpc_max, warmup, beta, iterations, seed: int = 0) -> tuple:
     """Validate the options; raise ConfigError naming the field.  ``seed`` is a Generator's
     seed as every command takes it: an integer in [0, 2^63 - 1] (what a TOML file can hold)."""
@@ -294,10 +298,12 @@ def check_inputs(robots, repeats, backends, drmpc_max, warmup, beta, iterations,
         raise ConfigError("--robots", f"must be a comma list of integers in 1..{MAX_ROBOTS} (MAX_ROBOTS), got {robots!r}")
     if len(set(robots)) != len(robots):
         raise ConfigError("--robots", f"sizes must be distinct, got {robots!r}")
-    for name, value, low in (("--repeats", repeats, 1), ("--warmup", warmup, 0), ("--drmpc-max", drmpc_max, 0),
-                             ("--iterations", iterations, 1)):
-        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
-            raise ConfigError(name, f"must be an integer >= {low}, got {value!r}")
+    # the upper ends: MAX_BENCH_STEPS timed or warm-up steps per (back-end, M) is hours at the
+    # slowest back-end; h_m and the team sizes as the controllers and the problem allow them
+    for name, value, low, high in (("--repeats", repeats, 1, MAX_BENCH_STEPS), ("--warmup", warmup, 0, MAX_BENCH_STEPS),
+                                   ("--drmpc-max", drmpc_max, 0, MAX_ROBOTS), ("--iterations", iterations, 1, 1000)):
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or not low <= value <= high:
+            raise ConfigError(name, f"must be an integer in [{low}, {high}], got {value!r}")
     backends, known = tuple(backends), known_backends()
     bad = [b for b in backends if b not in known]
     if not backends or bad or len(set(backends)) != len(backends):

@@ -59,6 +59,10 @@ def test_run_bench_missing_backend_is_a_recorded_skip(monkeypatch):
     (["--robots", "2,x"], "--robots"),
     (["--robots", "0"], "--robots"),
     (["--repeats", "0"], "--repeats"),
+    (["--repeats", "10001"], "--repeats: must be an integer in [1, 10000]"),
+    (["--warmup", "99999999999"], "--warmup: must be an integer in [0, 10000]"),
+    (["--iterations", "1001"], "--iterations: must be an integer in [1, 1000]"),
+    (["--drmpc-max", "99999999999"], "--drmpc-max"),
     (["--backends", "dslc,nope"], "--backends"),
     (["--beta", "1.5"], "--beta"),
 ])
