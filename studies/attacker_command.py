@@ -111,8 +111,6 @@ def _check_request(against, episodes, validation, out, config_path, flags, polic
     episode (ConfigError naming the field)."""
     import numpy as np
 
-    from solvers.registry import controller_class
-
     for flag, name in (("attack", "--attack"), ("attack_policy", "--attack-policy")):
         if flags.get(flag) is not None:
             raise ConfigError(name, "train-attacker learns its own attack; leave it out (replay the result with "
@@ -124,7 +122,6 @@ def _check_request(against, episodes, validation, out, config_path, flags, polic
                                           f"{problem.attack.model!r} (leave attack.model at 'none')")
     if not np.any(problem.beta > 0):
         raise ConfigError("--beta", "must be > 0 (for at least one robot): an attack that is never active learns nothing")
-    controller_class(against, "--against")  # registered names and package.module:Class plug-ins
     if isinstance(episodes, bool) or not 1 <= episodes <= MAX_EPISODES:
         raise ConfigError("--episodes", f"must be an integer in [1, {MAX_EPISODES}], got {episodes}")
     if validation is not None and (isinstance(validation, bool) or not 0 <= validation <= MAX_EPISODES):

@@ -176,10 +176,11 @@ def run(controller, policy, no_learn, init, out, no_plot, quiet, config_path, **
     ctrl_manifest = result.controller.manifest()
     warnings = solver_warnings(result.metrics.extra, ctrl_manifest)
     iae_note = O.iae_window_note(cfg)
+    notes = warnings + ([iae_note] if iae_note else [])
     manifest = {"command": "run", "controller": controller, "controller_options": opts,
                 "controller_manifest": ctrl_manifest, "config": wb_config.to_dict(cfg),
                 "seed": cfg.seed, "status": result.trajectory.status, "reason": result.trajectory.reason,
-                "warnings": warnings + ([iae_note] if iae_note else []), "started": started,
+                "warnings": notes, "started": started,
                 "finished": provenance.now(), **provenance.provenance()}
     atomic_write_json(path / "manifest.json", manifest)
     if no_plot:
@@ -207,5 +208,5 @@ def run(controller, policy, no_learn, init, out, no_plot, quiet, config_path, **
                    f"compute median {fmt(m.compute_ms_median, '.3g', 'ms')}  -> {path}")
         if result.trajectory.reason:
             click.echo(f"  stopped: {result.trajectory.reason} at t = {fmt(m.diverged_at, '.3g', 's')}")
-        for w in warnings + ([iae_note] if iae_note else []):
+        for w in notes:
             click.echo(f"  warning: {w}")
