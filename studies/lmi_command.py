@@ -38,8 +38,7 @@ CSV_COLUMNS = ("beta", "formulation", "structure", "route", "feasible", "inequal
 
 #: Team size from which lmi prints a time and memory estimate (decomposed route).
 ESTIMATE_FROM = 100
-#: Measured cost of the decomposed route per robot (docs/findings.md section 4: 50-57 s and
-#: 1.14 GB at 1000 robots, 4.4-5.4 s at 100, chain and paper graph; a ring 71-75 s).
+#: Cost of the decomposed route per robot, for the estimate only (docs/findings.md section 4).
 SECONDS_PER_ROBOT = 0.06
 MIB_PER_ROBOT = 1.2
 

@@ -1,8 +1,7 @@
 """CasADi SX Functions evaluated over a batch of robots with numpy: one walker over the
 instruction list, two consumers (this numpy replay and the C emitter of the DSLC kernel).
 
-``Function.map`` interprets the instruction list once per robot (about 1 us per robot for the
-error model); replaying the same instruction list on [M] columns costs a fixed number of numpy
+``Function.map`` interprets the instruction list once per robot; replaying the same instruction list on [M] columns costs a fixed number of numpy
 operations whatever M is.  The expression is the CasADi model itself, nothing is hand-written.
 """
 

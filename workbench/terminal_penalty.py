@@ -31,20 +31,12 @@ couplings that close a cycle get their own cliques instead of the fill-in of a c
 extension: sufficient, not necessary, and the full-team check decides (the JSON records
 ``decomposition`` and ``full_team_check``).  Both mean-square routes read NX and NU from the
 matrices, as the continuous formulation does (the kinematic unicycle certifies on each).
-Measured on a 2-core machine (wall time of ``workbench lmi`` including the checks, paper
-weights, beta = 0; docs/findings.md section 4): 100 robots 4.4-6.2 s; 1000 robots 50-53 s
-(chain, paper graph) and 75 s (ring), 1.14 GB.  The block-diagonal P has to grow with the
-team: its largest eigenvalue grows about 4.5 per robot along a chain or the paper graph
-(275-342 at 100 robots, 4493-5206 at 1000) and 11.3 per robot around a ring (699 at 100,
-1.13e4-1.17e4 at 1000), against 10-17 for the centralised sampled LQR value up to 160 robots.
-With the bound at 1e4 this route found no ring certificate from about 890 robots on (a limit
-of the route, not a proof that none exists: a stage 1 solved to 1e-8 lowers lambda_max(P) by
-20-25 % on chains), so ``P_MAX`` is 1e5, 8.5 times what the 1000-robot ring needs; the
-certificates of 2-6 robots do not depend on it (docs/findings.md section 4), and
-``costs.terminal_bound`` (``lmi --p-max``) sets another.  With an attack the best-response
-attack gain to such a P destabilises the sampled loop (consistent weights, beta = 0.5, paper
-graph: exact mean-square radius 1.39 at 20 robots, 1.27 at 100), which the radius check
-reports: not a certificate of the attacked loop.
+The block-diagonal P has to grow with the team (its largest eigenvalue grows about linearly
+with the number of robots, faster around a ring than along a chain), so ``P_MAX`` leaves room
+for the largest team the route accepts; ``costs.terminal_bound`` (``lmi --p-max``) sets
+another.  With an attack, the best-response attack gain to such a P can destabilise the sampled
+loop, which the radius check reports: not a certificate of the attacked loop.  Times, memory
+and the eigenvalues measured per team size: docs/findings.md section 4.
 
 Module layout: :mod:`workbench.certificates.team` (the team's linear algebra, sampling),
 ``sdp`` (sparse affine LMIs), ``continuous``, ``mean_square``, ``large``, ``checks``,

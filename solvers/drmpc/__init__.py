@@ -113,38 +113,8 @@ handles that, sqpmethod with qrqp/OSQP failed or stalled on them, also with
 CasADi's own option lists when the settings are built, :mod:`solvers.drmpc.options`),
 ``max_iter``, ``tol``.
 
-Measured (issue 13; paper weights, 2-core machine shared with other jobs)
--------------------------------------------------------------------------
-*Convergence* (``workbench run --controller drmpc --robots M --beta B --attack A --duration 10
---seed 7``, M = 2, 4, 6, B = 0.5, 1, A = the linear and a learned attack): unconverged fraction
-0 at beta 0.5 and 0-1.0 % at beta 1 (the previous defaults, one scenario pair per step and a
-single-start local check: 40-98 %).  The check is itself local; an independent one (256 random
-corners, 40 ascent iterations, then single-coordinate flips) over the first 3 s of the same
-runs, the hardest part, finds at most 2.8 % of the solves above tolerance (false
-convergences at most 1.7 %, at beta 1, 4-6 robots), against 92-100 % for the previous
-defaults, whose median true gap there was 35-230 % of the guaranteed value.
-
-*Speed* (the bench's problem and steps, ``workbench bench --robots 2,6 --backends drmpc
---repeats 20 --beta B``, timed by the thread's CPU time of each control step, 5 rounds
-alternating with the code before the compiled ascent, medians of the round medians; wall
-times on the shared machine were 3-6x these and too noisy to compare): per robot per step at
-beta 0.5 1.6 ms at 2 robots and 1.65 at 6 (before: 2.0 and 2.1); at beta 1 2.5 and 4.6
-(before: 3.55 and 5.7).  Where the time goes at 6 robots, beta 1 (CPU time per solve, 5.3 ms
-mean over the bench's 23 steps): the epigraph SQP 4.2 ms (5.9 QPs per epigraph, 1.6 exchange
-rounds per solve; per QP: the compiled derivatives and Lagrangian Hessian 0.12 ms, DAQP 0.14,
-the convexification 0.07, Python 0.07), the multi-start ascent 0.7 ms per solve (before, in
-numpy: 1.3).  At beta 1 the game needs more exchange rounds (p90 3-5) and the SQP meets
-negative curvature in about half its iterations.  Stopping the epigraph SQP early
-(``epigraph_fraction`` = 1e-2, its residual charged to the gap) saves a quarter of the QPs and
-keeps every solve converged, but raised the realised cost J_c in 9 of 12 cells (up to 2.7x)
-and the IAE in 2 (by up to 56 %): the defence is sensitive to the epigraph's last digits, so
-the default solves every epigraph to ``tol``.
-
-*What it says about the game.*  At beta 1 the local min-max value is reached with 3-5 active
-attack scenarios and no saddle point; solving it honestly (one seed per cell) lowers the
-realised cost J_c by 8-47 % against the previous defaults in all twelve cells, lowers the IAE
-at beta 1 (by 5-34 %) and raises it in five of six cells at beta 0.5 (by 11-39 %): a min-max
-defence hedges attacks that the paper's linear and learned attackers do not make.
+Convergence, speed and what the measurements say about the game: ``docs/findings.md``
+(section "DRMPC").
 """
 
 from __future__ import annotations

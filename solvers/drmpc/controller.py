@@ -116,10 +116,8 @@ class DRMPCController(Controller):
     The defaults are the settings every study uses; they were chosen so that at the paper's
     weights at least 95 % of attacked solves converge (the multi-start ascent finds no attack
     beating the defence's guaranteed value by more than the tolerance) at beta 0.5 and 1 on
-    2-6 robots under the linear and the learned attack.  Their median CPU time per robot per
-    step on the bench's problem is 1.6 ms at beta 0.5 and 2.5 / 4.6 ms at beta 1 (2 / 6 robots),
-    within the 5 ms goal; wall time on a shared machine is larger (package docstring,
-    "Measured").
+    2-6 robots under the linear and the learned attack.  Their cost per step is measured by
+    ``workbench bench`` (docs/findings.md, DRMPC).
 
     Parameters
     ----------

@@ -549,8 +549,7 @@ class LocalGame:
         maximiser :math:`a + \tau d` of the quadratic through :math:`J(a)`,
         :math:`\nabla_a J(a)^\top d` and :math:`J(a + d)` along the displacement d,
         :math:`\tau \in [0.01, 0.5]` (0.1 if the fit is not concave); the step is scaled by
-        :math:`\tau`.  Measured at 6 robots, beta 1: this reaches in 8 evaluations what shrinking
-        the step tenfold per rejection reached in 40."""
+        :math:`\tau`, which needs fewer evaluations than shrinking the step tenfold per rejection."""
         d = trial[:, down] - U[:, down]
         slope = np.einsum("ij,ij->j", G[:, down], d)                    # dJ/dtau at tau = 0
         curv = 2.0 * (J_down - J[down] - slope)                          # d2J/dtau2

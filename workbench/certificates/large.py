@@ -696,9 +696,8 @@ def _decomposition_words(info: dict) -> str:
 
 def _no_certificate(team: SampledTeam, n: int, status: str, info: dict, solve_ms: float, p_max: float):
     """The failed Synthesis.  Its reason names the bound p_max: the block-diagonal P grows with
-    the team, and the measured failure of a large team was the bound (a 1000-robot ring:
-    numerical error at p_max = 1e4, the default until it became 1e5; certificates with
-    lambda_max(P) = 1.13e4 at p_max = 2e4 and 1.17e4 at p_max = 1e5)."""
+    the team, and a large team fails on the bound before anything else (docs/findings.md
+    section 4)."""
     from .diagnosis import status_words
     from .result import Synthesis
 
