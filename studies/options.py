@@ -30,9 +30,9 @@ import click
 
 from workbench import config as wb_config
 from workbench import validation as V
-from workbench.attacks import MODELS as ATTACK_MODELS
+from workbench.attacks import MODELS as ATTACK_MODELS, AttackSpec
 from workbench.errors import ConfigError
-from workbench.problem import MAX_ROBOTS, Timing
+from workbench.problem import MAX_ROBOTS, Costs, Timing
 from workbench.reference import KINDS as REFERENCE_KINDS
 from workbench.robots import DEFAULT as DEFAULT_ROBOT, KINDS as ROBOT_KINDS
 from workbench.tasks import KINDS as TASK_KINDS
@@ -167,9 +167,11 @@ def problem_options(func):
                      help=f"Robot model (workbench/robots; default: {DEFAULT_ROBOT}, the [robot] kind of --config)."),
         click.option("--task", type=NameChoice(TASK_KINDS), default=None, help="Cooperative task (default: formation)."),
         click.option("--robots", type=int, default=None, help="Team size M (default 2; fixed by affine and containment)."),
-        click.option("--beta", type=float, default=None, help="Attack probability beta in [0, 1] for every robot."),
+        click.option("--beta", type=float, default=None,
+                     help=f"Attack probability beta in [0, 1] for every robot (default {AttackSpec.probability:g})."),
         click.option("--preset", type=NameChoice(["paper", "consistent"]), default=None,
-                     help="Cost weights: the paper's (R_s=0.5I, R_a=0.1I) or consistent (R_s=0.1I, R_a=0.5I)."),
+                     help="Cost weights: the paper's (R_s=0.5I, R_a=0.1I) or consistent (R_s=0.1I, R_a=0.5I) "
+                          f"(default {Costs.preset})."),
         click.option("--reference", type=NameChoice(REFERENCE_KINDS), default=None, help="Reference trajectory (default: line)."),
         click.option("--duration", type=float, default=None,
                      help=f"Simulated time t_sim [s] (default {Timing.duration:g})."),
