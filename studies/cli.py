@@ -26,6 +26,7 @@ LAZY_COMMANDS = {
     "study": "studies.named:study",
     "bench": "studies.bench:bench",
     "plot": "studies.plot_command:plot",
+    "reproduce": "studies.reproduce:reproduce",
 }
 
 

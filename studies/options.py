@@ -59,7 +59,8 @@ SYSTEM_TREES = ("/bin", "/boot", "/dev", "/etc", "/lib", "/lib32", "/lib64", "/p
 #: file's ``command`` is the command (written by an earlier run of the same command, which the
 #: new run replaces).  Any other non-empty folder is refused unless ``--force`` is given.
 #: ``sweep`` and ``study`` keep their own rules (``sweep.json`` fingerprint, ``--resume``).
-OUT_MARKERS = {"run": ("manifest.json", "run"), "bench": ("bench.json", "workbench bench")}
+OUT_MARKERS = {"run": ("manifest.json", "run"), "bench": ("bench.json", "workbench bench"),
+               "reproduce": ("manifest.json", "reproduce")}
 #: Key of click's ``ctx.meta`` under which ``--force`` is remembered.
 FORCE_KEY = "workbench.force"
 #: Commands that load a run configuration but compute no metric (no IAE window to check).
