@@ -225,3 +225,40 @@ def test_missing_record_and_foreign_folder(tmp_path, capsys):
     capsys.readouterr()
     assert main(["reproduce", "authors-dlpc", str(DATA / "a6_s0.npz"), "--out", str(other)]) == 2
     assert "--out" in capsys.readouterr().err and sorted(p.name for p in other.iterdir()) == ["notes.txt"]
+
+
+def _compiled(rec):
+    from studies.reproduce.compiled import build
+
+    stepper, used, note = build(rec.desired_f, rec.P)
+    assert used == "c", note
+    return port.reproduce(rec.setting(), stepper)
+
+
+def test_compiled_path_reproduces_the_retried_record(compiler):
+    rec = load_record(str(DATA / "a8_s1.npz"))
+    _assert_reproduced(rec, _compiled(rec), tol=1e-6)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", SHARED + OWN_FULL)
+def test_compiled_path_reproduces_every_full_record(compiler, name):
+    rec = load_record(str(DATA / f"{name}.npz"))
+    _assert_reproduced(rec, _compiled(rec), tol=1e-6)
+
+
+def test_casadi_fallback_is_the_same_pass(tmp_path):
+    """Without a compiler the same MX functions run on CasADi's virtual machine."""
+    from studies.reproduce.compiled import CompiledPass, team_functions
+
+    rec = load_record(str(_stopped_copy(tmp_path, 30, False)))
+    learn, plant_fn = team_functions(rec.desired_f, rec.P)
+    _assert_reproduced(rec, port.reproduce(rec.setting(), CompiledPass(learn, plant_fn, rec.M)), tol=1e-6)
+
+
+def test_cli_compiled_path(tmp_path, compiler):
+    out = tmp_path / "rep"
+    path = _stopped_copy(tmp_path, 30, False)
+    assert main(["reproduce", "authors-dlpc", str(path), "--out", str(out), "--path", "compiled", "--quiet"]) == 0
+    assert read_json(out / "manifest.json")["path"] == {"requested": "compiled", "used": "c", "note": ""}
+    assert read_json(out / "comparison.json")["max_pose_diff"] <= 1e-6
