@@ -262,3 +262,15 @@ def test_cli_compiled_path(tmp_path, compiler):
     assert main(["reproduce", "authors-dlpc", str(path), "--out", str(out), "--path", "compiled", "--quiet"]) == 0
     assert read_json(out / "manifest.json")["path"] == {"requested": "compiled", "used": "c", "note": ""}
     assert read_json(out / "comparison.json")["max_pose_diff"] <= 1e-6
+
+
+def test_scaled_setting_is_the_scripts_initial_setting():
+    """The script's formation recursion and initial draws at another team size give exactly
+    the recorded setting of that size (P from the 6-robot record, P6 beyond the sixth robot)."""
+    P6 = load_record(str(DATA / "a6_s0.npz")).P
+    for name in ("a10_s0", "a12_s3", "a8_s1", "a5_s0"):
+        rec = load_record(str(DATA / f"{name}.npz"))
+        s = port.scaled_setting(P6, rec.M, rec.seed, rec.steps_done)
+        assert np.array_equal(s.desired_f, rec.desired_f) and np.array_equal(s.q0, rec.q0)
+        assert np.array_equal(s.P, rec.P) and np.array_equal(s.r0, rec.r0)
+        assert all(np.array_equal(getattr(s.weights0, k), getattr(rec.weights0, k)) for k in ("Wa", "ba", "Wc", "bc"))

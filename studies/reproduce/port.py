@@ -322,6 +322,33 @@ class Setting:
     max_passes: np.ndarray = field(default=None)  # [steps] cap of passes per step (None: default)
 
 
+def script_formation(M: int) -> np.ndarray:
+    """The script's ``DesiredF`` for ``M`` robots -> [4, 2(M-1)]: column 0 is (-2, 0), each
+    next column the negated previous one, except x and y swapped at columns M-3 and 2(M-1)-1
+    and swapped and negated at column M-1."""
+    n = 2 * (M - 1)
+    DF = np.zeros((4, n))
+    DF[0, 0] = -2.0
+    for i in range(1, n):  # setup, once: the script's own recursion over columns
+        if i < M - 3 or (i > M - 3 and i != M - 1 and i < n - 1):
+            DF[:, i] = -DF[:, i - 1]
+        elif i == M - 3 or i == n - 1:
+            DF[:2, i] = DF[1, i - 1], DF[0, i - 1]
+        elif i == M - 1:
+            DF[:2, i] = -DF[1, i - 1], -DF[0, i - 1]
+    return DF
+
+
+def scaled_setting(P6: np.ndarray, M: int, seed: int, steps: int) -> Setting:
+    """The script's own initial setting for ``M`` robots from ``seed`` (its weights and poses
+    from the legacy stream, its formation, the reference at (0, -1, 0, 1)), with the terminal
+    matrices ``P6`` [k, 4, 4] of a record (k <= 6; robots beyond the k-th take the last, as the
+    script gives P6 to robots beyond the sixth)."""
+    _, w0, q0 = seeded_stream(seed, M)
+    P = np.concatenate([P6[:M], np.repeat(P6[-1:], max(M - len(P6), 0), axis=0)])
+    return Setting(q0, np.array([0.0, -1.0, 0.0, 1.0]), script_formation(M), P, w0, seed, steps)
+
+
 @dataclass
 class Result:
     """A reproduced run: poses, errors and inputs at the start of each step, the final ones."""
