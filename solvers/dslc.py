@@ -6,6 +6,8 @@ the prediction and no :math:`R_a` term in the learning cost.
 
 Approximators (per robot i, every robot's weights stacked on a leading robot axis)
 --------------------------------------------------------------------------------------
+The value critic (``critic="value"``, default; the paper's text); the costate critic of the
+authors' public code is described in its own section below.
 .. math::
 
     \hat J_i = W_{c,i}^\top \varphi_c(x_{N_i}),\qquad
@@ -102,9 +104,10 @@ not belong to that P) the gains are the best responses to the P returned,
 knowledge: critic :math:`x_i^\top P^0_i x_i`, actor :math:`-K^0_i x_i`, attacker the best
 response :math:`R_a^{-1}B_i^\top P^0_i x_i` to that critic (what the attacker's update law
 targets at the first step; it does not use :math:`\beta`).
-``"random"``: every weight uniform in [-0.05, 0.05] (the scale of the authors' public
-actor-critic code for their sibling method), drawn from the run's rng (critic, actor, then
-attacker), so DSLC, DRHRL and ``frozen`` of one study cell start from the same critic and actor.
+``"random"``: every weight uniform in [-``init_scale``, ``init_scale``) (default 0.05; the
+authors' public code for their sibling method draws its costate learner's from [-0.5, 0.5)),
+drawn from the run's rng (critic, actor, then attacker; the costate critic's order is below),
+so DSLC, DRHRL and ``frozen`` of one study cell start from the same critic and actor.
 ``"zeros"``: all zero.  ``policy=path`` starts from saved weights instead (robot i uses
 training robot ``PolicyData.robot_map``, so a 2-robot policy deploys on any team with the same
 n); ``init`` is then recorded as ``"policy"``.
@@ -150,83 +153,59 @@ for the rest of the run, ``summary()["learner_nonfinite"]`` counts the event, an
 returns NaN for that robot's input, so the simulator marks the run ``diverged`` ("controller
 output not finite").
 
-What learning adds, and settings that learn (measured)
-------------------------------------------------------
-Measured with ``workbench study learning-ablation`` (paper graph, formation, 20 s, IAE from
-t = 0, 5 seeds, mean +- half-width of the 95 % Student-t CI; the learned attacker is DSLC's,
-trained from ``certificate`` with the defaults) and, for the settings marked *tuned*, the
-same study with ``--config`` setting ``terminal = "critic"`` and ``eta_c = 1`` for dslc and
-drhrl.  Most figures below were taken with the continuous-formulation terminal penalty,
-before the mean-square certificate became the default (commit 1ea0142); the study re-run since
-(docs/findings.md section 3, commit 3d7028e) keeps the conclusions, and its figures are the
-current ones: e.g. M = 2, learned attack, from ``nominal``: paper settings, beta = 0.5: DSLC
-16.5 +- 2.1, DRHRL 20.6 +- 5.4, frozen 15.7 +- 0.9; beta = 1: DSLC diverges on 1 of 5 seeds,
-DRHRL 33.5 +- 2.2, frozen 34.3 +- 1.4.  Tuned, beta = 0.5: DRHRL 13.0 +- 0.6 (LQR 14.8 +- 0.7);
-beta = 1: DSLC diverges on 5 of 5, DRHRL on 2 of 5 (median 22.9, LQR 28.2).  The two slow
-tests of ``tests/test_dslc.py`` check this slice.
+The costate critic (``critic="costate"``)
+-----------------------------------------
+The authors' public code for their sibling method (DRHRL) learns the *costate*
+:math:`\lambda_i \approx \partial V_i / \partial x_{N_i}` instead of the value (a DHP critic);
+docs/model.md section 10 derives it and lists how it differs from their exact code (which
+``workbench reproduce`` ports index for index).  Per robot, with :math:`z = x_{N_i}`,
+features :math:`\phi(z) = \tanh(z / s)` (``feature_scale`` s; ``linear``: z) and, with
+``bias``, biases:
 
-* **The paper's settings** (eta = 0.02 / 0.01 / 0.01, terminal penalty) barely move the critic
-  (drift_critic 0.2-2 % over a 20 s run from ``certificate`` at 2 and 4 robots): the actor
-  settles on the greedy policy of its *initial* critic, so ``dslc``, ``drhrl`` and ``frozen``
-  differ by less than their CIs there (learned attack, beta = 1, M = 2: 8.3 +- 0.8, 8.3 +- 1.1,
-  7.9 +- 0.6).  From ``nominal`` learning is worse than not learning (M = 2, learned attack:
-  DSLC 28.2 +- 31.6 and DRHRL 23.5 +- 9.3 against frozen 15.9 +- 1.0 at beta = 0.5, 44.2 +-
-  29.8 and 46.9 +- 26.1 against 34.4 +- 0.9 at beta = 1); at 8 and 12 robots learning diverges
-  on up to 5 of 5 seeds from every init, at beta = 0 too.
-* **Why**: with the terminal penalty, the last step of every window regresses the critic onto
-  :math:`\rho + x^\top P x` with the distributed certificate's P, larger than the LQR value
-  and growing along the chain (largest eigenvalue 4.6 times the LQR's at M = 2, up to 30 times
-  at M = 8), so a critic that learns (eta_c >= 1) becomes an aggressive high-gain value and
-  destabilises the team (M = 2, beta = 0.5, linear attack, eta_c = 1: DRHRL diverges on 1 of
-  3 seeds, median IAE 18 against the frozen start's 3.2).  The retry rule (30 re-learned
-  windows while |x| <= 5), h_m = 3 and the RK4 prediction do not change that (M = 4, beta = 1,
-  linear attack, DRHRL from nominal, median IAE of 5 seeds: 28.5, 82 and 28.1 against 28.5
-  without them and 10.9 tuned); the authors' rates 0.4 / 0.2 / 0.2 with the penalty diverge on
-  1 of 3 seeds (M = 2, beta = 1; 2 of 5 with the retry rule).  With the tuned settings the retry
-  rule never fires (the predicted state stays within |x| <= 5).
-* **Tuned** (``terminal = "critic"``, eta_c = 1; the authors' 0.4 / 0.2 / 0.2 give the same):
-  DRHRL from ``nominal`` learns a policy better than its start and at least as good as the
-  LQR baseline on native teams of 2 to 12 robots: linear attack, beta = 1: 5.0 +- 1.9 (M = 2;
-  LQR 6.8 +- 4.0, frozen 11.4 +- 10.3), 10.5 +- 3.3 (M = 4; LQR 10.7 +- 5.0), 14.7 +- 2.9
-  (M = 8; LQR 19.2 +- 5.9); beta = 0.5: 9.6 +- 1.6 (M = 12; LQR 9.6 +- 1.3); beta = 0: 6.4 +-
-  0.7 (M = 8; LQR 6.3 +- 0.8), 9.5 +- 1.0 (M = 12; LQR 9.4 +- 0.9); learned attack, beta = 0.5:
-  13.0 +- 0.5 (M = 2; LQR 14.9 +- 0.7), 18.5 +- 0.5 (M = 4; LQR 21.4 +- 0.8).  Under the learned
-  attack at beta = 1 one or two seeds blow up, so the mean is worse than LQR's while the median
-  is better (M = 4: 105 +- 207, median 30, LQR 38.7; M = 8: 155 +- 193, median 51, LQR 57.6), and
-  at 12 robots it diverges on some seeds (beta = 1, M = 12: 3 of 5; at 3d7028e, 0 of 5 at
-  M = 8, beta = 0.5).  DSLC with the same settings fails wherever R_s^-1 - beta R_a^-1 is not
-  positive definite (the paper's weights, beta >= 0.2: the game has no value, model.md): at
-  beta = 1 under the learned attack 5 of 5 seeds diverge at M = 2 and 4 of 5 at M = 4 (commit
-  3d7028e; 3 and 5 of 5 before 1ea0142).  Under the
-  ``consistent`` preset, where the game is well posed, tuned DSLC and DRHRL learn the same
-  policy to within noise (paired IAE difference, learned attack: M = 2: +0.01 +- 0.05 at
-  beta = 0.5, -0.44 +- 0.76 at beta = 1; M = 4: -0.06 +- 0.11, +1.4 +- 3.9).
-* **From ``random``** nothing learns online: in the ablation 232 of 240 learner runs diverge
-  (238 of 240 tuned, commit 3d7028e) and the others end at IAE 19-950, against the LQR's 2-70.  The best found
-  is training over many short episodes (``workbench train --init random --episodes 200
-  --duration 2`` with eta_c = 1 and the terminal penalty, beta = 0): on training seed 0 the
-  policy then holds a 20 s run at IAE 4.4-5.1 (LQR 1.5-2.8, the random start 77-168), on seed
-  2 at 13-19, on seed 1 it fails (~180); 400 episodes are not better, 1 s and 3 s episodes
-  fail, and the bootstrapped critic diverges from a random (not stabilising) start.
-* **From ``zeros``** (not admissible: the open loop has integrators) learning does worse than
-  the zero policy itself (beta = 0, M = 2, 20 s: higher second-half J_c or diverged on 9 of 10
-  seeds).
-* ``certificate`` is the best *frozen* policy at 2 and 4 robots, but degrades with team size
-  (the mapped certificate fails its check; frozen IAE 18 at M = 8 and 128 at M = 12, beta = 0)
-  and learning from it diverges at 8 and 12 robots with either setting.
+.. math::
 
-Known limits (measured, not tuned away)
----------------------------------------
-* From ``init="zeros"`` (not admissible: the open loop has integrators) the learner does not
-  recover within 20 s on the 2-robot formation against the linear attacker (the TD error
-  grows, DRHRL diverges at 12 s); start from ``certificate`` or a trained policy.
-* Compute (numpy reference path): about 2.3 us per robot per horizon step at M = 1000 (a pass
-  of N = 20 steps is ~47 ms), bound by per-call overhead of ~50 small numpy operations per
-  step; the error model is replayed instruction by instruction on [M] columns
-  (:class:`BatchProgram`).  The compiled kernel (``kernel="auto"``, :mod:`solvers.dslc_kernel`)
-  does the same pass in one C call per pass, robots in SIMD blocks of 8, ~0.12 us per robot
-  per horizon step (~2.3-2.7 ms per pass at M = 1000 on this 2-core machine, against 8.8 ms
-  for the previous one-robot-at-a-time kernel), and the deployment act in ~0.06-0.1 ms.
+    \lambda_i(z) = W_{c,i}^\top\phi_c(z) + b_{c,i}\ [n],\qquad
+    u_{s,i} = \mathrm{clip}_{U_s}(W_{s,i}^\top\phi_s(z) + b_{s,i}),\qquad
+    u_{a,i} = \mathrm{clip}_{U_a}(W_{a,i}^\top\phi_a(z) + b_{a,i}),
+
+``W_c [M, F_c, n]``.  Per prediction step k (Euler step of the error model,
+:math:`x_i^+ = F_i(z_i, u_i) = x_i + T\dot x_i`, :math:`u = u_s + \beta u_a`), with
+:math:`A_i = \partial F_i/\partial z_i` [NX, n] and :math:`B_i = \partial F_i/\partial u_i`
+[NX, NU] from CasADi (the Jacobian of the step expression, never written by hand) and
+:math:`z^+ = ` the gathered :math:`x^+`:
+
+1. :math:`\lambda^+_j = \lambda_j(z^+_j)`; at the last step with ``terminal="penalty"``
+   :math:`\lambda^+_j = [(P_j + P_j^\top) x^+_j, 0, \dots]` (the terminal penalty's gradient).
+2. :math:`G^+_i = \sum_{j:\,i \in N_j} \lambda^+_j[\text{slot of } i]` (own slot included;
+   :func:`neighbour_sum` with the coupling at :math:`t + T`).
+3. Actor: :math:`\partial H/\partial u_s = 2 R_s u_s + \gamma B_i^\top G^+_i`,
+   :math:`W_s \leftarrow W_s - \eta_s \phi_s (\partial H/\partial u_s)^\top`,
+   :math:`b_s \leftarrow b_s - \eta_s\,\partial H/\partial u_s` (the clip is passed straight
+   through, as the authors' unbounded actor has none).
+4. Attacker (DSLC): :math:`\partial H/\partial u_a = \beta(\gamma B_i^\top G^+_i - 2 R_a u_a)`,
+   ascent :math:`W_a \leftarrow W_a + \eta_a \phi_a (\partial H/\partial u_a)^\top`, b_a likewise.
+5. Critic: target :math:`\lambda^d_i = 2 Q z_i + \gamma (\partial z^+_i/\partial z_i)^\top
+   \lambda^+_i`, where block (s, s') of :math:`\partial z^+_i / \partial z_i` is
+   :math:`\partial x^+_r / \partial x_q` (r, q the robots in slots s of :math:`z^+_i` and s' of
+   :math:`z_i`; the blocks of :math:`A_r` at every slot of :math:`N_r` holding q, zero if q is
+   not in :math:`N_r`); the policy's :math:`\partial u / \partial z` is not propagated.
+   :math:`e = \lambda_i(z_i) - \lambda^d_i`, :math:`W_c \leftarrow W_c - \eta_c \phi_c e^\top`,
+   :math:`b_c \leftarrow b_c - \eta_c e`.
+
+All updates of a step use the weights from before the step.  The per-step cost is
+:math:`z^\top Q z + u_s^\top R_s u_s - \beta u_a^\top R_a u_a` summed over the steps (no factor
+T), discounted by ``gamma``.  The costate critic needs the Euler step (``integrator="euler"``).
+On the linearised problem with ``terminal="critic"`` and no active box its fixed point is the
+discounted discrete Riccati solution (the known-answer test).  The practical stability check and
+:meth:`critic_value` use :math:`\hat J_i = \tfrac12 z^\top\lambda_i(z)`, the value of a
+linear costate :math:`\lambda = 2 S z`.  ``critic_td_rms`` is then the RMS of
+:math:`\|e\|`.  Initial weights: ``certificate`` and ``nominal`` give :math:`\lambda = 2 S z`
+and :math:`u = K z` near the origin (:math:`W_c = 2 s S`, :math:`W_s = s K^\top` for tanh
+features, s = 1 for linear ones; biases 0); ``random`` draws every weight and bias from
+U[-``init_scale``, ``init_scale``) in the order W_c, b_c, W_s, b_s, W_a, b_a (biases only with
+``bias``, attacker only for DSLC).
+
+Measured behaviour (what learning adds, divergences, compute) is in docs/findings.md, not here.
 """
 
 from __future__ import annotations
@@ -249,8 +228,10 @@ from workbench.robots import check_policy_robot
 from workbench.replay import BatchProgram  # noqa: F401  (re-exported: the error model replayed on [M] columns)
 
 INITS = ("certificate", "nominal", "random", "zeros")
-#: Half-width of the uniform ``random`` initial weights (the authors' public code).
-RANDOM_SCALE = 0.05
+#: Critics: the value function of the paper's text, or the costate of the authors' public code.
+CRITICS = ("value", "costate")
+#: Feature kinds of the costate critic (it needs n outputs from n features).
+COSTATE_FEATURES = ("tanh", "linear")
 TERMINALS = ("penalty", "critic")
 PREDICTIONS = ("model", "linear")
 INTEGRATORS = ("euler", "rk4")
@@ -272,7 +253,25 @@ class DSLCSettings:
     eta_c, eta_s, eta_a : float
         Learning rates of critic, actor, attacker (paper: 0.02, 0.01, 0.01), per update, >= 0
         (zero rates are allowed: a learner that never moves, drift exactly 0, is a useful control).
-    critic_features, actor_features, attacker_features : {"quadratic", "tanh", "linear"}
+    critic : {"value", "costate"}
+        The critic: a value function W_c' phi_c (the paper's text) or a costate
+        lambda = W_c' phi_c + b_c (the authors' public code; module docstring).
+    gamma : float
+        Discount of the costate learner, in (0, 1] (the authors': 0.95).  Ignored (recorded)
+        by the value critic, which has none.
+    feature_scale : float
+        s > 0 of the costate learner's tanh features tanh(x_N / s) (the authors': 2).  Ignored
+        (recorded) by the value critic, whose tanh features are tanh(x_N).
+    bias : bool
+        Biases on the costate critic, actor and attacker.  Ignored (recorded) by the value
+        critic, which has none.
+    init_scale : float
+        Half-width (> 0) of the uniform ``random`` initial weights, both critics (the authors':
+        0.5).
+    critic_features : {"quadratic", "tanh", "linear"}, optional
+        Default: ``quadratic`` for the value critic, ``tanh`` for the costate critic (which
+        takes ``tanh`` or ``linear``).
+    actor_features, attacker_features : {"quadratic", "tanh", "linear"}
     policy : str, optional
         Saved policy (.npz) to start from; its feature kinds must match.
     learn : bool
@@ -310,7 +309,12 @@ class DSLCSettings:
     eta_c: float = 0.02
     eta_s: float = 0.01
     eta_a: float = 0.01
-    critic_features: str = "quadratic"
+    critic: str = "value"
+    gamma: float = 0.95
+    feature_scale: float = 2.0
+    bias: bool = True
+    init_scale: float = 0.05
+    critic_features: str | None = None
     actor_features: str = "tanh"
     attacker_features: str = "tanh"
     policy: str | None = None
@@ -330,6 +334,13 @@ class DSLCSettings:
         put = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731
         boolean("attacker", self.attacker)
         boolean("learn", self.learn)
+        boolean("bias", self.bias)
+        V.choice("critic", self.critic, CRITICS)
+        put("gamma", V.real("gamma", self.gamma, low=0.0, high=1.0, low_open=True))
+        for key in ("feature_scale", "init_scale"):
+            put(key, V.real(key, getattr(self, key), low=0.0, low_open=True))
+        if self.critic_features is None:
+            put("critic_features", "quadratic" if self.critic == "value" else "tanh")
         put("iterations", V.integer("iterations", self.iterations, low=1, high=1000))
         put("retries", V.integer("retries", self.retries, low=0, high=1000))
         for key in ("eta_c", "eta_s", "eta_a", "stability_rate", "stability_floor"):
@@ -338,6 +349,13 @@ class DSLCSettings:
             put(key, V.real(key, getattr(self, key), low=0.0, low_open=True))
         for key in ("critic_features", "actor_features", "attacker_features"):
             V.choice(key, getattr(self, key), features.KINDS)
+        if self.critic == "costate":
+            if self.critic_features not in COSTATE_FEATURES:
+                raise ConfigError("critic_features", f"the costate critic takes {', '.join(COSTATE_FEATURES)}; "
+                                                     f"got {self.critic_features!r}")
+            if self.integrator != "euler":
+                raise ConfigError("integrator", f"the costate critic takes euler (its Jacobians are those of one "
+                                                f"Euler step); got {self.integrator!r}")
         for key, allowed in (("init", INITS), ("terminal", TERMINALS), ("prediction", PREDICTIONS),
                              ("integrator", INTEGRATORS)):
             V.choice(key, getattr(self, key), allowed)
@@ -349,8 +367,9 @@ class DSLCSettings:
 
 
 #: The options of the ``frozen`` back-end: the initial policy's, no learning ones.
-FROZEN_OPTIONS = ("attacker", "init", "policy", "critic_features", "actor_features", "attacker_features",
-                  "stability_margin", "stability_rate", "stability_floor", "kernel")
+FROZEN_OPTIONS = ("attacker", "init", "policy", "critic", "feature_scale", "bias", "init_scale", "critic_features",
+                  "actor_features", "attacker_features", "stability_margin", "stability_rate", "stability_floor",
+                  "kernel")
 
 
 def nominal_problem(problem):
@@ -394,6 +413,109 @@ def _programs(model):
                 BatchProgram(ca.Function("xdot_g", [xn, u, p], [xdot, g])))
     except NotImplementedError:
         return None
+
+
+def costate_step_function(model, prediction: str = "model"):
+    """CasADi Function ``(x_N [n], u [NU], p [2K+3], T [1]) -> (x_i^+ [NX], A [NX, n], B [NX, NU])``:
+    one Euler step of the prediction model, x_i^+ = x_i + T xdot_i, and its exact Jacobians
+    A = dx_i^+/dx_N, B = dx_i^+/du by CasADi (``prediction="linear"``: xdot = A_N x_N + B u of
+    the model's linearisation).  Shared by the reference path and the compiled kernel."""
+    import casadi as ca
+
+    n, nx, nu = model.state_dim, model.nx, model.nu
+    xn, u, p, T = ca.SX.sym("x_N", n), ca.SX.sym("u", nu), ca.SX.sym("p", model.n_params), ca.SX.sym("T")
+    if prediction == "linear":
+        A_lin, B_lin = model.linearisation(p)
+        xdot = ca.mtimes(A_lin, xn) + ca.mtimes(B_lin, u)
+    else:
+        xdot = model.dynamics(xn, u, p)
+    x_next = xn[:nx] + T * xdot
+    return ca.Function("costate_step", [xn, u, p, T],
+                       [ca.densify(x_next), ca.densify(ca.jacobian(x_next, xn)), ca.densify(ca.jacobian(x_next, u))])
+
+
+_COSTATE_PROGRAMS: dict = {}
+
+
+def _costate_program(model, prediction: str, T: float):
+    """:func:`_costate_program_build`, memoised per (model, prediction, T) (the model is kept
+    alive with its key)."""
+    key = (id(model), prediction, float(T))
+    hit = _COSTATE_PROGRAMS.get(key)
+    if hit is None:
+        if len(_COSTATE_PROGRAMS) > 32:
+            _COSTATE_PROGRAMS.clear()
+        hit = _COSTATE_PROGRAMS[key] = (model, _costate_program_build(model, prediction, T))
+    return hit[1]
+
+
+def _costate_program_build(model, prediction: str, T: float):
+    """(x_N [M, n], u [M, NU], params [M, 2K+3]) -> (x^+ [M, NX], A [M, NX, n], B [M, NX, NU]) over
+    every robot: :func:`costate_step_function` replayed on [M] columns (:class:`BatchProgram`), or
+    through ``Function.map`` when it cannot be replayed."""
+    fun = costate_step_function(model, prediction)
+    nx, nu, n = model.nx, model.nu, model.state_dim
+    try:
+        prog = BatchProgram(fun)
+        run = lambda z, u, par: prog(z, u, par, np.full((z.shape[0], 1), T))  # noqa: E731
+    except NotImplementedError:
+        def run(z, u, par):
+            out = fun.map(z.shape[0])(z.T, u.T, par.T, T)
+            return [np.asarray(o).T for o in out]  # [M, NX], [M, NX n] ...
+
+    def step(z, u, par):
+        x_next, A, B = run(z, u, par)
+        m = z.shape[0]
+        # CasADi's dense nonzeros are column-major: A [NX, n] -> [M, n, NX] -> [M, NX, n]
+        return x_next, A.reshape(m, n, nx).transpose(0, 2, 1), B.reshape(m, nu, nx).transpose(0, 2, 1)
+
+    return step
+
+
+def slot_table(c0, c1) -> np.ndarray:
+    """Destination slots [M, K+1, K+1] of the local Jacobian transpose (:func:`local_jacobian_t`).
+
+    Entry (i, s, t): for robot r in slot s of z_i^+ (coupling ``c1`` at t + T; s = 0 is i) and
+    robot q in slot t of z_r (coupling ``c0`` at t; t = 0 is r), the slot s' of z_i (``c0``)
+    holding q, or K + 1 (a discard slot) if q is not in z_i, or either slot is masked out.
+    """
+    m, k = c0.neighbours.shape
+    rows = np.arange(m)
+    r_of = np.concatenate([rows[:, None], c1.neighbours], axis=1)                 # [M, K+1]
+    r_ok = np.concatenate([np.ones((m, 1), bool), c1.mask], axis=1)
+    members = np.concatenate([rows[:, None], c0.neighbours], axis=1)               # [M, K+1] robot in slot of z_i
+    member_ok = np.concatenate([np.ones((m, 1), bool), c0.mask], axis=1)
+    out = np.full((m, k + 1, k + 1), k + 1, np.int64)
+    for s in range(k + 1):  # slot loops, not robot loops
+        r = r_of[:, s]
+        for t in range(k + 1):
+            q, q_ok = members[r, t], member_ok[r, t] & r_ok[:, s]                  # [M]
+            for sp in range(k + 1):
+                hit = q_ok & member_ok[:, sp] & (members[:, sp] == q) & (out[:, s, t] == k + 1)
+                out[hit, s, t] = sp
+    return out
+
+
+def local_jacobian_t(A: np.ndarray, lam: np.ndarray, c0, c1, table: np.ndarray | None = None) -> np.ndarray:
+    r"""(dz_i^+/dz_i)' lam_i for every robot: A [M, NX, n] (robot r's dx_r^+/dz_r), lam [M, n]
+    (a vector on z_i^+) -> [M, n] (on z_i).
+
+    Block (s, s') of dz_i^+/dz_i is dx_r^+/dx_q, r in slot s of z_i^+ (coupling ``c1``), q in slot
+    s' of z_i (``c0``): the sum of A_r's blocks at the slots of z_r holding q (zero if none).
+    """
+    m, k = c0.neighbours.shape
+    nx = A.shape[1]
+    if table is None:
+        table = slot_table(c0, c1)
+    lam_b = lam.reshape(m, k + 1, nx)                                            # [M, K+1, NX]
+    out = np.zeros((m, k + 2, nx))                                               # slot K+1 discards
+    rows = np.arange(m)
+    for s in range(k + 1):
+        r = rows if s == 0 else c1.neighbours[:, s - 1]
+        v = np.einsum("man,ma->mn", A[r], lam_b[:, s, :]).reshape(m, k + 1, nx)  # [M, K+1, NX]: A_r' lam, by slot of z_r
+        for t in range(k + 1):
+            out[rows, table[:, s, t]] += v[:, t, :]
+    return out[:, :k + 1].reshape(m, -1)
 
 
 class DSLCController(Controller):
@@ -441,10 +563,16 @@ class DSLCController(Controller):
             # an attacker file's actor is all zero and its critic is the attacker's: no defence
             raise ConfigError(what, "holds an attacker only (role 'attacker', e.g. from train-attacker), not a defence "
                                     "to deploy; replay it with --attack learned --attack-policy")
+        if data.critic_kind != self.critic:
+            raise ConfigError(what, f"holds a {data.critic_kind} critic, the controller uses critic = {self.critic!r}; "
+                                    f"set critic = {data.critic_kind!r} to deploy it")
         for kind in ("critic_features", "actor_features", "attacker_features"):
             if getattr(data, kind) != getattr(self, kind):
                 raise ConfigError(what, f"was saved with {kind} = {getattr(data, kind)!r}, the controller uses "
                                         f"{getattr(self, kind)!r}; set the option to match")
+        if self.critic == "costate" and data.feature_scale != self.feature_scale:
+            raise ConfigError(what, f"was saved with feature_scale = {data.feature_scale!r}, the controller uses "
+                                    f"{self.feature_scale!r}; set the option to match")
         self._policy = data
 
     def set_policy(self, data: PolicyData) -> None:
@@ -455,25 +583,35 @@ class DSLCController(Controller):
 
     def policy_data(self, **meta) -> PolicyData:
         """The current weights as a :class:`~workbench.policy.PolicyData` (``meta`` is merged in)."""
-        return self._policy_data(self.Wc, self.Ws, self.Wa, meta)
+        return self._policy_data(self._current(), meta)
+
+    def _current(self) -> tuple:
+        """(W_c, W_s, W_a, b_c, b_s, b_a), the arrays themselves."""
+        return self.Wc, self.Ws, self.Wa, self.bc, self.bs, self.ba
 
     def weights(self) -> dict[str, np.ndarray]:
-        """Copies of the current weights: ``critic`` [M, F_c], ``actor`` [M, F_s, NU], ``attacker``
-        [M, F_a, NU] (:class:`workbench.controller.Learner`)."""
-        return {"critic": np.array(self.Wc, float), "actor": np.array(self.Ws, float),
-                "attacker": np.array(self.Wa, float)}
+        """Copies of the current weights: ``critic`` [M, F_c] (costate: [M, F_c, n]), ``actor``
+        [M, F_s, NU], ``attacker`` [M, F_a, NU], and for the costate critic ``critic_bias`` [M, n],
+        ``actor_bias``, ``attacker_bias`` [M, NU] (:class:`workbench.controller.Learner`)."""
+        out = {"critic": np.array(self.Wc, float), "actor": np.array(self.Ws, float),
+               "attacker": np.array(self.Wa, float)}
+        if self.critic == "costate":
+            out.update(critic_bias=np.array(self.bc, float), actor_bias=np.array(self.bs, float),
+                       attacker_bias=np.array(self.ba, float))
+        return out
 
     def weights_finite(self) -> bool:
         """Every weight finite, and no robot's learning stopped on a non-finite update."""
-        return (not self.learner_nonfinite and all(np.isfinite(w).all() for w in (self.Wc, self.Ws, self.Wa)))
+        return not self.learner_nonfinite and all(np.isfinite(w).all() for w in self._current())
 
     def initial_policy_data(self, **meta) -> PolicyData:
         """The weights the last :meth:`reset` started from (the ``frozen`` policy of this run)."""
         if self.problem is None:
             raise RuntimeError("initial_policy_data() needs a reset() problem")
-        return self._policy_data(*self._W0, {"initial": True, **meta})
+        return self._policy_data(self._W0, {"initial": True, **meta})
 
-    def _policy_data(self, Wc, Ws, Wa, meta) -> PolicyData:
+    def _policy_data(self, W, meta) -> PolicyData:
+        Wc, Ws, Wa, bc, bs, ba = W
         if self.problem is None:
             raise RuntimeError("policy_data() needs a reset() problem")
         p = self.problem
@@ -487,11 +625,18 @@ class DSLCController(Controller):
                 "preset": p.costs.preset,
                 "reference": p.reference.kind, "step": p.timing.step, "horizon": p.timing.horizon,
                 "iterations": self.iterations, "eta": [self.eta_c, self.eta_s, self.eta_a], "init": self.init_label,
-                "terminal": self.terminal, "prediction": self.prediction, "versions": versions}
+                "terminal": self.terminal, "prediction": self.prediction, "critic": self.critic,
+                "versions": versions}
+        if self.critic == "costate":
+            info.update(gamma=self.gamma, bias=self.bias, init_scale=self.init_scale)
+            extra = dict(critic_kind="costate", feature_scale=self.feature_scale, critic_bias=np.array(bc, float),
+                         actor_bias=np.array(bs, float), attacker_bias=np.array(ba, float))
+        else:
+            extra = {}
         info.update(meta)
         return PolicyData(self.name, p.task.kind, np.array(p.beta, float), p.neighbourhood_dim, self.critic_features,
                           self.actor_features, self.attacker_features, np.array(Wc, float), np.array(Ws, float),
-                          np.array(Wa, float), info)
+                          np.array(Wa, float), info, **extra)
 
     @property
     def init_label(self) -> str:
@@ -515,8 +660,10 @@ class DSLCController(Controller):
         data.check_compatible(self.problem.neighbourhood_dim, f"controller.{self.name}.policy")
         idx = data.robot_map(m)
         self.Wc, self.Ws, self.Wa = data.critic[idx].copy(), data.actor[idx].copy(), data.attacker[idx].copy()
+        self.bc, self.bs, self.ba = data.critic_bias[idx].copy(), data.actor_bias[idx].copy(), data.attacker_bias[idx].copy()
         if not self.attacker:
             self.Wa[:] = 0.0
+            self.ba[:] = 0.0
 
     # ------------------------------------------------------------------ set-up
     def reset(self, problem, rng: np.random.Generator) -> None:
@@ -535,20 +682,35 @@ class DSLCController(Controller):
         self.penalty = terminal_penalty(p if self.attacker else nominal_problem(p))
         self.P = self.penalty.P                                                  # [M, NX, NX]
         fc, fs, fa = (features.count(k, n) for k in (self.critic_features, self.actor_features, self.attacker_features))
+        costate = self.critic == "costate"
+        wc_shape = (m, fc, n) if costate else (m, fc)
+        # biases: only the costate learner has them (zero-width critic bias for the value critic)
+        self.bc, self.bs, self.ba = np.zeros((m, n if costate else 0)), np.zeros((m, nu)), np.zeros((m, nu))
         if self._policy is not None:
             self._weights_from_policy(m)
         elif self.init == "zeros":
-            self.Wc, self.Ws, self.Wa = np.zeros((m, fc)), np.zeros((m, fs, nu)), np.zeros((m, fa, nu))
+            self.Wc, self.Ws, self.Wa = np.zeros(wc_shape), np.zeros((m, fs, nu)), np.zeros((m, fa, nu))
         elif self.init == "random":
-            h = RANDOM_SCALE
-            self.Wc = rng.uniform(-h, h, (m, fc))
+            h = self.init_scale
+            draw_bias = costate and self.bias
+            self.Wc = rng.uniform(-h, h, wc_shape)
+            if draw_bias:
+                self.bc = rng.uniform(-h, h, (m, n))
             self.Ws = rng.uniform(-h, h, (m, fs, nu))
+            if draw_bias:
+                self.bs = rng.uniform(-h, h, (m, nu))
             self.Wa = rng.uniform(-h, h, (m, fa, nu)) if self.attacker else np.zeros((m, fa, nu))
+            if draw_bias and self.attacker:
+                self.ba = rng.uniform(-h, h, (m, nu))
         elif self.init == "nominal":
             self._init_nominal(m, n, fc, fs, fa)
         else:
             self._init_certificate(m, n, fc, fs, fa)
-        self._W0 = (self.Wc.copy(), self.Ws.copy(), self.Wa.copy())
+        if costate:
+            self._P2 = self.P + np.swapaxes(self.P, 1, 2)                       # [M, NX, NX]: d(x'Px)/dx = (P + P')x
+            self._costate_program = _costate_program(p.model, self.prediction, self.T)
+            self._jac_tables: dict = {}
+        self._W0 = tuple(w.copy() for w in self._current())
         self._param_cache: dict = {}
         self._lin_cache: dict = {}
         self._index_model()
@@ -577,7 +739,9 @@ class DSLCController(Controller):
         from solvers import dslc_kernel
 
         why = []
-        if self.critic_features != "quadratic":
+        if self.critic == "costate":
+            why.append("critic='costate' (kernel: value)")
+        elif self.critic_features != "quadratic":
             why.append(f"critic_features={self.critic_features!r} (kernel: quadratic)")
         for kind in ("actor_features", "attacker_features"):
             if getattr(self, kind) not in dslc_kernel.FEATURE_CODES:
@@ -653,16 +817,21 @@ class DSLCController(Controller):
                    if self.attacker else np.zeros((m, fa, nu)))
 
     def _critic_weights_from_matrix(self, S, fc):
+        if self.critic == "costate":  # lambda = 2 S z near the origin: W_c = 2 s S' (tanh(z/s) ~ z/s)
+            s = self.feature_scale if self.critic_features == "tanh" else 1.0
+            return 2.0 * s * np.swapaxes(S, 1, 2)                                 # [M, n, n]
         if self.critic_features == "quadratic":
             return quadratic_weights(S)
         return np.zeros((S.shape[0], fc))  # no exact representation: start from zero
 
     def _policy_weights_from_gain(self, K, kind, count):
         """Weights [M, F, NU] with W' phi(x_N) ~ K x_N near the origin (K [M, NU, n]; quadratic
-        features cannot represent a linear law: zeros)."""
+        features cannot represent a linear law: zeros).  The costate learner's tanh features are
+        tanh(x_N / s): W = s K'."""
         W = np.zeros((K.shape[0], count, K.shape[1]))
         if kind in ("tanh", "linear"):
-            W[:, :K.shape[2], :] = np.swapaxes(K, 1, 2)
+            s = self.feature_scale if (kind == "tanh" and self.critic == "costate") else 1.0
+            W[:, :K.shape[2], :] = s * np.swapaxes(K, 1, 2)
         return W
 
     # ------------------------------------------------------------------ model over the window
@@ -791,6 +960,8 @@ class DSLCController(Controller):
         """One forward-in-time pass over [t0, t0 + t_p] from the team state x0 [M, NX]."""
         if self._kernel is not None:
             return self._learning_pass_kernel(t0, x0)
+        if self.critic == "costate":
+            return self._costate_pass(t0, x0)
         T, N, beta = self.T, self.N, self.beta
         x = np.array(x0, float)
         coupling, params = self._at(t0)
@@ -848,14 +1019,110 @@ class DSLCController(Controller):
         self.last_td_rms = math.sqrt(td_sq / N)
         self.last_pass_xmax = xmax if track else math.nan
 
+    # ------------------------------------------------------------------ the costate learner
+    def _features(self, kind, z):
+        """phi(z) [M, F] with the costate learner's feature scale."""
+        return features.evaluate(kind, z, self.feature_scale)
+
+    def _costate(self, z: np.ndarray) -> np.ndarray:
+        """lambda(z) = W_c' phi_c(z) + b_c for every robot [M, n]."""
+        phi = self._features(self.critic_features, z)                             # [M, F_c]
+        return np.matmul(phi[:, None, :], self.Wc)[:, 0, :] + self.bc             # [M, n]
+
+    def _jacobian_table(self, c0, c1):
+        key = (id(c0), id(c1))
+        hit = self._jac_tables.get(key)
+        if hit is None:
+            if len(self._jac_tables) > 64:
+                self._jac_tables.clear()
+            hit = self._jac_tables[key] = (c0, c1, slot_table(c0, c1))  # couplings held: ids stay theirs
+        return hit[2]
+
+    def costate_terms(self, x: np.ndarray, coupling, params, coupling_next, params_next, last: bool) -> dict:
+        """Every quantity of one costate prediction step from the team state x [M, NX] with the
+        current weights (no update): inputs, prediction, Jacobians, lambda^+, G^+, the input
+        gradients of the Hamiltonian and the critic's target (module docstring, steps 1-5)."""
+        beta = self.beta
+        z = coupling.gather(x)                                                   # [M, n]
+        phi_s = self._features(self.actor_features, z)                           # [M, F_s]
+        us_raw = np.matmul(phi_s[:, None, :], self.Ws)[:, 0, :] + self.bs        # [M, NU]
+        us = np.clip(us_raw, -self.box_s, self.box_s)
+        out = {"z": z, "phi_s": phi_s, "us": us}
+        u = us
+        if self.attacker:
+            phi_a = self._features(self.attacker_features, z)                    # [M, F_a]
+            ua = np.clip(np.matmul(phi_a[:, None, :], self.Wa)[:, 0, :] + self.ba, -self.box_a, self.box_a)
+            u = us + beta[:, None] * ua                                          # expected input
+            out.update(phi_a=phi_a, ua=ua)
+        x_next, A, B = self._costate_program(z, u, params)                       # [M, NX], [M, NX, n], [M, NX, NU]
+        z_next = coupling_next.gather(x_next)                                    # [M, n]
+        if last and self.terminal == "penalty":
+            lam_next = np.zeros_like(z_next)
+            lam_next[:, :self.nx] = np.einsum("mab,mb->ma", self._P2, x_next)    # grad of x' P x, own block
+        else:
+            lam_next = self._costate(z_next)                                     # [M, n]
+        G = neighbour_sum(lam_next, coupling_next)                               # [M, NX]
+        BG = np.einsum("man,ma->mn", B, G)                                       # [M, NU] = B_i' G_i
+        g = self.gamma
+        dH_s = 2.0 * us @ self.R_s.T + g * BG
+        if self.attacker:
+            out["dH_a"] = beta[:, None] * (g * BG - 2.0 * out["ua"] @ self.R_a.T)
+        table = self._jacobian_table(coupling, coupling_next)
+        target = 2.0 * z @ self.Q.T + g * local_jacobian_t(A, lam_next, coupling, coupling_next, table)
+        out.update(u=u, x_next=x_next, A=A, B=B, z_next=z_next, lam_next=lam_next, G=G, dH_s=dH_s, target=target)
+        return out
+
+    def _costate_pass(self, t0: float, x0: np.ndarray) -> None:
+        T, N = self.T, self.N
+        x = np.array(x0, float)
+        coupling, params = self._at(t0)
+        td_sq = 0.0
+        track = self.retries > 0
+        xmax = 0.0
+        for k in range(N):  # horizon steps
+            coupling_next, params_next = self._at(t0 + (k + 1) * T)
+            o = self.costate_terms(x, coupling, params, coupling_next, params_next, k == N - 1)
+            if track:
+                v = float(np.abs(o["x_next"]).max())
+                if not v <= xmax:
+                    xmax = v if v == v else math.inf  # NaN leaves every bound
+            phi_c = self._features(self.critic_features, o["z"])                 # [M, F_c]
+            e = np.matmul(phi_c[:, None, :], self.Wc)[:, 0, :] + self.bc - o["target"]   # [M, n]
+            # every update with the weights from before the step
+            dH_s = o["dH_s"]
+            self.Ws = self.Ws - self.eta_s * o["phi_s"][:, :, None] * dH_s[:, None, :]
+            if self.attacker:
+                dH_a = o["dH_a"]
+                self.Wa = self.Wa + self.eta_a * o["phi_a"][:, :, None] * dH_a[:, None, :]
+            self.Wc = self.Wc - self.eta_c * phi_c[:, :, None] * e[:, None, :]
+            if self.bias:
+                self.bs = self.bs - self.eta_s * dH_s
+                if self.attacker:
+                    self.ba = self.ba + self.eta_a * dH_a
+                self.bc = self.bc - self.eta_c * e
+            td_sq += float(np.mean(np.sum(e * e, axis=1)))
+            x, coupling, params = o["x_next"], coupling_next, params_next
+        self.updates += N
+        self.last_td_rms = math.sqrt(td_sq / N)
+        self.last_pass_xmax = xmax if track else math.nan
+
+    def _policy_out(self, kind, W, b, box, x_n):
+        """clip(W' phi(x_N) + b) [M, NU] of either learner (the value learner: b = 0, s = 1, no bias added)."""
+        if self.critic == "costate":
+            phi = self._features(kind, x_n)
+            return np.clip(np.matmul(phi[:, None, :], W)[:, 0, :] + b, -box, box)
+        _, u = self._outputs(kind, W, x_n)
+        return np.clip(u, -box, box)
+
     def _check_finite(self) -> None:
         # Fast path: one sum per array (NaN and inf propagate); the per-robot test below costs
         # ~0.2 ms at M = 1000 and runs only if a sum is not finite (a NaN or inf, or overflow).
-        if math.isfinite(float(self.Wc.sum())) and math.isfinite(float(self.Ws.sum())) \
-                and math.isfinite(float(self.Wa.sum())):
+        arrays = self._current()
+        if all(math.isfinite(float(w.sum())) for w in arrays):
             return
-        ok = (np.isfinite(self.Wc).all(axis=1) & np.isfinite(self.Ws).all(axis=(1, 2))
-              & np.isfinite(self.Wa).all(axis=(1, 2)))                              # [M]
+        ok = np.ones(self.problem.robots, bool)                                    # [M]
+        for w in arrays:
+            ok &= np.isfinite(w.reshape(w.shape[0], -1)).all(axis=1)
         bad = ~ok & ~self._frozen
         if bad.any():
             self.learner_nonfinite += int(bad.sum())
@@ -876,7 +1143,9 @@ class DSLCController(Controller):
                         self.retries_exhausted += 1
             self._check_finite()
         J = None
-        if self._kernel is not None:
+        if self.critic == "costate":
+            us = self._policy_out(self.actor_features, self.Ws, self.bs, self.box_s, obs.x_n)   # [M, NU]
+        elif self._kernel is not None:
             x_n = obs.x_n if obs.x_n.flags.c_contiguous and obs.x_n.dtype == np.float64 else np.ascontiguousarray(obs.x_n, float)
             if x_n.shape == self._kphi.shape:
                 us, J = self._act_kernel(x_n)
@@ -911,7 +1180,7 @@ class DSLCController(Controller):
 
     def _stability(self, obs: Observation, J: float | None = None) -> None:
         if J is None:
-            J = float(np.sum(np.einsum("mf,mf->m", features.evaluate(self.critic_features, obs.x_n), self.Wc)))
+            J = float(np.sum(self.critic_value(obs.x_n)))
         if self._j_start is None:
             self._j_start, self._t_start = J, obs.t
         bound = (self.stability_margin * max(self._j_start, 0.0) * math.exp(-self.stability_rate * (obs.t - self._t_start))
@@ -926,26 +1195,31 @@ class DSLCController(Controller):
         ``None`` while the controller learns online (its policy then depends on its history)."""
         if self.learning:
             return None
-        _, us = self._outputs(self.actor_features, self.Ws, obs.x_n)
-        return np.clip(us, -self.box_s, self.box_s)
+        return self._policy_out(self.actor_features, self.Ws, self.bs, self.box_s, obs.x_n)
 
     def attack_action(self, x_n: np.ndarray) -> np.ndarray:
-        """The learned attacker's input clip(W_a' phi_a(x_N)) [M, NU] (zeros for DRHRL)."""
-        _, ua = self._outputs(self.attacker_features, self.Wa, x_n)
-        return np.clip(ua, -self.box_a, self.box_a)
+        """The learned attacker's input clip(W_a' phi_a(x_N) + b_a) [M, NU] (zeros for DRHRL)."""
+        return self._policy_out(self.attacker_features, self.Wa, self.ba, self.box_a, x_n)
 
     def critic_value(self, x_n: np.ndarray) -> np.ndarray:
-        """J_i(x_{N_i}) for every robot [M]."""
+        """J_i(x_{N_i}) for every robot [M]; the costate critic: 1/2 x_N' lambda_i(x_N) (the value
+        of a linear costate 2 S x_N)."""
+        if self.critic == "costate":
+            return 0.5 * np.einsum("mn,mn->m", x_n, self._costate(x_n))
         return np.einsum("mf,mf->m", features.evaluate(self.critic_features, x_n), self.Wc)
 
     # ------------------------------------------------------------------ records
     def drift(self) -> dict[str, float]:
         """Relative weight drift since :meth:`reset` (module docstring): critic, actor and, for
         DSLC, attacker."""
-        W0c, W0s, W0a = self._W0
-        out = {"drift_actor": relative_drift(W0s, self.Ws), "drift_critic": relative_drift(W0c, self.Wc)}
+        W0c, W0s, W0a, b0c, b0s, b0a = self._W0
+        costate = self.critic == "costate"
+        # biases included (the value learner has none: its weights alone, as before)
+        both = lambda w, b: np.concatenate([np.ravel(w), np.ravel(b)]) if costate else w  # noqa: E731
+        out = {"drift_actor": relative_drift(both(W0s, b0s), both(self.Ws, self.bs)),
+               "drift_critic": relative_drift(both(W0c, b0c), both(self.Wc, self.bc))}
         if self.attacker:
-            out["drift_attacker"] = relative_drift(W0a, self.Wa)
+            out["drift_attacker"] = relative_drift(both(W0a, b0a), both(self.Wa, self.ba))
         return out
 
     def summary(self) -> dict[str, float]:
@@ -961,6 +1235,9 @@ class DSLCController(Controller):
     def manifest(self) -> dict:
         out = {"variant": self.name, "attacker": self.attacker, "iterations": self.iterations,
                "eta_c": self.eta_c, "eta_s": self.eta_s, "eta_a": self.eta_a,
+               "critic": self.critic, "gamma": self.gamma, "feature_scale": self.feature_scale, "bias": self.bias,
+               "init_scale": self.init_scale,
+               "ignored": ([] if self.critic == "costate" else ["gamma", "feature_scale", "bias"]),
                "features": {"critic": self.critic_features, "actor": self.actor_features,
                             "attacker": self.attacker_features},
                "learn": self.learning, "init": self.init_label,
@@ -969,6 +1246,8 @@ class DSLCController(Controller):
                "kernel": kernel_manifest(self.kernel, self.kernel_used, self.kernel_note),
                "update_discretisation": "one update per T, gain = learning rate",
                "expected_dynamics": "f + g (u_s + beta u_a), cost - beta |u_a|^2_Ra",
+               "cost": ("per-step sum z'Qz + u_s'R_s u_s - beta u_a'R_a u_a, discount gamma"
+                        if self.critic == "costate" else "integral (trapezoid), no discount"),
                "stability_bound": {"kappa": self.stability_margin, "lambda": self.stability_rate,
                                    "floor_per_robot": self.stability_floor}}
         if self.problem is not None:

@@ -13,7 +13,7 @@ import pytest
 from conftest import kernel_unavailable
 from scipy.linalg import solve_continuous_are
 
-from solvers.dslc import RANDOM_SCALE, nominal_problem, relative_drift
+from solvers.dslc import DSLCSettings, nominal_problem, relative_drift
 from solvers.registry import make_controller
 from workbench import AttackSpec, Problem, Timing
 from workbench.attacks import draw_activation
@@ -92,6 +92,7 @@ def test_nominal_init_is_the_riccati_gain_and_value():
 
 def test_random_init_in_range_and_reproducible_by_seed():
     p = _problem(m=3)
+    RANDOM_SCALE = DSLCSettings().init_scale   # the default half-width (0.05)
     draws = {}
     for seed in (4, 4, 5):
         c = make_controller("dslc", init="random")
@@ -106,6 +107,9 @@ def test_random_init_in_range_and_reproducible_by_seed():
     d.reset(p, np.random.default_rng(4))
     np.testing.assert_array_equal(d.Ws, draws[4][0][1])  # same critic and actor draws as DSLC
     assert not d.Wa.any()
+    wide = make_controller("dslc", init="random", init_scale=0.5)   # the authors' half-width
+    wide.reset(p, np.random.default_rng(4))
+    np.testing.assert_allclose(wide.Ws, 10 * draws[4][0][1], rtol=0, atol=1e-15)   # same uniform draws, scaled
 
 
 def test_certificate_init_takes_the_certificates_gains():

@@ -15,7 +15,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import features
 from . import validation as V
 from .errors import ConfigError
 
@@ -184,11 +183,12 @@ class LearnedAttack(AttackPolicy):
 
         check_policy_robot(self.policy, problem, "attack.policy")
         self.policy.check_compatible(problem.neighbourhood_dim, "attack.policy")
-        self.weights = self.policy.attacker[self.policy.robot_map(problem.robots)]     # [M, F, 2]
+        self.index = self.policy.robot_map(problem.robots)                             # [M]
+        self.weights = self.policy.attacker[self.index]                                # [M, F, 2]
 
     def __call__(self, t, x, x_n):
-        phi = features.evaluate(self.policy.attacker_features, x_n)                    # [M, F]
-        return np.einsum("mf,mfk->mk", phi, self.weights)
+        # W_a' phi_a(x_N) + b_a, with the file's feature scale and biases (zero for value files)
+        return self.policy.attacker_output(x_n, self.index)                            # [M, 2]
 
 
 def make_attack(spec: AttackSpec, policy=None) -> AttackPolicy:

@@ -6,7 +6,8 @@ All evaluations are batched: ``x_n`` is [M, n], one padded neighbourhood state p
 * ``quadratic`` (critic): the monomials x_a x_b, a <= b, of x_{N_i}: n (n + 1) / 2 features.
   A quadratic critic represents the game/LQR value x' P x of the linearised problem exactly,
   so a Riccati solution is a known answer for the learned critic.
-* ``tanh`` (actor, attacker): tanh(x_{N_i}), n features.  Bounded features keep
+* ``tanh`` (actor, attacker; the costate critic): tanh(x_{N_i} / s), n features (s = 1 for the
+  value learner, ``feature_scale`` for the costate learner).  Bounded features keep
   W' phi bounded for bounded weights; the policy output is then clipped to its input box,
   as the paper's convergence proof assumes bounded policies (docs/model.md).
 * ``linear``: x_{N_i} itself (the paper's printed weights are 8 x 2 for 8-dimensional x_{N_i}).
@@ -35,13 +36,17 @@ def _triu(n: int) -> tuple[np.ndarray, np.ndarray]:
     return np.triu_indices(n)
 
 
-def evaluate(kind: str, x_n: np.ndarray) -> np.ndarray:
-    """phi(x_{N_i}) for every robot: [M, n] -> [M, F]."""
+def evaluate(kind: str, x_n: np.ndarray, scale: float = 1.0) -> np.ndarray:
+    """phi(x_{N_i}) for every robot: [M, n] -> [M, F].
+
+    ``scale`` s > 0 is the input scale of the ``tanh`` features, tanh(x / s) (the costate
+    learner's ``feature_scale``; 1 for the value learner); the other kinds ignore it.
+    """
     if kind == "quadratic":
         a, b = _triu(x_n.shape[1])
         return x_n[:, a] * x_n[:, b]
     if kind == "tanh":
-        return np.tanh(x_n)
+        return np.tanh(x_n) if scale == 1.0 else np.tanh(x_n / scale)
     if kind == "linear":
         return x_n.copy()
     raise ValueError(f"features: kind must be one of {', '.join(KINDS)}; got {kind!r}")

@@ -17,7 +17,17 @@ Keys (all plain arrays or strings, loadable with ``allow_pickle=False``):
                     learner) or ``"attacker"`` (an attack policy alone, e.g. a best response
                     from ``workbench train-attacker``: ``critic`` is the attacker's own critic,
                     ``actor`` is all zero and is not a defence)
+``critic_kind``     optional: ``"value"`` (default when absent: W_c [M_train, F_c], the value
+                    critic W_c' phi_c) or ``"costate"`` (W_c [M_train, F_c, n], the costate
+                    critic lambda = W_c' phi_c + b_c; the members below are then present)
+``feature_scale``   costate only: s of the tanh features tanh(x_N / s) (value files: 1)
+``critic_bias``     costate only: b_c [M_train, n]
+``actor_bias``      costate only: b_s [M_train, 2]
+``attacker_bias``   costate only: b_a [M_train, 2]
 ==================  ======================================================================
+
+A file without ``critic_kind`` (every file written before the costate critic) reads as a
+value critic with zero biases and s = 1, and is still valid.
 
 Files are byte-reproducible (:func:`workbench.io.atomic_savez`): the zip entries carry a fixed
 timestamp (``np.savez`` stamps the current time), so the same weights and metadata give the
@@ -38,6 +48,7 @@ one predecessor, so the last trained robot is the one whose role the extra robot
 from __future__ import annotations
 
 import json
+import math
 import os
 import zipfile
 from dataclasses import dataclass, field
@@ -51,6 +62,8 @@ from .problem import MAX_ROBOTS
 
 FORMAT = "dslc-policy/1"
 ROLES = ("learner", "attacker")
+#: Critic kinds of a policy file (``critic_kind``; absent means ``value``).
+CRITIC_KINDS = ("value", "costate")
 
 
 @dataclass(frozen=True, eq=False)
@@ -69,10 +82,29 @@ class PolicyData:
     attacker: np.ndarray
     meta: dict = field(default_factory=dict)
     role: str = "learner"
+    critic_kind: str = "value"
+    feature_scale: float = 1.0
+    critic_bias: np.ndarray | None = None
+    actor_bias: np.ndarray | None = None
+    attacker_bias: np.ndarray | None = None
 
     def __post_init__(self):
         if self.role not in ROLES:
             raise ConfigError("policy.role", f"must be one of {', '.join(ROLES)}; got {self.role!r}")
+        if self.critic_kind not in CRITIC_KINDS:
+            raise ConfigError("policy.critic_kind", f"must be one of {', '.join(CRITIC_KINDS)}; got {self.critic_kind!r}")
+        m, nu = self.actor.shape[0], self.actor.shape[-1]
+        # Zero biases where none are given (value files): every reader sees the same members.
+        for name, width in (("critic_bias", self.neighbourhood if self.critic_kind == "costate" else 0),
+                            ("actor_bias", nu), ("attacker_bias", nu)):
+            if getattr(self, name) is None:
+                object.__setattr__(self, name, np.zeros((m, width)))
+
+    def attacker_output(self, x_n: np.ndarray, idx: np.ndarray) -> np.ndarray:
+        """The attacker's raw output W_a' phi_a(x_N) + b_a [M, NU] of the training robots ``idx``
+        [M] at x_N [M, n] (no clip: the learned attack model replays it as saved)."""
+        phi = features.evaluate(self.attacker_features, x_n, self.feature_scale)             # [M, F]
+        return np.einsum("mf,mfk->mk", phi, self.attacker[idx]) + self.attacker_bias[idx]
 
     @property
     def trained_robots(self) -> int:
@@ -99,6 +131,10 @@ class PolicyData:
                       meta=np.array(json.dumps(_strict(self.meta), sort_keys=True, allow_nan=False)))
         if self.role != "learner":  # absent means learner: files of older writers stay valid
             arrays["role"] = np.array(self.role)
+        if self.critic_kind != "value":  # absent means value: files of older writers stay valid
+            arrays.update(critic_kind=np.array(self.critic_kind), feature_scale=np.array(float(self.feature_scale)),
+                          critic_bias=np.asarray(self.critic_bias, float), actor_bias=np.asarray(self.actor_bias, float),
+                          attacker_bias=np.asarray(self.attacker_bias, float))
         atomic_savez(path, **arrays)
 
 
@@ -115,7 +151,10 @@ MAX_TRAINED_ROBOTS = MAX_ROBOTS
 
 REQUIRED = ("format", "controller", "task", "beta", "neighbourhood", "critic_features", "actor_features",
             "attacker_features", "critic", "actor", "attacker", "meta")
-_TEXT = ("format", "controller", "task", "critic_features", "actor_features", "attacker_features", "role")
+_TEXT = ("format", "controller", "task", "critic_features", "actor_features", "attacker_features", "role",
+         "critic_kind")
+#: The members of a costate policy beyond :data:`REQUIRED`.
+COSTATE_MEMBERS = ("critic_kind", "feature_scale", "critic_bias", "actor_bias", "attacker_bias")
 #: Uses of a policy file (:func:`check_policy_file`): deployed as a defence, or replayed as an attack.
 USES = ("learner", "attacker")
 
@@ -162,6 +201,10 @@ def _expect(name: str, shape: tuple, dtype, small: dict) -> None:
         if shape != () or dtype.kind not in "iu":
             raise _Bad("member 'neighbourhood' must be an integer")
         return
+    if name == "feature_scale":
+        if shape != () or dtype.kind not in "iuf":
+            raise _Bad("member 'feature_scale' must be a number")
+        return
     if dtype.kind not in "iuf":
         raise _Bad(f"member {name!r} must be numeric")
     n = small["neighbourhood"]
@@ -170,13 +213,17 @@ def _expect(name: str, shape: tuple, dtype, small: dict) -> None:
              "attacker": features.count(small["attacker_features"], n)}
     except ValueError as exc:
         raise _Bad(str(exc)) from None
-    want = {"beta": 1, "critic": 2, "actor": 3, "attacker": 3}.get(name)
+    costate = small.get("critic_kind", "value") == "costate"
+    want = {"beta": 1, "critic": 3 if costate else 2, "actor": 3, "attacker": 3, "critic_bias": 2, "actor_bias": 2,
+            "attacker_bias": 2}.get(name)
     if want is None:
         return  # an unknown member: bounded by the byte cap only (newer writers may add members)
     if len(shape) != want or not 1 <= shape[0] <= MAX_TRAINED_ROBOTS:
         raise _Bad(f"member {name!r} has shape {shape}; expected {want} axes and 1 to {MAX_TRAINED_ROBOTS} robots")
     m = shape[0]
-    full = {"beta": (m,), "critic": (m, f["critic"]), "actor": (m, f["actor"], 2), "attacker": (m, f["attacker"], 2)}[name]
+    full = {"beta": (m,), "critic": (m, f["critic"], n) if costate else (m, f["critic"]),
+            "actor": (m, f["actor"], 2), "attacker": (m, f["attacker"], 2), "critic_bias": (m, n),
+            "actor_bias": (m, 2), "attacker_bias": (m, 2)}[name]
     if shape != full:
         raise _Bad(f"weight shapes do not match its features: {name} has shape {shape}, expected {full}")
     small.setdefault("robots", m)
@@ -207,6 +254,8 @@ def _read_archive(path) -> dict:
             if sum(i.file_size for i in infos) > MAX_POLICY_BYTES:
                 raise _Bad(f"members declare more than {MAX_POLICY_BYTES} bytes")
             missing = [k for k in REQUIRED if k not in by_name]
+            if "critic_kind" in by_name:
+                missing += [k for k in COSTATE_MEMBERS if k not in by_name]
             if missing:
                 raise _Bad(f"not a policy file (missing {', '.join(missing)})")
             # scalars and texts first: they bound the shapes of the arrays
@@ -312,9 +361,23 @@ def _parse(data: dict, path, what: str) -> PolicyData:
     role = str(data["role"]) if "role" in data else "learner"
     if role not in ROLES:
         raise ConfigError(what, f"{path}: role must be one of {', '.join(ROLES)}; got {role!r}")
+    critic_kind = str(data["critic_kind"]) if "critic_kind" in data else "value"
+    if critic_kind not in CRITIC_KINDS:
+        raise ConfigError(what, f"{path}: critic_kind must be one of {', '.join(CRITIC_KINDS)}; got {critic_kind!r}")
+    extra = {}
+    if critic_kind == "costate":
+        scale = float(data["feature_scale"])
+        if not (math.isfinite(scale) and scale > 0):
+            raise ConfigError(what, f"{path}: feature_scale must be a finite number > 0, got {scale}")
+        extra = {k: np.asarray(data[k], float) for k in ("critic_bias", "actor_bias", "attacker_bias")}
+        if not all(np.isfinite(b).all() for b in extra.values()):
+            raise ConfigError(what, f"{path}: biases contain non-finite numbers")
+        if any(b.shape[0] != actor.shape[0] for b in extra.values()):
+            raise ConfigError(what, f"{path}: biases are for another number of robots than the weights")
+        extra["feature_scale"] = scale
     return PolicyData(str(data["controller"]), str(data["task"]), beta, n,
                       kinds["critic_features"], kinds["actor_features"], kinds["attacker_features"],
-                      critic, actor, attacker, meta, role)
+                      critic, actor, attacker, meta, role, critic_kind, **extra)
 
 
 def check_policy_file(path, problem, role: str = "learner", field: str = "policy", *,
