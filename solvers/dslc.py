@@ -739,9 +739,7 @@ class DSLCController(Controller):
         from solvers import dslc_kernel
 
         why = []
-        if self.critic == "costate":
-            why.append("critic='costate' (kernel: value)")
-        elif self.critic_features != "quadratic":
+        if self.critic != "costate" and self.critic_features != "quadratic":
             why.append(f"critic_features={self.critic_features!r} (kernel: quadratic)")
         for kind in ("actor_features", "attacker_features"):
             if getattr(self, kind) not in dslc_kernel.FEATURE_CODES:
@@ -753,11 +751,30 @@ class DSLCController(Controller):
                 self._kernel = dslc_kernel.kernel_for(self.problem.model)
             except dslc_kernel.KernelUnavailable as exc:
                 why.append(str(exc))
+        if self._kernel is not None and self.critic == "costate":
+            try:
+                dslc_kernel.costate_function(self._kernel)
+            except (dslc_kernel.KernelUnavailable, AttributeError, OSError) as exc:
+                why.append(str(exc))
+                self._kernel = None
         if self._kernel is not None:
             self.kernel_used = "c"
             self.kernel_note = f"{self._kernel.variant}: {self._kernel.path}"
             m = self.problem.robots
             box_s, box_a = np.broadcast_to(self.box_s, self.nu), np.broadcast_to(self.box_a, self.nu)
+            if self.critic == "costate":
+                consts = (np.ascontiguousarray(self._P2, float), self.Q,
+                          np.concatenate([np.ravel(self.R_s), np.ravel(self.R_a)]),
+                          np.ascontiguousarray(np.broadcast_to(self.beta, m), float),
+                          np.array([self.T, self.eta_c, self.eta_s, self.eta_a, self.gamma, self.feature_scale,
+                                    *box_s, *box_a], float), self.attacker)
+                linear = tuple(getattr(self, k) == "linear" for k in ("actor_features", "attacker_features",
+                                                                      "critic_features"))
+                self._kws = dslc_kernel.CostateWorkspace(m, self.problem.slots, self.N, consts, linear,
+                                                         self.terminal == "penalty", self.bias,
+                                                         track_bound=self.retries > 0, nx=self.nx, nu=self.nu)
+                self._kcoupling, self._kparams = {}, {}
+                return
             consts = (np.ascontiguousarray(self.P, float), np.ascontiguousarray(self.Q, float),
                       np.ascontiguousarray(np.concatenate([np.ravel(a) for a in (self.R_s, self.R_a, self.R_s_inv,
                                                                                  self.R_a_inv)]), float),
@@ -956,12 +973,26 @@ class DSLCController(Controller):
         self.last_td_rms = math.sqrt(td_sq / self.N)
         self.last_pass_xmax = float(self._kws.xmax[0]) if self.retries > 0 else math.nan
 
+    def _costate_pass_kernel(self, t0: float, x0: np.ndarray) -> None:
+        held = [self._kernel_step(t0 + k * self.T) for k in range(self.N + 1)]
+        couplings = [self._at(t0 + k * self.T)[0] for k in range(self.N + 1)]
+        tables = [self._jacobian_table(couplings[k], couplings[min(k + 1, self.N)]) for k in range(self.N + 1)]
+        steps = [(*h[0], tab.ctypes.data) for h, tab in zip(held, tables)]
+        weights = [np.ascontiguousarray(w, float) for w in self._current()]
+        from solvers.dslc_kernel import costate_pass
+
+        td_sq = costate_pass(self._kernel, self._kws, np.ascontiguousarray(x0, float), steps, weights)
+        self.Wc, self.Ws, self.Wa, self.bc, self.bs, self.ba = weights
+        self.updates += self.N
+        self.last_td_rms = math.sqrt(td_sq / self.N)
+        self.last_pass_xmax = float(self._kws.xmax[0]) if self.retries > 0 else math.nan
+
     def learning_pass(self, t0: float, x0: np.ndarray) -> None:
         """One forward-in-time pass over [t0, t0 + t_p] from the team state x0 [M, NX]."""
+        if self.critic == "costate":
+            return self._costate_pass_kernel(t0, x0) if self._kernel is not None else self._costate_pass(t0, x0)
         if self._kernel is not None:
             return self._learning_pass_kernel(t0, x0)
-        if self.critic == "costate":
-            return self._costate_pass(t0, x0)
         T, N, beta = self.T, self.N, self.beta
         x = np.array(x0, float)
         coupling, params = self._at(t0)

@@ -521,3 +521,340 @@ long long dslc_sizes(long long which) {
         default: return -1;
     }
 }
+
+
+/* ================================================================ the costate learner
+   DSLCController._costate_pass of solvers/dslc.py (critic = "costate"): lambda = W_c' phi_c + b_c,
+   u = clip(W' phi + b), phi = tanh(z / s) or z.  The Euler step and its Jacobians come from the
+   generated dslc_vcostate (or costate_step robot by robot): (z [n], u [NU], p [NPAR], T) ->
+   (x+ [NX], A [NX, n] column-major, B [NX, NU] column-major). */
+
+/* Per-block scratch rows of the costate pass (each B doubles): u_s and u_a clipped [NU each],
+   A [NX n], B [NX NU], lambda+ [n], G [NX], (dz+/dz)' lambda+ [n]. */
+#define C_US 0
+#define C_UA NU
+#define C_A (2 * NU)
+#define C_B (C_A + NX * NN)
+#define C_LN (C_B + NX * NU)
+#define C_G (C_LN + NN)
+#define C_JT (C_G + NX)
+#define C_ROWS (C_JT + NN)
+
+/* The buffers of the costate pass (blocked = [block][row][lane]): x, xn as in dslc_ws; nb, mask,
+   par, dest: per-step tables of the neighbours [M, K], mask [M, K], params [M, NPAR] and the
+   destination slots [M, K+1, K+1] of the local Jacobian (solvers.dslc.slot_table of the couplings
+   at t and t + T); W_c [n][n] (feature, output), W_s, W_a [n][NU], b_c [n], b_s, b_a [NU]; P2 =
+   P + P' [NX NX]; Q [n, n]; mats = [R_s, R_a] (NU x NU row-major); beta [1]; scal = [T, eta_c,
+   eta_s, eta_a, gamma, s, box_s (NU), box_a (NU)]; scratch [C_ROWS]; xmax as in dslc_ws; fz: the
+   tanh features tanh(z / s) [n] at z (read [k & 1], written [(k + 1) & 1]), th: tanh(x+ / s) [NX]
+   of every robot, gathered into the features at z+ (a gather of the robots' own tanh is the
+   tanh of the gathered states: tanh(0) = 0 in masked slots). */
+typedef struct {
+    double* x[2];
+    double* xn[2];
+    double* fz[2];
+    double* th;
+    const long long* const* nb;
+    const double* const* mask;
+    const double* const* par;
+    const long long* const* dest;
+    double* Wc;
+    double* Ws;
+    double* Wa;
+    double* bc;
+    double* bs;
+    double* ba;
+    const double* P2;
+    const double* Q;
+    const double* mats;
+    const double* beta;
+    const double* scal;
+    long long attacker, terminal_penalty, n_steps, actor_linear, attacker_linear, critic_linear, bias, track_bound;
+    double* scratch;
+    double* xmax;
+} dslc_cws;
+
+/* phi(z) of a block into o [n][B]: z itself (linear) or tanh(z / s), lane by lane. */
+static inline __attribute__((always_inline)) void cfeatures(const double* z, long long linear, double s, double* o) {
+    int a;
+    for (a = 0; a < NN; a++) {
+        vd v = LD(z + a * B);
+        ST(o + a * B, linear ? v : VMAP(tanh, v / s));
+    }
+}
+
+/* W' phi + b for a block: W [n][w][B], b [w][B] (bias added after the sum, as numpy's matmul + b). */
+static inline __attribute__((always_inline)) vd caffine(const double* W, const double* b, const double* ph, int w,
+                                                       int c) {
+    int f;
+    vd v = bc(0.0);
+    for (f = 0; f < NN; f++) v += LD(ph + f * B) * LD(W + (f * w + c) * B);
+    return v + LD(b + c * B);
+}
+
+/* Horizon step k of the costate pass for all robots: A. features, policies, the Euler step and
+   its Jacobians (every block before the gather of z+); B. lambda+ at z+ (or the terminal
+   penalty's gradient); G+ (scatter-add over the coupling at t + T, robots in order) and
+   (dz+/dz)' lambda+ (robot by robot through the slot table); C. the actor, attacker and critic
+   updates.  Returns sum_i |e_i|^2 (robots in order). */
+DSLC_CLONES
+double dslc_cstep(long long M, long long k, dslc_cws* ws) {
+    const long long nblk = (M + B - 1) / B;
+    const double* xc = ws->x[k & 1];
+    double* xx = ws->x[(k + 1) & 1];
+    double* xnc = ws->xn[k & 1];
+    double* xnx = ws->xn[(k + 1) & 1];
+    double* fzc = ws->fz[k & 1];
+    double* fzx = ws->fz[(k + 1) & 1];
+    double* th = ws->th;
+    const long long* nb = ws->nb[k];
+    const long long* nbn = ws->nb[k + 1];
+    const double* mask = ws->mask[k];
+    const double* maskn = ws->mask[k + 1];
+    const double* par = ws->par[k];
+    const long long* dest = ws->dest[k];
+    double *Wc = ws->Wc, *Ws = ws->Ws, *Wa = ws->Wa, *bcv = ws->bc, *bsv = ws->bs, *bav = ws->ba;
+    const double *P2 = ws->P2, *Q = ws->Q, *mats = ws->mats, *beta = ws->beta, *scal = ws->scal;
+    double* scr = ws->scratch;
+    const long long track = ws->track_bound, att = ws->attacker, bias = ws->bias;
+    const long long lin_s = ws->actor_linear, lin_a = ws->attacker_linear, lin_c = ws->critic_linear;
+    const long long last_pen = ws->terminal_penalty && k == ws->n_steps - 1;
+    const long long any_tanh = !lin_s || (att && !lin_a) || !lin_c;
+    const double T = scal[0], eta_c = scal[1], eta_s = scal[2], eta_a = scal[3], gam = scal[4], sc_ = scal[5];
+    const double *bs = scal + 6, *ba = scal + 6 + NU;
+    const double *Rs = mats, *Ra = mats + NU * NU;
+    long long bk, r, i, s, t;
+    int a, b, c, f;
+    double td = 0.0;
+    double xm = track ? (k == 0 ? 0.0 : *ws->xmax) : 0.0;
+
+    if (k == 0)
+        for (bk = 0; bk < nblk; bk++) {
+            gather_block(M, bk, xc, nb, mask, xnc + bk * NN * B);
+            if (any_tanh) cfeatures(xnc + bk * NN * B, 0, sc_, fzc + bk * NN * B);
+        }
+
+    /* A. features, policies, the Euler step and its Jacobians */
+    for (bk = 0; bk < nblk; bk++) {
+        double* sc = scr + bk * C_ROWS * B;
+        const double* zb = xnc + bk * NN * B;
+        double* xo = xx + bk * NX * B;
+        const double* fb = fzc + bk * NN * B;
+        vd u[NU];
+        for (c = 0; c < NU; c++) {
+            vd v = VCLIP(caffine(Ws + bk * NN * NU * B, bsv + bk * NU * B, lin_s ? zb : fb, NU, c), bs[c]);
+            ST(sc + (C_US + c) * B, v);
+            u[c] = v;
+        }
+        if (att) {
+            vd be = LD(beta + bk * B);
+            for (c = 0; c < NU; c++) {
+                vd v = VCLIP(caffine(Wa + bk * NN * NU * B, bav + bk * NU * B, lin_a ? zb : fb, NU, c), ba[c]);
+                ST(sc + (C_UA + c) * B, v);
+                u[c] = u[c] + be * v;
+            }
+        }
+#ifdef DSLC_VMODEL
+        {
+            double ub[NU * B], pb[NPAR * B], tb[B];
+            int q;
+            for (c = 0; c < NU; c++) ST(ub + c * B, u[c]);
+            for (r = 0; r < B; r++) {
+                i = bk * B + r;
+                for (q = 0; q < NPAR; q++) pb[q * B + r] = i < M ? par[i * NPAR + q] : 0.0;
+                tb[r] = T;
+            }
+            dslc_vcostate(zb, ub, pb, tb, xo, sc + C_A * B, sc + C_B * B);
+        }
+#else
+        for (r = 0; r < B; r++) {
+            double zi[NN], ui[NU], xp[NX], Am[NX * NN], Bm[NX * NU];
+            const double* arg[4];
+            double* res[3];
+            i = bk * B + r;
+            if (i >= M) {
+                for (c = 0; c < NX; c++) xo[c * B + r] = 0.0;
+                for (c = 0; c < NX * NN; c++) sc[(C_A + c) * B + r] = 0.0;
+                for (c = 0; c < NX * NU; c++) sc[(C_B + c) * B + r] = 0.0;
+                continue;
+            }
+            for (a = 0; a < NN; a++) zi[a] = zb[a * B + r];
+            for (c = 0; c < NU; c++) ui[c] = u[c][r];
+            arg[0] = zi; arg[1] = ui; arg[2] = par + i * NPAR; arg[3] = &T;
+            res[0] = xp; res[1] = Am; res[2] = Bm;
+            costate_step(arg, res, 0, 0, 0);
+            for (c = 0; c < NX; c++) xo[c * B + r] = xp[c];
+            for (c = 0; c < NX * NN; c++) sc[(C_A + c) * B + r] = Am[c];
+            for (c = 0; c < NX * NU; c++) sc[(C_B + c) * B + r] = Bm[c];
+        }
+#endif
+        if (any_tanh)
+            for (c = 0; c < NX; c++) ST(th + (bk * NX + c) * B, VMAP(tanh, LD(xo + c * B) / sc_));
+        if (track)
+            for (r = 0; r < B && bk * B + r < M; r++)
+                for (c = 0; c < NX; c++) {
+                    double v = fabs(xo[c * B + r]);
+                    if (!(v <= xm)) xm = v == v ? v : INFINITY;
+                }
+    }
+    if (track) *ws->xmax = xm;
+
+    /* B. z+ and lambda+ */
+    for (bk = 0; bk < nblk; bk++) {
+        double* sc = scr + bk * C_ROWS * B;
+        double* zn = xnx + bk * NN * B;
+        double* ln = sc + C_LN * B;
+        gather_block(M, bk, xx, nbn, maskn, zn);
+        if (any_tanh) gather_block(M, bk, th, nbn, maskn, fzx + bk * NN * B);
+        if (last_pen) {
+            const double* xo = xx + bk * NX * B;
+            const double* P = P2 + bk * NX * NX * B;
+            for (a = 0; a < NX; a++) {
+                vd v = bc(0.0);
+                for (b = 0; b < NX; b++) v += LD(P + (a * NX + b) * B) * LD(xo + b * B);
+                ST(ln + a * B, v);
+            }
+            for (a = NX; a < NN; a++) ST(ln + a * B, bc(0.0));
+        } else {
+            const double* ph = lin_c ? zn : fzx + bk * NN * B;
+            for (c = 0; c < NN; c++) ST(ln + c * B, caffine(Wc + bk * NN * NN * B, bcv + bk * NN * B, ph, NN, c));
+        }
+    }
+
+    /* G+_i: own slot of lambda+_i, then the scatter-add of the neighbour slots (coupling at t + T) */
+    for (bk = 0; bk < nblk; bk++) {
+        double* sc = scr + bk * C_ROWS * B;
+        for (c = 0; c < NX; c++) ST(sc + (C_G + c) * B, LD(sc + (C_LN + c) * B));
+    }
+    for (s = 0; s < K; s++)
+        for (i = 0; i < M; i++) {
+            unsigned long long j = (unsigned long long)nbn[i * K + s];
+            double mk = maskn[i * K + s];
+            const double* li = scr + ((i / B) * C_ROWS + C_LN + NX * (s + 1)) * B + i % B;
+            double* gj = scr + ((j / B) * C_ROWS + C_G) * B + j % B;
+            for (c = 0; c < NX; c++) gj[c * B] += li[c * B] * mk;
+        }
+
+    /* (dz_i+/dz_i)' lambda+_i: robot r in slot s of z_i+, A_r' lambda+_i[s] by slot t of z_r, added
+       to the slot dest[i, s, t] of z_i (K + 1: discarded) */
+    for (i = 0; i < M; i++) {
+        const long long li_ = i / B, lr = i % B;
+        double out[NN + NX];
+        const double* lam = scr + (li_ * C_ROWS + C_LN) * B + lr;
+        const long long* di = dest + i * (K + 1) * (K + 1);
+        for (a = 0; a < NN + NX; a++) out[a] = 0.0;
+        for (s = 0; s <= K; s++) {
+            const long long rr = s == 0 ? i : nbn[i * K + s - 1];
+            const double* Ar = scr + ((rr / B) * C_ROWS + C_A) * B + rr % B;
+            for (t = 0; t <= K; t++) {
+                const long long d = di[s * (K + 1) + t];
+                if (d > K) continue;   /* q not in z_i: no block */
+                for (c = 0; c < NX; c++) {
+                    double v = 0.0;
+                    for (a = 0; a < NX; a++) v += Ar[((t * NX + c) * NX + a) * B] * lam[(s * NX + a) * B];
+                    out[d * NX + c] += v;
+                }
+            }
+        }
+        for (a = 0; a < NN; a++) scr[(li_ * C_ROWS + C_JT + a) * B + lr] = out[a];
+    }
+
+    /* C. actor, attacker, critic */
+    for (bk = 0; bk < nblk; bk++) {
+        double* sc = scr + bk * C_ROWS * B;
+        const double* zb = xnc + bk * NN * B;
+        vd BG[NU], dh[NU], e[NN], z[NN];
+        const double* ph = lin_c ? zb : fzc + bk * NN * B;
+        for (c = 0; c < NU; c++) {
+            BG[c] = bc(0.0);
+            for (a = 0; a < NX; a++) BG[c] += LD(sc + (C_B + c * NX + a) * B) * LD(sc + (C_G + a) * B);
+        }
+        for (a = 0; a < NN; a++) z[a] = LD(zb + a * B);
+        /* critic error with the weights from before the step: e = W_c' phi_c(z) + b_c - (2 Q z + gamma J' lambda+) */
+        for (c = 0; c < NN; c++) {
+            vd qz = bc(0.0);
+            for (a = 0; a < NN; a++) qz += z[a] * Q[c * NN + a];
+            e[c] = caffine(Wc + bk * NN * NN * B, bcv + bk * NN * B, ph, NN, c) - (2.0 * qz + gam * LD(sc + (C_JT + c) * B));
+        }
+        {   /* actor: dH/du_s = 2 R_s u_s + gamma B' G+ */
+            double* w = Ws + bk * NN * NU * B;
+            const double* ps = lin_s ? zb : fzc + bk * NN * B;
+            for (c = 0; c < NU; c++) {
+                vd ru = bc(0.0);
+                for (a = 0; a < NU; a++) ru += LD(sc + (C_US + a) * B) * Rs[c * NU + a];
+                dh[c] = 2.0 * ru + gam * BG[c];
+            }
+            for (f = 0; f < NN; f++) {
+                vd p = eta_s * LD(ps + f * B);
+                for (c = 0; c < NU; c++) ST(w + (f * NU + c) * B, LD(w + (f * NU + c) * B) - p * dh[c]);
+            }
+            if (bias)
+                for (c = 0; c < NU; c++) ST(bsv + (bk * NU + c) * B, LD(bsv + (bk * NU + c) * B) - eta_s * dh[c]);
+        }
+        if (att) {  /* attacker: dH/du_a = beta (gamma B' G+ - 2 R_a u_a), ascent */
+            double* w = Wa + bk * NN * NU * B;
+            const double* pa = lin_a ? zb : fzc + bk * NN * B;
+            vd be = LD(beta + bk * B);
+            for (c = 0; c < NU; c++) {
+                vd ru = bc(0.0);
+                for (a = 0; a < NU; a++) ru += LD(sc + (C_UA + a) * B) * Ra[c * NU + a];
+                dh[c] = be * (gam * BG[c] - 2.0 * ru);
+            }
+            for (f = 0; f < NN; f++) {
+                vd p = eta_a * LD(pa + f * B);
+                for (c = 0; c < NU; c++) ST(w + (f * NU + c) * B, LD(w + (f * NU + c) * B) + p * dh[c]);
+            }
+            if (bias)
+                for (c = 0; c < NU; c++) ST(bav + (bk * NU + c) * B, LD(bav + (bk * NU + c) * B) + eta_a * dh[c]);
+        }
+        {
+            double* w = Wc + bk * NN * NN * B;
+            vd es = bc(0.0);
+            for (f = 0; f < NN; f++) {
+                vd p = eta_c * LD(ph + f * B);
+                for (c = 0; c < NN; c++) ST(w + (f * NN + c) * B, LD(w + (f * NN + c) * B) - p * e[c]);
+            }
+            if (bias)
+                for (c = 0; c < NN; c++) ST(bcv + (bk * NN + c) * B, LD(bcv + (bk * NN + c) * B) - eta_c * e[c]);
+            for (c = 0; c < NN; c++) es += e[c] * e[c];
+            for (r = 0; r < B && bk * B + r < M; r++) td += es[r];
+        }
+    }
+    return td;
+}
+
+/* x0 and the weights into the blocked layout of the costate pass (out = 0), the weights back (out = 1). */
+static void cpack_one(long long M, long long out, long long rows, double* blocked, double* flat) {
+    long long i, f;
+    for (i = 0; i < M; i++) {
+        long long bk = i / B, r = i % B;
+        for (f = 0; f < rows; f++) {
+            double* p = blocked + (bk * rows + f) * B + r;
+            if (out) flat[i * rows + f] = *p; else *p = flat[i * rows + f];
+        }
+    }
+}
+
+/* The whole costate pass in one call.  w = [W_c, W_s, W_a, b_c, b_s, b_a] (C-contiguous [M, ...]
+   each); returns the sum over the steps of mean_i |e_i|^2. */
+double dslc_cpass(long long M, dslc_cws* ws, const double* x0, double* const* w) {
+    long long k;
+    double td = 0.0;
+    cpack_one(M, 0, NX, ws->x[0], (double*)x0);
+    cpack_one(M, 0, NN * NN, ws->Wc, w[0]);
+    cpack_one(M, 0, NN * NU, ws->Ws, w[1]);
+    cpack_one(M, 0, NN * NU, ws->Wa, w[2]);
+    cpack_one(M, 0, NN, ws->bc, w[3]);
+    cpack_one(M, 0, NU, ws->bs, w[4]);
+    cpack_one(M, 0, NU, ws->ba, w[5]);
+    for (k = 0; k < ws->n_steps; k++) td += dslc_cstep(M, k, ws) / M;
+    cpack_one(M, 1, NN * NN, ws->Wc, w[0]);
+    cpack_one(M, 1, NN * NU, ws->Ws, w[1]);
+    cpack_one(M, 1, NN * NU, ws->Wa, w[2]);
+    cpack_one(M, 1, NN, ws->bc, w[3]);
+    cpack_one(M, 1, NU, ws->bs, w[4]);
+    cpack_one(M, 1, NU, ws->ba, w[5]);
+    return td;
+}
+
+long long dslc_csizes(void) { return (long long)sizeof(dslc_cws); }

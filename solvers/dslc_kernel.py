@@ -41,9 +41,13 @@ cached on disk by the sha256 of compiler, flags, link libraries and source
 a temporary directory if that is not writable) and in-process (failed builds too, so they are
 not retried at every reset).
 
-Supported configuration (anything else falls back to numpy): critic features
-``quadratic``; actor and attacker features ``tanh`` or ``linear``; ``prediction="model"``
+Supported configuration (anything else falls back to numpy): the value critic with
+``quadratic`` features, or the costate critic (``dslc_cpass``: tanh or linear features, biases
+or not, the Euler step and its Jacobians generated from :func:`solvers.dslc.costate_step_function`
+like the model); actor and attacker features ``tanh`` or ``linear``; ``prediction="model"``
 with ``integrator="euler"``; both terminals; neighbourhood dimension up to :data:`MAX_N`.
+The costate pass always computes its tanh features in C (libmvec's vector tanh where the
+library has it, else libm's).
 If no compiler is available or every build fails, :class:`KernelUnavailable` is raised with
 the reason and :mod:`solvers.dslc` falls back.
 """
@@ -99,14 +103,23 @@ def _model_function(model):
                        [model.dynamics(xn, u, p), ca.reshape(model.input_matrix(xn, p), nx * nu, 1)])
 
 
+def _costate_function(model):
+    """(x_N, u, p, T) -> (x^+ [NX], A [NX, n], B [NX, NU]) of one Euler step, as ``costate_step``:
+    :func:`solvers.dslc.costate_step_function`, the reference path's own Function."""
+    from solvers.dslc import costate_step_function
+
+    return costate_step_function(model, "model")
+
+
 def _model_source(model) -> str:
-    """CasADi-generated C of :func:`_model_function` (called robot by robot)."""
+    """CasADi-generated C of :func:`_model_function` and :func:`_costate_function` (called robot
+    by robot)."""
     import casadi as ca
 
-    fun = _model_function(model)
     cg = ca.CodeGenerator("dslc_model_gen", {"with_header": False, "casadi_real": "double",
                                              "casadi_int": "long long int"})
-    cg.add(fun)
+    cg.add(_model_function(model))
+    cg.add(_costate_function(model))
     code = cg.dump()
     if "if (sz_w) *sz_w = 0;" not in code or "if (sz_iw) *sz_iw = 0;" not in code:
         raise KernelUnavailable("the generated model needs a work vector this kernel does not pass")
@@ -123,19 +136,24 @@ _VBINARY = {"OP_ADD": "({0} + {1})", "OP_SUB": "({0} - {1})", "OP_MUL": "({0} * 
 
 
 def _block_model_source(model) -> str:
-    """C of the error model for the B robots of a block as ``dslc_vmodel`` (generic vectors).
+    """C of the error model for the B robots of a block as ``dslc_vmodel`` (generic vectors),
+    and of the costate learner's Euler step with its Jacobians as ``dslc_vcostate``.
 
-    Emitted from the instruction list of the same CasADi Function as :func:`_model_source`
+    Emitted from the instruction lists of the same CasADi Functions as :func:`_model_source`
     (walked by :func:`workbench.replay.instructions`, the walker of the numpy replay too),
     one vector statement per SX instruction, so every lane computes the scalar code's
     operations; identical instructions (the SX graph repeats e.g. ``cos(x_2)`` 11 times) are
     emitted once.  Raises ``NotImplementedError`` for an operation it does not know (the
     kernel then calls the CasADi code robot by robot).
     """
+    return _block_source(_model_function(model), "dslc_vmodel") + _block_source(_costate_function(model), "dslc_vcostate")
+
+
+def _block_source(fun, name: str) -> str:
+    """One Function as a block function ``name(in0.., out0..)`` on generic vectors of B lanes."""
     from workbench.replay import instructions
 
-    fun = _model_function(model)
-    if [fun.nnz_out(i) for i in range(2)] != [model.nx, model.nx * model.nu]:
+    if any(fun.nnz_out(i) != fun.numel_out(i) for i in range(fun.n_out())):
         raise NotImplementedError("sparse model outputs")
     slot: dict[int, str] = {}      # work slot -> variable holding its current value
     seen: dict[tuple, str] = {}    # value number -> variable
@@ -168,8 +186,8 @@ def _block_model_source(model) -> str:
             var = seen[key] = f"v{i}"
             body.append(f"    const vd {var} = {expr};")
         slot[out[0]] = var
-    return ("static inline void dslc_vmodel(const double* in0, const double* in1, const double* in2, double* out0,\n"
-            "                               double* out1) {\n" + "\n".join(body) + "\n}\n")
+    args = [f"const double* in{i}" for i in range(fun.n_in())] + [f"double* out{i}" for i in range(fun.n_out())]
+    return f"static inline void {name}({', '.join(args)}) {{\n" + "\n".join(body) + "\n}\n"
 
 
 def compile_library(source: str, cc: str | None = None, libs: tuple[str, ...] = ("-lm",)) -> Path:
@@ -341,6 +359,87 @@ def learning_pass(kernel: Kernel, ws: Workspace, x0: np.ndarray, steps, Wc, Ws, 
         td += step_fn(m, k, pa_) / m
     pack(m, 1, pa_, *args)
     return td
+
+
+class CostateStruct(ctypes.Structure):
+    """``dslc_cws`` of ``dslc_kernel.c``, the costate pass's buffers (its size is checked at load)."""
+
+    _p, _ll = ctypes.c_void_p, ctypes.c_longlong
+    _fields_ = [("x", _p * 2), ("xn", _p * 2), ("fz", _p * 2), ("th", _p), ("nb", _p), ("mask", _p), ("par", _p),
+                ("dest", _p), ("Wc", _p),
+                ("Ws", _p), ("Wa", _p), ("bc", _p), ("bs", _p), ("ba", _p), ("P2", _p), ("Q", _p), ("mats", _p),
+                ("beta", _p), ("scal", _p), ("attacker", _ll), ("terminal_penalty", _ll), ("n_steps", _ll),
+                ("actor_linear", _ll), ("attacker_linear", _ll), ("critic_linear", _ll), ("bias", _ll),
+                ("track_bound", _ll), ("scratch", _p), ("xmax", _p)]
+
+
+def costate_function(kernel: Kernel):
+    """``dslc_cpass`` of ``kernel``'s library (bound once per kernel; the struct size is checked)."""
+    fn = getattr(kernel, "_cpass", None)
+    if fn is None:
+        lib = ctypes.CDLL(kernel.path)
+        size = lib.dslc_csizes
+        size.restype, size.argtypes = ctypes.c_longlong, []
+        if size() != ctypes.sizeof(CostateStruct):
+            raise KernelUnavailable(f"{kernel.path}: costate struct of {size()} bytes, expected "
+                                    f"{ctypes.sizeof(CostateStruct)}")
+        fn = lib.dslc_cpass
+        fn.restype = ctypes.c_double
+        fn.argtypes = [ctypes.c_longlong, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p]
+        kernel._cpass = fn
+    return fn
+
+
+class CostateWorkspace:
+    """Blocked buffers of one team size for :func:`costate_pass` (allocated once per reset).
+
+    ``consts`` = (P + P' [M, NX, NX], Q [n, n], [R_s, R_a] (NU x NU row-major each), beta [M],
+    [T, eta_c, eta_s, eta_a, gamma, s, box_s (NU), box_a (NU)], attacker); ``linear`` = (actor,
+    attacker, critic) features are linear (else tanh(z / s)).
+    """
+
+    def __init__(self, m: int, k: int, n_steps: int, consts, linear: tuple[bool, bool, bool], terminal_penalty: bool,
+                 bias: bool, track_bound: bool = False, *, nx: int = 4, nu: int = 2):
+        n = nx * (k + 1)
+        nblk = -(-m // BLOCK)
+        z = lambda rows: _aligned(nblk * rows * BLOCK)  # noqa: E731
+        P2, Q, mats, beta, scal, attacker = consts
+        self.m, self.n_steps, self.nx = m, n_steps, nx
+        self.shapes = ((m, n, n), (m, n, nu), (m, n, nu), (m, n), (m, nu), (m, nu))   # the C code trusts them
+        self.x, self.xn, self.fz, self.th = [z(nx), z(nx)], [z(n), z(n)], [z(n), z(n)], z(nx)
+        self.W = (z(n * n), z(n * nu), z(n * nu), z(n), z(nu), z(nu))
+        self.P2, self.Q = _blocked(P2.reshape(m, nx * nx), nblk), np.ascontiguousarray(Q, float)
+        self.mats, self.scal = np.ascontiguousarray(mats, float), np.ascontiguousarray(scal, float)
+        self.beta = _blocked(beta.reshape(m, 1), nblk)
+        self.scratch = z(2 * nu + nx * n + nx * nu + n + nx + n)   # C_ROWS of dslc_kernel.c
+        self.xmax = np.zeros(1)
+        self.tables = np.zeros((4, n_steps + 1), np.uint64)   # per step: neighbours, mask, params, slot table
+        self.weights_ptr = (ctypes.c_void_p * 6)()
+        a = lambda arr: arr.ctypes.data  # noqa: E731
+        lin_s, lin_a, lin_c = linear
+        self.struct = CostateStruct(
+            x=(ctypes.c_void_p * 2)(a(self.x[0]), a(self.x[1])), xn=(ctypes.c_void_p * 2)(a(self.xn[0]), a(self.xn[1])),
+            fz=(ctypes.c_void_p * 2)(a(self.fz[0]), a(self.fz[1])), th=a(self.th),
+            nb=a(self.tables[0]), mask=a(self.tables[1]), par=a(self.tables[2]), dest=a(self.tables[3]),
+            Wc=a(self.W[0]), Ws=a(self.W[1]), Wa=a(self.W[2]), bc=a(self.W[3]), bs=a(self.W[4]), ba=a(self.W[5]),
+            P2=a(self.P2), Q=a(self.Q), mats=a(self.mats), beta=a(self.beta), scal=a(self.scal),
+            attacker=int(bool(attacker)), terminal_penalty=int(terminal_penalty), n_steps=n_steps,
+            actor_linear=int(lin_s), attacker_linear=int(lin_a), critic_linear=int(lin_c), bias=int(bias),
+            track_bound=int(track_bound), scratch=a(self.scratch), xmax=a(self.xmax))
+        self.ptr_addr = ctypes.addressof(self.struct)
+
+
+def costate_pass(kernel: Kernel, ws: CostateWorkspace, x0: np.ndarray, steps, weights) -> float:
+    """One costate pass in place on the C-contiguous float64 ``weights`` (W_c, W_s, W_a, b_c, b_s,
+    b_a).  ``steps`` are the addresses (neighbours, mask, params, slot table int64 [M, K+1, K+1])
+    of the N + 1 steps.  Returns the sum over the N steps of mean_i |e_i|^2."""
+    if x0.shape != (ws.m, ws.nx) or tuple(w.shape for w in weights) != ws.shapes:
+        raise ValueError(f"costate pass of {ws.m} robots got x0 {x0.shape} and weights "
+                         f"{[w.shape for w in weights]}, expected {ws.shapes}")
+    ws.tables.T[...] = steps
+    for j, w in enumerate(weights):
+        ws.weights_ptr[j] = address(w)
+    return costate_function(kernel)(ws.m, ws.ptr_addr, address(x0), ctypes.addressof(ws.weights_ptr))
 
 
 def kernel_source() -> str:

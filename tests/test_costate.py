@@ -343,3 +343,91 @@ def test_drift_includes_biases_and_nonfinite_weights_mark_the_run_diverged():
     with np.errstate(all="ignore"):
         tr = simulate(p, tr_c, np.random.default_rng(0))
     assert tr.status == "diverged" and tr_c.learner_nonfinite >= 1
+
+
+# ----------------------------------------------------------------------------- compiled kernel
+def _kernel_or_skip(problem):
+    from solvers import dslc_kernel
+
+    try:
+        dslc_kernel.kernel_for(problem.model)
+    except dslc_kernel.KernelUnavailable as exc:
+        kernel_unavailable(str(exc))
+
+
+def _team(m):
+    beta = tuple(np.round(np.linspace(0.1, 0.9, m), 3))
+    return Problem(robots=m, attack=AttackSpec(probability=beta), reference=Reference(kind="circle"))
+
+
+def _passes(name, terminal, problem, kernel, build=None, **opts):
+    c = make_controller(name, critic="costate", init="random", init_scale=0.3, terminal=terminal, eta_c=0.4,
+                        eta_s=0.2, eta_a=0.2, kernel=kernel, retries=1, **opts)
+    c.reset(problem, np.random.default_rng(1))
+    assert c.kernel_used == kernel
+    if build is not None:
+        from solvers import dslc_kernel
+
+        name_, source, libs = build
+        c._kernel = dslc_kernel.Kernel(dslc_kernel.compile_library(source, libs=libs), name_)
+    x0 = np.random.default_rng(2).uniform(-0.6, 0.6, (problem.robots, 4))
+    for t0 in (0.0, 0.05, 0.1):   # three windows, weights carried over
+        c.learning_pass(t0, x0)
+    return [*c._current(), c.last_td_rms, c.last_pass_xmax]
+
+
+COSTATE_CONFIGS = [("dslc", "penalty", {}), ("drhrl", "penalty", {}), ("dslc", "critic", {}),
+                   ("drhrl", "critic", {}),
+                   ("dslc", "penalty", {"bias": False, "attacker_features": "linear", "critic_features": "linear"})]
+
+
+@pytest.mark.parametrize("robots", [2, 6])
+@pytest.mark.parametrize("name, terminal, opts", COSTATE_CONFIGS)
+def test_costate_kernel_equals_reference(name, terminal, opts, robots):
+    """The compiled costate pass computes the reference's: weights, biases, critic error and the
+    retry bound agree to 1e-12 relative after three windows (measured: <= 1e-15) on a circle
+    reference with per-robot beta.  What separates them is floating-point reassociation (the
+    scatter-adds, the slot sums of the Jacobian transpose) and the last bits of sin, cos and tanh
+    (libmvec against numpy's own SIMD functions): a few ulp, amplified by 60 steps of O(1) gains."""
+    p = _team(robots)
+    _kernel_or_skip(p)
+    want = _passes(name, terminal, p, "reference", **opts)
+    got = _passes(name, terminal, p, "c", **opts)
+    for a, b in zip(want, got):
+        np.testing.assert_allclose(b, a, rtol=1e-12, atol=1e-12 * max(1.0, np.abs(a).max()))
+
+
+def test_costate_kernel_builds_agree():
+    """Every build of the fallback ladder (block model with and without libmvec, CasADi's code
+    robot by robot, baseline ISA) ties to the reference at 1e-12 on a 5-robot team (a block of 8
+    partly filled, robots with two neighbours)."""
+    from solvers import dslc_kernel
+
+    p = _team(5)
+    _kernel_or_skip(p)
+    want = _passes("dslc", "penalty", p, "reference")
+    tried = 0
+    for build in dslc_kernel._variants(p.model):
+        try:
+            got = _passes("dslc", "penalty", p, "c", build=build)
+        except (dslc_kernel.KernelUnavailable, OSError) as exc:   # e.g. no libmvec here
+            assert "libmvec" in build[0], exc
+            continue
+        tried += 1
+        for a, b in zip(want, got):
+            np.testing.assert_allclose(b, a, rtol=1e-12, atol=1e-12 * max(1.0, np.abs(a).max()), err_msg=build[0])
+    assert tried >= 3
+
+
+def test_costate_kernel_runs_a_closed_loop_like_the_reference():
+    """A 2 s closed loop on 4 robots: the applied inputs of the kernel and the reference agree
+    to 1e-9 (40 windows of learning feed back into the plant; the per-window agreement is
+    ~1e-15, the closed loop amplifies it mildly)."""
+    p = Problem(robots=4, attack=AttackSpec(probability=0.5), timing=Timing(duration=2.0))
+    _kernel_or_skip(p)
+    out = []
+    for kernel in ("reference", "c"):
+        c = make_controller("dslc", critic="costate", kernel=kernel)
+        out.append(simulate(p, c, np.random.default_rng(3)))
+        assert c.kernel_used == kernel
+    np.testing.assert_allclose(out[1].u_s, out[0].u_s, rtol=0, atol=1e-9)
