@@ -1254,7 +1254,7 @@ class DSLCController(Controller):
         return out
 
     def summary(self) -> dict[str, float]:
-        out = {"init": self.init_label, "stability_violations": self.stability_violations,
+        out = {"init": self.init_label, "critic": self.critic, "stability_violations": self.stability_violations,
                "stability_checks": self.stability_checks, "learner_nonfinite": self.learner_nonfinite,
                "learning_updates": self.updates, "critic_td_rms": self.last_td_rms}
         if self.problem is not None:

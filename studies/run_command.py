@@ -41,7 +41,7 @@ def metrics_row(cfg, controller: str, metrics, reason: str = "") -> dict:
               "compute_ms_p90": d["compute_ms_p90"], "status": d["status"], "diverged_at": d["diverged_at"],
               "message": reason}
     extra = dict(metrics.extra)
-    values.update({k: extra.pop(k, "" if k == "init" else math.nan) for k in SUMMARY_COLUMNS})
+    values.update({k: extra.pop(k, "" if k in ("init", "critic") else math.nan) for k in SUMMARY_COLUMNS})
     # a column runs.csv gains later and this function does not know yet stays empty, as in runs.csv
     row = {k: values.get(k, "") for k in RUN_COLUMNS}
     row.update({k: v for k, v in extra.items() if k not in row})
@@ -135,12 +135,15 @@ def progress_bar(total: int, label: str, quiet: bool):
               help="Deploy the policy without online learning (dslc, drhrl; frozen never learns).")
 @click.option("--init", "init", default=None,
               help="Initial weights of a learner (dslc, drhrl, frozen): certificate (default), nominal, random, zeros.")
+@click.option("--critic", "critic", default=None,
+              help="Critic of a learner (dslc, drhrl, frozen): value (default; the paper's text) or costate "
+                   "(the authors' public code).")
 @click.option("--out", required=True, type=click.Path(file_okay=False), help="Output folder.")
 @click.option("--no-plot", is_flag=True,
               help="Skip trajectory.png and signals.png (an earlier run's in OUT are removed, other files of "
                    "those names kept).")
 @click.option("--quiet", is_flag=True, help="No summary on stdout and no progress bar.")
-def run(controller, policy, no_learn, init, out, no_plot, quiet, config_path, **flags):
+def run(controller, policy, no_learn, init, critic, out, no_plot, quiet, config_path, **flags):
     """Simulate one closed-loop run and write trajectory.csv, metrics.csv (runs.csv's columns),
     manifest.json, trajectory.png and signals.png to OUT.  A progress bar appears on stderr
     when the run takes longer than a few seconds."""
@@ -150,7 +153,7 @@ def run(controller, policy, no_learn, init, out, no_plot, quiet, config_path, **
     from . import plots, provenance, runner, tables
 
     O.check_flags_accepted(controller, **{"--policy": ("policy", policy), "--no-learn": ("learn", no_learn),
-                                          "--init": ("init", init)})
+                                          "--init": ("init", init), "--critic": ("critic", critic)})
     cfg = O.load_config(config_path, **flags)
     opts = {}
     if policy is not None:
@@ -159,6 +162,8 @@ def run(controller, policy, no_learn, init, out, no_plot, quiet, config_path, **
         opts["learn"] = False
     if init is not None:
         opts["init"] = init
+    if critic is not None:
+        opts["critic"] = critic
     O.check_policy_option(policy, cfg, controller)
     ctrl, attack = runner.build(cfg, controller, opts)  # bad options are named before the folder rule
     O.check_out_writable(out, files=RUN_FILES)

@@ -169,11 +169,13 @@ def curve_figure(rows: list[dict], path, title: str = "") -> None:
 @click.option("--controller", default="dslc", show_default=True, help="Learner to train: dslc or drhrl.")
 @click.option("--init", "init", default=None,
               help="Initial weights: certificate (default), nominal, random, zeros.")
+@click.option("--critic", "critic", default=None,
+              help="Critic: value (default; the paper's text) or costate (the authors' public code).")
 @click.option("--episodes", type=int, default=1, show_default=True,
               help="Training episodes (fresh seeded initial conditions, weights carried over).")
 @click.option("--out", required=True, type=click.Path(dir_okay=False), help="Policy file to write (.npz).")
 @click.option("--quiet", is_flag=True, help="No progress bar, no summary on stdout.")
-def train(controller, init, episodes, out, quiet, config_path, **flags):
+def train(controller, init, critic, episodes, out, quiet, config_path, **flags):
     """Train a learner (online learning over one or more episodes of the configured problem) and
     save its policy to OUT, its learning curve to <stem>.curve.csv and <stem>.curve.png."""
     from workbench.io import atomic_write_text
@@ -190,6 +192,8 @@ def train(controller, init, episodes, out, quiet, config_path, **flags):
     curve_csv, curve_png = O.check_companion_files(path, CURVE_SUFFIXES, "train", inputs=inputs,
                                                    headers={".curve.csv": ",".join(CURVE_COLUMNS)})
     opts = {} if init is None else {"init": init}
+    if critic is not None:
+        opts["critic"] = critic
     runner.build(cfg, controller, {**opts, "learn": True})   # validates the options before anything runs
     res = train_episodes(cfg, controller, opts, episodes, progress=not quiet)
     rows, policy, last, stopped = res.rows, res.policy, res.last, res.stopped

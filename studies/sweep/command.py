@@ -21,26 +21,30 @@ from .executors import SCHEDULER_TIMEOUT
 from .spec import SweepSpec, check_bounds
 
 
-def learner_options(labels, backends: dict, init: str | None) -> dict:
-    """``{label: {"init": init}}`` for every label whose back-end takes an ``init`` option
-    (the learners and ``frozen``); a ConfigError naming ``--init`` if none does."""
-    if init is None:
-        return {}
+def learner_options(labels, backends: dict, init: str | None, critic: str | None = None) -> dict:
+    """``{label: {"init": init, "critic": critic}}`` (the given ones) for every label whose
+    back-end takes the option (the learners and ``frozen``); a ConfigError naming ``--init`` or
+    ``--critic`` if none does."""
     import inspect
 
     from solvers.registry import controller_class
 
-    out = {}
-    for label in labels:
-        try:
-            cls = controller_class(backends.get(label, label))
-        except ConfigError:
-            continue  # an unknown name is reported by validate(), naming --controllers
-        if "init" in inspect.signature(cls.__init__).parameters:
-            out[label] = {"init": init}
-    if not out:
-        raise ConfigError("--init", f"none of the controllers {', '.join(labels)} takes an initialisation "
-                                    f"(dslc, drhrl and frozen do)")
+    out: dict = {}
+    for key, value, what in (("init", init, "an initialisation"), ("critic", critic, "a critic")):
+        if value is None:
+            continue
+        found = False
+        for label in labels:
+            try:
+                cls = controller_class(backends.get(label, label))
+            except ConfigError:
+                continue  # an unknown name is reported by validate(), naming --controllers
+            if key in inspect.signature(cls.__init__).parameters:
+                out.setdefault(label, {})[key] = value
+                found = True
+        if not found:
+            raise ConfigError(f"--{key}", f"none of the controllers {', '.join(labels)} takes {what} "
+                                          f"(dslc, drhrl and frozen do)")
     return out
 
 
@@ -148,7 +152,7 @@ def spec_from_flags(*, controllers: str, robots: str | None = None, beta: str | 
                     attack: str | None = None, config_path=None, robot=None, task=None, preset=None, reference=None,
                     duration=None, seed=None, attack_policy=None, trajectories: bool = False, train_duration=None,
                     init: str | None = None, iae_start: float | None = None, attack_bound: str | None = None,
-                    response_episodes: int | None = None) -> SweepSpec:
+                    response_episodes: int | None = None, critic: str | None = None) -> SweepSpec:
     """The sweep of the ``sweep`` command's flags (validated).  A flag not given takes the
     configuration file's value (``robots``, ``[attack] model, probability, policy``), then the
     default (2 robots, beta 0, no attack)."""
@@ -176,7 +180,7 @@ def spec_from_flags(*, controllers: str, robots: str | None = None, beta: str | 
     extra = {} if response_episodes is None else {"response_episodes": response_episodes}
     return SweepSpec(controllers=labels, robots=team, betas=betas, seeds=seeds, attacks=attacks, config=base,
                      base_seed=base_seed, attack_policy=attack_policy, trajectories=trajectories,
-                     train_overrides=train, response_overrides=train, options=learner_options(labels, {}, init),
+                     train_overrides=train, response_overrides=train, options=learner_options(labels, {}, init, critic),
                      attack_bounds=bounds, **extra)
 
 
@@ -213,6 +217,9 @@ def spec_from_flags(*, controllers: str, robots: str | None = None, beta: str | 
 @click.option("--duration", type=float, default=None, help="Simulated time t_sim [s].")
 @click.option("--init", "init", default=None,
               help="Initial weights of the learners and frozen: certificate (default), nominal, random, zeros.")
+@click.option("--critic", "critic", default=None,
+              help="Critic of the learners and frozen: value (default; the paper's text) or costate (the authors' "
+                   "public code).")
 @click.option("--iae-start", type=float, default=None,
               help=f"Lower limit of the IAE integral [s] (default: the config's metrics.iae_start, "
                    f"{MetricSettings.iae_start:g} s).")
@@ -230,8 +237,8 @@ def spec_from_flags(*, controllers: str, robots: str | None = None, beta: str | 
 @click.option("--trajectories", is_flag=True, help="Also write trajectories/<cell>.csv.")
 @click.option("--quiet", is_flag=True, help="Plain log lines instead of a progress bar.")
 def sweep(controllers, robots, beta, seeds, attack, attack_bound, response_episodes, attack_policy, train_duration,
-          config_path, robot, task, preset, reference, duration, init, iae_start, seed, out, workers, scheduler,
-          scheduler_timeout, resume, force, trajectories, quiet):
+          config_path, robot, task, preset, reference, duration, init, critic, iae_start, seed, out, workers,
+          scheduler, scheduler_timeout, resume, force, trajectories, quiet):
     """Run every controller on every (robots, beta, attack bound, seed, attack) cell with common
     random numbers and write runs.csv, table_performance.csv, compute_time.csv and manifest.json
     to OUT."""
@@ -239,7 +246,7 @@ def sweep(controllers, robots, beta, seeds, attack, attack_bound, response_episo
                            config_path=config_path, robot=robot, task=task, preset=preset, reference=reference,
                            duration=duration, seed=seed, attack_policy=attack_policy, trajectories=trajectories,
                            train_duration=train_duration, init=init, iae_start=iae_start, attack_bound=attack_bound,
-                           response_episodes=response_episodes)
+                           response_episodes=response_episodes, critic=critic)
     result = run_sweep(spec, out, workers=workers, scheduler=scheduler, resume=resume, force=force, quiet=quiet,
                        scheduler_timeout=scheduler_timeout)
     c = result.counts

@@ -43,7 +43,9 @@ RUN_COLUMNS = ("controller", "robots", "beta", "seed", "attack", "attack_bound",
 #: Columns of runs.csv taken from the controller's per-run ``summary()`` when it reports them
 #: (empty otherwise): the learners' initialisation and weight drift, DRMPC's solve quality.
 SUMMARY_COLUMNS = ("init", "drift_actor", "drift_critic", "drift_attacker", "unconverged_fraction",
-                   "ascent_gap_median", "ascent_gap_max")
+                   "ascent_gap_median", "ascent_gap_max", "critic")
+#: The text columns among SUMMARY_COLUMNS (empty for controllers without them: lqr, drmpc).
+TEXT_SUMMARY = ("init", "critic")
 RUN_COLUMNS = RUN_COLUMNS + SUMMARY_COLUMNS
 #: Measured wall-time columns: the only ones of runs.csv that differ between repeated sweeps.
 TIMING_COLUMNS = ("compute_ms_median", "compute_ms_p90")
@@ -301,12 +303,14 @@ def check_record(rec, c: Cell) -> str | None:
     extra = rec.get("extra", {})
     if not isinstance(extra, dict):
         return "extra is not an object"
-    summary = [rec.get(k, extra.get(k)) for k in SUMMARY_COLUMNS[1:]]
-    bad += [k for k, v in zip(SUMMARY_COLUMNS[1:], summary) if v is not None and not _number(v)]
+    numeric = [k for k in SUMMARY_COLUMNS if k not in TEXT_SUMMARY]
+    summary = [rec.get(k, extra.get(k)) for k in numeric]
+    bad += [k for k, v in zip(numeric, summary) if v is not None and not _number(v)]
     if bad:
         return f"non-numeric {', '.join(bad)}"
-    if not isinstance(rec.get("message"), str) or not isinstance(rec.get("init", extra.get("init", "")), str):
-        return "message or init is not text"
+    if not isinstance(rec.get("message"), str) or not all(isinstance(rec.get(k, extra.get(k, "")), str)
+                                                          for k in TEXT_SUMMARY):
+        return "message, init or critic is not text"
     robots = rec.get("robots")
     if not ((isinstance(robots, int) and not isinstance(robots, bool)) or (robots is None and c.robots is None)):
         return f"robots is {robots!r}"
@@ -353,7 +357,7 @@ def row(rec: dict) -> dict:
     extra = rec.get("extra") or {}
     # summary columns a controller does not report are empty: "" (text) or NaN (numbers, so
     # that the column stays numeric and is written %.9g like the others)
-    missing = {k: ("" if k == "init" else math.nan) for k in SUMMARY_COLUMNS}
+    missing = {k: ("" if k in TEXT_SUMMARY else math.nan) for k in SUMMARY_COLUMNS}
     return {k: rec.get(k, extra.get(k, missing.get(k))) for k in RUN_COLUMNS}
 
 
