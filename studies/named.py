@@ -27,7 +27,9 @@ controller with 95 % CI bands, J_p curves of every controller on one axes) and a
 
 ==================== =====================================================================
 table-performance    IAE / ITAE / J_c of dslc, drhrl, frozen, drmpc; M = 2, 4, 6;
-                     beta = 0, 0.1, .., 1; learned attack; J_p curves and trajectories
+                     beta = 0, 0.1, .., 1; learned attack; J_p curves and trajectories; the
+                     costate rows (``*-costate-certificate``, ``*-costate-random``: the authors'
+                     critic and rates, random start U[-0.5, 0.5)) beside the value rows
 compute-time         per-call compute time of dslc and drmpc at the paper's (M, beta) pairs,
                      M = 2, 4, 6, 100 (drmpc up to 6 robots, as in the paper); linear attack
 scalability          dslc policy trained on 2 robots (one per beta), deployed frozen on 100 and
@@ -42,7 +44,8 @@ affine               Section VI affine formation (4 robots, arc-line reference),
 containment          Section VI containment (4 leaders, one joining at t = 10 s, 1 follower,
                      line-arc-line reference), dslc vs drhrl, beta = 0.5, 1
 learning-ablation    what learning adds: dslc, drhrl and frozen from the certificate, nominal
-                     and random inits, and lqr; beta = 0, 0.5, 1; M = 2, 4, 8, 12; linear and learned
+                     and random inits, the costate learners and their frozen starts from the
+                     certificate and random (U[-0.5, 0.5)) inits, and lqr; beta = 0, 0.5, 1; M = 2, 4, 8, 12; linear and learned
                      attacks; 5 seeds; ``table_learning_ablation.csv`` and IAE-against-beta
                      figure (``--quick``: M = 2, 4, three seeds)
 exploitability       every defender (dslc, drhrl, frozen, lqr, drmpc) under no attack, the
@@ -117,11 +120,36 @@ COMPUTE_PAIRS = ((2, 0.1), (2, 0.4), (2, 0.7), (4, 0.2), (4, 0.5), (4, 0.8), (6,
                  (100, 0.1), (100, 0.4), (100, 0.7))
 
 
-def ablation_labels(inits=("certificate", "nominal", "random")) -> dict:
+#: The costate learner with the authors' public settings (rates 0.4 / 0.2 / 0.2; gamma, the
+#: feature scale and the biases at their defaults, which are the authors').
+COSTATE_AUTHORS = {"critic": "costate", "eta_c": 0.4, "eta_s": 0.2, "eta_a": 0.2}
+#: The authors' half-width of the random initial weights (the value learner's default is 0.05).
+AUTHORS_INIT_SCALE = 0.5
+
+
+def costate_labels(inits=("certificate", "random")) -> dict:
+    """label -> (back-end, options, (controller, init)) of the costate rows of a study:
+    ``dslc-costate-<init>``, ``drhrl-costate-<init>`` and ``frozen-costate-<init>`` (DSLC's
+    costate start; for ``certificate`` also ``frozen-drhrl-costate-certificate``), with
+    :data:`COSTATE_AUTHORS`; ``random`` draws with :data:`AUTHORS_INIT_SCALE`.  The runs'
+    ``critic`` column tells these rows from the value rows of the same (controller, init)."""
+    out = {}
+    for init in inits:
+        extra = {"init": init, **({"init_scale": AUTHORS_INIT_SCALE} if init == "random" else {})}
+        for ctrl in ("dslc", "drhrl"):
+            out[f"{ctrl}-costate-{init}"] = (ctrl, {**COSTATE_AUTHORS, **extra}, (ctrl, init))
+        out[f"frozen-costate-{init}"] = ("frozen", {"critic": "costate", **extra}, ("frozen", init))
+        if init == "certificate":
+            out["frozen-drhrl-costate-certificate"] = ("frozen", {"critic": "costate", **extra, "attacker": False},
+                                                       ("frozen-drhrl", init))
+    return out
+
+
+def ablation_labels(inits=("certificate", "nominal", "random"), costate_inits=("certificate", "random")) -> dict:
     """label -> (back-end, options, (controller, init)) of the learning-ablation grid.
 
-    dslc, drhrl and frozen for every init, and the ``lqr`` reference; ``frozen`` is DSLC's
-    initial policy.  DRHRL's certificate start is not DSLC's, so its own frozen start is the
+    dslc, drhrl and frozen for every init, the costate rows of :func:`costate_labels` for
+    ``costate_inits``, and the ``lqr`` reference; ``frozen`` is DSLC's initial policy.  DRHRL's certificate start is not DSLC's, so its own frozen start is the
     extra row ``frozen-drhrl`` / certificate (for nominal and random the two starts are the same
     policy: the same LQR, the same draws).
 
@@ -142,11 +170,14 @@ def ablation_labels(inits=("certificate", "nominal", "random")) -> dict:
             out[f"{ctrl}-{init}"] = (ctrl, {"init": init}, (ctrl, init))
         if init == "certificate":
             out["frozen-drhrl-certificate"] = ("frozen", {"init": init, "attacker": False}, ("frozen-drhrl", init))
+    out.update(costate_labels(costate_inits))
     out["lqr"] = ("lqr", {}, ("lqr", ""))   # the reference: the beta = 0 local LQR the nominal start copies
     return out
 
 
 ABLATION = ablation_labels()
+#: The costate rows of table-performance (beside dslc, drhrl and frozen from the certificate).
+PERFORMANCE_COSTATE = costate_labels()
 #: The defenders of the exploitability study.
 DEFENDERS = ("dslc", "drhrl", "frozen", "lqr", "drmpc")
 #: Attack bound / defence bound of the attack-authority study.
@@ -173,8 +204,10 @@ class Study:
 
 STUDIES: dict[str, Study] = {s.name: s for s in (
     Study("table-performance", "IAE/ITAE/J_c for 2, 4, 6 robots, beta = 0, 0.1, .., 1 (IAE from t = 0)",
-          {"": SweepSpec(controllers=("dslc", "drhrl", "frozen", "drmpc"), robots=(2, 4, 6), betas=TABLE_BETAS,
-                         seeds=5, attacks=("learned",), config=PAPER_METRICS, curves=True)}),
+          {"": SweepSpec(controllers=("dslc", "drhrl", "frozen", *PERFORMANCE_COSTATE, "drmpc"), robots=(2, 4, 6),
+                         betas=TABLE_BETAS, seeds=5, attacks=("learned",), config=PAPER_METRICS, curves=True,
+                         backends={k: v[0] for k, v in PERFORMANCE_COSTATE.items()},
+                         options={k: v[1] for k, v in PERFORMANCE_COSTATE.items()})}),
     Study("compute-time", "compute time per call at 2, 4, 6 and 100 robots",
           {"": SweepSpec(controllers=("dslc", "drmpc"), groups=COMPUTE_PAIRS, seeds=1, attacks=("linear",),
                          config=PAPER_METRICS, max_robots={"drmpc": 6})}, figures=("compute",), table="compute"),
@@ -223,7 +256,7 @@ STUDIES: dict[str, Study] = {s.name: s for s in (
 
 #: One line per study for ``workbench study --help`` (what it runs and what it writes).
 STUDY_HELP = {
-    "table-performance": "paper's IAE/ITAE/J_c table: dslc, drhrl, frozen, drmpc; M 2, 4, 6; beta 0..1",
+    "table-performance": "paper's IAE/ITAE/J_c table: dslc, drhrl, frozen (value, costate), drmpc; M 2-6",
     "compute-time": "paper's compute-time table: dslc, drmpc per call at its (M, beta), up to M 100",
     "scalability": "dslc trained on 2 robots, deployed on 100 and 1000, beside its untrained start",
     "mismatched-beta": "policies trained at beta 0.4 and 0.7 deployed at other beta (M 6), with starts",
@@ -231,7 +264,7 @@ STUDY_HELP = {
     "heterogeneous-beta": "dslc on 6 robots under the paper's four per-robot beta vectors",
     "affine": "Sec. VI affine formation (4 robots, arc-line): dslc vs drhrl, beta 0.5 and 1",
     "containment": "Sec. VI containment (4 leaders, one joins at 10 s, 1 follower): dslc vs drhrl",
-    "learning-ablation": "what learning adds: dslc, drhrl, frozen x 3 inits and lqr, M 2-12, 5 seeds",
+    "learning-ablation": "what learning adds: dslc, drhrl, frozen x inits x critics and lqr, M 2-12",
     "exploitability": "each defender vs none, linear, DSLC-trained and its own best-response attack",
     "attack-authority": "IAE against attack bound / defence bound per controller, breakdown ratios",
 }
@@ -524,6 +557,8 @@ ABLATION_TABLE = "table_learning_ablation.csv"
 _INIT_COLOURS = {"certificate": "tab:blue", "nominal": "tab:orange", "random": "tab:green", "zeros": "tab:red"}
 _CTRL_STYLES = {"dslc": ("-", "o"), "drhrl": ("--", "s"), "frozen": (":", "^"), "frozen-drhrl": ((0, (1, 3)), "v"),
                 "lqr": ("-", "x")}
+#: Colours of the costate rows (darker shades of the init's colour).
+_COSTATE_COLOURS = {"certificate": "navy", "nominal": "saddlebrown", "random": "darkgreen", "zeros": "darkred"}
 
 
 def write_ablation_table(folder: Path, spec: SweepSpec) -> Path:
@@ -613,8 +648,11 @@ def ablation_figure(table_csv, path) -> None:
     from .plots import _log_ticks
 
     tab = pd.read_csv(table_csv)
-    init = tab["init"].astype(object)
-    tab["init"] = init.where(init.notna(), "")     # controllers without an init (lqr, drmpc)
+    for col in ("init", "critic"):   # controllers without an init or a critic (lqr, drmpc)
+        if col not in tab:
+            tab[col] = ""
+        vals = tab[col].astype(object)
+        tab[col] = vals.where(vals.notna(), "")
     panels = list(dict.fromkeys(zip(tab.attack, tab.robots)))
     cols = min(4, len(panels))
     rows = math.ceil(len(panels) / cols)
@@ -623,14 +661,16 @@ def ablation_figure(table_csv, path) -> None:
         sel = tab[(tab.attack == attack) & (tab.robots == m)]
         seen = np.concatenate([sel.IAE_mean.to_numpy(float), sel.IAE_median.to_numpy(float)])
         seen = seen[np.isfinite(seen) & (seen > 0)]
-        for (ctrl, init), line in sel.groupby(["controller", "init"], sort=False):
+        for (ctrl, init, crit), line in sel.groupby(["controller", "init", "critic"], sort=False):
             line = line.sort_values("beta")
             ls, mk = _CTRL_STYLES.get(ctrl, ("-.", "d"))
-            colour = _INIT_COLOURS.get(init, "k")
+            costate = crit == "costate"
+            colour = (_COSTATE_COLOURS if costate else _INIT_COLOURS).get(init, "k")
             b, mean, ci = line.beta.to_numpy(), line.IAE_mean.to_numpy(float), line.IAE_ci95.to_numpy(float)
             finite = np.isfinite(mean)
-            ax.plot(b[finite], mean[finite], ls=ls, marker=mk, ms=3, color=colour, lw=1.1,
-                    label=f"{ctrl}, {init}" if init else ctrl)
+            name = f"{ctrl} costate" if costate else ctrl
+            ax.plot(b[finite], mean[finite], ls=ls, marker="D" if costate else mk, ms=3, color=colour,
+                    lw=1.6 if costate else 1.1, label=f"{name}, {init}" if init else name)
             band = finite & np.isfinite(ci)
             if band.any():
                 ax.fill_between(b[band], np.maximum(mean[band] - ci[band], 1e-9), mean[band] + ci[band],
@@ -713,8 +753,8 @@ def summary_text(study: Study, folder: Path) -> str:
         frame = pd.read_csv(folder / "compute_time.csv")
     elif study.table == "ablation":
         frame = pd.read_csv(folder / ABLATION_TABLE)
-        frame = frame[["controller", "init", "attack", "beta", "robots", "IAE_mean", "IAE_ci95", "IAE_median",
-                       "drift_actor_mean", "n", "diverged"]]
+        frame = frame[["controller", "init", "critic", "attack", "beta", "robots", "IAE_mean", "IAE_ci95",
+                       "IAE_median", "drift_actor_mean", "n", "diverged"]]
     elif study.table == "exploitability":
         frame = pd.read_csv(folder / EXPLOITABILITY_TABLE)
         keep = ["defender", "attack", "beta", "robots", "IAE_mean", "IAE_ci95", "IAE_median", "n", "diverged",

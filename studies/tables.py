@@ -11,7 +11,8 @@ of DRMPC's solves that did not converge (0..1; DRMPC's ``summary()``).  One dive
 a mean ``inf``: the median and the diverged count say how much of the row that is.
 
 ``table_learning_ablation.csv`` (:func:`ablation_table`): one row per (controller, init,
-attack, beta, robots), then mean, 95 % CI and median of IAE, ITAE, J_c and of each weight
+critic, attack, beta, robots) (``critic``: runs.csv's column, ``value`` or ``costate``, empty for
+controllers without one), then mean, 95 % CI and median of IAE, ITAE, J_c and of each weight
 drift (``drift_actor``, ``drift_critic``, ``drift_attacker``; over the runs with a finite drift,
 empty where a controller has none), then ``n`` and ``diverged``.
 
@@ -152,7 +153,8 @@ def ablation_table(rows: list[dict], labels: dict | None = None):
 
     ``labels`` maps a runs.csv controller label to its (controller, init) pair (the study's
     labels are ``<backend>-<init>``); a label not in it is split at its last ``-``, or kept
-    whole with the init of its runs (runs.csv ``init`` column).
+    whole with the init of its runs (runs.csv ``init`` column).  Rows are grouped by the runs'
+    ``critic`` too (value and costate learners of one label never share a row).
     """
     import pandas as pd
 
@@ -165,12 +167,16 @@ def ablation_table(rows: list[dict], labels: dict | None = None):
         init = row.get("init") or ""
         return (lab[: -len(init) - 1], init) if init and lab.endswith("-" + init) else (lab, init)
 
-    keys = _ordered((*split(r), r["attack"], r["beta"], r["robots"]) for r in rows)
+    def critic(row):
+        value = row.get("critic")
+        return value if isinstance(value, str) else ""   # NaN / None: a controller without a critic
+
+    keys = _ordered((*split(r), critic(r), r["attack"], r["beta"], r["robots"]) for r in rows)
     out = []
-    for ctrl, init, attack, beta, m in keys:
-        sel = [r for r in rows if (*split(r), r["attack"], r["beta"], r["robots"]) == (ctrl, init, attack, beta, m)
-               and r["status"] != "error"]
-        line = {"controller": ctrl, "init": init, "attack": attack, "beta": beta, "robots": m}
+    for ctrl, init, crit, attack, beta, m in keys:
+        sel = [r for r in rows if (*split(r), critic(r), r["attack"], r["beta"], r["robots"])
+               == (ctrl, init, crit, attack, beta, m) and r["status"] != "error"]
+        line = {"controller": ctrl, "init": init, "critic": crit, "attack": attack, "beta": beta, "robots": m}
         for metric in METRICS:
             for stat, value in _stats([r[metric] for r in sel]).items():
                 line[f"{metric}_{stat}"] = value

@@ -17,7 +17,16 @@ PNG = b"\x89PNG\r\n\x1a\n"
 
 def test_real_studies_use_the_papers_settings():
     tp = named.STUDIES["table-performance"].sweeps[""]
-    assert tp.controllers == ("dslc", "drhrl", "frozen", "drmpc") and tp.robots == (2, 4, 6)
+    assert tp.controllers[:3] == ("dslc", "drhrl", "frozen") and tp.controllers[-1] == "drmpc" and tp.robots == (2, 4, 6)
+    # the costate rows beside them: the authors' critic and rates, from the certificate and from U[-0.5, 0.5)
+    costate = tp.controllers[3:-1]
+    assert {tp.backend(c) for c in costate} == {"dslc", "drhrl", "frozen"} and len(costate) == 7
+    for label in costate:
+        opts = tp.options[label]
+        assert opts["critic"] == "costate" and opts["init"] in ("certificate", "random")
+        assert opts.get("init_scale") == (0.5 if opts["init"] == "random" else None)
+        if tp.backend(label) != "frozen":
+            assert (opts["eta_c"], opts["eta_s"], opts["eta_a"]) == (0.4, 0.2, 0.2)
     assert tp.betas == tuple(k / 10 for k in range(0, 11)) and tp.seeds == 5 and tp.attacks == ("learned",)
     ct = named.STUDIES["compute-time"].sweeps[""]
     assert {m for m, _ in ct.groups} == {2, 4, 6, 100}
@@ -44,6 +53,9 @@ def test_learning_ablation_grid_is_the_issues():
     assert ab.robots == (2, 4, 8, 12) and ab.betas == (0.0, 0.5, 1.0) and ab.seeds == 5
     assert ab.attacks == ("linear", "learned")
     pairs = {named.ABLATION[label][2] for label in ab.controllers}
+    costate = [label for label in ab.controllers if ab.options.get(label, {}).get("critic") == "costate"]
+    assert {(ab.backend(c), ab.options[c]["init"]) for c in costate} == {
+        (c, i) for c in ("dslc", "drhrl", "frozen") for i in ("certificate", "random")}
     assert {(c, i) for c in ("dslc", "drhrl", "frozen") for i in ("certificate", "nominal", "random")} <= pairs
     assert pairs - {(c, i) for c in ("dslc", "drhrl", "frozen") for i in ("certificate", "nominal", "random")} == {
         ("frozen-drhrl", "certificate"), ("lqr", "")}
@@ -137,18 +149,20 @@ def test_quick_table_performance_with_the_real_controllers(tmp_path):
 
 def test_learning_ablation_table_and_what_it_measures(tmp_path):
     """A slice of the quick ablation (2 and 4 robots, three beta, the linear attack, 2 seeds, dslc
-    and frozen from the certificate): the table has the issue's columns, one row per (controller,
-    init, attack, beta, robots); frozen has drift 0 and dslc > 0; the figure is drawn."""
+    and frozen from the certificate, with the value and the costate critic): the table has the
+    issue's columns, one row per (controller, init, critic, attack, beta, robots); frozen has drift
+    0 and dslc > 0; the figure is drawn."""
     res = named.run_study("learning-ablation", tmp_path / "ab", quick=True, seeds=2, attack="linear", workers=1,
-                          progress=False, controllers="dslc-certificate,frozen-certificate")
+                          progress=False, controllers="dslc-certificate,frozen-certificate,dslc-costate-certificate,"
+                                                    "frozen-costate-certificate")
     folder = res[""].out
     tab = pd.read_csv(folder / named.ABLATION_TABLE)
-    expected = ["controller", "init", "attack", "beta", "robots"]
+    expected = ["controller", "init", "critic", "attack", "beta", "robots"]
     for metric in ("IAE", "ITAE", "Jc", "drift_actor", "drift_critic", "drift_attacker"):
         expected += [f"{metric}_{s}" for s in ("mean", "ci95", "median")]
     assert list(tab.columns) == expected + ["n", "diverged"]
-    assert len(tab) == 2 * 3 * 2 and set(tab.init) == {"certificate"} and (tab.n == 2).all()
-    assert list(tab.controller.unique()) == ["dslc", "frozen"]
+    assert len(tab) == 2 * 3 * 2 * 2 and set(tab.init) == {"certificate"} and (tab.n == 2).all()
+    assert list(tab.controller.unique()) == ["dslc", "frozen"] and set(tab.critic) == {"value", "costate"}
     frozen, dslc = tab[tab.controller == "frozen"], tab[tab.controller == "dslc"]
     assert (frozen.drift_actor_mean == 0).all() and (frozen.drift_attacker_median == 0).all()
     assert (dslc.drift_actor_mean > 0).all() and (dslc.drift_critic_mean > 0).all()
