@@ -98,9 +98,15 @@ register("lqr", "solvers.lqr", "LQRController")
 register("dslc", "solvers.dslc", "DSLCController", bench_variants=(
     BenchVariant("dslc", {"learn": True}, iterations=True),           # control step with online learning
     BenchVariant("dslc-deploy", {"learn": False}),                    # deployment: the actor only
+    # the costate critic (the authors' form): compiled, and the numpy reference
+    BenchVariant("dslc-costate", {"learn": True, "critic": "costate"}, iterations=True, ratio_to="dslc"),
+    BenchVariant("dslc-costate-reference", {"learn": True, "critic": "costate", "kernel": "reference"},
+                 iterations=True, ratio_to="dslc-costate"),
 ))
 register("drhrl", "solvers.dslc", "DSLCController", attacker=False,
-         bench_variants=(BenchVariant("drhrl", {"learn": True}, iterations=True),))
+         bench_variants=(BenchVariant("drhrl", {"learn": True}, iterations=True),
+                         BenchVariant("drhrl-costate", {"learn": True, "critic": "costate"}, iterations=True,
+                                      ratio_to="drhrl")))
 # the learner's initial policy, never updated (what learning adds is dslc/drhrl - frozen)
 register("frozen", "solvers.dslc", "FrozenController")
 register("drmpc", "solvers.drmpc", "DRMPCController",

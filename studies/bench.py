@@ -12,8 +12,13 @@ interface, in one process.  The rows are the bench variants each registered back
     :math:`t_p` per control call).
 ``dslc-deploy``
     DSLC deployment step: ``learn=False``, the actor only.
-``drhrl``
-    DRHRL control step with learning (DSLC without the attacker).
+``dslc-costate``, ``dslc-costate-reference``
+    DSLC with the costate critic (``critic="costate"``, the authors' form; solvers/dslc.py):
+    the compiled kernel (ratio column: to ``dslc``, the value learner) and the numpy reference
+    path (ratio: to ``dslc-costate``).
+``drhrl``, ``drhrl-costate``
+    DRHRL control step with learning (DSLC without the attacker), value and costate critic
+    (ratio: to ``drhrl``).
 ``drmpc``
     DRMPC step (CasADi/IPOPT min-max per robot); only for M <= ``--drmpc-max`` (default 6),
     larger teams get a ``skipped`` row with the reason.
@@ -43,8 +48,10 @@ includes everything measured before).
 Statistics per row: median, 10th and 90th percentiles of the per-step time [ms] and the same
 per robot [us]; per back-end, the fitted log-log exponent :math:`a` of
 :math:`\text{median} \propto M^a` over the sizes M >= 100 (``np.polyfit`` on
-:math:`\log M`, NaN with fewer than two such sizes); on DRMPC rows, the ratio of its median
-to DSLC's at the same M.
+:math:`\log M`, NaN with fewer than two such sizes); in ``ratio_drmpc_dslc``, on the rows whose
+variant names one (``ratio_to``), the ratio of its median to that row's at the same M (DRMPC
+to DSLC, the costate learners to the value learners).  A learner's note names the kernel it
+used (``kernel=c`` or ``kernel=reference``).
 
 Threads.  The OpenBLAS pools that numpy and scipy loaded are pinned to one thread
 in-process (``openblas_set_num_threads`` through ctypes; threadpoolctl is not a dependency),
@@ -384,7 +391,11 @@ def _timed_row(problem, label: str, factory, *, warmup: int, seed: int, note: st
     """A closed loop of a fresh controller (its act times after ``warmup``) and its memory pass."""
     from workbench.simulator import simulate
 
-    traj = simulate(problem, factory(), np.random.default_rng(seed))
+    ctrl = factory()
+    traj = simulate(problem, ctrl, np.random.default_rng(seed))
+    used = getattr(ctrl, "kernel_used", None)
+    if used is not None:
+        note = f"{note}; kernel={used}".lstrip("; ")
     if traj.status != "ok":
         note = f"{note}; {traj.status}: {traj.reason}".lstrip("; ")
     peak = _peak_mib(problem, factory, seed)

@@ -149,3 +149,24 @@ def test_bench_labels_must_be_unique(toy_backend):
     with pytest.raises(ValueError, match="already used"):
         toy_backend.register("toy3", "bench_toy_plugin", "_Toy",
                              bench_variants=(toy_backend.BenchVariant("simulator"),))
+
+
+def test_costate_rows_beside_the_value_learners():
+    """The costate learners have their own rows (labels containing ``costate``), compiled and
+    reference, with the ratio to the value learner's row at the same M and the kernel in the note."""
+    from conftest import kernel_unavailable
+    from solvers import dslc_kernel
+    from workbench import Problem
+
+    labels = [b for b in B.BACKENDS if "costate" in b]
+    assert {"dslc-costate", "dslc-costate-reference", "drhrl-costate"} <= set(labels)
+    try:
+        dslc_kernel.kernel_for(Problem(robots=2).model)
+    except dslc_kernel.KernelUnavailable as exc:
+        kernel_unavailable(str(exc))
+    rows = B.run_bench([2], repeats=2, warmup=1, backends=["dslc", "dslc-costate", "dslc-costate-reference"])
+    by = {r["backend"]: r for r in rows}
+    assert all(r["status"] == "ok" for r in rows), rows
+    assert "kernel=c" in by["dslc-costate"]["note"] and "kernel=reference" in by["dslc-costate-reference"]["note"]
+    assert by["dslc-costate"]["ratio_drmpc_dslc"] == pytest.approx(by["dslc-costate"]["median_ms"]
+                                                                  / by["dslc"]["median_ms"])
