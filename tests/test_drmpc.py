@@ -312,13 +312,27 @@ def test_compiled_ascent_equals_the_batched_reference(robots):
     assert np.all(np.abs(fast[0]) <= c.box_a[:, None])     # inside the attack box
 
 
+#: ``EpigraphSQP.solve`` accepts a stalled line search when the predicted decrease is below
+#: this times max(1, |phi|): the level it treats as rounding.
+SQP_ROUNDING_LEVEL = 1e-6
+
+
+@pytest.mark.pinned
 def test_early_epigraph_stop_is_charged_to_the_gap():
     """In a game the epigraph SQP stops once its predicted decrease is below epigraph_fraction
     of the gap tolerance.  Against the same SQP run to 1e-12 from the same start (4 corner
     scenarios, 6 instances): its value exceeds the exact one by at most the residual it reports
-    (to within its superlinear convergence: a factor 2), the residual is within the fraction,
-    and the defences agree to the gap tolerance's order; the game's recorded tolerance is the
-    full tolerance less that residual."""
+    (to within its superlinear convergence: a factor 2) plus the level below which the SQP
+    itself treats a predicted decrease as rounding (its stall rule, ``SQP_ROUNDING_LEVEL``
+    times max(1, |phi|)), the residual is within the fraction, and the defences agree to the
+    gap tolerance's order; the game's recorded tolerance is the full tolerance less that
+    residual.
+
+    Why the floor: near a solution with two scenarios almost tied, the QP's prediction depends
+    on the multiplier estimate carried from the previous iteration, and which iterate the SQP
+    stops on depends on rounding (BLAS and DAQP's own CPU dispatch); the predicted decrease is
+    then a few times 1e-8 off the true excess (first order in the tie), far above rounding
+    but below the SQP's stall level, so the factor 2 alone is not a guarantee there."""
     p, c, loc, theta = _attacked_instance(3)
     game, sqp, cfg = c.game, loc.sqp, c.settings
     lb, ub = game.bounds_s[0][:2 * c.N], game.bounds_s[1][:2 * c.N]
@@ -333,7 +347,8 @@ def test_early_epigraph_stop_is_charged_to_the_gap():
         assert exact.ok and early.ok
         gap_tol = game.tolerance(float(early.J.max()))
         assert early.decrease <= f * gap_tol
-        assert -1e-12 <= early.J.max() - exact.J.max() <= 2 * early.decrease + 1e-12
+        scale = max(1.0, abs(float(exact.J.max())))
+        assert -1e-12 * scale <= early.J.max() - exact.J.max() <= 2 * early.decrease + SQP_ROUNDING_LEVEL * scale
         np.testing.assert_allclose(early.s, exact.s, atol=1e-2)
         saved += exact.iterations - early.iterations
     assert saved > 0

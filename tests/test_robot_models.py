@@ -5,6 +5,9 @@ kinematic unicycle passes the model tests the 4-state one passes.
 models were introduced (the commit is stored in the file; the capture script replays ``RUNS``),
 with the terminal-penalty bound of that code (``RECORDED_TERMINAL_BOUND``; the default is 1e5
 since, which moves the back-ends' terminal penalties P by up to 1.5e-3 relative).
+
+The recorded trajectories are reproduced on another CPU only as far as the computation promises
+(``test_unicycle_trajectories_unchanged`` says how far, field by field).
 """
 
 from __future__ import annotations
@@ -18,6 +21,8 @@ import pytest
 from workbench import AttackSpec, Problem, Timing, simulate
 from workbench.problem import Costs
 from solvers import make_controller
+
+from pinning import SENSITIVITY_DRAWS, SENSITIVITY_FACTOR, certificate_accuracy, with_perturbed_certificate
 
 BEFORE = Path(__file__).parent / "data" / "unicycle_before.npz"
 #: The bound P_i <= p_max I of the terminal penalties when the trajectories were recorded.
@@ -45,21 +50,66 @@ def before():
         return {k: data[k] for k in data.files}
 
 
+#: Fields fixed by the seed and the reference alone (no solver, no BLAS reduction in between).
+EXACT_FIELDS = ("t", "q_ref", "beta_t")
+#: Rounding floor: the closed loop of 20 steps without a certificate (lqr: LAPACK's Riccati
+#: solve, backward stable, on a stable loop) carries unit roundoff 1.1e-16 far below 1e-12.
+ROUNDING_ATOL = 1e-12
+def _run(problem, controller, options):
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)   # kernel="c" warns if it falls back
+        return simulate(problem, make_controller(controller, **options), np.random.default_rng(3))
+
+
+@pytest.mark.pinned
 @pytest.mark.parametrize("spec", RUNS, ids=[r[0] for r in RUNS])
-def test_unicycle_trajectories_unchanged(spec, before, request):
+def test_unicycle_trajectories_unchanged(spec, before, request, monkeypatch):
+    """The recorded trajectories, to what the computation guarantees on another CPU.
+
+    - t, the reference and the activations come from the seed and closed formulas: exact.
+    - The initial state is drawn before anything is solved: q, x, x_n at t = 0 to the rounding
+      floor.
+    - Everything after depends on the certificate the back-ends start from (the learners' critic
+      and actor, DRMPC's terminal cost), an SDP solution known only to its accuracy delta
+      (``pinning.certificate_accuracy``, from Clarabel's tolerances and the conditioning of X), and
+      then on learning, which amplifies differences.  The tolerance is the trajectory's own
+      sensitivity to the certificate, measured in the test (``pinning``): the largest deviation of
+      ``SENSITIVITY_DRAWS`` runs whose certificate is moved by delta in random directions,
+      times ``SENSITIVITY_FACTOR``, never below the rounding floor.  lqr uses no certificate:
+      its sensitivity is zero and it is pinned to the rounding floor.  The mean-square K_s is
+      moved by the same delta, though the solver's tolerances do not bound it (see
+      ``test_certificates_pinned``): the factor covers a K_s spread of a few times delta.
+    """
     name, controller, options, robots, attack, beta = spec
     if options.get("kernel") == "c":
         request.getfixturevalue("compiler")
     problem = Problem(robots=robots, timing=Timing(duration=1.0), attack=AttackSpec(model=attack, probability=beta),
                       costs=Costs(terminal_bound=RECORDED_TERMINAL_BOUND))
-    with warnings.catch_warnings():
-        warnings.simplefilter("error", RuntimeWarning)   # kernel="c" warns if it falls back
-        traj = simulate(problem, make_controller(controller, **options), np.random.default_rng(3))
+    traj = _run(problem, controller, options)
     assert traj.status == "ok"
+    new = {f: np.asarray(getattr(traj, f)) for f in FIELDS}
     for f in FIELDS:
-        old, new = before[f"{name}/{f}"], np.asarray(getattr(traj, f))
-        assert new.shape == old.shape, f
-        np.testing.assert_allclose(new, old, rtol=0, atol=1e-12, err_msg=f"{name}: {f}")
+        assert new[f].shape == before[f"{name}/{f}"].shape, f
+    for f in EXACT_FIELDS:
+        np.testing.assert_array_equal(new[f], before[f"{name}/{f}"], err_msg=f"{name}: {f}")
+    for f in ("q", "x", "x_n"):
+        np.testing.assert_allclose(new[f][0], before[f"{name}/{f}"][0], rtol=0, atol=ROUNDING_ATOL,
+                                   err_msg=f"{name}: {f} at t = 0")
+
+    spread = {f: 0.0 for f in FIELDS}
+    if controller != "lqr":
+        delta = certificate_accuracy(problem)
+        rng = np.random.default_rng(11)
+        for _ in range(SENSITIVITY_DRAWS):
+            moved = with_perturbed_certificate(delta, rng, lambda: _run(problem, controller, options))
+            assert moved.status == "ok"
+            for f in FIELDS:
+                spread[f] = max(spread[f], float(np.abs(np.asarray(getattr(moved, f)) - new[f]).max(initial=0.0)))
+    for f in FIELDS:
+        if f in EXACT_FIELDS:
+            continue
+        tol = max(ROUNDING_ATOL, SENSITIVITY_FACTOR * spread[f])
+        np.testing.assert_allclose(new[f], before[f"{name}/{f}"], rtol=0, atol=tol, err_msg=f"{name}: {f}")
 
 
 # ----------------------------------------------------------------------------- the kinematic unicycle

@@ -428,19 +428,96 @@ def fixture_spec() -> S.SweepSpec:
 RECORDED_TERMINAL_BOUND = 1e4
 
 
-def test_runs_csv_is_byte_identical_to_the_fixture(tmp_path):
+def _runs_rows(res) -> list[list[str]]:
+    """runs.csv of ``res`` as rows, without the measured compute-time columns."""
+    import csv
+    import io
+
+    rows = list(csv.reader(io.StringIO((res.out / "runs.csv").read_text())))
+    drop = [rows[0].index(c) for c in S.TIMING_COLUMNS]
+    return [[v for i, v in enumerate(r) if i not in drop] for r in rows]
+
+
+@pytest.fixture(scope="module")
+def fixture_sweep(tmp_path_factory):
+    return S.run_sweep(fixture_spec(), tmp_path_factory.mktemp("fx") / "fx", workers=1, progress=False)
+
+
+@pytest.mark.slow
+def test_runs_csv_is_byte_identical_for_any_worker_count(fixture_sweep, tmp_path):
+    """On one machine the sweep's numbers do not depend on the worker count: each cell's seeds
+    come from (base seed, cell key), never from worker order, and the same process image runs
+    the same kernels.  runs.csv of 1 and 2 workers, byte for byte (compute times aside), on the
+    fixture's sweep (learned attacker, per-robot beta, bound axis; spawned workers take about
+    15 s, hence slow: ``test_one_worker_two_workers_and_dask_give_identical_csv`` checks the
+    same on a smaller sweep in the default run)."""
+    two = S.run_sweep(fixture_spec(), tmp_path / "fx2", workers=2, progress=False)
+    assert _runs_rows(two) == _runs_rows(fixture_sweep)
+
+
+#: Columns the fixture records as text or as exact inputs (compared as strings).
+FIXTURE_EXACT = ("controller", "robots", "beta", "seed", "attack", "attack_bound", "task", "status", "message",
+                 "init", "diverged_at")
+#: runs.csv prints 9 significant digits: each side is within half a unit of the 9th digit, so two
+#: prints of one number differ by at most 1e-8 relative.
+PRINT_RTOL = 1e-8
+
+
+def _fixture_tolerances(spec) -> dict:
+    """Per numeric column, the deviation another CPU may show: the certificate's accuracy
+    (``pinning.certificate_accuracy``) carried through the sweep, measured as the sweep's
+    sensitivity to it (``pinning.SENSITIVITY_DRAWS`` sweeps with the certificate moved in random
+    directions, times ``pinning.SENSITIVITY_FACTOR``)."""
+    import tempfile
+    from pathlib import Path
+
+    from pinning import SENSITIVITY_DRAWS, SENSITIVITY_FACTOR, certificate_accuracy, with_perturbed_certificate
+    from workbench import AttackSpec, Problem
+    from workbench.problem import Costs
+
+    delta = max(certificate_accuracy(Problem(robots=2, attack=AttackSpec(model="linear", probability=beta),
+                                             costs=Costs(terminal_bound=RECORDED_TERMINAL_BOUND)))
+                for _, beta in spec.groups)
+    rng = np.random.default_rng(11)
+    runs = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for k in range(SENSITIVITY_DRAWS):
+            res = with_perturbed_certificate(delta, rng, lambda: S.run_sweep(spec, Path(tmp) / f"p{k}", workers=1,
+                                                                              progress=False))
+            runs.append(_runs_rows(res))
+    return delta, runs, SENSITIVITY_FACTOR
+
+
+@pytest.mark.pinned
+def test_runs_csv_matches_the_fixture(fixture_sweep):
     """The learned attacker's training, per-robot beta, the bound axis and the learners' summary
-    columns: every number of runs.csv equals the one captured before the refactor, byte for byte."""
+    columns: runs.csv equals the one captured before the refactor, column by column on the
+    fixture's columns (later columns may follow them), to what another CPU guarantees.
+
+    Text and input columns are exact.  A numeric value may differ by the print rounding
+    (``PRINT_RTOL``) plus the sweep's sensitivity to the certificate the learners start from,
+    an SDP solution known only to its solver's accuracy (``_fixture_tolerances``; see
+    ``tests/pinning.py``): the same reasoning as ``test_unicycle_trajectories_unchanged``."""
     import csv
     import io
     from pathlib import Path
 
-    res = S.run_sweep(fixture_spec(), tmp_path / "fx", workers=1, progress=False)
-    rows = list(csv.reader(io.StringIO((res.out / "runs.csv").read_text())))
-    drop = [rows[0].index(c) for c in S.TIMING_COLUMNS]
-    buf = io.StringIO()
-    csv.writer(buf, lineterminator="\n").writerows([v for i, v in enumerate(r) if i not in drop] for r in rows)
-    assert buf.getvalue() == (Path(__file__).parent / "data" / "sweep_fixture_runs.csv").read_text()
+    fixture = list(csv.reader(io.StringIO((Path(__file__).parent / "data" / "sweep_fixture_runs.csv").read_text())))
+    rows = _runs_rows(fixture_sweep)
+    head = fixture[0]
+    assert rows[0][:len(head)] == head                        # the fixture's columns, in order, first
+    assert len(rows) == len(fixture)
+    _, moved, factor = _fixture_tolerances(fixture_spec())
+    for col, name in enumerate(head):
+        for r in range(1, len(fixture)):
+            old, new = fixture[r][col], rows[r][col]
+            where = f"row {r} ({fixture[r][0]}, {fixture[r][4]}), column {name}"
+            if name in FIXTURE_EXACT or old == "" or new == "":
+                assert new == old, where
+                continue
+            spread = max(abs(float(m[r][col]) - float(new)) for m in moved)
+            tol = PRINT_RTOL * abs(float(old)) + factor * spread
+            assert abs(float(new) - float(old)) <= tol, f"{where}: {new} against {old} (tolerance {tol:.3g})"
 
 
 # ---------------------------------------------------------------------------- --config honoured
