@@ -209,7 +209,14 @@ class Kernel:
     """ctypes bindings of the compiled step, pack and act functions for one error model."""
 
     def __init__(self, path: Path, variant: str = "", dims: tuple[int, int, int] | None = None):
-        lib = ctypes.CDLL(str(path))
+        lib = native.load_library(path)   # checked against its build record first
+        try:
+            self._bind(lib, path, dims)
+        except AttributeError as exc:   # a library without this kernel's symbols
+            raise KernelUnavailable(f"{path}: not this kernel's library ({exc})") from None
+        self.path, self.variant = str(path), variant
+
+    def _bind(self, lib, path, dims):
         vp, ll, d = ctypes.c_void_p, ctypes.c_longlong, ctypes.c_double
         sizes = lib.dslc_sizes
         sizes.restype, sizes.argtypes = ll, [ll]
@@ -232,7 +239,6 @@ class Kernel:
         self.act.argtypes = [vp]
         #: True: the library computes tanh itself (libmvec); else numpy's np.tanh is used.
         self.tanh_in_c = bool(lib.dslc_tanh_in_c())
-        self.path, self.variant = str(path), variant
 
 
 class ActArgs:

@@ -28,7 +28,7 @@ def test_compile_library_builds_once_and_caches(tmp_path, monkeypatch):
     mtime = lib.stat().st_mtime_ns
     assert compile_library(SOURCE, prefix="t") == lib and lib.stat().st_mtime_ns == mtime  # cache hit
     assert compile_library(SOURCE + "\n", prefix="t") != lib                               # new source, new library
-    assert not list(tmp_path.glob("tmp*")), "no temporary build directories left behind"
+    assert not list(tmp_path.glob(".build-*")) and not list(tmp_path.glob("tmp*")), "no build folders left behind"
 
 
 def test_missing_compiler_is_a_clear_error(tmp_path, monkeypatch):

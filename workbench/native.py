@@ -5,9 +5,28 @@ The back-ends' optional accelerated paths (:mod:`solvers.dslc_kernel`,
 from the same SX expressions as their reference paths; :func:`compile_library` builds one
 into a shared library with the system compiler (``$CC``, default ``gcc``).
 Libraries are cached by the sha256 of compiler, flags and source in ``$DSLC_KERNEL_CACHE``
-(default ``$XDG_CACHE_HOME/dslc-workbench/kernels``, else ``~/.cache/...``; a temporary
-directory if neither is writable), so a build is paid once per machine and function set; the
-write is atomic, so concurrent workers building the same library are safe.
+(default ``$XDG_CACHE_HOME/dslc-workbench/kernels``, else ``~/.cache/...``; a private folder
+in the temporary directory if neither is usable), so a build is paid once per machine and
+function set; the write is atomic, so concurrent workers building the same library are safe.
+
+A cached library is loaded only after a check (:func:`verify_library`), because ``dlopen``
+runs a library's constructors and maps its file: a planted library would run its code, a
+truncated one kills the process with SIGBUS.
+
+- Every cache folder must be a real folder (not a symlink) owned by this user and writable by
+  nobody else; folders the cache creates are made 0700 whatever the umask.  A folder that
+  fails is not used (the next one is tried, and the note says why).
+- Each library ``NAME.so`` has a record ``NAME.so.sha256`` written after it (atomically, from
+  the same build): the sha256 of the library's bytes and the full cache key.  Both files must
+  be regular files of this user, writable by nobody else.  A library whose record is missing,
+  names another key (a library copied from another model) or another digest (truncated,
+  replaced) is rebuilt; :func:`load_library` refuses it.
+- A compile waits at most ``COMPILE_TIMEOUT`` seconds (``$DSLC_COMPILE_TIMEOUT``); a compiler
+  that times out is not called again in this process, so a hanging compiler costs one timeout
+  in total, not one per kernel variant.  A failed build names its cause (no space left, file
+  size limit ...) when the compiler's output or the error says it.
+- Build folders (``.build-*``) that a killed compile left behind are removed once they are
+  older than ``STALE_BUILD_AGE``.
 
 Without a working compiler :class:`CompilerUnavailable` says why; callers fall back to their
 reference paths.  No fast-math in any caller: results equal the reference paths' up to
@@ -16,22 +35,48 @@ floating-point summation order (checked by the callers' tests).
 
 from __future__ import annotations
 
+import ctypes
 import hashlib
+import math
 import os
 import platform
+import re
 import shutil
+import signal
 import stat
 import subprocess
 import tempfile
+import time
+import warnings
 from functools import lru_cache
 from pathlib import Path
 
 #: Default flags: no fast-math and no FMA contraction, so every sum keeps its written order.
 DEFAULT_FLAGS = ("-O2", "-fPIC", "-shared", "-ffp-contract=off", "-fno-math-errno")
+#: Longest wait for one compiler call, in seconds (``$DSLC_COMPILE_TIMEOUT`` overrides it): the
+#: largest kernel builds in a few seconds; a compiler that takes longer is taken to hang.
+COMPILE_TIMEOUT = 60.0
+#: Age in seconds after which a build folder is taken to be a killed compile's and removed.
+STALE_BUILD_AGE = 600.0
+#: Name prefix of the temporary build folders inside a cache folder.
+BUILD_PREFIX = ".build-"
+#: Suffix of a library's record (its sha256 and cache key).
+RECORD_SUFFIX = ".sha256"
+#: Largest record read (a record is two short lines).
+MAX_RECORD_BYTES = 4096
+
+#: Compilers that timed out in this process, with the reason given for them.
+_HUNG: dict[str, str] = {}
+#: Cache folders refused in this process (warned about once each).
+_REFUSED: set[str] = set()
 
 
 class CompilerUnavailable(RuntimeError):
-    """No C compiler, no writable cache, or the build failed (the message says which)."""
+    """No C compiler, no usable cache, or the build failed (the message says which)."""
+
+
+class LibraryRejected(OSError):
+    """A cached library failed its check before loading (the message says which)."""
 
 
 def cache_dir() -> Path:
@@ -43,82 +88,319 @@ def cache_dir() -> Path:
     return Path(xdg) / "dslc-workbench" / "kernels"
 
 
-def _private(folder: Path) -> bool:
-    """Whether ``folder`` is a directory owned by this user and writable by nobody else.
+def fallback_dir() -> Path:
+    """The per-user fallback folder in the temporary directory."""
+    return Path(tempfile.gettempdir()) / f"dslc-kernels-{os.getuid()}"
 
-    The fallback directory lives in the world-writable temporary directory, whose names anyone
-    can take: a library found there is loaded only if nobody else could have put it there."""
+
+def compile_timeout() -> float:
+    """Seconds one compiler call may take (``COMPILE_TIMEOUT``, or ``$DSLC_COMPILE_TIMEOUT``)."""
+    raw = os.environ.get("DSLC_COMPILE_TIMEOUT", "").strip()
+    if not raw:
+        return COMPILE_TIMEOUT
+    try:
+        value = float(raw)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and value > 0):
+        raise CompilerUnavailable(f"DSLC_COMPILE_TIMEOUT: must be a positive number of seconds; got {raw!r}")
+    return value
+
+
+def _private(folder: Path) -> bool:
+    """Whether ``folder`` is a directory owned by this user and writable by nobody else
+    (``lstat``: a symlink is not the directory)."""
+    return not _folder_problem(folder)
+
+
+def _folder_problem(folder: Path) -> str:
+    """Why ``folder`` may not hold libraries ('' if it may): anyone who can write to it could
+    have put a library there."""
     try:
         st = folder.lstat()
-    except OSError:
-        return False
-    return stat.S_ISDIR(st.st_mode) and st.st_uid == os.getuid() and not st.st_mode & 0o022
+    except OSError as exc:
+        return exc.strerror or str(exc)
+    if stat.S_ISLNK(st.st_mode):
+        return "is a symlink"
+    if not stat.S_ISDIR(st.st_mode):
+        return "is not a folder"
+    if st.st_uid != os.getuid():
+        return f"is owned by uid {st.st_uid}, not by this user"
+    if st.st_mode & 0o022:
+        return f"is writable by group or others (mode {stat.S_IMODE(st.st_mode):o})"
+    return ""
+
+
+def _file_problem(path: Path) -> str:
+    """Why ``path`` is not a regular file of this user that nobody else can write ('' if it is)."""
+    try:
+        st = path.lstat()
+    except FileNotFoundError:
+        return "is missing"
+    except OSError as exc:
+        return exc.strerror or str(exc)
+    if stat.S_ISLNK(st.st_mode):
+        return "is a symlink"
+    if not stat.S_ISREG(st.st_mode):
+        return "is not a regular file"
+    if st.st_uid != os.getuid():
+        return f"is owned by uid {st.st_uid}, not by this user"
+    if st.st_mode & 0o022:
+        return f"is writable by group or others (mode {stat.S_IMODE(st.st_mode):o})"
+    return ""
+
+
+def _make_private_dirs(folder: Path) -> None:
+    """Create ``folder`` and its missing parents, each 0700 whatever the umask."""
+    missing = []
+    p = folder
+    while not os.path.lexists(p) and p != p.parent:
+        missing.append(p)
+        p = p.parent
+    for d in reversed(missing):
+        try:
+            os.mkdir(d, 0o700)
+        except FileExistsError:
+            continue
+        os.chmod(d, 0o700)
+
+
+def record_path(lib: Path) -> Path:
+    """The record of library ``lib`` (its sha256 and cache key)."""
+    lib = Path(lib)
+    return lib.with_name(lib.name + RECORD_SUFFIX)
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _read_record(lib: Path) -> tuple[str, str]:
+    """(library sha256, cache key) of ``lib``'s record; raises ValueError for a bad record."""
+    rec = record_path(lib)
+    with open(rec, "rb") as f:
+        text = f.read(MAX_RECORD_BYTES + 1)
+    if len(text) > MAX_RECORD_BYTES:
+        raise ValueError("record too long")
+    fields = dict(line.split(" ", 1) for line in text.decode("ascii").splitlines() if " " in line)
+    digest, key = fields.get("sha256", ""), fields.get("key", "")
+    if not (re.fullmatch(r"[0-9a-f]{64}", digest) and re.fullmatch(r"[0-9a-f]{64}", key)):
+        raise ValueError("malformed record")
+    return digest, key
+
+
+def verify_library(lib, key: str | None = None) -> str:
+    """Why library ``lib`` must not be loaded ('' if it may): its folder, the library and its
+    record must be this user's and writable by nobody else, the record must name the cache key
+    (``key``, or the key digest in the file name) and the library's sha256."""
+    lib = Path(lib)
+    why = _folder_problem(lib.parent)
+    if why:
+        return f"its folder {lib.parent} {why}"
+    for p in (lib, record_path(lib)):
+        why = _file_problem(p)
+        if why:
+            return f"{p.name} {why}"
+    try:
+        recorded, recorded_key = _read_record(lib)
+    except (OSError, ValueError, UnicodeDecodeError) as exc:
+        return f"{record_path(lib).name} is unreadable ({exc})"
+    if key is not None and recorded_key != key:
+        return "its record names another build (another source, compiler or flags)"
+    if key is None and not lib.stem.endswith("_" + recorded_key[:24]):
+        return "its record names another build (another source, compiler or flags)"
+    try:
+        actual = _sha256(lib)
+    except OSError as exc:
+        return f"unreadable ({exc.strerror or exc})"
+    if actual != recorded:
+        return "its content differs from the one built (truncated or replaced)"
+    return ""
+
+
+def load_library(path) -> ctypes.CDLL:
+    """``ctypes.CDLL`` of a cached library, after :func:`verify_library`.
+
+    Raises
+    ------
+    LibraryRejected
+        The check failed (an ``OSError``, as a failed ``dlopen`` is).
+    """
+    why = verify_library(path)
+    if why:
+        raise LibraryRejected(f"compiled library {path} not loaded: {why}")
+    return ctypes.CDLL(str(path))
+
+
+def _run(argv, *, cwd=None, timeout: float):
+    """(returncode, stdout, stderr) of ``argv``, killed with its whole process group after
+    ``timeout`` seconds (a compiler driver's children hold the pipes open otherwise)."""
+    proc = subprocess.Popen(argv, cwd=cwd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, errors="replace", start_new_session=True)
+    try:
+        out, err = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)
+        except OSError:
+            proc.kill()
+        proc.communicate()
+        raise
+    return proc.returncode, out, err
+
+
+def _hung(exe: str, cc: str, timeout: float) -> CompilerUnavailable:
+    _HUNG[exe] = (f"C compiler {cc!r} did not finish within {timeout:g} s (DSLC_COMPILE_TIMEOUT); "
+                  "not called again in this process")
+    return CompilerUnavailable(_HUNG[exe])
 
 
 @lru_cache(maxsize=8)
-def _compiler_identity(exe: str) -> str:
+def _compiler_identity(exe: str, timeout: float = COMPILE_TIMEOUT) -> str:
     """Target triple and version of the compiler (enter the cache key: a home directory shared by
-    hosts of different architectures or compilers must not hand one host's library to another)."""
+    hosts of different architectures or compilers must not hand one host's library to another).
+    Raises ``subprocess.TimeoutExpired`` if the compiler hangs."""
     parts = [platform.machine()]
     for flag in ("-dumpmachine", "-dumpfullversion"):
         try:
-            done = subprocess.run([exe, flag], capture_output=True, text=True, timeout=30)
-            parts.append(done.stdout.strip())
-        except (OSError, subprocess.SubprocessError):
+            parts.append(_run([exe, flag], timeout=timeout)[1].strip())
+        except OSError:
             parts.append("?")
     return " ".join(parts)
 
 
+#: Causes recognised in a compiler's output, with the words the error gives them.
+_CAUSES = (("no space left on device", "no space left on device"),
+           ("disk quota exceeded", "disk quota exceeded"),
+           ("file too large", "file size limit reached (ulimit -f)"),
+           ("read-only file system", "read-only file system"),
+           ("permission denied", "permission denied"),
+           ("cannot allocate memory", "out of memory"),
+           ("out of memory", "out of memory"))
+
+
+def _cause(text: str) -> str:
+    low = text.lower()
+    return next((words for pattern, words in _CAUSES if pattern in low), "")
+
+
+def _clean_stale_builds(folder: Path) -> None:
+    """Remove this user's build folders older than ``STALE_BUILD_AGE`` (a killed compile's)."""
+    now = time.time()
+    try:
+        entries = list(os.scandir(folder))
+    except OSError:
+        return
+    for e in entries:
+        legacy = re.fullmatch(r"tmp[a-z0-9_]{8}", e.name) is not None      # tempfile's names of earlier versions
+        if not (e.name.startswith(BUILD_PREFIX) or legacy):
+            continue
+        try:
+            st = e.stat(follow_symlinks=False)
+            if (stat.S_ISDIR(st.st_mode) and st.st_uid == os.getuid() and now - st.st_mtime > STALE_BUILD_AGE
+                    and (not legacy or set(os.listdir(e.path)) <= {"code.c", "code.so"})):
+                shutil.rmtree(e.path, ignore_errors=True)
+        except OSError:
+            continue
+
+
+def _build(exe: str, cc: str, flags, libs, source: str, folder: Path, lib: Path, key: str, timeout: float) -> None:
+    """Build ``source`` into ``lib`` through a private build folder in ``folder``, then its record."""
+    _clean_stale_builds(folder)
+    tmp = Path(tempfile.mkdtemp(prefix=BUILD_PREFIX, dir=folder))
+    try:
+        try:
+            (tmp / "code.c").write_text(source)
+        except OSError as exc:
+            raise CompilerUnavailable(f"cannot write the build folder in {folder}: "
+                                      f"{_cause(str(exc)) or exc.strerror or exc}") from None
+        try:
+            # relative names in the build folder: the library's bytes do not depend on its name
+            rc, out, err = _run([exe, *flags, "-o", "code.so", "code.c", *libs], cwd=tmp, timeout=timeout)
+        except subprocess.TimeoutExpired:
+            raise _hung(exe, cc, timeout) from None
+        except OSError as exc:
+            raise CompilerUnavailable(f"C compiler {cc!r} failed to run: {exc}") from None
+        so = tmp / "code.so"
+        if rc != 0 or not so.exists():
+            text = (err or out or "").strip()
+            lines = text.splitlines()
+            first = next((ln for ln in lines if "error" in ln.lower()), lines[0] if lines else "no output")
+            cause = _cause(text) or (f"killed by signal {-rc}" if rc < 0 else "")
+            raise CompilerUnavailable(f"C compiler {cc!r} failed in {folder}: {cause + ': ' if cause else ''}"
+                                      f"{first.strip()}")
+        try:
+            os.chmod(so, 0o700)
+            rec = tmp / "code.sha256"
+            rec.write_text(f"sha256 {_sha256(so)}\nkey {key}\n")
+            os.chmod(rec, 0o600)
+            os.replace(so, lib)                     # atomic: concurrent builders write the same bytes
+            os.replace(rec, record_path(lib))       # the record after its library
+        except OSError as exc:
+            raise CompilerUnavailable(f"cannot install the compiled library in {folder}: "
+                                      f"{_cause(str(exc)) or exc.strerror or exc}") from None
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
 def compile_library(source: str, *, flags=DEFAULT_FLAGS, cc: str | None = None, prefix: str = "lib",
                     libs: tuple[str, ...] = ("-lm",)) -> Path:
-    """Compile C ``source`` into a shared library (cached by sha256); return its path.
+    """Compile C ``source`` into a shared library (cached by sha256, checked); return its path.
 
     ``flags`` go before the source, ``libs`` (link libraries) after it; both enter the cache
-    key, with the compiler's path, target and version and the machine architecture.
+    key, with the compiler's path, target and version and the machine architecture.  A cached
+    library is returned only if :func:`verify_library` accepts it; otherwise it is rebuilt.
+    Load it with :func:`load_library`.
 
     Raises
     ------
     CompilerUnavailable
-        No compiler (``$CC`` or ``gcc`` not found), no writable cache, or the build failed.
+        No compiler (``$CC`` or ``gcc`` not found), a compiler that hangs, no usable cache
+        folder, or the build failed (the message names the cause when it is known).
     """
     cc = cc or os.environ.get("CC") or "gcc"
     exe = shutil.which(cc)
     if exe is None:
         raise CompilerUnavailable(f"C compiler {cc!r} not found (set $CC or install gcc)")
-    key = "\0".join((exe, _compiler_identity(exe), " ".join(flags), " ".join(libs), source))
-    digest = hashlib.sha256(key.encode()).hexdigest()[:24]
-    fallback = Path(tempfile.gettempdir()) / f"dslc-kernels-{os.getuid()}"
-    for folder in (cache_dir(), fallback):
-        lib = folder / f"{prefix}_{digest}.so"
-        if folder == fallback:
+    if exe in _HUNG:
+        raise CompilerUnavailable(_HUNG[exe])
+    timeout = compile_timeout()
+    try:
+        identity = _compiler_identity(exe, timeout)
+    except subprocess.TimeoutExpired:
+        raise _hung(exe, cc, timeout) from None
+    key = hashlib.sha256("\0".join((exe, identity, " ".join(flags), " ".join(libs), source)).encode()).hexdigest()
+    name = f"{prefix}_{key[:24]}.so"
+    notes = []
+    for folder in dict.fromkeys((cache_dir(), fallback_dir())):
+        if not os.path.lexists(folder):
             try:
-                folder.mkdir(mode=0o700, exist_ok=True)
-            except OSError:
+                _make_private_dirs(folder)
+            except OSError as exc:
+                notes.append(f"{folder}: cannot create it ({exc.strerror or exc})")
                 continue
-            if not _private(folder):
-                continue
-        if lib.exists():
+        why = _folder_problem(folder)
+        if why:
+            notes.append(f"{folder} {why}: not used")
+            if str(folder) not in _REFUSED:
+                _REFUSED.add(str(folder))
+                warnings.warn(f"kernel cache {folder} {why}: not used, since a library there could be anyone's "
+                              "(make it a folder of your own with mode 700, or set DSLC_KERNEL_CACHE)",
+                              RuntimeWarning, stacklevel=2)
+            continue
+        lib = folder / name
+        if os.path.lexists(lib) and not verify_library(lib, key):
             return lib
         try:
-            folder.mkdir(parents=True, exist_ok=True)
-            with tempfile.NamedTemporaryFile(dir=folder, delete=True):
-                pass
-            break
-        except OSError:
+            _build(exe, cc, flags, libs, source, folder, lib, key, timeout)
+        except CompilerUnavailable:
+            raise
+        except OSError as exc:   # the folder is not writable (mkdtemp): try the next one
+            notes.append(f"{folder}: {exc.strerror or exc}")
             continue
-    else:
-        raise CompilerUnavailable("no writable cache directory for compiled code")
-    with tempfile.TemporaryDirectory(dir=folder) as tmp:
-        src, out = Path(tmp) / "code.c", Path(tmp) / "code.so"
-        src.write_text(source)
-        try:
-            done = subprocess.run([exe, *flags, "-o", str(out), str(src), *libs], capture_output=True, text=True,
-                                  timeout=600)
-        except (OSError, subprocess.SubprocessError) as exc:
-            raise CompilerUnavailable(f"C compiler {cc!r} failed to run: {exc}") from None
-        if done.returncode != 0 or not out.exists():
-            lines = (done.stderr or done.stdout).strip().splitlines()
-            first = next((ln for ln in lines if "error" in ln.lower()), lines[0] if lines else "no output")
-            raise CompilerUnavailable(f"C compiler {cc!r} failed: {first.strip()}")
-        os.replace(out, lib)  # atomic: concurrent builders write the same bytes
-    return lib
+        return lib
+    raise CompilerUnavailable("no usable cache folder for compiled code (" + "; ".join(notes) + ")")

@@ -278,3 +278,18 @@ int drmpc_ascent(const drmpc_ascent_args* g) {
     }
     return 0;
 }
+
+/* What this library was built for, checked by sqp.py before any call: 0 NX, 1 NU, 2 K4, 3 NP,
+   4 DRMPC_NW, 5 and 6 the sizes of drmpc_args and drmpc_ascent_args; -1 otherwise. */
+long long drmpc_sizes(long long which) {
+    switch (which) {
+        case 0: return NX;
+        case 1: return NU;
+        case 2: return K4;
+        case 3: return NP;
+        case 4: return DRMPC_NW;
+        case 5: return (long long)sizeof(drmpc_args);
+        case 6: return (long long)sizeof(drmpc_ascent_args);
+        default: return -1;
+    }
+}

@@ -215,18 +215,33 @@ EVAL_FLAGS = native.DEFAULT_FLAGS
 
 
 def _eval_kernel(step0, step1, step2, layout):
-    """(ctypes function, work length, iwork length, note) or (None, 0, 0, reason)."""
+    """(ctypes function, work length, iwork length, note) or (None, 0, 0, reason).
+
+    The library is loaded only after the cache's check (:func:`workbench.native.load_library`),
+    and used only if it reports this model's sizes (``drmpc_sizes``: NX, NU, K4, NP, the work
+    length and both structs); a library without the symbols is a fallback too."""
+    path = None
     try:
         source, nw, niw = _eval_source(step0, step1, step2, layout)
-        lib = ctypes.CDLL(str(native.compile_library(source, flags=EVAL_FLAGS, prefix="drmpc_eval")))
+        path = native.compile_library(source, flags=EVAL_FLAGS, prefix="drmpc_eval")
+        lib = native.load_library(path)
+        sizes = lib.drmpc_sizes
+        sizes.restype, sizes.argtypes = ctypes.c_longlong, [ctypes.c_longlong]
+        got = tuple(sizes(i) for i in range(7))
+        want = (layout.nx, layout.nu, layout.nx * layout.slots, layout.n_params, nw,
+                ctypes.sizeof(EvalArgs), ctypes.sizeof(AscentArgs))
+        if got != want:
+            return None, 0, 0, (f"{path}: built for (NX, NU, K4, NP, work, structs) = {got}, this model needs {want}")
+        fn = lib.drmpc_eval
+        fn.restype = ctypes.c_int
+        fn.argtypes = [ctypes.POINTER(EvalArgs)]
+        asc = lib.drmpc_ascent
+        asc.restype = ctypes.c_int
+        asc.argtypes = [ctypes.POINTER(AscentArgs)]
     except (native.CompilerUnavailable, OSError) as exc:
         return None, 0, 0, str(exc)
-    fn = lib.drmpc_eval
-    fn.restype = ctypes.c_int
-    fn.argtypes = [ctypes.POINTER(EvalArgs)]
-    asc = lib.drmpc_ascent
-    asc.restype = ctypes.c_int
-    asc.argtypes = [ctypes.POINTER(AscentArgs)]
+    except AttributeError as exc:   # a library without this kernel's symbols
+        return None, 0, 0, f"{path}: not a DRMPC evaluation kernel ({exc})"
     return (fn, asc), nw, niw, "compiled C (CasADi-generated step derivatives + recursions)"
 
 
