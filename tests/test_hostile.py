@@ -83,6 +83,40 @@ def test_negative_graph_weights_are_refused(adjacency, lead, field, tmp_path, ca
     assert_refused(["run", "--config", str(cfg), "--out", str(tmp_path / "out")], field, tmp_path, capsys)
 
 
+@pytest.mark.parametrize("adjacency, lead, field, words", [
+    (((0, 1e300), (1.0, 0)), (1.0, 1.0), "graph.adjacency", "must be in [0.0001, 10000]"),
+    (((0, 1.0), (1.0, 0)), (1e-300, 1.0), "graph.leader_access", "must be in [0.0001, 10000]"),
+    (((0, 1e4), (1.0, 0)), (0.5, 1.0), "graph.adjacency", "a ratio of 2e+04; at most 10000"),
+    (((0, 1.0), (1.0, 0)), (1e-4, 2.0), "graph.leader_access", "a ratio of 2e+04; at most 10000"),
+])
+def test_graph_weights_are_bounded(adjacency, lead, field, words, tmp_path, capsys):
+    """Weights of any size reached the solvers (non-finite arrays at 1e300, a failed Riccati
+    solve at 1e-300): every nonzero weight is in [1/MAX_GRAPH_WEIGHT, MAX_GRAPH_WEIGHT] and
+    their ratio at most MAX_GRAPH_WEIGHT."""
+    with pytest.raises(ConfigError, match=field) as exc:
+        Graph(preset="custom", adjacency=adjacency, leader_access=lead)
+    assert words in str(exc.value)
+    cfg = tmp_path / "g.toml"
+    cfg.write_text(f"robots = 2\n[graph]\npreset = 'custom'\nadjacency = {[list(r) for r in adjacency]}\n"
+                   f"leader_access = {list(lead)}\n")
+    assert_refused(["run", "--config", str(cfg), "--out", str(tmp_path / "out")], field, tmp_path, capsys)
+
+
+@pytest.mark.parametrize("controller", ["lqr", "dslc", "drmpc"])
+def test_graph_weights_at_the_bound_reach_a_verdict(controller):
+    """At the bounds (largest weight, smallest weight, largest ratio) every back-end runs to a
+    verdict (ok or diverged: a high-gain error may diverge at the sampling rate), no exception."""
+    from solvers import make_controller
+    from workbench import Problem, Timing, simulate
+    from workbench.graph import MAX_GRAPH_WEIGHT as W
+
+    for adjacency, lead in ((((0, W), (W, 0)), (W, W)), (((0, 1 / W), (1 / W, 0)), (1 / W, 1 / W)),
+                            (((0, 1.0), (1.0, 0)), (1 / W, 1.0))):
+        p = Problem(robots=2, graph=Graph(preset="custom", adjacency=adjacency, leader_access=lead),
+                    timing=Timing(duration=0.2))
+        assert simulate(p, make_controller(controller), np.random.default_rng(0)).status in ("ok", "diverged")
+
+
 # ---------------------------------------------------------------------------- output permissions
 def test_output_files_follow_the_umask(tmp_path):
     """Atomic writes go through mkstemp (0600); the result must look like a plain write."""
@@ -392,3 +426,39 @@ def test_no_command_writes_over_another_commands_manifest(tmp_path, capsys):
     assert_refused(["sweep", "--resume", "--duration", "0.5", "--iae-start", "0", "--workers", "1", "--quiet", "--out", str(out)], "--out",
                    tmp_path, capsys)
     assert_refused(["bench", "--robots", "2", "--repeats", "1", "--out", str(out)], "--out", tmp_path, capsys)
+
+
+# ---------------------------------------------------------------------------- the Python API: life cycle
+@pytest.mark.parametrize("name", ["lqr", "dslc", "drhrl", "frozen", "drmpc"])
+def test_act_before_reset_names_what_to_call(name):
+    """act() before reset() was an AttributeError from inside the back-end; it is a RuntimeError
+    naming reset(problem, rng), as feedback() is where it needs the state reset builds, and a
+    reset controller is unaffected (the guards are gone after the first reset)."""
+    from solvers import make_controller
+    from workbench import Problem, Timing, simulate
+    from workbench.controller import Observation
+
+    p = Problem(robots=2, timing=Timing(duration=0.1))
+    x = np.zeros((2, 4))
+    c0 = p.coupling(0.0)
+    obs = Observation(0.0, 0, x, c0.gather(x), p.model_parameters(0.0), c0, p.beta)
+    c = make_controller(name)
+    with pytest.raises(RuntimeError, match=r"act\(\) before reset\(\): call reset\(problem, rng\) first"):
+        c.act(obs)
+    try:
+        assert c.feedback(obs) is None          # no law to give (a learner while learning, MPC)
+    except RuntimeError as exc:
+        assert "() before reset(): call reset(problem, rng) first" in str(exc)
+    traj = simulate(p, c, np.random.default_rng(0))
+    assert traj.status == "ok" and "act" not in vars(c) and "feedback" not in vars(c)
+
+
+def test_act_set_by_the_caller_survives_reset():
+    from solvers import make_controller
+    from workbench import Problem
+
+    c = make_controller("lqr")
+    mine = lambda obs: None  # noqa: E731
+    c.act = mine
+    c.reset(Problem(robots=2), np.random.default_rng(0))
+    assert c.act is mine

@@ -16,6 +16,13 @@ from . import validation as V
 from .errors import ConfigError
 
 PRESETS = ("paper", "chain", "ring", "custom")
+#: Range [1/MAX_GRAPH_WEIGHT, MAX_GRAPH_WEIGHT] of every nonzero graph weight (w_ij and c_i), and
+#: the largest ratio of two of them.  The weights scale robot i's input matrix by
+#: d_i = c_i + sum_j w_ij, so in the Riccati equations and the SDP they act as R / d_i^2: a
+#: weight ratio s is a cost-weight ratio s^2, and the cost weights' limit
+#: ``workbench.problem.MAX_WEIGHT_SPREAD`` (1e8) allows s = 1e4.  Beyond it the solvers fail
+#: (the DARE from weights near 1e20, non-finite arrays at 1e300).
+MAX_GRAPH_WEIGHT = 1e4
 
 
 @dataclass(frozen=True)
@@ -61,6 +68,7 @@ class Graph:
             if np.any(lead < 0):
                 raise ConfigError("graph.leader_access", f"weights must be >= 0, got {float(lead[np.argmax(lead < 0)]):g} "
                                   f"at robot {int(np.argmax(lead < 0))}")
+            _check_weight_range(adj, lead)
             object.__setattr__(self, "adjacency", V.freeze(adj))
             object.__setattr__(self, "leader_access", V.freeze(lead))
         else:
@@ -106,6 +114,30 @@ class Graph:
         adj = np.zeros((robots, robots))
         adj[i, j] = w
         return adj, lead
+
+
+def _check_weight_range(adj: np.ndarray, lead: np.ndarray) -> None:
+    """Every nonzero weight in [1/MAX_GRAPH_WEIGHT, MAX_GRAPH_WEIGHT], and the largest nonzero
+    weight at most MAX_GRAPH_WEIGHT times the smallest (see ``MAX_GRAPH_WEIGHT``)."""
+    lo, hi = 1.0 / MAX_GRAPH_WEIGHT, MAX_GRAPH_WEIGHT
+    for name, arr in (("graph.adjacency", adj), ("graph.leader_access", lead)):
+        bad = (arr != 0) & ((arr < lo) | (arr > hi))
+        if bad.any():
+            at = tuple(int(k) for k in np.argwhere(bad)[0])
+            where = f"[{at[0]}][{at[1]}]" if len(at) == 2 else f"robot {at[0]}"
+            raise ConfigError(name, f"nonzero weights must be in [{lo:g}, {hi:g}] (0 for none), got {float(arr[at]):g} "
+                                    f"at {where}")
+    weights = {"graph.adjacency": adj[adj > 0], "graph.leader_access": lead[lead > 0]}
+    present = {k: v for k, v in weights.items() if v.size}
+    if not present:
+        return
+    small = min(present, key=lambda k: present[k].min())
+    large = max(present, key=lambda k: present[k].max())
+    ratio = present[large].max() / present[small].min()
+    if ratio > MAX_GRAPH_WEIGHT:
+        raise ConfigError(large, f"nonzero weights span {present[small].min():g} ({small}) to {present[large].max():g} "
+                                 f"({large}), a ratio of {ratio:.3g}; at most {MAX_GRAPH_WEIGHT:g} (MAX_GRAPH_WEIGHT: "
+                                 "scale all weights together)")
 
 
 def check_reachable(i, j, w, leader_access) -> None:
