@@ -8,6 +8,8 @@ every subcommand gets a did-you-mean and every ``click.Path`` the path checks
 
 from __future__ import annotations
 
+import errno
+import os
 import sys
 
 import click
@@ -90,28 +92,208 @@ def controllers():
 
 
 def main(argv=None) -> int:
-    """Entry point: ConfigError -> one line on stderr and exit code 2."""
+    """Entry point: ConfigError -> one line on stderr and exit code 2; a fault of the file
+    system or the environment (full disk, file-size limit, stdout that cannot be written, a
+    deleted working directory, a lost Dask scheduler) -> one line naming the path or the
+    variable and exit code 1 (files are written atomically: nothing is left half-written)."""
+    _standard_streams()
+    _check_mpl_backend()
+    try:
+        os.getcwd()
+    except OSError:
+        _say("error: the working directory no longer exists (cd to an existing folder)")
+        return 1
+    args = sys.argv[1:] if argv is None else list(argv)
+    _quiet_dask_client(args)
+    code = _dispatch(argv, args)
+    return _flush_stdout(code)
+
+
+def _dispatch(argv, args) -> int:
     try:
         cli.main(args=argv, prog_name="workbench", standalone_mode=False)
     except ConfigError as exc:
-        click.echo(f"error: {exc}", err=True)
+        _say(f"error: {exc}")
         return 2
     except click.exceptions.Abort:
-        click.echo("aborted", err=True)
+        _say("aborted")
         return 130
     except click.UsageError as exc:
         # One line, like every other bad input (click would print a usage header too).
-        click.echo(f"error: {exc.format_message()}", err=True)
+        _say(f"error: {exc.format_message()}")
         return 2
     except click.ClickException as exc:
-        exc.show()
+        try:
+            exc.show()
+        except (OSError, ValueError):
+            pass
         return 2
     except click.exceptions.Exit as exc:
         return exc.exit_code
     except KeyboardInterrupt:
-        click.echo("interrupted", err=True)
+        _say("interrupted")
         return 130
+    except BaseException as exc:  # noqa: BLE001 - only the environment's faults become one line
+        line = _fault_line(exc, args)
+        if line is None:
+            raise
+        _say(line)
+        return 1
     return 0
+
+
+def _say(line: str) -> None:
+    """``line`` on stderr; nothing if stderr cannot be written (the exit code still says it)."""
+    try:
+        click.echo(line, err=True)
+    except (OSError, ValueError):
+        pass
+
+
+def _standard_streams() -> None:
+    """Put /dev/null on any of the standard descriptors 0-2 that is closed.
+
+    With a descriptor closed, the next file the process opens would get its number, and what a
+    library prints to stderr would land in an output file; Python also sets ``sys.stderr`` to
+    None, which made ``run`` exit 1 with nothing said."""
+    for fd in (0, 1, 2):
+        try:
+            os.fstat(fd)
+        except OSError:
+            null = os.open(os.devnull, os.O_RDWR)
+            if null != fd:
+                os.dup2(null, fd)
+                os.close(null)
+    if sys.stdout is None:
+        sys.stdout = open(1, "w", closefd=False)
+    if sys.stderr is None:
+        sys.stderr = open(2, "w", closefd=False)
+
+
+def _check_mpl_backend() -> None:
+    """``MPLBACKEND`` naming no backend made matplotlib's import fail: use Agg and say so."""
+    name = os.environ.pop("MPLBACKEND", None)
+    if name is None:
+        return
+    from matplotlib import rcsetup   # imported without the variable, so it cannot fail on it
+
+    try:
+        rcsetup.validate_backend(name)
+    except ValueError:
+        _say(f"warning: MPLBACKEND={name!r} is not a matplotlib backend; figures use Agg")
+        name = "Agg"
+    os.environ["MPLBACKEND"] = name   # for workers spawned later
+
+
+def _stdout_fault() -> OSError | None:
+    """The error of flushing stdout, if any (stdout then goes to /dev/null, so that Python's
+    own flush at exit does not print a second error)."""
+    try:
+        sys.stdout.flush()
+    except OSError as exc:
+        _silence_stdout()
+        return exc
+    except (ValueError, AttributeError):
+        return None
+    return None
+
+
+def _silence_stdout() -> None:
+    """Point the descriptor of stdout at /dev/null (what is still buffered goes nowhere)."""
+    try:
+        null = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(null, sys.stdout.fileno())
+        os.close(null)
+    except (OSError, ValueError, AttributeError):
+        pass
+
+
+def _raised_writing_stdout(exc: BaseException) -> bool:
+    """Whether ``exc`` was raised while writing to stdout (a frame holding sys.stdout, e.g.
+    click.echo's ``file``): the workbench's own files fail as ``OutputError`` instead."""
+    tb = exc.__traceback__
+    streams = (sys.stdout, sys.__stdout__)
+    while tb is not None:
+        if any(v is s for v in tb.tb_frame.f_locals.values() for s in streams if s is not None):
+            return True
+        tb = tb.tb_next
+    return False
+
+
+def _flush_stdout(code: int) -> int:
+    exc = _stdout_fault()
+    if exc is None or exc.errno == errno.EPIPE:   # a closed pipe (| head) is the reader's choice
+        return code
+    _say(f"error: cannot write to standard output: {_words(exc)}")
+    return code or 1
+
+
+def _words(exc: OSError) -> str:
+    from workbench.io import WRITE_CAUSES
+
+    return WRITE_CAUSES.get(exc.errno) or exc.strerror or str(exc)
+
+
+def _fault_line(exc: BaseException, args) -> str | None:
+    """One line for a fault of the environment, or None for anything else (a bug: traceback)."""
+    from workbench.io import OutputError
+
+    if _dask_lost(exc, args):
+        what = str(exc).replace("\n", " ").strip() or type(exc).__name__
+        return (f"error: the Dask scheduler ({_option(args, '--scheduler')}) was lost during the sweep "
+                f"({type(exc).__name__}: {what}); finished cells are kept: run the same command with --resume "
+                "to finish it")
+    if not isinstance(exc, OSError):
+        return None
+    if isinstance(exc, OutputError):
+        return f"error: {exc}"
+    stdout = _stdout_fault()
+    if stdout is not None or _raised_writing_stdout(exc):
+        _silence_stdout()
+        return f"error: cannot write to standard output: {_words(stdout or exc)}"
+    try:
+        os.getcwd()
+    except OSError:
+        return "error: the working directory was deleted during the command (cd to an existing folder)"
+    if exc.filename is not None:
+        return f"error: {exc.filename}: {_words(exc)}"
+    return f"error: {_words(exc)}"
+
+
+def _option(args, name: str) -> str:
+    for i, a in enumerate(args):
+        if a == name and i + 1 < len(args):
+            return args[i + 1]
+        if a.startswith(name + "="):
+            return a.split("=", 1)[1]
+    return "?"
+
+
+def _quiet_dask_client(args) -> None:
+    """With ``--scheduler``: the Dask client's own log of a lost scheduler is left out (the
+    one line of :func:`_fault_line` says it, with what to do)."""
+    if "--scheduler" not in args and not any(a.startswith("--scheduler=") for a in args):
+        return
+    try:
+        import distributed  # noqa: F401  (configures its loggers on import: set the level after)
+    except ImportError:
+        return
+    import logging
+
+    logging.getLogger("distributed.client").setLevel(logging.CRITICAL)
+
+
+def _dask_lost(exc: BaseException, args) -> bool:
+    """Whether ``exc`` is a Dask client losing its scheduler (only with ``--scheduler``)."""
+    if "--scheduler" not in args and not any(a.startswith("--scheduler=") for a in args):
+        return False
+    import asyncio
+    import concurrent.futures
+
+    module = type(exc).__module__ or ""
+    return (module.split(".")[0] in ("distributed", "tornado")
+            or isinstance(exc, (asyncio.CancelledError, concurrent.futures.CancelledError, TimeoutError,
+                                ConnectionError, EOFError)))
 
 
 if __name__ == "__main__":

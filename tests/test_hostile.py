@@ -462,3 +462,173 @@ def test_act_set_by_the_caller_survives_reset():
     c.act = mine
     c.reset(Problem(robots=2), np.random.default_rng(0))
     assert c.act is mine
+
+
+# ---------------------------------------------------------------------------- faults of the file system and the environment
+def _no_temporary_files(folder: Path) -> None:
+    assert not [p for p in folder.rglob(".*.tmp")], "a temporary file was left behind"
+
+
+def _one_line(err: str, *words) -> None:
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in err, err
+    for w in words:
+        assert w in lines[0], err
+
+
+def _full_disk(monkeypatch, after: int = 0):
+    """Every atomic write after the first ``after`` fails with ENOSPC when it syncs (as a full
+    disk fails a write or its flush)."""
+    import errno
+
+    from workbench import io as wio
+
+    real, count = wio.os.fsync, [0]
+
+    def fsync(fd):
+        count[0] += 1
+        if count[0] > after:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return real(fd)
+
+    monkeypatch.setattr(wio.os, "fsync", fsync)
+
+
+@pytest.mark.parametrize("args, name", [
+    (["run", "--controller", "lqr", "--robots", "2", "--duration", "1.5", "--no-plot"], "out"),
+    (["train", "--controller", "dslc", "--robots", "2", "--duration", "0.5", "--episodes", "1"], "policy.npz"),
+    (["lmi", "--robots", "2", "--beta", "0.1", "--preset", "consistent"], "P.json"),
+    (["sweep", "--controllers", "lqr", "--robots", "2", "--beta", "0", "--seeds", "1", "--attack", "linear",
+      "--duration", "1.5", "--workers", "1", "--quiet"], "out"),
+])
+def test_full_disk_under_out_is_one_line(args, name, tmp_path, capsys, monkeypatch):
+    """A full disk under --out: one line naming the file and the cause, exit 1, no temporary
+    file left, no file half-written (every write is atomic)."""
+    out = tmp_path / name
+    _full_disk(monkeypatch)
+    code, err = cli([*args, "--out", str(out)], capsys)
+    assert code == 1, err
+    _one_line(err, "error: cannot write", str(tmp_path), "no space left on device")
+    _no_temporary_files(tmp_path)
+
+
+def test_sweep_with_a_full_disk_midway_keeps_its_whole_cells(tmp_path, capsys, monkeypatch):
+    """The disk fills after the first cell: the cells written are whole (a resume reads them),
+    the rest is one line; --resume with space again finishes the sweep."""
+    args = ["sweep", "--controllers", "lqr", "--robots", "2", "--beta", "0,0.5", "--seeds", "1", "--attack", "linear",
+            "--duration", "1.5", "--workers", "1", "--quiet", "--out", str(tmp_path / "s")]
+    _full_disk(monkeypatch, after=2)
+    code, err = cli(args, capsys)
+    assert code == 1 and "no space left on device" in err.strip().splitlines()[-1], err
+    _no_temporary_files(tmp_path)
+    monkeypatch.undo()
+    assert main([*args, "--resume"]) == 0
+
+
+def _workbench(args, tmp_path, *, env=None, cwd=None, preexec=None, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+               **kw):
+    full_env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", **(env or {})}
+    return subprocess.run([sys.executable, "-m", "studies.cli", *args], cwd=cwd or tmp_path, env=full_env,
+                          preexec_fn=preexec, stdout=stdout, stderr=stderr, text=True, timeout=300, **kw)
+
+
+RUN = ["run", "--controller", "lqr", "--robots", "2", "--duration", "1.5"]
+
+
+def test_file_size_limit_is_one_line(tmp_path):
+    """ulimit -f: the write that crosses it fails with EFBIG (Python ignores SIGXFSZ)."""
+    import resource
+
+    def limit():
+        resource.setrlimit(resource.RLIMIT_FSIZE, (8192, 8192))
+
+    done = _workbench([*RUN, "--no-plot", "--out", str(tmp_path / "r")], tmp_path, preexec=limit)
+    assert done.returncode == 1, done.stderr
+    _one_line(done.stderr, "cannot write", "file size limit reached (ulimit -f)")
+    _no_temporary_files(tmp_path)
+
+
+@pytest.mark.skipif(not Path("/dev/full").exists(), reason="no /dev/full")
+def test_stdout_on_dev_full_is_one_line(tmp_path):
+    with open("/dev/full", "w") as full:
+        done = _workbench(["controllers"], tmp_path, stdout=full)
+    assert done.returncode == 1
+    _one_line(done.stderr, "cannot write to standard output: no space left on device")
+
+
+def test_closed_stderr_still_runs(tmp_path):
+    """stderr closed (2>&-): the run goes on and reports on stdout (it exited 1 silently), and
+    nothing meant for stderr lands in an output file (descriptor 2 is /dev/null)."""
+    out = tmp_path / "r"
+    done = _workbench([*RUN, "--out", str(out)], tmp_path, stderr=None, pass_fds=(),
+                      preexec=lambda: os.close(2))
+    assert done.returncode == 0 and "lqr: status ok" in done.stdout
+    assert {"manifest.json", "metrics.csv", "trajectory.csv", "trajectory.png", "signals.png"} <= {
+        p.name for p in out.iterdir()}
+    from workbench.io import read_json
+    read_json(out / "manifest.json")
+
+
+def test_garbage_mplbackend_falls_back_to_agg(tmp_path):
+    out = tmp_path / "r"
+    done = _workbench([*RUN, "--out", str(out)], tmp_path, env={"MPLBACKEND": "garbage"})
+    assert done.returncode == 0, done.stderr
+    assert "warning: MPLBACKEND='garbage' is not a matplotlib backend; figures use Agg" in done.stderr
+    assert "Traceback" not in done.stderr and (out / "trajectory.png").stat().st_size > 0
+
+
+def test_deleted_working_directory_is_one_line(tmp_path):
+    gone = tmp_path / "gone"
+    gone.mkdir()
+
+    def leave():
+        os.chdir(gone)
+        os.rmdir(gone)
+
+    done = _workbench([*RUN, "--out", "r"], tmp_path, cwd=tmp_path, preexec=leave)
+    assert done.returncode == 1
+    _one_line(done.stderr, "working directory")
+
+
+def test_working_directory_deleted_during_the_command_is_one_line(tmp_path, capsys, monkeypatch):
+    """The folder the command writes into vanishes under it (its working directory deleted
+    with a relative --out): one line naming the file, the cause and nothing else."""
+    from workbench import io as wio
+
+    real = wio.tempfile.mkstemp
+
+    def vanished(*a, **k):
+        raise FileNotFoundError(2, "No such file or directory")
+
+    monkeypatch.setattr(wio.tempfile, "mkstemp", vanished)
+    code, err = cli([*RUN, "--no-plot", "--out", str(tmp_path / "r")], capsys)
+    assert code == 1
+    _one_line(err, "cannot write", "its folder no longer exists")
+    monkeypatch.setattr(wio.tempfile, "mkstemp", real)
+
+
+def test_lost_dask_scheduler_says_resume_finishes_the_sweep(tmp_path, capsys, monkeypatch):
+    """The scheduler goes away after the first cell: one line saying --resume finishes the sweep
+    (the finished cell is kept), and the resume does."""
+    distributed = pytest.importorskip("distributed")
+    from studies.sweep import driver, executors
+
+    class Client:
+        def close(self):
+            pass
+
+    def lost(jobs, client):
+        yield executors.execute(jobs[0])
+        raise distributed.client.FutureCancelledError(jobs[1]["key"], "scheduler-connection-lost")
+
+    monkeypatch.setattr(driver, "connect", lambda *a, **k: Client())
+    monkeypatch.setattr(executors, "_dask", lost)
+    args = ["sweep", "--controllers", "lqr", "--robots", "2", "--beta", "0,0.5", "--seeds", "1", "--attack", "linear",
+            "--duration", "1.5", "--quiet", "--out", str(tmp_path / "s")]
+    code, err = cli([*args, "--scheduler", "tcp://127.0.0.1:1"], capsys)
+    assert code == 1
+    last = err.strip().splitlines()[-1]
+    assert "Dask scheduler (tcp://127.0.0.1:1) was lost" in last and "--resume" in last and "Traceback" not in err
+    assert len(list((tmp_path / "s" / "cells").glob("*.json"))) == 1
+    monkeypatch.undo()
+    assert main([*args, "--workers", "1", "--resume"]) == 0

@@ -23,6 +23,7 @@ arrays give the same bytes (policy files, curve files).
 
 from __future__ import annotations
 
+import errno
 import io
 import json
 import math
@@ -48,9 +49,36 @@ def _umask() -> int:
     return mask
 
 
+class OutputError(OSError):
+    """A file could not be written (full disk, file-size limit, folder gone ...): ``filename``
+    is the file meant, never the temporary one, and ``str()`` is one line naming it and the
+    cause.  Nothing is left half-written: the temporary file is removed."""
+
+    def __str__(self) -> str:
+        return f"cannot write {self.filename}: {self.strerror}"
+
+
+#: The causes of a failed write in words (errno -> text); others keep the system's message.
+WRITE_CAUSES = {errno.ENOSPC: "no space left on device", errno.EFBIG: "file size limit reached (ulimit -f)",
+                errno.EDQUOT: "disk quota exceeded", errno.EROFS: "read-only file system",
+                errno.EACCES: "permission denied", errno.ENOENT: "its folder no longer exists",
+                errno.EIO: "input/output error"}
+
+
+def output_error(path, exc: OSError) -> OutputError:
+    """:class:`OutputError` for a failed write of ``path`` (cause in words, :data:`WRITE_CAUSES`)."""
+    cause = WRITE_CAUSES.get(exc.errno) or exc.strerror or str(exc)
+    return OutputError(exc.errno or 0, cause, str(path))
+
+
 def _atomic(path, write) -> None:
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    except OutputError:
+        raise
+    except OSError as exc:
+        raise output_error(path, exc) from exc
     try:
         # mkstemp creates 0600; a file written in place would follow the umask, so this one does too.
         os.fchmod(fd, 0o666 & ~_umask())
@@ -59,8 +87,13 @@ def _atomic(path, write) -> None:
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
+    except BaseException as exc:
+        try:
+            Path(tmp).unlink(missing_ok=True)
+        except OSError:
+            pass
+        if isinstance(exc, OSError) and not isinstance(exc, OutputError):
+            raise output_error(path, exc) from exc
         raise
 
 
