@@ -83,6 +83,40 @@ def test_negative_graph_weights_are_refused(adjacency, lead, field, tmp_path, ca
     assert_refused(["run", "--config", str(cfg), "--out", str(tmp_path / "out")], field, tmp_path, capsys)
 
 
+@pytest.mark.parametrize("adjacency, lead, field, words", [
+    (((0, 1e300), (1.0, 0)), (1.0, 1.0), "graph.adjacency", "must be in [0.0001, 10000]"),
+    (((0, 1.0), (1.0, 0)), (1e-300, 1.0), "graph.leader_access", "must be in [0.0001, 10000]"),
+    (((0, 1e4), (1.0, 0)), (0.5, 1.0), "graph.adjacency", "a ratio of 2e+04; at most 10000"),
+    (((0, 1.0), (1.0, 0)), (1e-4, 2.0), "graph.leader_access", "a ratio of 2e+04; at most 10000"),
+])
+def test_graph_weights_are_bounded(adjacency, lead, field, words, tmp_path, capsys):
+    """Weights of any size reached the solvers (non-finite arrays at 1e300, a failed Riccati
+    solve at 1e-300): every nonzero weight is in [1/MAX_GRAPH_WEIGHT, MAX_GRAPH_WEIGHT] and
+    their ratio at most MAX_GRAPH_WEIGHT."""
+    with pytest.raises(ConfigError, match=field) as exc:
+        Graph(preset="custom", adjacency=adjacency, leader_access=lead)
+    assert words in str(exc.value)
+    cfg = tmp_path / "g.toml"
+    cfg.write_text(f"robots = 2\n[graph]\npreset = 'custom'\nadjacency = {[list(r) for r in adjacency]}\n"
+                   f"leader_access = {list(lead)}\n")
+    assert_refused(["run", "--config", str(cfg), "--out", str(tmp_path / "out")], field, tmp_path, capsys)
+
+
+@pytest.mark.parametrize("controller", ["lqr", "dslc", "drmpc"])
+def test_graph_weights_at_the_bound_reach_a_verdict(controller):
+    """At the bounds (largest weight, smallest weight, largest ratio) every back-end runs to a
+    verdict (ok or diverged: a high-gain error may diverge at the sampling rate), no exception."""
+    from solvers import make_controller
+    from workbench import Problem, Timing, simulate
+    from workbench.graph import MAX_GRAPH_WEIGHT as W
+
+    for adjacency, lead in ((((0, W), (W, 0)), (W, W)), (((0, 1 / W), (1 / W, 0)), (1 / W, 1 / W)),
+                            (((0, 1.0), (1.0, 0)), (1 / W, 1.0))):
+        p = Problem(robots=2, graph=Graph(preset="custom", adjacency=adjacency, leader_access=lead),
+                    timing=Timing(duration=0.2))
+        assert simulate(p, make_controller(controller), np.random.default_rng(0)).status in ("ok", "diverged")
+
+
 # ---------------------------------------------------------------------------- output permissions
 def test_output_files_follow_the_umask(tmp_path):
     """Atomic writes go through mkstemp (0600); the result must look like a plain write."""
@@ -392,3 +426,209 @@ def test_no_command_writes_over_another_commands_manifest(tmp_path, capsys):
     assert_refused(["sweep", "--resume", "--duration", "0.5", "--iae-start", "0", "--workers", "1", "--quiet", "--out", str(out)], "--out",
                    tmp_path, capsys)
     assert_refused(["bench", "--robots", "2", "--repeats", "1", "--out", str(out)], "--out", tmp_path, capsys)
+
+
+# ---------------------------------------------------------------------------- the Python API: life cycle
+@pytest.mark.parametrize("name", ["lqr", "dslc", "drhrl", "frozen", "drmpc"])
+def test_act_before_reset_names_what_to_call(name):
+    """act() before reset() was an AttributeError from inside the back-end; it is a RuntimeError
+    naming reset(problem, rng), as feedback() is where it needs the state reset builds, and a
+    reset controller is unaffected (the guards are gone after the first reset)."""
+    from solvers import make_controller
+    from workbench import Problem, Timing, simulate
+    from workbench.controller import Observation
+
+    p = Problem(robots=2, timing=Timing(duration=0.1))
+    x = np.zeros((2, 4))
+    c0 = p.coupling(0.0)
+    obs = Observation(0.0, 0, x, c0.gather(x), p.model_parameters(0.0), c0, p.beta)
+    c = make_controller(name)
+    with pytest.raises(RuntimeError, match=r"act\(\) before reset\(\): call reset\(problem, rng\) first"):
+        c.act(obs)
+    try:
+        assert c.feedback(obs) is None          # no law to give (a learner while learning, MPC)
+    except RuntimeError as exc:
+        assert "() before reset(): call reset(problem, rng) first" in str(exc)
+    traj = simulate(p, c, np.random.default_rng(0))
+    assert traj.status == "ok" and "act" not in vars(c) and "feedback" not in vars(c)
+
+
+def test_act_set_by_the_caller_survives_reset():
+    from solvers import make_controller
+    from workbench import Problem
+
+    c = make_controller("lqr")
+    mine = lambda obs: None  # noqa: E731
+    c.act = mine
+    c.reset(Problem(robots=2), np.random.default_rng(0))
+    assert c.act is mine
+
+
+# ---------------------------------------------------------------------------- faults of the file system and the environment
+def _no_temporary_files(folder: Path) -> None:
+    assert not [p for p in folder.rglob(".*.tmp")], "a temporary file was left behind"
+
+
+def _one_line(err: str, *words) -> None:
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in err, err
+    for w in words:
+        assert w in lines[0], err
+
+
+def _full_disk(monkeypatch, after: int = 0):
+    """Every atomic write after the first ``after`` fails with ENOSPC when it syncs (as a full
+    disk fails a write or its flush)."""
+    import errno
+
+    from workbench import io as wio
+
+    real, count = wio.os.fsync, [0]
+
+    def fsync(fd):
+        count[0] += 1
+        if count[0] > after:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return real(fd)
+
+    monkeypatch.setattr(wio.os, "fsync", fsync)
+
+
+@pytest.mark.parametrize("args, name", [
+    (["run", "--controller", "lqr", "--robots", "2", "--duration", "1.5", "--no-plot"], "out"),
+    (["train", "--controller", "dslc", "--robots", "2", "--duration", "0.5", "--episodes", "1"], "policy.npz"),
+    (["lmi", "--robots", "2", "--beta", "0.1", "--preset", "consistent"], "P.json"),
+    (["sweep", "--controllers", "lqr", "--robots", "2", "--beta", "0", "--seeds", "1", "--attack", "linear",
+      "--duration", "1.5", "--workers", "1", "--quiet"], "out"),
+])
+def test_full_disk_under_out_is_one_line(args, name, tmp_path, capsys, monkeypatch):
+    """A full disk under --out: one line naming the file and the cause, exit 1, no temporary
+    file left, no file half-written (every write is atomic)."""
+    out = tmp_path / name
+    _full_disk(monkeypatch)
+    code, err = cli([*args, "--out", str(out)], capsys)
+    assert code == 1, err
+    _one_line(err, "error: cannot write", str(tmp_path), "no space left on device")
+    _no_temporary_files(tmp_path)
+
+
+def test_sweep_with_a_full_disk_midway_keeps_its_whole_cells(tmp_path, capsys, monkeypatch):
+    """The disk fills after the first cell: the cells written are whole (a resume reads them),
+    the rest is one line; --resume with space again finishes the sweep."""
+    args = ["sweep", "--controllers", "lqr", "--robots", "2", "--beta", "0,0.5", "--seeds", "1", "--attack", "linear",
+            "--duration", "1.5", "--workers", "1", "--quiet", "--out", str(tmp_path / "s")]
+    _full_disk(monkeypatch, after=2)
+    code, err = cli(args, capsys)
+    assert code == 1 and "no space left on device" in err.strip().splitlines()[-1], err
+    _no_temporary_files(tmp_path)
+    monkeypatch.undo()
+    assert main([*args, "--resume"]) == 0
+
+
+def _workbench(args, tmp_path, *, env=None, cwd=None, preexec=None, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+               **kw):
+    full_env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", **(env or {})}
+    return subprocess.run([sys.executable, "-m", "studies.cli", *args], cwd=cwd or tmp_path, env=full_env,
+                          preexec_fn=preexec, stdout=stdout, stderr=stderr, text=True, timeout=300, **kw)
+
+
+RUN = ["run", "--controller", "lqr", "--robots", "2", "--duration", "1.5"]
+
+
+def test_file_size_limit_is_one_line(tmp_path):
+    """ulimit -f: the write that crosses it fails with EFBIG (Python ignores SIGXFSZ)."""
+    import resource
+
+    def limit():
+        resource.setrlimit(resource.RLIMIT_FSIZE, (8192, 8192))
+
+    done = _workbench([*RUN, "--no-plot", "--out", str(tmp_path / "r")], tmp_path, preexec=limit)
+    assert done.returncode == 1, done.stderr
+    _one_line(done.stderr, "cannot write", "file size limit reached (ulimit -f)")
+    _no_temporary_files(tmp_path)
+
+
+@pytest.mark.skipif(not Path("/dev/full").exists(), reason="no /dev/full")
+def test_stdout_on_dev_full_is_one_line(tmp_path):
+    with open("/dev/full", "w") as full:
+        done = _workbench(["controllers"], tmp_path, stdout=full)
+    assert done.returncode == 1
+    _one_line(done.stderr, "cannot write to standard output: no space left on device")
+
+
+def test_closed_stderr_still_runs(tmp_path):
+    """stderr closed (2>&-): the run goes on and reports on stdout (it exited 1 silently), and
+    nothing meant for stderr lands in an output file (descriptor 2 is /dev/null)."""
+    out = tmp_path / "r"
+    done = _workbench([*RUN, "--out", str(out)], tmp_path, stderr=None, pass_fds=(),
+                      preexec=lambda: os.close(2))
+    assert done.returncode == 0 and "lqr: status ok" in done.stdout
+    assert {"manifest.json", "metrics.csv", "trajectory.csv", "trajectory.png", "signals.png"} <= {
+        p.name for p in out.iterdir()}
+    from workbench.io import read_json
+    read_json(out / "manifest.json")
+
+
+def test_garbage_mplbackend_falls_back_to_agg(tmp_path):
+    out = tmp_path / "r"
+    done = _workbench([*RUN, "--out", str(out)], tmp_path, env={"MPLBACKEND": "garbage"})
+    assert done.returncode == 0, done.stderr
+    assert "warning: MPLBACKEND='garbage' is not a matplotlib backend; figures use Agg" in done.stderr
+    assert "Traceback" not in done.stderr and (out / "trajectory.png").stat().st_size > 0
+
+
+def test_deleted_working_directory_is_one_line(tmp_path):
+    gone = tmp_path / "gone"
+    gone.mkdir()
+
+    def leave():
+        os.chdir(gone)
+        os.rmdir(gone)
+
+    done = _workbench([*RUN, "--out", "r"], tmp_path, cwd=tmp_path, preexec=leave)
+    assert done.returncode == 1
+    _one_line(done.stderr, "working directory")
+
+
+def test_working_directory_deleted_during_the_command_is_one_line(tmp_path, capsys, monkeypatch):
+    """The folder the command writes into vanishes under it (its working directory deleted
+    with a relative --out): one line naming the file, the cause and nothing else."""
+    from workbench import io as wio
+
+    real = wio.tempfile.mkstemp
+
+    def vanished(*a, **k):
+        raise FileNotFoundError(2, "No such file or directory")
+
+    monkeypatch.setattr(wio.tempfile, "mkstemp", vanished)
+    code, err = cli([*RUN, "--no-plot", "--out", str(tmp_path / "r")], capsys)
+    assert code == 1
+    _one_line(err, "cannot write", "its folder no longer exists")
+    monkeypatch.setattr(wio.tempfile, "mkstemp", real)
+
+
+def test_lost_dask_scheduler_says_resume_finishes_the_sweep(tmp_path, capsys, monkeypatch):
+    """The scheduler goes away after the first cell: one line saying --resume finishes the sweep
+    (the finished cell is kept), and the resume does."""
+    distributed = pytest.importorskip("distributed")
+    from studies.sweep import driver, executors
+
+    class Client:
+        def close(self):
+            pass
+
+    def lost(jobs, client):
+        yield executors.execute(jobs[0])
+        raise distributed.client.FutureCancelledError(jobs[1]["key"], "scheduler-connection-lost")
+
+    monkeypatch.setattr(driver, "connect", lambda *a, **k: Client())
+    monkeypatch.setattr(executors, "_dask", lost)
+    args = ["sweep", "--controllers", "lqr", "--robots", "2", "--beta", "0,0.5", "--seeds", "1", "--attack", "linear",
+            "--duration", "1.5", "--quiet", "--out", str(tmp_path / "s")]
+    code, err = cli([*args, "--scheduler", "tcp://127.0.0.1:1"], capsys)
+    assert code == 1
+    last = err.strip().splitlines()[-1]
+    assert "Dask scheduler (tcp://127.0.0.1:1) was lost" in last and "--resume" in last and "Traceback" not in err
+    assert len(list((tmp_path / "s" / "cells").glob("*.json"))) == 1
+    monkeypatch.undo()
+    assert main([*args, "--workers", "1", "--resume"]) == 0
