@@ -206,19 +206,24 @@ def _shown_robots(m: int, most: int = SIGNAL_ROBOTS) -> np.ndarray:
     return np.unique(np.linspace(0, m - 1, min(m, most)).astype(int))
 
 
-def signals_figure(traj, path, title: str = "", robot=None):
+def signals_figure(traj, path, title: str = "", robot=None, detection=None):
     """Signals over time, one colour per robot (as in :func:`trajectory_figure`):
 
     1. the error norm |x_i(t)| of each robot (log scale; its entries mix the pose units);
     2. one panel per input channel of the robot model ``robot`` (default: the dynamic unicycle:
        yaw rate [rad/s] and acceleration [m/s^2]): the defence input u_s (solid) and the
        applied input u = u_s + beta_t u_a (thin, dotted), held over each control interval;
+    3. with a residual detector (``detection``, a :class:`workbench.detectors.Detection`; default
+       ``traj.detection``), its statistic g_i of each robot at the time its alarm would be raised
+       (t_{k+1} for step k) and the threshold h (dashed; symmetric-log scale, linear below h);
     4. the attack activations beta_t of every robot (dark: attack applied at that step), with
        each robot's activation rate.
 
     At most :data:`SIGNAL_ROBOTS` robots (evenly spaced) are drawn in panels 1-3; panel 4
     shows every robot.
     """
+    if detection is None:
+        detection = getattr(traj, "detection", None)
     if robot is None:
         from workbench.robots import get as robot_model
 
@@ -229,8 +234,10 @@ def signals_figure(traj, path, title: str = "", robot=None):
     n = traj.u_s.shape[0]
     t_in = traj.t[:n]
     nu = traj.u_s.shape[2]
-    fig, axes = plt.subplots(2 + nu, 1, figsize=(7.6, 4.6 + 1.8 * nu), sharex=True,
-                             gridspec_kw={"height_ratios": (1.3, *([1.0] * nu), 0.45 + 0.6 * min(m, 20) / 20)})
+    det = 1 if detection is not None else 0
+    fig, axes = plt.subplots(2 + nu + det, 1, figsize=(7.6, 4.6 + 1.8 * (nu + det)), sharex=True,
+                             gridspec_kw={"height_ratios": (1.3, *([1.0] * (nu + det)),
+                                                            0.45 + 0.6 * min(m, 20) / 20)})
     err = np.sqrt((traj.x ** 2).sum(axis=2))                                    # [n + 1, M]
     ax = axes[0]
     for i in show:
@@ -256,6 +263,8 @@ def signals_figure(traj, path, title: str = "", robot=None):
     axes[1].legend(handles=[Line2D([], [], color="0.2", lw=1.0, label="u_s (defence)"),
                             Line2D([], [], color="0.2", lw=0.7, ls=":", label="u = u_s + beta_t u_a (applied)")],
                    fontsize=7, loc="upper right")
+    if det:
+        _detector_panel(axes[1 + nu], traj, detection, show, colours)
     ax = axes[-1]
     if n:
         dt = np.diff(traj.t[: n + 1]).mean() if n else 1.0
@@ -275,6 +284,27 @@ def signals_figure(traj, path, title: str = "", robot=None):
     atomic_savefig(path, fig)
     plt.close(fig)
     return fig
+
+
+def _detector_panel(ax, traj, detection, show, colours) -> None:
+    """The detector statistic g_i per shown robot against the alarm time t_{k+1}, the threshold,
+    and the detection's kind and calibration in the legend."""
+    g = detection.statistic                                                     # [n, M]
+    k = g.shape[0]
+    t_alarm = traj.t[1:k + 1]
+    for i in show:
+        ax.plot(t_alarm, g[:, i], color=colours[i], lw=0.9)
+    h = detection.threshold
+    cal = detection.calibration or {}
+    how = (f"calibrated: alpha = {cal.get('false_alarm', float('nan')):g}, achieved "
+           f"{cal.get('achieved_rate', float('nan')):.3g} on {cal.get('runs', 0)} runs"
+           if cal.get("source") == "calibrated" else "given")
+    ax.axhline(h, color="k", ls="--", lw=1.0, label=f"threshold h = {h:.3g} ({how})")
+    ax.set_yscale("symlog", linthresh=max(h, 1e-12))
+    ax.set_ylim(bottom=0)
+    ax.set_ylabel(f"{detection.kind} statistic g_i\n(alarm when g_i > h)", fontsize=8)
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=7, loc="upper left")
 
 
 def curves_figure(curves: dict[str, tuple[np.ndarray, np.ndarray]], path, ylabel: str, title: str = "",

@@ -31,6 +31,7 @@ def metrics_row(cfg, controller: str, metrics, reason: str = "") -> dict:
     """One metrics.csv row: runs.csv's columns (``RUN_COLUMNS``) for this run, then the
     back-end's remaining counters (``Metrics.extra``) in their own order."""
     from .sweep import RUN_COLUMNS, SUMMARY_COLUMNS, beta_label, bound_label
+    from .sweep.store import DETECTION_COLUMNS
 
     p = cfg.problem
     d = metrics.to_dict()
@@ -40,6 +41,7 @@ def metrics_row(cfg, controller: str, metrics, reason: str = "") -> dict:
               "completion_time": d["completion_time"], "compute_ms_median": d["compute_ms_median"],
               "compute_ms_p90": d["compute_ms_p90"], "status": d["status"], "diverged_at": d["diverged_at"],
               "message": reason}
+    values.update({k: d[k] for k in DETECTION_COLUMNS})
     extra = dict(metrics.extra)
     values.update({k: extra.pop(k, "" if k == "init" else math.nan) for k in SUMMARY_COLUMNS})
     # a column runs.csv gains later and this function does not know yet stays empty, as in runs.csv
@@ -181,6 +183,7 @@ def run(controller, policy, no_learn, init, out, no_plot, quiet, config_path, **
                 "controller_manifest": ctrl_manifest, "config": wb_config.to_dict(cfg),
                 "seed": cfg.seed, "status": result.trajectory.status, "reason": result.trajectory.reason,
                 "warnings": notes, "started": started,
+                "detector": None if result.trajectory.detection is None else result.trajectory.detection.calibration,
                 "finished": provenance.now(), **provenance.provenance()}
     atomic_write_json(path / "manifest.json", manifest)
     if no_plot:
@@ -199,7 +202,8 @@ def run(controller, policy, no_learn, init, out, no_plot, quiet, config_path, **
         title = f"{controller}, {p.task.kind}, M = {p.robots}, beta = {beta_label(p.attack.probability)}, " \
                 f"{p.attack.model} attack"
         plots.trajectory_figure(result.trajectory, path / FIGURES[0], title=title, problem=p)
-        plots.signals_figure(result.trajectory, path / FIGURES[1], title=title, robot=cfg.problem.robot)
+        plots.signals_figure(result.trajectory, path / FIGURES[1], title=title, robot=cfg.problem.robot,
+                             detection=result.trajectory.detection)
     if not quiet:
         m = result.metrics
         status = m.status if not warnings else f"{m.status}, with solver warnings"
@@ -208,5 +212,11 @@ def run(controller, policy, no_learn, init, out, no_plot, quiet, config_path, **
                    f"compute median {fmt(m.compute_ms_median, '.3g', 'ms')}  -> {path}")
         if result.trajectory.reason:
             click.echo(f"  stopped: {result.trajectory.reason} at t = {fmt(m.diverged_at, '.3g', 's')}")
+        det = result.trajectory.detection
+        if det is not None:
+            click.echo(f"  detector {det.kind} (threshold {fmt(det.threshold)}, {det.calibration.get('source')}): "
+                       f"detection rate {fmt(m.detection_rate, '.3g')}  false alarms {fmt(m.false_alarm_rate, '.3g')}  "
+                       f"time to detect {fmt(m.time_to_detect, '.3g', 's')}  undetected robots "
+                       f"{fmt(m.undetected_robots, '.0f')}")
         for w in notes:
             click.echo(f"  warning: {w}")

@@ -38,11 +38,28 @@ parses it and builds it)::
     [initial]
     spread = [0.5, 0.5, 0.5, 0.5]
 
+    [noise]                    # off by default (all zero)
+    process = [0.0, 0.0, 0.0, 0.0]       # sigma of w(k) per pose channel, per control step
+    measurement = [0.0, 0.0, 0.0, 0.0]   # sigma of v(k) on the poses the controllers see
+
+    [detector]                 # off by default; needs noise
+    kind = "none"              # "chi2" or "cusum": one residual detector per robot
+    false_alarm = 0.01         # per-step alarm probability the threshold is calibrated to
+    window = 5                 # chi2's sliding window [control steps]
+    cusum_drift = 1.0
+    calibration_runs = 5       # attack-free runs; or threshold = h (no calibration)
+
     [metrics]
     iae_start = 1.0
 
     [controller.dslc]          # options of one back-end
     iterations = 1
+
+``[noise]`` (:class:`~workbench.noise.NoiseSpec`) takes one standard deviation per pose
+channel of the robot model (4 for the unicycle, 3 for the kinematic one) or one number for
+all; ``[detector]`` (:class:`~workbench.detectors.DetectorSpec`) sets a chi-square or CUSUM
+residual detector on every robot, its threshold calibrated on attack-free runs unless
+``threshold`` is given.
 
 Every section and key is optional; ``examples/`` holds complete files for common studies.
 Unknown keys anywhere are errors that name the key and list the allowed ones.  Defaults live
@@ -58,8 +75,10 @@ from typing import Any
 
 from . import validation as V
 from .attacks import AttackSpec
+from .detectors import DetectorSpec
 from .errors import ConfigError, ConfigTypeError
 from .metrics import MetricSettings
+from .noise import NoiseSpec
 from .problem import MAX_ROBOTS, Costs, InitialCondition, Limits, Problem, Timing
 from .graph import Graph
 from .robots import DEFAULT as DEFAULT_ROBOT, KINDS as ROBOT_KINDS
@@ -67,7 +86,8 @@ from .reference import Reference
 from .tasks import Task
 
 SECTIONS = {"task": Task, "graph": Graph, "reference": Reference, "timing": Timing, "costs": Costs,
-            "limits": Limits, "attack": AttackSpec, "initial": InitialCondition}
+            "limits": Limits, "attack": AttackSpec, "initial": InitialCondition, "noise": NoiseSpec,
+            "detector": DetectorSpec}
 TOP_LEVEL = ("robots", "convention", "robot", "seed", "metrics", "controller", *SECTIONS)
 #: Fields of the settings dataclasses that a file does not set (derived by the problem).
 DERIVED = {"costs": ("dims",)}

@@ -23,6 +23,13 @@ Also: the cost-to-go J_p(t) = \int_0^t r(\tau) d\tau with r = sum_i r_i; the per
 rbar_i(t) = |x_{N_i}|^2_{Q_i} + |u_s,i|^2_{R_s}; the completion time, the first sample time
 after which max_i |x_i[0:2]| stays below ``completion_tolerance``; and the median and 90th
 percentile of the controller's compute time per call.
+
+With a residual detector on (``[detector]``, :mod:`workbench.detectors`), the detection
+metrics per robot-step: ``detection_rate`` (alarms over attacked robot-steps, beta_t = 1 and
+u_a != 0), ``false_alarm_rate`` (alarms over the other robot-steps), ``time_to_detect`` [s]
+(median over attacked robots of the delay from a robot's first attacked step to its first alarm,
+the rest of the run for a robot never detected) and ``undetected_robots``
+(:func:`workbench.detectors.detection_metrics`); NaN without a detector.
 """
 
 from __future__ import annotations
@@ -33,6 +40,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from . import validation as V
+from .detectors import detection_metrics
 from .trajectory import Trajectory
 
 
@@ -67,7 +75,8 @@ class MetricSettings:
 
 @dataclass(frozen=True)
 class Metrics:
-    """Scalar metrics of one run; ``extra`` holds the controller's own counters."""
+    """Scalar metrics of one run; ``extra`` holds the controller's own counters; the detection
+    metrics (module docstring) are NaN without a detector."""
 
     iae: float
     itae: float
@@ -78,6 +87,10 @@ class Metrics:
     status: str
     diverged_at: float
     extra: dict = field(default_factory=dict)
+    detection_rate: float = math.nan
+    false_alarm_rate: float = math.nan
+    time_to_detect: float = math.nan
+    undetected_robots: float = math.nan
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -135,7 +148,19 @@ def completion_time(traj: Trajectory, tolerance: float) -> float:
 
 
 def evaluate(traj: Trajectory, settings: MetricSettings | None = None) -> Metrics:
-    """All scalar metrics of ``traj``."""
+    """All scalar metrics of ``traj``.
+
+    Raises
+    ------
+    TypeError
+        Naming the argument, for a ``traj`` that is not a :class:`~workbench.Trajectory` (what
+        :func:`~workbench.simulate` returns) or ``settings`` that are not :class:`MetricSettings`.
+    """
+    if not isinstance(traj, Trajectory):
+        raise TypeError(f"traj: must be a workbench.Trajectory (what workbench.simulate returns), got "
+                        f"{type(traj).__name__}")
+    if settings is not None and not isinstance(settings, MetricSettings):
+        raise TypeError(f"settings: must be a workbench.MetricSettings or None, got {type(settings).__name__}")
     s = settings or MetricSettings()
     t = traj.t
     norm = error_norm(traj)
@@ -151,4 +176,4 @@ def evaluate(traj: Trajectory, settings: MetricSettings | None = None) -> Metric
     med = float(np.median(ms)) if len(ms) else math.nan
     p90 = float(np.percentile(ms, 90)) if len(ms) else math.nan
     return Metrics(iae, itae, jc, completion_time(traj, s.completion_tolerance), med, p90,
-                   traj.status, traj.diverged_at, dict(traj.controller))
+                   traj.status, traj.diverged_at, dict(traj.controller), **detection_metrics(traj))

@@ -13,6 +13,8 @@ construction and each owning its defaults:
 ``limits``    :class:`Limits`: boxes of the defence and attack inputs
 ``attack``    :class:`~workbench.attacks.AttackSpec`: beta and the attack policy
 ``initial``   :class:`InitialCondition`: spread of the random initial offsets
+``noise``     :class:`~workbench.noise.NoiseSpec`: process and measurement noise on the poses
+``detector``  :class:`~workbench.detectors.DetectorSpec`: the residual detector of every robot
 ============  =================================================================
 
 Derived quantities (the coupling phases, the error model, the linearisation) are computed
@@ -29,9 +31,11 @@ import numpy as np
 
 from . import validation as V
 from .attacks import AttackSpec
+from .detectors import DetectorSpec
 from .errors import ConfigError
 from .graph import Coupling, Graph
 from .model import CONVENTIONS, ErrorModel
+from .noise import NoiseSpec
 from .reference import Reference
 from .robots import DEFAULT as DEFAULT_ROBOT, KINDS as ROBOT_KINDS, RobotModel, get as robot_model
 from .tasks import Task
@@ -306,8 +310,9 @@ class Problem:
         reference for every robot (closes the dynamics in x_{N_i}).
     robot_kind : {"unicycle", "kinematic-unicycle"}
         The robot model (:mod:`workbench.robots`; ``[robot] kind`` in a configuration file).
-    task, graph, reference, timing, costs, limits, attack, initial
-        The settings dataclasses (see the module docstring).
+    task, graph, reference, timing, costs, limits, attack, initial, noise, detector
+        The settings dataclasses (see the module docstring).  ``noise`` and ``detector`` are
+        off by default; a detector needs noise and a window of at most the run's control steps.
 
     Examples
     --------
@@ -328,10 +333,13 @@ class Problem:
     limits: Limits = field(default_factory=Limits)
     attack: AttackSpec = field(default_factory=AttackSpec)
     initial: InitialCondition = field(default_factory=InitialCondition)
+    noise: NoiseSpec = field(default_factory=NoiseSpec)
+    detector: DetectorSpec = field(default_factory=DetectorSpec)
 
     def __post_init__(self):
         for f, cls in (("task", Task), ("graph", Graph), ("reference", Reference), ("timing", Timing),
-                       ("costs", Costs), ("limits", Limits), ("attack", AttackSpec), ("initial", InitialCondition)):
+                       ("costs", Costs), ("limits", Limits), ("attack", AttackSpec), ("initial", InitialCondition),
+                       ("noise", NoiseSpec), ("detector", DetectorSpec)):
             if not isinstance(getattr(self, f), cls):
                 raise ConfigError(f, f"must be a {cls.__name__}, got {type(getattr(self, f)).__name__}")
         V.choice("convention", self.convention, CONVENTIONS)
@@ -348,6 +356,7 @@ class Problem:
         if spread.ndim and spread.shape != (robot.NQ,):
             raise ConfigError("initial.spread", f"needs one number or {robot.NQ} (one per pose coordinate of the "
                               f"{robot.kind}: {', '.join(robot.pose_names)}), got {spread.size}")
+        self.noise.check_dimensions(robot)
         object.__setattr__(self, "robots", self.task.team_size(self.robots))
         if self.robots > MAX_ROBOTS:
             raise ConfigError("robots", f"at most {MAX_ROBOTS} robots are allowed, got {self.robots}")
@@ -359,6 +368,7 @@ class Problem:
         self.attack.probabilities(self.robots)  # validates the length of a beta vector
         self.reference.check_timing(self.timing.step, self.timing.duration)
         _ = self.phases  # validates graph and task geometry now, not at first use
+        self.detector.check_problem(self)
 
     # ------------------------------------------------------------------ derived
     @cached_property
@@ -401,6 +411,7 @@ class Problem:
         samples = self.timing.n_control + 1
         r = self.robot
         per_robot = r.NQ + r.NX + self.neighbourhood_dim + 2 * r.NU + 1 + 1   # q, x, x_N, u_s, u_a, beta_t, r
+        per_robot += r.NQ * self.noise.on + 2 * self.detector.on               # q_meas; statistic, alarm
         return 8 * samples * self.robots * per_robot
 
     @property

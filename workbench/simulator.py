@@ -12,6 +12,11 @@ Per control step t_k = k t_c (do-mpc style: configure, then ``run``):
    reference's nominal inputs are evaluated at every RK stage, so a reference segment switch
    inside a step is honoured).
 
+With ``[noise]`` on (:mod:`workbench.noise`), step 1 measures the poses q_meas = q + v that the
+controller and the attack see, and step 4 adds the process noise w to the true poses after the
+RK4 step.  With ``[detector]`` on (:mod:`workbench.detectors`), the run's residual detector is
+calibrated before the run and applied to its measured poses after it.
+
 The error ODE is never integrated as the plant (docs/model.md).  A run whose state becomes
 non-finite or leaves ``limits.divergence_bound`` stops and is marked ``diverged``.
 """
@@ -26,6 +31,7 @@ from .attacks import AttackPolicy, NoAttack, draw_activation, make_attack
 from .controller import ActError, Controller, Observation
 from .errors import ConfigError
 from .model import ErrorModel
+from .noise import NoiseSource
 from .robots import RobotModel, get as robot_model
 from .trajectory import Trajectory
 
@@ -102,19 +108,49 @@ class Simulator:
         """Simulate one run.
 
         Random numbers are drawn from ``rng`` in a fixed order: initial state, activation
-        sequence, attack parameters, then controller.  Passing ``initial_state`` and
-        ``activation`` explicitly (as a study cell does, to give every controller the same
-        ones) skips their draws.  A controller whose ``act`` raises stops the run with
+        sequence, the attack's child seed, the controller's child seed, then -- only when the
+        problem has noise -- the noise's child seed (:mod:`workbench.noise`) and -- only when
+        its detector calibrates -- the calibration's child seed
+        (:func:`workbench.detectors.calibrate`, run before the attack and the controller are
+        reset for this run).  Passing ``initial_state`` and ``activation`` explicitly (as a
+        study cell does, to give every controller the same ones) skips their draws.  A
+        controller whose ``act`` raises stops the run with
         :class:`~workbench.controller.ActError` (the original exception as its cause).
+
+        With noise on, the controller and the attack observe the measured poses
+        q_meas = q + v; the plant, the divergence check, the logged ``q``, ``x``, ``x_n`` and the
+        stage cost use the true poses; the measured ones are ``Trajectory.q_meas``.  With a
+        detector on, ``Trajectory.detection`` holds its statistic, threshold and alarms.
         """
+        _check_generator(rng)
+        return self._simulate(rng, initial_state, activation, detector=self.problem.detector.on)
+
+    def _simulate(self, rng, initial_state=None, activation=None, *, detector: bool = False) -> Trajectory:
+        """:meth:`run`; ``detector`` False skips the detector (the calibration's own runs)."""
+        from .detectors import calibrate, detect
+
         p = self.problem
         n = p.timing.n_control
         q, act = self._start(rng, initial_state, activation)
-        log = _Log(p)
+        attack_seed, controller_seed = rng.integers(2**63), rng.integers(2**63)
+        noise = NoiseSource(p.noise, (p.robots, p.robot.NQ), rng.integers(2**63)) if p.noise.on else None
+        calibration = None
+        if detector:
+            spec = p.detector
+            calibration = (calibrate(p, self.controller, rng.integers(2**63)) if spec.threshold is None else
+                           {"source": "given", "kind": spec.kind, "threshold": spec.threshold})
+        self.attack.reset(p, np.random.default_rng(attack_seed))
+        self.controller.reset(p, np.random.default_rng(controller_seed))
+        log = _Log(p, noise is not None)
         end = (n, "ok", float("nan"), "")      # (last sample, status, diverged_at, reason)
         for k in range(n + 1):
             t = log.t[k]
             obs, q_ref = self._observe(q, t, k)
+            if noise is not None:  # the controller and the attack see q_meas; the log keeps the truth
+                log.measured(k, noise.measure(q))
+                seen = self._observe(log.q_meas[k], t, k)[0]
+            else:
+                seen = obs
             log.state(k, q, obs, q_ref)
             reason = self._state_fault(q, obs.x)
             if reason:
@@ -122,27 +158,29 @@ class Simulator:
                 break
             if k == n:
                 break
-            us = self._defence(obs, log, k)
+            us = self._defence(seen, log, k)
             if us is None:
                 end = (k, "diverged", t, "controller output not finite")
                 break
-            self.attack.observe(obs, us)
-            ua = np.clip(self.attack(t, obs.x, obs.x_n), -p.limits.attack_box, p.limits.attack_box)   # [M, NU]
+            self.attack.observe(seen, us)
+            ua = np.clip(self.attack(t, seen.x, seen.x_n), -p.limits.attack_box, p.limits.attack_box)   # [M, NU]
             log.inputs(k, obs.x_n, us, ua, act[k])
             q = self.advance(q, us + act[k][:, None] * ua, t)
-        return log.trajectory(*end, act, self.controller.summary())
+            if noise is not None:
+                q = noise.disturb(q)
+        traj = log.trajectory(*end, act, self.controller.summary())
+        if detector:
+            traj.detection = detect(traj, p, calibration["threshold"], calibration)
+        return traj
 
     def _start(self, rng, initial_state, activation) -> tuple[np.ndarray, np.ndarray]:
-        """Initial poses [M, NQ] and activations [N, M], then the attack's and the controller's
-        resets, drawing from ``rng`` in the documented order."""
+        """Initial poses [M, NQ] and activations [N, M], drawn from ``rng`` unless given."""
         p = self.problem
         n, m = p.timing.n_control, p.robots
         q = p.initial_state(rng) if initial_state is None else np.array(initial_state, float)
         act = draw_activation(rng, p.beta, n) if activation is None else np.asarray(activation, bool)
         if act.shape != (n, m):
             raise ValueError(f"activation: expected shape ({n}, {m}), got {act.shape}")
-        self.attack.reset(p, np.random.default_rng(rng.integers(2**63)))
-        self.controller.reset(p, np.random.default_rng(rng.integers(2**63)))
         return q, act
 
     def _observe(self, q: np.ndarray, t: float, step: int) -> tuple[Observation, np.ndarray]:
@@ -185,7 +223,7 @@ class Simulator:
 class _Log:
     """The buffers of one run, cut to the samples reached by :meth:`trajectory`."""
 
-    def __init__(self, problem):
+    def __init__(self, problem, measured: bool = False):
         p, timing = problem, problem.timing
         n, m, robot = timing.n_control, p.robots, p.robot
         nq, nx, nu = robot.NQ, robot.NX, robot.NU
@@ -196,6 +234,10 @@ class _Log:
         self.q_ref = np.zeros((n + 1, 4))
         self.u_s, self.u_a, self.r = np.zeros((n, m, nu)), np.zeros((n, m, nu)), np.zeros((n, m))
         self.compute = np.zeros(n)
+        self.q_meas = np.zeros((n + 1, m, nq)) if measured else None
+
+    def measured(self, k: int, q_meas) -> None:
+        self.q_meas[k] = q_meas
 
     def state(self, k: int, q, obs: Observation, q_ref) -> None:
         self.q[k], self.x[k], self.x_n[k], self.q_ref[k] = q, obs.x, obs.x_n, q_ref
@@ -213,10 +255,38 @@ class _Log:
         k = last
         return Trajectory(self.t[:k + 1], self.q[:k + 1], self.x[:k + 1], self.x_n[:k + 1], self.q_ref[:k + 1],
                           self.u_s[:k], self.u_a[:k], act[:k].astype(float), self.r[:k], self.compute[:k],
-                          status, diverged_at, reason, summary, self.problem.robot.pose_names)
+                          status, diverged_at, reason, summary, self.problem.robot.pose_names,
+                          None if self.q_meas is None else self.q_meas[:k + 1])
+
+
+def _check_generator(rng) -> None:
+    if not isinstance(rng, np.random.Generator):
+        raise TypeError(f"rng: must be a numpy.random.Generator (numpy.random.default_rng(seed)), got "
+                        f"{type(rng).__name__} {rng!r}"[:200])
 
 
 def simulate(problem, controller: Controller, rng: np.random.Generator, attack: AttackPolicy | None = None,
              **kwargs) -> Trajectory:
-    """Shorthand for ``Simulator(problem, controller, attack).run(rng, **kwargs)``."""
+    """Shorthand for ``Simulator(problem, controller, attack).run(rng, **kwargs)``.
+
+    Raises
+    ------
+    TypeError
+        Naming the argument, for a ``problem`` that is not a :class:`~workbench.Problem`, a
+        ``controller`` that is not a :class:`~workbench.controller.Controller` instance (a
+        back-end name such as ``"lqr"`` is built by ``solvers.registry.make_controller``), an
+        ``attack`` that is not an :class:`~workbench.attacks.AttackPolicy` or ``rng`` that is
+        not a ``numpy.random.Generator``.
+    """
+    from .problem import Problem
+
+    if not isinstance(problem, Problem):
+        raise TypeError(f"problem: must be a workbench.Problem, got {type(problem).__name__}")
+    if not isinstance(controller, Controller):
+        hint = (f" (build a back-end by name with solvers.registry.make_controller({controller!r}))"
+                if isinstance(controller, str) else "")
+        raise TypeError(f"controller: must be a workbench.Controller instance, got {type(controller).__name__}{hint}"[:300])
+    if attack is not None and not isinstance(attack, AttackPolicy):
+        raise TypeError(f"attack: must be a workbench.attacks.AttackPolicy or None, got {type(attack).__name__}")
+    _check_generator(rng)
     return Simulator(problem, controller, attack).run(rng, **kwargs)

@@ -36,6 +36,8 @@ class Trajectory:
     reason : str           why the run stopped early ('' if it did not)
     controller : dict      the controller's per-run summary
     pose_names : tuple     names of the pose columns (the robot model's; unicycle by default)
+    q_meas : [n + 1, M, NQ] or None   measured poses the controllers saw (None: no noise, q)
+    detection : Detection or None     the residual detector's record (workbench.detectors)
     """
 
     t: np.ndarray
@@ -53,6 +55,8 @@ class Trajectory:
     reason: str = ""
     controller: dict = field(default_factory=dict)
     pose_names: tuple = ()
+    q_meas: np.ndarray | None = None
+    detection: object = None
 
     @property
     def robots(self) -> int:

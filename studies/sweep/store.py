@@ -45,6 +45,9 @@ RUN_COLUMNS = ("controller", "robots", "beta", "seed", "attack", "attack_bound",
 SUMMARY_COLUMNS = ("init", "drift_actor", "drift_critic", "drift_attacker", "unconverged_fraction",
                    "ascent_gap_median", "ascent_gap_max")
 RUN_COLUMNS = RUN_COLUMNS + SUMMARY_COLUMNS
+#: Detection metrics of runs.csv (``workbench.detectors.METRIC_NAMES``; empty without a detector).
+DETECTION_COLUMNS = ("detection_rate", "false_alarm_rate", "time_to_detect", "undetected_robots")
+RUN_COLUMNS = RUN_COLUMNS + DETECTION_COLUMNS
 #: Measured wall-time columns: the only ones of runs.csv that differ between repeated sweeps.
 TIMING_COLUMNS = ("compute_ms_median", "compute_ms_p90")
 #: Numeric columns of a cell record (NaN allowed: an error cell has none of them).
@@ -354,6 +357,7 @@ def row(rec: dict) -> dict:
     # summary columns a controller does not report are empty: "" (text) or NaN (numbers, so
     # that the column stays numeric and is written %.9g like the others)
     missing = {k: ("" if k == "init" else math.nan) for k in SUMMARY_COLUMNS}
+    missing.update({k: math.nan for k in DETECTION_COLUMNS})   # records written before detectors
     return {k: rec.get(k, extra.get(k, missing.get(k))) for k in RUN_COLUMNS}
 
 

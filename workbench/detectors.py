@@ -1,0 +1,340 @@
+r"""Residual detectors (``[detector]``): one per robot, chi-square or CUSUM on the one-step
+residual of the defender's nominal model, and the detection metrics of a run.
+
+Residual
+--------
+Each robot knows its own commanded defence input u_s,i(k) and its measured poses, so it can
+predict its next pose under the nominal (attack-free, noise-free) model: the plant's RK4 flow
+\Phi over one control interval with the reference's nominal inputs and u_s held (inputs are
+relative to the reference, CONTRIBUTING).  Its residual at step k is
+
+.. math::
+
+    r_i(k) = q_{meas,i}(k+1) - \Phi(q_{meas,i}(k), u_{s,i}(k), t_k) \in R^{NQ},
+
+the heading entry wrapped to (-pi, pi].  Without attack and noise r = 0 exactly (the same
+integrator as the plant); an attack u_a adds about -t_c B u_a; noise adds
+w(k) + v(k+1) - (\partial\Phi/\partial q) v(k).  The residual of step k is known at t_{k+1}:
+an alarm of step k is raised at t_{k+1}.
+
+Normalisation
+-------------
+Each residual is normalised by its attack-free covariance to leading order in t_c, the
+*analytic* one from the noise levels: \Sigma = diag(\sigma_p^2 + 2 \sigma_m^2) (the Jacobian
+\partial\Phi/\partial q = I + O(t_c)).  The O(t_c) terms it leaves out (and the correlation of
+r(k) with r(k+1) through v(k+1)) are absorbed by the threshold, which is calibrated empirically.
+Channels with no noise at all (\sigma_p = \sigma_m = 0) carry no attack-free residual and are
+left out; d is the number of channels kept (NQ when every channel is noisy).  With
+e_i(k) = r_i(k)' \Sigma^{-1} r_i(k) over those channels:
+
+- ``chi2``: g_i(k) = \sum_{j = k - W + 1}^{k} e_i(j), the sliding sum over ``window`` W steps
+  (over the steps so far during the first W - 1);
+- ``cusum``: g_i(k) = max(0, g_i(k-1) + e_i(k) - d - \delta), g_i(-1) = 0, drift
+  \delta = ``cusum_drift``; the statistic is not reset after an alarm (an alarm is a property
+  of the step, g_i(k) > h).
+
+Robot i alarms at step k when g_i(k) > h.
+
+Calibration
+-----------
+Unless ``threshold`` sets h, it is calibrated to the per-step alarm probability ``false_alarm``
+= alpha: ``calibration_runs`` runs of the same problem and the same controller with the attack
+input zero (the Bernoulli activations are drawn as usual, the attack policy is
+:class:`~workbench.attacks.NoAttack`), the same noise levels and their own seeds (children of a
+seed the run draws after its noise seed, so every controller of a study cell is calibrated on the
+same runs); h is the empirical (1 - alpha) quantile of g over all their robot-steps (numpy's
+``higher`` method: the fraction of calibration robot-steps above h is at most alpha).  The
+threshold, the runs, steps, robot-steps, the target and the achieved rate are recorded
+(:attr:`Detection.calibration`, a run's ``manifest.json`` under ``detector``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import validation as V
+from .errors import ConfigError
+
+KINDS = ("none", "chi2", "cusum")
+#: Most calibration runs a detector may ask for (each costs a whole run).
+MAX_CALIBRATION_RUNS = 10_000
+#: Names of the detection metrics, in the order of runs.csv.
+METRIC_NAMES = ("detection_rate", "false_alarm_rate", "time_to_detect", "undetected_robots")
+
+
+@dataclass(frozen=True)
+class DetectorSpec:
+    """A residual detector on every robot (off by default).
+
+    Parameters
+    ----------
+    kind : {"none", "chi2", "cusum"}
+        ``chi2``: sliding-window sum of the normalised squared residuals; ``cusum``: the CUSUM
+        g = max(0, g + e - d - cusum_drift) (module docstring).  ``none``: no detector.
+    false_alarm : float
+        alpha in (0, 1): the per-step alarm probability of one robot without attack that the
+        calibration aims at.  Default 0.01.
+    window : int
+        W >= 1 control steps of the chi-square sum (at most the run's control steps, checked
+        by :class:`~workbench.Problem`; not used by ``cusum``).  Default 5.
+    cusum_drift : float
+        delta >= 0 subtracted from every CUSUM increment beyond its attack-free mean d, so that
+        the statistic falls back to 0 without attack.  Default 1.0.
+    threshold : float, optional
+        h > 0 set directly: skips the calibration.  Default: calibrated.
+    calibration_runs : int
+        Attack-free runs of the calibration (>= 1).  Default 5.
+    """
+
+    kind: str = "none"
+    false_alarm: float = 0.01
+    window: int = 5
+    cusum_drift: float = 1.0
+    threshold: float | None = None
+    calibration_runs: int = 5
+
+    def __post_init__(self):
+        V.choice("detector.kind", self.kind, KINDS)
+        object.__setattr__(self, "false_alarm", V.real("detector.false_alarm", self.false_alarm, low=0.0, high=1.0,
+                                                       low_open=True, high_open=True))
+        object.__setattr__(self, "window", V.integer("detector.window", self.window, low=1))
+        object.__setattr__(self, "cusum_drift", V.real("detector.cusum_drift", self.cusum_drift, low=0.0))
+        if self.threshold is not None:
+            object.__setattr__(self, "threshold", V.real("detector.threshold", self.threshold, low=0.0,
+                                                         low_open=True))
+        object.__setattr__(self, "calibration_runs", V.integer("detector.calibration_runs", self.calibration_runs,
+                                                               low=1, high=MAX_CALIBRATION_RUNS))
+
+    @property
+    def on(self) -> bool:
+        return self.kind != "none"
+
+    def check_problem(self, problem) -> None:
+        """Raise for a detector that the problem cannot support: no noise, a window longer than
+        the run, or too few calibration robot-steps to resolve ``false_alarm``."""
+        if not self.on:
+            return
+        if not problem.noise.on:
+            raise ConfigError("detector.kind", f"{self.kind!r} needs noise ([noise] process or measurement > 0): "
+                                               "without noise the residual is zero and any threshold is arbitrary")
+        steps = problem.timing.n_control
+        if self.window > steps:
+            raise ConfigError("detector.window", f"must be in [1, {steps}] (the run's control steps), got {self.window}")
+        samples = self.calibration_runs * steps * problem.robots
+        if self.threshold is None and samples * self.false_alarm < 1:
+            raise ConfigError("detector.false_alarm", f"{self.false_alarm:g} cannot be calibrated on "
+                              f"{samples} robot-steps (calibration_runs x steps x robots); at least "
+                              f"1 / false_alarm = {math.ceil(1 / self.false_alarm)} are needed (raise "
+                              "detector.calibration_runs or set detector.threshold)")
+
+
+@dataclass(eq=False)
+class Detection:
+    """The detector's record of one run.
+
+    Attributes
+    ----------
+    kind : str
+    statistic : [n, M]   g_i(k) (NaN where the residual is not finite)
+    threshold : float    h
+    alarm : [n, M]       g_i(k) > h
+    calibration : dict   how h was set (``source``: ``calibrated`` or ``given``, and for a
+                         calibration its runs, steps, robot_steps, false_alarm and achieved_rate)
+    """
+
+    kind: str
+    statistic: np.ndarray
+    threshold: float
+    alarm: np.ndarray
+    calibration: dict = field(default_factory=dict)
+
+
+# ---------------------------------------------------------------------------- residuals
+def residual_variance(problem) -> np.ndarray:
+    """The analytic attack-free residual variance sigma_p^2 + 2 sigma_m^2 per pose channel [NQ]."""
+    nq = problem.robot.NQ
+    return problem.noise.sigma_process(nq) ** 2 + 2.0 * problem.noise.sigma_measurement(nq) ** 2
+
+
+def predict(problem, q: np.ndarray, u: np.ndarray, t: float) -> np.ndarray:
+    """Phi(q, u, t): the nominal model's poses [M, NQ] one control interval after ``t`` from
+    poses ``q`` [M, NQ] with ``u`` [M, NU] held (the plant's RK4, no attack, no noise)."""
+    from .simulator import _rk4_rows  # (the simulator imports this module)
+
+    timing = problem.timing
+    h = timing.step / timing.substeps
+    tau = t
+    q_rows, u_rows = np.ascontiguousarray(q.T, float), np.ascontiguousarray(u.T, float)   # [NQ, M], [NU, M]
+    for _ in range(timing.control_steps * timing.substeps):
+        q_rows = _rk4_rows(q_rows, u_rows, tau, h, problem.reference, problem.robot)
+        tau += h
+    return np.ascontiguousarray(q_rows.T)
+
+
+def residuals(traj, problem) -> np.ndarray:
+    """r(k) = q_meas(k+1) - Phi(q_meas(k), u_s(k), t_k) [n, M, NQ], heading wrapped.
+
+    The measured poses are ``traj.q_meas`` (the true poses ``traj.q`` for a run without
+    measurement noise)."""
+    from .robots import wrap_angle
+
+    q = traj.q if getattr(traj, "q_meas", None) is None else traj.q_meas          # [n + 1, M, NQ]
+    n = traj.u_s.shape[0]
+    r = np.empty((n,) + q.shape[1:])                                             # [n, M, NQ]
+    for k in range(n):  # a loop over time; each step is batched over robots
+        r[k] = q[k + 1] - predict(problem, q[k], traj.u_s[k], float(traj.t[k]))
+    r[..., 2] = wrap_angle(r[..., 2])
+    return r
+
+
+def normalised(r: np.ndarray, variance: np.ndarray) -> tuple[np.ndarray, int]:
+    """e = r' Sigma^-1 r over the noisy channels [..] and their count d."""
+    keep = variance > 0
+    e = np.sum(r[..., keep] ** 2 / variance[keep], axis=-1)
+    return e, int(keep.sum())
+
+
+def statistic(e: np.ndarray, spec: DetectorSpec, dof: int) -> np.ndarray:
+    """g [n, M] from the normalised squares e [n, M] (module docstring)."""
+    if spec.kind == "chi2":
+        # sliding sums as differences of running sums; a non-finite residual (a diverging
+        # sample) makes every window that holds it NaN
+        finite = np.isfinite(e)
+        zero = np.zeros((1,) + e.shape[1:])
+        total = np.concatenate([zero, np.cumsum(np.where(finite, e, 0.0), axis=0)])   # [n + 1, M]
+        holes = np.concatenate([zero, np.cumsum(~finite, axis=0)])                    # [n + 1, M]
+        end = np.arange(1, len(e) + 1)
+        start = np.maximum(end - spec.window, 0)
+        g = total[end] - total[start]                                                 # [n, M]
+        return np.where(holes[end] - holes[start] > 0, np.nan, g)
+    if spec.kind == "cusum":
+        g = np.empty_like(e)
+        s = np.zeros(e.shape[1:])                                                 # [M]
+        for k in range(len(e)):  # the recursion runs over time; robots are batched
+            s = np.maximum(0.0, s + e[k] - dof - spec.cusum_drift)
+            g[k] = s
+        return g
+    raise ConfigError("detector.kind", f"has no statistic: {spec.kind!r}")
+
+
+def statistic_of(traj, problem, spec: DetectorSpec | None = None) -> np.ndarray:
+    """The statistic g [n, M] of a trajectory under ``spec`` (default: the problem's detector)."""
+    spec = problem.detector if spec is None else spec
+    e, d = normalised(residuals(traj, problem), residual_variance(problem))
+    return statistic(e, spec, d)
+
+
+def detect(traj, problem, threshold: float, calibration: dict | None = None,
+           spec: DetectorSpec | None = None) -> Detection:
+    """Run the detector of ``problem`` (or ``spec``) over ``traj`` with threshold h = ``threshold``."""
+    spec = problem.detector if spec is None else spec
+    g = statistic_of(traj, problem, spec)
+    with np.errstate(invalid="ignore"):
+        alarm = g > threshold
+    return Detection(spec.kind, g, float(threshold), alarm, dict(calibration or {"source": "given",
+                                                                                  "threshold": float(threshold)}))
+
+
+# ---------------------------------------------------------------------------- calibration
+def calibrate(problem, controller, seed, spec: DetectorSpec | None = None) -> dict:
+    """The threshold of ``problem``'s detector (or ``spec``) calibrated on attack-free runs.
+
+    Parameters
+    ----------
+    problem : Problem
+        Its noise and timing; the runs use it unchanged, with the attack input zero.
+    controller : Controller
+        The defender (reset at the start of every calibration run).
+    seed : int or numpy.random.SeedSequence
+        The calibration's own stream: run j draws from its j-th spawned child.
+    spec : DetectorSpec, optional
+        Default: ``problem.detector``.
+
+    Returns
+    -------
+    dict
+        ``source`` (``calibrated``), ``threshold`` h, ``false_alarm`` (the target alpha),
+        ``achieved_rate`` (the fraction of calibration robot-steps with g > h), ``runs``,
+        ``steps`` (control steps of all runs), ``robot_steps`` (finite statistics pooled),
+        ``diverged`` (calibration runs that stopped early).
+    """
+    from .attacks import NoAttack
+    from .simulator import Simulator
+
+    spec = problem.detector if spec is None else spec
+    seq = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(int(seed))
+    sim = Simulator(problem, controller, NoAttack())
+    pooled, steps, diverged = [], 0, 0
+    for child in seq.spawn(spec.calibration_runs):
+        traj = sim._simulate(np.random.default_rng(child))
+        g = statistic_of(traj, problem, spec)
+        steps += g.shape[0]
+        diverged += traj.status != "ok"
+        pooled.append(g[np.isfinite(g)])
+    g = np.concatenate(pooled)
+    if g.size == 0:
+        raise ConfigError("detector.calibration_runs", "the calibration runs gave no finite statistic "
+                                                       "(every run diverged at once)")
+    h = float(np.quantile(g, 1.0 - spec.false_alarm, method="higher"))
+    if h <= 0:  # CUSUM sits at 0 most of the time: an alarm must need g above 0
+        h = float(np.min(g[g > 0])) if np.any(g > 0) else math.ulp(0.0)
+    return {"source": "calibrated", "kind": spec.kind, "threshold": h, "false_alarm": spec.false_alarm,
+            "achieved_rate": float(np.mean(g > h)), "runs": spec.calibration_runs, "steps": int(steps),
+            "robot_steps": int(g.size), "diverged": int(diverged)}
+
+
+# ---------------------------------------------------------------------------- metrics
+def attacked_steps(traj) -> np.ndarray:
+    """Robot-steps [n, M] under attack: beta_t = 1 and a non-zero attack input."""
+    return (traj.beta_t > 0) & np.any(traj.u_a != 0, axis=2)
+
+
+def detection_metrics(traj, alarm: np.ndarray | None = None) -> dict:
+    """The detection metrics of a run, per robot-step (NaN without a detector).
+
+    Parameters
+    ----------
+    traj : Trajectory
+    alarm : [n, M] bool, optional
+        Default: ``traj.detection.alarm`` (NaN metrics when the run had no detector).  A
+        trainer scoring rollouts passes :func:`detect`'s alarms of its own trajectories.
+
+    Returns
+    -------
+    dict
+        ``detection_rate``: alarms over attacked robot-steps (NaN when none was attacked);
+        ``false_alarm_rate``: alarms over unattacked robot-steps (NaN when every step was
+        attacked); ``time_to_detect`` [s]: the median over attacked robots of
+        t_{a+1} - t_{k_0}, k_0 the robot's first attacked step and a its first alarm at or after
+        k_0 (the alarm of step a is raised at t_{a+1}); a robot never detected counts as the
+        rest of the run, t_n - t_{k_0}; NaN when no robot was attacked; ``undetected_robots``:
+        attacked robots with no alarm at or after their first attacked step.
+    """
+    if alarm is None:
+        det = getattr(traj, "detection", None)
+        if det is None:
+            return {k: math.nan for k in METRIC_NAMES}
+        alarm = det.alarm
+    alarm = np.asarray(alarm, bool)
+    n = traj.u_s.shape[0]
+    attacked = attacked_steps(traj)                                               # [n, M]
+    if alarm.shape != attacked.shape:
+        raise ValueError(f"alarm: expected shape {attacked.shape}, got {alarm.shape}")
+    a, u = attacked.sum(), (~attacked).sum()
+    out = {"detection_rate": float((alarm & attacked).sum() / a) if a else math.nan,
+           "false_alarm_rate": float((alarm & ~attacked).sum() / u) if u else math.nan}
+    hit = np.flatnonzero(attacked.any(axis=0))
+    if hit.size == 0:
+        out.update(time_to_detect=math.nan, undetected_robots=0)
+        return out
+    t, end = traj.t, float(traj.t[n]) if n < len(traj.t) else float(traj.t[-1])
+    first = np.argmax(attacked[:, hit], axis=0)                                   # [A]
+    after = alarm[:, hit] & (np.arange(n)[:, None] >= first[None, :])             # [n, A]
+    found = after.any(axis=0)
+    k_alarm = np.argmax(after, axis=0)
+    delay = np.where(found, t[np.minimum(k_alarm + 1, len(t) - 1)] - t[first], end - t[first])
+    out.update(time_to_detect=float(np.median(delay)), undetected_robots=int((~found).sum()))
+    return out
