@@ -55,15 +55,15 @@ parses it and builds it)::
     [controller.dslc]          # options of one back-end
     iterations = 1
 
+Every section and key is optional; ``examples/`` holds complete files for common studies.
+Unknown keys anywhere are errors that name the key and list the allowed ones.  Defaults live
+in the dataclasses only; a file or a command-line flag overrides them.
+
 ``[noise]`` (:class:`~workbench.noise.NoiseSpec`) takes one standard deviation per pose
 channel of the robot model (4 for the unicycle, 3 for the kinematic one) or one number for
 all; ``[detector]`` (:class:`~workbench.detectors.DetectorSpec`) sets a chi-square or CUSUM
 residual detector on every robot, its threshold calibrated on attack-free runs unless
 ``threshold`` is given.
-
-Every section and key is optional; ``examples/`` holds complete files for common studies.
-Unknown keys anywhere are errors that name the key and list the allowed ones.  Defaults live
-in the dataclasses only; a file or a command-line flag overrides them.
 """
 
 from __future__ import annotations

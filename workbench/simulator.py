@@ -148,7 +148,7 @@ class Simulator:
             obs, q_ref = self._observe(q, t, k)
             if noise is not None:  # the controller and the attack see q_meas; the log keeps the truth
                 log.measured(k, noise.measure(q))
-                seen = self._observe(log.q_meas[k], t, k)[0]
+                seen = self._observe(log.q_meas[k], t, k, obs, q_ref)[0]
             else:
                 seen = obs
             log.state(k, q, obs, q_ref)
@@ -183,9 +183,14 @@ class Simulator:
             raise ValueError(f"activation: expected shape ({n}, {m}), got {act.shape}")
         return q, act
 
-    def _observe(self, q: np.ndarray, t: float, step: int) -> tuple[Observation, np.ndarray]:
-        """:meth:`observe` and the reference pose [4] it measured against."""
+    def _observe(self, q: np.ndarray, t: float, step: int, like: Observation | None = None,
+                 q_ref: np.ndarray | None = None) -> tuple[Observation, np.ndarray]:
+        """:meth:`observe` and the reference pose [4] it measured against; ``like`` (an
+        observation of the same step) and its ``q_ref`` reuse its coupling and reference sample."""
         p = self.problem
+        if like is not None:
+            x = p.robot.error_state(q, q_ref, like.coupling, p.convention)                   # [M, NX]
+            return Observation(t, step, x, like.coupling.gather(x), like.params, like.coupling, like.beta), q_ref
         coupling = p.coupling(t)
         ref = p.reference.sample(t)
         x = p.robot.error_state(q, ref.q, coupling, p.convention)                        # [M, NX]
