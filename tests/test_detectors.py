@@ -384,3 +384,18 @@ def test_simulate_and_evaluate_name_the_bad_argument():
         evaluate("x")
     with pytest.raises(TypeError, match=r"^settings: "):
         evaluate(simulate(p, make_controller("lqr"), rng), {"iae_start": 0})
+
+
+def test_score_is_the_metrics_of_the_run_at_the_same_threshold():
+    """The hook for trainers: scoring a rollout gives what evaluate reports for the run."""
+    from workbench.detectors import score
+
+    p = problem(attack=AttackSpec(model="linear", probability=0.5), noise=NOISE,
+                detector=DetectorSpec(kind="chi2", threshold=300.0))
+    traj = simulate(p, make_controller("lqr"), np.random.default_rng(9))
+    m = evaluate(traj)
+    off = p.replace(detector=DetectorSpec())
+    plain = simulate(off, make_controller("lqr"), np.random.default_rng(9))   # the same run, no detector
+    np.testing.assert_array_equal(plain.q_meas, traj.q_meas)
+    d = score(plain, p, 300.0)
+    assert d == {k: getattr(m, k) for k in d} and 0 < d["detection_rate"] < 1

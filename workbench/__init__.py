@@ -4,10 +4,12 @@ back-end and study shares (model, attacks, simulator, metrics).  Imports nothing
 from .attacks import AttackSpec, draw_activation, make_attack
 from .config import RunConfig
 from .controller import Controller, Observation
+from .detectors import DetectorSpec, calibrate, detect, detection_metrics
 from .errors import ConfigError
 from .graph import Coupling, Graph
 from .metrics import MetricSettings, Metrics, evaluate
 from .model import ErrorModel, error_state
+from .noise import NoiseSpec
 from .problem import Costs, InitialCondition, Limits, Problem, Timing
 from .reference import Reference
 from .simulator import Simulator, simulate
@@ -16,6 +18,7 @@ from .trajectory import Trajectory
 
 __version__ = "0.1.0"
 
-__all__ = ["AttackSpec", "ConfigError", "Controller", "Costs", "Coupling", "ErrorModel", "Graph", "InitialCondition",
-           "Limits", "MetricSettings", "Metrics", "Observation", "Problem", "Reference", "RunConfig", "Simulator",
-           "Task", "Timing", "Trajectory", "draw_activation", "error_state", "evaluate", "make_attack", "simulate"]
+__all__ = ["AttackSpec", "ConfigError", "Controller", "Costs", "Coupling", "DetectorSpec", "ErrorModel", "Graph",
+           "InitialCondition", "Limits", "MetricSettings", "Metrics", "NoiseSpec", "Observation", "Problem", "Reference",
+           "RunConfig", "Simulator", "Task", "Timing", "Trajectory", "calibrate", "detect", "detection_metrics",
+           "draw_activation", "error_state", "evaluate", "make_attack", "simulate"]

@@ -46,6 +46,10 @@ same runs); h is the empirical (1 - alpha) quantile of g over all their robot-st
 ``higher`` method: the fraction of calibration robot-steps above h is at most alpha).  The
 threshold, the runs, steps, robot-steps, the target and the achieved rate are recorded
 (:attr:`Detection.calibration`, a run's ``manifest.json`` under ``detector``).
+
+For code that simulates its own rollouts (an attack trainer scoring candidates):
+:func:`calibrate` once, then :func:`score` each rollout (or :func:`detect` and
+:func:`detection_metrics`).
 """
 
 from __future__ import annotations
@@ -338,3 +342,16 @@ def detection_metrics(traj, alarm: np.ndarray | None = None) -> dict:
     delay = np.where(found, t[np.minimum(k_alarm + 1, len(t) - 1)] - t[first], end - t[first])
     out.update(time_to_detect=float(np.median(delay)), undetected_robots=int((~found).sum()))
     return out
+
+
+def score(traj, problem, threshold: float, spec: DetectorSpec | None = None) -> dict:
+    """The detection metrics (:func:`detection_metrics`) of a trajectory ``traj`` of ``problem``
+    under its detector (or ``spec``) with threshold h = ``threshold``.
+
+    For a trainer that scores rollouts it simulates itself: calibrate once
+    (``calibrate(problem, defender, seed)["threshold"]``), simulate the rollouts with a problem
+    whose detector is off or has that ``threshold`` (so that no rollout calibrates again), and
+    score each.  The rollouts must carry the measured poses (``Trajectory.q_meas``: a run of a
+    problem with measurement noise) for the residual to be the defender's.
+    """
+    return detection_metrics(traj, detect(traj, problem, threshold, spec=spec).alarm)
