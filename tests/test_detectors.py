@@ -183,13 +183,17 @@ def test_statistics_match_their_definitions():
     g = statistic(e, DetectorSpec(kind="chi2", window=w), 4)
     direct = np.array([e[max(0, k - w + 1):k + 1].sum(axis=0) for k in range(30)])
     np.testing.assert_allclose(g, direct, rtol=1e-12)
-    drift = 0.7
-    g = statistic(e, DetectorSpec(kind="cusum", cusum_drift=drift), 4)
-    s, direct = np.zeros(3), []
-    for k in range(30):
-        s = np.maximum(0.0, s + e[k] - 4 - drift)
-        direct.append(s)
-    np.testing.assert_array_equal(g, np.array(direct))
+    drift, h = 0.7, 6.0
+    for threshold in (math.inf, h):            # Page's CUSUM, without and with its restarts
+        g = statistic(e, DetectorSpec(kind="cusum", cusum_drift=drift), 4, threshold)
+        s, direct = np.zeros(3), []
+        for k in range(30):
+            s = np.maximum(0.0, s + e[k] - 4 - drift)
+            direct.append(s.copy())
+            s[s > threshold] = 0.0
+        # (the code subtracts d + delta at once: rounding of a few ulp of the sum)
+        np.testing.assert_allclose(g, np.array(direct), rtol=1e-12, atol=1e-12)
+    assert (g > h).sum() >= 2 and np.any(g[1:][(g[:-1] > h)] < h)   # alarms occurred and restarted the sum
     e[10, 1] = np.nan                          # a diverging sample: only windows that hold it
     g = statistic(e, DetectorSpec(kind="chi2", window=w), 4)
     assert np.isnan(g[10:16, 1]).all() and np.isfinite(g[:10, 1]).all() and np.isfinite(g[16:, 1]).all()
@@ -232,9 +236,9 @@ def test_calibrated_detector_meets_its_false_alarm_rate_on_fresh_seeds(kind):
     calibration's units (the calibration re-run here from its documented seeds, which also
     checks them) and the fresh ones together, gives the standard error of the difference of the
     two means, sd sqrt(1/U_cal + 1/U_fresh): the binomial CI with the clustering's design effect.
-    99.9 % (z = 3.29).  alpha = 0.05 gives a fast test enough alarms for a CI narrower than
-    alpha (the CUSUM's alarms cluster most: at 0.01 its CI would not exclude 0)."""
-    alpha, runs = 0.05, 20
+    99.9 % (z = 3.29); the CI is narrower than alpha, so it excludes a detector that never
+    alarms and one that alarms twice as often."""
+    alpha, runs = 0.01, 20
     p = Problem(robots=16, timing=Timing(duration=2.0), noise=NOISE,
                 detector=DetectorSpec(kind=kind, false_alarm=alpha, calibration_runs=runs))
     cal = calibrate(p, make_controller("lqr"), 2026)
@@ -246,7 +250,7 @@ def test_calibrated_detector_meets_its_false_alarm_rate_on_fresh_seeds(kind):
     sd = np.concatenate([calibration - calibration.mean(), fresh - fresh.mean()]).std(ddof=2)
     se = sd * math.sqrt(1 / calibration.size + 1 / fresh.size)
     assert fresh.mean() > 0 and abs(fresh.mean() - cal["achieved_rate"]) <= 3.29 * se, (fresh.mean(), se)
-    assert 3.29 * se < alpha                     # the CI says something: it excludes a rate of 0 and 2 alpha
+    assert 3.29 * se < alpha
 
 
 @pytest.mark.parametrize("kind", ["chi2", "cusum"])

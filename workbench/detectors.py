@@ -29,9 +29,11 @@ e_i(k) = r_i(k)' \Sigma^{-1} r_i(k) over those channels:
 
 - ``chi2``: g_i(k) = \sum_{j = k - W + 1}^{k} e_i(j), the sliding sum over ``window`` W steps
   (over the steps so far during the first W - 1);
-- ``cusum``: g_i(k) = max(0, g_i(k-1) + e_i(k) - d - \delta), g_i(-1) = 0, drift
-  \delta = ``cusum_drift``; the statistic is not reset after an alarm (an alarm is a property
-  of the step, g_i(k) > h).
+- ``cusum`` (Page's test): g_i(k) = max(0, S_i(k-1) + e_i(k) - d - \delta), drift
+  \delta = ``cusum_drift``, with S_i(k) = g_i(k) except after an alarm, when the sum restarts,
+  S_i(k) = 0 (S_i(-1) = 0).  Without the restart one attack would keep the sum above h for the
+  rest of the run and every later step would count as an alarm; with it, an alarm says that the
+  evidence gathered since the last alarm crosses h.
 
 Robot i alarms at step k when g_i(k) > h.
 
@@ -42,8 +44,11 @@ Unless ``threshold`` sets h, it is calibrated to the per-step alarm probability 
 input zero (the Bernoulli activations are drawn as usual, the attack policy is
 :class:`~workbench.attacks.NoAttack`), the same noise levels and their own seeds (children of a
 seed the run draws after its noise seed, so every controller of a study cell is calibrated on the
-same runs); h is the empirical (1 - alpha) quantile of g over all their robot-steps (numpy's
-``higher`` method: the fraction of calibration robot-steps above h is at most alpha).  The
+same runs).  For ``chi2`` h is the empirical (1 - alpha) quantile of g over all their
+robot-steps (numpy's ``higher`` method: the fraction of calibration robot-steps above h is at
+most alpha).  The CUSUM's statistic depends on h through its restarts, so its h is found by
+bisection on the alarm rate of the calibration robot-steps (the smallest h found, to a relative
+1e-9, whose rate is at most alpha).  The
 threshold, the runs, steps, robot-steps, the target and the achieved rate are recorded
 (:attr:`Detection.calibration`, a run's ``manifest.json`` under ``detector``).
 
@@ -201,8 +206,9 @@ def normalised(r: np.ndarray, variance: np.ndarray) -> tuple[np.ndarray, int]:
     return e, int(keep.sum())
 
 
-def statistic(e: np.ndarray, spec: DetectorSpec, dof: int) -> np.ndarray:
-    """g [n, M] from the normalised squares e [n, M] (module docstring)."""
+def statistic(e: np.ndarray, spec: DetectorSpec, dof: int, threshold: float = math.inf) -> np.ndarray:
+    """g [n, M] from the normalised squares e [n, M] (module docstring); the CUSUM restarts
+    after every g > ``threshold`` (none with the default inf)."""
     if spec.kind == "chi2":
         # sliding sums as differences of running sums; a non-finite residual (a diverging
         # sample) makes every window that holds it NaN
@@ -215,27 +221,30 @@ def statistic(e: np.ndarray, spec: DetectorSpec, dof: int) -> np.ndarray:
         g = total[end] - total[start]                                                 # [n, M]
         return np.where(holes[end] - holes[start] > 0, np.nan, g)
     if spec.kind == "cusum":
-        g = np.empty_like(e)
+        g = np.empty_like(e, dtype=float)
         s = np.zeros(e.shape[1:])                                                 # [M]
+        step = dof + spec.cusum_drift
         for k in range(len(e)):  # the recursion runs over time; robots are batched
-            s = np.maximum(0.0, s + e[k] - dof - spec.cusum_drift)
+            s = np.maximum(0.0, s + e[k] - step)
             g[k] = s
+            s = np.where(s > threshold, 0.0, s)                                   # restart after an alarm
         return g
     raise ConfigError("detector.kind", f"has no statistic: {spec.kind!r}")
 
 
-def statistic_of(traj, problem, spec: DetectorSpec | None = None) -> np.ndarray:
-    """The statistic g [n, M] of a trajectory under ``spec`` (default: the problem's detector)."""
+def statistic_of(traj, problem, spec: DetectorSpec | None = None, threshold: float = math.inf) -> np.ndarray:
+    """The statistic g [n, M] of a trajectory under ``spec`` (default: the problem's detector),
+    the CUSUM restarting after every g > ``threshold``."""
     spec = problem.detector if spec is None else spec
     e, d = normalised(residuals(traj, problem), residual_variance(problem))
-    return statistic(e, spec, d)
+    return statistic(e, spec, d, threshold)
 
 
 def detect(traj, problem, threshold: float, calibration: dict | None = None,
            spec: DetectorSpec | None = None) -> Detection:
     """Run the detector of ``problem`` (or ``spec``) over ``traj`` with threshold h = ``threshold``."""
     spec = problem.detector if spec is None else spec
-    g = statistic_of(traj, problem, spec)
+    g = statistic_of(traj, problem, spec, threshold)
     with np.errstate(invalid="ignore"):
         alarm = g > threshold
     return Detection(spec.kind, g, float(threshold), alarm, dict(calibration or {"source": "given",
@@ -271,23 +280,43 @@ def calibrate(problem, controller, seed, spec: DetectorSpec | None = None) -> di
     spec = problem.detector if spec is None else spec
     seq = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(int(seed))
     sim = Simulator(problem, controller, NoAttack())
-    pooled, steps, diverged = [], 0, 0
+    variance = residual_variance(problem)
+    blocks, steps, diverged = [], 0, 0
     for child in seq.spawn(spec.calibration_runs):
         traj = sim._simulate(np.random.default_rng(child))
-        g = statistic_of(traj, problem, spec)
-        steps += g.shape[0]
+        e, dof = normalised(residuals(traj, problem), variance)                   # [n_j, M]
+        blocks.append(e)
+        steps += e.shape[0]
         diverged += traj.status != "ok"
-        pooled.append(g[np.isfinite(g)])
-    g = np.concatenate(pooled)
+    # one column per (run, robot), runs cut short by a divergence padded with NaN (no statistic)
+    n = max(b.shape[0] for b in blocks)
+    e = np.concatenate([np.vstack([b, np.full((n - b.shape[0], b.shape[1]), np.nan)]) for b in blocks], axis=1)
+
+    def rate(h: float) -> tuple[float, int]:
+        g = statistic(e, spec, dof, h)
+        finite = np.isfinite(g)
+        return float(np.sum(g[finite] > h) / max(finite.sum(), 1)), int(finite.sum())
+
+    g = statistic(e, spec, dof)
+    g = g[np.isfinite(g)]
     if g.size == 0:
         raise ConfigError("detector.calibration_runs", "the calibration runs gave no finite statistic "
                                                        "(every run diverged at once)")
-    h = float(np.quantile(g, 1.0 - spec.false_alarm, method="higher"))
-    if h <= 0:  # CUSUM sits at 0 most of the time: an alarm must need g above 0
+    alpha = spec.false_alarm
+    if spec.kind == "chi2":
+        h = float(np.quantile(g, 1.0 - alpha, method="higher"))
+    else:
+        lo, hi = 0.0, float(g.max())          # without restarts nothing exceeds max(g): rate(hi) = 0
+        while hi - lo > 1e-9 * hi:
+            mid = 0.5 * (lo + hi)
+            lo, hi = (lo, mid) if rate(mid)[0] <= alpha else (mid, hi)
+        h = hi
+    if h <= 0:  # the CUSUM sits at 0 most of the time: an alarm must need g above 0
         h = float(np.min(g[g > 0])) if np.any(g > 0) else math.ulp(0.0)
-    return {"source": "calibrated", "kind": spec.kind, "threshold": h, "false_alarm": spec.false_alarm,
-            "achieved_rate": float(np.mean(g > h)), "runs": spec.calibration_runs, "steps": int(steps),
-            "robot_steps": int(g.size), "diverged": int(diverged)}
+    achieved, pooled = rate(h)
+    return {"source": "calibrated", "kind": spec.kind, "threshold": h, "false_alarm": alpha,
+            "achieved_rate": achieved, "runs": spec.calibration_runs, "steps": int(steps),
+            "robot_steps": pooled, "diverged": int(diverged)}
 
 
 # ---------------------------------------------------------------------------- metrics

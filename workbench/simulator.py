@@ -278,20 +278,24 @@ def simulate(problem, controller: Controller, rng: np.random.Generator, attack: 
     ------
     TypeError
         Naming the argument, for a ``problem`` that is not a :class:`~workbench.Problem`, a
-        ``controller`` that is not a :class:`~workbench.controller.Controller` instance (a
-        back-end name such as ``"lqr"`` is built by ``solvers.registry.make_controller``), an
-        ``attack`` that is not an :class:`~workbench.attacks.AttackPolicy` or ``rng`` that is
-        not a ``numpy.random.Generator``.
+        ``controller`` without the controller protocol's ``reset`` and ``act``
+        (:class:`~workbench.controller.Controller`; a back-end name such as ``"lqr"`` is built
+        by ``solvers.registry.make_controller``), an
+        ``attack`` without the attack protocol (:class:`~workbench.attacks.AttackPolicy`) or
+        ``rng`` that is not a ``numpy.random.Generator``.
     """
     from .problem import Problem
 
     if not isinstance(problem, Problem):
         raise TypeError(f"problem: must be a workbench.Problem, got {type(problem).__name__}")
-    if not isinstance(controller, Controller):
+    # the controller protocol, not the base class: plug-ins need not subclass Controller
+    if not all(callable(getattr(controller, name, None)) for name in ("reset", "act")):
         hint = (f" (build a back-end by name with solvers.registry.make_controller({controller!r}))"
                 if isinstance(controller, str) else "")
-        raise TypeError(f"controller: must be a workbench.Controller instance, got {type(controller).__name__}{hint}"[:300])
-    if attack is not None and not isinstance(attack, AttackPolicy):
-        raise TypeError(f"attack: must be a workbench.attacks.AttackPolicy or None, got {type(attack).__name__}")
+        raise TypeError(f"controller: must be a controller object with reset(problem, rng) and act(obs) (a "
+                        f"workbench.Controller), got {type(controller).__name__}{hint}"[:300])
+    if attack is not None and not (callable(attack) and all(callable(getattr(attack, k, None)) for k in ("reset", "observe"))):
+        raise TypeError(f"attack: must be None or an attack policy with reset, observe and __call__ (a "
+                        f"workbench.attacks.AttackPolicy), got {type(attack).__name__}")
     _check_generator(rng)
     return Simulator(problem, controller, attack).run(rng, **kwargs)
