@@ -301,7 +301,9 @@ def _detector_panel(ax, traj, detection, show, colours) -> None:
            if cal.get("source") == "calibrated" else "given")
     ax.axhline(h, color="k", ls="--", lw=1.0, label=f"threshold h = {h:.3g} ({how})")
     ax.set_yscale("symlog", linthresh=max(h, 1e-12))
-    ax.set_ylim(bottom=0)
+    shown = g[:, show]
+    top = np.nanmax(shown[np.isfinite(shown)]) if np.isfinite(shown).any() else h
+    ax.set_ylim(0, max(top * 1.5, 2 * h))
     ax.set_ylabel(f"{detection.kind} statistic g_i\n(alarm when g_i > h)", fontsize=8)
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=7, loc="upper left")
