@@ -149,6 +149,27 @@ def ablation_labels(inits=("certificate", "nominal", "random")) -> dict:
 ABLATION = ablation_labels()
 #: The defenders of the exploitability study.
 DEFENDERS = ("dslc", "drhrl", "frozen", "lqr", "drmpc")
+#: Learners of the exploitability study that also run with the costate critic, as the rows
+#: ``<name>-costate`` (options :data:`COSTATE_OPTIONS`). Empty while the learners have no
+#: ``critic`` option; ``("dslc", "drhrl", "frozen")`` once they do.
+COSTATE_DEFENDERS: tuple = ()
+#: Options of a costate-critic row of the exploitability study.
+COSTATE_OPTIONS = {"critic": "costate", "eta_c": 0.4, "eta_s": 0.2, "eta_a": 0.2}
+#: Black-box search of the exploitability study's best responses (:class:`studies.best_response.SearchSettings`).
+EXPLOITABILITY_SEARCH = {"method": "cma", "population": 8, "generations": 6, "training_seeds": 2, "validation_seeds": 3}
+#: ... and of its ``--quick`` version.
+EXPLOITABILITY_QUICK_SEARCH = {"method": "cma", "population": 8, "generations": 4, "training_seeds": 2,
+                               "validation_seeds": 2}
+
+
+def exploitability_spec() -> SweepSpec:
+    """The exploitability study's sweep: every defender (and the costate rows of
+    :data:`COSTATE_DEFENDERS`) under every attack, the attacks paired seed by seed."""
+    costate = {f"{name}-costate": name for name in COSTATE_DEFENDERS}
+    return SweepSpec(controllers=DEFENDERS + tuple(costate), robots=(2, 4), betas=(0.5, 1.0), seeds=5,
+                     attacks=("none", "linear", "learned", "best-response"), config=PAPER_METRICS,
+                     backends=costate, options={label: dict(COSTATE_OPTIONS) for label in costate},
+                     paired_attacks=True, response_method="cma", response_search=EXPLOITABILITY_SEARCH)
 #: Attack bound / defence bound of the attack-authority study.
 RATIOS = (0.25, 0.5, 1.0, 1.5, 2.0)
 
@@ -210,10 +231,9 @@ STUDIES: dict[str, Study] = {s.name: s for s in (
                          options={k: v[1] for k, v in ABLATION.items() if v[1]})},
           figures=("ablation",), table="ablation", quick={"robots": (2, 4), "betas": (0.0, 0.5, 1.0), "seeds": 3}),
     Study("exploitability", "each defender under no attack, linear, the DSLC-trained attacker and its own best response",
-          {"": SweepSpec(controllers=DEFENDERS, robots=(2, 4), betas=(0.5, 1.0), seeds=5,
-                         attacks=("none", "linear", "learned", "best-response"), config=PAPER_METRICS)},
-          figures=("exploitability",), table="exploitability",
-          quick={"robots": (2,), "response_episodes": 3, "response_validation": 1}),
+          {"": exploitability_spec()}, figures=("exploitability",), table="exploitability",
+          quick={"robots": (2,), "response_episodes": 3, "response_validation": 1,
+                 "response_search": EXPLOITABILITY_QUICK_SEARCH}),
     Study("attack-authority", "IAE against the attack bound / defence bound ratio, DSLC-trained attacker per bound",
           {"": SweepSpec(controllers=("lqr", "frozen", "dslc", "drhrl", "drmpc"), robots=(2, 4), betas=(0.5, 1.0),
                          seeds=5, attacks=("none", "learned"), config=PAPER_METRICS, max_robots={"drmpc": 2})},

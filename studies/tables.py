@@ -251,6 +251,41 @@ def damage(line: dict) -> tuple:
     return (num(line.get("IAE_mean")), int(line.get("diverged") or 0), num(line.get("IAE_median")))
 
 
+def paired_difference(first: list[dict], second: list[dict]) -> dict:
+    """IAE of ``first`` minus IAE of ``second``, paired by seed (common random numbers).
+
+    The runs of the two attacks are matched by their ``seed`` (runs whose status is ``error``
+    and seeds missing from either side are left out). Per seed d_s = IAE_1 - IAE_2, with a
+    diverged run's IAE inf: two diverged runs tie (d_s = 0), one diverged run makes d_s = +-inf.
+    Returns ``mean``, ``ci95`` (the Student t half-width of :func:`mean_ci` on the d_s; NaN with
+    one seed or an infinite d_s), ``n`` and ``below``: the difference lies below 0, i.e. the
+    upper end of its 95 % interval is below 0; with one seed, d_1 < 0; when some d_s is
+    infinite (no interval), every d_s < 0.
+    """
+    def by_seed(rows):
+        return {r["seed"]: _number(r["IAE"]) for r in rows if r.get("status") != "error"}
+
+    a, b = by_seed(first), by_seed(second)
+    d = []
+    for seed in sorted(set(a) & set(b)):
+        x, y = a[seed], b[seed]
+        d.append(0.0 if math.isinf(x) and math.isinf(y) and x == y else x - y)
+    d = np.asarray(d, float)
+    if d.size == 0 or np.isnan(d).any():
+        return {"mean": math.nan, "ci95": math.nan, "n": int(d.size), "below": False}
+    if not np.isfinite(d).all():
+        return {"mean": float(d.mean()) if not (np.isposinf(d).any() and np.isneginf(d).any()) else math.nan,
+                "ci95": math.nan, "n": int(d.size), "below": bool((d < 0).all())}
+    mean, half, n = mean_ci(d)
+    below = bool(d[0] < 0) if n == 1 else bool(mean + half < 0)
+    return {"mean": mean, "ci95": half, "n": n, "below": below}
+
+
+def margin_column(attack: str) -> str:
+    """The column of the best response's paired margin over a transferred ``attack``."""
+    return "margin_" + attack.replace("-", "_")
+
+
 def exploitability_table(rows: list[dict], responses: dict | None = None):
     """``table_exploitability.csv`` as a pandas DataFrame.
 
@@ -264,18 +299,21 @@ def exploitability_table(rows: list[dict], responses: dict | None = None):
       ``exploitability_ci95`` = sqrt(h_worst^2 + h_none^2), the half-width of the difference's
       95 % interval when the two are treated as independent (the attacks' runs have their own
       draws); ``exploitability_median`` the same with medians, finite when a mean is inf;
-    * ``best_response_margin``: best-response IAE_mean minus that of the most damaging
-      transferred attack (``linear``, ``dslc-learned``), and ``best_response_margin_ci95`` the
-      combined half-width sqrt(h_br^2 + h_t^2) of their 95 % intervals (the attacks' runs have
-      their own draws, so the difference is not paired);
-      ``best_response_weaker``: the best response did less :func:`damage` than that transferred
-      attack, i.e. its training did not converge (the defender's worst case is then not known,
-      and its exploitability is a lower bound set by a transferred attack).  A margin inside its
-      interval says the two are indistinguishable with these seeds;
+    * ``margin_linear``, ``margin_dslc_learned`` (and their ``_ci95``): the best response's
+      IAE minus that transferred attack's, paired by seed (:func:`paired_difference`: the
+      attacks of a defender are scored on the same draws, a sweep with ``paired_attacks``);
+      ``best_response_margin`` and ``best_response_margin_ci95``: the same against the most
+      damaging transferred attack;
+      ``best_response_weaker``: for some transferred attack the paired difference lies below 0
+      (its 95 % interval; with one seed, the difference itself), i.e. the search or training
+      did not find the defender's worst case, and its exploitability is a lower bound set by a
+      transferred attack.  With unpaired runs (a sweep without ``paired_attacks``) the seeds
+      still match by number but the draws differ, so the interval is wider than it should be;
     * ``best_response_kept``, ``best_response_prediction``: from ``responses`` ({(defender,
-      beta, robots): record}, the sweep's best-response record): the candidate its validation
-      kept (``initial``: no learned weights beat the untrained start) and how it predicted the
-      defence (``feedback``, ``hold``, ``fitted``, ``mixed``).
+      beta, robots): record}, the sweep's best-response record): the candidate its selection
+      kept (actor-critic: ``initial``, ``final`` or ``episode k``; black-box search: ``start:NAME``
+      or ``search k``) and how it predicted the defence (``feedback``, ``hold``, ``fitted``,
+      ``mixed``; a black-box search: ``closed-loop``, it predicts nothing).
     """
     import pandas as pd
 
@@ -307,18 +345,24 @@ def exploitability_table(rows: list[dict], responses: dict | None = None):
                 a, b = _number(attacked[worst][stat]), _number(none[stat])
                 extra[col] = a - b if not (math.isinf(a) and math.isinf(b)) else math.nan
             extra["exploitability_ci95"] = math.hypot(_number(attacked[worst]["IAE_ci95"]), _number(none["IAE_ci95"]))
-        transferred = [group[k] for k in TRANSFERRED if k in group]
+        for name in TRANSFERRED:
+            extra[margin_column(name)] = extra[margin_column(name) + "_ci95"] = math.nan
+        transferred = [k for k in TRANSFERRED if k in group]
         if BEST_RESPONSE in group and transferred:
-            best_t = max(transferred, key=damage)
-            br = group[BEST_RESPONSE]
-            a, b = _number(br["IAE_mean"]), _number(best_t["IAE_mean"])
-            extra["best_response_margin"] = a - b if not (math.isinf(a) and math.isinf(b)) else math.nan
-            extra["best_response_margin_ci95"] = math.hypot(_number(br["IAE_ci95"]), _number(best_t["IAE_ci95"]))
-            extra["best_response_weaker"] = bool(damage(br) < damage(best_t))
+            runs = {name: [r for r in sel_rows if (r["controller"], r["beta"], r["robots"]) == (ctrl, beta, m)
+                           and ATTACK_NAMES.get(r["attack"], r["attack"]) == name] for name in transferred + [BEST_RESPONSE]}
+            diffs = {name: paired_difference(runs[BEST_RESPONSE], runs[name]) for name in transferred}
+            for name, dif in diffs.items():
+                extra[margin_column(name)], extra[margin_column(name) + "_ci95"] = dif["mean"], dif["ci95"]
+            best_t = max(transferred, key=lambda k: damage(group[k]))
+            extra["best_response_margin"] = diffs[best_t]["mean"]
+            extra["best_response_margin_ci95"] = diffs[best_t]["ci95"]
+            extra["best_response_weaker"] = any(dif["below"] for dif in diffs.values())
         record = responses.get((ctrl, beta, m))
         if record is not None:
             chosen = record.get("selection", {}).get("chosen")
-            extra["best_response_kept"] = ("initial" if chosen == "initial" else "final" if chosen == "final"
+            extra["best_response_kept"] = (chosen if isinstance(chosen, str) and chosen not in ("initial", "final")
+                                           else "initial" if chosen == "initial" else "final" if chosen == "final"
                                            else f"episode {chosen}")
             extra["best_response_prediction"] = record.get("prediction", {}).get("used", "")
         for line in group.values():

@@ -558,6 +558,57 @@ def _policy_data(learner: BestResponseLearner, meta: dict | None = None):
                       learner.Wa.copy(), {"robot": p.robot_kind, **(meta or {})}, role="attacker")
 
 
+#: Methods of a best response: the actor-critic trainer of this module, or a black-box search
+#: over the attacker's weights on closed-loop rollouts (:mod:`studies.best_response`).
+METHODS = ("actor-critic", "cma", "de")
+#: The black-box methods: CMA-ES (``cma``) and scipy's differential evolution (``de``).
+BLACK_BOX_METHODS = ("cma", "de")
+
+
+def attacker_weights(policy, robots: int) -> np.ndarray:
+    """The attacker weights W_a [M, F_a, NU] that a saved policy applies to a team of ``robots``.
+
+    :class:`~workbench.attacks.LearnedAttack` replays robot i with the weights of training robot
+    ``policy.robot_map(robots)[i]``; this is that array, so an attacker rebuilt from it with
+    :func:`attacker_data` replays bit for bit as the file does.
+    """
+    return np.array(policy.attacker[policy.robot_map(robots)], float)
+
+
+def linear_attacker_weights(problem, kind: str = "tanh") -> np.ndarray:
+    r"""The linear attack :math:`u_{a,i} = K x_i` in the attacker parametrisation, W_a [M, F_a, NU].
+
+    K (``problem.attack.gain_for``) is placed on the own-state rows of x_{N_i} (its first NX
+    entries are x_i), as the ``linear`` init of the learner does. With ``linear`` features this
+    is the linear attack exactly. With ``tanh`` features it is :math:`K \tanh(x_i)`: K x_i to
+    first order at the origin and bounded away from it, a start near the linear attack rather
+    than the linear attack itself.
+    """
+    V.choice("attacker.attacker_features", kind, ("tanh", "linear"))
+    m, n = problem.robots, problem.neighbourhood_dim
+    nx, nu = problem.robot.NX, problem.robot.NU
+    W = np.zeros((m, features.count(kind, n), nu))
+    W[:, :nx, :] = problem.attack.gain_for(problem.robot).T[None]
+    return W
+
+
+def attacker_data(problem, kind: str, weights, meta: dict | None = None):
+    """A policy file's contents (``role = "attacker"``) holding the attacker ``weights``
+    [M, F_a, NU] with features ``kind``: ``clip(W_a' phi_a(x_N))``, replayed by
+    ``AttackSpec(model="learned")``. The critic is all zero (a black-box attacker has none)."""
+    from .policy import PolicyData
+
+    W = np.asarray(weights, float)
+    m, n = problem.robots, problem.neighbourhood_dim
+    if W.shape != (m, features.count(kind, n), problem.robot.NU):
+        raise ConfigError("attacker", f"weights of shape {W.shape} do not fit {m} robots with {kind} features of "
+                                      f"x_N of dimension {n}")
+    critic = np.zeros((m, features.count("quadratic", n)))
+    return PolicyData("best-response", problem.task.kind, np.asarray(problem.beta, float), n, "quadratic", kind, kind,
+                      critic, np.zeros_like(W), W.copy(), {"robot": problem.robot_kind, **(meta or {})},
+                      role="attacker")
+
+
 def train_best_response(problem, defender: Controller, *, episodes: int, seed: int,
                         settings: BestResponseSettings | None = None, validation: int = VALIDATION_EPISODES, metrics=None,
                         callback=None) -> BestResponse:

@@ -36,6 +36,17 @@ def group_seed(base_seed: int, attack: str, robots, beta, seed: int) -> np.rando
     return keyed(base_seed, f"{attack}|{robots}|{beta_label(beta)}|{seed}")
 
 
+#: The attack part of a group's key when the sweep pairs its attacks (``paired_attacks``).
+PAIRED = "paired"
+
+
+def cell_seed(spec: SweepSpec, cell) -> np.random.SeedSequence:
+    """The SeedSequence of ``cell``'s group: :func:`group_seed` of its attack, or, when the
+    sweep pairs its attacks, of :data:`PAIRED`, so that every attack of a (robots, beta, seed)
+    meets the same initial poses and activations (common random numbers across attacks)."""
+    return group_seed(spec.base_seed, PAIRED if spec.paired_attacks else cell.attack, cell.robots, cell.beta, cell.seed)
+
+
 def response_seed(base_seed: int, key: str) -> int:
     """The integer seed of the best response of training key ``key`` (without the bound)."""
     return int(keyed(base_seed, f"{RESPONSE}|{key}").generate_state(1, np.uint64)[0])

@@ -9,15 +9,17 @@ from pathlib import Path
 
 import click
 
+from workbench.adversary import BLACK_BOX_METHODS
 from workbench.errors import ConfigError
 
+from ..best_response import search_settings
 from . import store
-from .cells import (Cell, cell_config, group_seed, initial_path, keyed, plan, response_base, response_config,
+from .cells import (Cell, cell_config, cell_seed, initial_path, keyed, plan, response_base, response_config,
                     response_seed, train_base, train_config, uses_initial)
 from .checks import response_settings, validate
 from .executors import SCHEDULER_TIMEOUT, WORKER_ENV, connect, results
 from .jobs import attach, registry_entry
-from .spec import INITIAL, PLACEHOLDERS, TRAINED, SweepSpec, iae_start
+from .spec import INITIAL, PLACEHOLDERS, TRAINED, SweepSpec, beta_label, bound_label, iae_start
 
 
 @dataclass
@@ -91,6 +93,8 @@ def run_sweep(spec: SweepSpec, out, *, workers: int | None = None, scheduler: st
         raise ConfigError("--workers", f"must be an integer >= 1, got {workers!r}")
     cells = plan(spec)
     validate(spec, cells)
+    if spec.response_method in BLACK_BOX_METHODS and any(c.response_key for c in cells):
+        search_settings(spec.response_search, "response_search")
     out = Path(out)
     O.check_out_writable(out)
     stale = store.prepare(spec, out, resume, force)
@@ -136,6 +140,7 @@ class _Run:
         self.policies: dict[str, str] = {}
         self.responses: dict[str, str] = {}
         self.train_errors: dict[str, str] = {}
+        self.actor_critic: dict[str, dict] = {}  # black-box method: the actor-critic results, its starts
         self.discarded: list[str] = []          # entries of an earlier sweep removed by force
         self.fresh = False                      # force: a policy file already there is not reused
 
@@ -169,9 +174,14 @@ class _Run:
         first = train_jobs + [j for j in response_jobs if not j["train_key"]]
         if first or waiting:
             self.pol_dir.mkdir(exist_ok=True)
+        searched = []
         for batch in (first, waiting):
             if batch:
-                self.run_training([self.ready(job) for job in batch])
+                ready = [self.ready(job) for job in batch]
+                searched += [j for j in ready if j["kind"] == "respond"]
+                self.run_training(ready)
+        if searched and self.spec.response_method in BLACK_BOX_METHODS:
+            self.search_responses(searched)
 
     def train_jobs(self) -> list[dict]:
         spec, jobs = self.spec, []
@@ -231,8 +241,111 @@ class _Run:
                 self.train_errors[res["key"]] = res["message"]
                 self.log.line(f"training {res['key']} failed: {res['message']}")
                 continue
-            (store.save_response if res["kind"] == "respond" else store.save_training)(self.pol_dir, res)
+            if res["kind"] == "respond" and self.spec.response_method in BLACK_BOX_METHODS:
+                self.actor_critic[res["key"]] = res     # a start of the search, saved with its result
+            else:
+                (store.save_response if res["kind"] == "respond" else store.save_training)(self.pol_dir, res)
             self.log.line(f"trained {res['key']} in {res['wall_s']:.1f} s")
+
+    # ----------------------------------------------------------------- black-box best responses
+    def transferred_policy(self, c: Cell) -> str | None:
+        """The attacker file replayed by the ``learned`` cells of ``c``'s (robots, beta, bound):
+        the black-box search starts from it (None: the sweep has no such attacker)."""
+        spec = self.spec
+        if "learned" not in spec.attacks:
+            return None
+        if spec.attack_policy is not None:
+            return str(Path(spec.attack_policy).resolve())
+        same = (c.robots, beta_label(c.beta), None if c.bound is None else bound_label(c.bound))
+        for other in self.cells:
+            if other.attack == "learned" and other.train_key and (
+                    other.robots, beta_label(other.beta), None if other.bound is None else bound_label(other.bound)) == same:
+                path = self.policies.get(other.train_key)
+                return path if other.train_key not in self.train_errors and path and Path(path).is_file() else None
+        return None
+
+    def search_starts(self, job: dict, c: Cell, problem, settings) -> list:
+        """The starts of a search: the actor-critic result, the transferred attacker, the linear attack."""
+        from workbench.adversary import attacker_weights, linear_attacker_weights
+        from workbench.policy import load_policy
+
+        from ..best_response import Start
+
+        starts = []
+        ac = self.actor_critic.get(job["key"])
+        if ac is not None:
+            pol = ac["policy"]
+            starts.append(Start("actor-critic", pol.attacker_features, attacker_weights(pol, problem.robots)))
+        path = self.transferred_policy(c)
+        if path is not None:
+            pol = load_policy(path, "attack.policy")
+            if pol.neighbourhood == problem.neighbourhood_dim:
+                starts.append(Start(f"{self.spec.trainer}-learned", pol.attacker_features,
+                                    attacker_weights(pol, problem.robots)))
+        starts.append(Start("linear", settings.features, linear_attacker_weights(problem, settings.features)))
+        return starts
+
+    def search_responses(self, jobs: list[dict]) -> None:
+        """The black-box search of every best response in ``jobs`` (their actor-critic results
+        are starts), all sharing one evaluator; each result is saved as a best response."""
+        from workbench import config as wb_config
+
+        from ..best_response import run_searches
+        from .executors import Evaluator
+
+        spec = self.spec
+        settings = search_settings(spec.response_search, "response_search")
+        cells = {c.response_key: c for c in self.cells if c.response_key}
+        requests, meta = [], []
+        for job in jobs:
+            key = job["key"]
+            if job.get("train_error"):  # recorded when its actor-critic job failed
+                continue
+            c = cells[key]
+            problem = wb_config.from_dict(response_config(spec, c)).problem
+            starts = self.search_starts(job, c, problem, settings)
+            shape = (problem.robots, _feature_count(settings.features, problem.neighbourhood_dim), problem.robot.NU)
+            defender = {k: job[k] for k in ("backend", "registry", "config", "options", "files")}
+            requests.append({"defender": defender, "shape": shape, "starts": starts, "settings": settings,
+                             "seed": job["seed"], "label": key})
+            meta.append((key, job, problem, [s.label for s in starts]))
+        if not requests:
+            return
+        self.log.line(f"searching {len(requests)} best responses ({settings.method}, at most "
+                      f"{settings.budget(3)} closed-loop rollouts each)")
+        with Evaluator(self.workers, self.client) as evaluator:
+            outcomes = run_searches(requests, evaluator)
+        for (key, job, problem, labels), result in zip(meta, outcomes):
+            if isinstance(result, Exception):
+                self.train_errors[key] = f"{type(result).__name__}: {result}".replace("\n", " ")
+                self.log.line(f"best-response search {key} failed: {self.train_errors[key]}")
+                continue
+            self.save_search(key, job, problem, labels, result)
+            self.train_errors.pop(key, None)  # a failed actor-critic start is logged; the search found one
+            self.log.line(f"best response {key}: kept {result.chosen} after {result.budget['rollouts_used']} "
+                          f"rollouts in {result.budget['wall_s']:.1f} s")
+
+    def save_search(self, key: str, job: dict, problem, labels: list, result) -> None:
+        """A searched best response: its record and curve first, the policy last (its presence
+        means all three are there), as :func:`studies.sweep.store.save_response` does."""
+        from workbench.io import atomic_write_json, atomic_write_text
+
+        from .. import tables
+        from ..best_response import search_policy
+        from .store import strict_json
+
+        ac = self.actor_critic.get(key)
+        ac_record = None if ac is None else {"selection": ac["selection"], "prediction": ac["prediction"],
+                                             "curve": ac["curve"], "wall_s": ac["wall_s"]}
+        record = {"label": job["label"], "backend": job["backend"], "options": job.get("recorded_options", {})}
+        data = search_policy(result, problem, defender=record, seed=job["seed"], command="sweep", starts=labels,
+                             actor_critic=ac_record)
+        atomic_write_json(self.pol_dir / f"{key}.json", strict_json({
+            "method": result.budget["method"], "selection": result.selection, "prediction": {"used": "closed-loop"},
+            "curve": result.curve, "budget": result.budget, "starts": labels, "actor_critic": ac_record,
+            "wall_s": result.budget["wall_s"] + (ac["wall_s"] if ac else 0.0)}))
+        atomic_write_text(self.pol_dir / f"{key}.curve.csv", tables.to_csv_text(result.to_pandas()))
+        data.save(self.pol_dir / f"{key}.npz")
 
     # ----------------------------------------------------------------- cells
     def cell_job(self, c: Cell) -> dict:
@@ -242,7 +355,7 @@ class _Run:
         else:
             policy = self.policies.get(c.train_key) if c.train_key else None
         attacker = self.responses[c.response_key] if c.response_key else policy
-        seq = group_seed(spec.base_seed, c.attack, c.robots, c.beta, c.seed)
+        seq = cell_seed(spec, c)
         failed = [f"{what} {key}: {self.train_errors[key]}" for what, key in
                   (("policy", c.train_key), ("best response", c.response_key)) if key in self.train_errors]
         job = {"kind": "cell", "key": c.key, "backend": c.backend, "registry": registry_entry(c.backend),
@@ -282,7 +395,9 @@ class _Run:
                 "iae_start": iae_start(spec), "ran_this_invocation": ran, "resumed": bool(resume), "counts": counts,
                 "discarded": self.discarded,
                 "seeds": {"base_seed": spec.base_seed, "seeds": list(range(spec.seeds)),
-                          "derivation": "SeedSequence(base_seed, spawn_key=sha256('attack|M|beta|seed')[:16 bytes] as 4 uint32)",
+                          "derivation": "SeedSequence(base_seed, spawn_key=sha256('attack|M|beta|seed')[:16 bytes] as 4 uint32)"
+                                        + (" with attack = 'paired' for every attack (paired_attacks: common random "
+                                           "numbers across attacks)" if spec.paired_attacks else ""),
                           "attack_bound": "not in the key: cells that differ only in the bound share their draws",
                           "training": "SeedSequence(base_seed, spawn_key=sha256('train|' + key without the bound))",
                           "best_response": "seed = first uint64 of SeedSequence(base_seed, spawn_key="
@@ -291,6 +406,12 @@ class _Run:
                              for k, v in {**self.policies, **self.responses}.items()},
                 "executor": {"workers": self.workers, "scheduler": scheduler, "worker_env": WORKER_ENV},
                 "non_deterministic_columns": list(store.TIMING_COLUMNS)}
+
+
+def _feature_count(kind: str, n: int) -> int:
+    from workbench import features
+
+    return features.count(kind, n)
 
 
 class _Reporter:

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 import os
+import threading
 import time
 
 from workbench.errors import ConfigError
@@ -111,6 +112,60 @@ def _pool(jobs: list[dict], workers: int):
             pool.shutdown(wait=False, cancel_futures=True)
             raise
         pool.shutdown(wait=True)
+
+
+class Evaluator:
+    """Runs batches of jobs and returns their results in job order: on the Dask ``client`` if
+    given, else in a pool of ``workers`` processes kept open between batches (``workers = 1``:
+    in this process). A search that sends one batch per generation thus pays for starting the
+    pool once. ``map`` may be called from several threads at once (the pool and the client
+    take concurrent submissions); use it as a context manager, which shuts the pool down."""
+
+    def __init__(self, workers: int = 1, client=None):
+        self.workers, self.client = max(1, int(workers)), client
+        self._pool = None
+        self._lock = threading.Lock()
+
+    @property
+    def parallel(self) -> bool:
+        """Whether batches run outside this process (then several may be in flight at once)."""
+        return self.client is not None or self.workers > 1
+
+    def _executor(self):
+        with self._lock:
+            if self._pool is None:
+                import multiprocessing
+                from concurrent.futures import ProcessPoolExecutor
+
+                with EnvPatch(WORKER_ENV):
+                    self._pool = ProcessPoolExecutor(max_workers=self.workers,
+                                                     mp_context=multiprocessing.get_context("spawn"),
+                                                     initializer=_init_worker)
+            return self._pool
+
+    def map(self, jobs: list[dict]) -> list[dict]:
+        """``[execute(job) for job in jobs]``, computed where this evaluator runs jobs."""
+        jobs = list(jobs)
+        if not jobs:
+            return []
+        if self.client is not None:
+            futures = self.client.map(execute, jobs, key=[f"{j['kind']}-{j['key']}" for j in jobs], pure=False)
+            return self.client.gather(futures)
+        if self.workers <= 1:
+            return [execute(job) for job in jobs]
+        return list(self._executor().map(execute, jobs))
+
+    def close(self) -> None:
+        with self._lock:
+            if self._pool is not None:
+                self._pool.shutdown(wait=True, cancel_futures=True)
+                self._pool = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
 
 
 def results(jobs: list[dict], workers: int, client=None):

@@ -1,6 +1,6 @@
 """The work units of a sweep, as plain data in and plain data out.
 
-A job is a dict: its ``kind`` (``cell``, ``train``, ``respond``), its key, the back-end's
+A job is a dict: its ``kind`` (``cell``, ``train``, ``respond``, ``rollout``), its key, the back-end's
 registry entry (``module:Class`` and defaults, so that plug-ins and names registered at run
 time exist in spawned and Dask workers), its configuration in the TOML layout, and the bytes
 of every policy file it reads (:func:`attach`).  :func:`execute` runs one anywhere -- in this
@@ -100,7 +100,7 @@ def execute(job: dict) -> dict:
     """Run one job (a cell or a training run) from plain data; never raises."""
     started = time.perf_counter()
     try:
-        run = {"train": run_train, "respond": run_response, "cell": run_cell}[job["kind"]]
+        run = {"train": run_train, "respond": run_response, "cell": run_cell, "rollout": run_rollout}[job["kind"]]
         _register(job)
         with tempfile.TemporaryDirectory(prefix="sweep-job-") as folder:
             out = run(_materialise(job, folder))
@@ -199,3 +199,24 @@ def run_response(job: dict) -> dict:
     data = attacker_policy(result, defender=record, seed=job["seed"], command="sweep")
     return {"policy": data, "curve": result.to_pandas().to_dict("records"), "selection": result.selection,
             "prediction": result.prediction}
+
+
+def run_rollout(job: dict) -> dict:
+    """One closed-loop rollout of a black-box best-response search (:mod:`studies.best_response`):
+    the job's defender against the attacker ``job["attacker"]`` (features and weights W_a
+    [M, F_a, NU] as lists), replayed as a saved attacker is (:class:`~workbench.attacks.LearnedAttack`),
+    on the generator ``SeedSequence(seed, spawn_key=stream)``."""
+    from workbench import config as wb_config
+    from workbench.adversary import attacker_data
+    from workbench.attacks import LearnedAttack
+
+    from .. import runner
+
+    cfg = wb_config.from_dict(job["config"])
+    attacker = job["attacker"]
+    attack = LearnedAttack(attacker_data(cfg.problem, attacker["features"], np.array(attacker["weights"], float)))
+    defender, _ = runner.build(cfg, job["backend"], job["options"], attack=attack)
+    rng = np.random.default_rng(np.random.SeedSequence(int(job["seed"]), spawn_key=tuple(job["stream"])))
+    m = runner.run(cfg, job["backend"], job["options"], built=(defender, attack), seed=rng).metrics
+    return {"IAE": float(m.iae), "run_status": m.status, "diverged_at": float(m.diverged_at),
+            "duration": float(cfg.problem.timing.duration)}

@@ -44,7 +44,8 @@ MAX_BASE_SEED = 2**63 - 1
 #: ``train-attacker --episodes``: beyond it a typo would run for days.
 MAX_RESPONSE_EPISODES = 100_000
 #: SweepSpec fields newer than the first sweep folders (left out of the fingerprint at their defaults).
-LATER_FIELDS = ("attack_bounds", "response_episodes", "response_validation", "response_options", "response_overrides")
+LATER_FIELDS = ("attack_bounds", "response_episodes", "response_validation", "response_options", "response_overrides",
+                "response_method", "response_search", "paired_attacks")
 
 
 # ---------------------------------------------------------------------------- labels
@@ -152,6 +153,15 @@ class SweepSpec:
         :class:`~workbench.adversary.BestResponseSettings` fields of the best responses.
     response_overrides : dict
         Configuration overrides of the best-response training runs (e.g. timing.duration).
+    response_method : {"cma", "de", "actor-critic"}
+        How a best response is found: a black-box search on closed-loop rollouts started from
+        the actor-critic result and the transferred attackers (:mod:`studies.best_response`),
+        or the actor-critic trainer alone.
+    response_search : dict
+        :class:`~studies.best_response.SearchSettings` fields of the black-box search.
+    paired_attacks : bool
+        Cells that differ only in the attack share their draws (common random numbers across
+        attacks, so attacks compare seed by seed).
     trajectories : bool
         Write ``OUT/trajectories/<key>.csv`` for every cell.
     curves : bool
@@ -182,6 +192,9 @@ class SweepSpec:
     response_validation: int = RESPONSE_VALIDATION
     response_options: dict = field(default_factory=dict)
     response_overrides: dict = field(default_factory=dict)
+    response_method: str = "cma"
+    response_search: dict = field(default_factory=dict)
+    paired_attacks: bool = False
     trajectories: bool = False
     curves: bool = False
 
@@ -204,6 +217,9 @@ class SweepSpec:
         for a in self.attacks:
             choice("--attack", a, ATTACKS)
         choice("train_attack", self.train_attack, TRAIN_ATTACKS)
+        from workbench.adversary import METHODS
+
+        choice("response_method", self.response_method, METHODS)
 
     def _check_counts(self) -> None:
         from workbench.validation import integer

@@ -1,0 +1,410 @@
+r"""Black-box best response: the attacker's weights searched on closed-loop rollouts of the
+actual defender.
+
+The actor-critic trainer of :mod:`workbench.adversary` learns against a *prediction* of the
+defender (its feedback law, its last input, or a fitted linear model). A defender that learns
+online, DRMPC and plug-ins are predicted poorly, so that trainer can end weaker than an attacker
+transferred from elsewhere. This module optimises the same attacker directly on what it is
+judged by: closed-loop runs of the defender as it is deployed, online learning included.
+
+Parametrisation
+---------------
+The paper's attacker, as the trainer and :class:`~workbench.attacks.LearnedAttack` use it:
+:math:`u_{a,i} = \mathrm{clip}_{U_a}(W_{a,i}^\top \varphi_a(x_{N_i}))` with ``W_a [M, F_a, NU]``,
+per robot, ``tanh`` features by default (:attr:`SearchSettings.features`). The search vector is
+``W_a`` flattened, every entry in ``[-weight_bound, weight_bound]``: with tanh features and the
+clip, a weight far beyond the attack box changes nothing but the switching surface, so the box
+loses no attack that matters and gives differential evolution the bounds it needs.
+
+Objective (common random numbers)
+---------------------------------
+A candidate's training score is the mean over ``training_seeds`` rollouts of the damage score
+
+.. math::
+
+    s = \begin{cases} \min(\mathrm{IAE}, c) & \text{the run stayed finite,}\\
+                      c\,(2 - t_d / t_{sim}) & \text{it diverged at } t_d, \end{cases}
+
+with :math:`c` = :attr:`SearchSettings.iae_cap`. The IAE is the study's damage measure (the
+run's ``metrics.iae``, over its ``iae_start`` window). A diverged run scores above every finite
+one, an earlier divergence higher, and the score stays bounded, so a mean over seeds can rank
+candidates that diverge on some seeds only. Every candidate meets the same seeds: rollout k is
+drawn from ``SeedSequence(seed, spawn_key=(2, k))`` (validation: ``(3, k)``); the activations
+and initial poses are therefore common to all candidates, and a difference in score is the
+attacker's, not the draw's. (The trainer's episodes use spawn keys ``(0, k)`` and ``(1, k)`` and
+a sweep cell a four-word key, so no stream is shared.)
+
+Search
+------
+``cma``: CMA-ES (the ``cma`` package) from the start with the best training score, step size
+``sigma0``, ``population`` candidates per generation for ``generations`` generations, the other
+starts injected into the first generation. ``de``: scipy's ``differential_evolution`` whose
+initial population is the starts and Gaussian perturbations (``sigma0``) of the best one,
+``generations - 1`` further generations (``updating = "deferred"``, no polishing). Both draw
+from a Generator seeded by ``SeedSequence(seed, spawn_key=(4,))``; CMA-ES through its ``randn``
+option, so numpy's global state is never used.
+
+Selection
+---------
+The candidates are every start (exactly as given, in its own feature kind) and the
+``finalists`` best distinct search points by training score. Each is replayed on
+``validation_seeds`` held-out rollouts; the largest mean validation score wins, ties going to
+the earlier candidate (starts first). A start is a candidate, so the result is never worse on
+validation than any start.
+
+Budget (closed-loop rollouts per best response)
+-----------------------------------------------
+``starts x training_seeds + population x generations x training_seeds + (starts + finalists) x
+validation_seeds`` at most (:meth:`SearchSettings.budget`); a rollout already made (same
+weights, same seed) is not repeated, so the count used (recorded) can be lower.
+
+Parallelism
+-----------
+Every rollout is a job of kind ``rollout`` (plain data: the defender's registry entry, its
+configuration and options with the policy files' bytes, the attacker's weights as lists and
+the seed), run through :class:`studies.sweep.executors.Evaluator`: in this process, a process
+pool or a Dask cluster. Results are put back in job order, so the search and its result do not
+depend on the executor or on the number of workers.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from workbench import validation as V
+from workbench.adversary import BLACK_BOX_METHODS
+from workbench.errors import ConfigError
+
+#: Most closed-loop rollouts one best response may spend (:meth:`SearchSettings.budget`).
+MAX_ROLLOUTS = 1_000_000
+#: Spawn-key heads of the search's streams: training rollouts, validation rollouts, the optimiser.
+TRAINING_STREAM, VALIDATION_STREAM, OPTIMISER_STREAM = 2, 3, 4
+#: Columns of a search's curve (one row per generation; generation 0 holds the starts).
+CURVE_COLUMNS = ("generation", "rollouts", "best", "mean", "best_so_far", "diverged")
+
+
+@dataclass(frozen=True)
+class SearchSettings:
+    """Settings of a black-box best response (the module docstring gives the mathematics).
+
+    Parameters
+    ----------
+    method : {"cma", "de"}
+        CMA-ES or differential evolution.
+    population : int
+        Candidates per generation, in [5, 1000] (differential evolution needs 5).
+    generations : int
+        Generations, in [1, 10000]; the search makes population x generations candidates.
+    training_seeds : int
+        Rollouts per candidate in its training score, in [1, 1000] (the same seeds for all).
+    validation_seeds : int
+        Held-out rollouts per finalist and start in the selection, in [1, 1000].
+    sigma0 : float
+        Initial step size of CMA-ES, and the spread of differential evolution's initial
+        population around the best start, in weight units; in (0, weight_bound].
+    weight_bound : float
+        Every searched weight lies in [-weight_bound, weight_bound] (> 0, finite).
+    finalists : int
+        Best search points (by training score) replayed on the validation seeds, in [1, 1000].
+    features : {"tanh", "linear"}
+        Attacker features phi_a of the searched weights (the trainer's default is tanh).
+    iae_cap : float
+        c of the damage score: finite IAEs are capped at c, a diverged run scores
+        c (2 - t_d / t_sim) (> 0, finite).
+    """
+
+    method: str = "cma"
+    population: int = 8
+    generations: int = 6
+    training_seeds: int = 2
+    validation_seeds: int = 3
+    sigma0: float = 0.3
+    weight_bound: float = 5.0
+    finalists: int = 3
+    features: str = "tanh"
+    iae_cap: float = 1e4
+
+    def __post_init__(self):
+        V.choice("search.method", self.method, BLACK_BOX_METHODS)
+        V.integer("search.population", self.population, low=5, high=1000)
+        V.integer("search.generations", self.generations, low=1, high=10_000)
+        V.integer("search.training_seeds", self.training_seeds, low=1, high=1000)
+        V.integer("search.validation_seeds", self.validation_seeds, low=1, high=1000)
+        V.real("search.weight_bound", self.weight_bound, low=0.0, low_open=True)
+        V.real("search.sigma0", self.sigma0, low=0.0, high=self.weight_bound, low_open=True)
+        V.integer("search.finalists", self.finalists, low=1, high=1000)
+        V.choice("search.features", self.features, ("tanh", "linear"))
+        V.real("search.iae_cap", self.iae_cap, low=0.0, low_open=True)
+        if self.budget(3) > MAX_ROLLOUTS:
+            raise ConfigError("search.generations", f"the search would make up to {self.budget(3)} rollouts (population "
+                                                    f"x generations x training_seeds + validation); at most "
+                                                    f"{MAX_ROLLOUTS} (MAX_ROLLOUTS)")
+
+    def budget(self, starts: int) -> int:
+        """Most closed-loop rollouts of a search from ``starts`` start candidates."""
+        return (starts * self.training_seeds + self.population * self.generations * self.training_seeds
+                + (starts + self.finalists) * self.validation_seeds)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def search_settings(options: dict | None, field_prefix: str = "search") -> SearchSettings:
+    """:class:`SearchSettings` of a dict of its fields; an unknown key is a ConfigError naming it."""
+    from dataclasses import fields
+
+    options = dict(options or {})
+    allowed = [f.name for f in fields(SearchSettings)]
+    for key in options:
+        if key not in allowed:
+            raise ConfigError(f"{field_prefix}.{key}", f"unknown option; allowed: {', '.join(allowed)}")
+    return SearchSettings(**options)
+
+
+@dataclass(frozen=True)
+class Start:
+    """A start candidate: its label, feature kind and weights W_a [M, F_a, NU]."""
+
+    label: str
+    features: str
+    weights: np.ndarray
+
+
+@dataclass
+class SearchResult:
+    """What :func:`search` returns: the chosen attacker and the record of the search."""
+
+    features: str
+    weights: np.ndarray
+    chosen: str
+    curve: list
+    selection: dict
+    budget: dict
+
+    def to_pandas(self):
+        import pandas as pd
+
+        return pd.DataFrame(self.curve, columns=list(CURVE_COLUMNS))
+
+
+def damage_score(iae: float, status: str, diverged_at: float, duration: float, cap: float) -> float:
+    """The bounded damage score of one rollout (module docstring)."""
+    if status == "ok" and math.isfinite(iae):
+        return min(float(iae), cap)
+    t = diverged_at if math.isfinite(diverged_at) else 0.0
+    return cap * (2.0 - min(max(t / duration, 0.0), 1.0))
+
+
+def rollout_job(defender: dict, features: str, weights: np.ndarray, seed: int, stream: tuple, key: str) -> dict:
+    """The job of one rollout: ``defender`` (``backend``, ``registry``, ``config``, ``options``,
+    ``files``: a sweep job's defender part, files attached) against the attacker ``weights``."""
+    return {**defender, "kind": "rollout", "key": key, "seed": int(seed), "stream": [int(s) for s in stream],
+            "attacker": {"features": features, "weights": np.asarray(weights, float).tolist()}}
+
+
+class _Search:
+    """One black-box best response (see :func:`search`)."""
+
+    def __init__(self, defender, shape, starts, settings, seed, evaluate, label):
+        self.defender, self.shape, self.s, self.seed = defender, tuple(shape), settings, int(seed)
+        self.starts, self.evaluate, self.label = list(starts), evaluate, label
+        self.cache: dict = {}
+        self.rollouts = 0
+        self.curve: list[dict] = []
+        self.points: list[tuple[float, int, np.ndarray]] = []     # (training score, order, W) of search points
+        self.best_so_far = -math.inf
+
+    # ------------------------------------------------------------------ scoring
+    def scores(self, candidates: list[tuple[str, np.ndarray]], stream_head: int, seeds: int) -> list[dict]:
+        """Mean damage score, mean IAE (inf when a run diverged) and diverged count of every
+        (features, W) candidate over ``seeds`` rollouts of stream ``stream_head``."""
+        jobs, slots = [], []
+        for features, W in candidates:
+            for k in range(seeds):
+                ckey = (features, np.asarray(W, float).tobytes(), stream_head, k)
+                slots.append(ckey)
+                if ckey not in self.cache and ckey not in {j[0] for j in jobs}:
+                    jobs.append((ckey, rollout_job(self.defender, features, W, self.seed, (stream_head, k),
+                                                   f"{self.label}-{stream_head}-{len(self.cache) + len(jobs)}")))
+        if jobs:
+            for (ckey, _), res in zip(jobs, self.evaluate([j for _, j in jobs])):
+                if res.get("status") == "error":
+                    raise RuntimeError(f"a rollout of the best-response search failed: {res['message']}")
+                self.cache[ckey] = res
+            self.rollouts += len(jobs)
+        out = []
+        for i in range(len(candidates)):
+            runs = [self.cache[c] for c in slots[i * seeds:(i + 1) * seeds]]
+            sc = [damage_score(r["IAE"], r["run_status"], r["diverged_at"], r["duration"], self.s.iae_cap) for r in runs]
+            diverged = sum(r["run_status"] != "ok" for r in runs)
+            out.append({"score": float(np.mean(sc)), "IAE": float(np.mean([r["IAE"] for r in runs])) if not diverged
+                        else math.inf, "diverged": diverged})
+        return out
+
+    def generation(self, g: int, X: np.ndarray) -> list[float]:
+        """Training scores of the search points X [P, d], recorded in the curve."""
+        res = self.scores([(self.s.features, x.reshape(self.shape)) for x in X], TRAINING_STREAM, self.s.training_seeds)
+        sc = [r["score"] for r in res]
+        for x, r in zip(X, res):
+            self.points.append((r["score"], len(self.points), np.array(x.reshape(self.shape))))
+        self.record(g, sc, sum(r["diverged"] for r in res))
+        return sc
+
+    def record(self, g: int, sc: list[float], diverged: int) -> None:
+        self.best_so_far = max(self.best_so_far, max(sc))
+        self.curve.append({"generation": g, "rollouts": self.rollouts, "best": max(sc), "mean": float(np.mean(sc)),
+                           "best_so_far": self.best_so_far, "diverged": diverged})
+
+    # ------------------------------------------------------------------ the search
+    def run(self) -> SearchResult:
+        s = self.s
+        started = time.perf_counter()
+        start_res = self.scores([(st.features, st.weights) for st in self.starts], TRAINING_STREAM, s.training_seeds)
+        if self.starts:
+            self.record(0, [r["score"] for r in start_res], sum(r["diverged"] for r in start_res))
+        mapped = [(r["score"], -i, np.clip(np.asarray(st.weights, float).ravel(), -s.weight_bound, s.weight_bound))
+                  for i, (st, r) in enumerate(zip(self.starts, start_res))
+                  if st.features == s.features and np.shape(st.weights) == self.shape]
+        mapped.sort(key=lambda t: (t[0], t[1]), reverse=True)
+        x0 = mapped[0][2] if mapped else np.zeros(int(np.prod(self.shape)))
+        others = [m[2] for m in mapped[1:]]
+        rng = np.random.default_rng(np.random.SeedSequence(self.seed, spawn_key=(OPTIMISER_STREAM,)))
+        (self._cma if s.method == "cma" else self._de)(x0, others, rng)
+        return self.select(start_res, time.perf_counter() - started)
+
+    def _cma(self, x0, others, rng) -> None:
+        import cma
+
+        s = self.s
+        opts = {"popsize": s.population, "bounds": [-s.weight_bound, s.weight_bound],
+                "randn": lambda lam, n: rng.standard_normal((lam, n)), "seed": math.nan,
+                "verbose": -9, "verb_disp": 0, "verb_log": 0, "verb_filenameprefix": "",
+                "tolfun": 0, "tolfunhist": 0, "tolx": 0, "tolflatfitness": 10**9, "tolstagnation": 10**9,
+                "maxiter": s.generations + 1}
+        es = cma.CMAEvolutionStrategy(list(x0), s.sigma0, opts)
+        if others:
+            es.inject([list(x) for x in others[:s.population]], force=True)
+        for g in range(1, s.generations + 1):
+            X = np.array(es.ask(), float)
+            sc = self.generation(g, X)
+            es.tell(list(X), [-v for v in sc])
+
+    def _de(self, x0, others, rng) -> None:
+        from scipy.optimize import differential_evolution
+
+        s = self.s
+        d = x0.size
+        init = [x0] + others[:s.population - 1]
+        while len(init) < s.population:
+            init.append(x0 + s.sigma0 * rng.standard_normal(d))
+        init = np.clip(np.array(init, float), -s.weight_bound, s.weight_bound)
+        count = [0]
+
+        def batch(_func, xs):
+            # scipy evaluates each generation as workers(func, population): the population
+            # goes out as rollout jobs instead of calls of func
+            count[0] += 1
+            return [-v for v in self.generation(count[0], np.array(list(xs), float))]
+
+        differential_evolution(_not_called, [(-s.weight_bound, s.weight_bound)] * d, init=init,
+                               maxiter=s.generations - 1, polish=False, updating="deferred", workers=batch, rng=rng,
+                               tol=0.0, atol=0.0)
+
+    def select(self, start_res, wall: float) -> SearchResult:
+        s = self.s
+        start_keys = {(st.features, np.asarray(st.weights, float).tobytes()) for st in self.starts}
+        finalists, seen = [], set()
+        for score, order, W in sorted(self.points, key=lambda p: (-p[0], p[1])):
+            k = W.tobytes()
+            if k in seen or (s.features, k) in start_keys:
+                continue
+            seen.add(k)
+            finalists.append((f"search {len(finalists) + 1}", score, W))
+            if len(finalists) == s.finalists:
+                break
+        cands = ([(f"start:{st.label}", r["score"], st.features, np.asarray(st.weights, float))
+                  for st, r in zip(self.starts, start_res)]
+                 + [(label, score, s.features, W) for label, score, W in finalists])
+        val = self.scores([(f, W) for _, _, f, W in cands], VALIDATION_STREAM, s.validation_seeds)
+        best = max(range(len(cands)), key=lambda i: (val[i]["score"], -i))
+        label, _, features, W = cands[best]
+        rows = [{"candidate": c[0], "training_score": c[1], "validation_score": v["score"], "IAE": v["IAE"],
+                 "diverged": v["diverged"]} for c, v in zip(cands, val)]
+        selection = {"validation_seeds": s.validation_seeds, "chosen": label, "candidates": rows}
+        budget = {**s.to_dict(), "starts": len(self.starts), "rollouts_max": s.budget(len(self.starts)),
+                  "rollouts_used": self.rollouts, "wall_s": wall}
+        return SearchResult(features, np.array(W), label, self.curve, selection, budget)
+
+
+def _not_called(x):  # differential_evolution's func: the population is scored in batch (workers)
+    raise AssertionError("the search scores candidates in batches")
+
+
+def search(defender: dict, shape, starts: list[Start], settings: SearchSettings, seed: int, evaluate,
+           label: str = "search") -> SearchResult:
+    """A black-box best response against ``defender`` (module docstring).
+
+    Parameters
+    ----------
+    defender : dict
+        The defender part of a job: ``backend``, ``registry``, ``config`` (its problem with
+        ``attack.model = "none"`` and the attack probability), ``options``, ``files``.
+    shape : tuple
+        (M, F_a, NU) of the searched weights (:attr:`SearchSettings.features`).
+    starts : list of Start
+        Start candidates (transferred attackers, the actor-critic result, the linear attack).
+    settings : SearchSettings
+    seed : int
+        Entropy of the rollouts' and the optimiser's SeedSequences.
+    evaluate : callable
+        ``evaluate(jobs) -> results`` in job order (:meth:`studies.sweep.executors.Evaluator.map`).
+    label : str
+        Prefix of the jobs' keys.
+    """
+    return _Search(defender, shape, starts, settings, seed, evaluate, label).run()
+
+
+def search_policy(result: SearchResult, problem, **meta):
+    """The chosen attacker as a policy file's contents (``role = "attacker"``), its meta holding
+    the method, the search budget and selection and a summary of the curve, merged with ``meta``."""
+    from importlib import metadata
+
+    from workbench.adversary import attacker_data
+
+    versions = {}
+    for pkg in ("dslc-workbench", "numpy", "scipy", "cma"):
+        try:
+            versions[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            versions[pkg] = "not installed"
+    info = {"method": result.budget["method"], "search": result.budget, "selection": result.selection,
+            "chosen": result.chosen, "final_generation": result.curve[-1] if result.curve else None,
+            "problem": {"robots": problem.robots, "task": problem.task.kind, "beta": np.asarray(problem.beta).tolist(),
+                        "attack_bound": list(problem.limits.attack_bound),
+                        "defence_bound": list(problem.limits.defence_bound), "duration": problem.timing.duration},
+            "versions": versions}
+    info.update(meta)
+    return attacker_data(problem, result.features, result.weights, info)
+
+
+def run_searches(requests: list[dict], evaluator, threads: int | None = None) -> list:
+    """Run several searches (``requests``: keyword arguments of :func:`search` without
+    ``evaluate``) sharing one evaluator; with a parallel evaluator each search runs in its own
+    thread, so that the rollouts of all of them keep the workers busy. Returns, in order, each
+    SearchResult or the exception it raised."""
+    def one(req):
+        try:
+            return search(evaluate=evaluator.map, **req)
+        except Exception as exc:  # one failed best response is recorded, the others go on
+            return exc
+
+    if not getattr(evaluator, "parallel", False) or len(requests) <= 1:
+        return [one(r) for r in requests]
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(max_workers=threads or min(len(requests), 32)) as pool:
+        return list(pool.map(one, requests))
