@@ -16,8 +16,30 @@ meta's ``defender.learns_online`` and ``defender.note`` say which.
 the one doing the most damage. The candidates are the initial weights and the weights after
 each episode.
 
+``--method`` chooses how the attacker is found:
+
+* ``actor-critic`` (the default): the trainer above, alone.
+* ``cma`` or ``de``: a black-box search of the same attacker's weights on closed-loop rollouts
+  of the actual defender, online learning included (:mod:`studies.best_response`: CMA-ES or
+  differential evolution, common random numbers, a bounded damage score for diverged runs).
+  It starts from the actor-critic result (trained first, ``--episodes``), from every attacker
+  given with ``--start`` (e.g. the attacker trained alongside DSLC, a ``workbench train``
+  policy) and from the linear attack K x mapped into the parametrisation, and keeps the
+  candidate that does the most damage on held-out validation rollouts; the starts are
+  candidates, so the result never does less damage there than any of them. Its budget is
+  ``--population`` x ``--generations`` x ``--training-seeds`` rollouts plus the starts' and the
+  validation's (:meth:`~studies.best_response.SearchSettings.budget`, recorded in the meta);
+  ``--workers`` processes run them. The actor-critic stays the default here because it is the
+  paper's learner and costs ``--episodes`` runs; the black-box search costs tens of times more
+  and is the default of sweeps and of the exploitability study, where the bound matters.
+
+``--critic value|costate`` sets the defender's critic (a learner option, passed like ``--init``
+of ``workbench run``).
+
 Writes ``OUT`` (a policy file with ``role = "attacker"``) and ``OUT`` with the suffix
-``.curve.csv`` (columns ``episode, IAE, Jc, status``). Replay the attacker with
+``.curve.csv`` (actor-critic: columns ``episode, IAE, Jc, status``; black-box: one row per
+generation, ``generation, rollouts, best, mean, best_so_far, diverged`` of the damage score,
+generation 0 the starts). Replay the attacker with
 ``workbench run --attack learned --attack-policy OUT`` or ``workbench sweep --attack learned
 --attack-policy OUT``. Every input is validated before the first episode. Bad input prints one
 line naming the field, exits with code 2 and writes nothing.
@@ -32,8 +54,12 @@ from pathlib import Path
 
 import click
 
-from workbench.adversary import EPISODES, INITS, PREDICTIONS, VALIDATION_EPISODES, BestResponseSettings, EpisodeRecord
+from workbench.adversary import (BLACK_BOX_METHODS, EPISODES, INITS, METHODS, PREDICTIONS, VALIDATION_EPISODES,
+                                 BestResponseSettings, EpisodeRecord)
 from workbench.errors import ConfigError
+
+from .best_response import CURVE_COLUMNS as SEARCH_CURVE_COLUMNS
+from .best_response import SearchSettings
 
 from . import options as O
 
@@ -54,6 +80,12 @@ def _sha256(path) -> str:
 
 
 _DEFAULTS = BestResponseSettings()
+_SEARCH = SearchSettings()
+#: Flags of the black-box search and the SearchSettings field each sets.
+SEARCH_FLAGS = {"--population": "population", "--generations": "generations", "--training-seeds": "training_seeds",
+                "--validation-seeds": "validation_seeds", "--sigma0": "sigma0"}
+#: Defender critics (the learners' ``critic`` option).
+CRITICS = ("value", "costate")
 #: Most episodes one command trains (as ``workbench train``): a bound a run can reach.
 MAX_EPISODES = 100_000
 
@@ -74,39 +106,166 @@ MAX_EPISODES = 100_000
 @click.option("--validation", type=int, default=None,
               help=f"Validation episodes per candidate; the candidate doing most damage is kept "
                    f"(default {VALIDATION_EPISODES}; 0: keep the final weights).")
+@click.option("--method", type=click.Choice(METHODS), default="actor-critic", show_default=True,
+              help="How the attacker is found: actor-critic (the trainer), cma (CMA-ES) or de (differential "
+                   "evolution), a black-box search on closed-loop rollouts started from the actor-critic result, "
+                   "--start and the linear attack.")
+@click.option("--critic", type=click.Choice(CRITICS), default=None,
+              help="The defender's critic (learners' critic option): value or costate.")
+@click.option("--start", "starts", multiple=True, type=click.Path(dir_okay=False),
+              help="Attacker policy .npz to start the black-box search from (repeatable), e.g. a DSLC-trained policy.")
+@click.option("--population", type=int, default=None,
+              help=f"Black-box: candidates per generation, 5..1000 (default {_SEARCH.population}).")
+@click.option("--generations", type=int, default=None,
+              help=f"Black-box: generations, 1..10000 (default {_SEARCH.generations}).")
+@click.option("--training-seeds", type=int, default=None,
+              help=f"Black-box: rollouts per candidate, the same seeds for all, 1..1000 (default {_SEARCH.training_seeds}).")
+@click.option("--validation-seeds", type=int, default=None,
+              help=f"Black-box: held-out rollouts per finalist and start, 1..1000 (default {_SEARCH.validation_seeds}).")
+@click.option("--sigma0", type=float, default=None,
+              help=f"Black-box: initial step size in weight units, in (0, {_SEARCH.weight_bound:g}] "
+                   f"(default {_SEARCH.sigma0:g}).")
+@click.option("--workers", type=int, default=None,
+              help="Black-box: processes running the rollouts (default: the CPU count; 1 = in this process).")
 @click.option("--out", required=True, type=click.Path(dir_okay=False), help="Attack policy file to write (.npz).")
 @click.option("--quiet", is_flag=True, help="No progress bar and no summary.")
-def train_attacker(against, policy, no_learn, episodes, init, prediction, eta_c, eta_a, iterations, validation, out, quiet,
-                   config_path, **flags):
+def train_attacker(against, policy, no_learn, episodes, init, prediction, eta_c, eta_a, iterations, validation, method,
+                   critic, starts, population, generations, training_seeds, validation_seeds, sigma0, workers, out,
+                   quiet, config_path, **flags):
     """Learn the best-response attacker against the defender AGAINST and save it to OUT."""
     from workbench.adversary import attacker_policy
 
     from . import provenance, runner
 
-    O.check_flags_accepted(against, "--against", **{"--policy": ("policy", policy), "--no-learn": ("learn", no_learn)})
+    O.check_flags_accepted(against, "--against", **{"--policy": ("policy", policy), "--no-learn": ("learn", no_learn),
+                                                    "--critic": ("critic", critic)})
+    search = {"population": population, "generations": generations, "training_seeds": training_seeds,
+              "validation_seeds": validation_seeds, "sigma0": sigma0}
+    search_settings, workers = _check_search(method, search, starts, workers)
     cfg, settings, path = _check_request(against, episodes, validation, out, config_path, flags, policy,
                                          {"init": init, "prediction": prediction, "eta_c": eta_c, "eta_a": eta_a,
-                                          "iterations": iterations})
+                                          "iterations": iterations}, method, starts)
+    start_policies = _start_policies(starts, cfg.problem)
     opts = _defender_options(policy, no_learn, cfg.problem)
+    if critic is not None:
+        opts["critic"] = critic
     defender, _ = runner.build(cfg, against, opts)
     result = _train(cfg, defender, against, episodes, settings, validation, quiet)
     record = _defender_record(against, {**cfg.controller_options.get(against, {}), **opts}, defender, policy, result)
-    data = attacker_policy(result, defender=record, seed=cfg.seed, git_commit=provenance.git_commit(),
-                           command="train-attacker")
+    meta = dict(defender=record, seed=cfg.seed, git_commit=provenance.git_commit(), command="train-attacker")
+    if method in BLACK_BOX_METHODS:
+        found = _search(cfg, against, opts, config_path, flags, result, start_policies, search_settings, workers, quiet)
+        data = _search_policy(found, cfg, result, meta)
+        curve = found.to_pandas()
+    else:
+        data = attacker_policy(result, **meta)
+        curve = result.to_pandas()
     iae_note = O.iae_window_note(cfg)
     if iae_note:  # the selection by validation IAE had nothing to compare
         data = type(data)(**{**data.__dict__, "meta": {**data.meta, "warnings": [iae_note]}})
     data.save(path)
     from workbench.io import atomic_write_text
 
-    atomic_write_text(curve_path(path), result.to_pandas().to_csv(index=False, float_format="%.9g"))
+    atomic_write_text(curve_path(path), curve.to_csv(index=False, float_format="%.9g"))
     if not quiet:
-        click.echo(_summary(against, episodes, result, path))
+        click.echo(_summary(against, episodes, result, path) if method not in BLACK_BOX_METHODS
+                   else _search_summary(against, found, path))
         if iae_note:
             click.echo(f"  warning: {iae_note}")
 
 
-def _check_request(against, episodes, validation, out, config_path, flags, policy, given) -> tuple:
+def _check_search(method: str, search: dict, starts, workers) -> tuple:
+    """(SearchSettings or None, workers) of the black-box flags (ConfigError naming the flag)."""
+    import os
+
+    given = {flag: search[name] for flag, name in SEARCH_FLAGS.items() if search[name] is not None}
+    if method not in BLACK_BOX_METHODS:
+        extra = list(given) + (["--start"] if starts else []) + (["--workers"] if workers is not None else [])
+        if extra:
+            raise ConfigError(extra[0], f"applies to the black-box search only (--method {' or '.join(BLACK_BOX_METHODS)}); "
+                                        f"the method is {method!r}")
+        return None, 1
+    if workers is not None and (isinstance(workers, bool) or not 1 <= workers <= 1024):
+        raise ConfigError("--workers", f"must be an integer in [1, 1024], got {workers}")
+    flag_of = {name: flag for flag, name in SEARCH_FLAGS.items()}
+    try:
+        settings = SearchSettings(method=method, **{k: v for k, v in search.items() if v is not None})
+    except ConfigError as exc:  # name the flag that set the field
+        name = exc.field.removeprefix("search.")
+        raise ConfigError(flag_of.get(name, exc.field), exc.reason) from None
+    return settings, (os.cpu_count() or 1) if workers is None else workers
+
+
+def _start_policies(starts, problem) -> list:
+    """The ``--start`` attackers as (label, PolicyData), each checked against the team."""
+    from workbench.policy import load_policy
+
+    out = []
+    for i, path in enumerate(starts):
+        data = load_policy(path, "--start")
+        data.check_compatible(problem.neighbourhood_dim, "--start")
+        out.append((f"{i + 1}-{Path(path).name}", data))
+    return out
+
+
+def _search(cfg, against: str, opts: dict, config_path, flags, result, start_policies, settings, workers: int, quiet: bool):
+    """The black-box search from the actor-critic result, the ``--start`` attackers and the
+    linear attack, its rollouts in ``workers`` processes."""
+    from tqdm import tqdm
+
+    from workbench import config as wb_config
+    from workbench.adversary import attacker_weights, linear_attacker_weights
+    from workbench.features import count
+
+    from .best_response import Start, search
+    from .sweep.executors import Evaluator
+    from .sweep.jobs import attach, registry_entry
+
+    problem = cfg.problem
+    raw = wb_config.merge(wb_config.read_toml(config_path) if config_path is not None else {}, O.overrides(**flags))
+    raw = wb_config.merge(raw, {"seed": cfg.seed})
+    defender = attach({"backend": against, "registry": registry_entry(against), "config": raw, "options": opts})
+    defender = {k: defender[k] for k in ("backend", "registry", "config", "options", "files")}
+    learner = result.learner
+    starts = [Start("actor-critic", learner.settings.attacker_features, learner.Wa.copy())]
+    starts += [Start(label, data.attacker_features, attacker_weights(data, problem.robots)) for label, data in start_policies]
+    starts.append(Start("linear", settings.features, linear_attacker_weights(problem, settings.features)))
+    shape = (problem.robots, count(settings.features, problem.neighbourhood_dim), problem.robot.NU)
+    bar = tqdm(total=settings.budget(len(starts)), unit="rollout", desc=f"{settings.method} search against {against}",
+               disable=True if quiet else None, dynamic_ncols=True, file=sys.stderr)
+    with Evaluator(workers) as evaluator:
+        def evaluate(jobs):
+            out = evaluator.map(jobs)
+            bar.update(len(jobs))
+            return out
+
+        try:
+            return search(defender, shape, starts, settings, cfg.seed, evaluate, label=f"search-{against}")
+        finally:
+            bar.close()
+
+
+def _search_policy(found, cfg, result, meta: dict):
+    """The searched attacker's policy file contents: the search's record, and the actor-critic
+    start's selection and prediction."""
+    from dataclasses import asdict
+
+    from .best_response import search_policy
+
+    ac = {"settings": result.learner.settings.to_dict(), "selection": result.selection, "prediction": result.prediction,
+          "episodes": [asdict(r) for r in result.curve]}
+    return search_policy(found, cfg.problem, actor_critic=ac, **meta)
+
+
+def _search_summary(against: str, found, path) -> str:
+    chosen = next(c for c in found.selection["candidates"] if c["candidate"] == found.chosen)
+    return (f"best response to {against}: {found.budget['method']} search, {found.budget['rollouts_used']} rollouts "
+            f"(at most {found.budget['rollouts_max']}), kept {found.chosen} (validation damage "
+            f"{chosen['validation_score']:.4g}) -> {path}")
+
+
+def _check_request(against, episodes, validation, out, config_path, flags, policy, given, method="actor-critic",
+                   starts=()) -> tuple:
     """(configuration, BestResponseSettings, output path): every input checked before the first
     episode (ConfigError naming the field)."""
     import numpy as np
@@ -128,9 +287,11 @@ def _check_request(against, episodes, validation, out, config_path, flags, polic
         raise ConfigError("--validation", f"must be an integer in [0, {MAX_EPISODES}], got {validation}")
     settings = BestResponseSettings(**{k: v for k, v in given.items() if v is not None})
     inputs = O.input_files(cfg, config_path, **{"--policy": policy})
+    inputs.update({f"--start {i + 1}": p for i, p in enumerate(starts)})
     path = O.check_out_file(out, ours=O.policy_written_by("train-attacker"), inputs=inputs)
+    columns = SEARCH_CURVE_COLUMNS if method in BLACK_BOX_METHODS else CURVE_COLUMNS
     O.check_companion_files(path, (CURVE_SUFFIX,), "train-attacker", inputs=inputs,
-                            headers={CURVE_SUFFIX: ",".join(CURVE_COLUMNS)})
+                            headers={CURVE_SUFFIX: ",".join(columns)})
     return cfg, settings, path
 
 

@@ -48,9 +48,14 @@ Selection
 ---------
 The candidates are every start (exactly as given, in its own feature kind) and the
 ``finalists`` best distinct search points by training score. Each is replayed on
-``validation_seeds`` held-out rollouts; the largest mean validation score wins, ties going to
-the earlier candidate (starts first). A start is a candidate, so the result is never worse on
-validation than any start.
+``validation_seeds`` held-out rollouts (the same seeds for all). The start with the largest
+mean validation score is kept (ties: the earlier) unless a search point beats it: a larger
+mean and at least as much damage on every validation seed; of those, the one with the largest
+mean. The seed-by-seed condition is there because the finalists are the survivors of many
+comparisons on few seeds: a point that wins on the mean by one lucky seed is as likely as not
+weaker on the next draw, and a best response that loses to the start it began from on the
+study's own seeds is the failure this search exists to remove. The result is never worse on
+validation than any start: it is the best start or a point whose mean exceeds it.
 
 Budget (closed-loop rollouts per best response)
 -----------------------------------------------
@@ -242,7 +247,7 @@ class _Search:
             sc = [damage_score(r["IAE"], r["run_status"], r["diverged_at"], r["duration"], self.s.iae_cap) for r in runs]
             diverged = sum(r["run_status"] != "ok" for r in runs)
             out.append({"score": float(np.mean(sc)), "IAE": float(np.mean([r["IAE"] for r in runs])) if not diverged
-                        else math.inf, "diverged": diverged})
+                        else math.inf, "diverged": diverged, "per_seed": sc})
         return out
 
     def generation(self, g: int, X: np.ndarray) -> list[float]:
@@ -330,7 +335,7 @@ class _Search:
                   for st, r in zip(self.starts, start_res)]
                  + [(label, score, s.features, W) for label, score, W in finalists])
         val = self.scores([(f, W) for _, _, f, W in cands], VALIDATION_STREAM, s.validation_seeds)
-        best = max(range(len(cands)), key=lambda i: (val[i]["score"], -i))
+        best = _choose(val, len(self.starts))
         label, _, features, W = cands[best]
         rows = [{"candidate": c[0], "training_score": c[1], "validation_score": v["score"], "IAE": v["IAE"],
                  "diverged": v["diverged"]} for c, v in zip(cands, val)]
@@ -338,6 +343,20 @@ class _Search:
         budget = {**s.to_dict(), "starts": len(self.starts), "rollouts_max": s.budget(len(self.starts)),
                   "rollouts_used": self.rollouts, "wall_s": wall}
         return SearchResult(features, np.array(W), label, self.curve, selection, budget)
+
+
+def _choose(val: list[dict], starts: int) -> int:
+    """Index of the kept candidate (module docstring, Selection): the start with the largest
+    mean validation score (ties: the earlier), replaced by the search point of largest mean that
+    does more damage than it on average and at least as much on every validation seed."""
+    order = lambda i: (val[i]["score"], -i)  # noqa: E731
+    if starts == 0:
+        return max(range(len(val)), key=order)
+    best = max(range(starts), key=order)
+    for j in sorted(range(starts, len(val)), key=order, reverse=True):
+        if val[j]["score"] > val[best]["score"] and all(a >= b for a, b in zip(val[j]["per_seed"], val[best]["per_seed"])):
+            return j
+    return best
 
 
 def _not_called(x):  # differential_evolution's func: the population is scored in batch (workers)
