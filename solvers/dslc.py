@@ -976,7 +976,7 @@ class DSLCController(Controller):
     def _costate_pass_kernel(self, t0: float, x0: np.ndarray) -> None:
         held = [self._kernel_step(t0 + k * self.T) for k in range(self.N + 1)]
         couplings = [self._at(t0 + k * self.T)[0] for k in range(self.N + 1)]
-        tables = [self._jacobian_table(couplings[k], couplings[min(k + 1, self.N)]) for k in range(self.N + 1)]
+        tables = [self._jacobian_weights(couplings[k], couplings[min(k + 1, self.N)]) for k in range(self.N + 1)]
         steps = [(*h[0], tab.ctypes.data) for h, tab in zip(held, tables)]
         weights = [np.ascontiguousarray(w, float) for w in self._current()]
         from solvers.dslc_kernel import costate_pass
@@ -1067,6 +1067,21 @@ class DSLCController(Controller):
             if len(self._jac_tables) > 64:
                 self._jac_tables.clear()
             hit = self._jac_tables[key] = (c0, c1, slot_table(c0, c1))  # couplings held: ids stay theirs
+        return hit[2]
+
+    def _jacobian_weights(self, c0, c1) -> np.ndarray:
+        """The kernel's form of :func:`slot_table`: blocked one-hot weights [nblk, (K+1)^3, BLOCK]
+        (entry (s, t, d) = 1 where the table sends slot (s, t) to slot d of z_i)."""
+        key = ("w", id(c0), id(c1))
+        hit = self._jac_tables.get(key)
+        if hit is None:
+            from solvers.dslc_kernel import BLOCK, blocked
+
+            table = self._jacobian_table(c0, c1)                                     # [M, K+1, K+1]
+            m, k1 = table.shape[0], table.shape[1]
+            onehot = (table[:, :, :, None] == np.arange(k1)).astype(float)          # [M, K+1, K+1, K+1]
+            nblk = -(-m // BLOCK)
+            hit = self._jac_tables[key] = (c0, c1, blocked(onehot.reshape(m, -1), nblk))
         return hit[2]
 
     def costate_terms(self, x: np.ndarray, coupling, params, coupling_next, params_next, last: bool) -> dict:

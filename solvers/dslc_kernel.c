@@ -542,8 +542,9 @@ long long dslc_sizes(long long which) {
 
 /* The buffers of the costate pass (blocked = [block][row][lane]): x, xn as in dslc_ws; nb, mask,
    par, dest: per-step tables of the neighbours [M, K], mask [M, K], params [M, NPAR] and the
-   destination slots [M, K+1, K+1] of the local Jacobian (solvers.dslc.slot_table of the couplings
-   at t and t + T); W_c [n][n] (feature, output), W_s, W_a [n][NU], b_c [n], b_s, b_a [NU]; P2 =
+   blocked 0/1 destination weights [nblk][(K+1)^3][B] of the local Jacobian (entry (s, t, d): slot
+   d of z_i receives A_r's block t for robot r in slot s of z_i+; solvers.dslc.slot_table of the
+   couplings at t and t + T, one-hot); W_c [n][n] (feature, output), W_s, W_a [n][NU], b_c [n], b_s, b_a [NU]; P2 =
    P + P' [NX NX]; Q [n, n]; mats = [R_s, R_a] (NU x NU row-major); beta [1]; scal = [T, eta_c,
    eta_s, eta_a, gamma, s, box_s (NU), box_a (NU)]; scratch [C_ROWS]; xmax as in dslc_ws; fz: the
    tanh features tanh(z / s) [n] at z (read [k & 1], written [(k + 1) & 1]), th: tanh(x+ / s) [NX]
@@ -557,7 +558,7 @@ typedef struct {
     const long long* const* nb;
     const double* const* mask;
     const double* const* par;
-    const long long* const* dest;
+    const double* const* dest;
     double* Wc;
     double* Ws;
     double* Wa;
@@ -612,7 +613,7 @@ double dslc_cstep(long long M, long long k, dslc_cws* ws) {
     const double* mask = ws->mask[k];
     const double* maskn = ws->mask[k + 1];
     const double* par = ws->par[k];
-    const long long* dest = ws->dest[k];
+    const double* dest = ws->dest[k];
     double *Wc = ws->Wc, *Ws = ws->Ws, *Wa = ws->Wa, *bcv = ws->bc, *bsv = ws->bs, *bav = ws->ba;
     const double *P2 = ws->P2, *Q = ws->Q, *mats = ws->mats, *beta = ws->beta, *scal = ws->scal;
     double* scr = ws->scratch;
@@ -735,28 +736,41 @@ double dslc_cstep(long long M, long long k, dslc_cws* ws) {
             for (c = 0; c < NX; c++) gj[c * B] += li[c * B] * mk;
         }
 
-    /* (dz_i+/dz_i)' lambda+_i: robot r in slot s of z_i+, A_r' lambda+_i[s] by slot t of z_r, added
-       to the slot dest[i, s, t] of z_i (K + 1: discarded) */
-    for (i = 0; i < M; i++) {
-        const long long li_ = i / B, lr = i % B;
-        double out[NN + NX];
-        const double* lam = scr + (li_ * C_ROWS + C_LN) * B + lr;
-        const long long* di = dest + i * (K + 1) * (K + 1);
-        for (a = 0; a < NN + NX; a++) out[a] = 0.0;
+    /* (dz_i+/dz_i)' lambda+_i, a block at a time: robot r in slot s of z_i+ (A_r gathered lane by
+       lane for s > 0), v_t = A_r[:, t]' lambda+_i[s] for every slot t of z_r, added to the slots d
+       of z_i with the 0/1 weights dest[s, t, d] (all zero when q is not in z_i) */
+    for (bk = 0; bk < nblk; bk++) {
+        double* sc = scr + bk * C_ROWS * B;
+        const double* wd = dest + bk * (K + 1) * (K + 1) * (K + 1) * B;
+        vd out[NN];
+        double Ag[NX * NN * B];
+        for (a = 0; a < NN; a++) out[a] = bc(0.0);
         for (s = 0; s <= K; s++) {
-            const long long rr = s == 0 ? i : nbn[i * K + s - 1];
-            const double* Ar = scr + ((rr / B) * C_ROWS + C_A) * B + rr % B;
+            const double* Ab = sc + C_A * B;
+            if (s > 0) {
+                for (r = 0; r < B; r++) {
+                    i = bk * B + r;
+                    const long long rr = i < M ? nbn[i * K + s - 1] : 0;
+                    const double* src = scr + ((rr / B) * C_ROWS + C_A) * B + rr % B;
+                    for (a = 0; a < NX * NN; a++) Ag[a * B + r] = src[a * B];
+                }
+                Ab = Ag;
+            }
+            vd lam[NX];
+            for (a = 0; a < NX; a++) lam[a] = LD(sc + (C_LN + s * NX + a) * B);
             for (t = 0; t <= K; t++) {
-                const long long d = di[s * (K + 1) + t];
-                if (d > K) continue;   /* q not in z_i: no block */
+                vd v[NX];
                 for (c = 0; c < NX; c++) {
-                    double v = 0.0;
-                    for (a = 0; a < NX; a++) v += Ar[((t * NX + c) * NX + a) * B] * lam[(s * NX + a) * B];
-                    out[d * NX + c] += v;
+                    v[c] = bc(0.0);
+                    for (a = 0; a < NX; a++) v[c] += LD(Ab + ((t * NX + c) * NX + a) * B) * lam[a];
+                }
+                for (long long d = 0; d <= K; d++) {
+                    vd w = LD(wd + ((s * (K + 1) + t) * (K + 1) + d) * B);
+                    for (c = 0; c < NX; c++) out[d * NX + c] += w * v[c];
                 }
             }
         }
-        for (a = 0; a < NN; a++) scr[(li_ * C_ROWS + C_JT + a) * B + lr] = out[a];
+        for (a = 0; a < NN; a++) ST(sc + (C_JT + a) * B, out[a]);
     }
 
     /* C. actor, attacker, critic */

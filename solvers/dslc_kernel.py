@@ -284,6 +284,11 @@ def _aligned(count: int) -> np.ndarray:
     return buf[skip:skip + count]
 
 
+def blocked(a: np.ndarray, nblk: int) -> np.ndarray:
+    """:func:`_blocked` (for the costate pass's per-step tables)."""
+    return _blocked(a, nblk)
+
+
 def _blocked(a: np.ndarray, nblk: int) -> np.ndarray:
     """[M, r] -> [nblk, r, BLOCK] flat (robot i at block i // BLOCK, lane i % BLOCK; padding zero)."""
     m, rows = a.shape
@@ -431,7 +436,7 @@ class CostateWorkspace:
 
 def costate_pass(kernel: Kernel, ws: CostateWorkspace, x0: np.ndarray, steps, weights) -> float:
     """One costate pass in place on the C-contiguous float64 ``weights`` (W_c, W_s, W_a, b_c, b_s,
-    b_a).  ``steps`` are the addresses (neighbours, mask, params, slot table int64 [M, K+1, K+1])
+    b_a).  ``steps`` are the addresses (neighbours, mask, params, blocked one-hot slot weights)
     of the N + 1 steps.  Returns the sum over the N steps of mean_i |e_i|^2."""
     if x0.shape != (ws.m, ws.nx) or tuple(w.shape for w in weights) != ws.shapes:
         raise ValueError(f"costate pass of {ws.m} robots got x0 {x0.shape} and weights "
