@@ -754,6 +754,7 @@ class DSLCController(Controller):
         if self._kernel is not None and self.critic == "costate":
             try:
                 dslc_kernel.costate_function(self._kernel)
+                dslc_kernel.costate_act_function(self._kernel)
             except (dslc_kernel.KernelUnavailable, AttributeError, OSError) as exc:
                 why.append(str(exc))
                 self._kernel = None
@@ -774,6 +775,8 @@ class DSLCController(Controller):
                                                          self.terminal == "penalty", self.bias,
                                                          track_bound=self.retries > 0, nx=self.nx, nu=self.nu)
                 self._kcoupling, self._kparams = {}, {}
+                self._kbox_s = np.ascontiguousarray(box_s, float)
+                dslc_kernel.costate_act_function(self._kernel)
                 return
             consts = (np.ascontiguousarray(self.P, float), np.ascontiguousarray(self.Q, float),
                       np.ascontiguousarray(np.concatenate([np.ravel(a) for a in (self.R_s, self.R_a, self.R_s_inv,
@@ -1190,7 +1193,18 @@ class DSLCController(Controller):
             self._check_finite()
         J = None
         if self.critic == "costate":
-            us = self._policy_out(self.actor_features, self.Ws, self.bs, self.box_s, obs.x_n)   # [M, NU]
+            x_n = obs.x_n
+            if self._kernel is not None and x_n.shape == (self.problem.robots, self.n):
+                from solvers.dslc_kernel import costate_act
+
+                x_n = x_n if x_n.flags.c_contiguous and x_n.dtype == np.float64 else np.ascontiguousarray(x_n, float)
+                self.Wc, self.Ws, self.bc, self.bs = (w if w.flags.c_contiguous else np.ascontiguousarray(w, float)
+                                                      for w in (self.Wc, self.Ws, self.bc, self.bs))
+                us, J = costate_act(self._kernel, x_n, (self.Wc, self.Ws, self.bc, self.bs), self._kbox_s,
+                                    self.feature_scale, (self.actor_features == "linear",
+                                                         self.critic_features == "linear"))
+            else:
+                us = self._policy_out(self.actor_features, self.Ws, self.bs, self.box_s, x_n)   # [M, NU]
         elif self._kernel is not None:
             x_n = obs.x_n if obs.x_n.flags.c_contiguous and obs.x_n.dtype == np.float64 else np.ascontiguousarray(obs.x_n, float)
             if x_n.shape == self._kphi.shape:

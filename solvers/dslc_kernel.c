@@ -872,3 +872,59 @@ double dslc_cpass(long long M, dslc_cws* ws, const double* x0, double* const* w)
 }
 
 long long dslc_csizes(void) { return (long long)sizeof(dslc_cws); }
+
+/* Deployment of the costate learner: u_s = clip(W_s' phi_s + b_s) [M, NU] and J = sum_i 1/2 z_i'
+   lambda_i(z_i) (lambda = W_c' phi_c + b_c), phi = tanh(z / s) or z, on the caller's row-major
+   arrays xn [M, n], W_s [M, n, NU], b_s [M, NU], W_c [M, n, n], b_c [M, n].  Mirrored in
+   dslc_kernel.py by CostateActStruct (its size is checked at load). */
+typedef struct {
+    const double* xn;
+    const double* Ws;
+    const double* bs;
+    const double* Wc;
+    const double* bc;
+    const double* box;
+    double* us;
+    long long M, n, actor_linear, critic_linear;
+    double scale;
+} dslc_cact_args;
+
+DSLC_CLONES
+double dslc_cact(const dslc_cact_args* args) {
+    const long long M = args->M;
+    const double *xn = args->xn, *Ws = args->Ws, *bs = args->bs, *Wc = args->Wc, *bcv = args->bc, *box = args->box;
+    const double s = args->scale;
+    double* us = args->us;
+    long long i, e;
+    int a, c, f;
+    double J = 0.0;
+    if (args->n != NN) {
+        for (i = 0; i < NU * M; i++) us[i] = NAN;
+        return NAN;
+    }
+    for (i = 0; i < M; i += B) {
+        const long long nv = M - i < B ? M - i : B;
+        double th[B * NN];
+        _Pragma("GCC unroll 1") for (e = 0; e < nv * NN; e++) th[e] = tanh(xn[i * NN + e] / s);
+        for (long long r = 0; r < nv; r++) {
+            const double* z = xn + (i + r) * NN;
+            const double* ps = args->actor_linear ? z : th + r * NN;
+            const double* pc = args->critic_linear ? z : th + r * NN;
+            const double* w = Ws + (i + r) * NN * NU;
+            const double* wc = Wc + (i + r) * NN * NN;
+            double v[NU], lam[NN], Ji = 0.0;
+            for (c = 0; c < NU; c++) v[c] = 0.0;
+            for (f = 0; f < NN; f++)
+                for (c = 0; c < NU; c++) v[c] += ps[f] * w[f * NU + c];
+            for (c = 0; c < NU; c++) us[(i + r) * NU + c] = clipd(v[c] + bs[(i + r) * NU + c], box[c]);
+            for (a = 0; a < NN; a++) lam[a] = 0.0;
+            for (f = 0; f < NN; f++)
+                for (a = 0; a < NN; a++) lam[a] += pc[f] * wc[f * NN + a];
+            for (a = 0; a < NN; a++) Ji += z[a] * (lam[a] + bcv[(i + r) * NN + a]);
+            J += 0.5 * Ji;
+        }
+    }
+    return J;
+}
+
+long long dslc_cact_size(void) { return (long long)sizeof(dslc_cact_args); }

@@ -395,6 +395,43 @@ def costate_function(kernel: Kernel):
     return fn
 
 
+class CostateActStruct(ctypes.Structure):
+    """``dslc_cact_args`` of ``dslc_kernel.c``: the costate deployment act (its size is checked at load)."""
+
+    _p, _ll = ctypes.c_void_p, ctypes.c_longlong
+    _fields_ = [("xn", _p), ("Ws", _p), ("bs", _p), ("Wc", _p), ("bc", _p), ("box", _p), ("us", _p), ("M", _ll),
+                ("n", _ll), ("actor_linear", _ll), ("critic_linear", _ll), ("scale", ctypes.c_double)]
+
+
+def costate_act_function(kernel: Kernel):
+    """``dslc_cact`` of ``kernel``'s library (bound once per kernel; the struct size is checked)."""
+    fn = getattr(kernel, "_cact", None)
+    if fn is None:
+        lib = ctypes.CDLL(kernel.path)
+        size = lib.dslc_cact_size
+        size.restype, size.argtypes = ctypes.c_longlong, []
+        if size() != ctypes.sizeof(CostateActStruct):
+            raise KernelUnavailable(f"{kernel.path}: costate act struct of {size()} bytes, expected "
+                                    f"{ctypes.sizeof(CostateActStruct)}")
+        fn = lib.dslc_cact
+        fn.restype, fn.argtypes = ctypes.c_double, [ctypes.c_void_p]
+        kernel._cact = fn
+    return fn
+
+
+def costate_act(kernel: Kernel, x_n: np.ndarray, weights, box_s: np.ndarray, scale: float,
+                linear: tuple[bool, bool]) -> tuple[np.ndarray, float]:
+    """(u_s [M, NU], J) of the costate learner's deployment at x_N (C-contiguous float64 [M, n]);
+    ``weights`` = (W_c, W_s, b_c, b_s) C-contiguous float64, ``linear`` = (actor, critic)."""
+    Wc, Ws, bc, bs = weights
+    m, n = x_n.shape
+    us = np.empty((m, Ws.shape[2]))
+    args = CostateActStruct(xn=address(x_n), Ws=address(Ws), bs=address(bs), Wc=address(Wc), bc=address(bc),
+                            box=box_s.ctypes.data, us=address(us), M=m, n=n, actor_linear=int(linear[0]),
+                            critic_linear=int(linear[1]), scale=float(scale))
+    return us, costate_act_function(kernel)(ctypes.addressof(args))
+
+
 class CostateWorkspace:
     """Blocked buffers of one team size for :func:`costate_pass` (allocated once per reset).
 

@@ -287,7 +287,7 @@ def test_costate_policy_round_trip_and_deploys_on_100_robots(tmp_path):
     z = big.coupling(0.0).gather(x)
     want = np.clip(np.einsum("mf,mfk->mk", np.tanh(z / 2.0), data.actor[idx]) + data.actor_bias[idx],
                    -big.limits.defence_box, big.limits.defence_box)
-    np.testing.assert_allclose(u, want, rtol=1e-15, atol=1e-15)
+    np.testing.assert_allclose(u, want, rtol=1e-13, atol=1e-13)   # the compiled act: tanh to an ulp or two
     with pytest.raises(ConfigError, match="costate critic"):
         make_controller("dslc", policy=str(path))
     with pytest.raises(ConfigError, match="feature_scale"):
@@ -431,3 +431,19 @@ def test_costate_kernel_runs_a_closed_loop_like_the_reference():
         out.append(simulate(p, c, np.random.default_rng(3)))
         assert c.kernel_used == kernel
     np.testing.assert_allclose(out[1].u_s, out[0].u_s, rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("robots", [3, 13])
+def test_costate_kernel_act_equals_reference(robots):
+    """The compiled deployment act (u_s and J = sum_i 1/2 z' lambda_i(z)) against the reference:
+    1e-13 (one tanh per feature, libmvec against numpy, then sums of 8 terms)."""
+    p = _team(robots)
+    _kernel_or_skip(p)
+    x = np.random.default_rng(4).uniform(-0.7, 0.7, (robots, 4))
+    out = []
+    for kernel in ("reference", "c"):
+        c = make_controller("dslc", critic="costate", kernel=kernel, init="random", init_scale=0.5, learn=False)
+        c.reset(p, np.random.default_rng(1))
+        out.append((c.act(_obs(p, x)), c.J_history[-1][1]))
+    np.testing.assert_allclose(out[1][0], out[0][0], rtol=1e-13, atol=1e-13)
+    assert out[1][1] == pytest.approx(out[0][1], rel=1e-13)
