@@ -754,6 +754,7 @@ class DSLCController(Controller):
         if self._kernel is not None and self.critic == "costate":
             try:
                 dslc_kernel.costate_function(self._kernel)
+                dslc_kernel.costate_act_function(self._kernel)
             except (dslc_kernel.KernelUnavailable, AttributeError, OSError) as exc:
                 why.append(str(exc))
                 self._kernel = None
@@ -774,6 +775,8 @@ class DSLCController(Controller):
                                                          self.terminal == "penalty", self.bias,
                                                          track_bound=self.retries > 0, nx=self.nx, nu=self.nu)
                 self._kcoupling, self._kparams = {}, {}
+                self._kbox_s = np.ascontiguousarray(box_s, float)
+                dslc_kernel.costate_act_function(self._kernel)
                 return
             consts = (np.ascontiguousarray(self.P, float), np.ascontiguousarray(self.Q, float),
                       np.ascontiguousarray(np.concatenate([np.ravel(a) for a in (self.R_s, self.R_a, self.R_s_inv,
@@ -976,7 +979,7 @@ class DSLCController(Controller):
     def _costate_pass_kernel(self, t0: float, x0: np.ndarray) -> None:
         held = [self._kernel_step(t0 + k * self.T) for k in range(self.N + 1)]
         couplings = [self._at(t0 + k * self.T)[0] for k in range(self.N + 1)]
-        tables = [self._jacobian_table(couplings[k], couplings[min(k + 1, self.N)]) for k in range(self.N + 1)]
+        tables = [self._jacobian_weights(couplings[k], couplings[min(k + 1, self.N)]) for k in range(self.N + 1)]
         steps = [(*h[0], tab.ctypes.data) for h, tab in zip(held, tables)]
         weights = [np.ascontiguousarray(w, float) for w in self._current()]
         from solvers.dslc_kernel import costate_pass
@@ -1067,6 +1070,21 @@ class DSLCController(Controller):
             if len(self._jac_tables) > 64:
                 self._jac_tables.clear()
             hit = self._jac_tables[key] = (c0, c1, slot_table(c0, c1))  # couplings held: ids stay theirs
+        return hit[2]
+
+    def _jacobian_weights(self, c0, c1) -> np.ndarray:
+        """The kernel's form of :func:`slot_table`: blocked one-hot weights [nblk, (K+1)^3, BLOCK]
+        (entry (s, t, d) = 1 where the table sends slot (s, t) to slot d of z_i)."""
+        key = ("w", id(c0), id(c1))
+        hit = self._jac_tables.get(key)
+        if hit is None:
+            from solvers.dslc_kernel import BLOCK, blocked
+
+            table = self._jacobian_table(c0, c1)                                     # [M, K+1, K+1]
+            m, k1 = table.shape[0], table.shape[1]
+            onehot = (table[:, :, :, None] == np.arange(k1)).astype(float)          # [M, K+1, K+1, K+1]
+            nblk = -(-m // BLOCK)
+            hit = self._jac_tables[key] = (c0, c1, blocked(onehot.reshape(m, -1), nblk))
         return hit[2]
 
     def costate_terms(self, x: np.ndarray, coupling, params, coupling_next, params_next, last: bool) -> dict:
@@ -1175,7 +1193,18 @@ class DSLCController(Controller):
             self._check_finite()
         J = None
         if self.critic == "costate":
-            us = self._policy_out(self.actor_features, self.Ws, self.bs, self.box_s, obs.x_n)   # [M, NU]
+            x_n = obs.x_n
+            if self._kernel is not None and x_n.shape == (self.problem.robots, self.n):
+                from solvers.dslc_kernel import costate_act
+
+                x_n = x_n if x_n.flags.c_contiguous and x_n.dtype == np.float64 else np.ascontiguousarray(x_n, float)
+                self.Wc, self.Ws, self.bc, self.bs = (w if w.flags.c_contiguous else np.ascontiguousarray(w, float)
+                                                      for w in (self.Wc, self.Ws, self.bc, self.bs))
+                us, J = costate_act(self._kernel, x_n, (self.Wc, self.Ws, self.bc, self.bs), self._kbox_s,
+                                    self.feature_scale, (self.actor_features == "linear",
+                                                         self.critic_features == "linear"))
+            else:
+                us = self._policy_out(self.actor_features, self.Ws, self.bs, self.box_s, x_n)   # [M, NU]
         elif self._kernel is not None:
             x_n = obs.x_n if obs.x_n.flags.c_contiguous and obs.x_n.dtype == np.float64 else np.ascontiguousarray(obs.x_n, float)
             if x_n.shape == self._kphi.shape:
