@@ -253,11 +253,13 @@ def test_calibrated_detector_meets_its_false_alarm_rate_on_fresh_seeds(kind):
     assert 3.29 * se < alpha
 
 
-@pytest.mark.parametrize("kind", ["chi2", "cusum"])
-def test_a_large_constant_attack_is_detected_at_once(kind):
-    """u_a = (1, 1) shifts theta and v by t_c = 0.05 per step, 20 residual standard deviations:
-    the first attacked step alarms, its alarm raised one control step later."""
-    p = problem(attack=AttackSpec(probability=1.0), noise=NOISE, detector=DetectorSpec(kind=kind))
+@pytest.mark.parametrize("kind, robot", [("chi2", "unicycle"), ("cusum", "unicycle"),
+                                         ("chi2", "kinematic-unicycle")])
+def test_a_large_constant_attack_is_detected_at_once(kind, robot):
+    """u_a = (1, 1) shifts theta (and v, or the position along the heading for the kinematic
+    unicycle) by t_c = 0.05 per step, 20 residual standard deviations: the first attacked step
+    alarms, its alarm raised one control step later."""
+    p = problem(robot_kind=robot, attack=AttackSpec(probability=1.0), noise=NOISE, detector=DetectorSpec(kind=kind))
     traj = Simulator(p, make_controller("lqr"), ConstantAttack((1.0, 1.0))).run(np.random.default_rng(4))
     m = evaluate(traj)
     assert traj.detection.calibration["source"] == "calibrated"
