@@ -95,7 +95,10 @@ class DetectorSpec:
     threshold : float, optional
         h > 0 set directly: skips the calibration.  Default: calibrated.
     calibration_runs : int
-        Attack-free runs of the calibration (>= 1).  Default 5.
+        Attack-free runs of the calibration (>= 1).  Default 5.  Every run with a detector and
+        no ``threshold`` calibrates anew, so it costs 1 + calibration_runs runs (a sweep cell
+        too); a study that wants one threshold per configuration calibrates once
+        (:func:`calibrate`) and sets ``threshold``.
     """
 
     kind: str = "none"
