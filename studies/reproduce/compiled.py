@@ -21,8 +21,10 @@ import numpy as np
 
 from . import port
 
-#: Built functions per (team size, DesiredF, P) and thread (the CasADi buffers are not shared).
+#: Built functions per (team size, DesiredF, P) and thread (the work buffers are not shared).
 _CACHE: dict = {}
+#: Most entries kept in the cache (a long-lived process reproducing many teams).
+CACHE_SIZE = 16
 _LOCK = threading.Lock()
 
 
@@ -296,5 +298,7 @@ def build(desired_f: np.ndarray, P: np.ndarray):
         hit = (CompiledPass(learn, plant_fn, M), "casadi", f"compiled path without C ({exc}); CasADi's virtual "
                                                           f"machine evaluates the same functions")
     with _LOCK:
+        if len(_CACHE) >= CACHE_SIZE:
+            _CACHE.clear()
         _CACHE[key] = hit
     return hit
