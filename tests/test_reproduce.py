@@ -274,3 +274,14 @@ def test_scaled_setting_is_the_scripts_initial_setting():
         assert np.array_equal(s.desired_f, rec.desired_f) and np.array_equal(s.q0, rec.q0)
         assert np.array_equal(s.P, rec.P) and np.array_equal(s.r0, rec.r0)
         assert all(np.array_equal(getattr(s.weights0, k), getattr(rec.weights0, k)) for k in ("Wa", "ba", "Wc", "bc"))
+
+
+def test_bound_test_is_the_scripts_builtin_max(rng):
+    """port.bound_ok against the script's own expression on (4, 1) arrays, NaNs included."""
+    for _ in range(300):
+        e = rng.normal(scale=2.0, size=(4, 1))
+        e[rng.random(4) < 0.3] = np.nan
+        bound = np.array([[2], [2], [2], [2]])
+        with np.errstate(invalid="ignore"):
+            script = bool(max(abs(e) - bound) <= 0)
+        assert port.bound_ok(e[:, 0], 2.0) == script
