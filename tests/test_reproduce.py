@@ -132,8 +132,6 @@ def test_stopped_record_through_the_cli(tmp_path):
     path = _stopped_copy(tmp_path, 40, False)
     assert main(["reproduce", "authors-dlpc", str(path), "--out", str(out), "--quiet"]) == 0
     assert read_json(out / "comparison.json")["steps"] == 40
-    # the folder is the command's own now: a second reproduction replaces its files
-    assert main(["reproduce", "authors-dlpc", str(path), "--out", str(out), "--quiet"]) == 0
 
 
 def test_redraws_continue_the_legacy_stream():
@@ -256,9 +254,12 @@ def test_casadi_fallback_is_the_same_pass(tmp_path):
     _assert_reproduced(rec, port.reproduce(rec.setting(), CompiledPass(learn, plant_fn, rec.M)), tol=1e-6)
 
 
-def test_cli_compiled_path(tmp_path, compiler):
+@pytest.mark.slow
+def test_cli_compiled_path_into_an_earlier_reproduction(tmp_path, compiler):
     out = tmp_path / "rep"
     path = _stopped_copy(tmp_path, 30, False)
+    assert main(["reproduce", "authors-dlpc", str(path), "--out", str(out), "--quiet"]) == 0
+    # the folder is the command's own now: a second reproduction replaces its files
     assert main(["reproduce", "authors-dlpc", str(path), "--out", str(out), "--path", "compiled", "--quiet"]) == 0
     assert read_json(out / "manifest.json")["path"] == {"requested": "compiled", "used": "c", "note": ""}
     assert read_json(out / "comparison.json")["max_pose_diff"] <= 1e-6

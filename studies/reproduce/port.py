@@ -39,7 +39,7 @@ The script draws from numpy's legacy global MT19937 stream (``np.random.rand`` a
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -319,7 +319,7 @@ class Setting:
     weights0: Weights
     seed: int
     steps: int
-    max_passes: np.ndarray = field(default=None)  # [steps] cap of passes per step (None: default)
+    max_passes: np.ndarray = None  # [steps] cap of passes per step (None: DEFAULT_MAX_PASSES)
 
 
 def script_formation(M: int) -> np.ndarray:
@@ -377,8 +377,6 @@ class NumpyPass:
         self.err_plant = error_layout(desired_f, "plant")
         self.P = np.asarray(P, dtype=float)
         self.M = M
-        lay = self.lay
-        self._rows = np.arange(M)[:, None]  # [M, 1]
 
     def predict(self, q, e, r, w: Weights, terminal: bool):
         """One step of the horizon: weights updated in place; returns (q+, e+, r+)."""
