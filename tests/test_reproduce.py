@@ -132,8 +132,6 @@ def test_stopped_record_through_the_cli(tmp_path):
     path = _stopped_copy(tmp_path, 40, False)
     assert main(["reproduce", "authors-dlpc", str(path), "--out", str(out), "--quiet"]) == 0
     assert read_json(out / "comparison.json")["steps"] == 40
-    # the folder is the command's own now: a second reproduction replaces its files
-    assert main(["reproduce", "authors-dlpc", str(path), "--out", str(out), "--quiet"]) == 0
 
 
 def test_redraws_continue_the_legacy_stream():
@@ -256,9 +254,12 @@ def test_casadi_fallback_is_the_same_pass(tmp_path):
     _assert_reproduced(rec, port.reproduce(rec.setting(), CompiledPass(learn, plant_fn, rec.M)), tol=1e-6)
 
 
-def test_cli_compiled_path(tmp_path, compiler):
+@pytest.mark.slow
+def test_cli_compiled_path_into_an_earlier_reproduction(tmp_path, compiler):
     out = tmp_path / "rep"
     path = _stopped_copy(tmp_path, 30, False)
+    assert main(["reproduce", "authors-dlpc", str(path), "--out", str(out), "--quiet"]) == 0
+    # the folder is the command's own now: a second reproduction replaces its files
     assert main(["reproduce", "authors-dlpc", str(path), "--out", str(out), "--path", "compiled", "--quiet"]) == 0
     assert read_json(out / "manifest.json")["path"] == {"requested": "compiled", "used": "c", "note": ""}
     assert read_json(out / "comparison.json")["max_pose_diff"] <= 1e-6
@@ -274,3 +275,14 @@ def test_scaled_setting_is_the_scripts_initial_setting():
         assert np.array_equal(s.desired_f, rec.desired_f) and np.array_equal(s.q0, rec.q0)
         assert np.array_equal(s.P, rec.P) and np.array_equal(s.r0, rec.r0)
         assert all(np.array_equal(getattr(s.weights0, k), getattr(rec.weights0, k)) for k in ("Wa", "ba", "Wc", "bc"))
+
+
+def test_bound_test_is_the_scripts_builtin_max(rng):
+    """port.bound_ok against the script's own expression on (4, 1) arrays, NaNs included."""
+    for _ in range(300):
+        e = rng.normal(scale=2.0, size=(4, 1))
+        e[rng.random(4) < 0.3] = np.nan
+        bound = np.array([[2], [2], [2], [2]])
+        with np.errstate(invalid="ignore"):
+            script = bool(max(abs(e) - bound) <= 0)
+        assert port.bound_ok(e[:, 0], 2.0) == script
