@@ -137,7 +137,8 @@ def _dispatch(argv, args) -> int:
         line = _fault_line(exc, args)
         if line is None:
             raise
-        _say(line)
+        if line:
+            _say(line)
         return 1
     return 0
 
@@ -235,7 +236,8 @@ def _words(exc: OSError) -> str:
 
 
 def _fault_line(exc: BaseException, args) -> str | None:
-    """One line for a fault of the environment, or None for anything else (a bug: traceback)."""
+    """One line for a fault of the environment ('' to say nothing), or None for anything else
+    (a bug: traceback)."""
     from workbench.io import OutputError
 
     if _dask_lost(exc, args):
@@ -250,7 +252,10 @@ def _fault_line(exc: BaseException, args) -> str | None:
     stdout = _stdout_fault()
     if stdout is not None or _raised_writing_stdout(exc):
         _silence_stdout()
-        return f"error: cannot write to standard output: {_words(stdout or exc)}"
+        fault = stdout or exc
+        if fault.errno == errno.EPIPE:      # the reader closed the pipe (| head): its choice, said nothing
+            return ""
+        return f"error: cannot write to standard output: {_words(fault)}"
     try:
         os.getcwd()
     except OSError:
