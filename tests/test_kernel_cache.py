@@ -334,3 +334,14 @@ def test_drmpc_kernel_with_other_sizes_or_without_symbols_is_refused(cache, drmp
     monkeypatch.setattr(sqp.native, "compile_library", lambda *a, **k: plain)
     used, note = _scenario_kernel(Problem(robots=2))
     assert used == "reference" and "not a DRMPC evaluation kernel" in note
+
+
+def test_relative_cache_folder_gives_absolute_library_paths(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("DSLC_KERNEL_CACHE", "rel-cache")
+    monkeypatch.setattr(native, "_HUNG", {})
+    try:
+        lib = compile_library(SOURCE, prefix="t")
+    except CompilerUnavailable as exc:
+        kernel_unavailable(str(exc))
+    assert lib.is_absolute() and lib.parent == tmp_path / "rel-cache" and _mode(lib.parent) == 0o700

@@ -83,7 +83,10 @@ def cache_dir() -> Path:
     """Directory of the compiled libraries (see the module docstring)."""
     base = os.environ.get("DSLC_KERNEL_CACHE")
     if base:
-        return Path(base)
+        try:   # absolute, so that a library path stays valid if the working directory changes
+            return Path(base).absolute()
+        except OSError:
+            return Path(base)
     xdg = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
     return Path(xdg) / "dslc-workbench" / "kernels"
 
@@ -288,9 +291,10 @@ def _cause(text: str) -> str:
     return next((words for pattern, words in _CAUSES if pattern in low), "")
 
 
-def _clean_stale_builds(folder: Path) -> None:
-    """Remove this user's build folders older than ``STALE_BUILD_AGE`` (a killed compile's)."""
-    now = time.time()
+def _clean_stale_builds(folder: Path, timeout: float) -> None:
+    """Remove this user's build folders older than ``STALE_BUILD_AGE`` (a killed compile's; at
+    least twice the compile timeout, so that no running build is taken for one)."""
+    now, age = time.time(), max(STALE_BUILD_AGE, 2 * timeout)
     try:
         entries = list(os.scandir(folder))
     except OSError:
@@ -301,7 +305,7 @@ def _clean_stale_builds(folder: Path) -> None:
             continue
         try:
             st = e.stat(follow_symlinks=False)
-            if (stat.S_ISDIR(st.st_mode) and st.st_uid == os.getuid() and now - st.st_mtime > STALE_BUILD_AGE
+            if (stat.S_ISDIR(st.st_mode) and st.st_uid == os.getuid() and now - st.st_mtime > age
                     and (not legacy or set(os.listdir(e.path)) <= {"code.c", "code.so"})):
                 shutil.rmtree(e.path, ignore_errors=True)
         except OSError:
@@ -310,7 +314,7 @@ def _clean_stale_builds(folder: Path) -> None:
 
 def _build(exe: str, cc: str, flags, libs, source: str, folder: Path, lib: Path, key: str, timeout: float) -> None:
     """Build ``source`` into ``lib`` through a private build folder in ``folder``, then its record."""
-    _clean_stale_builds(folder)
+    _clean_stale_builds(folder, timeout)
     tmp = Path(tempfile.mkdtemp(prefix=BUILD_PREFIX, dir=folder))
     try:
         try:
