@@ -433,7 +433,7 @@ def test_no_command_writes_over_another_commands_manifest(tmp_path, capsys):
 def test_act_before_reset_names_what_to_call(name):
     """act() before reset() was an AttributeError from inside the back-end; it is a RuntimeError
     naming reset(problem, rng), as feedback() is where it needs the state reset builds, and a
-    reset controller is unaffected (the guards are gone after the first reset)."""
+    running controller is unaffected (a guard is gone after its first call that succeeds)."""
     from solvers import make_controller
     from workbench import Problem, Timing, simulate
     from workbench.controller import Observation
@@ -443,24 +443,41 @@ def test_act_before_reset_names_what_to_call(name):
     c0 = p.coupling(0.0)
     obs = Observation(0.0, 0, x, c0.gather(x), p.model_parameters(0.0), c0, p.beta)
     c = make_controller(name)
-    with pytest.raises(RuntimeError, match=r"act\(\) before reset\(\): call reset\(problem, rng\) first"):
+    with pytest.raises(RuntimeError, match=r"act\(\) failed .*: call reset\(problem, rng\) before act\(\)"):
         c.act(obs)
     try:
         assert c.feedback(obs) is None          # no law to give (a learner while learning, MPC)
     except RuntimeError as exc:
-        assert "() before reset(): call reset(problem, rng) first" in str(exc)
+        assert "call reset(problem, rng) before" in str(exc)
     traj = simulate(p, c, np.random.default_rng(0))
-    assert traj.status == "ok" and "act" not in vars(c) and "feedback" not in vars(c)
+    assert traj.status == "ok" and "act" not in vars(c)  # the first call that succeeded removed the guard
 
 
-def test_act_set_by_the_caller_survives_reset():
+def test_act_set_by_the_caller_is_kept():
+    """A warning a back-end's reset gives points at the caller of reset (no wrapper frame in
+    between), and an act the caller set on the instance is never removed."""
+    import warnings as w
+
     from solvers import make_controller
     from workbench import Problem
+    from workbench.controller import Controller
+
+    class Warns(Controller):
+        def reset(self, problem, rng):
+            w.warn("from reset", RuntimeWarning, stacklevel=2)
+
+        def act(self, obs):
+            return None
+
+    with pytest.warns(RuntimeWarning, match="from reset") as rec:
+        Warns().reset(Problem(robots=2), np.random.default_rng(0))
+    assert rec[0].filename == __file__
 
     c = make_controller("lqr")
     mine = lambda obs: None  # noqa: E731
     c.act = mine
     c.reset(Problem(robots=2), np.random.default_rng(0))
+    c.act(None)
     assert c.act is mine
 
 

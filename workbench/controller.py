@@ -14,7 +14,6 @@ Life cycle::
 
 from __future__ import annotations
 
-import functools
 from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
@@ -78,40 +77,29 @@ class Controller:
 
     def __init__(self):
         self.learning = self.learns
-        # Until the first reset, act and feedback go through guards that turn the AttributeError
-        # of a controller whose state reset builds into one that says what to call (instance
-        # attributes shadow the methods; the reset wrapper removes them, so a reset controller
-        # pays nothing per call, and one that needs no reset works as before).
-        self.act = self._before_reset_act
-        self.feedback = self._before_reset_feedback
+        # Until a call succeeds, act and feedback go through guards that turn the AttributeError
+        # of a controller whose state reset builds into one that says what to call; the first
+        # call that succeeds removes its guard (instance attributes shadow the methods), so a
+        # running controller pays nothing per call, and one that needs no reset works as before.
+        self.act = self._guarded_act
+        self.feedback = self._guarded_feedback
 
-    def __init_subclass__(cls, **kwargs):
-        super().__init_subclass__(**kwargs)
-        inner = cls.__dict__.get("reset")
-        if inner is None or getattr(inner, "_clears_guards", False):
-            return
+    def _guarded_act(self, obs):
+        return self._guarded("act", obs)
 
-        @functools.wraps(inner)
-        def reset(self, *args, **kw):
-            out = inner(self, *args, **kw)
-            _clear_guards(self)
-            return out
+    def _guarded_feedback(self, obs):
+        return self._guarded("feedback", obs)
 
-        reset._clears_guards = True
-        cls.reset = reset
-
-    def _before_reset_act(self, obs):
-        return self._before_reset("act", obs)
-
-    def _before_reset_feedback(self, obs):
-        return self._before_reset("feedback", obs)
-
-    def _before_reset(self, method: str, obs):
+    def _guarded(self, method: str, obs):
         try:
-            return getattr(type(self), method)(self, obs)
+            out = getattr(type(self), method)(self, obs)
         except AttributeError as exc:
-            raise RuntimeError(f"{type(self).__name__}.{method}() before reset(): call reset(problem, rng) first "
-                               f"(once per run; simulate() does it) [{type(exc).__name__}: {exc}]") from exc
+            raise RuntimeError(f"{type(self).__name__}.{method}() failed ({type(exc).__name__}: {exc}): call "
+                               f"reset(problem, rng) before {method}() (once per run; simulate() does it)") from exc
+        guard = self.__dict__.get(method)
+        if getattr(guard, "__func__", None) is getattr(Controller, f"_guarded_{method}"):
+            del self.__dict__[method]
+        return out
 
     def reset(self, problem, rng: np.random.Generator) -> None:
         """Prepare a run of ``problem``; random draws come from ``rng`` only."""
@@ -150,14 +138,6 @@ class Controller:
     def manifest(self) -> dict:
         """Settings and decisions worth recording in a run's manifest."""
         return {}
-
-
-def _clear_guards(controller) -> None:
-    """Remove the before-reset guards of ``controller`` (not an ``act`` a caller set itself)."""
-    d = controller.__dict__
-    for name, guard in (("act", Controller._before_reset_act), ("feedback", Controller._before_reset_feedback)):
-        if getattr(d.get(name), "__func__", None) is guard:
-            del d[name]
 
 
 @runtime_checkable
