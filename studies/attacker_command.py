@@ -25,8 +25,10 @@ each episode.
   It starts from the actor-critic result (trained first, ``--episodes``), from every attacker
   given with ``--start`` (e.g. the attacker trained alongside DSLC, a ``workbench train``
   policy) and from the linear attack K x mapped into the parametrisation, and keeps the
-  candidate that does the most damage on held-out validation rollouts; the starts are
-  candidates, so the result never does less damage there than any of them. Its budget is
+  candidate that does the most damage on held-out validation rollouts, where the actor-critic
+  result and the search points must beat the best transferred start (``--start``, linear) by
+  a clear margin on every validation rollout (:mod:`studies.best_response`, Selection), so the
+  result never does less damage there than any transferred start. Its budget is
   ``--population`` x ``--generations`` x ``--training-seeds`` rollouts plus the starts' and the
   validation's (:meth:`~studies.best_response.SearchSettings.budget`, recorded in the meta);
   ``--workers`` processes run them. The actor-critic stays the default here because it is the
@@ -228,8 +230,10 @@ def _search(cfg, against: str, opts: dict, config_path, flags, result, start_pol
     defender = {k: defender[k] for k in ("backend", "registry", "config", "options", "files")}
     learner = result.learner
     starts = [Start("actor-critic", learner.settings.attacker_features, learner.Wa.copy())]
-    starts += [Start(label, data.attacker_features, attacker_weights(data, problem.robots)) for label, data in start_policies]
-    starts.append(Start("linear", settings.features, linear_attacker_weights(problem, settings.features)))
+    starts += [Start(label, data.attacker_features, attacker_weights(data, problem.robots), transferred=True)
+               for label, data in start_policies]
+    starts.append(Start("linear", settings.features, linear_attacker_weights(problem, settings.features),
+                        transferred=True))
     shape = (problem.robots, count(settings.features, problem.neighbourhood_dim), problem.robot.NU)
     bar = tqdm(total=settings.budget(len(starts)), unit="rollout", desc=f"{settings.method} search against {against}",
                disable=True if quiet else None, dynamic_ncols=True, file=sys.stderr)

@@ -48,14 +48,22 @@ Selection
 ---------
 The candidates are every start (exactly as given, in its own feature kind) and the
 ``finalists`` best distinct search points by training score. Each is replayed on
-``validation_seeds`` held-out rollouts (the same seeds for all). The start with the largest
-mean validation score is kept (ties: the earlier) unless a search point beats it: a larger
-mean and at least as much damage on every validation seed; of those, the one with the largest
-mean. The seed-by-seed condition is there because the finalists are the survivors of many
-comparisons on few seeds: a point that wins on the mean by one lucky seed is as likely as not
-weaker on the next draw, and a best response that loses to the start it began from on the
-study's own seeds is the failure this search exists to remove. The result is never worse on
-validation than any start: it is the best start or a point whose mean exceeds it.
+``validation_seeds`` held-out rollouts (the same seeds for all). The incumbent is the
+*transferred* start (:attr:`Start.transferred`: the attacks a study compares the best response
+with) of the largest mean validation score, ties to the earlier. Another candidate (a search
+point, the actor-critic result) replaces it only if it does more damage by a clear margin: a
+mean validation score at least ``(1 + min_gain)`` times the incumbent's, and at least as much
+damage on every validation seed; of those, the one with the largest mean. Without transferred
+starts the incumbent is the best start, and without starts the best candidate.
+
+Why not simply the largest mean: the finalists and the starts are often nearly the same attack
+(a saturating attacker moves little under small weight changes), and among near-ties the
+largest mean over a few seeds is a coin flip on the next draw. A best response that does less
+damage than the transferred attacker it started from, on the study's own seeds, is the failure
+this search exists to remove; keeping the transferred attacker unless something is clearly and
+consistently stronger makes the result never weaker than it on validation (by construction)
+and, on fresh draws, either that attacker itself or one stronger on every seed seen.
+``selection`` records every candidate's scores, so the choice can be checked.
 
 Budget (closed-loop rollouts per best response)
 -----------------------------------------------
@@ -115,6 +123,9 @@ class SearchSettings:
         Every searched weight lies in [-weight_bound, weight_bound] (> 0, finite).
     finalists : int
         Best search points (by training score) replayed on the validation seeds, in [1, 1000].
+    min_gain : float
+        Relative margin in [0, 1) by which a candidate's mean validation score must exceed the
+        best transferred start's to replace it (module docstring, Selection).
     features : {"tanh", "linear"}
         Attacker features phi_a of the searched weights (the trainer's default is tanh).
     iae_cap : float
@@ -130,6 +141,7 @@ class SearchSettings:
     sigma0: float = 0.3
     weight_bound: float = 5.0
     finalists: int = 3
+    min_gain: float = 0.02
     features: str = "tanh"
     iae_cap: float = 1e4
 
@@ -142,6 +154,7 @@ class SearchSettings:
         V.real("search.weight_bound", self.weight_bound, low=0.0, low_open=True)
         V.real("search.sigma0", self.sigma0, low=0.0, high=self.weight_bound, low_open=True)
         V.integer("search.finalists", self.finalists, low=1, high=1000)
+        V.real("search.min_gain", self.min_gain, low=0.0, high=1.0, high_open=True)
         V.choice("search.features", self.features, ("tanh", "linear"))
         V.real("search.iae_cap", self.iae_cap, low=0.0, low_open=True)
         if self.budget(3) > MAX_ROLLOUTS:
@@ -172,11 +185,14 @@ def search_settings(options: dict | None, field_prefix: str = "search") -> Searc
 
 @dataclass(frozen=True)
 class Start:
-    """A start candidate: its label, feature kind and weights W_a [M, F_a, NU]."""
+    """A start candidate: its label, feature kind and weights W_a [M, F_a, NU], and whether it
+    is a transferred attack (one the result is compared with: see the module docstring,
+    Selection)."""
 
     label: str
     features: str
     weights: np.ndarray
+    transferred: bool = False
 
 
 @dataclass
@@ -315,9 +331,13 @@ class _Search:
             count[0] += 1
             return [-v for v in self.generation(count[0], np.array(list(xs), float))]
 
+        import inspect
+
+        # scipy >= 1.15 names the Generator rng; older versions take it as seed
+        key = "rng" if "rng" in inspect.signature(differential_evolution).parameters else "seed"
         differential_evolution(_not_called, [(-s.weight_bound, s.weight_bound)] * d, init=init,
-                               maxiter=s.generations - 1, polish=False, updating="deferred", workers=batch, rng=rng,
-                               tol=0.0, atol=0.0)
+                               maxiter=s.generations - 1, polish=False, updating="deferred", workers=batch,
+                               tol=0.0, atol=0.0, **{key: rng})
 
     def select(self, start_res, wall: float) -> SearchResult:
         s = self.s
@@ -335,7 +355,7 @@ class _Search:
                   for st, r in zip(self.starts, start_res)]
                  + [(label, score, s.features, W) for label, score, W in finalists])
         val = self.scores([(f, W) for _, _, f, W in cands], VALIDATION_STREAM, s.validation_seeds)
-        best = _choose(val, len(self.starts))
+        best = _choose(val, [st.transferred for st in self.starts], s.min_gain)
         label, _, features, W = cands[best]
         rows = [{"candidate": c[0], "training_score": c[1], "validation_score": v["score"], "IAE": v["IAE"],
                  "diverged": v["diverged"]} for c, v in zip(cands, val)]
@@ -345,16 +365,16 @@ class _Search:
         return SearchResult(features, np.array(W), label, self.curve, selection, budget)
 
 
-def _choose(val: list[dict], starts: int) -> int:
-    """Index of the kept candidate (module docstring, Selection): the start with the largest
-    mean validation score (ties: the earlier), replaced by the search point of largest mean that
-    does more damage than it on average and at least as much on every validation seed."""
+def _choose(val: list[dict], transferred: list[bool], min_gain: float) -> int:
+    """Index of the kept candidate (module docstring, Selection). ``val``: the validation
+    scores of the starts (flags ``transferred``) followed by the finalists."""
     order = lambda i: (val[i]["score"], -i)  # noqa: E731
-    if starts == 0:
-        return max(range(len(val)), key=order)
-    best = max(range(starts), key=order)
-    for j in sorted(range(starts, len(val)), key=order, reverse=True):
-        if val[j]["score"] > val[best]["score"] and all(a >= b for a, b in zip(val[j]["per_seed"], val[best]["per_seed"])):
+    pool = [i for i, t in enumerate(transferred) if t] or list(range(len(transferred))) or list(range(len(val)))
+    best = max(pool, key=order)
+    need = val[best]["score"] + min_gain * abs(val[best]["score"])
+    for j in sorted((j for j in range(len(val)) if j != best), key=order, reverse=True):
+        if val[j]["score"] >= need and val[j]["score"] > val[best]["score"] and all(
+                a >= b for a, b in zip(val[j]["per_seed"], val[best]["per_seed"])):
             return j
     return best
 
@@ -400,7 +420,10 @@ def search_policy(result: SearchResult, problem, **meta):
             versions[pkg] = metadata.version(pkg)
         except metadata.PackageNotFoundError:
             versions[pkg] = "not installed"
-    info = {"method": result.budget["method"], "search": result.budget, "selection": result.selection,
+    # the wall time stays out of the file (it is in the sweep's record): the file's bytes depend
+    # on the search alone, not on the executor or the machine's load
+    budget = {k: v for k, v in result.budget.items() if k != "wall_s"}
+    info = {"method": result.budget["method"], "search": budget, "selection": result.selection,
             "chosen": result.chosen, "final_generation": result.curve[-1] if result.curve else None,
             "problem": {"robots": problem.robots, "task": problem.task.kind, "beta": np.asarray(problem.beta).tolist(),
                         "attack_bound": list(problem.limits.attack_bound),

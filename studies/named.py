@@ -50,7 +50,8 @@ exploitability       every defender (dslc, drhrl, frozen, lqr, drmpc) under no a
                      (``dslc-learned``) and its own best-response attacker; beta = 0.5, 1;
                      M = 2, 4; 5 seeds; ``table_exploitability.csv`` (worst attack,
                      exploitability, whether the best response was weaker than a transferred
-                     attack) and a bar figure (``--quick``: M = 2, 1 seed, 3 training episodes)
+                     attack) and a bar figure (``--quick``: M = 2, 1 seed, 3 actor-critic
+                     episodes, a smaller search)
 attack-authority     ratio = attack bound / defence bound in 0.25, 0.5, 1, 1.5, 2 (defence box
                      fixed); lqr, frozen, dslc, drhrl, drmpc; beta = 0.5, 1; M = 2, 4 (drmpc
                      2 only); 5 seeds;
@@ -62,12 +63,18 @@ attack-authority     ratio = attack bound / defence bound in 0.25, 0.5, 1, 1.5, 
 Adversarial studies
 -------------------
 ``exploitability`` judges each defender by the worst attack it concedes
-(``/work/wt/shared/design/evaluation.md``, principle 2): the best response is trained against
-that defender (:mod:`workbench.adversary`, one training per (defender, M, beta), seeded from the
-base seed), so it is a lower bound on the damage the defender concedes; where it does less
-damage than a transferred attack its training did not converge, and the table says so
+(``/work/wt/shared/design/evaluation.md``, principle 2): the best response is found against
+that defender, one per (defender, M, beta), seeded from the base seed, by a black-box CMA-ES
+search on closed-loop rollouts of the defender as deployed (:mod:`studies.best_response`,
+budget :data:`EXPLOITABILITY_SEARCH`, ``--quick`` :data:`EXPLOITABILITY_QUICK_SEARCH`) started
+from the actor-critic trainer's result (:mod:`workbench.adversary`), the DSLC-trained attacker
+and the linear attack, so it is a lower bound on the damage the defender concedes. Every attack
+of a defender is scored on the same draws (``paired_attacks``); where the best response does
+less damage than a transferred attack (the paired difference's 95 % interval below 0, with one
+seed the difference itself) the search did not find the worst case, and the table says so
 (``best_response_weaker``) instead of reporting it as robustness.  ``exploitability`` = IAE under
-the worst attack minus IAE unattacked.
+the worst attack minus IAE unattacked.  :data:`COSTATE_DEFENDERS` adds the learners with the
+costate critic as rows ``<name>-costate``.
 
 ``attack-authority`` varies the attack box against the fixed defence box.  Its attack is the
 attacker trained alongside DSLC *at each bound* (the issue's measurements used that attacker:

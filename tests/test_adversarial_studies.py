@@ -34,7 +34,8 @@ def _runs(folder) -> pd.DataFrame:
 # ----------------------------------------------------------------------------- best response in a sweep
 def _response_spec(**kw):
     base = dict(controllers=("lqr", "frozen"), robots=(2,), betas=(1.0,), seeds=2, attacks=("best-response",),
-                config=SHORT, response_episodes=1, response_validation=1, options={"frozen": {"kernel": "numpy"}})
+                config=SHORT, response_episodes=1, response_validation=1, options={"frozen": {"kernel": "numpy"}},
+                response_method="actor-critic")
     return S.SweepSpec(**{**base, **kw})
 
 
@@ -84,6 +85,47 @@ def test_best_response_sweep_is_identical_on_one_and_two_workers(tmp_path):
     pd.testing.assert_frame_equal(*(_runs(tmp_path / f"w{w}").drop(columns=list(S.TIMING_COLUMNS)) for w in (1, 2)))
     for path in (tmp_path / "w1").rglob("*.json"):
         json.loads(path.read_text(), parse_constant=lambda c: pytest.fail(f"{path.name}: non-strict JSON {c}"))
+
+
+def _searched_spec(**kw):
+    base = dict(controllers=("lqr",), robots=(2,), betas=(1.0,), seeds=2, attacks=("none", "learned", "best-response"),
+                config=SHORT, train_overrides=SHORT, response_episodes=1, response_validation=1, paired_attacks=True,
+                response_search={"population": 5, "generations": 2, "training_seeds": 1, "validation_seeds": 2,
+                                 "finalists": 2}, trajectories=True)
+    return S.SweepSpec(**{**base, **kw})
+
+
+def test_black_box_best_response_in_a_paired_sweep(tmp_path):
+    """The default sweep method: the search starts from the actor-critic result, the
+    DSLC-trained attacker of the same (M, beta) and the linear attack, never does less
+    validation damage than the two transferred ones, and records its budget and curve; with
+    paired_attacks every attack of a seed meets the same initial poses and activations.  (That
+    the executor does not change the search: tests/test_blackbox.py.)"""
+    spec = _searched_spec()
+    assert spec.response_method == "cma"
+    S.run_sweep(spec, tmp_path / "w1", workers=1, progress=False)
+    name = "best-response_lqr_M2_b1"
+    pol = tmp_path / "w1" / "policies"
+    record = S.response_record(tmp_path / "w1", name)
+    assert record["method"] == "cma" and record["starts"] == ["actor-critic", "dslc-learned", "linear"]
+    cands = {c["candidate"]: c["validation_score"] for c in record["selection"]["candidates"]}
+    kept = cands[record["selection"]["chosen"]]
+    assert all(kept >= cands[k] for k in ("start:dslc-learned", "start:linear"))   # the transferred starts
+    assert record["budget"]["rollouts_used"] <= record["budget"]["rollouts_max"] == 3 + 10 + 5 * 2
+    curve = pd.read_csv(pol / f"{name}.curve.csv")
+    assert list(curve.generation) == [0, 1, 2] and (curve.best_so_far.diff().dropna() >= 0).all()
+    poses = {}
+    for seed in (0, 1):   # paired: the same initial poses and activations under every attack
+        frames = [pd.read_csv(tmp_path / "w1" / "trajectories" / f"{a}_M2_b1_s{seed}_lqr.csv")
+                  for a in ("none", "learned", "best-response")]
+        drawn = [pd.concat([f[f.t == 0].iloc[:, 2:6].reset_index(drop=True), f[["beta_t"]]], axis=1) for f in frames]
+        assert all(d.equals(drawn[0]) for d in drawn[1:])
+        poses[seed] = drawn[0].iloc[:2, :4]
+    assert not poses[0].equals(poses[1])   # while the seeds differ
+    unpaired = _searched_spec(paired_attacks=False)
+    c_learned, c_br = (next(c for c in S.plan(unpaired) if c.attack == a) for a in ("learned", "best-response"))
+    assert S.cell_seed(unpaired, c_learned).spawn_key != S.cell_seed(unpaired, c_br).spawn_key
+    assert S.cell_seed(spec, c_learned).spawn_key == S.cell_seed(spec, c_br).spawn_key
 
 
 def test_best_response_to_a_deployed_trained_policy_waits_for_its_training(tmp_path):
@@ -149,15 +191,16 @@ def test_attack_bound_axis_shares_draws_clips_the_attack_and_keeps_old_numbers(t
 
 # ----------------------------------------------------------------------------- tables (known answers)
 def _rows(ctrl, attack, iaes, beta="1", robots=2):
-    return [{"controller": ctrl, "attack": attack, "beta": beta, "robots": robots, "IAE": v, "Jc": 2 * v,
-             "status": "diverged" if math.isinf(v) else "ok", "attack_bound": "1"} for v in iaes]
+    return [{"controller": ctrl, "attack": attack, "beta": beta, "robots": robots, "seed": s, "IAE": v, "Jc": 2 * v,
+             "status": "diverged" if math.isinf(v) else "ok", "attack_bound": "1"} for s, v in enumerate(iaes)]
 
 
 def test_exploitability_table_worst_attack_exploitability_and_failed_training():
     """Defender A: the DSLC-trained attack diverges one seed (mean inf), so it is the worst
     attack, exploitability is inf, its median version 5 - 1 = 4, and the best response (3) did
-    less damage than it: training failed, flagged.  Defender B: the best response (4) is the
-    worst, exploitability 4 - 1 = 3, not flagged."""
+    less damage than it on every seed (paired differences -2, -2, -inf): flagged.  Defender B:
+    the best response (4) is the worst, exploitability 4 - 1 = 3, its paired margins +2 over
+    linear and +1 over the DSLC-trained attacker (zero spread: interval 0), not flagged."""
     rows = (_rows("A", "none", [1, 1, 1]) + _rows("A", "linear", [2, 2, 2]) + _rows("A", "learned", [5, 5, math.inf])
             + _rows("A", "best-response", [3, 3, 3]) + _rows("B", "none", [1, 1, 1]) + _rows("B", "linear", [2, 2, 2])
             + _rows("B", "learned", [3, 3, 3]) + _rows("B", "best-response", [4, 4, 4]))
@@ -167,7 +210,8 @@ def test_exploitability_table_worst_attack_exploitability_and_failed_training():
     assert list(tab.columns) == ["defender", "attack", "beta", "robots", "IAE_mean", "IAE_ci95", "IAE_median",
                                  "Jc_mean", "Jc_ci95", "Jc_median", "n", "diverged", "worst_attack", "exploitability",
                                  "exploitability_ci95", "exploitability_median", "best_response_margin", "best_response_margin_ci95",
-                                 "best_response_weaker", "best_response_kept", "best_response_prediction"]
+                                 "best_response_weaker", "best_response_kept", "best_response_prediction",
+                                 "margin_linear", "margin_linear_ci95", "margin_dslc_learned", "margin_dslc_learned_ci95"]
     assert list(tab.attack[:4]) == ["none", "linear", "dslc-learned", "best-response"]
     a, b = tab[tab.defender == "A"], tab[tab.defender == "B"]
     assert set(a.worst_attack) == {"dslc-learned"} and np.isinf(a.exploitability).all()
@@ -175,6 +219,7 @@ def test_exploitability_table_worst_attack_exploitability_and_failed_training():
     assert (a.best_response_kept == "initial").all() and (a.best_response_prediction == "hold").all()
     assert set(b.worst_attack) == {"best-response"} and (b.exploitability == 3.0).all()
     assert (b.best_response_margin == 1.0).all() and (b.best_response_weaker == False).all()  # noqa: E712
+    assert (b.margin_linear == 2.0).all() and (b.margin_dslc_learned_ci95 == 0.0).all()
     assert (b.best_response_kept == "episode 2").all() and (a.n == 3).all()
     assert int(a[a.attack == "dslc-learned"].diverged.iloc[0]) == 1
 
@@ -258,7 +303,9 @@ def test_quick_exploitability_writes_its_table_and_figure(tmp_path):
     assert (tab.worst_attack == worst).all()
     none = float(tab[tab.attack == "none"].IAE_mean.iloc[0])
     assert np.allclose(tab.exploitability, tab.IAE_mean.max() - none)
-    assert tab.best_response_kept.iloc[0] in ("initial", "episode 0", "episode 1", "episode 2")
+    kept = tab.best_response_kept.iloc[0]   # the black-box search: a start or a search point
+    assert kept in ("start:actor-critic", "start:dslc-learned", "start:linear") or kept.startswith("search "), kept
+    assert (tab.best_response_prediction == "closed-loop").all()
     assert (tmp_path / "ex" / "figures" / "exploitability_iae.png").stat().st_size > 0
 
 

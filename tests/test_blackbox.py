@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 from studies import tables
-from studies.best_response import (VALIDATION_STREAM, SearchSettings, Start, damage_score, search, search_policy,
-                                   search_settings)
+from studies.best_response import (VALIDATION_STREAM, SearchSettings, Start, _choose, damage_score, search,
+                                   search_policy, search_settings)
 from studies.cli import main
 from studies.sweep.executors import Evaluator
 from studies.sweep.jobs import attach, registry_entry
@@ -98,7 +98,8 @@ def test_search_dominates_its_transferred_starts_against_a_learning_defender():
     p = _problem()
     strong = np.zeros(_shape(p))
     strong[:, :4, :] = 3.0 * np.swapaxes(np.broadcast_to(p.attack.gain_for(p.robot), (2, 2, 4)), 1, 2)
-    starts = [Start("linear", "tanh", linear_attacker_weights(p)), Start("strong", "tanh", strong)]
+    starts = [Start("linear", "tanh", linear_attacker_weights(p), transferred=True),
+              Start("strong", "tanh", strong, transferred=True)]
     with Evaluator(1) as ev:
         res = search(_defender("dslc"), _shape(p), starts,
                      SearchSettings(**{**SMALL, "generations": 2}), 3, ev.map)
@@ -115,6 +116,23 @@ def test_executor_route_gives_the_same_result_with_one_and_two_workers():
     one, two = _search(starts, workers=1, generations=2), _search(starts, workers=2, generations=2)
     assert one.weights.tobytes() == two.weights.tobytes()
     assert one.curve == two.curve and one.selection == two.selection
+
+
+def test_selection_keeps_the_transferred_attacker_unless_a_candidate_is_clearly_and_consistently_stronger():
+    """Candidates 0, 1: starts (0 not transferred, 1 transferred); 2, 3: search points."""
+    def v(*per_seed):
+        return {"score": float(np.mean(per_seed)), "per_seed": list(per_seed)}
+
+    flags = [False, True]
+    # a near-tie (1 % better on the mean and on every seed) does not replace the transferred start
+    assert _choose([v(1, 1), v(10, 10), v(10.1, 10.1), v(9, 9)], flags, 0.02) == 1
+    # 5 % better on every seed does; the larger of two such candidates wins
+    assert _choose([v(1, 1), v(10, 10), v(10.5, 10.5), v(11, 10.6)], flags, 0.02) == 3
+    # much better on the mean but weaker on one seed: not consistent, the transferred start stays
+    assert _choose([v(30, 1), v(10, 10), v(20, 9.9), v(9, 9)], flags, 0.02) == 1
+    # without transferred starts the best start is the incumbent, without starts the best candidate
+    assert _choose([v(3, 3), v(2, 2), v(3.01, 3.01)], [False, False], 0.02) == 0
+    assert _choose([v(3, 3), v(4, 4)], [], 0.02) == 1
 
 
 def test_damage_score_ranks_divergence_above_any_finite_run_and_stays_bounded():
@@ -165,7 +183,7 @@ def test_paired_flag_with_one_seed_and_with_divergence():
     ("search.generations", {"generations": 0}), ("search.training_seeds", {"training_seeds": 0}),
     ("search.validation_seeds", {"validation_seeds": 0}), ("search.sigma0", {"sigma0": 0.0}),
     ("search.sigma0", {"sigma0": 6.0}), ("search.weight_bound", {"weight_bound": math.inf}),
-    ("search.iae_cap", {"iae_cap": -1.0}), ("search.generations", {"generations": 10_000, "population": 1000}),
+    ("search.iae_cap", {"iae_cap": -1.0}), ("search.min_gain", {"min_gain": 1.0}), ("search.generations", {"generations": 10_000, "population": 1000}),
 ])
 def test_search_settings_refuse_out_of_range_fields(field, kw):
     with pytest.raises(ConfigError) as exc:

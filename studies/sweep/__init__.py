@@ -96,8 +96,8 @@ Layout
 """
 
 from ..options import parse_values
-from .cells import (Cell, attack_bound_of, cell_config, group_draws, group_seed, initial_path, plan, response_config,
-                    response_seed, train_config)
+from .cells import (Cell, attack_bound_of, cell_config, cell_seed, group_draws, group_seed, initial_path, plan,
+                    response_config, response_seed, train_config)
 from .cells import merge as _merge
 from .checks import check_policy, response_settings, validate
 from .command import learner_options, spec_from_flags, sweep
@@ -115,6 +115,6 @@ __all__ = ["ATTACKS", "CURVE_MAX_POSES", "CURVE_MAX_ROBOTS", "Cell", "INITIAL", 
            "PLACEHOLDERS", "REPLAYED", "RESPONSE", "RUN_COLUMNS", "SCHEDULER_TIMEOUT", "SUMMARY_COLUMNS",
            "SweepResult", "SweepSpec", "TIMING_COLUMNS", "TRAINED", "TRAIN_ATTACKS", "WORKER_ENV", "attack_bound_of",
            "beta_label", "bound_label", "cell_config", "check_bounds", "check_policy", "connect", "execute",
-           "group_draws", "group_seed", "iae_start", "initial_path", "learner_options", "parse_values", "plan",
+           "cell_seed", "group_draws", "group_seed", "iae_start", "initial_path", "learner_options", "parse_values", "plan",
            "resolve", "response_config", "response_record", "response_seed", "response_settings", "run_sweep",
            "spec_from_flags", "strict_json", "sweep", "train_config", "validate", "write_outputs"]

@@ -265,7 +265,8 @@ class _Run:
         return None
 
     def search_starts(self, job: dict, c: Cell, problem, settings) -> list:
-        """The starts of a search: the actor-critic result, the transferred attacker, the linear attack."""
+        """The starts of a search: the actor-critic result, and the transferred attacks (the
+        attacker the ``learned`` cells replay, the linear attack mapped into the parametrisation)."""
         from workbench.adversary import attacker_weights, linear_attacker_weights
         from workbench.policy import load_policy
 
@@ -281,8 +282,9 @@ class _Run:
             pol = load_policy(path, "attack.policy")
             if pol.neighbourhood == problem.neighbourhood_dim:
                 starts.append(Start(f"{self.spec.trainer}-learned", pol.attacker_features,
-                                    attacker_weights(pol, problem.robots)))
-        starts.append(Start("linear", settings.features, linear_attacker_weights(problem, settings.features)))
+                                    attacker_weights(pol, problem.robots), transferred=True))
+        starts.append(Start("linear", settings.features, linear_attacker_weights(problem, settings.features),
+                            transferred=True))
         return starts
 
     def search_responses(self, jobs: list[dict]) -> None:
@@ -338,8 +340,10 @@ class _Run:
         ac_record = None if ac is None else {"selection": ac["selection"], "prediction": ac["prediction"],
                                              "curve": ac["curve"], "wall_s": ac["wall_s"]}
         record = {"label": job["label"], "backend": job["backend"], "options": job.get("recorded_options", {})}
+        # wall times stay in the record only: the file's bytes do not depend on the executor
+        ac_meta = None if ac_record is None else {k: v for k, v in ac_record.items() if k != "wall_s"}
         data = search_policy(result, problem, defender=record, seed=job["seed"], command="sweep", starts=labels,
-                             actor_critic=ac_record)
+                             actor_critic=ac_meta)
         atomic_write_json(self.pol_dir / f"{key}.json", strict_json({
             "method": result.budget["method"], "selection": result.selection, "prediction": {"used": "closed-loop"},
             "curve": result.curve, "budget": result.budget, "starts": labels, "actor_critic": ac_record,
