@@ -447,3 +447,43 @@ def test_costate_kernel_act_equals_reference(robots):
         out.append((c.act(_obs(p, x)), c.J_history[-1][1]))
     np.testing.assert_allclose(out[1][0], out[0][0], rtol=1e-13, atol=1e-13)
     assert out[1][1] == pytest.approx(out[0][1], rel=1e-13)
+
+
+# ----------------------------------------------------------------------------- retry rule and CLI
+def test_retry_rule_counts_for_the_costate_learner():
+    p = Problem(robots=2, timing=Timing(duration=0.2))
+    c = make_controller("drhrl", critic="costate", retries=2, retry_bound=1e-6)
+    simulate(p, c, np.random.default_rng(0))
+    s = c.summary()
+    assert s["learning_retries"] == 2 * s["retries_exhausted"] > 0
+
+
+def test_cli_critic_flag(tmp_path, capsys):
+    import json
+
+    from studies.cli import main
+
+    for cmd in (["run", "--controller", "lqr"], ["run", "--controller", "drmpc"]):
+        assert main([*cmd, "--critic", "costate", "--out", str(tmp_path / "x")]) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("error: --critic:") and len(err.splitlines()) == 1
+    assert main(["run", "--controller", "dslc", "--critic", "dhp", "--out", str(tmp_path / "y")]) == 2
+    assert "critic: must be one of value, costate" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()
+    assert main(["sweep", "--controllers", "lqr", "--critic", "costate", "--out", str(tmp_path / "s")]) == 2
+    assert "--critic" in capsys.readouterr().err
+    out = tmp_path / "r"
+    assert main(["run", "--controller", "frozen", "--critic", "costate", "--duration", "0.3", "--no-plot", "--quiet",
+                 "--out", str(out)]) == 0
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["controller_options"] == {"critic": "costate"}
+    assert manifest["controller_manifest"]["critic"] == "costate"
+    import pandas as pd
+
+    assert pd.read_csv(out / "metrics.csv")["critic"].tolist() == ["costate"]
+    pol = tmp_path / "p.npz"
+    assert main(["train", "--controller", "drhrl", "--critic", "costate", "--duration", "0.3", "--quiet",
+                 "--out", str(pol)]) == 0
+    assert load_policy(pol).critic_kind == "costate"
+    assert main(["run", "--controller", "drhrl", "--critic", "costate", "--policy", str(pol), "--no-learn",
+                 "--robots", "7", "--duration", "0.3", "--no-plot", "--quiet", "--out", str(tmp_path / "d")]) == 0
