@@ -545,7 +545,8 @@ long long dslc_sizes(long long which) {
    blocked 0/1 destination weights [nblk][(K+1)^3][B] of the local Jacobian (entry (s, t, d): slot
    d of z_i receives A_r's block t for robot r in slot s of z_i+; solvers.dslc.slot_table of the
    couplings at t and t + T, one-hot); W_c [n][n] (feature, output), W_s, W_a [n][NU], b_c [n], b_s, b_a [NU]; P2 =
-   P + P' [NX NX]; Q [n, n]; mats = [R_s, R_a] (NU x NU row-major); beta [1]; scal = [T, eta_c,
+   P + P' [NX NX]; Q [n, n] and its nonzeros (qidx [nq][3]: row, column, index into Q; Q z sums
+   them only: skipped zeros add nothing); mats = [R_s, R_a] (NU x NU row-major); beta [1]; scal = [T, eta_c,
    eta_s, eta_a, gamma, s, box_s (NU), box_a (NU)]; scratch [C_ROWS]; xmax as in dslc_ws; fz: the
    tanh features tanh(z / s) [n] at z (read [k & 1], written [(k + 1) & 1]), th: tanh(x+ / s) [NX]
    of every robot, gathered into the features at z+ (a gather of the robots' own tanh is the
@@ -570,6 +571,8 @@ typedef struct {
     const double* mats;
     const double* beta;
     const double* scal;
+    const long long* qidx;
+    long long nq;
     long long attacker, terminal_penalty, n_steps, actor_linear, attacker_linear, critic_linear, bias, track_bound;
     double* scratch;
     double* xmax;
@@ -777,19 +780,20 @@ double dslc_cstep(long long M, long long k, dslc_cws* ws) {
     for (bk = 0; bk < nblk; bk++) {
         double* sc = scr + bk * C_ROWS * B;
         const double* zb = xnc + bk * NN * B;
-        vd BG[NU], dh[NU], e[NN], z[NN];
+        vd BG[NU], dh[NU], e[NN], z[NN], qz[NN];
         const double* ph = lin_c ? zb : fzc + bk * NN * B;
         for (c = 0; c < NU; c++) {
             BG[c] = bc(0.0);
             for (a = 0; a < NX; a++) BG[c] += LD(sc + (C_B + c * NX + a) * B) * LD(sc + (C_G + a) * B);
         }
-        for (a = 0; a < NN; a++) z[a] = LD(zb + a * B);
-        /* critic error with the weights from before the step: e = W_c' phi_c(z) + b_c - (2 Q z + gamma J' lambda+) */
-        for (c = 0; c < NN; c++) {
-            vd qz = bc(0.0);
-            for (a = 0; a < NN; a++) qz += z[a] * Q[c * NN + a];
-            e[c] = caffine(Wc + bk * NN * NN * B, bcv + bk * NN * B, ph, NN, c) - (2.0 * qz + gam * LD(sc + (C_JT + c) * B));
+        for (a = 0; a < NN; a++) { z[a] = LD(zb + a * B); qz[a] = bc(0.0); }
+        for (f = 0; f < ws->nq; f++) {
+            const long long* q3 = ws->qidx + 3 * f;
+            qz[q3[0]] += z[q3[1]] * Q[q3[2]];
         }
+        /* critic error with the weights from before the step: e = W_c' phi_c(z) + b_c - (2 Q z + gamma J' lambda+) */
+        for (c = 0; c < NN; c++)
+            e[c] = caffine(Wc + bk * NN * NN * B, bcv + bk * NN * B, ph, NN, c) - (2.0 * qz[c] + gam * LD(sc + (C_JT + c) * B));
         {   /* actor: dH/du_s = 2 R_s u_s + gamma B' G+ */
             double* w = Ws + bk * NN * NU * B;
             const double* ps = lin_s ? zb : fzc + bk * NN * B;

@@ -373,7 +373,7 @@ class CostateStruct(ctypes.Structure):
     _fields_ = [("x", _p * 2), ("xn", _p * 2), ("fz", _p * 2), ("th", _p), ("nb", _p), ("mask", _p), ("par", _p),
                 ("dest", _p), ("Wc", _p),
                 ("Ws", _p), ("Wa", _p), ("bc", _p), ("bs", _p), ("ba", _p), ("P2", _p), ("Q", _p), ("mats", _p),
-                ("beta", _p), ("scal", _p), ("attacker", _ll), ("terminal_penalty", _ll), ("n_steps", _ll),
+                ("beta", _p), ("scal", _p), ("qidx", _p), ("nq", _ll), ("attacker", _ll), ("terminal_penalty", _ll), ("n_steps", _ll),
                 ("actor_linear", _ll), ("attacker_linear", _ll), ("critic_linear", _ll), ("bias", _ll),
                 ("track_bound", _ll), ("scratch", _p), ("xmax", _p)]
 
@@ -451,6 +451,8 @@ class CostateWorkspace:
         self.x, self.xn, self.fz, self.th = [z(nx), z(nx)], [z(n), z(n)], [z(n), z(n)], z(nx)
         self.W = (z(n * n), z(n * nu), z(n * nu), z(n), z(nu), z(nu))
         self.P2, self.Q = _blocked(P2.reshape(m, nx * nx), nblk), np.ascontiguousarray(Q, float)
+        rows, cols = np.nonzero(self.Q)                                   # row-major order: each row's sum in order
+        self.qidx = np.ascontiguousarray(np.stack([rows, cols, rows * n + cols], axis=1), np.int64)
         self.mats, self.scal = np.ascontiguousarray(mats, float), np.ascontiguousarray(scal, float)
         self.beta = _blocked(beta.reshape(m, 1), nblk)
         self.scratch = z(2 * nu + nx * n + nx * nu + n + nx + n)   # C_ROWS of dslc_kernel.c
@@ -465,6 +467,7 @@ class CostateWorkspace:
             nb=a(self.tables[0]), mask=a(self.tables[1]), par=a(self.tables[2]), dest=a(self.tables[3]),
             Wc=a(self.W[0]), Ws=a(self.W[1]), Wa=a(self.W[2]), bc=a(self.W[3]), bs=a(self.W[4]), ba=a(self.W[5]),
             P2=a(self.P2), Q=a(self.Q), mats=a(self.mats), beta=a(self.beta), scal=a(self.scal),
+            qidx=a(self.qidx) if len(self.qidx) else None, nq=len(self.qidx),
             attacker=int(bool(attacker)), terminal_penalty=int(terminal_penalty), n_steps=n_steps,
             actor_linear=int(lin_s), attacker_linear=int(lin_a), critic_linear=int(lin_c), bias=int(bias),
             track_bound=int(track_bound), scratch=a(self.scratch), xmax=a(self.xmax))
