@@ -163,11 +163,11 @@ COSTATE_DEFENDERS: tuple = ()
 #: Options of a costate-critic row of the exploitability study.
 COSTATE_OPTIONS = {"critic": "costate", "eta_c": 0.4, "eta_s": 0.2, "eta_a": 0.2}
 #: Black-box search of the exploitability study's best responses (:class:`studies.best_response.SearchSettings`).
-EXPLOITABILITY_SEARCH = {"method": "cma", "population": 8, "generations": 6, "training_seeds": 2, "validation_seeds": 5,
+EXPLOITABILITY_SEARCH = {"population": 8, "generations": 6, "training_seeds": 2, "validation_seeds": 5,
                          "finalists": 3}
 #: ... and of its ``--quick`` version.
-EXPLOITABILITY_QUICK_SEARCH = {"method": "cma", "population": 8, "generations": 4, "training_seeds": 2,
-                               "validation_seeds": 4, "finalists": 2}
+EXPLOITABILITY_QUICK_SEARCH = {"population": 8, "generations": 4, "training_seeds": 2, "validation_seeds": 4,
+                               "finalists": 2}
 
 
 def exploitability_spec() -> SweepSpec:

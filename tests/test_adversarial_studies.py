@@ -19,6 +19,7 @@ from studies.cli import main
 from workbench import config as wb_config
 from workbench.adversary import train_best_response
 from workbench.attacks import LearnedAttack
+from workbench.errors import ConfigError
 from workbench.metrics import evaluate
 from workbench.policy import load_policy
 from workbench.simulator import Simulator
@@ -126,6 +127,21 @@ def test_black_box_best_response_in_a_paired_sweep(tmp_path):
     c_learned, c_br = (next(c for c in S.plan(unpaired) if c.attack == a) for a in ("learned", "best-response"))
     assert S.cell_seed(unpaired, c_learned).spawn_key != S.cell_seed(unpaired, c_br).spawn_key
     assert S.cell_seed(spec, c_learned).spawn_key == S.cell_seed(spec, c_br).spawn_key
+
+
+def test_sweep_search_method_comes_from_response_method_and_bad_settings_are_refused(tmp_path):
+    from studies.sweep.driver import sweep_search_settings
+
+    assert sweep_search_settings(_searched_spec(response_method="de")).method == "de"
+    for kw, field in ((dict(response_search={"method": "de"}), "response_search.method"),
+                      (dict(response_search={"population": 2}), "search.population"),
+                      (dict(response_search={"pop": 8}), "response_search.pop")):
+        with pytest.raises(ConfigError) as exc:
+            S.run_sweep(_searched_spec(**kw), tmp_path / "bad", workers=1, progress=False)
+        assert exc.value.field == field
+        assert not (tmp_path / "bad").exists()
+    with pytest.raises(ConfigError, match="response_method"):
+        _searched_spec(response_method="cmaes")
 
 
 def test_best_response_to_a_deployed_trained_policy_waits_for_its_training(tmp_path):

@@ -118,6 +118,22 @@ def test_executor_route_gives_the_same_result_with_one_and_two_workers():
     assert one.curve == two.curve and one.selection == two.selection
 
 
+@pytest.mark.slow
+def test_dask_route_gives_the_same_result_as_one_process():
+    """The same search on a two-worker Dask cluster (rollout jobs as plain data) keeps the same
+    weights (bytes), curve and selection as in this process."""
+    distributed = pytest.importorskip("dask.distributed")
+    p = _problem()
+    starts = [Start("linear", "tanh", linear_attacker_weights(p), transferred=True)]
+    settings = SearchSettings(**{**SMALL, "generations": 2})
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster, \
+            distributed.Client(cluster) as client, Evaluator(client=client) as ev:
+        on_dask = search(_defender(), _shape(p), starts, settings, 11, ev.map)
+    here = _search(starts, generations=2)
+    assert on_dask.weights.tobytes() == here.weights.tobytes()
+    assert on_dask.curve == here.curve and on_dask.selection == here.selection
+
+
 def test_selection_keeps_the_transferred_attacker_unless_a_candidate_is_clearly_and_consistently_stronger():
     """Candidates 0, 1: starts (0 not transferred, 1 transferred); 2, 3: search points."""
     def v(*per_seed):

@@ -94,7 +94,7 @@ def run_sweep(spec: SweepSpec, out, *, workers: int | None = None, scheduler: st
     cells = plan(spec)
     validate(spec, cells)
     if spec.response_method in BLACK_BOX_METHODS and any(c.response_key for c in cells):
-        search_settings(spec.response_search, "response_search")
+        sweep_search_settings(spec)
     out = Path(out)
     O.check_out_writable(out)
     stale = store.prepare(spec, out, resume, force)
@@ -296,7 +296,7 @@ class _Run:
         from .executors import Evaluator
 
         spec = self.spec
-        settings = search_settings(spec.response_search, "response_search")
+        settings = sweep_search_settings(spec)
         cells = {c.response_key: c for c in self.cells if c.response_key}
         requests, meta = [], []
         for job in jobs:
@@ -410,6 +410,16 @@ class _Run:
                              for k, v in {**self.policies, **self.responses}.items()},
                 "executor": {"workers": self.workers, "scheduler": scheduler, "worker_env": WORKER_ENV},
                 "non_deterministic_columns": list(store.TIMING_COLUMNS)}
+
+
+def sweep_search_settings(spec: SweepSpec):
+    """The :class:`~studies.best_response.SearchSettings` of a sweep: ``response_search`` with
+    the method of ``response_method`` (a different ``response_search.method`` is a ConfigError)."""
+    given = dict(spec.response_search)
+    if given.get("method", spec.response_method) != spec.response_method:
+        raise ConfigError("response_search.method", f"is set by response_method ({spec.response_method!r}); got "
+                                                    f"{given['method']!r}")
+    return search_settings({**given, "method": spec.response_method}, "response_search")
 
 
 def _feature_count(kind: str, n: int) -> int:
