@@ -125,7 +125,9 @@ class SearchSettings:
         Best search points (by training score) replayed on the validation seeds, in [1, 1000].
     min_gain : float
         Relative margin in [0, 1) by which a candidate's mean validation score must exceed the
-        best transferred start's to replace it (module docstring, Selection).
+        best transferred start's to replace it (module docstring, Selection). The default is
+        above the seed-to-seed spread of the paired difference between two nearby attackers
+        (a few per cent), so that a replacement is expected to win on a fresh draw too.
     features : {"tanh", "linear"}
         Attacker features phi_a of the searched weights (the trainer's default is tanh).
     iae_cap : float
@@ -141,7 +143,7 @@ class SearchSettings:
     sigma0: float = 0.3
     weight_bound: float = 5.0
     finalists: int = 3
-    min_gain: float = 0.02
+    min_gain: float = 0.05
     features: str = "tanh"
     iae_cap: float = 1e4
 
@@ -358,7 +360,7 @@ class _Search:
         best = _choose(val, [st.transferred for st in self.starts], s.min_gain)
         label, _, features, W = cands[best]
         rows = [{"candidate": c[0], "training_score": c[1], "validation_score": v["score"], "IAE": v["IAE"],
-                 "diverged": v["diverged"]} for c, v in zip(cands, val)]
+                 "diverged": v["diverged"], "validation_per_seed": v["per_seed"]} for c, v in zip(cands, val)]
         selection = {"validation_seeds": s.validation_seeds, "chosen": label, "candidates": rows}
         budget = {**s.to_dict(), "starts": len(self.starts), "rollouts_max": s.budget(len(self.starts)),
                   "rollouts_used": self.rollouts, "wall_s": wall}
