@@ -23,6 +23,7 @@ joined by ``;``.  A row whose unit is ``claim`` is a statement without a number 
 
 from __future__ import annotations
 
+import io
 import math
 import tomllib
 from dataclasses import dataclass, field
@@ -31,6 +32,7 @@ from importlib import resources
 import numpy as np
 
 from studies.sweep.spec import beta_label
+from studies.tables import mean_ci, median
 
 #: Kinds of a paper table: the paper's simulations, or its real-robot experiments.
 KINDS = ("simulation", "experiment")
@@ -142,8 +144,6 @@ def names() -> list[str]:
 
 
 def _read_csv(name: str):
-    import io
-
     import pandas as pd
 
     text = (_files() / name).read_text(encoding="utf-8")
@@ -196,8 +196,6 @@ def _key_value(column: str, value):
 
 def _cell_stats(values: np.ndarray) -> dict:
     """median, mean, ci95 (Student t, :func:`studies.tables.mean_ci`) of the non-NaN values."""
-    from studies.tables import mean_ci, median
-
     seen = values[~np.isnan(values)]
     mean, half, _ = mean_ci(seen)
     return {"median": median(seen), "mean": mean, "ci95": half, "missing": int(values.size - seen.size)}
