@@ -82,6 +82,9 @@ def test_kinds_and_studies_of_the_paper_tables():
     studies = {name: pv.load(name).study for name in pv.names()}
     assert studies["table_performance"] == "table-performance" and studies["compute_time"] == "compute-time"
     assert studies["affine_experiment"] == "affine" and studies["containment_experiment"] == "containment"
+    assert pv.tables_of("affine") == ["affine_experiment", "affine_completion"]
+    assert pv.tables_of("learning-ablation") == []
+    assert sorted(n for s in STUDIES for n in pv.tables_of(s)) == sorted(pv.names())
     # the general-formation experiments have no study of their own setting
     assert not pv.load("general_formation_experiment").same_setting
 

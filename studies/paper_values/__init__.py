@@ -143,6 +143,11 @@ def names() -> list[str]:
     return list(_index()["tables"])
 
 
+def tables_of(study: str) -> list[str]:
+    """Names of the paper tables that the named study ``study`` is put beside (may be empty)."""
+    return [name for name, meta in _index()["tables"].items() if meta["study"] == study]
+
+
 def _read_csv(name: str):
     import pandas as pd
 
