@@ -94,6 +94,7 @@ MAX_EPISODES = 100_000
 
 @click.command("train-attacker")
 @O.problem_options
+@O.iae_option
 @click.option("--against", required=True, help="Defender to attack: a registry name (see `workbench controllers`).")
 @click.option("--policy", type=click.Path(dir_okay=False), default=None,
               help="Saved policy .npz the defender deploys (learners).")

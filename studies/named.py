@@ -106,7 +106,7 @@ import numpy as np
 
 from workbench.errors import ConfigError
 
-from .sweep import SweepSpec, beta_label, parse_values, plan, run_sweep
+from .sweep import ATTACKS, SweepSpec, beta_label, parse_values, plan, run_sweep
 
 BETAS = parse_values("0.1:1:0.1", "beta")
 #: table-performance covers beta = 0, 0.1, ..., 1, as the paper's table does.
@@ -841,6 +841,8 @@ def run_study(name: str, out=None, *, seeds: int | None = None, quick: bool = Fa
         folder = root / sub if sub else root
         results[sub] = run_sweep(spec, folder, workers=workers, scheduler=scheduler, resume=resume, quiet=quiet,
                                  progress=progress, command=f"study {name}")
+        if results[sub].finished_before:  # already finished here: its tables and figures stand
+            continue
         if study.table in TABLE_WRITERS:
             TABLE_WRITERS[study.table](results[sub].out, spec)
         from . import tables
@@ -849,6 +851,8 @@ def run_study(name: str, out=None, *, seeds: int | None = None, quick: bool = Fa
             tables.write_companions(table)
         if draw:
             figures(study, results[sub].out, spec)
+    if all(res.finished_before for res in results.values()) and (root / "study.json").is_file():
+        return results
     record = {"study": name, "summary": study.summary, "quick": quick,
               "iae_start": {sub or ".": sweep_iae_start(spec) for sub, spec in specs.items()},
               "sweeps": {sub or ".": spec.to_dict() for sub, spec in specs.items()}}
@@ -872,7 +876,8 @@ def run_study(name: str, out=None, *, seeds: int | None = None, quick: bool = Fa
 @click.option("--quick", is_flag=True, help="Short version: t_sim = 10 s, first and last beta, smaller teams, one seed "
               "(learning-ablation: 3 seeds, M = 2, 4; exploitability and attack-authority: M = 2).")
 @click.option("--controllers", default=None, help="Replace the study's controllers (comma list).")
-@click.option("--attack", default=None, help="Replace the study's attack model.")
+@click.option("--attack", default=None,
+              help=f"Replace the study's attack models (comma list of {', '.join(ATTACKS)}).")
 @click.option("--iae-start", type=float, default=None,
               help="Lower limit of the IAE integral [s] (default: the study's, 0 as in the paper).")
 @click.option("--config", "config_path", type=click.Path(dir_okay=False), default=None,

@@ -186,10 +186,22 @@ def problem_options(func):
     return force_option(func)
 
 
+def iae_option(func):
+    """``--iae-start``: the lower limit of the IAE integral (``[metrics] iae_start``) of a
+    command that reports the IAE (run, train, train-attacker; sweep and study have their own)."""
+    from workbench.metrics import MetricSettings
+
+    return click.option("--iae-start", "iae_start", type=float, default=None,
+                        help=f"Lower limit of the IAE integral [s] (default: the config's [metrics] iae_start, "
+                             f"{MetricSettings.iae_start:g} s as in the paper's formula).")(func)
+
+
 def overrides(task=None, robots=None, beta=None, preset=None, reference=None, duration=None, attack=None,
-              attack_policy=None, seed=None, robot=None) -> dict:
+              attack_policy=None, seed=None, robot=None, iae_start=None) -> dict:
     """Flags -> a dictionary in the configuration file's layout (only the flags given)."""
     out: dict = {}
+    if iae_start is not None:
+        out["metrics"] = {"iae_start": iae_start}
     if robot is not None:
         out["robot"] = {"kind": robot}
     if task is not None:
@@ -232,8 +244,9 @@ def load_config(config_path=None, *, evaluates: bool | None = None, **flags) -> 
         evaluates = _command_name(None) not in NO_METRICS_COMMANDS
     if evaluates:
         given = wb_config.read_toml(config_path) if config_path is not None else {}
-        iae_given = isinstance(given.get("metrics"), dict) and "iae_start" in given["metrics"]
-        if iae_given:
+        if flags.get("iae_start") is not None:
+            check_iae_window(cfg.metrics.iae_start, cfg.problem.timing, iae_field="--iae-start")
+        elif isinstance(given.get("metrics"), dict) and "iae_start" in given["metrics"]:
             check_iae_window(cfg.metrics.iae_start, cfg.problem.timing)
     if flags.get("attack_policy") is not None and cfg.problem.attack.model != "learned":
         # a flag that would silently change nothing

@@ -131,6 +131,7 @@ def progress_bar(total: int, label: str, quiet: bool):
 
 @click.command()
 @O.problem_options
+@O.iae_option
 @click.option("--controller", default="lqr", show_default=True, help="Back-end name (see `workbench controllers`).")
 @click.option("--policy", type=click.Path(dir_okay=False), default=None, help="Saved policy .npz to deploy (learners).")
 @click.option("--no-learn", is_flag=True,

@@ -166,6 +166,7 @@ def curve_figure(rows: list[dict], path, title: str = "") -> None:
 
 @click.command()
 @O.problem_options
+@O.iae_option
 @click.option("--controller", default="dslc", show_default=True, help="Learner to train: dslc or drhrl.")
 @click.option("--init", "init", default=None,
               help="Initial weights: certificate (default), nominal, random, zeros.")

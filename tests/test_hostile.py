@@ -649,3 +649,137 @@ def test_lost_dask_scheduler_says_resume_finishes_the_sweep(tmp_path, capsys, mo
     assert len(list((tmp_path / "s" / "cells").glob("*.json"))) == 1
     monkeypatch.undo()
     assert main([*args, "--workers", "1", "--resume"]) == 0
+
+
+# ---------------------------------------------------------------------------- a newcomer's first steps
+NEW_SWEEP = ["sweep", "--controllers", "lqr", "--robots", "2", "--beta", "0.3", "--seeds", "2", "--attack", "linear",
+             "--duration", "0.5", "--workers", "1", "--quiet"]
+
+
+def test_finished_sweep_run_again_reprints_and_writes_nothing(tmp_path, capsys):
+    """The same sweep run again into its own folder, finished, exits 0 with the same table on
+    stdout and leaves every byte as it was; with one cell gone (unfinished) it still asks for
+    --resume, and --resume then finishes it."""
+    out = tmp_path / "s"
+    assert main([*NEW_SWEEP, "--out", str(out)]) == 0
+    first = capsys.readouterr().out
+    before = tree_digest(out)
+    assert main([*NEW_SWEEP, "--out", str(out)]) == 0
+    again = capsys.readouterr()
+    assert again.out == first.replace("; 2 run now", "; 0 run now") and "finished" in again.err
+    assert tree_digest(out) == before
+    next(iter(sorted((out / "cells").iterdir()))).unlink()
+    assert_refused([*NEW_SWEEP, "--out", str(out)], "--resume", tmp_path, capsys)
+    assert main([*NEW_SWEEP, "--out", str(out), "--resume"]) == 0
+
+
+def test_finished_sweep_other_settings_is_still_refused(tmp_path, capsys):
+    """Finished is a property of *this* sweep: another seed count into the folder is refused."""
+    out = tmp_path / "s"
+    assert main([*NEW_SWEEP, "--out", str(out)]) == 0
+    capsys.readouterr()
+    argv = list(NEW_SWEEP)
+    argv[argv.index("--seeds") + 1] = "3"
+    assert_refused([*argv, "--out", str(out)], "--out", tmp_path, capsys)
+
+
+@pytest.mark.slow
+def test_finished_study_run_again_reprints_its_table(tmp_path, capsys):
+    """The README's main job run twice: the second exits 0, prints the same table, writes nothing."""
+    argv = ["study", "table-performance", "--quick", "--controllers", "lqr", "--attack", "linear", "--workers", "1",
+            "--quiet", "--out", str(tmp_path / "first-study")]
+    assert main(argv) == 0
+    first = capsys.readouterr().out
+    before = tree_digest(tmp_path)
+    assert main(argv) == 0
+    assert capsys.readouterr().out == first
+    assert tree_digest(tmp_path) == before
+
+
+def test_iae_window_is_one_default_and_run_takes_the_flag(tmp_path, capsys):
+    """Every command integrates the IAE from the one default, MetricSettings.iae_start = 0 (the
+    paper's formula); ``run --iae-start 1`` integrates the same trajectory from 1 s: ITAE and
+    J_c (from 0 whatever the window) are equal, the IAE smaller by the positive integral over
+    [0, 1 s]."""
+    import pandas as pd
+
+    from studies.sweep import iae_start
+    from workbench import MetricSettings
+
+    assert MetricSettings().iae_start == 0.0 and iae_start(S_spec()) == 0.0
+    base = ["run", "--controller", "lqr", "--attack", "linear", "--duration", "3", "--no-plot", "--quiet"]
+    assert main([*base, "--out", str(tmp_path / "a")]) == 0
+    assert main([*base, "--iae-start", "1", "--out", str(tmp_path / "b")]) == 0
+    a = pd.read_csv(tmp_path / "a" / "metrics.csv").iloc[0]
+    b = pd.read_csv(tmp_path / "b" / "metrics.csv").iloc[0]
+    assert a.ITAE == b.ITAE and a.Jc == b.Jc and a.IAE > b.IAE > 0
+    for command in ("run", "train", "train-attacker"):
+        code = main([command, "--help"])
+        assert code == 0 and "--iae-start" in capsys.readouterr().out
+    assert_refused([*base, "--iae-start", "5", "--out", str(tmp_path / "c")], "--iae-start", tmp_path, capsys)
+
+
+def S_spec():
+    from studies.sweep import SweepSpec
+
+    return SweepSpec(controllers=("lqr",), robots=(2,), betas=(0.5,), seeds=1, attacks=("linear",))
+
+
+def test_study_attack_help_lists_the_models(capsys):
+    from studies.sweep import ATTACKS
+
+    assert main(["study", "--help"]) == 0
+    text = " ".join(capsys.readouterr().out.split())
+    assert f"comma list of {', '.join(ATTACKS)}" in text
+
+
+def test_metrics_csv_is_runs_csv_columns_then_counters(tmp_path, capsys):
+    """What the README says: metrics.csv holds runs.csv's columns in their order, then the
+    back-end's own counters."""
+    import pandas as pd
+
+    assert main(["run", "--controller", "dslc", "--robots", "2", "--duration", "0.5", "--no-plot", "--quiet",
+                 "--out", str(tmp_path / "r")]) == 0
+    assert main([*NEW_SWEEP, "--controllers", "dslc", "--seeds", "1", "--out", str(tmp_path / "s")]) == 0
+    metrics = list(pd.read_csv(tmp_path / "r" / "metrics.csv").columns)
+    runs = list(pd.read_csv(tmp_path / "s" / "runs.csv").columns)
+    assert metrics[:len(runs)] == runs and len(metrics) > len(runs)
+
+
+# ---------------------------------------------------------------------------- one controller, one thread
+def test_controller_in_a_run_is_refused_to_a_second_thread():
+    """A controller object carries its run's state, so a second thread's run of the same object
+    is refused (RuntimeError naming the rule) while the first is in progress; the first run is
+    unharmed and equals a run of a fresh controller (bit-identical on one machine); once it
+    ended, the object runs again, and runs nested in one thread are allowed."""
+    import threading
+
+    from solvers import make_controller
+    from workbench import Problem, Timing, simulate
+    from workbench.controller import claimed
+
+    p = Problem(robots=2, timing=Timing(duration=0.5))
+    inside, release = threading.Event(), threading.Event()
+    shared = make_controller("lqr")
+    act = type(shared).act
+
+    def slow_act(obs):
+        inside.set()
+        release.wait(10)
+        return act(shared, obs)
+
+    shared.act = slow_act
+    result = {}
+    worker = threading.Thread(target=lambda: result.update(t=simulate(p, shared, np.random.default_rng(3))))
+    worker.start()
+    assert inside.wait(10)
+    with pytest.raises(RuntimeError, match="already in a run in another thread"):
+        simulate(p, shared, np.random.default_rng(3))
+    release.set()
+    worker.join(10)
+    fresh = simulate(p, make_controller("lqr"), np.random.default_rng(3))
+    np.testing.assert_array_equal(result["t"].x, fresh.x)
+    del shared.act
+    np.testing.assert_array_equal(simulate(p, shared, np.random.default_rng(3)).x, fresh.x)
+    with claimed(shared), claimed(shared):
+        pass

@@ -50,7 +50,7 @@ parses it and builds it)::
     calibration_runs = 5       # attack-free runs; or threshold = h (no calibration)
 
     [metrics]
-    iae_start = 1.0
+    iae_start = 0.0
 
     [controller.dslc]          # options of one back-end
     iterations = 1

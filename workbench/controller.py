@@ -14,6 +14,8 @@ Life cycle::
 
 from __future__ import annotations
 
+import threading
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
@@ -138,6 +140,42 @@ class Controller:
     def manifest(self) -> dict:
         """Settings and decisions worth recording in a run's manifest."""
         return {}
+
+
+#: id(controller) -> [thread ident, depth] of the runs in progress (:func:`claimed`).
+_RUNS: dict[int, list] = {}
+_RUNS_LOCK = threading.Lock()
+
+
+@contextmanager
+def claimed(controller):
+    """Hold ``controller`` for one run (reset, then act every step) in the calling thread.
+
+    A controller carries the state of the run it is in (its reset's arrays, warm starts, the
+    learner's weights), so two threads stepping one object interleave two runs and both come
+    out silently wrong.  The rule: one controller object is in at most one run at a time,
+    runs nested in the same thread (a detector's calibration runs) included.  A run entered
+    from a second thread while another holds the object raises ``RuntimeError``; give each
+    thread its own controller (``make_controller`` again, or ``copy.deepcopy`` before the
+    run).  Calls of ``act``/``reset`` outside :meth:`workbench.simulator.Simulator.run` are
+    the caller's to keep to one thread."""
+    key, me = id(controller), threading.get_ident()
+    with _RUNS_LOCK:
+        held = _RUNS.get(key)
+        if held is not None and held[0] != me:
+            raise RuntimeError(f"{type(controller).__name__} object is already in a run in another thread; one "
+                               f"controller object runs in one thread at a time (its state is the run's): give "
+                               f"each thread its own controller")
+        if held is None:
+            held = _RUNS[key] = [me, 0]
+        held[1] += 1
+    try:
+        yield controller
+    finally:
+        with _RUNS_LOCK:
+            held[1] -= 1
+            if held[1] == 0:
+                del _RUNS[key]
 
 
 @runtime_checkable

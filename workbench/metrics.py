@@ -12,10 +12,11 @@ R^{NU M}, Q = I and R = 0.5 I (the paper's unicycle: NX = 4, NU = 2):
 with t_0 = ``iae_start``.  The paper's eq. assess_control_performance and its simulation table
 (Sec. "Comparative Results") integrate the IAE from t = 0; its real-robot experiments
 (Sec. "Real-World Experiments", table d_Index_Experiment) record it from t = 1 s "to eliminate
-statistical errors caused by different initial conditions".  The default here, 1 s, follows
-the experiments (a single run's IAE then does not depend on its random initial spread); the
-named studies that reproduce the simulation table set ``iae_start = 0``
-(``studies.named.PAPER_METRICS``).  State terms use the trapezoidal rule over the samples; input terms
+statistical errors caused by different initial conditions".  The default here, 0, follows
+the formula and the simulation table, for every command (``run``, ``train``,
+``train-attacker``, ``sweep``, ``study``; each takes ``--iae-start``, and a configuration file
+``[metrics] iae_start``); the named studies state it as well (``studies.named.PAPER_METRICS``).
+``iae_start = 1`` gives the experiments' window.  State terms use the trapezoidal rule over the samples; input terms
 the left rectangle rule, because inputs are held over each control interval.  A diverged run
 has IAE = ITAE = J_c = inf: a truncated integral would flatter it.
 
@@ -51,8 +52,8 @@ class MetricSettings:
     Parameters
     ----------
     iae_start : float
-        Lower limit t_0 of the IAE integral [s] (1 s as in the paper's experiments; 0 as in its
-        eq. assess_control_performance and simulation table).
+        Lower limit t_0 of the IAE integral [s] (0 as in the paper's eq.
+        assess_control_performance and simulation table; 1 s as in its experiments).
     state_weight : float
         Q = state_weight I_{NX M} in J_c.
     input_weight : float
@@ -61,7 +62,7 @@ class MetricSettings:
         Position-error threshold of the completion time [m].
     """
 
-    iae_start: float = 1.0
+    iae_start: float = 0.0
     state_weight: float = 1.0
     input_weight: float = 0.5
     completion_tolerance: float = 0.05

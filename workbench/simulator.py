@@ -28,7 +28,7 @@ import time
 import numpy as np
 
 from .attacks import AttackPolicy, NoAttack, draw_activation, make_attack
-from .controller import ActError, Controller, Observation
+from .controller import ActError, Controller, Observation, claimed
 from .errors import ConfigError
 from .model import ErrorModel
 from .noise import NoiseSource
@@ -123,7 +123,8 @@ class Simulator:
         detector on, ``Trajectory.detection`` holds its statistic, threshold and alarms.
         """
         _check_generator(rng)
-        return self._simulate(rng, initial_state, activation, detector=self.problem.detector.on)
+        with claimed(self.controller):  # one run at a time per controller object
+            return self._simulate(rng, initial_state, activation, detector=self.problem.detector.on)
 
     def _simulate(self, rng, initial_state=None, activation=None, *, detector: bool = False) -> Trajectory:
         """:meth:`run`; ``detector`` False skips the detector (the calibration's own runs)."""

@@ -25,12 +25,15 @@ from .spec import INITIAL, PLACEHOLDERS, TRAINED, SweepSpec, beta_label, bound_l
 @dataclass
 class SweepResult:
     """What :func:`run_sweep` returns: the output folder, the rows of runs.csv (canonical
-    order), how many cells ran in this invocation and the count of each status."""
+    order), how many cells ran in this invocation, the count of each status and whether the
+    folder already held this sweep finished."""
 
     out: Path
     rows: list
     ran: int
     counts: dict
+    #: True when ``out`` already held this sweep, finished, and nothing was run or written.
+    finished_before: bool = False
 
     @property
     def all_failed(self) -> bool:
@@ -98,6 +101,12 @@ def run_sweep(spec: SweepSpec, out, *, workers: int | None = None, scheduler: st
     out = Path(out)
     O.check_out_writable(out)
     stale = store.prepare(spec, out, resume, force)
+    if not (resume or force) and (rows := store.finished_rows(spec, out)) is not None:
+        # the same sweep, finished, into its own folder: nothing to run, nothing rewritten
+        if progress:
+            click.echo(f"{out} already holds this sweep, finished: nothing run, nothing written", err=True)
+        return SweepResult(out, rows, 0, {s: sum(r["status"] == s for r in rows) for s in store.STATUSES},
+                           finished_before=True)
     # Connect before anything is created under out: an unreachable scheduler leaves no trace.
     own = client is None and scheduler is not None
     if own:

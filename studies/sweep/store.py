@@ -16,6 +16,9 @@ Rules
   name) are discarded, after every check and said on stderr and in the manifest; every other
   file is kept, inside ``cells/``, ``policies/`` ... too, and a folder without a sweep record
   loses nothing.  Trained policies already in the folder are not reused under ``force``.
+* The same sweep run again, without ``resume`` or ``force``, into a folder that holds it
+  finished (:func:`finished_rows`) runs nothing and writes nothing: its rows are returned as
+  they stand.  Holding it unfinished, the folder is refused without ``resume``.
 * A cell file is used only if it reads as a record of *that* cell: a JSON object with the
   cell's key, controller, beta, seed and attack, a known ``status``, numeric metrics and text
   messages.  Anything else (torn JSON, ``[1, 2, 3]``, a missing status, a non-numeric metric,
@@ -231,9 +234,38 @@ def _check_resumable(spec: SweepSpec, out: Path, resume: bool) -> None:
     for name in ("runs.csv", "table_performance.csv", "compute_time.csv", "manifest.json"):
         if (out / name).exists() and not (out / name).is_file():
             raise _refuse(f"{out / name} is not a file")
-    if not resume and cells.is_dir() and any(cells.iterdir()):
-        raise ConfigError("--out", f"{out} already holds cells of this sweep; pass --resume to finish it or choose "
-                                   "another folder")
+    if not resume and cells.is_dir() and any(cells.iterdir()) and finished_rows(spec, out) is None:
+        raise ConfigError("--out", f"{out} already holds cells of this sweep, unfinished; pass --resume to finish it "
+                                   "or choose another folder")
+
+
+def finished_rows(spec: SweepSpec, out: Path) -> list[dict] | None:
+    """The runs.csv rows of the sweep ``spec`` if ``out`` holds it finished, else None.
+
+    Finished means: the manifest (written last, atomically) names this sweep's fingerprint and
+    counts every cell of it, runs.csv is there, and every cell has a valid record.  Running
+    such a sweep again without ``--resume`` or ``--force`` re-runs and rewrites nothing
+    (:func:`studies.sweep.driver.run_sweep` returns these rows); an unfinished one still asks
+    for ``--resume``.  Touches nothing."""
+    manifest, record = out / "manifest.json", out / "sweep.json"
+    if not (manifest.is_file() and record.is_file() and (out / "runs.csv").is_file()):
+        return None
+    meta, done = read_json(record), read_json(manifest)
+    fingerprint = spec.fingerprint()
+    if not (isinstance(meta, dict) and isinstance(done, dict)
+            and meta.get("fingerprint") == fingerprint == done.get("fingerprint")):
+        return None
+    cells = plan(spec)
+    counts = done.get("counts")
+    if not isinstance(counts, dict) or sum(v for v in counts.values() if isinstance(v, int)) != len(cells):
+        return None
+    rows = []
+    for c in cells:
+        rec = load_cell(out / "cells" / f"{c.key}.json", c)
+        if rec is None:
+            return None
+        rows.append(row(rec))
+    return rows
 
 
 def check_study_folder(root: Path, subs, resume: bool) -> None:
