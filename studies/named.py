@@ -188,11 +188,8 @@ PERFORMANCE_COSTATE = costate_labels()
 #: The defenders of the exploitability study.
 DEFENDERS = ("dslc", "drhrl", "frozen", "lqr", "drmpc")
 #: Learners of the exploitability study that also run with the costate critic, as the rows
-#: ``<name>-costate`` (options :data:`COSTATE_OPTIONS`). Empty while the learners have no
-#: ``critic`` option; ``("dslc", "drhrl", "frozen")`` once they do.
-COSTATE_DEFENDERS: tuple = ()
-#: Options of a costate-critic row of the exploitability study.
-COSTATE_OPTIONS = {"critic": "costate", "eta_c": 0.4, "eta_s": 0.2, "eta_a": 0.2}
+#: ``<name>-costate`` (options :data:`COSTATE_AUTHORS`, from the certificate).
+COSTATE_DEFENDERS: tuple = ("dslc", "drhrl", "frozen")
 #: Black-box search of the exploitability study's best responses (:class:`studies.best_response.SearchSettings`).
 EXPLOITABILITY_SEARCH = {"population": 8, "generations": 6, "training_seeds": 2, "validation_seeds": 5,
                          "finalists": 3}
@@ -207,7 +204,7 @@ def exploitability_spec() -> SweepSpec:
     costate = {f"{name}-costate": name for name in COSTATE_DEFENDERS}
     return SweepSpec(controllers=DEFENDERS + tuple(costate), robots=(2, 4), betas=(0.5, 1.0), seeds=5,
                      attacks=("none", "linear", "learned", "best-response"), config=PAPER_METRICS,
-                     backends=costate, options={label: dict(COSTATE_OPTIONS) for label in costate},
+                     backends=costate, options={label: dict(COSTATE_AUTHORS) for label in costate},
                      paired_attacks=True, response_method="cma", response_search=EXPLOITABILITY_SEARCH)
 #: Attack bound / defence bound of the attack-authority study.
 RATIOS = (0.25, 0.5, 1.0, 1.5, 2.0)
