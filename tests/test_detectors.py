@@ -17,7 +17,7 @@ from studies.cli import main
 from workbench import AttackSpec, Controller, Problem, Timing, evaluate, simulate
 from workbench.attacks import AttackPolicy, draw_activation
 from workbench.detectors import (DetectorSpec, Detection, attacked_steps, calibrate, detect, detection_metrics,
-                                 normalised, predict, residual_variance, residuals, statistic)
+                                 nominal_model, normalised, residual_variance, residuals, statistic)
 from workbench.errors import ConfigError
 from workbench.io import dumps
 from workbench.noise import NoiseSpec
@@ -130,7 +130,8 @@ def noise_sequences(traj, p):
     """v(k) = q_meas - q and w(k) = q(k+1) - Phi(q(k), u(k)) of a run."""
     v = traj.q_meas - traj.q
     u = traj.applied_input
-    w = np.array([traj.q[k + 1] - predict(p, traj.q[k], u[k], traj.t[k]) for k in range(u.shape[0])])
+    predict = nominal_model(p)
+    w = np.array([traj.q[k + 1] - predict(traj.q[k], u[k], traj.t[k]) for k in range(u.shape[0])])
     return v, w
 
 

@@ -171,19 +171,14 @@ def residual_variance(problem) -> np.ndarray:
     return problem.noise.sigma_process(nq) ** 2 + 2.0 * problem.noise.sigma_measurement(nq) ** 2
 
 
-def predict(problem, q: np.ndarray, u: np.ndarray, t: float) -> np.ndarray:
-    """Phi(q, u, t): the nominal model's poses [M, NQ] one control interval after ``t`` from
-    poses ``q`` [M, NQ] with ``u`` [M, NU] held (the plant's RK4, no attack, no noise)."""
-    from .simulator import _rk4_rows  # (the simulator imports this module)
+def nominal_model(problem):
+    """Phi(q, u, t) as a callable: the nominal model's poses [M, NQ] one control interval after
+    ``t`` from poses ``q`` [M, NQ] with ``u`` [M, NU] held (the plant's own RK4 step,
+    :meth:`workbench.simulator.Simulator.advance`; no attack, no noise)."""
+    from .attacks import NoAttack
+    from .simulator import Simulator  # (the simulator imports this module)
 
-    timing = problem.timing
-    h = timing.step / timing.substeps
-    tau = t
-    q_rows, u_rows = np.ascontiguousarray(q.T, float), np.ascontiguousarray(u.T, float)   # [NQ, M], [NU, M]
-    for _ in range(timing.control_steps * timing.substeps):
-        q_rows = _rk4_rows(q_rows, u_rows, tau, h, problem.reference, problem.robot)
-        tau += h
-    return np.ascontiguousarray(q_rows.T)
+    return Simulator(problem, None, NoAttack()).advance
 
 
 def residuals(traj, problem) -> np.ndarray:
@@ -196,8 +191,9 @@ def residuals(traj, problem) -> np.ndarray:
     q = traj.q if getattr(traj, "q_meas", None) is None else traj.q_meas          # [n + 1, M, NQ]
     n = traj.u_s.shape[0]
     r = np.empty((n,) + q.shape[1:])                                             # [n, M, NQ]
+    predict = nominal_model(problem)
     for k in range(n):  # a loop over time; each step is batched over robots
-        r[k] = q[k + 1] - predict(problem, q[k], traj.u_s[k], float(traj.t[k]))
+        r[k] = q[k + 1] - predict(q[k], traj.u_s[k], float(traj.t[k]))
     r[..., 2] = wrap_angle(r[..., 2])
     return r
 

@@ -127,11 +127,7 @@ def _folder_problem(folder: Path) -> str:
         return "is a symlink"
     if not stat.S_ISDIR(st.st_mode):
         return "is not a folder"
-    if st.st_uid != os.getuid():
-        return f"is owned by uid {st.st_uid}, not by this user"
-    if st.st_mode & 0o022:
-        return f"is writable by group or others (mode {stat.S_IMODE(st.st_mode):o})"
-    return ""
+    return _owner_problem(st)
 
 
 def _file_problem(path: Path) -> str:
@@ -146,6 +142,11 @@ def _file_problem(path: Path) -> str:
         return "is a symlink"
     if not stat.S_ISREG(st.st_mode):
         return "is not a regular file"
+    return _owner_problem(st)
+
+
+def _owner_problem(st: os.stat_result) -> str:
+    """Why an entry with status ``st`` could have been written by someone else ('' if not)."""
     if st.st_uid != os.getuid():
         return f"is owned by uid {st.st_uid}, not by this user"
     if st.st_mode & 0o022:
