@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import errno
 import os
+import signal
 import sys
+import threading
 
 import click
 
@@ -106,8 +108,26 @@ def main(argv=None) -> int:
         return 1
     args = sys.argv[1:] if argv is None else list(argv)
     _quiet_dask_client(args)
-    code = _dispatch(argv, args)
+    # SIGTERM unwinds the command as Ctrl-C does (temporary files removed, one line, 143)
+    # instead of killing it where it stands; a handler someone else installed is kept.
+    own = (threading.current_thread() is threading.main_thread()
+           and signal.getsignal(signal.SIGTERM) is signal.SIG_DFL)
+    if own:
+        signal.signal(signal.SIGTERM, _on_sigterm)
+    try:
+        code = _dispatch(argv, args)
+    finally:
+        if own:
+            signal.signal(signal.SIGTERM, signal.SIG_DFL)
     return _flush_stdout(code)
+
+
+class Terminated(BaseException):
+    """SIGTERM received by the command (raised in the main thread by :func:`_on_sigterm`)."""
+
+
+def _on_sigterm(signum, frame):
+    raise Terminated
 
 
 def _dispatch(argv, args) -> int:
@@ -134,6 +154,9 @@ def _dispatch(argv, args) -> int:
     except KeyboardInterrupt:
         _say("interrupted")
         return 130
+    except Terminated:
+        _say("terminated (SIGTERM): stopped; files already written are whole")
+        return 143
     except BaseException as exc:  # noqa: BLE001 - only the environment's faults become one line
         line = _fault_line(exc, args)
         if line is None:
@@ -144,10 +167,15 @@ def _dispatch(argv, args) -> int:
     return 0
 
 
+#: Control characters written as escapes, so that a path holding a newline keeps the message one line.
+_CONTROL = {**{c: f"\\x{c:02x}" for c in range(32)}, 9: "\\t", 10: "\\n", 13: "\\r", 127: "\\x7f"}
+
+
 def _say(line: str) -> None:
-    """``line`` on stderr; nothing if stderr cannot be written (the exit code still says it)."""
+    """``line`` on stderr, control characters escaped; nothing if stderr cannot be written (the
+    exit code still says it)."""
     try:
-        click.echo(line, err=True)
+        click.echo(line.translate(_CONTROL), err=True)
     except (OSError, ValueError):
         pass
 

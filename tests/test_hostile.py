@@ -783,3 +783,55 @@ def test_controller_in_a_run_is_refused_to_a_second_thread():
     np.testing.assert_array_equal(simulate(p, shared, np.random.default_rng(3)).x, fresh.x)
     with claimed(shared), claimed(shared):
         pass
+
+
+# ---------------------------------------------------------------------------- probe round 3: fixed classes
+def test_control_characters_in_a_path_keep_the_error_one_line(tmp_path, capsys):
+    """A path holding a newline (or other control character) is escaped in the error line, so
+    the message stays one line and names the path unambiguously."""
+    for name in ("a\nb.toml", "a\rb.toml", "a\x1bb.toml"):
+        code, err = cli(["run", "--controller", "lqr", "--config", str(tmp_path / name), "--out",
+                         str(tmp_path / "o")], capsys)
+        assert code == 2 and len(err.strip().splitlines()) == 1 and "--config" in err, err
+        assert repr(name)[1:-1].split(".")[0] in err
+    assert not (tmp_path / "o").exists()
+
+
+def test_attack_policy_must_be_a_path():
+    from pathlib import PurePath
+
+    from workbench import AttackSpec
+
+    for bad in (3, 2.5, ["p.npz"], b"p.npz"):
+        with pytest.raises(TypeError, match="attack.policy: must be a path"):
+            AttackSpec(model="learned", policy=bad)
+    assert AttackSpec(model="learned", policy=PurePath("p.npz")).policy == PurePath("p.npz")
+
+
+@pytest.mark.parametrize("sig", ["SIGTERM", "SIGINT"])
+def test_signal_mid_command_is_one_line_nonzero_and_nothing_torn(sig, tmp_path):
+    """SIGTERM (like Ctrl-C) mid-sweep: exit non-zero, one line besides the sweep's log, every
+    file in --out whole (JSON parses, no temporary file left), and --resume finishes it."""
+    import json
+    import re
+    import signal as sg
+    import time
+
+    out = tmp_path / "o"
+    argv = [sys.executable, "-m", "studies.cli", "sweep", "--controllers", "lqr", "--robots", "2", "--beta", "0:1:0.1",
+            "--seeds", "3", "--duration", "2", "--workers", "1", "--quiet", "--out", str(out)]
+    p = subprocess.Popen(argv, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while not (out / "cells").is_dir() or not any((out / "cells").iterdir()):
+        assert p.poll() is None and time.monotonic() < deadline
+        time.sleep(0.1)
+    p.send_signal(getattr(sg, sig))
+    _, err = p.communicate(timeout=120)
+    lines = [ln for ln in err.strip().splitlines() if ln.strip()
+             and not re.match(r"^\[\d+/\d+\] |^\d+/\d+ cells already done", ln)]
+    assert p.returncode not in (0, None) and p.returncode > 0 and len(lines) == 1 and "Traceback" not in err, err
+    for f in out.rglob("*"):
+        assert ".tmp" not in f.name and not f.name.startswith(".")
+        if f.suffix == ".json":
+            json.loads(f.read_text())
+    assert subprocess.run([*argv, "--resume"], cwd=REPO, capture_output=True).returncode == 0

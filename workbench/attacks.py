@@ -11,12 +11,13 @@ output to the attack box ``limits.attack_bound``.
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 
 import numpy as np
 
 from . import validation as V
-from .errors import ConfigError
+from .errors import ConfigError, ConfigTypeError
 
 MODELS = ("none", "signal", "linear", "learned")
 #: The paper's destabilising linear attacker (Appendix, "other destabilizing attack policies").
@@ -75,6 +76,8 @@ class AttackSpec:
             object.__setattr__(self, "gain", V.freeze(V.matrix("attack.gain", self.gain, (None, None))))
         object.__setattr__(self, "amplitude", V.freeze(V.matrix("attack.amplitude", self.amplitude, (None,))))
         V.real("attack.frequency", self.frequency, low=0.0)
+        if self.policy is not None and not isinstance(self.policy, (str, os.PathLike)):
+            raise ConfigTypeError("attack.policy", f"must be a path (text), got {type(self.policy).__name__}")
         if self.model == "learned" and self.policy is None:
             raise ConfigError("attack.policy", "model 'learned' needs a policy file (attack.policy or --attack-policy)")
 
