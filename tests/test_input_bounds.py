@@ -81,7 +81,8 @@ def test_force_refuses_a_sweep_record_it_cannot_rebuild(tmp_path, capsys):
 
 
 # ---------------------------------------------------------------------------- the IAE window (item 4)
-@pytest.mark.parametrize("flags", [("--duration", "0.5"), ("--iae-start", "1e300"), ("--duration", "2", "--iae-start", "2")])
+@pytest.mark.parametrize("flags", [("--duration", "0.5", "--iae-start", "1"), ("--iae-start", "1e300"),
+                                   ("--duration", "2", "--iae-start", "2")])
 def test_sweep_refuses_an_empty_iae_window(tmp_path, capsys, flags):
     out = tmp_path / "o"
     one_line(*cli([*BASE, *flags, "--out", out], capsys), "metrics.iae_start")
@@ -90,7 +91,8 @@ def test_sweep_refuses_an_empty_iae_window(tmp_path, capsys, flags):
 
 def test_sweepspec_refuses_an_empty_iae_window_whatever_the_source():
     with pytest.raises(ConfigError, match=r"metrics.iae_start: must be <= 0.45 s, the start of the last control"):
-        S.SweepSpec(config={"timing": {"duration": 0.5}})                     # default iae_start 1 s
+        S.SweepSpec(config={"timing": {"duration": 0.5}, "metrics": {"iae_start": 1.0}})
+    S.SweepSpec(config={"timing": {"duration": 0.5}})        # the default window from 0 is never empty
     # the limit is the start of the last control interval (the run's grid), as for run
     with pytest.raises(ConfigError, match=r"metrics.iae_start"):
         S.SweepSpec(config={"timing": {"duration": 1.0}, "metrics": {"iae_start": 0.96}})

@@ -265,21 +265,24 @@ def test_an_iae_start_that_empties_the_window_is_refused_whatever_sets_the_durat
 
 
 def test_the_default_iae_start_with_a_short_run_is_recorded_not_silent(cfg, tmp_path, capsys):
-    """With the default iae_start (1 s) and --duration 1 the IAE is 0 by construction: the run
-    goes on and says so in its summary and its manifest; a
-    policy's meta records it too."""
+    """The default window starts at 0 (the paper's formula), so a short run's IAE window is never
+    empty: no warning, an IAE > 0; a start that leaves it empty is refused, naming the flag, by
+    run and train alike (the rule for every value given)."""
+    import pandas as pd
+
     from workbench.io import read_json
     from workbench.policy import load_policy
 
-    out = tmp_path / "o"
-    code = main(["run", "--duration", "1", "--no-plot", "--out", str(out)])
-    captured = capsys.readouterr()
-    assert code == 0 and "IAE is 0 by construction" in captured.out
-    assert any("IAE is 0 by construction" in w for w in read_json(out / "manifest.json")["warnings"])
-    ok(["run", "--duration", "1.05", "--no-plot", "--quiet", "--out", tmp_path / "fine"], capsys)
-    assert read_json(tmp_path / "fine" / "manifest.json")["warnings"] == []
+    ok(["run", "--duration", "1", "--no-plot", "--quiet", "--out", tmp_path / "o"], capsys)
+    assert read_json(tmp_path / "o" / "manifest.json")["warnings"] == []
+    assert pd.read_csv(tmp_path / "o" / "metrics.csv").IAE[0] > 0
     ok(["train", *SHORT, "--quiet", "--out", tmp_path / "p.npz"], capsys)
-    assert "IAE is 0 by construction" in load_policy(tmp_path / "p.npz", "p").meta["warnings"][0]
+    assert not load_policy(tmp_path / "p.npz", "p").meta.get("warnings")
+    for command, out in (("run", "r"), ("train", "t.npz")):
+        assert main([command, "--duration", "1", "--iae-start", "1", "--quiet", "--out", str(tmp_path / out)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "--iae-start" in err[0], err
+        assert not (tmp_path / out).exists()
 
 
 def test_lmi_computes_no_metric_and_skips_the_iae_window(tmp_path, capsys):

@@ -406,7 +406,11 @@ def test_sweep_command_end_to_end(tmp_path):
     runs = pd.read_csv(out / "runs.csv")
     assert list(runs.beta) == [0.0, 0.5, 1.0] and set(runs.status) == {"ok"}
     assert len(list((out / "trajectories").glob("*.csv"))) == 3
-    assert main(argv) == 2                                  # existing cells, no --resume
+    before = (out / "manifest.json").read_bytes()
+    assert main(argv) == 0                                  # finished: nothing run, nothing written
+    assert (out / "manifest.json").read_bytes() == before
+    (out / "cells" / sorted(p.name for p in (out / "cells").iterdir())[0]).unlink()
+    assert main(argv) == 2                                  # unfinished cells, no --resume
     assert main(argv + ["--resume"]) == 0
 
 
@@ -457,7 +461,7 @@ def test_runs_csv_is_byte_identical_for_any_worker_count(fixture_sweep, tmp_path
 
 #: Columns the fixture records as text or as exact inputs (compared as strings).
 FIXTURE_EXACT = ("controller", "robots", "beta", "seed", "attack", "attack_bound", "task", "status", "message",
-                 "init", "diverged_at")
+                 "init", "critic", "diverged_at")
 #: runs.csv prints 9 significant digits: each side is within half a unit of the 9th digit, so two
 #: prints of one number differ by at most 1e-8 relative.
 PRINT_RTOL = 1e-8
@@ -620,7 +624,7 @@ def test_sweep_cli_force_and_resume(tmp_path, capsys):
             "--duration", "0.3", "--iae-start", "0", "--workers", "1", "--quiet", "--out", str(out)]
     assert main(argv) == 0
     capsys.readouterr()
-    assert main(argv) == 2 and "pass --resume" in capsys.readouterr().err      # finished cells are never re-run silently
+    assert main(argv) == 0 and "nothing run" in capsys.readouterr().err        # finished cells are never re-run
     assert main([*argv, "--force", "--resume"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--force" in err[0] and "--resume" in err[0]
