@@ -16,6 +16,7 @@ from studies import named as N
 from studies import sweep as S
 from studies import tables
 from studies.cli import main
+from workbench.metrics import MetricSettings
 from workbench import config as wb_config
 from workbench.adversary import train_best_response
 from workbench.attacks import LearnedAttack
@@ -198,10 +199,13 @@ def test_attack_bound_axis_shares_draws_clips_the_attack_and_keeps_old_numbers(t
     np.testing.assert_array_equal(old.IAE.to_numpy(float), runs[runs.attack_bound == "1"].IAE.to_numpy(float))
     words = np.frombuffer(hashlib.sha256(b"linear|2|1|0").digest()[:16], dtype="<u4")
     assert S.group_seed(0, "linear", 2, 1.0, 0).spawn_key == tuple(int(w) for w in words)
-    # the fingerprint of a sweep without the new fields is what it was before they existed
+    # the fingerprint of a sweep without the new fields is what it was before they existed,
+    # plus the default IAE window when the configuration leaves it to the default
     d = plain.to_dict()
     for name in ("trajectories", "curves", *S.LATER_FIELDS):
         d.pop(name)
+    if "iae_start" not in plain.config.get("metrics", {}):
+        d["iae_start_default"] = MetricSettings().iae_start
     assert plain.fingerprint() == hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
 
 
@@ -273,7 +277,10 @@ def test_authority_table_ratio_follows_the_defence_box():
 # ----------------------------------------------------------------------------- the studies
 def test_adversarial_studies_are_the_issues_grids():
     ex = N.resolve("exploitability")[""]
-    assert ex.controllers == ("dslc", "drhrl", "frozen", "lqr", "drmpc") and ex.robots == (2, 4)
+    assert ex.controllers == ("dslc", "drhrl", "frozen", "lqr", "drmpc", "dslc-costate", "drhrl-costate",
+                              "frozen-costate") and ex.robots == (2, 4)
+    assert all(ex.options[f"{c}-costate"]["critic"] == "costate" and ex.backend(f"{c}-costate") == c
+               for c in ("dslc", "drhrl", "frozen"))
     assert ex.attacks == ("none", "linear", "learned", "best-response") and ex.betas == (0.5, 1.0) and ex.seeds == 5
     au = N.resolve("attack-authority")[""]
     assert au.controllers == ("lqr", "frozen", "dslc", "drhrl", "drmpc") and au.seeds == 5 and au.robots == (2, 4)

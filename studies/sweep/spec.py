@@ -21,6 +21,7 @@ from workbench.adversary import EPISODES as RESPONSE_EPISODES
 from workbench.adversary import VALIDATION_EPISODES as RESPONSE_VALIDATION
 from workbench.errors import ConfigError
 from workbench.io import json_default as _jsonable
+from workbench.metrics import MetricSettings
 from workbench.problem import MAX_ROBOTS
 
 ATTACKS = ("none", "signal", "linear", "learned", "best-response")
@@ -307,7 +308,9 @@ class SweepSpec:
         """sha256 of the settings that determine the cells' numbers (not the output flags).
 
         Fields added after a sweep folder was written are left out while they hold their
-        defaults, so that such a folder can still be resumed."""
+        defaults, so that such a folder can still be resumed.  A configuration that leaves
+        ``metrics.iae_start`` to its default carries the default's value, so that a folder
+        written under another default window is not resumed as this sweep."""
         d = self.to_dict()
         d.pop("trajectories")
         d.pop("curves")
@@ -315,6 +318,8 @@ class SweepSpec:
         for name in LATER_FIELDS:
             if d[name] == defaults[name]:
                 d.pop(name)
+        if "iae_start" not in self.config.get("metrics", {}):
+            d["iae_start_default"] = MetricSettings().iae_start
         return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
 
 
@@ -355,8 +360,6 @@ def check_bounds(bounds) -> tuple:
 
 def iae_start(spec: SweepSpec) -> float:
     """The lower limit of the IAE integral [s] the sweep's cells use (config or default)."""
-    from workbench.metrics import MetricSettings
-
     return float(spec.config.get("metrics", {}).get("iae_start", MetricSettings().iae_start))
 
 
@@ -375,7 +378,6 @@ def _timing(config: dict):
 def iae_window(config: dict) -> tuple:
     """(iae_start, duration) [s] of a configuration dictionary, each from the file's layout or
     its dataclass default; None for a value that is not a number (the dataclass refuses it)."""
-    from workbench.metrics import MetricSettings
     from workbench.problem import Timing
 
     def number(table: str, key: str, default: float):
