@@ -188,7 +188,7 @@ PERFORMANCE_COSTATE = costate_labels()
 #: The defenders of the exploitability study.
 DEFENDERS = ("dslc", "drhrl", "frozen", "lqr", "drmpc")
 #: Learners of the exploitability study that also run with the costate critic, as the rows
-#: ``<name>-costate`` (options :data:`COSTATE_AUTHORS`, from the certificate).
+#: ``<name>-costate`` (the options of :func:`costate_labels`, from the certificate).
 COSTATE_DEFENDERS: tuple = ("dslc", "drhrl", "frozen")
 #: Black-box search of the exploitability study's best responses (:class:`studies.best_response.SearchSettings`).
 EXPLOITABILITY_SEARCH = {"population": 8, "generations": 6, "training_seeds": 2, "validation_seeds": 5,
@@ -202,9 +202,11 @@ def exploitability_spec() -> SweepSpec:
     """The exploitability study's sweep: every defender (and the costate rows of
     :data:`COSTATE_DEFENDERS`) under every attack, the attacks paired seed by seed."""
     costate = {f"{name}-costate": name for name in COSTATE_DEFENDERS}
+    rows = costate_labels(("certificate",))   # frozen takes no learning rates
+    options = {label: dict(rows[f"{name}-costate-certificate"][1]) for label, name in costate.items()}
     return SweepSpec(controllers=DEFENDERS + tuple(costate), robots=(2, 4), betas=(0.5, 1.0), seeds=5,
                      attacks=("none", "linear", "learned", "best-response"), config=PAPER_METRICS,
-                     backends=costate, options={label: dict(COSTATE_AUTHORS) for label in costate},
+                     backends=costate, options=options,
                      paired_attacks=True, response_method="cma", response_search=EXPLOITABILITY_SEARCH)
 #: Attack bound / defence bound of the attack-authority study.
 RATIOS = (0.25, 0.5, 1.0, 1.5, 2.0)

@@ -281,6 +281,8 @@ def test_adversarial_studies_are_the_issues_grids():
                               "frozen-costate") and ex.robots == (2, 4)
     assert all(ex.options[f"{c}-costate"]["critic"] == "costate" and ex.backend(f"{c}-costate") == c
                for c in ("dslc", "drhrl", "frozen"))
+    for label in ex.controllers:   # every row's options build its back-end
+        make_controller(ex.backend(label), **ex.options.get(label, {}))
     assert ex.attacks == ("none", "linear", "learned", "best-response") and ex.betas == (0.5, 1.0) and ex.seeds == 5
     au = N.resolve("attack-authority")[""]
     assert au.controllers == ("lqr", "frozen", "dslc", "drhrl", "drmpc") and au.seeds == 5 and au.robots == (2, 4)
