@@ -397,7 +397,7 @@ def exploitability_figure(table_csv, path) -> None:
                     ax.annotate(f"{int(r.diverged)}d", (x, height), fontsize=6, ha="center", xytext=(0, 2),
                                 textcoords="offset points")
         ax.set_xticks(range(len(defenders)))
-        ax.set_xticklabels(defenders, fontsize=8)
+        ax.set_xticklabels(defenders, fontsize=8, rotation=30, ha="right")  # costate labels are long
         ax.set_yscale("log")
         _log_ticks(ax, (1.0, 2.0, 5.0))
         if seen:
