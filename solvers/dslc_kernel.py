@@ -232,7 +232,7 @@ class Kernel:
             self._bind(lib, path, dims)
         except AttributeError as exc:   # a library without this kernel's symbols
             raise KernelUnavailable(f"{path}: not this kernel's library ({exc})") from None
-        self.path, self.variant = str(path), variant
+        self.lib, self.path, self.variant = lib, str(path), variant
 
     def _bind(self, lib, path, dims):
         vp, ll, d = ctypes.c_void_p, ctypes.c_longlong, ctypes.c_double
@@ -384,21 +384,28 @@ class CostateStruct(ctypes.Structure):
                 ("track_bound", _ll), ("scratch", _p), ("xmax", _p)]
 
 
-def costate_function(kernel: Kernel):
-    """``dslc_cpass`` of ``kernel``'s library (bound once per kernel; the struct size is checked)."""
-    fn = getattr(kernel, "_cpass", None)
+def _costate_symbol(kernel: Kernel, cached: str, name: str, size_name: str, struct, restype, argtypes):
+    """``name`` of ``kernel``'s (already checked) library, bound once per kernel, after its
+    ``size_name`` has confirmed the size of ``struct``."""
+    fn = getattr(kernel, cached, None)
     if fn is None:
-        lib = ctypes.CDLL(kernel.path)
-        size = lib.dslc_csizes
+        try:
+            size, fn = getattr(kernel.lib, size_name), getattr(kernel.lib, name)
+        except AttributeError as exc:
+            raise KernelUnavailable(f"{kernel.path}: not this kernel's library ({exc})") from None
         size.restype, size.argtypes = ctypes.c_longlong, []
-        if size() != ctypes.sizeof(CostateStruct):
-            raise KernelUnavailable(f"{kernel.path}: costate struct of {size()} bytes, expected "
-                                    f"{ctypes.sizeof(CostateStruct)}")
-        fn = lib.dslc_cpass
-        fn.restype = ctypes.c_double
-        fn.argtypes = [ctypes.c_longlong, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p]
-        kernel._cpass = fn
+        if size() != ctypes.sizeof(struct):
+            raise KernelUnavailable(f"{kernel.path}: {struct.__name__} of {size()} bytes, expected "
+                                    f"{ctypes.sizeof(struct)}")
+        fn.restype, fn.argtypes = restype, argtypes
+        setattr(kernel, cached, fn)
     return fn
+
+
+def costate_function(kernel: Kernel):
+    """``dslc_cpass`` of ``kernel``'s library (the struct size is checked)."""
+    return _costate_symbol(kernel, "_cpass", "dslc_cpass", "dslc_csizes", CostateStruct, ctypes.c_double,
+                           [ctypes.c_longlong, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p])
 
 
 class CostateActStruct(ctypes.Structure):
@@ -410,19 +417,9 @@ class CostateActStruct(ctypes.Structure):
 
 
 def costate_act_function(kernel: Kernel):
-    """``dslc_cact`` of ``kernel``'s library (bound once per kernel; the struct size is checked)."""
-    fn = getattr(kernel, "_cact", None)
-    if fn is None:
-        lib = ctypes.CDLL(kernel.path)
-        size = lib.dslc_cact_size
-        size.restype, size.argtypes = ctypes.c_longlong, []
-        if size() != ctypes.sizeof(CostateActStruct):
-            raise KernelUnavailable(f"{kernel.path}: costate act struct of {size()} bytes, expected "
-                                    f"{ctypes.sizeof(CostateActStruct)}")
-        fn = lib.dslc_cact
-        fn.restype, fn.argtypes = ctypes.c_double, [ctypes.c_void_p]
-        kernel._cact = fn
-    return fn
+    """``dslc_cact`` of ``kernel``'s library (the struct size is checked)."""
+    return _costate_symbol(kernel, "_cact", "dslc_cact", "dslc_cact_size", CostateActStruct, ctypes.c_double,
+                           [ctypes.c_void_p])
 
 
 def costate_act(kernel: Kernel, x_n: np.ndarray, weights, box_s: np.ndarray, scale: float,
