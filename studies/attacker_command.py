@@ -63,7 +63,7 @@ from workbench.errors import ConfigError
 from .best_response import CURVE_COLUMNS as SEARCH_CURVE_COLUMNS
 from .best_response import SearchSettings
 
-from . import options as O
+from . import flags as O, outputs as Out
 
 
 #: The training curve written next to the attack policy ``A.npz``.
@@ -74,7 +74,7 @@ CURVE_COLUMNS = tuple(f.name for f in fields(EpisodeRecord))
 
 def curve_path(out) -> Path:
     """``A.npz`` -> ``A.curve.csv``."""
-    return O.companion_path(out, CURVE_SUFFIX)
+    return Out.companion_path(out, CURVE_SUFFIX)
 
 
 def _sha256(path) -> str:
@@ -293,9 +293,9 @@ def _check_request(against, episodes, validation, out, config_path, flags, polic
     settings = BestResponseSettings(**{k: v for k, v in given.items() if v is not None})
     inputs = O.input_files(cfg, config_path, **{"--policy": policy})
     inputs.update({f"--start {i + 1}": p for i, p in enumerate(starts)})
-    path = O.check_out_file(out, ours=O.policy_written_by("train-attacker"), inputs=inputs)
+    path = Out.check_out_file(out, ours=Out.policy_written_by("train-attacker"), inputs=inputs)
     columns = SEARCH_CURVE_COLUMNS if method in BLACK_BOX_METHODS else CURVE_COLUMNS
-    O.check_companion_files(path, (CURVE_SUFFIX,), "train-attacker", inputs=inputs,
+    Out.check_companion_files(path, (CURVE_SUFFIX,), "train-attacker", inputs=inputs,
                             headers={CURVE_SUFFIX: ",".join(columns)})
     return cfg, settings, path
 

@@ -84,7 +84,7 @@ import numpy as np
 
 from workbench.errors import ConfigError
 
-from .options import force_option
+from .outputs import force_option
 
 #: The bench's own row: the bare simulator step, no controller.
 SIMULATOR = "simulator"
@@ -500,7 +500,8 @@ def plot(rows, path) -> None:
 def bench(robots_text, repeats, warmup, backends_text, drmpc_max, iterations, beta, seed, out, quiet):
     """Time DSLC (learning and deployment), DRHRL, DRMPC and the bare simulator step on the
     same problems, for each team size; write bench.csv, bench.png and bench.json."""
-    from studies.options import check_out_writable, parse_names, parse_values, prepare_out_dir
+    from studies.flags import parse_names, parse_values
+    from studies.outputs import check_out_writable, prepare_out_dir
     from workbench.io import atomic_write_json, atomic_write_text
 
     robots = parse_values(robots_text, "--robots", integer=True)  # bounded and deduplicated like every list

@@ -3,7 +3,7 @@
 Every subcommand validates all of its input before it writes anything; bad input prints one
 line naming the field and exits with code 2, without a traceback.  Every ``click.Choice`` of
 every subcommand gets a did-you-mean and every ``click.Path`` the path checks
-(:func:`studies.options.upgrade_params`); an unknown subcommand gets a did-you-mean too.
+(:func:`studies.flags.upgrade_params`); an unknown subcommand gets a did-you-mean too.
 """
 
 from __future__ import annotations
@@ -41,7 +41,7 @@ class LazyGroup(click.Group):
         return sorted(set(super().list_commands(ctx)) | set(LAZY_COMMANDS))
 
     def get_command(self, ctx, name):
-        from .options import upgrade_params
+        from .flags import upgrade_params
 
         if name in LAZY_COMMANDS:
             import importlib

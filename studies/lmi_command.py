@@ -8,7 +8,7 @@ its interval, ``closed_loop_*``), ``inequality_holds``, ``feasible`` and ``reaso
 paper's inequality.  The exit code is 0 whenever it ran (feasible or not) and 2 for bad input;
 everything is validated before anything is written, files are written atomically, and the
 JSON is strict (non-finite numbers are written as null).  A sweep has at most
-:data:`studies.options.MAX_LMI_POINTS` betas and shows a progress bar on stderr (not with
+:data:`studies.flags.MAX_LMI_POINTS` betas and shows a progress bar on stderr (not with
 ``--quiet``).  An existing ``--out`` is replaced only if an earlier ``workbench lmi`` wrote it
 (a JSON file whose ``command`` is ``lmi``, or a CSV with :data:`CSV_COLUMNS` as its header),
 or with ``--force``.
@@ -28,7 +28,7 @@ from workbench.errors import ConfigError
 from workbench.terminal_penalty import MARGIN, P_MAX
 from workbench.io import strict_json as strict  # noqa: F401  (the name this module exported before)
 
-from . import options as O
+from . import flags as O, outputs as Out
 
 #: Columns of the sweep CSV, in order.
 CSV_COLUMNS = ("beta", "formulation", "structure", "route", "feasible", "inequality_holds", "reason", "min_eig_P",
@@ -45,7 +45,7 @@ MIB_PER_ROBOT = 1.2
 
 def parse_range(text: str, field: str) -> list[float]:
     """A float ``"0.1"`` or an inclusive range ``"start:stop:step"`` -> the list of values
-    (see :func:`studies.options.parse_values`; a comma list is accepted too)."""
+    (see :func:`studies.flags.parse_values`; a comma list is accepted too)."""
     return list(O.parse_values(text, field, max_values=O.MAX_LMI_POINTS))
 
 
@@ -95,8 +95,8 @@ def lmi(beta_text, formulation, structure, attacker, route, margin, p_max, out, 
     sweep = betas is not None and (len(betas) > 1 or ":" in beta_text)
     want = ".csv" if sweep else ".json"
     if not str(out).lower().endswith(want):
-        raise ConfigError("--out", f"must end in {want} for {'a sweep' if sweep else 'one beta'}, got {O._clip(str(out))}")
-    out_path = O.check_out_file(out, want, "--out", ours=_ours_csv if sweep else _ours_json,
+        raise ConfigError("--out", f"must end in {want} for {'a sweep' if sweep else 'one beta'}, got {O.clip(str(out))}")
+    out_path = Out.check_out_file(out, want, "--out", ours=_ours_csv if sweep else _ours_json,
                                 inputs=O.input_files(cfg, config_path))
     base = cfg.problem
     route = tp.resolve_route(base.robots, structure=structure, formulation=formulation, attacker=attacker, route=route)

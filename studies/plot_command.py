@@ -396,7 +396,7 @@ def plot(folder, metric):
     refused, with one line naming DIR, before anything is written."""
     from workbench.validation import _os_reason
 
-    from .options import parse_names
+    from .flags import parse_names
 
     metrics = parse_names(metric, "--metric", ALLOWED_METRICS)
     try:

@@ -15,7 +15,7 @@ import sys
 
 import click
 
-from . import options as O
+from . import flags as O, outputs as Out
 
 #: The summary warns when more than this fraction of DRMPC's attacked solves did not converge.
 UNCONVERGED_WARNING = 0.05
@@ -169,13 +169,13 @@ def run(controller, policy, no_learn, init, critic, out, no_plot, quiet, config_
         opts["critic"] = critic
     O.check_policy_option(policy, cfg, controller)
     ctrl, attack = runner.build(cfg, controller, opts)  # bad options are named before the folder rule
-    O.check_out_writable(out, files=RUN_FILES)
+    Out.check_out_writable(out, files=RUN_FILES)
     # the folder's figures are an earlier run's (and --no-plot removes them) only if it is a run folder
-    earlier_run = O.folder_is_own(out, "run")
+    earlier_run = Out.folder_is_own(out, "run")
     started = provenance.now()
     with progress_bar(cfg.problem.timing.n_control, controller, quiet) as bar:
         result = runner.run(cfg, controller, opts, built=(ctrl, ProgressAttack(attack, bar)))
-    path = O.prepare_out_dir(out, files=RUN_FILES)
+    path = Out.prepare_out_dir(out, files=RUN_FILES)
     result.trajectory.to_csv(path / "trajectory.csv")
     import pandas as pd
 

@@ -34,7 +34,7 @@ import click
 from workbench.controller import Learner
 from workbench.errors import ConfigError
 
-from . import options as O
+from . import flags as O, outputs as Out
 
 LEARNERS = ("dslc", "drhrl")
 CURVE_COLUMNS = ("episode", "IAE", "Jc", "drift_actor", "drift_critic", "drift_attacker", "status")
@@ -189,8 +189,8 @@ def train(controller, init, critic, episodes, out, quiet, config_path, **flags):
         raise ConfigError("--episodes", f"must be an integer in [1, 100000], got {episodes}")
     cfg = O.load_config(config_path, **flags)
     inputs = O.input_files(cfg, config_path)
-    path = O.check_out_file(out, ours=O.policy_written_by("train"), inputs=inputs)
-    curve_csv, curve_png = O.check_companion_files(path, CURVE_SUFFIXES, "train", inputs=inputs,
+    path = Out.check_out_file(out, ours=Out.policy_written_by("train"), inputs=inputs)
+    curve_csv, curve_png = Out.check_companion_files(path, CURVE_SUFFIXES, "train", inputs=inputs,
                                                    headers={".curve.csv": ",".join(CURVE_COLUMNS)})
     opts = {} if init is None else {"init": init}
     if critic is not None:

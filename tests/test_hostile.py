@@ -223,7 +223,7 @@ def test_input_files_must_be_regular_files(tmp_path, capsys):
 
 
 def test_system_folders_are_refused_even_with_force(tmp_path, capsys):
-    from studies.options import check_out_dir
+    from studies.outputs import check_out_dir
 
     before = sorted(os.listdir("/"))
     for root in ("/", "/usr", "/tmp", os.path.expanduser("~")):
@@ -359,7 +359,7 @@ def test_lists_and_ranges_are_bounded_before_any_work(args, field, tmp_path, cap
 
 
 def test_list_bounds_are_the_named_constants():
-    from studies import options as O
+    from studies import flags as O
 
     assert len(O.parse_values(f"0:{O.MAX_LIST_VALUES - 1}:1", "--robots", integer=True)) == O.MAX_LIST_VALUES
     with pytest.raises(ConfigError, match=f"at most {O.MAX_LIST_VALUES}"):
@@ -387,7 +387,7 @@ def test_a_value_given_twice_is_refused(args, field, tmp_path, capsys):
 
 
 def test_minus_zero_is_zero_and_close_floats_are_one_value():
-    from studies.options import EQUAL_TOL, parse_values
+    from studies.flags import EQUAL_TOL, parse_values
 
     (zero,) = parse_values("-0", "--beta")
     assert zero == 0.0 and math.copysign(1.0, zero) == 1.0

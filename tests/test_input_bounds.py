@@ -127,7 +127,7 @@ def test_sweep_counts_are_bounded(tmp_path, capsys, flags, field):
 
 
 def test_sweepspec_caps_seeds_response_episodes_and_beta_vectors():
-    from studies.options import MAX_SEEDS
+    from studies.flags import MAX_SEEDS
     from studies.sweep.spec import MAX_RESPONSE_EPISODES
 
     ok = dict(config={"timing": {"duration": 1.5}})

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from studies import options as O
+from studies import flags as O
 from studies.cli import main
 from test_hostile import tree_digest
 

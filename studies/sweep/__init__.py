@@ -95,7 +95,7 @@ Layout
 ========================  =================================================================
 """
 
-from ..options import parse_values
+from ..flags import parse_values
 from .cells import (Cell, attack_bound_of, cell_config, cell_seed, group_draws, group_seed, initial_path, plan,
                     response_config, response_seed, train_config)
 from .cells import merge as _merge

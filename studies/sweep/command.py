@@ -14,7 +14,7 @@ from workbench import validation as V
 from workbench.errors import ConfigError
 from workbench.metrics import MetricSettings
 
-from ..options import MAX_LIST_VALUES, parse_values
+from ..flags import MAX_LIST_VALUES, parse_values
 from .cells import merge as _merge
 from .driver import run_sweep
 from .executors import SCHEDULER_TIMEOUT
@@ -158,7 +158,7 @@ def spec_from_flags(*, controllers: str, robots: str | None = None, beta: str | 
     default (2 robots, beta 0, no attack)."""
     from workbench import config as wb_config
 
-    from .. import options as O
+    from .. import flags as O
 
     base = wb_config.read_toml(config_path) if config_path is not None else {}
     base = _merge(base, O.overrides(robot=robot, task=task, preset=preset, reference=reference, duration=duration))

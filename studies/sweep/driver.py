@@ -89,7 +89,7 @@ def run_sweep(spec: SweepSpec, out, *, workers: int | None = None, scheduler: st
         Test hook: raise KeyboardInterrupt after that many cells were persisted (a simulated
         Ctrl-C or kill).
     """
-    from .. import options as O
+    from .. import outputs as Out
 
     workers = (os.cpu_count() or 1) if workers is None else workers
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
@@ -99,7 +99,7 @@ def run_sweep(spec: SweepSpec, out, *, workers: int | None = None, scheduler: st
     if spec.response_method in BLACK_BOX_METHODS and any(c.response_key for c in cells):
         sweep_search_settings(spec)
     out = Path(out)
-    O.check_out_writable(out)
+    Out.check_out_writable(out)
     stale = store.prepare(spec, out, resume, force)
     if not (resume or force) and (rows := store.finished_rows(spec, out)) is not None:
         # the same sweep, finished, into its own folder: nothing to run, nothing rewritten
@@ -113,7 +113,7 @@ def run_sweep(spec: SweepSpec, out, *, workers: int | None = None, scheduler: st
         client = connect(scheduler, scheduler_timeout)
     try:
         discarded = _discard(stale, out, progress)
-        run = _Run(spec, O.prepare_out_dir(out), cells, workers, client, quiet, progress)
+        run = _Run(spec, Out.prepare_out_dir(out), cells, workers, client, quiet, progress)
         run.discarded, run.fresh = discarded, force
         return run.all(resume, command, scheduler, _interrupt_after)
     finally:

@@ -225,7 +225,7 @@ class SweepSpec:
     def _check_counts(self) -> None:
         from workbench.validation import integer
 
-        from ..options import check_seeds
+        from ..flags import check_seeds
 
         for name, flag, low, high in (("seeds", "--seeds", 1, None), ("base_seed", "--seed", 0, MAX_BASE_SEED),
                                       ("response_episodes", "--response-episodes", 1, MAX_RESPONSE_EPISODES),
@@ -273,7 +273,7 @@ class SweepSpec:
             from .cells import merge
 
             configs.append(("best-response training ", merge(self.config, self.response_overrides)))
-        from ..options import iae_window_limit
+        from ..flags import iae_window_limit
 
         for what, config in configs:
             start, duration = iae_window(config)

@@ -182,9 +182,9 @@ def prepare(spec: SweepSpec, out: Path, resume: bool, force: bool = False) -> li
     if not out.is_dir():
         raise _refuse(f"{out} exists and is not a folder")
     if force:
-        from ..options import _manifest_owner
+        from ..outputs import manifest_owner
 
-        owner = _manifest_owner(out)
+        owner = manifest_owner(out)
         if owner not in (None, "sweep"):  # as for every command: --force never takes another command's output
             raise _refuse(f"{out} holds the output of `workbench {owner}` (its manifest.json), not a sweep's")
         for name in STORE_ENTRIES:
