@@ -226,6 +226,7 @@ from workbench.graph import neighbour_sum  # noqa: F401  (re-exported: used by t
 from workbench.policy import PolicyData, load_policy
 from workbench.robots import check_policy_robot
 from workbench.replay import BatchProgram  # noqa: F401  (re-exported: the error model replayed on [M] columns)
+from .dslc_symbolic import costate_step_function
 
 INITS = ("certificate", "nominal", "random", "zeros")
 #: Critics: the value function of the paper's text, or the costate of the authors' public code.
@@ -413,25 +414,6 @@ def _programs(model):
                 BatchProgram(ca.Function("xdot_g", [xn, u, p], [xdot, g])))
     except NotImplementedError:
         return None
-
-
-def costate_step_function(model, prediction: str = "model"):
-    """CasADi Function ``(x_N [n], u [NU], p [2K+3], T [1]) -> (x_i^+ [NX], A [NX, n], B [NX, NU])``:
-    one Euler step of the prediction model, x_i^+ = x_i + T xdot_i, and its exact Jacobians
-    A = dx_i^+/dx_N, B = dx_i^+/du by CasADi (``prediction="linear"``: xdot = A_N x_N + B u of
-    the model's linearisation).  Shared by the reference path and the compiled kernel."""
-    import casadi as ca
-
-    n, nx, nu = model.state_dim, model.nx, model.nu
-    xn, u, p, T = ca.SX.sym("x_N", n), ca.SX.sym("u", nu), ca.SX.sym("p", model.n_params), ca.SX.sym("T")
-    if prediction == "linear":
-        A_lin, B_lin = model.linearisation(p)
-        xdot = ca.mtimes(A_lin, xn) + ca.mtimes(B_lin, u)
-    else:
-        xdot = model.dynamics(xn, u, p)
-    x_next = xn[:nx] + T * xdot
-    return ca.Function("costate_step", [xn, u, p, T],
-                       [ca.densify(x_next), ca.densify(ca.jacobian(x_next, xn)), ca.densify(ca.jacobian(x_next, u))])
 
 
 _COSTATE_PROGRAMS: dict = {}

@@ -43,7 +43,7 @@ not retried at every reset).
 
 Supported configuration (anything else falls back to numpy): the value critic with
 ``quadratic`` features, or the costate critic (``dslc_cpass``: tanh or linear features, biases
-or not, the Euler step and its Jacobians generated from :func:`solvers.dslc.costate_step_function`
+or not, the Euler step and its Jacobians generated from :func:`solvers.dslc_symbolic.costate_step_function`
 like the model); actor and attacker features ``tanh`` or ``linear``; ``prediction="model"``
 with ``integrator="euler"``; both terminals; neighbourhood dimension up to :data:`MAX_N`.
 The costate pass always computes its tanh features in C (libmvec's vector tanh where the
@@ -61,6 +61,8 @@ from pathlib import Path
 import numpy as np
 
 from workbench import native
+
+from .dslc_symbolic import costate_step_function
 
 FEATURE_CODES = {"tanh": 0, "linear": 1}
 
@@ -105,9 +107,7 @@ def _model_function(model):
 
 def _costate_function(model):
     """(x_N, u, p, T) -> (x^+ [NX], A [NX, n], B [NX, NU]) of one Euler step, as ``costate_step``:
-    :func:`solvers.dslc.costate_step_function`, the reference path's own Function."""
-    from solvers.dslc import costate_step_function
-
+    :func:`solvers.dslc_symbolic.costate_step_function`, the reference path's own Function."""
     return costate_step_function(model, "model")
 
 
