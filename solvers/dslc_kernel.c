@@ -88,7 +88,7 @@ static inline __attribute__((always_inline)) vd bc(double s) {
 
 /* clipd lane by lane as a loop over two local arrays, kept rolled so that the loop vectoriser
    if-converts it into compare + blend; GCC expands comparisons of generic vectors, and the
-   fully unrolled loop, lane by lane with branches (40% of the step's time when measured). */
+   fully unrolled loop lane by lane with branches, which defeats the vectoriser. */
 #define VCLIP(v, b) ({ double _i[B], _o[B]; const double _b = (b); int _r; ST(_i, (v)); \
     _Pragma("GCC unroll 1") for (_r = 0; _r < B; _r++) _o[_r] = clipd(_i[_r], _b); (vd)LD(_o); })
 

@@ -262,7 +262,7 @@ def neighbour_sum(grad: np.ndarray, coupling: Coupling) -> np.ndarray:
     for s in range(k):  # loop over neighbour slots, not robots
         contrib = blocks[:, s + 1, :] * coupling.mask[:, s, None]            # [M, NX]
         # Unbuffered scatter-add (np.add.at semantics: repeated targets accumulate); bincount
-        # is the same sum, an order of magnitude faster than np.add.at for large M.
+        # is the same sum without np.add.at's per-element dispatch.
         for c in range(nx):
             out[:, c] += np.bincount(coupling.neighbours[:, s], weights=contrib[:, c], minlength=m)
     return out

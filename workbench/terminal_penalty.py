@@ -93,8 +93,8 @@ _STATUS_WORDS = STATUS_WORDS
 
 #: Largest team of each route (dense or centralised SDPs grow like (4M)^3 and beyond): the
 #: centralised ("full") LMIs are dense, the mean-square one with one full X block per attacked
-#: robot (8.6 s at M = 4), the continuous one 5.8 s at M = 6; the block-diagonal direct SDP
-#: is sparse (Clarabel's chordal decomposition) and takes about 4 s at M = 20.
+#: robot; the block-diagonal direct SDP is sparse (Clarabel's chordal decomposition).  The
+#: times behind these bounds are in docs/findings.md (certificates).
 ROUTE_MAX = {("full", "mean-square"): 4, ("full", "continuous"): 8, ("block", "mean-square"): 60,
              ("block", "continuous"): 100, ("decomposed", "mean-square"): LARGE_MAX}
 

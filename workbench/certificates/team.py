@@ -158,8 +158,7 @@ def sparse_expm(M, *, tol: float = 1e-17) -> sp.csr_matrix:
 
     The series converges to ``tol`` relative in about 15 sparse products, each O(nnz) when the
     powers of M keep its pattern (the unicycle's sampling matrices, see :func:`discretise`);
-    scipy's Pade approximant instead solves with one right-hand side per column (3 s at 1000
-    robots).  A series whose terms fill in (more than 50 times the entries of M) falls back
+    scipy's Pade approximant instead solves with one right-hand side per column, dense in M.  A series whose terms fill in (more than 50 times the entries of M) falls back
     to scipy's ``expm``."""
     M = sp.csr_matrix(M)
     norm = float(abs(M).sum(axis=0).max()) if M.nnz else 0.0
