@@ -246,7 +246,7 @@ def signals_figure(traj, path, title: str = "", robot=None, detection=None):
     if positive.size:
         ax.set_yscale("log")
         ax.set_ylim(max(positive.min(), positive.max() * 1e-6) / 1.5, positive.max() * 1.5)
-        _log_ticks(ax)
+        log_ticks(ax)
     ax.set_ylabel(f"|x_i|  [{', '.join(dict.fromkeys(robot.pose_units))}]", fontsize=8)
     ax.grid(alpha=0.3, which="both")
     applied = traj.applied_input
@@ -319,7 +319,7 @@ def curves_figure(curves: dict[str, tuple[np.ndarray, np.ndarray]], path, ylabel
     ax.set_ylabel(ylabel)
     if logy:
         ax.set_yscale("log")
-        _log_ticks(ax)
+        log_ticks(ax)
     ax.set_title(title, fontsize=9)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
@@ -335,7 +335,7 @@ CONTROLLER_COLOURS = {"lqr": "tab:gray", "frozen": "tab:green", "dslc": "tab:blu
                       "drmpc": "tab:red"}
 
 
-def _log_ticks(ax, subs=None) -> None:
+def log_ticks(ax, subs=None) -> None:
     """Log-scale y ticks written as plain numbers: at 1, 2, 5 per decade when the axis spans
     at most three decades, else at every decade (``subs`` overrides), minor ticks unlabelled."""
     if subs is None:
@@ -399,7 +399,7 @@ def exploitability_figure(table_csv, path) -> None:
         ax.set_xticks(range(len(defenders)))
         ax.set_xticklabels(defenders, fontsize=8, rotation=30, ha="right")  # costate labels are long
         ax.set_yscale("log")
-        _log_ticks(ax, (1.0, 2.0, 5.0))
+        log_ticks(ax, (1.0, 2.0, 5.0))
         if seen:
             ax.set_ylim(min(seen) / 2, max(seen) * 2)
         ax.set_title(f"beta = {beta:g}, M = {m}", fontsize=9)
@@ -476,7 +476,7 @@ def authority_figure(table_csv, breakdown_csv, path, attack: str | None = None) 
                     ax.plot(float(hit.breakdown_ratio.iloc[0]), 0.03 + 0.045 * k, "^", ms=5, color=colour,
                             transform=ax.get_xaxis_transform(), clip_on=False)
         ax.set_yscale("log")
-        _log_ticks(ax, (1.0, 2.0, 5.0))
+        log_ticks(ax, (1.0, 2.0, 5.0))
         if vals.size:
             ax.set_ylim(vals.min() / 3, vals.max() * 3)
         ax.set_title(f"beta = {beta:g}, M = {m}", fontsize=9)
@@ -602,7 +602,7 @@ def metric_figure(runs, path, metric: str = "IAE", x: str = "beta", panel: tuple
         seen = seen[np.isfinite(seen)]
         if logy and seen.size:
             ax.set_ylim(seen.min() / 2, seen.max() * 2)
-            _log_ticks(ax)
+            log_ticks(ax)
         ax.set_title(", ".join(_panel_text(k, v) for k, v in zip(panel, key)), fontsize=9)
         ax.grid(alpha=0.3, which="major")
         if x == "robots":

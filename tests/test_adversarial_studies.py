@@ -13,6 +13,7 @@ import pytest
 
 from solvers.registry import make_controller
 from studies import named as N
+from studies.catalogue import base, exploitability
 from studies import sweep as S
 from studies import tables
 from studies.cli import main
@@ -295,7 +296,7 @@ def test_adversarial_studies_are_the_issues_grids():
     quick = N.resolve("attack-authority", quick=True, ratios=(0.5, 1.5))[""]
     assert quick.attack_bounds == (1.0, 3.0) and quick.robots == (2,) and quick.seeds == 1
     q = N.resolve("exploitability", quick=True)[""]
-    assert q.response_episodes == 3 and q.response_overrides["timing"]["duration"] == N.QUICK_DURATION
+    assert q.response_episodes == 3 and q.response_overrides["timing"]["duration"] == base.QUICK_DURATION
 
 
 def test_quick_attack_authority_writes_its_tables_figure_and_breakdown(tmp_path, capsys):
@@ -320,8 +321,8 @@ def test_quick_exploitability_writes_its_table_and_figure(tmp_path):
     spec = S.SweepSpec(**{**spec.__dict__, "betas": (1.0,), "config": {**spec.config, **SHORT},
                           "response_overrides": SHORT, "train_overrides": SHORT})
     S.run_sweep(spec, tmp_path / "ex", workers=1, progress=False)
-    N.write_exploitability_table(tmp_path / "ex", spec)
-    N.figures(N.STUDIES["exploitability"], tmp_path / "ex", spec)
+    assert exploitability.write_table(tmp_path / "ex", spec) == [tmp_path / "ex" / "table_exploitability.csv"]
+    drawn = exploitability.STUDY.figures(tmp_path / "ex", spec)
     tab = pd.read_csv(tmp_path / "ex" / "table_exploitability.csv")
     assert list(tab.attack) == ["none", "linear", "dslc-learned", "best-response"] and set(tab.defender) == {"lqr"}
     worst = tab.loc[tab.IAE_mean.idxmax(), "attack"]
@@ -332,6 +333,7 @@ def test_quick_exploitability_writes_its_table_and_figure(tmp_path):
     assert kept in ("start:actor-critic", "start:dslc-learned", "start:linear") or kept.startswith("search "), kept
     assert (tab.best_response_prediction == "closed-loop").all()
     assert (tmp_path / "ex" / "figures" / "exploitability_iae.png").stat().st_size > 0
+    assert tmp_path / "ex" / "figures" / "exploitability_iae.png" in drawn and all(p.is_file() for p in drawn)
 
 
 # ----------------------------------------------------------------------------- bad input

@@ -108,7 +108,7 @@ def test_log_ticks_label_every_panel():
     ax.plot([1, 2, 3], [0.3, 1.0, 4.0])
     ax.set_yscale("log")
     ax.set_ylim(0.2, 5.0)
-    plots._log_ticks(ax)
+    plots.log_ticks(ax)
     fig.canvas.draw()
     shown = [t.get_text() for t in ax.get_yticklabels() if t.get_text()]
     assert {"0.2", "0.5", "1", "2", "5"} <= set(shown)                         # more than one tick, plain numbers

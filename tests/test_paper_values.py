@@ -1,4 +1,4 @@
-"""The paper's values as data (studies.paper_values): every CSV and its metadata, the
+"""The paper's values as data (studies.catalogue.paper): every CSV and its metadata, the
 transcription checked against dslc-paper.tex parsed here independently, and compare() on
 synthetic runs with known answers.
 
@@ -21,8 +21,8 @@ import pandas as pd
 import pytest
 from scipy import stats
 
-from studies import paper_values as pv
-from studies.named import STUDIES
+from studies.catalogue import STUDIES
+from studies.catalogue import paper as pv
 
 ROOT = Path(__file__).parents[1]
 TEX = Path(os.environ.get("DSLC_PAPER", Path(__file__).parents[2] / "shared" / "paper" / "dslc-paper.tex"))
@@ -48,13 +48,21 @@ def _collapse(text: str) -> str:
 
 # ---------------------------------------------------------------------------- data and metadata
 def test_every_csv_is_described_and_loads():
-    folder = ROOT / "studies" / "paper_values"
-    index = tomllib.loads((folder / "tables.toml").read_text())
-    assert sorted(f.name for f in folder.glob("*.csv")) == sorted(t["csv"] for t in index["tables"].values())
-    assert pv.names() == list(index["tables"])
+    """Each NAME.csv of the catalogue is described once, by the .toml of the study module it
+    lies beside; names() lists them in the paper's order."""
+    folder = ROOT / "studies" / "catalogue"
+    described = {}
+    for path in sorted(folder.glob("*.toml")):
+        assert (folder / f"{path.stem}.py").is_file(), f"{path.name} lies beside no study module"
+        for name in tomllib.loads(path.read_text())["tables"]:
+            assert name not in described
+            described[name] = path.stem.replace("_", "-")
+    assert sorted(f.stem for f in folder.glob("*.csv")) == sorted(described)
+    assert sorted(pv.names()) == sorted(described)
+    assert [pv.load(n).tex_lines for n in pv.names()] == sorted(pv.load(n).tex_lines for n in pv.names())
     for name in pv.names():
         t = pv.load(name)
-        assert Path(index["tables"][name]["csv"]).stem == name
+        assert t.study == described[name] and t.name == name
         assert t.kind in pv.KINDS and t.study in STUDIES and t.label and t.caption
         assert t.tex_lines[0] < t.tex_lines[1]
         frame = t.to_pandas()
@@ -70,7 +78,7 @@ def test_every_csv_is_described_and_loads():
 
 
 def test_unknown_table_names_the_known_ones():
-    with pytest.raises(ValueError, match="must be one of table_performance, compute_time"):
+    with pytest.raises(ValueError, match=f"must be one of {', '.join(pv.names())}; got 'table-performance'"):
         pv.load("table-performance")
 
 
@@ -82,9 +90,12 @@ def test_kinds_and_studies_of_the_paper_tables():
     studies = {name: pv.load(name).study for name in pv.names()}
     assert studies["table_performance"] == "table-performance" and studies["compute_time"] == "compute-time"
     assert studies["affine_experiment"] == "affine" and studies["containment_experiment"] == "containment"
-    assert pv.tables_of("affine") == ["affine_experiment", "affine_completion"]
-    assert pv.tables_of("learning-ablation") == []
+    assert pv.tables_of("affine") == ("affine_experiment", "affine_completion")
+    assert pv.tables_of("learning-ablation") == ()
     assert sorted(n for s in STUDIES for n in pv.tables_of(s)) == sorted(pv.names())
+    # a study's paper field names exactly the tables beside it
+    assert all(s.paper == pv.tables_of(s.name) for s in STUDIES.values())
+    assert {s.name for s in STUDIES.values() if s.kind == "paper"} == {t.study for t in map(pv.load, pv.names())}
     # the general-formation experiments have no study of their own setting
     assert not pv.load("general_formation_experiment").same_setting
 
@@ -110,7 +121,7 @@ def test_shapes():
 
 def test_package_data_is_declared():
     data = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"]
-    assert {"*.csv", "*.toml"} <= set(data["studies.paper_values"])
+    assert {"*.csv", "*.toml"} <= set(data["studies.catalogue"])
 
 
 # ---------------------------------------------------------------------------- against the .tex

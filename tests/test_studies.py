@@ -9,14 +9,15 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from studies import named
+from studies import catalogue, named
+from studies.catalogue import base, learning_ablation
 from studies.sweep import plan
 
 PNG = b"\x89PNG\r\n\x1a\n"
 
 
 def test_real_studies_use_the_papers_settings():
-    tp = named.STUDIES["table-performance"].sweeps[""]
+    tp = catalogue.STUDIES["table-performance"].sweeps[""]
     assert tp.controllers[:3] == ("dslc", "drhrl", "frozen") and tp.controllers[-1] == "drmpc" and tp.robots == (2, 4, 6)
     # the costate rows beside them: the authors' critic and rates, from the certificate and from U[-0.5, 0.5)
     costate = tp.controllers[3:-1]
@@ -28,31 +29,31 @@ def test_real_studies_use_the_papers_settings():
         if tp.backend(label) != "frozen":
             assert (opts["eta_c"], opts["eta_s"], opts["eta_a"]) == (0.4, 0.2, 0.2)
     assert tp.betas == tuple(k / 10 for k in range(0, 11)) and tp.seeds == 5 and tp.attacks == ("learned",)
-    ct = named.STUDIES["compute-time"].sweeps[""]
+    ct = catalogue.STUDIES["compute-time"].sweeps[""]
     assert {m for m, _ in ct.groups} == {2, 4, 6, 100}
     assert not any(c.label == "drmpc" and c.robots == 100 for c in plan(ct))     # "--" in the paper
-    sc = named.STUDIES["scalability"].sweeps[""]
+    sc = catalogue.STUDIES["scalability"].sweeps[""]
     assert sc.robots == (100, 1000) and sc.train_robots == 2 and sc.options["dslc-deployed"] == {"policy": "@trained", "learn": False}
-    mb = named.STUDIES["mismatched-beta"].sweeps
+    mb = catalogue.STUDIES["mismatched-beta"].sweeps
     assert mb["trained-0.4"].train_beta == 0.4 and mb["trained-0.7"].train_beta == 0.7
     # the frozen row: the deployed policy's untrained start, deployed the same way
     for spec in (sc, mb["trained-0.4"], mb["trained-0.7"]):
         assert "frozen" in spec.controllers and spec.backend("frozen") == "frozen"
         assert spec.options["frozen"] == {"policy": "@initial"}
     # the paper's IAE is integrated from t = 0, in every study
-    for study in named.STUDIES.values():
+    for study in catalogue.STUDIES.values():
         for spec in study.sweeps.values():
             assert spec.config["metrics"]["iae_start"] == 0.0, study.name
-    assert named.STUDIES["attacker-linear"].sweeps[""].attacks == ("linear",)
-    assert all(len(b) == 6 for b in named.STUDIES["heterogeneous-beta"].sweeps[""].betas)
-    assert named.STUDIES["containment"].sweeps[""].config["task"]["join_time"] == 10.0
+    assert catalogue.STUDIES["attacker-linear"].sweeps[""].attacks == ("linear",)
+    assert all(len(b) == 6 for b in catalogue.STUDIES["heterogeneous-beta"].sweeps[""].betas)
+    assert catalogue.STUDIES["containment"].sweeps[""].config["task"]["join_time"] == 10.0
 
 
 def test_learning_ablation_grid_is_the_issues():
-    ab = named.STUDIES["learning-ablation"].sweeps[""]
+    ab = catalogue.STUDIES["learning-ablation"].sweeps[""]
     assert ab.robots == (2, 4, 8, 12) and ab.betas == (0.0, 0.5, 1.0) and ab.seeds == 5
     assert ab.attacks == ("linear", "learned")
-    pairs = {named.ABLATION[label][2] for label in ab.controllers}
+    pairs = {learning_ablation.ABLATION[label][2] for label in ab.controllers}
     costate = [label for label in ab.controllers if ab.options.get(label, {}).get("critic") == "costate"]
     assert {(ab.backend(c), ab.options[c]["init"]) for c in costate} == {
         (c, i) for c in ("dslc", "drhrl", "frozen") for i in ("certificate", "random")}
@@ -60,7 +61,7 @@ def test_learning_ablation_grid_is_the_issues():
     assert pairs - {(c, i) for c in ("dslc", "drhrl", "frozen") for i in ("certificate", "nominal", "random")} == {
         ("frozen-drhrl", "certificate"), ("lqr", "")}
     for label in ab.controllers:
-        backend, opts, (_, init) = named.ABLATION[label]
+        backend, opts, (_, init) = learning_ablation.ABLATION[label]
         assert ab.backend(label) == backend and ab.options.get(label, {}).get("init", "") == init
     quick = named.resolve("learning-ablation", quick=True)[""]
     assert quick.robots == (2, 4) and quick.betas == (0.0, 0.5, 1.0) and quick.controllers == ab.controllers
@@ -71,12 +72,12 @@ def test_quick_shrinks_and_overrides():
     spec = specs[""]
     assert spec.controllers == ("lqr",) and spec.options == {} and spec.attacks == ("linear",)
     assert spec.robots == (8, 12) and spec.seeds == 1 and len(spec.betas) == 2
-    assert spec.config["timing"]["duration"] == named.QUICK_DURATION >= 10.0
+    assert spec.config["timing"]["duration"] == base.QUICK_DURATION >= 10.0
     assert spec.train_overrides["timing"]["duration"] >= 10.0
     assert spec.config["metrics"]["iae_start"] == 1.0
 
 
-@pytest.mark.parametrize("name", list(named.STUDIES))
+@pytest.mark.parametrize("name", list(catalogue.STUDIES))
 def test_named_study_writes_tables_and_figures(name, tmp_path, capsys):
     from studies.cli import main
 
@@ -85,7 +86,7 @@ def test_named_study_writes_tables_and_figures(name, tmp_path, capsys):
                  "--quiet", "--out", str(out)]) == 0
     printed = capsys.readouterr().out
     assert name in printed
-    folders = [out / sub if sub else out for sub in named.STUDIES[name].sweeps]
+    folders = [out / sub if sub else out for sub in catalogue.STUDIES[name].sweeps]
     for folder in folders:
         runs = pd.read_csv(folder / "runs.csv")
         assert len(runs) > 0 and set(runs.status) == {"ok"}
@@ -97,7 +98,7 @@ def test_named_study_writes_tables_and_figures(name, tmp_path, capsys):
             data = png.read_bytes()
             assert data[:8] == PNG and len(data) > 2000
     assert json.loads((out / "study.json").read_text())["iae_start"] == {
-        (sub or "."): 0.0 for sub in named.STUDIES[name].sweeps}
+        (sub or "."): 0.0 for sub in catalogue.STUDIES[name].sweeps}
     for folder in folders:
         assert json.loads((folder / "manifest.json").read_text())["iae_start"] == 0.0
 
@@ -105,7 +106,7 @@ def test_named_study_writes_tables_and_figures(name, tmp_path, capsys):
 def test_table_performance_layout_has_the_papers_rows_and_columns(tmp_path):
     res = named.run_study("table-performance", tmp_path / "tp", quick=True, controllers="lqr,lqr-central",
                           attack="linear", workers=1, progress=False, seeds=2, draw=False)
-    perf = pd.read_csv(res[""].out / "table_performance.csv")
+    perf = pd.read_csv(res.folders[""] / "table_performance.csv")
     # rows: beta x controller (beta outer), columns: IAE, ITAE, J_c per team size
     assert list(perf[["beta", "controller"]].itertuples(index=False, name=None)) == [
         (0.0, "lqr"), (0.0, "lqr-central"), (1.0, "lqr"), (1.0, "lqr-central")]
@@ -116,7 +117,7 @@ def test_table_performance_layout_has_the_papers_rows_and_columns(tmp_path):
     assert list(perf.columns) == expected
     assert (perf["n_M2"] == 2).all()
     assert perf["IAE_ci95_M2"].notna().all()
-    runs = pd.read_csv(res[""].out / "runs.csv")
+    runs = pd.read_csv(res.folders[""] / "runs.csv")
     sel = runs[(runs.controller == "lqr") & (runs.robots == 2) & (runs.beta == 1.0)]
     assert perf.loc[2, "IAE_median_M2"] == pytest.approx(np.median(sel.IAE), rel=1e-8)
 
@@ -130,7 +131,7 @@ def _register():
 
 def test_compute_time_layout(tmp_path):
     res = named.run_study("compute-time", tmp_path / "ct", quick=True, controllers="lqr", workers=1, progress=False, draw=False)
-    ct = pd.read_csv(res[""].out / "compute_time.csv")
+    ct = pd.read_csv(res.folders[""] / "compute_time.csv")
     assert list(ct.columns) == ["attack", "robots", "beta", "lqr"]
     assert list(ct.robots) == [2, 4, 6, 8] and (ct.lqr > 0).all()
 
@@ -141,10 +142,10 @@ def test_quick_table_performance_with_the_real_controllers(tmp_path):
     pytest.importorskip("solvers.dslc")
     pytest.importorskip("solvers.drmpc")
     res = named.run_study("table-performance", tmp_path / "real", quick=True, workers=2, progress=False)
-    runs = pd.read_csv(res[""].out / "runs.csv")
+    runs = pd.read_csv(res.folders[""] / "runs.csv")
     assert set(runs.controller) == {"dslc", "drhrl", "frozen", "drmpc"}
     assert (runs.status != "error").all()
-    assert len([p for p in (res[""].out / "policies").glob("*.npz") if not p.name.endswith(".initial.npz")]) == 6
+    assert len([p for p in (res.folders[""] / "policies").glob("*.npz") if not p.name.endswith(".initial.npz")]) == 6
 
 
 def test_learning_ablation_table_and_what_it_measures(tmp_path):
@@ -155,8 +156,8 @@ def test_learning_ablation_table_and_what_it_measures(tmp_path):
     res = named.run_study("learning-ablation", tmp_path / "ab", quick=True, seeds=2, attack="linear", workers=1,
                           progress=False, controllers="dslc-certificate,frozen-certificate,dslc-costate-certificate,"
                                                     "frozen-costate-certificate")
-    folder = res[""].out
-    tab = pd.read_csv(folder / named.ABLATION_TABLE)
+    folder = res.folders[""]
+    tab = pd.read_csv(folder / learning_ablation.TABLE)
     expected = ["controller", "init", "critic", "attack", "beta", "robots"]
     for metric in ("IAE", "ITAE", "Jc", "drift_actor", "drift_critic", "drift_attacker"):
         expected += [f"{metric}_{s}" for s in ("mean", "ci95", "median")]

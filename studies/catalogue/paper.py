@@ -1,28 +1,49 @@
 r"""The paper's reported values as data, and their comparison with a study's runs.
 
 Every table of the paper that a named study reproduces, and the statements the paper makes
-about its figures, are CSV files in this package (package data), described by
-``tables.toml`` beside them: the table's ``\label`` and caption in ``dslc-paper.tex``, the
-units, the conditions the paper states (each with its line in the .tex), the named study that
-reproduces it and whether the values come from the paper's simulations or its real-robot
-experiments (``kind``).  The files are data only: each belongs to one named study, and moves
-with it unchanged.
+about its figures, are CSV files of this package (package data), beside the study module that
+reproduces them: ``NAME.csv``, described by a ``[tables.NAME]`` entry of the study module's
+``<module>.toml`` (so ``table_performance.toml`` describes the tables that
+``table_performance.py`` is put beside).  The files are data only.
 
-A CSV is in long format, one paper value per row: the key columns (``tables.toml`` ``keys``,
-named as in runs.csv: ``controller``, ``beta``, ``robots``, ...), any descriptive columns,
-then ``metric``, ``value``, ``unit``, ``bold`` and ``tex_line``.  ``beta`` is text, written
-as the sweeps write it (:func:`studies.sweep.beta_label`): ``0.5``, or a per-robot vector
-joined by ``;``.  A row whose unit is ``claim`` is a statement without a number (metric
-``stabilized``: the paper says the controller stabilizes the team there).
+A CSV is in long format, one paper value per row: the key columns (``keys``, named as in
+runs.csv: ``controller``, ``beta``, ``robots``, ...), any descriptive columns (constant for one
+study, e.g. ``scenario``, ``train_beta``), then ``metric``, ``value``, ``unit``, ``bold`` (the
+paper typesets the value in bold) and ``tex_line`` (the line of dslc-paper.tex the value is
+on).  ``beta`` is text, written as the sweeps write it (:func:`studies.sweep.beta_label`):
+``0.5``, or a per-robot vector joined by ``;``.  A row whose unit is ``claim`` is a statement
+without a number (metric ``stabilized``: the paper says the controller stabilizes the team
+there).
 
->>> from studies import paper_values
->>> table = paper_values.load("table_performance")
->>> table.label, table.kind, len(table.to_pandas())
-('access-control-performance', 'simulation', 270)
+Fields of a ``[tables.NAME]`` entry:
+
+============ ==========================================================================
+label        the paper's ``\label`` of the table or figure (``tex_lines`` [first, last] of it)
+caption      the caption, verbatim LaTeX (whitespace runs collapsed to one space)
+part         which part of the paper's table this file holds (a table split over studies)
+kind         ``simulation`` (the paper's simulations) or ``experiment`` (real robots)
+same_setting false where the study is only the nearest simulation to the paper's setting
+keys         columns joined with the study's runs (runs.csv names)
+run_columns  paper metric -> runs.csv column, where they differ
+controllers  paper method -> study controller label, where they differ
+select       runs.csv column = value the study's rows must have to count
+units        metric -> unit, with how the paper states it
+conditions   what the paper states about the setting: what, value, the .tex line
+notes        what the paper leaves open or states inconsistently
+============ ==========================================================================
+
+The study of a table is the one whose module's file describes it; :func:`names` lists the
+tables in the order they appear in the paper.
+
+>>> from studies.catalogue import paper
+>>> table = paper.load("table_performance")
+>>> table.label, table.kind, table.study, len(table.to_pandas())
+('access-control-performance', 'simulation', 'table-performance', 270)
 """
 
 from __future__ import annotations
 
+import functools
 import io
 import math
 import tomllib
@@ -31,8 +52,8 @@ from importlib import resources
 
 import numpy as np
 
-from studies.sweep.spec import beta_label
-from studies.tables import mean_ci, median
+from ..sweep.spec import beta_label
+from ..tables import mean_ci, median
 
 #: Kinds of a paper table: the paper's simulations, or its real-robot experiments.
 KINDS = ("simulation", "experiment")
@@ -131,21 +152,32 @@ class PaperTable:
 
 
 def _files():
-    return resources.files(__name__)
+    return resources.files(__package__)
 
 
+@functools.cache
 def _index() -> dict:
-    return tomllib.loads((_files() / "tables.toml").read_text(encoding="utf-8"))
+    """NAME -> metadata (with ``study``, from the file) of every table, in the paper's order."""
+    tables = {}
+    for entry in sorted(_files().iterdir(), key=lambda e: e.name):
+        if not entry.name.endswith(".toml"):
+            continue
+        study = entry.name[: -len(".toml")].replace("_", "-")
+        for name, meta in tomllib.loads(entry.read_text(encoding="utf-8"))["tables"].items():
+            if name in tables:
+                raise ValueError(f"paper table {name} is described twice")
+            tables[name] = {**meta, "study": study}
+    return dict(sorted(tables.items(), key=lambda item: tuple(item[1]["tex_lines"])))
 
 
 def names() -> list[str]:
-    """Names of the paper tables, in the order of ``tables.toml``."""
-    return list(_index()["tables"])
+    """Names of the paper tables, in the order they appear in the paper."""
+    return list(_index())
 
 
-def tables_of(study: str) -> list[str]:
+def tables_of(study: str) -> tuple[str, ...]:
     """Names of the paper tables that the named study ``study`` is put beside (may be empty)."""
-    return [name for name, meta in _index()["tables"].items() if meta["study"] == study]
+    return tuple(name for name, meta in _index().items() if meta["study"] == study)
 
 
 def _read_csv(name: str):
@@ -173,11 +205,11 @@ def load(name: str) -> PaperTable:
     ValueError
         For an unknown name (the message lists the known ones).
     """
-    tables = _index()["tables"]
+    tables = _index()
     if name not in tables:
         raise ValueError(f"paper table: must be one of {', '.join(tables)}; got {name!r}")
     meta = dict(tables[name])
-    frame = _read_csv(meta.pop("csv"))
+    frame = _read_csv(f"{name}.csv")
     conditions = tuple(Condition(**c) for c in meta.pop("conditions", ()))
     return PaperTable(name=name, frame=frame, conditions=conditions, tex_lines=tuple(meta.pop("tex_lines")),
                       keys=tuple(meta.pop("keys")), notes=tuple(meta.pop("notes", ())), **meta)
