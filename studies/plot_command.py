@@ -22,13 +22,26 @@ with nothing written; a cell record that cannot be read at all (torn, to be run 
 
 from __future__ import annotations
 
+import os
+import tempfile
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import click
 import numpy as np
 
+from workbench import config as wb_config
 from workbench.errors import ConfigError
+from workbench.io import read_json
+from workbench.metrics import cost_to_go
+from workbench.trajectory import Trajectory
+from workbench.validation import os_reason
+
+from . import plots, tables
+from .flags import parse_names
+from .sweep import beta_label
+from .sweep.store import read_json as read_cell_record  # cell records keep a diverged run's inf
 
 #: Metrics drawn by default.
 METRICS = ("IAE", "Jc")
@@ -44,8 +57,6 @@ def _refuse(path, text: str) -> ConfigError:
 
 def _read_record(path: Path, what: str) -> dict:
     """A folder's JSON record (strict), or a ConfigError naming DIR."""
-    from workbench.io import read_json
-
     try:
         record = read_json(path)
     except (OSError, ValueError, RecursionError) as exc:
@@ -89,17 +100,12 @@ def _check_writable(place: Path) -> None:
     """``place`` takes a new file: a probe file created and removed at once, which finds a
     permission denied, a read-only file system or a full disk and names which; a ConfigError
     naming DIR otherwise."""
-    import os
-    import tempfile
-
-    from workbench.validation import _os_reason
-
     try:
         fd, name = tempfile.mkstemp(dir=place, prefix=".write-test-")
         os.close(fd)
         os.unlink(name)
     except OSError as exc:
-        raise _refuse(place, f"cannot be written: {_os_reason(exc)} (nothing was written)") from None
+        raise _refuse(place, f"cannot be written: {os_reason(exc)} (nothing was written)") from None
 
 
 def trajectory_from_csv(path):
@@ -107,8 +113,6 @@ def trajectory_from_csv(path):
     layout, :data:`TRAJECTORY_LAYOUT`; ``x_n`` and the compute times are not in the file and
     come back empty / zero).  A file of another shape is a ConfigError naming DIR."""
     from pandas.api.types import is_bool_dtype, is_numeric_dtype
-
-    from workbench.trajectory import Trajectory
 
     path = Path(path)
     frame = _read_csv(path)
@@ -148,11 +152,6 @@ def trajectory_from_csv(path):
 
 def plot_run(folder: Path) -> list[Path]:
     """trajectory.png and signals.png of a run folder, from its trajectory.csv and manifest.json."""
-    from workbench import config as wb_config
-
-    from . import plots
-    from .sweep import beta_label
-
     manifest_path = folder / "manifest.json"
     manifest = _read_record(manifest_path, "run manifest")
     if not isinstance(manifest.get("config"), dict):
@@ -202,11 +201,9 @@ def _cell_problem(rec: dict) -> str | None:
 def _cells(folder: Path) -> list[dict]:
     """The cell records of a sweep folder; one that cannot be read (torn: ``sweep --resume`` runs
     it again) is skipped, one with unusable fields is a ConfigError naming DIR."""
-    from .sweep.store import read_json  # cell records keep a diverged run's inf
-
     cells = []
     for path in sorted((folder / "cells").glob("*.json")):
-        rec = read_json(path) if path.is_file() else None
+        rec = read_cell_record(path) if path.is_file() else None
         if not isinstance(rec, dict):
             continue
         problem = _cell_problem(rec)
@@ -218,8 +215,6 @@ def _cells(folder: Path) -> list[dict]:
 
 def _curve(path: Path):
     """``(t, J_p)`` of a ``curves/<key>.npz``, or a ConfigError naming DIR."""
-    import zipfile
-
     try:
         with np.load(path, allow_pickle=False) as z:
             t, jp = np.asarray(z["t"], float), np.asarray(z["Jp"], float)
@@ -233,8 +228,6 @@ def _curve(path: Path):
 def jp_panels(folder: Path, seed: int = 0) -> list:
     """[(panel title, {controller: (t, J_p)})] per (attack, M, beta) of a sweep folder's seed-0
     cells, from ``curves/<key>.npz`` or else ``trajectories/<key>.csv``."""
-    from workbench.metrics import cost_to_go
-
     cells = sorted(_cells(folder), key=lambda c: c.get("index", 0))  # the sweep's canonical order
     several = len({str(c.get("attack_bound")) for c in cells}) > 1
     panels: dict = {}
@@ -315,8 +308,6 @@ def _plan_sweep(folder: Path, metrics=METRICS, companions: bool = True) -> _Swee
 
 
 def _draw_sweep(plan: _SweepPlan) -> list[Path]:
-    from . import plots, tables
-
     fig_dir = plan.folder / "figures"
     fig_dir.mkdir(exist_ok=True)
     written = []
@@ -394,15 +385,11 @@ def plot(folder, metric):
 
     Files of the same names are replaced; nothing else is written.  A damaged folder is
     refused, with one line naming DIR, before anything is written."""
-    from workbench.validation import _os_reason
-
-    from .flags import parse_names
-
     metrics = parse_names(metric, "--metric", ALLOWED_METRICS)
     try:
         written = plot_folder(folder, metrics)
     except OSError as exc:  # checked writable before; the disk filled or the folder changed meanwhile
-        raise _refuse(folder, f"could not be written to ({_os_reason(exc)}); every file written is whole "
+        raise _refuse(folder, f"could not be written to ({os_reason(exc)}); every file written is whole "
                               f"(atomic), the rest were not written") from None
     for path in written:
         click.echo(str(path))

@@ -11,6 +11,9 @@ import matplotlib.ticker  # noqa: E402
 import numpy as np  # noqa: E402
 
 from workbench.io import atomic_savefig  # noqa: E402
+from workbench.robots import get as robot_model  # noqa: E402
+
+from .tables import attacked_name, mean_ci, median  # noqa: E402
 
 
 #: Robots named in a legend at most; larger teams get a colour bar instead.
@@ -225,8 +228,6 @@ def signals_figure(traj, path, title: str = "", robot=None, detection=None):
     if detection is None:
         detection = getattr(traj, "detection", None)
     if robot is None:
-        from workbench.robots import get as robot_model
-
         robot = robot_model()
     m = traj.robots
     show = _shown_robots(m)
@@ -430,8 +431,6 @@ def authority_figure(table_csv, breakdown_csv, path, attack: str | None = None) 
     median inf, nd = n diverged.  A vertical tick marks each controller's breakdown ratio."""
     import pandas as pd
 
-    from .tables import attacked_name
-
     tab = pd.read_csv(table_csv)
     brk = pd.read_csv(breakdown_csv) if breakdown_csv is not None else None
     attack = attack or attacked_name(tab) or "none"
@@ -510,8 +509,6 @@ def group_stats(runs, keys, metric: str):
     """Mean, 95 % CI half-width, median, n and diverged count of ``metric`` per ``keys`` group
     of a runs.csv frame (``error`` runs left out; :func:`studies.tables.mean_ci`)."""
     import pandas as pd
-
-    from .tables import mean_ci, median
 
     ok = runs[runs["status"] != "error"]
     out = []

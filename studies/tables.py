@@ -38,8 +38,11 @@ DRMPC column is followed by ``<label>_unconverged_fraction`` (mean over seeds).
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
+
+from workbench.io import atomic_write_text
 
 METRICS = ("IAE", "ITAE", "Jc")
 DRIFTS = ("drift_actor", "drift_critic", "drift_attacker")
@@ -647,11 +650,7 @@ def latex_table(frame, caption: str = "", label: str = "", note: str = TABLE_NOT
 
 def write_companions(csv_path) -> list:
     """``<table>.md`` and ``<table>.tex`` next to ``<table>.csv`` (atomically); returns their paths."""
-    from pathlib import Path
-
     import pandas as pd
-
-    from workbench.io import atomic_write_text
 
     path = Path(csv_path)
     frame = pd.read_csv(path, keep_default_na=False, na_values=[""])
@@ -666,7 +665,5 @@ def write_companions(csv_path) -> list:
 
 def write_table(frame, csv_path) -> list:
     """``csv_path`` (:func:`to_csv_text`) with its ``.md`` and ``.tex`` (:func:`write_companions`)."""
-    from workbench.io import atomic_write_text
-
     atomic_write_text(csv_path, to_csv_text(frame))
     return [csv_path, *write_companions(csv_path)]

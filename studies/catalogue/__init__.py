@@ -17,14 +17,16 @@ from workbench.errors import ConfigError
 
 from .base import Finding, Study, StudyResult, read_result
 
-__all__ = ["STUDIES", "Finding", "Study", "StudyResult", "get", "read_result"]
+__all__ = ["STUDIES", "Finding", "Study", "StudyResult", "discover", "get", "read_result"]
 
 
-def _discover() -> dict[str, Study]:
-    """Every ``STUDY`` of this package's modules, by name, in :attr:`Study.order`."""
+def discover(path, package: str) -> dict[str, Study]:
+    """Every ``STUDY`` of the modules of ``package`` (its ``__path__`` is ``path``), by name, in
+    :attr:`Study.order`; a ``STUDY`` that is not the Study named after its module, or two
+    studies of one order, is a programming error (raised at import)."""
     found = []
-    for info in pkgutil.iter_modules(__path__):
-        module = importlib.import_module(f"{__name__}.{info.name}")
+    for info in pkgutil.iter_modules(path):
+        module = importlib.import_module(f"{package}.{info.name}")
         study = getattr(module, "STUDY", None)
         if study is None:
             continue
@@ -38,7 +40,7 @@ def _discover() -> dict[str, Study]:
 
 
 #: Every study of the catalogue, by name, in the order of the index and the report.
-STUDIES: dict[str, Study] = _discover()
+STUDIES: dict[str, Study] = discover(__path__, __name__)
 
 
 def get(name: str) -> Study:

@@ -7,7 +7,8 @@ per (controller, bound) would take 100 trainings of 32 closed-loop runs each on 
 ``--attack`` replaces it (``linear``, ``best-response``), ``--ratios`` the ratios.  The
 unattacked runs are made at every bound, because DSLC's learner and DRMPC plan against the
 attack box even when no attack comes.  DRMPC runs on 2 robots only: its min-max over a larger
-attack box grows costly fast (docs/findings.md, section 2).
+attack box costs far more per run as the box grows, which would make
+the 4-robot cells take hours on two cores.
 
 The breakdown ratio of a (controller, beta, M) is the smallest ratio at which the median IAE
 exceeds 10 times the unattacked median at that ratio, or at least half the runs diverge
