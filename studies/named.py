@@ -3,7 +3,9 @@
 Each study is one module of the catalogue: its sweeps, its tables and figures, its help line
 and its findings.  :func:`run_study` runs its sweeps into ``results/NAME`` (or ``--out``),
 writes the study's tables (each ``table_*.csv`` with a ``.md`` and a ``.tex``,
-:func:`studies.tables.write_companions`) and figures, and records ``study.json``.
+:func:`studies.tables.write_companions`) and figures (every study also draws the comparison
+figures of ``workbench plot``, :func:`studies.catalogue.base.sweep_figures`), records
+``study.json`` and prints the summary and the study's findings.
 
 Measurement window: the paper's studies integrate the IAE from t = 0, as the paper's
 eq. assess_control_performance does (``metrics.iae_start = 0``); ``--iae-start`` changes it,
@@ -92,6 +94,17 @@ def figure_names(cells) -> list[str]:
     return list(dict.fromkeys(names))
 
 
+def _quick_text() -> str:
+    """The studies' own ``--quick`` seeds and team sizes, for the help (studies that share them joined)."""
+    texts: dict = {}
+    for s in STUDIES.values():
+        parts = ([f"{s.quick['seeds']} seeds"] if "seeds" in s.quick else []) + \
+            ([f"M = {', '.join(map(str, s.quick['robots']))}"] if "robots" in s.quick else [])
+        if parts:
+            texts.setdefault(", ".join(parts), []).append(s.name)
+    return "; ".join(f"{' and '.join(names)}: {text}" for text, names in texts.items())
+
+
 def _ratio_default() -> str:
     return "; ".join(f"{s.name}: {','.join(f'{r:g}' for r in s.ratios)}" for s in STUDIES.values() if s.ratios)
 
@@ -103,7 +116,7 @@ def _ratio_default() -> str:
 @click.option("--workers", type=int, default=None, help="Local worker processes (default: number of cores).")
 @click.option("--scheduler", default=None, help="Dask scheduler address tcp://HOST:PORT.")
 @click.option("--quick", is_flag=True, help="Short version: t_sim = 10 s, first and last beta, smaller teams, one seed "
-              "(learning-ablation: 3 seeds, M = 2, 4; exploitability and attack-authority: M = 2).")
+              f"({_quick_text()}).")
 @click.option("--controllers", default=None, help="Replace the study's controllers (comma list).")
 @click.option("--attack", default=None,
               help=f"Replace the study's attack models (comma list of {', '.join(ATTACKS)}).")

@@ -114,6 +114,10 @@ class StudyResult:
     sweeps: dict = field(default_factory=dict)
     written: dict = field(default_factory=dict)
 
+    def __getitem__(self, sub: str):
+        """The :class:`~studies.sweep.driver.SweepResult` of sweep ``sub`` (``result[""]``)."""
+        return self.sweeps[sub]
+
     def table(self, csv_name: str, sub: str = "") -> pd.DataFrame:
         """The CSV ``csv_name`` of sweep ``sub`` (empty cells read as NaN, text kept as text)."""
         return pd.read_csv(self.folders[sub] / csv_name, keep_default_na=False, na_values=[""])
