@@ -22,9 +22,11 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+import matplotlib.pyplot as plt
+import numpy as np
 import pandas as pd
 
-from workbench.io import atomic_write_text
+from workbench.io import atomic_savefig, atomic_write_text
 
 from .. import plots, tables
 from ..sweep import SweepSpec, beta_label
@@ -52,13 +54,91 @@ def write_tables(folder: Path, spec: SweepSpec) -> list[Path]:
     return [path, brk]
 
 
+#: Colours of the controllers in the attack-authority figure.
+CONTROLLER_COLOURS = {"lqr": "tab:gray", "frozen": "tab:green", "dslc": "tab:blue", "drhrl": "tab:purple",
+                      "drmpc": "tab:red"}
+
+
+
+def authority_figure(table_csv, breakdown_csv, path, attack: str | None = None) -> None:
+    """IAE against the authority ratio (attack bound / defence bound), one line per controller
+    (mean and 95 % CI band under ``attack``, default :func:`studies.tables.attacked_name`;
+    dotted: the unattacked median), log scale, one
+    panel per (beta, robots).  Where seeds diverged: open marker = median, x at the top =
+    median inf, nd = n diverged.  A vertical tick marks each controller's breakdown ratio."""
+    tab = pd.read_csv(table_csv)
+    brk = pd.read_csv(breakdown_csv) if breakdown_csv is not None else None
+    attack = attack or tables.attacked_name(tab) or "none"
+    panels, rows, cols = plots.panel_grid(tab)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.8 * cols, 3.1 * rows), squeeze=False, sharex=True)
+    for ax, (beta, m) in zip(axes.ravel(), panels):
+        sel = tab[(tab.beta == beta) & (tab.robots == m)]
+        vals = np.concatenate([sel.IAE_mean.to_numpy(float), sel.IAE_median.to_numpy(float)])
+        vals = vals[np.isfinite(vals) & (vals > 0)]
+        for ctrl in dict.fromkeys(sel.controller):
+            colour = CONTROLLER_COLOURS.get(ctrl, "k")
+            line = sel[(sel.controller == ctrl) & (sel.attack == attack)].sort_values("ratio")
+            base = sel[(sel.controller == ctrl) & (sel.attack == "none")].sort_values("ratio")
+            r, mean, ci = line.ratio.to_numpy(float), line.IAE_mean.to_numpy(float), line.IAE_ci95.to_numpy(float)
+            finite = np.isfinite(mean)
+            ax.plot(r[finite], mean[finite], "-o", ms=3, lw=1.2, color=colour, label=ctrl)
+            band = finite & np.isfinite(ci)
+            if band.any():
+                # a lower edge at or below 0 has no place on a log axis: it is cut at the panel's bottom
+                floor = vals.min() / 3 if vals.size else 1e-9
+                ax.fill_between(r[band], np.maximum(mean[band] - ci[band], floor), mean[band] + ci[band],
+                                color=colour, alpha=0.10, lw=0)
+            bad = ~finite
+            med = line.IAE_median.to_numpy(float)
+            for ri, mi, d in zip(r[bad], med[bad], line.diverged.to_numpy()[bad]):
+                if np.isfinite(mi):
+                    ax.plot(ri, mi, "o", ms=6, mfc="none", color=colour)
+                    ax.annotate(f"{d}d", (ri, mi), fontsize=6, color=colour, xytext=(2, 2), textcoords="offset points")
+                else:
+                    ax.plot(ri, 0.96, "x", ms=6, color=colour, transform=ax.get_xaxis_transform(), clip_on=False)
+                    ax.annotate(f"{d}d", (ri, 0.96), xycoords=ax.get_xaxis_transform(), fontsize=6, color=colour,
+                                xytext=(2, -8), textcoords="offset points")
+            if not base.empty:
+                bm = base.IAE_median.to_numpy(float)
+                ok = np.isfinite(bm)
+                ax.plot(base.ratio.to_numpy(float)[ok], bm[ok], ":", lw=1.0, color=colour)
+            if brk is not None:
+                hit = brk[(brk.controller == ctrl) & (brk.beta == beta) & (brk.robots == m)]
+                if len(hit) and np.isfinite(float(hit.breakdown_ratio.iloc[0])):
+                    # one row of markers per controller, so that equal breakdown ratios stay visible
+                    k = list(dict.fromkeys(sel.controller)).index(ctrl)
+                    ax.plot(float(hit.breakdown_ratio.iloc[0]), 0.03 + 0.045 * k, "^", ms=5, color=colour,
+                            transform=ax.get_xaxis_transform(), clip_on=False)
+        ax.set_yscale("log")
+        plots.log_ticks(ax, (1.0, 2.0, 5.0))
+        if vals.size:
+            ax.set_ylim(vals.min() / 3, vals.max() * 3)
+        ax.set_title(f"beta = {beta:g}, M = {m}", fontsize=9)
+        ax.grid(alpha=0.3)
+    for ax in axes.ravel()[len(panels):]:
+        ax.axis("off")
+    for ax in axes[-1]:
+        ax.set_xlabel("attack bound / defence bound")
+    for ax in axes[:, 0]:
+        ax.set_ylabel("IAE")
+    handles, labels = axes.ravel()[0].get_legend_handles_labels()
+    if labels:
+        fig.legend(handles, labels, loc="lower center", ncol=len(labels), fontsize=8, bbox_to_anchor=(0.5, -0.05))
+    fig.suptitle(f"attack authority: IAE under the {attack} attack trained at each bound (mean, 95 % CI band)\n"
+                 "dotted: unattacked median; triangle at the bottom: breakdown ratio; open marker: median where seeds "
+                 "diverged (x at the top: median inf, nd = n diverged)", fontsize=8, y=1.02)
+    fig.tight_layout()
+    atomic_savefig(path, fig)
+    plt.close(fig)
+
+
 def figures(folder: Path, spec: SweepSpec) -> list[Path]:
     """The IAE-against-ratio figure (when the table is written), then the sweep's comparison figures."""
     written = []
     if (folder / TABLE).exists():
         path = figure_folder(folder) / FIGURE
         brk = folder / BREAKDOWN
-        plots.authority_figure(folder / TABLE, brk if brk.exists() else None, path)
+        authority_figure(folder / TABLE, brk if brk.exists() else None, path)
         written.append(path)
     return written + sweep_figures(folder, spec)
 
