@@ -61,7 +61,7 @@ def _fit_square(ax, xy: np.ndarray, margin: float = 0.15, floor: float = 0.1) ->
     ax.set_aspect("equal", adjustable="box")
 
 
-def _edges(problem, t: float, m: int):
+def active_edges(problem, t: float, m: int):
     """Graph edges active at time ``t``: (i [E], j [E]) with j in N_i and w_ij != 0, and the
     robots that receive the reference (c_i != 0)."""
     c = problem.coupling(t)
@@ -79,7 +79,7 @@ def containment_roles(problem):
     return np.arange(m - problem.task.followers), followers
 
 
-def _hull(points: np.ndarray) -> np.ndarray:
+def convex_hull(points: np.ndarray) -> np.ndarray:
     """Vertices of the convex hull of ``points`` [N, 2] in order (N <= 2: the points)."""
     if len(points) < 3:
         return points
@@ -103,7 +103,7 @@ def _snapshot(ax, traj, k: int, problem, colours, roles, size: float = 28, label
     if problem is not None:
         from matplotlib.collections import LineCollection
 
-        i, j, lead = _edges(problem, float(traj.t[k]), m)
+        i, j, lead = active_edges(problem, float(traj.t[k]), m)
         # one collection per kind of link: a 20000-robot team has ~10^5 edges per panel
         ax.add_collection(LineCollection(np.stack([pts[i], pts[j]], axis=1), colors="0.35", lw=0.8, zorder=2),
                           autolim=False)
@@ -117,9 +117,9 @@ def _snapshot(ax, traj, k: int, problem, colours, roles, size: float = 28, label
     leaders, followers = roles
     followed = leaders
     if problem is not None:  # the leaders the followers listen to at this time
-        i, j, _ = _edges(problem, float(traj.t[k]), m)
+        i, j, _ = active_edges(problem, float(traj.t[k]), m)
         followed = np.unique(j[np.isin(i, followers)])
-    hull = _hull(pts[followed])
+    hull = convex_hull(pts[followed])
     if len(hull) >= 3:
         ax.fill(hull[:, 0], hull[:, 1], color=HULL_COLOUR, alpha=0.3, lw=0, zorder=1)
     ax.plot(*np.vstack([hull, hull[:1]]).T, color=HULL_EDGE, lw=1.0, zorder=1)

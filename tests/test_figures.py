@@ -28,15 +28,15 @@ def _labelled(fig):
 def test_edges_are_the_graphs():
     """The paper's graph on 3 robots: 0 hears 1, 1 hears 0, 2 hears 1; robots 0 and 1 hear the reference."""
     p = Problem(robots=3)
-    i, j, lead = plots._edges(p, 0.0, 3)
+    i, j, lead = plots.active_edges(p, 0.0, 3)
     assert sorted(zip(i.tolist(), j.tolist())) == [(0, 1), (1, 0), (2, 1)] and lead.tolist() == [0, 1]
 
 
 def test_hull_of_a_square_with_an_interior_point():
     pts = np.array([[0, 0], [1, 0], [1, 1], [0, 1], [0.5, 0.5]], float)
-    hull = plots._hull(pts)
+    hull = plots.convex_hull(pts)
     assert len(hull) == 4 and {tuple(v) for v in hull} == {(0, 0), (1, 0), (1, 1), (0, 1)}
-    assert len(plots._hull(np.array([[0, 0], [1, 1], [2, 2]], float))) == 2          # collinear: a segment
+    assert len(plots.convex_hull(np.array([[0, 0], [1, 1], [2, 2]], float))) == 2          # collinear: a segment
 
 
 def test_trajectory_figure_fits_the_data_and_names_every_robot(tmp_path):
@@ -63,7 +63,7 @@ def test_trajectory_figure_fits_the_data_and_names_every_robot(tmp_path):
 
     grey = [c for c in snap.collections if isinstance(c, LineCollection)
             and np.allclose(c.get_colors()[0], to_rgba("0.35"))]
-    assert len(grey) == 1 and len(grey[0].get_segments()) == len(plots._edges(p, 0.0, 4)[0])
+    assert len(grey) == 1 and len(grey[0].get_segments()) == len(plots.active_edges(p, 0.0, 4)[0])
     _labelled(fig)
 
 
