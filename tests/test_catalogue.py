@@ -145,11 +145,17 @@ def _result(tmp_path, frames: dict, name="x", sub="") -> StudyResult:
 def test_table_performance_findings(tmp_path):
     runs = _runs({("dslc", 2, 0.5): [1.0, 1.1, 1.2], ("drhrl", 2, 0.5): [2.0, 2.1, 2.2],
                   ("drmpc", 2, 0.5): [0.5, 0.6, 0.7], ("frozen", 2, 0.5): [1.0, 1.1, 1.2]}, attack="learned")
-    out = table_performance.findings(_result(tmp_path, {"runs.csv": runs}))
+    perf = pd.DataFrame({"attack": "learned", "beta": [0.5, 1.0], "controller": "drmpc",
+                         "unconverged_fraction_mean_M2": [0.0, 0.01], "unconverged_fraction_mean_M4": [0.0, np.nan]})
+    out = table_performance.findings(_result(tmp_path, {"runs.csv": runs, "table_performance.csv": perf}))
     got = {(f.claim.split(" (")[0], f.holds) for f in out}
     assert got == {("DSLC has a lower IAE than DRHRL, as the paper's table claims", True),
                    ("DSLC has a lower IAE than DRMPC, as the paper's table claims", False),
-                   ("DSLC's learning improves on its untrained start", False)}   # equal: d = 0, not below
+                   ("DSLC's learning improves on its untrained start", False),   # equal: d = 0, not below
+                   ("DRMPC's min-max solves converge", True), ("DRMPC's min-max solves converge", False)}
+    converge = [f for f in out if f.claim.startswith("DRMPC")]
+    assert [(f.holds, f.where) for f in converge] == [(True, "2 of 3 cells"), (False, "1 of 3 cells")]
+    assert converge[1].evidence == "learned, M = 2, beta = 1: unconverged fraction 0.01"
 
 
 def test_learning_ablation_findings_pair_each_learner_with_its_start(tmp_path):
@@ -168,6 +174,12 @@ def test_learning_ablation_findings_pair_each_learner_with_its_start(tmp_path):
             "95 % CI below 0)", True) in out   # drhrl diverged on one seed: every d_s < 0
     assert ("dslc-nominal beats the LQR reference (paired IAE difference dslc-nominal - lqr, 95 % CI below 0)",
             True) in out
+    assert not any(claim.startswith("the costate learner") for claim, _ in out)   # no costate rows here
+    runs = _runs({("dslc-costate-random", 2, 1.0): [3.0, math.inf], ("drhrl-costate-random", 2, 1.0): [3.0, 4.0]})
+    stable = [f for f in learning_ablation.findings(_result(tmp_path, {"runs.csv": runs}))
+              if f.claim.startswith("the costate learner")]
+    assert [(f.holds, f.evidence) for f in stable] == [(True, "drhrl-costate-random, linear, M = 2: 0 of 2 runs diverged"),
+                                                       (False, "dslc-costate-random, linear, M = 2: 1 of 2 runs diverged")]
 
 
 def _exploitability_table() -> pd.DataFrame:

@@ -30,7 +30,7 @@ from workbench.io import atomic_savefig, atomic_write_text
 from .. import plots, tables
 from ..sweep import SweepSpec
 from .base import (PAPER_METRICS, Study, StudyResult, costate_labels, figure_folder, frame_text, paired_findings,
-                   sweep_figures)
+                   stability_findings, sweep_figures)
 
 
 def ablation_labels(inits=("certificate", "nominal", "random"), costate_inits=("certificate", "random")) -> dict:
@@ -192,7 +192,10 @@ def findings(result: StudyResult) -> list:
     * every learner improves on its untrained start (:func:`start_of`);
     * DSLC has a lower IAE than DRHRL from the same init and critic (the paper's claim that
       the attacker-actor-critic yields the more robust policy);
-    * every learner beats the LQR reference.
+    * every learner beats the LQR reference;
+
+    and, per (controller, attack, M), the costate learners from the authors' random start keep
+    the team stable (no run diverged).
     """
     runs = result.runs()
     out = []
@@ -204,7 +207,8 @@ def findings(result: StudyResult) -> list:
             out += paired_findings(runs, f"DSLC is more robust than DRHRL ({label[len('dslc-'):]})", label, other)
     for label in LEARNERS:
         out += paired_findings(runs, f"{label} beats the LQR reference", label, "lqr")
-    return out
+    return out + stability_findings(runs, "the costate learner from the authors' random start keeps the team stable",
+                                    controllers=("dslc-costate-random", "drhrl-costate-random"))
 
 
 STUDY = Study(

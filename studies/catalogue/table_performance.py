@@ -8,14 +8,15 @@ values are ``table_performance.csv`` (and its general-formation experiments, the
 simulated setting of which is this study) in ``table_performance.toml``.
 
 Findings: the paper's reading of its table, DSLC below DRHRL and DRMPC, and learning below its
-start, each per (attack, M, beta) where the paired difference over the seeds lies below 0.
+start, each per (attack, M, beta) where the paired difference over the seeds lies below 0; and
+DRMPC's solves converging.
 """
 
 from __future__ import annotations
 
-from ..sweep import SweepSpec, parse_values
+from ..sweep import SweepSpec, beta_label, parse_values
 from . import paper
-from .base import PAPER_METRICS, Study, StudyResult, costate_labels, paired_findings
+from .base import PAPER_METRICS, Study, StudyResult, costate_labels, paired_findings, shown, split_findings
 
 #: table-performance covers beta = 0, 0.1, ..., 1, as the paper's table does.
 TABLE_BETAS = parse_values("0:1:0.1", "beta")
@@ -30,9 +31,19 @@ CLAIMS = (("DSLC has a lower IAE than DRHRL, as the paper's table claims", "dslc
 
 
 def findings(result: StudyResult) -> list:
-    """:data:`CLAIMS`, per (attack, M, beta) (:func:`~studies.catalogue.base.paired_findings`)."""
+    """:data:`CLAIMS`, per (attack, M, beta) (:func:`~studies.catalogue.base.paired_findings`),
+    and DRMPC's min-max solves converging (a mean unconverged fraction of 0 in every cell of
+    ``table_performance.csv``)."""
     runs = result.runs()
-    return [f for claim, first, second in CLAIMS for f in paired_findings(runs, claim, first, second)]
+    out = [f for claim, first, second in CLAIMS for f in paired_findings(runs, claim, first, second)]
+    if result.has("table_performance.csv"):
+        tab = result.table("table_performance.csv")
+        cells = [(f"{r['attack']}, M = {col.rsplit('_M', 1)[1]}, beta = {beta_label(r['beta'])}", r[col] == 0,
+                  f"unconverged fraction {shown(r[col])}")
+                 for _, r in tab[tab.controller.astype(str).str.startswith("drmpc")].iterrows()
+                 for col in tab.columns if col.startswith("unconverged_fraction_mean_M") and r[col] == r[col]]
+        out += split_findings("DRMPC's min-max solves converge (mean unconverged fraction 0)", cells)
+    return out
 
 
 STUDY = Study(
