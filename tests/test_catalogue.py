@@ -246,8 +246,10 @@ def test_run_study_returns_what_it_wrote_and_reads_back(tmp_path, capsys):
     back = catalogue.read_result("compute-time", tmp_path / "ct")
     assert back.specs[""].fingerprint() == res.specs[""].fingerprint() and back.quick
     assert back.runs().equals(res.runs())
-    with pytest.raises(ConfigError, match="study.json"):
+    with pytest.raises(ConfigError, match="^study.json: .* is not a readable record of study 'affine'"):
         catalogue.read_result("affine", tmp_path / "ct")
+    with pytest.raises(ConfigError, match="^study.json: .* is not a readable record"):
+        catalogue.read_result("compute-time", tmp_path)          # no study.json there
     # run again: finished, nothing written
     again = named.run_study("compute-time", tmp_path / "ct", quick=True, controllers="lqr", workers=1,
                             progress=False, quiet=True)

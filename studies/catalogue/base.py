@@ -135,10 +135,14 @@ def read_result(name: str, root) -> StudyResult:
     """The :class:`StudyResult` of the study folder ``root`` (its ``study.json``), without
     running anything: what a report or a re-reading of findings needs."""
     root = Path(root)
-    record = read_json(root / "study.json")
-    if not isinstance(record, dict) or record.get("study") != name:
-        raise ConfigError("study.json", f"{root / 'study.json'} is not a record of study {name!r}")
-    specs = {("" if sub == "." else sub): SweepSpec(**spec) for sub, spec in record["sweeps"].items()}
+    path = root / "study.json"
+    try:
+        record = read_json(path)
+        if not isinstance(record, dict) or record.get("study") != name:
+            raise ValueError(f"not a record of study {name!r}")
+        specs = {("" if sub == "." else sub): SweepSpec(**spec) for sub, spec in record["sweeps"].items()}
+    except (OSError, ValueError, KeyError, TypeError, AttributeError, ConfigError) as exc:
+        raise ConfigError("study.json", f"{path} is not a readable record of study {name!r} ({exc})") from None
     return StudyResult(name=name, root=root, folders={sub: root / sub if sub else root for sub in specs},
                        specs=specs, quick=bool(record.get("quick", False)))
 
