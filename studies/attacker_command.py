@@ -50,20 +50,27 @@ line naming the field, exits with code 2 and writes nothing.
 from __future__ import annotations
 
 import hashlib
+import os
 import sys
-from dataclasses import fields
+from dataclasses import asdict, fields
 from pathlib import Path
 
 import click
+import numpy as np
 
+from workbench import config as wb_config
 from workbench.adversary import (BLACK_BOX_METHODS, EPISODES, INITS, METHODS, PREDICTIONS, VALIDATION_EPISODES,
-                                 BestResponseSettings, EpisodeRecord)
+                                 BestResponseSettings, EpisodeRecord, attacker_policy, attacker_weights,
+                                 linear_attacker_weights, train_best_response)
 from workbench.errors import ConfigError
+from workbench.features import count
+from workbench.io import OutputSet, atomic_write_text
+from workbench.policy import load_policy
 
-from .best_response import CURVE_COLUMNS as SEARCH_CURVE_COLUMNS
-from .best_response import SearchSettings
-
-from . import flags as O, outputs as Out
+from . import flags as O, outputs as Out, provenance, runner
+from .best_response import SearchSettings, Start, search, search_policy
+from .sweep.executors import Evaluator
+from .sweep.jobs import attach, registry_entry
 
 
 #: The training curve written next to the attack policy ``A.npz``.
@@ -136,10 +143,6 @@ def train_attacker(against, policy, no_learn, episodes, init, prediction, eta_c,
                    critic, starts, population, generations, training_seeds, validation_seeds, sigma0, workers, out,
                    quiet, config_path, **flags):
     """Learn the best-response attacker against the defender AGAINST and save it to OUT."""
-    from workbench.adversary import attacker_policy
-
-    from . import provenance, runner
-
     O.check_flags_accepted(against, "--against", **{"--policy": ("policy", policy), "--no-learn": ("learn", no_learn),
                                                     "--critic": ("critic", critic)})
     search = {"population": population, "generations": generations, "training_seeds": training_seeds,
@@ -166,10 +169,10 @@ def train_attacker(against, policy, no_learn, episodes, init, prediction, eta_c,
     iae_note = O.iae_window_note(cfg)
     if iae_note:  # the selection by validation IAE had nothing to compare
         data = type(data)(**{**data.__dict__, "meta": {**data.meta, "warnings": [iae_note]}})
-    data.save(path)
-    from workbench.io import atomic_write_text
-
+    outputs = OutputSet(path.parent, "train-attacker", path.name)   # the policy is the set's manifest, written last
+    outputs.begin([curve_path(path).name, path.name])
     atomic_write_text(curve_path(path), curve.to_csv(index=False, float_format="%.9g"))
+    outputs.commit(data.save)
     if not quiet:
         click.echo(_summary(against, episodes, result, path) if method not in BLACK_BOX_METHODS
                    else _search_summary(against, found, path))
@@ -179,8 +182,6 @@ def train_attacker(against, policy, no_learn, episodes, init, prediction, eta_c,
 
 def _check_search(method: str, search: dict, starts, workers) -> tuple:
     """(SearchSettings or None, workers) of the black-box flags (ConfigError naming the flag)."""
-    import os
-
     given = {flag: search[name] for flag, name in SEARCH_FLAGS.items() if search[name] is not None}
     if method not in BLACK_BOX_METHODS:
         extra = list(given) + (["--start"] if starts else []) + (["--workers"] if workers is not None else [])
@@ -201,8 +202,6 @@ def _check_search(method: str, search: dict, starts, workers) -> tuple:
 
 def _start_policies(starts, problem) -> list:
     """The ``--start`` attackers as (label, PolicyData), each checked against the team."""
-    from workbench.policy import load_policy
-
     out = []
     for i, path in enumerate(starts):
         data = load_policy(path, "--start")
@@ -215,14 +214,6 @@ def _search(cfg, against: str, opts: dict, config_path, flags, result, start_pol
     """The black-box search from the actor-critic result, the ``--start`` attackers and the
     linear attack, its rollouts in ``workers`` processes."""
     from tqdm import tqdm
-
-    from workbench import config as wb_config
-    from workbench.adversary import attacker_weights, linear_attacker_weights
-    from workbench.features import count
-
-    from .best_response import Start, search
-    from .sweep.executors import Evaluator
-    from .sweep.jobs import attach, registry_entry
 
     problem = cfg.problem
     raw = wb_config.merge(wb_config.read_toml(config_path) if config_path is not None else {}, O.overrides(**flags))
@@ -253,10 +244,6 @@ def _search(cfg, against: str, opts: dict, config_path, flags, result, start_pol
 def _search_policy(found, cfg, result, meta: dict):
     """The searched attacker's policy file contents: the search's record, and the actor-critic
     start's selection and prediction."""
-    from dataclasses import asdict
-
-    from .best_response import search_policy
-
     ac = {"settings": result.learner.settings.to_dict(), "selection": result.selection, "prediction": result.prediction,
           "episodes": [asdict(r) for r in result.curve]}
     return search_policy(found, cfg.problem, actor_critic=ac, **meta)
@@ -273,8 +260,6 @@ def _check_request(against, episodes, validation, out, config_path, flags, polic
                    starts=()) -> tuple:
     """(configuration, BestResponseSettings, output path): every input checked before the first
     episode (ConfigError naming the field)."""
-    import numpy as np
-
     for flag, name in (("attack", "--attack"), ("attack_policy", "--attack-policy")):
         if flags.get(flag) is not None:
             raise ConfigError(name, "train-attacker learns its own attack; leave it out (replay the result with "
@@ -294,16 +279,12 @@ def _check_request(against, episodes, validation, out, config_path, flags, polic
     inputs = O.input_files(cfg, config_path, **{"--policy": policy})
     inputs.update({f"--start {i + 1}": p for i, p in enumerate(starts)})
     path = Out.check_out_file(out, ours=Out.policy_written_by("train-attacker"), inputs=inputs)
-    columns = SEARCH_CURVE_COLUMNS if method in BLACK_BOX_METHODS else CURVE_COLUMNS
-    Out.check_companion_files(path, (CURVE_SUFFIX,), "train-attacker", inputs=inputs,
-                            headers={CURVE_SUFFIX: ",".join(columns)})
+    Out.check_companion_files(path, (CURVE_SUFFIX,), "train-attacker", inputs=inputs)
     return cfg, settings, path
 
 
 def _defender_options(policy, no_learn: bool, problem) -> dict:
     """The defender's options from ``--policy`` (checked against the team) and ``--no-learn``."""
-    from workbench.policy import load_policy
-
     opts = {}
     if policy is not None:
         data = load_policy(policy, "--policy")
@@ -320,8 +301,6 @@ def _train(cfg, defender, against: str, episodes: int, settings, validation, qui
     """:func:`workbench.adversary.train_best_response` with a progress bar (none when quiet or
     when stderr is not a terminal)."""
     from tqdm import tqdm
-
-    from workbench.adversary import train_best_response
 
     bar = tqdm(total=episodes, unit="episode", desc=f"best response to {against}", disable=True if quiet else None,
                dynamic_ncols=True, file=sys.stderr)

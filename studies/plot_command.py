@@ -29,6 +29,7 @@ import click
 import numpy as np
 
 from workbench.errors import ConfigError
+from workbench.io import record_files
 
 #: Metrics drawn by default.
 METRICS = ("IAE", "Jc")
@@ -176,6 +177,7 @@ def plot_run(folder: Path) -> list[Path]:
              f"beta = {beta_label(p.attack.probability)}, {p.attack.model} attack")
     plots.trajectory_figure(traj, out[0], title=title, problem=p)
     plots.signals_figure(traj, out[1], title=title, robot=p.robot)
+    record_files(folder, out)   # the run's manifest lists them: its next --no-plot removes them
     return out
 
 
@@ -332,6 +334,7 @@ def _draw_sweep(plan: _SweepPlan) -> list[Path]:
         written.append(path)
     for table in plan.tables:
         written.extend(tables.write_companions(table))
+    record_files(plan.folder, written)   # the sweep's manifest lists them: its --force puts them aside
     return written
 
 

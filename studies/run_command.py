@@ -14,8 +14,14 @@ import math
 import sys
 
 import click
+import pandas as pd
 
-from . import flags as O, outputs as Out
+from workbench import config as wb_config
+from workbench.io import OutputSet, atomic_write_json, atomic_write_text
+
+from . import flags as O, outputs as Out, plots, provenance, runner, tables
+from .sweep import RUN_COLUMNS, SUMMARY_COLUMNS, beta_label, bound_label
+from .sweep.store import DETECTION_COLUMNS
 
 #: The summary warns when more than this fraction of DRMPC's attacked solves did not converge.
 UNCONVERGED_WARNING = 0.05
@@ -30,9 +36,6 @@ RUN_FILES = ("trajectory.csv", "metrics.csv", "manifest.json", *FIGURES)
 def metrics_row(cfg, controller: str, metrics, reason: str = "") -> dict:
     """One metrics.csv row: runs.csv's columns (``RUN_COLUMNS``) for this run, then the
     back-end's remaining counters (``Metrics.extra``) in their own order."""
-    from .sweep import RUN_COLUMNS, SUMMARY_COLUMNS, beta_label, bound_label
-    from .sweep.store import DETECTION_COLUMNS
-
     p = cfg.problem
     d = metrics.to_dict()
     values = {"controller": controller, "robots": p.robots, "beta": beta_label(p.attack.probability),
@@ -150,66 +153,46 @@ def run(controller, policy, no_learn, init, critic, out, no_plot, quiet, config_
     """Simulate one closed-loop run and write trajectory.csv, metrics.csv (runs.csv's columns),
     manifest.json, trajectory.png and signals.png to OUT.  A progress bar appears on stderr
     when the run takes longer than a few seconds."""
-    from workbench import config as wb_config
-    from workbench.io import atomic_write_json, atomic_write_text
-
-    from . import plots, provenance, runner, tables
-
     O.check_flags_accepted(controller, **{"--policy": ("policy", policy), "--no-learn": ("learn", no_learn),
                                           "--init": ("init", init), "--critic": ("critic", critic)})
     cfg = O.load_config(config_path, **flags)
-    opts = {}
-    if policy is not None:
-        opts["policy"] = policy
-    if no_learn:
-        opts["learn"] = False
-    if init is not None:
-        opts["init"] = init
-    if critic is not None:
-        opts["critic"] = critic
+    opts = {k: v for k, v in (("policy", policy), ("learn", False if no_learn else None), ("init", init),
+                              ("critic", critic)) if v is not None}
     O.check_policy_option(policy, cfg, controller)
     ctrl, attack = runner.build(cfg, controller, opts)  # bad options are named before the folder rule
-    Out.check_out_writable(out, files=RUN_FILES)
-    # the folder's figures are an earlier run's (and --no-plot removes them) only if it is a run folder
-    earlier_run = Out.folder_is_own(out, "run")
+    Out.check_out_dir(out, files=RUN_FILES)
     started = provenance.now()
     with progress_bar(cfg.problem.timing.n_control, controller, quiet) as bar:
         result = runner.run(cfg, controller, opts, built=(ctrl, ProgressAttack(attack, bar)))
     path = Out.prepare_out_dir(out, files=RUN_FILES)
+    written = ["trajectory.csv", "metrics.csv", *(() if no_plot else FIGURES)]
+    outputs = OutputSet(path, "run")
+    # the set in place (legacy manifests list none: a run wrote RUN_FILES) is put aside until the new one is whole
+    outputs.begin(written, old=(outputs.files() or RUN_FILES) if outputs.owner() == "run" else ())
+    for name in FIGURES if no_plot else ():
+        if (path / name).exists():  # not this command's (the folder was entered with --force): kept, as it promises
+            click.echo(f"note: kept {path / name} (not made by workbench run); it does not show this run", err=True)
     result.trajectory.to_csv(path / "trajectory.csv")
-    import pandas as pd
-
     row = metrics_row(cfg, controller, result.metrics, result.trajectory.reason)
     atomic_write_text(path / "metrics.csv", tables.to_csv_text(pd.DataFrame([row])))
     ctrl_manifest = result.controller.manifest()
     warnings = solver_warnings(result.metrics.extra, ctrl_manifest)
     iae_note = O.iae_window_note(cfg)
     notes = warnings + ([iae_note] if iae_note else [])
-    manifest = {"command": "run", "controller": controller, "controller_options": opts,
-                "controller_manifest": ctrl_manifest, "config": wb_config.to_dict(cfg),
-                "seed": cfg.seed, "status": result.trajectory.status, "reason": result.trajectory.reason,
-                "warnings": notes, "started": started,
-                "detector": None if result.trajectory.detection is None else result.trajectory.detection.calibration,
-                "finished": provenance.now(), **provenance.provenance()}
-    atomic_write_json(path / "manifest.json", manifest)
-    if no_plot:
-        for name in FIGURES:
-            if not (path / name).exists():
-                continue
-            if earlier_run:  # an earlier run's figure would contradict the new data
-                (path / name).unlink()
-            else:  # not this command's (the folder was entered with --force): kept, as --force promises
-                click.echo(f"note: kept {path / name} (not made by workbench run); it does not show this run",
-                           err=True)
-    else:
+    if not no_plot:
         p = cfg.problem
-        from .sweep import beta_label
-
         title = f"{controller}, {p.task.kind}, M = {p.robots}, beta = {beta_label(p.attack.probability)}, " \
                 f"{p.attack.model} attack"
         plots.trajectory_figure(result.trajectory, path / FIGURES[0], title=title, problem=p)
         plots.signals_figure(result.trajectory, path / FIGURES[1], title=title, robot=cfg.problem.robot,
                              detection=result.trajectory.detection)
+    manifest = {"command": "run", "controller": controller, "controller_options": opts,
+                "controller_manifest": ctrl_manifest, "config": wb_config.to_dict(cfg),
+                "seed": cfg.seed, "status": result.trajectory.status, "reason": result.trajectory.reason,
+                "warnings": notes, "started": started,
+                "detector": None if result.trajectory.detection is None else result.trajectory.detection.calibration,
+                "files": sorted([*written, "manifest.json"]), "finished": provenance.now(), **provenance.provenance()}
+    outputs.commit(lambda staged: atomic_write_json(staged, manifest))
     if not quiet:
         m = result.metrics
         status = m.status if not warnings else f"{m.status}, with solver warnings"

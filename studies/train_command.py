@@ -31,10 +31,16 @@ from dataclasses import dataclass
 
 import click
 
+import numpy as np
+import pandas as pd
+
 from workbench.controller import Learner
 from workbench.errors import ConfigError
+from workbench.io import OutputSet, atomic_savefig, atomic_write_text
+from workbench.metrics import evaluate
+from workbench.simulator import Simulator
 
-from . import flags as O, outputs as Out
+from . import flags as O, outputs as Out, provenance, runner, tables
 
 LEARNERS = ("dslc", "drhrl")
 CURVE_COLUMNS = ("episode", "IAE", "Jc", "drift_actor", "drift_critic", "drift_attacker", "status")
@@ -44,8 +50,6 @@ CURVE_SUFFIXES = (".curve.csv", ".curve.png")
 
 def episode_rng(seed: int, episode: int):
     """Generator of training episode ``episode`` = 1, 2, ... (see the module docstring)."""
-    import numpy as np
-
     if episode == 1:
         return np.random.default_rng(seed)
     return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(episode - 1,)))
@@ -58,12 +62,6 @@ def train_episodes(cfg, controller: str, options: dict, episodes: int, progress:
     -------
     TrainResult
     """
-
-    from workbench.metrics import evaluate
-    from workbench.simulator import Simulator
-
-    from . import runner
-
     ctrl, attack = runner.build(cfg, controller, {**options, "learn": True})
     if not isinstance(ctrl, Learner):
         raise ConfigError("--controller", f"{controller!r} is not a learner (it has no policy to train)")
@@ -130,9 +128,6 @@ def curve_figure(rows: list[dict], path, title: str = "") -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import matplotlib.ticker
-    import numpy as np
-
-    from workbench.io import atomic_savefig
 
     ep = np.array([r["episode"] for r in rows])
     fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(6.4, 5.6), sharex=True)
@@ -179,10 +174,6 @@ def curve_figure(rows: list[dict], path, title: str = "") -> None:
 def train(controller, init, critic, episodes, out, quiet, config_path, **flags):
     """Train a learner (online learning over one or more episodes of the configured problem) and
     save its policy to OUT, its learning curve to <stem>.curve.csv and <stem>.curve.png."""
-    from workbench.io import atomic_write_text
-
-    from . import provenance, runner, tables
-
     if controller not in LEARNERS:
         raise ConfigError("--controller", f"must be one of {', '.join(LEARNERS)}; got {controller!r}")
     if isinstance(episodes, bool) or episodes < 1 or episodes > 100_000:
@@ -190,8 +181,7 @@ def train(controller, init, critic, episodes, out, quiet, config_path, **flags):
     cfg = O.load_config(config_path, **flags)
     inputs = O.input_files(cfg, config_path)
     path = Out.check_out_file(out, ours=Out.policy_written_by("train"), inputs=inputs)
-    curve_csv, curve_png = Out.check_companion_files(path, CURVE_SUFFIXES, "train", inputs=inputs,
-                                                   headers={".curve.csv": ",".join(CURVE_COLUMNS)})
+    curve_csv, curve_png = Out.check_companion_files(path, CURVE_SUFFIXES, "train", inputs=inputs)
     opts = {} if init is None else {"init": init}
     if critic is not None:
         opts["critic"] = critic
@@ -205,13 +195,12 @@ def train(controller, init, critic, episodes, out, quiet, config_path, **flags):
         "status": "diverged" if stopped else "ok", "reason": last.trajectory.reason, "duration": p.timing.duration,
         "attack": p.attack.model, "iae": last.metrics.iae, "git_commit": provenance.git_commit(),
         **({"warnings": [iae_note]} if iae_note else {})}})
-    import pandas as pd
-
-    frame = pd.DataFrame(rows, columns=list(CURVE_COLUMNS))
-    policy.save(path)
-    atomic_write_text(curve_csv, tables.to_csv_text(frame))
+    outputs = OutputSet(path.parent, "train", path.name)   # the policy is the set's manifest, written last
+    outputs.begin([curve_csv.name, curve_png.name, path.name])
+    atomic_write_text(curve_csv, tables.to_csv_text(pd.DataFrame(rows, columns=list(CURVE_COLUMNS))))
     curve_figure(rows, curve_png, title=f"{controller} from {res.init}, M={p.robots}, beta={p.attack.probability}, "
                                         f"{p.attack.model} attack")
+    outputs.commit(policy.save)
     if not quiet:
         m = last.metrics
         what = (f"stopped: episode {len(rows)} diverged ({last.trajectory.reason or 'weights not finite'}); "

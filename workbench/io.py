@@ -19,6 +19,10 @@ which ``null`` cannot do; :func:`restore_nonfinite` reads those tags too.
 ``.npz`` archives are byte-reproducible: ``np.savez`` stamps every zip entry with the current
 time, so :func:`npz_bytes` rewrites the entries with the zip epoch as their timestamp; the same
 arrays give the same bytes (policy files, curve files).
+
+The files one command writes together are committed as a set (:class:`OutputSet`): a kill at
+any moment leaves the complete old set, the complete new set, or an unfinished set whose
+journal names the command that will replace it (CONTRIBUTING.md, "Outputs").
 """
 
 from __future__ import annotations
@@ -28,6 +32,7 @@ import io
 import json
 import math
 import os
+import shutil
 import tempfile
 import zipfile
 from pathlib import Path
@@ -243,3 +248,137 @@ def json_default(obj):
     if isinstance(obj, (np.ndarray, np.generic, os.PathLike)):
         return strict_json(obj)
     raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
+
+
+# ---------------------------------------------------------------------------- output sets
+class OutputSet:
+    """The files one command writes together into ``folder``, committed as a set.
+
+    ``manifest`` is the file written last; its presence, with no journal beside it, means the
+    set is complete (``manifest.json`` of a folder; for a command writing files next to a main
+    file, the main file, e.g. a policy ``.npz`` beside its ``.curve.csv``).  The protocol:
+
+    1. :meth:`begin` writes the journal ``.<manifest>.set.json`` naming the command and the
+       new names, then moves the files of the set in place (``old``, and any file of a new
+       name) aside into ``.<manifest>.old/``, the manifest first;
+    2. the command writes its files in place, each atomically;
+    3. :meth:`commit` stages the manifest as ``.new.<manifest>``, marks the journal committed
+       (the commit point), renames the manifest into place, then drops the aside folder and
+       the journal.
+
+    A kill before 1 leaves the old set; after 3, the new one; in between, the journal names
+    the command.  The next :meth:`begin` of that command finishes a committed set, or deletes
+    the files of an unfinished one (its own) while what was put aside stays aside until a set
+    is committed.  Any other command is refused by the folder rules (:meth:`owner`).
+    """
+
+    def __init__(self, folder, command: str, manifest: str = "manifest.json"):
+        self.folder, self.command, self.manifest = Path(folder), command, manifest
+        self.journal = self.folder / f".{manifest}.set.json"
+        self.aside = self.folder / f".{manifest}.old"
+        self.staged = self.folder / f".new.{manifest}"
+
+    def _record(self) -> dict | None:
+        if not os.path.lexists(self.journal):
+            return None
+        try:
+            doc = read_json(self.journal)
+        except (OSError, ValueError):
+            doc = None
+        return doc if isinstance(doc, dict) and isinstance(doc.get("command"), str) else {"command": "unknown"}
+
+    def pending(self) -> str | None:
+        """The command of an unfinished set in the folder (its journal), else None."""
+        doc = self._record()
+        return None if doc is None or doc.get("commit") else doc["command"]
+
+    def owner(self) -> str | None:
+        """The command whose set the folder holds, finished or not (first word of the manifest's
+        or the journal's ``command``; ``"unknown"`` when unreadable), None when there is none."""
+        doc = self._record()
+        if doc is None:
+            path = self.folder / self.manifest
+            if not os.path.lexists(path):
+                return None
+            try:
+                doc = read_json(path)
+            except (OSError, ValueError):
+                return "unknown"
+        words = doc.get("command", "").split() if isinstance(doc, dict) and isinstance(doc.get("command"), str) else []
+        words = words[1:] if words[:1] == ["workbench"] else words   # bench.json: "workbench bench ..."
+        return words[0] if words else "unknown"
+
+    def files(self) -> list[str]:
+        """The names the folder's manifest lists as its set (none when it lists none)."""
+        try:
+            doc = read_json(self.folder / self.manifest)
+        except (OSError, ValueError):
+            return []
+        names = doc.get("files") if isinstance(doc, dict) else None
+        return [n for n in names if _inside(n)] if isinstance(names, list) else []
+
+    def begin(self, new, old=()) -> list[str]:
+        """Open the set of the ``new`` names (see the class); returns the names put aside."""
+        doc = self._record()
+        if doc is not None and doc.get("commit"):
+            self._finish()
+            doc = None
+        unfinished = doc is not None and doc["command"] == self.command
+        stale = set(doc.get("new", [])) if unfinished and isinstance(doc.get("new"), list) else set()
+        new = [str(n) for n in new]
+        atomic_write_json(self.journal, {"command": self.command, "new": sorted(set(new))})
+        moved = []
+        for name in dict.fromkeys([self.manifest, *[str(n) for n in old], *new, *sorted(stale)]):
+            src = self.folder / name
+            if not _inside(name) or not (src.is_file() or src.is_symlink()):
+                continue
+            try:
+                if unfinished:   # the earlier, unfinished attempt's own file: replaced
+                    src.unlink()
+                else:
+                    dst = self.aside / name
+                    dst.parent.mkdir(parents=True, exist_ok=True)
+                    os.replace(src, dst)
+                    moved.append(name)
+            except OSError as exc:
+                raise output_error(src, exc) from exc
+        return moved
+
+    def commit(self, write) -> None:
+        """Close the set: ``write(path)`` writes the manifest at the staging path given, then the
+        commit point, the rename and the clean-up (see the class)."""
+        write(self.staged)
+        atomic_write_json(self.journal, {"command": self.command, "commit": True})
+        self._finish()
+
+    def _finish(self) -> None:
+        try:
+            if os.path.lexists(self.staged):
+                os.replace(self.staged, self.folder / self.manifest)
+            shutil.rmtree(self.aside, ignore_errors=True)
+            self.journal.unlink(missing_ok=True)
+        except OSError as exc:
+            raise output_error(self.folder / self.manifest, exc) from exc
+
+
+def _inside(name) -> bool:
+    """Whether ``name`` is a relative path inside the folder (a manifest is data, not a command)."""
+    return isinstance(name, str) and bool(name) and not os.path.isabs(name) and ".." not in Path(name).parts \
+        and "\0" not in name
+
+
+def record_files(folder, paths, manifest: str = "manifest.json") -> None:
+    """Add ``paths`` (files written into ``folder`` after its set was committed, e.g. the
+    figures ``workbench plot`` draws into a run or sweep folder) to the manifest's ``files``,
+    so that ``--force`` and the folder rules act on them too.  No manifest: nothing is done."""
+    folder = Path(folder)
+    try:
+        doc = read_json(folder / manifest)
+    except (OSError, ValueError):
+        return
+    if not isinstance(doc, dict):
+        return
+    root = folder.resolve()
+    names = [str(Path(p).resolve().relative_to(root)) for p in paths if Path(p).resolve().is_relative_to(root)]
+    listed = doc.get("files") if isinstance(doc.get("files"), list) else []
+    atomic_write_json(folder / manifest, {**doc, "files": sorted(set(listed) | set(names))})

@@ -163,6 +163,9 @@ def _os_reason(exc: BaseException) -> str:
         getattr(exc, "strerror", None) or type(exc).__name__)
 
 
+os_reason = _os_reason  # the public name (studies.outputs)
+
+
 def path_text(field: str, value: Any) -> str:
     """``value`` as a path string, refusing what no file system accepts: not text, empty, a NUL
     byte, not encodable, longer than :data:`MAX_PATH_BYTES` or a component longer than

@@ -13,8 +13,14 @@ import hashlib
 import click
 import numpy as np
 
-from .. import flags as O, outputs as Out
-from .record import MAX_RECORD_BYTES
+from workbench.io import OutputSet, atomic_savefig, atomic_write_json
+from workbench.trajectory import Trajectory
+
+from .. import flags as O, outputs as Out, provenance
+from ..plots import plt, robot_colours
+from . import port
+from .compiled import build
+from .record import MAX_RECORD_BYTES, load_record
 
 #: Poses that differ from the record by more than this fail the reproduction (exit code 1).
 POSE_TOL = 1e-6
@@ -75,8 +81,6 @@ def compare(rec, res) -> dict:
 def stream_check(rec) -> bool:
     """Whether the record's initial weights and poses are the draws of its seed (the legacy
     stream the redraws continue)."""
-    from . import port
-
     _, w0, q0 = port.seeded_stream(rec.seed, rec.M)
     return bool(all(np.array_equal(getattr(w0, k), getattr(rec.weights0, k)) for k in ("Wa", "ba", "Wc", "bc"))
                 and np.array_equal(q0, rec.q0))
@@ -87,10 +91,6 @@ def trajectory(res, rec):
     inputs in the workbench's convention u = [omega_r - omega, a_r - a] = [-omega, -a] (the
     reference's omega_r = a_r = 0), x1..x4 the script's errors, r its stage cost
     z' Q z + u' R u at each step start."""
-    from workbench.trajectory import Trajectory
-
-    from . import port
-
     lay = port.layout(rec.M)
     n = res.steps_done
     z = res.e[:, lay.nb].reshape(n + 1, rec.M, 12)  # [n + 1, M, 12]
@@ -106,10 +106,6 @@ def trajectory(res, rec):
 def figure(res, rec, cmp: dict, path, title: str) -> None:
     """Recorded (wide, light) and reproduced (thin, dark) paths, and the largest pose
     difference per step against the 1e-6 tolerance."""
-    from workbench.io import atomic_savefig
-
-    from ..plots import plt, robot_colours
-
     n = res.steps_done
     k = min(rec.steps_done, n)
     recorded = np.concatenate([rec.q[:k], rec.q_end[None]]) if k == rec.steps_done else rec.q[:k + 1]
@@ -139,8 +135,6 @@ def figure(res, rec, cmp: dict, path, title: str) -> None:
 
 
 def port_t(k: int) -> np.ndarray:
-    from . import port
-
     return port.TAU * np.arange(k)
 
 
@@ -156,20 +150,12 @@ def authors_dlpc(record, out, path_, quiet):
     by step from its initial poses, weights, P_terminal and seed, and write trajectory.csv
     (run's columns), comparison.json, manifest.json and poses.png to OUT; exit code 1 when a
     pose differs from the record by more than 1e-6."""
-    from workbench.io import atomic_write_json
-
-    from .. import provenance
-    from . import port
-    from .record import load_record
-
     rec = load_record(record)
-    Out.check_out_writable(out, files=FILES, command="reproduce")
+    Out.check_out_dir(out, files=FILES, command="reproduce")
     started = provenance.now()
     path_info = {"requested": path_, "used": "reference", "note": ""}
     stepper = None
     if path_ == "compiled":
-        from .compiled import build
-
         stepper, path_info["used"], path_info["note"] = build(rec.desired_f, rec.P)
         if path_info["note"]:
             click.echo(f"note: {path_info['note']}", err=True)
@@ -183,6 +169,8 @@ def authors_dlpc(record, out, path_, quiet):
                                           if rec_per_pred.size else None}
     failed = cmp["first_step_above_1e-6"] is not None
     path = Out.prepare_out_dir(out, files=FILES, command="reproduce")
+    outputs = OutputSet(path, "reproduce")
+    outputs.begin(FILES, old=(outputs.files() or FILES) if outputs.owner() == "reproduce" else ())
     trajectory(res, rec).to_csv(path / "trajectory.csv")
     atomic_write_json(path / "comparison.json", cmp)
     with open(record, "rb") as fh:
@@ -192,11 +180,11 @@ def authors_dlpc(record, out, path_, quiet):
                 "k_stuck": rec.k_stuck, "seed": rec.seed, "pose_tolerance": POSE_TOL,
                 "status": "mismatch" if failed else "reproduced",
                 "random_stream": "numpy legacy MT19937 (np.random.RandomState(seed)), as the script draws",
-                "started": started, "finished": provenance.now(), **provenance.provenance()}
-    atomic_write_json(path / "manifest.json", manifest)
+                "files": sorted(FILES), "started": started, "finished": provenance.now(), **provenance.provenance()}
     title = (f"authors-dlpc {rec.path.rsplit('/', 1)[-1]}: {rec.M} robots, seed {rec.seed}, "
              f"{res.steps_done} steps, {path_info['used']} path")
     figure(res, rec, cmp, path / "poses.png", title)
+    outputs.commit(lambda staged: atomic_write_json(staged, manifest))
     if not quiet:
         def g(v):
             return "-" if v is None else f"{v:.3g}"

@@ -15,6 +15,7 @@ from workbench.errors import ConfigError
 from workbench.metrics import MetricSettings
 
 from ..flags import MAX_LIST_VALUES, parse_values
+from ..outputs import check_out_dir
 from .cells import merge as _merge
 from .driver import run_sweep
 from .executors import SCHEDULER_TIMEOUT
@@ -247,6 +248,7 @@ def sweep(controllers, robots, beta, seeds, attack, attack_bound, response_episo
                            duration=duration, seed=seed, attack_policy=attack_policy, trajectories=trajectories,
                            train_duration=train_duration, init=init, iae_start=iae_start, attack_bound=attack_bound,
                            response_episodes=response_episodes, critic=critic)
+    check_out_dir(out)   # the CLI's folder rules (system folders); the engine's are in run_sweep
     result = run_sweep(spec, out, workers=workers, scheduler=scheduler, resume=resume, force=force, quiet=quiet,
                        scheduler_timeout=scheduler_timeout)
     c = result.counts

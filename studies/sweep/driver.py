@@ -9,15 +9,22 @@ from pathlib import Path
 
 import click
 
-from workbench.adversary import BLACK_BOX_METHODS
+from workbench import config as wb_config
+from workbench import features
+from workbench import validation as V
+from workbench.adversary import BLACK_BOX_METHODS, attacker_weights, linear_attacker_weights
 from workbench.errors import ConfigError
+from workbench.io import OutputSet, atomic_write_json, atomic_write_text
+from workbench.policy import load_policy
 
-from ..best_response import search_settings
+from .. import provenance, tables
+from ..best_response import Start, run_searches, search_policy, search_settings
 from . import store
+from .store import strict_json
 from .cells import (Cell, cell_config, cell_seed, initial_path, keyed, plan, response_base, response_config,
                     response_seed, train_base, train_config, uses_initial)
 from .checks import response_settings, validate
-from .executors import SCHEDULER_TIMEOUT, WORKER_ENV, connect, results
+from .executors import SCHEDULER_TIMEOUT, WORKER_ENV, Evaluator, connect, results
 from .jobs import attach, registry_entry
 from .spec import INITIAL, PLACEHOLDERS, TRAINED, SweepSpec, beta_label, bound_label, iae_start
 
@@ -89,8 +96,6 @@ def run_sweep(spec: SweepSpec, out, *, workers: int | None = None, scheduler: st
         Test hook: raise KeyboardInterrupt after that many cells were persisted (a simulated
         Ctrl-C or kill).
     """
-    from .. import outputs as Out
-
     workers = (os.cpu_count() or 1) if workers is None else workers
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise ConfigError("--workers", f"must be an integer >= 1, got {workers!r}")
@@ -98,8 +103,7 @@ def run_sweep(spec: SweepSpec, out, *, workers: int | None = None, scheduler: st
     validate(spec, cells)
     if spec.response_method in BLACK_BOX_METHODS and any(c.response_key for c in cells):
         sweep_search_settings(spec)
-    out = Path(out)
-    Out.check_out_writable(out)
+    out = Path(V.path_text("--out", out))
     stale = store.prepare(spec, out, resume, force)
     if not (resume or force) and (rows := store.finished_rows(spec, out)) is not None:
         # the same sweep, finished, into its own folder: nothing to run, nothing rewritten
@@ -112,31 +116,40 @@ def run_sweep(spec: SweepSpec, out, *, workers: int | None = None, scheduler: st
     if own:
         client = connect(scheduler, scheduler_timeout)
     try:
-        discarded = _discard(stale, out, progress)
-        run = _Run(spec, Out.prepare_out_dir(out), cells, workers, client, quiet, progress)
-        run.discarded, run.fresh = discarded, force
+        outputs = OutputSet(_made(out), command.split()[0])
+        run = _Run(spec, out, cells, workers, client, quiet, progress)
+        run.discarded, run.fresh, run.outputs = _put_aside(outputs, stale, force, progress), force, outputs
         return run.all(resume, command, scheduler, _interrupt_after)
     finally:
         if own:
             client.close()
 
 
-def _discard(stale: list, out: Path, progress: bool) -> list[str]:
-    """Remove an earlier sweep's files (``force``), saying so on stderr unless silenced;
-    returns the top-level names touched."""
-    if not stale:
-        return []
-    if progress:
-        import click
+def _made(out: Path) -> Path:
+    """``out``, created (a ConfigError naming ``--out`` when it cannot be)."""
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError("--out", f"cannot write to {out}: {V.os_reason(exc)}") from None
+    return out
 
-        counts: dict[str, int] = {}
-        for p in stale:
-            top = p.relative_to(out).parts[0]
-            counts[top] = counts.get(top, 0) + 1
-        what = ", ".join(f"{top} ({n} files)" if top in store.SUB_FOLDERS else top
-                         for top, n in counts.items())
-        click.echo(f"--force: discarding the earlier sweep in {out}: {what}", err=True)
-    return store.discard(stale, out)
+
+def _put_aside(outputs: OutputSet, stale: list[str], force: bool, progress: bool) -> list[str]:
+    """``force``: open the new sweep's set, the earlier sweep's files ``stale`` put aside until it
+    is complete (an unfinished one of an earlier ``--force`` is replaced), saying so on stderr
+    unless silenced; returns the top-level names touched."""
+    if not force:
+        return []
+    outputs.begin([], old=stale)
+    counts: dict[str, int] = {}
+    for name in stale:
+        top = Path(name).parts[0]
+        counts[top] = counts.get(top, 0) + 1
+    if stale and progress:
+        what = ", ".join(f"{top} ({n} files)" if top in store.SUB_FOLDERS else top for top, n in counts.items())
+        click.echo(f"--force: discarding the earlier sweep in {outputs.folder}: {what} (kept aside in "
+                   f"{outputs.aside.name} until this sweep is complete)", err=True)
+    return list(counts)
 
 
 class _Run:
@@ -152,12 +165,9 @@ class _Run:
         self.actor_critic: dict[str, dict] = {}  # black-box method: the actor-critic results, its starts
         self.discarded: list[str] = []          # entries of an earlier sweep removed by force
         self.fresh = False                      # force: a policy file already there is not reused
+        self.outputs = OutputSet(out, "sweep")  # commits the sweep's files as a set
 
     def all(self, resume, command, scheduler, interrupt_after) -> SweepResult:
-        from workbench.io import atomic_write_json
-
-        from .. import provenance
-
         started = provenance.now()
         (self.out / "cells").mkdir(exist_ok=True)
         atomic_write_json(self.out / "sweep.json", {"fingerprint": self.spec.fingerprint(), "spec": self.spec.to_dict()})
@@ -168,9 +178,10 @@ class _Run:
         rows = [store.row(done[c.key]) for c in self.cells]
         store.write_outputs(rows, self.out)
         counts = {s: sum(r["status"] == s for r in rows) for s in store.STATUSES}
-        manifest = self.manifest(command, scheduler, resume, ran, counts)
-        atomic_write_json(self.out / "manifest.json", {**manifest, "started": started, "finished": provenance.now(),
-                                                       **provenance.provenance()})
+        manifest = {**self.manifest(command, scheduler, resume, ran, counts), "started": started,
+                    "finished": provenance.now(), **provenance.provenance(),
+                    "files": sorted({*store.written_by(self.spec, self.out), "manifest.json"})}
+        self.outputs.commit(lambda staged: atomic_write_json(staged, manifest))
         return SweepResult(self.out, rows, ran, counts)
 
     # ----------------------------------------------------------------- training
@@ -276,11 +287,6 @@ class _Run:
     def search_starts(self, job: dict, c: Cell, problem, settings) -> list:
         """The starts of a search: the actor-critic result, and the transferred attacks (the
         attacker the ``learned`` cells replay, the linear attack mapped into the parametrisation)."""
-        from workbench.adversary import attacker_weights, linear_attacker_weights
-        from workbench.policy import load_policy
-
-        from ..best_response import Start
-
         starts = []
         ac = self.actor_critic.get(job["key"])
         if ac is not None:
@@ -299,10 +305,7 @@ class _Run:
     def search_responses(self, jobs: list[dict]) -> None:
         """The black-box search of every best response in ``jobs`` (their actor-critic results
         are starts), all sharing one evaluator; each result is saved as a best response."""
-        from workbench import config as wb_config
 
-        from ..best_response import run_searches
-        from .executors import Evaluator
 
         spec = self.spec
         settings = sweep_search_settings(spec)
@@ -339,11 +342,6 @@ class _Run:
     def save_search(self, key: str, job: dict, problem, labels: list, result) -> None:
         """A searched best response: its record and curve first, the policy last (its presence
         means all three are there), as :func:`studies.sweep.store.save_response` does."""
-        from workbench.io import atomic_write_json, atomic_write_text
-
-        from .. import tables
-        from ..best_response import search_policy
-        from .store import strict_json
 
         ac = self.actor_critic.get(key)
         ac_record = None if ac is None else {"selection": ac["selection"], "prediction": ac["prediction"],
@@ -432,8 +430,6 @@ def sweep_search_settings(spec: SweepSpec):
 
 
 def _feature_count(kind: str, n: int) -> int:
-    from workbench import features
-
     return features.count(kind, n)
 
 

@@ -11,11 +11,12 @@ Rules
   ``sweep.json`` names the same sweep (same fingerprint).  Any other folder (one that ``run``
   made, a sweep.json that is not a sweep record, another sweep's) is refused with one line
   naming ``--out`` before anything is touched.  With ``force`` (``workbench sweep --force``)
-  the sweep starts over instead: the files that the sweep named by the folder's ``sweep.json``
-  wrote (:func:`written_by`: its top-level files, its cells', policies' and figures' files by
-  name) are discarded, after every check and said on stderr and in the manifest; every other
-  file is kept, inside ``cells/``, ``policies/`` ... too, and a folder without a sweep record
-  loses nothing.  Trained policies already in the folder are not reused under ``force``.
+  the sweep starts over instead: the files of the sweep named by the folder's ``sweep.json``
+  (:func:`written_by`: its :func:`layout` and what its manifest lists) are put aside, after
+  every check and said on stderr and in the manifest, and dropped once the new sweep is
+  complete (:class:`workbench.io.OutputSet`); every other file is kept, inside ``cells/``,
+  ``policies/`` ... too, and a folder without a sweep record loses nothing.  Trained policies
+  already in the folder are not reused under ``force``.
 * The same sweep run again, without ``resume`` or ``force``, into a folder that holds it
   finished (:func:`finished_rows`) runs nothing and writes nothing: its rows are returned as
   they stand.  Holding it unfinished, the folder is refused without ``resume``.
@@ -36,6 +37,8 @@ from pathlib import Path
 import numpy as np
 
 from workbench.errors import ConfigError
+from workbench.io import OutputSet, atomic_savez, atomic_write_json, atomic_write_text
+from workbench.policy import load_policy
 
 from .cells import Cell, attack_bound_of, initial_path, plan
 from .spec import SweepSpec, beta_label, bound_label
@@ -100,20 +103,14 @@ def _refuse(text: str) -> ConfigError:
     return ConfigError("--out", f"{text}; choose a new or empty folder (nothing was changed)")
 
 
-#: The top-level files a sweep writes into its folder (the layout above, the named studies'
-#: tables and ``workbench plot``'s companions of them).
+#: The top-level files a sweep writes into its folder (and the companions of its table).
 TOP_FILES = ("sweep.json", "manifest.json", "runs.csv", "compute_time.csv", "table_performance.csv",
-             "table_learning_ablation.csv", "table_exploitability.csv", "table_attack_authority.csv",
-             "breakdown_attack_authority.csv")
+             "table_performance.md", "table_performance.tex")
 #: The sub-folders a sweep writes into (only its own files in them are ever removed).
 SUB_FOLDERS = ("cells", "policies", "trajectories", "curves", "figures")
 #: Every name a sweep writes at its folder's top level: under ``force`` none may be a symbolic
 #: link, nor a file where a folder belongs (or the reverse).
 STORE_ENTRIES = TOP_FILES + SUB_FOLDERS
-
-
-def _companions(name: str) -> tuple:
-    return (name, name[:-4] + ".md", name[:-4] + ".tex") if name.startswith("table_") else (name,)
 
 
 def earlier_spec(out: Path) -> SweepSpec | None:
@@ -137,43 +134,37 @@ def earlier_spec(out: Path) -> SweepSpec | None:
     return spec
 
 
-def written_by(spec: SweepSpec, out: Path) -> list[Path]:
-    """The files in ``out`` that the sweep ``spec`` (or ``workbench plot`` / ``study`` of it)
-    writes and that exist as regular files: its top-level files, its cells' files in
-    ``cells/``, ``trajectories/``, ``curves/``, its policies and its figures, by name.  Other
-    files, inside those sub-folders too, are not listed."""
-    from .. import named
-    from ..plot_command import ALLOWED_METRICS
-
-    cells = plan(spec)
-    names = [n for top in TOP_FILES for n in _companions(top)]
-    for c in cells:
+def layout(spec: SweepSpec) -> list[str]:
+    """The names the sweep ``spec`` itself writes: its top-level files and its cells', policies'
+    files (what other commands add to the folder, ``workbench plot``'s figures, its manifest
+    lists: :func:`workbench.io.record_files`)."""
+    names = list(TOP_FILES)
+    for c in plan(spec):
         names += [f"cells/{c.key}.json", f"trajectories/{c.key}.csv", f"curves/{c.key}.npz"]
         if c.train_key:
             names += [f"policies/{c.train_key}{ext}" for ext in (".npz", ".json", ".initial.npz")]
         if c.response_key:
             names += [f"policies/{c.response_key}{ext}" for ext in (".npz", ".json", ".curve.csv")]
-    names += [f"figures/{m}_vs_{x}.png" for m in ALLOWED_METRICS for x in ("beta", "robots")]
-    names += [f"figures/{n}" for n in ("jp_compare.png", *named.figure_names(cells))]
-    seen, out_paths = set(), []
-    for name in names:
-        path = out / name
-        if name not in seen and path.is_file() and not path.is_symlink():
-            seen.add(name)
-            out_paths.append(path)
-    return out_paths
+    return names
 
 
-def prepare(spec: SweepSpec, out: Path, resume: bool, force: bool = False) -> list[Path]:
+def written_by(spec: SweepSpec, out: Path) -> list[str]:
+    """The files of the sweep ``spec`` in ``out``, by name: its :func:`layout` and what its
+    manifest lists, those that exist as regular files.  Other files, inside its sub-folders
+    too, are not listed."""
+    names = dict.fromkeys([*layout(spec), *OutputSet(out, "sweep").files()])
+    return [n for n in names if (out / n).is_file() and not (out / n).is_symlink()]
+
+
+def prepare(spec: SweepSpec, out: Path, resume: bool, force: bool = False) -> list[str]:
     """Check that the sweep may write into ``out`` (see the module rules); touches nothing.
 
     With ``force`` (``--force``: start over) a non-empty folder is taken unless it is another
-    command's: the files that the sweep recorded in its ``sweep.json`` wrote
-    (:func:`written_by`) are returned, to be discarded (:func:`discard`) before the sweep
-    starts; every other file is kept, inside the sweep's sub-folders too.  A folder with no
-    sweep record loses nothing (the sweep writes beside its files, replacing only files of the
-    names it writes).  ``force`` and ``resume`` exclude each other.  Without ``force`` the
-    list is empty."""
+    command's: the names of the files of the sweep recorded in its ``sweep.json``
+    (:func:`written_by`) are returned, to be put aside until the new sweep is complete
+    (:class:`workbench.io.OutputSet`); every other file is kept, inside the sweep's
+    sub-folders too.  ``force`` and ``resume`` exclude each other.  Without ``force`` the list
+    is empty."""
     if force and resume:
         raise ConfigError("--force", "starts the sweep over, discarding what --out holds, and --resume finishes it; "
                                      "give one of them")
@@ -182,9 +173,7 @@ def prepare(spec: SweepSpec, out: Path, resume: bool, force: bool = False) -> li
     if not out.is_dir():
         raise _refuse(f"{out} exists and is not a folder")
     if force:
-        from ..outputs import manifest_owner
-
-        owner = manifest_owner(out)
+        owner = OutputSet(out, "sweep").owner()
         if owner not in (None, "sweep"):  # as for every command: --force never takes another command's output
             raise _refuse(f"{out} holds the output of `workbench {owner}` (its manifest.json), not a sweep's")
         for name in STORE_ENTRIES:
@@ -197,23 +186,6 @@ def prepare(spec: SweepSpec, out: Path, resume: bool, force: bool = False) -> li
         return [] if earlier is None else written_by(earlier, out)
     _check_resumable(spec, out, resume)
     return []
-
-
-def discard(entries: list[Path], out: Path) -> list[str]:
-    """Remove the files of an earlier sweep (:func:`written_by`), then those of its sub-folders
-    that are left empty; returns the top-level names touched (for the message and the
-    manifest)."""
-    touched = []
-    for path in entries:
-        path.unlink(missing_ok=True)
-        top = path.relative_to(out).parts[0]
-        if top not in touched:
-            touched.append(top)
-    for name in SUB_FOLDERS:
-        folder = out / name
-        if name in touched and folder.is_dir() and not folder.is_symlink() and not any(folder.iterdir()):
-            folder.rmdir()
-    return touched
 
 
 def _check_resumable(spec: SweepSpec, out: Path, resume: bool) -> None:
@@ -285,8 +257,6 @@ def check_study_folder(root: Path, subs, resume: bool) -> None:
 
 def policy_usable(path: Path) -> bool:
     """Whether a saved policy can be reused on resume (a damaged one is trained again)."""
-    from workbench.policy import load_policy
-
     if not path.is_file():
         return False
     try:
@@ -374,8 +344,6 @@ def clear_torn(path: Path) -> None:
 
 def save_cell(out: Path, c: Cell, rec: dict, res: dict) -> None:
     """Write a cell's extras, then its record (its presence means the cell is done)."""
-    from workbench.io import atomic_savez, atomic_write_json, atomic_write_text
-
     if "trajectory_csv" in res:
         (out / "trajectories").mkdir(exist_ok=True)
         atomic_write_text(out / "trajectories" / f"{c.key}.csv", res["trajectory_csv"])
@@ -401,8 +369,6 @@ def write_outputs(rows: list[dict], out: Path) -> None:
     """runs.csv, table_performance.csv and compute_time.csv from the rows (canonical order)."""
     import pandas as pd
 
-    from workbench.io import atomic_write_text
-
     from .. import tables
 
     frame = pd.DataFrame(rows, columns=list(RUN_COLUMNS))
@@ -415,8 +381,6 @@ def write_outputs(rows: list[dict], out: Path) -> None:
 def save_training(pol_dir: Path, res: dict) -> None:
     """A trained policy: its initial weights and record first, the policy last (its presence
     means all are there)."""
-    from workbench.io import atomic_write_json
-
     if "initial_policy" in res:
         res["initial_policy"].save(initial_path(str(pol_dir / f"{res['key']}.npz")))
     atomic_write_json(pol_dir / f"{res['key']}.json", strict_json({"metrics": res["metrics"], "wall_s": res["wall_s"]}))
@@ -427,8 +391,6 @@ def save_response(pol_dir: Path, res: dict) -> None:
     """A trained best response: its record and curve first, the policy last (its presence
     means all three are there)."""
     import pandas as pd
-
-    from workbench.io import atomic_write_json, atomic_write_text
 
     from .. import tables
 
