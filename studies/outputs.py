@@ -17,7 +17,7 @@ import click
 
 from workbench import validation as V
 from workbench.errors import ConfigError
-from workbench.io import OutputSet
+from workbench.io import OutputSet, is_debris
 from workbench.policy import load_policy
 
 #: Folders an output folder may never be: the file system root, its top-level folders and the
@@ -105,7 +105,8 @@ def check_out_dir(out, field: str = "--out", *, command: str | None = None, forc
     if cmd is not None and owner not in (None, cmd):
         raise ConfigError(field, f"{text} holds the output of `workbench {owner}` (its manifest.json); "
                                  f"choose another folder")
-    if cmd in MANIFESTS and owner is None and not forced(force) and os.listdir(target):
+    entries = [e for e in os.listdir(target) if not is_debris(e)]   # a killed write's temporary file is not output
+    if cmd in MANIFESTS and owner is None and not forced(force) and entries:
         raise ConfigError(field, f"{text} is not empty and was not made by `workbench {cmd}` (no "
                                  f"{MANIFESTS[cmd]} of it); choose a new or empty folder, or pass --force")
     for name in files:

@@ -258,18 +258,20 @@ class OutputSet:
     set is complete (``manifest.json`` of a folder; for a command writing files next to a main
     file, the main file, e.g. a policy ``.npz`` beside its ``.curve.csv``).  The protocol:
 
-    1. :meth:`begin` writes the journal ``.<manifest>.set.json`` naming the command and the
-       new names, then moves the files of the set in place (``old``, and any file of a new
-       name) aside into ``.<manifest>.old/``, the manifest first;
+    1. :meth:`begin` writes the journal ``.<manifest>.set.json`` (phase ``aside``: the command
+       and the names of the set in place -- ``old``, and any file of a new name), moves those
+       files aside into ``.<manifest>.old/``, the manifest first, and sets the journal's phase
+       to ``write``;
     2. the command writes its files in place, each atomically;
     3. :meth:`commit` stages the manifest as ``.new.<manifest>``, marks the journal committed
        (the commit point), renames the manifest into place, then drops the aside folder and
        the journal.
 
     A kill before 1 leaves the old set; after 3, the new one; in between, the journal names
-    the command.  The next :meth:`begin` of that command finishes a committed set, or deletes
-    the files of an unfinished one (its own) while what was put aside stays aside until a set
-    is committed.  Any other command is refused by the folder rules (:meth:`owner`).
+    the command.  The next :meth:`begin` of that command finishes what the journal says: a
+    committed set is cleaned up, an interrupted ``aside`` phase completed, and the files of an
+    unfinished ``write`` phase (its own) deleted, while what was put aside stays aside until a
+    set is committed.  Any other command is refused by the folder rules (:meth:`owner`).
     """
 
     def __init__(self, folder, command: str, manifest: str = "manifest.json"):
@@ -323,25 +325,34 @@ class OutputSet:
         if doc is not None and doc.get("commit"):
             self._finish()
             doc = None
-        unfinished = doc is not None and doc["command"] == self.command
-        stale = set(doc.get("new", [])) if unfinished and isinstance(doc.get("new"), list) else set()
         new = [str(n) for n in new]
-        atomic_write_json(self.journal, {"command": self.command, "new": sorted(set(new))})
+        names = [n for n in dict.fromkeys([self.manifest, *map(str, old), *new]) if _inside(n)]
+        _remove_debris(self.folder, [*names, self.journal.name, self.staged.name])
+        here = [n for n in names if (self.folder / n).is_file() or (self.folder / n).is_symlink()]
         moved = []
-        for name in dict.fromkeys([self.manifest, *[str(n) for n in old], *new, *sorted(stale)]):
-            src = self.folder / name
-            if not _inside(name) or not (src.is_file() or src.is_symlink()):
+        if doc is not None and doc["command"] == self.command and doc.get("phase") == "aside":
+            moved = self._put_aside([n for n in doc.get("old", []) if _inside(n)])   # finish what a kill cut short
+        elif doc is not None and doc["command"] == self.command:
+            for name in here:   # the unfinished set's files (the last complete one is aside): replaced
+                _unlink(self.folder / name)
+        else:
+            atomic_write_json(self.journal, {"command": self.command, "phase": "aside", "old": here})
+            moved = self._put_aside(here)
+        atomic_write_json(self.journal, {"command": self.command, "phase": "write", "new": sorted(set(new))})
+        return moved
+
+    def _put_aside(self, names) -> list[str]:
+        moved = []
+        for name in names:
+            src, dst = self.folder / name, self.aside / name
+            if not (src.is_file() or src.is_symlink()):
                 continue
             try:
-                if unfinished:   # the earlier, unfinished attempt's own file: replaced
-                    src.unlink()
-                else:
-                    dst = self.aside / name
-                    dst.parent.mkdir(parents=True, exist_ok=True)
-                    os.replace(src, dst)
-                    moved.append(name)
+                dst.parent.mkdir(parents=True, exist_ok=True)
+                os.replace(src, dst)
             except OSError as exc:
                 raise output_error(src, exc) from exc
+            moved.append(name)
         return moved
 
     def commit(self, write) -> None:
@@ -359,6 +370,33 @@ class OutputSet:
             self.journal.unlink(missing_ok=True)
         except OSError as exc:
             raise output_error(self.folder / self.manifest, exc) from exc
+
+
+def _unlink(path: Path) -> None:
+    try:
+        path.unlink(missing_ok=True)
+    except OSError as exc:
+        raise output_error(path, exc) from exc
+
+
+def is_debris(name: str) -> bool:
+    """Whether ``name`` is the temporary file of a write that a kill interrupted (:func:`_atomic`)."""
+    return name.startswith(".") and name.endswith(".tmp")
+
+
+def _remove_debris(folder: Path, names) -> None:
+    """Remove the temporary files that killed writes of ``names`` left (each folder listed once)."""
+    by_parent: dict[Path, set] = {}
+    for name in names:
+        by_parent.setdefault((folder / name).parent, set()).add(Path(name).name)
+    for parent, stems in by_parent.items():
+        try:
+            entries = os.listdir(parent)
+        except OSError:
+            continue
+        for entry in entries:
+            if is_debris(entry) and entry[1:].rsplit(".", 2)[0] in stems:
+                (parent / entry).unlink(missing_ok=True)
 
 
 def _inside(name) -> bool:

@@ -169,8 +169,8 @@ class _Run:
 
     def all(self, resume, command, scheduler, interrupt_after) -> SweepResult:
         started = provenance.now()
-        (self.out / "cells").mkdir(exist_ok=True)
         atomic_write_json(self.out / "sweep.json", {"fingerprint": self.spec.fingerprint(), "spec": self.spec.to_dict()})
+        (self.out / "cells").mkdir(exist_ok=True)
         self.train()
         done = {c.key: rec for c in self.cells
                 if (rec := store.load_cell(self.out / "cells" / f"{c.key}.json", c)) is not None} if resume else {}

@@ -37,7 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from workbench.errors import ConfigError
-from workbench.io import OutputSet, atomic_savez, atomic_write_json, atomic_write_text
+from workbench.io import OutputSet, is_debris, atomic_savez, atomic_write_json, atomic_write_text
 from workbench.policy import load_policy
 
 from .cells import Cell, attack_bound_of, initial_path, plan
@@ -168,8 +168,8 @@ def prepare(spec: SweepSpec, out: Path, resume: bool, force: bool = False) -> li
     if force and resume:
         raise ConfigError("--force", "starts the sweep over, discarding what --out holds, and --resume finishes it; "
                                      "give one of them")
-    if not out.exists() or (out.is_dir() and not any(out.iterdir())):
-        return []
+    if not out.exists() or (out.is_dir() and all(is_debris(p.name) for p in out.iterdir())):
+        return []   # new, empty, or holding only the temporary file of a killed write
     if not out.is_dir():
         raise _refuse(f"{out} exists and is not a folder")
     if force:
