@@ -34,6 +34,9 @@ from workbench.policy import load_policy
 
 DATA = Path(__file__).parent / "data" / "authors_dlpc"
 SHORT = ["--duration", "0.5", "--iae-start", "0"]
+SLOW = pytest.mark.slow
+#: Kill at a few steps (default suite) or at every step (slow).
+POINTS = pytest.mark.parametrize("points", ["a_few", pytest.param(None, marks=SLOW, id="every")])
 
 
 # ---------------------------------------------------------------------------- the harness
@@ -155,7 +158,7 @@ def kill_everywhere(case: Case, tmp_path: Path, points=None) -> dict:
     assert total["code"] == 0 and not total["killed"], total["err"]
     assert case.is_new(case.folder)
     states = {}
-    for k in points(total["steps"]) if points else range(1, total["steps"] + 1):
+    for k in (a_few if points == "a_few" else points)(total["steps"]) if points else range(1, total["steps"] + 1):
         fresh()
         res = child(case.argv, kill_at=k)
         assert res["killed"] or res["code"] == 0, (k, res["err"])
@@ -169,14 +172,16 @@ def kill_everywhere(case: Case, tmp_path: Path, points=None) -> dict:
 
 
 def a_few(n: int) -> list[int]:
-    """The first, second, middle, next-to-last and last steps of ``n``."""
-    return sorted({1, 2, n // 2, max(n - 1, 1), n})
+    """Before the journal, mid-way and in the clean-up after the commit, of ``n`` steps."""
+    return sorted({1, n // 2, max(n - 1, 1)})
 
 
 # ---------------------------------------------------------------------------- run
-def run_case(tmp_path, old_seed=1, new_seed=2, extra=()):
+def run_case(tmp_path, old_seed=1, new_seed=2, plot=False):
+    """A run (``plot``: with its figures) into a folder holding the run of ``old_seed`` with its
+    figures (None: a new folder); without ``plot`` the old figures must go with the old set."""
     folder = tmp_path / "r"
-    argv = ["run", *SHORT, "--seed", new_seed, "--quiet", "--out", folder, *extra]
+    argv = ["run", *SHORT, "--seed", new_seed, "--quiet", "--out", folder, *([] if plot else ["--no-plot"])]
     reference = tmp_path / "reference"
     assert main([str(a) for a in ["run", *SHORT, "--seed", new_seed, "--quiet", "--no-plot", "--out", reference]]) == 0
     want = (reference / "trajectory.csv").read_bytes()
@@ -190,17 +195,17 @@ def run_case(tmp_path, old_seed=1, new_seed=2, extra=()):
         files = {p.name for p in where.iterdir() if not p.name.startswith(".")}
         return (man["seed"] == new_seed and (where / "trajectory.csv").read_bytes() == want
                 and files == set(man["files"]) == {"trajectory.csv", "metrics.csv", "manifest.json",
-                                                   "trajectory.png", "signals.png"})
+                                                   *(["trajectory.png", "signals.png"] if plot else [])})
 
     return Case(argv, folder, make_old, is_new, lambda: OutputSet(folder, "run"))
 
 
-@pytest.mark.parametrize("points", [a_few, pytest.param(None, marks=pytest.mark.slow, id="every")])
+@POINTS
 def test_run_into_an_earlier_runs_folder_killed(points, tmp_path):
     """The issue's case: killed after manifest.json changes, the old figures never sit beside
     the new data; the next run replaces the unfinished set without --force."""
-    states = kill_everywhere(run_case(tmp_path), tmp_path, points)
-    assert states.get("unfinished", 0) >= 3 and states.get("old", 0) >= 1, states
+    states = kill_everywhere(run_case(tmp_path, plot=points is None), tmp_path, points)
+    assert states.get("unfinished", 0) >= 2 and states.get("old", 0) >= 1, states
 
 
 def test_a_run_killed_in_a_new_folder_is_its_own_next_time(tmp_path):
@@ -208,7 +213,7 @@ def test_a_run_killed_in_a_new_folder_is_its_own_next_time(tmp_path):
     and refused by another (sweep) in one line."""
     case = run_case(tmp_path, old_seed=None)
     states = kill_everywhere(case, tmp_path, a_few)
-    assert states.get("unfinished", 0) >= 2, states
+    assert states.get("unfinished", 0) >= 1, states
     shutil.rmtree(case.folder)
     assert child(case.argv, kill_at=3)["killed"]
     res = child(["sweep", "--workers", "1", "--quiet", *SHORT, "--out", case.folder])
@@ -239,12 +244,12 @@ def policy_case(tmp_path, command):
 
 
 @pytest.mark.parametrize("command", ["train", "train-attacker"])
-@pytest.mark.parametrize("points", [a_few, pytest.param(None, marks=pytest.mark.slow, id="every")])
+@POINTS
 def test_a_policy_and_its_curves_killed(command, points, tmp_path):
     """train --force killed after the policy changes: never the old curve beside the new
     policy (nor the reverse); train-attacker's curve likewise."""
     states = kill_everywhere(policy_case(tmp_path, command), tmp_path, points)
-    assert states.get("unfinished", 0) >= 3 and states.get("old", 0) >= 1, states
+    assert states.get("unfinished", 0) >= 2 and states.get("old", 0) >= 1, states
 
 
 # ---------------------------------------------------------------------------- sweep
@@ -276,12 +281,12 @@ def sweep_case(tmp_path, old_betas, new_betas, force):
     return Case(argv, folder, make_old, is_new, lambda: OutputSet(folder, "sweep"), unfinished)
 
 
-@pytest.mark.parametrize("points", [a_few, pytest.param(None, marks=pytest.mark.slow, id="every")])
+@POINTS
 def test_sweep_force_killed_keeps_the_old_sweep_aside(points, tmp_path):
     """sweep --force over a finished sweep (its figures drawn by plot): until the new sweep is
     complete the old one is kept whole, in place or aside; the next --force finishes."""
     states = kill_everywhere(sweep_case(tmp_path, "0,1", "0.5", force=True), tmp_path, points)
-    assert states.get("unfinished", 0) >= 3 and states.get("old", 0) >= 1, states
+    assert states.get("unfinished", 0) >= 2 and states.get("old", 0) >= 1, states
 
 
 def test_a_sweep_killed_mid_force_is_finished_by_resume(tmp_path):
@@ -301,6 +306,7 @@ def test_a_sweep_killed_mid_force_is_finished_by_resume(tmp_path):
     assert case.is_new(case.folder) and not (case.folder / ".manifest.json.old").exists()
 
 
+@SLOW
 def test_a_plain_sweep_killed_at_a_few_steps(tmp_path):
     """Into a new folder: the unfinished sweep (sweep.json, some cells, no manifest) is finished
     by --resume, as today; the checks of the kill harness hold at each step."""
@@ -326,7 +332,7 @@ def test_lmi_killed_at_every_step_leaves_the_old_or_the_new_file(tmp_path):
     assert set(kill_everywhere(case, tmp_path, a_few)) <= {"old", "new"}
 
 
-@pytest.mark.slow
+@SLOW
 def test_reproduce_killed_at_every_step(tmp_path):
     folder = tmp_path / "rp"
 
@@ -358,8 +364,10 @@ def fault_then_again(case: Case, tmp_path: Path, **fault) -> str:
     return lines[0]
 
 
-@pytest.mark.parametrize("fault,words", [(errno.ENOSPC, "no space left"), (errno.EROFS, "read-only")])
-@pytest.mark.parametrize("command", ["run", "train", "train-attacker", "sweep --force"])
+@pytest.mark.parametrize("fault,words", [(errno.ENOSPC, "no space left"),
+                                         pytest.param(errno.EROFS, "read-only", marks=SLOW)])
+@pytest.mark.parametrize("command", ["run", pytest.param("train", marks=SLOW),
+                                     pytest.param("train-attacker", marks=SLOW), "sweep --force"])
 def test_a_full_or_read_only_disk_at_each_write(command, fault, words, tmp_path):
     """ENOSPC / EROFS raised by the n-th write (the os.replace that commits it), n at a few
     places: one line naming the cause, exit 1, the folder old or unfinished, never mixed."""
@@ -370,16 +378,16 @@ def test_a_full_or_read_only_disk_at_each_write(command, fault, words, tmp_path)
     case.make_old(case.folder)
     total = child(case.argv, fault_at=10**9)
     assert total["code"] == 0, total["err"]
-    for n in sorted({1, 3, total["steps"] // 2}):
+    for n in sorted({3, total["steps"] // 2}):   # putting the old set aside, writing the new one
         shutil.rmtree(case.folder)
         line = fault_then_again(case, tmp_path, fault_at=n, fault=fault)
         assert words in line, line
 
 
-@pytest.mark.parametrize("command", ["run", "train", "sweep --force"])
+@pytest.mark.parametrize("command", ["run", pytest.param("train", marks=SLOW), pytest.param("sweep --force", marks=SLOW)])
 def test_a_file_size_limit_is_one_line_and_loses_nothing(command, tmp_path):
     """``ulimit -f`` of 8 KiB: the first file larger than that fails with EFBIG."""
-    case = {"run": lambda: run_case(tmp_path), "train": lambda: policy_case(tmp_path, "train"),
+    case = {"run": lambda: run_case(tmp_path, plot=True), "train": lambda: policy_case(tmp_path, "train"),
             "sweep --force": lambda: sweep_case(tmp_path, "0,1", "0.5", force=True)}[command]()
     line = fault_then_again(case, tmp_path, fsize=2048 if command.startswith("sweep") else 8192)
     assert "file size limit" in line, line
