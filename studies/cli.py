@@ -16,8 +16,12 @@ import threading
 
 import click
 
+from solvers.registry import available
 from workbench.errors import ConfigError
+from workbench.io import WRITE_CAUSES, OutputError
+from workbench.validation import choice_error
 
+from .flags import upgrade_params
 
 
 #: Subcommands defined in their own modules, imported only when used.
@@ -41,8 +45,6 @@ class LazyGroup(click.Group):
         return sorted(set(super().list_commands(ctx)) | set(LAZY_COMMANDS))
 
     def get_command(self, ctx, name):
-        from .flags import upgrade_params
-
         if name in LAZY_COMMANDS:
             import importlib
 
@@ -59,8 +61,6 @@ class LazyGroup(click.Group):
     def resolve_command(self, ctx, args):
         name = args[0] if args else None
         if name is not None and not name.startswith("-") and self.get_command(ctx, name) is None:
-            from workbench.validation import choice_error
-
             raise choice_error("command", name, self.list_commands(ctx))
         return super().resolve_command(ctx, args)
 
@@ -88,8 +88,6 @@ def cli():
 @cli.command()
 def controllers():
     """List the registered back-ends."""
-    from solvers.registry import available
-
     for name in available():
         click.echo(name)
 
@@ -259,16 +257,12 @@ def _flush_stdout(code: int) -> int:
 
 
 def _words(exc: OSError) -> str:
-    from workbench.io import WRITE_CAUSES
-
     return WRITE_CAUSES.get(exc.errno) or exc.strerror or str(exc)
 
 
 def _fault_line(exc: BaseException, args) -> str | None:
     """One line for a fault of the environment ('' to say nothing), or None for anything else
     (a bug: traceback)."""
-    from workbench.io import OutputError
-
     if _dask_lost(exc, args):
         what = str(exc).replace("\n", " ").strip() or type(exc).__name__
         return (f"error: the Dask scheduler ({_option(args, '--scheduler')}) was lost during the sweep "

@@ -128,8 +128,7 @@ def test_every_damaged_cell_is_rerun_and_runs_csv_is_byte_identical(tmp_path):
     assert without_timing(again.out / "runs.csv") == reference
     assert (cells[len(DAMAGE)].with_name(cells[len(DAMAGE)].name + ".torn") / "note.txt").read_text() == "kept"
     for c in S.plan(sp):
-        assert S.store.check_record(json.loads((again.out / "cells" / f"{c.key}.json").read_text(),
-                                               object_hook=S.store._from_strict), c) is None
+        assert S.store.check_record(S.store.read_json(again.out / "cells" / f"{c.key}.json"), c) is None
 
 
 def test_runs_csv_is_not_written_from_a_cell_that_fails_validation(tmp_path):

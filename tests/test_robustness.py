@@ -578,7 +578,7 @@ def test_interrupted_write_keeps_the_old_file_and_leaves_no_temp(tmp_path, monke
     target = tmp_path / "runs.csv"
     target.write_text("old,complete\n1,2\n")
     with pytest.raises(RuntimeError):
-        wio._atomic(target, lambda fh: (fh.write(b"new,half"), (_ for _ in ()).throw(RuntimeError("disk full"))))
+        wio.atomic_write(target, lambda fh: (fh.write(b"new,half"), (_ for _ in ()).throw(RuntimeError("disk full"))))
     assert target.read_text() == "old,complete\n1,2\n"
     monkeypatch.setattr(wio.os, "replace", lambda *a: (_ for _ in ()).throw(OSError(28, "No space left on device")))
     with pytest.raises(OSError):

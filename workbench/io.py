@@ -76,7 +76,9 @@ def output_error(path, exc: OSError) -> OutputError:
     return OutputError(exc.errno or 0, cause, str(path))
 
 
-def _atomic(path, write) -> None:
+def atomic_write(path, write) -> None:
+    """Call ``write(fh)`` on a temporary file beside ``path``, fsync it, then rename it to ``path``
+    (:class:`OutputError` on a failure of the file system; the temporary file removed)."""
     path = Path(path)
     try:
         fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
@@ -108,7 +110,7 @@ ZIP_TIME = (1980, 1, 1, 0, 0, 0)
 
 def atomic_write_bytes(path, data: bytes) -> None:
     """Write ``data`` to ``path`` atomically (temporary file in the same folder, then rename)."""
-    _atomic(path, lambda fh: fh.write(data))
+    atomic_write(path, lambda fh: fh.write(data))
 
 
 def atomic_write_text(path, text: str) -> None:
@@ -239,7 +241,7 @@ def atomic_savez(path, **arrays) -> None:
 
 def atomic_savefig(path, fig) -> None:
     fmt = Path(path).suffix.lstrip(".") or "png"
-    _atomic(path, lambda fh: fig.savefig(fh, format=fmt, dpi=110, bbox_inches="tight"))
+    atomic_write(path, lambda fh: fig.savefig(fh, format=fmt, dpi=110, bbox_inches="tight"))
 
 
 def json_default(obj):
@@ -380,7 +382,7 @@ def _unlink(path: Path) -> None:
 
 
 def is_debris(name: str) -> bool:
-    """Whether ``name`` is the temporary file of a write that a kill interrupted (:func:`_atomic`)."""
+    """Whether ``name`` is the temporary file of a write that a kill interrupted (:func:`atomic_write`)."""
     return name.startswith(".") and name.endswith(".tmp")
 
 

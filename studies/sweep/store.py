@@ -40,6 +40,7 @@ from workbench.errors import ConfigError
 from workbench.io import OutputSet, is_debris, atomic_savez, atomic_write_json, atomic_write_text
 from workbench.policy import load_policy
 
+from .. import tables
 from .cells import Cell, attack_bound_of, initial_path, plan
 from .spec import SweepSpec, beta_label, bound_label
 
@@ -369,8 +370,6 @@ def write_outputs(rows: list[dict], out: Path) -> None:
     """runs.csv, table_performance.csv and compute_time.csv from the rows (canonical order)."""
     import pandas as pd
 
-    from .. import tables
-
     frame = pd.DataFrame(rows, columns=list(RUN_COLUMNS))
     atomic_write_text(out / "runs.csv", tables.to_csv_text(frame))
     tables.write_table(tables.performance_table(rows), out / "table_performance.csv")
@@ -391,8 +390,6 @@ def save_response(pol_dir: Path, res: dict) -> None:
     """A trained best response: its record and curve first, the policy last (its presence
     means all three are there)."""
     import pandas as pd
-
-    from .. import tables
 
     key = res["key"]
     atomic_write_json(pol_dir / f"{key}.json", strict_json({"selection": res["selection"], "prediction": res["prediction"],
