@@ -101,7 +101,8 @@ def check_out_dir(out, field: str = "--out", *, command: str | None = None, forc
     if where != target:
         return Path(text)
     cmd = command_name(command)
-    owner = OutputSet(target, cmd or "", MANIFESTS.get(cmd, "manifest.json")).owner()
+    owner = OutputSet(target, cmd or "", MANIFESTS.get(cmd, "manifest.json")).owner() \
+        or OutputSet(target, cmd or "").owner()   # bench: a run's manifest.json is another's output too
     if cmd is not None and owner not in (None, cmd):
         raise ConfigError(field, f"{text} holds the output of `workbench {owner}` (its manifest.json); "
                                  f"choose another folder")
