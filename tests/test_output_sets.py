@@ -337,7 +337,7 @@ def test_reproduce_killed_at_every_step(tmp_path):
     folder = tmp_path / "rp"
 
     def make_old(where):
-        assert main(["reproduce", "authors-dlpc", str(DATA / "a5_s0.npz"), "--out", str(where), "--quiet"]) == 0
+        assert main(["reproduce", "authors-dlpc", str(DATA / "a6_s1.npz"), "--out", str(where), "--quiet"]) == 0
 
     def is_new(where):
         man = read_json(where / "manifest.json")
