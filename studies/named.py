@@ -20,7 +20,7 @@ import click
 
 from workbench import config as wb_config
 from workbench.errors import ConfigError
-from workbench.io import atomic_write_json
+from workbench.io import atomic_write_json, record_files
 
 from . import catalogue, tables
 from .catalogue import STUDIES, StudyResult
@@ -64,6 +64,7 @@ def run_study(name: str, out=None, *, seeds: int | None = None, quick: bool = Fa
             paths += tables.write_companions(table)
         if draw:
             paths += study.figures(res.out, spec)
+        record_files(res.out, paths)   # the sweep's manifest lists them: its --force puts them aside
         written[sub] = paths
     result = StudyResult(name=name, root=root, folders={sub: res.out for sub, res in sweeps.items()}, specs=specs,
                          quick=quick, sweeps=sweeps, written=written)
@@ -75,23 +76,6 @@ def run_study(name: str, out=None, *, seeds: int | None = None, quick: bool = Fa
               **study.record(result)}
     atomic_write_json(root / "study.json", strict_json(record))
     return result
-
-
-#: Figures the studies draw under fixed names.  Kept until ``sweep --force`` acts on the
-#: files listed in its manifest (studies/sweep/store.py still asks for these names).
-FIXED_FIGURES = ("learning_ablation_iae.png", "exploitability_iae.png", "attack_authority_iae.png", "compute_time.png")
-
-
-def figure_names(cells) -> list[str]:
-    """Every name in ``figures/`` that a study can draw for a sweep of these cells: what
-    ``sweep --force`` discards of an earlier sweep's figures."""
-    names = list(FIXED_FIGURES)
-    for c in cells:
-        mname = "task" if c.robots is None else c.robots
-        names += [f"jp_{c.attack}_M{mname}_{c.label}.png", f"rbar_{c.attack}_M{mname}_{c.label}.png"]
-        if c.seed == 0:
-            names.append(f"trajectory_{c.key}.png")
-    return list(dict.fromkeys(names))
 
 
 def _quick_text() -> str:

@@ -19,6 +19,10 @@ which ``null`` cannot do; :func:`restore_nonfinite` reads those tags too.
 ``.npz`` archives are byte-reproducible: ``np.savez`` stamps every zip entry with the current
 time, so :func:`npz_bytes` rewrites the entries with the zip epoch as their timestamp; the same
 arrays give the same bytes (policy files, curve files).
+
+The files one command writes together are committed as a set (:class:`OutputSet`): a kill at
+any moment leaves the complete old set, the complete new set, or an unfinished set whose
+journal names the command that will replace it (CONTRIBUTING.md, "Outputs").
 """
 
 from __future__ import annotations
@@ -28,6 +32,7 @@ import io
 import json
 import math
 import os
+import shutil
 import tempfile
 import zipfile
 from pathlib import Path
@@ -71,7 +76,9 @@ def output_error(path, exc: OSError) -> OutputError:
     return OutputError(exc.errno or 0, cause, str(path))
 
 
-def _atomic(path, write) -> None:
+def atomic_write(path, write) -> None:
+    """Call ``write(fh)`` on a temporary file beside ``path``, fsync it, then rename it to ``path``
+    (:class:`OutputError` on a failure of the file system; the temporary file removed)."""
     path = Path(path)
     try:
         fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
@@ -103,7 +110,7 @@ ZIP_TIME = (1980, 1, 1, 0, 0, 0)
 
 def atomic_write_bytes(path, data: bytes) -> None:
     """Write ``data`` to ``path`` atomically (temporary file in the same folder, then rename)."""
-    _atomic(path, lambda fh: fh.write(data))
+    atomic_write(path, lambda fh: fh.write(data))
 
 
 def atomic_write_text(path, text: str) -> None:
@@ -234,7 +241,7 @@ def atomic_savez(path, **arrays) -> None:
 
 def atomic_savefig(path, fig) -> None:
     fmt = Path(path).suffix.lstrip(".") or "png"
-    _atomic(path, lambda fh: fig.savefig(fh, format=fmt, dpi=110, bbox_inches="tight"))
+    atomic_write(path, lambda fh: fig.savefig(fh, format=fmt, dpi=110, bbox_inches="tight"))
 
 
 def json_default(obj):
@@ -243,3 +250,175 @@ def json_default(obj):
     if isinstance(obj, (np.ndarray, np.generic, os.PathLike)):
         return strict_json(obj)
     raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
+
+
+# ---------------------------------------------------------------------------- output sets
+class OutputSet:
+    """The files one command writes together into ``folder``, committed as a set.
+
+    ``manifest`` is the file written last; its presence, with no journal beside it, means the
+    set is complete (``manifest.json`` of a folder; for a command writing files next to a main
+    file, the main file, e.g. a policy ``.npz`` beside its ``.curve.csv``).  The protocol:
+
+    1. :meth:`begin` writes the journal ``.<manifest>.set.json`` (phase ``aside``: the command
+       and the names of the set in place -- ``old``, and any file of a new name), moves those
+       files aside into ``.<manifest>.old/``, the manifest first, and sets the journal's phase
+       to ``write``;
+    2. the command writes its files in place, each atomically;
+    3. :meth:`commit` stages the manifest as ``.new.<manifest>``, marks the journal committed
+       (the commit point), renames the manifest into place, then drops the aside folder and
+       the journal.
+
+    A kill before 1 leaves the old set; after 3, the new one; in between, the journal names
+    the command.  The next :meth:`begin` of that command finishes what the journal says: a
+    committed set is cleaned up, an interrupted ``aside`` phase completed, and the files of an
+    unfinished ``write`` phase (its own) deleted, while what was put aside stays aside until a
+    set is committed.  Any other command is refused by the folder rules (:meth:`owner`).
+    """
+
+    def __init__(self, folder, command: str, manifest: str = "manifest.json"):
+        self.folder, self.command, self.manifest = Path(folder), command, manifest
+        self.journal = self.folder / f".{manifest}.set.json"
+        self.aside = self.folder / f".{manifest}.old"
+        self.staged = self.folder / f".new.{manifest}"
+
+    def _record(self) -> dict | None:
+        if not os.path.lexists(self.journal):
+            return None
+        try:
+            doc = read_json(self.journal)
+        except (OSError, ValueError):
+            doc = None
+        return doc if isinstance(doc, dict) and isinstance(doc.get("command"), str) else {"command": "unknown"}
+
+    def pending(self) -> str | None:
+        """The command of an unfinished set in the folder (its journal), else None."""
+        doc = self._record()
+        return None if doc is None or doc.get("commit") else doc["command"]
+
+    def owner(self) -> str | None:
+        """The command whose set the folder holds, finished or not (first word of the manifest's
+        or the journal's ``command``; ``"unknown"`` when unreadable), None when there is none."""
+        doc = self._record()
+        if doc is None:
+            path = self.folder / self.manifest
+            if not os.path.lexists(path):
+                return None
+            try:
+                doc = read_json(path)
+            except (OSError, ValueError):
+                return "unknown"
+        words = doc.get("command", "").split() if isinstance(doc, dict) and isinstance(doc.get("command"), str) else []
+        words = words[1:] if words[:1] == ["workbench"] else words   # bench.json: "workbench bench ..."
+        return words[0] if words else "unknown"
+
+    def files(self) -> list[str]:
+        """The names the folder's manifest lists as its set (none when it lists none)."""
+        try:
+            doc = read_json(self.folder / self.manifest)
+        except (OSError, ValueError):
+            return []
+        names = doc.get("files") if isinstance(doc, dict) else None
+        return [n for n in names if _inside(n)] if isinstance(names, list) else []
+
+    def begin(self, new, old=()) -> list[str]:
+        """Open the set of the ``new`` names (see the class); returns the names put aside."""
+        doc = self._record()
+        if doc is not None and doc.get("commit"):
+            self._finish()
+            doc = None
+        new = [str(n) for n in new]
+        names = [n for n in dict.fromkeys([self.manifest, *map(str, old), *new]) if _inside(n)]
+        _remove_debris(self.folder, [*names, self.journal.name, self.staged.name])
+        here = [n for n in names if (self.folder / n).is_file() or (self.folder / n).is_symlink()]
+        moved = []
+        if doc is not None and doc["command"] == self.command and doc.get("phase") == "aside":
+            moved = self._put_aside([n for n in doc.get("old", []) if _inside(n)])   # finish what a kill cut short
+        elif doc is not None and doc["command"] == self.command:
+            for name in here:   # the unfinished set's files (the last complete one is aside): replaced
+                _unlink(self.folder / name)
+        else:
+            atomic_write_json(self.journal, {"command": self.command, "phase": "aside", "old": here})
+            moved = self._put_aside(here)
+        atomic_write_json(self.journal, {"command": self.command, "phase": "write", "new": sorted(set(new))})
+        return moved
+
+    def _put_aside(self, names) -> list[str]:
+        moved = []
+        for name in names:
+            src, dst = self.folder / name, self.aside / name
+            if not (src.is_file() or src.is_symlink()):
+                continue
+            try:
+                dst.parent.mkdir(parents=True, exist_ok=True)
+                os.replace(src, dst)
+            except OSError as exc:
+                raise output_error(src, exc) from exc
+            moved.append(name)
+        return moved
+
+    def commit(self, write) -> None:
+        """Close the set: ``write(path)`` writes the manifest at the staging path given, then the
+        commit point, the rename and the clean-up (see the class)."""
+        write(self.staged)
+        atomic_write_json(self.journal, {"command": self.command, "commit": True})
+        self._finish()
+
+    def _finish(self) -> None:
+        try:
+            if os.path.lexists(self.staged):
+                os.replace(self.staged, self.folder / self.manifest)
+            shutil.rmtree(self.aside, ignore_errors=True)
+            self.journal.unlink(missing_ok=True)
+        except OSError as exc:
+            raise output_error(self.folder / self.manifest, exc) from exc
+
+
+def _unlink(path: Path) -> None:
+    try:
+        path.unlink(missing_ok=True)
+    except OSError as exc:
+        raise output_error(path, exc) from exc
+
+
+def is_debris(name: str) -> bool:
+    """Whether ``name`` is the temporary file of a write that a kill interrupted (:func:`atomic_write`)."""
+    return name.startswith(".") and name.endswith(".tmp")
+
+
+def _remove_debris(folder: Path, names) -> None:
+    """Remove the temporary files that killed writes of ``names`` left (each folder listed once)."""
+    by_parent: dict[Path, set] = {}
+    for name in names:
+        by_parent.setdefault((folder / name).parent, set()).add(Path(name).name)
+    for parent, stems in by_parent.items():
+        try:
+            entries = os.listdir(parent)
+        except OSError:
+            continue
+        for entry in entries:
+            if is_debris(entry) and entry[1:].rsplit(".", 2)[0] in stems:
+                (parent / entry).unlink(missing_ok=True)
+
+
+def _inside(name) -> bool:
+    """Whether ``name`` is a relative path inside the folder (a manifest is data, not a command)."""
+    return isinstance(name, str) and bool(name) and not os.path.isabs(name) and ".." not in Path(name).parts \
+        and "\0" not in name
+
+
+def record_files(folder, paths, manifest: str = "manifest.json") -> None:
+    """Add ``paths`` (files written into ``folder`` after its set was committed, e.g. the
+    figures ``workbench plot`` draws into a run or sweep folder) to the manifest's ``files``,
+    so that ``--force`` and the folder rules act on them too.  No manifest: nothing is done."""
+    folder = Path(folder)
+    try:
+        doc = read_json(folder / manifest)
+    except (OSError, ValueError):
+        return
+    if not isinstance(doc, dict):
+        return
+    root = folder.resolve()
+    names = [str(Path(p).resolve().relative_to(root)) for p in paths if Path(p).resolve().is_relative_to(root)]
+    listed = doc.get("files") if isinstance(doc.get("files"), list) else []
+    atomic_write_json(folder / manifest, {**doc, "files": sorted(set(listed) | set(names))})
