@@ -21,17 +21,22 @@ Output paths and their ownership are :mod:`studies.outputs`.
 from __future__ import annotations
 
 import math
+from contextlib import contextmanager
 
 import click
 
+from solvers import registry
 from workbench import config as wb_config
 from workbench import validation as V
 from workbench.attacks import MODELS as ATTACK_MODELS, AttackSpec
 from workbench.errors import ConfigError
-from workbench.problem import MAX_ROBOTS, Costs, Timing
+from workbench.metrics import MetricSettings, iae_window_limit
+from workbench.policy import MAX_POLICY_BYTES, check_policy_file
+from workbench.problem import COST_PRESETS, Costs, Timing
 from workbench.reference import KINDS as REFERENCE_KINDS
 from workbench.robots import DEFAULT as DEFAULT_ROBOT, KINDS as ROBOT_KINDS
 from workbench.tasks import KINDS as TASK_KINDS
+from workbench.validation import MAX_CELLS, MAX_SEEDS
 
 from .outputs import command_name, force_option
 
@@ -39,10 +44,8 @@ from .outputs import command_name, force_option
 MAX_LIST_VALUES = 1000
 #: Most beta (or robots) points one ``workbench lmi`` sweep solves (each is an SDP plus checks).
 MAX_LMI_POINTS = 201
-#: Most seeds per cell of a sweep (``--seeds``).
-MAX_SEEDS = 10_000
-#: Most cells of one sweep (controllers x robots x beta x bounds x seeds x attacks).
-MAX_CELLS = 100_000
+# MAX_SEEDS (seeds per cell, ``--seeds``) and MAX_CELLS (cells of one grid) are the shared
+# bounds of workbench.validation, which SweepSpec applies; imported above under these names.
 #: Values of a float list closer than this are the same value (a duplicate).
 EQUAL_TOL = 1e-9
 #: Largest TOML configuration file read (bytes).
@@ -91,8 +94,6 @@ def upgrade_params(command: click.Command) -> click.Command:
     ``--policy`` or ``--attack-policy`` the input-file checks of :class:`InputFile` (a FIFO would
     block the reader for ever), and every other ``click.Path`` the checks of :class:`SafePath`,
     so that commands inherit them without importing this module."""
-    from workbench.policy import MAX_POLICY_BYTES
-
     inputs = {"--config": MAX_CONFIG_BYTES, "--policy": MAX_POLICY_BYTES, "--attack-policy": MAX_POLICY_BYTES}
     for p in command.params:
         flag = _flag(p)
@@ -126,41 +127,73 @@ class InputFile(click.ParamType):
         return V.input_file(_flag(param), value, max_bytes=self.max_bytes)
 
 
+#: The problem's flags, declared once: ``name -> (parameter declarations, click.option keywords)``.
+#: :func:`problem_options` adds them all; a command that sweeps some of them (``sweep``) takes
+#: the others from here with :func:`problem_option`.
+PROBLEM_FLAGS = {
+    "config": (("--config", "config_path"), dict(type=InputFile(MAX_CONFIG_BYTES), default=None,
+                                                 help="TOML configuration file; the flags below override it.")),
+    "robot": (("--robot",), dict(type=NameChoice(list(ROBOT_KINDS)), default=None,
+                                 help=f"Robot model (workbench/robots; default: {DEFAULT_ROBOT}, the [robot] kind of "
+                                      f"--config).")),
+    "task": (("--task",), dict(type=NameChoice(TASK_KINDS), default=None, help="Cooperative task (default: formation).")),
+    "robots": (("--robots",), dict(type=int, default=None,
+                                   help="Team size M (default 2; fixed by affine and containment).")),
+    "beta": (("--beta",), dict(type=float, default=None,
+                               help=f"Attack probability beta in [0, 1] for every robot (default "
+                                    f"{AttackSpec.probability:g}).")),
+    "preset": (("--preset",), dict(type=NameChoice(list(COST_PRESETS)), default=None,
+                                   help="Cost weights: the paper's (R_s=0.5I, R_a=0.1I) or consistent (R_s=0.1I, "
+                                        f"R_a=0.5I) (default {Costs.preset}).")),
+    "reference": (("--reference",), dict(type=NameChoice(REFERENCE_KINDS), default=None,
+                                         help="Reference trajectory (default: line).")),
+    "duration": (("--duration",), dict(type=float, default=None,
+                                       help=f"Simulated time t_sim [s] (default {Timing.duration:g}).")),
+    "attack": (("--attack",), dict(type=NameChoice(ATTACK_MODELS), default=None, help="Attack model (default: none).")),
+    "attack_policy": (("--attack-policy",), dict(type=InputFile(MAX_POLICY_BYTES), default=None,
+                                                 help="Policy .npz whose attacker the 'learned' attack replays.")),
+    "seed": (("--seed",), dict(type=int, default=None, help="Seed of the run's numpy Generator (default 0).")),
+}
+
+#: The configuration field each problem flag sets.  The settings dataclasses validate the
+#: values and name their fields; :func:`flags_named` puts the flag the user typed in front.
+FLAG_FIELDS = {"--robots": "robots", "--beta": "attack.probability", "--seed": "seed", "--duration": "timing.duration",
+               "--attack-policy": "attack.policy", "--iae-start": "metrics.iae_start"}
+
+
+def problem_option(name: str, **changes):
+    """The click option of the problem flag ``name`` (:data:`PROBLEM_FLAGS`), with ``changes``
+    to its keywords (another help text)."""
+    decls, kwargs = PROBLEM_FLAGS[name]
+    return click.option(*decls, **{**kwargs, **changes})
+
+
 def problem_options(func):
     """--config, --robot, --task, --robots, --beta, --preset, --reference, --duration, --attack, --attack-policy,
     --seed, --force."""
-    from workbench.policy import MAX_POLICY_BYTES
-
-    opts = [
-        click.option("--config", "config_path", type=InputFile(MAX_CONFIG_BYTES), default=None,
-                     help="TOML configuration file; the flags below override it."),
-        click.option("--robot", type=NameChoice(list(ROBOT_KINDS)), default=None,
-                     help=f"Robot model (workbench/robots; default: {DEFAULT_ROBOT}, the [robot] kind of --config)."),
-        click.option("--task", type=NameChoice(TASK_KINDS), default=None, help="Cooperative task (default: formation)."),
-        click.option("--robots", type=int, default=None, help="Team size M (default 2; fixed by affine and containment)."),
-        click.option("--beta", type=float, default=None,
-                     help=f"Attack probability beta in [0, 1] for every robot (default {AttackSpec.probability:g})."),
-        click.option("--preset", type=NameChoice(["paper", "consistent"]), default=None,
-                     help="Cost weights: the paper's (R_s=0.5I, R_a=0.1I) or consistent (R_s=0.1I, R_a=0.5I) "
-                          f"(default {Costs.preset})."),
-        click.option("--reference", type=NameChoice(REFERENCE_KINDS), default=None, help="Reference trajectory (default: line)."),
-        click.option("--duration", type=float, default=None,
-                     help=f"Simulated time t_sim [s] (default {Timing.duration:g})."),
-        click.option("--attack", type=NameChoice(ATTACK_MODELS), default=None, help="Attack model (default: none)."),
-        click.option("--attack-policy", type=InputFile(MAX_POLICY_BYTES), default=None,
-                     help="Policy .npz whose attacker the 'learned' attack replays."),
-        click.option("--seed", type=int, default=None, help="Seed of the run's numpy Generator (default 0)."),
-    ]
-    for opt in reversed(opts):
-        func = opt(func)
+    for name in reversed(PROBLEM_FLAGS):
+        func = problem_option(name)(func)
     return force_option(func)
+
+
+@contextmanager
+def flags_named(given: dict):
+    """Let the settings dataclasses' ConfigError name the flag that gave the value: an error on
+    the field of :data:`FLAG_FIELDS` of a flag in ``given`` (``{"--beta": value}``; None: not
+    given) is raised again under the flag, the field kept in its line
+    (``--beta: must be in [0.0, 1.0], got 1.5 (attack.probability)``)."""
+    try:
+        yield
+    except ConfigError as exc:
+        for flag, field in FLAG_FIELDS.items():
+            if exc.field == field and given.get(flag) is not None:
+                raise type(exc)(flag, f"{exc.reason} ({field})") from None
+        raise
 
 
 def iae_option(func):
     """``--iae-start``: the lower limit of the IAE integral (``[metrics] iae_start``) of a
-    command that reports the IAE (run, train, train-attacker; sweep and study have their own)."""
-    from workbench.metrics import MetricSettings
-
+    command that reports the IAE (run, train, train-attacker, sweep)."""
     return click.option("--iae-start", "iae_start", type=float, default=None,
                         help=f"Lower limit of the IAE integral [s] (default: the config's [metrics] iae_start, "
                              f"{MetricSettings.iae_start:g} s as in the paper's formula).")(func)
@@ -179,7 +212,7 @@ def overrides(task=None, robots=None, beta=None, preset=None, reference=None, du
         if task in ("affine", "containment") and reference is None:
             out.setdefault("reference", {})["kind"] = "arc-line" if task == "affine" else "line-arc-line"
     if robots is not None:
-        out["robots"] = V.integer("--robots", robots, low=1, high=MAX_ROBOTS)
+        out["robots"] = robots
     if beta is not None:
         out.setdefault("attack", {})["probability"] = beta
     if preset is not None:
@@ -193,7 +226,6 @@ def overrides(task=None, robots=None, beta=None, preset=None, reference=None, du
     if attack_policy is not None:
         out.setdefault("attack", {})["policy"] = attack_policy
     if seed is not None:
-        V.integer("--seed", seed, low=0, high=2**63 - 1)
         out["seed"] = seed
     return out
 
@@ -208,16 +240,18 @@ def load_config(config_path=None, *, evaluates: bool | None = None, **flags) -> 
     not a measurement: the command goes on and records the warning of :func:`iae_window_note`
     (run: manifest ``warnings`` and summary; train, train-attacker: summary and the policy's
     meta ``warnings``)."""
-    cfg = wb_config.load(config_path, overrides(**flags))
+    given = {flag: flags.get(flag[2:].replace("-", "_")) for flag in FLAG_FIELDS}
+    with flags_named(given):
+        cfg = wb_config.load(config_path, overrides(**flags))
     check_controller_tables(cfg)
     if evaluates is None:
         evaluates = command_name(None) not in NO_METRICS_COMMANDS
     if evaluates:
-        given = wb_config.read_toml(config_path) if config_path is not None else {}
-        if flags.get("iae_start") is not None:
-            check_iae_window(cfg.metrics.iae_start, cfg.problem.timing, iae_field="--iae-start")
-        elif isinstance(given.get("metrics"), dict) and "iae_start" in given["metrics"]:
-            check_iae_window(cfg.metrics.iae_start, cfg.problem.timing)
+        written = wb_config.read_toml(config_path) if config_path is not None else {}
+        if flags.get("iae_start") is not None or (isinstance(written.get("metrics"), dict)
+                                                  and "iae_start" in written["metrics"]):
+            with flags_named(given):
+                cfg.metrics.check_window(cfg.problem.timing)
     if flags.get("attack_policy") is not None and cfg.problem.attack.model != "learned":
         # a flag that would silently change nothing
         raise ConfigError("--attack-policy", f"is only used by the learned attack (--attack learned); the attack "
@@ -238,30 +272,17 @@ def iae_window_note(cfg: wb_config.RunConfig) -> str | None:
             f"{cfg.metrics.iae_start + timing.control_interval:g} or set [metrics] iae_start <= {max(limit, 0):g} in --config")
 
 
-def iae_window_limit(timing) -> float:
-    """The largest ``metrics.iae_start`` [s] that leaves the IAE integral at least one sample
-    interval on the run's grid ``t_k = k t_c``, k = 0 .. n_control: the start of the last
-    control interval, (n_control - 1) t_c."""
-    return (timing.n_control - 1) * timing.control_interval
-
-
 def check_iae_window(iae_start: float, timing, *, iae_field: str = "metrics.iae_start") -> None:
-    """Raise a ConfigError naming ``iae_field`` unless the IAE integral over [``iae_start``,
-    t_sim] holds at least one sample interval of the run's grid (:func:`iae_window_limit`);
-    otherwise every IAE would be 0 and every comparison built on it meaningless."""
-    limit = iae_window_limit(timing)
-    if iae_start > limit + 1e-12:
-        raise ConfigError(iae_field, f"must be in [0, {limit:g}] s for timing.duration = {timing.duration:g} s (the "
-                                     f"IAE window [iae_start, t_sim] must hold one control interval of "
-                                     f"{timing.control_interval:g} s, else every IAE is 0), got {iae_start:g}")
+    """:meth:`workbench.metrics.MetricSettings.check_window` of ``iae_start`` on ``timing``,
+    naming ``iae_field`` (the rule and its limit, :func:`~workbench.metrics.iae_window_limit`,
+    live there)."""
+    MetricSettings(iae_start=iae_start).check_window(timing, field=iae_field)
 
 
 def check_controller_tables(cfg: wb_config.RunConfig) -> None:
     """Every ``[controller.NAME]`` table names a back-end and its options construct it, whether or
     not this command uses it: a misspelt table (``[controller.dslcc]``) or option is refused in
     one line instead of silently leaving the defaults in force."""
-    from solvers import registry
-
     for name, opts in cfg.controller_options.items():
         registry.check_options(name, opts, f"controller.{name}")  # the name, then the keys
         registry.make_controller(name, **opts)                    # the values
@@ -271,8 +292,6 @@ def check_policies(cfg: wb_config.RunConfig, *, attack_field: str = "attack.poli
     """Check every policy file ``cfg`` names (the learned attack's, and each
     ``[controller.NAME] policy``) with :func:`workbench.policy.check_policy_file`; print its
     notes to stderr (``echo``) and return them."""
-    from workbench.policy import check_policy_file
-
     notes = []
     p = cfg.problem
     if p.attack.model == "learned" and p.attack.policy is not None:
@@ -306,8 +325,6 @@ def check_flags_accepted(controller: str, field: str = "--controller", **given) 
     (``given``: ``{"--policy": ("policy", value)}``; a value of None or False is not given), before
     anything is loaded or printed; ``--no-learn`` with ``frozen``, which never learns, too.
     ``field`` names the flag that chose the controller (``--against`` for train-attacker)."""
-    from solvers import registry
-
     no_learn = given.get("--no-learn", (None, None))[1]
     if no_learn and controller == "frozen":
         raise ConfigError("--no-learn", "frozen never learns (it is the learner's initial policy); "
@@ -326,8 +343,6 @@ def check_policy_option(policy, cfg: wb_config.RunConfig, controller: str, field
     its notes to stderr (``echo``) and return them.  ``None`` checks nothing."""
     if policy is None:
         return []
-    from workbench.policy import check_policy_file
-
     notes = check_policy_file(policy, cfg.problem, "learner", field, controller=controller)[1]
     if echo:
         for note in notes:
@@ -442,8 +457,8 @@ def parse_names(text, field: str, allowed=None, *, max_values: int = MAX_LIST_VA
 
 
 def check_seeds(seeds, field: str = "--seeds") -> int:
-    """An integer number of seeds in [1, :data:`MAX_SEEDS`]."""
-    return V.integer(field, seeds, low=1, high=MAX_SEEDS)
+    """An integer number of seeds in [1, :data:`MAX_SEEDS`] (:func:`workbench.validation.seed_count`)."""
+    return V.seed_count(field, seeds)
 
 
 def check_cell_count(axes: dict, field: str | None = None) -> int:

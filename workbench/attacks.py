@@ -18,6 +18,8 @@ import numpy as np
 
 from . import validation as V
 from .errors import ConfigError, ConfigTypeError
+from .policy import load_policy
+from .robots import check_policy_robot
 
 MODELS = ("none", "signal", "linear", "learned")
 #: The paper's destabilising linear attacker (Appendix, "other destabilizing attack policies").
@@ -56,22 +58,7 @@ class AttackSpec:
 
     def __post_init__(self):
         V.choice("attack.model", self.model, MODELS)
-        if np.ndim(self.probability) == 0:
-            V.real("attack.probability", self.probability, low=0.0, high=1.0)
-            object.__setattr__(self, "probability", float(self.probability))
-        else:
-            from .problem import MAX_ROBOTS  # (problem imports this module)
-
-            n = len(self.probability) if hasattr(self.probability, "__len__") else 0
-            if n > MAX_ROBOTS:  # counted before any entry is converted
-                raise ConfigError("attack.probability", f"a beta vector has one entry per robot, at most {MAX_ROBOTS} "
-                                                        f"(MAX_ROBOTS); got {n}")
-            beta = V.matrix("attack.probability", self.probability, (None,))
-            bad = np.flatnonzero((beta < 0) | (beta > 1))
-            if bad.size:
-                raise ConfigError("attack.probability", f"every beta_i must be in [0, 1], got beta_{bad[0]} = "
-                                                        f"{beta[bad[0]]:g}")
-            object.__setattr__(self, "probability", V.freeze(beta))
+        object.__setattr__(self, "probability", V.probability("attack.probability", self.probability))
         if self.gain is not None:
             object.__setattr__(self, "gain", V.freeze(V.matrix("attack.gain", self.gain, (None, None))))
         object.__setattr__(self, "amplitude", V.freeze(V.matrix("attack.amplitude", self.amplitude, (None,))))
@@ -182,8 +169,6 @@ class LearnedAttack(AttackPolicy):
         self.weights = None
 
     def reset(self, problem, rng):
-        from .robots import check_policy_robot
-
         check_policy_robot(self.policy, problem, "attack.policy")
         self.policy.check_compatible(problem.neighbourhood_dim, "attack.policy")
         self.index = self.policy.robot_map(problem.robots)                             # [M]
@@ -202,5 +187,4 @@ def make_attack(spec: AttackSpec, policy=None) -> AttackPolicy:
         return SignalAttack(spec.amplitude, spec.frequency)
     if spec.model == "linear":
         return LinearAttack(spec.gain)
-    from .policy import load_policy
     return LearnedAttack(policy if policy is not None else load_policy(spec.policy, "attack.policy"))

@@ -69,7 +69,7 @@ residual detector on every robot, its threshold calibrated on attack-free runs u
 from __future__ import annotations
 
 import tomllib
-from dataclasses import dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -79,7 +79,7 @@ from .detectors import DetectorSpec
 from .errors import ConfigError, ConfigTypeError
 from .metrics import MetricSettings
 from .noise import NoiseSpec
-from .problem import MAX_ROBOTS, Costs, InitialCondition, Limits, Problem, Timing
+from .problem import Costs, InitialCondition, Limits, Problem, Timing
 from .graph import Graph
 from .robots import DEFAULT as DEFAULT_ROBOT, KINDS as ROBOT_KINDS
 from .reference import Reference
@@ -162,8 +162,8 @@ def from_dict(data: dict) -> RunConfig:
             raise ConfigError(key, f"unknown key; allowed keys: {', '.join(TOP_LEVEL)}")
     sections = {name: _section(cls, data.get(name, {}), name) for name, cls in SECTIONS.items()}
     robots = data.get("robots")
-    if robots is not None:
-        robots = V.integer("robots", robots, low=1, high=MAX_ROBOTS)
+    if robots is not None:  # before the task is built: a team size must be an integer, whatever the task
+        robots = V.team_size("robots", robots)
     convention = data.get("convention", "broadcast")
     robot = data.get("robot", {})
     if not isinstance(robot, dict):
@@ -177,7 +177,7 @@ def from_dict(data: dict) -> RunConfig:
     options = data.get("controller", {})
     if not isinstance(options, dict) or not all(isinstance(v, dict) for v in options.values()):
         raise ConfigTypeError("controller", "must hold one table of options per back-end, e.g. [controller.dslc]")
-    seed = V.integer("seed", data.get("seed", 0), low=0, high=2**63 - 1)
+    seed = V.seed("seed", data.get("seed", 0))
     return RunConfig(problem, metrics, {k: {kk: _tuples(vv) for kk, vv in v.items()} for k, v in options.items()}, seed)
 
 
@@ -189,8 +189,6 @@ def load(path=None, overrides: dict | None = None) -> RunConfig:
 
 def to_dict(cfg: RunConfig) -> dict:
     """The fully resolved configuration, every default filled in (for manifests)."""
-    from dataclasses import asdict
-
     p = cfg.problem
     out = {"robots": p.robots, "convention": p.convention, "robot": {"kind": p.robot_kind}, "seed": cfg.seed,
            "metrics": asdict(cfg.metrics), "controller": cfg.controller_options}

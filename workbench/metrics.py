@@ -42,6 +42,7 @@ import numpy as np
 
 from . import validation as V
 from .detectors import detection_metrics
+from .errors import ConfigError
 from .trajectory import Trajectory
 
 
@@ -72,6 +73,27 @@ class MetricSettings:
         V.real("metrics.state_weight", self.state_weight, low=0.0)
         V.real("metrics.input_weight", self.input_weight, low=0.0)
         V.real("metrics.completion_tolerance", self.completion_tolerance, low=0.0, low_open=True)
+
+
+    def check_window(self, timing, *, field: str = "metrics.iae_start", runs: str = "runs", sources: str = "") -> None:
+        """Raise a ConfigError naming ``field`` unless the IAE window [iae_start, t_sim] of a run
+        on ``timing`` (a :class:`~workbench.problem.Timing`) holds at least one control interval
+        (:func:`iae_window_limit`): otherwise every IAE is 0 and every comparison built on it
+        meaningless.  ``runs`` says whose runs (``"best-response training runs"``), ``sources``
+        where the two values come from."""
+        limit = iae_window_limit(timing)
+        if self.iae_start > limit + 1e-12:
+            raise ConfigError(field, f"must be <= {max(limit, 0):g} s, the start of the last control interval of the "
+                                     f"{runs} (timing.duration = {timing.duration:g} s; the IAE integrates from "
+                                     f"iae_start to the end: an empty window makes every IAE 0); got "
+                                     f"{self.iae_start:g} s{f' ({sources})' if sources else ''}")
+
+
+def iae_window_limit(timing) -> float:
+    """The largest ``iae_start`` [s] that leaves the IAE integral at least one sample interval
+    on the run's grid ``t_k = k t_c``, k = 0 .. n_control: the start of the last control
+    interval, (n_control - 1) t_c."""
+    return (timing.n_control - 1) * timing.control_interval
 
 
 @dataclass(frozen=True)

@@ -57,8 +57,9 @@ import numpy as np
 
 from . import features
 from .errors import ConfigError, ConfigTypeError
-from .io import atomic_savez
-from .problem import MAX_ROBOTS
+from .io import atomic_savez, loads, strict_json
+from .robots import KINDS, check_policy_robot, get as robot_model
+from .validation import MAX_ROBOTS, input_file
 
 FORMAT = "dslc-policy/1"
 ROLES = ("learner", "attacker")
@@ -161,8 +162,6 @@ USES = ("learner", "attacker")
 
 def _strict(value):
     """Strict-JSON copy of ``value`` (:func:`workbench.io.strict_json`)."""
-    from .io import strict_json
-
     return strict_json(value)
 
 
@@ -295,9 +294,7 @@ def _read_archive(path) -> dict:
 def _state_dims() -> tuple[int, ...]:
     """The state dimension NX of every registered robot model (bounds a file's neighbourhood
     before its robot kind, in the meta, is read)."""
-    from .robots import KINDS, get
-
-    return tuple(get(kind).NX for kind in KINDS)
+    return tuple(robot_model(kind).NX for kind in KINDS)
 
 
 def load_policy(path, what: str = "policy") -> PolicyData:
@@ -311,8 +308,6 @@ def load_policy(path, what: str = "policy") -> PolicyData:
     most :data:`MAX_POLICY_BYTES` in all.  Object arrays, corrupt deflate streams, bad CRCs,
     truncated members, non-finite weights and ill-formed meta are all one-line errors.
     """
-    from .validation import input_file
-
     if not isinstance(path, (str, os.PathLike)):
         raise ConfigTypeError(what, f"must be the path of a policy .npz file, got {type(path).__name__} {path!r}")
     input_file(what, path, max_bytes=MAX_POLICY_BYTES)
@@ -348,8 +343,6 @@ def _parse(data: dict, path, what: str) -> PolicyData:
     if not np.all(np.isfinite(beta) & (beta >= 0) & (beta <= 1)):
         raise ConfigError(what, f"{path}: training beta must be in [0, 1]")
     try:
-        from .io import loads
-
         meta = loads(str(data["meta"]))
     except ValueError:
         try:  # older writers: NaN literals in meta (read, then kept strict)
@@ -414,8 +407,6 @@ def check_policy_file(path, problem, role: str = "learner", field: str = "policy
     if role not in USES:
         raise ConfigError("role", f"must be one of {', '.join(USES)}; got {role!r}")
     data = load_policy(path, field)
-    from .robots import check_policy_robot
-
     check_policy_robot(data, problem, field)  # first: the dimension alone can mislead across robot kinds
     data.check_compatible(problem.neighbourhood_dim, field)
     if role == "learner" and data.role == "attacker":

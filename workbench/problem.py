@@ -46,8 +46,9 @@ from .tasks import Task
 #: name beats a MemoryError deep inside the simulator.
 MAX_STEPS = 10_000_000
 MAX_HORIZON_STEPS = 100_000
-#: Largest team any command accepts (the benchmarks go to 10^4 robots).
-MAX_ROBOTS = 100_000
+#: Largest team any command accepts (defined with the other shared bounds in
+#: :mod:`workbench.validation`; named here too, where the team is built).
+MAX_ROBOTS = V.MAX_ROBOTS
 #: Largest trajectory a run may record: the simulator preallocates its arrays, so a run that
 #: would need more fails at construction, naming the settings to change, instead of
 #: allocating gigabytes first.
@@ -357,9 +358,7 @@ class Problem:
             raise ConfigError("initial.spread", f"needs one number or {robot.NQ} (one per pose coordinate of the "
                               f"{robot.kind}: {', '.join(robot.pose_names)}), got {spread.size}")
         self.noise.check_dimensions(robot)
-        object.__setattr__(self, "robots", self.task.team_size(self.robots))
-        if self.robots > MAX_ROBOTS:
-            raise ConfigError("robots", f"at most {MAX_ROBOTS} robots are allowed, got {self.robots}")
+        object.__setattr__(self, "robots", V.team_size("robots", self.task.team_size(self.robots)))
         need = self.run_bytes
         if need > MAX_RUN_BYTES:
             raise ConfigError("timing.duration", f"a run of {self.robots} robots over {self.timing.n_control} control "

@@ -15,6 +15,20 @@ import numpy as np
 
 from .errors import ConfigError, ConfigTypeError
 
+# ---------------------------------------------------------------------------- shared bounds
+#: Largest team any command accepts (the benchmarks go to 10^4 robots).  Here, on the ground
+#: floor, because the problem, the attack settings, the policy reader and the sweep's grid all
+#: bound a team by it.
+MAX_ROBOTS = 100_000
+#: Largest seed of a numpy Generator that any setting takes: what a TOML file (a signed 64-bit
+#: integer) can hold.
+MAX_SEED = 2**63 - 1
+#: Most seeds per cell of a grid of runs (a sweep's ``seeds``), and most cells of one grid
+#: (controllers x robots x beta x bounds x seeds x attacks): every cell is a file, and a grid
+#: beyond this is a typo, not a study.
+MAX_SEEDS = 10_000
+MAX_CELLS = 100_000
+
 
 def real(field: str, value: Any, *, low: float | None = None, high: float | None = None,
          low_open: bool = False, high_open: bool = False) -> float:
@@ -45,6 +59,39 @@ def integer(field: str, value: Any, *, low: int | None = None, high: int | None 
     if (low is not None and v < low) or (high is not None and v > high):
         raise ConfigError(field, f"must be an integer in [{low}, {high if high is not None else 'inf'}], got {v}")
     return v
+
+
+def team_size(field: str, value: Any) -> int:
+    """A team size M: an integer in [1, :data:`MAX_ROBOTS`]."""
+    return integer(field, value, low=1, high=MAX_ROBOTS)
+
+
+def seed(field: str, value: Any) -> int:
+    """A Generator seed: an integer in [0, :data:`MAX_SEED`]."""
+    return integer(field, value, low=0, high=MAX_SEED)
+
+
+def seed_count(field: str, value: Any) -> int:
+    """A number of seeds: an integer in [1, :data:`MAX_SEEDS`]."""
+    return integer(field, value, low=1, high=MAX_SEEDS)
+
+
+def probability(field: str, value: Any) -> float | tuple:
+    """An attack probability beta: a number in [0, 1] (returned as a float), or a per-robot
+    vector of them (returned as a tuple of floats) with at most :data:`MAX_ROBOTS` entries,
+    counted before any entry is converted.  Text and booleans are refused at any depth."""
+    if np.ndim(value) == 0 and not isinstance(value, (list, tuple)):
+        return real(field, value, low=0.0, high=1.0)
+    n = len(value) if hasattr(value, "__len__") else 0
+    if n > MAX_ROBOTS:
+        raise ConfigError(field, f"a beta vector has one entry per robot, at most {MAX_ROBOTS} (MAX_ROBOTS); got {n}")
+    beta = matrix(field, value, (None,))
+    if beta.size == 0:
+        raise ConfigError(field, "must be a number in [0, 1] or one per robot, got []")
+    bad = np.flatnonzero((beta < 0) | (beta > 1))
+    if bad.size:
+        raise ConfigError(field, f"every beta_i must be in [0, 1], got beta_{bad[0]} = {beta[bad[0]]:g}")
+    return freeze(beta)
 
 
 def did_you_mean(value: Any, allowed: Sequence[str]) -> str:

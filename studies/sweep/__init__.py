@@ -98,7 +98,7 @@ Layout
 from ..flags import parse_values
 from .cells import (Cell, attack_bound_of, cell_config, cell_seed, group_draws, group_seed, initial_path, plan,
                     response_config, response_seed, train_config)
-from .cells import merge as _merge
+from .cells import merge
 from .checks import check_policy, response_settings, validate
 from .command import learner_options, spec_from_flags, sweep
 from .driver import SweepResult, resolve, run_sweep
@@ -108,13 +108,14 @@ from .spec import (ATTACKS, INITIAL, LATER_FIELDS, MAX_CELLS, PLACEHOLDERS, REPL
                    TRAINED, SweepSpec, beta_label, bound_label, check_bounds, iae_start)
 from .store import RUN_COLUMNS, SUMMARY_COLUMNS, TIMING_COLUMNS, response_record, strict_json, write_outputs
 
-#: Kept under its former name (``_resolve``) for callers of the single-module sweep.
+#: Kept under their former names (``_resolve``, ``_merge``) for callers of the single-module sweep.
 _resolve = resolve
+_merge = merge
 
 __all__ = ["ATTACKS", "CURVE_MAX_POSES", "CURVE_MAX_ROBOTS", "Cell", "INITIAL", "LATER_FIELDS", "MAX_CELLS",
            "PLACEHOLDERS", "REPLAYED", "RESPONSE", "RUN_COLUMNS", "SCHEDULER_TIMEOUT", "SUMMARY_COLUMNS",
            "SweepResult", "SweepSpec", "TIMING_COLUMNS", "TRAINED", "TRAIN_ATTACKS", "WORKER_ENV", "attack_bound_of",
            "beta_label", "bound_label", "cell_config", "check_bounds", "check_policy", "connect", "execute",
-           "cell_seed", "group_draws", "group_seed", "iae_start", "initial_path", "learner_options", "parse_values", "plan",
+           "cell_seed", "group_draws", "group_seed", "iae_start", "initial_path", "learner_options", "merge", "parse_values", "plan",
            "resolve", "response_config", "response_record", "response_seed", "response_settings", "run_sweep",
            "spec_from_flags", "strict_json", "sweep", "train_config", "validate", "write_outputs"]

@@ -13,15 +13,12 @@ from pathlib import Path
 
 import numpy as np
 
+from workbench.attacks import draw_activation
+from workbench.config import merge
+from workbench.problem import Limits
+
 from .spec import (INITIAL, PLACEHOLDERS, RESPONSE, REPLAYED, SweepSpec, beta_label, beta_value, bound_label,
                    bound_value, safe)
-
-
-def merge(base: dict, over: dict) -> dict:
-    """``over`` merged into ``base`` table by table (:func:`workbench.config.merge`)."""
-    from workbench.config import merge as config_merge
-
-    return config_merge(base, over)
 
 
 # ---------------------------------------------------------------------------- seeds
@@ -55,8 +52,6 @@ def response_seed(base_seed: int, key: str) -> int:
 def group_draws(problem, seq: np.random.SeedSequence):
     """The group's common random numbers: initial poses [M, 4], activation [n, M], and the
     generator positioned after them (the source of the attack's and controller's child seeds)."""
-    from workbench.attacks import draw_activation
-
     rng = np.random.default_rng(seq)
     q0 = problem.initial_state(rng)
     act = draw_activation(rng, problem.beta, problem.timing.n_control)
@@ -186,8 +181,6 @@ def attack_bound_of(spec: SweepSpec, bound) -> list:
     """The attack box [2] a cell with ``bound`` uses (None: the configuration's, or the default)."""
     if bound is not None:
         return bound_value(bound)
-    from workbench.problem import Limits
-
     return bound_value(spec.config.get("limits", {}).get("attack_bound", Limits().attack_bound))
 
 

@@ -3,32 +3,31 @@
 
 from __future__ import annotations
 
+import inspect
 import math
 import re
 
 import click
-import numpy as np
 
-from workbench.adversary import EPISODES as RESPONSE_EPISODES
+from solvers.registry import controller_class
+from workbench import config as wb_config
 from workbench import validation as V
+from workbench.adversary import EPISODES as RESPONSE_EPISODES
+from workbench.config import merge
 from workbench.errors import ConfigError
 from workbench.metrics import MetricSettings
 
-from ..flags import MAX_LIST_VALUES, parse_values
-from .cells import merge as _merge
+from .. import flags as O
+from ..flags import MAX_LIST_VALUES, parse_values, problem_option
 from .driver import run_sweep
 from .executors import SCHEDULER_TIMEOUT
-from .spec import SweepSpec, check_bounds
+from .spec import ATTACKS, SweepSpec, check_bounds
 
 
 def learner_options(labels, backends: dict, init: str | None, critic: str | None = None) -> dict:
     """``{label: {"init": init, "critic": critic}}`` (the given ones) for every label whose
     back-end takes the option (the learners and ``frozen``); a ConfigError naming ``--init`` or
     ``--critic`` if none does."""
-    import inspect
-
-    from solvers.registry import controller_class
-
     out: dict = {}
     for key, value, what in (("init", init, "an initialisation"), ("critic", critic, "a critic")):
         if value is None:
@@ -49,14 +48,10 @@ def learner_options(labels, backends: dict, init: str | None, critic: str | None
 
 
 def _vector(text: str) -> tuple:
-    """The numbers of a per-robot vector (entries may repeat: two robots may share a beta), at
-    most MAX_ROBOTS of them (counted before any is converted)."""
-    from workbench.problem import MAX_ROBOTS
-
+    """The numbers of a per-robot vector (entries may repeat: two robots may share a beta).
+    Their rule (each in [0, 1], at most MAX_ROBOTS of them) is the attack's, applied by
+    :class:`SweepSpec`; the command line's own length bounds the text."""
     items = text.split(",")
-    if len(items) > MAX_ROBOTS:
-        raise ConfigError("--beta", f"a per-robot vector has one entry per robot, at most {MAX_ROBOTS} (MAX_ROBOTS); "
-                                    f"got {len(items)}")
     try:
         values = tuple(float(v) + 0.0 for v in items)
     except ValueError:
@@ -92,26 +87,18 @@ def parse_betas(text) -> tuple:
 
 def _file_values(base: dict) -> tuple:
     """The file's ``[attack]`` table and ``robots``, removed from ``base`` and checked under
-    their own names (``attack.model``, ``attack.probability``, ``robots``)."""
-    from workbench.problem import MAX_ROBOTS
-
-    from .spec import ATTACKS
-
+    their own names (``attack.model``, ``attack.probability``, ``robots``), by the rules of the
+    problem and the attack settings."""
     file_attack = base.pop("attack", {})
     if not isinstance(file_attack, dict):
         raise ConfigError("attack", f"must be a table, got {file_attack!r}")
     file_robots = base.pop("robots", None)
     if file_robots is not None:
-        file_robots = V.integer("robots", file_robots, low=1, high=MAX_ROBOTS)
+        file_robots = V.team_size("robots", file_robots)
     if "model" in file_attack:
         V.choice("attack.model", file_attack["model"], ATTACKS)
     if "probability" in file_attack:
-        value = file_attack["probability"]
-        items = value if isinstance(value, list) else [value]
-        if not items:
-            raise ConfigError("attack.probability", "must be a number in [0, 1] or one per robot, got []")
-        for x in items:  # V.real refuses text and booleans, which V.matrix would convert
-            V.real("attack.probability", x, low=0.0, high=1.0)
+        V.probability("attack.probability", file_attack["probability"])
     return dict(file_attack), file_robots
 
 
@@ -156,19 +143,13 @@ def spec_from_flags(*, controllers: str, robots: str | None = None, beta: str | 
     """The sweep of the ``sweep`` command's flags (validated).  A flag not given takes the
     configuration file's value (``robots``, ``[attack] model, probability, policy``), then the
     default (2 robots, beta 0, no attack)."""
-    from workbench import config as wb_config
-
-    from .. import flags as O
-
     base = wb_config.read_toml(config_path) if config_path is not None else {}
-    base = _merge(base, O.overrides(robot=robot, task=task, preset=preset, reference=reference, duration=duration))
+    base = merge(base, O.overrides(robot=robot, task=task, preset=preset, reference=reference, duration=duration))
     if iae_start is not None:
-        base = _merge(base, {"metrics": {"iae_start": iae_start}})
+        base = merge(base, {"metrics": {"iae_start": iae_start}})
     fixed = base.get("task", {}).get("kind") in ("affine", "containment")
     team, betas, attacks, attack_policy = _from_file(base, robots, beta, attack, attack_policy, fixed)
-    base_seed = V.integer("seed", base.pop("seed", 0), low=0, high=2**63 - 1) if seed is None else int(seed)
-    from .spec import ATTACKS
-
+    base_seed = V.seed("seed", base.pop("seed", 0)) if seed is None else int(seed)
     labels = O.parse_names(controllers, "--controllers")
     attacks = O.parse_names(attacks, "--attack", ATTACKS) if isinstance(attacks, str) else (attacks,)
     if train_duration is not None:
@@ -202,19 +183,17 @@ def spec_from_flags(*, controllers: str, robots: str | None = None, beta: str | 
                    "(default: the config's limits.attack_bound; the defence box stays the config's).")
 @click.option("--response-episodes", type=int, default=None,
               help=f"Training episodes of each best-response attacker (default {RESPONSE_EPISODES}).")
-@click.option("--attack-policy", type=click.Path(dir_okay=False), default=None,
-              help="Policy .npz replayed as the learned attacker (instead of training one per robots x beta).")
+@problem_option("attack_policy", help="Policy .npz replayed as the learned attacker (instead of training one per "
+                                      "robots x beta).")
 @click.option("--train-duration", type=float, default=None,
               help="Simulated time of each training run [s] (learned attack) and best-response episode.")
-@click.option("--config", "config_path", type=click.Path(dir_okay=False), default=None,
-              help="TOML configuration file; its robots and [attack] apply where --robots, --beta, --attack, "
-                   "--attack-policy are not given.")
-@click.option("--robot", type=click.Choice(["unicycle", "kinematic-unicycle"]), default=None,
-              help="Robot model (default: the config's [robot] kind, else unicycle).")
-@click.option("--task", type=click.Choice(["formation", "affine", "containment"]), default=None, help="Cooperative task.")
-@click.option("--preset", type=click.Choice(["paper", "consistent"]), default=None, help="Cost weights.")
-@click.option("--reference", default=None, help="Reference trajectory kind.")
-@click.option("--duration", type=float, default=None, help="Simulated time t_sim [s].")
+@problem_option("config", help="TOML configuration file; its robots and [attack] apply where --robots, --beta, "
+                                "--attack, --attack-policy are not given.")
+@problem_option("robot")
+@problem_option("task")
+@problem_option("preset")
+@problem_option("reference")
+@problem_option("duration")
 @click.option("--init", "init", default=None,
               help="Initial weights of the learners and frozen: certificate (default), nominal, random, zeros.")
 @click.option("--critic", "critic", default=None,
@@ -223,7 +202,7 @@ def spec_from_flags(*, controllers: str, robots: str | None = None, beta: str | 
 @click.option("--iae-start", type=float, default=None,
               help=f"Lower limit of the IAE integral [s] (default: the config's metrics.iae_start, "
                    f"{MetricSettings.iae_start:g} s).")
-@click.option("--seed", type=int, default=None, help="Base seed of every cell's SeedSequence (default: the config's, 0).")
+@problem_option("seed", help="Base seed of every cell's SeedSequence (default: the config's, 0).")
 @click.option("--out", required=True, type=click.Path(file_okay=False), help="Output folder, e.g. results/NAME.")
 @click.option("--workers", type=int, default=None, help="Local worker processes (default: number of cores; 1 = in-process).")
 @click.option("--scheduler", default=None, help="Dask scheduler address tcp://HOST:PORT (instead of local workers).")

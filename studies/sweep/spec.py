@@ -17,12 +17,15 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from workbench.adversary import EPISODES as RESPONSE_EPISODES
+from workbench import validation as V
+from workbench.adversary import EPISODES as RESPONSE_EPISODES, METHODS as RESPONSE_METHODS
 from workbench.adversary import VALIDATION_EPISODES as RESPONSE_VALIDATION
+from workbench.config import merge
 from workbench.errors import ConfigError
-from workbench.io import json_default as _jsonable
+from workbench.io import json_default
 from workbench.metrics import MetricSettings
-from workbench.problem import MAX_ROBOTS
+from workbench.problem import Timing
+from workbench.validation import MAX_CELLS, MAX_SEED
 
 ATTACKS = ("none", "signal", "linear", "learned", "best-response")
 #: The attacks the plant can be trained under (no training attacker needs training itself).
@@ -36,11 +39,10 @@ TRAINED = "@trained"
 #: run started from): the ``frozen`` row of a deployment study.
 INITIAL = "@initial"
 PLACEHOLDERS = (TRAINED, INITIAL)
-#: At most this many cells per sweep (attacks x (M, beta) groups x bounds x seeds x controllers):
-#: every cell is a file, and a grid beyond this is a typo, not a study.
-MAX_CELLS = 100_000
-#: Largest ``base_seed``: what a TOML file (a signed 64-bit integer) and every other command take.
-MAX_BASE_SEED = 2**63 - 1
+#: At most ``workbench.validation.MAX_CELLS`` cells per sweep (attacks x (M, beta) groups x
+#: bounds x seeds x controllers), at most ``MAX_SEEDS`` seeds, and a ``base_seed`` of at most
+#: ``MAX_SEED`` (what a TOML file and every other command take).
+MAX_BASE_SEED = MAX_SEED
 #: At most this many best-response training (and validation) episodes, the cap of
 #: ``train-attacker --episodes``: beyond it a typo would run for days.
 MAX_RESPONSE_EPISODES = 100_000
@@ -213,35 +215,29 @@ class SweepSpec:
             raise ConfigError("--attack", "give at least one attack model")
         if len(set(self.controllers)) != len(self.controllers):
             raise ConfigError("--controllers", f"labels must be unique, got {list(self.controllers)}")
-        from workbench.validation import choice
-
         for a in self.attacks:
-            choice("--attack", a, ATTACKS)
-        choice("train_attack", self.train_attack, TRAIN_ATTACKS)
-        from workbench.adversary import METHODS
-
-        choice("response_method", self.response_method, METHODS)
+            V.choice("--attack", a, ATTACKS)
+        V.choice("train_attack", self.train_attack, TRAIN_ATTACKS)
+        V.choice("response_method", self.response_method, RESPONSE_METHODS)
 
     def _check_counts(self) -> None:
-        from workbench.validation import integer
-
-        from ..flags import check_seeds
-
-        for name, flag, low, high in (("seeds", "--seeds", 1, None), ("base_seed", "--seed", 0, MAX_BASE_SEED),
-                                      ("response_episodes", "--response-episodes", 1, MAX_RESPONSE_EPISODES),
-                                      ("response_validation", "response_validation", 0, MAX_RESPONSE_EPISODES)):
+        for name, flag, low in (("seeds", "--seeds", 1), ("base_seed", "--seed", 0),
+                                ("response_episodes", "--response-episodes", 1),
+                                ("response_validation", "response_validation", 0)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int):  # a float would reach range() and the keys
                 raise ConfigError(flag, f"must be an integer >= {low}, got {v!r}")
-            integer(flag, v, low=low, high=high)
-        check_seeds(self.seeds, "--seeds")  # MAX_SEEDS, as for every command
+        V.seed_count("--seeds", self.seeds)
+        V.seed("--seed", self.base_seed)
+        V.integer("--response-episodes", self.response_episodes, low=1, high=MAX_RESPONSE_EPISODES)
+        V.integer("response_validation", self.response_validation, low=0, high=MAX_RESPONSE_EPISODES)
 
     def _normalise_axes(self) -> None:
         """Merge repeated axis values (first kept) and replace -0 by 0, checking each value."""
+        for b in self.betas:  # first: a team size may be a vector's length
+            _check_beta(b)
         for m in self.robots:
             _check_team(m)
-        for b in self.betas:
-            _check_beta(b)
         set_ = lambda name, value: object.__setattr__(self, name, value)  # noqa: E731  (frozen)
         set_("attacks", _unique(self.attacks))
         set_("robots", _unique(self.robots))
@@ -268,24 +264,15 @@ class SweepSpec:
         for the cells' configuration and, with a best-response attack (whose candidates are
         scored by IAE), for its training runs'.  Values that are not numbers are left to the
         dataclasses, which name them when a cell's problem is built."""
-        configs = [("", self.config)]
+        configs = [("runs", self.config)]
         if RESPONSE in self.attacks and self.response_overrides:
-            from .cells import merge
-
-            configs.append(("best-response training ", merge(self.config, self.response_overrides)))
-        from ..flags import iae_window_limit
-
-        for what, config in configs:
-            start, duration = iae_window(config)
-            if start is None or duration is None:
+            configs.append(("best-response training runs", merge(self.config, self.response_overrides)))
+        for runs, config in configs:
+            start, timing = _number(config, "metrics", "iae_start"), _timing(config)
+            if start is None or timing is None:
                 continue
-            limit = iae_window_limit(_timing(config)) if _timing(config) is not None else duration
-            if start > limit + 1e-12:
-                raise ConfigError("metrics.iae_start", f"must be <= {max(limit, 0):g} s, the start of the last control "
-                                                       f"interval of the {what}runs (timing.duration = {duration:g} s; "
-                                                       f"the IAE integrates from iae_start to the end: an empty "
-                                                       f"window makes every IAE 0); got {start:g} s (--iae-start or "
-                                                       f"[metrics] iae_start; --duration or [timing] duration)")
+            MetricSettings(iae_start=start).check_window(timing, runs=runs, sources="--iae-start or [metrics] iae_start; "
+                                                                                   "--duration or [timing] duration")
 
     # ----------------------------------------------------------------- grid
     def group_list(self) -> list[tuple]:
@@ -302,7 +289,7 @@ class SweepSpec:
         return [None] if self.attack_bounds is None else list(self.attack_bounds)
 
     def to_dict(self) -> dict:
-        return json.loads(json.dumps(asdict(self), default=_jsonable, sort_keys=True))
+        return json.loads(json.dumps(asdict(self), default=json_default, sort_keys=True))
 
     def fingerprint(self) -> str:
         """sha256 of the settings that determine the cells' numbers (not the output flags).
@@ -324,22 +311,18 @@ class SweepSpec:
 
 
 def _check_team(m) -> None:
+    """A team size of the grid (None: the task's own); the rule is the problem's."""
     if m is None:
         return
-    if isinstance(m, bool) or not isinstance(m, int) or not 1 <= m <= MAX_ROBOTS:
-        raise ConfigError("--robots", f"team sizes must be integers in 1..{MAX_ROBOTS} (MAX_ROBOTS), got {m!r}")
+    if isinstance(m, bool) or not isinstance(m, int):  # 2.0 would reach the keys as "M2.0"
+        raise ConfigError("--robots", f"team sizes must be integers, got {m!r}")
+    V.team_size("--robots", m)
 
 
 def _check_beta(b) -> None:
-    if isinstance(b, (tuple, list)) and len(b) > MAX_ROBOTS:  # before converting any entry
-        raise ConfigError("--beta", f"a per-robot vector has one entry per robot, at most {MAX_ROBOTS} (MAX_ROBOTS); "
-                                    f"got {len(b)}")
-    try:
-        arr = np.atleast_1d(np.asarray(b, float))
-    except (TypeError, ValueError):
-        arr = np.array([])
-    if arr.ndim != 1 or arr.size == 0 or not np.all((arr >= 0) & (arr <= 1)):
-        raise ConfigError("--beta", f"every beta must be a number in [0, 1] or a vector of them, got {b!r}")
+    """A beta of the grid: a number in [0, 1] or a per-robot vector of them (the rule is the
+    attack's, :func:`workbench.validation.probability`)."""
+    V.probability("--beta", b)
 
 
 def check_bounds(bounds) -> tuple:
@@ -366,8 +349,6 @@ def iae_start(spec: SweepSpec) -> float:
 def _timing(config: dict):
     """The Timing of a configuration dictionary, or None when its [timing] table does not build
     one (the cells' dataclasses then name the bad value)."""
-    from workbench.problem import Timing
-
     section = config.get("timing", {})
     try:
         return Timing(**section) if isinstance(section, dict) else None
@@ -375,14 +356,11 @@ def _timing(config: dict):
         return None
 
 
-def iae_window(config: dict) -> tuple:
-    """(iae_start, duration) [s] of a configuration dictionary, each from the file's layout or
-    its dataclass default; None for a value that is not a number (the dataclass refuses it)."""
-    from workbench.problem import Timing
+def _number(config: dict, table: str, key: str):
+    """``config[table][key]`` as a float, its dataclass default when absent, None when it is not
+    a number (the dataclass refuses it when a cell's problem is built)."""
+    default = {("metrics", "iae_start"): MetricSettings().iae_start, ("timing", "duration"): Timing().duration}
+    section = config.get(table, {})
+    value = section.get(key, default[table, key]) if isinstance(section, dict) else default[table, key]
+    return float(value) if isinstance(value, (int, float)) and not isinstance(value, bool) else None
 
-    def number(table: str, key: str, default: float):
-        section = config.get(table, {})
-        value = section.get(key, default) if isinstance(section, dict) else default
-        return float(value) if isinstance(value, (int, float)) and not isinstance(value, bool) else None
-
-    return number("metrics", "iae_start", MetricSettings().iae_start), number("timing", "duration", Timing().duration)
