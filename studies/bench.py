@@ -82,9 +82,17 @@ from pathlib import Path
 import click
 import numpy as np
 
+from solvers.registry import bench_variants, make_controller
+from workbench import AttackSpec, Graph, Problem, Timing
+from workbench import validation as V
+from workbench.attacks import draw_activation
 from workbench.errors import ConfigError
+from workbench.io import atomic_savefig, atomic_write_json, atomic_write_text
+from workbench.simulator import Simulator, simulate
+from workbench.tasks import Task
 
-from .outputs import force_option
+from .flags import parse_names, parse_values
+from .outputs import check_out_writable, force_option, prepare_out_dir
 
 #: The bench's own row: the bare simulator step, no controller.
 SIMULATOR = "simulator"
@@ -93,8 +101,6 @@ SIMULATOR = "simulator"
 def known_backends() -> tuple[str, ...]:
     """The row labels: every registered back-end's declared bench variants
     (:func:`solvers.registry.bench_variants`, in registration order), then ``simulator``."""
-    from solvers.registry import bench_variants
-
     return (*bench_variants(), SIMULATOR)
 
 
@@ -175,9 +181,6 @@ def machine() -> dict:
 # --------------------------------------------------------------------------- problem, loops
 def bench_problem(robots: int, *, beta: float = 0.5, steps: int = 10):
     """The benchmark problem: paper graph, formation, linear attack, ``steps`` control steps."""
-    from workbench import AttackSpec, Graph, Problem, Timing
-    from workbench.tasks import Task
-
     t = Timing()
     return Problem(robots=robots, task=Task(kind="formation"), graph=Graph(preset="paper"),
                    timing=Timing(duration=steps * t.control_interval),
@@ -187,16 +190,11 @@ def bench_problem(robots: int, *, beta: float = 0.5, steps: int = 10):
 def observation(problem, q: np.ndarray, t: float, step: int = 0):
     """The Observation the simulator would build at time t from poses q [M, NQ]
     (:meth:`workbench.simulator.Simulator.observe`)."""
-    from workbench.simulator import Simulator
-
     return Simulator(problem, None).observe(q, t, step)
 
 
 def _time_simulator(problem, rng: np.random.Generator) -> tuple[np.ndarray, str]:
     """Per-step times [s] of the simulator's own work at u_s = 0 (see the module docstring)."""
-    from workbench.attacks import draw_activation
-    from workbench.simulator import Simulator
-
     p, timing = problem, problem.timing
     n = timing.n_control
     q = p.initial_state(rng)
@@ -294,29 +292,29 @@ MAX_BENCH_STEPS = 10_000
 
 def check_inputs(robots, repeats, backends, drmpc_max, warmup, beta, iterations, seed: int = 0) -> tuple:
     """Validate the options; raise ConfigError naming the field.  ``seed`` is a Generator's
-    seed as every command takes it: an integer in [0, 2^63 - 1] (what a TOML file can hold)."""
-    from workbench import validation as V
-    from workbench.problem import MAX_ROBOTS
-
-    V.integer("--seed", seed, low=0, high=2**63 - 1)
+    seed as every command takes it (:func:`workbench.validation.seed`); the team sizes and beta
+    follow the problem's and the attack's rules."""
+    V.seed("--seed", seed)
     robots = tuple(robots)
-    if not robots or any(isinstance(m, bool) or not isinstance(m, (int, np.integer)) or not 1 <= m <= MAX_ROBOTS
-                         for m in robots):
-        raise ConfigError("--robots", f"must be a comma list of integers in 1..{MAX_ROBOTS} (MAX_ROBOTS), got {robots!r}")
+    if not robots or any(isinstance(m, bool) or not isinstance(m, (int, np.integer)) for m in robots):
+        raise ConfigError("--robots", f"must be a comma list of integers, got {robots!r}")
+    for m in robots:
+        V.team_size("--robots", m)
     if len(set(robots)) != len(robots):
         raise ConfigError("--robots", f"sizes must be distinct, got {robots!r}")
     # the upper ends: MAX_BENCH_STEPS timed or warm-up steps per (back-end, M) is hours at the
     # slowest back-end; h_m and the team sizes as the controllers and the problem allow them
     for name, value, low, high in (("--repeats", repeats, 1, MAX_BENCH_STEPS), ("--warmup", warmup, 0, MAX_BENCH_STEPS),
-                                   ("--drmpc-max", drmpc_max, 0, MAX_ROBOTS), ("--iterations", iterations, 1, 1000)):
+                                   ("--drmpc-max", drmpc_max, 0, V.MAX_ROBOTS), ("--iterations", iterations, 1, 1000)):
         if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or not low <= value <= high:
             raise ConfigError(name, f"must be an integer in [{low}, {high}], got {value!r}")
     backends, known = tuple(backends), known_backends()
     bad = [b for b in backends if b not in known]
     if not backends or bad or len(set(backends)) != len(backends):
         raise ConfigError("--backends", f"must be distinct names among {', '.join(known)}; got {','.join(backends)!r}")
-    if isinstance(beta, bool) or not isinstance(beta, (int, float)) or not 0.0 <= beta <= 1.0:
-        raise ConfigError("--beta", f"must be a number in [0, 1], got {beta!r}")
+    if np.ndim(beta) != 0:
+        raise ConfigError("--beta", f"must be one number in [0, 1] (every robot's), got {beta!r}")
+    V.probability("--beta", beta)
     return tuple(int(m) for m in robots), backends
 
 
@@ -345,8 +343,6 @@ def run_bench(robots=DEFAULT_ROBOTS, *, repeats: int = 20, backends=None, drmpc_
     """
     backends = known_backends() if backends is None else backends
     robots, backends = check_inputs(robots, repeats, backends, drmpc_max, warmup, beta, iterations, seed)
-    from solvers.registry import bench_variants
-
     variants = bench_variants()
     say = progress or (lambda msg: None)
     rows = []
@@ -369,8 +365,6 @@ def run_bench(robots=DEFAULT_ROBOTS, *, repeats: int = 20, backends=None, drmpc_
 def _controller_row(problem, label: str, name: str, variant, *, warmup: int, drmpc_max: int, iterations: int,
                     seed: int) -> dict:
     """The row of one declared bench variant at one team size (skipped, error or timed)."""
-    from solvers.registry import make_controller
-
     m = problem.robots
     if variant.capped and m > drmpc_max:
         return _row(label, m, status="skipped", note=f"M = {m} > --drmpc-max {drmpc_max}")
@@ -389,8 +383,6 @@ def _controller_row(problem, label: str, name: str, variant, *, warmup: int, drm
 
 def _timed_row(problem, label: str, factory, *, warmup: int, seed: int, note: str) -> dict:
     """A closed loop of a fresh controller (its act times after ``warmup``) and its memory pass."""
-    from workbench.simulator import simulate
-
     ctrl = factory()
     traj = simulate(problem, ctrl, np.random.default_rng(seed))
     used = getattr(ctrl, "kernel_used", None)
@@ -407,8 +399,6 @@ def _annotate(rows: list[dict], ratio_to: dict | None = None) -> None:
     entry in ``ratio_to`` (default: the registry's declared ``ratio_to``) gets its median over
     that label's median at the same M."""
     if ratio_to is None:
-        from solvers.registry import bench_variants
-
         ratio_to = {label: v.ratio_to for label, (_, v) in bench_variants().items() if v.ratio_to}
     for backend in {r["backend"] for r in rows}:
         mine = [r for r in rows if r["backend"] == backend and r["repeats"] > 0]
@@ -457,8 +447,6 @@ def plot(rows, path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from workbench.io import atomic_savefig
-
     fig, ax = plt.subplots(figsize=(6.4, 4.4))
     for backend in dict.fromkeys(r["backend"] for r in rows):
         mine = sorted((r for r in rows if r["backend"] == backend and r["repeats"] > 0), key=lambda r: r["robots"])
@@ -500,10 +488,6 @@ def plot(rows, path) -> None:
 def bench(robots_text, repeats, warmup, backends_text, drmpc_max, iterations, beta, seed, out, quiet):
     """Time DSLC (learning and deployment), DRHRL, DRMPC and the bare simulator step on the
     same problems, for each team size; write bench.csv, bench.png and bench.json."""
-    from studies.flags import parse_names, parse_values
-    from studies.outputs import check_out_writable, prepare_out_dir
-    from workbench.io import atomic_write_json, atomic_write_text
-
     robots = parse_values(robots_text, "--robots", integer=True)  # bounded and deduplicated like every list
     known = known_backends()
     backends = parse_names(",".join(known) if backends_text is None else backends_text, "--backends", known)

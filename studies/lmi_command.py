@@ -24,9 +24,13 @@ from dataclasses import replace
 import click
 import numpy as np
 
+from workbench import terminal_penalty as tp
+from workbench import validation as V
+from workbench.certificates.diagnosis import fmt
 from workbench.errors import ConfigError
-from workbench.terminal_penalty import MARGIN, P_MAX
+from workbench.io import atomic_write_text, dumps, read_json
 from workbench.io import strict_json as strict  # noqa: F401  (the name this module exported before)
+from workbench.terminal_penalty import MARGIN, P_MAX
 
 from . import flags as O, outputs as Out
 
@@ -81,12 +85,7 @@ def lmi(beta_text, formulation, structure, attacker, route, margin, p_max, out, 
     """Synthesise P_i, K_s, K_a of the terminal-penalty condition (LMI, cvxpy + Clarabel) and check
     them without trusting the solver (recomputed inequality, mean-square radius of the sampled
     loop, Monte Carlo, a nonlinear closed-loop run)."""
-    from workbench import terminal_penalty as tp
-    from workbench.io import atomic_write_text, dumps
-
-    betas = None if beta_text is None else parse_range(beta_text, "--beta")
-    if betas is not None and any(not 0.0 <= b <= 1.0 for b in betas):
-        raise ConfigError("--beta", f"every beta must be in [0, 1], got {beta_text!r}")
+    betas = None if beta_text is None else [V.probability("--beta", b) for b in parse_range(beta_text, "--beta")]
     if margin is not None and not (math.isfinite(margin) and margin > 0):
         raise ConfigError("--margin", f"must be > 0, got {margin}")
     if p_max is not None and not (math.isfinite(p_max) and p_max > 0):
@@ -157,11 +156,9 @@ def _echo_sweep(base, betas, results, out_path, *, formulation, structure, route
 
 def _echo_one(p, s, out_path, *, formulation, structure, route) -> None:
     """The one-beta summary on stdout."""
-    from workbench import terminal_penalty as tp
-
     r, c = s.residuals, s.checks
-    click.echo(f"lmi: task {p.task.kind}, M = {p.robots}, preset {p.costs.preset} (R_s = {tp._fmt(p.costs.R_s)}, "
-               f"R_a = {tp._fmt(p.costs.R_a)}), beta = {_betas(p.beta)}, {formulation} formulation, "
+    click.echo(f"lmi: task {p.task.kind}, M = {p.robots}, preset {p.costs.preset} (R_s = {fmt(p.costs.R_s)}, "
+               f"R_a = {fmt(p.costs.R_a)}), beta = {_betas(p.beta)}, {formulation} formulation, "
                f"{structure} structure, {route} route, {s.attacker}")
     click.echo(f"  feasible: {s.feasible}   inequality holds: {s.inequality_holds}   status: {s.status}   "
                f"solve {s.solve_ms:.0f} ms")
@@ -179,8 +176,6 @@ def _echo_one(p, s, out_path, *, formulation, structure, route) -> None:
 
 def _ours_json(path) -> bool:
     """An existing .json that ``workbench lmi`` wrote (strict JSON with ``command = "lmi"``)."""
-    from workbench.io import read_json
-
     try:
         doc = read_json(path)
     except (OSError, ValueError):

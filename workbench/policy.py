@@ -407,6 +407,16 @@ def check_policy_file(path, problem, role: str = "learner", field: str = "policy
     if role not in USES:
         raise ConfigError("role", f"must be one of {', '.join(USES)}; got {role!r}")
     data = load_policy(path, field)
+    return data, check_policy_use(data, path, problem, role, field, controller=controller)
+
+
+def check_policy_use(data: PolicyData, path, problem, role: str = "learner", field: str = "policy", *,
+                     controller: str | None = None) -> list[str]:
+    """The checks of :func:`check_policy_file` on a policy already read (``data``, from ``path``):
+    a reader that meets one file on many teams (a sweep) reads it once and checks each use.
+    Returns the notes; raises ConfigError naming ``field``."""
+    if role not in USES:
+        raise ConfigError("role", f"must be one of {', '.join(USES)}; got {role!r}")
     check_policy_robot(data, problem, field)  # first: the dimension alone can mislead across robot kinds
     data.check_compatible(problem.neighbourhood_dim, field)
     if role == "learner" and data.role == "attacker":
@@ -425,4 +435,4 @@ def check_policy_file(path, problem, role: str = "learner", field: str = "policy
         notes.append(f"{field}: {path} was trained at beta {fmt(trained)}, used at beta {fmt(used)}")
     if role == "learner" and controller is not None and data.controller != controller:
         notes.append(f"{field}: {path} was trained by {data.controller}, deployed by {controller}")
-    return data, notes
+    return notes

@@ -4,30 +4,34 @@ settings and every policy file against the teams it will meet (raises ConfigErro
 
 from __future__ import annotations
 
+from dataclasses import fields
+
 import numpy as np
 
+from solvers.registry import check_options, make_controller
+from workbench import config as wb_config
+from workbench.adversary import BestResponseSettings
 from workbench.controller import LEARNER_METHODS, is_learner
 from workbench.errors import ConfigError
+from workbench.policy import check_policy_use
 
 from .cells import Cell, cell_config, response_config, train_config
+from .jobs import checked_policy
 from .spec import PLACEHOLDERS, RESPONSE, SweepSpec, beta_label, bound_label
 
 
 def check_policy(path, problem, field: str, role: str = "attacker"):
-    """The policy file ``path``, read (headers before data) and checked against ``problem``
-    (:func:`workbench.policy.check_policy_file`); a ConfigError naming ``field`` otherwise.
-    The notes it returns are the cells' business, not the sweep's."""
-    from workbench.policy import check_policy_file
-
-    data, _notes = check_policy_file(path, problem, role, field)
+    """The policy file ``path``, read once per sweep (:func:`~.jobs.checked_policy`: headers
+    before data) and checked against ``problem`` (:func:`workbench.policy.check_policy_use`); a
+    ConfigError naming ``field`` otherwise.  The notes are the cells' business, not the sweep's."""
+    data = checked_policy(path, field)
+    check_policy_use(data, path, problem, role, field)
     return data
 
 
 def _check_keys(backend: str, options: dict, field: str):
     """The class of ``backend`` with ``options``' keys checked (:func:`solvers.registry.check_options`);
     a back-end whose optional dependency is missing is a ConfigError naming ``field``."""
-    from solvers.registry import check_options
-
     try:
         return check_options(backend, options, field)
     except ModuleNotFoundError as exc:
@@ -35,8 +39,6 @@ def _check_keys(backend: str, options: dict, field: str):
 
 
 def _check_controllers(spec: SweepSpec) -> None:
-    from solvers.registry import make_controller
-
     base_opts = spec.config.get("controller", {})
     if not isinstance(base_opts, dict):
         raise ConfigError("controller", "must hold one table of options per back-end, e.g. [controller.dslc]")
@@ -74,8 +76,6 @@ def _deployed_policies(spec: SweepSpec, label: str) -> list:
 
 def _check_problem(spec: SweepSpec, c: Cell, labels: list) -> None:
     """The configurations of ``c``'s (attack, M, beta, bound) and the policy files it meets."""
-    from workbench import config as wb_config
-
     problem = wb_config.from_dict(cell_config(spec, c, spec.attack_policy)).problem
     if c.attack == "learned" and spec.attack_policy is not None:
         check_policy(spec.attack_policy, problem, "--attack-policy")
@@ -106,18 +106,12 @@ def validate(spec: SweepSpec, cells: list[Cell]) -> None:
     if any(c.response_key for c in cells):
         response_settings(spec)
     if spec.attack_policy is not None and not any(c.attack == "learned" for c in cells):
-        from workbench.policy import load_policy
-
-        load_policy(spec.attack_policy, "--attack-policy")
+        checked_policy(spec.attack_policy, "--attack-policy")
 
 
 def response_settings(spec: SweepSpec):
     """The :class:`~workbench.adversary.BestResponseSettings` of ``spec.response_options``
     (unknown keys are a ConfigError naming them)."""
-    from dataclasses import fields
-
-    from workbench.adversary import BestResponseSettings
-
     allowed = [f.name for f in fields(BestResponseSettings)]
     for key in spec.response_options:
         if key not in allowed:

@@ -2,10 +2,13 @@
 
 A job is a dict: its ``kind`` (``cell``, ``train``, ``respond``, ``rollout``), its key, the back-end's
 registry entry (``module:Class`` and defaults, so that plug-ins and names registered at run
-time exist in spawned and Dask workers), its configuration in the TOML layout, and the bytes
-of every policy file it reads (:func:`attach`).  :func:`execute` runs one anywhere -- in this
-process, a pool worker or a Dask worker in another working directory without access to the
-sweep's folder -- and returns the result as data; it never raises.
+time exist in spawned and Dask workers), its configuration in the TOML layout, and the
+policies it uses (:func:`attach`): the learned attack's as the data the driver read and
+checked (:func:`checked_policy`; the worker builds the attack from it and reads no file), a
+controller's ``policy`` option as the file's bytes (the back-end reads its option's path).
+:func:`execute` runs one anywhere -- in this process, a pool worker or a Dask worker in another
+working directory without access to the sweep's folder -- and returns the result as data; it
+never raises.
 
 A cell is one :func:`studies.runner.run` from the group's common random numbers; its row is
 the run's :meth:`~workbench.metrics.Metrics.to_dict`.
@@ -17,9 +20,22 @@ import os
 import tempfile
 import time
 import traceback
+from dataclasses import fields
 from pathlib import Path
 
 import numpy as np
+
+from solvers import registry
+from workbench import config as wb_config
+from workbench.adversary import BestResponseSettings, attacker_data, attacker_policy, train_best_response
+from workbench.attacks import LearnedAttack, make_attack
+from workbench.controller import Learner
+from workbench.errors import ConfigError
+from workbench.metrics import cost_to_go, running_cost
+from workbench.policy import PolicyData, load_policy
+
+from .. import runner
+from .cells import group_draws
 
 #: Trajectory positions are kept in the curve files only up to this team size.
 CURVE_MAX_POSES = 20
@@ -29,34 +45,62 @@ CURVE_MAX_ROBOTS = 100
 METRIC_NAMES = {"iae": "IAE", "itae": "ITAE", "jc": "Jc"}
 #: A policy file shipped inside a job: ``{"$file": name}`` stands for the file's path.
 FILE_TAG = "$file"
+#: A checked policy shipped inside a job: ``{"$policy": name}`` stands for the PolicyData whose
+#: fields are ``job["files"][name]``.
+POLICY_TAG = "$policy"
+#: Most policies :func:`checked_policy` keeps (a sweep meets a few: the replayed attacker, the
+#: trained ones).
+CHECKED_POLICIES = 64
+_checked: dict = {}
+
+
+def checked_policy(path, field: str = "policy") -> PolicyData:
+    """The policy at ``path`` read and checked once (:func:`workbench.policy.load_policy`) and
+    kept while the file is the same (path, inode, modification time, size): the sweep's checks
+    and its jobs meet each file on many teams and cells, and read it once."""
+    try:
+        info = os.stat(path)
+    except (OSError, TypeError, ValueError):
+        return load_policy(path, field)  # which names the field and what is wrong
+    key = (os.path.realpath(path), info.st_ino, info.st_mtime_ns, info.st_size)
+    data = _checked.get(key)
+    if data is None:
+        if len(_checked) >= CHECKED_POLICIES:
+            _checked.clear()
+        data = _checked[key] = load_policy(path, field)
+    return data
 
 
 # ---------------------------------------------------------------------------- shipping files
 def registry_entry(name: str) -> list:
     """``[module, class, defaults]`` of a registry name (or ``module:Class``)."""
-    from solvers import registry
-
     module, cls, defaults = registry.entry(name)
     return [module, cls, defaults]
 
 
 def attach(job: dict) -> dict:
-    """``job`` with every policy path it names (``config.attack.policy``, ``config.controller.*.
-    policy``, ``options.policy``) replaced by ``{"$file": name}`` and the file's bytes in
-    ``job["files"][name]``, so that the job runs where the path does not exist.  A path that
-    does not exist here is left as it is (the worker reports it)."""
+    """``job`` with every policy path it names replaced, so that the job runs where the path does
+    not exist: the learned attack's (``config.attack.policy``) by ``{"$policy": name}`` and the
+    fields of the checked data (:func:`checked_policy`) in ``job["files"][name]``; a
+    controller's (``config.controller.*.policy``, ``options.policy``) by ``{"$file": name}`` and
+    the file's bytes.  A path that does not exist here is left as it is (the worker reports it)."""
     files = {}
 
-    def ship(value):
+    def ship(value, checked: bool = False):
         if not isinstance(value, str) or not Path(value).is_file():
             return value
         name = f"{len(files)}-{Path(value).name}"
+        if checked:
+            data = checked_policy(value, "attack.policy")
+            files[name] = {f.name: getattr(data, f.name) for f in fields(PolicyData)}
+            return {POLICY_TAG: name}
         files[name] = Path(value).read_bytes()
         return {FILE_TAG: name}
 
     config = dict(job["config"])
     if "attack" in config:
-        config["attack"] = {k: ship(v) if k == "policy" else v for k, v in config["attack"].items()}
+        learned = config["attack"].get("model") == "learned"
+        config["attack"] = {k: ship(v, learned) if k == "policy" else v for k, v in config["attack"].items()}
     if "controller" in config:
         config["controller"] = {b: {k: ship(v) if k == "policy" else v for k, v in o.items()}
                                 for b, o in config["controller"].items()}
@@ -65,33 +109,46 @@ def attach(job: dict) -> dict:
 
 
 def _materialise(job: dict, folder: str) -> dict:
-    """``job`` with its shipped files written under ``folder`` and their tags replaced by paths."""
-    paths = {}
+    """``job`` with its shipped files written under ``folder`` and their tags replaced by paths;
+    a checked policy's tag by its name, the PolicyData in ``job["policies"][name]``."""
+    paths, policies = {}, {}
     for name, data in job.get("files", {}).items():
+        if isinstance(data, dict):   # a checked policy's fields: no file, nothing read again
+            paths[name], policies[name] = name, PolicyData(**data)
+            continue
         paths[name] = os.path.join(folder, name)
         with open(paths[name], "wb") as fh:
             fh.write(data)
 
-    def path(value):
-        return paths[value[FILE_TAG]] if isinstance(value, dict) and set(value) == {FILE_TAG} else value
-
     def walk(obj):
         if isinstance(obj, dict):
-            return path(obj) if set(obj) == {FILE_TAG} else {k: walk(v) for k, v in obj.items()}
+            if set(obj) in ({FILE_TAG}, {POLICY_TAG}):
+                return paths[next(iter(obj.values()))]
+            return {k: walk(v) for k, v in obj.items()}
         return obj
 
-    return {**job, "config": walk(job["config"]), "options": walk(job.get("options", {}))}
+    return {**job, "config": walk(job["config"]), "options": walk(job.get("options", {})), "policies": policies}
+
+
+def _attack(job: dict, cfg):
+    """The job's attack built from the checked policy it carries (None: the configuration's own,
+    built by :func:`studies.runner.build`)."""
+    spec = cfg.problem.attack
+    data = job.get("policies", {}).get(spec.policy) if spec.model == "learned" else None
+    return None if data is None else make_attack(spec, data)
 
 
 def _register(job: dict) -> None:
     """Register the job's back-end in this process if it is unknown here or differs."""
-    from solvers import registry
-
     entry = job.get("registry")
     if entry is None:
         return
     name = job["backend"]
-    if name not in registry._REGISTRY or list(registry._REGISTRY[name][0:2]) != entry[0:2]:
+    try:
+        here = registry.entry(name)
+    except ConfigError:  # a name registered at run time in the driver only
+        here = None
+    if here is None or list(here[0:2]) != entry[0:2]:
         registry.register(name, entry[0], entry[1], **entry[2])
 
 
@@ -126,18 +183,14 @@ def metrics_row(metrics) -> dict:
 def run_cell(job: dict) -> dict:
     """One cell: the group's initial poses, activations and child-seed generator, then
     :func:`studies.runner.run`."""
-    from workbench import config as wb_config
-
-    from .. import runner
-    from .cells import group_draws
-
     if job.get("train_error"):
         raise RuntimeError(f"training failed: {job['train_error']}")
     cfg = wb_config.from_dict(job["config"])
     q0, act, rng = group_draws(cfg.problem, _seed_sequence(job))
     # runner.run seeds with default_rng(seed), which returns a Generator unchanged: the run
     # goes on drawing from the group's generator after its common numbers
-    result = runner.run(cfg, job["backend"], job["options"], initial_state=q0, activation=act, seed=rng)
+    result = runner.run(cfg, job["backend"], job["options"], attack=_attack(job, cfg), initial_state=q0,
+                        activation=act, seed=rng)
     traj = result.trajectory
     out = {"robots": cfg.problem.robots, "task": cfg.problem.task.kind, "message": traj.reason,
            "metrics": metrics_row(result.metrics)}
@@ -151,8 +204,6 @@ def run_cell(job: dict) -> dict:
 def curves(traj, problem) -> dict:
     """J_p(t), rbar_i(t) (a subset of robots plus mean and max over all) and, for small teams,
     the poses: what the figures need, without the full trajectory."""
-    from workbench.metrics import cost_to_go, running_cost
-
     rbar = running_cost(traj, problem)                                              # [n, M]
     m = traj.robots
     sel = np.unique(np.linspace(0, m - 1, min(m, CURVE_MAX_ROBOTS)).astype(int))
@@ -166,11 +217,6 @@ def curves(traj, problem) -> dict:
 
 def run_train(job: dict) -> dict:
     """One training run of the trainer: its final and initial weights, and its metrics."""
-    from workbench import config as wb_config
-    from workbench.controller import Learner
-
-    from .. import runner
-
     cfg = wb_config.from_dict(job["config"])
     result = runner.run(cfg, job["backend"], job["options"], seed=np.random.default_rng(_seed_sequence(job)))
     ctrl = result.controller
@@ -182,11 +228,6 @@ def run_train(job: dict) -> dict:
 
 def run_response(job: dict) -> dict:
     """Train one best-response attacker against the job's defender."""
-    from workbench import config as wb_config
-    from workbench.adversary import BestResponseSettings, attacker_policy, train_best_response
-
-    from .. import runner
-
     if job.get("train_error"):
         raise RuntimeError(f"training of the defender's policy failed: {job['train_error']}")
     cfg = wb_config.from_dict(job["config"])
@@ -206,12 +247,6 @@ def run_rollout(job: dict) -> dict:
     the job's defender against the attacker ``job["attacker"]`` (features and weights W_a
     [M, F_a, NU] as lists), replayed as a saved attacker is (:class:`~workbench.attacks.LearnedAttack`),
     on the generator ``SeedSequence(seed, spawn_key=stream)``."""
-    from workbench import config as wb_config
-    from workbench.adversary import attacker_data
-    from workbench.attacks import LearnedAttack
-
-    from .. import runner
-
     cfg = wb_config.from_dict(job["config"])
     attacker = job["attacker"]
     attack = LearnedAttack(attacker_data(cfg.problem, attacker["features"], np.array(attacker["weights"], float)))
