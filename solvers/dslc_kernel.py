@@ -7,17 +7,15 @@ with the numpy path up to floating-point reassociation (the neighbour scatter-ad
 value J of the act) and the last bits of sin, cos and tanh (libm or glibc's libmvec against
 numpy's own SIMD functions); the tests check 1e-12 on the weights after three passes.
 
-Why C: at M = 1000 a pass of N = 20 horizon steps is ~50 numpy calls per step on small
-[M, <= 36] arrays, so the numpy path is bound by per-call overhead and memory traffic
-(~2.3 us per robot per step).  Why this layout: a scalar loop over robots is bound by the
-latency of its long sequential sums (TD error, critic gradient: 36 terms per robot) and by
-libm's sin and cos.  The pass therefore runs on blocks of ``BLOCK`` = 8 robots, one SIMD vector
+Why C: a pass of N horizon steps is some fifty numpy calls per step on small [M, <= 36]
+arrays, so for large teams the numpy path is bound by per-call overhead and memory traffic.
+Why this layout: a scalar loop over robots is bound by the latency of its long sequential
+sums (TD error, critic gradient: 36 terms per robot) and by libm's sin and cos.  The pass therefore runs on blocks of ``BLOCK`` = 8 robots, one SIMD vector
 per quantity with lane r = robot r of the block ("vertical" SIMD, GCC generic vectors): each
 lane does the scalar code's operations in the scalar code's order, so a lane is bit-identical
 to the scalar loop while 8 robots share each dependency chain; the error model is evaluated a
-block at a time, with libmvec's vector sin and cos where available.  Measured at M = 1000 on the
-2-core development machine (a pass: 20 steps): ~2.5 ms, against ~8-9 ms for the scalar kernel
-with one C call per step it replaced and ~47 ms for numpy.
+block at a time, with libmvec's vector sin and cos where available.  ``workbench bench``
+times the paths side by side.
 
 The error model is **not** hand-written here: its C code is generated from the same SX
 expressions as the numpy path (``model.dynamics`` and ``model.input_matrix``), either by

@@ -122,7 +122,7 @@ class Timing:
 #: range [1/MAX_WEIGHT_SPREAD, MAX_WEIGHT_SPREAD] of each.  The LQR's DARE and the
 #: certificate's game Riccati and SDP lose about log10(spread) of the 16 digits of a double: at
 #: 1e8 (the square root of 1/eps) half remain, which is the SDP solver's own accuracy (Clarabel,
-#: 1e-8); measured, the LQR's DARE fails at a spread of 1e16 (R_s = 1e-16 I), not at 1e12.
+#: 1e-8).  Where the solvers actually fail is recorded in docs/findings.md.
 MAX_WEIGHT_SPREAD = 1e8
 
 COST_PRESETS = {
@@ -153,11 +153,9 @@ class Costs:
         The bound P_i <= terminal_bound I of the terminal penalty x_i'P_i x_i that the
         certificate synthesises (``workbench.terminal_penalty``; ``lmi --p-max`` overrides it).
         A P at the bound usually means the inequality is only approached as P grows without
-        bound.  The default 1e5 leaves room for long teams, whose block-diagonal P grows with
-        the team: about 4.5 per robot along a chain, 11.3 around a ring (a 1000-robot ring
-        needs lambda_max(P) = 1.17e4, docs/findings.md section 4).  On 2-6 robots the
-        certificates do not depend on it: the same feasibility with 1e4 and 1e5 at every beta
-        of 0, 0.1, ..., 1, both presets and formulations.
+        bound.  The default leaves room for long teams, whose block-diagonal P grows with the
+        team (how fast, per graph, and where small teams stop depending on the bound:
+        docs/findings.md section 4).
     dims : (int, int)
         (NX, NU) of the robot model, set by :class:`Problem` from its robot (not a
         configuration key); the unicycle's by default.

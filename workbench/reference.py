@@ -24,13 +24,12 @@ KINDS = ("line", "circle", "arc-line", "line-arc-line", "segments")
 #: Largest reference speed |v_r| [m/s], at the start and anywhere in a run (accelerating
 #: segments included).  Three orders of magnitude above any wheeled robot (the paper drives at
 #: 0.2-0.5 m/s); the error model's entries grow with v_r, and far beyond this the LQR's DARE
-#: and the learners' terminal penalty fail (measured: LinAlgError at v_r = 1e50, not at 1e10),
-#: so the bound refuses nothing a robot can do and everything the solvers cannot represent.
+#: and the learners' terminal penalty fail, so the bound refuses nothing a robot can do and
+#: everything the solvers cannot represent.
 MAX_SPEED = 1e3
 #: Largest heading change of the reference per plant step, |omega_r| T [rad]: half a turn.
 #: The error state wraps headings to (-pi, pi] at every step, so a reference turning faster is
-#: sampled ambiguously (aliased): its error cannot be measured, let alone controlled.  (The
-#: LQR's Schur reordering fails at omega_r = 5e5 rad/s, far beyond.)
+#: sampled ambiguously (aliased): its error cannot be measured, let alone controlled.
 MAX_TURN_PER_STEP = math.pi
 
 
