@@ -356,7 +356,8 @@ class Problem:
             raise ConfigError("initial.spread", f"needs one number or {robot.NQ} (one per pose coordinate of the "
                               f"{robot.kind}: {', '.join(robot.pose_names)}), got {spread.size}")
         self.noise.check_dimensions(robot)
-        object.__setattr__(self, "robots", V.team_size("robots", self.task.team_size(self.robots)))
+        requested = None if self.robots is None else V.team_size("robots", self.robots)
+        object.__setattr__(self, "robots", V.team_size("robots", self.task.team_size(requested)))
         need = self.run_bytes
         if need > MAX_RUN_BYTES:
             raise ConfigError("timing.duration", f"a run of {self.robots} robots over {self.timing.n_control} control "
