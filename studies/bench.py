@@ -82,7 +82,7 @@ from pathlib import Path
 import click
 import numpy as np
 
-from solvers.registry import bench_variants, make_controller
+from solvers import registry
 from workbench import AttackSpec, Graph, Problem, Timing
 from workbench import validation as V
 from workbench.attacks import draw_activation
@@ -101,7 +101,7 @@ SIMULATOR = "simulator"
 def known_backends() -> tuple[str, ...]:
     """The row labels: every registered back-end's declared bench variants
     (:func:`solvers.registry.bench_variants`, in registration order), then ``simulator``."""
-    return (*bench_variants(), SIMULATOR)
+    return (*registry.bench_variants(), SIMULATOR)
 
 
 #: The labels at import (the CLI's default and help); :func:`known_backends` sees later registrations.
@@ -343,7 +343,7 @@ def run_bench(robots=DEFAULT_ROBOTS, *, repeats: int = 20, backends=None, drmpc_
     """
     backends = known_backends() if backends is None else backends
     robots, backends = check_inputs(robots, repeats, backends, drmpc_max, warmup, beta, iterations, seed)
-    variants = bench_variants()
+    variants = registry.bench_variants()
     say = progress or (lambda msg: None)
     rows = []
     for m in robots:
@@ -370,7 +370,7 @@ def _controller_row(problem, label: str, name: str, variant, *, warmup: int, drm
         return _row(label, m, status="skipped", note=f"M = {m} > --drmpc-max {drmpc_max}")
     opts = {**variant.options, **({"iterations": iterations} if variant.iterations else {})}
     try:
-        factory = (lambda: make_controller(name, **opts))
+        factory = (lambda: registry.make_controller(name, **opts))
         factory()  # import and option check before any timing
     except (ImportError, ConfigError, TypeError) as exc:
         return _row(label, m, status="skipped", note=f"unavailable: {type(exc).__name__}: {exc}")
@@ -399,7 +399,7 @@ def _annotate(rows: list[dict], ratio_to: dict | None = None) -> None:
     entry in ``ratio_to`` (default: the registry's declared ``ratio_to``) gets its median over
     that label's median at the same M."""
     if ratio_to is None:
-        ratio_to = {label: v.ratio_to for label, (_, v) in bench_variants().items() if v.ratio_to}
+        ratio_to = {label: v.ratio_to for label, (_, v) in registry.bench_variants().items() if v.ratio_to}
     for backend in {r["backend"] for r in rows}:
         mine = [r for r in rows if r["backend"] == backend and r["repeats"] > 0]
         a = loglog_exponent([r["robots"] for r in mine], [r["median_ms"] for r in mine])
