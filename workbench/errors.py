@@ -10,6 +10,7 @@ does an unknown key, ``unknown key; allowed keys: a, b, c`` (the key is the fiel
 
 from __future__ import annotations
 
+import difflib
 import re
 
 #: The documented shape of a bad-name message, ``must be one of a, b, c; got 'x'``: any error of
@@ -30,8 +31,6 @@ def _hint(field: str, message: str) -> str:
         if m is None:
             return ""
         value = field.rsplit(".", 1)[-1]
-    import difflib
-
     allowed = [a.strip() for a in m.group("allowed").split(",")]
     close = difflib.get_close_matches(value, allowed, n=1, cutoff=0.6)
     return f" (did you mean {close[0]!r}?)" if close else ""

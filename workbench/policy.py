@@ -51,6 +51,7 @@ import json
 import math
 import os
 import zipfile
+import zlib  # noqa: F401  (zlib.error is caught by load_policy)
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -59,6 +60,7 @@ from . import features
 from .errors import ConfigError, ConfigTypeError
 from .io import atomic_savez, loads, strict_json
 from .robots import KINDS, check_policy_robot, get as robot_model
+from . import validation as V
 from .validation import MAX_ROBOTS, input_file
 
 FORMAT = "dslc-policy/1"
@@ -233,7 +235,6 @@ def _expect(name: str, shape: tuple, dtype, small: dict) -> None:
 def _read_archive(path) -> dict:
     """The members of the policy archive at ``path``, each header read and bounded before its
     data; raises :class:`_Bad`, ``OSError`` or a zip/zlib error for a malformed file."""
-    import zlib  # noqa: F401  (zlib.error is caught by the caller)
 
     with open(path, "rb") as raw:
         with zipfile.ZipFile(raw) as zf:
@@ -340,8 +341,10 @@ def _parse(data: dict, path, what: str) -> PolicyData:
     if not all(np.isfinite(w).all() for w in (actor, attacker, critic)):
         raise ConfigError(what, f"{path}: weights contain non-finite numbers")
     beta = np.asarray(data["beta"], float)
-    if not np.all(np.isfinite(beta) & (beta >= 0) & (beta <= 1)):
-        raise ConfigError(what, f"{path}: training beta must be in [0, 1]")
+    try:   # the attack's rule (workbench.validation.probability), said of the file
+        V.probability(what, beta)
+    except ConfigError as exc:
+        raise ConfigError(what, f"{path}: training beta: {exc.reason}") from None
     try:
         meta = loads(str(data["meta"]))
     except ValueError:

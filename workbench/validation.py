@@ -6,7 +6,11 @@ field.  Dataclasses call them from ``__post_init__`` so that an invalid object n
 
 from __future__ import annotations
 
+import difflib
+import errno
 import math
+import os
+import stat as st
 from collections.abc import Sequence
 from dataclasses import fields
 from typing import Any
@@ -96,8 +100,6 @@ def probability(field: str, value: Any) -> float | tuple:
 
 def did_you_mean(value: Any, allowed: Sequence[str]) -> str:
     """``" (did you mean 'x'?)"`` for the closest allowed name, or ``""`` when none is close."""
-    import difflib
-
     if not isinstance(value, str):
         return ""
     close = difflib.get_close_matches(value, list(allowed), n=1, cutoff=0.6)
@@ -199,8 +201,6 @@ MAX_NAME_BYTES = 255
 
 def _os_reason(exc: BaseException) -> str:
     """What an OSError (or the RuntimeError of a symlink loop) means, in words."""
-    import errno
-
     if isinstance(exc, RuntimeError):
         return "symlink loop"
     code = getattr(exc, "errno", None)
@@ -214,8 +214,6 @@ def path_text(field: str, value: Any) -> str:
     """``value`` as a path string, refusing what no file system accepts: not text, empty, a NUL
     byte, not encodable, longer than :data:`MAX_PATH_BYTES` or a component longer than
     :data:`MAX_NAME_BYTES`."""
-    import os
-
     if not isinstance(value, (str, os.PathLike)):
         raise ConfigTypeError(field, f"must be a path, got {type(value).__name__} {value!r}")
     text = os.fspath(value)
@@ -241,9 +239,6 @@ def path_text(field: str, value: Any) -> str:
 def stat_path(field: str, text: str):
     """``os.stat`` of ``text`` (following symlinks), or None when nothing is there; any other
     failure (symlink loop, a file where a folder should be, permission) is a ConfigError."""
-    import errno
-    import os
-
     try:
         return os.stat(text)
     except FileNotFoundError:
@@ -261,9 +256,6 @@ def stat_path(field: str, text: str):
 def input_file(field: str, path: Any, *, max_bytes: int | None = None) -> str:
     """An existing, readable regular file (not a folder, FIFO or device), at most ``max_bytes``
     long; returns the path text or raises a ConfigError naming ``field``."""
-    import os
-    import stat as st
-
     text = path_text(field, path)
     info = stat_path(field, text)
     if info is None:
