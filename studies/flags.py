@@ -36,7 +36,7 @@ from workbench.problem import COST_PRESETS, Costs, Timing
 from workbench.reference import KINDS as REFERENCE_KINDS
 from workbench.robots import DEFAULT as DEFAULT_ROBOT, KINDS as ROBOT_KINDS
 from workbench.tasks import KINDS as TASK_KINDS
-from workbench.validation import MAX_CELLS, MAX_SEEDS
+from workbench.validation import MAX_CELLS, MAX_SEEDS  # noqa: F401  (MAX_SEEDS: the bound check_seeds names)
 
 from .outputs import command_name, force_option
 
