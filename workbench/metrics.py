@@ -83,9 +83,10 @@ class MetricSettings:
         where the two values come from."""
         limit = iae_window_limit(timing)
         if self.iae_start > limit + 1e-12:
-            raise ConfigError(field, f"must be <= {max(limit, 0):g} s, the start of the last control interval of the "
-                                     f"{runs} (timing.duration = {timing.duration:g} s; the IAE integrates from "
-                                     f"iae_start to the end: an empty window makes every IAE 0); got "
+            top = max(limit, 0)
+            raise ConfigError(field, f"must be <= {top:g} s, the start of the last control interval of the {runs} "
+                                     f"(allowed: [0, {top:g}] s for timing.duration = {timing.duration:g} s; the IAE "
+                                     f"integrates from iae_start to the end: an empty window makes every IAE 0); got "
                                      f"{self.iae_start:g} s{f' ({sources})' if sources else ''}")
 
 
