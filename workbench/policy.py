@@ -51,14 +51,17 @@ import json
 import math
 import os
 import zipfile
+import zlib  # noqa: F401  (zlib.error is caught by load_policy)
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from . import features
 from .errors import ConfigError, ConfigTypeError
-from .io import atomic_savez
-from .problem import MAX_ROBOTS
+from .io import atomic_savez, loads, strict_json
+from .robots import KINDS, check_policy_robot, get as robot_model
+from . import validation as V
+from .validation import MAX_ROBOTS, input_file
 
 FORMAT = "dslc-policy/1"
 ROLES = ("learner", "attacker")
@@ -161,8 +164,6 @@ USES = ("learner", "attacker")
 
 def _strict(value):
     """Strict-JSON copy of ``value`` (:func:`workbench.io.strict_json`)."""
-    from .io import strict_json
-
     return strict_json(value)
 
 
@@ -234,7 +235,6 @@ def _expect(name: str, shape: tuple, dtype, small: dict) -> None:
 def _read_archive(path) -> dict:
     """The members of the policy archive at ``path``, each header read and bounded before its
     data; raises :class:`_Bad`, ``OSError`` or a zip/zlib error for a malformed file."""
-    import zlib  # noqa: F401  (zlib.error is caught by the caller)
 
     with open(path, "rb") as raw:
         with zipfile.ZipFile(raw) as zf:
@@ -295,9 +295,7 @@ def _read_archive(path) -> dict:
 def _state_dims() -> tuple[int, ...]:
     """The state dimension NX of every registered robot model (bounds a file's neighbourhood
     before its robot kind, in the meta, is read)."""
-    from .robots import KINDS, get
-
-    return tuple(get(kind).NX for kind in KINDS)
+    return tuple(robot_model(kind).NX for kind in KINDS)
 
 
 def load_policy(path, what: str = "policy") -> PolicyData:
@@ -311,8 +309,6 @@ def load_policy(path, what: str = "policy") -> PolicyData:
     most :data:`MAX_POLICY_BYTES` in all.  Object arrays, corrupt deflate streams, bad CRCs,
     truncated members, non-finite weights and ill-formed meta are all one-line errors.
     """
-    from .validation import input_file
-
     if not isinstance(path, (str, os.PathLike)):
         raise ConfigTypeError(what, f"must be the path of a policy .npz file, got {type(path).__name__} {path!r}")
     input_file(what, path, max_bytes=MAX_POLICY_BYTES)
@@ -345,11 +341,11 @@ def _parse(data: dict, path, what: str) -> PolicyData:
     if not all(np.isfinite(w).all() for w in (actor, attacker, critic)):
         raise ConfigError(what, f"{path}: weights contain non-finite numbers")
     beta = np.asarray(data["beta"], float)
-    if not np.all(np.isfinite(beta) & (beta >= 0) & (beta <= 1)):
-        raise ConfigError(what, f"{path}: training beta must be in [0, 1]")
+    try:   # the attack's rule (workbench.validation.probability), said of the file
+        V.probability(what, beta)
+    except ConfigError as exc:
+        raise ConfigError(what, f"{path}: training beta: {exc.reason}") from None
     try:
-        from .io import loads
-
         meta = loads(str(data["meta"]))
     except ValueError:
         try:  # older writers: NaN literals in meta (read, then kept strict)
@@ -414,8 +410,16 @@ def check_policy_file(path, problem, role: str = "learner", field: str = "policy
     if role not in USES:
         raise ConfigError("role", f"must be one of {', '.join(USES)}; got {role!r}")
     data = load_policy(path, field)
-    from .robots import check_policy_robot
+    return data, check_policy_use(data, path, problem, role, field, controller=controller)
 
+
+def check_policy_use(data: PolicyData, path, problem, role: str = "learner", field: str = "policy", *,
+                     controller: str | None = None) -> list[str]:
+    """The checks of :func:`check_policy_file` on a policy already read (``data``, from ``path``):
+    a reader that meets one file on many teams (a sweep) reads it once and checks each use.
+    Returns the notes; raises ConfigError naming ``field``."""
+    if role not in USES:
+        raise ConfigError("role", f"must be one of {', '.join(USES)}; got {role!r}")
     check_policy_robot(data, problem, field)  # first: the dimension alone can mislead across robot kinds
     data.check_compatible(problem.neighbourhood_dim, field)
     if role == "learner" and data.role == "attacker":
@@ -434,4 +438,4 @@ def check_policy_file(path, problem, role: str = "learner", field: str = "policy
         notes.append(f"{field}: {path} was trained at beta {fmt(trained)}, used at beta {fmt(used)}")
     if role == "learner" and controller is not None and data.controller != controller:
         notes.append(f"{field}: {path} was trained by {data.controller}, deployed by {controller}")
-    return data, notes
+    return notes

@@ -6,7 +6,11 @@ field.  Dataclasses call them from ``__post_init__`` so that an invalid object n
 
 from __future__ import annotations
 
+import difflib
+import errno
 import math
+import os
+import stat as st
 from collections.abc import Sequence
 from dataclasses import fields
 from typing import Any
@@ -14,6 +18,20 @@ from typing import Any
 import numpy as np
 
 from .errors import ConfigError, ConfigTypeError
+
+# ---------------------------------------------------------------------------- shared bounds
+#: Largest team any command accepts (the benchmarks go to 10^4 robots).  Here, on the ground
+#: floor, because the problem, the attack settings, the policy reader and the sweep's grid all
+#: bound a team by it.
+MAX_ROBOTS = 100_000
+#: Largest seed of a numpy Generator that any setting takes: what a TOML file (a signed 64-bit
+#: integer) can hold.
+MAX_SEED = 2**63 - 1
+#: Most seeds per cell of a grid of runs (a sweep's ``seeds``), and most cells of one grid
+#: (controllers x robots x beta x bounds x seeds x attacks): every cell is a file, and a grid
+#: beyond this is a typo, not a study.
+MAX_SEEDS = 10_000
+MAX_CELLS = 100_000
 
 
 def real(field: str, value: Any, *, low: float | None = None, high: float | None = None,
@@ -47,10 +65,41 @@ def integer(field: str, value: Any, *, low: int | None = None, high: int | None 
     return v
 
 
+def team_size(field: str, value: Any) -> int:
+    """A team size M: an integer in [1, :data:`MAX_ROBOTS`]."""
+    return integer(field, value, low=1, high=MAX_ROBOTS)
+
+
+def seed(field: str, value: Any) -> int:
+    """A Generator seed: an integer in [0, :data:`MAX_SEED`]."""
+    return integer(field, value, low=0, high=MAX_SEED)
+
+
+def seed_count(field: str, value: Any) -> int:
+    """A number of seeds: an integer in [1, :data:`MAX_SEEDS`]."""
+    return integer(field, value, low=1, high=MAX_SEEDS)
+
+
+def probability(field: str, value: Any) -> float | tuple:
+    """An attack probability beta: a number in [0, 1] (returned as a float), or a per-robot
+    vector of them (returned as a tuple of floats) with at most :data:`MAX_ROBOTS` entries,
+    counted before any entry is converted.  Text and booleans are refused at any depth."""
+    if np.ndim(value) == 0 and not isinstance(value, (list, tuple)):
+        return real(field, value, low=0.0, high=1.0)
+    n = len(value) if hasattr(value, "__len__") else 0
+    if n > MAX_ROBOTS:
+        raise ConfigError(field, f"a beta vector has one entry per robot, at most {MAX_ROBOTS} (MAX_ROBOTS); got {n}")
+    beta = matrix(field, value, (None,))
+    if beta.size == 0:
+        raise ConfigError(field, "must be a number in [0, 1] or one per robot, got []")
+    bad = np.flatnonzero((beta < 0) | (beta > 1))
+    if bad.size:
+        raise ConfigError(field, f"every beta_i must be in [0, 1], got beta_{bad[0]} = {beta[bad[0]]:g}")
+    return freeze(beta)
+
+
 def did_you_mean(value: Any, allowed: Sequence[str]) -> str:
     """``" (did you mean 'x'?)"`` for the closest allowed name, or ``""`` when none is close."""
-    import difflib
-
     if not isinstance(value, str):
         return ""
     close = difflib.get_close_matches(value, list(allowed), n=1, cutoff=0.6)
@@ -152,8 +201,6 @@ MAX_NAME_BYTES = 255
 
 def _os_reason(exc: BaseException) -> str:
     """What an OSError (or the RuntimeError of a symlink loop) means, in words."""
-    import errno
-
     if isinstance(exc, RuntimeError):
         return "symlink loop"
     code = getattr(exc, "errno", None)
@@ -170,8 +217,6 @@ def path_text(field: str, value: Any) -> str:
     """``value`` as a path string, refusing what no file system accepts: not text, empty, a NUL
     byte, not encodable, longer than :data:`MAX_PATH_BYTES` or a component longer than
     :data:`MAX_NAME_BYTES`."""
-    import os
-
     if not isinstance(value, (str, os.PathLike)):
         raise ConfigTypeError(field, f"must be a path, got {type(value).__name__} {value!r}")
     text = os.fspath(value)
@@ -197,9 +242,6 @@ def path_text(field: str, value: Any) -> str:
 def stat_path(field: str, text: str):
     """``os.stat`` of ``text`` (following symlinks), or None when nothing is there; any other
     failure (symlink loop, a file where a folder should be, permission) is a ConfigError."""
-    import errno
-    import os
-
     try:
         return os.stat(text)
     except FileNotFoundError:
@@ -217,9 +259,6 @@ def stat_path(field: str, text: str):
 def input_file(field: str, path: Any, *, max_bytes: int | None = None) -> str:
     """An existing, readable regular file (not a folder, FIFO or device), at most ``max_bytes``
     long; returns the path text or raises a ConfigError naming ``field``."""
-    import os
-    import stat as st
-
     text = path_text(field, path)
     info = stat_path(field, text)
     if info is None:
