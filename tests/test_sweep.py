@@ -217,7 +217,7 @@ def test_trained_option_and_training_knobs_are_resolved(tmp_path):
     assert {c.train_key for c in cells} == {"fake-trainer_M2_b0.4_none"}
     cfg = wb_config.from_dict(S.train_config(sp, 3, 0.6))
     assert cfg.problem.robots == 2 and cfg.problem.attack.probability == 0.4 and cfg.problem.attack.model == "none"
-    assert S._resolve({"policy": S.TRAINED, "learn": False}, "/p.npz") == {"policy": "/p.npz", "learn": False}
+    assert S.resolve({"policy": S.TRAINED, "learn": False}, "/p.npz") == {"policy": "/p.npz", "learn": False}
 
 
 # ---------------------------------------------------------------------------- durability

@@ -199,7 +199,7 @@ MAX_PATH_BYTES = 4096
 MAX_NAME_BYTES = 255
 
 
-def _os_reason(exc: BaseException) -> str:
+def os_reason(exc: BaseException) -> str:
     """What an OSError (or the RuntimeError of a symlink loop) means, in words."""
     if isinstance(exc, RuntimeError):
         return "symlink loop"
@@ -210,7 +210,6 @@ def _os_reason(exc: BaseException) -> str:
         getattr(exc, "strerror", None) or type(exc).__name__)
 
 
-os_reason = _os_reason  # the public name (studies.outputs)
 
 
 def path_text(field: str, value: Any) -> str:
@@ -251,7 +250,7 @@ def stat_path(field: str, text: str):
     except OSError as exc:
         if exc.errno == errno.ENOTDIR:
             raise ConfigError(field, f"{text}: a part of the path is a file, not a directory") from None
-        raise ConfigError(field, f"{text}: {_os_reason(exc)}") from None
+        raise ConfigError(field, f"{text}: {os_reason(exc)}") from None
     except ValueError as exc:  # embedded NUL and friends
         raise ConfigError(field, f"{text}: {exc}") from None
 

@@ -33,7 +33,7 @@ from workbench.problem import Limits
 from .. import plots, tables
 from ..plot_command import plot_sweep
 from ..sweep import SweepSpec, beta_label, cell_config, parse_values, plan
-from ..sweep import _merge as merge
+from ..sweep import merge
 
 KINDS = ("paper", "workbench")
 

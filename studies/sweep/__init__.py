@@ -108,9 +108,6 @@ from .spec import (ATTACKS, INITIAL, LATER_FIELDS, MAX_CELLS, PLACEHOLDERS, REPL
                    TRAINED, SweepSpec, beta_label, bound_label, check_bounds, iae_start)
 from .store import RUN_COLUMNS, SUMMARY_COLUMNS, TIMING_COLUMNS, response_record, strict_json, write_outputs
 
-#: Kept under their former names (``_resolve``, ``_merge``) for callers of the single-module sweep.
-_resolve = resolve
-_merge = merge
 
 __all__ = ["ATTACKS", "CURVE_MAX_POSES", "CURVE_MAX_ROBOTS", "Cell", "INITIAL", "LATER_FIELDS", "MAX_CELLS",
            "PLACEHOLDERS", "REPLAYED", "RESPONSE", "RUN_COLUMNS", "SCHEDULER_TIMEOUT", "SUMMARY_COLUMNS",
