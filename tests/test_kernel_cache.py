@@ -280,7 +280,7 @@ def _scenario_kernel(problem):
     """(kernel used, note) of DRMPC's SQP evaluation on ``problem``."""
     from solvers import drmpc
 
-    drmpc._CACHE.clear()
+    drmpc.CACHE.clear()
     c = drmpc.DRMPCController(kernel="auto")
     c.reset(problem, np.random.default_rng(0))
     k = c.manifest()["kernel"]

@@ -55,7 +55,7 @@ def test_drmpc_falls_back_to_casadi_without_a_compiler(tmp_path, monkeypatch):
 
     monkeypatch.setenv("DSLC_KERNEL_CACHE", str(tmp_path))
     monkeypatch.setenv("CC", "/nonexistent/cc")
-    drmpc._CACHE.clear()
+    drmpc.CACHE.clear()
     try:
         p = Problem(robots=2, timing=Timing(duration=0.1), attack=AttackSpec(model="linear", probability=0.5))
         with pytest.warns(RuntimeWarning, match="kernel = 'c' unavailable"):
@@ -66,7 +66,7 @@ def test_drmpc_falls_back_to_casadi_without_a_compiler(tmp_path, monkeypatch):
         traj = simulate(p, c, np.random.default_rng(1))
         assert traj.status == "ok" and c.summary()["solver_failures"] == 0
     finally:
-        drmpc._CACHE.clear()
+        drmpc.CACHE.clear()
 
 
 def test_fallback_directory_trusted_only_if_private(tmp_path):

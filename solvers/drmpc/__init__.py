@@ -121,7 +121,7 @@ from __future__ import annotations
 
 from .controller import DRMPCController, DRMPCSettings
 from .game import GameOutcome, GameRecord, LocalGame, LocalSolution, Scenarios
-from .local import _CACHE, Layout, LocalProblem, rk4
+from .local import CACHE, Layout, LocalProblem, rk4
 
 __all__ = ["DRMPCController", "DRMPCSettings", "GameOutcome", "GameRecord", "Layout", "LocalGame", "LocalProblem", "LocalSolution",
-           "Scenarios", "rk4", "_CACHE"]
+           "Scenarios", "rk4", "CACHE"]

@@ -426,7 +426,7 @@ class DRMPCController(Controller):
         """QRQP re-solves so far by the QP solvers of the (cached, shared) local problem."""
         if self.local is None or not self.local.has_sqp:
             return 0
-        return sum(q.fallbacks for q in self.local.sqp._qp.values())
+        return self.local.sqp.qp_fallbacks
 
     def manifest(self) -> dict:
         cfg = self.settings

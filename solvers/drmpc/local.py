@@ -286,15 +286,15 @@ class LocalProblem:
 
 
 #: Local problems by shape and settings (thread id included: their buffers belong to one thread).
-_CACHE: dict = {}
+CACHE: dict = {}
 
 
 def local_problem(key, model, steps, dt, Q, R_s, R_a, linear, ipopt, solver="sqp", sqp=None,
                   kernel="auto") -> LocalProblem:
     """Build (or reuse) the local problem of one neighbourhood shape."""
-    if key not in _CACHE:
-        if len(_CACHE) > 16:
-            _CACHE.pop(next(iter(_CACHE)))
-        _CACHE[key] = LocalProblem(model, steps, dt, Q, R_s, R_a, linear=linear, ipopt=ipopt, solver=solver, sqp=sqp,
+    if key not in CACHE:
+        if len(CACHE) > 16:
+            CACHE.pop(next(iter(CACHE)))
+        CACHE[key] = LocalProblem(model, steps, dt, Q, R_s, R_a, linear=linear, ipopt=ipopt, solver=solver, sqp=sqp,
                                    kernel=kernel)
-    return _CACHE[key]
+    return CACHE[key]

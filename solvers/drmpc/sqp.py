@@ -547,6 +547,11 @@ class EpigraphSQP:
         self.model = model
         self._qp: dict = {}
 
+    @property
+    def qp_fallbacks(self) -> int:
+        """QRQP re-solves so far by this SQP's QP solvers."""
+        return sum(q.fallbacks for q in self._qp.values())
+
     def qp(self, S: int) -> DenseQP:
         if S not in self._qp:
             self._qp[S] = DenseQP(self.model.nu * self.model.N + 1, S)

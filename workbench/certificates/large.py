@@ -365,14 +365,14 @@ def _variance_pairs(team: SampledTeam, Bd):
 
 def _variance_form(team: SampledTeam, Pv, Bd, nzd: int):
     """sum_p M_p' P_l(p) M_p (module docstring of ``mean_square``) as an AffineCOO in P."""
-    from .mean_square import _bd_blocks
+    from .mean_square import bd_blocks
 
     nx, nu, N = team.nx, team.nu, team.nx * team.robots
     rows_l, cols_i, pos = _variance_pairs(team, Bd)
     if not len(rows_l):
         return None
     npair = len(rows_l)
-    bl = _bd_blocks(Bd, rows_l, cols_i, nx, nu) * np.sqrt(1 - team.beta[cols_i])[:, None, None]   # [pairs, NX, NU]
+    bl = bd_blocks(Bd, rows_l, cols_i, nx, nu) * np.sqrt(1 - team.beta[cols_i])[:, None, None]   # [pairs, NX, NU]
     r = (nx * np.arange(npair)[:, None, None] + np.arange(nx)[None, :, None]) * np.ones((1, 1, nu), int)
     c = N + (nu * pos[cols_i][:, None, None] + np.arange(nu)[None, None, :]) * np.ones((1, nx, 1), int)
     W = sp.csr_matrix((bl.ravel(), (r.ravel(), c.ravel())), shape=(nx * npair, nzd))

@@ -399,7 +399,7 @@ def _add_variance_blocks(team: SampledTeam, blocks: dict, sizes: list, Xa, act, 
     if not len(rows_l):
         return rows_l
     npair = len(rows_l)
-    bl = _bd_blocks(Bd, rows_l, cols_i, ds, du)                                            # [P, NX, NU]
+    bl = bd_blocks(Bd, rows_l, cols_i, ds, du)                                            # [P, NX, NU]
     sel = sp.csr_matrix((np.ones(ds * npair), (np.arange(ds * npair), (ds * rows_l[:, None] + np.arange(ds)).ravel())),
                         shape=(ds * npair, N))
     sizes[3] = ds * npair
@@ -496,7 +496,7 @@ def solve(team: SampledTeam, *, structure: str = "block", margin: float, p_max: 
     return SDPSolution(status, X, Ks, solve_ms, D)
 
 
-def _bd_blocks(Bd, rows_l, cols_i, nx: int = 4, nu: int = 2) -> np.ndarray:
+def bd_blocks(Bd, rows_l, cols_i, nx: int = 4, nu: int = 2) -> np.ndarray:
     """The NX x NU blocks B_d[l, i] for the given pairs [P, NX, NU]."""
     Bc = sp.csr_matrix(Bd)
     r = (nx * rows_l[:, None, None] + np.arange(nx)[None, :, None]) * np.ones((1, 1, nu), int)
