@@ -90,12 +90,17 @@ import numpy as np
 
 from workbench import validation as V
 from workbench.adversary import BLACK_BOX_METHODS
+from workbench.adversary import CALIBRATION_STREAM as _CALIBRATION_STREAM
+from workbench.adversary import STEALTH_SCALES
 from workbench.errors import ConfigError
 
 #: Most closed-loop rollouts one best response may spend (:meth:`SearchSettings.budget`).
 MAX_ROLLOUTS = 1_000_000
-#: Spawn-key heads of the search's streams: training rollouts, validation rollouts, the optimiser.
+#: Spawn-key heads of the search's streams: training rollouts, validation rollouts, the optimiser,
+#: the detector's calibration.
 TRAINING_STREAM, VALIDATION_STREAM, OPTIMISER_STREAM = 2, 3, 4
+CALIBRATION_STREAM = _CALIBRATION_STREAM  # the actor-critic trainer's, so both calibrate on the same runs
+
 #: Columns of a search's curve (one row per generation; generation 0 holds the starts).
 CURVE_COLUMNS = ("generation", "rollouts", "best", "mean", "best_so_far", "diverged")
 
@@ -133,6 +138,11 @@ class SearchSettings:
     iae_cap : float
         c of the damage score: finite IAEs are capped at c, a diverged run scores
         c (2 - t_d / t_sim) (> 0, finite).
+    stealth_rate : float, optional
+        rho in (0, 1): the stealthy best response, whose mean detection rate under the
+        defender's residual detector must stay at most rho (module docstring, Stealth). It
+        needs a detector in the defender's configuration, and rho above its false-alarm rate
+        (checked by :func:`search`). Default None: no constraint.
     """
 
     method: str = "cma"
@@ -146,6 +156,7 @@ class SearchSettings:
     min_gain: float = 0.05
     features: str = "tanh"
     iae_cap: float = 1e4
+    stealth_rate: float | None = None
 
     def __post_init__(self):
         V.choice("search.method", self.method, BLACK_BOX_METHODS)
@@ -159,14 +170,18 @@ class SearchSettings:
         V.real("search.min_gain", self.min_gain, low=0.0, high=1.0, high_open=True)
         V.choice("search.features", self.features, ("tanh", "linear"))
         V.real("search.iae_cap", self.iae_cap, low=0.0, low_open=True)
+        if self.stealth_rate is not None:
+            V.real("search.stealth_rate", self.stealth_rate, low=0.0, high=1.0, low_open=True, high_open=True)
         if self.budget(3) > MAX_ROLLOUTS:
             raise ConfigError("search.generations", f"the search would make up to {self.budget(3)} rollouts (population "
                                                     f"x generations x training_seeds + validation); at most "
                                                     f"{MAX_ROLLOUTS} (MAX_ROLLOUTS)")
 
     def budget(self, starts: int) -> int:
-        """Most closed-loop rollouts of a search from ``starts`` start candidates."""
-        return (starts * self.training_seeds + self.population * self.generations * self.training_seeds
+        """Most closed-loop rollouts of a search from ``starts`` start candidates (a stealthy
+        search adds the scaled copies of its best start, :data:`STEALTH_SCALES`)."""
+        ladder = len(STEALTH_SCALES) if self.stealth_rate is not None else 0
+        return ((starts + ladder) * self.training_seeds + self.population * self.generations * self.training_seeds
                 + (starts + self.finalists) * self.validation_seeds)
 
     def to_dict(self) -> dict:
@@ -240,6 +255,7 @@ class _Search:
         self.curve: list[dict] = []
         self.points: list[tuple[float, int, np.ndarray]] = []     # (training score, order, W) of search points
         self.best_so_far = -math.inf
+        self.detector: dict | None = None     # the threshold the rollouts ran with (stealthy search)
 
     # ------------------------------------------------------------------ scoring
     def scores(self, candidates: list[tuple[str, np.ndarray]], stream_head: int, seeds: int) -> list[dict]:
@@ -264,16 +280,21 @@ class _Search:
             runs = [self.cache[c] for c in slots[i * seeds:(i + 1) * seeds]]
             sc = [damage_score(r["IAE"], r["run_status"], r["diverged_at"], r["duration"], self.s.iae_cap) for r in runs]
             diverged = sum(r["run_status"] != "ok" for r in runs)
-            out.append({"score": float(np.mean(sc)), "IAE": float(np.mean([r["IAE"] for r in runs])) if not diverged
-                        else math.inf, "diverged": diverged, "per_seed": sc})
+            det = [_rate(r.get("detection_rate", math.nan)) for r in runs]
+            row = {"score": float(np.mean(sc)), "IAE": float(np.mean([r["IAE"] for r in runs])) if not diverged
+                   else math.inf, "diverged": diverged, "per_seed": sc}
+            if self.s.stealth_rate is not None:
+                row.update(detection_rate=float(np.mean(det)), detection_per_seed=det)
+            row["objective"] = stealth_objective(row["score"], row.get("detection_rate", 0.0), self.s.stealth_rate)
+            out.append(row)
         return out
 
     def generation(self, g: int, X: np.ndarray) -> list[float]:
         """Training scores of the search points X [P, d], recorded in the curve."""
         res = self.scores([(self.s.features, x.reshape(self.shape)) for x in X], TRAINING_STREAM, self.s.training_seeds)
-        sc = [r["score"] for r in res]
+        sc = [r["objective"] for r in res]
         for x, r in zip(X, res):
-            self.points.append((r["score"], len(self.points), np.array(x.reshape(self.shape))))
+            self.points.append((r["objective"], len(self.points), np.array(x.reshape(self.shape))))
         self.record(g, sc, sum(r["diverged"] for r in res))
         return sc
 
@@ -288,14 +309,25 @@ class _Search:
         started = time.perf_counter()
         start_res = self.scores([(st.features, st.weights) for st in self.starts], TRAINING_STREAM, s.training_seeds)
         if self.starts:
-            self.record(0, [r["score"] for r in start_res], sum(r["diverged"] for r in start_res))
-        mapped = [(r["score"], -i, np.clip(np.asarray(st.weights, float).ravel(), -s.weight_bound, s.weight_bound))
-                  for i, (st, r) in enumerate(zip(self.starts, start_res))
+            self.record(0, [r["objective"] for r in start_res], sum(r["diverged"] for r in start_res))
+        mapped = [(r["objective"], -i, np.clip(np.asarray(st.weights, float).ravel(), -s.weight_bound, s.weight_bound),
+                   r["score"]) for i, (st, r) in enumerate(zip(self.starts, start_res))
                   if st.features == s.features and np.shape(st.weights) == self.shape]
         mapped.sort(key=lambda t: (t[0], t[1]), reverse=True)
+        if s.stealth_rate is not None:
+            # the ladder: the most damaging start scaled towards the null attack (Stealth)
+            top = max(mapped, key=lambda t: (t[3], t[1]))[2] if mapped else np.zeros(int(np.prod(self.shape)))
+            ladder = np.array([f * top for f in STEALTH_SCALES])
+            for obj, x in zip(self.generation(0, ladder), ladder):
+                mapped.append((obj, -len(mapped), x, math.nan))
+            mapped.sort(key=lambda t: (t[0], t[1]), reverse=True)
         x0 = mapped[0][2] if mapped else np.zeros(int(np.prod(self.shape)))
         others = [m[2] for m in mapped[1:]]
         rng = np.random.default_rng(np.random.SeedSequence(self.seed, spawn_key=(OPTIMISER_STREAM,)))
+        self.sigma = s.sigma0
+        if s.stealth_rate is not None:  # a step on the scale of the stealthy start (Stealth)
+            top = float(np.max(np.abs(x0)))
+            self.sigma = min(s.sigma0, 0.5 * top) if top > 0 else s.sigma0 * min(f for f in STEALTH_SCALES if f > 0)
         (self._cma if s.method == "cma" else self._de)(x0, others, rng)
         return self.select(start_res, time.perf_counter() - started)
 
@@ -308,7 +340,7 @@ class _Search:
                 "verbose": -9, "verb_disp": 0, "verb_log": 0, "verb_filenameprefix": "",
                 "tolfun": 0, "tolfunhist": 0, "tolx": 0, "tolflatfitness": 10**9, "tolstagnation": 10**9,
                 "maxiter": s.generations + 1}
-        es = cma.CMAEvolutionStrategy(list(x0), s.sigma0, opts)
+        es = cma.CMAEvolutionStrategy(list(x0), self.sigma, opts)
         if others:
             es.inject([list(x) for x in others[:s.population]], force=True)
         for g in range(1, s.generations + 1):
@@ -323,7 +355,7 @@ class _Search:
         d = x0.size
         init = [x0] + others[:s.population - 1]
         while len(init) < s.population:
-            init.append(x0 + s.sigma0 * rng.standard_normal(d))
+            init.append(x0 + self.sigma * rng.standard_normal(d))
         init = np.clip(np.array(init, float), -s.weight_bound, s.weight_bound)
         count = [0]
 
@@ -357,28 +389,59 @@ class _Search:
                   for st, r in zip(self.starts, start_res)]
                  + [(label, score, s.features, W) for label, score, W in finalists])
         val = self.scores([(f, W) for _, _, f, W in cands], VALIDATION_STREAM, s.validation_seeds)
-        best = _choose(val, [st.transferred for st in self.starts], s.min_gain)
+        rho = s.stealth_rate
+        eligible = None if rho is None else [v["detection_rate"] <= rho for v in val]
+        best = _choose(val, [st.transferred for st in self.starts], s.min_gain, eligible)
         label, _, features, W = cands[best]
-        rows = [{"candidate": c[0], "training_score": c[1], "validation_score": v["score"], "IAE": v["IAE"],
-                 "diverged": v["diverged"], "validation_per_seed": v["per_seed"]} for c, v in zip(cands, val)]
+        rows = []
+        for c, v in zip(cands, val):
+            rows.append({"candidate": c[0], "training_score": c[1], "validation_score": v["score"], "IAE": v["IAE"],
+                         "diverged": v["diverged"], "validation_per_seed": v["per_seed"]})
+            if rho is not None:
+                rows[-1].update(detection_rate=v["detection_rate"], detection_per_seed=v["detection_per_seed"])
         selection = {"validation_seeds": s.validation_seeds, "chosen": label, "candidates": rows}
+        if rho is not None:
+            selection.update(stealth_rate=rho, feasible=bool(eligible[best]), detection_rate=val[best]["detection_rate"],
+                             detector=self.detector)
         budget = {**s.to_dict(), "starts": len(self.starts), "rollouts_max": s.budget(len(self.starts)),
                   "rollouts_used": self.rollouts, "wall_s": wall}
         return SearchResult(features, np.array(W), label, self.curve, selection, budget)
 
 
-def _choose(val: list[dict], transferred: list[bool], min_gain: float) -> int:
+def _choose(val: list[dict], transferred: list[bool], min_gain: float, eligible: list[bool] | None = None) -> int:
     """Index of the kept candidate (module docstring, Selection). ``val``: the validation
-    scores of the starts (flags ``transferred``) followed by the finalists."""
+    scores of the starts (flags ``transferred``) followed by the finalists; ``eligible``: the
+    candidates within the stealth rate (default all). With none eligible, the candidate of the
+    lowest validation detection rate (then the most damage, then the earlier)."""
+    ok = [True] * len(val) if eligible is None else list(eligible)
+    if not any(ok):
+        return min(range(len(val)), key=lambda i: (val[i]["detection_rate"], -val[i]["score"], i))
     order = lambda i: (val[i]["score"], -i)  # noqa: E731
-    pool = [i for i, t in enumerate(transferred) if t] or list(range(len(transferred))) or list(range(len(val)))
+    n = len(transferred)
+    pool = ([i for i in range(n) if transferred[i] and ok[i]] or [i for i in range(n) if ok[i]]
+            or [i for i in range(len(val)) if ok[i]])
     best = max(pool, key=order)
     need = val[best]["score"] + min_gain * abs(val[best]["score"])
-    for j in sorted((j for j in range(len(val)) if j != best), key=order, reverse=True):
+    for j in sorted((j for j in range(len(val)) if j != best and ok[j]), key=order, reverse=True):
         if val[j]["score"] >= need and val[j]["score"] > val[best]["score"] and all(
                 a >= b for a, b in zip(val[j]["per_seed"], val[best]["per_seed"])):
             return j
     return best
+
+
+def _rate(value) -> float:
+    """A rollout's detection rate as the constraint reads it: NaN (no attacked step) is 0."""
+    v = float(value)
+    return 0.0 if math.isnan(v) else v
+
+
+def stealth_objective(score: float, detection_rate: float, rate: float | None) -> float:
+    """The ranked objective of a candidate (module docstring, Stealth): its damage score within
+    the rate (or without one), else minus its excess detection rate, below every candidate
+    within the rate (damage scores are >= 0)."""
+    if rate is None or detection_rate <= rate:
+        return float(score)
+    return -float(detection_rate - rate)
 
 
 def _not_called(x):  # differential_evolution's func: the population is scored in batch (workers)
@@ -406,7 +469,64 @@ def search(defender: dict, shape, starts: list[Start], settings: SearchSettings,
     label : str
         Prefix of the jobs' keys.
     """
-    return _Search(defender, shape, starts, settings, seed, evaluate, label).run()
+    defender, detector = rollout_detector(defender, settings, seed)
+    run = _Search(defender, shape, starts, settings, seed, evaluate, label)
+    run.detector = detector
+    return run.run()
+
+
+def rollout_detector(defender: dict, settings: SearchSettings, seed: int) -> tuple[dict, dict | None]:
+    """The defender's job part as the rollouts run it, and the detector record (None without
+    a stealth rate).
+
+    Without a stealth rate the rollouts need no detector: it is switched off (the draws of a
+    run do not depend on it, :meth:`workbench.simulator.Simulator.run`), so no rollout
+    calibrates. With one, the threshold is the configuration's ``detector.threshold`` or is
+    calibrated once here (:func:`calibrate_defender`) and set in every rollout's configuration.
+    """
+    config = dict(defender["config"])
+    det = dict(config.get("detector", {}))
+    on = det.get("kind", "none") != "none"
+    rho = settings.stealth_rate
+    if rho is None:
+        if on:
+            config["detector"] = {**det, "kind": "none"}
+        return {**defender, "config": config}, None
+    if not on:
+        raise ConfigError("search.stealth_rate", "needs a residual detector ([detector] kind = chi2 or cusum, "
+                                                 "with noise) in the defender's configuration")
+    from workbench.detectors import DetectorSpec
+
+    spec = DetectorSpec(**det)
+    if rho <= spec.false_alarm:
+        raise ConfigError("search.stealth_rate", f"must be above the detector's false-alarm rate "
+                                                 f"{spec.false_alarm:g}, got {rho:g}")
+    if spec.threshold is not None:
+        record = {"source": "given", "kind": spec.kind, "threshold": spec.threshold}
+    else:
+        record = calibrate_defender(defender, seed)
+        config["detector"] = {**det, "threshold": record["threshold"]}
+    return {**defender, "config": config}, record
+
+
+def calibrate_defender(defender: dict, seed: int) -> dict:
+    """:func:`workbench.detectors.calibrate` of the defender's detector on its attack-free runs,
+    from ``SeedSequence(seed, spawn_key=(CALIBRATION_STREAM,))`` (its own stream), in this
+    process (a handful of runs, against the search's hundreds)."""
+    import tempfile
+
+    from workbench import config as wb_config
+    from workbench.detectors import calibrate
+
+    from . import runner
+    from .sweep.jobs import _materialise, _register
+
+    _register(defender)
+    with tempfile.TemporaryDirectory(prefix="calibrate-") as folder:
+        job = _materialise(defender, folder)
+        cfg = wb_config.from_dict(job["config"])
+        ctrl, _ = runner.build(cfg, job["backend"], job["options"])
+        return calibrate(cfg.problem, ctrl, np.random.SeedSequence(int(seed), spawn_key=(CALIBRATION_STREAM,)))
 
 
 def search_policy(result: SearchResult, problem, **meta):

@@ -367,6 +367,10 @@ class BestResponseLearner:
         self.box_a = problem.limits.attack_box
         self.Q, self.R_s, self.R_a = problem.Q, problem.costs.R_s, problem.costs.R_a
         self.R_a_inv = np.linalg.inv(self.R_a)
+        #: Stealth (:func:`train_best_response` with ``stealth_rate``): the residual weights S_i
+        #: [M, NU] and the multiplier lambda of the penalty lambda ||u_a||_S^2; None: no penalty.
+        self.stealth: np.ndarray | None = None
+        self.multiplier = 0.0
         self._grid: dict[int, tuple] = {}
         self.passes = 0
         self.nonfinite_passes = 0
@@ -419,6 +423,9 @@ class BestResponseLearner:
         x_n = coupling.gather(x)                                                  # [M, n]
         phi_c = features.evaluate(s.critic_features, x_n)                         # [M, F_c]
         td_sq = 0.0
+        penalty = None if self.stealth is None or self.multiplier == 0 else self.multiplier * self.stealth   # [M, NU]
+        if penalty is not None:
+            R_eff = self.R_a[None] + penalty[:, :, None] * np.eye(len(self.R_a))[None]          # [M, NU, NU]
         for k in range(self.N):  # horizon steps
             us = predict(t0 + k * T, x, x_n, params, coupling)                    # [M, NU]
             phi_a = features.evaluate(s.attacker_features, x_n)                   # [M, F_a]
@@ -428,8 +435,9 @@ class BestResponseLearner:
             x_next = x + T * (f + np.matmul(g, u[:, :, None])[:, :, 0])           # [M, NX]
             coupling_next, params_next, lin_next = self._at(j0 + k + 1)
             x_n_next = coupling_next.gather(x_next)                               # [M, n]
+            pen = _quad(ua, self.R_a) if penalty is None else _quad(ua, self.R_a) + np.sum(penalty * ua**2, axis=1)
             rho = (0.5 * T * (_quad(x_n, self.Q) + _quad(x_n_next, self.Q))
-                   + T * (_quad(us, self.R_s) - beta * _quad(ua, self.R_a)))      # [M]
+                   + T * (_quad(us, self.R_s) - beta * pen))                      # [M]
             phi_c_next = features.evaluate(s.critic_features, x_n_next)           # [M, F_c]
             sigma = phi_c_next - phi_c
             zeta = rho + np.sum(sigma * Wc, axis=1)                               # [M]
@@ -437,7 +445,10 @@ class BestResponseLearner:
             td_sq += float(np.mean(zeta**2))
             G = neighbour_sum(features.value_gradient(s.critic_features, Wc, x_n), coupling)   # [M, NX]
             gG = np.matmul(G[:, None, :], g)[:, 0, :]                             # [M, NU] = g_i' G_i
-            target = np.clip(0.5 * gG @ self.R_a_inv.T, -self.box_a, self.box_a)
+            if penalty is None:
+                target = np.clip(0.5 * gG @ self.R_a_inv.T, -self.box_a, self.box_a)
+            else:  # the maximiser of the penalised Hamiltonian: (R_a + lambda diag S_i)^-1
+                target = np.clip(0.5 * np.linalg.solve(R_eff, gG[:, :, None])[:, :, 0], -self.box_a, self.box_a)
             Wa = Wa + s.eta_a * phi_a[:, :, None] * (target - ua)[:, None, :]
             x, x_n, coupling, params, lin, phi_c = x_next, x_n_next, coupling_next, params_next, lin_next, phi_c_next
         self.passes += 1
@@ -611,7 +622,7 @@ def attacker_data(problem, kind: str, weights, meta: dict | None = None):
 
 def train_best_response(problem, defender: Controller, *, episodes: int, seed: int,
                         settings: BestResponseSettings | None = None, validation: int = VALIDATION_EPISODES, metrics=None,
-                        callback=None) -> BestResponse:
+                        callback=None, stealth_rate: float | None = None) -> BestResponse:
     """Learn the best-response attacker against ``defender`` over ``episodes`` closed-loop runs.
 
     Episode e = 1..K simulates ``problem`` with ``defender`` and with a :class:`LearningAttack`.
@@ -651,14 +662,25 @@ def train_best_response(problem, defender: Controller, *, episodes: int, seed: i
         Settings of the IAE and J_c.
     callback : callable, optional
         Called with each :class:`EpisodeRecord` as its episode ends (progress bars).
+    stealth_rate : float, optional
+        rho: train the stealthy best response, whose validation detection rate under the
+        problem's residual detector stays at most rho (module docstring, Stealth). Needs
+        ``problem.detector`` on, rho in (false_alarm, 1) and ``validation >= 1``.
+        ``selection["stealth"]`` records the threshold, the multiplier and the detection rate
+        of every episode, and whether the kept candidate meets the rate.
     """
     from .metrics import evaluate
     from .simulator import Simulator
 
     V.integer("episodes", episodes, low=1)
     V.integer("validation", validation, low=0)
+    problem, stealth = _stealth_problem(problem, defender, seed, stealth_rate, validation)
     learner = BestResponseLearner(problem, settings)
     attack = LearningAttack(learner, defender)
+    if stealth is not None:
+        learner.stealth = stealth_weights(problem)                               # [M, NU]
+        base = stealth.pop("base_multiplier")
+        learner.multiplier, level = base, 0
     candidates = []   # (score, W_c, W_a) of the initial weights and of the weights after each episode
     if validation:
         candidates.append(_candidate(problem, defender, learner, "initial", seed, validation, metrics))
@@ -666,16 +688,102 @@ def train_best_response(problem, defender: Controller, *, episodes: int, seed: i
     for k in range(episodes):  # curve rows and candidates are numbered from 1, as in `workbench train`
         m = evaluate(Simulator(problem, defender, attack).run(episode_rng(seed, k)), metrics)
         curve.append(EpisodeRecord(k + 1, m.iae, m.jc, m.status))
+        if stealth is not None:  # the dual step on the multiplier (module docstring, Stealth)
+            rate = 0.0 if math.isnan(m.detection_rate) else float(m.detection_rate)
+            stealth["episodes"].append({"episode": k + 1, "multiplier": learner.multiplier, "detection_rate": rate})
+            level = min(max(level + (1 if rate > stealth_rate else -1), -STEALTH_LEVELS), STEALTH_LEVELS)
+            learner.multiplier = base * STEALTH_DUAL_STEP ** level
         if validation:
             candidates.append(_candidate(problem, defender, learner, k + 1, seed, validation, metrics))
         if callback is not None:
             callback(curve[-1])
     chosen = "final"
+    if stealth is not None:  # the strongest candidate scaled towards the null attack (Stealth)
+        _, Wc, Wa = candidates[_strongest([c[0] for c in candidates])]
+        kept_c, kept_a, kept_m = learner.Wc, learner.Wa, learner.multiplier
+        for f in STEALTH_SCALES:
+            learner.Wc, learner.Wa = Wc, f * Wa
+            candidates.append(_candidate(problem, defender, learner, f"scaled {f:g}", seed, validation, metrics))
+        learner.Wc, learner.Wa, learner.multiplier = kept_c, kept_a, kept_m
     if candidates:
-        score, learner.Wc, learner.Wa = candidates[_strongest([c[0] for c in candidates])]
+        scores = [c[0] for c in candidates]
+        within = None if stealth is None else [c["detection_rate"] <= stealth_rate for c in scores]
+        best = _strongest(scores, within)
+        score, learner.Wc, learner.Wa = candidates[best]
         chosen = score["candidate"]
+        if stealth is not None:
+            stealth.update(feasible=bool(within[best]), detection_rate=score["detection_rate"])
     selection = {"validation_episodes": validation, "chosen": chosen, "validation_IAE": [c[0] for c in candidates]}
+    if stealth is not None:
+        selection["stealth"] = stealth
     return BestResponse(learner, curve, attack.predictor.to_dict(), selection)
+
+
+#: Factors of the scaled copies of the strongest candidate that a stealthy attacker also
+#: validates (0: the null attack, within any rate; module docstring, Stealth).
+STEALTH_SCALES = (0.5, 0.25, 0.125, 0.0625, 0.03125, 0.0)
+#: Factor of the stealth multiplier's dual step per episode (module docstring, Stealth).
+STEALTH_DUAL_STEP = 4.0
+#: The multiplier stays within base x STEALTH_DUAL_STEP ** [-STEALTH_LEVELS, STEALTH_LEVELS].
+STEALTH_LEVELS = 12
+#: Spawn-key head of the detector's calibration stream (shared with :mod:`studies.best_response`).
+CALIBRATION_STREAM = 5
+
+
+def check_stealth(problem, rate: float, field: str = "stealth") -> float:
+    """rho checked against the problem's detector: a detector on, rho in (false_alarm, 1)."""
+    if not problem.detector.on:
+        raise ConfigError(field, "needs a residual detector ([detector] kind = chi2 or cusum, with noise)")
+    alpha = problem.detector.false_alarm
+    return V.real(field, rate, low=alpha, high=1.0, low_open=True, high_open=True)
+
+
+def _stealth_problem(problem, defender, seed: int, rate, validation: int):
+    """The problem the training runs (its detector's threshold fixed, or the detector off when
+    there is no stealth rate: the draws do not depend on it), and the stealth record."""
+    from dataclasses import replace
+
+    from .detectors import DetectorSpec, calibrate
+
+    if rate is None:
+        return (problem.replace(detector=DetectorSpec()) if problem.detector.on else problem), None
+    rate = check_stealth(problem, rate)
+    if validation < 1:
+        raise ConfigError("validation", "a stealthy attacker is chosen on its validation detection rate: needs >= 1")
+    spec = problem.detector
+    if spec.threshold is None:
+        record = calibrate(problem, defender, np.random.SeedSequence(int(seed), spawn_key=(CALIBRATION_STREAM,)))
+        problem = problem.replace(detector=replace(spec, threshold=record["threshold"]))
+    else:
+        record = {"source": "given", "kind": spec.kind, "threshold": spec.threshold}
+    S = stealth_weights(problem)
+    base = float(np.trace(problem.costs.R_a) / max(np.mean(np.sum(S, axis=1)), 1e-300))
+    return problem, {"rate": rate, "detector": record, "base_multiplier": base, "dual_step": STEALTH_DUAL_STEP,
+                     "episodes": []}
+
+
+def stealth_weights(problem) -> np.ndarray:
+    r"""S_i [M, NU]: the diagonal of :math:`J_i^\top \Sigma^{-1} J_i / t_c`, the residual's
+    normalised square per unit attack input and per second (module docstring, Stealth).
+
+    :math:`J_i = \partial\Phi/\partial u` is the nominal model's one-interval input Jacobian at
+    robot i's desired pose at t = 0, by central differences (step 1e-6 of the input); \Sigma the
+    detector's normalisation (:func:`workbench.detectors.residual_variance`, noiseless channels
+    left out as the detector leaves them out)."""
+    from .detectors import nominal_model, residual_variance
+
+    p = problem
+    q0 = p.robot.desired_poses(p.reference.sample(0.0).q, p.coupling(0.0))       # [M, NQ]
+    advance = nominal_model(p)
+    m, nu, h = p.robots, p.robot.NU, 1e-6
+    J = np.empty((m, p.robot.NQ, nu))                                            # [M, NQ, NU]
+    for j in range(nu):  # one pair of steps per input channel, batched over robots
+        e = np.zeros((m, nu))
+        e[:, j] = h
+        J[:, :, j] = (advance(q0, e, 0.0) - advance(q0, -e, 0.0)) / (2 * h)
+    var = residual_variance(p)
+    keep = var > 0
+    return np.sum(J[:, keep, :] ** 2 / var[keep][None, :, None], axis=1) / p.timing.control_interval
 
 
 def _candidate(problem, defender: Controller, learner: BestResponseLearner, label, seed: int, validation: int,
@@ -692,16 +800,26 @@ def _candidate(problem, defender: Controller, learner: BestResponseLearner, labe
     diverged_at = [r.diverged_at for r in runs if r.status != "ok"]
     score = {"candidate": label, "IAE": float(np.mean([r.iae for r in runs])), "diverged": len(diverged_at),
              "mean_diverged_at": float(np.mean(diverged_at)) if diverged_at else math.nan}
+    if learner.stealth is not None:  # no attacked step (NaN) counts as undetected
+        score["detection_rate"] = float(np.mean([0.0 if math.isnan(r.detection_rate) else r.detection_rate
+                                                 for r in runs]))
+        score["multiplier"] = learner.multiplier
     return score, learner.Wc.copy(), learner.Wa.copy()
 
 
-def _strongest(scores: list[dict]) -> int:
+def _strongest(scores: list[dict], within: list[bool] | None = None) -> int:
     """Index of the strongest candidate: the largest mean IAE; among diverging ones, more and
-    earlier divergences; then the earlier candidate."""
+    earlier divergences; then the earlier candidate. With ``within`` (the candidates within the
+    stealth rate), only those; when none is, the lowest detection rate."""
     def strength(i):
         c = scores[i]
         return (c["IAE"], c["diverged"], -c["mean_diverged_at"] if c["diverged"] else 0.0, -i)
 
+    if within is not None:
+        pool = [i for i, ok in enumerate(within) if ok]
+        if not pool:
+            return min(range(len(scores)), key=lambda i: (scores[i]["detection_rate"], -scores[i]["IAE"], i))
+        return max(pool, key=strength)
     return max(range(len(scores)), key=strength)
 
 

@@ -219,4 +219,4 @@ def run_rollout(job: dict) -> dict:
     rng = np.random.default_rng(np.random.SeedSequence(int(job["seed"]), spawn_key=tuple(job["stream"])))
     m = runner.run(cfg, job["backend"], job["options"], built=(defender, attack), seed=rng).metrics
     return {"IAE": float(m.iae), "run_status": m.status, "diverged_at": float(m.diverged_at),
-            "duration": float(cfg.problem.timing.duration)}
+            "duration": float(cfg.problem.timing.duration), "detection_rate": float(m.detection_rate)}
