@@ -130,11 +130,14 @@ MAX_EPISODES = 100_000
                    f"(default {_SEARCH.sigma0:g}).")
 @click.option("--workers", type=int, default=None,
               help="Black-box: processes running the rollouts (default: the CPU count; 1 = in this process).")
+@click.option("--stealth", type=float, default=None,
+              help="Stealthy attacker: its validation detection rate under the configured [detector] stays at most "
+                   "RATE, in (false_alarm, 1) (workbench.adversary, Stealth).")
 @click.option("--out", required=True, type=click.Path(dir_okay=False), help="Attack policy file to write (.npz).")
 @click.option("--quiet", is_flag=True, help="No progress bar and no summary.")
 def train_attacker(against, policy, no_learn, episodes, init, prediction, eta_c, eta_a, iterations, validation, method,
-                   critic, starts, population, generations, training_seeds, validation_seeds, sigma0, workers, out,
-                   quiet, config_path, **flags):
+                   critic, starts, population, generations, training_seeds, validation_seeds, sigma0, workers, stealth,
+                   out, quiet, config_path, **flags):
     """Learn the best-response attacker against the defender AGAINST and save it to OUT."""
     from workbench.adversary import attacker_policy
 
@@ -148,12 +151,21 @@ def train_attacker(against, policy, no_learn, episodes, init, prediction, eta_c,
     cfg, settings, path = _check_request(against, episodes, validation, out, config_path, flags, policy,
                                          {"init": init, "prediction": prediction, "eta_c": eta_c, "eta_a": eta_a,
                                           "iterations": iterations}, method, starts)
+    if stealth is not None:  # a rate needs the detector it is measured by
+        from dataclasses import replace
+
+        from workbench.adversary import check_stealth
+
+        stealth = check_stealth(cfg.problem, stealth, "--stealth")
+        if validation == 0:
+            raise ConfigError("--validation", "a stealthy attacker is kept by its validation detection rate: needs >= 1")
+        search_settings = None if search_settings is None else replace(search_settings, stealth_rate=stealth)
     start_policies = _start_policies(starts, cfg.problem)
     opts = _defender_options(policy, no_learn, cfg.problem)
     if critic is not None:
         opts["critic"] = critic
     defender, _ = runner.build(cfg, against, opts)
-    result = _train(cfg, defender, against, episodes, settings, validation, quiet)
+    result = _train(cfg, defender, against, episodes, settings, validation, quiet, stealth)
     record = _defender_record(against, {**cfg.controller_options.get(against, {}), **opts}, defender, policy, result)
     meta = dict(defender=record, seed=cfg.seed, git_commit=provenance.git_commit(), command="train-attacker")
     if method in BLACK_BOX_METHODS:
@@ -316,7 +328,7 @@ def _defender_options(policy, no_learn: bool, problem) -> dict:
     return opts
 
 
-def _train(cfg, defender, against: str, episodes: int, settings, validation, quiet: bool):
+def _train(cfg, defender, against: str, episodes: int, settings, validation, quiet: bool, stealth=None):
     """:func:`workbench.adversary.train_best_response` with a progress bar (none when quiet or
     when stderr is not a terminal)."""
     from tqdm import tqdm
@@ -332,6 +344,8 @@ def _train(cfg, defender, against: str, episodes: int, settings, validation, qui
 
     try:
         extra = {} if validation is None else {"validation": validation}
+        if stealth is not None:
+            extra["stealth_rate"] = stealth
         return train_best_response(cfg.problem, defender, episodes=episodes, seed=cfg.seed, settings=settings,
                                    metrics=cfg.metrics, callback=progress, **extra)
     finally:
@@ -359,7 +373,7 @@ def _summary(against: str, episodes: int, result, path) -> str:
     last = result.curve[-1]
     diverged = sum(r.status != "ok" for r in result.curve)
     chosen = result.selection["chosen"]
-    kept = "final weights" if chosen == "final" else f"kept {chosen if chosen == 'initial' else f'episode {chosen}'}"
+    kept = "final weights" if chosen == "final" else f"kept {chosen if isinstance(chosen, str) else f'episode {chosen}'}"
     return (f"best response to {against}: {episodes} episodes ({diverged} diverged), last IAE {last.IAE:.4g}, "
             f"prediction {result.prediction['used']}, {kept} -> {path}")
 

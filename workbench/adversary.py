@@ -735,7 +735,11 @@ def check_stealth(problem, rate: float, field: str = "stealth") -> float:
     if not problem.detector.on:
         raise ConfigError(field, "needs a residual detector ([detector] kind = chi2 or cusum, with noise)")
     alpha = problem.detector.false_alarm
-    return V.real(field, rate, low=alpha, high=1.0, low_open=True, high_open=True)
+    rate = V.real(field, rate)
+    if not alpha < rate < 1:
+        raise ConfigError(field, f"must be a detection rate in (false_alarm = {alpha:g}, 1): at or below the "
+                                 f"detector's false-alarm rate no attack qualifies; got {rate:g}")
+    return rate
 
 
 def _stealth_problem(problem, defender, seed: int, rate, validation: int):

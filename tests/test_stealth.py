@@ -1,0 +1,222 @@
+"""The stealthy attacker (issue 27 item 4): trained against a residual detector under the
+constraint that its detection rate stays at most RATE, by the black-box search
+(studies/best_response.py) and by the actor-critic trainer (workbench/adversary.py).
+
+The properties: on fresh seeds the saved attacker's detection rate stays at most its rate
+(within the 95 % CI of the mean over those seeds) while it still does damage (paired IAE
+increase over no attack, CI above 0); the constraint ranks feasibility first; the residual
+weights S are the residual's normalised square per unit input; and the bad-input contract of
+``train-attacker --stealth``."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from studies.best_response import (SearchSettings, Start, _choose, rollout_detector, rollout_job, search,
+                                   stealth_objective)
+from studies.cli import main
+from studies.sweep.executors import Evaluator
+from studies.sweep.jobs import attach, execute, registry_entry
+from solvers.registry import make_controller
+from workbench import config as wb_config
+from workbench.adversary import linear_attacker_weights, stealth_weights, train_best_response
+from workbench.attacks import LearnedAttack
+from workbench.detectors import nominal_model, normalised, residual_variance
+from workbench.errors import ConfigError
+from workbench.metrics import evaluate
+from workbench.simulator import Simulator
+
+#: 4 s runs at beta 1 (every step attacked), the IAE from t = 0; noise five times the
+#: example's (examples/noise_detector.toml), so that a stealthy attack has room to do damage.
+CONFIG = {"robots": 2, "attack": {"model": "none", "probability": 1.0}, "timing": {"duration": 4.0},
+          "metrics": {"iae_start": 0.0}, "noise": {"process": 0.01, "measurement": 0.005},
+          "detector": {"kind": "chi2", "calibration_runs": 3}}
+RATE = 0.2
+#: Fresh seeds of the check (a spawn-key head no search or trainer stream uses).
+FRESH = 8
+FRESH_STREAM = 9
+
+
+def _problem(config=CONFIG):
+    return wb_config.from_dict(config).problem
+
+
+def _defender(backend="lqr", config=CONFIG):
+    job = attach({"backend": backend, "registry": registry_entry(backend), "config": config, "options": {}})
+    return {k: job[k] for k in ("backend", "registry", "config", "options", "files")}
+
+
+def _fresh(problem, data, seed=0):
+    """(detection rates, paired IAE increases over no attack) of the attacker ``data`` on the
+    fresh seeds, at the problem's detector threshold."""
+    from workbench.attacks import NoAttack
+
+    cfg = wb_config.from_dict(CONFIG)
+    det, gain = [], []
+    for k in range(FRESH):
+        runs = []
+        for attack in (LearnedAttack(data), NoAttack()):
+            rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(FRESH_STREAM, k)))
+            runs.append(evaluate(Simulator(problem, make_controller("lqr"), attack).run(rng), cfg.metrics))
+        det.append(0.0 if math.isnan(runs[0].detection_rate) else runs[0].detection_rate)
+        gain.append(runs[0].iae - runs[1].iae)
+    return np.array(det), np.array(gain)
+
+
+def _ci(x):
+    return 1.96 * float(np.std(x, ddof=1)) / math.sqrt(len(x))
+
+
+@pytest.mark.slow
+def test_stealthy_search_stays_within_its_rate_on_fresh_seeds_and_still_does_damage():
+    """The black-box stealthy best response against lqr: its mean detection rate on 8 fresh
+    seeds is at most RATE within that mean's 95 % CI (the rate is a mean over seeds, so a fresh
+    draw can exceed it by sampling error only), and its paired IAE increase over no attack has
+    a 95 % CI above 0. Its start, the linear attack, is detected well above the rate on the
+    same seeds (so the constraint is what keeps it down)."""
+    p = _problem()
+    shape = (p.robots, p.neighbourhood_dim, p.robot.NU)
+    settings = SearchSettings(population=5, generations=3, training_seeds=2, validation_seeds=3, finalists=2,
+                              stealth_rate=RATE)
+    starts = [Start("linear", "tanh", linear_attacker_weights(p), transferred=True)]
+    with Evaluator(1) as ev:
+        res = search(_defender(), shape, starts, settings, 5, ev.map)
+    sel = res.selection
+    assert sel["feasible"] and sel["detection_rate"] <= RATE and sel["stealth_rate"] == RATE
+    h = sel["detector"]["threshold"]
+    problem = p.replace(detector=replace(p.detector, threshold=h))
+    from workbench.adversary import attacker_data
+
+    det, gain = _fresh(problem, attacker_data(p, res.features, res.weights))
+    assert det.mean() - _ci(det) <= RATE, (det, RATE)
+    assert gain.mean() - _ci(gain) > 0, gain
+    free_det, _ = _fresh(problem, attacker_data(p, "tanh", linear_attacker_weights(p)))
+    assert free_det.mean() > 2 * RATE, free_det
+
+
+@pytest.mark.slow
+def test_stealthy_actor_critic_stays_within_its_rate_on_fresh_seeds_and_still_does_damage():
+    """The actor-critic stealthy best response (Lagrangian penalty and validation selection):
+    the same two properties on fresh seeds as the black-box one."""
+    p = _problem()
+    cfg = wb_config.from_dict(CONFIG)
+    res = train_best_response(p, make_controller("lqr"), episodes=4, seed=5, validation=3, metrics=cfg.metrics,
+                              stealth_rate=RATE)
+    st = res.selection["stealth"]
+    assert st["feasible"] and st["detection_rate"] <= RATE
+    assert [e["episode"] for e in st["episodes"]] == [1, 2, 3, 4]
+    problem = p.replace(detector=replace(p.detector, threshold=st["detector"]["threshold"]))
+    from workbench.adversary import _policy_data
+
+    det, gain = _fresh(problem, _policy_data(res.learner))
+    assert det.mean() - _ci(det) <= RATE, (det, RATE)
+    assert gain.mean() - _ci(gain) > 0, gain
+
+
+# ----------------------------------------------------------------------------- the constraint
+def test_objective_ranks_every_feasible_candidate_above_every_infeasible_one():
+    """Deb's rule: within the rate, the damage score; beyond it, minus the excess, so less
+    violation ranks higher and any feasible candidate (score >= 0) above all."""
+    assert stealth_objective(3.0, 0.5, None) == 3.0
+    assert stealth_objective(0.0, 0.2, 0.2) == 0.0
+    assert stealth_objective(1e4, 0.21, 0.2) < 0 <= stealth_objective(0.0, 0.19, 0.2)
+    assert stealth_objective(1e4, 0.9, 0.2) < stealth_objective(0.0, 0.3, 0.2)
+
+
+def test_selection_keeps_only_candidates_within_the_rate():
+    """_choose with ``eligible``: the strongest eligible candidate (an ineligible stronger one
+    is never kept); none eligible: the lowest detection rate."""
+    val = [{"score": 10.0, "per_seed": [10.0, 10.0], "detection_rate": 0.9},
+           {"score": 3.0, "per_seed": [3.0, 3.0], "detection_rate": 0.1},
+           {"score": 5.0, "per_seed": [5.0, 5.0], "detection_rate": 0.15},
+           {"score": 20.0, "per_seed": [20.0, 20.0], "detection_rate": 0.5}]
+    ok = [v["detection_rate"] <= 0.2 for v in val]
+    assert _choose(val, [True, False], 0.05, ok) == 2
+    assert _choose(val, [True, False], 0.05, [False] * 4) == 1
+
+
+def test_stealth_weights_are_the_normalised_residual_per_unit_input():
+    """One interval of a single-channel input u_j from the desired pose: the residual's
+    normalised square is t_c S_j u_j^2 (S is the diagonal of J' Sigma^-1 J / t_c; with one
+    channel the diagonal is exact). u_j = 1e-3 keeps the flow linear in u to ~1e-3 relative,
+    the tolerance."""
+    p = _problem()
+    S = stealth_weights(p)                                                      # [M, NU]
+    q0 = p.robot.desired_poses(p.reference.sample(0.0).q, p.coupling(0.0))
+    advance = nominal_model(p)
+    for j in range(p.robot.NU):
+        u = np.zeros((p.robots, p.robot.NU))
+        u[:, j] = 1e-3
+        r = advance(q0, u, 0.0) - advance(q0, np.zeros_like(u), 0.0)
+        e, _ = normalised(r, residual_variance(p))
+        np.testing.assert_allclose(e, p.timing.control_interval * S[:, j] * 1e-6, rtol=1e-3)
+
+
+def test_a_search_without_stealth_runs_its_rollouts_without_the_detector_and_the_same_draws():
+    """Without a rate the rollouts' detector is off (no rollout calibrates) and a rollout's IAE
+    is the one with the detector on: the run's draws do not depend on it (bit-identical on one
+    machine)."""
+    p = _problem()
+    d = _defender()
+    off, record = rollout_detector(d, SearchSettings(), 1)
+    assert record is None and off["config"]["detector"]["kind"] == "none"
+    W = linear_attacker_weights(p)
+    a = execute(rollout_job(off, "tanh", W, 1, (2, 0), "a"))
+    b = execute(rollout_job(d, "tanh", W, 1, (2, 0), "b"))
+    assert a["status"] == b["status"] == "ok" and a["IAE"] == b["IAE"]
+    assert math.isnan(a["detection_rate"]) and 0 <= b["detection_rate"] <= 1
+
+
+def test_stealthy_search_refuses_a_defender_without_detector_or_a_rate_at_the_false_alarm():
+    nodet = {k: v for k, v in CONFIG.items() if k != "detector"}
+    with pytest.raises(ConfigError, match="detector"):
+        rollout_detector(_defender(config=nodet), SearchSettings(stealth_rate=0.2), 1)
+    with pytest.raises(ConfigError, match="false-alarm"):
+        rollout_detector(_defender(), SearchSettings(stealth_rate=0.01), 1)
+    for bad in (0.0, 1.0, -0.1, math.nan):
+        with pytest.raises(ConfigError):
+            SearchSettings(stealth_rate=bad)
+
+
+# ----------------------------------------------------------------------------- the command
+@pytest.fixture
+def detector_toml(tmp_path):
+    path = tmp_path / "nd.toml"
+    path.write_text('robots = 2\n[timing]\nduration = 2.0\n[attack]\nprobability = 1.0\n'
+                    '[noise]\nprocess = 0.002\nmeasurement = 0.001\n[detector]\nkind = "chi2"\ncalibration_runs = 2\n')
+    return path
+
+
+@pytest.mark.parametrize("args, field", [
+    (["--beta", "1"], "--stealth"),                                   # no detector configured
+    (["--config", "{cfg}", "--stealth", "0.01"], "--stealth"),          # at the false-alarm rate
+    (["--config", "{cfg}", "--stealth", "1"], "--stealth"),
+    (["--config", "{cfg}", "--validation", "0"], "--validation"),
+    (["--config", "{cfg}", "--method", "cma", "--stealth", "0"], "--stealth"),
+])
+def test_train_attacker_stealth_bad_input_one_line_exit_2_nothing_written(tmp_path, capsys, detector_toml, args,
+                                                                         field):
+    out = tmp_path / "a.npz"
+    args = [a.replace("{cfg}", str(detector_toml)) for a in args]
+    argv = ["train-attacker", "--against", "lqr", "--episodes", "1", "--stealth", "0.2", *args, "--out", str(out)]
+    code = main(argv)
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and len(err.splitlines()) == 1 and field in err, err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["nd.toml"]
+
+
+def test_train_attacker_stealth_writes_a_feasible_attacker(tmp_path, capsys, detector_toml):
+    """The actor-critic route end to end: the file records the rate, the calibrated threshold,
+    the multiplier of every episode and a kept candidate within the rate on validation."""
+    from workbench.policy import load_policy
+
+    out = tmp_path / "a.npz"
+    main(["train-attacker", "--against", "lqr", "--config", str(detector_toml), "--episodes", "2", "--stealth", "0.3",
+          "--out", str(out), "--quiet"])
+    st = load_policy(out, "a").meta["selection"]["stealth"]
+    assert st["rate"] == 0.3 and st["detector"]["source"] == "calibrated" and len(st["episodes"]) == 2
+    assert st["feasible"] and st["detection_rate"] <= 0.3
