@@ -65,10 +65,39 @@ consistently stronger makes the result never weaker than it on validation (by co
 and, on fresh draws, either that attacker itself or one stronger on every seed seen.
 ``selection`` records every candidate's scores, so the choice can be checked.
 
+Stealth (``stealth_rate`` = rho, ``train-attacker --method cma --stealth RATE``)
+------------------------------------------------------------------------------
+The stealthy best response maximises the damage subject to its mean detection rate over the
+seeds, :math:`\bar D = \frac1K\sum_k D_k` (:mod:`workbench.detectors`: alarms over attacked
+robot-steps; a rollout with no attacked step counts as 0), staying at most rho. The constraint
+is handled by feasibility first (Deb's rule), not by a penalty weight: the ranked objective is
+
+.. math::
+
+    o = \begin{cases} \bar s & \bar D \le \rho,\\ -(\bar D - \rho) & \text{otherwise,}\end{cases}
+
+so every candidate within the rate ranks above every one beyond it (damage scores are
+>= 0), and among those beyond it the smaller excess ranks higher. CMA-ES and differential
+evolution use only the ranking, so o needs no scale. The curve's ``best`` and ``mean`` are
+then of o. The detector's threshold is fixed for the whole search: the configuration's
+``detector.threshold``, or one calibration on the defender's attack-free runs
+(:func:`calibrate_defender`, stream ``SeedSequence(seed, spawn_key=(5,))``) set in every
+rollout's configuration (``selection["detector"]`` records it). A search without a rate
+switches the rollouts' detector off instead (a run's draws do not depend on it).
+
+A stealthy attack is usually a weak copy of a strong one, far from the starts in weight space,
+so the search also scores the most damaging start scaled by :data:`STEALTH_SCALES` (down to the
+null attack, always within the rate) as generation-0 search points, starts CMA-ES from the best
+of all these by o, with a step no larger than half the largest weight of that start (the
+scale of the feasible region it lies in). Selection keeps only candidates within the rate on
+the validation seeds (the rule of Selection applies among them); ``selection["feasible"]`` says
+whether the kept one is within it, and with none within it the lowest mean rate is kept.
+
 Budget (closed-loop rollouts per best response)
 -----------------------------------------------
 ``starts x training_seeds + population x generations x training_seeds + (starts + finalists) x
-validation_seeds`` at most (:meth:`SearchSettings.budget`); a rollout already made (same
+validation_seeds`` at most (:meth:`SearchSettings.budget`), plus ``len(STEALTH_SCALES) x
+training_seeds`` for a stealthy search and its calibration's runs; a rollout already made (same
 weights, same seed) is not repeated, so the count used (recorded) can be lower.
 
 Parallelism

@@ -67,9 +67,7 @@ test needs it. Per step k:
    An output saturated on the side its target asks for is then left alone. ``solvers/dslc.py``
    instead regresses the unclipped output onto the clipped target. That pulls a saturated
    attacker back to the edge of the box, so it weakens wherever the state is smaller than
-   where it learned. Measured against lqr (2 robots, beta 1, greedy init, 10 episodes of 5 s,
-   final weights, 5 evaluation seeds of 20 s): IAE 25.7 with the clipped output, 18.6 with
-   the unclipped one.
+   where it learned.
 
 Each update is applied once per T, with the learning rate as the gain of one update, as in
 ``solvers/dslc.py``. The attack applied to the plant at :math:`t_0` is the updated attacker at
@@ -94,16 +92,13 @@ Predicting the defender over the window (``prediction``)
 * ``auto`` (the default) uses ``feedback`` at every window where ``feedback(obs)`` at the
   measured state is not ``None``, and ``hold`` otherwise.
 
-Measured with 2 robots at beta 1, greedy init, episodes of 5 s, 20 s evaluations:
-
-* Against lqr (10 episodes, final weights, 5 evaluation seeds) the trained attacker reaches
-  IAE 25.7 with ``feedback``, 24.1 with ``fitted`` and 21.9 with ``hold``.
-* Against drmpc (10 episodes, 2 evaluation seeds) the final weights reach 9.9 with ``hold`` and
-  7.5 with ``fitted``. That is below drmpc's 13.4 with no attack, and far below the 34.5 of the
-  greedy start. Neither prediction is good: the one-step rms error is about 1.4 per channel
-  against a defence box of 2, because drmpc's input is not a smooth function of the state.
-  This is why :func:`train_best_response` keeps the candidate that does the most damage on
-  validation episodes, not simply the final weights.
+The better the prediction, the stronger the learned attack: ``feedback`` is exact for a
+state-feedback defender, ``fitted`` and ``hold`` approximate. A defender whose input is not a
+smooth function of the state (drmpc) is predicted poorly by either, and learning against a poor
+prediction can end weaker than its start, even weaker than no attack. This is why
+:func:`train_best_response` keeps the candidate that does the most damage on validation
+episodes, not simply the final weights, and why :mod:`studies.best_response` searches the
+weights on the actual closed loop.
 
 :class:`DefencePredictor` records how often each prediction was used, and the rms error of its
 one-step predictions. For that error, the previous window's prediction law is evaluated at the
@@ -115,21 +110,68 @@ Initial weights (``init``)
   LQR value of robot i's own linearised block: a CARE with :math:`Q_{block}` and :math:`R_s`,
   i.e. the cost-to-go a good defender concedes without attack. The attacker is that value's
   greedy ascent :math:`R_a^{-1} B_i^\top P_i x_i`, placed on the own-state rows (near the
-  origin tanh is the identity). This start is a strong attack before any learning. Against
-  lqr at beta 1 (2 robots, 20 s) it gives IAE 26.8 over 5 seeds. The paper's linear attack
-  gives 8.1 there, and the best constant corner of the attack box gives 27.0 over 3 seeds. A
-  best response is a lower bound on the damage a defender concedes, so a strong start makes
-  the bound tighter.
+  origin tanh is the identity). This start is a strong attack before any learning: against a
+  defender near the local LQR it is the greedy ascent of that defender's own value. A best
+  response is a lower bound on the damage a defender concedes, so a strong start makes the
+  bound tighter.
 * ``linear`` uses the same critic and the paper's linear attacker :math:`K x_i`
   (``problem.attack.gain``).
-* ``zeros`` sets all weights to zero. It needs more episodes: after 10 episodes of 5 s against
-  lqr at beta 1 it reaches 23.3.
+* ``zeros`` sets all weights to zero. It needs more episodes to come near the greedy start.
 
 Non-finite updates
 ------------------
 A pass whose updates are not finite (for example a predicted state that overflowed) is
 discarded. The weights from before the pass are kept, and
 :attr:`BestResponseLearner.nonfinite_passes` counts the event.
+
+Stealth (``train_best_response(stealth_rate=rho)``, ``train-attacker --stealth RATE``)
+-------------------------------------------------------------------------------------
+The stealthy best response solves the constrained problem
+
+.. math::
+
+    \max_{u_a}\; J(u_a) \quad\text{s.t.}\quad D(u_a) \le \rho,
+
+with J the damage above and D the detection rate of the problem's residual detector
+(:mod:`workbench.detectors`): alarms over attacked robot-steps, its threshold h calibrated once
+on attack-free runs of the defender (stream ``SeedSequence(seed, spawn_key=(5,))``, shared with
+the black-box search) unless ``detector.threshold`` sets it. rho must lie in (alpha, 1), alpha the
+detector's false-alarm rate: at or below it even no attack could not be told from noise.
+
+*Penalty (Lagrangian relaxation).* D is a count of threshold crossings, with no gradient. Its
+smooth surrogate is the attack's share of the normalised residual. Over one control interval
+t_c an attack input u_a held on robot i adds :math:`J_i u_a` to the residual,
+:math:`J_i = \partial\Phi/\partial u` the nominal model's one-interval input Jacobian, so the
+normalised square grows by :math:`u_a^\top J_i^\top \Sigma^{-1} J_i u_a` per attacked step
+(Sigma the detector's normalisation). Per second and with the diagonal kept
+(:func:`stealth_weights`), :math:`S_i = \mathrm{diag}(J_i^\top\Sigma^{-1}J_i)/t_c`. The learner
+maximises the Lagrangian
+
+.. math::
+
+    \int \|x_{N_i}\|_Q^2 + \|u_{s,i}\|_{R_s}^2
+        - \beta_i\bigl(\|u_{a,i}\|_{R_a}^2 + \lambda \|u_{a,i}\|_{S_i}^2\bigr)\,d\tau,
+
+i.e. the problem above with :math:`R_a` replaced by :math:`R_a + \lambda\,\mathrm{diag}(S_i)`,
+which stays diagonal for a diagonal R_a, so the clipped stationary point
+:math:`\tfrac12 (R_a + \lambda S_i)^{-1} g_i^\top G_i` is still the exact box maximiser. The
+multiplier takes a dual step after every episode on the episode's measured detection rate d:
+:math:`\lambda \leftarrow \lambda_0\,4^{l}`, the level l up by one when d > rho and down by one
+otherwise (a sign step in log lambda, robust to the scale of S, bounded to |l| <= 12), from
+:math:`\lambda_0 = \mathrm{tr} R_a / \overline{\mathrm{tr} S_i}`, where the detector's cost of
+an input equals its own input cost.
+
+*Selection (the constraint, enforced).* The penalty shapes the learning; the constraint is
+enforced where the attacker is chosen. The learning attack adapts online, its frozen replay
+does not, so the rate measured during training is not the saved attacker's. Every candidate
+(the start, the weights after each episode, and the strongest of them scaled by
+:data:`STEALTH_SCALES`, down to the null attack) is replayed frozen on the validation
+episodes; the kept one is the strongest whose mean validation detection rate is at most rho
+(a run with no attacked step counts as undetected). The null attack always qualifies, so a
+feasible candidate exists; ``selection["stealth"]["feasible"]`` records whether the kept one is
+within the rate, and with none within it (impossible while the null attack is a candidate) the
+lowest rate would be kept. The black-box search of :mod:`studies.best_response` enforces the same
+constraint in its score.
 """
 
 from __future__ import annotations
