@@ -1,0 +1,379 @@
+"""``stealth``: how stealthy are the attacks under a residual detector, and how much damage can
+a stealthy attacker still do?
+
+The paper calls its attacks stealthy: they "do not trigger anomaly- or residual-based detection
+mechanisms" (Section III). This study measures it. Every defender (dslc, drhrl, frozen, lqr,
+drmpc) runs with Gaussian process and measurement noise on the poses (:mod:`workbench.noise`;
+sigma_p = sigma on every pose channel, sigma_m = sigma / 2, at the two levels
+:data:`NOISE_LEVELS`) and a chi-square residual detector on every robot
+(:mod:`workbench.detectors`, :data:`DETECTOR`: false-alarm rate 0.01 per robot-step, a window of
+5 steps, its threshold calibrated on attack-free runs of the same cell), under
+
+* no attack, the paper's linear attack, the DSLC-trained attacker (``dslc-learned``) and the
+  defender's own best response (the black-box search of :mod:`studies.best_response`, as in
+  ``exploitability``), which ignore the detector;
+* the stealthy best response at each rate rho of :data:`RATES`: the same search, constrained to
+  a mean validation detection rate at most rho (:mod:`studies.best_response`, Stealth).
+
+M = 2, 4; beta = 0.5, 1; 5 seeds; the IAE from t = 0. Every attack of a (defender, M, beta,
+seed) is scored on the same draws, across the sweeps too (``paired_attacks`` and one base seed:
+the initial poses, activations and noise sequences are those of the unattacked run), so the
+damage of an attack is a paired difference with its unattacked run.
+
+Sweeps. The study folder itself is the lower noise level's sweep of the four unconstrained
+attacks; ``noise-<sigma>`` the higher level's; ``noise-<sigma>-stealth-<rho>`` the stealthy best
+responses (attack ``best-response`` only). A sweep's rows are its own runs.csv;
+``table_stealth.csv`` (in the study folder) gathers them all, written after every sweep from
+the sweeps finished so far (complete after the last).
+
+``table_stealth.csv``: one row per (defender, attack, stealth_rate, noise, robots, beta) with
+``critic`` (the defender's, empty for lqr and drmpc), ``n`` runs, ``IAE_mean``, ``IAE_ci95``
+(Student t), ``IAE_median``, ``diverged`` (count), and the means over its runs of
+``detection_rate`` (empty for no attack: no step is attacked), ``false_alarm_rate`` and
+``time_to_detect`` [s] (:mod:`workbench.detectors`; means over the runs where each is defined).
+``stealth_rate`` is empty for the unconstrained attacks; ``noise`` is sigma.
+
+``figures/stealth_frontier.png``: per defender, the damage (IAE increase over unattacked, the
+means' difference) against the detection rate: the stealth frontier of the best responses
+(stealthy at each rate, then unconstrained), one line per (noise, M, beta), with the paper's two
+attacks as markers.
+
+``--quick``: 10 s runs, M = 2, beta = 1, one seed, the same searches. Expect the quick study
+to take tens of minutes on 2 cores (about 30 best-response searches, drmpc's rollouts the
+costliest).
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from workbench.io import atomic_savefig, atomic_write_text
+
+from .. import plots, tables
+from ..sweep import SweepSpec
+from ..sweep import _merge as merge
+from .base import (PAPER_METRICS, Finding, Study, StudyResult, figure_folder, frame_text, interval_text, shown,
+                   split_findings)
+
+#: The defenders of the study.
+DEFENDERS = ("dslc", "drhrl", "frozen", "lqr", "drmpc")
+#: Noise levels sigma: sigma_p = sigma on every pose channel, sigma_m = sigma / 2 [pose units].
+NOISE_LEVELS = (0.005, 0.02)
+#: Stealth rates rho of the stealthy best responses (detection rate per attacked robot-step).
+RATES = (0.05, 0.2)
+#: The residual detector of every run. Two calibration runs give 2 x 200 x M robot-steps at
+#: 10 s, enough to resolve a 1 % rate (DetectorSpec.check_problem asks for 100).
+DETECTOR = {"kind": "chi2", "false_alarm": 0.01, "window": 5, "calibration_runs": 2}
+#: The black-box search of every best response (:class:`studies.best_response.SearchSettings`).
+SEARCH = {"population": 6, "generations": 3, "training_seeds": 2, "validation_seeds": 2, "finalists": 2}
+#: The actor-critic start of every search: episodes and validation episodes per candidate.
+RESPONSE = {"response_episodes": 3, "response_validation": 1}
+TABLE = "table_stealth.csv"
+FIGURE = "stealth_frontier.png"
+COLUMNS = ("defender", "critic", "attack", "stealth_rate", "noise", "robots", "beta", "n", "IAE_mean", "IAE_ci95",
+           "IAE_median", "diverged", "detection_rate", "false_alarm_rate", "time_to_detect")
+#: The paper's attacks (the first question), as the table names them.
+PAPER_ATTACKS = ("linear", "dslc-learned")
+BEST_RESPONSE = "best-response"
+
+
+def noise_config(sigma: float) -> dict:
+    """The configuration of noise level ``sigma``: noise, the detector, the paper's IAE window."""
+    return merge(PAPER_METRICS, {"noise": {"process": sigma, "measurement": sigma / 2}, "detector": dict(DETECTOR)})
+
+
+def sub_name(sigma: float, rate: float | None = None) -> str:
+    """The sweep folder of (noise, stealth rate): ``""`` for the lower level's unconstrained one."""
+    if rate is None:
+        return "" if sigma == NOISE_LEVELS[0] else f"noise-{sigma:g}"
+    return f"noise-{sigma:g}-stealth-{rate:g}"
+
+
+def _spec(sigma: float, rate: float | None) -> SweepSpec:
+    search = dict(SEARCH) if rate is None else {**SEARCH, "stealth_rate": rate}
+    attacks = ("none", "linear", "learned", BEST_RESPONSE) if rate is None else (BEST_RESPONSE,)
+    return SweepSpec(controllers=DEFENDERS, robots=(2, 4), betas=(0.5, 1.0), seeds=5, attacks=attacks,
+                     config=noise_config(sigma), paired_attacks=True, response_method="cma", response_search=search,
+                     **RESPONSE)
+
+
+def sweeps() -> dict:
+    """Every sweep, the study folder's first (a sweep folder must be created before its
+    sub-folders, :func:`studies.sweep.store.prepare`)."""
+    out = {sub_name(NOISE_LEVELS[0]): _spec(NOISE_LEVELS[0], None)}
+    for sigma in NOISE_LEVELS:
+        out.setdefault(sub_name(sigma), _spec(sigma, None))
+        for rate in RATES:
+            out[sub_name(sigma, rate)] = _spec(sigma, rate)
+    return out
+
+
+def _root(folder: Path) -> Path:
+    """The study folder of one of its sweep folders."""
+    return folder.parent if folder.name.startswith("noise-") else folder
+
+
+# ---------------------------------------------------------------------------- the table
+def _runs(root: Path) -> list[dict]:
+    """Every finished sweep's runs, each tagged with its noise and stealth rate."""
+    rows = []
+    for sigma in NOISE_LEVELS:
+        for rate in (None, *RATES):
+            sub = sub_name(sigma, rate)
+            path = (root / sub if sub else root) / "runs.csv"
+            if not path.is_file():
+                continue
+            frame = pd.read_csv(path, keep_default_na=False, na_values=[""], dtype={"attack_bound": str, "critic": str})
+            for r in frame.to_dict("records"):
+                r["attack"] = tables.ATTACK_NAMES.get(r["attack"], r["attack"])
+                rows.append({**r, "noise": sigma, "stealth_rate": math.nan if rate is None else rate})
+    return rows
+
+
+def _mean(values) -> float:
+    """Mean of the defined values (NaN when none is)."""
+    v = np.asarray([tables._number(x) for x in values], float)
+    v = v[np.isfinite(v)]
+    return float(v.mean()) if v.size else math.nan
+
+
+def stealth_table(rows: list[dict]) -> pd.DataFrame:
+    """``table_stealth.csv`` of the tagged runs (module docstring)."""
+    groups: dict = {}
+    for r in rows:
+        if r.get("status") == "error":
+            continue
+        rate = r["stealth_rate"]
+        key = (r["controller"], r["attack"], "" if rate != rate else rate, r["noise"], int(r["robots"]),
+               float(r["beta"]))
+        groups.setdefault(key, []).append(r)
+    lines = []
+    for (ctrl, attack, rate, sigma, m, beta), sel in groups.items():
+        iae = [math.inf if r.get("status") == "diverged" else tables._number(r["IAE"]) for r in sel]
+        mean, ci, n = tables.mean_ci(iae)
+        critic = next((str(r["critic"]) for r in sel if isinstance(r.get("critic"), str) and r["critic"]), "")
+        lines.append({"defender": ctrl, "critic": critic, "attack": attack, "stealth_rate": rate, "noise": sigma,
+                      "robots": m, "beta": beta, "n": n, "IAE_mean": mean, "IAE_ci95": ci,
+                      "IAE_median": tables.median(iae), "diverged": sum(r.get("status") == "diverged" for r in sel),
+                      "detection_rate": _mean(r.get("detection_rate") for r in sel),
+                      "false_alarm_rate": _mean(r.get("false_alarm_rate") for r in sel),
+                      "time_to_detect": _mean(r.get("time_to_detect") for r in sel)})
+    frame = pd.DataFrame(lines, columns=list(COLUMNS))
+    order = {a: i for i, a in enumerate(("none", *PAPER_ATTACKS, BEST_RESPONSE))}
+    if len(frame):
+        frame["_a"] = frame["attack"].map(lambda a: order.get(a, len(order)))
+        frame["_r"] = pd.to_numeric(frame["stealth_rate"], errors="coerce").fillna(math.inf)
+        frame["_d"] = frame["defender"].map(lambda d: DEFENDERS.index(d) if d in DEFENDERS else len(DEFENDERS))
+        frame = frame.sort_values(["noise", "robots", "beta", "_d", "_a", "_r"], kind="stable")
+        frame = frame.drop(columns=["_a", "_r", "_d"]).reset_index(drop=True)
+    return frame
+
+
+def write_table(folder: Path, spec: SweepSpec) -> list[Path]:
+    """``table_stealth.csv`` (and its ``.md`` / ``.tex``) in the study folder, from every sweep
+    finished so far: called after each sweep, so the last call sees them all."""
+    root = _root(folder)
+    path = root / TABLE
+    atomic_write_text(path, tables.to_csv_text(stealth_table(_runs(root))))
+    return [path, *tables.write_companions(path)] if folder != root else [path]
+
+
+# ---------------------------------------------------------------------------- the figure
+NOISE_COLOURS = ("tab:blue", "tab:red", "tab:green", "tab:purple")
+ATTACK_MARKERS = {"linear": "s", "dslc-learned": "^"}
+
+
+def frontier_figure(table_csv, path) -> None:
+    """Damage (IAE increase over unattacked) against detection rate, one panel per defender
+    (module docstring). A group whose unattacked run or an attack diverged (mean inf) draws
+    no point for that attack."""
+    plt = plots.plt
+    tab = pd.read_csv(table_csv, keep_default_na=False, na_values=[""])
+    defenders = [d for d in dict.fromkeys(tab.defender)]
+    cols = min(3, max(1, len(defenders)))
+    rows = math.ceil(len(defenders) / cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.4 * rows), squeeze=False)
+    styles = {}
+    for ax, d in zip(axes.ravel(), defenders):
+        sel = tab[tab.defender == d]
+        for (sigma, m, beta), grp in sel.groupby(["noise", "robots", "beta"], sort=True):
+            base = grp[grp.attack == "none"]
+            if base.empty or not np.isfinite(base.IAE_mean.iloc[0]):
+                continue
+            b = float(base.IAE_mean.iloc[0])
+            colour = NOISE_COLOURS[NOISE_LEVELS.index(sigma) % len(NOISE_COLOURS)] if sigma in NOISE_LEVELS else "k"
+            ls = {(2, 1.0): "-", (2, 0.5): "--", (4, 1.0): "-.", (4, 0.5): ":"}.get((int(m), float(beta)), "-")
+            br = grp[grp.attack == BEST_RESPONSE].copy()
+            br["_r"] = pd.to_numeric(br.stealth_rate, errors="coerce").fillna(math.inf)
+            br = br.sort_values("_r")
+            ok = br[np.isfinite(br.IAE_mean) & np.isfinite(br.detection_rate)]
+            label = f"sigma = {sigma:g}, M = {int(m)}, beta = {beta:g}"
+            ax.plot(ok.detection_rate, ok.IAE_mean - b, ls=ls, marker="o", ms=4, color=colour, lw=1.0,
+                    label=label if label not in styles else None)
+            styles[label] = True
+            for _, r in ok.iterrows():
+                if np.isfinite(r._r):
+                    ax.annotate(f"{r._r:g}", (r.detection_rate, r.IAE_mean - b), fontsize=6, xytext=(3, 2),
+                                textcoords="offset points", color=colour)
+            for attack, marker in ATTACK_MARKERS.items():
+                a = grp[(grp.attack == attack) & np.isfinite(grp.IAE_mean) & np.isfinite(grp.detection_rate)]
+                if len(a):
+                    ax.plot(a.detection_rate, a.IAE_mean - b, marker=marker, ls="none", color=colour, ms=6,
+                            mfc="none", label=attack if attack not in styles else None)
+                    styles[attack] = True
+        for rate in RATES:
+            ax.axvline(rate, color="0.6", lw=0.6, ls=":")
+        ax.axhline(0.0, color="0.4", lw=0.6)
+        ax.set_xlim(-0.03, 1.03)
+        ax.set_title(d, fontsize=9)
+        ax.set_xlabel("detection rate (alarms / attacked robot-step)", fontsize=8)
+        ax.set_ylabel("IAE increase over unattacked", fontsize=8)
+        ax.grid(alpha=0.3)
+    for ax in axes.ravel()[len(defenders):]:
+        ax.axis("off")
+    handles, labels = [], []
+    for ax in axes.ravel():
+        h, lab = ax.get_legend_handles_labels()
+        for hh, ll in zip(h, lab):
+            if ll not in labels:
+                handles.append(hh)
+                labels.append(ll)
+    if handles:
+        fig.legend(handles, labels, loc="lower center", ncol=min(4, len(labels)), fontsize=7, frameon=False)
+    fig.suptitle("stealth frontier: best responses at each stealth rate (numbers), unconstrained (last point); "
+                 "dotted: the rates", fontsize=9)
+    fig.tight_layout(rect=(0, 0.04 + 0.025 * math.ceil(len(labels) / 4), 1, 0.95))
+    atomic_savefig(path, fig)
+    plt.close(fig)
+
+
+def figures(folder: Path, spec: SweepSpec) -> list[Path]:
+    """The frontier figure in the study folder, redrawn after every sweep from the table."""
+    root = _root(folder)
+    if not (root / TABLE).is_file():
+        return []
+    path = figure_folder(root) / FIGURE
+    frontier_figure(root / TABLE, path)
+    return [path]
+
+
+def _folder_cells(folder: Path) -> tuple[float, float | None]:
+    """(noise, stealth rate) of one of the study's sweep folders (by its name)."""
+    for sigma in NOISE_LEVELS:
+        for rate in (None, *RATES):
+            if sub_name(sigma, rate) and folder.name == sub_name(sigma, rate):
+                return sigma, rate
+    return NOISE_LEVELS[0], None
+
+
+def summary_text(folder: Path) -> str:
+    """The table's rows of this sweep folder's noise level and rate, for the terminal."""
+    root = _root(folder)
+    if not (root / TABLE).is_file():
+        return ""
+    frame = pd.read_csv(root / TABLE, keep_default_na=False, na_values=[""])
+    sigma, rate = _folder_cells(folder)
+    rates = pd.to_numeric(frame["stealth_rate"], errors="coerce")
+    frame = frame[(frame["noise"] == sigma) & (rates.isna() if rate is None else rates == rate)]
+    keep = ["defender", "attack", "stealth_rate", "noise", "robots", "beta", "n", "IAE_mean", "IAE_ci95",
+            "diverged", "detection_rate", "false_alarm_rate"]
+    return frame_text(frame[keep])
+
+
+# ---------------------------------------------------------------------------- findings
+def _paired_increase(attacked: list[dict], none: list[dict]) -> dict:
+    """The paired IAE increase of ``attacked`` over ``none`` (by seed): mean, ci95, n, and
+    ``above`` (the 95 % interval above 0; with one seed the increase itself; undefined: False)."""
+    d = tables.paired_difference(none, attacked)   # none - attacked: below 0 <=> the attack adds IAE
+    return {"mean": -d["mean"], "ci95": d["ci95"], "n": d["n"], "above": d["below"]}
+
+
+def findings(result: StudyResult) -> list[Finding]:
+    """The study's answers, per (defender, noise, M, beta):
+
+    * Q1, per paper attack (linear, dslc-learned) and for the unconstrained best response: the
+      attack is stealthy, i.e. its mean detection rate is at most the lowest stealth rate
+      :data:`RATES` [0] (a few times the false-alarm rate);
+    * Q2, per stealth rate: the stealthy best response still does damage (paired IAE increase
+      over no attack, 95 % CI above 0), with the share of the unconstrained best response's
+      increase it keeps; and it stays within its rate on the evaluation runs (mean detection
+      rate at most rho, each run's detector calibrated afresh).
+    """
+    root = Path(result.root)
+    if not (root / TABLE).is_file():
+        return []
+    rows = _runs(root)
+    tab = pd.read_csv(root / TABLE, keep_default_na=False, na_values=[""])
+    line = {}
+    for r in tab.to_dict("records"):
+        rate = r["stealth_rate"]
+        line[(r["defender"], r["attack"], None if rate != rate else float(rate), r["noise"], r["robots"],
+              r["beta"])] = r
+    cells_of = lambda attack, rate: [k for k in line if k[1] == attack and k[2] == rate]  # noqa: E731
+    where = lambda k: f"{k[0]}, sigma = {k[3]:g}, M = {k[4]}, beta = {k[5]:g}"  # noqa: E731
+    out = []
+    limit = RATES[0]
+    for attack in (*PAPER_ATTACKS, BEST_RESPONSE):
+        cells = []
+        for k in cells_of(attack, None):
+            r, base = line[k], line.get((k[0], "none", None, *k[3:]), {})
+            det = r["detection_rate"]
+            cells.append((where(k), det == det and det <= limit,
+                          f"detection rate {shown(det)} (false-alarm rate unattacked "
+                          f"{shown(base.get('false_alarm_rate', math.nan))}), time to detect "
+                          f"{shown(r['time_to_detect'])} s"))
+        name = "the unconstrained best response" if attack == BEST_RESPONSE else f"the paper's {attack} attack"
+        out += split_findings(f"{name} is stealthy under the chi-square residual detector (mean detection rate "
+                              f"at most {limit:g}, the study's lowest stealth rate)", cells)
+
+    def runs_of(k, attack, rate):
+        return [r for r in rows if r["controller"] == k[0] and r["attack"] == attack and r["noise"] == k[3]
+                and int(r["robots"]) == k[4] and float(r["beta"]) == k[5]
+                and ((r["stealth_rate"] != r["stealth_rate"]) if rate is None else r["stealth_rate"] == rate)]
+
+    for rate in RATES:
+        damage, within = [], []
+        for k in cells_of(BEST_RESPONSE, rate):
+            none = runs_of(k, "none", None)
+            if not none:
+                continue
+            inc = _paired_increase(runs_of(k, BEST_RESPONSE, rate), none)
+            free = _paired_increase(runs_of(k, BEST_RESPONSE, None), none)
+            share = inc["mean"] / free["mean"] if free["mean"] and math.isfinite(free["mean"]) else math.nan
+            det = line[k]["detection_rate"]
+            damage.append((where(k), inc["above"], f"IAE increase {interval_text(inc['mean'], inc['ci95'], inc['n'])}"
+                           f" ({shown(100 * share)} % of the unconstrained best response's), detection rate "
+                           f"{shown(det)}"))
+            within.append((where(k), det == det and det <= rate, f"detection rate {shown(det)}"))
+        out += split_findings(f"a stealthy attacker at rate {rate:g} still does damage (paired IAE increase over "
+                              "no attack, 95 % CI above 0)", damage)
+        out += split_findings(f"the stealthy best response at rate {rate:g} stays within its rate on the "
+                              "evaluation runs (their detectors calibrated afresh)", within)
+    return out
+
+
+def record(result: StudyResult) -> dict:
+    """What ``study.json`` adds: the noise levels, rates and detector of the study."""
+    return {"stealth": {"noise_levels": list(NOISE_LEVELS), "measurement_ratio": 0.5, "rates": list(RATES),
+                        "detector": dict(DETECTOR)}}
+
+
+STUDY = Study(
+    name="stealth",
+    help="detection rate and damage of every attack under a residual detector, stealthy best responses",
+    summary="each defender under noise and a chi-square residual detector: the paper's attacks, the best "
+            "response and the stealthy best response at each rate; damage against detection rate",
+    sweeps=sweeps(),
+    order=120,
+    kind="workbench",
+    quick={"robots": (2,), "betas": (1.0,)},
+    tables=write_table,
+    figures=figures,
+    summary_text=summary_text,
+    findings=findings,
+    record=record,
+)
