@@ -220,3 +220,93 @@ def test_train_attacker_stealth_writes_a_feasible_attacker(tmp_path, capsys, det
     st = load_policy(out, "a").meta["selection"]["stealth"]
     assert st["rate"] == 0.3 and st["detector"]["source"] == "calibrated" and len(st["episodes"]) == 2
     assert st["feasible"] and st["detection_rate"] <= 0.3
+
+
+# ----------------------------------------------------------------------------- the study
+def _study_runs(root, sigma, rate, rows):
+    """A sweep folder's runs.csv of the study (only the columns the table reads)."""
+    import pandas as pd
+
+    from studies.catalogue import stealth as S
+
+    sub = S.sub_name(sigma, rate)
+    folder = root / sub if sub else root
+    folder.mkdir(parents=True, exist_ok=True)
+    cols = ["controller", "robots", "beta", "seed", "attack", "status", "IAE", "critic", "detection_rate",
+            "false_alarm_rate", "time_to_detect"]
+    pd.DataFrame(rows, columns=cols).to_csv(folder / "runs.csv", index=False)
+
+
+def _row(ctrl, attack, seed, iae, det, status="ok", fa=0.01, ttd=0.5):
+    return [ctrl, 2, 1.0, seed, attack, status, iae, "", det, fa, ttd]
+
+
+def _fake_study(tmp_path):
+    from studies.catalogue import stealth as S
+
+    lo, hi = S.NOISE_LEVELS
+    _study_runs(tmp_path, lo, None, [_row("lqr", "none", s, 1.0 + 0.1 * s, "") for s in range(3)]
+                + [_row("lqr", "linear", s, 2.0 + 0.1 * s, 0.01) for s in range(3)]
+                + [_row("lqr", "learned", s, 9.0, 0.9) for s in range(3)]
+                + [_row("lqr", "best-response", s, 11.0 + 0.1 * s, 1.0) for s in range(3)])
+    # rate 0.05: a paired increase of 0.5 on every seed, within the rate; rate 0.2: no damage
+    _study_runs(tmp_path, lo, S.RATES[0], [_row("lqr", "best-response", s, 1.5 + 0.1 * s, 0.04) for s in range(3)])
+    _study_runs(tmp_path, lo, S.RATES[1], [_row("lqr", "best-response", s, 1.0 + 0.1 * s + (0.01, -0.01, 0.0)[s], 0.3)
+                                           for s in range(3)])
+    return S
+
+
+def test_stealth_table_has_the_issue_columns_one_row_per_cell(tmp_path):
+    """table_stealth.csv of hand-made runs: exactly the columns of issue 27, one row per
+    (defender, attack, rate, noise, M, beta), the learned attack named dslc-learned, the means
+    and counts of its runs, detection rate empty for no attack."""
+    S = _fake_study(tmp_path)
+    tab = S.stealth_table(S._runs(tmp_path))
+    assert tuple(tab.columns) == S.COLUMNS == (
+        "defender", "critic", "attack", "stealth_rate", "noise", "robots", "beta", "n", "IAE_mean", "IAE_ci95",
+        "IAE_median", "diverged", "detection_rate", "false_alarm_rate", "time_to_detect")
+    assert list(tab.attack) == ["none", "linear", "dslc-learned", "best-response", "best-response", "best-response"]
+    assert list(tab.stealth_rate)[-3:] == [S.RATES[0], S.RATES[1], ""]     # the frontier's order
+    none = tab.iloc[0]
+    assert none.n == 3 and math.isclose(none.IAE_mean, 1.1) and math.isnan(none.detection_rate)
+    assert math.isclose(tab.iloc[3].detection_rate, 0.04) and tab.iloc[3].diverged == 0
+
+
+def test_stealth_findings_answer_both_questions_on_the_numbers(tmp_path):
+    S = _fake_study(tmp_path)
+    S.write_table(tmp_path, None)
+    from studies.catalogue.base import StudyResult
+
+    out = S.findings(StudyResult("stealth", tmp_path, {"": tmp_path}, {}))
+    by = {(f.claim.split(" (")[0], f.holds): f for f in out}
+    assert ("the paper's linear attack is stealthy under the chi-square residual detector", True) in by
+    assert ("the paper's dslc-learned attack is stealthy under the chi-square residual detector", False) in by
+    dmg = by[(f"a stealthy attacker at rate {S.RATES[0]:g} still does damage", True)]
+    assert "IAE increase 0.5 [" in dmg.evidence and "(5 % of the unconstrained best response's)" in dmg.evidence
+    assert (f"a stealthy attacker at rate {S.RATES[1]:g} still does damage", False) in by
+    assert (f"the stealthy best response at rate {S.RATES[1]:g} stays within its rate on the evaluation runs", False) \
+        in by
+
+
+def test_stealth_frontier_figure_is_drawn(tmp_path):
+    S = _fake_study(tmp_path)
+    S.write_table(tmp_path, None)
+    (path,) = S.figures(tmp_path, None)
+    assert path.name == S.FIGURE and path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_stealth_study_is_in_the_catalogue_and_its_quick_version_keeps_the_rates():
+    from studies import catalogue
+    from studies.catalogue.base import resolve
+
+    study = catalogue.get("stealth")
+    from studies.catalogue import stealth as S
+
+    specs = resolve(study, quick=True)
+    assert list(specs)[0] == "" and len(specs) == len(S.NOISE_LEVELS) * (1 + len(S.RATES))
+    for sub, spec in specs.items():
+        assert spec.robots == (2,) and spec.betas == (1.0,) and spec.seeds == 1
+        assert spec.config["timing"]["duration"] == 10.0 and spec.config["detector"]["kind"] == "chi2"
+        rate = spec.response_search.get("stealth_rate")
+        assert (rate is None) == ("stealth" not in sub) and (rate is None or f"stealth-{rate:g}" in sub)
+        assert spec.attacks == (("best-response",) if rate else ("none", "linear", "learned", "best-response"))

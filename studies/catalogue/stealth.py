@@ -364,7 +364,7 @@ def record(result: StudyResult) -> dict:
 
 STUDY = Study(
     name="stealth",
-    help="detection rate and damage of every attack under a residual detector, stealthy best responses",
+    help="detection rate and damage of each attack under a residual detector; stealthy attackers",
     summary="each defender under noise and a chi-square residual detector: the paper's attacks, the best "
             "response and the stealthy best response at each rate; damage against detection rate",
     sweeps=sweeps(),
