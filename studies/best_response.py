@@ -497,6 +497,11 @@ def search(defender: dict, shape, starts: list[Start], settings: SearchSettings,
         ``evaluate(jobs) -> results`` in job order (:meth:`studies.sweep.executors.Evaluator.map`).
     label : str
         Prefix of the jobs' keys.
+
+    With ``settings.stealth_rate`` the defender's configuration must hold a detector (module
+    docstring, Stealth; :func:`rollout_detector`); ``selection`` then also records
+    ``stealth_rate``, ``feasible``, the kept candidate's ``detection_rate`` and the
+    ``detector`` threshold, and every candidate's validation detection rates.
     """
     defender, detector = rollout_detector(defender, settings, seed)
     run = _Search(defender, shape, starts, settings, seed, evaluate, label)

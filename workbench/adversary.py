@@ -849,7 +849,6 @@ def _candidate(problem, defender: Controller, learner: BestResponseLearner, labe
     if learner.stealth is not None:  # no attacked step (NaN) counts as undetected
         score["detection_rate"] = float(np.mean([0.0 if math.isnan(r.detection_rate) else r.detection_rate
                                                  for r in runs]))
-        score["multiplier"] = learner.multiplier
     return score, learner.Wc.copy(), learner.Wa.copy()
 
 
