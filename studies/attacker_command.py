@@ -35,6 +35,10 @@ each episode.
   paper's learner and costs ``--episodes`` runs; the black-box search costs tens of times more
   and is the default of sweeps and of the exploitability study, where the bound matters.
 
+``--stealth RATE`` trains the stealthy attacker (either method): its validation detection rate
+under the configured ``[detector]`` stays at most RATE, in (false_alarm, 1); refused without a
+detector (:mod:`workbench.adversary` and :mod:`studies.best_response`, Stealth).
+
 ``--critic value|costate`` sets the defender's critic (a learner option, passed like ``--init``
 of ``workbench run``).
 
