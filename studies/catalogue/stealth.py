@@ -13,7 +13,9 @@ sigma_p = sigma on every pose channel, sigma_m = sigma / 2, at the two levels
   defender's own best response (the black-box search of :mod:`studies.best_response`, as in
   ``exploitability``), which ignore the detector;
 * the stealthy best response at each rate rho of :data:`RATES`: the same search, constrained to
-  a mean validation detection rate at most rho (:mod:`studies.best_response`, Stealth).
+  a mean validation detection rate at most rho (:mod:`studies.best_response`, Stealth), started
+  from the actor-critic result and the linear attack (these sweeps train no DSLC attacker) and
+  their scaled copies.
 
 M = 2, 4; beta = 0.5, 1; 5 seeds; the IAE from t = 0. Every attack of a (defender, M, beta,
 seed) is scored on the same draws, across the sweeps too (``paired_attacks`` and one base seed:
