@@ -225,8 +225,10 @@ def frontier_figure(table_csv, path) -> None:
                 a = grp[(grp.attack == attack) & np.isfinite(grp.IAE_mean) & np.isfinite(grp.detection_rate)]
                 if len(a):
                     ax.plot(a.detection_rate, a.IAE_mean - b, marker=marker, ls="none", color=colour, ms=6,
-                            mfc="none", label=attack if attack not in styles else None)
-                    styles[attack] = True
+                            mfc="none")
+                    if attack not in styles:  # the legend's marker in black: its colour is the group's
+                        ax.plot([], [], marker=marker, ls="none", color="k", ms=6, mfc="none", label=attack)
+                        styles[attack] = True
         for rate in RATES:
             ax.axvline(rate, color="0.6", lw=0.6, ls=":")
         ax.axhline(0.0, color="0.4", lw=0.6)
