@@ -40,9 +40,8 @@ means' difference) against the detection rate: the stealth frontier of the best 
 (stealthy at each rate, then unconstrained), one line per (noise, M, beta), with the paper's two
 attacks as markers.
 
-``--quick``: 10 s runs, M = 2, beta = 1, one seed, the same searches. Expect the quick study
-to take tens of minutes on 2 cores (about 30 best-response searches, drmpc's rollouts the
-costliest).
+``--quick``: 10 s runs, M = 2, beta = 1, one seed, the same searches: 30 best-response searches
+(5 defenders x 2 noise levels x 3 sweeps with a best response), drmpc's rollouts the costliest.
 """
 
 from __future__ import annotations
