@@ -544,13 +544,13 @@ def rollout_detector(defender: dict, settings: SearchSettings, seed: int) -> tup
 
 
 def calibrate_defender(defender: dict, seed: int) -> dict:
-    """:func:`workbench.detectors.calibrate` of the defender's detector on its attack-free runs,
+    """:func:`workbench.simulator.calibrate` of the defender's detector on its attack-free runs,
     from ``SeedSequence(seed, spawn_key=(CALIBRATION_STREAM,))`` (its own stream), in this
     process (a handful of runs, against the search's hundreds)."""
     import tempfile
 
     from workbench import config as wb_config
-    from workbench.detectors import calibrate
+    from workbench.simulator import calibrate
 
     from . import runner
     from .sweep.jobs import _materialise, _register

@@ -16,7 +16,8 @@ from solvers import make_controller
 from studies.cli import main
 from workbench import AttackSpec, Controller, Problem, Timing, evaluate, simulate
 from workbench.attacks import AttackPolicy, draw_activation
-from workbench.detectors import (DetectorSpec, Detection, attacked_steps, calibrate, detect, detection_metrics,
+from workbench.simulator import calibrate
+from workbench.detectors import (DetectorSpec, Detection, attacked_steps, detect, detection_metrics,
                                  nominal_model, normalised, residual_variance, residuals, statistic)
 from workbench.errors import ConfigError
 from workbench.io import dumps

@@ -4,7 +4,7 @@ back-end and study shares (model, attacks, simulator, metrics).  Imports nothing
 from .attacks import AttackSpec, draw_activation, make_attack
 from .config import RunConfig
 from .controller import Controller, Observation
-from .detectors import DetectorSpec, calibrate, detect, detection_metrics
+from .detectors import DetectorSpec, detect, detection_metrics
 from .errors import ConfigError
 from .graph import Coupling, Graph
 from .metrics import MetricSettings, Metrics, evaluate
@@ -12,7 +12,7 @@ from .model import ErrorModel, error_state
 from .noise import NoiseSpec
 from .problem import Costs, InitialCondition, Limits, Problem, Timing
 from .reference import Reference
-from .simulator import Simulator, simulate
+from .simulator import Simulator, calibrate, simulate
 from .tasks import Task
 from .trajectory import Trajectory
 

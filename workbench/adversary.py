@@ -789,7 +789,8 @@ def _stealth_problem(problem, defender, seed: int, rate, validation: int):
     there is no stealth rate: the draws do not depend on it), and the stealth record."""
     from dataclasses import replace
 
-    from .detectors import DetectorSpec, calibrate
+    from .detectors import DetectorSpec
+    from .simulator import calibrate
 
     if rate is None:
         return (problem.replace(detector=DetectorSpec()) if problem.detector.on else problem), None

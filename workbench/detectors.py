@@ -66,6 +66,7 @@ import numpy as np
 
 from . import validation as V
 from .errors import ConfigError
+from .plant import advance
 
 KINDS = ("none", "chi2", "cusum")
 #: Most calibration runs a detector may ask for (each costs a whole run).
@@ -174,11 +175,8 @@ def residual_variance(problem) -> np.ndarray:
 def nominal_model(problem):
     """Phi(q, u, t) as a callable: the nominal model's poses [M, NQ] one control interval after
     ``t`` from poses ``q`` [M, NQ] with ``u`` [M, NU] held (the plant's own RK4 step,
-    :meth:`workbench.simulator.Simulator.advance`; no attack, no noise)."""
-    from .attacks import NoAttack
-    from .simulator import Simulator  # (the simulator imports this module)
-
-    return Simulator(problem, None, NoAttack()).advance
+    :func:`workbench.plant.advance`; no attack, no noise)."""
+    return lambda q, u, t: advance(problem, q, u, t)
 
 
 def residuals(traj, problem) -> np.ndarray:
@@ -251,73 +249,6 @@ def detect(traj, problem, threshold: float, calibration: dict | None = None,
 
 
 # ---------------------------------------------------------------------------- calibration
-def calibrate(problem, controller, seed, spec: DetectorSpec | None = None) -> dict:
-    """The threshold of ``problem``'s detector (or ``spec``) calibrated on attack-free runs.
-
-    Parameters
-    ----------
-    problem : Problem
-        Its noise and timing; the runs use it unchanged, with the attack input zero.
-    controller : Controller
-        The defender (reset at the start of every calibration run).
-    seed : int or numpy.random.SeedSequence
-        The calibration's own stream: run j draws from its j-th spawned child.
-    spec : DetectorSpec, optional
-        Default: ``problem.detector``.
-
-    Returns
-    -------
-    dict
-        ``source`` (``calibrated``), ``threshold`` h, ``false_alarm`` (the target alpha),
-        ``achieved_rate`` (the fraction of calibration robot-steps with g > h), ``runs``,
-        ``steps`` (control steps of all runs), ``robot_steps`` (finite statistics pooled),
-        ``diverged`` (calibration runs that stopped early).
-    """
-    from .attacks import NoAttack
-    from .simulator import Simulator
-
-    spec = problem.detector if spec is None else spec
-    seq = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(int(seed))
-    sim = Simulator(problem, controller, NoAttack())
-    variance = residual_variance(problem)
-    blocks, steps, diverged = [], 0, 0
-    for child in seq.spawn(spec.calibration_runs):
-        traj = sim._simulate(np.random.default_rng(child))
-        e, dof = normalised(residuals(traj, problem), variance)                   # [n_j, M]
-        blocks.append(e)
-        steps += e.shape[0]
-        diverged += traj.status != "ok"
-    # one column per (run, robot), runs cut short by a divergence padded with NaN (no statistic)
-    n = max(b.shape[0] for b in blocks)
-    e = np.concatenate([np.vstack([b, np.full((n - b.shape[0], b.shape[1]), np.nan)]) for b in blocks], axis=1)
-
-    def rate(h: float) -> tuple[float, int]:
-        g = statistic(e, spec, dof, h)
-        finite = np.isfinite(g)
-        return float(np.sum(g[finite] > h) / max(finite.sum(), 1)), int(finite.sum())
-
-    g = statistic(e, spec, dof)
-    g = g[np.isfinite(g)]
-    if g.size == 0:
-        raise ConfigError("detector.calibration_runs", "the calibration runs gave no finite statistic "
-                                                       "(every run diverged at once)")
-    alpha = spec.false_alarm
-    if spec.kind == "chi2":
-        h = float(np.quantile(g, 1.0 - alpha, method="higher"))
-    else:
-        lo, hi = 0.0, float(g.max())          # without restarts nothing exceeds max(g): rate(hi) = 0
-        while hi - lo > 1e-9 * hi:
-            mid = 0.5 * (lo + hi)
-            lo, hi = (lo, mid) if rate(mid)[0] <= alpha else (mid, hi)
-        h = hi
-    if h <= 0:  # the CUSUM sits at 0 most of the time: an alarm must need g above 0
-        h = float(np.min(g[g > 0])) if np.any(g > 0) else math.ulp(0.0)
-    achieved, pooled = rate(h)
-    return {"source": "calibrated", "kind": spec.kind, "threshold": h, "false_alarm": alpha,
-            "achieved_rate": achieved, "runs": spec.calibration_runs, "steps": int(steps),
-            "robot_steps": pooled, "diverged": int(diverged)}
-
-
 # ---------------------------------------------------------------------------- metrics
 def attacked_steps(traj) -> np.ndarray:
     """Robot-steps [n, M] under attack: beta_t = 1 and a non-zero attack input."""

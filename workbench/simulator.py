@@ -23,50 +23,19 @@ non-finite or leaves ``limits.divergence_bound`` stops and is marked ``diverged`
 
 from __future__ import annotations
 
+import math
 import time
 
 import numpy as np
 
 from .attacks import AttackPolicy, NoAttack, draw_activation, make_attack
 from .controller import ActError, Controller, Observation, claimed
+from .detectors import DetectorSpec, detect, normalised, residual_variance, residuals, statistic
 from .errors import ConfigError
 from .model import ErrorModel
 from .noise import NoiseSource
-from .robots import RobotModel, get as robot_model
+from .plant import advance, rk4_step  # noqa: F401  (rk4_step re-exported: the plant's step)
 from .trajectory import Trajectory
-
-
-def rk4_step(q: np.ndarray, u: np.ndarray, t: float, dt: float, reference,
-             robot: RobotModel | None = None) -> np.ndarray:
-    """One RK4 step of the plant for all robots: q [M, NQ], u [M, NU] (held), reference at t."""
-    robot = robot_model() if robot is None else robot
-    q_rows = _rk4_rows(np.ascontiguousarray(q.T, float), np.ascontiguousarray(u.T, float), t, dt, reference, robot)
-    return np.ascontiguousarray(q_rows.T)
-
-
-def _rk4_rows(q: np.ndarray, u: np.ndarray, t: float, dt: float, reference, robot: RobotModel) -> np.ndarray:
-    """:func:`rk4_step` entry-major: q [NQ, M], u [NU, M] C-contiguous (one row per coordinate, the
-    replayed plant's layout) -> [NQ, M].
-
-    The stages' nominal inputs are the reference's at t, t + dt/2 (stages 2 and 3) and t + dt.
-    The update q + dt/6 (k1 + 2 k2 + 2 k3 + k4) is accumulated in place in k2, operation by
-    operation the same IEEE arithmetic as the written expression (only the operands of
-    commutative operations are swapped), without its temporaries."""
-    plant, nominal = robot.plant_rows, robot.reference_inputs
-    u0, uh, u1 = (nominal(*reference.inputs(tau)) for tau in (t, t + dt / 2, t + dt))
-    k1 = plant(q, u0, u)
-    k2 = plant(q + dt / 2 * k1, uh, u)
-    k3 = plant(q + dt / 2 * k2, uh, u)
-    k4 = plant(q + dt * k3, u1, u)
-    acc = k2                                   # a fresh array of the plant: free to overwrite
-    acc *= 2
-    acc += k1
-    k3 *= 2
-    acc += k3
-    acc += k4
-    acc *= dt / 6
-    acc += q
-    return acc
 
 
 class Simulator:
@@ -93,15 +62,7 @@ class Simulator:
 
     def advance(self, q: np.ndarray, u: np.ndarray, t: float) -> np.ndarray:
         """The poses one control interval after ``t`` with the input ``u`` [M, NU] held (RK4)."""
-        p = self.problem
-        timing = p.timing
-        h = timing.step / timing.substeps
-        tau = t
-        q_rows, u_rows = np.ascontiguousarray(q.T, float), np.ascontiguousarray(u.T, float)   # [NQ, M], [NU, M]
-        for _ in range(timing.control_steps * timing.substeps):
-            q_rows = _rk4_rows(q_rows, u_rows, tau, h, p.reference, p.robot)
-            tau += h
-        return np.ascontiguousarray(q_rows.T)
+        return advance(self.problem, q, u, t)
 
     def run(self, rng: np.random.Generator, *, initial_state: np.ndarray | None = None,
             activation: np.ndarray | None = None) -> Trajectory:
@@ -111,7 +72,7 @@ class Simulator:
         sequence, the attack's child seed, the controller's child seed, then -- only when the
         problem has noise -- the noise's child seed (:mod:`workbench.noise`) and -- only when
         its detector calibrates -- the calibration's child seed
-        (:func:`workbench.detectors.calibrate`, run before the attack and the controller are
+        (:func:`calibrate`, run before the attack and the controller are
         reset for this run).  Passing ``initial_state`` and ``activation`` explicitly (as a
         study cell does, to give every controller the same ones) skips their draws.  A
         controller whose ``act`` raises stops the run with
@@ -128,7 +89,6 @@ class Simulator:
 
     def _simulate(self, rng, initial_state=None, activation=None, *, detector: bool = False) -> Trajectory:
         """:meth:`run`; ``detector`` False skips the detector (the calibration's own runs)."""
-        from .detectors import calibrate, detect
 
         p = self.problem
         n = p.timing.n_control
@@ -300,3 +260,69 @@ def simulate(problem, controller: Controller, rng: np.random.Generator, attack: 
                         f"workbench.attacks.AttackPolicy), got {type(attack).__name__}")
     _check_generator(rng)
     return Simulator(problem, controller, attack).run(rng, **kwargs)
+
+
+# ---------------------------------------------------------------------------- detector calibration
+# Here rather than in workbench.detectors: both run the plant, and the simulator calls them.
+def calibrate(problem, controller, seed, spec: DetectorSpec | None = None) -> dict:
+    """The threshold of ``problem``'s detector (or ``spec``) calibrated on attack-free runs.
+
+    Parameters
+    ----------
+    problem : Problem
+        Its noise and timing; the runs use it unchanged, with the attack input zero.
+    controller : Controller
+        The defender (reset at the start of every calibration run).
+    seed : int or numpy.random.SeedSequence
+        The calibration's own stream: run j draws from its j-th spawned child.
+    spec : DetectorSpec, optional
+        Default: ``problem.detector``.
+
+    Returns
+    -------
+    dict
+        ``source`` (``calibrated``), ``threshold`` h, ``false_alarm`` (the target alpha),
+        ``achieved_rate`` (the fraction of calibration robot-steps with g > h), ``runs``,
+        ``steps`` (control steps of all runs), ``robot_steps`` (finite statistics pooled),
+        ``diverged`` (calibration runs that stopped early).
+    """
+    spec = problem.detector if spec is None else spec
+    seq = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(int(seed))
+    sim = Simulator(problem, controller, NoAttack())
+    variance = residual_variance(problem)
+    blocks, steps, diverged = [], 0, 0
+    for child in seq.spawn(spec.calibration_runs):
+        traj = sim._simulate(np.random.default_rng(child))
+        e, dof = normalised(residuals(traj, problem), variance)                   # [n_j, M]
+        blocks.append(e)
+        steps += e.shape[0]
+        diverged += traj.status != "ok"
+    # one column per (run, robot), runs cut short by a divergence padded with NaN (no statistic)
+    n = max(b.shape[0] for b in blocks)
+    e = np.concatenate([np.vstack([b, np.full((n - b.shape[0], b.shape[1]), np.nan)]) for b in blocks], axis=1)
+
+    def rate(h: float) -> tuple[float, int]:
+        g = statistic(e, spec, dof, h)
+        finite = np.isfinite(g)
+        return float(np.sum(g[finite] > h) / max(finite.sum(), 1)), int(finite.sum())
+
+    g = statistic(e, spec, dof)
+    g = g[np.isfinite(g)]
+    if g.size == 0:
+        raise ConfigError("detector.calibration_runs", "the calibration runs gave no finite statistic "
+                                                       "(every run diverged at once)")
+    alpha = spec.false_alarm
+    if spec.kind == "chi2":
+        h = float(np.quantile(g, 1.0 - alpha, method="higher"))
+    else:
+        lo, hi = 0.0, float(g.max())          # without restarts nothing exceeds max(g): rate(hi) = 0
+        while hi - lo > 1e-9 * hi:
+            mid = 0.5 * (lo + hi)
+            lo, hi = (lo, mid) if rate(mid)[0] <= alpha else (mid, hi)
+        h = hi
+    if h <= 0:  # the CUSUM sits at 0 most of the time: an alarm must need g above 0
+        h = float(np.min(g[g > 0])) if np.any(g > 0) else math.ulp(0.0)
+    achieved, pooled = rate(h)
+    return {"source": "calibrated", "kind": spec.kind, "threshold": h, "false_alarm": alpha,
+            "achieved_rate": achieved, "runs": spec.calibration_runs, "steps": int(steps),
+            "robot_steps": pooled, "diverged": int(diverged)}

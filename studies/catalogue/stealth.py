@@ -56,7 +56,7 @@ from workbench.io import atomic_savefig, atomic_write_text
 
 from .. import plots, tables
 from ..sweep import SweepSpec
-from ..sweep import _merge as merge
+from ..sweep import merge
 from .base import (PAPER_METRICS, Finding, Study, StudyResult, figure_folder, frame_text, interval_text, shown,
                    split_findings)
 
