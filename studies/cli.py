@@ -31,6 +31,7 @@ LAZY_COMMANDS = {
     "bench": "studies.bench:bench",
     "plot": "studies.plot_command:plot",
     "reproduce": "studies.reproduce:reproduce",
+    "report": "studies.report.command:report",
 }
 
 
