@@ -301,8 +301,7 @@ def run_report(settings: ReportSettings, force: bool = False) -> dict:
         if bar is not None:
             bar.close()
     certificates = _run_certificates(out, settings.quick, settings.progress) if settings.certificates else []
-    doc, compared, findings = build_document(datas, settings, commit, certificates, out)
-    _write(out, doc, compared, settings, commit)
+    compared, findings = write_report(datas, settings, commit, certificates, out)
     marker.update(finished=provenance.now(), wall_seconds=round(time.monotonic() - clock, 1),
                   agreement=_totals(compared), findings=findings)
     atomic_write_json(out / "report.json", strict_json(marker))
@@ -327,17 +326,18 @@ def build_document(datas: list, settings: ReportSettings, commit: str, certifica
 
     factor = settings.factor
     figure_dir = out / "figures"
-    all_compared, sections, found = [], [], {}
+    all_compared, paper_secs, own_secs, found = [], [], [], {}
     for data in datas:
         tables = build.compared(data, paper_tables_of(data.study), factor)
         all_compared += tables
         items = build.findings_of(data)
         found[data.study.name] = [{"claim": c, "holds": h, "evidence": e, "where": w} for c, h, e, w in items]
-        sections.append(build.study_section(data, factor, settings.quick, f"{settings.out}/studies/{data.study.name}",
-                                            figure_dir, items, tables))
-    paper_secs = [s for s, d in zip(sections, datas) if getattr(d.study, "kind", "paper") == "paper"]
-    own_secs = [s for s, d in zip(sections, datas) if getattr(d.study, "kind", "paper") != "paper"]
+        secs = build.study_sections(data, factor, settings.quick, f"{settings.out}/studies/{data.study.name}",
+                                    figure_dir, items, tables)
+        (paper_secs if getattr(data.study, "kind", "paper") == "paper" else own_secs).extend(secs)
     extra = [s for s in (build.drmpc_section(datas), build.certificates_section(certificates)) if s is not None]
+    for s in extra:
+        s.level = 3
     doc = Document(title="DSLC workbench: reproduction report" + (" (quick)" if settings.quick else ""))
     doc.intro.append(Facts((("command", f"`{settings.command()}`"), ("commit", commit),
                             ("studies", ", ".join(d.study.name for d in datas) or "none"),
@@ -357,15 +357,19 @@ def build_document(datas: list, settings: ReportSettings, commit: str, certifica
     doc.sections = [head]
     if paper_secs:
         doc.sections.append(Section(title="The paper's tables and figures", anchor="paper-studies", level=2))
-        for s in paper_secs:
-            s.level = 3
         doc.sections += paper_secs
     if own_secs or extra:
         doc.sections.append(Section(title="Beyond the paper: the workbench's own results", anchor="own-studies"))
-        for s in own_secs + extra:
-            s.level = 3
         doc.sections += own_secs + extra
     return doc, all_compared, found
+
+
+def write_report(datas: list, settings: ReportSettings, commit: str, certificates: list, out: Path):
+    """Write index.html, report.md, agreement.csv (and ``--findings``) of finished studies
+    (:class:`~studies.report.build.StudyData`); returns (compared tables, findings)."""
+    doc, compared, findings = build_document(datas, settings, commit, certificates, out)
+    _write(out, doc, compared, settings, commit)
+    return compared, findings
 
 
 def _write(out: Path, doc, compared, settings: ReportSettings, commit: str) -> None:

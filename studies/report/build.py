@@ -212,7 +212,7 @@ def paper_table_facts(table) -> list:
 
 
 # ---------------------------------------------------------------------------- own tables, figures
-def csv_table_block(path: Path, caption: str, most_rows: int = 200) -> Table:
+def csv_table_block(path: Path, caption: str, most_rows: int = 600) -> Table:
     """A study's own ``table_*.csv`` as a table (numbers to 4 digits; columns empty everywhere left out)."""
     import pandas as pd
 
@@ -250,27 +250,37 @@ def findings_of(data: StudyData) -> list:
 
 
 # ---------------------------------------------------------------------------- sections
-def study_section(data: StudyData, factor: float, quick: bool, out_rel: str, figure_dir: Path | None,
-                  findings: list, compared_tables: list) -> Section:
-    """The section of one study: what it ran, how to reproduce it, its paper tables beside the
-    paper's values, its own tables, figures and findings."""
+def study_sections(data: StudyData, factor: float, quick: bool, out_rel: str, figure_dir: Path | None,
+                   findings: list, compared_tables: list) -> list:
+    """The sections of one study: what it ran, how to reproduce it and what it finds (level
+    3), then one section per paper table beside the paper's values and one with its own
+    tables and figures (level 4)."""
     study = data.study
     kind = getattr(study, "kind", "paper")
     title = f"{study.name}: {getattr(study, 'help', '') or study.summary}"
-    sec = Section(title=title, anchor=f"study-{anchor(study.name)}")
+    sec = Section(title=title, anchor=f"study-{anchor(study.name)}", level=3)
     sec.blocks.append(Text(study.summary + (" (kind: reproduces the paper)" if kind == "paper"
                                             else " (kind: the workbench's own study, beyond the paper)")))
     quick_flag = " --quick" if quick else ""
     for sub, spec in data.specs.items():
         folder = data.folders[sub]
-        facts = [(f"conditions{' (' + sub + ')' if sub else ''}", "")] + conditions(spec)
-        facts += [("seeds", seeds_text(spec)), ("commit", sweep_commit(folder))]
+        if sub:
+            sec.blocks.append(Text(f"Sweep `{sub}`:"))
+        facts = conditions(spec) + [("seeds", seeds_text(spec)), ("commit", sweep_commit(folder))]
         sec.blocks.append(Facts(tuple(facts)))
     sec.blocks.append(Facts((("reproduce", f"`workbench study {study.name}{quick_flag} --out {out_rel}`"),
                              ("or", f"`workbench report{quick_flag} --only {study.name} --out DIR`"))))
+    sec.blocks.append(Text("Findings (each statement evaluated on this run's numbers):"))
+    sec.blocks.append(Findings(tuple(findings)))
+    out = [sec]
     for table, frame in compared_tables:
-        sec.blocks.append(paper_table_block(table, frame, factor))
-        sec.blocks += paper_table_facts(table)
+        part = f", {table.part}" if table.part else ""
+        sub_sec = Section(title=f"{study.name}: paper table `{table.label}`{part}",
+                          anchor=f"{sec.anchor}-{anchor(table.name)}", level=4)
+        sub_sec.blocks.append(paper_table_block(table, frame, factor))
+        sub_sec.blocks += paper_table_facts(table)
+        out.append(sub_sec)
+    rest = Section(title=f"{study.name}: tables and figures", anchor=f"{sec.anchor}-figures", level=4)
     own = []
     for sub, folder in data.folders.items():
         own += [(sub, p) for p in sorted(folder.glob("table_*.csv")) if p.name != "table_performance.csv"
@@ -278,7 +288,7 @@ def study_section(data: StudyData, factor: float, quick: bool, out_rel: str, fig
     if kind == "workbench" or not compared_tables:
         own += [(sub, p) for sub, folder in data.folders.items() for p in sorted(folder.glob("breakdown_*.csv"))]
         for sub, path in own:
-            sec.blocks.append(csv_table_block(path, f"{path.name}{' (' + sub + ')' if sub else ''}"))
+            rest.blocks.append(csv_table_block(path, f"{path.name}{' (' + sub + ')' if sub else ''}"))
     paths, more = pick_figures(data.folders)
     for path in paths:
         rel = path.relative_to(data.root)
@@ -287,12 +297,12 @@ def study_section(data: StudyData, factor: float, quick: bool, out_rel: str, fig
             target = figure_dir / study.name / rel
             target.parent.mkdir(parents=True, exist_ok=True)
             target.write_bytes(path.read_bytes())
-        sec.blocks.append(Figure(path=path, caption=f"{study.name}: {path.stem.replace('_', ' ')}", link=link))
+        rest.blocks.append(Figure(path=path, caption=f"{study.name}: {path.stem.replace('_', ' ')}", link=link))
     if more:
-        sec.blocks.append(Text(f"{more} more figures in `{out_rel}/figures/`."))
-    sec.blocks.append(Text("Findings (each statement evaluated on this run's numbers):"))
-    sec.blocks.append(Findings(tuple(findings)))
-    return sec
+        rest.blocks.append(Text(f"{more} more figures in `{out_rel}/figures/`."))
+    if rest.blocks:
+        out.append(rest)
+    return out
 
 
 def summary_table(all_compared: list, factor: float) -> Table:

@@ -38,7 +38,7 @@ figure { margin: 1em 0; } figure img { max-width: 100%; max-height: 40em; border
 figcaption { font-size: 0.85em; color: #555; }
 ul.findings li.holds::marker { content: "✔  "; color: #2a7d2a; }
 ul.findings li.fails::marker { content: "✘  "; color: #b22; }
-nav.toc { font-size: 0.9em; } p.note { font-size: 0.85em; color: #555; }
+div.wide { overflow-x: auto; } nav.toc { font-size: 0.9em; } p.note { font-size: 0.85em; color: #555; }
 code { background: #f4f4f4; padding: 0 0.2em; }
 """
 
@@ -58,7 +58,7 @@ def _is_number(text: str) -> bool:
 
 
 def _table_html(t: Table) -> str:
-    out = [f'<table id="{html.escape(t.anchor)}">' if t.anchor else "<table>"]
+    out = ['<div class="wide">', f'<table id="{html.escape(t.anchor)}">' if t.anchor else "<table>"]
     if t.caption:
         out.append(f"<caption>{_inline_html(t.caption)}</caption>")
     out.append("<thead><tr>" + "".join(f"<th>{_inline_html(h)}</th>" for h in t.header) + "</tr></thead><tbody>")
@@ -69,7 +69,7 @@ def _table_html(t: Table) -> str:
             cls = " ".join(c for c in (cls, "" if _is_number(cell) else "text") if c)
             cells.append(f'<td class="{cls}">{_inline_html(cell)}</td>' if cls else f"<td>{_inline_html(cell)}</td>")
         out.append("<tr>" + "".join(cells) + "</tr>")
-    out.append("</tbody></table>")
+    out.append("</tbody></table></div>")
     if t.note:
         out.append(f'<p class="note">{_inline_html(t.note)}</p>')
     return "\n".join(out)
