@@ -353,6 +353,14 @@ def drmpc_section(datas: list) -> Section | None:
                            "(mean and largest over the runs), the inner maximisation's ascent gap (median of the "
                            "runs' medians, largest of their maxima) and the median compute time per call. Taken from "
                            "runs.csv (DRMPC's per-run summary); no separate study."))
+    findings = []
+    for (study, attack, m), g in runs.groupby(["study", "attack", "robots"], sort=False):
+        frac = pd.to_numeric(g["unconverged_fraction"], errors="coerce")
+        worst = frac.max()
+        findings.append(("DRMPC's min-max solves converge in every run (largest unconverged fraction 0)",
+                         bool(worst == 0), f"largest unconverged fraction {shown(worst)} over {len(g)} runs",
+                         f"{study}, {attack} attack, M = {m}"))
+    sec.blocks.append(Findings(tuple(findings)))
     sec.blocks.append(Table(caption="DRMPC solve quality",
                             header=("study", "controller", "attack", "M", "beta", "runs", "diverged",
                                     "unconverged mean", "unconverged max", "ascent gap median", "ascent gap max",
@@ -391,4 +399,10 @@ def certificates_section(files: list) -> Section | None:
                     cells.append(str(v))
             rows.append(tuple(cells))
         sec.blocks.append(Table(caption=f"{path.stem}: `{command}`", header=tuple(frame.columns), rows=tuple(rows)))
+        if "feasible" in frame.columns and "inequality_holds" in frame.columns:
+            ok = frame["feasible"].astype(str).eq("True") & frame["inequality_holds"].astype(str).eq("True")
+            betas = ", ".join(shown(b) for b in frame["beta"][ok]) or "none"
+            sec.blocks.append(Findings((("a certificate exists (feasible, inequality rechecked) at every beta of the sweep",
+                                         bool(ok.all()), f"certified at beta = {betas} of {len(frame)} values",
+                                         path.stem),)))
     return sec
