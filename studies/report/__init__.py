@@ -291,8 +291,10 @@ def run_report(settings: ReportSettings, force: bool = False) -> dict:
                 bar.set_postfix_str(name)
             elif settings.progress:
                 click.echo(f"report: study {name}", err=True)
-            result = named.run_study(name, root, quick=settings.quick, workers=settings.workers,
-                                     resume=settings.resume, quiet=settings.quiet, progress=settings.progress)
+            # the study's folders are `workbench study`'s output: its sweeps check them as that command's
+            with click.Context(named.study, info_name="study"):
+                result = named.run_study(name, root, quick=settings.quick, workers=settings.workers,
+                                         resume=settings.resume, quiet=settings.quiet, progress=settings.progress)
             datas.append(build.StudyData(study=catalogue[name], root=root, specs=specs,
                                          result=None if isinstance(result, dict) else result))
             if bar is not None:
