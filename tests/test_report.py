@@ -139,7 +139,8 @@ def written(tmp_path):
 
 def test_cells_are_labelled_by_the_rule(written):
     out, compared, _ = written
-    (table, frame), = compared
+    (table, frame, absent), = compared
+    assert absent == ()
     assert table.name == "affine_experiment"
     assert list(frame.agreement) == ["within_ci", "within_factor", "outside", "diverged"]
     assert list(frame.n) == [3, 3, 3, 3]   # the linear rows are not counted
@@ -269,8 +270,8 @@ def test_quick_report_writes_both_files(quick_report):
     assert record["command"] == "report" and record["finished"]
     # run again: the finished study is not run again, the page is rewritten the same
     before = (quick_report / "index.html").read_bytes()
-    assert main(["report", "--quick", "--only", "heterogeneous-beta", "--quiet", "--no-certificates",
-                 "--out", str(quick_report)]) == 0
+    assert main(["report", "--quick", "--only", "heterogeneous-beta", "--workers", "1", "--quiet",
+                 "--no-certificates", "--out", str(quick_report)]) == 0
     assert (quick_report / "index.html").read_bytes() == before
 
 

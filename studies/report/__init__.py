@@ -315,7 +315,7 @@ def _totals(compared) -> dict:
 
     paper = paper_module()
     total = {k: 0 for k in SUMMARY_LABELS}
-    for _, frame in compared:
+    for _, frame, *_ in compared:
         for k, v in paper.agreement_counts(frame).items():
             total[k] = total.get(k, 0) + v
     return total
@@ -353,7 +353,7 @@ def build_document(datas: list, settings: ReportSettings, commit: str, certifica
     head = Section(title="Agreement with the paper", anchor="agreement")
     head.blocks.append(build.summary_table(all_compared, factor))
     missing = [n for n in build.paper_module().names()
-               if n not in {t.name for t, _ in all_compared}]
+               if n not in {c[0].name for c in all_compared}]
     if missing:
         head.blocks.append(Text("Paper tables without a study run in this report: " + ", ".join(missing) + "."))
     doc.sections = [head]
@@ -384,7 +384,7 @@ def _write(out: Path, doc, compared, settings: ReportSettings, commit: str) -> N
 
     atomic_write_text(out / "index.html", to_html(doc))
     atomic_write_text(out / "report.md", to_markdown(doc))
-    frames = [f.assign(table=t.name) for t, f in compared]
+    frames = [f.assign(table=t.name) for t, f, *_ in compared]
     atomic_write_text(out / "agreement.csv", to_csv_text(pd.concat(frames, ignore_index=True)) if frames else "table\n")
     if settings.findings is not None:
         header = "\n".join([GENERATED_MARK, "",

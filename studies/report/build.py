@@ -161,7 +161,8 @@ def sweep_commit(folder: Path) -> str:
 
 # ---------------------------------------------------------------------------- paper tables
 def compared(data: StudyData, names, factor: float) -> list:
-    """[(PaperTable, compared frame)] of the paper tables ``names`` beside the study's runs."""
+    """[(PaperTable, compared frame, key columns the runs lack)] of the paper tables ``names``
+    beside the study's runs."""
     paper = paper_module()
     runs = data.runs()
     out = []
@@ -169,11 +170,15 @@ def compared(data: StudyData, names, factor: float) -> list:
         table = paper.load(name)
         if runs.empty:
             continue
-        out.append((table, paper.compare(table, runs, factor=factor)))
+        # a key no run has (the paper's `scenario` of its robot experiments): no run is of
+        # that setting, so every cell is shown as without data rather than left out
+        absent = [k for k in table.keys if k not in runs.columns]
+        frame = paper.compare(table, runs.assign(**{k: "" for k in absent}), factor=factor)
+        out.append((table, frame, tuple(absent)))
     return out
 
 
-def paper_table_block(table, frame, factor: float) -> Table:
+def paper_table_block(table, frame, factor: float, absent=()) -> Table:
     """One paper table beside the workbench's values, each cell labelled with its agreement."""
     keys = [k for k in table.keys] + [c for c in table.descriptive]
     header = (*keys, "metric", "paper", "workbench median", "mean ± 95 % CI", "n", "diverged", "agreement")
@@ -198,7 +203,9 @@ def paper_table_block(table, frame, factor: float) -> Table:
     part = f", {table.part}" if table.part else ""
     caption = f"Paper table `{table.label}`{part} ({kind}): {table.caption}"
     units = "; ".join(f"{m}: {u}" for m, u in table.units.items())
-    note = (f"Units: {units}. " if units else "") + ("Agreement: within the 95 % CI of the workbench's mean, "
+    lacking = (f"No run of the study has the column(s) {', '.join(absent)}: it does not simulate this setting, "
+               "so every cell is without data. " if absent else "")
+    note = lacking + (f"Units: {units}. " if units else "") + ("Agreement: within the 95 % CI of the workbench's mean, "
                                                      f"else within a factor {factor:g} of its median, else not.")
     return Table(caption=caption, header=header, rows=tuple(rows), classes=tuple(classes), note=note,
                  anchor=f"paper-{anchor(table.name)}")
@@ -273,11 +280,11 @@ def study_sections(data: StudyData, factor: float, quick: bool, out_rel: str, fi
     sec.blocks.append(Text("Findings (each statement evaluated on this run's numbers):"))
     sec.blocks.append(Findings(tuple(findings)))
     out = [sec]
-    for table, frame in compared_tables:
+    for table, frame, absent in compared_tables:
         part = f", {table.part}" if table.part else ""
         sub_sec = Section(title=f"{study.name}: paper table `{table.label}`{part}",
                           anchor=f"{sec.anchor}-{anchor(table.name)}", level=4)
-        sub_sec.blocks.append(paper_table_block(table, frame, factor))
+        sub_sec.blocks.append(paper_table_block(table, frame, factor, absent))
         sub_sec.blocks += paper_table_facts(table)
         out.append(sub_sec)
     rest = Section(title=f"{study.name}: tables and figures", anchor=f"{sec.anchor}-figures", level=4)
@@ -309,13 +316,13 @@ def summary_table(all_compared: list, factor: float) -> Table:
     """One row per paper table: how many of its cells agree, and how."""
     paper = paper_module()
     rows, total = [], {k: 0 for k in SUMMARY_LABELS}
-    for table, frame in all_compared:
+    for table, frame, *_ in all_compared:
         counts = paper.agreement_counts(frame)
         for k in SUMMARY_LABELS:
             total[k] += counts.get(k, 0)
         rows.append((f"{table.name}", f"`{table.label}`", table.study, table.kind, str(len(frame)),
                      *[str(counts.get(k, 0)) for k in SUMMARY_LABELS]))
-    rows.append(("all", "", "", "", str(sum(len(f) for _, f in all_compared)), *[str(total[k]) for k in SUMMARY_LABELS]))
+    rows.append(("all", "", "", "", str(sum(len(c[1]) for c in all_compared)), *[str(total[k]) for k in SUMMARY_LABELS]))
     return Table(caption="Agreement with the paper, per paper table (cells)",
                  header=("paper table", "label", "study", "kind", "cells", *SUMMARY_HEADS), rows=tuple(rows),
                  note=f"within CI: the paper's value lies in the workbench's 95 % CI (two or more seeds); within "
