@@ -38,7 +38,7 @@ figure { margin: 1em 0; } figure img { max-width: 100%; max-height: 40em; border
 figcaption { font-size: 0.85em; color: #555; }
 ul.findings li.holds::marker { content: "✔  "; color: #2a7d2a; }
 ul.findings li.fails::marker { content: "✘  "; color: #b22; }
-div.wide { overflow-x: auto; } nav.toc { font-size: 0.9em; } p.note { font-size: 0.85em; color: #555; }
+div.wide { overflow-x: auto; } nav.toc { font-size: 0.9em; } nav.toc li.l3 { margin-left: 1.2em; } nav.toc li.l4 { margin-left: 2.6em; } p.note { font-size: 0.85em; color: #555; }
 code { background: #f4f4f4; padding: 0 0.2em; }
 """
 
