@@ -290,8 +290,10 @@ def study_sections(data: StudyData, factor: float, quick: bool, out_rel: str, fi
     rest = Section(title=f"{study.name}: tables and figures", anchor=f"{sec.anchor}-figures", level=4)
     own = []
     for sub, folder in data.folders.items():
-        own += [(sub, p) for p in sorted(folder.glob("table_*.csv")) if p.name != "table_performance.csv"
-                or not compared_tables]
+        found = sorted(folder.glob("table_*.csv"))
+        # table_performance.csv is every sweep's; a study with a table of its own is shown by that one
+        mine = [p for p in found if p.name != "table_performance.csv"]
+        own += [(sub, p) for p in (mine or found)]
     if kind == "workbench" or not compared_tables:
         own += [(sub, p) for sub, folder in data.folders.items() for p in sorted(folder.glob("breakdown_*.csv"))]
         for sub, path in own:
