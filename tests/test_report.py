@@ -268,11 +268,16 @@ def test_quick_report_writes_both_files(quick_report):
         assert (quick_report / link).is_file(), link
     record = json.loads((quick_report / "report.json").read_text())
     assert record["command"] == "report" and record["finished"]
-    # run again: the finished study is not run again, the page is rewritten the same
-    before = (quick_report / "index.html").read_bytes()
+    # run again: the finished study is not run again (its folder untouched), the page is
+    # rewritten the same (but for the report's own commit, should HEAD have moved meanwhile)
+    def page_text():
+        return re.sub(r"[0-9a-f]{40}(-dirty)?", "COMMIT", (quick_report / "index.html").read_text())
+
+    before, studies = page_text(), tree_digest(quick_report / "studies")
     assert main(["report", "--quick", "--only", "heterogeneous-beta", "--workers", "1", "--quiet",
                  "--no-certificates", "--out", str(quick_report)]) == 0
-    assert (quick_report / "index.html").read_bytes() == before
+    assert tree_digest(quick_report / "studies") == studies
+    assert page_text() == before
 
 
 #: Appended to a copy of index.html: after the load event, every image decoded and every
