@@ -236,6 +236,8 @@ def test_findings_file_not_ours_refused(capsys, tmp_path):
     (tmp_path / "findings.md").write_text("# hand-written\n")
     refused(["report", "--quick", "--only", "affine", "--out", tmp_path / "r", "--findings", tmp_path / "findings.md"],
             "--findings", tmp_path, capsys)
+    refused(["report", "--quick", "--only", "affine", "--out", tmp_path / "r", "--findings",
+             tmp_path / "r" / "report.md"], "--findings", tmp_path, capsys)
 
 
 # ---------------------------------------------------------------------------- a real report

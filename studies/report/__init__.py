@@ -233,6 +233,8 @@ def check(settings: ReportSettings, force: bool = False) -> dict:
             store.prepare(spec, folder, settings.resume)
         plans[name] = (root, specs)
     if settings.findings is not None:
+        if Path(settings.findings).resolve() in {(out / name).resolve() for name in TOP_FILES}:
+            raise ConfigError("--findings", f"{settings.findings} is one of the report's own files; give another name")
         outputs.check_out_file(settings.findings, ".md", "--findings", ours=_ours_findings, force=force)
     return plans
 
