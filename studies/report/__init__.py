@@ -30,7 +30,7 @@ import math
 import subprocess
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 from workbench.errors import ConfigError
@@ -108,62 +108,23 @@ class ReportSettings:
 
 
 # ---------------------------------------------------------------------------- the catalogue
-@dataclass(frozen=True)
-class _Entry:
-    """A study of ``studies.named`` seen with the catalogue's attributes (before the catalogue)."""
-
-    name: str
-    summary: str
-    help: str
-    kind: str
-    order: int
-    paper: tuple = ()
-    findings: object = None
-    sweeps: dict = field(default_factory=dict)
-
-
-#: Studies beyond the paper, where the catalogue does not say (its ``Study.kind`` does).
-_WORKBENCH_STUDIES = ("learning-ablation", "exploitability", "attack-authority", "stealth")
-
-
 def studies() -> dict:
-    """name -> Study of every study, in the report's order (``Study.order``)."""
-    try:
-        from studies import catalogue
-    except ImportError:
-        catalogue = None
-    if catalogue is not None and hasattr(catalogue, "STUDIES"):
-        return dict(sorted(catalogue.STUDIES.items(), key=lambda kv: getattr(kv[1], "order", 0)))
-    from studies import named
+    """name -> Study of every study of the catalogue, in its order (``Study.order``)."""
+    from studies import catalogue
 
-    from .build import paper_module
-
-    paper = paper_module()
-    return {name: _Entry(name=name, summary=s.summary, help=named.STUDY_HELP.get(name, ""),
-                         kind="workbench" if name in _WORKBENCH_STUDIES else "paper", order=i,
-                         paper=tuple(paper.tables_of(name)), sweeps=s.sweeps)
-            for i, (name, s) in enumerate(named.STUDIES.items())}
+    return dict(catalogue.STUDIES)
 
 
 def _resolve(name: str, quick: bool) -> dict:
     """The sweeps study ``name`` runs (``workbench study NAME [--quick]``)."""
     from studies import named
 
-    fn = getattr(named, "resolve", None)
-    if fn is None:
-        from studies.catalogue import base
-
-        fn = base.resolve
-    return fn(name, quick=quick)
+    return named.resolve(name, quick=quick)
 
 
 def paper_tables_of(study) -> tuple:
-    names = getattr(study, "paper", None)
-    if names is None:
-        from .build import paper_module
-
-        names = paper_module().tables_of(study.name)
-    return tuple(names)
+    """The paper tables the study reproduces (``Study.paper``)."""
+    return tuple(study.paper)
 
 
 def selected(only) -> list:
@@ -298,7 +259,7 @@ def run_report(settings: ReportSettings, force: bool = False) -> dict:
                 result = named.run_study(name, root, quick=settings.quick, workers=settings.workers,
                                          resume=settings.resume, quiet=settings.quiet, progress=settings.progress)
             datas.append(build.StudyData(study=catalogue[name], root=root, specs=specs,
-                                         result=None if isinstance(result, dict) else result))
+                                         result=result))
             if bar is not None:
                 bar.update(1)
     finally:
@@ -338,7 +299,7 @@ def build_document(datas: list, settings: ReportSettings, commit: str, certifica
         found[data.study.name] = [{"claim": c, "holds": h, "evidence": e, "where": w} for c, h, e, w in items]
         secs = build.study_sections(data, factor, settings.quick, f"{settings.out}/studies/{data.study.name}",
                                     figure_dir, items, tables)
-        (paper_secs if getattr(data.study, "kind", "paper") == "paper" else own_secs).extend(secs)
+        (paper_secs if data.study.kind == "paper" else own_secs).extend(secs)
     extra = [s for s in (build.drmpc_section(datas), build.certificates_section(certificates)) if s is not None]
     for s in extra:
         s.level = 3

@@ -1,8 +1,7 @@
 """From the folders of finished studies to the report's sections (:mod:`studies.report.document`).
 
 Everything here reads what the studies wrote (``runs.csv``, ``table_*.csv``, ``figures/``,
-``manifest.json``) and the paper's values (:mod:`studies.catalogue.paper`, formerly
-``studies.paper_values``); nothing is run.  The agreement of a paper cell is the rule of
+``manifest.json``) and the paper's values (:mod:`studies.catalogue.paper`); nothing is run.  The agreement of a paper cell is the rule of
 ``paper.compare``: within the 95 % CI of the workbench's mean (possible only with two or more
 seeds, so in the full report), within a stated factor of the median (``factor``, both
 reports), or not.
@@ -32,13 +31,9 @@ DRMPC_COLUMNS = ("unconverged_fraction", "ascent_gap_median", "ascent_gap_max")
 
 
 def paper_module():
-    """The paper's values and their comparison (the catalogue's ``paper``, or the module it
-    replaces; the same API: ``load``, ``names``, ``tables_of``, ``compare``,
-    ``agreement_counts``)."""
-    try:
-        from studies.catalogue import paper
-    except ImportError:
-        from studies import paper_values as paper
+    """The paper's values and their comparison (:mod:`studies.catalogue.paper`)."""
+    from studies.catalogue import paper
+
     return paper
 
 
@@ -250,10 +245,9 @@ def pick_figures(folders: dict, most: int = MOST_FIGURES) -> tuple[list, int]:
 
 def findings_of(data: StudyData) -> list:
     """The study's ``findings(result)`` as (claim, holds, evidence, where) tuples."""
-    fn = getattr(data.study, "findings", None)
-    if fn is None or data.result is None or isinstance(data.result, dict):
+    if data.result is None:
         return []
-    return [(f.claim, bool(f.holds), f.evidence, getattr(f, "where", "")) for f in fn(data.result)]
+    return [(f.claim, bool(f.holds), f.evidence, f.where) for f in data.study.findings(data.result)]
 
 
 # ---------------------------------------------------------------------------- sections
@@ -263,8 +257,8 @@ def study_sections(data: StudyData, factor: float, quick: bool, out_rel: str, fi
     3), then one section per paper table beside the paper's values and one with its own
     tables and figures (level 4)."""
     study = data.study
-    kind = getattr(study, "kind", "paper")
-    title = f"{study.name}: {getattr(study, 'help', '') or study.summary}"
+    kind = study.kind
+    title = f"{study.name}: {study.help}"
     sec = Section(title=title, anchor=f"study-{anchor(study.name)}", level=3)
     sec.blocks.append(Text(study.summary + (" (kind: reproduces the paper)" if kind == "paper"
                                             else " (kind: the workbench's own study, beyond the paper)")))
