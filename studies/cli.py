@@ -35,6 +35,7 @@ LAZY_COMMANDS = {
     "bench": "studies.bench:bench",
     "plot": "studies.plot_command:plot",
     "reproduce": "studies.reproduce:reproduce",
+    "report": "studies.report.command:report",
 }
 
 
