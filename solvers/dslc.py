@@ -205,7 +205,7 @@ features, s = 1 for linear ones; biases 0); ``random`` draws every weight and bi
 U[-``init_scale``, ``init_scale``) in the order W_c, b_c, W_s, b_s, W_a, b_a (biases only with
 ``bias``, attacker only for DSLC).
 
-Measured behaviour (what learning adds, divergences, compute) is in docs/findings.md, not here.
+Measured behaviour (what learning adds, divergences, compute) is in docs/measurements.md, not here.
 """
 
 from __future__ import annotations

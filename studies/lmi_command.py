@@ -42,7 +42,7 @@ CSV_COLUMNS = ("beta", "formulation", "structure", "route", "feasible", "inequal
 
 #: Team size from which lmi prints a time and memory estimate (decomposed route).
 ESTIMATE_FROM = 100
-#: Cost of the decomposed route per robot, for the estimate only (docs/findings.md section 4).
+#: Cost of the decomposed route per robot, for the estimate only (docs/measurements.md section 4).
 SECONDS_PER_ROBOT = 0.06
 MIB_PER_ROBOT = 1.2
 
@@ -105,7 +105,7 @@ def lmi(beta_text, formulation, structure, attacker, route, margin, p_max, out, 
           "p_max": base.costs.terminal_bound if p_max is None else p_max}
 
     if route == "decomposed" and base.robots >= ESTIMATE_FROM and not quiet:
-        # linear in M from the measurements in docs/findings.md (chain / paper graph, 2 cores)
+        # linear in M from the measurements in docs/measurements.md (chain / paper graph, 2 cores)
         per_point = base.robots * SECONDS_PER_ROBOT
         click.echo(f"note: {len(problems)} x {base.robots} robots on the decomposed route: about "
                    f"{len(problems) * per_point:.0f} s and {base.robots * MIB_PER_ROBOT / 1024:.1f} GB (chain or "

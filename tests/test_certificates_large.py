@@ -195,7 +195,7 @@ def test_a_radius_bound_at_or_above_one_is_reported_as_not_verified_not_as_contr
 @pytest.mark.parametrize("graph", ["paper", "chain", "ring"])
 def test_thousand_robot_certificate_passes_the_full_team_check(graph):
     # at the default bound, also the ring (its block-diagonal P needs lambda_max 1.17e4, above
-    # the former default 1e4: docs/findings.md section 4)
+    # the former default 1e4: docs/measurements.md section 4)
     s = tp.synthesise_problem(problem(1000, graph), closed_loop=False)
     assert s.feasible, s.reason
     assert s.residuals["lmi_max_eig"] < 0 and s.residuals["max_eig_P"] <= tp.P_MAX

@@ -122,7 +122,7 @@ class Timing:
 #: range [1/MAX_WEIGHT_SPREAD, MAX_WEIGHT_SPREAD] of each.  The LQR's DARE and the
 #: certificate's game Riccati and SDP lose about log10(spread) of the 16 digits of a double: at
 #: 1e8 (the square root of 1/eps) half remain, which is the SDP solver's own accuracy (Clarabel,
-#: 1e-8).  Where the solvers actually fail is recorded in docs/findings.md.
+#: 1e-8).  Where the solvers actually fail is recorded in docs/measurements.md.
 MAX_WEIGHT_SPREAD = 1e8
 
 COST_PRESETS = {
@@ -155,7 +155,7 @@ class Costs:
         A P at the bound usually means the inequality is only approached as P grows without
         bound.  The default leaves room for long teams, whose block-diagonal P grows with the
         team (how fast, per graph, and where small teams stop depending on the bound:
-        docs/findings.md section 4).
+        docs/measurements.md section 4).
     dims : (int, int)
         (NX, NU) of the robot model, set by :class:`Problem` from its robot (not a
         configuration key); the unicycle's by default.

@@ -36,7 +36,7 @@ with the number of robots, faster around a ring than along a chain), so ``P_MAX`
 for the largest team the route accepts; ``costs.terminal_bound`` (``lmi --p-max``) sets
 another.  With an attack, the best-response attack gain to such a P can destabilise the sampled
 loop, which the radius check reports: not a certificate of the attacked loop.  Times, memory
-and the eigenvalues measured per team size: docs/findings.md section 4.
+and the eigenvalues measured per team size: docs/measurements.md section 4.
 
 Module layout: :mod:`workbench.certificates.team` (the team's linear algebra, sampling),
 ``sdp`` (sparse affine LMIs), ``continuous``, ``mean_square``, ``large``, ``checks``,
@@ -94,7 +94,7 @@ _STATUS_WORDS = STATUS_WORDS
 #: Largest team of each route (dense or centralised SDPs grow like (4M)^3 and beyond): the
 #: centralised ("full") LMIs are dense, the mean-square one with one full X block per attacked
 #: robot; the block-diagonal direct SDP is sparse (Clarabel's chordal decomposition).  The
-#: times behind these bounds are in docs/findings.md (certificates).
+#: times behind these bounds are in docs/measurements.md (certificates).
 ROUTE_MAX = {("full", "mean-square"): 4, ("full", "continuous"): 8, ("block", "mean-square"): 60,
              ("block", "continuous"): 100, ("decomposed", "mean-square"): LARGE_MAX}
 

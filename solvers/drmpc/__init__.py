@@ -113,7 +113,7 @@ handles that, sqpmethod with qrqp/OSQP failed or stalled on them, also with
 CasADi's own option lists when the settings are built, :mod:`solvers.drmpc.options`),
 ``max_iter``, ``tol``.
 
-Convergence, speed and what the measurements say about the game: ``docs/findings.md``
+Convergence, speed and what the measurements say about the game: ``docs/measurements.md``
 (section "DRMPC").
 """
 

@@ -117,7 +117,7 @@ class DRMPCController(Controller):
     weights at least 95 % of attacked solves converge (the multi-start ascent finds no attack
     beating the defence's guaranteed value by more than the tolerance) at beta 0.5 and 1 on
     2-6 robots under the linear and the learned attack.  Their cost per step is measured by
-    ``workbench bench`` (docs/findings.md, DRMPC).
+    ``workbench bench`` (docs/measurements.md, DRMPC).
 
     Parameters
     ----------

@@ -91,7 +91,7 @@ TAU_WEIGHT = 1e-9
 ARMIJO, MIN_STEP = 1e-4, 1e-6
 #: A negative eigenvalue of the QP Hessian is replaced by this fraction of its magnitude.
 #: Mirroring it (fraction 1) makes the model as curved upwards as the function is curved
-#: downwards, so steps along concave directions come out too short (docs/findings.md, DRMPC).
+#: downwards, so steps along concave directions come out too short (docs/measurements.md, DRMPC).
 NEGATIVE_CURVATURE = 0.1
 #: Smallest eigenvalue of the convexified QP Hessian relative to its largest.
 MIN_CURVATURE = 1e-8

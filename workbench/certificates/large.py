@@ -696,7 +696,7 @@ def _decomposition_words(info: dict) -> str:
 
 def _no_certificate(team: SampledTeam, n: int, status: str, info: dict, solve_ms: float, p_max: float):
     """The failed Synthesis.  Its reason names the bound p_max: the block-diagonal P grows with
-    the team, and a large team fails on the bound before anything else (docs/findings.md
+    the team, and a large team fails on the bound before anything else (docs/measurements.md
     section 4)."""
     from .diagnosis import status_words
     from .result import Synthesis
