@@ -27,12 +27,14 @@ journal names the command that will replace it (CONTRIBUTING.md, "Outputs").
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import io
 import json
 import math
 import os
 import shutil
+import signal
 import tempfile
 import zipfile
 from pathlib import Path
@@ -76,10 +78,37 @@ def output_error(path, exc: OSError) -> OutputError:
     return OutputError(exc.errno or 0, cause, str(path))
 
 
+#: Signals held back while a temporary file exists (see :func:`signals_deferred`).
+DEFERRED_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+@contextlib.contextmanager
+def signals_deferred():
+    """Hold back SIGINT and SIGTERM in this thread for the duration of the block.
+
+    A Ctrl-C or ``kill`` that lands between creating a temporary file and its rename (or its
+    removal) would leave the file behind; held back, the signal is delivered, and its handler's
+    exception raised, as soon as the block ends, with the file committed or removed."""
+    try:
+        old = signal.pthread_sigmask(signal.SIG_BLOCK, DEFERRED_SIGNALS)
+    except (AttributeError, ValueError, OSError):   # no pthread_sigmask on this platform
+        old = None
+    try:
+        yield
+    finally:
+        if old is not None:
+            signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
 def atomic_write(path, write) -> None:
     """Call ``write(fh)`` on a temporary file beside ``path``, fsync it, then rename it to ``path``
-    (:class:`OutputError` on a failure of the file system; the temporary file removed)."""
-    path = Path(path)
+    (:class:`OutputError` on a failure of the file system; the temporary file removed).  SIGINT
+    and SIGTERM wait until the file is renamed or removed (:func:`signals_deferred`)."""
+    with signals_deferred():
+        _atomic_write(Path(path), write)
+
+
+def _atomic_write(path: Path, write) -> None:
     try:
         fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     except OutputError:
