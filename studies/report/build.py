@@ -13,6 +13,12 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
+from workbench.io import read_json
+from workbench.problem import Timing
+
+from studies.catalogue import paper
+from studies.sweep.spec import beta_label, iae_start
+
 from .document import Facts, Figure, Findings, Section, Table, Text, anchor
 
 #: Agreement label of ``paper.compare`` -> CSS class of the cell.
@@ -32,7 +38,6 @@ DRMPC_COLUMNS = ("unconverged_fraction", "ascent_gap_median", "ascent_gap_max")
 
 def paper_module():
     """The paper's values and their comparison (:mod:`studies.catalogue.paper`)."""
-    from studies.catalogue import paper
 
     return paper
 
@@ -102,20 +107,17 @@ class StudyData:
 
 # ---------------------------------------------------------------------------- conditions
 def _duration(spec) -> float:
-    from workbench.problem import Timing
 
     return float(spec.config.get("timing", {}).get("duration", Timing().duration))
 
 
 def _list(values) -> str:
-    from studies.sweep.spec import beta_label
 
     return ", ".join(beta_label(v) if not isinstance(v, int) else str(v) for v in values)
 
 
 def conditions(spec) -> list:
     """(label, text) of what a sweep ran: controllers, teams, beta, attacks, duration, IAE window."""
-    from studies.sweep.spec import iae_start
 
     items = [("controllers", ", ".join(spec.controllers))]
     if spec.groups is not None:
@@ -145,7 +147,6 @@ def seeds_text(spec) -> str:
 
 def sweep_commit(folder: Path) -> str:
     """The commit recorded in a sweep's manifest.json (``unknown`` without one)."""
-    from workbench.io import read_json
 
     try:
         doc = read_json(folder / "manifest.json")

@@ -6,6 +6,10 @@ import click
 
 from workbench.errors import ConfigError
 
+from studies.flags import parse_names
+
+from . import ReportSettings, echo_findings, run_report
+
 
 @click.command("report")
 @click.option("--out", required=True, type=click.Path(file_okay=False),
@@ -25,10 +29,6 @@ from workbench.errors import ConfigError
 def report(out, quick, only, workers, resume, factor, findings, force, no_certificates, quiet):
     """Run (or resume) every named study and write the reproduction report: the paper's tables
     beside the workbench's, the workbench's own results, and each study's findings."""
-    from studies.flags import parse_names
-
-    from . import ReportSettings, echo_findings, run_report
-
     names = tuple(parse_names(only, "--only")) if only is not None else ()
     if only is not None and not names:
         raise ConfigError("--only", "give at least one study name")
