@@ -92,7 +92,8 @@ def test_named_study_writes_tables_and_figures(name, tmp_path, capsys):
         assert len(runs) > 0 and set(runs.status) == {"ok"}
         for table in ("table_performance.csv", "compute_time.csv", "manifest.json"):
             assert (folder / table).stat().st_size > 0
-        pngs = list((folder / "figures").glob("*.png"))
+        # a study may draw one figure for all its sweeps in the study folder (stealth's frontier)
+        pngs = list((folder / "figures").glob("*.png")) or list((out / "figures").glob("*.png"))
         assert pngs
         for png in pngs:
             data = png.read_bytes()
