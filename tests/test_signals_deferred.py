@@ -3,6 +3,7 @@ the file is renamed, then its exception is raised (workbench.io.signals_deferred
 
 import os
 import signal
+import threading
 
 import pytest
 
@@ -32,7 +33,19 @@ def test_sigint_mid_write_commits_the_file_and_leaves_no_temporary(tmp_path):
     assert [p.name for p in tmp_path.iterdir()] == ["out.json"]
 
 
-def test_the_signal_mask_is_restored(tmp_path):
-    before = signal.pthread_sigmask(signal.SIG_BLOCK, [])
+def test_held_back_while_other_threads_run(tmp_path):
+    """The kernel may hand the signal to any thread; it is still held until the rename."""
+    stop = threading.Event()
+    worker = threading.Thread(target=stop.wait, daemon=True)
+    worker.start()
+    try:
+        test_sigint_mid_write_commits_the_file_and_leaves_no_temporary(tmp_path)
+    finally:
+        stop.set()
+        worker.join()
+
+
+def test_the_handlers_are_restored(tmp_path):
+    before = [signal.getsignal(s) for s in io.DEFERRED_SIGNALS]
     io.atomic_write(tmp_path / "x", lambda fh: fh.write(b"x"))
-    assert signal.pthread_sigmask(signal.SIG_BLOCK, []) == before
+    assert [signal.getsignal(s) for s in io.DEFERRED_SIGNALS] == before

@@ -36,6 +36,7 @@ import os
 import shutil
 import signal
 import tempfile
+import threading
 import zipfile
 from pathlib import Path
 
@@ -84,20 +85,39 @@ DEFERRED_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 @contextlib.contextmanager
 def signals_deferred():
-    """Hold back SIGINT and SIGTERM in this thread for the duration of the block.
+    """Hold back SIGINT and SIGTERM for the duration of the block (in the main thread).
 
     A Ctrl-C or ``kill`` that lands between creating a temporary file and its rename (or its
-    removal) would leave the file behind; held back, the signal is delivered, and its handler's
-    exception raised, as soon as the block ends, with the file committed or removed."""
+    removal) would leave the file behind.  Inside the block a handler only records the signal;
+    when the block ends the former handlers are restored and the first recorded signal is
+    passed to its handler (Python's ``KeyboardInterrupt``, the CLI's SIGTERM unwinding, or the
+    default action), with the file committed or removed.  A per-thread signal mask would not
+    do: the kernel hands a process-directed signal to any thread that has it unblocked.  Python
+    runs signal handlers in the main thread only, so elsewhere the block changes nothing."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    pending: list = []
+    former: dict = {}
     try:
-        old = signal.pthread_sigmask(signal.SIG_BLOCK, DEFERRED_SIGNALS)
-    except (AttributeError, ValueError, OSError):   # no pthread_sigmask on this platform
-        old = None
+        for sig in DEFERRED_SIGNALS:
+            former[sig] = signal.signal(sig, lambda signum, frame: pending.append(signum))
+    except (ValueError, OSError):   # signals not settable here: nothing is deferred
+        for sig, handler in former.items():
+            signal.signal(sig, handler)
+        former.clear()
     try:
         yield
     finally:
-        if old is not None:
-            signal.pthread_sigmask(signal.SIG_SETMASK, old)
+        for sig, handler in former.items():
+            signal.signal(sig, handler)
+        if pending:
+            sig = pending[0]
+            handler = former.get(sig)
+            if callable(handler):
+                handler(sig, None)
+            elif handler == signal.SIG_DFL:
+                os.kill(os.getpid(), sig)
 
 
 def atomic_write(path, write) -> None:
