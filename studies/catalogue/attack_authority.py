@@ -30,8 +30,8 @@ from workbench.io import atomic_savefig, atomic_write_text
 
 from .. import plots, tables
 from ..sweep import SweepSpec, beta_label
-from .base import (PAPER_METRICS, Study, StudyResult, defence_bound, figure_folder, frame_text, ratios_of,
-                   run_records, shown, split_findings, sweep_figures)
+from .base import (PAPER_METRICS, Study, StudyResult, defence_bound, frame_text, ratios_of,
+                   run_records, shown, split_findings, table_figures)
 
 #: Attack bound / defence bound of the study.
 RATIOS = (0.25, 0.5, 1.0, 1.5, 2.0)
@@ -134,13 +134,9 @@ def authority_figure(table_csv, breakdown_csv, path, attack: str | None = None) 
 
 def figures(folder: Path, spec: SweepSpec) -> list[Path]:
     """The IAE-against-ratio figure (when the table is written), then the sweep's comparison figures."""
-    written = []
-    if (folder / TABLE).exists():
-        path = figure_folder(folder) / FIGURE
-        brk = folder / BREAKDOWN
-        authority_figure(folder / TABLE, brk if brk.exists() else None, path)
-        written.append(path)
-    return written + sweep_figures(folder, spec)
+    brk = folder / BREAKDOWN
+    return table_figures(folder, spec, TABLE, FIGURE,
+                         lambda table, path: authority_figure(table, brk if brk.exists() else None, path))
 
 
 def summary_text(folder: Path) -> str:

@@ -437,6 +437,17 @@ def sweep_figures(folder: Path, spec: SweepSpec) -> list[Path]:
     return plot_sweep(folder, metrics=("IAE",), companions=False)
 
 
+def table_figures(folder: Path, spec: SweepSpec, table: str, figure: str, draw) -> list[Path]:
+    """A study's own figure ``figures/<figure>``, drawn by ``draw(table_path, figure_path)`` from
+    its table ``folder/<table>`` when that is written, then :func:`sweep_figures`."""
+    written = []
+    if (folder / table).exists():
+        path = figure_folder(folder) / figure
+        draw(folder / table, path)
+        written.append(path)
+    return written + sweep_figures(folder, spec)
+
+
 def standard_figures(folder: Path, spec: SweepSpec) -> list[Path]:
     """The J_p curves and trajectories of the seed-0 cells, then :func:`sweep_figures`."""
     return jp_figures(folder, spec) + trajectory_figures(folder, spec) + sweep_figures(folder, spec)

@@ -29,8 +29,8 @@ from workbench.io import atomic_savefig, atomic_write_text
 
 from .. import plots, tables
 from ..sweep import SweepSpec
-from .base import (PAPER_METRICS, Study, StudyResult, costate_labels, figure_folder, frame_text, paired_findings,
-                   stability_findings, sweep_figures)
+from .base import (PAPER_METRICS, Study, StudyResult, costate_labels, frame_text, paired_findings,
+                   stability_findings, table_figures)
 
 
 def ablation_labels(inits=("certificate", "nominal", "random"), costate_inits=("certificate", "random")) -> dict:
@@ -171,12 +171,7 @@ def _panel(ax, sel: pd.DataFrame) -> None:
 
 def figures(folder: Path, spec: SweepSpec) -> list[Path]:
     """The IAE-against-beta figure of the table (when written), then the sweep's comparison figures."""
-    written = []
-    if (folder / TABLE).exists():
-        path = figure_folder(folder) / FIGURE
-        ablation_figure(folder / TABLE, path)
-        written.append(path)
-    return written + sweep_figures(folder, spec)
+    return table_figures(folder, spec, TABLE, FIGURE, ablation_figure)
 
 
 def summary_text(folder: Path) -> str:
