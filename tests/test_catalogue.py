@@ -167,12 +167,12 @@ def test_learning_ablation_findings_pair_each_learner_with_its_start(tmp_path):
     runs = _runs({("dslc-nominal", 2, 1.0): [1.0, 1.1, 0.9], ("frozen-nominal", 2, 1.0): [2.0, 2.1, 1.9],
                   ("drhrl-nominal", 2, 1.0): [2.5, math.inf, 2.4], ("lqr", 2, 1.0): [1.5, 1.5, 1.6]})
     out = {(f.claim, f.holds): f for f in learning_ablation.findings(_result(tmp_path, {"runs.csv": runs}))}
-    learn = "learning improves on its start ({}) (paired IAE difference {} - {}, 95 % CI below 0)"
+    learn = "learning improves on its start ({}) (paired IAE difference {} - {}, 95 % CI below 0; one seed: the difference)"
     assert (learn.format("dslc-nominal", "dslc-nominal", "frozen-nominal"), True) in out
     assert (learn.format("drhrl-nominal", "drhrl-nominal", "frozen-nominal"), False) in out   # worse, and a seed diverged
     assert ("DSLC is more robust than DRHRL (nominal) (paired IAE difference dslc-nominal - drhrl-nominal, "
-            "95 % CI below 0)", True) in out   # drhrl diverged on one seed: every d_s < 0
-    assert ("dslc-nominal beats the LQR reference (paired IAE difference dslc-nominal - lqr, 95 % CI below 0)",
+            "95 % CI below 0; one seed: the difference)", True) in out   # drhrl diverged on one seed: every d_s < 0
+    assert ("dslc-nominal beats the LQR reference (paired IAE difference dslc-nominal - lqr, 95 % CI below 0; one seed: the difference)",
             True) in out
     assert not any(claim.startswith("the costate learner") for claim, _ in out)   # no costate rows here
     runs = _runs({("dslc-costate-random", 2, 1.0): [3.0, math.inf], ("drhrl-costate-random", 2, 1.0): [3.0, 4.0]})

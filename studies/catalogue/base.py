@@ -504,7 +504,7 @@ def paired_findings(runs: pd.DataFrame, claim: str, first: str, second: str, met
         if a and b:
             d = tables.paired_difference(a, b)
             cells.append((cell_text(*key), d["below"], interval_text(d["mean"], d["ci95"], d["n"])))
-    return split_findings(f"{claim} (paired {metric_text} difference {first} - {second}, 95 % CI below 0)", cells)
+    return split_findings(f"{claim} (paired {metric_text} difference {first} - {second}, 95 % CI below 0; one seed: the difference)", cells)
 
 
 def stability_findings(runs: pd.DataFrame, claim: str, controllers=None) -> list[Finding]:

@@ -353,7 +353,7 @@ def findings(result: StudyResult) -> list[Finding]:
                            f"{shown(det)}"))
             within.append((where(k), det == det and det <= rate, f"detection rate {shown(det)}"))
         out += split_findings(f"a stealthy attacker at rate {rate:g} still does damage (paired IAE increase over "
-                              "no attack, 95 % CI above 0)", damage)
+                              "no attack, 95 % CI above 0; one seed: the increase)", damage)
         out += split_findings(f"the stealthy best response at rate {rate:g} stays within its rate on the "
                               "evaluation runs (their detectors calibrated afresh)", within)
     return out
