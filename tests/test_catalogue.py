@@ -175,6 +175,17 @@ def test_learning_ablation_findings_pair_each_learner_with_its_start(tmp_path):
     assert ("dslc-nominal beats the LQR reference (paired IAE difference dslc-nominal - lqr, 95 % CI below 0; one seed: the difference)",
             True) in out
     assert not any(claim.startswith("the costate learner") for claim, _ in out)   # no costate rows here
+    assert not any(claim.startswith("the value learner cannot learn") for claim, _ in out)   # no random rows
+    # the value learner from random: 2 of 3 diverged (most: holds), 1 of 3 (does not); the
+    # threshold is half of a cell's runs, so 1 of 2 would hold as well
+    runs = _runs({("dslc-random", 2, 0.5): [math.inf, math.inf, 30.0], ("drhrl-random", 2, 0.5): [math.inf, 9.0, 8.0],
+                  ("dslc-random", 4, 0.5): [math.inf, 9.0]})
+    most = [f for f in learning_ablation.findings(_result(tmp_path, {"runs.csv": runs}))
+            if f.claim.startswith("the value learner cannot learn")]
+    assert [(f.holds, f.evidence) for f in most] == [
+        (True, "dslc-random, linear, M = 2: 2 of 3 runs diverged; dslc-random, linear, M = 4: 1 of 2 runs diverged"),
+        (False, "drhrl-random, linear, M = 2: 1 of 3 runs diverged")]
+    assert "4 of 8 value-learner runs from random diverged" in most[0].claim
     runs = _runs({("dslc-costate-random", 2, 1.0): [3.0, math.inf], ("drhrl-costate-random", 2, 1.0): [3.0, 4.0]})
     stable = [f for f in learning_ablation.findings(_result(tmp_path, {"runs.csv": runs}))
               if f.claim.startswith("the costate learner")]
@@ -207,16 +218,29 @@ def test_exploitability_findings(tmp_path):
 
 def test_attack_authority_findings(tmp_path):
     brk = pd.DataFrame({"controller": ["lqr", "frozen", "dslc", "drhrl"], "beta": 1.0, "robots": 2,
-                        "breakdown_ratio": [0.5, 1.0, 1.0, math.nan]})
-    tab = pd.DataFrame({"controller": "dslc", "attack": "none", "beta": 1.0, "robots": 2, "ratio": [0.25, 1.0, 2.0],
-                        "IAE_median": [2.0, 2.5, 100.0]})
+                        "breakdown_ratio": [0.5, 1.0, 1.0, math.nan], "largest_ratio": 2.0})
+    # attacked medians at ratio 0.25: frozen 0.5 x LQR's, dslc 0.7 x (the bound itself holds),
+    # drhrl 0.75 x; at ratio 1 (above the small-box range) drhrl's ratio is not examined
+    calm = {"controller": "dslc", "attack": "none", "beta": 1.0, "robots": 2, "ratio": [0.25, 1.0, 2.0],
+            "IAE_median": [2.0, 2.5, 100.0]}
+    hit = {"controller": ["lqr", "frozen", "dslc", "drhrl", "lqr", "drhrl"], "attack": "dslc-learned", "beta": 1.0,
+           "robots": 2, "ratio": [0.25] * 4 + [1.0] * 2, "IAE_median": [10.0, 5.0, 7.0, 7.5, 40.0, 400.0]}
+    tab = pd.concat([pd.DataFrame(calm), pd.DataFrame(hit)], ignore_index=True)
     out = attack_authority.findings(_result(tmp_path, {attack_authority.BREAKDOWN: brk, attack_authority.TABLE: tab}))
     got = {(f.claim.split(" (")[0], f.holds) for f in out}
     assert got == {("frozen breaks down at a larger attack/defence ratio than LQR", True),
                    ("dslc breaks down at a larger attack/defence ratio than LQR", True),
                    ("drhrl breaks down at a larger attack/defence ratio than LQR", True),    # not reached: beyond
                    ("DSLC's online learning moves its breakdown beyond its untrained start's", False),
+                   ("every controller breaks down at an attack/defence ratio between 0.5 and 2", True),
+                   ("every controller breaks down at an attack/defence ratio between 0.5 and 2", False),
+                   ("under a small attack box", True), ("under a small attack box", False),
                    ("unattacked, DSLC's IAE does not grow with the attack box", False)}
+    between = {f.holds: f for f in out if f.claim.startswith("every controller")}
+    assert between[True].where == "3 of 4 cells"   # 0.5 and 1 lie in [0.5, 2], the bounds included
+    assert between[False].evidence == "drhrl, M = 2, beta = 1: breakdown inf (not reached up to ratio 2)"
+    small = {f.holds: f for f in out if f.claim.startswith("under a small attack box")}
+    assert small[True].where == "2 of 3 cells" and "drhrl" in small[False].evidence and "x0.75" in small[False].evidence
 
 
 def test_compute_time_findings(tmp_path):

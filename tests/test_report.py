@@ -318,3 +318,36 @@ def test_page_in_headless_chromium(quick_report, tmp_path):
 
     pixels = matplotlib.image.imread(shot)
     assert pixels.shape[:2] == (2400, 1280) and pixels.std() > 0.05   # not a blank page
+
+
+# ---------------------------------------------------------------------------- generated sections' findings
+def test_drmpc_speed_finding_per_cell():
+    """Per (study, attack, M, beta): the median over runs of compute_ms_median / M against 5 ms.
+    M = 2: runs 6 and 12 ms -> median 9 ms / 2 = 4.5 ms (holds); M = 4: 24 ms / 4 = 6 ms (not)."""
+    import pandas as pd
+
+    from studies.report import build
+
+    runs = pd.DataFrame({"study": "s", "attack": "linear", "robots": [2, 2, 4], "beta": "1",
+                         "compute_ms_median": [6.0, 12.0, 24.0]})
+    out = build.drmpc_speed_findings(runs)
+    assert [(h, e, w) for _, h, e, w in out] == [(True, "s, linear, M = 2, beta = 1: 4.5 ms", "1 of 2 cells"),
+                                               (False, "s, linear, M = 4, beta = 1: 6 ms", "1 of 2 cells")]
+    assert all("wall time" in claim for claim, *_ in out)
+
+
+def test_certificate_findings_need_a_stable_sampled_loop():
+    """A row counts as certified when feasible, rechecked and its mean-square radius < 1; the
+    paper preset's claim holds when exactly beta = 0 is certified."""
+    import pandas as pd
+
+    from studies.report import build
+
+    frame = pd.DataFrame({"beta": [0.0, 0.5, 1.0], "feasible": ["True", "True", "False"],
+                          "inequality_holds": ["True", "True", "True"], "mean_square_radius": [0.96, 1.39, 1.0]})
+    every, only_zero = build.certificate_findings(frame, "lmi_paper_M20")
+    assert every[1] is False and every[2] == "certified at beta = 0 of 3 values"   # radius 1.39: not certified
+    assert only_zero[1] is True and only_zero[3] == "lmi_paper_M20"
+    (every,) = build.certificate_findings(frame.assign(mean_square_radius=0.9, feasible="True"), "lmi_consistent_M2")
+    assert every[1] is True
+    assert build.certificate_findings(frame.drop(columns="feasible"), "lmi_paper_M2") == []

@@ -14,7 +14,8 @@ The breakdown ratio of a (controller, beta, M) is the smallest ratio at which th
 exceeds 10 times the unattacked median at that ratio, or at least half the runs diverge
 (:func:`studies.tables.breakdown_table`).  Writes ``table_attack_authority.csv``,
 ``breakdown_attack_authority.csv`` and ``figures/attack_authority_iae.png``; ``study.json``
-records the ratios and the breakdown table.  ``--quick``: M = 2, ratios 0.25, 1, 2, 1 seed.
+records the ratios and the breakdown table.  ``--quick``: M = 2, ratios 0.25, 1, 2, 1 seed, without DRMPC (whose
+min-max over the largest attack box takes most of the quick version's time otherwise).
 """
 
 from __future__ import annotations
@@ -43,6 +44,12 @@ LEARNERS = ("frozen", "dslc", "drhrl")
 #: "Grows with the attack box": the unattacked median IAE at the largest ratio above this
 #: multiple of the median at the smallest.
 GROWTH = 2.0
+#: The range of ratios in which every controller is claimed to break down.
+BREAKDOWN_RANGE = (0.5, 2.0)
+#: "About half of LQR's IAE": a learner's attacked median IAE at most this multiple of LQR's,
+#: at every ratio up to :data:`SMALL_RATIO`.
+HALF_OF_LQR = 0.7
+SMALL_RATIO = 0.5
 
 
 def write_tables(folder: Path, spec: SweepSpec) -> list[Path]:
@@ -166,6 +173,10 @@ def findings(result: StudyResult) -> list:
     * each learner (frozen, dslc, drhrl) breaks down at a larger ratio than LQR (a ratio not
       reached counts as beyond the grid);
     * DSLC's online learning moves its breakdown beyond its untrained start's;
+    * every controller breaks down at a ratio in :data:`BREAKDOWN_RANGE` (not reached on the
+      grid does not hold);
+    * under a small attack box the learners concede about half of LQR's IAE
+      (:func:`_small_box_findings`);
     * unattacked, DSLC's IAE does not grow with the attack box (the median at the largest
       ratio at most :data:`GROWTH` x the median at the smallest).
     """
@@ -181,7 +192,15 @@ def findings(result: StudyResult) -> list:
                   f"breakdown {first} {shown(value)}, {second} {shown(at[(second, beta, m)])}")
                  for (ctrl, beta, m), value in at.items() if ctrl == first and (second, beta, m) in at]
         out += split_findings(claim + " (inf: not reached on the grid)", cells)
+    lo, hi = BREAKDOWN_RANGE
+    largest = {(r.controller, r.beta, r.robots): getattr(r, "largest_ratio", math.nan) for r in brk.itertuples()}
+    cells = [(f"{ctrl}, M = {m}, beta = {beta_label(beta)}", lo <= value <= hi,
+              f"breakdown {shown(value)}" + (f" (not reached up to ratio {shown(largest[(ctrl, beta, m)])})"
+                                             if math.isinf(value) else ""))
+             for (ctrl, beta, m), value in at.items()]
+    out += split_findings(f"every controller breaks down at an attack/defence ratio between {lo:g} and {hi:g}", cells)
     tab = result.table(TABLE)
+    out += _small_box_findings(tab)
     calm = tab[(tab.attack == "none") & (tab.controller == "dslc")]
     cells = []
     for (beta, m), sel in calm.groupby(["beta", "robots"], sort=False):
@@ -196,6 +215,24 @@ def findings(result: StudyResult) -> list:
     return out
 
 
+def _small_box_findings(tab: pd.DataFrame) -> list:
+    """Per (learner, beta, M, ratio <= :data:`SMALL_RATIO`): the learner's attacked median IAE at
+    most :data:`HALF_OF_LQR` x LQR's at the same ratio."""
+    attacked = tab[(tab.attack != "none") & (tab.ratio <= SMALL_RATIO)]
+    lqr = {(r.beta, r.robots, r.ratio): float(r.IAE_median) for r in attacked[attacked.controller == "lqr"].itertuples()}
+    cells = []
+    for r in attacked[attacked.controller.isin(LEARNERS)].itertuples():
+        ref = lqr.get((r.beta, r.robots, r.ratio))
+        if ref is None or not (ref > 0):
+            continue
+        share = float(r.IAE_median) / ref
+        cells.append((f"{r.controller}, M = {r.robots}, beta = {beta_label(r.beta)}, ratio {shown(r.ratio)}",
+                      share <= HALF_OF_LQR, f"median IAE {shown(r.IAE_median)} against LQR's {shown(ref)} "
+                                            f"(x{shown(share)})"))
+    return split_findings(f"under a small attack box (ratio <= {SMALL_RATIO:g}) the learner family concedes about "
+                          f"half of LQR's IAE (median at most {HALF_OF_LQR:g} x LQR's)", cells)
+
+
 STUDY = Study(
     name="attack-authority",
     help="IAE against attack bound / defence bound per controller, breakdown ratios",
@@ -204,7 +241,7 @@ STUDY = Study(
                           seeds=5, attacks=("none", "learned"), config=PAPER_METRICS, max_robots={"drmpc": 2})},
     order=110,
     kind="workbench",
-    quick={"robots": (2,), "ratios": (0.25, 1.0, 2.0)},
+    quick={"robots": (2,), "ratios": (0.25, 1.0, 2.0), "controllers": ("lqr", "frozen", "dslc", "drhrl")},
     ratios=RATIOS,
     tables=write_tables,
     figures=figures,

@@ -4,7 +4,7 @@ dslc, drhrl and their untrained starts (``frozen-<init>``, and ``frozen-drhrl-ce
 DRHRL's own certificate start) from the certificate, nominal and random inits; the costate
 learners and their frozen starts from the certificate and random (U[-0.5, 0.5)) inits; and
 ``lqr``, the beta = 0 local LQR the nominal start copies.  beta = 0, 0.5, 1; M = 2, 4, 8, 12;
-linear and learned attacks; 5 seeds (``--quick``: M = 2, 4, three seeds).
+linear and learned attacks; 5 seeds (``--quick``: M = 2, the three betas, one seed, 10 s).
 
 The two certificate starts differ: DRHRL's is the beta = 0 certificate's graph-structured gain
 K_s; DSLC's comes from the run's beta, and where the mean-square certificate does not exist
@@ -30,7 +30,7 @@ from workbench.io import atomic_savefig, atomic_write_text
 from .. import plots, tables
 from ..sweep import SweepSpec
 from .base import (PAPER_METRICS, Study, StudyResult, costate_labels, frame_text, paired_findings,
-                   stability_findings, table_figures)
+                   split_findings, stability_findings, table_figures)
 
 
 def ablation_labels(inits=("certificate", "nominal", "random"), costate_inits=("certificate", "random")) -> dict:
@@ -190,7 +190,8 @@ def findings(result: StudyResult) -> list:
     * every learner beats the LQR reference;
 
     and, per (controller, attack, M), the costate learners from the authors' random start keep
-    the team stable (no run diverged).
+    the team stable (no run diverged), while the value learners from their random start
+    diverge in most runs (:func:`random_start_findings`).
     """
     runs = result.runs()
     out = []
@@ -203,7 +204,30 @@ def findings(result: StudyResult) -> list:
     for label in LEARNERS:
         out += paired_findings(runs, f"{label} beats the LQR reference", label, "lqr")
     return out + stability_findings(runs, "the costate learner from the authors' random start keeps the team stable",
-                                    controllers=("dslc-costate-random", "drhrl-costate-random"))
+                                    controllers=("dslc-costate-random", "drhrl-costate-random")) + \
+        random_start_findings(runs)
+
+
+#: The value learners from a random start (the paper's text's critic).
+VALUE_RANDOM = ("dslc-random", "drhrl-random")
+#: "Most runs diverge": at least this fraction of a cell's runs.
+MOST = 0.5
+
+
+def random_start_findings(runs: pd.DataFrame) -> list:
+    """The value learner cannot learn from a random start: per (controller, attack, M) of
+    :data:`VALUE_RANDOM`, at least :data:`MOST` of the runs (over beta and seeds) diverge;
+    the evidence also gives the count over every such run."""
+    ok = runs[(runs["status"] != "error") & runs["controller"].isin(VALUE_RANDOM)]
+    if ok.empty:
+        return []
+    cells = []
+    for (ctrl, attack, m), sel in ok.groupby(["controller", "attack", "robots"], sort=False):
+        bad = int((sel["status"] == "diverged").sum())
+        cells.append((f"{ctrl}, {attack}, M = {m}", bad >= MOST * len(sel), f"{bad} of {len(sel)} runs diverged"))
+    total = int((ok["status"] == "diverged").sum())
+    return split_findings(f"the value learner cannot learn from a random start: most runs diverge (at least "
+                          f"{MOST:g} of a cell's; {total} of {len(ok)} value-learner runs from random diverged)", cells)
 
 
 STUDY = Study(
@@ -216,7 +240,7 @@ STUDY = Study(
                           options={k: v[1] for k, v in ABLATION.items() if v[1]})},
     order=90,
     kind="workbench",
-    quick={"robots": (2, 4), "betas": (0.0, 0.5, 1.0), "seeds": 3},
+    quick={"robots": (2,), "betas": (0.0, 0.5, 1.0)},
     tables=write_table,
     figures=figures,
     summary_text=summary_text,

@@ -53,7 +53,8 @@ TOP_FILES = ("report.json", "index.html", "report.md", "agreement.csv")
 TOP_FOLDERS = ("studies", "figures", "certificates")
 #: The ``workbench lmi`` sweeps of the certificates section: (preset, robots) of the full and
 #: of the quick report.
-CERTIFICATES = {"full": (("paper", 2), ("consistent", 2), ("paper", 4), ("consistent", 4)),
+CERTIFICATES = {"full": (("paper", 2), ("consistent", 2), ("paper", 4), ("consistent", 4), ("paper", 20),
+                         ("consistent", 20)),
                 "quick": (("paper", 2), ("consistent", 2))}
 CERTIFICATE_BETAS = "0:1:0.1"
 
@@ -227,11 +228,32 @@ def _run_certificates(out: Path, quick: bool, progress: bool) -> list:
     return done
 
 
+class Stopwatch:
+    """Wall time and CPU time (user + system, of this process and of its children that have
+    ended, the sweeps' pool workers and the ``workbench lmi`` runs included) of one step."""
+
+    def __init__(self):
+        self.wall, self.cpu = time.monotonic(), self._cpu()
+
+    @staticmethod
+    def _cpu() -> float:
+        import resource
+
+        own, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+        return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+
+    def read(self) -> dict:
+        """``{"wall_seconds", "cpu_seconds"}`` since the watch was started (0.1 s resolution)."""
+        return {"wall_seconds": round(time.monotonic() - self.wall, 1), "cpu_seconds": round(self._cpu() - self.cpu, 1)}
+
+
 def run_report(settings: ReportSettings, force: bool = False) -> dict:
-    """Run (or resume) the studies, then write the report; returns report.json's contents."""
+    """Run (or resume) the studies, then write the report; returns report.json's contents,
+    whose ``times`` give the wall and CPU seconds of each study (``state``: ``ran``,
+    ``resumed`` (run with ``--resume``: cells an earlier call made are not in the time) or
+    ``finished before``; a study an earlier call ran keeps that call's time), of the
+    certificates' sweeps and of writing the report."""
     import click
-
-
 
     plans = check(settings, force=force)
     out = Path(settings.out)
@@ -241,6 +263,12 @@ def run_report(settings: ReportSettings, force: bool = False) -> dict:
     clock = time.monotonic()
     marker = {"command": "report", "settings": settings.command(), "quick": settings.quick,
               "studies": list(plans), "git_commit": commit, "started": started, "finished": None}
+    previous = _read_marker(out) if settings.resume else None
+    times = {}
+    # a resumed report keeps the times of the studies an earlier call ran
+    if previous is not None and isinstance(previous.get("times"), dict):
+        times.update({k: v for k, v in previous["times"].items() if k in plans})
+    marker["times"] = times
     atomic_write_json(out / "report.json", marker)
     catalogue = studies()
     datas = []
@@ -255,10 +283,19 @@ def run_report(settings: ReportSettings, force: bool = False) -> dict:
                 bar.set_postfix_str(name)
             elif settings.progress:
                 click.echo(f"report: study {name}", err=True)
+            watch = Stopwatch()
             # the study's folders are `workbench study`'s output: its sweeps check them as that command's
             with click.Context(named.study, info_name="study"):
                 result = named.run_study(name, root, quick=settings.quick, workers=settings.workers,
                                          resume=settings.resume, quiet=settings.quiet, progress=settings.progress)
+            spent = watch.read()
+            before = [res.finished_before for res in result.sweeps.values()]
+            if all(before) and name in times:
+                pass   # nothing ran now: the time of the call that ran it stands
+            else:
+                times[name] = {**spent, "state": "finished before" if all(before) else
+                               "resumed" if settings.resume else "ran"}
+            atomic_write_json(out / "report.json", strict_json(marker))
             datas.append(build.StudyData(study=catalogue[name], root=root, specs=specs,
                                          result=result))
             if bar is not None:
@@ -266,8 +303,13 @@ def run_report(settings: ReportSettings, force: bool = False) -> dict:
     finally:
         if bar is not None:
             bar.close()
+    watch = Stopwatch()
     certificates = _run_certificates(out, settings.quick, settings.progress) if settings.certificates else []
+    if settings.certificates:
+        times["certificates"] = watch.read()
+    watch = Stopwatch()
     compared, findings = write_report(datas, settings, commit, certificates, out)
+    times["writing"] = watch.read()
     marker.update(finished=provenance.now(), wall_seconds=round(time.monotonic() - clock, 1),
                   agreement=_totals(compared), findings=findings)
     atomic_write_json(out / "report.json", strict_json(marker))
@@ -350,6 +392,20 @@ def _write(out: Path, doc, compared, settings: ReportSettings, commit: str) -> N
                             f"({time.strftime('%Y-%m-%d', time.gmtime())}); re-run that command to bring it up to "
                             f"date. The figures are in the report folder `{settings.out}` (not committed).", ""])
         atomic_write_text(Path(settings.findings), to_markdown(doc, header=header, figures=False))
+
+
+def times_text(record: dict) -> str:
+    """The ``times`` of report.json as a small table: one line per step, wall and CPU seconds."""
+    times = record.get("times", {})
+    if not times:
+        return ""
+    lines = [f"{'step':<22}{'wall s':>9}{'CPU s':>9}"]
+    for name, t in times.items():
+        note = f"  ({t['state']})" if t.get("state") not in (None, "ran") else ""
+        lines.append(f"{name:<22}{t.get('wall_seconds', 0):>9.1f}{t.get('cpu_seconds', 0):>9.1f}{note}")
+    lines.append(f"{'total':<22}{sum(t.get('wall_seconds', 0) for t in times.values()):>9.1f}"
+                 f"{sum(t.get('cpu_seconds', 0) for t in times.values()):>9.1f}")
+    return "\n".join(lines)
 
 
 def echo_findings(record: dict) -> None:

@@ -34,6 +34,9 @@ FIGURE_ORDER = ("learning_ablation_iae.png", "exploitability_iae.png", "attack_a
 MOST_FIGURES = 6
 #: Columns of runs.csv that describe DRMPC's solves (its ``summary()``).
 DRMPC_COLUMNS = ("unconverged_fraction", "ascent_gap_median", "ascent_gap_max")
+#: DRMPC's claimed speed: the median wall time of a control call per robot at most this [ms]
+#: (docs/measurements.md section 5, measured on a quiet machine; load raises the wall time).
+DRMPC_MS_PER_ROBOT = 5.0
 
 
 def paper_module():
@@ -364,12 +367,35 @@ def drmpc_section(datas: list) -> Section | None:
         findings.append(("DRMPC's min-max solves converge in every run (largest unconverged fraction 0)",
                          bool(worst == 0), f"largest unconverged fraction {shown(worst)} over {len(g)} runs",
                          f"{study}, {attack} attack, M = {m}"))
+    findings += drmpc_speed_findings(runs)
     sec.blocks.append(Findings(tuple(findings)))
     sec.blocks.append(Table(caption="DRMPC solve quality",
                             header=("study", "controller", "attack", "M", "beta", "runs", "diverged",
                                     "unconverged mean", "unconverged max", "ascent gap median", "ascent gap max",
                                     "compute ms median"), rows=tuple(rows)))
     return sec
+
+
+def drmpc_speed_findings(runs) -> list:
+    """DRMPC converges at :data:`DRMPC_MS_PER_ROBOT` ms per robot: per (study, attack, M, beta),
+    the median over the runs of their median wall time per call, divided by M, at most that.
+    Wall time: a loaded machine raises it (the evidence says it is wall time)."""
+    import pandas as pd
+
+    cells = []
+    for (study, attack, m, beta), g in runs.groupby(["study", "attack", "robots", "beta"], sort=False):
+        per = (pd.to_numeric(g["compute_ms_median"], errors="coerce") / float(m)).median()
+        if per == per:
+            cells.append((f"{study}, {attack}, M = {m}, beta = {beta}", bool(per <= DRMPC_MS_PER_ROBOT),
+                          f"{shown(per, 3)} ms"))
+    out = []
+    for holds in (True, False):
+        sel = [(w, e) for w, h, e in cells if h == holds]
+        if sel:
+            out.append((f"DRMPC's min-max step takes at most {DRMPC_MS_PER_ROBOT:g} ms of wall time per robot "
+                        "(median over the runs of the median call, / M; machine load raises it)", holds,
+                        "; ".join(f"{w}: {e}" for w, e in sel), f"{len(sel)} of {len(cells)} cells"))
+    return out
 
 
 #: Columns of an lmi sweep CSV shown in the certificates section.
@@ -403,10 +429,41 @@ def certificates_section(files: list) -> Section | None:
                     cells.append(str(v))
             rows.append(tuple(cells))
         sec.blocks.append(Table(caption=f"{path.stem}: `{command}`", header=tuple(frame.columns), rows=tuple(rows)))
-        if "feasible" in frame.columns and "inequality_holds" in frame.columns:
-            ok = frame["feasible"].astype(str).eq("True") & frame["inequality_holds"].astype(str).eq("True")
-            betas = ", ".join(shown(b) for b in frame["beta"][ok]) or "none"
-            sec.blocks.append(Findings((("a certificate exists (feasible, inequality rechecked) at every beta of the sweep",
-                                         bool(ok.all()), f"certified at beta = {betas} of {len(frame)} values",
-                                         path.stem),)))
+        found = certificate_findings(frame, path.stem)
+        if found:
+            sec.blocks.append(Findings(tuple(found)))
     return sec
+
+
+def certified(frame):
+    """Which rows of an lmi sweep hold a certificate: feasible, the inequality rechecked, and
+    (where the column is there) the sampled loop mean-square stable (radius < 1)."""
+    import pandas as pd
+
+    ok = frame["feasible"].astype(str).eq("True") & frame["inequality_holds"].astype(str).eq("True")
+    if "mean_square_radius" in frame.columns:
+        ok &= pd.to_numeric(frame["mean_square_radius"], errors="coerce") < 1
+    return ok
+
+
+def certificate_findings(frame, stem: str) -> list:
+    """The certificates section's statements over one ``lmi_<preset>_M<M>`` sweep:
+
+    * a certificate exists at every beta of the sweep (the consistent preset's claim);
+    * with the paper's weights (preset ``paper``) only beta = 0 is certified: beyond it the
+      sampled min-max game has no value (docs/model.md).
+    """
+    if not {"feasible", "inequality_holds", "beta"} <= set(frame.columns):
+        return []
+    import re
+
+    ok = certified(frame)
+    betas = [float(b) for b in frame["beta"][ok]]
+    text = f"certified at beta = {', '.join(shown(b) for b in betas) or 'none'} of {len(frame)} values"
+    out = [("a certificate exists (feasible, inequality rechecked, sampled loop mean-square stable) at every beta "
+            "of the sweep", bool(ok.all()), text, stem)]
+    match = re.fullmatch(r"lmi_(.+)_M(\d+)", stem)
+    if match and match.group(1) == "paper":
+        out.append(("with the paper's weights only beta = 0 is certified (the sampled min-max game has no value "
+                    "beyond it)", betas == [0.0], text, stem))
+    return out

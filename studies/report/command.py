@@ -8,7 +8,7 @@ from workbench.errors import ConfigError
 
 from studies.flags import parse_names
 
-from . import ReportSettings, echo_findings, run_report
+from . import ReportSettings, echo_findings, run_report, times_text
 
 
 @click.command("report")
@@ -39,3 +39,6 @@ def report(out, quick, only, workers, resume, factor, findings, force, no_certif
     click.echo(f"report: {out}/index.html, {out}/report.md ({record.get('wall_seconds', 0):.0f} s)")
     click.echo("paper cells: " + ", ".join(f"{k} {v}" for k, v in counts.items()))
     echo_findings(record)
+    text = times_text(record)
+    if text:
+        click.echo("\ntime (wall and CPU seconds; CPU includes the sweeps' worker processes):\n" + text)
