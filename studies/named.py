@@ -63,7 +63,7 @@ def run_study(name: str, out=None, *, seeds: int | None = None, quick: bool = Fa
         for table in sorted(res.out.glob("table_*.csv")):
             paths += tables.write_companions(table)
         if draw:
-            paths += study.figures(res.out, spec)
+            paths += (study.quick_figures if quick and study.quick_figures is not None else study.figures)(res.out, spec)
         record_files(res.out, paths)   # the sweep's manifest lists them: its --force puts them aside
         written[sub] = paths
     result = StudyResult(name=name, root=root, folders={sub: res.out for sub, res in sweeps.items()}, specs=specs,

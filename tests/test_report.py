@@ -270,6 +270,9 @@ def test_quick_report_writes_both_files(quick_report):
         assert (quick_report / link).is_file(), link
     record = json.loads((quick_report / "report.json").read_text())
     assert record["command"] == "report" and record["finished"]
+    times = record["times"]   # wall and CPU seconds of each step
+    assert set(times) == {"heterogeneous-beta", "writing"} and times["heterogeneous-beta"]["state"] == "ran"
+    assert all(t["wall_seconds"] >= 0 and t["cpu_seconds"] >= 0 for t in times.values())
     # run again: the finished study is not run again (its folder untouched), the page is
     # rewritten the same (but for the report's own commit, should HEAD have moved meanwhile)
     def page_text():
@@ -280,6 +283,40 @@ def test_quick_report_writes_both_files(quick_report):
                  "--no-certificates", "--out", str(quick_report)]) == 0
     assert tree_digest(quick_report / "studies") == studies
     assert page_text() == before
+
+
+@pytest.mark.slow
+def test_killed_report_resumes(quick_report, tmp_path, capsys):
+    """A copy of the report as a kill during its study's sweep leaves it (one cell record gone,
+    no runs.csv, manifest, tables, figures or study.json; report.json unfinished): without
+    --resume it is refused in one line, nothing written; with --resume only the missing cell
+    is run, to the same IAE (same seed, same machine: bit-identical), the kept cell's record
+    is untouched, and report.json records the study's time as resumed."""
+    out = tmp_path / "r"
+    shutil.copytree(quick_report, out)
+    study = out / "studies" / "heterogeneous-beta"
+    kept, lost = sorted((study / "cells").glob("*.json"))
+    kept_bytes, lost_record = kept.read_bytes(), json.loads(lost.read_text())
+    for name in ("manifest.json", "runs.csv", "study.json"):
+        (study / name).unlink()
+    for path in study.glob("table_*"):
+        path.unlink()
+    shutil.rmtree(study / "figures")
+    lost.unlink()
+    marker = json.loads((out / "report.json").read_text())
+    (out / "report.json").write_text(json.dumps({**marker, "finished": None}))
+    args = ["report", "--quick", "--only", "heterogeneous-beta", "--workers", "1", "--quiet", "--no-certificates",
+            "--out", str(out)]
+    line = refused(args, "--out", out, capsys)
+    assert "--resume" in line
+    assert main(args + ["--resume"]) == 0
+    assert kept.read_bytes() == kept_bytes
+    again = json.loads(lost.read_text())
+    assert again["IAE"] == lost_record["IAE"] and again["status"] == lost_record["status"]
+    record = json.loads((out / "report.json").read_text())
+    assert record["finished"] and record["times"]["heterogeneous-beta"]["state"] == "resumed"
+    assert record["times"]["heterogeneous-beta"]["cpu_seconds"] > 0
+    assert (out / "index.html").is_file() and (study / "runs.csv").is_file()
 
 
 #: Appended to a copy of index.html: after the load event, every image decoded and every

@@ -64,7 +64,8 @@ def test_learning_ablation_grid_is_the_issues():
         backend, opts, (_, init) = learning_ablation.ABLATION[label]
         assert ab.backend(label) == backend and ab.options.get(label, {}).get("init", "") == init
     quick = named.resolve("learning-ablation", quick=True)[""]
-    assert quick.robots == (2, 4) and quick.betas == (0.0, 0.5, 1.0) and quick.controllers == ab.controllers
+    assert quick.robots == (2,) and quick.betas == (0.0, 0.5, 1.0) and quick.controllers == ab.controllers
+    assert quick.seeds == 1
 
 
 def test_quick_shrinks_and_overrides():
@@ -144,13 +145,13 @@ def test_quick_table_performance_with_the_real_controllers(tmp_path):
     pytest.importorskip("solvers.drmpc")
     res = named.run_study("table-performance", tmp_path / "real", quick=True, workers=2, progress=False)
     runs = pd.read_csv(res.folders[""] / "runs.csv")
-    assert set(runs.controller) == {"dslc", "drhrl", "frozen", "drmpc"}
+    assert set(runs.controller) == set(res.specs[""].controllers) >= {"dslc", "drhrl", "frozen", "drmpc"}
     assert (runs.status != "error").all()
     assert len([p for p in (res.folders[""] / "policies").glob("*.npz") if not p.name.endswith(".initial.npz")]) == 6
 
 
 def test_learning_ablation_table_and_what_it_measures(tmp_path):
-    """A slice of the quick ablation (2 and 4 robots, three beta, the linear attack, 2 seeds, dslc
+    """A slice of the quick ablation (2 robots, three beta, the linear attack, 2 seeds, dslc
     and frozen from the certificate, with the value and the costate critic): the table has the
     issue's columns, one row per (controller, init, critic, attack, beta, robots); frozen has drift
     0 and dslc > 0; the figure is drawn."""
@@ -163,14 +164,14 @@ def test_learning_ablation_table_and_what_it_measures(tmp_path):
     for metric in ("IAE", "ITAE", "Jc", "drift_actor", "drift_critic", "drift_attacker"):
         expected += [f"{metric}_{s}" for s in ("mean", "ci95", "median")]
     assert list(tab.columns) == expected + ["n", "diverged"]
-    assert len(tab) == 2 * 3 * 2 * 2 and set(tab.init) == {"certificate"} and (tab.n == 2).all()
+    assert len(tab) == 2 * 3 * 2 and set(tab.init) == {"certificate"} and (tab.n == 2).all()
     assert list(tab.controller.unique()) == ["dslc", "frozen"] and set(tab.critic) == {"value", "costate"}
     frozen, dslc = tab[tab.controller == "frozen"], tab[tab.controller == "dslc"]
     assert (frozen.drift_actor_mean == 0).all() and (frozen.drift_attacker_median == 0).all()
     assert (dslc.drift_actor_mean > 0).all() and (dslc.drift_critic_mean > 0).all()
     runs = pd.read_csv(folder / "runs.csv")
-    one = runs[(runs.controller == "dslc-certificate") & (runs.robots == 4) & (runs.beta == 0.5)]
-    row = dslc[(dslc.robots == 4) & (dslc.beta == 0.5)].iloc[0]
+    one = runs[(runs.controller == "dslc-certificate") & (runs.robots == 2) & (runs.beta == 0.5)]
+    row = dslc[(dslc.robots == 2) & (dslc.beta == 0.5) & (dslc.critic == "value")].iloc[0]
     assert row.IAE_mean == pytest.approx(one.IAE.mean(), rel=1e-8) and row.n == len(one) == 2
     png = folder / "figures" / "learning_ablation_iae.png"
     assert png.read_bytes()[:8] == PNG and png.stat().st_size > 10000

@@ -175,7 +175,9 @@ class Study:
     ``study.json``.  ``quick``: :class:`~studies.sweep.SweepSpec` fields that ``--quick`` sets
     after the generic shrinking (``"ratios"`` replaces :attr:`ratios`); ``ratios``: the
     attack-bound / defence-bound values of a study over attack authority; ``paper``: the names
-    of the paper's tables it reproduces (:mod:`studies.catalogue.paper`).
+    of the paper's tables it reproduces (:mod:`studies.catalogue.paper`); ``quick_figures``,
+    where given, replaces ``figures`` in the ``--quick`` version (a study whose full figure set
+    takes longer to draw than its quick runs take to compute).
     """
 
     name: str
@@ -192,6 +194,7 @@ class Study:
     summary_text: Callable = None
     findings: Callable = no_findings
     record: Callable = no_record
+    quick_figures: Callable | None = None
 
     def __post_init__(self):
         if self.kind not in KINDS:

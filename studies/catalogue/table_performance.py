@@ -3,7 +3,8 @@
 DSLC, DRHRL, their untrained start ``frozen`` (DSLC's certificate start) and DRMPC on 2, 4 and
 6 robots, beta = 0, 0.1, ..., 1, under the attacker learned alongside DSLC; the costate rows
 (``*-costate-certificate``, ``*-costate-random``: the authors' critic and rates, random start
-U[-0.5, 0.5)) beside the value rows.  J_p curves and trajectories of seed 0.  The paper's
+U[-0.5, 0.5)) beside the value rows.  J_p curves and trajectories of seed 0 (``--quick``:
+the comparison figures only).  The paper's
 values are ``table_performance.csv`` (and its general-formation experiments, the nearest
 simulated setting of which is this study) in ``table_performance.toml``.
 
@@ -16,7 +17,8 @@ from __future__ import annotations
 
 from ..sweep import SweepSpec, beta_label, parse_values
 from . import paper
-from .base import PAPER_METRICS, Study, StudyResult, costate_labels, paired_findings, shown, split_findings
+from .base import (PAPER_METRICS, Study, StudyResult, costate_labels, paired_findings, shown, split_findings,
+                   sweep_figures)
 
 #: table-performance covers beta = 0, 0.1, ..., 1, as the paper's table does.
 TABLE_BETAS = parse_values("0:1:0.1", "beta")
@@ -58,4 +60,7 @@ STUDY = Study(
     kind="paper",
     paper=paper.tables_of("table-performance"),
     findings=findings,
+    # the quick version's 66 cells would get 99 J_p and trajectory figures, which take longer
+    # to draw than the cells to run; it draws the comparison figures only
+    quick_figures=sweep_figures,
 )

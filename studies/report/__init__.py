@@ -263,9 +263,9 @@ def run_report(settings: ReportSettings, force: bool = False) -> dict:
     clock = time.monotonic()
     marker = {"command": "report", "settings": settings.command(), "quick": settings.quick,
               "studies": list(plans), "git_commit": commit, "started": started, "finished": None}
-    previous = _read_marker(out) if settings.resume else None
+    previous = _read_marker(out)
     times = {}
-    # a resumed report keeps the times of the studies an earlier call ran
+    # a report run again keeps the times of the studies an earlier call ran
     if previous is not None and isinstance(previous.get("times"), dict):
         times.update({k: v for k, v in previous["times"].items() if k in plans})
     marker["times"] = times
