@@ -110,7 +110,10 @@ drawn from the run's rng (critic, actor, then attacker; the costate critic's ord
 so DSLC, DRHRL and ``frozen`` of one study cell start from the same critic and actor.
 ``"zeros"``: all zero.  ``policy=path`` starts from saved weights instead (robot i uses
 training robot ``PolicyData.robot_map``, so a 2-robot policy deploys on any team with the same
-n); ``init`` is then recorded as ``"policy"``.
+n); ``init`` is then recorded as ``"policy"``.  ``policy`` may also be the checked data itself,
+the fields of :class:`~workbench.policy.PolicyData` as a plain mapping (what a sweep's job
+carries, so that a worker reads no file; :func:`policy_from_fields` checks it as
+:func:`~workbench.policy.load_policy` checks a file's members).
 
 DRHRL knows nothing about the attack: its terminal penalty, and so its ``certificate`` start,
 come from the :math:`\beta = 0` problem (``problem`` with ``attack.probability = 0``); its
@@ -211,7 +214,8 @@ Measured behaviour (what learning adds, divergences, compute) is in docs/measure
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
+from collections.abc import Mapping
+from dataclasses import MISSING, dataclass, fields
 from importlib import metadata
 from os import PathLike
 
@@ -223,7 +227,7 @@ from workbench import validation as V
 from workbench.errors import ConfigError, ConfigTypeError
 from workbench.settings import KERNELS as SETTINGS_KERNELS, boolean, build, kernel_choice, kernel_manifest, keyword_signature
 from workbench.graph import neighbour_sum  # noqa: F401  (re-exported: used by the learning pass and the tests)
-from workbench.policy import PolicyData, load_policy
+from workbench.policy import MAX_TRAINED_ROBOTS, PolicyData, load_policy
 from workbench.robots import check_policy_robot
 from workbench.replay import BatchProgram  # noqa: F401  (re-exported: the error model replayed on [M] columns)
 from .dslc_symbolic import costate_step_function
@@ -273,8 +277,10 @@ class DSLCSettings:
         Default: ``quadratic`` for the value critic, ``tanh`` for the costate critic (which
         takes ``tanh`` or ``linear``).
     actor_features, attacker_features : {"quadratic", "tanh", "linear"}
-    policy : str, optional
-        Saved policy (.npz) to start from; its feature kinds must match.
+    policy : str or mapping, optional
+        Saved policy (.npz) to start from, or its data (the fields of
+        :class:`~workbench.policy.PolicyData`, checked by :func:`policy_from_fields`); its
+        feature kinds must match.
     learn : bool
         Online learning on (True) or a frozen policy (False).
     init : {"certificate", "nominal", "random", "zeros"}
@@ -318,7 +324,7 @@ class DSLCSettings:
     critic_features: str | None = None
     actor_features: str = "tanh"
     attacker_features: str = "tanh"
-    policy: str | None = None
+    policy: str | PolicyData | None = None
     learn: bool = True
     init: str = "certificate"
     terminal: str = "penalty"
@@ -360,11 +366,68 @@ class DSLCSettings:
         for key, allowed in (("init", INITS), ("terminal", TERMINALS), ("prediction", PREDICTIONS),
                              ("integrator", INTEGRATORS)):
             V.choice(key, getattr(self, key), allowed)
-        if self.policy is not None:
+        if isinstance(self.policy, Mapping):
+            put("policy", policy_from_fields(self.policy))
+        elif self.policy is not None and not isinstance(self.policy, PolicyData):
             if not isinstance(self.policy, (str, PathLike)):
-                raise ConfigTypeError("policy", f"must be a file path, got {type(self.policy).__name__}")
+                raise ConfigTypeError("policy", f"must be a file path or policy data, got {type(self.policy).__name__}")
             put("policy", str(self.policy))
         put("kernel", kernel_choice(self.kernel))
+
+
+#: The text fields of a policy's data.
+_POLICY_TEXTS = ("controller", "task", "critic_features", "actor_features", "attacker_features", "role", "critic_kind")
+
+
+def policy_from_fields(value: Mapping, what: str = "policy") -> PolicyData:
+    r"""The policy whose :class:`~workbench.policy.PolicyData` fields ``value`` maps, checked as
+    :func:`~workbench.policy.load_policy` checks a file's members (a ConfigError naming ``what``).
+
+    Known fields with the required ones present; text fields; finite weights whose shapes the
+    feature kinds imply for the neighbourhood dimension n, M robots (1 to ``MAX_TRAINED_ROBOTS``)
+    and inputs of dimension :math:`n_u`: critic :math:`[M, F_c]` (costate: :math:`[M, F_c, n]`),
+    actor :math:`[M, F_s, n_u]`, attacker :math:`[M, F_a, n_u]`, biases :math:`[M, n]` (costate
+    critic; value critic :math:`[M, 0]`) and :math:`[M, n_u]`; a training beta in [0, 1] per
+    robot; a mapping as meta; a finite feature scale > 0.  The arrays are copies."""
+    names = {f.name: f for f in fields(PolicyData)}
+    required = [k for k, f in names.items() if f.default is MISSING and f.default_factory is MISSING]
+    unknown, missing = sorted(set(value) - set(names)), [k for k in required if k not in value]
+    if unknown or missing:
+        raise ConfigError(what, f"is not policy data (unknown fields: {', '.join(map(str, unknown)) or 'none'}; "
+                                f"missing: {', '.join(missing) or 'none'})")
+    if not all(isinstance(value[k], str) for k in _POLICY_TEXTS if k in value) or isinstance(value["neighbourhood"], bool) \
+            or not isinstance(value["neighbourhood"], (int, np.integer)) or not isinstance(value.get("meta", {}), dict):
+        raise ConfigTypeError(what, "policy data: texts must be str, neighbourhood an integer, meta a mapping")
+    try:
+        arrays = {k: np.array(value[k], dtype=float) for k in ("beta", "critic", "actor", "attacker", "critic_bias",
+                                                             "actor_bias", "attacker_bias", "feature_scale")
+                  if value.get(k) is not None}
+        data = PolicyData(**{**value, **arrays, "neighbourhood": int(value["neighbourhood"]),
+                             **({"feature_scale": float(arrays["feature_scale"])} if "feature_scale" in arrays else {})})
+        n, m, nu = data.neighbourhood, data.actor.shape[0], data.actor.shape[-1]
+        count = {k: features.count(getattr(data, f"{k}_features"), n) for k in ("critic", "actor", "attacker")}
+    except ConfigError:
+        raise
+    except (TypeError, ValueError, IndexError) as exc:
+        raise ConfigError(what, f"is not valid policy data ({type(exc).__name__}: {exc})".replace("\n", " ")) from None
+    costate = data.critic_kind == "costate"
+    want = {"critic": (m, count["critic"], n) if costate else (m, count["critic"]), "actor": (m, count["actor"], nu),
+            "attacker": (m, count["attacker"], nu), "beta": (m,), "critic_bias": (m, n if costate else 0),
+            "actor_bias": (m, nu), "attacker_bias": (m, nu)}
+    for k, shape in want.items():
+        w = getattr(data, k)
+        if w.shape != shape or not 1 <= m <= MAX_TRAINED_ROBOTS:
+            raise ConfigError(what, f"policy data: {k} has shape {w.shape}, expected {shape} (1 to "
+                                    f"{MAX_TRAINED_ROBOTS} robots)")
+        if not np.isfinite(w).all():
+            raise ConfigError(what, f"policy data: {k} contains non-finite numbers")
+    try:   # the attack's rule (workbench.validation.probability), said of the data
+        V.probability(what, data.beta)
+    except ConfigError as exc:
+        raise ConfigError(what, f"policy data: training beta: {exc.reason}") from None
+    if not (math.isfinite(data.feature_scale) and data.feature_scale > 0):
+        raise ConfigError(what, f"policy data: feature_scale must be a finite number > 0, got {data.feature_scale}")
+    return data
 
 
 #: The options of the ``frozen`` back-end: the initial policy's, no learning ones.
@@ -510,6 +573,9 @@ class DSLCController(Controller):
 
     name = "dslc"
     learns = True
+    #: The ``policy`` option takes checked data as well as a path (:func:`policy_from_fields`): a
+    #: sweep's job carries the data its driver read, and the worker reads no file.
+    policy_data = True
 
     def __init__(self, **options):
         variant = self._variant(options.get("attacker", True) if isinstance(options.get("attacker", True), bool) else True)
@@ -528,11 +594,11 @@ class DSLCController(Controller):
         self.learning = s.learn
         self.kernel_used, self.kernel_note = "reference", ""
         self._kernel = None
-        self.policy_path = s.policy
+        self.policy_path = s.policy if isinstance(s.policy, str) else None   # data: no file
         self._policy = None
         if s.policy is not None:
             what = f"controller.{self.name}.policy"
-            self._set_policy(load_policy(s.policy, what), what)
+            self._set_policy(s.policy if isinstance(s.policy, PolicyData) else load_policy(s.policy, what), what)
         self.problem = None
 
     @staticmethod

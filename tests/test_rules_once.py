@@ -231,3 +231,80 @@ def test_a_cell_job_carries_the_checked_policy_not_its_path(tmp_path):
     assert jobs.checked_policy(path) is first
     _attacker(tmp_path / "a.npz")
     assert jobs.checked_policy(path) is not first
+
+
+def test_a_sweep_reads_a_controllers_policy_once_and_workers_read_none(tmp_path, monkeypatch):
+    """A controller's own ``policy`` option (dslc, drhrl, frozen) is read and checked in the driver
+    (jobs.checked_policy) and shipped as the checked data: the worker builds the controller from
+    it (solvers.dslc reads no file while a cell runs), and the cells equal those of the controller
+    built from the file in the worker (the former route)."""
+    import solvers.dslc as dslc
+    from workbench.policy import load_policy
+
+    path = _attacker(tmp_path / "p.npz")   # role learner: a zero actor and critic deploy as a defence
+    reads = {"checked": 0, "worker": 0, "driver's controller": 0}
+    in_cell = []
+
+    def counted(where):
+        def read(*args, **kwargs):
+            reads["worker" if in_cell else where] += 1
+            return load_policy(*args, **kwargs)
+        return read
+
+    run_cell = jobs.run_cell
+
+    def cell(job):
+        in_cell.append(1)
+        try:
+            return run_cell(job)
+        finally:
+            in_cell.pop()
+
+    monkeypatch.setattr(jobs, "load_policy", counted("checked"))
+    monkeypatch.setattr(dslc, "load_policy", counted("driver's controller"))
+    monkeypatch.setattr(jobs, "run_cell", cell)
+    monkeypatch.setattr(jobs, "_checked", {})
+    spec = S.SweepSpec(controllers=("frozen",), robots=(2,), betas=(0.0, 1.0), seeds=2, attacks=("linear",),
+                       options={"frozen": {"policy": path, "kernel": "reference"}},
+                       config={"timing": {"duration": 0.2}, "metrics": {"iae_start": 0.0}})
+    res = S.run_sweep(spec, tmp_path / "out", workers=1, progress=False)
+    assert len(res.rows) == 4 and all(r["status"] == "ok" for r in res.rows)
+    # the checks' own construction of each controller (studies/sweep/checks.py, make_controller with
+    # the path) reads the file once more in the driver until it passes jobs.checked_options
+    assert reads["checked"] == 1 and reads["worker"] == 0
+    monkeypatch.setattr(jobs, "_takes_data", lambda backend: False)
+    again = S.run_sweep(spec, tmp_path / "again", workers=1, progress=False)
+    assert reads["worker"] == 4   # the former route: every cell's worker reads the shipped file
+    assert [r["IAE"] for r in again.rows] == [r["IAE"] for r in res.rows]   # same machine, same arithmetic
+
+
+def test_a_controller_job_carries_the_checked_policy_data(tmp_path):
+    path = _attacker(tmp_path / "p.npz")
+    job = jobs.attach({"kind": "cell", "key": "k", "backend": "dslc", "config": {"controller": {"dslc": {"policy": path}}},
+                       "options": {"policy": path}})
+    for tag in (job["config"]["controller"]["dslc"]["policy"], job["options"]["policy"]):
+        assert set(tag) == {jobs.DATA_TAG} and isinstance(job["files"][tag[jobs.DATA_TAG]], dict)
+    assert path not in repr(job["config"]) + repr(job["options"])
+    plug = jobs.attach({"kind": "cell", "key": "k", "backend": "lqr", "config": {}, "options": {"policy": path}})
+    assert set(plug["options"]["policy"]) == {jobs.FILE_TAG}   # a back-end that takes only a path gets the file
+
+
+@pytest.mark.parametrize("change, message", [
+    (dict(actor=np.full((2, 8, 2), np.nan)), "actor contains non-finite numbers"),
+    (dict(critic=np.zeros((2, 3))), r"critic has shape \(2, 3\), expected \(2, 36\)"),
+    (dict(beta=np.array([0.5, 2.0])), "training beta"),
+    (dict(surplus=1), "unknown fields: surplus"),
+    (dict(task=3), "texts must be str"),
+    (dict(actor=[["x"]]), "is not valid policy data"),
+])
+def test_policy_data_is_checked_where_it_enters(tmp_path, change, message):
+    """The data a job carries is checked by the controller's settings as load_policy checks a file."""
+    from dataclasses import fields
+
+    from solvers.registry import make_controller
+
+    data = jobs.checked_policy(_attacker(tmp_path / "p.npz"))
+    good = {f.name: getattr(data, f.name) for f in fields(PolicyData)}
+    assert make_controller("dslc", policy=good, learn=False).init_label == "policy"
+    with pytest.raises(ConfigError, match=rf"^controller\.dslc\.policy: .*{message}"):
+        make_controller("dslc", policy={**good, **change})

@@ -3,9 +3,10 @@
 A job is a dict: its ``kind`` (``cell``, ``train``, ``respond``, ``rollout``), its key, the back-end's
 registry entry (``module:Class`` and defaults, so that plug-ins and names registered at run
 time exist in spawned and Dask workers), its configuration in the TOML layout, and the
-policies it uses (:func:`attach`): the learned attack's as the data the driver read and
-checked (:func:`checked_policy`; the worker builds the attack from it and reads no file), a
-controller's ``policy`` option as the file's bytes (the back-end reads its option's path).
+policies it uses (:func:`attach`), as the data the driver read and checked
+(:func:`checked_policy`): the worker builds the learned attack from it, and gives it to a
+back-end whose ``policy`` option takes data (``policy_data``, e.g. dslc), and reads no file; a
+``policy`` option of any other back-end travels as the file's bytes.
 :func:`execute` runs one anywhere -- in this process, a pool worker or a Dask worker in another
 working directory without access to the sweep's folder -- and returns the result as data; it
 never raises.
@@ -48,6 +49,9 @@ FILE_TAG = "$file"
 #: A checked policy shipped inside a job: ``{"$policy": name}`` stands for the PolicyData whose
 #: fields are ``job["files"][name]``.
 POLICY_TAG = "$policy"
+#: A back-end's checked ``policy`` option: ``{"$policy-data": name}`` stands for the fields
+#: ``job["files"][name]`` themselves, the plain mapping the back-end checks where it enters.
+DATA_TAG = "$policy-data"
 #: Most policies :func:`checked_policy` keeps (a sweep meets a few: the replayed attacker, the
 #: trained ones).
 CHECKED_POLICIES = 64
@@ -78,34 +82,57 @@ def registry_entry(name: str) -> list:
     return [module, cls, defaults]
 
 
+def _takes_data(backend) -> bool:
+    """Whether the back-end's ``policy`` option takes checked data (its class says ``policy_data``)."""
+    try:
+        return bool(getattr(registry.controller_class(backend), "policy_data", False))
+    except ConfigError:   # unknown here: its worker reports it
+        return False
+
+
+def checked_options(backend, opts: dict) -> dict:
+    """``opts`` with a ``policy`` path replaced by the fields of its checked data
+    (:func:`checked_policy`) when the back-end takes data: the back-end is built from the one
+    read."""
+    value = opts.get("policy")
+    if not isinstance(value, str) or not Path(value).is_file() or not _takes_data(backend):
+        return opts
+    data = checked_policy(value, f"controller.{backend}.policy")
+    return {**opts, "policy": {f.name: getattr(data, f.name) for f in fields(PolicyData)}}
+
+
 def attach(job: dict) -> dict:
     """``job`` with every policy path it names replaced, so that the job runs where the path does
-    not exist: the learned attack's (``config.attack.policy``) by ``{"$policy": name}`` and the
-    fields of the checked data (:func:`checked_policy`) in ``job["files"][name]``; a
-    controller's (``config.controller.*.policy``, ``options.policy``) by ``{"$file": name}`` and
-    the file's bytes.  A path that does not exist here is left as it is (the worker reports it)."""
+    not exist and no worker reads a file: the fields of the checked data (:func:`checked_policy`)
+    go in ``job["files"][name]``, the learned attack's path (``config.attack.policy``) becomes
+    ``{"$policy": name}``, and the ``policy`` option of a back-end that takes data
+    (``config.controller.<backend>.policy``, ``options.policy``) ``{"$policy-data": name}``.
+    Another back-end's ``policy`` becomes ``{"$file": name}`` with the file's bytes.  A path
+    that does not exist here is left as it is (the worker reports it)."""
     files = {}
 
-    def ship(value, checked: bool = False):
+    def ship(value, tag=FILE_TAG, field: str = "policy"):
         if not isinstance(value, str) or not Path(value).is_file():
             return value
         name = f"{len(files)}-{Path(value).name}"
-        if checked:
-            data = checked_policy(value, "attack.policy")
+        if tag == FILE_TAG:
+            files[name] = Path(value).read_bytes()
+        else:
+            data = checked_policy(value, field)
             files[name] = {f.name: getattr(data, f.name) for f in fields(PolicyData)}
-            return {POLICY_TAG: name}
-        files[name] = Path(value).read_bytes()
-        return {FILE_TAG: name}
+        return {tag: name}
+
+    def options(backend, opts):
+        tag = DATA_TAG if _takes_data(backend) else FILE_TAG
+        return {k: ship(v, tag, f"controller.{backend}.policy") if k == "policy" else v for k, v in opts.items()}
 
     config = dict(job["config"])
     if "attack" in config:
-        learned = config["attack"].get("model") == "learned"
-        config["attack"] = {k: ship(v, learned) if k == "policy" else v for k, v in config["attack"].items()}
+        tag = POLICY_TAG if config["attack"].get("model") == "learned" else FILE_TAG
+        config["attack"] = {k: ship(v, tag, "attack.policy") if k == "policy" else v for k, v in config["attack"].items()}
     if "controller" in config:
-        config["controller"] = {b: {k: ship(v) if k == "policy" else v for k, v in o.items()}
-                                for b, o in config["controller"].items()}
-    options = {k: ship(v) if k == "policy" else v for k, v in job.get("options", {}).items()}
-    return {**job, "config": config, "options": options, "files": files}
+        config["controller"] = {b: options(b, o) for b, o in config["controller"].items()}
+    return {**job, "config": config, "options": options(job.get("backend"), job.get("options", {})), "files": files}
 
 
 def _materialise(job: dict, folder: str) -> dict:
@@ -124,6 +151,8 @@ def _materialise(job: dict, folder: str) -> dict:
         if isinstance(obj, dict):
             if set(obj) in ({FILE_TAG}, {POLICY_TAG}):
                 return paths[next(iter(obj.values()))]
+            if set(obj) == {DATA_TAG}:
+                return job["files"][obj[DATA_TAG]]
             return {k: walk(v) for k, v in obj.items()}
         return obj
 
