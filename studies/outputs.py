@@ -35,7 +35,7 @@ FORCE_KEY = "workbench.force"
 
 def _remember_force(ctx, param, value):
     if value:
-        ctx.meta[FORCE_KEY] = True
+        ctx.meta[FORCE_KEY] = True   # click shares ctx.meta with every context of the invocation
     return value
 
 
@@ -55,10 +55,7 @@ def command_name(command):
 def forced(force=None) -> bool:
     """``force`` if given, else whether the running command got ``--force``."""
     ctx = click.get_current_context(silent=True)
-    while force is None and ctx is not None:
-        force = True if ctx.meta.get(FORCE_KEY) else None
-        ctx = ctx.parent
-    return bool(force)
+    return bool(force) if force is not None else bool(ctx is not None and ctx.meta.get(FORCE_KEY))
 
 
 def _system(path: str, *, folder: bool) -> bool:
@@ -101,11 +98,9 @@ def check_out_dir(out, field: str = "--out", *, command: str | None = None, forc
     if where != target:
         return Path(text)
     cmd = command_name(command)
-    owner = OutputSet(target, cmd or "", MANIFESTS.get(cmd, "manifest.json")).owner() \
-        or OutputSet(target, cmd or "").owner()   # bench: a run's manifest.json is another's output too
-    if cmd is not None and owner not in (None, cmd):
-        raise ConfigError(field, f"{text} holds the output of `workbench {owner}` (its manifest.json); "
-                                 f"choose another folder")
+    owner = None
+    for manifest in dict.fromkeys((MANIFESTS.get(cmd, "manifest.json"), "manifest.json")):   # bench: a run's too
+        owner = owner or OutputSet(target, cmd or "", manifest).check_foreign(field, text)
     entries = [e for e in os.listdir(target) if not is_debris(e)]   # a killed write's temporary file is not output
     if cmd in MANIFESTS and owner is None and not forced(force) and entries:
         raise ConfigError(field, f"{text} is not empty and was not made by `workbench {cmd}` (no "

@@ -42,6 +42,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .errors import ConfigError
+
 
 def _umask() -> int:
     """The process umask, read without changing it where the OS allows (Linux /proc)."""
@@ -331,14 +333,19 @@ class OutputSet:
         self.aside = self.folder / f".{manifest}.old"
         self.staged = self.folder / f".new.{manifest}"
 
-    def _record(self) -> dict | None:
-        if not os.path.lexists(self.journal):
+    def _read(self, path: Path) -> dict | None:
+        """The JSON object at ``path``: None when absent, ``{}`` when unreadable or not an object."""
+        if not os.path.lexists(path):
             return None
         try:
-            doc = read_json(self.journal)
+            doc = read_json(path)
         except (OSError, ValueError):
-            doc = None
-        return doc if isinstance(doc, dict) and isinstance(doc.get("command"), str) else {"command": "unknown"}
+            return {}
+        return doc if isinstance(doc, dict) else {}
+
+    def _record(self) -> dict | None:
+        doc = self._read(self.journal)
+        return None if doc is None else doc if isinstance(doc.get("command"), str) else {"command": "unknown"}
 
     def pending(self) -> str | None:
         """The command of an unfinished set in the folder (its journal), else None."""
@@ -346,32 +353,33 @@ class OutputSet:
         return None if doc is None or doc.get("commit") else doc["command"]
 
     def owner(self) -> str | None:
-        """The command whose set the folder holds, finished or not (first word of the manifest's
-        or the journal's ``command``; ``"unknown"`` when unreadable), None when there is none."""
-        doc = self._record()
+        """The command whose set the folder holds, finished or not (first word of the journal's or
+        the manifest's ``command``; ``"unknown"`` when unreadable), None when there is none."""
+        doc = self._record() or self._read(self.folder / self.manifest)
         if doc is None:
-            path = self.folder / self.manifest
-            if not os.path.lexists(path):
-                return None
-            try:
-                doc = read_json(path)
-            except (OSError, ValueError):
-                return "unknown"
-        words = doc.get("command", "").split() if isinstance(doc, dict) and isinstance(doc.get("command"), str) else []
+            return None
+        words = doc["command"].split() if isinstance(doc.get("command"), str) else []
         words = words[1:] if words[:1] == ["workbench"] else words   # bench.json: "workbench bench ..."
         return words[0] if words else "unknown"
 
+    def check_foreign(self, field: str, shown=None) -> str | None:
+        """:meth:`owner`, refused (a ConfigError naming ``field``) when it is another command: a
+        folder holding another command's output, finished or not, is never taken, even with
+        ``--force``.  A set without a command (``""``: the Python API) refuses none."""
+        owner = self.owner()
+        if self.command and owner not in (None, self.command):
+            raise ConfigError(field, f"{shown or self.folder} holds the output of `workbench {owner}` (its "
+                                     f"{self.manifest}); choose another folder")
+        return owner
+
     def files(self) -> list[str]:
         """The names the folder's manifest lists as its set (none when it lists none)."""
-        try:
-            doc = read_json(self.folder / self.manifest)
-        except (OSError, ValueError):
-            return []
-        names = doc.get("files") if isinstance(doc, dict) else None
+        names = (self._read(self.folder / self.manifest) or {}).get("files")
         return [n for n in names if _inside(n)] if isinstance(names, list) else []
 
     def begin(self, new, old=()) -> list[str]:
-        """Open the set of the ``new`` names (see the class); returns the names put aside."""
+        """Open the set of the ``new`` names, ``old`` those of the set in place (see the class);
+        returns the names put aside."""
         doc = self._record()
         if doc is not None and doc.get("commit"):
             self._finish()
@@ -380,10 +388,10 @@ class OutputSet:
         names = [n for n in dict.fromkeys([self.manifest, *map(str, old), *new]) if _inside(n)]
         _remove_debris(self.folder, [*names, self.journal.name, self.staged.name])
         here = [n for n in names if (self.folder / n).is_file() or (self.folder / n).is_symlink()]
-        moved = []
-        if doc is not None and doc["command"] == self.command and doc.get("phase") == "aside":
-            moved = self._put_aside([n for n in doc.get("old", []) if _inside(n)])   # finish what a kill cut short
-        elif doc is not None and doc["command"] == self.command:
+        ours, moved = doc is not None and doc["command"] == self.command, []
+        if ours and doc.get("phase") == "aside":   # finish what a kill cut short
+            moved = self._put_aside([n for n in doc.get("old", []) if _inside(n)])
+        elif ours:
             for name in here:   # the unfinished set's files (the last complete one is aside): replaced
                 _unlink(self.folder / name)
         else:
@@ -460,14 +468,9 @@ def record_files(folder, paths, manifest: str = "manifest.json") -> None:
     """Add ``paths`` (files written into ``folder`` after its set was committed, e.g. the
     figures ``workbench plot`` draws into a run or sweep folder) to the manifest's ``files``,
     so that ``--force`` and the folder rules act on them too.  No manifest: nothing is done."""
-    folder = Path(folder)
-    try:
-        doc = read_json(folder / manifest)
-    except (OSError, ValueError):
+    outputs = OutputSet(folder, "", manifest)
+    doc, root = outputs._read(outputs.folder / manifest), outputs.folder.resolve()
+    if not doc:
         return
-    if not isinstance(doc, dict):
-        return
-    root = folder.resolve()
-    names = [str(Path(p).resolve().relative_to(root)) for p in paths if Path(p).resolve().is_relative_to(root)]
-    listed = doc.get("files") if isinstance(doc.get("files"), list) else []
-    atomic_write_json(folder / manifest, {**doc, "files": sorted(set(listed) | set(names))})
+    names = {str(Path(p).resolve().relative_to(root)) for p in paths if Path(p).resolve().is_relative_to(root)}
+    atomic_write_json(outputs.folder / manifest, {**doc, "files": sorted(set(outputs.files()) | names)})

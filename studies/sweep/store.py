@@ -109,9 +109,15 @@ TOP_FILES = ("sweep.json", "manifest.json", "runs.csv", "compute_time.csv", "tab
              "table_performance.md", "table_performance.tex")
 #: The sub-folders a sweep writes into (only its own files in them are ever removed).
 SUB_FOLDERS = ("cells", "policies", "trajectories", "curves", "figures")
-#: Every name a sweep writes at its folder's top level: under ``force`` none may be a symbolic
-#: link, nor a file where a folder belongs (or the reverse).
+#: Every name a sweep writes at its folder's top level: none may be a symbolic link, nor a file
+#: where a folder belongs (or the reverse), when a sweep writes into the folder again.
 STORE_ENTRIES = TOP_FILES + SUB_FOLDERS
+
+
+def _record(out: Path):
+    """The content of ``out/sweep.json`` (None: absent, a link, not a file or not JSON)."""
+    meta = out / "sweep.json"
+    return read_json(meta) if meta.is_file() and not meta.is_symlink() else None
 
 
 def earlier_spec(out: Path) -> SweepSpec | None:
@@ -119,8 +125,7 @@ def earlier_spec(out: Path) -> SweepSpec | None:
 
     A record that names a sweep but does not rebuild to the same fingerprint is refused (one
     line naming ``--out``): what that sweep wrote cannot be told from other files."""
-    meta = out / "sweep.json"
-    record = read_json(meta) if meta.is_file() and not meta.is_symlink() else None
+    record = _record(out)
     if not isinstance(record, dict) or not isinstance(record.get("fingerprint"), str) \
             or not isinstance(record.get("spec"), dict):
         return None
@@ -130,8 +135,8 @@ def earlier_spec(out: Path) -> SweepSpec | None:
     except (ConfigError, TypeError, ValueError, KeyError, AttributeError):
         same = False
     if not same:
-        raise _refuse(f"{meta} records a sweep this version cannot rebuild, so --force cannot tell which files it "
-                      f"wrote; move them away yourself")
+        raise _refuse(f"{out / 'sweep.json'} records a sweep this version cannot rebuild, so --force cannot tell "
+                      f"which files it wrote; move them away yourself")
     return spec
 
 
@@ -160,12 +165,15 @@ def written_by(spec: SweepSpec, out: Path) -> list[str]:
 def prepare(spec: SweepSpec, out: Path, resume: bool, force: bool = False) -> list[str]:
     """Check that the sweep may write into ``out`` (see the module rules); touches nothing.
 
-    With ``force`` (``--force``: start over) a non-empty folder is taken unless it is another
-    command's: the names of the files of the sweep recorded in its ``sweep.json``
+    A non-empty folder must be a sweep's, with no entry of :data:`STORE_ENTRIES` a symbolic link
+    (never written through, never followed) or a file where a folder belongs, or the reverse.
+    With ``force`` (``--force``: start over) it is taken unless it holds another command's
+    output: the names of the files of the sweep recorded in its ``sweep.json``
     (:func:`written_by`) are returned, to be put aside until the new sweep is complete
     (:class:`workbench.io.OutputSet`); every other file is kept, inside the sweep's
-    sub-folders too.  ``force`` and ``resume`` exclude each other.  Without ``force`` the list
-    is empty."""
+    sub-folders too.  Without ``force`` it must hold this sweep (the same fingerprint), and
+    unfinished only with ``resume``; the list is then empty.  ``force`` and ``resume`` exclude
+    each other."""
     if force and resume:
         raise ConfigError("--force", "starts the sweep over, discarding what --out holds, and --resume finishes it; "
                                      "give one of them")
@@ -174,42 +182,29 @@ def prepare(spec: SweepSpec, out: Path, resume: bool, force: bool = False) -> li
     if not out.is_dir():
         raise _refuse(f"{out} exists and is not a folder")
     if force:
-        owner = OutputSet(out, "sweep").owner()
-        if owner not in (None, "sweep"):  # as for every command: --force never takes another command's output
-            raise _refuse(f"{out} holds the output of `workbench {owner}` (its manifest.json), not a sweep's")
-        for name in STORE_ENTRIES:
-            path = out / name
-            if path.is_symlink():  # never written through, never followed
-                raise _refuse(f"{path} is a symbolic link")
-            if path.exists() and (name in SUB_FOLDERS) != path.is_dir():
-                raise _refuse(f"{path} is not a {'folder' if name in SUB_FOLDERS else 'file'}")
+        OutputSet(out, "sweep").check_foreign("--out")   # as for every command: never another's output
+    else:
+        record = _record(out)
+        if not (out / "sweep.json").exists():
+            raise _refuse(f"{out} is not empty and holds no sweep.json (not a sweep folder)")
+        if not isinstance(record, dict) or not isinstance(record.get("fingerprint"), str):
+            raise _refuse(f"{out / 'sweep.json'} is not a sweep record")
+        if record["fingerprint"] != spec.fingerprint():
+            raise _refuse(f"{out} holds a different sweep (other settings)")
+    for name in STORE_ENTRIES:
+        path = out / name
+        if path.is_symlink():
+            raise _refuse(f"{path} is a symbolic link")
+        if path.exists() and (name in SUB_FOLDERS) != path.is_dir():
+            raise _refuse(f"{path} is not a {'folder' if name in SUB_FOLDERS else 'file'}")
+    if force:
         earlier = earlier_spec(out)
         return [] if earlier is None else written_by(earlier, out)
-    _check_resumable(spec, out, resume)
-    return []
-
-
-def _check_resumable(spec: SweepSpec, out: Path, resume: bool) -> None:
-    meta = out / "sweep.json"
-    if not meta.exists():
-        raise _refuse(f"{out} is not empty and holds no sweep.json (not a sweep folder)")
-    record = read_json(meta) if meta.is_file() else None
-    if not isinstance(record, dict) or not isinstance(record.get("fingerprint"), str):
-        raise _refuse(f"{meta} is not a sweep record")
-    if record["fingerprint"] != spec.fingerprint():
-        raise _refuse(f"{out} holds a different sweep (other settings)")
-    for name in ("cells", "policies", "curves", "trajectories", "figures", "runs.csv", "sweep.json", "manifest.json"):
-        if (out / name).is_symlink():  # a resume must never write through a link into another folder
-            raise _refuse(f"{out / name} is a symbolic link")
     cells = out / "cells"
-    if cells.exists() and not cells.is_dir():
-        raise _refuse(f"{cells} is not a folder")
-    for name in ("runs.csv", "table_performance.csv", "compute_time.csv", "manifest.json"):
-        if (out / name).exists() and not (out / name).is_file():
-            raise _refuse(f"{out / name} is not a file")
     if not resume and cells.is_dir() and any(cells.iterdir()) and finished_rows(spec, out) is None:
         raise ConfigError("--out", f"{out} already holds cells of this sweep, unfinished; pass --resume to finish it "
                                    "or choose another folder")
+    return []
 
 
 def finished_rows(spec: SweepSpec, out: Path) -> list[dict] | None:
@@ -220,13 +215,12 @@ def finished_rows(spec: SweepSpec, out: Path) -> list[dict] | None:
     such a sweep again without ``--resume`` or ``--force`` re-runs and rewrites nothing
     (:func:`studies.sweep.driver.run_sweep` returns these rows); an unfinished one still asks
     for ``--resume``.  Touches nothing."""
-    manifest, record = out / "manifest.json", out / "sweep.json"
-    if not (manifest.is_file() and record.is_file() and (out / "runs.csv").is_file()):
+    manifest, record = out / "manifest.json", _record(out)
+    if not (manifest.is_file() and (out / "runs.csv").is_file()):
         return None
-    meta, done = read_json(record), read_json(manifest)
-    fingerprint = spec.fingerprint()
-    if not (isinstance(meta, dict) and isinstance(done, dict)
-            and meta.get("fingerprint") == fingerprint == done.get("fingerprint")):
+    done, fingerprint = read_json(manifest), spec.fingerprint()
+    if not (isinstance(record, dict) and isinstance(done, dict)
+            and record.get("fingerprint") == fingerprint == done.get("fingerprint")):
         return None
     cells = plan(spec)
     counts = done.get("counts")
