@@ -86,7 +86,7 @@ def _takes_data(backend) -> bool:
     """Whether the back-end's ``policy`` option takes checked data (its class says ``policy_data``)."""
     try:
         return bool(getattr(registry.controller_class(backend), "policy_data", False))
-    except ConfigError:   # unknown here: its worker reports it
+    except (ConfigError, ImportError):   # not resolvable here (its worker reports it): the file goes
         return False
 
 
@@ -123,8 +123,10 @@ def attach(job: dict) -> dict:
         return {tag: name}
 
     def options(backend, opts):
+        if "policy" not in opts:
+            return opts
         tag = DATA_TAG if _takes_data(backend) else FILE_TAG
-        return {k: ship(v, tag, f"controller.{backend}.policy") if k == "policy" else v for k, v in opts.items()}
+        return {**opts, "policy": ship(opts["policy"], tag, f"controller.{backend}.policy")}
 
     config = dict(job["config"])
     if "attack" in config:
