@@ -146,6 +146,24 @@ def policy_written_by(command: str, main=None):
     return judge
 
 
+def json_written_by(command: str):
+    """Ownership test for :func:`check_out_file` of a JSON file that is its own set's manifest
+    (lmi's result): the file, or the journal of its unfinished set, names ``command``."""
+    return lambda path: OutputSet(Path(path).parent, command, Path(path).name).owner() == command
+
+
+def first_line_is(line: str):
+    """Ownership test for :func:`check_out_file` of a text file the command marks by its first
+    line (a CSV header, a generated file's mark)."""
+    def judge(path) -> bool:
+        try:
+            with open(path, encoding="utf-8") as fh:
+                return fh.readline().rstrip("\n") == line
+        except (OSError, UnicodeDecodeError):
+            return False
+    return judge
+
+
 def companion_path(main, suffix: str) -> Path:
     """``A.npz`` -> ``A<suffix>`` (``.curve.csv``, ``.curve.png``)."""
     return Path(main).with_suffix(suffix)

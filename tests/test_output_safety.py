@@ -300,3 +300,23 @@ def test_an_attack_policy_the_attack_model_ignores_is_refused(command, tmp_path,
     line = assert_refused([command, *extra, "--attack", "linear", "--beta", "0.5", "--attack-policy", policy,
                            *SHORT, "--out", out], "--attack-policy", tmp_path, capsys)
     assert "learned" in line
+
+
+def test_the_generic_ownership_tests_tell_own_files_from_foreign_ones(tmp_path):
+    """``json_written_by``: the JSON file (its own set's manifest) or its set's journal names the
+    command; ``first_line_is``: the first line is the command's mark.  Unreadable files are not own."""
+    from studies import outputs as Out
+    from workbench.io import OutputSet
+
+    own, other, binary = tmp_path / "c.json", tmp_path / "d.json", tmp_path / "e.json"
+    own.write_text('{"command": "lmi", "beta": 0.1}\n')
+    other.write_text('{"command": "run"}\n')
+    binary.write_bytes(b"\x89PNG\r\n\x1a\n\xff")
+    judge = Out.json_written_by("lmi")
+    assert judge(own) and not judge(other) and not judge(binary) and not judge(tmp_path / "none.json")
+    OutputSet(tmp_path, "lmi", "d.json").begin([])   # an unfinished lmi set over d.json: its own
+    assert judge(tmp_path / "d.json")
+    csv = tmp_path / "t.csv"
+    csv.write_text("beta,feasible\n0.1,True\n")
+    assert Out.first_line_is("beta,feasible")(csv) and not Out.first_line_is("beta")(csv)
+    assert not Out.first_line_is("beta,feasible")(binary) and not Out.first_line_is("x")(tmp_path / "none.csv")
