@@ -28,7 +28,7 @@ from workbench import terminal_penalty as tp
 from workbench import validation as V
 from workbench.certificates.diagnosis import fmt
 from workbench.errors import ConfigError
-from workbench.io import atomic_write_text, dumps, read_json
+from workbench.io import atomic_write_text, dumps
 from workbench.io import strict_json as strict  # noqa: F401  (the name this module exported before)
 from workbench.terminal_penalty import MARGIN, P_MAX
 
@@ -95,8 +95,8 @@ def lmi(beta_text, formulation, structure, attacker, route, margin, p_max, out, 
     want = ".csv" if sweep else ".json"
     if not str(out).lower().endswith(want):
         raise ConfigError("--out", f"must end in {want} for {'a sweep' if sweep else 'one beta'}, got {O.clip(str(out))}")
-    out_path = Out.check_out_file(out, want, "--out", ours=_ours_csv if sweep else _ours_json,
-                                inputs=O.input_files(cfg, config_path))
+    ours = Out.first_line_is(",".join(CSV_COLUMNS)) if sweep else Out.json_written_by("lmi")
+    out_path = Out.check_out_file(out, want, "--out", ours=ours, inputs=O.input_files(cfg, config_path))
     base = cfg.problem
     route = tp.resolve_route(base.robots, structure=structure, formulation=formulation, attacker=attacker, route=route)
     problems = [base] if betas is None else [base.replace(attack=replace(base.attack, probability=b)) for b in betas]
@@ -172,24 +172,6 @@ def _echo_one(p, s, out_path, *, formulation, structure, route) -> None:
                    f"{_num(c.get('mc_decay_rate'))} [{_num(c.get('mc_decay_low'))}, {_num(c.get('mc_decay_high'))}]"
                    f"   closed loop {_num(c.get('closed_loop_rate'))} per step (ok: {c.get('closed_loop_ok')})")
     click.echo(f"-> {out_path}")
-
-
-def _ours_json(path) -> bool:
-    """An existing .json that ``workbench lmi`` wrote (strict JSON with ``command = "lmi"``)."""
-    try:
-        doc = read_json(path)
-    except (OSError, ValueError):
-        return False
-    return isinstance(doc, dict) and doc.get("command") == "lmi"
-
-
-def _ours_csv(path) -> bool:
-    """An existing .csv whose header is :data:`CSV_COLUMNS` (an lmi sweep)."""
-    try:
-        with open(path, encoding="utf-8") as fh:
-            return fh.readline().rstrip("\n") == ",".join(CSV_COLUMNS)
-    except (OSError, UnicodeDecodeError):
-        return False
 
 
 def _row(beta, s) -> list:

@@ -269,9 +269,7 @@ def test_a_sweep_reads_a_controllers_policy_once_and_workers_read_none(tmp_path,
                        config={"timing": {"duration": 0.2}, "metrics": {"iae_start": 0.0}})
     res = S.run_sweep(spec, tmp_path / "out", workers=1, progress=False)
     assert len(res.rows) == 4 and all(r["status"] == "ok" for r in res.rows)
-    # the checks' own construction of each controller (studies/sweep/checks.py, make_controller with
-    # the path) reads the file once more in the driver until it passes jobs.checked_options
-    assert reads["checked"] == 1 and reads["worker"] == 0
+    assert reads["checked"] == 1 and reads["worker"] == 0 and reads["driver's controller"] == 0
     monkeypatch.setattr(jobs, "_takes_data", lambda backend: False)
     again = S.run_sweep(spec, tmp_path / "again", workers=1, progress=False)
     assert reads["worker"] == 4   # the former route: every cell's worker reads the shipped file

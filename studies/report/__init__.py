@@ -157,14 +157,6 @@ def _read_marker(out: Path):
     return doc if isinstance(doc, dict) and doc.get("command") == "report" else None
 
 
-def _ours_findings(path: Path) -> bool:
-    try:
-        with open(path, encoding="utf-8") as fh:
-            return fh.readline().rstrip("\n") == GENERATED_MARK
-    except (OSError, UnicodeDecodeError):
-        return False
-
-
 def check(settings: ReportSettings, force: bool = False) -> dict:
     """Check everything before anything is written; returns {name: (root, specs)}.
 
@@ -202,7 +194,8 @@ def check(settings: ReportSettings, force: bool = False) -> dict:
     if settings.findings is not None:
         if Path(settings.findings).resolve() in {(out / name).resolve() for name in TOP_FILES}:
             raise ConfigError("--findings", f"{settings.findings} is one of the report's own files; give another name")
-        outputs.check_out_file(settings.findings, ".md", "--findings", ours=_ours_findings, force=force)
+        outputs.check_out_file(settings.findings, ".md", "--findings", ours=outputs.first_line_is(GENERATED_MARK),
+                               force=force)
     return plans
 
 

@@ -16,7 +16,7 @@ from workbench.errors import ConfigError
 from workbench.policy import check_policy_use
 
 from .cells import Cell, cell_config, response_config, train_config
-from .jobs import checked_policy
+from .jobs import checked_options, checked_policy
 from .spec import PLACEHOLDERS, RESPONSE, SweepSpec, beta_label, bound_label
 
 
@@ -47,7 +47,7 @@ def _check_controllers(spec: SweepSpec) -> None:
         opts = {**base_opts.get(backend, {}), **spec.options.get(label, {})}
         _check_keys(backend, opts, "--controllers")
         if not any(v in PLACEHOLDERS for v in opts.values()):
-            make_controller(backend, **opts)  # option values are checked by the constructor
+            make_controller(backend, **checked_options(backend, opts))  # option values are checked by the constructor
     used = {spec.backend(label) for label in spec.controllers}
     for backend, opts in base_opts.items():  # the tables no label uses: a typo must not pass silently
         if backend in used:
@@ -56,7 +56,7 @@ def _check_controllers(spec: SweepSpec) -> None:
             raise ConfigError(f"controller.{backend}", "must be a table of options")
         _check_keys(backend, opts, f"controller.{backend}")
         if not any(v in PLACEHOLDERS for v in opts.values()):
-            make_controller(backend, **opts)
+            make_controller(backend, **checked_options(backend, opts))
 
 
 def _check_trainer(spec: SweepSpec) -> None:
