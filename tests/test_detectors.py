@@ -255,6 +255,63 @@ def test_calibrated_detector_meets_its_false_alarm_rate_on_fresh_seeds(kind):
     assert 3.29 * se < alpha
 
 
+@pytest.mark.parametrize("kind, robot", [("chi2", "unicycle"), ("cusum", "unicycle"), ("chi2", "kinematic-unicycle")])
+def test_model_calibration_meets_its_false_alarm_rate_on_attack_free_runs(kind, robot):
+    """The threshold of ``calibration = "model"`` (the noise model's residual law, no run) on 20
+    attack-free runs of 16 robots: their alarm rate is alpha within the CI of the test above
+    (units (run, robot), 99.9 %); the model's own sampling error (10^6 robot-steps, a relative
+    few %) is far inside it."""
+    alpha, runs = 0.01, 20
+    p = Problem(robots=16, robot_kind=robot, timing=Timing(duration=2.0), noise=NOISE,
+                detector=DetectorSpec(kind=kind, false_alarm=alpha, calibration="model"))
+    cal = calibrate(p, None, 0)
+    assert cal["source"] == "model" and cal["robot_steps"] >= 10**6
+    assert alpha - 2 / cal["robot_steps"] <= cal["achieved_rate"] <= alpha
+    fresh = unit_alarm_rates(p, cal["threshold"], [np.random.default_rng(3000 + j) for j in range(runs)])
+    se = fresh.std(ddof=1) / math.sqrt(fresh.size)
+    assert abs(fresh.mean() - alpha) <= 3.29 * se, (fresh.mean(), se)
+    assert 3.29 * se < alpha
+
+
+def test_model_calibration_is_one_threshold_per_problem():
+    """The model's threshold depends on the problem alone: not on the controller, the seed, the
+    attack, or on how many times it is asked (it is cached, and a copy is returned)."""
+    det = DetectorSpec(kind="chi2", calibration="model")
+    p = problem(noise=NOISE, detector=det)
+    a = calibrate(p, make_controller("lqr"), 1)
+    b = calibrate(p.replace(attack=AttackSpec(model="linear", probability=0.5)), None, 2)
+    assert a == b
+    a["threshold"] = -1.0
+    assert calibrate(p, None, 3)["threshold"] == b["threshold"]
+    # a run calibrates on the model: its record is the model's, whatever its seed
+    traj = simulate(p, make_controller("lqr"), np.random.default_rng(5))
+    assert traj.detection.calibration == b
+    # the model's residual is linear in the noise and normalised by its levels: scaling every
+    # level by 10 leaves h unchanged (up to rounding)
+    louder = problem(noise=NoiseSpec(process=10 * SIGMA_P, measurement=10 * SIGMA_M), detector=det)
+    assert calibrate(louder, None, 0)["threshold"] == pytest.approx(b["threshold"], rel=1e-9)
+    with pytest.raises(ConfigError, match="detector.calibration"):
+        DetectorSpec(kind="chi2", calibration="bootstrap")
+
+
+def test_the_model_law_is_the_residual_of_attack_free_runs():
+    """Per pose channel, the residual variance of attack-free runs is the model's,
+    sigma_p^2 + sigma_m^2 (1 + sum_j A_ij^2) (about the normalisation sigma_p^2 + 2 sigma_m^2);
+    30 runs of 16 robots, 4 standard errors."""
+    from workbench.attacks import NoAttack
+    from workbench.detectors import model_jacobians
+
+    p = Problem(robots=16, timing=Timing(duration=2.0), noise=NOISE)
+    sim = Simulator(p, make_controller("lqr"), NoAttack())
+    r = np.stack([residuals(sim._simulate(np.random.default_rng(50 + j)), p) for j in range(30)])  # [R, n, M, NQ]
+    A = model_jacobians(p)                                                                        # [n, M, NQ, NQ]
+    model = SIGMA_P**2 + SIGMA_M**2 * (1 + np.mean(np.sum(A**2, axis=-1), axis=(0, 1)))          # [NQ]
+    unit = np.mean(r**2, axis=1)                                                                  # [R, M, NQ]
+    se = unit.reshape(-1, 4).std(axis=0, ddof=1) / math.sqrt(unit.shape[0] * unit.shape[1])
+    assert np.all(np.abs(unit.mean(axis=(0, 1)) - model) <= 4 * se), (unit.mean(axis=(0, 1)) / model, se / model)
+    assert np.all(4 * se < 0.05 * model)
+
+
 @pytest.mark.parametrize("kind, robot", [("chi2", "unicycle"), ("cusum", "unicycle"),
                                          ("chi2", "kinematic-unicycle")])
 def test_a_large_constant_attack_is_detected_at_once(kind, robot):

@@ -52,6 +52,20 @@ bisection on the alarm rate of the calibration robot-steps (the smallest h found
 threshold, the runs, steps, robot-steps, the target and the achieved rate are recorded
 (:attr:`Detection.calibration`, a run's ``manifest.json`` under ``detector``).
 
+``calibration = "model"`` replaces the runs by the residual's attack-free law under the noise
+model itself: r(k) = w(k) + v(k+1) - A_k v(k), A_k = \partial\Phi/\partial q at the robots' desired
+poses at t_k (finite differences of the plant's RK4 step), the exact linear-Gaussian law of the
+attack-free residual up to second order in the noise (the controller drops out: u_s(k) is known
+to the detector, so it cancels from r).  h is then the same empirical rule applied to
+:data:`MODEL_ROBOT_STEPS` robot-steps of that law, drawn from one fixed stream
+(``SeedSequence(MODEL_SEED)``): a deterministic function of the problem (noise levels, timing,
+team, reference), so every run of a problem, whatever its controller or seed, and an attacker
+trained against it, share one threshold, with a sampling error far below that of a few runs.
+The alarms of one robot cluster (a window of W steps shares W - 1 residuals), so the per-run
+false-alarm rate scatters several times more than a binomial count of its robot-steps would:
+a handful of calibration runs gives a threshold whose alarm rate on fresh runs is off by a
+large fraction of alpha.
+
 For code that simulates its own rollouts (an attack trainer scoring candidates):
 :func:`calibrate` once, then :func:`score` each rollout (or :func:`detect` and
 :func:`detection_metrics`).
@@ -69,6 +83,12 @@ from .errors import ConfigError
 from .plant import advance
 
 KINDS = ("none", "chi2", "cusum")
+#: How a threshold is calibrated: on attack-free runs, or on the noise model's residual law.
+CALIBRATIONS = ("runs", "model")
+#: Robot-steps of the noise model's residual that ``calibration = "model"`` draws.
+MODEL_ROBOT_STEPS = 1_000_000
+#: Entropy of the noise model's fixed stream (``calibration = "model"``).
+MODEL_SEED = 20_261_222
 #: Most calibration runs a detector may ask for (each costs a whole run).
 MAX_CALIBRATION_RUNS = 10_000
 #: Names of the detection metrics, in the order of runs.csv.
@@ -99,7 +119,12 @@ class DetectorSpec:
         Attack-free runs of the calibration (>= 1).  Default 5.  Every run with a detector and
         no ``threshold`` calibrates anew, so it costs 1 + calibration_runs runs (a sweep cell
         too); a study that wants one threshold per configuration calibrates once
-        (:func:`calibrate`) and sets ``threshold``.
+        (:func:`calibrate`) and sets ``threshold``, or calibrates on the model.
+    calibration : {"runs", "model"}
+        ``runs``: on ``calibration_runs`` attack-free runs of the problem and its controller;
+        ``model``: on :data:`MODEL_ROBOT_STEPS` robot-steps of the attack-free residual's law
+        under the noise model (module docstring), no run and no controller, the same threshold
+        for every run of the problem.  Default ``runs``.
     """
 
     kind: str = "none"
@@ -108,6 +133,7 @@ class DetectorSpec:
     cusum_drift: float = 1.0
     threshold: float | None = None
     calibration_runs: int = 5
+    calibration: str = "runs"
 
     def __post_init__(self):
         V.choice("detector.kind", self.kind, KINDS)
@@ -120,6 +146,7 @@ class DetectorSpec:
                                                          low_open=True))
         object.__setattr__(self, "calibration_runs", V.integer("detector.calibration_runs", self.calibration_runs,
                                                                low=1, high=MAX_CALIBRATION_RUNS))
+        V.choice("detector.calibration", self.calibration, CALIBRATIONS)
 
     @property
     def on(self) -> bool:
@@ -137,7 +164,7 @@ class DetectorSpec:
         if self.window > steps:
             raise ConfigError("detector.window", f"must be in [1, {steps}] (the run's control steps), got {self.window}")
         samples = self.calibration_runs * steps * problem.robots
-        if self.threshold is None and samples * self.false_alarm < 1:
+        if self.threshold is None and self.calibration == "runs" and samples * self.false_alarm < 1:
             raise ConfigError("detector.false_alarm", f"{self.false_alarm:g} cannot be calibrated on "
                               f"{samples} robot-steps (calibration_runs x steps x robots); at least "
                               f"1 / false_alarm = {math.ceil(1 / self.false_alarm)} are needed (raise "
@@ -194,6 +221,50 @@ def residuals(traj, problem) -> np.ndarray:
         r[k] = q[k + 1] - predict(q[k], traj.u_s[k], float(traj.t[k]))
     r[..., 2] = wrap_angle(r[..., 2])
     return r
+
+
+def model_jacobians(problem) -> np.ndarray:
+    """A_k = dPhi/dq at the desired poses at t_k, u = 0 [n, M, NQ, NQ] (central differences of
+    the plant's RK4 step, all 2 NQ perturbations of all robots in one batched call per step)."""
+    p, timing = problem, problem.timing
+    n, m, nq = timing.n_control, p.robots, p.robot.NQ
+    eps = 1e-6
+    basis = np.concatenate([np.eye(nq), -np.eye(nq)]) * eps                      # [2 NQ, NQ]
+    out = np.empty((n, m, nq, nq))
+    for k in range(n):  # a loop over time; robots and perturbations are batched
+        t = k * timing.control_interval
+        q = p.robot.desired_poses(p.reference.sample(t).q, p.coupling(t))        # [M, NQ]
+        qs = (q[None, :, :] + basis[:, None, :]).reshape(2 * nq * m, nq)         # [2 NQ M, NQ]
+        nxt = advance(p, qs, np.zeros((2 * nq * m, p.robot.NU)), t).reshape(2 * nq, m, nq)
+        out[k] = np.transpose((nxt[:nq] - nxt[nq:]) / (2 * eps), (1, 2, 0))       # [M, NQ(out), NQ(in)]
+    return out
+
+
+def model_normalised(problem, robot_steps: int = MODEL_ROBOT_STEPS,
+                     seed: int = MODEL_SEED) -> tuple[np.ndarray, int]:
+    """Normalised squares e [n, C] of the attack-free residual's law under the noise model,
+    r(k) = w(k) + v(k+1) - A_k v(k) (module docstring), for C / M virtual runs of the problem's
+    n control steps and M robots (C columns, at least ``robot_steps`` robot-steps), and d."""
+    from .robots import wrap_angle
+
+    p = problem
+    n, m, nq = p.timing.n_control, p.robots, p.robot.NQ
+    A = model_jacobians(p)                                                        # [n, M, NQ, NQ]
+    sp, sm = p.noise.sigma_process(nq), p.noise.sigma_measurement(nq)             # [NQ]
+    variance = residual_variance(p)
+    runs = max(1, math.ceil(robot_steps / (n * m)))
+    rng = np.random.default_rng(np.random.SeedSequence(int(seed)))
+    chunk = max(1, 50_000 // (n * m))
+    blocks, dof = [], 0
+    for start in range(0, runs, chunk):
+        c = min(chunk, runs - start)
+        w = rng.standard_normal((n, c, m, nq)) * sp                               # [n, c, M, NQ]
+        v = rng.standard_normal((n + 1, c, m, nq)) * sm                           # [n + 1, c, M, NQ]
+        r = w + v[1:] - np.einsum("kmij,kcmj->kcmi", A, v[:-1])
+        r[..., 2] = wrap_angle(r[..., 2])
+        e, dof = normalised(r, variance)                                          # [n, c, M]
+        blocks.append(e.reshape(n, c * m))
+    return np.concatenate(blocks, axis=1), dof
 
 
 def normalised(r: np.ndarray, variance: np.ndarray) -> tuple[np.ndarray, int]:

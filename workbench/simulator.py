@@ -23,14 +23,16 @@ non-finite or leaves ``limits.divergence_bound`` stops and is marked ``diverged`
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 
 import numpy as np
 
-from .attacks import AttackPolicy, NoAttack, draw_activation, make_attack
+from .attacks import AttackPolicy, AttackSpec, NoAttack, draw_activation, make_attack
 from .controller import ActError, Controller, Observation, claimed
-from .detectors import DetectorSpec, detect, normalised, residual_variance, residuals, statistic
+from .detectors import (MODEL_SEED, DetectorSpec, detect, model_normalised, normalised, residual_variance,
+                        residuals, statistic)
 from .errors import ConfigError
 from .model import ErrorModel
 from .noise import NoiseSource
@@ -265,28 +267,33 @@ def simulate(problem, controller: Controller, rng: np.random.Generator, attack: 
 # ---------------------------------------------------------------------------- detector calibration
 # Here rather than in workbench.detectors: both run the plant, and the simulator calls them.
 def calibrate(problem, controller, seed, spec: DetectorSpec | None = None) -> dict:
-    """The threshold of ``problem``'s detector (or ``spec``) calibrated on attack-free runs.
+    """The threshold of ``problem``'s detector (or ``spec``) calibrated on attack-free runs, or
+    (``calibration = "model"``) on the noise model's attack-free residual law.
 
     Parameters
     ----------
     problem : Problem
         Its noise and timing; the runs use it unchanged, with the attack input zero.
     controller : Controller
-        The defender (reset at the start of every calibration run).
+        The defender (reset at the start of every calibration run; unused by ``model``).
     seed : int or numpy.random.SeedSequence
-        The calibration's own stream: run j draws from its j-th spawned child.
+        The calibration's own stream: run j draws from its j-th spawned child (unused by
+        ``model``, which draws from its fixed stream ``SeedSequence(MODEL_SEED)``).
     spec : DetectorSpec, optional
         Default: ``problem.detector``.
 
     Returns
     -------
     dict
-        ``source`` (``calibrated``), ``threshold`` h, ``false_alarm`` (the target alpha),
+        ``source`` (``calibrated``; ``model`` with ``model_seed`` and no runs), ``threshold`` h, ``false_alarm`` (the target alpha),
         ``achieved_rate`` (the fraction of calibration robot-steps with g > h), ``runs``,
         ``steps`` (control steps of all runs), ``robot_steps`` (finite statistics pooled),
         ``diverged`` (calibration runs that stopped early).
     """
     spec = problem.detector if spec is None else spec
+    if spec.calibration == "model":
+        # the attack does not enter the model's law: runs of one problem under any attack share it
+        return dict(_model_calibration(problem.replace(attack=AttackSpec()), spec))
     seq = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(int(seed))
     sim = Simulator(problem, controller, NoAttack())
     variance = residual_variance(problem)
@@ -300,6 +307,25 @@ def calibrate(problem, controller, seed, spec: DetectorSpec | None = None) -> di
     # one column per (run, robot), runs cut short by a divergence padded with NaN (no statistic)
     n = max(b.shape[0] for b in blocks)
     e = np.concatenate([np.vstack([b, np.full((n - b.shape[0], b.shape[1]), np.nan)]) for b in blocks], axis=1)
+    h, achieved, pooled = _threshold(e, spec, dof)
+    return {"source": "calibrated", "kind": spec.kind, "threshold": h, "false_alarm": spec.false_alarm,
+            "achieved_rate": achieved, "runs": spec.calibration_runs, "steps": int(steps),
+            "robot_steps": pooled, "diverged": int(diverged)}
+
+
+@functools.lru_cache(maxsize=64)
+def _model_calibration(problem, spec: DetectorSpec) -> dict:
+    """:func:`calibrate` with ``calibration = "model"`` (deterministic: cached per process)."""
+    e, dof = model_normalised(problem)                                            # [n, C]
+    h, achieved, pooled = _threshold(e, spec, dof)
+    return {"source": "model", "kind": spec.kind, "threshold": h, "false_alarm": spec.false_alarm,
+            "achieved_rate": achieved, "robot_steps": pooled, "model_seed": MODEL_SEED}
+
+
+def _threshold(e: np.ndarray, spec: DetectorSpec, dof: int) -> tuple[float, float, int]:
+    """h from the attack-free normalised squares e [n, C] (NaN: no sample), the fraction of
+    their finite robot-steps with g > h, and that count (module docstring of
+    :mod:`workbench.detectors`, Calibration)."""
 
     def rate(h: float) -> tuple[float, int]:
         g = statistic(e, spec, dof, h)
@@ -323,6 +349,4 @@ def calibrate(problem, controller, seed, spec: DetectorSpec | None = None) -> di
     if h <= 0:  # the CUSUM sits at 0 most of the time: an alarm must need g above 0
         h = float(np.min(g[g > 0])) if np.any(g > 0) else math.ulp(0.0)
     achieved, pooled = rate(h)
-    return {"source": "calibrated", "kind": spec.kind, "threshold": h, "false_alarm": alpha,
-            "achieved_rate": achieved, "runs": spec.calibration_runs, "steps": int(steps),
-            "robot_steps": pooled, "diverged": int(diverged)}
+    return h, achieved, pooled

@@ -7,7 +7,9 @@ drmpc) runs with Gaussian process and measurement noise on the poses (:mod:`work
 sigma_p = sigma on every pose channel, sigma_m = sigma / 2, at the two levels
 :data:`NOISE_LEVELS`) and a chi-square residual detector on every robot
 (:mod:`workbench.detectors`, :data:`DETECTOR`: false-alarm rate 0.01 per robot-step, a window of
-5 steps, its threshold calibrated on attack-free runs of the same cell), under
+5 steps, its threshold calibrated on the noise model's attack-free residual law: the same
+threshold for every defender and seed of a (noise, M, beta) and for the stealthy attacker's
+training), under
 
 * no attack, the paper's linear attack, the DSLC-trained attacker (``dslc-learned``) and the
   defender's own best response (the black-box search of :mod:`studies.best_response`, as in
@@ -66,9 +68,13 @@ DEFENDERS = ("dslc", "drhrl", "frozen", "lqr", "drmpc")
 NOISE_LEVELS = (0.005, 0.02)
 #: Stealth rates rho of the stealthy best responses (detection rate per attacked robot-step).
 RATES = (0.05, 0.2)
-#: The residual detector of every run. Two calibration runs give 2 x 200 x M robot-steps at
-#: 10 s, enough to resolve a 1 % rate (DetectorSpec.check_problem asks for 100).
-DETECTOR = {"kind": "chi2", "false_alarm": 0.01, "window": 5, "calibration_runs": 2}
+#: The residual detector of every run, its threshold calibrated on the noise model's attack-free
+#: residual law (workbench.detectors, calibration = "model"): one threshold per (noise, M, beta)
+#: problem, shared by every defender, every seed and the stealthy attacker's training. Calibrated
+#: on a few runs per cell instead, the threshold's own sampling error moves the alarm rate of a
+#: fresh run by a large fraction of the target, and a stealthy attacker trained at one
+#: calibration is judged at another.
+DETECTOR = {"kind": "chi2", "false_alarm": 0.01, "window": 5, "calibration": "model"}
 #: The black-box search of every best response (:class:`studies.best_response.SearchSettings`).
 SEARCH = {"population": 6, "generations": 3, "training_seeds": 2, "validation_seeds": 2, "finalists": 2}
 #: The actor-critic start of every search: episodes and validation episodes per candidate.
@@ -304,7 +310,7 @@ def findings(result: StudyResult) -> list[Finding]:
     * Q2, per stealth rate: the stealthy best response still does damage (paired IAE increase
       over no attack, 95 % CI above 0), with the share of the unconstrained best response's
       increase it keeps; and it stays within its rate on the evaluation runs (mean detection
-      rate at most rho, each run's detector calibrated afresh).
+      rate at most rho, on the evaluation's own seeds at the study's threshold).
     """
     root = Path(result.root)
     if not (root / TABLE).is_file():
@@ -355,7 +361,7 @@ def findings(result: StudyResult) -> list[Finding]:
         out += split_findings(f"a stealthy attacker at rate {rate:g} still does damage (paired IAE increase over "
                               "no attack, 95 % CI above 0; one seed: the increase)", damage)
         out += split_findings(f"the stealthy best response at rate {rate:g} stays within its rate on the "
-                              "evaluation runs (their detectors calibrated afresh)", within)
+                              "evaluation runs (fresh seeds, the study's threshold)", within)
     return out
 
 
