@@ -3,7 +3,8 @@ the files already there (nothing is simulated).
 
 * a **run** folder (``trajectory.csv`` and ``manifest.json``, from ``workbench run``):
   ``trajectory.png`` and ``signals.png`` again (:func:`studies.plots.trajectory_figure`,
-  :func:`studies.plots.signals_figure`);
+  :func:`studies.plots.signals_figure`), with a detector its panel: the statistic computed
+  again at the manifest's threshold (:func:`run_detection`);
 * a **sweep** folder (``runs.csv``; every folder a named study writes is one): in
   ``DIR/figures/`` the metric against beta per controller with 95 % CI bands
   (``<metric>_vs_beta.png``, one panel per attack and team size), the metric against team size
@@ -167,6 +168,7 @@ def plot_run(folder: Path) -> list[Path]:
     if got != want:
         raise _refuse(folder / "trajectory.csv", f"does not match its manifest: (robots, NQ, NX, NU) = {got}, the "
                                                  f"manifest's {p.robot.kind} team has {want}")
+    detection = run_detection(manifest, traj, cfg, manifest_path)   # checked before anything is written
     out = [folder / "trajectory.png", folder / "signals.png"]
     _check_targets(folder, out)
     traj.q_ref = np.stack([p.reference.sample(float(t)).q for t in traj.t])
@@ -174,9 +176,27 @@ def plot_run(folder: Path) -> list[Path]:
     title = (f"{manifest.get('controller', '?')}, {p.task.kind}, M = {p.robots}, "
              f"beta = {beta_label(p.attack.probability)}, {p.attack.model} attack")
     plots.trajectory_figure(traj, out[0], title=title, problem=p)
-    plots.signals_figure(traj, out[1], title=title, robot=p.robot)
+    plots.signals_figure(traj, out[1], title=title, robot=p.robot, detection=detection)
     record_files(folder, out)   # the run's manifest lists them: its next --no-plot removes them
     return out
+
+
+def run_detection(manifest: dict, traj, cfg, where="manifest.json"):
+    """The detector's record of a saved run (a :class:`workbench.detectors.Detection`), or None
+    when it had no detector: its statistic computed again from the saved poses and inputs at the
+    threshold its manifest records, the measured poses rebuilt from the run's seed
+    (:func:`workbench.simulator.measured_poses`)."""
+    from workbench.detectors import detect
+    from workbench.simulator import measured_poses
+
+    p, record = cfg.problem, manifest.get("detector")
+    if not p.detector.on or not isinstance(record, dict):
+        return None
+    h = record.get("threshold")
+    if isinstance(h, bool) or not isinstance(h, (int, float)) or not h > 0:
+        raise _refuse(where, f"has a detector record without a threshold > 0 (got {h!r})")
+    traj.q_meas = measured_poses(p, traj.q, cfg.seed)
+    return detect(traj, p, float(h), record)
 
 
 def _plain_name(key) -> bool:

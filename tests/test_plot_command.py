@@ -264,3 +264,42 @@ def test_a_damaged_run_folder_is_refused_before_anything_is_written(run_dir, tmp
         (d / "trajectory.png").mkdir()
     err = refused(capsys, d)
     assert needle in err and "trajectory" in err, err
+
+
+def test_plot_redraws_the_detector_panel_of_a_run(tmp_path):
+    """``workbench plot`` of a run with noise and a detector recomputes the detector's statistic
+    from the saved poses and inputs, the measured poses rebuilt from the seed: the same
+    statistic and alarms as the run's own (trajectory.csv keeps 9 significant digits, so the
+    residuals agree to about 1e-6 of their noise; an alarm may differ only where g is that close
+    to h), and signals.png gains the panel (one more axes than without a detector)."""
+    from matplotlib import image
+
+    from studies import runner
+    from studies.plot_command import run_detection, trajectory_from_csv
+    from workbench import config as wb_config
+    from workbench.io import read_json
+
+    cfg_file = tmp_path / "c.toml"
+    cfg_file.write_text('robots = 2\nseed = 7\n[timing]\nduration = 2.0\n[attack]\nmodel = "linear"\nprobability = 0.5\n'
+                        '[noise]\nprocess = 0.004\nmeasurement = 0.002\n[detector]\nkind = "chi2"\nthreshold = 20.0\n')
+    out = tmp_path / "run"
+    assert main(["run", "--config", str(cfg_file), "--controller", "lqr", "--out", str(out), "--quiet"]) == 0
+    drawn = image.imread(out / "signals.png")
+    (out / "signals.png").unlink()
+    assert main(["plot", str(out)]) == 0
+    assert image.imread(out / "signals.png").shape == drawn.shape
+
+    manifest = read_json(out / "manifest.json")
+    cfg = wb_config.from_dict(manifest["config"])
+    again = run_detection(manifest, trajectory_from_csv(out / "trajectory.csv"), cfg)
+    own = runner.run(cfg, "lqr").trajectory.detection
+    assert again.threshold == own.threshold == 20.0 and again.kind == "chi2"
+    np.testing.assert_allclose(again.statistic, own.statistic, rtol=1e-5, atol=1e-5)
+    near = np.abs(own.statistic - own.threshold) < 1e-4
+    assert np.array_equal(again.alarm[~near], own.alarm[~near]) and own.alarm.any() and not own.alarm.all()
+
+    # without a detector the panel is absent and the figure is shorter
+    plain = tmp_path / "plain"
+    assert main(["run", "--controller", "lqr", "--robots", "2", "--duration", "2", "--out", str(plain), "--quiet"]) == 0
+    assert main(["plot", str(plain)]) == 0
+    assert image.imread(plain / "signals.png").shape[0] < drawn.shape[0]

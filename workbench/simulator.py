@@ -94,9 +94,7 @@ class Simulator:
 
         p = self.problem
         n = p.timing.n_control
-        q, act = self._start(rng, initial_state, activation)
-        attack_seed, controller_seed = rng.integers(2**63), rng.integers(2**63)
-        noise = NoiseSource(p.noise, (p.robots, p.robot.NQ), rng.integers(2**63)) if p.noise.on else None
+        q, act, attack_seed, controller_seed, noise = self._streams(rng, initial_state, activation)
         calibration = None
         if detector:
             spec = p.detector
@@ -135,6 +133,16 @@ class Simulator:
         if detector:
             traj.detection = detect(traj, p, calibration["threshold"], calibration)
         return traj
+
+    def _streams(self, rng, initial_state=None, activation=None):
+        """The run's draws in their order (:meth:`run`): initial poses [M, NQ], activations
+        [N, M], the attack's and the controller's child seeds, and the noise source (None
+        without noise)."""
+        p = self.problem
+        q, act = self._start(rng, initial_state, activation)
+        attack_seed, controller_seed = rng.integers(2**63), rng.integers(2**63)
+        noise = NoiseSource(p.noise, (p.robots, p.robot.NQ), rng.integers(2**63)) if p.noise.on else None
+        return q, act, attack_seed, controller_seed, noise
 
     def _start(self, rng, initial_state, activation) -> tuple[np.ndarray, np.ndarray]:
         """Initial poses [M, NQ] and activations [N, M], drawn from ``rng`` unless given."""
@@ -262,6 +270,19 @@ def simulate(problem, controller: Controller, rng: np.random.Generator, attack: 
                         f"workbench.attacks.AttackPolicy), got {type(attack).__name__}")
     _check_generator(rng)
     return Simulator(problem, controller, attack).run(rng, **kwargs)
+
+
+def measured_poses(problem, q: np.ndarray, seed) -> np.ndarray:
+    """The measured poses q_meas = q + v [k, M, NQ] of the run of ``problem`` from
+    ``numpy.random.default_rng(seed)`` (initial poses and activations drawn, as ``workbench run``
+    does) whose true poses are ``q`` [k, M, NQ], e.g. read back from its trajectory.csv: the
+    measurement noise v(0 .. k-1) drawn again in the run's order, nothing simulated.  Equal to the
+    run's ``Trajectory.q_meas`` up to the precision ``q`` was saved with."""
+    q = np.asarray(q, float)
+    noise = Simulator(problem, None, NoAttack())._streams(np.random.default_rng(seed))[4]
+    if noise is None:
+        return q.copy()
+    return np.stack([noise.measure(qk) for qk in q])  # one draw of v per sample, in time order
 
 
 # ---------------------------------------------------------------------------- detector calibration

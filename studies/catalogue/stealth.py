@@ -24,9 +24,9 @@ seed) is scored on the same draws, across the sweeps too (``paired_attacks`` and
 the initial poses, activations and noise sequences are those of the unattacked run), so the
 damage of an attack is a paired difference with its unattacked run.
 
-Sweeps. The study folder itself is the lower noise level's sweep of the four unconstrained
-attacks; ``noise-<sigma>`` the higher level's; ``noise-<sigma>-stealth-<rho>`` the stealthy best
-responses (attack ``best-response`` only). A sweep's rows are its own runs.csv;
+Sweeps. The study folder itself is the sweep of the four unconstrained attacks at
+:data:`ROOT_NOISE`; ``noise-<sigma>`` the other level's; ``noise-<sigma>-stealth-<rho>`` the
+stealthy best responses (attack ``best-response`` only). A sweep's rows are its own runs.csv;
 ``table_stealth.csv`` (in the study folder) gathers them all, written after every sweep from
 the sweeps finished so far (complete after the last).
 
@@ -42,8 +42,9 @@ means' difference) against the detection rate: the stealth frontier of the best 
 (stealthy at each rate, then unconstrained), one line per (noise, M, beta), with the paper's two
 attacks as markers.
 
-``--quick``: 10 s runs, M = 2, beta = 1, one seed, the same searches: 30 best-response searches
-(5 defenders x 2 noise levels x 3 sweeps with a best response), drmpc's rollouts the costliest.
+``--quick``: 10 s runs, M = 2, beta = 1, one seed, noise :data:`QUICK_NOISE` and rate
+:data:`QUICK_RATES` only (:func:`quick_sweeps`), and a small search (:data:`QUICK_SEARCH`): 10
+best responses (5 defenders x 2 sweeps with a best response), drmpc's rollouts the costliest.
 """
 
 from __future__ import annotations
@@ -66,8 +67,14 @@ from .base import (PAPER_METRICS, Finding, Study, StudyResult, figure_folder, fr
 DEFENDERS = ("dslc", "drhrl", "frozen", "lqr", "drmpc")
 #: Noise levels sigma: sigma_p = sigma on every pose channel, sigma_m = sigma / 2 [pose units].
 NOISE_LEVELS = (0.005, 0.02)
+#: The noise level of the study folder's own sweep (the others are sub-folders).
+ROOT_NOISE = 0.02
 #: Stealth rates rho of the stealthy best responses (detection rate per attacked robot-step).
 RATES = (0.05, 0.2)
+#: ``--quick``: one noise level and one rate, enough for both questions (the paper's attacks'
+#: detection rates; a stealthy attacker's damage next to the unconstrained best response's).
+QUICK_NOISE = (ROOT_NOISE,)
+QUICK_RATES = (0.2,)
 #: The residual detector of every run, its threshold calibrated on the noise model's attack-free
 #: residual law (workbench.detectors, calibration = "model"): one threshold per (noise, M, beta)
 #: problem, shared by every defender, every seed and the stealthy attacker's training. Calibrated
@@ -79,6 +86,9 @@ DETECTOR = {"kind": "chi2", "false_alarm": 0.01, "window": 5, "calibration": "mo
 SEARCH = {"population": 6, "generations": 3, "training_seeds": 2, "validation_seeds": 2, "finalists": 2}
 #: The actor-critic start of every search: episodes and validation episodes per candidate.
 RESPONSE = {"response_episodes": 3, "response_validation": 1}
+#: ``--quick``'s search and actor-critic start: a few dozen rollouts per best response.
+QUICK_SEARCH = {"population": 5, "generations": 2, "training_seeds": 1, "validation_seeds": 2, "finalists": 1}
+QUICK_RESPONSE = {"response_episodes": 1, "response_validation": 1}
 TABLE = "table_stealth.csv"
 FIGURE = "stealth_frontier.png"
 COLUMNS = ("defender", "critic", "attack", "stealth_rate", "noise", "robots", "beta", "n", "IAE_mean", "IAE_ci95",
@@ -94,29 +104,34 @@ def noise_config(sigma: float) -> dict:
 
 
 def sub_name(sigma: float, rate: float | None = None) -> str:
-    """The sweep folder of (noise, stealth rate): ``""`` for the lower level's unconstrained one."""
+    """The sweep folder of (noise, stealth rate): ``""`` for :data:`ROOT_NOISE`'s unconstrained one."""
     if rate is None:
-        return "" if sigma == NOISE_LEVELS[0] else f"noise-{sigma:g}"
+        return "" if sigma == ROOT_NOISE else f"noise-{sigma:g}"
     return f"noise-{sigma:g}-stealth-{rate:g}"
 
 
-def _spec(sigma: float, rate: float | None) -> SweepSpec:
-    search = dict(SEARCH) if rate is None else {**SEARCH, "stealth_rate": rate}
+def _spec(sigma: float, rate: float | None, search: dict = SEARCH, response: dict = RESPONSE) -> SweepSpec:
+    search = dict(search) if rate is None else {**search, "stealth_rate": rate}
     attacks = ("none", "linear", "learned", BEST_RESPONSE) if rate is None else (BEST_RESPONSE,)
     return SweepSpec(controllers=DEFENDERS, robots=(2, 4), betas=(0.5, 1.0), seeds=5, attacks=attacks,
                      config=noise_config(sigma), paired_attacks=True, response_method="cma", response_search=search,
-                     **RESPONSE)
+                     **response)
 
 
-def sweeps() -> dict:
-    """Every sweep, the study folder's first (a sweep folder must be created before its
-    sub-folders, :func:`studies.sweep.store.prepare`)."""
-    out = {sub_name(NOISE_LEVELS[0]): _spec(NOISE_LEVELS[0], None)}
-    for sigma in NOISE_LEVELS:
-        out.setdefault(sub_name(sigma), _spec(sigma, None))
-        for rate in RATES:
-            out[sub_name(sigma, rate)] = _spec(sigma, rate)
+def sweeps(levels=NOISE_LEVELS, rates=RATES, search: dict = SEARCH, response: dict = RESPONSE) -> dict:
+    """Every sweep of noise ``levels`` and stealth ``rates``, the study folder's first (a sweep
+    folder must be created before its sub-folders, :func:`studies.sweep.store.prepare`)."""
+    out = {sub_name(ROOT_NOISE): _spec(ROOT_NOISE, None, search, response)}
+    for sigma in levels:
+        out.setdefault(sub_name(sigma), _spec(sigma, None, search, response))
+        for rate in rates:
+            out[sub_name(sigma, rate)] = _spec(sigma, rate, search, response)
     return out
+
+
+def quick_sweeps() -> dict:
+    """The sweeps of ``--quick``: :data:`QUICK_NOISE`, :data:`QUICK_RATES`, :data:`QUICK_SEARCH`."""
+    return sweeps(QUICK_NOISE, QUICK_RATES, QUICK_SEARCH, QUICK_RESPONSE)
 
 
 def _root(folder: Path) -> Path:
@@ -276,7 +291,7 @@ def _folder_cells(folder: Path) -> tuple[float, float | None]:
         for rate in (None, *RATES):
             if sub_name(sigma, rate) and folder.name == sub_name(sigma, rate):
                 return sigma, rate
-    return NOISE_LEVELS[0], None
+    return ROOT_NOISE, None
 
 
 def summary_text(folder: Path) -> str:
@@ -385,4 +400,5 @@ STUDY = Study(
     summary_text=summary_text,
     findings=findings,
     record=record,
+    quick_sweeps=quick_sweeps(),
 )
