@@ -295,18 +295,81 @@ def test_stealth_frontier_figure_is_drawn(tmp_path):
     assert path.name == S.FIGURE and path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
-def test_stealth_study_is_in_the_catalogue_and_its_quick_version_keeps_the_rates():
+def test_stealth_study_full_grid_and_its_quick_version():
+    """The full study keeps the issue's grid (5 defenders, 2 noise levels, 2 rates, M = 2, 4,
+    beta 0.5, 1, 5 seeds); --quick keeps one noise level and one rate with a small search, and
+    every sweep's detector is calibrated on the noise model (one threshold per problem)."""
     from studies import catalogue
     from studies.catalogue.base import resolve
-
-    study = catalogue.get("stealth")
     from studies.catalogue import stealth as S
 
-    specs = resolve(study, quick=True)
-    assert list(specs)[0] == "" and len(specs) == len(S.NOISE_LEVELS) * (1 + len(S.RATES))
-    for sub, spec in specs.items():
+    study = catalogue.get("stealth")
+    full = resolve(study)
+    assert list(full)[0] == "" and len(full) == len(S.NOISE_LEVELS) * (1 + len(S.RATES)) == 6
+    for sub, spec in full.items():
+        assert spec.controllers == S.DEFENDERS and spec.robots == (2, 4) and spec.betas == (0.5, 1.0)
+        assert spec.seeds == 5 and spec.config["detector"]["calibration"] == "model"
+        assert {k: v for k, v in spec.response_search.items() if k != "stealth_rate"} == S.SEARCH
+    quick = resolve(study, quick=True)
+    assert list(quick) == ["", f"noise-{S.ROOT_NOISE:g}-stealth-{S.QUICK_RATES[0]:g}"]
+    for sub, spec in quick.items():
         assert spec.robots == (2,) and spec.betas == (1.0,) and spec.seeds == 1
         assert spec.config["timing"]["duration"] == 10.0 and spec.config["detector"]["kind"] == "chi2"
+        assert spec.config["noise"]["process"] == S.ROOT_NOISE
         rate = spec.response_search.get("stealth_rate")
         assert (rate is None) == ("stealth" not in sub) and (rate is None or f"stealth-{rate:g}" in sub)
+        assert {k: v for k, v in spec.response_search.items() if k != "stealth_rate"} == S.QUICK_SEARCH
         assert spec.attacks == (("best-response",) if rate else ("none", "linear", "learned", "best-response"))
+
+
+def _study_cell(backend="lqr"):
+    """(configuration, problem, controller) of the quick stealth study's unattacked cell."""
+    from studies import runner
+    from studies.catalogue import stealth as S
+    from studies.catalogue.base import resolve
+    from studies.sweep.cells import cell_config, plan
+
+    spec = resolve(S.STUDY, quick=True)[""]
+    cell = next(c for c in plan(spec) if c.attack == "none" and c.label == backend)
+    cfg = wb_config.from_dict(cell_config(spec, cell, None))
+    return spec, cfg, runner.build(cfg, cell.backend, spec.options.get(backend))[0]
+
+
+def test_the_study_cells_and_the_stealthy_search_share_one_threshold():
+    """The stealth study's cells and its stealthy best response's calibration (the search's
+    problem: attack off, response_overrides) get the same threshold, whatever their seeds, so
+    the attacker is judged at the threshold it was trained against."""
+    from studies.best_response import calibrate_defender
+    from studies.sweep.cells import plan, response_config
+    from workbench.simulator import calibrate
+
+    spec, cfg, ctrl = _study_cell("lqr")
+    cell = next(c for c in plan(spec) if c.attack == "best-response" and c.label == "lqr")
+    trained = calibrate_defender(_defender("lqr", response_config(spec, cell)), 11)
+    cell_h = calibrate(cfg.problem, ctrl, 12)
+    assert trained["source"] == cell_h["source"] == "model" and trained["threshold"] == cell_h["threshold"]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("backend, runs", [("lqr", 60), ("dslc", 40), ("drmpc", 12)])
+def test_a_study_cell_detector_meets_its_false_alarm_rate_on_fresh_attack_free_runs(backend, runs):
+    """The quick stealth study's unattacked cell: the detector calibrated as the study
+    calibrates it, on ``runs`` fresh attack-free runs of that cell (the cell's own draws for
+    seeds 0 .. runs - 1, as a sweep makes them): the mean alarm rate is alpha within the CI of
+    tests/test_detectors.py (units (run, robot), whose alarm rates scatter several times more
+    than a binomial count of robot-steps because alarms cluster; 99.9 %)."""
+    from workbench.attacks import NoAttack
+    from studies.sweep.cells import group_draws, group_seed
+
+    spec, cfg, ctrl = _study_cell(backend)
+    p = cfg.problem
+    units = []
+    for seed in range(runs):
+        q0, act, rng = group_draws(p, group_seed(spec.base_seed, "paired", 2, 1.0, seed))
+        traj = Simulator(p, ctrl, NoAttack()).run(rng, initial_state=q0, activation=act)
+        units.append(traj.detection.alarm.mean(axis=0))
+    units = np.concatenate(units)
+    alpha = p.detector.false_alarm
+    se = units.std(ddof=1) / math.sqrt(units.size)
+    assert abs(units.mean() - alpha) <= 3.29 * se, (units.mean(), se)
+    assert 3.29 * se < alpha
