@@ -39,8 +39,9 @@ the sweeps finished so far (complete after the last).
 
 ``figures/stealth_frontier.png``: per defender, the damage (IAE increase over unattacked, the
 means' difference) against the detection rate: the stealth frontier of the best responses
-(stealthy at each rate, then unconstrained), one line per (noise, M, beta), with the paper's two
-attacks as markers.
+(from no attack at its false-alarm rate, through the stealthy ones at each rate, to the
+unconstrained one), one line per (noise, M, beta), with the paper's two attacks as markers and
+the detector's false-alarm rate shaded.
 
 ``--quick``: 10 s runs, M = 2, beta = 1, one seed, noise :data:`QUICK_NOISE` and rate
 :data:`QUICK_RATES` only (:func:`quick_sweeps`), and a small search (:data:`QUICK_SEARCH`): 10
@@ -209,19 +210,44 @@ NOISE_COLOURS = ("tab:blue", "tab:red", "tab:green", "tab:purple")
 ATTACK_MARKERS = {"linear": "s", "dslc-learned": "^"}
 
 
+#: Markers of the stealthy best responses, by the rank of their rate in the table.
+RATE_MARKERS = ("o", "P", "h", "*")
+
+
+def rate_marker(rate: float, rates: list) -> str:
+    return RATE_MARKERS[rates.index(rate) % len(RATE_MARKERS)]
+
+
 def frontier_figure(table_csv, path) -> None:
     """Damage (IAE increase over unattacked) against detection rate, one panel per defender
-    (module docstring). A group whose unattacked run or an attack diverged (mean inf) draws
-    no point for that attack."""
+    (module docstring). Per (noise, M, beta): the unattacked run at its false-alarm rate and no
+    damage, the stealthy best responses (one filled marker per rate rho), the unconstrained
+    one (diamond), joined by a thin line in that order, and the paper's two
+    attacks (open markers); the detector's false-alarm rate alpha shaded, each rate of the
+    table dotted. A group whose unattacked run or an attack diverged (mean inf) draws no point
+    for that attack."""
     plt = plots.plt
     tab = pd.read_csv(table_csv, keep_default_na=False, na_values=[""])
     defenders = [d for d in dict.fromkeys(tab.defender)]
+    rates = sorted({float(r) for r in pd.to_numeric(tab.stealth_rate, errors="coerce").dropna()})
+    alpha = DETECTOR["false_alarm"]
     cols = min(3, max(1, len(defenders)))
     rows = math.ceil(len(defenders) / cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.4 * rows), squeeze=False)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.4 * cols, 3.6 * rows), squeeze=False)
     styles = {}
+
+    def legend_once(ax, key, **kw):
+        if key not in styles:
+            ax.plot([], [], label=key, **kw)
+            styles[key] = True
+
     for ax, d in zip(axes.ravel(), defenders):
         sel = tab[tab.defender == d]
+        ax.axvspan(0.0, alpha, color="0.85", lw=0)
+        for rate in rates:
+            ax.axvline(rate, color="0.5", lw=0.7, ls=":")
+            ax.annotate(f"rho = {rate:g}", (rate, 1.0), xycoords=("data", "axes fraction"), fontsize=7,
+                        xytext=(2, -3), textcoords="offset points", color="0.35", rotation=90, va="top")
         for (sigma, m, beta), grp in sel.groupby(["noise", "robots", "beta"], sort=True):
             base = grp[grp.attack == "none"]
             if base.empty or not np.isfinite(base.IAE_mean.iloc[0]):
@@ -233,24 +259,22 @@ def frontier_figure(table_csv, path) -> None:
             br["_r"] = pd.to_numeric(br.stealth_rate, errors="coerce").fillna(math.inf)
             br = br.sort_values("_r")
             ok = br[np.isfinite(br.IAE_mean) & np.isfinite(br.detection_rate)]
+            fa = float(base.false_alarm_rate.iloc[0])
+            xs = ([fa] if np.isfinite(fa) else []) + list(ok.detection_rate)
+            ys = ([0.0] if np.isfinite(fa) else []) + list(ok.IAE_mean - b)
             label = f"sigma = {sigma:g}, M = {int(m)}, beta = {beta:g}"
-            ax.plot(ok.detection_rate, ok.IAE_mean - b, ls=ls, marker="o", ms=4, color=colour, lw=1.0,
-                    label=label if label not in styles else None)
+            ax.plot(xs, ys, ls=ls, color=colour, lw=0.8, alpha=0.7, label=label if label not in styles else None)
             styles[label] = True
+            if np.isfinite(fa):
+                ax.plot([fa], [0.0], marker="x", ls="none", color=colour, ms=6)
             for _, r in ok.iterrows():
-                if np.isfinite(r._r):
-                    ax.annotate(f"{r._r:g}", (r.detection_rate, r.IAE_mean - b), fontsize=6, xytext=(3, 2),
-                                textcoords="offset points", color=colour)
+                marker = "D" if not np.isfinite(r._r) else rate_marker(r._r, rates)
+                ax.plot([r.detection_rate], [r.IAE_mean - b], marker=marker, ms=6, ls="none", color=colour)
             for attack, marker in ATTACK_MARKERS.items():
                 a = grp[(grp.attack == attack) & np.isfinite(grp.IAE_mean) & np.isfinite(grp.detection_rate)]
                 if len(a):
-                    ax.plot(a.detection_rate, a.IAE_mean - b, marker=marker, ls="none", color=colour, ms=6,
+                    ax.plot(a.detection_rate, a.IAE_mean - b, marker=marker, ls="none", color=colour, ms=7,
                             mfc="none")
-                    if attack not in styles:  # the legend's marker in black: its colour is the group's
-                        ax.plot([], [], marker=marker, ls="none", color="k", ms=6, mfc="none", label=attack)
-                        styles[attack] = True
-        for rate in RATES:
-            ax.axvline(rate, color="0.6", lw=0.6, ls=":")
         ax.axhline(0.0, color="0.4", lw=0.6)
         ax.set_xlim(-0.03, 1.03)
         ax.set_title(d, fontsize=9)
@@ -259,6 +283,15 @@ def frontier_figure(table_csv, path) -> None:
         ax.grid(alpha=0.3)
     for ax in axes.ravel()[len(defenders):]:
         ax.axis("off")
+    first = axes.ravel()[0]
+    for rate in rates:
+        legend_once(first, f"stealthy best response, rho = {rate:g}", marker=rate_marker(rate, rates), ls="none",
+                    color="k", ms=6)
+    legend_once(first, "unconstrained best response", marker="D", ls="none", color="k", ms=6)
+    for attack, marker in ATTACK_MARKERS.items():
+        legend_once(first, f"{attack} attack", marker=marker, ls="none", color="k", ms=7, mfc="none")
+    legend_once(first, "no attack, at its false-alarm rate", marker="x", ls="none", color="k", ms=6)
+    legend_once(first, f"detector's false-alarm rate alpha = {alpha:g}", marker="s", ls="none", color="0.85", ms=9)
     handles, labels = [], []
     for ax in axes.ravel():
         h, lab = ax.get_legend_handles_labels()
@@ -266,11 +299,12 @@ def frontier_figure(table_csv, path) -> None:
             if ll not in labels:
                 handles.append(hh)
                 labels.append(ll)
-    if handles:
-        fig.legend(handles, labels, loc="lower center", ncol=min(4, len(labels)), fontsize=7, frameon=False)
-    fig.suptitle("stealth frontier: best responses at each stealth rate (numbers), unconstrained (last point); "
-                 "dotted: the rates", fontsize=9)
-    fig.tight_layout(rect=(0, 0.04 + 0.025 * math.ceil(len(labels) / 4), 1, 0.95))
+    ncol = 3
+    fig.legend(handles, labels, loc="lower center", ncol=ncol, fontsize=7, frameon=False)
+    fig.suptitle("stealth frontier: damage against detection rate under a chi-square residual detector\n"
+                 "best responses are found by search, so lower bounds: a paper attack above its group's line "
+                 "marks where the search fell short (thin lines only join a group's points)", fontsize=9)
+    fig.tight_layout(rect=(0, 0.03 + 0.022 * math.ceil(len(labels) / ncol), 1, 0.94))
     atomic_savefig(path, fig)
     plt.close(fig)
 
