@@ -373,3 +373,19 @@ def test_a_study_cell_detector_meets_its_false_alarm_rate_on_fresh_attack_free_r
     se = units.std(ddof=1) / math.sqrt(units.size)
     assert abs(units.mean() - alpha) <= 3.29 * se, (units.mean(), se)
     assert 3.29 * se < alpha
+
+
+def test_false_alarm_range_is_the_model_laws_scatter_around_alpha():
+    """The yardstick of the unattacked runs' false-alarm rate: the model's mean alarm rate over
+    k runs. It holds alpha (the threshold is calibrated to it on the same law), shrinks as k
+    grows (about as 1 / sqrt(k): a 20-run range is at most half a 1-run range), and for one run
+    is far wider than a binomial interval of its robot-steps (alarms cluster)."""
+    from studies.catalogue import stealth as S
+
+    p = wb_config.from_dict({"robots": 2, "timing": {"duration": 10.0}, **S.noise_config(S.ROOT_NOISE)}).problem
+    alpha = p.detector.false_alarm
+    one, many = S.false_alarm_range(p, 1), S.false_alarm_range(p, 20)
+    assert one[0] <= alpha <= one[1] and many[0] <= alpha <= many[1]
+    assert many[1] - many[0] <= 0.5 * (one[1] - one[0])
+    steps = p.timing.n_control * p.robots
+    assert one[1] - one[0] > 2 * 1.96 * math.sqrt(alpha * (1 - alpha) / steps)

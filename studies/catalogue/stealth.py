@@ -350,6 +350,53 @@ def _paired_increase(attacked: list[dict], none: list[dict]) -> dict:
     return {"mean": -d["mean"], "ci95": d["ci95"], "n": d["n"], "above": d["below"]}
 
 
+def false_alarm_range(problem, seeds: int, level: float = 0.95) -> tuple[float, float]:
+    """The central ``level`` range of the mean false-alarm rate over ``seeds`` attack-free runs
+    of ``problem`` (detector calibrated on the model, :mod:`workbench.detectors`), from the
+    model's own residual law: its virtual runs' alarm rates at its threshold, averaged in
+    groups of ``seeds``. Alarms cluster, so one run's rate scatters about as much as alpha: this
+    is the yardstick for an unattacked run's rate, not a binomial interval of its robot-steps."""
+    from workbench.detectors import model_normalised, statistic
+    from workbench.simulator import calibrate
+
+    h = calibrate(problem, None, 0)["threshold"]
+    e, dof = model_normalised(problem)                                            # [n, runs x M]
+    g = statistic(e, problem.detector, dof, h)
+    n, m = g.shape[0], problem.robots
+    runs = g.shape[1] // m
+    rate = (g[:, :runs * m] > h).reshape(n, runs, m).mean(axis=(0, 2))           # [runs]
+    k = max(1, runs // seeds)
+    means = rate[:k * seeds].reshape(k, -1).mean(axis=1)
+    lo, hi = np.quantile(means, [(1 - level) / 2, (1 + level) / 2])
+    return float(lo), float(hi)
+
+
+def _false_alarm_findings(result: StudyResult, tab: pd.DataFrame) -> list[Finding]:
+    """Per (noise, M, beta): the unattacked runs' false-alarm rates (every defender meets the
+    same noise draws, so they are nearly one value) within the model's 95 % range for that
+    many seeds."""
+    from workbench import config as wb_config
+
+    cells = []
+    none = tab[tab.attack == "none"]
+    for (sigma, m, beta), grp in none.groupby(["noise", "robots", "beta"], sort=True):
+        spec = result.specs.get(sub_name(sigma))
+        rates = pd.to_numeric(grp.false_alarm_rate, errors="coerce").dropna()
+        if spec is None or rates.empty:
+            continue
+        problem = wb_config.from_dict(merge(spec.config, {"robots": int(m), "attack": {"model": "none",
+                                                                                    "probability": float(beta)}})).problem
+        seeds = int(grp.n.max())
+        lo, hi = false_alarm_range(problem, seeds)
+        inside = bool(((rates >= lo) & (rates <= hi)).all())
+        shown_rates = f"{shown(rates.min())}" if rates.min() == rates.max() else f"{shown(rates.min())}-{shown(rates.max())}"
+        cells.append((f"sigma = {sigma:g}, M = {int(m)}, beta = {beta:g}", inside,
+                      f"false-alarm rate {shown_rates} over {seeds} seed(s), the detector's law gives "
+                      f"[{shown(lo)}, {shown(hi)}] for {seeds} seed(s) (alpha = {problem.detector.false_alarm:g})"))
+    return split_findings("the unattacked runs' false-alarm rate is the detector's (within the 95 % range of the "
+                          "calibrated law's mean over as many attack-free runs)", cells)
+
+
 def findings(result: StudyResult) -> list[Finding]:
     """The study's answers, per (defender, noise, M, beta):
 
@@ -373,7 +420,7 @@ def findings(result: StudyResult) -> list[Finding]:
               r["beta"])] = r
     cells_of = lambda attack, rate: [k for k in line if k[1] == attack and k[2] == rate]  # noqa: E731
     where = lambda k: f"{k[0]}, sigma = {k[3]:g}, M = {k[4]}, beta = {k[5]:g}"  # noqa: E731
-    out = []
+    out = _false_alarm_findings(result, tab)
     limit = RATES[0]
     for attack in (*PAPER_ATTACKS, BEST_RESPONSE):
         cells = []
