@@ -398,7 +398,9 @@ def _false_alarm_findings(result: StudyResult, tab: pd.DataFrame) -> list[Findin
 
 
 def findings(result: StudyResult) -> list[Finding]:
-    """The study's answers, per (defender, noise, M, beta):
+    """The study's answers, per (defender, noise, M, beta), after a check of the detector (per
+    (noise, M, beta): the unattacked runs' false-alarm rate within the 95 % range of the
+    calibrated law's mean over as many runs, :func:`false_alarm_range`):
 
     * Q1, per paper attack (linear, dslc-learned) and for the unconstrained best response: the
       attack is stealthy, i.e. its mean detection rate is at most the lowest stealth rate
