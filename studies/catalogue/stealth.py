@@ -88,7 +88,7 @@ SEARCH = {"population": 6, "generations": 3, "training_seeds": 2, "validation_se
 #: The actor-critic start of every search: episodes and validation episodes per candidate.
 RESPONSE = {"response_episodes": 3, "response_validation": 1}
 #: ``--quick``'s search and actor-critic start: a few dozen rollouts per best response.
-QUICK_SEARCH = {"population": 5, "generations": 2, "training_seeds": 1, "validation_seeds": 2, "finalists": 1}
+QUICK_SEARCH = {"population": 5, "generations": 2, "training_seeds": 1, "validation_seeds": 3, "finalists": 1}
 QUICK_RESPONSE = {"response_episodes": 1, "response_validation": 1}
 TABLE = "table_stealth.csv"
 FIGURE = "stealth_frontier.png"
@@ -408,7 +408,8 @@ def findings(result: StudyResult) -> list[Finding]:
     * Q2, per stealth rate: the stealthy best response still does damage (paired IAE increase
       over no attack, 95 % CI above 0), with the share of the unconstrained best response's
       increase it keeps; and it stays within its rate on the evaluation runs (mean detection
-      rate at most rho, on the evaluation's own seeds at the study's threshold).
+      rate at most rho, or its 95 % CI reaching rho, on the evaluation's own seeds at the
+      study's threshold; one seed: the rate itself).
     """
     root = Path(result.root)
     if not (root / TABLE).is_file():
@@ -455,11 +456,19 @@ def findings(result: StudyResult) -> list[Finding]:
             damage.append((where(k), inc["above"], f"IAE increase {interval_text(inc['mean'], inc['ci95'], inc['n'])}"
                            f" ({shown(100 * share)} % of the unconstrained best response's), detection rate "
                            f"{shown(det)}"))
-            within.append((where(k), det == det and det <= rate, f"detection rate {shown(det)}"))
+            rates_k = [tables._number(r.get("detection_rate")) for r in runs_of(k, BEST_RESPONSE, rate)]
+            rates_k = [0.0 if v != v else v for v in rates_k]      # no attacked step: undetected
+            mean, ci, n = tables.mean_ci(rates_k)
+            # a stealthy attacker sits on its constraint, so a fresh draw exceeds rho about half
+            # the time: within its rate means not clearly above it (the 95 % interval reaches
+            # rho; one seed: the rate itself)
+            ok = mean == mean and (mean <= rate or (ci == ci and mean - ci <= rate))
+            within.append((where(k), ok, f"detection rate {interval_text(mean, ci, n)}"))
         out += split_findings(f"a stealthy attacker at rate {rate:g} still does damage (paired IAE increase over "
                               "no attack, 95 % CI above 0; one seed: the increase)", damage)
         out += split_findings(f"the stealthy best response at rate {rate:g} stays within its rate on the "
-                              "evaluation runs (fresh seeds, the study's threshold)", within)
+                              "evaluation runs (fresh seeds, the study's threshold; mean detection rate at most "
+                              "the rate, or its 95 % CI reaching it)", within)
     return out
 
 
