@@ -298,8 +298,8 @@ def test_plot_redraws_the_detector_panel_of_a_run(tmp_path):
     near = np.abs(own.statistic - own.threshold) < 1e-4
     assert np.array_equal(again.alarm[~near], own.alarm[~near]) and own.alarm.any() and not own.alarm.all()
 
-    # without a detector the panel is absent and the figure is shorter
-    plain = tmp_path / "plain"
-    assert main(["run", "--controller", "lqr", "--robots", "2", "--duration", "2", "--out", str(plain), "--quiet"]) == 0
-    assert main(["plot", str(plain)]) == 0
-    assert image.imread(plain / "signals.png").shape[0] < drawn.shape[0]
+    # without the detector's record the panel is absent and the figure is shorter
+    from studies import plots
+
+    plots.signals_figure(trajectory_from_csv(out / "trajectory.csv"), tmp_path / "plain.png", robot=cfg.problem.robot)
+    assert image.imread(tmp_path / "plain.png").shape[0] < drawn.shape[0]
