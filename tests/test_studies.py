@@ -87,7 +87,9 @@ def test_named_study_writes_tables_and_figures(name, tmp_path, capsys):
                  "--quiet", "--out", str(out)]) == 0
     printed = capsys.readouterr().out
     assert name in printed
-    folders = [out / sub if sub else out for sub in catalogue.STUDIES[name].sweeps]
+    study = catalogue.STUDIES[name]
+    swept = study.sweeps if study.quick_sweeps is None else study.quick_sweeps   # --quick's sweeps
+    folders = [out / sub if sub else out for sub in swept]
     for folder in folders:
         runs = pd.read_csv(folder / "runs.csv")
         assert len(runs) > 0 and set(runs.status) == {"ok"}
@@ -100,7 +102,7 @@ def test_named_study_writes_tables_and_figures(name, tmp_path, capsys):
             data = png.read_bytes()
             assert data[:8] == PNG and len(data) > 2000
     assert json.loads((out / "study.json").read_text())["iae_start"] == {
-        (sub or "."): 0.0 for sub in catalogue.STUDIES[name].sweeps}
+        (sub or "."): 0.0 for sub in swept}
     for folder in folders:
         assert json.loads((folder / "manifest.json").read_text())["iae_start"] == 0.0
 

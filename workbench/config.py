@@ -48,6 +48,7 @@ parses it and builds it)::
     window = 5                 # chi2's sliding window [control steps]
     cusum_drift = 1.0
     calibration_runs = 5       # attack-free runs; or threshold = h (no calibration)
+    calibration = "runs"       # or "model": the noise model's residual law, no runs
 
     [metrics]
     iae_start = 0.0

@@ -195,6 +195,9 @@ class Study:
     findings: Callable = no_findings
     record: Callable = no_record
     quick_figures: Callable | None = None
+    #: The sweeps of ``--quick`` instead of :attr:`sweeps` (None: the same), each then shrunk
+    #: like the others (:func:`quick_spec`, :attr:`quick`).
+    quick_sweeps: dict | None = None
 
     def __post_init__(self):
         if self.kind not in KINDS:
@@ -203,6 +206,9 @@ class Study:
             raise ValueError(f"study {self.name}: help must be one line")
         if not self.sweeps or not all(isinstance(s, SweepSpec) for s in self.sweeps.values()):
             raise ValueError(f"study {self.name}: sweeps must map sub-folders to SweepSpecs")
+        if self.quick_sweeps is not None and not (self.quick_sweeps and all(
+                isinstance(s, SweepSpec) for s in self.quick_sweeps.values())):
+            raise ValueError(f"study {self.name}: quick_sweeps must map sub-folders to SweepSpecs")
         object.__setattr__(self, "paper", tuple(self.paper))
         if self.figures is None:
             object.__setattr__(self, "figures", standard_figures)
@@ -315,7 +321,8 @@ def resolve(study: Study, *, seeds: int | None = None, quick: bool = False, cont
     quick_fields = {k: v for k, v in study.quick.items() if k != "ratios"}
     chosen = ratios if ratios is not None else (study.quick.get("ratios", study.ratios) if quick else study.ratios)
     out = {}
-    for sub, spec in study.sweeps.items():
+    chosen_sweeps = study.quick_sweeps if quick and study.quick_sweeps is not None else study.sweeps
+    for sub, spec in chosen_sweeps.items():
         if config:
             spec = with_config(spec, config)
         if chosen is not None:
