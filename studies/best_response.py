@@ -112,6 +112,7 @@ depend on the executor or on the number of workers.
 from __future__ import annotations
 
 import math
+import threading
 import time
 from dataclasses import asdict, dataclass
 
@@ -591,18 +592,52 @@ def search_policy(result: SearchResult, problem, **meta):
 
 def run_searches(requests: list[dict], evaluator, threads: int | None = None) -> list:
     """Run several searches (``requests``: keyword arguments of :func:`search` without
-    ``evaluate``) sharing one evaluator; with a parallel evaluator each search runs in its own
-    thread, so that the rollouts of all of them keep the workers busy. Returns, in order, each
+    ``evaluate``) sharing one evaluator (:func:`each_search`). Returns, in order, each
     SearchResult or the exception it raised."""
+    out = [None] * len(requests)
+    for i, result in each_search(requests, evaluator, threads):
+        out[i] = result
+    return out
+
+
+class _Cancelled(Exception):
+    """Raised in a search thread whose caller stopped listening (an interrupt, a failed save)."""
+
+
+def each_search(requests: list[dict], evaluator, threads: int | None = None):
+    """Yield ``(index, result)`` of every search in ``requests`` as soon as it ends: its
+    SearchResult, or the exception it raised (one failed best response does not stop the
+    others). With a parallel evaluator each search runs in its own thread, so that the
+    rollouts of all of them keep the workers busy; each search's result still depends on its
+    request alone (rollouts are put back in job order), not on which ends first.
+
+    The caller can commit each result when it is yielded: a sweep killed during the stage
+    keeps every search that ended. If the caller stops (an exception at the ``yield``, or it
+    closes the generator), the searches still running stop at their next batch of rollouts."""
+    stop = threading.Event()
+
+    def evaluate(jobs):
+        if stop.is_set():
+            raise _Cancelled("the best-response stage was stopped")
+        return evaluator.map(jobs)
+
     def one(req):
         try:
-            return search(evaluate=evaluator.map, **req)
+            return search(evaluate=evaluate, **req)
         except Exception as exc:  # one failed best response is recorded, the others go on
             return exc
 
     if not getattr(evaluator, "parallel", False) or len(requests) <= 1:
-        return [one(r) for r in requests]
-    from concurrent.futures import ThreadPoolExecutor
+        for i, req in enumerate(requests):
+            yield i, one(req)
+        return
+    from concurrent.futures import ThreadPoolExecutor, as_completed
 
-    with ThreadPoolExecutor(max_workers=threads or min(len(requests), 32)) as pool:
-        return list(pool.map(one, requests))
+    pool = ThreadPoolExecutor(max_workers=threads or min(len(requests), 32))
+    try:
+        futures = {pool.submit(one, req): i for i, req in enumerate(requests)}
+        for fut in as_completed(futures):
+            yield futures[fut], fut.result()
+    finally:
+        stop.set()
+        pool.shutdown(wait=True, cancel_futures=True)

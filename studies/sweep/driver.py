@@ -18,7 +18,7 @@ from workbench.io import OutputSet, atomic_write_json, atomic_write_text
 from workbench.policy import load_policy
 
 from .. import provenance, tables
-from ..best_response import Start, run_searches, search_policy, search_settings
+from ..best_response import Start, each_search, search_policy, search_settings
 from . import store
 from .store import strict_json
 from .cells import (Cell, cell_config, cell_seed, initial_path, keyed, plan, response_base, response_config,
@@ -180,7 +180,8 @@ class _Run:
         counts = {s: sum(r["status"] == s for r in rows) for s in store.STATUSES}
         manifest = {**self.manifest(command, scheduler, resume, ran, counts), "started": started,
                     "finished": provenance.now(), **provenance.provenance(),
-                    "files": sorted({*store.written_by(self.spec, self.out), "manifest.json"})}
+                    "files": sorted({*store.written_by(self.spec, self.out), *self.actor_critic_written(),
+                                     "manifest.json"})}
         self.outputs.commit(lambda staged: atomic_write_json(staged, manifest))
         return SweepResult(self.out, rows, ran, counts)
 
@@ -194,13 +195,22 @@ class _Run:
         first = train_jobs + [j for j in response_jobs if not j["train_key"]]
         if first or waiting:
             self.pol_dir.mkdir(exist_ok=True)
+        black_box = self.spec.response_method in BLACK_BOX_METHODS
+        if black_box and not self.fresh:   # committed actor-critic starts are not trained again
+            for job in response_jobs:
+                if (ac := self.committed_actor_critic(job["key"])) is not None:
+                    self.actor_critic[job["key"]] = ac
+            if self.actor_critic:
+                self.log.line(f"reusing {len(self.actor_critic)} actor-critic best responses committed earlier")
         searched = []
         for batch in (first, waiting):
             if batch:
                 ready = [self.ready(job) for job in batch]
                 searched += [j for j in ready if j["kind"] == "respond"]
-                self.run_training(ready)
-        if searched and self.spec.response_method in BLACK_BOX_METHODS:
+                todo = [j for j in ready if j["kind"] != "respond" or j["key"] not in self.actor_critic]
+                if todo:
+                    self.run_training(todo)
+        if searched and black_box:
             self.search_responses(searched)
 
     def train_jobs(self) -> list[dict]:
@@ -262,12 +272,28 @@ class _Run:
                 self.log.line(f"training {res['key']} failed: {res['message']}")
                 continue
             if res["kind"] == "respond" and self.spec.response_method in BLACK_BOX_METHODS:
-                self.actor_critic[res["key"]] = res     # a start of the search, saved with its result
+                # a start of the search: committed now, so that a kill does not lose it, and read
+                # back, so that a resumed sweep starts its search from exactly the same data
+                store.save_response(self.pol_dir, {**res, "key": actor_critic_stem(res["key"])})
+                self.actor_critic[res["key"]] = self.committed_actor_critic(res["key"]) or res
             else:
                 (store.save_response if res["kind"] == "respond" else store.save_training)(self.pol_dir, res)
             self.log.line(f"trained {res['key']} in {res['wall_s']:.1f} s")
 
     # ----------------------------------------------------------------- black-box best responses
+    def committed_actor_critic(self, key: str) -> dict | None:
+        """The actor-critic start of the best response ``key`` committed in ``policies/``
+        (``<key>.actor-critic.npz`` and its record; :func:`actor_critic_files`), as the
+        trainer's result reads (policy, selection, prediction, curve, wall_s), or None when
+        it is not there whole (then it is trained again)."""
+        stem = self.pol_dir / actor_critic_stem(key)
+        path = stem.with_name(stem.name + ".npz")
+        record = store.read_json(stem.with_name(stem.name + ".json"))
+        if not (isinstance(record, dict) and {"selection", "prediction", "curve", "wall_s"} <= set(record)
+                and store.policy_usable(path)):
+            return None
+        return {**record, "key": key, "kind": "respond", "policy": load_policy(path, "policy")}
+
     def transferred_policy(self, c: Cell) -> str | None:
         """The attacker file replayed by the ``learned`` cells of ``c``'s (robots, beta, bound):
         the black-box search starts from it (None: the sweep has no such attacker)."""
@@ -304,9 +330,9 @@ class _Run:
 
     def search_responses(self, jobs: list[dict]) -> None:
         """The black-box search of every best response in ``jobs`` (their actor-critic results
-        are starts), all sharing one evaluator; each result is saved as a best response."""
-
-
+        are starts), all sharing one evaluator; each result is committed as a best response as
+        soon as its search ends (a kill keeps every search that ended; a rerun or ``--resume``
+        searches only the others)."""
         spec = self.spec
         settings = sweep_search_settings(spec)
         cells = {c.response_key: c for c in self.cells if c.response_key}
@@ -328,16 +354,16 @@ class _Run:
         self.log.line(f"searching {len(requests)} best responses ({settings.method}, at most "
                       f"{settings.budget(3)} closed-loop rollouts each)")
         with Evaluator(self.workers, self.client) as evaluator:
-            outcomes = run_searches(requests, evaluator)
-        for (key, job, problem, labels), result in zip(meta, outcomes):
-            if isinstance(result, Exception):
-                self.train_errors[key] = f"{type(result).__name__}: {result}".replace("\n", " ")
-                self.log.line(f"best-response search {key} failed: {self.train_errors[key]}")
-                continue
-            self.save_search(key, job, problem, labels, result)
-            self.train_errors.pop(key, None)  # a failed actor-critic start is logged; the search found one
-            self.log.line(f"best response {key}: kept {result.chosen} after {result.budget['rollouts_used']} "
-                          f"rollouts in {result.budget['wall_s']:.1f} s")
+            for i, result in each_search(requests, evaluator):
+                key, job, problem, labels = meta[i]
+                if isinstance(result, Exception):
+                    self.train_errors[key] = f"{type(result).__name__}: {result}".replace("\n", " ")
+                    self.log.line(f"best-response search {key} failed: {self.train_errors[key]}")
+                    continue
+                self.save_search(key, job, problem, labels, result)
+                self.train_errors.pop(key, None)  # a failed actor-critic start is logged; the search found one
+                self.log.line(f"best response {key}: kept {result.chosen} after {result.budget['rollouts_used']} "
+                              f"rollouts in {result.budget['wall_s']:.1f} s")
 
     def save_search(self, key: str, job: dict, problem, labels: list, result) -> None:
         """A searched best response: its record and curve first, the policy last (its presence
@@ -357,6 +383,12 @@ class _Run:
             "wall_s": result.budget["wall_s"] + (ac["wall_s"] if ac else 0.0)}))
         atomic_write_text(self.pol_dir / f"{key}.curve.csv", tables.to_csv_text(result.to_pandas()))
         data.save(self.pol_dir / f"{key}.npz")
+
+    def actor_critic_written(self) -> list[str]:
+        """The committed actor-critic starts' files, by name under the folder (the manifest
+        lists them, so that ``--force`` puts them aside with the rest of the sweep)."""
+        names = [f"policies/{name}" for key in self.responses for name in actor_critic_files(key)]
+        return [n for n in names if (self.out / n).is_file() and not (self.out / n).is_symlink()]
 
     # ----------------------------------------------------------------- cells
     def cell_job(self, c: Cell) -> dict:
@@ -427,6 +459,21 @@ def sweep_search_settings(spec: SweepSpec):
         raise ConfigError("response_search.method", f"is set by response_method ({spec.response_method!r}); got "
                                                     f"{given['method']!r}")
     return search_settings({**given, "method": spec.response_method}, "response_search")
+
+
+#: Suffix of the files of a black-box best response's actor-critic start in ``policies/``.
+ACTOR_CRITIC_SUFFIX = ".actor-critic"
+
+
+def actor_critic_stem(key: str) -> str:
+    """The file stem of the actor-critic start of the best response ``key``."""
+    return key + ACTOR_CRITIC_SUFFIX
+
+
+def actor_critic_files(key: str) -> list[str]:
+    """The files of that start, as :func:`studies.sweep.store.save_response` writes them (the
+    record and curve first, the policy last: its presence means all three are there)."""
+    return [actor_critic_stem(key) + ext for ext in (".json", ".curve.csv", ".npz")]
 
 
 def _feature_count(kind: str, n: int) -> int:
