@@ -142,7 +142,7 @@ def test_sweep_search_method_comes_from_response_method_and_bad_settings_are_ref
             S.run_sweep(_searched_spec(**kw), tmp_path / "bad", workers=1, progress=False)
         assert exc.value.field == field
         assert not (tmp_path / "bad").exists()
-    with pytest.raises(ConfigError, match="response_method"):
+    with pytest.raises(ConfigError, match="--response-method"):
         _searched_spec(response_method="cmaes")
 
 

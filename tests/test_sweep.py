@@ -125,6 +125,43 @@ def test_cli_bad_range_exits_2(tmp_path, capsys):
     assert not (tmp_path / "x").exists()
 
 
+@pytest.mark.parametrize("value", ["cmaes", "", "CMA", "actor_critic"])
+def test_sweep_response_method_flag_is_checked_once_one_line_exit_2(tmp_path, capsys, value):
+    """An unknown --response-method is refused by SweepSpec in one line naming the flag and the
+    allowed values, exit 2, nothing written."""
+    from studies.cli import main
+
+    out = tmp_path / "x"
+    assert main(["sweep", "--attack", "best-response", "--response-method", value, "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: --response-method:")
+    assert all(m in err[0] for m in ("actor-critic", "cma", "de"))
+    assert not out.exists()
+    with pytest.raises(ConfigError) as exc:
+        S.SweepSpec(controllers=("lqr",), attacks=("best-response",), response_method=value)
+    assert exc.value.field == "--response-method"
+
+
+def test_sweep_response_method_flag_chooses_the_method(tmp_path, capsys):
+    """--response-method is listed in --help with its values and sets the sweep's method: with
+    actor-critic the best response is the trainer's result (its record has no search), with de
+    a differential-evolution search; not given, the default, cma."""
+    from studies.cli import main
+    from studies.sweep.command import spec_from_flags
+
+    assert main(["sweep", "--help"]) == 0
+    text = capsys.readouterr().out
+    assert "--response-method" in text and "cma, de (default cma)" in " ".join(text.split())
+    assert spec_from_flags(controllers="lqr", attack="best-response").response_method == S.SweepSpec.response_method
+    assert spec_from_flags(controllers="lqr", attack="best-response", response_method="de").response_method == "de"
+    out = tmp_path / "ac"
+    assert main(["sweep", "--attack", "best-response", "--response-method", "actor-critic", "--response-episodes", "1",
+                 "--beta", "1", "--duration", "1", "--train-duration", "1", "--workers", "1", "--quiet", "--out", str(out)]) == 0
+    record = S.response_record(out, "best-response_lqr_M2_b1")
+    assert record is not None and "budget" not in record and record["prediction"]["used"] == "feedback"
+    assert json.loads((out / "sweep.json").read_text())["spec"]["response_method"] == "actor-critic"
+
+
 # ---------------------------------------------------------------------------- common random numbers
 def test_seeds_depend_on_cell_values_not_grid_position(tmp_path):
     a = S.run_sweep(spec(betas=(0.8,), robots=(3,), seeds=1), tmp_path / "a", workers=1, progress=False)

@@ -12,7 +12,7 @@ import click
 from solvers.registry import controller_class
 from workbench import config as wb_config
 from workbench import validation as V
-from workbench.adversary import EPISODES as RESPONSE_EPISODES
+from workbench.adversary import EPISODES as RESPONSE_EPISODES, METHODS as RESPONSE_METHODS
 from workbench.config import merge
 from workbench.errors import ConfigError
 from workbench.metrics import MetricSettings
@@ -140,7 +140,8 @@ def spec_from_flags(*, controllers: str, robots: str | None = None, beta: str | 
                     attack: str | None = None, config_path=None, robot=None, task=None, preset=None, reference=None,
                     duration=None, seed=None, attack_policy=None, trajectories: bool = False, train_duration=None,
                     init: str | None = None, iae_start: float | None = None, attack_bound: str | None = None,
-                    response_episodes: int | None = None, critic: str | None = None) -> SweepSpec:
+                    response_episodes: int | None = None, critic: str | None = None,
+                    response_method: str | None = None) -> SweepSpec:
     """The sweep of the ``sweep`` command's flags (validated).  A flag not given takes the
     configuration file's value (``robots``, ``[attack] model, probability, policy``), then the
     default (2 robots, beta 0, no attack)."""
@@ -160,6 +161,8 @@ def spec_from_flags(*, controllers: str, robots: str | None = None, beta: str | 
     if "limits" in base and bounds is not None:  # the axis sets the attack box; the file keeps the rest
         base["limits"] = {k: v for k, v in base["limits"].items() if k != "attack_bound"}
     extra = {} if response_episodes is None else {"response_episodes": response_episodes}
+    if response_method is not None:   # checked by SweepSpec, under the flag's name
+        extra["response_method"] = response_method
     return SweepSpec(controllers=labels, robots=team, betas=betas, seeds=seeds, attacks=attacks, config=base,
                      base_seed=base_seed, attack_policy=attack_policy, trajectories=trajectories,
                      train_overrides=train, response_overrides=train, options=learner_options(labels, {}, init, critic),
@@ -184,6 +187,11 @@ def spec_from_flags(*, controllers: str, robots: str | None = None, beta: str | 
                    "(default: the config's limits.attack_bound; the defence box stays the config's).")
 @click.option("--response-episodes", type=int, default=None,
               help=f"Training episodes of each best-response attacker (default {RESPONSE_EPISODES}).")
+@click.option("--response-method", default=None,
+              help=f"How each best response is found: {', '.join(RESPONSE_METHODS)} (default "
+                   f"{SweepSpec.response_method}): cma / de search the attacker on closed-loop rollouts of the "
+                   f"defender, starting from the actor-critic result and the transferred attacks; actor-critic "
+                   f"keeps the trainer's result.")
 @problem_option("attack_policy", help="Policy .npz replayed as the learned attacker (instead of training one per "
                                       "robots x beta).")
 @click.option("--train-duration", type=float, default=None,
@@ -216,9 +224,9 @@ def spec_from_flags(*, controllers: str, robots: str | None = None, beta: str | 
                    "every other file. Excludes --resume.")
 @click.option("--trajectories", is_flag=True, help="Also write trajectories/<cell>.csv.")
 @click.option("--quiet", is_flag=True, help="Plain log lines instead of a progress bar.")
-def sweep(controllers, robots, beta, seeds, attack, attack_bound, response_episodes, attack_policy, train_duration,
-          config_path, robot, task, preset, reference, duration, init, critic, iae_start, seed, out, workers,
-          scheduler, scheduler_timeout, resume, force, trajectories, quiet):
+def sweep(controllers, robots, beta, seeds, attack, attack_bound, response_episodes, response_method, attack_policy,
+          train_duration, config_path, robot, task, preset, reference, duration, init, critic, iae_start, seed, out,
+          workers, scheduler, scheduler_timeout, resume, force, trajectories, quiet):
     """Run every controller on every (robots, beta, attack bound, seed, attack) cell with common
     random numbers and write runs.csv, table_performance.csv, compute_time.csv and manifest.json
     to OUT."""
@@ -226,7 +234,7 @@ def sweep(controllers, robots, beta, seeds, attack, attack_bound, response_episo
                            config_path=config_path, robot=robot, task=task, preset=preset, reference=reference,
                            duration=duration, seed=seed, attack_policy=attack_policy, trajectories=trajectories,
                            train_duration=train_duration, init=init, iae_start=iae_start, attack_bound=attack_bound,
-                           response_episodes=response_episodes, critic=critic)
+                           response_episodes=response_episodes, critic=critic, response_method=response_method)
     check_out_dir(out)   # the CLI's folder rules (system folders); the engine's are in run_sweep
     result = run_sweep(spec, out, workers=workers, scheduler=scheduler, resume=resume, force=force, quiet=quiet,
                        scheduler_timeout=scheduler_timeout)

@@ -218,7 +218,7 @@ class SweepSpec:
         for a in self.attacks:
             V.choice("--attack", a, ATTACKS)
         V.choice("train_attack", self.train_attack, TRAIN_ATTACKS)
-        V.choice("response_method", self.response_method, RESPONSE_METHODS)
+        V.choice("--response-method", self.response_method, RESPONSE_METHODS)
 
     def _check_counts(self) -> None:
         for name, flag, low in (("seeds", "--seeds", 1), ("base_seed", "--seed", 0),
