@@ -336,6 +336,27 @@ def test_quick_exploitability_writes_its_table_and_figure(tmp_path):
     assert tmp_path / "ex" / "figures" / "exploitability_iae.png" in drawn and all(p.is_file() for p in drawn)
 
 
+def test_frozen_within_drhrl_ci_finding_holds_exactly_where_the_interval_covers_it():
+    """The finding 'frozen's exploitability is within the 95 % CI of drhrl's' holds in a cell
+    where |e_frozen - e_drhrl| <= h_drhrl (10 against 11 +- 2; also at the edge, 13 against
+    11 +- 2), does not where it lies outside (10 against 15 +- 2), and a cell without drhrl's
+    interval (one seed: NaN) is not judged at all."""
+    nan = math.nan
+    rows = []
+    for (m, beta), (ef, ed, hd) in {(2, 0.5): (10.0, 11.0, 2.0), (2, 1.0): (10.0, 15.0, 2.0),
+                                    (4, 0.5): (13.0, 11.0, 2.0), (4, 1.0): (10.0, 11.0, nan)}.items():
+        rows += [{"defender": "frozen", "beta": beta, "robots": m, "exploitability": ef, "exploitability_ci95": 1.0},
+                 {"defender": "drhrl", "beta": beta, "robots": m, "exploitability": ed, "exploitability_ci95": hd}]
+    found = exploitability.within_findings(exploitability._groups(pd.DataFrame(rows)), "frozen", "drhrl")
+    by = {f.holds: f for f in found}
+    assert set(by) == {True, False}
+    assert by[True].where == "2 of 3 cells" and "M = 2, beta = 0.5" in by[True].evidence
+    assert "M = 4, beta = 0.5" in by[True].evidence and "M = 2, beta = 1" in by[False].evidence
+    assert all("M = 4, beta = 1" not in f.evidence for f in found)
+    one_seed = [{**r, "exploitability_ci95": nan} for r in rows]
+    assert exploitability.within_findings(exploitability._groups(pd.DataFrame(one_seed)), "frozen", "drhrl") == []
+
+
 # ----------------------------------------------------------------------------- bad input
 @pytest.mark.parametrize("args,field", [
     (["sweep", "--attack-bound", "0"], "--attack-bound"),
