@@ -51,10 +51,10 @@ The candidates are every start (exactly as given, in its own feature kind) and t
 ``validation_seeds`` held-out rollouts (the same seeds for all). The incumbent is the
 *transferred* start (:attr:`Start.transferred`: the attacks a study compares the best response
 with) of the largest mean validation score, ties to the earlier. Another candidate (a search
-point, the actor-critic result) replaces it only if it does more damage by a clear margin: a
-mean validation score at least ``(1 + min_gain)`` times the incumbent's, and at least as much
-damage on every validation seed; of those, the one with the largest mean. Without transferred
-starts the incumbent is the best start, and without starts the best candidate.
+point, the actor-critic result) replaces it only if it does more damage by a clear margin on
+every validation seed: a score at least ``(1 + min_gain)`` times the incumbent's on each seed
+(so on the mean too); of those, the one with the largest mean. Without transferred starts the
+incumbent is the best start, and without starts the best candidate.
 
 Why not simply the largest mean: the finalists and the starts are often nearly the same attack
 (a saturating attacker moves little under small weight changes), and among near-ties the
@@ -62,7 +62,10 @@ largest mean over a few seeds is a coin flip on the next draw. A best response t
 damage than the transferred attacker it started from, on the study's own seeds, is the failure
 this search exists to remove; keeping the transferred attacker unless something is clearly and
 consistently stronger makes the result never weaker than it on validation (by construction)
-and, on fresh draws, either that attacker itself or one stronger on every seed seen.
+and, on fresh draws, either that attacker itself or one clearly stronger on every seed seen. The
+margin is asked of every seed, not only of the mean: a candidate far ahead on some seeds and
+level with the incumbent on another (both saturating the attack box there) is not stronger
+there, and on a fresh draw like that one it can as well be a little weaker.
 ``selection`` records every candidate's scores, so the choice can be checked.
 
 Stealth (``stealth_rate`` = rho, ``train-attacker --method cma --stealth RATE``)
@@ -159,8 +162,8 @@ class SearchSettings:
     finalists : int
         Best search points (by training score) replayed on the validation seeds, in [1, 1000].
     min_gain : float
-        Relative margin in [0, 1) by which a candidate's mean validation score must exceed the
-        best transferred start's to replace it (module docstring, Selection). The default is
+        Relative margin in [0, 1) by which a candidate's validation score must exceed the best
+        transferred start's on every validation seed to replace it (module docstring, Selection). The default is
         above the seed-to-seed spread of the paired difference between two nearby attackers
         (a few per cent), so that a replacement is expected to win on a fresh draw too.
     features : {"tanh", "linear"}
@@ -454,7 +457,7 @@ def _choose(val: list[dict], transferred: list[bool], min_gain: float, eligible:
     need = val[best]["score"] + min_gain * abs(val[best]["score"])
     for j in sorted((j for j in range(len(val)) if j != best and ok[j]), key=order, reverse=True):
         if val[j]["score"] >= need and val[j]["score"] > val[best]["score"] and all(
-                a >= b for a, b in zip(val[j]["per_seed"], val[best]["per_seed"])):
+                a >= b + min_gain * abs(b) for a, b in zip(val[j]["per_seed"], val[best]["per_seed"])):
             return j
     return best
 

@@ -146,6 +146,10 @@ def test_selection_keeps_the_transferred_attacker_unless_a_candidate_is_clearly_
     assert _choose([v(1, 1), v(10, 10), v(10.5, 10.5), v(11, 10.6)], flags, 0.02) == 3
     # much better on the mean but weaker on one seed: not consistent, the transferred start stays
     assert _choose([v(30, 1), v(10, 10), v(20, 9.9), v(9, 9)], flags, 0.02) == 1
+    # much better on the mean, level on one seed (both saturate there): not clearly stronger there
+    assert _choose([v(1, 1), v(10, 10), v(20, 10.01), v(9, 9)], flags, 0.02) == 1
+    # the margin is relative on each seed: 2.5 % above on two seeds of different sizes replaces it
+    assert _choose([v(1, 1), v(10, 100), v(10.25, 102.5), v(9, 9)], flags, 0.02) == 2
     # without transferred starts the best start is the incumbent, without starts the best candidate
     assert _choose([v(3, 3), v(2, 2), v(3.01, 3.01)], [False, False], 0.02) == 0
     assert _choose([v(3, 3), v(4, 4)], [], 0.02) == 1
