@@ -296,7 +296,9 @@ def test_adversarial_studies_are_the_issues_grids():
     quick = N.resolve("attack-authority", quick=True, ratios=(0.5, 1.5))[""]
     assert quick.attack_bounds == (1.0, 3.0) and quick.robots == (2,) and quick.seeds == 1
     q = N.resolve("exploitability", quick=True)[""]
-    assert q.response_episodes == 3 and q.response_overrides["timing"]["duration"] == base.QUICK_DURATION
+    assert q.response_episodes == 1 and q.response_overrides["timing"]["duration"] == base.QUICK_DURATION
+    assert q.robots == (2,) and q.betas == (1.0,) and q.seeds == 1
+    assert S.SweepSpec(**q.__dict__).response_search == exploitability.QUICK_SEARCH
 
 
 def test_quick_attack_authority_writes_its_tables_figure_and_breakdown(tmp_path, capsys):
