@@ -189,7 +189,12 @@ class _Run:
     def train(self) -> None:
         """Learned attackers / trained policies (once per training key, reused on resume), then
         best responses (once per response key); a best response whose defender deploys a
-        trained policy ('@trained', '@initial') waits for that training."""
+        trained policy ('@trained', '@initial') waits for that training.
+
+        Every result is committed into ``policies/`` as soon as its job ends, and a later call
+        into the same folder (``resume``, or the same sweep run again) reuses it: a trained
+        policy, a best response, and with a black-box method also the actor-critic start of a
+        best response whose search had not ended (:func:`actor_critic_files`)."""
         train_jobs, response_jobs = self.train_jobs(), self.response_jobs()
         waiting = [j for j in response_jobs if j["train_key"]]
         first = train_jobs + [j for j in response_jobs if not j["train_key"]]
