@@ -51,10 +51,10 @@ The candidates are every start (exactly as given, in its own feature kind) and t
 ``validation_seeds`` held-out rollouts (the same seeds for all). The incumbent is the
 *transferred* start (:attr:`Start.transferred`: the attacks a study compares the best response
 with) of the largest mean validation score, ties to the earlier. Another candidate (a search
-point, the actor-critic result) replaces it only if it does more damage by a clear margin: a
-mean validation score at least ``(1 + min_gain)`` times the incumbent's, and at least as much
-damage on every validation seed; of those, the one with the largest mean. Without transferred
-starts the incumbent is the best start, and without starts the best candidate.
+point, the actor-critic result) replaces it only if it does more damage by a clear margin on
+every validation seed: a score at least ``(1 + min_gain)`` times the incumbent's on each seed
+(so on the mean too); of those, the one with the largest mean. Without transferred starts the
+incumbent is the best start, and without starts the best candidate.
 
 Why not simply the largest mean: the finalists and the starts are often nearly the same attack
 (a saturating attacker moves little under small weight changes), and among near-ties the
@@ -62,7 +62,10 @@ largest mean over a few seeds is a coin flip on the next draw. A best response t
 damage than the transferred attacker it started from, on the study's own seeds, is the failure
 this search exists to remove; keeping the transferred attacker unless something is clearly and
 consistently stronger makes the result never weaker than it on validation (by construction)
-and, on fresh draws, either that attacker itself or one stronger on every seed seen.
+and, on fresh draws, either that attacker itself or one clearly stronger on every seed seen. The
+margin is asked of every seed, not only of the mean: a candidate far ahead on some seeds and
+level with the incumbent on another (both saturating the attack box there) is not stronger
+there, and on a fresh draw like that one it can as well be a little weaker.
 ``selection`` records every candidate's scores, so the choice can be checked.
 
 Stealth (``stealth_rate`` = rho, ``train-attacker --method cma --stealth RATE``)
@@ -112,6 +115,7 @@ depend on the executor or on the number of workers.
 from __future__ import annotations
 
 import math
+import threading
 import time
 from dataclasses import asdict, dataclass
 
@@ -158,8 +162,8 @@ class SearchSettings:
     finalists : int
         Best search points (by training score) replayed on the validation seeds, in [1, 1000].
     min_gain : float
-        Relative margin in [0, 1) by which a candidate's mean validation score must exceed the
-        best transferred start's to replace it (module docstring, Selection). The default is
+        Relative margin in [0, 1) by which a candidate's validation score must exceed the best
+        transferred start's on every validation seed to replace it (module docstring, Selection). The default is
         above the seed-to-seed spread of the paired difference between two nearby attackers
         (a few per cent), so that a replacement is expected to win on a fresh draw too.
     features : {"tanh", "linear"}
@@ -453,7 +457,7 @@ def _choose(val: list[dict], transferred: list[bool], min_gain: float, eligible:
     need = val[best]["score"] + min_gain * abs(val[best]["score"])
     for j in sorted((j for j in range(len(val)) if j != best and ok[j]), key=order, reverse=True):
         if val[j]["score"] >= need and val[j]["score"] > val[best]["score"] and all(
-                a >= b for a, b in zip(val[j]["per_seed"], val[best]["per_seed"])):
+                a >= b + min_gain * abs(b) for a, b in zip(val[j]["per_seed"], val[best]["per_seed"])):
             return j
     return best
 
@@ -591,18 +595,52 @@ def search_policy(result: SearchResult, problem, **meta):
 
 def run_searches(requests: list[dict], evaluator, threads: int | None = None) -> list:
     """Run several searches (``requests``: keyword arguments of :func:`search` without
-    ``evaluate``) sharing one evaluator; with a parallel evaluator each search runs in its own
-    thread, so that the rollouts of all of them keep the workers busy. Returns, in order, each
+    ``evaluate``) sharing one evaluator (:func:`each_search`). Returns, in order, each
     SearchResult or the exception it raised."""
+    out = [None] * len(requests)
+    for i, result in each_search(requests, evaluator, threads):
+        out[i] = result
+    return out
+
+
+class _Cancelled(Exception):
+    """Raised in a search thread whose caller stopped listening (an interrupt, a failed save)."""
+
+
+def each_search(requests: list[dict], evaluator, threads: int | None = None):
+    """Yield ``(index, result)`` of every search in ``requests`` as soon as it ends: its
+    SearchResult, or the exception it raised (one failed best response does not stop the
+    others). With a parallel evaluator each search runs in its own thread, so that the
+    rollouts of all of them keep the workers busy; each search's result still depends on its
+    request alone (rollouts are put back in job order), not on which ends first.
+
+    The caller can commit each result when it is yielded: a sweep killed during the stage
+    keeps every search that ended. If the caller stops (an exception at the ``yield``, or it
+    closes the generator), the searches still running stop at their next batch of rollouts."""
+    stop = threading.Event()
+
+    def evaluate(jobs):
+        if stop.is_set():
+            raise _Cancelled("the best-response stage was stopped")
+        return evaluator.map(jobs)
+
     def one(req):
         try:
-            return search(evaluate=evaluator.map, **req)
+            return search(evaluate=evaluate, **req)
         except Exception as exc:  # one failed best response is recorded, the others go on
             return exc
 
     if not getattr(evaluator, "parallel", False) or len(requests) <= 1:
-        return [one(r) for r in requests]
-    from concurrent.futures import ThreadPoolExecutor
+        for i, req in enumerate(requests):
+            yield i, one(req)
+        return
+    from concurrent.futures import ThreadPoolExecutor, as_completed
 
-    with ThreadPoolExecutor(max_workers=threads or min(len(requests), 32)) as pool:
-        return list(pool.map(one, requests))
+    pool = ThreadPoolExecutor(max_workers=threads or min(len(requests), 32))
+    try:
+        futures = {pool.submit(one, req): i for i, req in enumerate(requests)}
+        for fut in as_completed(futures):
+            yield futures[fut], fut.result()
+    finally:
+        stop.set()
+        pool.shutdown(wait=True, cancel_futures=True)
