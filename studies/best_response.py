@@ -215,7 +215,7 @@ class SearchSettings:
         search adds the scaled copies of its best start, :data:`STEALTH_SCALES`)."""
         ladder = len(STEALTH_SCALES) if self.stealth_rate is not None else 0
         return ((starts + ladder) * self.training_seeds + self.population * self.generations * self.training_seeds
-                + (starts + self.finalists) * self.validation_seeds)
+                + (starts + self.finalists + (ladder > 0)) * self.validation_seeds)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -421,6 +421,8 @@ class _Search:
         cands = ([(f"start:{st.label}", r["score"], st.features, np.asarray(st.weights, float))
                   for st, r in zip(self.starts, start_res)]
                  + [(label, score, s.features, W) for label, score, W in finalists])
+        if s.stealth_rate is not None:  # the null attack is always within the rate: a feasible fallback
+            cands.append(("null", math.nan, s.features, np.zeros(self.shape)))
         val = self.scores([(f, W) for _, _, f, W in cands], VALIDATION_STREAM, s.validation_seeds)
         rho = s.stealth_rate
         eligible = None if rho is None else [v["detection_rate"] <= rho for v in val]

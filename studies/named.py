@@ -79,11 +79,12 @@ def run_study(name: str, out=None, *, seeds: int | None = None, quick: bool = Fa
 
 
 def _quick_text() -> str:
-    """The studies' own ``--quick`` seeds and team sizes, for the help (studies that share them joined)."""
+    """The studies' own ``--quick`` seeds, team sizes and betas, for the help (studies that share them joined)."""
     texts: dict = {}
     for s in STUDIES.values():
         parts = ([f"{s.quick['seeds']} seeds"] if "seeds" in s.quick else []) + \
-            ([f"M = {', '.join(map(str, s.quick['robots']))}"] if "robots" in s.quick else [])
+            ([f"M = {', '.join(map(str, s.quick['robots']))}"] if "robots" in s.quick else []) + \
+            ([f"beta = {', '.join(f'{b:g}' for b in s.quick['betas'])}"] if "betas" in s.quick else [])
         if parts:
             texts.setdefault(", ".join(parts), []).append(s.name)
     return "; ".join(f"{' and '.join(names)}: {text}" for text, names in texts.items())

@@ -150,7 +150,9 @@ def layout(spec: SweepSpec) -> list[str]:
         if c.train_key:
             names += [f"policies/{c.train_key}{ext}" for ext in (".npz", ".json", ".initial.npz")]
         if c.response_key:
-            names += [f"policies/{c.response_key}{ext}" for ext in (".npz", ".json", ".curve.csv")]
+            # with a black-box method also its actor-critic start (studies.sweep.driver.actor_critic_files)
+            names += [f"policies/{c.response_key}{ext}" for ext in (".npz", ".json", ".curve.csv", ".actor-critic.json",
+                                                                 ".actor-critic.curve.csv", ".actor-critic.npz")]
     return names
 
 
