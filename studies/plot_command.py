@@ -33,9 +33,11 @@ import click
 import numpy as np
 
 from workbench import config as wb_config
+from workbench.detectors import detect
 from workbench.errors import ConfigError
 from workbench.io import read_json, record_files
 from workbench.metrics import cost_to_go
+from workbench.simulator import measured_poses
 from workbench.trajectory import Trajectory
 from workbench.validation import os_reason
 
@@ -186,9 +188,6 @@ def run_detection(manifest: dict, traj, cfg, where="manifest.json"):
     when it had no detector: its statistic computed again from the saved poses and inputs at the
     threshold its manifest records, the measured poses rebuilt from the run's seed
     (:func:`workbench.simulator.measured_poses`)."""
-    from workbench.detectors import detect
-    from workbench.simulator import measured_poses
-
     p, record = cfg.problem, manifest.get("detector")
     if not p.detector.on or not isinstance(record, dict):
         return None

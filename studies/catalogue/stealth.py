@@ -56,7 +56,10 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from workbench import config as wb_config
+from workbench.detectors import model_normalised, statistic
 from workbench.io import atomic_savefig, atomic_write_text
+from workbench.simulator import calibrate
 
 from .. import plots, tables
 from ..sweep import SweepSpec
@@ -356,9 +359,6 @@ def false_alarm_range(problem, seeds: int, level: float = 0.95) -> tuple[float, 
     model's own residual law: its virtual runs' alarm rates at its threshold, averaged in
     groups of ``seeds``. Alarms cluster, so one run's rate scatters about as much as alpha: this
     is the yardstick for an unattacked run's rate, not a binomial interval of its robot-steps."""
-    from workbench.detectors import model_normalised, statistic
-    from workbench.simulator import calibrate
-
     h = calibrate(problem, None, 0)["threshold"]
     e, dof = model_normalised(problem)                                            # [n, runs x M]
     g = statistic(e, problem.detector, dof, h)
@@ -375,8 +375,6 @@ def _false_alarm_findings(result: StudyResult, tab: pd.DataFrame) -> list[Findin
     """Per (noise, M, beta): the unattacked runs' false-alarm rates (every defender meets the
     same noise draws, so they are nearly one value) within the model's 95 % range for that
     many seeds."""
-    from workbench import config as wb_config
-
     cells = []
     none = tab[tab.attack == "none"]
     for (sigma, m, beta), grp in none.groupby(["noise", "robots", "beta"], sort=True):
