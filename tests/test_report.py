@@ -26,6 +26,7 @@ from studies.report import GENERATED_MARK, ReportSettings, write_report
 from studies.report.build import StudyData
 from studies.sweep import SweepSpec
 from test_hostile import tree_digest
+from test_output_safety import assert_refused
 
 #: runs.csv columns the comparison reads.
 COLUMNS = ("controller", "robots", "beta", "seed", "attack", "IAE", "status")
@@ -189,14 +190,7 @@ def test_findings_are_printed_holding_or_not(written, tmp_path):
 
 
 # ---------------------------------------------------------------------------- bad input
-def refused(args, field: str, where: Path, capsys) -> str:
-    before = tree_digest(where)
-    code = main([str(a) for a in args])
-    err = capsys.readouterr().err
-    lines = err.strip().splitlines()
-    assert code == 2 and len(lines) == 1 and field in lines[0] and "Traceback" not in err, err
-    assert tree_digest(where) == before
-    return lines[0]
+refused = assert_refused   # exit 2, one line naming the field, nothing under the folder changed
 
 
 def test_system_folder_refused(capsys, tmp_path):
